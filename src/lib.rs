@@ -1,0 +1,5 @@
+//! lieposenet: a pure-Rust engine for training camera-pose regression networks on CPUs.
+
+pub mod pose;
+
+pub use pose::Pose;
