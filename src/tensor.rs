@@ -1,0 +1,165 @@
+//! `Tensor`: an owned, contiguous, row-major f32 array with a shape (NCHW for images).
+
+use std::fmt;
+
+/// A contiguous f32 tensor. Images are NCHW; a matrix is `[rows, cols]`; a scalar has shape `[]`.
+#[derive(Clone, PartialEq)]
+pub struct Tensor {
+    shape: Vec<usize>,
+    data: Vec<f32>,
+}
+
+impl Tensor {
+    /// Wraps `data` with `shape`; errors if the element counts disagree.
+    pub fn new(shape: &[usize], data: Vec<f32>) -> Result<Tensor, String> {
+        let n: usize = shape.iter().product();
+        if n != data.len() {
+            return Err(format!(
+                "shape {:?} holds {} elements but {} were given",
+                shape,
+                n,
+                data.len()
+            ));
+        }
+        Ok(Tensor {
+            shape: shape.to_vec(),
+            data,
+        })
+    }
+
+    /// Like [`Tensor::new`] but for callers that built `data` to match: a mismatch is a bug.
+    pub fn from_vec(shape: &[usize], data: Vec<f32>) -> Tensor {
+        Tensor::new(shape, data).unwrap_or_else(|e| panic!("Tensor::from_vec: {e}"))
+    }
+
+    pub fn zeros(shape: &[usize]) -> Tensor {
+        Tensor {
+            shape: shape.to_vec(),
+            data: vec![0.0; shape.iter().product()],
+        }
+    }
+
+    pub fn full(shape: &[usize], v: f32) -> Tensor {
+        Tensor {
+            shape: shape.to_vec(),
+            data: vec![v; shape.iter().product()],
+        }
+    }
+
+    pub fn scalar(v: f32) -> Tensor {
+        Tensor {
+            shape: vec![],
+            data: vec![v],
+        }
+    }
+
+    pub fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    pub fn ndim(&self) -> usize {
+        self.shape.len()
+    }
+    pub fn len(&self) -> usize {
+        self.data.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+    pub fn data_mut(&mut self) -> &mut [f32] {
+        &mut self.data
+    }
+    pub fn into_data(self) -> Vec<f32> {
+        self.data
+    }
+
+    /// Size of dimension `i`, panicking with the shape if out of range.
+    pub fn dim(&self, i: usize) -> usize {
+        *self
+            .shape
+            .get(i)
+            .unwrap_or_else(|| panic!("tensor of shape {:?} has no dimension {i}", self.shape))
+    }
+
+    /// `(n, c, h, w)` of a 4-D tensor.
+    pub fn nchw(&self) -> (usize, usize, usize, usize) {
+        assert_eq!(
+            self.shape.len(),
+            4,
+            "expected an NCHW tensor, got shape {:?}",
+            self.shape
+        );
+        (self.shape[0], self.shape[1], self.shape[2], self.shape[3])
+    }
+
+    /// Same data, new shape with the same element count.
+    pub fn reshape(mut self, shape: &[usize]) -> Result<Tensor, String> {
+        let n: usize = shape.iter().product();
+        if n != self.data.len() {
+            return Err(format!(
+                "cannot reshape {:?} ({} elements) to {:?}",
+                self.shape,
+                self.data.len(),
+                shape
+            ));
+        }
+        self.shape = shape.to_vec();
+        Ok(self)
+    }
+
+    /// Checks the shape, with a message naming `what` on mismatch.
+    pub fn expect_shape(&self, shape: &[usize], what: &str) -> Result<(), String> {
+        if self.shape == shape {
+            Ok(())
+        } else {
+            Err(format!(
+                "{what}: expected shape {:?}, found {:?}",
+                shape, self.shape
+            ))
+        }
+    }
+
+    pub fn sum(&self) -> f64 {
+        self.data.iter().map(|&v| v as f64).sum()
+    }
+
+    /// Largest absolute elementwise difference; shapes must agree.
+    pub fn max_abs_diff(&self, other: &Tensor) -> f32 {
+        assert_eq!(self.shape, other.shape, "max_abs_diff: shape mismatch");
+        self.data
+            .iter()
+            .zip(&other.data)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max)
+    }
+}
+
+impl fmt::Debug for Tensor {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let head: Vec<f32> = self.data.iter().take(8).copied().collect();
+        write!(f, "Tensor{:?} {:?}", self.shape, head)?;
+        if self.data.len() > 8 {
+            write!(f, "…")?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shape_checks() {
+        assert!(Tensor::new(&[2, 3], vec![0.0; 5]).is_err());
+        let t = Tensor::new(&[2, 3], vec![1.0; 6]).unwrap();
+        assert_eq!(t.dim(1), 3);
+        let t = t.reshape(&[3, 2]).unwrap();
+        assert_eq!(t.shape(), &[3, 2]);
+        assert!(t.clone().reshape(&[4]).is_err());
+        assert!(t.expect_shape(&[2, 3], "weight").unwrap_err().contains("weight"));
+        assert_eq!(Tensor::scalar(2.0).len(), 1);
+    }
+}
