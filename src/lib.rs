@@ -1,7 +1,14 @@
 //! lieposenet: a pure-Rust engine for training camera-pose regression networks on CPUs.
 
+pub mod autodiff;
+pub mod model;
+pub mod nn;
+pub mod ops;
+pub mod params;
 pub mod pose;
 pub mod tensor;
 
+pub use autodiff::{Tape, Var};
+pub use params::{Gradients, ParamId, ParamStore};
 pub use pose::Pose;
 pub use tensor::Tensor;

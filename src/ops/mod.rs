@@ -1,0 +1,32 @@
+//! Differentiable ops: one file each, forward and backward side by side.
+//!
+//! Every op takes its input [`Var`](crate::autodiff::Var)s by value (see the tape's memory
+//! rules), computes its output eagerly and records its backward closure.
+
+pub mod add;
+pub mod batch_norm;
+pub mod conv2d;
+pub mod dropout;
+pub mod linear;
+pub mod pool;
+pub mod reduce;
+pub mod unary;
+
+pub use add::add;
+pub use batch_norm::{batch_norm2d, BatchNormParams};
+pub use conv2d::conv2d;
+pub use dropout::dropout;
+pub use linear::linear;
+pub use pool::{global_avg_pool, max_pool2d};
+pub use reduce::{flatten, mean, sum};
+pub use unary::{relu, tanh};
+
+/// Training or evaluation behaviour of batch-norm and dropout.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    Train,
+    Eval,
+}
+
+/// Below this many elements, elementwise loops stay on one thread (rayon overhead dominates).
+pub(crate) const PAR_MIN: usize = 1 << 15;
