@@ -1,0 +1,112 @@
+//! The tape frees memory: a counting global allocator measures the real peak heap use of a
+//! forward + backward through a deep stack, and of an inference-mode forward.
+
+use lieposenet::ops::{self, conv2d::ConvCfg};
+use lieposenet::{ParamStore, Tape, Tensor};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+use std::sync::Mutex;
+
+struct Counting;
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        let now = LIVE.fetch_add(l.size(), Relaxed) + l.size();
+        PEAK.fetch_max(now, Relaxed);
+        System.alloc(l)
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        LIVE.fetch_sub(l.size(), Relaxed);
+        System.dealloc(p, l)
+    }
+}
+
+#[global_allocator]
+static A: Counting = Counting;
+
+// Both tests read the global counters, so they must not run at the same time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+const N: usize = 2;
+const C: usize = 8;
+const S: usize = 64;
+const DEPTH: usize = 24;
+const ACT: usize = N * C * S * S * 4; // bytes of one activation
+
+fn stack(store: &mut ParamStore) -> Vec<lieposenet::ParamId> {
+    (0..DEPTH)
+        .map(|i| {
+            let w: Vec<f32> = (0..C * C * 9)
+                .map(|j| ((j * 7 + i) % 13) as f32 * 0.01 - 0.06)
+                .collect();
+            store.add(
+                &format!("c{i}.weight"),
+                Tensor::from_vec(&[C, C, 3, 3], w),
+                true,
+            )
+        })
+        .collect()
+}
+
+fn forward(tape: &mut Tape, store: &ParamStore, ws: &[lieposenet::ParamId]) -> lieposenet::Var {
+    let x = tape.input(Tensor::full(&[N, C, S, S], 0.5));
+    let mut v = x;
+    for &w in ws {
+        v = ops::conv2d(tape, store, v, w, ConvCfg::new(1, 1));
+        v = ops::relu(tape, v);
+    }
+    v
+}
+
+#[test]
+fn training_peak_is_bounded_by_saved_activations() {
+    let _g = SERIAL.lock().unwrap();
+    let mut store = ParamStore::new();
+    let ws = stack(&mut store);
+    let base = LIVE.load(Relaxed);
+    PEAK.store(base, Relaxed);
+    let mut tape = Tape::new();
+    let y = forward(&mut tape, &store, &ws);
+    let after_forward = LIVE.load(Relaxed) - base;
+    let grads = tape.backward(y, Tensor::full(&[N, C, S, S], 1.0), &store);
+    let peak = PEAK.load(Relaxed) - base;
+    // Each layer must keep one activation (its conv input = the previous ReLU's output, which
+    // the ReLU also reads); the ReLU runs in place on the conv output, so nothing else stays.
+    let must_keep = (DEPTH + 1) * ACT;
+    assert!(
+        after_forward <= must_keep + ACT,
+        "after forward the tape holds {after_forward} B, expected ≤ {} B",
+        must_keep + ACT
+    );
+    // Backward adds a few transient buffers (dy, dx, im2col columns) and the weight gradients.
+    let weight_grads = DEPTH * C * C * 9 * 4;
+    assert!(
+        peak <= must_keep + 4 * ACT + weight_grads + (1 << 20),
+        "peak {peak} B exceeds the bound"
+    );
+    // Everything the sweep saved is gone; only the parameter gradients remain.
+    drop(grads);
+    assert_eq!(tape.live_values(), 0, "saved values left after backward");
+    assert!(tape.live_bytes() == 0);
+}
+
+#[test]
+fn inference_keeps_no_activations() {
+    let _g = SERIAL.lock().unwrap();
+    let mut store = ParamStore::new();
+    let ws = stack(&mut store);
+    let base = LIVE.load(Relaxed);
+    PEAK.store(base, Relaxed);
+    let mut tape = Tape::inference();
+    let y = forward(&mut tape, &store, &ws);
+    let peak = PEAK.load(Relaxed) - base;
+    // Only the op being computed: its input, its output and kernel scratch.
+    assert!(
+        peak <= 3 * ACT + (1 << 20),
+        "inference peak {peak} B for a {ACT} B activation"
+    );
+    assert_eq!(tape.live_values(), 1, "only the output should be alive");
+    assert_eq!(tape.value(&y).len() * 4, ACT);
+}
