@@ -1,0 +1,363 @@
+//! Fast convolution kernels against the naive reference, the adjoint identities, bitwise
+//! determinism across thread counts, and hand-computed examples.
+
+mod common;
+
+use common::{abs, assert_close, dot, Rng};
+use lieposenet_kernels::conv::{
+    conv2d_backward_data_tuned, conv2d_backward_weight_tuned, conv2d_forward_tuned, Tuning,
+};
+use lieposenet_kernels::{naive, Conv2dGeom};
+use proptest::prelude::*;
+
+fn geom(
+    n: usize,
+    c_in: usize,
+    hw: (usize, usize),
+    c_out: usize,
+    k: (usize, usize),
+    s: (usize, usize),
+    p: (usize, usize),
+) -> Conv2dGeom {
+    Conv2dGeom {
+        n,
+        c_in,
+        h: hw.0,
+        w: hw.1,
+        c_out,
+        kh: k.0,
+        kw: k.1,
+        sh: s.0,
+        sw: s.1,
+        ph: p.0,
+        pw: p.1,
+    }
+}
+
+/// Tilings that force many tiles, uneven row blocks and one image group per image...
+fn tiny_many_groups() -> Tuning {
+    Tuning {
+        col_budget: 1,
+        min_tile_pixels: 1,
+        min_tasks: 64,
+        kb_min: 1,
+        kb_max_blocks: 5,
+        bw_target_tasks: 64,
+        bw_partial_budget: usize::MAX,
+    }
+}
+
+/// ... and mid-sized tiles with a single row block and a single image group.
+fn tiny_one_group() -> Tuning {
+    Tuning {
+        col_budget: 40,
+        min_tile_pixels: 3,
+        min_tasks: 1,
+        kb_min: 1000,
+        kb_max_blocks: 1,
+        bw_target_tasks: 1,
+        bw_partial_budget: 0,
+    }
+}
+
+fn tunings() -> [Tuning; 3] {
+    [Tuning::default(), tiny_many_groups(), tiny_one_group()]
+}
+
+/// Random geometries over the ranges of the brief; `h`, `w` are raised where needed so that
+/// the padded image holds at least one window.
+fn any_geom() -> impl Strategy<Value = Conv2dGeom> {
+    let ksize = || prop_oneof![4 => 1..=4usize, 1 => Just(7usize)];
+    (
+        (1..=3usize, 1..=6usize, 1..=6usize),
+        (1..=12usize, 1..=12usize),
+        (ksize(), ksize()),
+        (1..=3usize, 1..=3usize),
+        (0..=3usize, 0..=3usize),
+    )
+        .prop_map(|((n, ci, co), (h, w), (kh, kw), (sh, sw), (ph, pw))| {
+            let h = h.max(kh.saturating_sub(2 * ph));
+            let w = w.max(kw.saturating_sub(2 * pw));
+            geom(n, ci, (h, w), co, (kh, kw), (sh, sw), (ph, pw))
+        })
+}
+
+struct Data {
+    x: Vec<f32>,
+    w: Vec<f32>,
+    dy: Vec<f32>,
+}
+
+fn data(g: &Conv2dGeom, seed: u64) -> Data {
+    let mut r = Rng::new(seed);
+    Data {
+        x: r.vec(g.x_len()),
+        w: r.vec(g.w_len()),
+        dy: r.vec(g.y_len()),
+    }
+}
+
+fn check_forward(g: &Conv2dGeom, d: &Data) {
+    let mut want = vec![0.0; g.y_len()];
+    let mut mag = vec![0.0; g.y_len()];
+    naive::conv2d_forward(g, &d.x, &d.w, &mut want);
+    naive::conv2d_forward(g, &abs(&d.x), &abs(&d.w), &mut mag);
+    for t in tunings() {
+        let mut got = vec![f32::NAN; g.y_len()]; // must be overwritten
+        conv2d_forward_tuned(g, &t, &d.x, &d.w, &mut got);
+        assert_close(
+            &format!("forward {g:?} {t:?}"),
+            &got,
+            &want,
+            &mag,
+            g.c_in * g.kh * g.kw,
+        );
+    }
+}
+
+fn check_backward_data(g: &Conv2dGeom, d: &Data) {
+    let mut want = vec![0.0; g.x_len()];
+    let mut mag = vec![0.0; g.x_len()];
+    naive::conv2d_backward_data(g, &d.dy, &d.w, &mut want);
+    naive::conv2d_backward_data(g, &abs(&d.dy), &abs(&d.w), &mut mag);
+    let terms = g.c_out * g.kh * g.kw;
+    for t in tunings() {
+        let mut got = vec![f32::NAN; g.x_len()];
+        conv2d_backward_data_tuned(g, &t, &d.dy, &d.w, &mut got);
+        assert_close(
+            &format!("backward-data {g:?} {t:?}"),
+            &got,
+            &want,
+            &mag,
+            terms,
+        );
+    }
+}
+
+fn check_backward_weight(g: &Conv2dGeom, d: &Data) {
+    let mut want = vec![0.0; g.w_len()];
+    let mut mag = vec![0.0; g.w_len()];
+    naive::conv2d_backward_weight(g, &d.x, &d.dy, &mut want);
+    naive::conv2d_backward_weight(g, &abs(&d.x), &abs(&d.dy), &mut mag);
+    let terms = g.n * g.out_h() * g.out_w();
+    for t in tunings() {
+        let mut got = vec![f32::NAN; g.w_len()];
+        conv2d_backward_weight_tuned(g, &t, &d.x, &d.dy, &mut got);
+        assert_close(
+            &format!("backward-weight {g:?} {t:?}"),
+            &got,
+            &want,
+            &mag,
+            terms,
+        );
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 128, ..ProptestConfig::default() })]
+
+    #[test]
+    fn forward_matches_naive(g in any_geom(), seed in any::<u64>()) {
+        check_forward(&g, &data(&g, seed));
+    }
+
+    #[test]
+    fn backward_data_matches_naive(g in any_geom(), seed in any::<u64>()) {
+        check_backward_data(&g, &data(&g, seed));
+    }
+
+    #[test]
+    fn backward_weight_matches_naive(g in any_geom(), seed in any::<u64>()) {
+        check_backward_weight(&g, &data(&g, seed));
+    }
+
+    /// ⟨conv(x, w), dy⟩ = ⟨x, bwd_data(dy, w)⟩ = ⟨w, bwd_weight(x, dy)⟩, with the fast
+    /// kernels' f32 outputs and f64 inner products.
+    #[test]
+    fn adjoint_identities(g in any_geom(), seed in any::<u64>()) {
+        let d = data(&g, seed);
+        let mut y = vec![0.0; g.y_len()];
+        let mut dx = vec![0.0; g.x_len()];
+        let mut dw = vec![0.0; g.w_len()];
+        lieposenet_kernels::conv2d_forward(&g, &d.x, &d.w, &mut y);
+        lieposenet_kernels::conv2d_backward_data(&g, &d.dy, &d.w, &mut dx);
+        lieposenet_kernels::conv2d_backward_weight(&g, &d.x, &d.dy, &mut dw);
+        let a = dot(&y, &d.dy);
+        let b = dot(&d.x, &dx);
+        let c = dot(&d.w, &dw);
+        // Σ|x||w||dy| over all products bounds each side; each f32 output carries at most
+        // (terms + 2) ε relative error of its own magnitude.
+        let mut mag_y = vec![0.0; g.y_len()];
+        naive::conv2d_forward(&g, &abs(&d.x), &abs(&d.w), &mut mag_y);
+        let mag = dot(&mag_y, &abs(&d.dy));
+        let terms = (g.c_in * g.kh * g.kw).max(g.c_out * g.kh * g.kw).max(g.n * g.out_h() * g.out_w());
+        let tol = (terms as f64 + 2.0) * f32::EPSILON as f64 * mag + 1e-30;
+        prop_assert!((a - b).abs() <= tol, "<y,dy>={a} <x,dx>={b} tol={tol} {g:?}");
+        prop_assert!((a - c).abs() <= tol, "<y,dy>={a} <w,dw>={c} tol={tol} {g:?}");
+    }
+}
+
+/// The ResNet34 shapes (on small images) and corner cases the random ranges reach rarely.
+#[test]
+fn resnet_shapes_and_corners() {
+    let cases = [
+        geom(2, 3, (37, 45), 8, (7, 7), (2, 2), (3, 3)), // stem
+        geom(2, 8, (19, 23), 8, (3, 3), (1, 1), (1, 1)), // basic block
+        geom(2, 8, (19, 23), 16, (3, 3), (2, 2), (1, 1)), // downsampling block
+        geom(2, 8, (19, 23), 16, (1, 1), (2, 2), (0, 0)), // projection shortcut
+        geom(3, 16, (10, 12), 8, (1, 1), (1, 1), (0, 0)), // pointwise fast path
+        geom(1, 2, (1, 1), 3, (1, 1), (1, 1), (0, 0)),   // 1×1 image
+        geom(1, 2, (1, 1), 3, (3, 3), (1, 1), (1, 1)),   // 1×1 image, padded 3×3
+        geom(2, 2, (3, 5), 2, (2, 2), (3, 3), (4, 4)),   // padding ≥ kernel
+        geom(1, 1, (5, 9), 2, (5, 9), (1, 1), (0, 0)),   // output 1×1, rectangular kernel
+        geom(1, 3, (2, 17), 2, (1, 7), (1, 3), (0, 3)),  // rectangular everything
+        geom(2, 2, (9, 9), 2, (2, 2), (3, 3), (0, 0)),   // stride > kernel: unread pixels
+        geom(1, 1, (1, 40), 1, (1, 7), (1, 1), (0, 3)),  // one-row image
+    ];
+    for (i, g) in cases.iter().enumerate() {
+        let d = data(g, 1000 + i as u64);
+        check_forward(g, &d);
+        check_backward_data(g, &d);
+        check_backward_weight(g, &d);
+    }
+}
+
+/// Wide images make several tiles per image under the default tuning too.
+#[test]
+fn default_tuning_with_several_tiles() {
+    let g = geom(1, 3, (40, 300), 4, (7, 7), (2, 2), (3, 3));
+    let d = data(&g, 7);
+    check_forward(&g, &d);
+    check_backward_data(&g, &d);
+    check_backward_weight(&g, &d);
+}
+
+/// Empty batches and channels are legal and write nothing they should not.
+#[test]
+fn empty_shapes() {
+    for g in [
+        geom(0, 3, (5, 5), 4, (3, 3), (1, 1), (1, 1)),
+        geom(2, 0, (5, 5), 4, (3, 3), (1, 1), (1, 1)),
+        geom(2, 3, (5, 5), 0, (3, 3), (1, 1), (1, 1)),
+    ] {
+        let d = data(&g, 3);
+        let mut y = vec![f32::NAN; g.y_len()];
+        let mut dx = vec![f32::NAN; g.x_len()];
+        let mut dw = vec![f32::NAN; g.w_len()];
+        lieposenet_kernels::conv2d_forward(&g, &d.x, &d.w, &mut y);
+        lieposenet_kernels::conv2d_backward_data(&g, &d.dy, &d.w, &mut dx);
+        lieposenet_kernels::conv2d_backward_weight(&g, &d.x, &d.dy, &mut dw);
+        // With no input channels the output is an empty sum; with no output channels the
+        // input gradient is; with no images the weight gradient is.
+        assert!(y.iter().all(|&v| v == 0.0), "{g:?}");
+        assert!(dx.iter().all(|&v| v == 0.0), "{g:?}");
+        assert!(dw.iter().all(|&v| v == 0.0), "{g:?}");
+    }
+}
+
+/// Same bits for 1, 2 and 3 threads, for every tuning and all three kernels.
+#[test]
+fn bitwise_independent_of_thread_count() {
+    let shapes = [
+        geom(3, 4, (11, 13), 5, (3, 3), (1, 1), (1, 1)),
+        geom(5, 3, (23, 17), 4, (7, 7), (2, 2), (3, 3)),
+        geom(4, 6, (9, 9), 3, (1, 1), (1, 1), (0, 0)),
+    ];
+    for g in shapes {
+        let d = data(&g, 99);
+        for t in tunings() {
+            let run = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                pool.install(|| {
+                    let mut y = vec![0.0; g.y_len()];
+                    let mut dx = vec![0.0; g.x_len()];
+                    let mut dw = vec![0.0; g.w_len()];
+                    conv2d_forward_tuned(&g, &t, &d.x, &d.w, &mut y);
+                    conv2d_backward_data_tuned(&g, &t, &d.dy, &d.w, &mut dx);
+                    conv2d_backward_weight_tuned(&g, &t, &d.x, &d.dy, &mut dw);
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    (bits(&y), bits(&dx), bits(&dw))
+                })
+            };
+            let one = run(1);
+            assert!(one == run(2), "{g:?} {t:?}: 1 vs 2 threads");
+            assert!(one == run(3), "{g:?} {t:?}: 1 vs 3 threads");
+        }
+    }
+}
+
+/// x = 1..9 (3×3), w = [[1,2],[3,4]], stride 2, padding 1, worked by hand:
+/// y(0,0) = 4·1; y(0,1) = 3·2 + 4·3; y(1,0) = 2·4 + 4·7; y(1,1) = 1·5 + 2·6 + 3·8 + 4·9.
+/// With dy = 1: dx(iy,ix) = w(ky(iy), kx(ix)) with ky = [1,0,1] by row (each input pixel
+/// is read by exactly one tap); dw(ky,kx) sums the pixels each tap reads over the 4 windows.
+#[test]
+fn hand_computed_example() {
+    let g = geom(1, 1, (3, 3), 1, (2, 2), (2, 2), (1, 1));
+    let x: Vec<f32> = (1..=9).map(|v| v as f32).collect();
+    let w = [1.0, 2.0, 3.0, 4.0];
+    let ones = [1.0; 4];
+    let y_want = [4.0, 18.0, 36.0, 77.0];
+    let dx_want = [4.0, 3.0, 4.0, 2.0, 1.0, 2.0, 4.0, 3.0, 4.0];
+    let dw_want = [5.0, 4.0 + 6.0, 2.0 + 8.0, 1.0 + 3.0 + 7.0 + 9.0];
+
+    let (mut y, mut dx, mut dw) = ([0.0; 4], [0.0; 9], [0.0; 4]);
+    naive::conv2d_forward(&g, &x, &w, &mut y);
+    naive::conv2d_backward_data(&g, &ones, &w, &mut dx);
+    naive::conv2d_backward_weight(&g, &x, &ones, &mut dw);
+    assert_eq!(y, y_want);
+    assert_eq!(dx, dx_want);
+    assert_eq!(dw, dw_want);
+
+    let (mut y, mut dx, mut dw) = ([0.0; 4], [0.0; 9], [0.0; 4]);
+    lieposenet_kernels::conv2d_forward(&g, &x, &w, &mut y);
+    lieposenet_kernels::conv2d_backward_data(&g, &ones, &w, &mut dx);
+    lieposenet_kernels::conv2d_backward_weight(&g, &x, &ones, &mut dw);
+    assert_eq!(y, y_want);
+    assert_eq!(dx, dx_want);
+    assert_eq!(dw, dw_want);
+}
+
+/// Two channels in, two out, stride 1, no padding, by hand: x0 = [[1,2],[3,4]],
+/// x1 = [[0,1],[1,0]]; 2×2 kernels make a 1×1 output, a plain dot product per out channel.
+#[test]
+fn hand_computed_channels() {
+    let g = geom(1, 2, (2, 2), 2, (2, 2), (1, 1), (0, 0));
+    let x = [1.0, 2.0, 3.0, 4.0, 0.0, 1.0, 1.0, 0.0];
+    // out 0 takes x0's trace and x1 as is; out 1 is the negated sum of x0.
+    let w = [
+        1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0,
+    ];
+    let want = [(1.0 + 4.0) + (1.0 + 1.0), -(1.0 + 2.0 + 3.0 + 4.0)];
+    let mut y = [0.0; 2];
+    naive::conv2d_forward(&g, &x, &w, &mut y);
+    assert_eq!(y, want);
+    lieposenet_kernels::conv2d_forward(&g, &x, &w, &mut y);
+    assert_eq!(y, want);
+}
+
+#[test]
+fn geometry_sizes_and_flops() {
+    // ResNet34 stem at 256×341: 7×7/2/3 gives 128×171.
+    let g = geom(1, 3, (256, 341), 64, (7, 7), (2, 2), (3, 3));
+    assert_eq!((g.out_h(), g.out_w()), (128, 171));
+    assert_eq!(g.flops(), 2.0 * 64.0 * (128.0 * 171.0) * 147.0);
+    let g = geom(1, 1, (7, 7), 1, (3, 3), (3, 3), (0, 0));
+    assert_eq!((g.out_h(), g.out_w()), (2, 2)); // floor mode: (7 - 3) / 3 + 1
+}
+
+#[test]
+#[should_panic(expected = "smaller than the kernel")]
+fn window_larger_than_padded_image_panics() {
+    geom(1, 1, (2, 2), 1, (5, 5), (1, 1), (1, 1)).out_h();
+}
+
+#[test]
+#[should_panic(expected = "wrong length")]
+fn wrong_buffer_length_panics() {
+    let g = geom(1, 1, (3, 3), 1, (3, 3), (1, 1), (1, 1));
+    let mut y = vec![0.0; 8];
+    lieposenet_kernels::conv2d_forward(&g, &[0.0; 9], &[0.0; 9], &mut y);
+}
