@@ -7,7 +7,8 @@
 //!
 //! Determinism: every tiling and work split below is a function of the geometry only, never
 //! of the thread count, and no result is accumulated in a scheduling-dependent order. So all
-//! three kernels give bit-identical results for any thread count and run to run.
+//! three kernels give bit-identical results for any thread count and run to run (on one
+//! machine: matrixmultiply picks its microkernel from the CPU's features).
 //! - forward: each output element is one GEMM dot product, written by exactly one task;
 //! - backward-data: tiles overlap in the input only with their neighbours, so even tiles run
 //!   in parallel first, then odd tiles, and each `dx` element gets its partial sums in a

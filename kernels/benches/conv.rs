@@ -1,0 +1,178 @@
+//! Conv kernel throughput on every distinct ResNet34 conv shape at a 128×171 input, and
+//! sgemm 1024³ as the machine's ceiling. Run:
+//!     cargo bench -p lieposenet-kernels --bench conv
+//! Env: BENCH_BATCH (default 8), BENCH_SECS per kernel (default 0.3), RAYON_NUM_THREADS.
+//! Its PyTorch counterpart is benches/torch_conv.py at the repo root (same shapes, order).
+
+use lieposenet_kernels::gemm::{sgemm, sgemm_serial};
+use lieposenet_kernels::{
+    conv2d_backward_data, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
+};
+use std::hint::black_box;
+use std::time::Instant;
+
+/// One square-kernel conv layer shape (the batch is chosen at run time).
+struct Shape {
+    name: &'static str,
+    c_in: usize,
+    h: usize,
+    w: usize,
+    c_out: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+}
+
+const fn sh(
+    name: &'static str,
+    c_in: usize,
+    hw: (usize, usize),
+    c_out: usize,
+    ksp: (usize, usize, usize),
+) -> Shape {
+    Shape {
+        name,
+        c_in,
+        h: hw.0,
+        w: hw.1,
+        c_out,
+        k: ksp.0,
+        s: ksp.1,
+        p: ksp.2,
+    }
+}
+
+/// Every distinct ResNet34 conv at a 128×171 input, in network order.
+const SHAPES: [Shape; 11] = [
+    sh("stem 7x7/2 3->64", 3, (128, 171), 64, (7, 2, 3)),
+    sh("l1 3x3/1 64", 64, (32, 43), 64, (3, 1, 1)),
+    sh("l2 3x3/2 64->128", 64, (32, 43), 128, (3, 2, 1)),
+    sh("l2 ds 1x1/2 64->128", 64, (32, 43), 128, (1, 2, 0)),
+    sh("l2 3x3/1 128", 128, (16, 22), 128, (3, 1, 1)),
+    sh("l3 3x3/2 128->256", 128, (16, 22), 256, (3, 2, 1)),
+    sh("l3 ds 1x1/2 128->256", 128, (16, 22), 256, (1, 2, 0)),
+    sh("l3 3x3/1 256", 256, (8, 11), 256, (3, 1, 1)),
+    sh("l4 3x3/2 256->512", 256, (8, 11), 512, (3, 2, 1)),
+    sh("l4 ds 1x1/2 256->512", 256, (8, 11), 512, (1, 2, 0)),
+    sh("l4 3x3/1 512", 512, (4, 6), 512, (3, 1, 1)),
+];
+
+/// Median seconds per call of `f`, after one warm-up, over at least 3 calls and `secs`.
+fn time(secs: f64, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut v = Vec::new();
+    let start = Instant::now();
+    while v.len() < 3 || start.elapsed().as_secs_f64() < secs {
+        let t = Instant::now();
+        f();
+        v.push(t.elapsed().as_secs_f64());
+    }
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn fill(len: usize, seed: u32) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(2654435761) | 1;
+    (0..len)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        })
+        .collect()
+}
+
+fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn main() {
+    let batch: usize = env("BENCH_BATCH", 8);
+    let secs: f64 = env("BENCH_SECS", 0.3);
+    println!(
+        "rayon threads: {}, batch {batch}, input 128x171",
+        rayon::current_num_threads()
+    );
+
+    let nn = 1024;
+    let a = fill(nn * nn, 1);
+    let b = fill(nn * nn, 2);
+    let mut c = vec![0.0f32; nn * nn];
+    let flops = 2.0 * (nn * nn * nn) as f64;
+    let ld = nn as isize;
+    let t_par = time(secs, || {
+        sgemm(nn, nn, nn, 1.0, &a, ld, 1, &b, ld, 1, 0.0, &mut c, ld, 1);
+        black_box(&c);
+    });
+    let t_ser = time(secs, || {
+        sgemm_serial(nn, nn, nn, 1.0, &a, ld, 1, &b, ld, 1, 0.0, &mut c, ld, 1);
+        black_box(&c);
+    });
+    println!(
+        "sgemm 1024^3: {:.1} GFLOP/s (rayon split), {:.1} GFLOP/s (one thread)",
+        flops / t_par / 1e9,
+        flops / t_ser / 1e9
+    );
+
+    println!(
+        "{:<22} {:>7} {:>9} {:>9} {:>9}",
+        "shape", "GFLOP", "fwd", "bwd-data", "bwd-wt"
+    );
+    let mut total = [0.0f64; 3];
+    let mut total_flops = 0.0;
+    for sp in &SHAPES {
+        let g = Conv2dGeom {
+            n: batch,
+            c_in: sp.c_in,
+            h: sp.h,
+            w: sp.w,
+            c_out: sp.c_out,
+            kh: sp.k,
+            kw: sp.k,
+            sh: sp.s,
+            sw: sp.s,
+            ph: sp.p,
+            pw: sp.p,
+        };
+        let x = fill(g.x_len(), 3);
+        let wt = fill(g.w_len(), 4);
+        let dy = fill(g.y_len(), 5);
+        let mut y = vec![0.0; g.y_len()];
+        let mut dx = vec![0.0; g.x_len()];
+        let mut dw = vec![0.0; g.w_len()];
+        let t = [
+            time(secs, || conv2d_forward(&g, &x, &wt, black_box(&mut y))),
+            time(secs, || {
+                conv2d_backward_data(&g, &dy, &wt, black_box(&mut dx))
+            }),
+            time(secs, || {
+                conv2d_backward_weight(&g, &x, &dy, black_box(&mut dw))
+            }),
+        ];
+        let f = g.flops();
+        total_flops += f;
+        for i in 0..3 {
+            total[i] += t[i];
+        }
+        println!(
+            "{:<22} {:>7.3} {:>9.1} {:>9.1} {:>9.1}   GFLOP/s",
+            sp.name,
+            f / 1e9,
+            f / t[0] / 1e9,
+            f / t[1] / 1e9,
+            f / t[2] / 1e9
+        );
+    }
+    println!(
+        "{:<22} {:>7.3} {:>9.1} {:>9.1} {:>9.1}   GFLOP/s (sum of flops / sum of times)",
+        "all shapes",
+        total_flops / 1e9,
+        total_flops / total[0] / 1e9,
+        total_flops / total[1] / 1e9,
+        total_flops / total[2] / 1e9
+    );
+}
