@@ -4,6 +4,7 @@ pub mod autodiff;
 pub mod model;
 pub mod nn;
 pub mod ops;
+pub mod optim;
 pub mod params;
 pub mod pose;
 pub mod tensor;

@@ -130,3 +130,40 @@ pub fn check_gradients(build: Build, params: &ParamStore, x: &Tensor, h: f32, to
 pub fn param(store: &mut ParamStore, name: &str, t: Tensor) -> ParamId {
     store.add(name, t, true)
 }
+
+/// Loads `tests/fixtures/torch/<case>.safetensors`: tensors by key, and the metadata.
+pub fn fixture(
+    case: &str,
+) -> (
+    std::collections::HashMap<String, Tensor>,
+    std::collections::HashMap<String, String>,
+) {
+    let path = format!("{}/tests/fixtures/torch/{case}.safetensors", env!("CARGO_MANIFEST_DIR"));
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).expect("header");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
+    let mut out = std::collections::HashMap::new();
+    for (name, view) in st.tensors() {
+        assert_eq!(view.dtype(), safetensors::Dtype::F32, "{case}/{name}");
+        let data: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        out.insert(name.clone(), Tensor::from_vec(view.shape(), data));
+    }
+    (out, meta.metadata().clone().unwrap_or_default())
+}
+
+/// ‖a − b‖∞ / max(‖b‖∞, floor): a norm-wise relative error, so entries that are tiny compared
+/// with the rest of the tensor are not held to a relative standard they cannot meet in f32.
+pub fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
+    assert_eq!(a.shape(), b.shape(), "shape mismatch");
+    let scale = b.data().iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-12) as f64;
+    a.max_abs_diff(b) as f64 / scale
+}
+
+pub fn assert_close(what: &str, a: &Tensor, b: &Tensor, tol: f64) {
+    let e = rel_err(a, b);
+    assert!(e <= tol, "{what}: relative error {e:.2e} > {tol:.0e}\n ours  {a:?}\n torch {b:?}");
+}

@@ -1,0 +1,301 @@
+//! Parity with PyTorch: each op, two torchvision BasicBlocks, and a ResNet34 + PoseNet training
+//! step agree with the fixtures written by `tests/fixtures/make_fixtures.py`.
+//!
+//! Tolerance 1e-4, norm-wise relative (see `common::rel_err`), unless a test says otherwise.
+
+mod common;
+use common::{assert_close, fixture};
+use lieposenet::model::{BasicBlock, PoseNet, PoseNetConfig};
+use lieposenet::ops::{self, conv2d::ConvCfg, BatchNormParams, Mode};
+use lieposenet::optim::Adam;
+use lieposenet::{ParamStore, Tape, Tensor};
+use std::collections::HashMap;
+
+const TOL: f64 = 1e-4;
+
+/// Runs `build` forward on `x`, then backward with `dy`; returns y, dx and the parameter grads.
+fn run(
+    store: &mut ParamStore,
+    x: &Tensor,
+    dy: &Tensor,
+    build: &dyn Fn(&mut Tape, &mut ParamStore, lieposenet::Var) -> lieposenet::Var,
+) -> (Tensor, Tensor, lieposenet::Gradients) {
+    let mut tape = Tape::new();
+    let xv = tape.leaf(x.clone());
+    let xs = tape.share(&xv);
+    let y = build(&mut tape, store, xs);
+    let yv = tape.value(&y).clone();
+    let g = tape.backward(y, dy.clone(), store);
+    let dx = tape.grad(&xv).cloned().expect("input gradient");
+    (yv, dx, g)
+}
+
+fn meta_usize(m: &HashMap<String, String>, k: &str) -> usize {
+    m[k].parse().unwrap()
+}
+
+#[test]
+fn conv2d_matches_pytorch() {
+    for case in [
+        "conv2d_k7s2p3",
+        "conv2d_k3s1p1",
+        "conv2d_k3s2p1",
+        "conv2d_k1s2p0",
+        "conv2d_k3s1p0_rect",
+        "conv2d_k2s3p1_odd",
+    ] {
+        let (t, m) = fixture(case);
+        let mut store = ParamStore::new();
+        let w = store.add("w", t["w"].clone(), true);
+        let cfg = ConvCfg::new(meta_usize(&m, "stride"), meta_usize(&m, "padding"));
+        let (y, dx, g) = run(&mut store, &t["x"], &t["dy"], &|tp, ps, x| {
+            ops::conv2d(tp, ps, x, w, cfg)
+        });
+        assert_close(&format!("{case} y"), &y, &t["y"], TOL);
+        assert_close(&format!("{case} dx"), &dx, &t["dx"], TOL);
+        assert_close(&format!("{case} dw"), g.get(w).unwrap(), &t["dw"], TOL);
+    }
+}
+
+#[test]
+fn batch_norm_matches_pytorch() {
+    for (case, mode) in [
+        ("batchnorm2d_train", Mode::Train),
+        ("batchnorm2d_eval", Mode::Eval),
+    ] {
+        let (t, _) = fixture(case);
+        let mut store = ParamStore::new();
+        let p = BatchNormParams {
+            weight: store.add("weight", t["weight"].clone(), true),
+            bias: store.add("bias", t["bias"].clone(), true),
+            running_mean: store.add("running_mean", t["running_mean"].clone(), false),
+            running_var: store.add("running_var", t["running_var"].clone(), false),
+            momentum: 0.1,
+            eps: 1e-5,
+        };
+        let (y, dx, g) = run(&mut store, &t["x"], &t["dy"], &|tp, ps, x| {
+            ops::batch_norm2d(tp, ps, x, p, mode)
+        });
+        assert_close(&format!("{case} y"), &y, &t["y"], TOL);
+        assert_close(&format!("{case} dx"), &dx, &t["dx"], TOL);
+        assert_close(&format!("{case} dweight"), g.get(p.weight).unwrap(), &t["dweight"], TOL);
+        assert_close(&format!("{case} dbias"), g.get(p.bias).unwrap(), &t["dbias"], TOL);
+        if mode == Mode::Train {
+            assert_close("running_mean", store.get(p.running_mean), &t["running_mean_after"], TOL);
+            assert_close("running_var", store.get(p.running_var), &t["running_var_after"], TOL);
+        }
+    }
+}
+
+#[test]
+fn elementwise_pooling_and_linear_match_pytorch() {
+    type B = &'static dyn Fn(&mut Tape, &mut ParamStore, lieposenet::Var) -> lieposenet::Var;
+    let cases: [(&str, B); 5] = [
+        ("relu", &|t, _, x| ops::relu(t, x)),
+        ("tanh", &|t, _, x| ops::tanh(t, x)),
+        ("maxpool_k3s2p1", &|t, _, x| ops::max_pool2d(t, x, 3, 2, 1)),
+        ("maxpool_k3s2p1_noties", &|t, _, x| ops::max_pool2d(t, x, 3, 2, 1)),
+        ("avgpool_global", &|t, _, x| ops::global_avg_pool(t, x)),
+    ];
+    for (case, build) in cases {
+        let (t, _) = fixture(case);
+        let mut store = ParamStore::new();
+        let (y, dx, _) = run(&mut store, &t["x"], &t["dy"], build);
+        assert_close(&format!("{case} y"), &y, &t["y"], TOL);
+        // Max-pool with ties: the gradient lands exactly where PyTorch puts it.
+        assert_close(&format!("{case} dx"), &dx, &t["dx"], TOL);
+    }
+    let (t, _) = fixture("linear");
+    let mut store = ParamStore::new();
+    let w = store.add("w", t["w"].clone(), true);
+    let b = store.add("b", t["b"].clone(), true);
+    let (y, dx, g) = run(&mut store, &t["x"], &t["dy"], &|tp, ps, x| {
+        ops::linear(tp, ps, x, w, Some(b))
+    });
+    assert_close("linear y", &y, &t["y"], TOL);
+    assert_close("linear dx", &dx, &t["dx"], TOL);
+    assert_close("linear dw", g.get(w).unwrap(), &t["dw"], TOL);
+    assert_close("linear db", g.get(b).unwrap(), &t["db"], TOL);
+}
+
+#[test]
+fn basic_blocks_match_torchvision() {
+    for case in ["basicblock_downsample", "basicblock_identity", "basicblock_eval"] {
+        let (t, m) = fixture(case);
+        let (cin, cout, stride) = (
+            meta_usize(&m, "inplanes"),
+            meta_usize(&m, "planes"),
+            meta_usize(&m, "stride"),
+        );
+        let mode = if m["mode"] == "train" { Mode::Train } else { Mode::Eval };
+        let mut store = ParamStore::new();
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
+        let blk = BasicBlock::new(&mut store, "blk", cin, cout, stride, &mut rng);
+        let named: Vec<(String, Tensor)> = t
+            .iter()
+            .filter_map(|(k, v)| k.strip_prefix("param.").map(|n| (format!("blk.{n}"), v.clone())))
+            .collect();
+        let unused = store.load_named(&named, &|_| false).expect("all block tensors");
+        assert!(unused.is_empty(), "{unused:?}");
+        let (y, dx, g) = run(&mut store, &t["x"], &t["dy"], &|tp, ps, x| {
+            blk.forward(tp, ps, x, mode)
+        });
+        assert_close(&format!("{case} y"), &y, &t["y"], TOL);
+        assert_close(&format!("{case} dx"), &dx, &t["dx"], TOL);
+        let mut n_grads = 0;
+        for (k, v) in &t {
+            if let Some(n) = k.strip_prefix("grad.") {
+                let ours = g.by_name(&store, &format!("blk.{n}")).unwrap();
+                assert_close(&format!("{case} grad {n}"), ours, v, TOL);
+                n_grads += 1;
+            }
+            if let Some(n) = k.strip_prefix("after.") {
+                let ours = store.by_name(&format!("blk.{n}")).unwrap();
+                assert_close(&format!("{case} running {n}"), ours, v, TOL);
+            }
+        }
+        assert!(n_grads >= 6, "{case}: only {n_grads} gradients compared");
+    }
+}
+
+/// The fixture's weight formula (see make_fixtures.py): element i of the j-th state-dict entry.
+fn formula(name: &str, shape: &[usize], j: usize) -> Tensor {
+    let numel: usize = shape.iter().product();
+    let data = (0..numel)
+        .map(|i| {
+            let q = ((i as u64 * i as u64) % 9973) as f64;
+            let s = ((0.37 * i as f64 + 1.1 * j as f64) + 0.01 * q).sin();
+            let v = if shape.len() >= 2 {
+                (2.0 / (numel / shape[0]) as f64).sqrt() * s
+            } else if name == "fc.bias" || name == "pose_head.bias" {
+                0.01 * s
+            } else if name.ends_with(".weight") {
+                1.0 + 0.1 * s
+            } else if name.ends_with(".bias") {
+                0.1 * s
+            } else if name.ends_with("running_mean") {
+                0.05 * s
+            } else if name.ends_with("running_var") {
+                1.0 + 0.2 * s * s
+            } else {
+                panic!("no formula for {name}")
+            };
+            v as f32
+        })
+        .collect();
+    Tensor::from_vec(shape, data)
+}
+
+/// [Σt, Σ|t|, t[idx_0..8]] as the fixture stores it.
+fn summary(t: &Tensor) -> Vec<f64> {
+    let d = t.data();
+    let n = d.len();
+    let mut s = vec![
+        d.iter().map(|&v| v as f64).sum(),
+        d.iter().map(|&v| (v as f64).abs()).sum(),
+    ];
+    s.extend((0..8).map(|k| d[k * (n - 1) / 7] as f64));
+    s
+}
+
+/// Compares 10-number summaries: sums relative to Σ|t|, samples relative to max(|ref|, mean|t|).
+fn check_summary(what: &str, ours: &[f64], torch: &Tensor, n: usize, tol: f64) {
+    let r: Vec<f64> = torch.data().iter().map(|&v| v as f64).collect();
+    let abs = r[1].max(1e-30);
+    let mean_abs = abs / n as f64;
+    assert!((ours[0] - r[0]).abs() <= tol * abs, "{what} sum: {} vs {}", ours[0], r[0]);
+    assert!((ours[1] - r[1]).abs() <= tol * abs, "{what} sum|.|: {} vs {}", ours[1], r[1]);
+    for k in 2..10 {
+        let scale = r[k].abs().max(mean_abs);
+        assert!(
+            (ours[k] - r[k]).abs() <= tol * scale,
+            "{what} sample {}: {} vs {}",
+            k - 2,
+            ours[k],
+            r[k]
+        );
+    }
+}
+
+#[test]
+fn resnet34_posenet_training_step_matches_pytorch() {
+    let (t, m) = fixture("resnet34_step");
+    let names: Vec<&str> = m["names"].split(',').collect();
+    let cfg = PoseNetConfig {
+        arch: "resnet34".into(),
+        hidden: 2048,
+        outputs: 28,
+        ..Default::default()
+    };
+    let mut net = PoseNet::new(&cfg, 0).unwrap();
+    let ours: Vec<String> = net
+        .state_dict()
+        .into_iter()
+        .map(|(n, _)| n)
+        .collect();
+    assert_eq!(ours, names, "state-dict names and order must be torchvision's");
+    let weights: Vec<(String, Tensor)> = names
+        .iter()
+        .enumerate()
+        .map(|(j, &n)| {
+            let shape = net.params.by_name(n).unwrap().shape().to_vec();
+            (n.to_string(), formula(n, &shape, j))
+        })
+        .collect();
+    net.load_all(&weights).unwrap();
+    for (n, w) in &weights {
+        check_summary(&format!("weights {n}"), &summary(w), &t[&format!("wsum.{n}")], w.len(), 1e-6);
+    }
+
+    // Forward in training mode, MSE loss, backward.
+    let x = t["x"].clone();
+    let target = &t["target"];
+    let mut tape = Tape::new();
+    let xv = tape.input(x);
+    let out = net.forward(&mut tape, xv, Mode::Train, 0);
+    let outv = tape.value(&out).clone();
+    assert_close("out", &outv, &t["out"], TOL);
+    let n = outv.len() as f64;
+    let loss: f64 = outv
+        .data()
+        .iter()
+        .zip(target.data())
+        .map(|(&a, &b)| ((a - b) as f64).powi(2))
+        .sum::<f64>()
+        / n;
+    let tl = t["loss"].data()[0] as f64;
+    assert!((loss - tl).abs() <= TOL * tl, "loss {loss} vs {tl}");
+    let seed: Vec<f32> = outv
+        .data()
+        .iter()
+        .zip(target.data())
+        .map(|(&a, &b)| (2.0 * (a as f64 - b as f64) / n) as f32)
+        .collect();
+    let grads = tape.backward(out, Tensor::from_vec(outv.shape(), seed), &net.params);
+
+    // Gradients: through 36 layers of f32 with batch statistics, PyTorch's and our summation
+    // orders differ; measured agreement is ~1e-5, bound 1e-4.
+    let mut compared = 0;
+    for (id, p) in net.params.iter() {
+        if p.trainable {
+            let g = grads.get(id).unwrap_or_else(|| panic!("no grad for {}", p.name));
+            check_summary(&format!("grad {}", p.name), &summary(g), &t[&format!("gsum.{}", p.name)], g.len(), TOL);
+            compared += 1;
+        } else {
+            check_summary(&format!("running {}", p.name), &summary(&p.value), &t[&format!("after.{}", p.name)], p.value.len(), TOL);
+        }
+    }
+    assert_eq!(compared, names.iter().filter(|n| !n.contains("running")).count());
+
+    // One Adam step (lr 1e-4, wd 5e-4) on those gradients.
+    let mut adam = Adam::default();
+    adam.begin_step();
+    let ids: Vec<_> = net.params.iter().filter(|(_, p)| p.trainable).map(|(id, _)| id).collect();
+    for id in ids {
+        let g = grads.get(id).unwrap().clone();
+        let name = net.params.param(id).name.clone();
+        adam.update(&name, net.params.get_mut(id).data_mut(), g.data(), 1e-4, 5e-4);
+        let p = net.params.get(id);
+        check_summary(&format!("adam {name}"), &summary(p), &t[&format!("adam.{name}")], p.len(), TOL);
+    }
+}
