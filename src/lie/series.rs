@@ -3,17 +3,25 @@
 //! Each has the form `Σ_n (−1)ⁿ num(n) θ²ⁿ / (2n+k)!`. Below θ = 2 we sum 12 terms of that
 //! series: the first omitted term is below 3e-18 of the value at θ = 2, under f64 rounding, so
 //! f64 and f32 both get full accuracy with no precision-dependent threshold. At θ ≥ 2 the closed
-//! forms below lose at most a few bits (the worst, `f`, subtracts numbers about 6× its size).
+//! forms below lose at most a couple of bits, except `f`, whose closed form cancels ~6× at θ = 2;
+//! it keeps its series (16 terms, rounding ≈ 3 ulps, truncation < 1e-23) up to θ = 3.2.
 
 use super::{lit, Real};
 
 const TERMS: usize = 12;
 /// Switch from series to closed form at θ² = 4 (θ = 2).
 const SERIES_MAX_X: f64 = 4.0;
+/// `f`'s switch, θ = 3.2, and its term count.
+const F_MAX_X: f64 = 10.24;
+const F_TERMS: usize = 16;
 
 /// `Σ_{n<TERMS} (−1)ⁿ num(n) xⁿ / (2n+k)!`, by Horner's rule.
 fn series<T: Real>(x: T, k: u32, num: fn(u32) -> f64) -> T {
-    let mut coef = [0.0f64; TERMS];
+    series_n::<T, TERMS>(x, k, num)
+}
+
+fn series_n<T: Real, const N: usize>(x: T, k: u32, num: fn(u32) -> f64) -> T {
+    let mut coef = [0.0f64; N];
     let mut fact: f64 = (1..=k).map(f64::from).product();
     for (n, c) in coef.iter_mut().enumerate() {
         let sign = if n % 2 == 0 { 1.0 } else { -1.0 };
@@ -78,8 +86,8 @@ pub fn e<T: Real>(theta: T) -> T {
 /// `(2θ − 3 sin θ + θ cos θ) / (2θ⁵) = (3c − b) / (2θ²)`.
 pub fn f<T: Real>(theta: T) -> T {
     let x = theta * theta;
-    if use_series(x) {
-        series(x, 5, |n| f64::from(n + 1))
+    if x < lit::<T>(F_MAX_X) {
+        series_n::<T, F_TERMS>(x, 5, |n| f64::from(n + 1))
     } else {
         (c(theta) * lit::<T>(3.0) - b(theta)) / (x * lit::<T>(2.0))
     }
@@ -140,7 +148,7 @@ mod tests {
         assert!((d(pi) - 1.0 / (pi * pi)).abs() < 1e-15);
     }
 
-    /// f32 evaluation keeps f32 accuracy over the whole range (relative 4 ulp), near 0 included.
+    /// f32 evaluation keeps f32 accuracy on [0, 3.5] (relative 4 ulp), near 0 included.
     #[test]
     fn f32_matches_f64() {
         let fs: [(fn(f32) -> f32, fn(f64) -> f64); 6] =
@@ -150,7 +158,7 @@ mod tests {
                 let t = if k < 100 {
                     1e-8 * 1.2f64.powi(k)
                 } else {
-                    std::f64::consts::PI * f64::from(k - 100) / 300.0
+                    3.5 * f64::from(k - 100) / 300.0 // past π: f switches form at 3.2
                 };
                 let t32 = t as f32;
                 let want = f64f(f64::from(t32));
