@@ -6,6 +6,9 @@ pub mod nn;
 pub mod ops;
 pub mod optim;
 pub mod params;
+pub mod lie;
+pub mod loss;
+pub mod metrics;
 pub mod pose;
 pub mod tensor;
 
