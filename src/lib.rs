@@ -9,6 +9,7 @@ pub mod params;
 pub mod lie;
 pub mod loss;
 pub mod metrics;
+pub mod data;
 pub mod pose;
 pub mod tensor;
 
