@@ -1,5 +1,6 @@
 //! lieposenet: a pure-Rust engine for training camera-pose regression networks on CPUs.
 
+pub mod io;
 pub mod pose;
 pub mod tensor;
 

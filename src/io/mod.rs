@@ -1,0 +1,143 @@
+//! Reading and writing weights: PyTorch `.pth` import, safetensors, and training checkpoints.
+//!
+//! - [`pth`]: `torch.save` zip archives, parsed by our own pickle interpreter ([`pickle`]).
+//! - [`safetensors_io`]: safetensors files of our f32 tensors, written atomically.
+//! - [`checkpoint`]: model + loss parameters + Adam state + epoch/config in one safetensors file.
+//! - [`load_weights`]: any of the three, decided by the file's content, not its extension.
+
+pub mod checkpoint;
+mod pickle;
+pub mod pth;
+pub mod safetensors_io;
+
+pub use checkpoint::Checkpoint;
+pub use pth::{load_pth, load_pth_key, parse_pth_bytes, parse_pth_bytes_key};
+pub use safetensors_io::{load_safetensors, parse_safetensors_bytes, save_safetensors};
+
+use anyhow::{anyhow, Context, Result};
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use crate::Tensor;
+
+/// Model weights from a `.pth` state dict, a plain safetensors state dict, or a [`Checkpoint`]
+/// (its `model` tensors), recognised by content: a zip magic means `.pth`, an 8-byte length
+/// followed by `{` means safetensors.
+pub fn load_weights(path: &Path) -> Result<Vec<(String, Tensor)>> {
+    let bytes = fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    parse_weights_bytes(&bytes, &path.display().to_string())
+}
+
+/// [`load_weights`] on bytes already in memory; `name` is used in error messages.
+pub fn parse_weights_bytes(bytes: &[u8], name: &str) -> Result<Vec<(String, Tensor)>> {
+    if bytes.starts_with(b"PK") || pth::is_legacy_pth(bytes) {
+        return parse_pth_bytes(bytes, name);
+    }
+    if bytes.len() >= 9 && bytes[8] == b'{' {
+        let (tensors, meta) = parse_safetensors_bytes(bytes, name)?;
+        if checkpoint::is_checkpoint_metadata(&meta) {
+            return Ok(Checkpoint::from_parts(tensors, &meta, name)?.model);
+        }
+        return Ok(tensors);
+    }
+    if bytes.is_empty() {
+        return Err(anyhow!("{name}: file is empty"));
+    }
+    Err(anyhow!(
+        "{name}: neither a PyTorch .pth (zip archive) nor a safetensors file (first bytes {:02x?})",
+        &bytes[..bytes.len().min(8)]
+    ))
+}
+
+/// Writes `path` atomically: the bytes go to a temporary file in the same directory, which is
+/// flushed, fsynced and renamed over `path`. If anything fails, the temporary file is removed
+/// and any previous `path` is left as it was.
+pub fn write_atomic(path: &Path, write: impl FnOnce(&mut dyn Write) -> Result<()>) -> Result<()> {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let file_name = path
+        .file_name()
+        .ok_or_else(|| anyhow!("{}: not a file path", path.display()))?;
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let tmp = dir.join(format!(
+        ".{}.{}.{}.tmp",
+        file_name.to_string_lossy(),
+        std::process::id(),
+        COUNTER.fetch_add(1, Ordering::Relaxed)
+    ));
+    let result = (|| -> Result<()> {
+        let file = fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+            .with_context(|| format!("cannot create temporary file {}", tmp.display()))?;
+        let mut w = BufWriter::new(file);
+        write(&mut w)?;
+        let file = w
+            .into_inner()
+            .map_err(|e| anyhow!("cannot write {}: {}", tmp.display(), e.error()))?;
+        file.sync_all()
+            .with_context(|| format!("cannot fsync {}", tmp.display()))?;
+        drop(file);
+        fs::rename(&tmp, path)
+            .with_context(|| format!("cannot rename {} over the target", tmp.display()))?;
+        // Persist the rename itself; not every platform lets a directory be fsynced.
+        if let Ok(d) = fs::File::open(&dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    result.with_context(|| format!("{}: save failed", path.display()))
+}
+
+/// IEEE half → f32, exact (every f16 is representable in f32).
+pub(crate) fn f16_to_f32(h: u16) -> f32 {
+    let sign = ((h as u32) & 0x8000) << 16;
+    let exp = ((h >> 10) & 0x1f) as u32;
+    let man = (h & 0x3ff) as u32;
+    let bits = match (exp, man) {
+        (0, 0) => sign,
+        (0, _) => {
+            // Subnormal: value = man * 2^-24, exact in f32.
+            let v = man as f32 * f32::from_bits(0x3380_0000); // 2^-24
+            return if sign != 0 { -v } else { v };
+        }
+        (0x1f, 0) => sign | 0x7f80_0000,
+        (0x1f, _) => sign | 0x7fc0_0000 | (man << 13),
+        _ => sign | ((exp + 112) << 23) | (man << 13),
+    };
+    f32::from_bits(bits)
+}
+
+/// bfloat16 is the top half of an f32.
+pub(crate) fn bf16_to_f32(h: u16) -> f32 {
+    f32::from_bits((h as u32) << 16)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn half_conversions() {
+        assert_eq!(f16_to_f32(0x3c00), 1.0);
+        assert_eq!(f16_to_f32(0xc000), -2.0);
+        assert_eq!(f16_to_f32(0x7bff), 65504.0);
+        assert_eq!(f16_to_f32(0x0001), 2f32.powi(-24));
+        assert_eq!(f16_to_f32(0x8001), -(2f32.powi(-24)));
+        assert_eq!(f16_to_f32(0x03ff), 1023.0 * 2f32.powi(-24));
+        assert_eq!(f16_to_f32(0x0400), 2f32.powi(-14));
+        assert_eq!(f16_to_f32(0x7c00), f32::INFINITY);
+        assert!(f16_to_f32(0x7e00).is_nan());
+        assert_eq!(f16_to_f32(0x8000).to_bits(), (-0.0f32).to_bits());
+        assert_eq!(bf16_to_f32(0x3f80), 1.0);
+        assert_eq!(bf16_to_f32(0xc040), -3.0);
+    }
+}

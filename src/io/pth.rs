@@ -1,0 +1,497 @@
+//! PyTorch `.pth` import without Python.
+//!
+//! `torch.save` (PyTorch ≥ 1.6) writes a zip archive: `<folder>/data.pkl` is a pickle of the
+//! object whose tensors refer to storages by key (persistent ids); each storage's raw bytes are
+//! `<folder>/data/<key>`, in the byte order named by `<folder>/byteorder` (little if absent).
+//! The legacy pre-1.6 format (a bare pickle stream) is recognised and refused with a clear error.
+//!
+//! Every tensor is converted to a contiguous f32 [`Tensor`], whatever its dtype, storage offset
+//! or strides. Hostile input cannot make us panic or allocate more than the archive's own
+//! content implies: lengths are checked against the bytes present before anything is reserved.
+
+use anyhow::{anyhow, Result};
+use std::collections::HashMap;
+use std::io::{Cursor, Read};
+use std::path::Path;
+
+use super::pickle::{self, DType, Object, Pickle, TensorRef, Value};
+use super::{bf16_to_f32, f16_to_f32};
+use crate::Tensor;
+
+/// Keys tried, in order, when the top-level dict holds no tensors itself (training scripts
+/// commonly save `{"epoch": .., "state_dict": ..}` or `{"model": ..}`).
+pub const WRAPPER_KEYS: [&str; 5] = ["state_dict", "model_state_dict", "model", "net", "module"];
+
+/// The state dict in a `.pth` file, in file order. If the top level holds no tensors, the first
+/// of [`WRAPPER_KEYS`] present is descended into. Entries that are not tensors are skipped.
+pub fn load_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
+    let bytes = read_file(path)?;
+    parse_pth_bytes(&bytes, &path.display().to_string())
+}
+
+/// Like [`load_pth`] but takes the dict at `key`: `"state_dict"`, or a `/`-separated path into
+/// nested dicts such as `"checkpoint/model"`. An empty key means the top level.
+pub fn load_pth_key(path: &Path, key: &str) -> Result<Vec<(String, Tensor)>> {
+    let bytes = read_file(path)?;
+    parse_pth_bytes_key(&bytes, &path.display().to_string(), Some(key))
+}
+
+/// [`load_pth`] on bytes in memory (the fuzz target's entry point); `name_for_errors` stands in
+/// for the file name in messages.
+pub fn parse_pth_bytes(bytes: &[u8], name_for_errors: &str) -> Result<Vec<(String, Tensor)>> {
+    parse_pth_bytes_key(bytes, name_for_errors, None)
+}
+
+/// [`load_pth_key`] on bytes in memory; `key: None` selects automatically like [`load_pth`].
+pub fn parse_pth_bytes_key(
+    bytes: &[u8],
+    name_for_errors: &str,
+    key: Option<&str>,
+) -> Result<Vec<(String, Tensor)>> {
+    parse(bytes, key).map_err(|e| anyhow!("{name_for_errors}: {e}"))
+}
+
+fn read_file(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| anyhow!("{}: cannot read: {e}", path.display()))
+}
+
+/// A pre-1.6 `torch.save` file: a pickle stream starting with torch's magic number.
+pub(crate) fn is_legacy_pth(bytes: &[u8]) -> bool {
+    // PROTO 2, LONG1 of 10 bytes: 0x1950a86a20f9469cfc6c little-endian.
+    const MAGIC: [u8; 14] = [
+        0x80, 0x02, 0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19,
+    ];
+    bytes.starts_with(&MAGIC)
+}
+
+fn parse(bytes: &[u8], key: Option<&str>) -> Result<Vec<(String, Tensor)>, String> {
+    if bytes.is_empty() {
+        return Err("file is empty".into());
+    }
+    if is_legacy_pth(bytes) {
+        return Err(
+            "legacy (pre-1.6) torch.save format is not supported; re-save it with \
+                    a current PyTorch (torch.save(torch.load(f), f))"
+                .into(),
+        );
+    }
+    if !bytes.starts_with(b"PK") {
+        return Err("not a zip archive (a torch.save file starts with `PK`)".into());
+    }
+    let mut zip = Archive::open(bytes)?;
+    let pkl = zip.read_entry(&format!("{}data.pkl", zip.prefix))?;
+    let pk = pickle::parse(&pkl).map_err(|e| format!("{}data.pkl: {e}", zip.prefix))?;
+    let dict = select(&pk, pk.root, key)?;
+    let items = dict_items(&pk, dict).expect("select returns a dict");
+    let tensors: Vec<(&str, &TensorRef)> = items
+        .iter()
+        .filter_map(|&(k, v)| match (pk.as_str(k), pk.obj(v)) {
+            (Some(name), Some(Object::Tensor(t))) => Some((name, t)),
+            _ => None,
+        })
+        .collect();
+    let mut storages = StorageCache::default();
+    for (_, t) in &tensors {
+        if let Some(Object::Storage { key, .. }) = pk.objs.get(t.storage) {
+            *storages.users.entry(key.clone()).or_insert(0) += 1;
+        }
+    }
+    let mut out: Vec<(String, Tensor)> = Vec::new();
+    let mut index: HashMap<String, usize> = HashMap::new();
+    for (name, t) in tensors {
+        let tensor = materialize(&pk, t, name, &mut zip, &mut storages)?;
+        // Python dict semantics: a repeated key keeps its first position, takes the last value.
+        match index.get(name) {
+            Some(&i) => out[i].1 = tensor,
+            None => {
+                index.insert(name.to_string(), out.len());
+                out.push((name.to_string(), tensor));
+            }
+        }
+    }
+    if out.is_empty() {
+        return Err(format!(
+            "the selected dict holds no tensors (keys: {})",
+            key_list(&pk, dict)
+        ));
+    }
+    Ok(out)
+}
+
+fn dict_items(pk: &Pickle, v: Value) -> Option<&[(Value, Value)]> {
+    match pk.obj(v) {
+        Some(Object::Dict(d)) => Some(d),
+        _ => None,
+    }
+}
+
+fn dict_get(pk: &Pickle, dict: Value, key: &str) -> Option<Value> {
+    // The last occurrence wins, as in Python.
+    dict_items(pk, dict)?
+        .iter()
+        .rev()
+        .find(|(k, _)| pk.as_str(*k) == Some(key))
+        .map(|&(_, v)| v)
+}
+
+fn key_list(pk: &Pickle, dict: Value) -> String {
+    let items = dict_items(pk, dict).unwrap_or(&[]);
+    let mut names: Vec<String> = items
+        .iter()
+        .take(12)
+        .map(|&(k, _)| match pk.as_str(k) {
+            Some(s) => format!("`{s}`"),
+            None => pk.describe(k),
+        })
+        .collect();
+    if items.len() > 12 {
+        names.push(format!("… {} more", items.len() - 12));
+    }
+    if names.is_empty() {
+        "none".into()
+    } else {
+        names.join(", ")
+    }
+}
+
+fn has_tensor(pk: &Pickle, dict: Value) -> bool {
+    dict_items(pk, dict)
+        .unwrap_or(&[])
+        .iter()
+        .any(|&(_, v)| matches!(pk.obj(v), Some(Object::Tensor(_))))
+}
+
+/// Picks the dict holding the state dict: by explicit `/`-path, or automatically.
+fn select(pk: &Pickle, root: Value, key: Option<&str>) -> Result<Value, String> {
+    if dict_items(pk, root).is_none() {
+        return Err(format!(
+            "the saved object is {}, not a dict of tensors",
+            pk.describe(root)
+        ));
+    }
+    match key {
+        Some(path) => {
+            let mut cur = root;
+            for part in path.split('/').filter(|p| !p.is_empty()) {
+                let next = dict_get(pk, cur, part).ok_or_else(|| {
+                    format!("no key `{part}` (of `{path}`); keys: {}", key_list(pk, cur))
+                })?;
+                if dict_items(pk, next).is_none() {
+                    return Err(format!(
+                        "`{part}` (of `{path}`) is {}, not a dict",
+                        pk.describe(next)
+                    ));
+                }
+                cur = next;
+            }
+            Ok(cur)
+        }
+        None => {
+            let mut cur = root;
+            // A few levels cover {"checkpoint": {"model": ...}}-style wrappers.
+            for _ in 0..4 {
+                if has_tensor(pk, cur) {
+                    return Ok(cur);
+                }
+                let next = WRAPPER_KEYS
+                    .iter()
+                    .filter_map(|k| dict_get(pk, cur, k))
+                    .find(|&v| dict_items(pk, v).is_some());
+                match next {
+                    Some(v) => cur = v,
+                    None => break,
+                }
+            }
+            if has_tensor(pk, cur) {
+                return Ok(cur);
+            }
+            Err(format!(
+                "found no state dict: the top-level dict holds no tensors and no `{}` entry \
+                 leads to one (keys: {}); pick one with load_pth_key",
+                WRAPPER_KEYS.join("`/`"),
+                key_list(pk, cur)
+            ))
+        }
+    }
+}
+
+/// The archive, its top-level folder (`"archive/"`, `"resnet34-b627a593/"`, …) and byte order.
+struct Archive<'a> {
+    zip: zip::ZipArchive<Cursor<&'a [u8]>>,
+    prefix: String,
+    big_endian: bool,
+}
+
+impl<'a> Archive<'a> {
+    fn open(bytes: &'a [u8]) -> Result<Archive<'a>, String> {
+        let zip = zip::ZipArchive::new(Cursor::new(bytes))
+            .map_err(|e| format!("not a valid zip archive (truncated or corrupt?): {e}"))?;
+        // data.pkl sits one folder deep; the folder name varies with how the file was saved.
+        let pkl = zip
+            .file_names()
+            .filter(|n| {
+                n.strip_suffix("data.pkl").is_some_and(|p| {
+                    p.is_empty() || (p.ends_with('/') && p.matches('/').count() == 1)
+                })
+            })
+            .min_by_key(|n| n.len())
+            .map(str::to_string)
+            .ok_or_else(|| "zip archive has no data.pkl (not a torch.save file)".to_string())?;
+        let prefix = pkl[..pkl.len() - "data.pkl".len()].to_string();
+        let mut a = Archive {
+            zip,
+            prefix,
+            big_endian: false,
+        };
+        let bo = format!("{}byteorder", a.prefix);
+        if a.zip.index_for_name(&bo).is_some() {
+            let b = a.read_entry(&bo)?;
+            a.big_endian = match b.trim_ascii() {
+                b"little" => false,
+                b"big" => true,
+                other => {
+                    return Err(format!(
+                        "{bo}: unknown byte order `{}`",
+                        String::from_utf8_lossy(&other[..other.len().min(16)])
+                    ))
+                }
+            };
+        }
+        Ok(a)
+    }
+
+    fn read_entry(&mut self, name: &str) -> Result<Vec<u8>, String> {
+        let mut f = match self.zip.by_name(name) {
+            Ok(f) => f,
+            Err(zip::result::ZipError::FileNotFound) => return Err(format!("{name} is missing")),
+            Err(e) => return Err(format!("cannot open {name}: {e}")),
+        };
+        let size = f.size();
+        // Deflate expands at most ~1032:1, so a larger claim is corrupt; bounding it also bounds
+        // what a hostile header can make us allocate.
+        if size
+            > f.compressed_size()
+                .saturating_mul(1032)
+                .saturating_add(1024)
+        {
+            return Err(format!(
+                "{name}: claims {size} bytes from {} compressed (corrupt)",
+                f.compressed_size()
+            ));
+        }
+        let mut buf = Vec::new();
+        // One byte past the claimed size lets the zip reader reach its end and check the CRC.
+        f.by_ref()
+            .take(size.saturating_add(1))
+            .read_to_end(&mut buf)
+            .map_err(|e| format!("cannot read {name} (truncated or corrupt?): {e}"))?;
+        if buf.len() as u64 != size {
+            return Err(format!(
+                "{name}: holds {} bytes but its header says {size} (corrupt)",
+                buf.len()
+            ));
+        }
+        Ok(buf)
+    }
+}
+
+/// Storages converted to f32 once, shared by every view into them, and dropped after their
+/// last user so peak memory stays near the size of the output.
+#[derive(Default)]
+struct StorageCache {
+    by_key: HashMap<String, Vec<f32>>,
+    users: HashMap<String, usize>,
+}
+
+fn materialize(
+    pk: &Pickle,
+    t: &TensorRef,
+    name: &str,
+    zip: &mut Archive,
+    cache: &mut StorageCache,
+) -> Result<Tensor, String> {
+    let Some(Object::Storage { dtype, key, numel }) = pk.objs.get(t.storage) else {
+        return Err(format!("tensor `{name}` has no storage"));
+    };
+    let dtype = match dtype {
+        Ok(d) => *d,
+        Err(class) => return Err(format!("tensor `{name}`: unsupported storage type {class}")),
+    };
+    let n: usize = t
+        .size
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| format!("tensor `{name}`: size {:?} overflows", t.size))?;
+    if n == 0 {
+        return Tensor::new(&t.size, Vec::new()).map_err(|e| format!("tensor `{name}`: {e}"));
+    }
+    // Highest element index the view touches.
+    let mut last = t.offset;
+    for (&d, &s) in t.size.iter().zip(&t.stride) {
+        last = (d - 1)
+            .checked_mul(s)
+            .and_then(|x| x.checked_add(last))
+            .ok_or_else(|| format!("tensor `{name}`: strides {:?} overflow", t.stride))?;
+    }
+    if !cache.by_key.contains_key(key) {
+        let entry = format!("{}data/{key}", zip.prefix);
+        let raw = zip
+            .read_entry(&entry)
+            .map_err(|e| format!("storage `{key}` of tensor `{name}`: {e}"))?;
+        let declared = usize::try_from(*numel).unwrap_or(usize::MAX);
+        let have = raw.len() / dtype.size();
+        if have < declared {
+            return Err(format!(
+                "storage `{key}` is too short: {} bytes for {declared} {dtype:?} elements",
+                raw.len()
+            ));
+        }
+        cache.by_key.insert(
+            key.clone(),
+            convert(&raw[..declared * dtype.size()], dtype, zip.big_endian),
+        );
+    }
+    let data = &cache.by_key[key];
+    if last >= data.len() {
+        return Err(format!(
+            "storage too short for tensor `{name}`: its view (offset {}, size {:?}, stride {:?}) \
+             reaches element {last} but storage `{key}` has {}",
+            t.offset,
+            t.size,
+            t.stride,
+            data.len()
+        ));
+    }
+    if n > data.len() {
+        // Only overlapping (e.g. broadcast, stride 0) views get here; state dicts have none,
+        // and refusing them bounds the output by the file's size.
+        return Err(format!(
+            "tensor `{name}` has {n} elements but its storage `{key}` only {}: overlapping views \
+             are not supported",
+            data.len()
+        ));
+    }
+    let out = gather(data, t);
+    if let Some(u) = cache.users.get_mut(key) {
+        *u -= 1;
+        if *u == 0 {
+            cache.by_key.remove(key);
+        }
+    }
+    Tensor::new(&t.size, out).map_err(|e| format!("tensor `{name}`: {e}"))
+}
+
+/// Copies a strided view into a contiguous row-major buffer.
+fn gather(data: &[f32], t: &TensorRef) -> Vec<f32> {
+    let nd = t.size.len();
+    let n: usize = t.size.iter().product();
+    // Row-major contiguous strides: one slice copy.
+    let mut expect = 1usize;
+    let contiguous = (0..nd).rev().all(|i| {
+        let ok = t.size[i] == 1 || t.stride[i] == expect;
+        expect *= t.size[i];
+        ok
+    });
+    if contiguous {
+        return data[t.offset..t.offset + n].to_vec();
+    }
+    let mut out = Vec::with_capacity(n);
+    let mut idx = vec![0usize; nd];
+    let mut pos = t.offset;
+    for _ in 0..n {
+        out.push(data[pos]);
+        // Odometer increment over the dims, last fastest.
+        for i in (0..nd).rev() {
+            idx[i] += 1;
+            pos += t.stride[i];
+            if idx[i] < t.size[i] {
+                break;
+            }
+            pos -= t.stride[i] * t.size[i];
+            idx[i] = 0;
+        }
+    }
+    out
+}
+
+fn convert(raw: &[u8], dtype: DType, big: bool) -> Vec<f32> {
+    fn words<const N: usize>(raw: &[u8], big: bool) -> impl Iterator<Item = [u8; N]> + '_ {
+        raw.chunks_exact(N).map(move |c| {
+            let mut a = [0u8; N];
+            a.copy_from_slice(c);
+            if big {
+                a.reverse();
+            }
+            a
+        })
+    }
+    match dtype {
+        DType::F32 => words::<4>(raw, big).map(f32::from_le_bytes).collect(),
+        DType::F64 => words::<8>(raw, big)
+            .map(|b| f64::from_le_bytes(b) as f32)
+            .collect(),
+        DType::F16 => words::<2>(raw, big)
+            .map(|b| f16_to_f32(u16::from_le_bytes(b)))
+            .collect(),
+        DType::BF16 => words::<2>(raw, big)
+            .map(|b| bf16_to_f32(u16::from_le_bytes(b)))
+            .collect(),
+        DType::I64 => words::<8>(raw, big)
+            .map(|b| i64::from_le_bytes(b) as f32)
+            .collect(),
+        DType::I32 => words::<4>(raw, big)
+            .map(|b| i32::from_le_bytes(b) as f32)
+            .collect(),
+        DType::I16 => words::<2>(raw, big)
+            .map(|b| i16::from_le_bytes(b) as f32)
+            .collect(),
+        DType::I8 => raw.iter().map(|&b| b as i8 as f32).collect(),
+        DType::U8 => raw.iter().map(|&b| b as f32).collect(),
+        DType::Bool => raw
+            .iter()
+            .map(|&b| if b != 0 { 1.0 } else { 0.0 })
+            .collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tref(offset: usize, size: &[usize], stride: &[usize]) -> TensorRef {
+        TensorRef {
+            storage: 0,
+            offset,
+            size: size.to_vec(),
+            stride: stride.to_vec(),
+        }
+    }
+
+    #[test]
+    fn gather_strided() {
+        let data: Vec<f32> = (0..12).map(|i| i as f32).collect();
+        // Transpose of a [3,4] matrix.
+        let out = gather(&data, &tref(0, &[4, 3], &[1, 4]));
+        assert_eq!(out, vec![0., 4., 8., 1., 5., 9., 2., 6., 10., 3., 7., 11.]);
+        // Offset, contiguous.
+        assert_eq!(
+            gather(&data, &tref(5, &[2, 2], &[2, 1])),
+            vec![5., 6., 7., 8.]
+        );
+        // Column slice [:, 1:3] of a [3,4] matrix, offset 1.
+        assert_eq!(
+            gather(&data, &tref(1, &[3, 2], &[4, 1])),
+            vec![1., 2., 5., 6., 9., 10.]
+        );
+        // Scalar.
+        assert_eq!(gather(&data, &tref(7, &[], &[])), vec![7.]);
+    }
+
+    #[test]
+    fn convert_big_endian() {
+        let raw = 1.5f32.to_be_bytes();
+        assert_eq!(convert(&raw, DType::F32, true), vec![1.5]);
+        let raw = (-3i64).to_le_bytes();
+        assert_eq!(convert(&raw, DType::I64, false), vec![-3.0]);
+    }
+}

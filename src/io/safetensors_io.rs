@@ -1,0 +1,244 @@
+//! safetensors files of our f32 tensors.
+//!
+//! Reading goes through the `safetensors` crate, which validates the header, offsets and sizes.
+//! Writing is our own few lines on the same format so that tensors are laid out in the order
+//! given (the crate sorts them by dtype and name); reading returns them in data-offset order, so
+//! a save/load round trip keeps the caller's order (e.g. torchvision's module order).
+
+use anyhow::{anyhow, bail, Context, Result};
+use safetensors::tensor::{Dtype, SafeTensorError};
+use safetensors::SafeTensors;
+use std::borrow::Borrow;
+use std::collections::{BTreeMap, HashSet};
+use std::io::Write;
+use std::path::Path;
+
+use super::{bf16_to_f32, f16_to_f32, write_atomic};
+use crate::Tensor;
+
+/// Saves `tensors` (as F32, in the given order) and `metadata` to `path` atomically: a failure
+/// at any point leaves an existing file at `path` untouched.
+pub fn save_safetensors<S: AsRef<str>, T: Borrow<Tensor>>(
+    path: &Path,
+    tensors: &[(S, T)],
+    metadata: &BTreeMap<String, String>,
+) -> Result<()> {
+    let header = header_bytes(tensors, metadata).with_context(|| format!("{}", path.display()))?;
+    write_atomic(path, |w| write_body(w, &header, tensors))
+}
+
+/// Serialises to bytes in memory (same layout as [`save_safetensors`]).
+pub fn safetensors_to_bytes<S: AsRef<str>, T: Borrow<Tensor>>(
+    tensors: &[(S, T)],
+    metadata: &BTreeMap<String, String>,
+) -> Result<Vec<u8>> {
+    let header = header_bytes(tensors, metadata)?;
+    let mut out = Vec::new();
+    write_body(&mut out, &header, tensors)?;
+    Ok(out)
+}
+
+fn header_bytes<S: AsRef<str>, T: Borrow<Tensor>>(
+    tensors: &[(S, T)],
+    metadata: &BTreeMap<String, String>,
+) -> Result<Vec<u8>> {
+    let mut map = serde_json::Map::new();
+    if !metadata.is_empty() {
+        map.insert("__metadata__".into(), serde_json::to_value(metadata)?);
+    }
+    let mut seen = HashSet::new();
+    let mut offset = 0usize;
+    for (name, t) in tensors {
+        let (name, t) = (name.as_ref(), t.borrow());
+        if name == "__metadata__" {
+            bail!("`__metadata__` cannot be a tensor name");
+        }
+        if !seen.insert(name) {
+            bail!("tensor name `{name}` appears twice");
+        }
+        let end = offset + 4 * t.len();
+        map.insert(
+            name.to_string(),
+            serde_json::json!({"dtype": "F32", "shape": t.shape(), "data_offsets": [offset, end]}),
+        );
+        offset = end;
+    }
+    let mut header = serde_json::to_vec(&serde_json::Value::Object(map))?;
+    // Pad with spaces to a multiple of 8 so the data starts aligned, as the reference writer does.
+    while header.len() % 8 != 0 {
+        header.push(b' ');
+    }
+    Ok(header)
+}
+
+fn write_body<S: AsRef<str>, T: Borrow<Tensor>>(
+    w: &mut dyn Write,
+    header: &[u8],
+    tensors: &[(S, T)],
+) -> Result<()> {
+    w.write_all(&(header.len() as u64).to_le_bytes())?;
+    w.write_all(header)?;
+    let mut buf = Vec::with_capacity(4 * 4096);
+    for (_, t) in tensors {
+        for chunk in t.borrow().data().chunks(4096) {
+            buf.clear();
+            buf.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
+            w.write_all(&buf)?;
+        }
+    }
+    Ok(())
+}
+
+/// Loads every tensor (in file order, converted to f32) and the metadata of a safetensors file.
+/// F32, F16, BF16 and F64 are accepted, and integer/bool tensors are converted too.
+pub fn load_safetensors(path: &Path) -> Result<(Vec<(String, Tensor)>, BTreeMap<String, String>)> {
+    let bytes = std::fs::read(path).map_err(|e| anyhow!("{}: cannot read: {e}", path.display()))?;
+    parse_safetensors_bytes(&bytes, &path.display().to_string())
+}
+
+/// [`load_safetensors`] on bytes in memory; `name_for_errors` stands in for the file name.
+pub fn parse_safetensors_bytes(
+    bytes: &[u8],
+    name_for_errors: &str,
+) -> Result<(Vec<(String, Tensor)>, BTreeMap<String, String>)> {
+    let name = name_for_errors;
+    let (n, meta) = SafeTensors::read_metadata(bytes).map_err(|e| {
+        anyhow!(
+            "{name}: not a valid safetensors file: {}",
+            explain(&e, bytes)
+        )
+    })?;
+    let data = &bytes[8 + n..];
+    let mut infos: Vec<_> = meta.tensors().into_iter().collect();
+    infos.sort_by_key(|(_, info)| info.data_offsets);
+    let mut out = Vec::with_capacity(infos.len());
+    for (tname, info) in infos {
+        let raw = &data[info.data_offsets.0..info.data_offsets.1];
+        let values = convert(raw, info.dtype).ok_or_else(|| {
+            anyhow!(
+                "{name}: tensor `{tname}` has unsupported dtype {:?}",
+                info.dtype
+            )
+        })?;
+        let t = Tensor::new(&info.shape, values)
+            .map_err(|e| anyhow!("{name}: tensor `{tname}`: {e}"))?;
+        out.push((tname, t));
+    }
+    let metadata = meta
+        .metadata()
+        .as_ref()
+        .map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
+        .unwrap_or_default();
+    Ok((out, metadata))
+}
+
+/// A message a person can act on, with the numbers that disagree where we have them.
+fn explain(e: &SafeTensorError, bytes: &[u8]) -> String {
+    let declared = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
+    match e {
+        SafeTensorError::HeaderTooSmall => {
+            format!(
+                "only {} bytes, shorter than the 8-byte header length",
+                bytes.len()
+            )
+        }
+        SafeTensorError::InvalidHeaderLength => format!(
+            "header length field says {} bytes but the file has only {} (truncated?)",
+            declared.unwrap_or(0),
+            bytes.len()
+        ),
+        SafeTensorError::HeaderTooLarge => {
+            format!(
+                "header length {} is implausibly large",
+                declared.unwrap_or(0)
+            )
+        }
+        SafeTensorError::InvalidHeader => "header is not UTF-8".into(),
+        SafeTensorError::InvalidHeaderStart | SafeTensorError::InvalidHeaderDeserialization => {
+            "header is not valid safetensors JSON".into()
+        }
+        SafeTensorError::MetadataIncompleteBuffer => {
+            let n = declared.unwrap_or(0) as usize;
+            let present = bytes.len().saturating_sub(8).saturating_sub(n);
+            match bytes
+                .get(8..8usize.saturating_add(n))
+                .and_then(claimed_data_len)
+            {
+                Some(c) if c > present => format!(
+                    "the header claims {c} bytes of tensor data but the file holds {present} \
+                     (truncated?)"
+                ),
+                Some(c) => format!(
+                    "the header claims {c} bytes of tensor data but the file holds {present} \
+                     (trailing garbage?)"
+                ),
+                None => "the header's tensors do not match the data present".into(),
+            }
+        }
+        SafeTensorError::InvalidOffset(t) => {
+            format!("tensor `{t}` has data offsets that overlap or leave a gap")
+        }
+        SafeTensorError::TensorInvalidInfo => {
+            "a tensor's byte range does not match its shape and dtype".into()
+        }
+        SafeTensorError::ValidationOverflow => "a tensor's shape overflows".into(),
+        other => format!("{other:?}"),
+    }
+}
+
+/// The end of the last tensor's data according to a (valid JSON) header.
+fn claimed_data_len(header: &[u8]) -> Option<usize> {
+    let v: serde_json::Value = serde_json::from_slice(header).ok()?;
+    v.as_object()?
+        .iter()
+        .filter(|(k, _)| k.as_str() != "__metadata__")
+        .filter_map(|(_, t)| t.get("data_offsets")?.get(1)?.as_u64())
+        .max()
+        .map(|m| m as usize)
+}
+
+fn convert(raw: &[u8], dtype: Dtype) -> Option<Vec<f32>> {
+    fn words<const N: usize>(raw: &[u8]) -> impl Iterator<Item = [u8; N]> + '_ {
+        raw.chunks_exact(N).map(|c| {
+            let mut a = [0u8; N];
+            a.copy_from_slice(c);
+            a
+        })
+    }
+    Some(match dtype {
+        Dtype::F32 => words::<4>(raw).map(f32::from_le_bytes).collect(),
+        Dtype::F16 => words::<2>(raw)
+            .map(|b| f16_to_f32(u16::from_le_bytes(b)))
+            .collect(),
+        Dtype::BF16 => words::<2>(raw)
+            .map(|b| bf16_to_f32(u16::from_le_bytes(b)))
+            .collect(),
+        Dtype::F64 => words::<8>(raw)
+            .map(|b| f64::from_le_bytes(b) as f32)
+            .collect(),
+        Dtype::I64 => words::<8>(raw)
+            .map(|b| i64::from_le_bytes(b) as f32)
+            .collect(),
+        Dtype::U64 => words::<8>(raw)
+            .map(|b| u64::from_le_bytes(b) as f32)
+            .collect(),
+        Dtype::I32 => words::<4>(raw)
+            .map(|b| i32::from_le_bytes(b) as f32)
+            .collect(),
+        Dtype::U32 => words::<4>(raw)
+            .map(|b| u32::from_le_bytes(b) as f32)
+            .collect(),
+        Dtype::I16 => words::<2>(raw)
+            .map(|b| i16::from_le_bytes(b) as f32)
+            .collect(),
+        Dtype::U16 => words::<2>(raw)
+            .map(|b| u16::from_le_bytes(b) as f32)
+            .collect(),
+        Dtype::I8 => raw.iter().map(|&b| b as i8 as f32).collect(),
+        Dtype::U8 => raw.iter().map(|&b| b as f32).collect(),
+        Dtype::BOOL => raw.iter().map(|&b| (b != 0) as u8 as f32).collect(),
+        _ => return None,
+    })
+}
