@@ -82,7 +82,9 @@ impl Checkpoint {
             meta.get(k)
                 .ok_or_else(|| anyhow!("{name}: checkpoint metadata lacks `{k}`"))
         };
-        let format = field("format")?;
+        let format = meta.get("format").ok_or_else(|| {
+            anyhow!("{name}: not a lieposenet checkpoint (no `format` metadata; a plain state dict? use load_weights)")
+        })?;
         if format != FORMAT {
             bail!("{name}: not a lieposenet checkpoint (format `{format}`)");
         }

@@ -94,7 +94,7 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&mut dyn Write) -> Result<()
     if result.is_err() {
         let _ = fs::remove_file(&tmp);
     }
-    result.with_context(|| format!("{}: save failed", path.display()))
+    result.map_err(|e| anyhow!("{}: save failed: {e:#}", path.display()))
 }
 
 /// IEEE half → f32, exact (every f16 is representable in f32).

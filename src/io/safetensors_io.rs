@@ -5,7 +5,7 @@
 //! given (the crate sorts them by dtype and name); reading returns them in data-offset order, so
 //! a save/load round trip keeps the caller's order (e.g. torchvision's module order).
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, bail, Result};
 use safetensors::tensor::{Dtype, SafeTensorError};
 use safetensors::SafeTensors;
 use std::borrow::Borrow;
@@ -23,7 +23,8 @@ pub fn save_safetensors<S: AsRef<str>, T: Borrow<Tensor>>(
     tensors: &[(S, T)],
     metadata: &BTreeMap<String, String>,
 ) -> Result<()> {
-    let header = header_bytes(tensors, metadata).with_context(|| format!("{}", path.display()))?;
+    let header =
+        header_bytes(tensors, metadata).map_err(|e| anyhow!("{}: {e:#}", path.display()))?;
     write_atomic(path, |w| write_body(w, &header, tensors))
 }
 
