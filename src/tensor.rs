@@ -159,10 +159,7 @@ mod tests {
         let t = t.reshape(&[3, 2]).unwrap();
         assert_eq!(t.shape(), &[3, 2]);
         assert!(t.clone().reshape(&[4]).is_err());
-        assert!(t
-            .expect_shape(&[2, 3], "weight")
-            .unwrap_err()
-            .contains("weight"));
+        assert!(t.expect_shape(&[2, 3], "weight").unwrap_err().contains("weight"));
         assert_eq!(Tensor::scalar(2.0).len(), 1);
     }
 }
