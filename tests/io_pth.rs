@@ -340,6 +340,19 @@ fn hostile_sizes_allocate_nothing() {
         let e = err_of(&z, &format!("hostile{i}.pth"));
         assert!(e.contains(want), "{e}");
     }
+    // A size-1 dim may carry any stride: it never moves through the storage.
+    let pkl = state_dict_pickle(&[Entry {
+        name: "w",
+        storage_class: "FloatStorage",
+        class_as_string: false,
+        key: "0",
+        numel: 4,
+        offset: 0,
+        size: &[1, 4],
+        stride: &[u64::MAX >> 1, 1],
+    }]);
+    let z = pth_archive("archive", pkl, &[("0", f32_bytes(&vals))], Some("little"));
+    assert_eq!(parse_pth_bytes(&z, "size1.pth").unwrap()[0].1.data(), &vals);
     // A storage that claims more elements than its bytes hold.
     let pkl = state_dict_pickle(&[Entry {
         name: "w",

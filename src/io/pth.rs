@@ -381,33 +381,43 @@ fn materialize(
     Tensor::new(&t.size, out).map_err(|e| format!("tensor `{name}`: {e}"))
 }
 
-/// Copies a strided view into a contiguous row-major buffer.
+/// Copies a strided view into a contiguous row-major buffer. The caller has checked that the
+/// highest index the view reaches is inside `data` and that no dimension is 0.
 fn gather(data: &[f32], t: &TensorRef) -> Vec<f32> {
-    let nd = t.size.len();
-    let n: usize = t.size.iter().product();
+    // Size-1 dims never move the position; dropping them also keeps a hostile stride on such a
+    // dim out of the arithmetic below.
+    let dims: Vec<(usize, usize)> = t
+        .size
+        .iter()
+        .zip(&t.stride)
+        .filter(|(&d, _)| d != 1)
+        .map(|(&d, &s)| (d, s))
+        .collect();
+    let n: usize = dims.iter().map(|&(d, _)| d).product();
     // Row-major contiguous strides: one slice copy.
     let mut expect = 1usize;
-    let contiguous = (0..nd).rev().all(|i| {
-        let ok = t.size[i] == 1 || t.stride[i] == expect;
-        expect *= t.size[i];
+    let contiguous = dims.iter().rev().all(|&(d, s)| {
+        let ok = s == expect;
+        expect = expect.saturating_mul(d);
         ok
     });
     if contiguous {
         return data[t.offset..t.offset + n].to_vec();
     }
     let mut out = Vec::with_capacity(n);
-    let mut idx = vec![0usize; nd];
+    let mut idx = vec![0usize; dims.len()];
     let mut pos = t.offset;
     for _ in 0..n {
         out.push(data[pos]);
-        // Odometer increment over the dims, last fastest.
-        for i in (0..nd).rev() {
+        // Odometer increment over the dims, last fastest. Every d >= 2 here, so d * s is at
+        // most twice the (checked, in-bounds) reach (d - 1) * s and cannot overflow.
+        for (i, &(d, s)) in dims.iter().enumerate().rev() {
             idx[i] += 1;
-            pos += t.stride[i];
-            if idx[i] < t.size[i] {
+            if idx[i] < d {
+                pos += s;
                 break;
             }
-            pos -= t.stride[i] * t.size[i];
+            pos -= s * (d - 1);
             idx[i] = 0;
         }
     }
@@ -483,8 +493,17 @@ mod tests {
             gather(&data, &tref(1, &[3, 2], &[4, 1])),
             vec![1., 2., 5., 6., 9., 10.]
         );
-        // Scalar.
+        // Scalar, and size-1 dims with arbitrary strides.
         assert_eq!(gather(&data, &tref(7, &[], &[])), vec![7.]);
+        assert_eq!(
+            gather(&data, &tref(2, &[1, 3, 1], &[usize::MAX, 2, 99])),
+            vec![2., 4., 6.]
+        );
+        // 3-D permutation: [2,2,3] view of a [3,2,2] block with strides (2, 1, 4).
+        assert_eq!(
+            gather(&data, &tref(0, &[2, 2, 3], &[2, 1, 4])),
+            vec![0., 4., 8., 1., 5., 9., 2., 6., 10., 3., 7., 11.]
+        );
     }
 
     #[test]
