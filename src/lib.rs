@@ -10,6 +10,7 @@ pub mod lie;
 pub mod loss;
 pub mod metrics;
 pub mod data;
+pub mod io;
 pub mod pose;
 pub mod tensor;
 
