@@ -6,6 +6,7 @@ pub mod nn;
 pub mod ops;
 pub mod params;
 pub mod pose;
+pub mod report;
 pub mod tensor;
 
 pub use autodiff::{Tape, Var};
