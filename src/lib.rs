@@ -12,6 +12,7 @@ pub mod metrics;
 pub mod data;
 pub mod io;
 pub mod pose;
+pub mod report;
 pub mod tensor;
 
 pub use autodiff::{Tape, Var};
