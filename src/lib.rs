@@ -1,19 +1,26 @@
 //! lieposenet: a pure-Rust engine for training camera-pose regression networks on CPUs.
+//!
+//! Data flows one way: [`data`] → [`model`] recorded on an [`autodiff::Tape`] → [`loss`]
+//! (closed-form value and gradient, built on [`lie`]) → `Tape::backward` → [`optim`] →
+//! [`io`] checkpoints and [`train`] metrics.
 
 pub mod autodiff;
+pub mod bench;
+pub mod data;
+pub mod eval;
+pub mod io;
+pub mod lie;
+pub mod loss;
+pub mod metrics;
 pub mod model;
 pub mod nn;
 pub mod ops;
 pub mod optim;
 pub mod params;
-pub mod lie;
-pub mod loss;
-pub mod metrics;
-pub mod data;
-pub mod io;
 pub mod pose;
 pub mod report;
 pub mod tensor;
+pub mod train;
 
 pub use autodiff::{Tape, Var};
 pub use params::{Gradients, ParamId, ParamStore};

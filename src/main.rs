@@ -1,1 +1,282 @@
-fn main() {}
+//! The `lieposenet` command line: train, eval, predict, synth, report, bench.
+
+use anyhow::{anyhow, bail, Result};
+use clap::{Args, Parser, Subcommand};
+use lieposenet::data::{self, SynthConfig};
+use lieposenet::model::Activation;
+use lieposenet::train::{TrainConfig, Trainer};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "lieposenet", version, about = "Camera-pose regression (PoseNet / LiePoseNet) on CPUs, in pure Rust.\n\nWith no command, trains on a small built-in synthetic scene.")]
+#[command(args_conflicts_with_subcommands = true)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+    /// With no command: the options of `train`.
+    #[command(flatten)]
+    train: TrainArgs,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Train a PoseNet; without --data, on a built-in synthetic scene.
+    Train(TrainArgs),
+    /// Evaluate trained runs on a test split and print the paper's Table I as Markdown.
+    Eval(EvalArgs),
+    /// Predict poses of images with a trained checkpoint; prints JSON.
+    Predict(PredictArgs),
+    /// Render a synthetic scene in the 7-Scenes layout.
+    Synth(SynthArgs),
+    /// Plot median rotation error against epoch (Fig. 4) and the 10-epoch bars (Fig. 3).
+    Report(ReportArgs),
+    /// Time training and inference steps of ResNet34 PoseNet on random input.
+    Bench(lieposenet::bench::BenchArgs),
+}
+
+#[derive(Args, Clone)]
+struct TrainArgs {
+    /// A 7-Scenes folder (or one scene). Default: render and use a small synthetic scene.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Scenes to use (comma separated); default all found under --data.
+    #[arg(long, value_delimiter = ',')]
+    scenes: Vec<String>,
+    #[arg(long, default_value = "lie-full", value_parser = lieposenet::loss::LOSS_NAMES)]
+    loss: String,
+    #[arg(long, default_value = "resnet34", value_parser = ["resnet18", "resnet34"])]
+    arch: String,
+    /// Width of the hidden layer of the head (0: a single 512→K layer).
+    #[arg(long, default_value_t = 2048)]
+    hidden: usize,
+    #[arg(long, default_value = "relu", value_parser = ["relu", "tanh"])]
+    activation: String,
+    #[arg(long, default_value_t = 0.0)]
+    dropout: f32,
+    /// Default 10 (paper); 10 on the built-in scene too.
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Default 64 (paper); 16 on the built-in scene.
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Default 1e-4 (paper); 1e-3 on the built-in scene, trained from scratch.
+    #[arg(long)]
+    lr: Option<f64>,
+    #[arg(long, default_value_t = 5e-4)]
+    weight_decay: f64,
+    /// Shorter image side after resizing. Default 256 (paper); 64 on the built-in scene.
+    #[arg(long)]
+    size: Option<usize>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// ImageNet weights for the backbone: torchvision .pth or safetensors.
+    #[arg(long)]
+    pretrained: Option<PathBuf>,
+    /// Continue from OUT/checkpoint.safetensors if it exists.
+    #[arg(long)]
+    resume: bool,
+    /// StepLR period in epochs (0: constant learning rate).
+    #[arg(long, default_value_t = 0)]
+    lr_step: usize,
+    #[arg(long, default_value_t = 0.5)]
+    lr_gamma: f64,
+    /// Colour jitter 0.2 (off in the paper).
+    #[arg(long)]
+    jitter: bool,
+    /// Run folder for checkpoint and metrics. Default runs/<loss>.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Hide the progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Run folders (each holding checkpoint.safetensors).
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// Data to evaluate on (default: each run's own).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    #[arg(long, value_delimiter = ',')]
+    scenes: Vec<String>,
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Args)]
+struct PredictArgs {
+    /// A checkpoint file or run folder.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(required = true)]
+    images: Vec<PathBuf>,
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Output scene folder.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 640)]
+    width: usize,
+    #[arg(long, default_value_t = 480)]
+    height: usize,
+    #[arg(long, default_value_t = 2)]
+    train_seqs: usize,
+    #[arg(long, default_value_t = 1)]
+    test_seqs: usize,
+    #[arg(long, default_value_t = 300)]
+    frames: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args)]
+struct ReportArgs {
+    /// Run folders (each holding metrics.json).
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// Folder for the PNG files.
+    #[arg(long, default_value = "report")]
+    out: PathBuf,
+    /// Epoch of the bar chart.
+    #[arg(long, default_value_t = 10)]
+    bar_epoch: usize,
+}
+
+fn set_threads(n: Option<usize>) -> Result<()> {
+    if let Some(n) = n {
+        if n == 0 {
+            bail!("--threads must be at least 1");
+        }
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .map_err(|e| anyhow!("cannot set up {n} threads: {e}"))?;
+    }
+    Ok(())
+}
+
+/// The built-in scene: rendered once into runs/synth-small.
+fn builtin_scene() -> Result<PathBuf> {
+    let dir = PathBuf::from("runs/synth-small");
+    if !dir.join("TrainSplit.txt").exists() {
+        eprintln!("rendering the built-in synthetic scene into {} …", dir.display());
+        let s = data::render_scene(&dir, &SynthConfig::small())?;
+        eprintln!("{s:?}");
+    }
+    Ok(dir)
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    set_threads(a.threads)?;
+    let builtin = a.data.is_none();
+    let data = match &a.data {
+        Some(d) => d.clone(),
+        None => builtin_scene()?,
+    };
+    let cfg = TrainConfig {
+        data,
+        scenes: a.scenes.clone(),
+        loss: a.loss.clone(),
+        arch: a.arch.clone(),
+        hidden: a.hidden,
+        activation: if a.activation == "tanh" {
+            Activation::Tanh
+        } else {
+            Activation::Relu
+        },
+        dropout: a.dropout,
+        epochs: a.epochs.unwrap_or(10),
+        batch: a.batch.unwrap_or(if builtin { 16 } else { 64 }),
+        lr: a.lr.unwrap_or(if builtin { 1e-3 } else { 1e-4 }),
+        weight_decay: a.weight_decay,
+        size: a.size.unwrap_or(if builtin { 64 } else { 256 }),
+        seed: a.seed,
+        pretrained: a.pretrained.clone(),
+        lr_step: a.lr_step,
+        lr_gamma: a.lr_gamma,
+        jitter: a.jitter,
+        out: a
+            .out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss))),
+    };
+    let mut t = Trainer::new(cfg, a.resume)?;
+    eprintln!(
+        "{} + {} head, loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{}",
+        t.cfg.arch,
+        t.cfg.hidden,
+        t.cfg.loss,
+        t.train.len(),
+        t.test.len(),
+        t.cfg.size,
+        t.cfg.batch,
+        t.cfg.lr,
+        rayon::current_num_threads(),
+        if t.epoch > 0 {
+            format!(", resuming after epoch {}", t.epoch)
+        } else {
+            String::new()
+        }
+    );
+    if t.epoch == 0 {
+        let (mt, mr, _) = t.evaluate()?;
+        println!("epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°");
+    }
+    t.run(!a.quiet, |m| {
+        println!(
+            "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°",
+            m.epoch, m.train_loss, m.train_img_per_s, m.epoch_seconds, m.median_t_m, m.median_r_deg
+        );
+    })?;
+    println!("metrics and checkpoint in {}", t.cfg.out.display());
+    Ok(())
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let r = match cli.cmd {
+        None => train(cli.train),
+        Some(Cmd::Train(a)) => train(a),
+        Some(Cmd::Eval(a)) => set_threads(a.threads).and_then(|_| {
+            let t = lieposenet::eval::table(&a.runs, a.data.as_deref(), &a.scenes)?;
+            print!("{t}");
+            Ok(())
+        }),
+        Some(Cmd::Predict(a)) => set_threads(a.threads).and_then(|_| {
+            let j = lieposenet::eval::predict_json(&a.checkpoint, &a.images)?;
+            println!("{}", serde_json::to_string_pretty(&j)?);
+            Ok(())
+        }),
+        Some(Cmd::Synth(a)) => {
+            let cfg = SynthConfig {
+                width: a.width,
+                height: a.height,
+                train_sequences: a.train_seqs,
+                test_sequences: a.test_seqs,
+                frames_per_sequence: a.frames,
+                seed: a.seed,
+                ..SynthConfig::default()
+            };
+            data::render_scene(&a.out, &cfg)
+                .map(|s| println!("{s:?}"))
+                .map_err(anyhow::Error::from)
+        }
+        Some(Cmd::Report(a)) => lieposenet::report::report(&a.runs, &a.out, a.bar_epoch)
+            .map(|files| files.iter().for_each(|f| println!("wrote {}", f.display()))),
+        Some(Cmd::Bench(a)) => lieposenet::bench::run(&a),
+    };
+    if let Err(e) = r {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+

@@ -203,6 +203,13 @@ fn check_summary(what: &str, ours: &[f64], torch: &Tensor, n: usize, tol: f64) {
     let r: Vec<f64> = torch.data().iter().map(|&v| v as f64).collect();
     let abs = r[1].max(1e-30);
     let mean_abs = abs / n as f64;
+    if std::env::var("PARITY_REPORT").is_ok() {
+        let e_sum = (ours[0] - r[0]).abs() / abs;
+        let e_abs = (ours[1] - r[1]).abs() / abs;
+        let e_s = (2..10).map(|k| (ours[k] - r[k]).abs() / r[k].abs().max(mean_abs)).fold(0.0, f64::max);
+        eprintln!("PARITY {what}: sum {e_sum:.1e} abs {e_abs:.1e} samples {e_s:.1e}");
+        return;
+    }
     assert!((ours[0] - r[0]).abs() <= tol * abs, "{what} sum: {} vs {}", ours[0], r[0]);
     assert!((ours[1] - r[1]).abs() <= tol * abs, "{what} sum|.|: {} vs {}", ours[1], r[1]);
     for k in 2..10 {

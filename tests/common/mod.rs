@@ -138,7 +138,10 @@ pub fn fixture(
     std::collections::HashMap<String, Tensor>,
     std::collections::HashMap<String, String>,
 ) {
-    let path = format!("{}/tests/fixtures/torch/{case}.safetensors", env!("CARGO_MANIFEST_DIR"));
+    // LIEPOSENET_FIXTURES points at another fixture folder (e.g. one regenerated with a new seed).
+    let dir = std::env::var("LIEPOSENET_FIXTURES")
+        .unwrap_or_else(|_| format!("{}/tests/fixtures/torch", env!("CARGO_MANIFEST_DIR")));
+    let path = format!("{dir}/{case}.safetensors");
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).expect("header");
     let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");

@@ -1,0 +1,99 @@
+//! End to end, in release mode: train a small PoseNet on a tiny synthetic scene; errors fall;
+//! training is deterministic; resuming from a checkpoint continues exactly.
+
+use lieposenet::data::{render_scene, SynthConfig};
+use lieposenet::train::{TrainConfig, Trainer};
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("lieposenet-e2e-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// One tiny scene shared by the tests: 64×48 images, 2×40 train and 30 test frames.
+fn scene() -> &'static PathBuf {
+    static S: OnceLock<PathBuf> = OnceLock::new();
+    S.get_or_init(|| {
+        let d = tmp("scene");
+        let cfg = SynthConfig {
+            width: 64,
+            height: 48,
+            train_sequences: 2,
+            test_sequences: 1,
+            frames_per_sequence: 40,
+            supersample: 1,
+            write_depth: false,
+            ..SynthConfig::default()
+        };
+        render_scene(&d, &cfg).unwrap();
+        d
+    })
+}
+
+fn config(out: PathBuf, loss: &str, epochs: usize) -> TrainConfig {
+    TrainConfig {
+        data: scene().clone(),
+        loss: loss.into(),
+        arch: "resnet18".into(),
+        hidden: 256,
+        epochs,
+        batch: 16,
+        lr: 1e-3,
+        size: 32,
+        seed: 7,
+        out,
+        ..TrainConfig::default()
+    }
+}
+
+#[test]
+fn training_reduces_test_errors() {
+    let mut t = Trainer::new(config(tmp("learn"), "lie-l1", 6), false).unwrap();
+    let (t0, r0, _) = t.evaluate().unwrap();
+    t.run(false, |_| {}).unwrap();
+    let last = t.history.last().unwrap();
+    eprintln!(
+        "untrained {t0:.3} m {r0:.1}°  →  after {} epochs {:.3} m {:.1}°",
+        last.epoch, last.median_t_m, last.median_r_deg
+    );
+    assert!(last.median_t_m < 0.6 * t0, "translation error did not fall: {t0} → {}", last.median_t_m);
+    assert!(last.median_r_deg < 0.6 * r0, "rotation error did not fall: {r0} → {}", last.median_r_deg);
+    // Metrics and checkpoint are on disk.
+    for f in ["metrics.json", "metrics.csv", "checkpoint.safetensors"] {
+        assert!(t.cfg.out.join(f).is_file(), "{f} missing");
+    }
+}
+
+fn weights(t: &Trainer) -> Vec<(String, Vec<f32>)> {
+    t.net
+        .state_dict()
+        .into_iter()
+        .map(|(n, v)| (n, v.into_data()))
+        .collect()
+}
+
+#[test]
+fn same_seed_same_result_and_resume_continues_exactly() {
+    // Two epochs straight through…
+    let mut a = Trainer::new(config(tmp("a"), "lie-full", 2), false).unwrap();
+    a.run(false, |_| {}).unwrap();
+    // …the same again: bit-identical.
+    let mut b = Trainer::new(config(tmp("b"), "lie-full", 2), false).unwrap();
+    b.run(false, |_| {}).unwrap();
+    assert!(weights(&a) == weights(&b), "same seed, different weights");
+    assert_eq!(a.history[1].median_r_deg, b.history[1].median_r_deg);
+    // One epoch, stop (drop everything, as a kill would), then resume to two.
+    let dir = tmp("c");
+    let mut c = Trainer::new(config(dir.clone(), "lie-full", 1), false).unwrap();
+    c.run(false, |_| {}).unwrap();
+    drop(c);
+    let mut c = Trainer::new(config(dir, "lie-full", 2), true).unwrap();
+    assert_eq!(c.epoch, 1, "resume should start after the checkpointed epoch");
+    c.run(false, |_| {}).unwrap();
+    assert!(weights(&a) == weights(&c), "resumed run differs from the uninterrupted one");
+    assert_eq!(a.loss.params(), c.loss.params());
+    assert_eq!(c.history.len(), 2);
+}
