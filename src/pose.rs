@@ -137,7 +137,10 @@ mod tests {
         for q in qs {
             let n = q.iter().map(|v: &f64| v * v).sum::<f64>().sqrt();
             let q = [q[0] / n, q[1] / n, q[2] / n, q[3] / n];
-            let p = Pose { t: [1.0, -2.0, 3.0], q };
+            let p = Pose {
+                t: [1.0, -2.0, 3.0],
+                q,
+            };
             let back = Pose::from_matrix(&p.to_matrix());
             for i in 0..4 {
                 assert!((back.q[i] - q[i]).abs() < 1e-12, "{back:?} vs {q:?}");

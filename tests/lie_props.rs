@@ -129,7 +129,12 @@ proptest! {
 #[test]
 fn log_edge_cases() {
     assert_eq!(so3::log(&Matrix3::<f64>::identity()), Vector3::zeros());
-    for axis in [Vector3::x(), Vector3::y(), Vector3::z(), Vector3::new(1.0, 1.0, 1.0).normalize()] {
+    for axis in [
+        Vector3::x(),
+        Vector3::y(),
+        Vector3::z(),
+        Vector3::new(1.0, 1.0, 1.0).normalize(),
+    ] {
         let r = so3::exp(&(axis * PI));
         let p = so3::log(&r);
         assert!((p.norm() - PI).abs() < 1e-15);

@@ -15,7 +15,10 @@ use nalgebra::{Matrix3, Matrix4, Vector3, Vector6};
 use serde_json::Value;
 
 fn load() -> Value {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/lie_reference.json");
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/lie_reference.json"
+    );
     let text = std::fs::read_to_string(path).expect("fixture missing: run scripts/lie_fixture.py");
     serde_json::from_str(&text).expect("fixture is not JSON")
 }
@@ -40,7 +43,7 @@ fn m4(v: &Value) -> Matrix4<f64> {
 fn sophus_cancellation(x: &Vector6<f64>) -> f64 {
     let theta = Vector3::new(x[3], x[4], x[5]).norm();
     let rho = Vector3::new(x[0], x[1], x[2]).norm();
-    if theta < 1e-3 && theta >= 1e-10 {
+    if (1e-10..1e-3).contains(&theta) {
         4.0 * f64::EPSILON * rho / theta
     } else {
         0.0
@@ -89,10 +92,16 @@ fn se3_matches_sophus() {
         let e = (got - want).norm();
         let tight = 1e-11 * (1.0 + want.norm());
         allowance_used += usize::from(e >= tight);
-        assert!(e < tight + sophus_cancellation(&want), "log {want:?}: {got:?}");
+        assert!(
+            e < tight + sophus_cancellation(&want),
+            "log {want:?}: {got:?}"
+        );
     }
     // The allowance applies only below θ = 1e-3 (40% of the fixture); 36 of 200 cases use it.
-    assert!(allowance_used <= 80, "{allowance_used} cases outside the tight bound");
+    assert!(
+        allowance_used <= 80,
+        "{allowance_used} cases outside the tight bound"
+    );
     for c in cases(&f, "se3_compose") {
         let a = Se3::from_matrix(&m4(&c["a"]));
         let b = Se3::from_matrix(&m4(&c["b"]));

@@ -29,7 +29,9 @@ fn series_n<T: Real, const N: usize>(x: T, k: u32, num: fn(u32) -> f64) -> T {
         let m = f64::from(2 * n as u32 + k);
         fact *= (m + 1.0) * (m + 2.0);
     }
-    coef.iter().rev().fold(T::zero(), |acc, &c| acc * x + lit::<T>(c))
+    coef.iter()
+        .rev()
+        .fold(T::zero(), |acc, &c| acc * x + lit::<T>(c))
 }
 
 fn one(_: u32) -> f64 {
@@ -113,15 +115,22 @@ pub fn d<T: Real>(theta: T) -> T {
 mod tests {
     use super::*;
 
+    type F64Fn = fn(f64) -> f64;
+    type F32Fn = fn(f32) -> f32;
+
     /// Closed forms evaluated in f64 where they are well conditioned (θ ≥ 0.5: cancellation
     /// costs at most ~1e-12 relative there) against the series, and both sides of θ = 2.
     #[test]
     fn series_match_closed_forms() {
-        let closed: [(&str, fn(f64) -> f64, fn(f64) -> f64); 6] = [
+        let closed: [(&str, F64Fn, F64Fn); 6] = [
             ("a", |t| t.sin() / t, a),
             ("b", |t| (1.0 - t.cos()) / (t * t), b),
             ("c", |t| (t - t.sin()) / t.powi(3), c),
-            ("e", |t| (t * t + 2.0 * t.cos() - 2.0) / (2.0 * t.powi(4)), e),
+            (
+                "e",
+                |t| (t * t + 2.0 * t.cos() - 2.0) / (2.0 * t.powi(4)),
+                e,
+            ),
             (
                 "f",
                 |t| (2.0 * t - 3.0 * t.sin() + t * t.cos()) / (2.0 * t.powi(5)),
@@ -151,8 +160,7 @@ mod tests {
     /// f32 evaluation keeps f32 accuracy on [0, 3.5] (relative 4 ulp), near 0 included.
     #[test]
     fn f32_matches_f64() {
-        let fs: [(fn(f32) -> f32, fn(f64) -> f64); 6] =
-            [(a, a), (b, b), (c, c), (e, e), (f, f), (d, d)];
+        let fs: [(F32Fn, F64Fn); 6] = [(a, a), (b, b), (c, c), (e, e), (f, f), (d, d)];
         for (i, (f32f, f64f)) in fs.iter().enumerate() {
             for k in 0..=400 {
                 let t = if k < 100 {

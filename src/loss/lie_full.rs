@@ -64,7 +64,11 @@ fn logsumexp2(p: f64, b: f64) -> (f64, f64) {
     let m = p.max(b);
     let e = (-(p - b).abs()).exp(); // ≤ 1
     let lv = m + e.ln_1p();
-    let sig = if p >= b { 1.0 / (1.0 + e) } else { e / (1.0 + e) };
+    let sig = if p >= b {
+        1.0 / (1.0 + e)
+    } else {
+        e / (1.0 + e)
+    };
     (lv, sig)
 }
 
@@ -137,7 +141,8 @@ impl PoseLoss for LieFullLoss {
             total += 0.5 * z.norm_squared() + 0.5 * lv.iter().sum::<f64>();
 
             // μ: ∂/∂ε = −𝒥_l⁻¹(δ)ᵀ Uᵀ z.
-            let g_eps: Vector6<f64> = -(se3::left_jacobian_inv(&delta).transpose() * (u.transpose() * z));
+            let g_eps: Vector6<f64> =
+                -(se3::left_jacobian_inv(&delta).transpose() * (u.transpose() * z));
             let g_t = head.r * Vector3::new(g_eps[0], g_eps[1], g_eps[2]);
             let g_q = head.tangent.transpose() * Vector3::new(g_eps[3], g_eps[4], g_eps[5]);
             for j in 0..3 {
@@ -182,6 +187,8 @@ impl PoseLoss for LieFullLoss {
             }
         }
         let sigma = v * v.transpose();
-        Some(std::array::from_fn(|i| std::array::from_fn(|j| sigma[(i, j)])))
+        Some(std::array::from_fn(|i| {
+            std::array::from_fn(|j| sigma[(i, j)])
+        }))
     }
 }

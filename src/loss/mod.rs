@@ -148,6 +148,7 @@ pub fn build(name: &str) -> Result<Box<dyn PoseLoss>, String> {
 // Shared pieces.
 
 /// Panics (programmer error) unless the buffers fit `targets.len()` images of `k` outputs.
+#[allow(clippy::too_many_arguments)]
 fn check_shapes(
     name: &str,
     k: usize,
@@ -278,9 +279,7 @@ fn two_term(
         Weights::Fixed { .. } => &[],
         Weights::Learned => &[1, 1],
     };
-    check_shapes(
-        name, k, outputs, n_params, params, targets, d_out, d_params,
-    );
+    check_shapes(name, k, outputs, n_params, params, targets, d_out, d_params);
     let b = targets.len();
     if b == 0 {
         for d in d_params.iter_mut() {

@@ -70,12 +70,14 @@ pub fn unit3() -> impl Strategy<Value = Vector3<f64>> {
 /// A unit vector with every component at least 0.2/√3 in size (for L1 losses, whose kinks sit at
 /// zero components).
 pub fn unit3_off_axes() -> impl Strategy<Value = Vector3<f64>> {
-    (prop::array::uniform3(0.2f64..1.0), prop::array::uniform3(any::<bool>())).prop_map(
-        |(m, s)| {
+    (
+        prop::array::uniform3(0.2f64..1.0),
+        prop::array::uniform3(any::<bool>()),
+    )
+        .prop_map(|(m, s)| {
             let v = Vector3::from(std::array::from_fn(|i| if s[i] { m[i] } else { -m[i] }));
             v.normalize()
-        },
-    )
+        })
 }
 
 pub fn rotvec(a: impl Strategy<Value = f64>) -> impl Strategy<Value = Vector3<f64>> {
@@ -134,11 +136,7 @@ pub fn unwrap_se3(t: &Se3<f64>, reference: &Vector6<f64>) -> Vector6<f64> {
 
 /// Central finite difference of `f: R^n → R^m` at `x`, step `h`; returns the m×n Jacobian
 /// column by column.
-pub fn fd_jacobian(
-    x: &[f64],
-    h: f64,
-    mut f: impl FnMut(&[f64]) -> Vec<f64>,
-) -> Vec<Vec<f64>> {
+pub fn fd_jacobian(x: &[f64], h: f64, mut f: impl FnMut(&[f64]) -> Vec<f64>) -> Vec<Vec<f64>> {
     let mut cols = Vec::with_capacity(x.len());
     let mut xp = x.to_vec();
     for i in 0..x.len() {
