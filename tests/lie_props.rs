@@ -154,3 +154,17 @@ fn log_edge_cases() {
     assert_eq!(quat::raw_to_rotation(&q0), Matrix3::identity());
     assert!(quat::tangent_jacobian(&q0).iter().all(|v| v.is_finite()));
 }
+
+proptest! {
+    #![proptest_config(proptest_config(300))]
+
+    /// log of an arbitrary finite matrix (not a rotation) returns a finite vector, never panics;
+    /// the same check the `se3_log` fuzz target makes on raw bytes.
+    #[test]
+    fn log_of_any_matrix_is_finite(m in prop::array::uniform9(-1e6f64..1e6)) {
+        let m = Matrix3::from_row_slice(&m);
+        prop_assert!(so3::log(&m).iter().all(|v| v.is_finite()));
+        let x = Se3::new(m, Vector3::new(1.0, 2.0, 3.0)).log();
+        prop_assert!(x.iter().all(|v| v.is_finite()));
+    }
+}

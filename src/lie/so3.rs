@@ -41,23 +41,29 @@ pub fn exp<T: Real>(phi: &Vector3<T>) -> Matrix3<T> {
 pub fn angle<T: Real>(r: &Matrix3<T>) -> T {
     let s = vee(r);
     let c = (r.trace() - T::one()) * lit::<T>(0.5);
-    s.norm().atan2(c)
+    scaled_norm(&s).atan2(c)
 }
 
 /// `log(R)` with |φ| = θ ∈ [0, π].
 ///
-/// For cos θ > −½ (θ < 2π/3) φ = s / (sin θ/θ) with s = vee(R) = sin θ·a: the divisor is ≥ 0.41,
-/// so s's rounding error is not amplified. Past that, sin θ → 0 makes s useless for the axis, so
+/// For cos θ > −½ (θ < 2π/3), φ = θ·s/|s| with s = vee(R) = sin θ·a: sin θ ≥ 0.41·θ there, so
+/// the direction s/|s| carries s's rounding unamplified, and at tiny θ both θ (from atan2) and
+/// the direction keep full relative accuracy. Past that, sin θ → 0 makes s useless for the axis, so
 /// the axis comes from the symmetric part, `(R + Rᵀ)/2 − cos θ·I = (1 − cos θ)·aaᵀ` with
 /// 1 − cos θ ≥ 3/2, taking its column with the largest diagonal; s only decides the sign.
 /// At exactly θ = π both signs are correct and either may come back.
 pub fn log<T: Real>(r: &Matrix3<T>) -> Vector3<T> {
     let s = vee(r);
     let c = (r.trace() - T::one()) * lit::<T>(0.5);
-    let sn = s.norm();
+    let sn = scaled_norm(&s);
     let theta = sn.atan2(c);
     if c > lit::<T>(-0.5) {
-        return s / series::a(theta);
+        // θ·s/|s| rather than s/(sin θ/θ): equal for a rotation, and |φ| = θ ≤ π for any input.
+        return if sn > T::zero() {
+            s * (theta / sn)
+        } else {
+            Vector3::zeros()
+        };
     }
     let m = (r + r.transpose()) * lit::<T>(0.5) - Matrix3::identity() * c;
     let mut k = 0;
@@ -80,6 +86,16 @@ pub fn log<T: Real>(r: &Matrix3<T>) -> Vector3<T> {
         axis = -axis;
     }
     axis * theta
+}
+
+/// |v| without underflow for tiny v (a 1e-300 rotation keeps its size).
+fn scaled_norm<T: Real>(v: &Vector3<T>) -> T {
+    let m = v.amax();
+    if m > T::zero() {
+        (v / m).norm() * m
+    } else {
+        T::zero()
+    }
 }
 
 /// Left Jacobian `J_l(φ) = I + ((1 − cos θ)/θ²) φ^ + ((θ − sin θ)/θ³) φ^φ^`.
