@@ -119,6 +119,13 @@ proptest! {
         // Near π the two may pick opposite branches for the same f32 matrix.
         let l32 = unwrap_so3(l32, &l64);
         prop_assert!((l32 - l64).norm() < 4e-6, "{p:?}: {l32:?} vs {l64:?}");
+        // SE(3) log in f32: ρ = J_l⁻¹ t inherits φ's error times |t| ≤ 3√3.
+        let t32 = Vector3::new(1.5f32, -2.0, 0.7);
+        let x32 = Se3::new(r32, t32).log().map(f64::from);
+        let x64 = Se3::new(r32.map(f64::from), t32.map(f64::from)).log();
+        if (phi_of(&x32) - phi_of(&x64)).norm() < 1.0 {
+            prop_assert!((x32 - x64).norm() < 3e-5, "{x32:?} vs {x64:?}");
+        }
         let j32 = so3::left_jacobian_inv(&p32).map(f64::from);
         let j64 = so3::left_jacobian_inv(&p32.map(f64::from));
         prop_assert!((j32 - j64).abs().max() < 1e-6);
@@ -157,6 +164,19 @@ fn log_edge_cases() {
 
 proptest! {
     #![proptest_config(proptest_config(300))]
+
+    /// The metric's rotation error is the angle of the relative rotation, |log(R_aᵀ R_b)|, over
+    /// the whole range (1e-7 rad included). Tolerance 1e-12° + 1e-12 relative.
+    #[test]
+    fn rotation_error_is_log_angle(qa in unit_quat(), e in rotvec(angle_open())) {
+        use lieposenet::metrics::rotation_error_deg;
+        let ra = quat::to_rotation(&qa);
+        let a = Se3::new(ra, Vector3::zeros()).to_pose();
+        let b = Se3::new(ra * so3::exp(&e), Vector3::zeros()).to_pose();
+        let want = e.norm().to_degrees();
+        let got = rotation_error_deg(&a, &b);
+        prop_assert!((got - want).abs() <= 1e-12 + 1e-12 * want, "{got} vs {want}");
+    }
 
     /// log of an arbitrary finite matrix (not a rotation) returns a finite vector, never panics;
     /// the same check the `se3_log` fuzz target makes on raw bytes.

@@ -31,14 +31,19 @@ fuzz_target!(|data: &[u8]| {
     let q = Vector4::new(v[9], v[10], v[11], v[12]);
     let t = Vector3::new(v[13], v[14], v[15]);
     let n = q.norm();
-    if !(n.is_finite() && n > 1e-150 && n < 1e150) || !t.iter().all(|x| x.is_finite() && x.abs() < 1e6) {
+    if !(n.is_finite() && n > 1e-150 && n < 1e150)
+        || !t.iter().all(|x| x.is_finite() && x.abs() < 1e6)
+    {
         return;
     }
     let tr = Se3::from_quat(&quat::normalize(&q).q, t);
     let xi = tr.log();
     assert!(xi.iter().all(|x| x.is_finite()), "{tr:?} -> {xi:?}");
     let phi = Vector3::new(xi[3], xi[4], xi[5]);
-    assert!(phi.norm() <= std::f64::consts::PI * (1.0 + 1e-15), "{phi:?}");
+    assert!(
+        phi.norm() <= std::f64::consts::PI * (1.0 + 1e-15),
+        "{phi:?}"
+    );
     assert!(se3::left_jacobian_inv(&xi).iter().all(|x| x.is_finite()));
     let back = Se3::exp(&xi);
     let err = (back.matrix() - tr.matrix()).abs().max();
