@@ -7,6 +7,8 @@ Set up (numpy 2 makes sophuspy 1.2.0 crash, so pin numpy < 2):
 Run from the repo root:
     .venv-lie/bin/python scripts/lie_fixture.py
 It writes tests/fixtures/lie_reference.json, read by tests/lie_reference.rs. CI never runs this.
+(The committed fixture was made with Python 3.11, numpy 1.26.4, sophuspy 1.2.0. The PyPI wheel of
+`liegroups` 0.11 installs without its module, so Sophus is the only independent library used.)
 
 Sophus orders SE(3) tangents [upsilon, omega] (translation first) with upsilon = V(omega)^-1 t,
 the same convention as ours ([rho, phi], rho = J_l^-1(phi) t). Matrices are stored row-major.

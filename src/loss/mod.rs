@@ -169,6 +169,7 @@ fn check_shapes(
     assert_eq!(d_params.len(), n_params.len(), "{name}: d_params count");
     for (i, &n) in n_params.iter().enumerate() {
         assert_eq!(params[i].len(), n, "{name}: parameter {i} length");
+        assert_eq!(d_params[i].len(), n, "{name}: d_params[{i}] length");
     }
 }
 
