@@ -22,6 +22,11 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::Tensor;
 
+/// Tensors with their names, in file order.
+pub type NamedTensors = Vec<(String, Tensor)>;
+/// safetensors string metadata.
+pub type Metadata = std::collections::BTreeMap<String, String>;
+
 /// Model weights from a `.pth` state dict, a plain safetensors state dict, or a [`Checkpoint`]
 /// (its `model` tensors), recognised by content: a zip magic means `.pth`, an 8-byte length
 /// followed by `{` means safetensors.

@@ -880,7 +880,7 @@ mod tests {
         assert!(e.contains("memo key 5"), "{e}");
         let e = parse(&[b'X', 0xff, 0xff, 0xff, 0xff, b'.']).err().unwrap();
         assert!(e.contains("ends early"), "{e}");
-        let e = parse(&[b'(', b'.']).err().unwrap();
+        let e = parse(b"(.").err().unwrap();
         assert!(e.contains("underflow"), "{e}");
     }
 }

@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
 use std::path::Path;
 
-use super::{bf16_to_f32, f16_to_f32, write_atomic};
+use super::{bf16_to_f32, f16_to_f32, write_atomic, Metadata, NamedTensors};
 use crate::Tensor;
 
 /// Saves `tensors` (as F32, in the given order) and `metadata` to `path` atomically: a failure
@@ -92,7 +92,7 @@ fn write_body<S: AsRef<str>, T: Borrow<Tensor>>(
 
 /// Loads every tensor (in file order, converted to f32) and the metadata of a safetensors file.
 /// F32, F16, BF16 and F64 are accepted, and integer/bool tensors are converted too.
-pub fn load_safetensors(path: &Path) -> Result<(Vec<(String, Tensor)>, BTreeMap<String, String>)> {
+pub fn load_safetensors(path: &Path) -> Result<(NamedTensors, Metadata)> {
     let bytes = std::fs::read(path).map_err(|e| anyhow!("{}: cannot read: {e}", path.display()))?;
     parse_safetensors_bytes(&bytes, &path.display().to_string())
 }
@@ -101,7 +101,7 @@ pub fn load_safetensors(path: &Path) -> Result<(Vec<(String, Tensor)>, BTreeMap<
 pub fn parse_safetensors_bytes(
     bytes: &[u8],
     name_for_errors: &str,
-) -> Result<(Vec<(String, Tensor)>, BTreeMap<String, String>)> {
+) -> Result<(NamedTensors, Metadata)> {
     let name = name_for_errors;
     let (n, meta) = SafeTensors::read_metadata(bytes).map_err(|e| {
         anyhow!(
