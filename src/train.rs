@@ -247,8 +247,15 @@ impl Trainer {
         let mut adam_m = Vec::new();
         let mut adam_v = Vec::new();
         for (n, st) in &self.adam.state {
-            adam_m.push((n.clone(), Tensor::from_vec(&[st.m.len()], st.m.clone())));
-            adam_v.push((n.clone(), Tensor::from_vec(&[st.v.len()], st.v.clone())));
+            // Moments take their parameter's shape (loss parameters are vectors).
+            let shape = self
+                .net
+                .params
+                .by_name(n)
+                .map(|t| t.shape().to_vec())
+                .unwrap_or_else(|| vec![st.m.len()]);
+            adam_m.push((n.clone(), Tensor::from_vec(&shape, st.m.clone())));
+            adam_v.push((n.clone(), Tensor::from_vec(&shape, st.v.clone())));
         }
         let mut extra = BTreeMap::new();
         extra.insert("history".into(), serde_json::to_string(&self.history)?);
