@@ -98,8 +98,8 @@ fn parse_inner(text: &str) -> Result<Pose, ParseErr> {
         }
     }
     let dev = orthonormality_error(&r);
-    // `!(dev <= tol)` also catches a NaN from overflow in RᵀR.
-    if !(dev <= ORTHONORMAL_TOLERANCE) {
+    // A NaN from overflow in RᵀR must be rejected too.
+    if dev.is_nan() || dev > ORTHONORMAL_TOLERANCE {
         return Err((
             None,
             format!(
