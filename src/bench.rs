@@ -94,14 +94,30 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         let out = net.forward(&mut tape, xv, Mode::Train, 0);
         // MSE against zeros, as the PyTorch counterpart does.
         let n = (a.batch * k) as f32;
-        let g: Vec<f32> = tape.value(&out).data().iter().map(|v| 2.0 * v / n).collect();
+        let g: Vec<f32> = tape
+            .value(&out)
+            .data()
+            .iter()
+            .map(|v| 2.0 * v / n)
+            .collect();
         let grads = tape.backward(out, Tensor::from_vec(&[a.batch, k], g), &net.params);
         adam.begin_step();
-        let ids: Vec<_> = net.params.iter().filter(|(_, p)| p.trainable).map(|(i, _)| i).collect();
+        let ids: Vec<_> = net
+            .params
+            .iter()
+            .filter(|(_, p)| p.trainable)
+            .map(|(i, _)| i)
+            .collect();
         for id in ids {
             let name = net.params.param(id).name.clone();
             let gd = grads.get(id).expect("gradient");
-            adam.update(&name, net.params.get_mut(id).data_mut(), gd.data(), 1e-4, 5e-4);
+            adam.update(
+                &name,
+                net.params.get_mut(id).data_mut(),
+                gd.data(),
+                1e-4,
+                5e-4,
+            );
         }
     };
     // Two warm-up steps, as in the PyTorch script.

@@ -5,9 +5,8 @@ use crate::io::Checkpoint;
 use crate::loss;
 use crate::model::{PoseNet, PoseNetConfig};
 use crate::tensor::Tensor;
-use crate::train::{median_errors, predict_outputs, TrainConfig};
+use crate::train::{median_errors, predict_outputs, SceneErrors, TrainConfig};
 use anyhow::{anyhow, Context, Result};
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// A trained model restored from a checkpoint.
@@ -56,11 +55,17 @@ pub fn restore(path: &Path) -> Result<Restored> {
 
 /// Table I: per-scene median errors (m, °) of each run on the test split, and their average.
 pub fn table(runs: &[PathBuf], data_dir: Option<&Path>, scenes: &[String]) -> Result<String> {
-    let mut cols: Vec<(String, BTreeMap<String, (f64, f64)>)> = Vec::new();
+    let mut cols: Vec<(String, SceneErrors)> = Vec::new();
     for run in runs {
         let mut r = restore(run)?;
-        let dir = data_dir.map(Path::to_path_buf).unwrap_or(r.cfg.data.clone());
-        let sc = if scenes.is_empty() { r.cfg.scenes.clone() } else { scenes.to_vec() };
+        let dir = data_dir
+            .map(Path::to_path_buf)
+            .unwrap_or(r.cfg.data.clone());
+        let sc = if scenes.is_empty() {
+            r.cfg.scenes.clone()
+        } else {
+            scenes.to_vec()
+        };
         let samples = data::load_split(&dir, &sc, Split::Test)?;
         let mut lc = LoaderConfig {
             batch_size: 16,
@@ -75,15 +80,14 @@ pub fn table(runs: &[PathBuf], data_dir: Option<&Path>, scenes: &[String]) -> Re
         let name = format!(
             "{} ({}, {} ep)",
             r.cfg.loss,
-            run.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default(),
+            run.file_name()
+                .map(|s| s.to_string_lossy().to_string())
+                .unwrap_or_default(),
             r.epoch
         );
         cols.push((name, per));
     }
-    let mut all_scenes: Vec<String> = cols
-        .iter()
-        .flat_map(|(_, m)| m.keys().cloned())
-        .collect();
+    let mut all_scenes: Vec<String> = cols.iter().flat_map(|(_, m)| m.keys().cloned()).collect();
     all_scenes.sort();
     all_scenes.dedup();
     let mut s = String::from("| Scene |");

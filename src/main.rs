@@ -8,7 +8,11 @@ use lieposenet::train::{TrainConfig, Trainer};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "lieposenet", version, about = "Camera-pose regression (PoseNet / LiePoseNet) on CPUs, in pure Rust.\n\nWith no command, trains on a small built-in synthetic scene.")]
+#[command(
+    name = "lieposenet",
+    version,
+    about = "Camera-pose regression (PoseNet / LiePoseNet) on CPUs, in pure Rust.\n\nWith no command, trains on a small built-in synthetic scene."
+)]
 #[command(args_conflicts_with_subcommands = true)]
 struct Cli {
     #[command(subcommand)]
@@ -168,7 +172,10 @@ fn set_threads(n: Option<usize>) -> Result<()> {
 fn builtin_scene() -> Result<PathBuf> {
     let dir = PathBuf::from("runs/synth-small");
     if !dir.join("TrainSplit.txt").exists() {
-        eprintln!("rendering the built-in synthetic scene into {} …", dir.display());
+        eprintln!(
+            "rendering the built-in synthetic scene into {} …",
+            dir.display()
+        );
         let s = data::render_scene(&dir, &SynthConfig::small())?;
         eprintln!("{s:?}");
     }
@@ -279,4 +286,3 @@ fn main() {
         std::process::exit(1);
     }
 }
-

@@ -67,6 +67,9 @@ impl Default for TrainConfig {
     }
 }
 
+/// Per scene: (median translation error in m, median rotation error in °).
+pub type SceneErrors = BTreeMap<String, (f64, f64)>;
+
 /// Test-split errors after one epoch.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpochMetrics {
@@ -81,10 +84,7 @@ pub struct EpochMetrics {
 }
 
 /// Median errors of `predictions` against the samples' poses, overall and per scene.
-pub fn median_errors(
-    samples: &[Sample],
-    predictions: &[crate::Pose],
-) -> (f64, f64, BTreeMap<String, (f64, f64)>) {
+pub fn median_errors(samples: &[Sample], predictions: &[crate::Pose]) -> (f64, f64, SceneErrors) {
     let mut by_scene: BTreeMap<String, (Vec<f64>, Vec<f64>)> = BTreeMap::new();
     let (mut ts, mut rs) = (Vec::new(), Vec::new());
     for (s, p) in samples.iter().zip(predictions) {
@@ -159,9 +159,13 @@ impl Trainer {
         let mut cfg = cfg;
         let ckpt = if resume && ckpt_path.exists() {
             let c = Checkpoint::load(&ckpt_path)?;
-            let saved: TrainConfig = serde_json::from_value(c.config.clone()).with_context(|| {
-                format!("{}: the stored training configuration is invalid", ckpt_path.display())
-            })?;
+            let saved: TrainConfig =
+                serde_json::from_value(c.config.clone()).with_context(|| {
+                    format!(
+                        "{}: the stored training configuration is invalid",
+                        ckpt_path.display()
+                    )
+                })?;
             // The run's shape comes from the checkpoint; only the epoch budget may grow.
             let epochs = cfg.epochs;
             cfg = saved;
@@ -171,7 +175,11 @@ impl Trainer {
             None
         };
         if cfg.batch == 0 || cfg.size < 32 {
-            bail!("batch must be ≥ 1 and size ≥ 32 (got batch {}, size {})", cfg.batch, cfg.size);
+            bail!(
+                "batch must be ≥ 1 and size ≥ 32 (got batch {}, size {})",
+                cfg.batch,
+                cfg.size
+            );
         }
         let loss = loss::build(&cfg.loss).map_err(|e| anyhow!(e))?;
         let ncfg = PoseNetConfig {
@@ -210,7 +218,9 @@ impl Trainer {
     }
 
     fn restore(&mut self, c: Checkpoint) -> Result<()> {
-        self.net.load_all(&c.model).map_err(|e| anyhow!("checkpoint: {e}"))?;
+        self.net
+            .load_all(&c.model)
+            .map_err(|e| anyhow!("checkpoint: {e}"))?;
         for p in self.loss.params_mut() {
             let (_, t) = c
                 .loss_params
@@ -265,7 +275,12 @@ impl Trainer {
                 .loss
                 .params()
                 .iter()
-                .map(|p| (p.name.clone(), Tensor::from_vec(&[p.value.len()], p.value.clone())))
+                .map(|p| {
+                    (
+                        p.name.clone(),
+                        Tensor::from_vec(&[p.value.len()], p.value.clone()),
+                    )
+                })
                 .collect(),
             adam_m,
             adam_v,
@@ -287,8 +302,12 @@ impl Trainer {
             bail!("the network produced non-finite outputs (diverged); lower the learning rate");
         }
         let mut d_out = vec![0.0f32; b.n * k];
-        let mut d_params: Vec<Vec<f32>> =
-            self.loss.params().iter().map(|p| vec![0.0; p.value.len()]).collect();
+        let mut d_params: Vec<Vec<f32>> = self
+            .loss
+            .params()
+            .iter()
+            .map(|p| vec![0.0; p.value.len()])
+            .collect();
         let value = self
             .loss
             .value_and_grad(&outv, &b.poses, &mut d_out, &mut d_params);
@@ -308,8 +327,13 @@ impl Trainer {
                 .get(id)
                 .ok_or_else(|| anyhow!("no gradient reached {}", self.net.params.param(id).name))?;
             let name = self.net.params.param(id).name.clone();
-            self.adam
-                .update(&name, self.net.params.get_mut(id).data_mut(), g.data(), lr, wd);
+            self.adam.update(
+                &name,
+                self.net.params.get_mut(id).data_mut(),
+                g.data(),
+                lr,
+                wd,
+            );
         }
         // The loss parameters are their own group (same lr and decay, as in the reference).
         for (p, g) in self.loss.params_mut().iter_mut().zip(&d_params) {
@@ -319,7 +343,7 @@ impl Trainer {
     }
 
     /// Evaluates on the test split.
-    pub fn evaluate(&mut self) -> Result<(f64, f64, BTreeMap<String, (f64, f64)>)> {
+    pub fn evaluate(&mut self) -> Result<(f64, f64, SceneErrors)> {
         let outs = predict_outputs(&mut self.net, &self.test)?;
         let preds: Vec<crate::Pose> = outs.iter().map(|o| self.loss.predict(o)).collect();
         Ok(median_errors(self.test.samples(), &preds))
@@ -382,7 +406,8 @@ impl Trainer {
             };
             self.history.push(m.clone());
             self.write_metrics()?;
-            self.checkpoint()?.save(&self.cfg.out.join("checkpoint.safetensors"))?;
+            self.checkpoint()?
+                .save(&self.cfg.out.join("checkpoint.safetensors"))?;
             on_epoch(&m);
         }
         Ok(())
@@ -392,12 +417,22 @@ impl Trainer {
     fn write_metrics(&self) -> Result<()> {
         let out = &self.cfg.out;
         let json = serde_json::json!({ "config": self.cfg, "loss": self.cfg.loss, "epochs": self.history });
-        write_file_atomic(&out.join("metrics.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
-        let mut csv = String::from("epoch,train_loss,median_t_m,median_r_deg,epoch_seconds,train_img_per_s\n");
+        write_file_atomic(
+            &out.join("metrics.json"),
+            serde_json::to_string_pretty(&json)?.as_bytes(),
+        )?;
+        let mut csv = String::from(
+            "epoch,train_loss,median_t_m,median_r_deg,epoch_seconds,train_img_per_s\n",
+        );
         for m in &self.history {
             csv.push_str(&format!(
                 "{},{:.6},{:.6},{:.6},{:.3},{:.3}\n",
-                m.epoch, m.train_loss, m.median_t_m, m.median_r_deg, m.epoch_seconds, m.train_img_per_s
+                m.epoch,
+                m.train_loss,
+                m.median_t_m,
+                m.median_r_deg,
+                m.epoch_seconds,
+                m.train_img_per_s
             ));
         }
         write_file_atomic(&out.join("metrics.csv"), csv.as_bytes())
@@ -407,8 +442,8 @@ impl Trainer {
 /// Writes `bytes` to a temporary file beside `path`, then renames it over `path`.
 pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
-    let mut f = std::fs::File::create(&tmp)
-        .with_context(|| format!("{}: cannot create", tmp.display()))?;
+    let mut f =
+        std::fs::File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
     f.write_all(bytes)
         .and_then(|_| f.sync_all())
         .with_context(|| format!("{}: write failed", tmp.display()))?;

@@ -59,8 +59,16 @@ fn training_reduces_test_errors() {
         "untrained {t0:.3} m {r0:.1}°  →  after {} epochs {:.3} m {:.1}°",
         last.epoch, last.median_t_m, last.median_r_deg
     );
-    assert!(last.median_t_m < 0.6 * t0, "translation error did not fall: {t0} → {}", last.median_t_m);
-    assert!(last.median_r_deg < 0.6 * r0, "rotation error did not fall: {r0} → {}", last.median_r_deg);
+    assert!(
+        last.median_t_m < 0.6 * t0,
+        "translation error did not fall: {t0} → {}",
+        last.median_t_m
+    );
+    assert!(
+        last.median_r_deg < 0.6 * r0,
+        "rotation error did not fall: {r0} → {}",
+        last.median_r_deg
+    );
     // Metrics and checkpoint are on disk.
     for f in ["metrics.json", "metrics.csv", "checkpoint.safetensors"] {
         assert!(t.cfg.out.join(f).is_file(), "{f} missing");
@@ -91,9 +99,15 @@ fn same_seed_same_result_and_resume_continues_exactly() {
     c.run(false, |_| {}).unwrap();
     drop(c);
     let mut c = Trainer::new(config(dir, "lie-full", 2), true).unwrap();
-    assert_eq!(c.epoch, 1, "resume should start after the checkpointed epoch");
+    assert_eq!(
+        c.epoch, 1,
+        "resume should start after the checkpointed epoch"
+    );
     c.run(false, |_| {}).unwrap();
-    assert!(weights(&a) == weights(&c), "resumed run differs from the uninterrupted one");
+    assert!(
+        weights(&a) == weights(&c),
+        "resumed run differs from the uninterrupted one"
+    );
     assert_eq!(a.loss.params(), c.loss.params());
     assert_eq!(c.history.len(), 2);
 }

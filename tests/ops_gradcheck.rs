@@ -9,6 +9,7 @@ use lieposenet::{ParamStore, Tape, Tensor};
 const H: f32 = 1e-2;
 const TOL: f64 = 3e-3;
 
+#[allow(clippy::too_many_arguments)]
 fn conv_case(n: usize, cin: usize, h: usize, w: usize, cout: usize, k: usize, s: usize, p: usize) {
     let mut rng = Rng::new((n * 1000 + cin * 100 + k * 10 + s + p) as u64);
     let mut store = ParamStore::new();

@@ -78,11 +78,31 @@ fn batch_norm_matches_pytorch() {
         });
         assert_close(&format!("{case} y"), &y, &t["y"], TOL);
         assert_close(&format!("{case} dx"), &dx, &t["dx"], TOL);
-        assert_close(&format!("{case} dweight"), g.get(p.weight).unwrap(), &t["dweight"], TOL);
-        assert_close(&format!("{case} dbias"), g.get(p.bias).unwrap(), &t["dbias"], TOL);
+        assert_close(
+            &format!("{case} dweight"),
+            g.get(p.weight).unwrap(),
+            &t["dweight"],
+            TOL,
+        );
+        assert_close(
+            &format!("{case} dbias"),
+            g.get(p.bias).unwrap(),
+            &t["dbias"],
+            TOL,
+        );
         if mode == Mode::Train {
-            assert_close("running_mean", store.get(p.running_mean), &t["running_mean_after"], TOL);
-            assert_close("running_var", store.get(p.running_var), &t["running_var_after"], TOL);
+            assert_close(
+                "running_mean",
+                store.get(p.running_mean),
+                &t["running_mean_after"],
+                TOL,
+            );
+            assert_close(
+                "running_var",
+                store.get(p.running_var),
+                &t["running_var_after"],
+                TOL,
+            );
         }
     }
 }
@@ -94,7 +114,9 @@ fn elementwise_pooling_and_linear_match_pytorch() {
         ("relu", &|t, _, x| ops::relu(t, x)),
         ("tanh", &|t, _, x| ops::tanh(t, x)),
         ("maxpool_k3s2p1", &|t, _, x| ops::max_pool2d(t, x, 3, 2, 1)),
-        ("maxpool_k3s2p1_noties", &|t, _, x| ops::max_pool2d(t, x, 3, 2, 1)),
+        ("maxpool_k3s2p1_noties", &|t, _, x| {
+            ops::max_pool2d(t, x, 3, 2, 1)
+        }),
         ("avgpool_global", &|t, _, x| ops::global_avg_pool(t, x)),
     ];
     for (case, build) in cases {
@@ -120,22 +142,35 @@ fn elementwise_pooling_and_linear_match_pytorch() {
 
 #[test]
 fn basic_blocks_match_torchvision() {
-    for case in ["basicblock_downsample", "basicblock_identity", "basicblock_eval"] {
+    for case in [
+        "basicblock_downsample",
+        "basicblock_identity",
+        "basicblock_eval",
+    ] {
         let (t, m) = fixture(case);
         let (cin, cout, stride) = (
             meta_usize(&m, "inplanes"),
             meta_usize(&m, "planes"),
             meta_usize(&m, "stride"),
         );
-        let mode = if m["mode"] == "train" { Mode::Train } else { Mode::Eval };
+        let mode = if m["mode"] == "train" {
+            Mode::Train
+        } else {
+            Mode::Eval
+        };
         let mut store = ParamStore::new();
         let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
         let blk = BasicBlock::new(&mut store, "blk", cin, cout, stride, &mut rng);
         let named: Vec<(String, Tensor)> = t
             .iter()
-            .filter_map(|(k, v)| k.strip_prefix("param.").map(|n| (format!("blk.{n}"), v.clone())))
+            .filter_map(|(k, v)| {
+                k.strip_prefix("param.")
+                    .map(|n| (format!("blk.{n}"), v.clone()))
+            })
             .collect();
-        let unused = store.load_named(&named, &|_| false).expect("all block tensors");
+        let unused = store
+            .load_named(&named, &|_| false)
+            .expect("all block tensors");
         assert!(unused.is_empty(), "{unused:?}");
         let (y, dx, g) = run(&mut store, &t["x"], &t["dy"], &|tp, ps, x| {
             blk.forward(tp, ps, x, mode)
@@ -218,12 +253,24 @@ fn check_summary_tols(
     if std::env::var("PARITY_REPORT").is_ok() {
         let e_sum = (ours[0] - r[0]).abs() / abs;
         let e_abs = (ours[1] - r[1]).abs() / abs;
-        let e_s = (2..10).map(|k| (ours[k] - r[k]).abs() / r[k].abs().max(mean_abs)).fold(0.0, f64::max);
+        let e_s = (2..10)
+            .map(|k| (ours[k] - r[k]).abs() / r[k].abs().max(mean_abs))
+            .fold(0.0, f64::max);
         eprintln!("PARITY {what}: sum {e_sum:.1e} abs {e_abs:.1e} samples {e_s:.1e}");
         return;
     }
-    assert!((ours[0] - r[0]).abs() <= tol * abs, "{what} sum: {} vs {}", ours[0], r[0]);
-    assert!((ours[1] - r[1]).abs() <= tol * abs, "{what} sum|.|: {} vs {}", ours[1], r[1]);
+    assert!(
+        (ours[0] - r[0]).abs() <= tol * abs,
+        "{what} sum: {} vs {}",
+        ours[0],
+        r[0]
+    );
+    assert!(
+        (ours[1] - r[1]).abs() <= tol * abs,
+        "{what} sum|.|: {} vs {}",
+        ours[1],
+        r[1]
+    );
     for k in 2..10 {
         let scale = r[k].abs().max(mean_abs);
         assert!(
@@ -247,12 +294,11 @@ fn resnet34_posenet_training_step_matches_pytorch() {
         ..Default::default()
     };
     let mut net = PoseNet::new(&cfg, 0).unwrap();
-    let ours: Vec<String> = net
-        .state_dict()
-        .into_iter()
-        .map(|(n, _)| n)
-        .collect();
-    assert_eq!(ours, names, "state-dict names and order must be torchvision's");
+    let ours: Vec<String> = net.state_dict().into_iter().map(|(n, _)| n).collect();
+    assert_eq!(
+        ours, names,
+        "state-dict names and order must be torchvision's"
+    );
     let weights: Vec<(String, Tensor)> = names
         .iter()
         .enumerate()
@@ -263,7 +309,13 @@ fn resnet34_posenet_training_step_matches_pytorch() {
         .collect();
     net.load_all(&weights).unwrap();
     for (n, w) in &weights {
-        check_summary(&format!("weights {n}"), &summary(w), &t[&format!("wsum.{n}")], w.len(), 1e-6);
+        check_summary(
+            &format!("weights {n}"),
+            &summary(w),
+            &t[&format!("wsum.{n}")],
+            w.len(),
+            1e-6,
+        );
     }
 
     // Forward in training mode, MSE loss, backward.
@@ -303,7 +355,9 @@ fn resnet34_posenet_training_step_matches_pytorch() {
     let mut compared = 0;
     for (id, p) in net.params.iter() {
         if p.trainable {
-            let g = grads.get(id).unwrap_or_else(|| panic!("no grad for {}", p.name));
+            let g = grads
+                .get(id)
+                .unwrap_or_else(|| panic!("no grad for {}", p.name));
             check_summary_tols(
                 &format!("grad {}", p.name),
                 &summary(g),
@@ -314,21 +368,47 @@ fn resnet34_posenet_training_step_matches_pytorch() {
             );
             compared += 1;
         } else {
-            check_summary(&format!("running {}", p.name), &summary(&p.value), &t[&format!("after.{}", p.name)], p.value.len(), TOL);
+            check_summary(
+                &format!("running {}", p.name),
+                &summary(&p.value),
+                &t[&format!("after.{}", p.name)],
+                p.value.len(),
+                TOL,
+            );
         }
     }
-    assert_eq!(compared, names.iter().filter(|n| !n.contains("running")).count());
+    assert_eq!(
+        compared,
+        names.iter().filter(|n| !n.contains("running")).count()
+    );
 
     // One Adam step (lr 1e-4, wd 5e-4) on those gradients.
     let mut adam = Adam::default();
     adam.begin_step();
-    let ids: Vec<_> = net.params.iter().filter(|(_, p)| p.trainable).map(|(id, _)| id).collect();
+    let ids: Vec<_> = net
+        .params
+        .iter()
+        .filter(|(_, p)| p.trainable)
+        .map(|(id, _)| id)
+        .collect();
     for id in ids {
         let g = grads.get(id).unwrap().clone();
         let name = net.params.param(id).name.clone();
-        adam.update(&name, net.params.get_mut(id).data_mut(), g.data(), 1e-4, 5e-4);
+        adam.update(
+            &name,
+            net.params.get_mut(id).data_mut(),
+            g.data(),
+            1e-4,
+            5e-4,
+        );
         let p = net.params.get(id);
-        check_summary(&format!("adam {name}"), &summary(p), &t[&format!("adam.{name}")], p.len(), TOL);
+        check_summary(
+            &format!("adam {name}"),
+            &summary(p),
+            &t[&format!("adam.{name}")],
+            p.len(),
+            TOL,
+        );
     }
 }
 
@@ -337,8 +417,10 @@ fn torchvision_pth_file_loads_and_gives_pytorch_output() {
     // A torch.save of torchvision resnet34's conv1, bn1 and layer1 tensors (randomised BN
     // statistics), read by our own zip + pickle parser, then stem + layer1 in eval mode.
     let dir = format!("{}/tests/fixtures/pth", env!("CARGO_MANIFEST_DIR"));
-    let sd = lieposenet::io::load_pth(std::path::Path::new(&format!("{dir}/resnet34_stem_layer1.pth")))
-        .expect("load .pth");
+    let sd = lieposenet::io::load_pth(std::path::Path::new(&format!(
+        "{dir}/resnet34_stem_layer1.pth"
+    )))
+    .expect("load .pth");
     let cfg = PoseNetConfig {
         arch: "resnet34".into(),
         ..Default::default()
@@ -351,7 +433,9 @@ fn torchvision_pth_file_loads_and_gives_pytorch_output() {
     assert!(tensors.len() > 30, "{} tensors", tensors.len());
     let unused = net
         .params
-        .load_named(&tensors, &|n: &str| !(n.starts_with("conv1.") || n.starts_with("bn1.") || n.starts_with("layer1.")))
+        .load_named(&tensors, &|n: &str| {
+            !(n.starts_with("conv1.") || n.starts_with("bn1.") || n.starts_with("layer1."))
+        })
         .expect("every stem and layer1 tensor present");
     assert!(unused.is_empty(), "{unused:?}");
     let (t, _) = {

@@ -50,12 +50,23 @@ impl Adam {
     /// p ← p − lr/(1−β₁ᵗ) · m / (√v/√(1−β₂ᵗ) + ε).
     pub fn update(&mut self, name: &str, value: &mut [f32], grad: &[f32], lr: f64, wd: f64) {
         assert!(self.t > 0, "Adam::update before begin_step");
-        assert_eq!(value.len(), grad.len(), "Adam: gradient of {name} has the wrong length");
-        let st = self.state.entry(name.to_string()).or_insert_with(|| Moments {
-            m: vec![0.0; value.len()],
-            v: vec![0.0; value.len()],
-        });
-        assert_eq!(st.m.len(), value.len(), "Adam: state of {name} has the wrong length");
+        assert_eq!(
+            value.len(),
+            grad.len(),
+            "Adam: gradient of {name} has the wrong length"
+        );
+        let st = self
+            .state
+            .entry(name.to_string())
+            .or_insert_with(|| Moments {
+                m: vec![0.0; value.len()],
+                v: vec![0.0; value.len()],
+            });
+        assert_eq!(
+            st.m.len(),
+            value.len(),
+            "Adam: state of {name} has the wrong length"
+        );
         let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
         let bc1 = 1.0 - self.beta1.powi(self.t as i32);
         let bc2 = 1.0 - self.beta2.powi(self.t as i32);
@@ -103,7 +114,10 @@ mod tests {
         let mut p = vec![1.0f32, -2.0];
         a.begin_step();
         a.update("p", &mut p, &[0.5, -3.0], 0.1, 0.0);
-        assert!((p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6, "{p:?}");
+        assert!(
+            (p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6,
+            "{p:?}"
+        );
     }
 
     #[test]

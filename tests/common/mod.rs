@@ -162,11 +162,18 @@ pub fn fixture(
 /// with the rest of the tensor are not held to a relative standard they cannot meet in f32.
 pub fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
     assert_eq!(a.shape(), b.shape(), "shape mismatch");
-    let scale = b.data().iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-12) as f64;
+    let scale = b
+        .data()
+        .iter()
+        .fold(0.0f32, |m, v| m.max(v.abs()))
+        .max(1e-12) as f64;
     a.max_abs_diff(b) as f64 / scale
 }
 
 pub fn assert_close(what: &str, a: &Tensor, b: &Tensor, tol: f64) {
     let e = rel_err(a, b);
-    assert!(e <= tol, "{what}: relative error {e:.2e} > {tol:.0e}\n ours  {a:?}\n torch {b:?}");
+    assert!(
+        e <= tol,
+        "{what}: relative error {e:.2e} > {tol:.0e}\n ours  {a:?}\n torch {b:?}"
+    );
 }
