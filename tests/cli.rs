@@ -1,0 +1,116 @@
+//! The command line end to end on a tiny scene: synth → train → eval → predict → report, and
+//! clear errors for bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_lieposenet"))
+}
+
+fn run(args: &[&str], cwd: &Path) -> Output {
+    bin()
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .expect("run lieposenet")
+}
+
+fn ok(o: &Output) -> String {
+    assert!(
+        o.status.success(),
+        "failed: {}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).to_string()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("lieposenet-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn synth_train_eval_predict_report() {
+    let d = tmp("flow");
+    ok(&run(
+        &[
+            "synth", "--out", "scene", "--width", "64", "--height", "48", "--frames", "16",
+        ],
+        &d,
+    ));
+    assert!(d.join("scene/seq-01/frame-000000.color.png").is_file());
+    assert!(d.join("scene/seq-01/frame-000000.pose.txt").is_file());
+    let train = [
+        "train", "--data", "scene", "--loss", "lie-full", "--arch", "resnet18", "--hidden", "64",
+        "--size", "32", "--batch", "8", "--epochs", "1", "--out", "runs/a", "--quiet",
+    ];
+    let out = ok(&run(&train, &d));
+    assert!(out.contains("epoch  1"), "{out}");
+    assert!(d.join("runs/a/checkpoint.safetensors").is_file());
+    // Resume with a larger budget continues at epoch 2.
+    let mut more = train.to_vec();
+    more[14] = "2";
+    more.push("--resume");
+    let out = ok(&run(&more, &d));
+    assert!(
+        out.contains("resuming") || out.contains("epoch  2"),
+        "{out}"
+    );
+    assert!(
+        !out.contains("epoch  1 "),
+        "resume retrained epoch 1: {out}"
+    );
+
+    let table = ok(&run(&["eval", "runs/a"], &d));
+    assert!(
+        table.contains("| Scene |") && table.contains("**Average**"),
+        "{table}"
+    );
+    assert!(table.contains("| scene |"), "{table}");
+
+    let j = ok(&run(
+        &[
+            "predict",
+            "--checkpoint",
+            "runs/a",
+            "scene/seq-03/frame-000000.color.png",
+        ],
+        &d,
+    ));
+    let v: serde_json::Value = serde_json::from_str(&j).unwrap();
+    let p = &v[0];
+    assert_eq!(p["translation"].as_array().unwrap().len(), 3);
+    let q: Vec<f64> = p["quaternion_wxyz"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert!((q.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-6);
+    assert_eq!(p["covariance_rho_phi"].as_array().unwrap().len(), 6);
+
+    let r = ok(&run(&["report", "runs/a", "--out", "rep"], &d));
+    assert!(r.contains("wrote"), "{r}");
+    assert!(d.join("rep/fig4_rotation_vs_epoch.png").is_file());
+}
+
+#[test]
+fn bad_input_gives_a_clear_error() {
+    let d = tmp("bad");
+    let o = run(&["train", "--data", "nowhere", "--epochs", "1"], &d);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("nowhere"), "error should name the folder: {e}");
+    std::fs::write(d.join("ckpt.safetensors"), b"not a checkpoint").unwrap();
+    let o = run(
+        &["predict", "--checkpoint", "ckpt.safetensors", "x.png"],
+        &d,
+    );
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("ckpt.safetensors"), "{e}");
+}
