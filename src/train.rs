@@ -13,7 +13,6 @@ use crate::tensor::Tensor;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -439,13 +438,7 @@ impl Trainer {
     }
 }
 
-/// Writes `bytes` to a temporary file beside `path`, then renames it over `path`.
-pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    let mut f =
-        std::fs::File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
-    f.write_all(bytes)
-        .and_then(|_| f.sync_all())
-        .with_context(|| format!("{}: write failed", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot replace", path.display()))
+/// Writes `bytes` atomically (temporary file, fsync, rename), via the checkpoint writer's helper.
+fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    crate::io::write_atomic(path, |w| w.write_all(bytes).map_err(Into::into))
 }
