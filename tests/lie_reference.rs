@@ -1,5 +1,5 @@
 //! Our SO(3)/SE(3) against Sophus (via sophuspy), an independent implementation: the fixture is
-//! written once by `scripts/lie_fixture.py` and committed.
+//! written once by `tests/fixtures/make_lie_fixture.py` and committed.
 //!
 //! Tolerances: exp 1e-13 on matrix entries (each side rounds to a few ulps); log 1e-11·(1+|ξ|)
 //! (Sophus takes θ from its quaternion with atan, we from atan2 on the matrix; near π the two
@@ -19,7 +19,7 @@ fn load() -> Value {
         env!("CARGO_MANIFEST_DIR"),
         "/tests/fixtures/lie_reference.json"
     );
-    let text = std::fs::read_to_string(path).expect("fixture missing: run scripts/lie_fixture.py");
+    let text = std::fs::read_to_string(path).expect("fixture missing: run tests/fixtures/make_lie_fixture.py");
     serde_json::from_str(&text).expect("fixture is not JSON")
 }
 
