@@ -19,7 +19,8 @@ fn load() -> Value {
         env!("CARGO_MANIFEST_DIR"),
         "/tests/fixtures/lie_reference.json"
     );
-    let text = std::fs::read_to_string(path).expect("fixture missing: run tests/fixtures/make_lie_fixture.py");
+    let text = std::fs::read_to_string(path)
+        .expect("fixture missing: run tests/fixtures/make_lie_fixture.py");
     serde_json::from_str(&text).expect("fixture is not JSON")
 }
 
