@@ -16,6 +16,7 @@
 
 pub mod conv;
 pub mod gemm;
+pub mod micro;
 pub mod naive;
 pub mod pool;
 

@@ -1,0 +1,294 @@
+//! Register-blocked GEMM microkernels, one per instruction set, chosen once at run time.
+//!
+//! A microkernel computes one `mr × nr` tile of `C (+)= A · B` from two packed panels:
+//! - an A panel holds `kc` steps of `mr` contiguous floats (`a[k * mr + i]` = A(i, k)),
+//! - a B panel holds `kc` steps of `nr` contiguous floats (`b[k * nr + j]` = B(k, j)).
+//!
+//! Packed matrices are sequences of such panels: a packed A of `m × k` is `ceil(m / mr)` panels
+//! of `k * mr` floats (rows past `m` zero), a packed B of `k × n` is `ceil(n / nr)` panels of
+//! `k * nr` floats (columns past `n` zero). A K-block `k0..k0+kc` of panel `p` starts at
+//! `p * k * mr + k0 * mr` (A) or `p * k * nr + k0 * nr` (B), so callers may block K freely.
+//! Convolution drivers write B panels straight from images or Winograd transforms; [`Micro::pack_a`]
+//! and [`Micro::pack_b`] pack ordinary strided matrices.
+//!
+//! `LIEPOSENET_ISA=avx512|avx2|portable` (read once) forces a path at or below what the CPU has,
+//! so the tests can cover every path the machine runs; [`Micro::for_isa`] gives any path directly.
+
+mod portable;
+
+use std::sync::OnceLock;
+
+/// An instruction-set path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Isa {
+    Portable,
+    Avx2,
+    Avx512,
+    Neon,
+}
+
+impl Isa {
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Portable => "portable",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+            Isa::Neon => "neon",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Isa> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "portable" => Some(Isa::Portable),
+            "avx2" => Some(Isa::Avx2),
+            "avx512" => Some(Isa::Avx512),
+            "neon" => Some(Isa::Neon),
+            _ => None,
+        }
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn supported(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            Isa::Avx2 => false,
+            Isa::Avx512 => false,
+            Isa::Neon => false,
+        }
+    }
+}
+
+/// Every path this CPU can run, best last.
+pub fn available() -> Vec<Isa> {
+    [Isa::Portable, Isa::Avx2, Isa::Avx512, Isa::Neon]
+        .into_iter()
+        .filter(|i| i.supported())
+        .collect()
+}
+
+/// The best path this CPU supports.
+pub fn detected() -> Isa {
+    *available().last().expect("portable is always available")
+}
+
+/// The path in use: `LIEPOSENET_ISA` if set (it must name a path this CPU supports), else
+/// [`detected`]. Read once per process.
+pub fn active() -> Isa {
+    static ACTIVE: OnceLock<Isa> = OnceLock::new();
+    *ACTIVE.get_or_init(|| match std::env::var("LIEPOSENET_ISA") {
+        Ok(s) if !s.trim().is_empty() => {
+            let isa = Isa::parse(&s).unwrap_or_else(|| {
+                panic!("LIEPOSENET_ISA={s:?}: expected avx512, avx2, portable or neon")
+            });
+            assert!(
+                isa.supported(),
+                "LIEPOSENET_ISA={s:?}: this CPU cannot run the {} path (it has {:?})",
+                isa.name(),
+                available()
+            );
+            isa
+        }
+        _ => detected(),
+    })
+}
+
+/// Tile kernel: `C[0..mr, 0..nr] (+)= A_panel · B_panel` over `kc` steps; C has row stride
+/// `rsc` and column stride 1; `accumulate` adds to C, otherwise C is overwritten (its old
+/// contents, NaN included, are ignored).
+pub(crate) type TileFn =
+    unsafe fn(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool);
+
+/// Largest `mr * nr` of any kernel: the partial-tile buffer size.
+pub const MAX_TILE: usize = 32 * 64;
+
+/// One ISA's microkernel and its tile shape.
+pub struct Micro {
+    pub isa: Isa,
+    pub mr: usize,
+    pub nr: usize,
+    tile: TileFn,
+}
+
+impl Micro {
+    /// The kernel of a path; panics if this CPU cannot run it.
+    pub fn for_isa(isa: Isa) -> &'static Micro {
+        assert!(
+            isa.supported(),
+            "the {} path is not supported on this CPU",
+            isa.name()
+        );
+        match isa {
+            Isa::Portable => &portable::MICRO,
+            _ => unreachable!("unsupported ISA passed the support check"),
+        }
+    }
+
+    /// The kernel of the [`active`] path.
+    pub fn active() -> &'static Micro {
+        Micro::for_isa(active())
+    }
+
+    /// Full tile: `C[mr × nr] (+)= A_panel · B_panel`.
+    ///
+    /// # Safety
+    /// `a` must hold `kc * mr` floats, `b` `kc * nr`, and `c` must be valid for reads and writes
+    /// of `mr` rows of `nr` floats at row stride `rsc`, not overlapping `a` or `b`.
+    #[inline]
+    pub unsafe fn tile(
+        &self,
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        rsc: usize,
+        accumulate: bool,
+    ) {
+        (self.tile)(kc, a, b, c, rsc, accumulate)
+    }
+
+    /// Edge tile: only rows `0..m_eff` and columns `0..n_eff` of C are read or written.
+    ///
+    /// # Safety
+    /// As [`Micro::tile`], with `c` valid for `m_eff` rows of `n_eff` floats.
+    pub unsafe fn tile_partial(
+        &self,
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        rsc: usize,
+        m_eff: usize,
+        n_eff: usize,
+        accumulate: bool,
+    ) {
+        if m_eff == self.mr && n_eff == self.nr {
+            return self.tile(kc, a, b, c, rsc, accumulate);
+        }
+        let mut buf = [0.0f32; MAX_TILE];
+        (self.tile)(kc, a, b, buf.as_mut_ptr(), self.nr, false);
+        for i in 0..m_eff {
+            let row = c.add(i * rsc);
+            for j in 0..n_eff {
+                let v = buf[i * self.nr + j];
+                *row.add(j) = if accumulate { *row.add(j) + v } else { v };
+            }
+        }
+    }
+
+    /// Floats of a packed `m × k` A.
+    pub fn packed_a_len(&self, m: usize, k: usize) -> usize {
+        m.div_ceil(self.mr) * k * self.mr
+    }
+
+    /// Floats of a packed `k × n` B.
+    pub fn packed_b_len(&self, k: usize, n: usize) -> usize {
+        n.div_ceil(self.nr) * k * self.nr
+    }
+
+    /// Packs A (`m × k`, element (i, p) at `a[i * rsa + p * csa]`) into `out`
+    /// (`packed_a_len(m, k)` floats).
+    pub fn pack_a(&self, m: usize, k: usize, a: &[f32], rsa: usize, csa: usize, out: &mut [f32]) {
+        pack_panels(self.mr, m, k, a, rsa, csa, out)
+    }
+
+    /// Packs B (`k × n`, element (p, j) at `b[p * rsb + j * csb]`) into `out`
+    /// (`packed_b_len(k, n)` floats).
+    pub fn pack_b(&self, k: usize, n: usize, b: &[f32], rsb: usize, csb: usize, out: &mut [f32]) {
+        // B's panels run over columns: the same routine with the roles of the strides swapped.
+        pack_panels(self.nr, n, k, b, csb, rsb, out)
+    }
+
+    /// `C (m × n, row stride rsc) (+)= A · B` from packed operands, on the calling thread.
+    pub fn gemm_packed(
+        &self,
+        m: usize,
+        n: usize,
+        k: usize,
+        pa: &[f32],
+        pb: &[f32],
+        c: &mut [f32],
+        rsc: usize,
+        accumulate: bool,
+    ) {
+        assert!(
+            pa.len() >= self.packed_a_len(m, k),
+            "gemm_packed: packed A too short"
+        );
+        assert!(
+            pb.len() >= self.packed_b_len(k, n),
+            "gemm_packed: packed B too short"
+        );
+        if m == 0 || n == 0 {
+            return;
+        }
+        assert!(
+            c.len() >= (m - 1) * rsc + n && rsc >= n,
+            "gemm_packed: C too short"
+        );
+        if k == 0 {
+            if !accumulate {
+                for i in 0..m {
+                    c[i * rsc..i * rsc + n].fill(0.0);
+                }
+            }
+            return;
+        }
+        for jp in 0..n.div_ceil(self.nr) {
+            let j0 = jp * self.nr;
+            let nn = self.nr.min(n - j0);
+            for ip in 0..m.div_ceil(self.mr) {
+                let i0 = ip * self.mr;
+                let mm = self.mr.min(m - i0);
+                // SAFETY: panel offsets are inside pa/pb (lengths checked above); the C tile
+                // rows i0..i0+mm, columns j0..j0+nn lie inside c (checked above).
+                unsafe {
+                    self.tile_partial(
+                        k,
+                        pa.as_ptr().add(ip * k * self.mr),
+                        pb.as_ptr().add(jp * k * self.nr),
+                        c.as_mut_ptr().add(i0 * rsc + j0),
+                        rsc,
+                        mm,
+                        nn,
+                        accumulate,
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// Packs `rows × k` (element (r, p) at `src[r * rs + p * cs]`) into panels of `w` rows:
+/// panel q, step p, lane l = row `q * w + l` (zero past `rows`).
+fn pack_panels(
+    w: usize,
+    rows: usize,
+    k: usize,
+    src: &[f32],
+    rs: usize,
+    cs: usize,
+    out: &mut [f32],
+) {
+    let panels = rows.div_ceil(w);
+    assert!(out.len() >= panels * k * w, "pack: output too short");
+    if rows > 0 && k > 0 {
+        assert!(
+            src.len() > (rows - 1) * rs + (k - 1) * cs,
+            "pack: source too short"
+        );
+    }
+    for q in 0..panels {
+        let dst = &mut out[q * k * w..(q + 1) * k * w];
+        let lanes = w.min(rows - q * w);
+        for p in 0..k {
+            let d = &mut dst[p * w..(p + 1) * w];
+            for (l, v) in d.iter_mut().enumerate() {
+                *v = if l < lanes {
+                    src[(q * w + l) * rs + p * cs]
+                } else {
+                    0.0
+                };
+            }
+        }
+    }
+}
