@@ -201,6 +201,19 @@ impl Tape {
         }
     }
 
+    /// The input's value, moved out if this handle is its last use and nothing saved it;
+    /// `None` (the value stays) otherwise. For ops that can reuse an input's buffer.
+    pub fn try_take(&mut self, v: &Var) -> Option<Tensor> {
+        let n = &mut self.nodes[v.0];
+        if n.handles == 1 && n.saved_by == 0 {
+            let t = n.value.take().expect("autodiff: value already freed");
+            self.live_bytes -= t.len() * 4;
+            Some(t)
+        } else {
+            None
+        }
+    }
+
     /// Gives up a handle, freeing the value if nothing needs it any more.
     pub fn release(&mut self, v: Var) {
         let n = &mut self.nodes[v.0];

@@ -98,12 +98,13 @@ impl BasicBlock {
     }
 
     pub fn forward(&self, tape: &mut Tape, store: &mut ParamStore, x: Var, mode: Mode) -> Var {
+        if mode == Mode::Eval && !tape.is_recording() {
+            return self.forward_folded(tape, store, x);
+        }
         let identity = tape.share(&x);
         let out = self.conv1.forward(tape, store, x);
-        let out = self.bn1.forward(tape, store, out, mode);
-        let out = ops::relu(tape, out);
+        let out = ops::batch_norm_relu(tape, store, out, self.bn1.p, mode);
         let out = self.conv2.forward(tape, store, out);
-        let out = self.bn2.forward(tape, store, out, mode);
         let identity = match &self.downsample {
             Some((conv, bn)) => {
                 let d = conv.forward(tape, store, identity);
@@ -111,8 +112,38 @@ impl BasicBlock {
             }
             None => identity,
         };
-        let out = ops::add(tape, out, identity);
-        ops::relu(tape, out)
+        ops::batch_norm_add_relu(tape, store, out, identity, self.bn2.p, mode)
+    }
+
+    /// Inference: every batch-norm folded into its convolution (see `ops::conv_bn_eval`).
+    fn forward_folded(&self, tape: &mut Tape, store: &ParamStore, x: Var) -> Var {
+        let identity = tape.share(&x);
+        let c = &self.conv1;
+        let out = ops::conv_bn_eval(tape, store, x, c.weight, c.cfg, &self.bn1.p, None, true);
+        let identity = match &self.downsample {
+            Some((conv, bn)) => ops::conv_bn_eval(
+                tape,
+                store,
+                identity,
+                conv.weight,
+                conv.cfg,
+                &bn.p,
+                None,
+                false,
+            ),
+            None => identity,
+        };
+        let c = &self.conv2;
+        ops::conv_bn_eval(
+            tape,
+            store,
+            out,
+            c.weight,
+            c.cfg,
+            &self.bn2.p,
+            Some(identity),
+            true,
+        )
     }
 }
 
@@ -162,9 +193,13 @@ impl ResNet {
 
     /// Stem only: conv1 → bn1 → ReLU → max-pool 3×3/2/1.
     pub fn stem(&self, tape: &mut Tape, store: &mut ParamStore, x: Var, mode: Mode) -> Var {
-        let x = self.conv1.forward(tape, store, x);
-        let x = self.bn1.forward(tape, store, x, mode);
-        let x = ops::relu(tape, x);
+        let x = if mode == Mode::Eval && !tape.is_recording() {
+            let c = &self.conv1;
+            ops::conv_bn_eval(tape, store, x, c.weight, c.cfg, &self.bn1.p, None, true)
+        } else {
+            let x = self.conv1.forward(tape, store, x);
+            ops::batch_norm_relu(tape, store, x, self.bn1.p, mode)
+        };
         ops::max_pool2d(tape, x, 3, 2, 1)
     }
 

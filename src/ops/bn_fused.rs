@@ -1,0 +1,410 @@
+//! Batch-norm fused with what follows it in a ResNet: ReLU, or the residual add and ReLU.
+//!
+//! `batch_norm2d` → `add` → `relu` as three ops make three passes over the activation forward
+//! and three backward, and allocate a buffer each time. Fused, forward is one statistics pass
+//! and one output pass; backward is one pass for the per-channel sums and one for `dx`, working
+//! in the gradient's own buffer where it can. Same semantics as the unfused chain (PyTorch's
+//! batch-norm, ReLU's gradient 0 at 0), tested against it.
+//!
+//! Inference also gets [`conv_bn_eval`]: the batch-norm folded into the convolution's weights and
+//! a bias, with the bias, residual and ReLU applied in one pass over the convolution's output.
+
+use super::batch_norm::BatchNormParams;
+use super::conv2d::{geometry, ConvCfg};
+use super::Mode;
+use crate::autodiff::{Tape, Var};
+use crate::params::{ParamId, ParamStore};
+use crate::tensor::Tensor;
+use lieposenet_kernels as k;
+use rayon::prelude::*;
+
+/// Sum of a slice in f64, fast: f32 lanes over short chunks (where f32 loses nothing that
+/// matters), chunk sums added in f64 (where a 256×341 plane in f32 would lose digits).
+#[inline]
+fn sum_f64(v: &[f32], f: impl Fn(usize, f32) -> f32) -> f64 {
+    const CHUNK: usize = 256;
+    let mut total = 0.0f64;
+    for (ci, c) in v.chunks(CHUNK).enumerate() {
+        let base = ci * CHUNK;
+        let mut lanes = [0.0f32; 16];
+        let mut it = c.chunks_exact(16);
+        for (bi, blk) in it.by_ref().enumerate() {
+            for l in 0..16 {
+                lanes[l] += f(base + bi * 16 + l, blk[l]);
+            }
+        }
+        let tail_base = base + (c.len() / 16) * 16;
+        let mut s: f32 = it
+            .remainder()
+            .iter()
+            .enumerate()
+            .map(|(i, &x)| f(tail_base + i, x))
+            .sum();
+        s += lanes.iter().sum::<f32>();
+        total += s as f64;
+    }
+    total
+}
+
+/// Per-channel mean and biased variance (two passes, centred second pass).
+fn channel_stats(x: &[f32], n: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64>) {
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let planes = (0..n).map(|i| &x[(i * c + ch) * hw..][..hw]);
+            let s: f64 = planes.clone().map(|p| sum_f64(p, |_, v| v)).sum();
+            let m = s / (n * hw) as f64;
+            let mf = m as f32;
+            let q: f64 = planes
+                .map(|p| {
+                    sum_f64(p, |_, v| {
+                        let d = v - mf;
+                        d * d
+                    })
+                })
+                .sum();
+            // The centring used the rounded mean; correct the variance for it exactly.
+            let dm = s / (n * hw) as f64 - mf as f64;
+            (m, (q / (n * hw) as f64 - dm * dm).max(0.0))
+        })
+        .unzip()
+}
+
+/// Normalisation constants for `mode`: `(mean, 1/σ)` per channel. In training mode this also
+/// updates the running statistics, exactly as `batch_norm2d` does.
+fn norm_constants(
+    params: &mut ParamStore,
+    x: &[f32],
+    shape: &[usize],
+    p: &BatchNormParams,
+    mode: Mode,
+) -> (Vec<f32>, Vec<f32>) {
+    let (n, c, hw) = (shape[0], shape[1], shape[2] * shape[3]);
+    match mode {
+        Mode::Train => {
+            let count = n * hw;
+            assert!(
+                count > 1,
+                "batch_norm2d: training mode needs more than one value per channel, got input {shape:?}"
+            );
+            let (m, v) = channel_stats(x, n, c, hw);
+            let mom = p.momentum as f64;
+            let unbias = count as f64 / (count - 1) as f64;
+            let rm = params.get_mut(p.running_mean).data_mut();
+            for (r, &mi) in rm.iter_mut().zip(&m) {
+                *r = ((1.0 - mom) * *r as f64 + mom * mi) as f32;
+            }
+            let rv = params.get_mut(p.running_var).data_mut();
+            for (r, &vi) in rv.iter_mut().zip(&v) {
+                *r = ((1.0 - mom) * *r as f64 + mom * vi * unbias) as f32;
+            }
+            (
+                m.iter().map(|&v| v as f32).collect(),
+                v.iter()
+                    .map(|&v| (1.0 / (v + p.eps as f64).sqrt()) as f32)
+                    .collect(),
+            )
+        }
+        Mode::Eval => (
+            params.get(p.running_mean).data().to_vec(),
+            params
+                .get(p.running_var)
+                .data()
+                .iter()
+                .map(|&v| 1.0 / (v + p.eps).sqrt())
+                .collect(),
+        ),
+    }
+}
+
+/// relu(batch_norm2d(x)).
+pub fn batch_norm_relu(
+    tape: &mut Tape,
+    params: &mut ParamStore,
+    x: Var,
+    p: BatchNormParams,
+    mode: Mode,
+) -> Var {
+    bn_tail(tape, params, x, None, p, mode)
+}
+
+/// relu(batch_norm2d(x) + residual), the end of a ResNet BasicBlock.
+pub fn batch_norm_add_relu(
+    tape: &mut Tape,
+    params: &mut ParamStore,
+    x: Var,
+    residual: Var,
+    p: BatchNormParams,
+    mode: Mode,
+) -> Var {
+    bn_tail(tape, params, x, Some(residual), p, mode)
+}
+
+fn bn_tail(
+    tape: &mut Tape,
+    params: &mut ParamStore,
+    x: Var,
+    residual: Option<Var>,
+    p: BatchNormParams,
+    mode: Mode,
+) -> Var {
+    let s = tape.shape(&x).to_vec();
+    assert_eq!(s.len(), 4, "batch_norm2d: input must be NCHW, got {s:?}");
+    if let Some(r) = &residual {
+        assert_eq!(
+            tape.shape(r),
+            &s[..],
+            "batch_norm_add_relu: residual must have the input's shape"
+        );
+    }
+    let (n, c, hw) = (s[0], s[1], s[2] * s[3]);
+    assert_eq!(
+        params.get(p.weight).shape(),
+        &[c],
+        "batch_norm2d: weight must have one value per channel"
+    );
+    let (mean, invstd) = norm_constants(params, tape.value(&x).data(), &s, &p, mode);
+    let gamma = params.get(p.weight).data();
+    let beta = params.get(p.bias).data();
+    let scale: Vec<f32> = (0..c).map(|ch| gamma[ch] * invstd[ch]).collect();
+    let shift: Vec<f32> = (0..c).map(|ch| beta[ch] - mean[ch] * scale[ch]).collect();
+    // The output goes into the residual's buffer when nothing else needs it; otherwise into a
+    // fresh one that reads the residual (cheaper than copying it first).
+    let (mut y, res_in_y) = match residual.as_ref().map(|r| tape.try_take(r)) {
+        Some(Some(t)) => (t, true),
+        _ => (Tensor::zeros(&s), false),
+    };
+    {
+        let xv = tape.value(&x).data();
+        let rv = match (&residual, res_in_y) {
+            (Some(r), false) => Some(tape.value(r).data()),
+            _ => None,
+        };
+        y.data_mut()
+            .par_chunks_mut(hw)
+            .zip(xv.par_chunks(hw))
+            .enumerate()
+            .for_each(|(plane, (yp, xp))| {
+                let ch = plane % c;
+                let (a, b) = (scale[ch], shift[ch]);
+                if res_in_y {
+                    for (o, &v) in yp.iter_mut().zip(xp) {
+                        *o = (v * a + b + *o).max(0.0);
+                    }
+                } else if let Some(rv) = rv {
+                    let rp = &rv[plane * hw..][..hw];
+                    for ((o, &v), &r) in yp.iter_mut().zip(xp).zip(rp) {
+                        *o = (v * a + b + r).max(0.0);
+                    }
+                } else {
+                    for (o, &v) in yp.iter_mut().zip(xp) {
+                        *o = (v * a + b).max(0.0);
+                    }
+                }
+            });
+    }
+    let trainable = params.param(p.weight).trainable || params.param(p.bias).trainable;
+    let xid = x.id();
+    let rid = residual.as_ref().map(|r| r.id());
+    let mut inputs = vec![x];
+    inputs.extend(residual);
+    tape.record(
+        y,
+        inputs,
+        &[xid, Tape::OUTPUT],
+        trainable,
+        move |mut dy, ctx| {
+            // dz = dy where the output is positive (ReLU's gradient, 0 at 0), in place.
+            {
+                let yv = ctx.output().data();
+                dy.data_mut()
+                    .par_chunks_mut(1 << 14)
+                    .zip(yv.par_chunks(1 << 14))
+                    .for_each(|(d, y)| {
+                        for (d, &y) in d.iter_mut().zip(y) {
+                            if y <= 0.0 {
+                                *d = 0.0;
+                            }
+                        }
+                    });
+            }
+            let dz = dy;
+            let xv = ctx.saved(xid).data();
+            let dzv = dz.data();
+            // Per-channel Σdz and Σdz·x̂.
+            let (sdz, sdzx): (Vec<f64>, Vec<f64>) = (0..c)
+                .into_par_iter()
+                .map(|ch| {
+                    let (m, is) = (mean[ch], invstd[ch]);
+                    let (mut a, mut b) = (0.0f64, 0.0f64);
+                    for i in 0..n {
+                        let o = (i * c + ch) * hw;
+                        let dp = &dzv[o..o + hw];
+                        let xp = &xv[o..o + hw];
+                        a += sum_f64(dp, |_, d| d);
+                        b += sum_f64(dp, |j, d| d * ((xp[j] - m) * is));
+                    }
+                    (a, b)
+                })
+                .unzip();
+            let needs_x = ctx.needs_grad(xid);
+            let needs_r = rid.is_some_and(|r| ctx.needs_grad(r));
+            if needs_x {
+                let gamma = ctx.params.get(p.weight).data();
+                let cnt = (n * hw) as f64;
+                // dx as a function of (plane, element, dz): each element reads only its own
+                // dz, so it may overwrite dz in place.
+                let dx_of = |plane: usize, j: usize, d: f32| -> f32 {
+                    let ch = plane % c;
+                    let kk = gamma[ch] * invstd[ch];
+                    match mode {
+                        Mode::Train => {
+                            let mdz = (sdz[ch] / cnt) as f32;
+                            let mdzx = (sdzx[ch] / cnt) as f32;
+                            let xh = (xv[plane * hw + j] - mean[ch]) * invstd[ch];
+                            kk * (d - mdz - xh * mdzx)
+                        }
+                        Mode::Eval => kk * d,
+                    }
+                };
+                if needs_r {
+                    // dz also goes to the residual, so dx needs its own buffer.
+                    let mut dx = Tensor::zeros(&s);
+                    dx.data_mut()
+                        .par_chunks_mut(hw)
+                        .zip(dzv.par_chunks(hw))
+                        .enumerate()
+                        .for_each(|(plane, (dxp, dzp))| {
+                            for (j, (o, &d)) in dxp.iter_mut().zip(dzp).enumerate() {
+                                *o = dx_of(plane, j, d);
+                            }
+                        });
+                    ctx.accumulate(xid, dx);
+                } else {
+                    let mut buf = dz;
+                    buf.data_mut()
+                        .par_chunks_mut(hw)
+                        .enumerate()
+                        .for_each(|(plane, p)| {
+                            for (j, o) in p.iter_mut().enumerate() {
+                                *o = dx_of(plane, j, *o);
+                            }
+                        });
+                    ctx.accumulate(xid, buf);
+                    write_param_grads(ctx, &p, c, &sdz, &sdzx);
+                    return;
+                }
+            }
+            write_param_grads(ctx, &p, c, &sdz, &sdzx);
+            if needs_r {
+                ctx.accumulate(rid.expect("residual id"), dz);
+            }
+        },
+    )
+}
+
+fn write_param_grads(
+    ctx: &mut crate::autodiff::BackCtx<'_>,
+    p: &BatchNormParams,
+    c: usize,
+    sdz: &[f64],
+    sdzx: &[f64],
+) {
+    if ctx.params.param(p.weight).trainable {
+        let g: Vec<f32> = sdzx.iter().map(|&v| v as f32).collect();
+        ctx.param_grads.accumulate_slice(p.weight, &[c], &g);
+    }
+    if ctx.params.param(p.bias).trainable {
+        let g: Vec<f32> = sdz.iter().map(|&v| v as f32).collect();
+        ctx.param_grads.accumulate_slice(p.bias, &[c], &g);
+    }
+}
+
+/// Inference only: `relu?(bn(conv(x, w)) + residual?)` with the batch-norm folded into the
+/// convolution — weight `w·γ/σ` and bias `β − μγ/σ` per output channel, from the running
+/// statistics — and bias, residual and ReLU applied in one pass over the convolution's output.
+#[allow(clippy::too_many_arguments)]
+pub fn conv_bn_eval(
+    tape: &mut Tape,
+    params: &ParamStore,
+    x: Var,
+    w: ParamId,
+    cfg: ConvCfg,
+    bn: &BatchNormParams,
+    residual: Option<Var>,
+    relu: bool,
+) -> Var {
+    assert!(
+        !tape.is_recording(),
+        "conv_bn_eval folds batch-norm for inference only"
+    );
+    let weight = params.get(w);
+    let g = geometry(tape.shape(&x), weight.shape(), cfg);
+    let per_out = g.c_in * g.kh * g.kw;
+    let gamma = params.get(bn.weight).data();
+    let beta = params.get(bn.bias).data();
+    let rm = params.get(bn.running_mean).data();
+    let rv = params.get(bn.running_var).data();
+    let scale: Vec<f32> = (0..g.c_out)
+        .map(|o| gamma[o] / (rv[o] + bn.eps).sqrt())
+        .collect();
+    let bias: Vec<f32> = (0..g.c_out).map(|o| beta[o] - rm[o] * scale[o]).collect();
+    let mut wf = weight.data().to_vec();
+    wf.par_chunks_mut(per_out)
+        .zip(&scale)
+        .for_each(|(row, &s)| row.iter_mut().for_each(|v| *v *= s));
+    let mut y = Tensor::zeros(&[g.n, g.c_out, g.out_h(), g.out_w()]);
+    k::conv2d_forward(&g, tape.value(&x).data(), &wf, y.data_mut());
+    let hw = g.out_h() * g.out_w();
+    {
+        let r = residual.as_ref().map(|r| tape.value(r).data());
+        y.data_mut()
+            .par_chunks_mut(hw)
+            .enumerate()
+            .for_each(|(plane, yp)| {
+                let b = bias[plane % g.c_out];
+                match r {
+                    Some(r) => {
+                        let rp = &r[plane * hw..][..hw];
+                        for (o, &rv) in yp.iter_mut().zip(rp) {
+                            let v = *o + b + rv;
+                            *o = if relu { v.max(0.0) } else { v };
+                        }
+                    }
+                    None => {
+                        for o in yp.iter_mut() {
+                            let v = *o + b;
+                            *o = if relu { v.max(0.0) } else { v };
+                        }
+                    }
+                }
+            });
+    }
+    let mut inputs = vec![x];
+    inputs.extend(residual);
+    tape.record(y, inputs, &[], false, |_, _| {
+        unreachable!("inference tapes run no backward")
+    })
+}
+
+/// `relu(x)` written as `max(x, 0)` maps NaN to 0; the unfused ReLU (`if x > 0 { x } else { 0 }`)
+/// does too, so both agree on every input. Kept as a test of that claim.
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn max_zero_matches_relu_rule() {
+        for v in [
+            f32::NAN,
+            -0.0,
+            0.0,
+            -1.0,
+            2.0,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ] {
+            let a = v.max(0.0);
+            let b = if v > 0.0 { v } else { 0.0 };
+            assert!(a == b || (a.is_nan() && b.is_nan()), "{v}: {a} vs {b}");
+        }
+    }
+}
