@@ -1,19 +1,51 @@
 #!/usr/bin/env bash
-# Train-step and inference throughput of lieposenet beside PyTorch, same machine, same run.
-#   bash benches/train_step_vs_torch.sh [H W BATCH THREADS ARCH]
-# Needs a PyTorch venv (see benches/torch_step.py); set PY to its python (default .venv-torch/bin/python).
+# Train-step and inference throughput of lieposenet beside PyTorch, same machine, same run,
+# over the grid of issue 7 (or one row), printing a Markdown table with ratios.
+#   bash benches/train_step_vs_torch.sh                 # the whole grid
+#   bash benches/train_step_vs_torch.sh H W BATCH THREADS [ARCH]   # one row
+# Env: REPS (alternating rounds per row, default 1; the table shows the best of them),
+#      STEPS (timed steps per run, default 5), PY (a python with torch; default: .venv-torch,
+#      created when missing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-H=${1:-64}; W=${2:-85}; B=${3:-32}; T=${4:-2}; ARCH=${5:-resnet34}
-PY=${PY:-.venv-torch/bin/python}
+PY=$(bash benches/torch_venv.sh)
+REPS=${REPS:-1}; STEPS=${STEPS:-5}
+if [ $# -ge 4 ]; then
+  ROWS=("$1 $2 $3 $4 ${5:-resnet34}")
+else
+  ROWS=("64 85 32 2 resnet34" "128 171 32 2 resnet34" "256 341 16 2 resnet34" "128 171 32 1 resnet34")
+fi
 cargo build --release -q
-ours=$(./target/release/lieposenet bench --size "$H" "$W" --batch "$B" --threads "$T" --arch "$ARCH" --steps 5)
-torch=$("$PY" benches/torch_step.py --size "$H" "$W" --batch "$B" --threads "$T" --arch "$ARCH" --steps 5)
-echo "lieposenet: $ours"
-echo "pytorch:    $torch"
-"$PY" - "$ours" "$torch" <<'PYEOF'
-import json, sys
-o, t = json.loads(sys.argv[1]), json.loads(sys.argv[2])
-for k in ("train_img_s", "infer_img_s"):
-    print(f"{k}: lieposenet {o[k]:.2f}  pytorch {t[k]:.2f}  ratio {o[k] / t[k]:.2f}x")
+CPU=$(lscpu | sed -n 's/^Model name: *//p')
+OUT=$(mktemp)
+for row in "${ROWS[@]}"; do
+  read -r H W B T ARCH <<<"$row"
+  for _ in $(seq "$REPS"); do
+    # Alternate engines so slow drifts of a shared machine hit both alike.
+    o=$(./target/release/lieposenet bench --size "$H" "$W" --batch "$B" --threads "$T" --arch "$ARCH" --steps "$STEPS")
+    t=$("$PY" benches/torch_step.py --size "$H" "$W" --batch "$B" --threads "$T" --arch "$ARCH" --steps "$STEPS")
+    echo "$row|$o|$t" >>"$OUT"
+    echo "  $row: ours $o" >&2
+    echo "  $row: torch $t" >&2
+  done
+done
+"$PY" - "$OUT" "$CPU" <<'PYEOF'
+import json, sys, collections
+rows = collections.OrderedDict()
+for line in open(sys.argv[1]):
+    key, o, t = line.rstrip("\n").split("|")
+    rows.setdefault(key, []).append((json.loads(o), json.loads(t)))
+print(f"CPU: {sys.argv[2]}; PyTorch {json.loads(line.split('|')[2])['torch']}")
+print()
+print("| input, batch, threads | train img/s ours / PyTorch | ratio | inference img/s ours / PyTorch | ratio | peak RSS ours / PyTorch |")
+print("|---|---|---|---|---|---|")
+for key, runs in rows.items():
+    h, w, b, t, arch = key.split()
+    best = lambda eng, k: max(r[eng][k] for r in runs)
+    ot, tt = best(0, "train_img_s"), best(1, "train_img_s")
+    oi, ti = best(0, "infer_img_s"), best(1, "infer_img_s")
+    om = min(r[0]["peak_rss_mb"] for r in runs)
+    tm = min(r[1]["peak_rss_mb"] for r in runs)
+    print(f"| {h}×{w}, {b}, {t} | {ot:.2f} / {tt:.2f} | {ot / tt:.2f}× | {oi:.1f} / {ti:.1f} | {oi / ti:.2f}× | {om:.0f} / {tm:.0f} MB |")
 PYEOF
+rm -f "$OUT"

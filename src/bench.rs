@@ -7,6 +7,7 @@ use crate::ops::Mode;
 use crate::optim::Adam;
 use crate::tensor::Tensor;
 use anyhow::{anyhow, Result};
+use lieposenet_kernels::Conv2dGeom;
 use std::time::Instant;
 
 #[derive(clap::Args, Clone, Debug)]
@@ -26,6 +27,23 @@ pub struct BenchArgs {
     pub outputs: usize,
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Per-layer breakdown instead: time forward, backward-data and backward-weight of every
+    /// distinct convolution of the network at this size and batch (JSON lines).
+    #[arg(long)]
+    pub layers: bool,
+    /// Time one real training epoch instead: loader, PNG decode, resize, train steps over the
+    /// training split of the 7-Scenes-layout folder given by --data.
+    #[arg(long)]
+    pub epoch: bool,
+    /// Data folder for --epoch.
+    #[arg(long)]
+    pub data: Option<std::path::PathBuf>,
+    /// With --epoch: stop after this many steps and extrapolate to the whole epoch.
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// With --epoch: shorter image side after resizing.
+    #[arg(long, default_value_t = 256)]
+    pub resize: usize,
 }
 
 /// Multiply-accumulates of one image's forward pass through the convolutions and linear layers.
@@ -74,6 +92,12 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             .num_threads(n)
             .build_global()
             .map_err(|e| anyhow!("threads: {e}"))?;
+    }
+    if a.layers {
+        return run_layers(a);
+    }
+    if a.epoch {
+        return run_epoch(a);
     }
     let (h, w) = (a.size[0], a.size[1]);
     let cfg = PoseNetConfig {
@@ -146,6 +170,161 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         // A training step is ≈ 3 forward passes of work (forward, backward-data, backward-weight).
         "train_gflop_s": 3.0 * 2.0 * macs * a.batch as f64 / train_s / 1e9,
         "infer_gflop_s": 2.0 * macs * a.batch as f64 / infer_s / 1e9,
+        "peak_rss_mb": peak_rss_mb(),
+    });
+    println!("{j}");
+    Ok(())
+}
+
+/// Every convolution of the backbone at input `h × w`, in network order, as
+/// (layer name, geometry); `n` is the batch.
+pub fn conv_geometries(net: &PoseNet, n: usize, h: usize, w: usize) -> Vec<(String, Conv2dGeom)> {
+    let p = &net.params;
+    let mut out = Vec::new();
+    let mut add = |name: &str, wid, cfg: crate::ops::conv2d::ConvCfg, h: usize, w: usize| {
+        let g = crate::ops::conv2d::geometry(&[n, p.get(wid).shape()[1], h, w], p.get(wid).shape(), cfg);
+        out.push((name.to_string(), g));
+        (g.out_h(), g.out_w())
+    };
+    let bb = &net.backbone;
+    let (mut h, mut w) = add("conv1", bb.conv1.weight, bb.conv1.cfg, h, w);
+    h = (h + 2 - 3) / 2 + 1;
+    w = (w + 2 - 3) / 2 + 1;
+    for (si, stage) in bb.stages.iter().enumerate() {
+        for (bi, blk) in stage.iter().enumerate() {
+            let pre = format!("layer{}.{bi}", si + 1);
+            let (oh, ow) = add(&format!("{pre}.conv1"), blk.conv1.weight, blk.conv1.cfg, h, w);
+            add(&format!("{pre}.conv2"), blk.conv2.weight, blk.conv2.cfg, oh, ow);
+            if let Some((c, _)) = &blk.downsample {
+                add(&format!("{pre}.downsample.0"), c.weight, c.cfg, h, w);
+            }
+            h = oh;
+            w = ow;
+        }
+    }
+    out
+}
+
+/// Median seconds of `f` over at least `reps` calls after one warm-up call.
+fn median_secs(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut v: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn describe(g: &Conv2dGeom) -> String {
+    format!(
+        "{}x{}/{} {}->{} at {}x{}",
+        g.kh, g.kw, g.sh, g.c_in, g.c_out, g.h, g.w
+    )
+}
+
+/// `bench --layers`: one JSON line per distinct convolution geometry (with how many layers
+/// share it), times in milliseconds per call for the whole batch.
+fn run_layers(a: &BenchArgs) -> Result<()> {
+    let (h, w) = (a.size[0], a.size[1]);
+    let cfg = PoseNetConfig {
+        arch: a.arch.clone(),
+        hidden: a.hidden,
+        outputs: a.outputs,
+        ..Default::default()
+    };
+    let net = PoseNet::new(&cfg, 0).map_err(|e| anyhow!(e))?;
+    let mut distinct: Vec<(Vec<String>, Conv2dGeom)> = Vec::new();
+    for (name, g) in conv_geometries(&net, a.batch, h, w) {
+        match distinct.iter_mut().find(|(_, d)| *d == g) {
+            Some((names, _)) => names.push(name),
+            None => distinct.push((vec![name], g)),
+        }
+    }
+    let fill = |len: usize, seed: usize| -> Vec<f32> {
+        (0..len)
+            .map(|i| (((i + seed) * 2654435761) % 1000) as f32 / 500.0 - 1.0)
+            .collect()
+    };
+    for (names, g) in &distinct {
+        let x = fill(g.x_len(), 1);
+        let wt = fill(g.w_len(), 2);
+        let dy = fill(g.y_len(), 3);
+        let mut y = vec![0.0f32; g.y_len()];
+        let mut dx = vec![0.0f32; g.x_len()];
+        let mut dw = vec![0.0f32; g.w_len()];
+        let reps = a.steps.max(3);
+        let fwd = median_secs(reps, || lieposenet_kernels::conv2d_forward(g, &x, &wt, &mut y));
+        // The stem's input is the image: training never asks for its gradient.
+        let bwd_data = (g.c_in != 3).then(|| {
+            median_secs(reps, || {
+                lieposenet_kernels::conv2d_backward_data(g, &dy, &wt, &mut dx)
+            })
+        });
+        let bwd_w = median_secs(reps, || {
+            lieposenet_kernels::conv2d_backward_weight(g, &x, &dy, &mut dw)
+        });
+        let j = serde_json::json!({
+            "layers": names, "count": names.len(), "shape": describe(g),
+            "n": g.n, "c_in": g.c_in, "h": g.h, "w": g.w, "c_out": g.c_out,
+            "k": g.kh, "stride": g.sh, "pad": g.ph,
+            "gflop": g.flops() / 1e9,
+            "fwd_ms": fwd * 1e3,
+            "bwd_data_ms": bwd_data.map(|t| t * 1e3),
+            "bwd_weight_ms": bwd_w * 1e3,
+            "threads": rayon::current_num_threads(),
+            "algo": lieposenet_kernels::conv_algorithm(g),
+        });
+        println!("{j}");
+    }
+    Ok(())
+}
+
+/// `bench --epoch`: one real training epoch (loader with PNG decode and resize, train steps,
+/// no evaluation) over the training split in --data; one JSON line.
+fn run_epoch(a: &BenchArgs) -> Result<()> {
+    let data = a
+        .data
+        .clone()
+        .ok_or_else(|| anyhow!("bench --epoch needs --data DIR (render one with `lieposenet synth`)"))?;
+    let out = std::env::temp_dir().join(format!("lieposenet-bench-epoch-{}", std::process::id()));
+    let cfg = crate::train::TrainConfig {
+        data,
+        loss: "posenet".into(),
+        arch: a.arch.clone(),
+        hidden: a.hidden,
+        epochs: 1,
+        batch: a.batch,
+        size: a.resize,
+        out: out.clone(),
+        ..Default::default()
+    };
+    let mut tr = crate::train::Trainer::new(cfg, false)?;
+    let frames = tr.train.len();
+    let steps_total = tr.train.num_batches();
+    let limit = a.max_steps.unwrap_or(usize::MAX).min(steps_total);
+    let t0 = Instant::now();
+    let mut images = 0usize;
+    let mut it = tr.train.epoch(0);
+    for step in 0..limit {
+        let Some(b) = it.next() else { break };
+        let b = b?;
+        images += b.n;
+        tr.step(b, 1e-4, step as u64)?;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    drop(it);
+    let _ = std::fs::remove_dir_all(&out);
+    let img_s = images as f64 / secs;
+    let j = serde_json::json!({
+        "engine": "lieposenet", "frames": frames, "timed_images": images,
+        "batch": a.batch, "resize": a.resize, "threads": rayon::current_num_threads(),
+        "seconds": secs, "img_s": img_s,
+        "epoch_minutes": frames as f64 / img_s / 60.0,
+        "extrapolated": images < frames,
         "peak_rss_mb": peak_rss_mb(),
     });
     println!("{j}");

@@ -157,3 +157,13 @@ impl Pool2dGeom {
 /// `argmax` value for a window that lies wholly in the padding (possible only when the
 /// padding is at least the kernel size): the output is `-inf` and receives no gradient.
 pub const NO_ARGMAX: u32 = u32::MAX;
+
+/// Which algorithm the public convolution entry points use for a geometry (for benches and
+/// breakdowns).
+pub fn conv_algorithm(g: &Conv2dGeom) -> &'static str {
+    if g.kh == 1 && g.kw == 1 && g.sh == 1 && g.sw == 1 && g.ph == 0 && g.pw == 0 {
+        "gemm (pointwise)"
+    } else {
+        "im2col + gemm"
+    }
+}

@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Per-layer convolution times, lieposenet beside PyTorch, same machine, same run.
+#   bash benches/layers_vs_torch.sh [H W BATCH THREADS]   (default 128 171 32 2)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+H=${1:-128}; W=${2:-171}; B=${3:-32}; T=${4:-2}
+PY=$(bash benches/torch_venv.sh)
+cargo build --release -q
+lscpu | sed -n 's/^Model name: *//p'
+./target/release/lieposenet bench --layers --size "$H" "$W" --batch "$B" --threads "$T" --steps 5 > target/layers_ours.jsonl
+"$PY" benches/torch_layers.py target/layers_ours.jsonl --threads "$T"
