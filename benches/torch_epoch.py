@@ -1,0 +1,91 @@
+#!/usr/bin/env python3
+"""PyTorch counterpart of `lieposenet bench --epoch`: one real training epoch over the training
+split of a 7-Scenes-layout folder (PNG decode, Resize(256), ToTensor, Normalize in a DataLoader,
+then forward + loss + backward + Adam), ResNet34 + 2048 hidden + 28 outputs, no evaluation.
+Prints one JSON line.
+
+    .venv-torch/bin/python benches/torch_epoch.py --data runs/synth-epoch --batch 16 --threads 2
+"""
+import argparse
+import json
+import os
+import platform
+import resource
+import time
+
+import torch
+import torch.nn.functional as F
+import torchvision.transforms as T
+from PIL import Image
+
+from torch_step import PoseResNet
+
+
+class SevenScenes(torch.utils.data.Dataset):
+    def __init__(self, root, size):
+        scenes = [root] if os.path.isfile(os.path.join(root, "TrainSplit.txt")) else sorted(
+            os.path.join(root, d) for d in os.listdir(root)
+            if os.path.isfile(os.path.join(root, d, "TrainSplit.txt")))
+        self.frames = []
+        for s in scenes:
+            for line in open(os.path.join(s, "TrainSplit.txt")):
+                line = line.strip()
+                if not line:
+                    continue
+                seq = os.path.join(s, "seq-%02d" % int(line.lower().replace("sequence", "")))
+                for f in sorted(os.listdir(seq)):
+                    if f.endswith(".color.png"):
+                        self.frames.append(os.path.join(seq, f))
+        self.tf = T.Compose([T.Resize(size), T.ToTensor(),
+                             T.Normalize([0.485, 0.456, 0.406], [0.229, 0.224, 0.225])])
+
+    def __len__(self):
+        return len(self.frames)
+
+    def __getitem__(self, i):
+        p = self.frames[i]
+        img = self.tf(Image.open(p).convert("RGB"))
+        m = torch.tensor([[float(v) for v in l.split()] for l in open(p.replace(".color.png", ".pose.txt")) if l.strip()])
+        return img, m[:3, 3]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=1, help="DataLoader worker processes")
+    ap.add_argument("--resize", type=int, default=256)
+    ap.add_argument("--max-steps", type=int, default=None)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    ds = SevenScenes(a.data, a.resize)
+    dl = torch.utils.data.DataLoader(ds, batch_size=a.batch, shuffle=True, num_workers=a.workers)
+    model = PoseResNet("resnet34", 2048, 28)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=5e-4)
+    model.train()
+    images = 0
+    t0 = time.perf_counter()
+    for step, (x, t) in enumerate(dl):
+        if a.max_steps is not None and step >= a.max_steps:
+            break
+        opt.zero_grad(set_to_none=True)
+        out = model(x)
+        loss = F.mse_loss(out[:, :3], t)
+        loss.backward()
+        opt.step()
+        images += x.shape[0]
+    secs = time.perf_counter() - t0
+    img_s = images / secs
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"engine": "pytorch", "torch": torch.__version__, "frames": len(ds),
+                      "timed_images": images, "batch": a.batch, "resize": a.resize,
+                      "threads": a.threads, "workers": a.workers, "seconds": round(secs, 2),
+                      "img_s": round(img_s, 3), "epoch_minutes": round(len(ds) / img_s / 60, 2),
+                      "extrapolated": images < len(ds), "peak_rss_mb": round(rss, 1),
+                      "cpu": platform.machine()}))
+
+
+if __name__ == "__main__":
+    main()
