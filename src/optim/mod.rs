@@ -73,16 +73,27 @@ impl Adam {
         let step = (lr / bc1) as f32;
         let rbc2 = (1.0 / bc2.sqrt()) as f32;
         let (eps, wd) = (self.eps as f32, wd as f32);
-        for (((p, &g), m), v) in value
-            .iter_mut()
-            .zip(grad)
-            .zip(st.m.iter_mut())
-            .zip(st.v.iter_mut())
-        {
-            let g = g + wd * *p;
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= step * *m / (v.sqrt() * rbc2 + eps);
+        let upd = |value: &mut [f32], grad: &[f32], m: &mut [f32], v: &mut [f32]| {
+            for (((p, &g), m), v) in value.iter_mut().zip(grad).zip(m).zip(v) {
+                let g = g + wd * *p;
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *p -= step * *m / (v.sqrt() * rbc2 + eps);
+            }
+        };
+        // Elementwise, so splitting over threads changes no result; ResNet34's 21 M weights
+        // make this a measurable share of a step.
+        const CHUNK: usize = 1 << 15;
+        if value.len() >= 2 * CHUNK {
+            use rayon::prelude::*;
+            value
+                .par_chunks_mut(CHUNK)
+                .zip(grad.par_chunks(CHUNK))
+                .zip(st.m.par_chunks_mut(CHUNK))
+                .zip(st.v.par_chunks_mut(CHUNK))
+                .for_each(|(((p, g), m), v)| upd(p, g, m, v));
+        } else {
+            upd(value, grad, &mut st.m, &mut st.v);
         }
     }
 }
