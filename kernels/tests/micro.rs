@@ -48,3 +48,76 @@ proptest! {
         }
     }
 }
+
+/// The guarantee drivers build on: a product split into K-blocks (later blocks accumulating)
+/// and computed in edge tiles gives exactly the bits of one full pass, on every path.
+#[test]
+fn k_blocks_and_edge_tiles_are_bit_exact() {
+    let (m, n, k) = (37, 101, 300);
+    let val = |i: usize| (((i as u64 * 2654435761) % 2001) as f32 - 1000.0) / 1000.0;
+    let a: Vec<f32> = (0..m * k).map(val).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| val(i + 31)).collect();
+    for isa in available() {
+        let mk = Micro::for_isa(isa);
+        // A is read column-major here, through the strided packer.
+        let at: Vec<f32> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect();
+        let mut pa = vec![0.0; mk.packed_a_len(m, k)];
+        let mut pb = vec![0.0; mk.packed_b_len(k, n)];
+        mk.pack_a(m, k, &at, 1, m, &mut pa);
+        mk.pack_b(k, n, &b, n, 1, &mut pb);
+        let mut one = vec![f32::NAN; m * n];
+        mk.gemm_packed(m, n, k, &pa, &pb, &mut one, n, false);
+        // Three K-blocks of the same packed panels, addressed by offset as documented.
+        let mut split = vec![f32::NAN; m * n];
+        for (i, (k0, k1)) in [(0, 100), (100, 101), (101, 300)].into_iter().enumerate() {
+            let kc = k1 - k0;
+            let mut sa = vec![0.0; mk.packed_a_len(m, kc)];
+            let mut sb = vec![0.0; mk.packed_b_len(kc, n)];
+            for p in 0..m.div_ceil(mk.mr) {
+                sa[p * kc * mk.mr..][..kc * mk.mr]
+                    .copy_from_slice(&pa[p * k * mk.mr + k0 * mk.mr..][..kc * mk.mr]);
+            }
+            for p in 0..n.div_ceil(mk.nr) {
+                sb[p * kc * mk.nr..][..kc * mk.nr]
+                    .copy_from_slice(&pb[p * k * mk.nr + k0 * mk.nr..][..kc * mk.nr]);
+            }
+            mk.gemm_packed(m, n, kc, &sa, &sb, &mut split, n, i > 0);
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert!(
+            bits(&one) == bits(&split),
+            "{isa:?}: K-blocking changed bits"
+        );
+        let want = reference(m, n, k, &a, &b);
+        for (g, w) in one.iter().zip(&want) {
+            assert!(
+                (*g as f64 - w).abs() <= 1e-5 * k as f64,
+                "{isa:?}: {g} vs {w}"
+            );
+        }
+    }
+}
+
+/// This machine's SIMD paths are found (so the tests above really cover them).
+#[test]
+fn detects_simd_paths_where_present() {
+    use lieposenet_kernels::micro::Isa;
+    let avail = available();
+    assert_eq!(avail[0], Isa::Portable);
+    #[cfg(target_arch = "x86_64")]
+    {
+        assert_eq!(
+            avail.contains(&Isa::Avx2),
+            is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+        );
+        assert_eq!(
+            avail.contains(&Isa::Avx512),
+            is_x86_feature_detected!("avx512f")
+        );
+    }
+    for isa in avail {
+        let mk = Micro::for_isa(isa);
+        assert_eq!(mk.isa, isa);
+        assert!(mk.mr * mk.nr <= lieposenet_kernels::micro::MAX_TILE);
+    }
+}

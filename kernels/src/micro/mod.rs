@@ -14,6 +14,12 @@
 //! `LIEPOSENET_ISA=avx512|avx2|portable` (read once) forces a path at or below what the CPU has,
 //! so the tests can cover every path the machine runs; [`Micro::for_isa`] gives any path directly.
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+#[cfg(target_arch = "aarch64")]
+mod neon;
 mod portable;
 
 use std::sync::OnceLock;
@@ -51,9 +57,13 @@ impl Isa {
     pub fn supported(self) -> bool {
         match self {
             Isa::Portable => true,
-            Isa::Avx2 => false,
-            Isa::Avx512 => false,
-            Isa::Neon => false,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => std::arch::is_aarch64_feature_detected!("neon"),
+            _ => false,
         }
     }
 }
@@ -94,7 +104,9 @@ pub fn active() -> Isa {
 
 /// Tile kernel: `C[0..mr, 0..nr] (+)= A_panel · B_panel` over `kc` steps; C has row stride
 /// `rsc` and column stride 1; `accumulate` adds to C, otherwise C is overwritten (its old
-/// contents, NaN included, are ignored).
+/// contents, NaN included, are ignored). Accumulating kernels start their sums from C's
+/// values, so a product split into K-blocks gives exactly the bits of one pass, and full and
+/// edge tiles do the same arithmetic: results never depend on how a driver blocks or splits.
 pub(crate) type TileFn =
     unsafe fn(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool);
 
@@ -119,6 +131,13 @@ impl Micro {
         );
         match isa {
             Isa::Portable => &portable::MICRO,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => &avx2::MICRO,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => &avx512::MICRO,
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => &neon::MICRO,
+            #[allow(unreachable_patterns)]
             _ => unreachable!("unsupported ISA passed the support check"),
         }
     }
@@ -147,9 +166,11 @@ impl Micro {
     }
 
     /// Edge tile: only rows `0..m_eff` and columns `0..n_eff` of C are read or written.
+    /// Same bits as the matching part of a full tile.
     ///
     /// # Safety
     /// As [`Micro::tile`], with `c` valid for `m_eff` rows of `n_eff` floats.
+    #[allow(clippy::too_many_arguments)]
     pub unsafe fn tile_partial(
         &self,
         kc: usize,
@@ -165,13 +186,18 @@ impl Micro {
             return self.tile(kc, a, b, c, rsc, accumulate);
         }
         let mut buf = [0.0f32; MAX_TILE];
-        (self.tile)(kc, a, b, buf.as_mut_ptr(), self.nr, false);
-        for i in 0..m_eff {
-            let row = c.add(i * rsc);
-            for j in 0..n_eff {
-                let v = buf[i * self.nr + j];
-                *row.add(j) = if accumulate { *row.add(j) + v } else { v };
+        if accumulate {
+            for i in 0..m_eff {
+                std::ptr::copy_nonoverlapping(
+                    c.add(i * rsc),
+                    buf.as_mut_ptr().add(i * self.nr),
+                    n_eff,
+                );
             }
+        }
+        (self.tile)(kc, a, b, buf.as_mut_ptr(), self.nr, accumulate);
+        for i in 0..m_eff {
+            std::ptr::copy_nonoverlapping(buf.as_ptr().add(i * self.nr), c.add(i * rsc), n_eff);
         }
     }
 
@@ -199,6 +225,7 @@ impl Micro {
     }
 
     /// `C (m × n, row stride rsc) (+)= A · B` from packed operands, on the calling thread.
+    #[allow(clippy::too_many_arguments)]
     pub fn gemm_packed(
         &self,
         m: usize,

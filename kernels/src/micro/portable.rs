@@ -19,6 +19,12 @@ unsafe fn tile(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize,
     let a = std::slice::from_raw_parts(a, kc * MR);
     let b = std::slice::from_raw_parts(b, kc * NR);
     let mut acc = [[0.0f32; NR]; MR];
+    if accumulate {
+        // Sums start from C, as every kernel's do (see `TileFn`).
+        for (i, row) in acc.iter_mut().enumerate() {
+            row.copy_from_slice(std::slice::from_raw_parts(c.add(i * rsc), NR));
+        }
+    }
     for (ak, bk) in a.chunks_exact(MR).zip(b.chunks_exact(NR)) {
         for i in 0..MR {
             let ai = ak[i];
@@ -28,11 +34,6 @@ unsafe fn tile(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize,
         }
     }
     for (i, row) in acc.iter().enumerate() {
-        let cr = std::slice::from_raw_parts_mut(c.add(i * rsc), NR);
-        if accumulate {
-            cr.iter_mut().zip(row).for_each(|(c, v)| *c += v);
-        } else {
-            cr.copy_from_slice(row);
-        }
+        std::slice::from_raw_parts_mut(c.add(i * rsc), NR).copy_from_slice(row);
     }
 }

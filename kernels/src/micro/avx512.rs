@@ -1,0 +1,76 @@
+//! AVX-512F microkernel: `MR` rows of A broadcast against `NV` 16-float vectors of B, so a
+//! tile keeps `MR * NV` accumulators in zmm registers (of 32). 8×48 was the fastest shape
+//! measured on an Ice Lake Xeon (see `kernels/benches/gemm.rs`), and 8 divides every ResNet
+//! channel count, the M dimension of the convolution GEMMs.
+
+use super::{Isa, Micro};
+use core::arch::x86_64::*;
+
+const MR: usize = 8;
+const NV: usize = 3;
+const NR: usize = NV * 16;
+
+pub(super) static MICRO: Micro = Micro {
+    isa: Isa::Avx512,
+    mr: MR,
+    nr: NR,
+    tile,
+};
+
+/// # Safety
+/// See [`super::TileFn`]; the CPU must support AVX-512F (checked by [`Isa::supported`]
+/// before [`Micro::for_isa`] hands this kernel out).
+unsafe fn tile(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool) {
+    // SAFETY: forwarded contract; AVX-512F is present (see above).
+    unsafe { kernel::<MR, NV>(kc, a, b, c, rsc, accumulate) }
+}
+
+/// `C[MR × 16 NV] (+)= A_panel · B_panel`. With `accumulate` the accumulators start from C,
+/// so splitting K into blocks gives the same bits as one pass.
+///
+/// # Safety
+/// AVX-512F must be available; `a` holds `kc * MR` floats, `b` `kc * 16 NV`, and `c` is
+/// valid for `MR` rows of `16 NV` floats at row stride `rsc`.
+#[target_feature(enable = "avx512f")]
+unsafe fn kernel<const M: usize, const V: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+) {
+    let nr = V * 16;
+    let mut acc = [[_mm512_setzero_ps(); V]; M];
+    // SAFETY (whole body): every pointer offset stays inside the extents the caller
+    // guarantees: rows i < M of C at stride rsc, columns < 16 V; steps p < kc of both panels.
+    unsafe {
+        if accumulate {
+            for (i, row) in acc.iter_mut().enumerate() {
+                for (v, r) in row.iter_mut().enumerate() {
+                    *r = _mm512_loadu_ps(c.add(i * rsc + v * 16));
+                }
+            }
+        }
+        let (mut pa, mut pb) = (a, b);
+        for _ in 0..kc {
+            let mut bv = [_mm512_setzero_ps(); V];
+            for (v, r) in bv.iter_mut().enumerate() {
+                *r = _mm512_loadu_ps(pb.add(v * 16));
+            }
+            for (i, row) in acc.iter_mut().enumerate() {
+                let ai = _mm512_set1_ps(*pa.add(i));
+                for (r, bb) in row.iter_mut().zip(&bv) {
+                    *r = _mm512_fmadd_ps(ai, *bb, *r);
+                }
+            }
+            pa = pa.add(M);
+            pb = pb.add(nr);
+        }
+        for (i, row) in acc.iter().enumerate() {
+            for (v, r) in row.iter().enumerate() {
+                _mm512_storeu_ps(c.add(i * rsc + v * 16), *r);
+            }
+        }
+    }
+}
