@@ -5,12 +5,13 @@
 //! (so a negative stride is only usable along an extent of 1). `C`'s strides must not make two
 //! of its elements alias.
 //!
-//! This module is the only one that calls the matrix-multiply engine (`matrixmultiply`,
-//! built without its own threading: all parallelism in this crate is rayon's, so nested
-//! kernels never oversubscribe the cores). [`sgemm`] splits large products over rayon
-//! tasks along `C`'s outer dimension; [`sgemm_serial`] never does. Both give bit-identical
-//! results: a split only changes which task computes an element, never the order of its sum.
+//! The engine is our own blocked driver over the active microkernel ([`crate::micro`]); it
+//! never threads by itself: all parallelism in this crate is rayon's, so nested kernels never
+//! oversubscribe the cores. [`sgemm`] splits large products over rayon tasks along `C`'s outer
+//! dimension; [`sgemm_serial`] never does. Both give bit-identical results: a split only
+//! changes which task computes an element, never the order of its sum (K is never split).
 
+use crate::micro::{pack_panels_raw, Micro};
 use rayon::prelude::*;
 
 /// Products below this many flops run on the calling thread: task overhead would dominate.
@@ -258,5 +259,163 @@ pub(crate) unsafe fn sgemm_raw(
     if m == 0 || n == 0 {
         return;
     }
-    matrixmultiply::sgemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc);
+    if csc != 1 && n > 1 {
+        if rsc == 1 || m == 1 {
+            // Column-major C: compute Cᵀ = Bᵀ Aᵀ, whose rows are C's columns.
+            return sgemm_raw(n, k, m, alpha, b, csb, rsb, a, csa, rsa, beta, c, csc, rsc);
+        }
+        // Both strides non-unit (rare): through a contiguous copy of C.
+        let mut tmp = vec![0.0f32; m * n];
+        let at = |i: usize, j: usize| c.offset(i as isize * rsc + j as isize * csc);
+        if beta != 0.0 {
+            for i in 0..m {
+                for j in 0..n {
+                    tmp[i * n + j] = *at(i, j);
+                }
+            }
+        }
+        sgemm_raw(
+            m,
+            k,
+            n,
+            alpha,
+            a,
+            rsa,
+            csa,
+            b,
+            rsb,
+            csb,
+            beta,
+            tmp.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+        for i in 0..m {
+            for j in 0..n {
+                *at(i, j) = tmp[i * n + j];
+            }
+        }
+        return;
+    }
+    // C is row-major with row stride rsc (non-negative when m > 1: checked by the callers).
+    let rsc = if m > 1 { rsc as usize } else { 0 };
+    let row = |i: usize| std::slice::from_raw_parts_mut(c.add(i * rsc), n);
+    let accumulate = if beta == 0.0 {
+        false
+    } else {
+        if beta != 1.0 {
+            (0..m).for_each(|i| row(i).iter_mut().for_each(|v| *v *= beta));
+        }
+        true
+    };
+    if k == 0 || alpha == 0.0 {
+        if !accumulate {
+            (0..m).for_each(|i| row(i).fill(0.0));
+        }
+        return;
+    }
+    blocked(
+        Micro::active(),
+        m,
+        k,
+        n,
+        alpha,
+        a,
+        rsa,
+        csa,
+        b,
+        rsb,
+        csb,
+        c,
+        rsc,
+        accumulate,
+    );
+}
+
+/// Rows of A packed per block: the `mc × kc` A block stays in L2 while B's panels pass.
+const MC: usize = 192;
+/// Columns of B packed per block (`kc × nc` floats: about 2 MiB, shared cache).
+const NC: usize = 2688;
+
+thread_local! {
+    /// Packing buffers, kept per thread so small products allocate nothing.
+    static SCRATCH: std::cell::Cell<(Vec<f32>, Vec<f32>)> = const { std::cell::Cell::new((Vec::new(), Vec::new())) };
+}
+
+/// BLIS-style driver: `C (m × n, row stride rsc, unit column stride) (+)= alpha A B`.
+/// Loops: columns of C in NC blocks, K in `kc` blocks (B block packed), rows in MC blocks
+/// (A block packed, scaled by alpha), then microkernel tiles. Every element's sum runs over K
+/// in order from C's value (or zero), so results do not depend on the blocking.
+///
+/// # Safety
+/// As [`sgemm_raw`], with C row-major as described.
+#[allow(clippy::too_many_arguments)]
+unsafe fn blocked(
+    mk: &Micro,
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    csb: isize,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+) {
+    let kc = mk.kc();
+    let mc = MC.div_ceil(mk.mr) * mk.mr;
+    let nc = NC.div_ceil(mk.nr) * mk.nr;
+    let (mut pa, mut pb) = SCRATCH.take();
+    let la = mk.packed_a_len(m.min(mc), k.min(kc));
+    let lb = mk.packed_b_len(k.min(kc), n.min(nc));
+    if pa.len() < la {
+        pa.resize(la, 0.0);
+    }
+    if pb.len() < lb {
+        pb.resize(lb, 0.0);
+    }
+    for j0 in (0..n).step_by(nc) {
+        let nb = nc.min(n - j0);
+        for k0 in (0..k).step_by(kc) {
+            let kb = kc.min(k - k0);
+            pack_panels_raw(
+                mk.nr,
+                nb,
+                kb,
+                b.offset(k0 as isize * rsb + j0 as isize * csb),
+                csb,
+                rsb,
+                1.0,
+                pb.as_mut_ptr(),
+            );
+            for i0 in (0..m).step_by(mc) {
+                let mb = mc.min(m - i0);
+                pack_panels_raw(
+                    mk.mr,
+                    mb,
+                    kb,
+                    a.offset(i0 as isize * rsa + k0 as isize * csa),
+                    rsa,
+                    csa,
+                    alpha,
+                    pa.as_mut_ptr(),
+                );
+                mk.gemm_packed_raw(
+                    mb,
+                    nb,
+                    kb,
+                    pa.as_ptr(),
+                    pb.as_ptr(),
+                    c.add(i0 * rsc + j0),
+                    rsc,
+                    accumulate || k0 > 0,
+                );
+            }
+        }
+    }
+    SCRATCH.set((pa, pb));
 }

@@ -5,8 +5,10 @@
 //! with the same signature, which the tests use as the oracle.
 //!
 //! Structure, so that later per-ISA work has a clear home:
-//! - [`gemm`] is the only place that calls a matrix-multiply engine (today `matrixmultiply`,
-//!   single-threaded; parallelism is ours, through rayon, everywhere in this crate).
+//! - [`micro`] holds the per-ISA register-blocked microkernels (AVX-512F, AVX2 + FMA, NEON,
+//!   portable), picked once at run time, and the packed-panel layout they read.
+//! - [`gemm`] is the strided sgemm: our own BLIS-style blocked driver over the active
+//!   microkernel (single-threaded inside; parallelism is ours, through rayon, everywhere).
 //! - [`conv`] is a generic blocked driver: a tiling plan, packing (im2col / col2im) and
 //!   GEMM calls. Packing routines live in `conv::im2col` and are the place for SIMD later.
 //! - [`pool`] holds max pooling and global average pooling.

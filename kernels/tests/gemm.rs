@@ -182,3 +182,34 @@ fn broadcast_input() {
     sgemm(4, 3, 2, 1.0, &a, 0, 1, &b, 2, 1, 0.0, &mut c, 2, 1);
     assert_eq!(c, [4.0, 5.0, 4.0, 5.0, 4.0, 5.0, 4.0, 5.0]);
 }
+
+/// Shapes that cross the driver's K, row and column blocks (and edge tiles in each), with a
+/// transposed A, on the active microkernel path (set `LIEPOSENET_ISA` to cover the others).
+#[test]
+fn blocked_shapes_match_triple_loop() {
+    let mut r = Rng::new(11);
+    for (m, k, n, beta) in [
+        (203, 389, 70, 0.0f32),
+        (9, 200, 2700, 1.0),
+        (50, 1030, 33, -0.5),
+    ] {
+        let a = r.vec(m * k);
+        let b = r.vec(k * n);
+        let c0 = r.vec(m * n);
+        // A column-major (rsa = 1), B and C row-major.
+        let mut want = c0.clone();
+        naive::sgemm(
+            m, k, n, 0.75, &a, 1, m as isize, &b, n as isize, 1, beta, &mut want, n as isize, 1,
+        );
+        let mut got = if beta == 0.0 {
+            vec![f32::NAN; m * n]
+        } else {
+            c0.clone()
+        };
+        sgemm(
+            m, k, n, 0.75, &a, 1, m as isize, &b, n as isize, 1, beta, &mut got, n as isize, 1,
+        );
+        let mag = vec![0.75 * k as f32 + beta.abs(); m * n];
+        assert_close(&format!("{m}x{k}x{n}"), &got, &want, &mag, k + 1);
+    }
+}

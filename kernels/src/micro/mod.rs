@@ -224,7 +224,14 @@ impl Micro {
         pack_panels(self.nr, n, k, b, csb, rsb, out)
     }
 
+    /// K-block length for drivers: one `kc × nr` B micro-panel stays in L1 (≈ 36 KiB) while
+    /// the tiles of a column of A panels stream past it.
+    pub fn kc(&self) -> usize {
+        (9216 / self.nr).clamp(64, 1024)
+    }
+
     /// `C (m × n, row stride rsc) (+)= A · B` from packed operands, on the calling thread.
+    /// K is blocked internally (bit-exact, see [`TileFn`]).
     #[allow(clippy::too_many_arguments)]
     pub fn gemm_packed(
         &self,
@@ -252,32 +259,71 @@ impl Micro {
             c.len() >= (m - 1) * rsc + n && rsc >= n,
             "gemm_packed: C too short"
         );
+        // SAFETY: lengths checked above; `c` is borrowed mutably, so nothing else sees it.
+        unsafe {
+            self.gemm_packed_raw(
+                m,
+                n,
+                k,
+                pa.as_ptr(),
+                pb.as_ptr(),
+                c.as_mut_ptr(),
+                rsc,
+                accumulate,
+            )
+        }
+    }
+
+    /// [`Micro::gemm_packed`] on raw pointers, for drivers whose tasks write disjoint strided
+    /// blocks of one output.
+    ///
+    /// # Safety
+    /// `pa` must hold `packed_a_len(m, k)` floats, `pb` `packed_b_len(k, n)`; `c` must be valid
+    /// for reads and writes of `m` rows of `n` floats at row stride `rsc`, touched by no one
+    /// else during the call and overlapping neither panel.
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn gemm_packed_raw(
+        &self,
+        m: usize,
+        n: usize,
+        k: usize,
+        pa: *const f32,
+        pb: *const f32,
+        c: *mut f32,
+        rsc: usize,
+        accumulate: bool,
+    ) {
+        if m == 0 || n == 0 {
+            return;
+        }
         if k == 0 {
             if !accumulate {
                 for i in 0..m {
-                    c[i * rsc..i * rsc + n].fill(0.0);
+                    std::ptr::write_bytes(c.add(i * rsc), 0, n);
                 }
             }
             return;
         }
-        for jp in 0..n.div_ceil(self.nr) {
-            let j0 = jp * self.nr;
-            let nn = self.nr.min(n - j0);
-            for ip in 0..m.div_ceil(self.mr) {
-                let i0 = ip * self.mr;
-                let mm = self.mr.min(m - i0);
-                // SAFETY: panel offsets are inside pa/pb (lengths checked above); the C tile
-                // rows i0..i0+mm, columns j0..j0+nn lie inside c (checked above).
-                unsafe {
+        let kc = self.kc();
+        let (mp, np) = (m.div_ceil(self.mr), n.div_ceil(self.nr));
+        for k0 in (0..k).step_by(kc) {
+            let kb = kc.min(k - k0);
+            for jp in 0..np {
+                let j0 = jp * self.nr;
+                let nn = self.nr.min(n - j0);
+                let b = pb.add(jp * k * self.nr + k0 * self.nr);
+                for ip in 0..mp {
+                    let i0 = ip * self.mr;
+                    let mm = self.mr.min(m - i0);
                     self.tile_partial(
-                        k,
-                        pa.as_ptr().add(ip * k * self.mr),
-                        pb.as_ptr().add(jp * k * self.nr),
-                        c.as_mut_ptr().add(i0 * rsc + j0),
+                        kb,
+                        pa.add(ip * k * self.mr + k0 * self.mr),
+                        b,
+                        c.add(i0 * rsc + j0),
                         rsc,
                         mm,
                         nn,
-                        accumulate,
+                        accumulate || k0 > 0,
                     );
                 }
             }
@@ -298,23 +344,79 @@ fn pack_panels(
 ) {
     let panels = rows.div_ceil(w);
     assert!(out.len() >= panels * k * w, "pack: output too short");
-    if rows > 0 && k > 0 {
-        assert!(
-            src.len() > (rows - 1) * rs + (k - 1) * cs,
-            "pack: source too short"
-        );
+    if rows == 0 || k == 0 {
+        return;
     }
-    for q in 0..panels {
-        let dst = &mut out[q * k * w..(q + 1) * k * w];
+    assert!(
+        src.len() > (rows - 1) * rs + (k - 1) * cs,
+        "pack: source too short"
+    );
+    // SAFETY: every source offset r * rs + p * cs (r < rows, p < k) is inside `src`
+    // (checked above) and the output holds `panels * k * w` floats.
+    unsafe {
+        pack_panels_raw(
+            w,
+            rows,
+            k,
+            src.as_ptr(),
+            rs as isize,
+            cs as isize,
+            1.0,
+            out.as_mut_ptr(),
+        )
+    }
+}
+
+/// Raw packer behind [`Micro::pack_a`] / [`Micro::pack_b`] and the GEMM driver, scaling by
+/// `alpha` on the way. Fast paths for lanes contiguous in memory (a step is one copy) and for
+/// steps contiguous (a lane is one sequential read).
+///
+/// # Safety
+/// `src + r * rs + p * cs` must be readable for `r < rows`, `p < k`; `out` must be writable for
+/// `rows.div_ceil(w) * k * w` floats and not overlap the source.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn pack_panels_raw(
+    w: usize,
+    rows: usize,
+    k: usize,
+    src: *const f32,
+    rs: isize,
+    cs: isize,
+    alpha: f32,
+    out: *mut f32,
+) {
+    for q in 0..rows.div_ceil(w) {
+        let dst = out.add(q * k * w);
         let lanes = w.min(rows - q * w);
-        for p in 0..k {
-            let d = &mut dst[p * w..(p + 1) * w];
-            for (l, v) in d.iter_mut().enumerate() {
-                *v = if l < lanes {
-                    src[(q * w + l) * rs + p * cs]
-                } else {
-                    0.0
-                };
+        let base = src.offset((q * w) as isize * rs);
+        if lanes < w {
+            for p in 0..k {
+                std::ptr::write_bytes(dst.add(p * w + lanes), 0, w - lanes);
+            }
+        }
+        if rs == 1 && alpha == 1.0 {
+            for p in 0..k {
+                std::ptr::copy_nonoverlapping(base.offset(p as isize * cs), dst.add(p * w), lanes);
+            }
+        } else if rs == 1 {
+            for p in 0..k {
+                let s = base.offset(p as isize * cs);
+                for l in 0..lanes {
+                    *dst.add(p * w + l) = alpha * *s.add(l);
+                }
+            }
+        } else if cs == 1 {
+            for l in 0..lanes {
+                let s = base.offset(l as isize * rs);
+                for p in 0..k {
+                    *dst.add(p * w + l) = alpha * *s.add(p);
+                }
+            }
+        } else {
+            for p in 0..k {
+                for l in 0..lanes {
+                    *dst.add(p * w + l) = alpha * *base.offset(l as isize * rs + p as isize * cs);
+                }
             }
         }
     }
