@@ -34,7 +34,8 @@ fn geom(
     }
 }
 
-/// Tilings that force many tiles, uneven row blocks and one image group per image...
+/// Splits that force one-column blocks, one image per task, many dW blocks and one-pixel
+/// K chunks...
 fn tiny_many_groups() -> Tuning {
     Tuning {
         col_budget: 1,
@@ -43,20 +44,20 @@ fn tiny_many_groups() -> Tuning {
         kb_min: 1,
         kb_max_blocks: 5,
         bw_target_tasks: 64,
-        bw_partial_budget: usize::MAX,
+        bw_chunk: 1,
     }
 }
 
-/// ... and mid-sized tiles with a single row block and a single image group.
+/// ... and odd-sized blocks spanning images, a single dW block and uneven K chunks.
 fn tiny_one_group() -> Tuning {
     Tuning {
         col_budget: 40,
-        min_tile_pixels: 3,
+        min_tile_pixels: 7,
         min_tasks: 1,
         kb_min: 1000,
         kb_max_blocks: 1,
         bw_target_tasks: 1,
-        bw_partial_budget: 0,
+        bw_chunk: 5,
     }
 }
 
