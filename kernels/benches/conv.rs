@@ -1,7 +1,9 @@
 //! Conv kernel throughput on every distinct ResNet34 conv shape at a 128×171 input, and
 //! sgemm 1024³ as the machine's ceiling. Run:
 //!     cargo bench -p lieposenet-kernels --bench conv
-//! Env: BENCH_BATCH (default 8), BENCH_SECS per kernel (default 0.3), RAYON_NUM_THREADS.
+//! Env: BENCH_BATCH (default 32), BENCH_SECS per kernel (default 0.3), RAYON_NUM_THREADS,
+//! LIEPOSENET_ISA. Times are the best call of each kernel (the least disturbed one on a
+//! shared machine); compare engines only side by side in one run of one script.
 //! Its PyTorch counterpart is benches/torch_conv.py at the repo root (same shapes, order).
 
 use lieposenet_kernels::gemm::{sgemm, sgemm_serial};
@@ -57,7 +59,7 @@ const SHAPES: [Shape; 11] = [
     sh("l4 3x3/1 512", 512, (4, 6), 512, (3, 1, 1)),
 ];
 
-/// Median seconds per call of `f`, after one warm-up, over at least 3 calls and `secs`.
+/// Best seconds per call of `f`, after one warm-up, over at least 3 calls and `secs`.
 fn time(secs: f64, mut f: impl FnMut()) -> f64 {
     f();
     let mut v = Vec::new();
@@ -67,8 +69,7 @@ fn time(secs: f64, mut f: impl FnMut()) -> f64 {
         f();
         v.push(t.elapsed().as_secs_f64());
     }
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
+    v.iter().cloned().fold(f64::MAX, f64::min)
 }
 
 fn fill(len: usize, seed: u32) -> Vec<f32> {
@@ -91,7 +92,7 @@ fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
 }
 
 fn main() {
-    let batch: usize = env("BENCH_BATCH", 8);
+    let batch: usize = env("BENCH_BATCH", 32);
     let secs: f64 = env("BENCH_SECS", 0.3);
     println!(
         "rayon threads: {}, batch {batch}, input 128x171",

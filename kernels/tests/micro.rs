@@ -121,3 +121,37 @@ fn detects_simd_paths_where_present() {
         assert!(mk.mr * mk.nr <= lieposenet_kernels::micro::MAX_TILE);
     }
 }
+
+/// The transposing packer equals the plain double loop on every path, edges included.
+#[test]
+fn pack_t_matches_loop() {
+    for isa in available() {
+        let mk = Micro::for_isa(isa);
+        for (rows, cols, w, ss) in [
+            (8, 8, 8, 8),
+            (5, 3, 6, 7),
+            (19, 37, 48, 40),
+            (16, 9, 16, 9),
+            (0, 4, 8, 1),
+        ] {
+            let src: Vec<f32> = (0..rows * ss + cols).map(|i| i as f32 + 0.5).collect();
+            let mut dst = vec![f32::NAN; cols * w + 3];
+            // SAFETY: src holds rows * ss + cols floats; dst holds cols * w (+3 guard).
+            unsafe { mk.pack_t(src.as_ptr(), ss, rows, cols, dst.as_mut_ptr(), w) };
+            for p in 0..cols {
+                for l in 0..w {
+                    let want = if l < rows { src[l * ss + p] } else { 0.0 };
+                    assert_eq!(
+                        dst[p * w + l],
+                        want,
+                        "{isa:?} {rows}x{cols} w{w} at ({p},{l})"
+                    );
+                }
+            }
+            assert!(
+                dst[cols * w..].iter().all(|v| v.is_nan()),
+                "{isa:?}: wrote past the end"
+            );
+        }
+    }
+}

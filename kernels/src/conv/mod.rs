@@ -52,10 +52,10 @@ impl Default for Tuning {
         Tuning {
             col_budget: 1 << 18, // 1 MiB: a packed B block stays in a core's L2
             min_tile_pixels: 96,
-            min_tasks: 8,
+            min_tasks: 4,
             kb_min: 96,
             kb_max_blocks: 6,
-            bw_target_tasks: 8,
+            bw_target_tasks: 4,
             bw_chunk: 384,
         }
     }
@@ -257,8 +257,8 @@ pub fn conv2d_backward_weight_tuned(
     let chunk = t.bw_chunk.max(1);
     let dwp = SendPtr(dw.as_mut_ptr());
     (0..nkb * ncb).into_par_iter().for_each_init(
-        || (Vec::new(), Vec::new(), Vec::new()),
-        |(pa, pb, segs): &mut (Vec<f32>, Vec<f32>, _), task| {
+        || (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+        |(pa, pb, segs, rows): &mut (Vec<f32>, Vec<f32>, _, Vec<f32>), task| {
             let (k0, c0) = ((task / ncb) * kb, (task % ncb) * cb);
             let (k1, c1) = ((k0 + kb).min(kk), (c0 + cb).min(g.c_out));
             for j0 in (0..nt).step_by(chunk) {
@@ -266,8 +266,8 @@ pub fn conv2d_backward_weight_tuned(
                 let cols = j1 - j0;
                 pa.resize(mk.packed_a_len(c1 - c0, cols), 0.0);
                 pb.resize(mk.packed_b_len(cols, k1 - k0), 0.0);
-                pack_channels_t(mk.mr, g.c_out, p, dy, (c0, c1), (j0, j1), pa);
-                pack_cols_t(g, mk.nr, x, (k0, k1), (j0, j1), segs, pb);
+                pack_channels_t(mk, g.c_out, p, dy, (c0, c1), (j0, j1), pa);
+                pack_cols_t(g, mk, x, (k0, k1), (j0, j1), segs, rows, pb);
                 // SAFETY: the packed operands have the lengths resized above; C is rows
                 // c0..c1, columns k0..k1 of dw (row stride kk): inside dw and owned by this
                 // task alone. Later chunks add to the earlier ones in a fixed order.

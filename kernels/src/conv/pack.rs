@@ -6,6 +6,7 @@
 //! matrix: `r = (ci * kh + ky) * kw + kx`, the weight's inner order. A range of columns is
 //! walked as [`Seg`]ments, runs of pixels of one image row.
 
+use crate::micro::Micro;
 use crate::Conv2dGeom;
 
 /// Pixels `ox0..ox0 + len` of row `oy` of image `img`, at columns `col..col + len`.
@@ -156,50 +157,43 @@ pub(crate) fn pack_cols(
 }
 
 /// B panels (`nr` column-matrix rows wide, one step per pixel) of rows `k0..k1` over columns
-/// `j0..j1`: the transposed column matrix, the backward-weight GEMM's B operand.
+/// `j0..j1`: the transposed column matrix, the backward-weight GEMM's B operand. Each panel's
+/// rows are gathered by contiguous copies into `rows`, then transposed in registers.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn pack_cols_t(
     g: &Conv2dGeom,
-    nr: usize,
+    mk: &Micro,
     x: &[f32],
     (k0, k1): (usize, usize),
     (j0, j1): (usize, usize),
     segs: &mut Vec<Seg>,
+    rows: &mut Vec<f32>,
     out: &mut [f32],
 ) {
-    let kc = j1 - j0;
+    let (nr, kc) = (mk.nr, j1 - j0);
     let vox = valid_ox_all(g);
     segments(g, j0, j1, segs);
+    rows.resize(nr * kc, 0.0);
     for (q, r0) in (k0..k1).step_by(nr).enumerate() {
         let r1 = (r0 + nr).min(k1);
         let dst = &mut out[q * kc * nr..][..kc * nr];
         for r in r0..r1 {
             let (ci, ky, kx) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
-            let d = &mut dst[r - r0..];
+            let d = &mut rows[(r - r0) * kc..][..kc];
             for s in segs.iter() {
-                gather_row(
-                    g,
-                    x,
-                    s,
-                    ci,
-                    ky,
-                    kx,
-                    vox[kx],
-                    &mut d[(s.col - j0) * nr..],
-                    nr,
-                );
+                gather_row(g, x, s, ci, ky, kx, vox[kx], &mut d[s.col - j0..], 1);
             }
         }
-        for p in 0..kc {
-            dst[p * nr + (r1 - r0)..(p + 1) * nr].fill(0.0);
-        }
+        // SAFETY: `rows` holds (r1 - r0) rows of kc floats (stride kc); dst holds kc * nr.
+        unsafe { mk.pack_t(rows.as_ptr(), kc, r1 - r0, kc, dst.as_mut_ptr(), nr) };
     }
 }
 
-/// Panels of `w` lanes over channels `c0..c1` of a `[n, c, P]` buffer `v` (dy), one step per
-/// column `j0..j1`: the backward-weight GEMM's A operand (lane = channel).
-#[allow(clippy::too_many_arguments)]
+/// Panels of `mr` lanes over channels `c0..c1` of a `[n, c, P]` buffer `v` (dy), one step per
+/// column `j0..j1`: the backward-weight GEMM's A operand (lane = channel), transposed in
+/// registers straight from `v`'s rows.
 pub(crate) fn pack_channels_t(
-    w: usize,
+    mk: &Micro,
     c: usize,
     p: usize,
     v: &[f32],
@@ -207,21 +201,16 @@ pub(crate) fn pack_channels_t(
     (j0, j1): (usize, usize),
     out: &mut [f32],
 ) {
-    let kc = j1 - j0;
+    let (w, kc) = (mk.mr, j1 - j0);
     for (q, r0) in (c0..c1).step_by(w).enumerate() {
         let r1 = (r0 + w).min(c1);
         let dst = &mut out[q * kc * w..][..kc * w];
         for (img, q0, len, col) in image_runs(p, j0, j1) {
-            let base = col - j0;
-            for ch in r0..r1 {
-                let src = &v[(img * c + ch) * p + q0..][..len];
-                for (t, s) in src.iter().enumerate() {
-                    dst[(base + t) * w + ch - r0] = *s;
-                }
-            }
-            for t in 0..len {
-                dst[(base + t) * w + (r1 - r0)..(base + t + 1) * w].fill(0.0);
-            }
+            let src = &v[(img * c + r0) * p + q0..][..(r1 - r0 - 1) * p + len];
+            let d = &mut dst[(col - j0) * w..][..len * w];
+            // SAFETY: src covers rows r0..r1 of image `img` (stride p), len pixels each;
+            // d holds len steps of w lanes.
+            unsafe { mk.pack_t(src.as_ptr(), p, r1 - r0, len, d.as_mut_ptr(), w) };
         }
     }
 }

@@ -14,6 +14,7 @@ pub(super) static MICRO: Micro = Micro {
     mr: MR,
     nr: NR,
     tile,
+    pack_t,
 };
 
 /// # Safety
@@ -69,6 +70,95 @@ unsafe fn kernel<const M: usize, const V: usize>(
             for (v, r) in row.iter().enumerate() {
                 _mm256_storeu_ps(c.add(i * rsc + v * 8), *r);
             }
+        }
+    }
+}
+
+/// [`super::PackTFn`] in 8×8 blocks transposed in registers, scalar at the edges.
+///
+/// # Safety
+/// As [`Micro::pack_t`]; the CPU must support AVX (implied by the AVX2 and AVX-512 paths
+/// that use it, checked by [`Isa::supported`]).
+pub(super) unsafe fn pack_t(
+    src: *const f32,
+    ss: usize,
+    rows: usize,
+    cols: usize,
+    dst: *mut f32,
+    w: usize,
+) {
+    // SAFETY: forwarded contract; AVX is present (see above).
+    unsafe { pack_t_avx(src, ss, rows, cols, dst, w) }
+}
+
+#[target_feature(enable = "avx")]
+unsafe fn pack_t_avx(
+    src: *const f32,
+    ss: usize,
+    rows: usize,
+    cols: usize,
+    dst: *mut f32,
+    w: usize,
+) {
+    let (r8, c8) = (rows / 8 * 8, cols / 8 * 8);
+    // SAFETY (whole body): reads at l * ss + p with l < rows, p < cols and writes at
+    // p * w + l with p < cols, l < w, all inside the caller's extents.
+    unsafe {
+        for l0 in (0..r8).step_by(8) {
+            for p0 in (0..c8).step_by(8) {
+                let s = src.add(l0 * ss + p0);
+                let r: [__m256; 8] = [
+                    _mm256_loadu_ps(s),
+                    _mm256_loadu_ps(s.add(ss)),
+                    _mm256_loadu_ps(s.add(2 * ss)),
+                    _mm256_loadu_ps(s.add(3 * ss)),
+                    _mm256_loadu_ps(s.add(4 * ss)),
+                    _mm256_loadu_ps(s.add(5 * ss)),
+                    _mm256_loadu_ps(s.add(6 * ss)),
+                    _mm256_loadu_ps(s.add(7 * ss)),
+                ];
+                // Interleave pairs of rows, then pairs of pairs, then swap 128-bit halves:
+                // output j holds column j of the 8 rows.
+                let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+                let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+                let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+                let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+                let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+                let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+                let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+                let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+                let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+                let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+                let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+                let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+                let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+                let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+                let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+                let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+                let d = dst.add(p0 * w + l0);
+                _mm256_storeu_ps(d, _mm256_permute2f128_ps::<0x20>(u0, u4));
+                _mm256_storeu_ps(d.add(w), _mm256_permute2f128_ps::<0x20>(u1, u5));
+                _mm256_storeu_ps(d.add(2 * w), _mm256_permute2f128_ps::<0x20>(u2, u6));
+                _mm256_storeu_ps(d.add(3 * w), _mm256_permute2f128_ps::<0x20>(u3, u7));
+                _mm256_storeu_ps(d.add(4 * w), _mm256_permute2f128_ps::<0x31>(u0, u4));
+                _mm256_storeu_ps(d.add(5 * w), _mm256_permute2f128_ps::<0x31>(u1, u5));
+                _mm256_storeu_ps(d.add(6 * w), _mm256_permute2f128_ps::<0x31>(u2, u6));
+                _mm256_storeu_ps(d.add(7 * w), _mm256_permute2f128_ps::<0x31>(u3, u7));
+            }
+            // Columns past the last full block of this band of 8 rows.
+            for p in c8..cols {
+                for l in l0..l0 + 8 {
+                    *dst.add(p * w + l) = *src.add(l * ss + p);
+                }
+            }
+        }
+        // Rows past the last full band, and the zero lanes.
+        for p in 0..cols {
+            let d = dst.add(p * w);
+            for l in r8..rows {
+                *d.add(l) = *src.add(l * ss + p);
+            }
+            std::ptr::write_bytes(d.add(rows), 0, w - rows);
         }
     }
 }

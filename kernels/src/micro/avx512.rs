@@ -15,6 +15,8 @@ pub(super) static MICRO: Micro = Micro {
     mr: MR,
     nr: NR,
     tile,
+    // AVX-512F implies AVX2 on every CPU that has it; the 8×8 ymm transpose is enough here.
+    pack_t: super::avx2::pack_t,
 };
 
 /// # Safety

@@ -110,6 +110,11 @@ pub fn active() -> Isa {
 pub(crate) type TileFn =
     unsafe fn(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool);
 
+/// Transposing packer: `dst[p * w + l] = src[l * ss + p]` for `p < cols`, `l < rows`, and zero
+/// for lanes `rows <= l < w`: rows of a matrix (pixels contiguous) become panel steps.
+pub(crate) type PackTFn =
+    unsafe fn(src: *const f32, ss: usize, rows: usize, cols: usize, dst: *mut f32, w: usize);
+
 /// Largest `mr * nr` of any kernel: the partial-tile buffer size.
 pub const MAX_TILE: usize = 32 * 64;
 
@@ -119,6 +124,7 @@ pub struct Micro {
     pub mr: usize,
     pub nr: usize,
     tile: TileFn,
+    pack_t: PackTFn,
 }
 
 impl Micro {
@@ -199,6 +205,25 @@ impl Micro {
         for i in 0..m_eff {
             std::ptr::copy_nonoverlapping(buf.as_ptr().add(i * self.nr), c.add(i * rsc), n_eff);
         }
+    }
+
+    /// Transposing pack: `dst[p * w + l] = src[l * ss + p]` (`p < cols`, `l < rows`), zero
+    /// for lanes `rows..w`.
+    ///
+    /// # Safety
+    /// `src` must be readable at `l * ss + p` for those `l`, `p`; `dst` writable for
+    /// `cols * w` floats, not overlapping the source; `rows <= w`.
+    #[inline]
+    pub unsafe fn pack_t(
+        &self,
+        src: *const f32,
+        ss: usize,
+        rows: usize,
+        cols: usize,
+        dst: *mut f32,
+        w: usize,
+    ) {
+        (self.pack_t)(src, ss, rows, cols, dst, w)
     }
 
     /// Floats of a packed `m × k` A.
@@ -328,6 +353,27 @@ impl Micro {
                 }
             }
         }
+    }
+}
+
+/// Scalar [`PackTFn`]: the reference, and the edges of the SIMD ones.
+///
+/// # Safety
+/// As [`Micro::pack_t`].
+pub(crate) unsafe fn pack_t_scalar(
+    src: *const f32,
+    ss: usize,
+    rows: usize,
+    cols: usize,
+    dst: *mut f32,
+    w: usize,
+) {
+    for p in 0..cols {
+        let d = dst.add(p * w);
+        for l in 0..rows {
+            *d.add(l) = *src.add(l * ss + p);
+        }
+        std::ptr::write_bytes(d.add(rows), 0, w - rows);
     }
 }
 

@@ -1,7 +1,7 @@
 //! NEON microkernel (aarch64 only): 8 rows of A broadcast against two 4-float vectors of B,
 //! 16 accumulators of the 32 q registers. Written plainly; not measured (no aarch64 machine).
 
-use super::{Isa, Micro};
+use super::{pack_t_scalar, Isa, Micro};
 use core::arch::aarch64::*;
 
 const MR: usize = 8;
@@ -13,6 +13,7 @@ pub(super) static MICRO: Micro = Micro {
     mr: MR,
     nr: NR,
     tile,
+    pack_t: pack_t_scalar,
 };
 
 /// # Safety

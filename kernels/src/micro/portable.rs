@@ -1,7 +1,7 @@
 //! Portable microkernel: plain Rust on fixed-size arrays, which LLVM vectorises for the
 //! baseline target (SSE2 on x86_64). The reference every SIMD path is tested against.
 
-use super::{Isa, Micro};
+use super::{pack_t_scalar, Isa, Micro};
 
 const MR: usize = 4;
 const NR: usize = 8;
@@ -11,6 +11,7 @@ pub(super) static MICRO: Micro = Micro {
     mr: MR,
     nr: NR,
     tile,
+    pack_t: pack_t_scalar,
 };
 
 /// # Safety
