@@ -30,10 +30,12 @@ use rayon::prelude::*;
 /// bits (the split never changes any element's order of summation).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Tuning {
-    /// Forward / backward-data: largest packed B block (or column chunk) of one task, in floats.
+    /// Forward / backward-data: largest packed B block (or column chunk) of one task, in floats
+    /// (so it stays in L2) ...
     pub col_budget: usize,
-    /// Forward / backward-data: pixel columns a task aims for (backward-data groups images
-    /// until a task has this many).
+    /// ... unless that leaves fewer pixel columns than this: with a deep K (layer4) a narrow
+    /// block would stream all the packed weights from memory for a few columns. Backward-data
+    /// also groups images until a task has this many columns.
     pub min_tile_pixels: usize,
     /// Forward / backward-data aim for at least this many tasks.
     pub min_tasks: usize,
@@ -51,7 +53,7 @@ impl Default for Tuning {
     fn default() -> Self {
         Tuning {
             col_budget: 1 << 18, // 1 MiB: a packed B block stays in a core's L2
-            min_tile_pixels: 96,
+            min_tile_pixels: 192,
             min_tasks: 4,
             kb_min: 96,
             kb_max_blocks: 6,
@@ -116,10 +118,10 @@ pub fn conv2d_forward_tuned(g: &Conv2dGeom, t: &Tuning, x: &[f32], w: &[f32], y:
     let kk = g.c_in * g.kh * g.kw;
     let nt = g.n * p;
     let pa = pack_a_par(mk, g.c_out, kk, w, kk, 1);
+    let want = nt.div_ceil(t.min_tasks.max(1));
     let nb = round_block(
-        nt.div_ceil(t.min_tasks.max(1))
-            .max(t.min_tile_pixels)
-            .min(t.col_budget / kk.max(1)),
+        want.min(t.col_budget / kk.max(1))
+            .max(t.min_tile_pixels.min(want)),
         mk.nr,
     );
     let yp = SendPtr(y.as_mut_ptr());
@@ -199,7 +201,10 @@ pub fn conv2d_backward_data_tuned(
         .div_ceil(p)
         .min(g.n.div_ceil(t.min_tasks.max(1)))
         .max(1);
-    let chunk = round_block(t.col_budget / kk, mk.nr);
+    let chunk = round_block(
+        (t.col_budget / kk).max(t.min_tile_pixels.min(imgs * p)),
+        mk.nr,
+    );
     dx.par_chunks_mut(imgs * x_plane).enumerate().for_each_init(
         || (Vec::new(), Vec::new(), Vec::new()),
         |(pb, dcol, segs): &mut (Vec<f32>, Vec<f32>, _), (ti, dxg)| {

@@ -70,55 +70,88 @@ pub(crate) fn valid_ox(g: &Conv2dGeom, kx: usize) -> (usize, usize) {
     (lo as usize, hi as usize)
 }
 
-/// Input row of output row `oy` under kernel row `ky`, if inside the image.
-#[inline]
-pub(crate) fn input_row(g: &Conv2dGeom, oy: usize, ky: usize) -> Option<usize> {
-    let iy = (oy * g.sh + ky) as isize - g.ph as isize;
-    (iy >= 0 && (iy as usize) < g.h).then_some(iy as usize)
-}
-
 /// `valid_ox` for every `kx`.
 pub(crate) fn valid_ox_all(g: &Conv2dGeom) -> Vec<(usize, usize)> {
     (0..g.kw).map(|kx| valid_ox(g, kx)).collect()
 }
 
-/// Writes column-matrix row `(ci, ky, kx)` over segment `s` into `d[0..s.len]` (stride `ds`
-/// between consecutive pixels): the input pixels the taps read, zero where they read padding.
+/// `(ci, ky, kx)` of column-matrix row `r`.
 #[inline]
-#[allow(clippy::too_many_arguments)]
-fn gather_row(
+fn taps(g: &Conv2dGeom, r: usize) -> (usize, usize, usize) {
+    (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw)
+}
+
+/// Steps `(ci, ky, kx)` to the next column-matrix row.
+#[inline]
+fn next_tap(g: &Conv2dGeom, t: &mut (usize, usize, usize)) {
+    t.2 += 1;
+    if t.2 == g.kw {
+        t.2 = 0;
+        t.1 += 1;
+        if t.1 == g.kh {
+            t.1 = 0;
+            t.0 += 1;
+        }
+    }
+}
+
+/// Columns `t` of segment `s` whose tap `kx` reads inside the image, as `tlo..thi`.
+#[inline]
+fn seg_valid(s: &Seg, (lo, hi): (usize, usize)) -> (usize, usize) {
+    let (a, b) = (s.ox0, s.ox0 + s.len);
+    (lo.clamp(a, b) - a, hi.clamp(a, b) - a)
+}
+
+/// Writes rows `r0..r1` of the column matrix over the columns of `segs` (the first at `j0`):
+/// element `(r, j)` goes to `out[(r - r0) * rstride + j - j0]`; taps that read padding give 0.
+///
+/// # Safety
+/// `out` must be writable at every such offset, and `segs` must describe columns of `g`'s
+/// output (so every tap read is inside `x`, which must hold `g.x_len()` floats).
+unsafe fn im2col_block(
     g: &Conv2dGeom,
     x: &[f32],
-    s: &Seg,
-    ci: usize,
-    ky: usize,
-    kx: usize,
-    (lo, hi): (usize, usize),
-    d: &mut [f32],
-    ds: usize,
+    (r0, r1): (usize, usize),
+    segs: &[Seg],
+    j0: usize,
+    out: *mut f32,
+    rstride: usize,
 ) {
-    let Some(iy) = input_row(g, s.oy, ky) else {
-        (0..s.len).for_each(|t| d[t * ds] = 0.0);
-        return;
-    };
-    let src = &x[((s.img * g.c_in + ci) * g.h + iy) * g.w..][..g.w];
-    let (a, b) = (s.ox0, s.ox0 + s.len);
-    let (vlo, vhi) = (lo.clamp(a, b), hi.clamp(a, b).max(lo.clamp(a, b)));
-    for t in 0..vlo - a {
-        d[t * ds] = 0.0;
-    }
-    for t in vhi - a..s.len {
-        d[t * ds] = 0.0;
-    }
-    if vlo < vhi {
-        let ix0 = vlo * g.sw + kx - g.pw;
-        let n = vhi - vlo;
-        let d = &mut d[(vlo - a) * ds..];
-        if ds == 1 && g.sw == 1 {
-            d[..n].copy_from_slice(&src[ix0..ix0 + n]);
-        } else {
-            for t in 0..n {
-                d[t * ds] = src[ix0 + t * g.sw];
+    debug_assert_eq!(x.len(), g.x_len());
+    let vox = valid_ox_all(g);
+    for s in segs {
+        let mut tap = taps(g, r0);
+        for r in r0..r1 {
+            let (ci, ky, kx) = tap;
+            next_tap(g, &mut tap);
+            let d = out.add((r - r0) * rstride + s.col - j0);
+            let iy = (s.oy * g.sh + ky) as isize - g.ph as isize;
+            if iy < 0 || iy as usize >= g.h {
+                std::ptr::write_bytes(d, 0, s.len);
+                continue;
+            }
+            let (tlo, thi) = seg_valid(s, vox[kx]);
+            if tlo >= thi {
+                std::ptr::write_bytes(d, 0, s.len);
+                continue;
+            }
+            if tlo > 0 {
+                std::ptr::write_bytes(d, 0, tlo);
+            }
+            if thi < s.len {
+                std::ptr::write_bytes(d.add(thi), 0, s.len - thi);
+            }
+            // Input column of t = tlo; in range by `valid_ox`.
+            let ix0 = (s.ox0 + tlo) * g.sw + kx - g.pw;
+            let src = x
+                .as_ptr()
+                .add(((s.img * g.c_in + ci) * g.h + iy as usize) * g.w + ix0);
+            if g.sw == 1 {
+                std::ptr::copy_nonoverlapping(src, d.add(tlo), thi - tlo);
+            } else {
+                for t in 0..thi - tlo {
+                    *d.add(tlo + t) = *src.add(t * g.sw);
+                }
             }
         }
     }
@@ -134,23 +167,18 @@ pub(crate) fn pack_cols(
     segs: &mut Vec<Seg>,
     out: &mut [f32],
 ) {
+    assert_eq!(x.len(), g.x_len(), "pack_cols: x");
     let kk = g.c_in * g.kh * g.kw;
-    let vox = valid_ox_all(g);
     for (q, c0) in (j0..j1).step_by(nr).enumerate() {
         let c1 = (c0 + nr).min(j1);
         let dst = &mut out[q * kk * nr..][..kk * nr];
         segments(g, c0, c1, segs);
-        let lanes = c1 - c0;
-        for ci in 0..g.c_in {
-            for ky in 0..g.kh {
-                for kx in 0..g.kw {
-                    let r = (ci * g.kh + ky) * g.kw + kx;
-                    let d = &mut dst[r * nr..][..nr];
-                    for s in segs.iter() {
-                        gather_row(g, x, s, ci, ky, kx, vox[kx], &mut d[s.col - c0..], 1);
-                    }
-                    d[lanes..].fill(0.0);
-                }
+        // SAFETY: rows 0..kk at stride nr, columns 0..c1-c0 <= nr: inside `dst`; the
+        // segments are columns of g's output.
+        unsafe { im2col_block(g, x, (0, kk), segs, c0, dst.as_mut_ptr(), nr) };
+        if c1 - c0 < nr {
+            for r in 0..kk {
+                dst[r * nr + (c1 - c0)..(r + 1) * nr].fill(0.0);
             }
         }
     }
@@ -170,20 +198,15 @@ pub(crate) fn pack_cols_t(
     rows: &mut Vec<f32>,
     out: &mut [f32],
 ) {
+    assert_eq!(x.len(), g.x_len(), "pack_cols_t: x");
     let (nr, kc) = (mk.nr, j1 - j0);
-    let vox = valid_ox_all(g);
     segments(g, j0, j1, segs);
     rows.resize(nr * kc, 0.0);
     for (q, r0) in (k0..k1).step_by(nr).enumerate() {
         let r1 = (r0 + nr).min(k1);
         let dst = &mut out[q * kc * nr..][..kc * nr];
-        for r in r0..r1 {
-            let (ci, ky, kx) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
-            let d = &mut rows[(r - r0) * kc..][..kc];
-            for s in segs.iter() {
-                gather_row(g, x, s, ci, ky, kx, vox[kx], &mut d[s.col - j0..], 1);
-            }
-        }
+        // SAFETY: rows r0..r1 (<= nr of them) at stride kc, columns 0..kc: inside `rows`.
+        unsafe { im2col_block(g, x, (r0, r1), segs, j0, rows.as_mut_ptr(), kc) };
         // SAFETY: `rows` holds (r1 - r0) rows of kc floats (stride kc); dst holds kc * nr.
         unsafe { mk.pack_t(rows.as_ptr(), kc, r1 - r0, kc, dst.as_mut_ptr(), nr) };
     }
@@ -252,35 +275,47 @@ pub(crate) fn col2im_add(
     dx_img0: usize,
 ) {
     let ncols = j1 - j0;
+    let kk = g.c_in * g.kh * g.kw;
+    assert!(col.len() >= kk * ncols, "col2im: column block too short");
     let vox = valid_ox_all(g);
     segments(g, j0, j1, segs);
-    for ci in 0..g.c_in {
-        for ky in 0..g.kh {
-            for kx in 0..g.kw {
-                let r = (ci * g.kh + ky) * g.kw + kx;
-                let (lo, hi) = vox[kx];
-                let src_row = &col[r * ncols..][..ncols];
-                for s in segs.iter() {
-                    let Some(iy) = input_row(g, s.oy, ky) else {
-                        continue;
-                    };
-                    let (a, b) = (s.ox0, s.ox0 + s.len);
-                    let (vlo, vhi) = (lo.clamp(a, b), hi.clamp(a, b));
-                    if vlo >= vhi {
-                        continue;
+    let x_plane = g.c_in * g.h * g.w;
+    if let (Some(first), Some(last)) = (segs.first(), segs.last()) {
+        assert!(
+            first.img >= dx_img0 && (last.img + 1 - dx_img0) * x_plane <= dx.len(),
+            "col2im: dx does not hold the images of these columns"
+        );
+    }
+    for s in segs.iter() {
+        let mut tap = (0, 0, 0);
+        for r in 0..kk {
+            let (ci, ky, kx) = tap;
+            next_tap(g, &mut tap);
+            let iy = (s.oy * g.sh + ky) as isize - g.ph as isize;
+            if iy < 0 || iy as usize >= g.h {
+                continue;
+            }
+            let (tlo, thi) = seg_valid(s, vox[kx]);
+            if tlo >= thi {
+                continue;
+            }
+            let ix0 = (s.ox0 + tlo) * g.sw + kx - g.pw;
+            let n = thi - tlo;
+            // SAFETY: the source run is columns s.col - j0 + tlo.. of row r (< kk) of `col`
+            // (checked length); the destination is input row iy, columns ix0 + t * sw with
+            // t < n, which valid_ox keeps inside the row, of image s.img (inside dx, checked).
+            unsafe {
+                let src = col.as_ptr().add(r * ncols + s.col - j0 + tlo);
+                let dst = dx
+                    .as_mut_ptr()
+                    .add((((s.img - dx_img0) * g.c_in + ci) * g.h + iy as usize) * g.w + ix0);
+                if g.sw == 1 {
+                    for t in 0..n {
+                        *dst.add(t) += *src.add(t);
                     }
-                    let plane = ((s.img - dx_img0) * g.c_in + ci) * g.h + iy;
-                    let dst = &mut dx[plane * g.w..][..g.w];
-                    let src = &src_row[s.col - j0 + (vlo - a)..][..vhi - vlo];
-                    let ix0 = vlo * g.sw + kx - g.pw;
-                    if g.sw == 1 {
-                        for (d, v) in dst[ix0..ix0 + src.len()].iter_mut().zip(src) {
-                            *d += *v;
-                        }
-                    } else {
-                        for (d, v) in dst[ix0..].iter_mut().step_by(g.sw).zip(src) {
-                            *d += *v;
-                        }
+                } else {
+                    for t in 0..n {
+                        *dst.add(t * g.sw) += *src.add(t);
                     }
                 }
             }
