@@ -1,0 +1,324 @@
+//! Packing between NCHW images and the microkernel's panels, with no column matrix in between
+//! (implicit im2col), and the scatter-add back (col2im) for backward-data.
+//!
+//! Column space: the output pixels of all images in order, `j = img * P + oy * out_w + ox`
+//! (`P = out_h * out_w`), so one GEMM may span several small images. Row space of the column
+//! matrix: `r = (ci * kh + ky) * kw + kx`, the weight's inner order. A range of columns is
+//! walked as [`Seg`]ments, runs of pixels of one image row.
+
+use crate::micro::Micro;
+use crate::Conv2dGeom;
+
+/// Pixels `ox0..ox0 + len` of row `oy` of image `img`, at columns `col..col + len`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Seg {
+    pub img: usize,
+    pub oy: usize,
+    pub ox0: usize,
+    pub len: usize,
+    pub col: usize,
+}
+
+/// The row segments of columns `j0..j1` (into `out`, cleared first).
+pub(crate) fn segments(g: &Conv2dGeom, j0: usize, j1: usize, out: &mut Vec<Seg>) {
+    out.clear();
+    let ow = g.out_w();
+    let p = g.out_h() * ow;
+    let mut j = j0;
+    while j < j1 {
+        let (img, q) = (j / p, j % p);
+        let (oy, ox0) = (q / ow, q % ow);
+        let len = (ow - ox0).min(j1 - j);
+        out.push(Seg {
+            img,
+            oy,
+            ox0,
+            len,
+            col: j,
+        });
+        j += len;
+    }
+}
+
+/// Runs of columns `j0..j1` within one image: `(img, first pixel, len, col)`; each run is
+/// contiguous in any `[n, c, P]` buffer (dy, y).
+pub(crate) fn image_runs(
+    p: usize,
+    j0: usize,
+    j1: usize,
+) -> impl Iterator<Item = (usize, usize, usize, usize)> {
+    let mut j = j0;
+    std::iter::from_fn(move || {
+        (j < j1).then(|| {
+            let (img, q) = (j / p, j % p);
+            let len = (p - q).min(j1 - j);
+            let run = (img, q, len, j);
+            j += len;
+            run
+        })
+    })
+}
+
+/// Output columns `ox` whose input column `ox*sw + kx - pw` lies in `0..w`, as `lo..hi`.
+pub(crate) fn valid_ox(g: &Conv2dGeom, kx: usize) -> (usize, usize) {
+    let ow = g.out_w() as isize;
+    let (sw, pw, w) = (g.sw as isize, g.pw as isize, g.w as isize);
+    let off = kx as isize - pw; // ix = ox*sw + off
+    let ceil_div = |a: isize, b: isize| -> isize { (a + b - 1).div_euclid(b) };
+    let lo = ceil_div(-off, sw).clamp(0, ow);
+    let hi = ceil_div(w - off, sw).clamp(lo, ow);
+    (lo as usize, hi as usize)
+}
+
+/// `valid_ox` for every `kx`.
+pub(crate) fn valid_ox_all(g: &Conv2dGeom) -> Vec<(usize, usize)> {
+    (0..g.kw).map(|kx| valid_ox(g, kx)).collect()
+}
+
+/// `(ci, ky, kx)` of column-matrix row `r`.
+#[inline]
+fn taps(g: &Conv2dGeom, r: usize) -> (usize, usize, usize) {
+    (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw)
+}
+
+/// Steps `(ci, ky, kx)` to the next column-matrix row.
+#[inline]
+fn next_tap(g: &Conv2dGeom, t: &mut (usize, usize, usize)) {
+    t.2 += 1;
+    if t.2 == g.kw {
+        t.2 = 0;
+        t.1 += 1;
+        if t.1 == g.kh {
+            t.1 = 0;
+            t.0 += 1;
+        }
+    }
+}
+
+/// Columns `t` of segment `s` whose tap `kx` reads inside the image, as `tlo..thi`.
+#[inline]
+fn seg_valid(s: &Seg, (lo, hi): (usize, usize)) -> (usize, usize) {
+    let (a, b) = (s.ox0, s.ox0 + s.len);
+    (lo.clamp(a, b) - a, hi.clamp(a, b) - a)
+}
+
+/// Writes rows `r0..r1` of the column matrix over the columns of `segs` (the first at `j0`):
+/// element `(r, j)` goes to `out[(r - r0) * rstride + j - j0]`; taps that read padding give 0.
+///
+/// # Safety
+/// `out` must be writable at every such offset, and `segs` must describe columns of `g`'s
+/// output (so every tap read is inside `x`, which must hold `g.x_len()` floats).
+unsafe fn im2col_block(
+    g: &Conv2dGeom,
+    x: &[f32],
+    (r0, r1): (usize, usize),
+    segs: &[Seg],
+    j0: usize,
+    out: *mut f32,
+    rstride: usize,
+) {
+    debug_assert_eq!(x.len(), g.x_len());
+    let vox = valid_ox_all(g);
+    for s in segs {
+        let mut tap = taps(g, r0);
+        for r in r0..r1 {
+            let (ci, ky, kx) = tap;
+            next_tap(g, &mut tap);
+            let d = out.add((r - r0) * rstride + s.col - j0);
+            let iy = (s.oy * g.sh + ky) as isize - g.ph as isize;
+            if iy < 0 || iy as usize >= g.h {
+                std::ptr::write_bytes(d, 0, s.len);
+                continue;
+            }
+            let (tlo, thi) = seg_valid(s, vox[kx]);
+            if tlo >= thi {
+                std::ptr::write_bytes(d, 0, s.len);
+                continue;
+            }
+            if tlo > 0 {
+                std::ptr::write_bytes(d, 0, tlo);
+            }
+            if thi < s.len {
+                std::ptr::write_bytes(d.add(thi), 0, s.len - thi);
+            }
+            // Input column of t = tlo; in range by `valid_ox`.
+            let ix0 = (s.ox0 + tlo) * g.sw + kx - g.pw;
+            let src = x
+                .as_ptr()
+                .add(((s.img * g.c_in + ci) * g.h + iy as usize) * g.w + ix0);
+            if g.sw == 1 {
+                std::ptr::copy_nonoverlapping(src, d.add(tlo), thi - tlo);
+            } else {
+                for t in 0..thi - tlo {
+                    *d.add(tlo + t) = *src.add(t * g.sw);
+                }
+            }
+        }
+    }
+}
+
+/// B panels (`nr` columns wide, `kk = c_in*kh*kw` steps) of columns `j0..j1` of the column
+/// matrix of `x`, read straight from the images: the forward GEMM's B operand.
+pub(crate) fn pack_cols(
+    g: &Conv2dGeom,
+    nr: usize,
+    x: &[f32],
+    (j0, j1): (usize, usize),
+    segs: &mut Vec<Seg>,
+    out: &mut [f32],
+) {
+    assert_eq!(x.len(), g.x_len(), "pack_cols: x");
+    let kk = g.c_in * g.kh * g.kw;
+    for (q, c0) in (j0..j1).step_by(nr).enumerate() {
+        let c1 = (c0 + nr).min(j1);
+        let dst = &mut out[q * kk * nr..][..kk * nr];
+        segments(g, c0, c1, segs);
+        // SAFETY: rows 0..kk at stride nr, columns 0..c1-c0 <= nr: inside `dst`; the
+        // segments are columns of g's output.
+        unsafe { im2col_block(g, x, (0, kk), segs, c0, dst.as_mut_ptr(), nr) };
+        if c1 - c0 < nr {
+            for r in 0..kk {
+                dst[r * nr + (c1 - c0)..(r + 1) * nr].fill(0.0);
+            }
+        }
+    }
+}
+
+/// B panels (`nr` column-matrix rows wide, one step per pixel) of rows `k0..k1` over columns
+/// `j0..j1`: the transposed column matrix, the backward-weight GEMM's B operand. Each panel's
+/// rows are gathered by contiguous copies into `rows`, then transposed in registers.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn pack_cols_t(
+    g: &Conv2dGeom,
+    mk: &Micro,
+    x: &[f32],
+    (k0, k1): (usize, usize),
+    (j0, j1): (usize, usize),
+    segs: &mut Vec<Seg>,
+    rows: &mut Vec<f32>,
+    out: &mut [f32],
+) {
+    assert_eq!(x.len(), g.x_len(), "pack_cols_t: x");
+    let (nr, kc) = (mk.nr, j1 - j0);
+    segments(g, j0, j1, segs);
+    rows.resize(nr * kc, 0.0);
+    for (q, r0) in (k0..k1).step_by(nr).enumerate() {
+        let r1 = (r0 + nr).min(k1);
+        let dst = &mut out[q * kc * nr..][..kc * nr];
+        // SAFETY: rows r0..r1 (<= nr of them) at stride kc, columns 0..kc: inside `rows`.
+        unsafe { im2col_block(g, x, (r0, r1), segs, j0, rows.as_mut_ptr(), kc) };
+        // SAFETY: `rows` holds (r1 - r0) rows of kc floats (stride kc); dst holds kc * nr.
+        unsafe { mk.pack_t(rows.as_ptr(), kc, r1 - r0, kc, dst.as_mut_ptr(), nr) };
+    }
+}
+
+/// Panels of `mr` lanes over channels `c0..c1` of a `[n, c, P]` buffer `v` (dy), one step per
+/// column `j0..j1`: the backward-weight GEMM's A operand (lane = channel), transposed in
+/// registers straight from `v`'s rows.
+pub(crate) fn pack_channels_t(
+    mk: &Micro,
+    c: usize,
+    p: usize,
+    v: &[f32],
+    (c0, c1): (usize, usize),
+    (j0, j1): (usize, usize),
+    out: &mut [f32],
+) {
+    let (w, kc) = (mk.mr, j1 - j0);
+    for (q, r0) in (c0..c1).step_by(w).enumerate() {
+        let r1 = (r0 + w).min(c1);
+        let dst = &mut out[q * kc * w..][..kc * w];
+        for (img, q0, len, col) in image_runs(p, j0, j1) {
+            let src = &v[(img * c + r0) * p + q0..][..(r1 - r0 - 1) * p + len];
+            let d = &mut dst[(col - j0) * w..][..len * w];
+            // SAFETY: src covers rows r0..r1 of image `img` (stride p), len pixels each;
+            // d holds len steps of w lanes.
+            unsafe { mk.pack_t(src.as_ptr(), p, r1 - r0, len, d.as_mut_ptr(), w) };
+        }
+    }
+}
+
+/// B panels (`nr` columns wide, one step per channel) of columns `j0..j1` of a `[n, c, P]`
+/// buffer (dy): the backward-data GEMM's B operand. Each step is a contiguous copy.
+pub(crate) fn pack_channels(
+    nr: usize,
+    c: usize,
+    p: usize,
+    v: &[f32],
+    (j0, j1): (usize, usize),
+    out: &mut [f32],
+) {
+    for (q, c0) in (j0..j1).step_by(nr).enumerate() {
+        let c1 = (c0 + nr).min(j1);
+        let dst = &mut out[q * c * nr..][..c * nr];
+        for (img, q0, len, col) in image_runs(p, c0, c1) {
+            for ch in 0..c {
+                dst[ch * nr + col - c0..][..len]
+                    .copy_from_slice(&v[(img * c + ch) * p + q0..][..len]);
+            }
+        }
+        for ch in 0..c {
+            dst[ch * nr + (c1 - c0)..(ch + 1) * nr].fill(0.0);
+        }
+    }
+}
+
+/// Adds the column-matrix block `col` (`kk` rows of `j1 - j0` columns, row-major) into `dx`,
+/// every tap's value to the input pixel it read. `dx_img0` is the image that `dx` starts with
+/// (the caller hands over only the images these columns belong to).
+pub(crate) fn col2im_add(
+    g: &Conv2dGeom,
+    col: &[f32],
+    (j0, j1): (usize, usize),
+    segs: &mut Vec<Seg>,
+    dx: &mut [f32],
+    dx_img0: usize,
+) {
+    let ncols = j1 - j0;
+    let kk = g.c_in * g.kh * g.kw;
+    assert!(col.len() >= kk * ncols, "col2im: column block too short");
+    let vox = valid_ox_all(g);
+    segments(g, j0, j1, segs);
+    let x_plane = g.c_in * g.h * g.w;
+    if let (Some(first), Some(last)) = (segs.first(), segs.last()) {
+        assert!(
+            first.img >= dx_img0 && (last.img + 1 - dx_img0) * x_plane <= dx.len(),
+            "col2im: dx does not hold the images of these columns"
+        );
+    }
+    for s in segs.iter() {
+        let mut tap = (0, 0, 0);
+        for r in 0..kk {
+            let (ci, ky, kx) = tap;
+            next_tap(g, &mut tap);
+            let iy = (s.oy * g.sh + ky) as isize - g.ph as isize;
+            if iy < 0 || iy as usize >= g.h {
+                continue;
+            }
+            let (tlo, thi) = seg_valid(s, vox[kx]);
+            if tlo >= thi {
+                continue;
+            }
+            let ix0 = (s.ox0 + tlo) * g.sw + kx - g.pw;
+            let n = thi - tlo;
+            // SAFETY: the source run is columns s.col - j0 + tlo.. of row r (< kk) of `col`
+            // (checked length); the destination is input row iy, columns ix0 + t * sw with
+            // t < n, which valid_ox keeps inside the row, of image s.img (inside dx, checked).
+            unsafe {
+                let src = col.as_ptr().add(r * ncols + s.col - j0 + tlo);
+                let dst = dx
+                    .as_mut_ptr()
+                    .add((((s.img - dx_img0) * g.c_in + ci) * g.h + iy as usize) * g.w + ix0);
+                if g.sw == 1 {
+                    for t in 0..n {
+                        *dst.add(t) += *src.add(t);
+                    }
+                } else {
+                    for t in 0..n {
+                        *dst.add(t * g.sw) += *src.add(t);
+                    }
+                }
+            }
+        }
+    }
+}
