@@ -19,6 +19,7 @@ pub mod gemm;
 pub mod micro;
 pub mod naive;
 pub mod pool;
+pub mod winograd;
 
 pub use conv::{conv2d_backward_data, conv2d_backward_weight, conv2d_forward};
 pub use pool::{

@@ -1,0 +1,729 @@
+//! Winograd convolution for 3×3, stride-1 layers: forward, backward-data and backward-weight.
+//!
+//! Tiles: F(2×2,3×3) (points 0, ±1, ∞; 16 transformed values per tile, 2.25× fewer multiplies
+//! than direct) and F(4×4,3×3) (points 0, ±1, ±2, ∞; 36 values, 4× fewer). See [`transform`]
+//! for the matrices. Output tiles cover the output plane from its top-left corner; tiles that
+//! stick out of the bottom or right edge read zeros past the image and drop their outputs past
+//! the plane (that waste is part of the cost model in [`choose`]).
+//!
+//! Forward (and backward-data, which is the forward convolution of `dy` padded by `2 - p` with
+//! the flipped, transposed kernel): the transformed weights `U[ξ]` (c_out × c_in per ξ) are
+//! written once per call straight into the microkernel's packed A panels. Tiles are cut into
+//! blocks of whole B panels (`nr` tiles); one task owns a (tile block, c_out block) pair and runs
+//! the fused chain input transform → one GEMM per ξ → output transform on buffers sized to stay
+//! near the core's L2, writing its own output pixels only.
+//!
+//! Backward-weight is the exact gradient of that forward: `dM = A dY Aᵀ` per tile (the adjoint of
+//! the output transform), `dU[ξ] = Σ_tiles dM[ξ] V[ξ]ᵀ` (GEMMs whose K dimension is the tiles)
+//! and `dW = Gᵀ dU G`. Tiles are processed in fixed chunks: the chunk's `dM` and `V` are written
+//! as packed A and B panels, then one task per ξ accumulates into `dU[ξ]`.
+//!
+//! Determinism: every partition (blocks, chunks, tasks) is a function of the geometry and the
+//! microkernel's tile shape only, every output element is written by one task, and every sum
+//! runs in a fixed order (backward-weight: chunk after chunk, K order inside the microkernel),
+//! so results are bit-identical for any thread count.
+//!
+//! Scratch memory (f32 words; `T` = 16 or 36, `r(c)` = c rounded up to the tile shape):
+//! forward / backward-data hold `U` (`T · r(c_out) · c_in`) plus, per worker thread, one block
+//! buffer pair bounded by [`BLOCK_BUDGET`] (at least one panel of `nr` tiles);
+//! backward-weight holds `dU` (`T · r(c_out) · r(c_in)`) plus the chunk panels
+//! (`T · (r(c_in) + r(c_out)) · kt` with `kt` from [`BW_CHUNK_BUDGET`]). The largest ResNet34 case,
+//! 512 channels with F4, is 37.7 MB for `U` or `dU`.
+
+mod transform;
+
+use crate::micro::{Isa, Micro};
+use crate::Conv2dGeom;
+use rayon::prelude::*;
+use transform::{Kind, AMAX, F2, F4, LANES, V};
+
+/// Output tile size of the Winograd algorithm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Tile {
+    /// F(2×2, 3×3): 4×4 input tiles, 16 GEMMs.
+    F2,
+    /// F(4×4, 3×3): 6×6 input tiles, 36 GEMMs.
+    F4,
+}
+
+impl Tile {
+    /// Output tile side.
+    pub fn m(self) -> usize {
+        match self {
+            Tile::F2 => 2,
+            Tile::F4 => 4,
+        }
+    }
+
+    /// Input tile side, `m + 2`.
+    pub fn alpha(self) -> usize {
+        self.m() + 2
+    }
+}
+
+/// Which of the three convolution kernels a choice is for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Pass {
+    Forward,
+    BackwardData,
+    BackwardWeight,
+}
+
+/// Float budget of one forward task's transformed-input block plus GEMM-output block (1 MiB,
+/// below a core's L2), which bounds how many tiles a block holds.
+pub const BLOCK_BUDGET: usize = 1 << 18;
+/// Float budget of backward-weight's per-chunk `V` and `dM` panels (8 MiB).
+pub const BW_CHUNK_BUDGET: usize = 1 << 21;
+/// Forward / backward-data aim for at least this many tasks (fixed, not the thread count).
+const TARGET_TASKS: usize = 8;
+/// Backward-weight transform tasks cover this many tiles each.
+const BW_TILES_PER_TASK: usize = 4;
+
+/// Whether the Winograd kernels handle `g`: a 3×3 kernel, stride 1, padding at most 2 on each
+/// side (backward-data pads `dy` by `2 - p`), and at least one output pixel.
+pub fn supports(g: &Conv2dGeom) -> bool {
+    g.kh == 3
+        && g.kw == 3
+        && g.sh == 1
+        && g.sw == 1
+        && g.ph <= 2
+        && g.pw <= 2
+        && g.h + 2 * g.ph >= 3
+        && g.w + 2 * g.pw >= 3
+}
+
+/// `y = conv(x, w)` by Winograd; `y` is overwritten. Panics unless [`supports`]`(g)`.
+pub fn forward(g: &Conv2dGeom, tile: Tile, x: &[f32], w: &[f32], y: &mut [f32]) {
+    forward_with(Micro::active(), g, tile, x, w, y)
+}
+
+/// [`forward`] on an explicit microkernel (the tests run every path the CPU has).
+pub fn forward_with(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    x: &[f32],
+    w: &[f32],
+    y: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
+    if y.is_empty() {
+        return;
+    }
+    let kk = g.c_in * 9;
+    let wt = |co: usize, ci: usize| -> [f64; 9] {
+        std::array::from_fn(|k| w[co * kk + ci * 9 + k] as f64)
+    };
+    match tile {
+        Tile::F2 => conv_core::<F2>(micro, g, &wt, x, y),
+        Tile::F4 => conv_core::<F4>(micro, g, &wt, x, y),
+    }
+}
+
+/// `dx = conv_backward_data(dy, w)` by Winograd; `dx` is overwritten.
+pub fn backward_data(g: &Conv2dGeom, tile: Tile, dy: &[f32], w: &[f32], dx: &mut [f32]) {
+    backward_data_with(Micro::active(), g, tile, dy, w, dx)
+}
+
+/// [`backward_data`] on an explicit microkernel.
+pub fn backward_data_with(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    dy: &[f32],
+    w: &[f32],
+    dx: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(dx.len(), w.len(), dy.len(), ["dx", "w", "dy"]);
+    if dx.is_empty() {
+        return;
+    }
+    // dx[ci, iy, ix] = Σ dy[co, iy + ph - ky, ix + pw - kx] w[co, ci, ky, kx]: a stride-1
+    // correlation of dy (padded by 2 - p) with w'[ci, co, a, b] = w[co, ci, 2 - a, 2 - b].
+    let gt = Conv2dGeom {
+        n: g.n,
+        c_in: g.c_out,
+        h: g.out_h(),
+        w: g.out_w(),
+        c_out: g.c_in,
+        kh: 3,
+        kw: 3,
+        sh: 1,
+        sw: 1,
+        ph: 2 - g.ph,
+        pw: 2 - g.pw,
+    };
+    debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
+    let kk = g.c_in * 9;
+    let wt = |o: usize, i: usize| -> [f64; 9] {
+        std::array::from_fn(|k| w[i * kk + o * 9 + (8 - k)] as f64)
+    };
+    match tile {
+        Tile::F2 => conv_core::<F2>(micro, &gt, &wt, dy, dx),
+        Tile::F4 => conv_core::<F4>(micro, &gt, &wt, dy, dx),
+    }
+}
+
+/// `dw = conv_backward_weight(x, dy)` by Winograd (the exact gradient of the Winograd forward
+/// in `w`, which equals the true one in exact arithmetic); `dw` is overwritten.
+pub fn backward_weight(g: &Conv2dGeom, tile: Tile, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    backward_weight_with(Micro::active(), g, tile, x, dy, dw)
+}
+
+/// [`backward_weight`] on an explicit microkernel.
+pub fn backward_weight_with(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
+    if dw.is_empty() {
+        return;
+    }
+    if g.n == 0 {
+        dw.fill(0.0);
+        return;
+    }
+    match tile {
+        Tile::F2 => bw_core::<F2>(micro, g, x, dy, dw),
+        Tile::F4 => bw_core::<F4>(micro, g, x, dy, dw),
+    }
+}
+
+/// A `*mut f32` that may cross threads; only dereferenced on elements that one task owns.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: every use writes elements no other task touches (see each use).
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    // A method, so that closures capture the Sync wrapper rather than the raw field.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// The output tiling of one convolution (forward geometry).
+#[derive(Clone, Copy, Debug)]
+struct Tiles {
+    m: usize,
+    h: usize,
+    w: usize,
+    ph: usize,
+    pw: usize,
+    oh: usize,
+    ow: usize,
+    tw: usize,
+    per_img: usize,
+    count: usize,
+}
+
+impl Tiles {
+    fn new(g: &Conv2dGeom, m: usize) -> Tiles {
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let (th, tw) = (oh.div_ceil(m), ow.div_ceil(m));
+        Tiles {
+            m,
+            h: g.h,
+            w: g.w,
+            ph: g.ph,
+            pw: g.pw,
+            oh,
+            ow,
+            tw,
+            per_img: th * tw,
+            count: g.n * th * tw,
+        }
+    }
+
+    /// Image and output origin of tile `t`.
+    #[inline(always)]
+    fn locate(&self, t: usize) -> (usize, usize, usize) {
+        let (img, r) = (t / self.per_img, t % self.per_img);
+        (img, (r / self.tw) * self.m, (r % self.tw) * self.m)
+    }
+}
+
+/// Where one lane's input tile lies in its plane: top-left input coordinate (may be negative
+/// in the padding) and whether the whole α × α window is inside the image.
+#[derive(Clone, Copy, Default)]
+struct Window {
+    iy0: isize,
+    ix0: isize,
+    interior: bool,
+}
+
+impl Window {
+    #[inline(always)]
+    fn new(tl: &Tiles, a: usize, oy0: usize, ox0: usize) -> Window {
+        let iy0 = oy0 as isize - tl.ph as isize;
+        let ix0 = ox0 as isize - tl.pw as isize;
+        let interior = iy0 >= 0 && ix0 >= 0 && iy0 as usize + a <= tl.h && ix0 as usize + a <= tl.w;
+        Window { iy0, ix0, interior }
+    }
+
+    /// Copies the α × α window of `plane` (row length `w`, `h` rows; zeros outside) into lane
+    /// `l` of `d`.
+    #[inline(always)]
+    fn gather(&self, plane: &[f32], h: usize, w: usize, a: usize, d: &mut [V; 36], l: usize) {
+        if self.interior {
+            let base = self.iy0 as usize * w + self.ix0 as usize;
+            for i in 0..a {
+                let row = &plane[base + i * w..base + i * w + a];
+                for j in 0..a {
+                    d[i * a + j][l] = row[j];
+                }
+            }
+        } else {
+            for i in 0..a {
+                let iy = self.iy0 + i as isize;
+                for j in 0..a {
+                    let ix = self.ix0 + j as isize;
+                    let inside = iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w;
+                    d[i * a + j][l] = if inside {
+                        plane[iy as usize * w + ix as usize]
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+    }
+}
+
+/// Defines `$name::<K>(isa, args..)`, which runs the `#[inline(always)]` body `$body::<K>` compiled
+/// for the widest vector ISA the active microkernel uses, so the lane loops of the transforms
+/// become AVX-512 or AVX2 code. The transforms use no FMA contraction, so every variant gives
+/// the same bits.
+macro_rules! isa_dispatch {
+    ($name:ident => $body:ident ($($arg:ident : $ty:ty),* $(,)?)) => {
+        #[allow(clippy::too_many_arguments)]
+        fn $name<K: Kind>(isa: Isa, $($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn v512<K: Kind>($($arg: $ty),*) {
+                    $body::<K>($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn v256<K: Kind>($($arg: $ty),*) {
+                    $body::<K>($($arg),*)
+                }
+                match isa {
+                    // SAFETY: `isa` is the active microkernel's, which `Micro::for_isa` hands
+                    // out only when the CPU supports it.
+                    Isa::Avx512 => return unsafe { v512::<K>($($arg),*) },
+                    // SAFETY: as above.
+                    Isa::Avx2 => return unsafe { v256::<K>($($arg),*) },
+                    _ => {}
+                }
+            }
+            $body::<K>($($arg),*)
+        }
+    };
+}
+
+/// Transforms every kernel into packed A panels, panel-major: panel `p` (rows `p·mr ..`) holds,
+/// for each ξ, `c_in` steps of `mr` floats, at `((p · T + ξ) · c_in + ci) · mr + lane`. Rows past
+/// `c_out` stay zero.
+fn transform_weights<K: Kind>(
+    micro: &Micro,
+    c_out: usize,
+    c_in: usize,
+    wt: &(dyn Fn(usize, usize) -> [f64; 9] + Sync),
+) -> Vec<f32> {
+    let (mr, t) = (micro.mr, K::A * K::A);
+    let panel = t * c_in * mr;
+    let mut u = vec![0.0f32; c_out.div_ceil(mr) * panel];
+    u.par_chunks_mut(panel).enumerate().for_each(|(p, up)| {
+        let mut ut = [0.0f64; AMAX * AMAX];
+        for lane in 0..mr.min(c_out - p * mr) {
+            let co = p * mr + lane;
+            for ci in 0..c_in {
+                transform::weight_2d::<K>(&wt(co, ci), &mut ut);
+                for (xi, &v) in ut[..t].iter().enumerate() {
+                    up[(xi * c_in + ci) * mr + lane] = v as f32;
+                }
+            }
+        }
+    });
+    u
+}
+
+/// The forward blocking: `nb` tiles per block (a multiple of `nr`), `cobp` c_out panels per task.
+#[derive(Clone, Copy, Debug)]
+struct FwdPlan {
+    nb: usize,
+    nblocks: usize,
+    cobp: usize,
+    ncob: usize,
+}
+
+impl FwdPlan {
+    fn new(micro: &Micro, t: usize, count: usize, c_in: usize, c_out: usize) -> FwdPlan {
+        let (mr, nr) = (micro.mr, micro.nr);
+        let co_panels = c_out.div_ceil(mr);
+        // Tiles whose transformed input and GEMM output fit the budget (whole c_out) ...
+        let fit = BLOCK_BUDGET / (t * (c_in + co_panels * mr));
+        let mut nb = (fit / nr).max(1) * nr;
+        // ... but no larger than needed for TARGET_TASKS blocks.
+        nb = nb.min(count.div_ceil(TARGET_TASKS).div_ceil(nr).max(1) * nr);
+        let nblocks = count.div_ceil(nb);
+        // Few blocks (small planes, deep layers): split c_out too.
+        let ncob_want = TARGET_TASKS.div_ceil(nblocks).min(co_panels).max(1);
+        let cobp = co_panels.div_ceil(ncob_want);
+        FwdPlan {
+            nb,
+            nblocks,
+            cobp,
+            ncob: co_panels.div_ceil(cobp),
+        }
+    }
+}
+
+/// Forward Winograd convolution of geometry `g` (3×3, stride 1) with kernels from `wt(co, ci)`.
+fn conv_core<K: Kind>(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    wt: &(dyn Fn(usize, usize) -> [f64; 9] + Sync),
+    x: &[f32],
+    y: &mut [f32],
+) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::A * K::A);
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let tl = Tiles::new(g, K::M);
+    let u = transform_weights::<K>(micro, c_out, c_in, wt);
+    if tl.count == 0 {
+        return;
+    }
+    let plan = FwdPlan::new(micro, t, tl.count, c_in, c_out);
+    let co_panels = c_out.div_ceil(mr);
+    let yp = SendPtr(y.as_mut_ptr());
+    let isa = micro.isa;
+
+    (0..plan.nblocks * plan.ncob).into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(v, c): &mut (Vec<f32>, Vec<f32>), task| {
+            let (blk, cb) = (task / plan.ncob, task % plan.ncob);
+            let t0 = blk * plan.nb;
+            let nt = plan.nb.min(tl.count - t0);
+            let npan = nt.div_ceil(nr);
+            let nbr = npan * nr;
+            let p0 = cb * plan.cobp;
+            let np = plan.cobp.min(co_panels - p0);
+            v.resize(t * npan * c_in * nr, 0.0);
+            c.resize(t * np * mr * nbr, 0.0);
+
+            input_block::<K>(isa, &tl, c_in, x, t0, nt, nr, npan, v);
+
+            for xi in 0..t {
+                for jp in 0..npan {
+                    for ip in 0..np {
+                        // SAFETY: the A panel ((p0+ip)·T + ξ) of `u` holds c_in·mr floats, the
+                        // B panel (ξ·npan + jp) of `v` c_in·nr floats, and the C tile (rows
+                        // ip·mr.., columns jp·nr.. of the ξ-th np·mr × nbr block) lies in `c`:
+                        // all by the sizes set above.
+                        unsafe {
+                            micro.tile(
+                                c_in,
+                                u.as_ptr().add(((p0 + ip) * t + xi) * c_in * mr),
+                                v.as_ptr().add((xi * npan + jp) * c_in * nr),
+                                c.as_mut_ptr().add((xi * np * mr + ip * mr) * nbr + jp * nr),
+                                nbr,
+                                false,
+                            );
+                        }
+                    }
+                }
+            }
+
+            let co0 = p0 * mr;
+            let co1 = ((p0 + np) * mr).min(c_out);
+            output_block::<K>(isa, &tl, c_out, co0, co1, t0, nt, nbr, np * mr, c, yp);
+        },
+    );
+}
+
+isa_dispatch!(input_block => input_block_body(
+    tl: &Tiles, c_in: usize, x: &[f32], t0: usize, nt: usize, nr: usize, npan: usize,
+    v: &mut [f32],
+));
+
+/// Input transform of tiles `t0 .. t0 + nt` into packed B panels: `V[ξ]` is `npan` panels of
+/// `c_in` steps of `nr` tiles, at `((ξ · npan + j / nr) · c_in + ci) · nr + j % nr`. Lanes past
+/// `nt` get zeros.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn input_block_body<K: Kind>(
+    tl: &Tiles,
+    c_in: usize,
+    x: &[f32],
+    t0: usize,
+    nt: usize,
+    nr: usize,
+    npan: usize,
+    v: &mut [f32],
+) {
+    let (a, t) = (K::A, K::A * K::A);
+    let plane = tl.h * tl.w;
+    let nbr = npan * nr;
+    let xi_stride = npan * c_in * nr;
+    let mut d = [[0.0f32; LANES]; 36];
+    for j0 in (0..nbr).step_by(LANES) {
+        let lanes = LANES.min(nbr - j0);
+        let mut win = [Window::default(); LANES];
+        let mut img = [usize::MAX; LANES];
+        for l in 0..lanes.min(nt.saturating_sub(j0)) {
+            let (i, oy0, ox0) = tl.locate(t0 + j0 + l);
+            img[l] = i;
+            win[l] = Window::new(tl, a, oy0, ox0);
+        }
+        // A chunk inside one panel stores 8 contiguous floats per ξ.
+        let whole = lanes == LANES && (j0 % nr) + LANES <= nr;
+        for ci in 0..c_in {
+            for l in 0..LANES {
+                if img[l] == usize::MAX {
+                    for e in d.iter_mut().take(t) {
+                        e[l] = 0.0;
+                    }
+                } else {
+                    let p = &x[(img[l] * c_in + ci) * plane..][..plane];
+                    win[l].gather(p, tl.h, tl.w, a, &mut d, l);
+                }
+            }
+            transform::input_2d::<K>(&mut d);
+            if whole {
+                let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
+                for (xi, dv) in d.iter().enumerate().take(t) {
+                    v[xi * xi_stride + off..][..LANES].copy_from_slice(dv);
+                }
+            } else {
+                for l in 0..lanes {
+                    let j = j0 + l;
+                    let off = (j / nr * c_in + ci) * nr + j % nr;
+                    for (xi, dv) in d.iter().enumerate().take(t) {
+                        v[xi * xi_stride + off] = dv[l];
+                    }
+                }
+            }
+        }
+    }
+}
+
+isa_dispatch!(output_block => output_block_body(
+    tl: &Tiles, c_out: usize, co0: usize, co1: usize, t0: usize, nt: usize, nbr: usize,
+    rows: usize, c: &[f32], y: SendPtr,
+));
+
+/// Output transform of the GEMM block `c` (`c[(ξ · rows + co - co0) · nbr + j]`) into `y`
+/// for channels `co0..co1` and tiles `t0 .. t0 + nt`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn output_block_body<K: Kind>(
+    tl: &Tiles,
+    c_out: usize,
+    co0: usize,
+    co1: usize,
+    t0: usize,
+    nt: usize,
+    nbr: usize,
+    rows: usize,
+    c: &[f32],
+    y: SendPtr,
+) {
+    let (m, t) = (K::M, K::A * K::A);
+    let (oh, ow) = (tl.oh, tl.ow);
+    let mut mv = [[0.0f32; LANES]; 36];
+    let mut out = [[0.0f32; LANES]; 16];
+    for j0 in (0..nt).step_by(LANES) {
+        let lanes = LANES.min(nt - j0);
+        let mut org = [(0usize, 0usize, 0usize); LANES];
+        for (l, o) in org.iter_mut().enumerate().take(lanes) {
+            *o = tl.locate(t0 + j0 + l);
+        }
+        for co in co0..co1 {
+            let row = (co - co0) * nbr + j0;
+            for (xi, e) in mv.iter_mut().enumerate().take(t) {
+                let src = &c[xi * rows * nbr + row..];
+                e[..lanes].copy_from_slice(&src[..lanes]);
+            }
+            transform::output_2d::<K>(&mv, &mut out);
+            for (l, &(img, oy0, ox0)) in org.iter().enumerate().take(lanes) {
+                let base = (img * c_out + co) * oh * ow;
+                for r in 0..m.min(oh - oy0) {
+                    for cc in 0..m.min(ow - ox0) {
+                        // SAFETY: (img, co, oy0 + r, ox0 + cc) is inside y's [n, c_out, oh, ow]
+                        // (bounds above), and this (tile, channel) pair belongs to this task
+                        // alone (tasks are disjoint tile blocks × channel blocks).
+                        unsafe {
+                            *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = out[r * m + cc][l];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Backward-weight (see the module comment).
+fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::A * K::A);
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
+    let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
+    let tl = Tiles::new(g, K::M);
+    let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(64, 1024);
+    let isa = micro.isa;
+
+    let mut du = vec![0.0f32; t * co_r * ci_r];
+    let mut vp = vec![0.0f32; t * ci_r * kt.min(tl.count)];
+    let mut mp = vec![0.0f32; t * co_r * kt.min(tl.count)];
+    for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
+        let k = kt.min(tl.count - t0);
+        let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
+        (0..k.div_ceil(BW_TILES_PER_TASK))
+            .into_par_iter()
+            .for_each(|task| {
+                let j1 = ((task + 1) * BW_TILES_PER_TASK).min(k);
+                for j in task * BW_TILES_PER_TASK..j1 {
+                    bw_tile::<K>(isa, &tl, c_in, c_out, x, dy, t0, j, k, mr, nr, vpp, mpp);
+                }
+            });
+        du.par_chunks_mut(co_r * ci_r)
+            .enumerate()
+            .for_each(|(xi, d)| {
+                for ip in 0..co_pan {
+                    for jp in 0..ci_pan {
+                        // SAFETY: A panel (ξ·co_pan + ip) of `mp` holds k·mr floats, B panel
+                        // (ξ·ci_pan + jp) of `vp` k·nr floats (the chunk layout written above),
+                        // and the C tile at rows ip·mr, columns jp·nr of dU[ξ] (co_r × ci_r,
+                        // row stride ci_r) lies inside `d`.
+                        unsafe {
+                            micro.tile(
+                                k,
+                                mp.as_ptr().add((xi * co_pan + ip) * k * mr),
+                                vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
+                                d.as_mut_ptr().add(ip * mr * ci_r + jp * nr),
+                                ci_r,
+                                chunk > 0,
+                            );
+                        }
+                    }
+                }
+            });
+    }
+
+    let du = &du;
+    dw.par_chunks_mut(c_in * 9)
+        .enumerate()
+        .for_each(|(co, row)| {
+            let mut u = [0.0f64; AMAX * AMAX];
+            let mut gk = [0.0f64; 9];
+            for ci in 0..c_in {
+                for (xi, e) in u.iter_mut().enumerate().take(t) {
+                    *e = du[(xi * co_r + co) * ci_r + ci] as f64;
+                }
+                transform::weight_adjoint_2d::<K>(&u, &mut gk);
+                for (o, &v) in row[ci * 9..ci * 9 + 9].iter_mut().zip(&gk) {
+                    *o = v as f32;
+                }
+            }
+        });
+}
+
+isa_dispatch!(bw_tile => bw_tile_body(
+    tl: &Tiles, c_in: usize, c_out: usize, x: &[f32], dy: &[f32], t0: usize, j: usize,
+    k: usize, mr: usize, nr: usize, vp: SendPtr, mp: SendPtr,
+));
+
+/// Backward-weight transforms of tile `t0 + j` (chunk column `j` of `k`): `V = Bᵀ d B` of every
+/// input channel into B panels over c_in (`vp[((ξ · ci_pan + ci / nr) · k + j) · nr + ci % nr]`)
+/// and `dM = A dY Aᵀ` of every output channel into A panels over c_out
+/// (`mp[((ξ · co_pan + co / mr) · k + j) · mr + co % mr]`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn bw_tile_body<K: Kind>(
+    tl: &Tiles,
+    c_in: usize,
+    c_out: usize,
+    x: &[f32],
+    dy: &[f32],
+    t0: usize,
+    j: usize,
+    k: usize,
+    mr: usize,
+    nr: usize,
+    vp: SendPtr,
+    mp: SendPtr,
+) {
+    let (a, m, t) = (K::A, K::M, K::A * K::A);
+    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
+    let (img, oy0, ox0) = tl.locate(t0 + j);
+    let win = Window::new(tl, a, oy0, ox0);
+    let plane = tl.h * tl.w;
+    let mut d = [[0.0f32; LANES]; 36];
+    for c0 in (0..c_in).step_by(LANES) {
+        let lanes = LANES.min(c_in - c0);
+        for l in 0..lanes {
+            let p = &x[(img * c_in + c0 + l) * plane..][..plane];
+            win.gather(p, tl.h, tl.w, a, &mut d, l);
+        }
+        transform::input_2d::<K>(&mut d);
+        let whole = lanes == LANES && (c0 % nr) + LANES <= nr;
+        for (xi, dv) in d.iter().enumerate().take(t) {
+            if whole {
+                let off = ((xi * ci_pan + c0 / nr) * k + j) * nr + c0 % nr;
+                for (l, &val) in dv.iter().enumerate() {
+                    // SAFETY: `off + l` is (ξ, panel, column j, lane) of the chunk's packed V,
+                    // inside `vp` (t · ci_r · k floats); tile j belongs to this task alone.
+                    unsafe { *vp.get().add(off + l) = val };
+                }
+            } else {
+                for (l, &val) in dv.iter().enumerate().take(lanes) {
+                    let ci = c0 + l;
+                    let off = ((xi * ci_pan + ci / nr) * k + j) * nr + ci % nr;
+                    // SAFETY: as above.
+                    unsafe { *vp.get().add(off) = val };
+                }
+            }
+        }
+    }
+    let (oh, ow) = (tl.oh, tl.ow);
+    let (rh, rw) = (m.min(oh - oy0), m.min(ow - ox0));
+    let mut yv = [[0.0f32; LANES]; 16];
+    let mut dm = [[0.0f32; LANES]; 36];
+    for o0 in (0..c_out).step_by(LANES) {
+        let lanes = LANES.min(c_out - o0);
+        for l in 0..lanes {
+            let p = &dy[(img * c_out + o0 + l) * oh * ow..][..oh * ow];
+            for r in 0..m {
+                for cc in 0..m {
+                    // Outputs past the plane were dropped by the forward: zero gradient.
+                    yv[r * m + cc][l] = if r < rh && cc < rw {
+                        p[(oy0 + r) * ow + ox0 + cc]
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+        transform::output_adjoint_2d::<K>(&yv, &mut dm);
+        for (xi, dv) in dm.iter().enumerate().take(t) {
+            for (l, &val) in dv.iter().enumerate().take(lanes) {
+                let co = o0 + l;
+                let off = ((xi * co_pan + co / mr) * k + j) * mr + co % mr;
+                // SAFETY: `off` is (ξ, panel, column j, lane) of the chunk's packed dM, inside
+                // `mp` (t · co_r · k floats); tile j belongs to this task alone.
+                unsafe { *mp.get().add(off) = val };
+            }
+        }
+    }
+}

@@ -1,0 +1,321 @@
+//! Winograd F(2×2,3×3) and F(4×4,3×3), all three passes, against an f64 direct-convolution
+//! oracle: every ResNet34 3×3 stride-1 channel count (small planes), random shapes (proptest),
+//! edge tiles, every microkernel path this CPU runs, and bitwise determinism across thread
+//! counts.
+//!
+//! Error measure: for each output element, `|got - exact| / mag`, where `mag` is the sum of
+//! `|w|·|x|` (forward), `|w|·|dy|` (backward-data) or `|x|·|dy|` (backward-weight) over the
+//! products behind it, and `exact` the f64 sum. Direct f32 summation of `K` products is bounded
+//! by `(K + 2) ε` in this measure. Winograd adds the rounding of the transforms, amplified by
+//! the size of the transform matrices' entries, and those errors come from the whole α × α
+//! patch of a tile, not only from the output's own products. So the tolerance is
+//! `KAPPA[tile] · (K + 16) · ε · (mag + mean(mag) / 4)` (see [`KAPPA_F2`], [`KAPPA_F4`]): the
+//! `+ 16` and the mean term cover transform rounding where K or an output's own products are
+//! small. An indexing bug gives errors of order `mag` itself, 10⁴–10⁷ times these bounds.
+
+mod common;
+
+use common::Rng;
+use lieposenet_kernels::micro::{available, Micro};
+use lieposenet_kernels::winograd::{self, Tile};
+use lieposenet_kernels::Conv2dGeom;
+use proptest::prelude::*;
+
+/// F(2×2,3×3): its matrices hold only 0, ±1, ±½; an output is a signed sum of 16 products
+/// whose transforms add at most 4 × 4 terms, so its rounding is a small multiple of direct's.
+const KAPPA_F2: f64 = 2.0;
+/// F(4×4,3×3): Bᵀ and Aᵀ hold entries up to 5 and 8 and G fractions down to 1/24; the input and
+/// output transforms mix values of very different size, and measured errors (see
+/// `resnet34_shapes`, printed with --nocapture) reach a few times F2's.
+const KAPPA_F4: f64 = 16.0;
+
+fn kappa(t: Tile) -> f64 {
+    match t {
+        Tile::F2 => KAPPA_F2,
+        Tile::F4 => KAPPA_F4,
+    }
+}
+
+fn geom(n: usize, c_in: usize, hw: (usize, usize), c_out: usize, p: (usize, usize)) -> Conv2dGeom {
+    Conv2dGeom {
+        n,
+        c_in,
+        h: hw.0,
+        w: hw.1,
+        c_out,
+        kh: 3,
+        kw: 3,
+        sh: 1,
+        sw: 1,
+        ph: p.0,
+        pw: p.1,
+    }
+}
+
+/// Exact (f64) forward, backward-data and backward-weight, each with its `mag`.
+struct Oracle {
+    y: Vec<f64>,
+    y_mag: Vec<f64>,
+    dx: Vec<f64>,
+    dx_mag: Vec<f64>,
+    dw: Vec<f64>,
+    dw_mag: Vec<f64>,
+}
+
+/// One loop over every product `x[b,ci,iy,ix] · w[co,ci,ky,kx]` of the convolution, feeding
+/// all three passes (innermost loop along output columns).
+fn oracle(g: &Conv2dGeom, x: &[f32], w: &[f32], dy: &[f32]) -> Oracle {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let mut o = Oracle {
+        y: vec![0.0; g.y_len()],
+        y_mag: vec![0.0; g.y_len()],
+        dx: vec![0.0; g.x_len()],
+        dx_mag: vec![0.0; g.x_len()],
+        dw: vec![0.0; g.w_len()],
+        dw_mag: vec![0.0; g.w_len()],
+    };
+    for b in 0..g.n {
+        for co in 0..g.c_out {
+            for ci in 0..g.c_in {
+                for ky in 0..3 {
+                    for kx in 0..3 {
+                        let wi = ((co * g.c_in + ci) * 3 + ky) * 3 + kx;
+                        let wv = w[wi] as f64;
+                        let (mut s, mut sm) = (0.0, 0.0);
+                        for oy in 0..oh {
+                            let iy = (oy + ky) as isize - g.ph as isize;
+                            if iy < 0 || iy as usize >= g.h {
+                                continue;
+                            }
+                            for ox in 0..ow {
+                                let ix = (ox + kx) as isize - g.pw as isize;
+                                if ix < 0 || ix as usize >= g.w {
+                                    continue;
+                                }
+                                let xi =
+                                    ((b * g.c_in + ci) * g.h + iy as usize) * g.w + ix as usize;
+                                let yi = ((b * g.c_out + co) * oh + oy) * ow + ox;
+                                let (xv, dv) = (x[xi] as f64, dy[yi] as f64);
+                                o.y[yi] += wv * xv;
+                                o.y_mag[yi] += (wv * xv).abs();
+                                o.dx[xi] += wv * dv;
+                                o.dx_mag[xi] += (wv * dv).abs();
+                                s += xv * dv;
+                                sm += (xv * dv).abs();
+                            }
+                        }
+                        o.dw[wi] += s;
+                        o.dw_mag[wi] += sm;
+                    }
+                }
+            }
+        }
+    }
+    o
+}
+
+/// Largest `|got - want| / (mag · ε)` and largest `|got - want| / ((mag + mean(mag)/4) · ε)`.
+fn max_err(got: &[f32], want: &[f64], mag: &[f64]) -> (f64, f64) {
+    assert_eq!(got.len(), want.len());
+    let floor = mag.iter().sum::<f64>() / mag.len().max(1) as f64 / 4.0;
+    let eps = f32::EPSILON as f64;
+    let (mut own, mut tol) = (0.0f64, 0.0f64);
+    for ((&g, &w), &m) in got.iter().zip(want).zip(mag) {
+        let e = (g as f64 - w).abs();
+        assert!(e.is_finite(), "non-finite output {g} (want {w})");
+        if m > 0.0 {
+            own = own.max(e / (m * eps));
+        }
+        if m + floor > 0.0 {
+            tol = tol.max(e / ((m + floor) * eps));
+        } else {
+            assert!(e == 0.0, "output {g} where every product is zero");
+        }
+    }
+    (own, tol)
+}
+
+/// Per pass: (error in units of ε·mag, error in units of ε·(mag + mean(mag)/4)).
+struct Errors {
+    fwd: (f64, f64),
+    bwd_data: (f64, f64),
+    bwd_weight: (f64, f64),
+}
+
+/// Runs the three passes with `micro` and returns their errors in units of `mag · ε`.
+fn run(micro: &Micro, g: &Conv2dGeom, t: Tile, seed: u64) -> (Errors, Oracle) {
+    let mut r = Rng::new(seed);
+    let (x, w, dy) = (r.vec(g.x_len()), r.vec(g.w_len()), r.vec(g.y_len()));
+    let o = oracle(g, &x, &w, &dy);
+    let mut y = vec![f32::NAN; g.y_len()]; // must be overwritten
+    let mut dx = vec![f32::NAN; g.x_len()];
+    let mut dw = vec![f32::NAN; g.w_len()];
+    winograd::forward_with(micro, g, t, &x, &w, &mut y);
+    winograd::backward_data_with(micro, g, t, &dy, &w, &mut dx);
+    winograd::backward_weight_with(micro, g, t, &x, &dy, &mut dw);
+    let e = Errors {
+        fwd: max_err(&y, &o.y, &o.y_mag),
+        bwd_data: max_err(&dx, &o.dx, &o.dx_mag),
+        bwd_weight: max_err(&dw, &o.dw, &o.dw_mag),
+    };
+    (e, o)
+}
+
+/// Asserts each pass within `KAPPA · (K + 16)` in units of ε·(mag + mean(mag)/4)
+/// (K = products per output of that pass).
+fn check(micro: &Micro, g: &Conv2dGeom, t: Tile, seed: u64) -> Errors {
+    let (e, _) = run(micro, g, t, seed);
+    let lim = |terms: usize| kappa(t) * (terms as f64 + 16.0);
+    let (kf, kd, kw) = (g.c_in * 9, g.c_out * 9, g.n * g.out_h() * g.out_w());
+    for (what, err, k) in [
+        ("forward", e.fwd, kf),
+        ("backward-data", e.bwd_data, kd),
+        ("backward-weight", e.bwd_weight, kw),
+    ] {
+        assert!(
+            err.1 <= lim(k),
+            "{what} {g:?} {t:?}: {} > {}",
+            err.1,
+            lim(k)
+        );
+    }
+    e
+}
+
+/// Every ResNet34 3×3 stride-1 channel count on small planes (odd sizes, so edge tiles occur),
+/// both tiles, every microkernel path. Prints the measured errors.
+#[test]
+fn resnet34_shapes() {
+    let shapes = [
+        geom(2, 64, (11, 13), 64, (1, 1)),
+        geom(2, 128, (9, 10), 128, (1, 1)),
+        geom(2, 256, (8, 11), 256, (1, 1)),
+        geom(2, 512, (4, 6), 512, (1, 1)),
+    ];
+    for isa in available() {
+        let micro = Micro::for_isa(isa);
+        for g in &shapes {
+            for t in [Tile::F2, Tile::F4] {
+                let e = check(micro, g, t, 7 + g.c_in as u64);
+                println!(
+                    "{:>8} c={:<3} {:>2}x{:<2} {:?}: max err / (mag·eps): fwd {:6.2} (K={}), \
+                     bwd-data {:6.2} (K={}), bwd-weight {:6.2} (K={})",
+                    isa.name(),
+                    g.c_in,
+                    g.h,
+                    g.w,
+                    t,
+                    e.fwd.0,
+                    g.c_in * 9,
+                    e.bwd_data.0,
+                    g.c_out * 9,
+                    e.bwd_weight.0,
+                    g.n * g.out_h() * g.out_w()
+                );
+            }
+        }
+    }
+}
+
+/// Paddings 0, 1, 2 in each direction, planes smaller than, equal to and one past a tile.
+#[test]
+fn paddings_and_edge_tiles() {
+    for isa in available() {
+        let micro = Micro::for_isa(isa);
+        for ph in 0..=2 {
+            for pw in 0..=2 {
+                for (h, w) in [(1, 1), (3, 3), (4, 5), (6, 7), (7, 9), (10, 3)] {
+                    if h + 2 * ph < 3 || w + 2 * pw < 3 {
+                        continue;
+                    }
+                    let g = geom(2, 5, (h, w), 3, (ph, pw));
+                    for t in [Tile::F2, Tile::F4] {
+                        check(micro, &g, t, (h * 31 + w * 7 + ph * 3 + pw) as u64);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Bit-identical results for 1, 2 and 3 worker threads, on shapes with many tile blocks,
+/// several c_out blocks and several backward-weight chunks.
+#[test]
+fn thread_count_determinism() {
+    let shapes = [
+        geom(3, 24, (23, 29), 40, (1, 1)),
+        geom(1, 64, (5, 6), 200, (1, 1)),
+        geom(4, 9, (17, 19), 7, (2, 0)),
+    ];
+    for g in &shapes {
+        let mut r = Rng::new(99);
+        let (x, w, dy) = (r.vec(g.x_len()), r.vec(g.w_len()), r.vec(g.y_len()));
+        for t in [Tile::F2, Tile::F4] {
+            let outs: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = [1, 2, 3]
+                .iter()
+                .map(|&n| {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(n)
+                        .build()
+                        .unwrap();
+                    pool.install(|| {
+                        let mut y = vec![0.0; g.y_len()];
+                        let mut dx = vec![0.0; g.x_len()];
+                        let mut dw = vec![0.0; g.w_len()];
+                        winograd::forward(g, t, &x, &w, &mut y);
+                        winograd::backward_data(g, t, &dy, &w, &mut dx);
+                        winograd::backward_weight(g, t, &x, &dy, &mut dw);
+                        (y, dx, dw)
+                    })
+                })
+                .collect();
+            for o in &outs[1..] {
+                let same =
+                    |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits());
+                assert!(same(&o.0, &outs[0].0), "forward {g:?} {t:?}");
+                assert!(same(&o.1, &outs[0].1), "backward-data {g:?} {t:?}");
+                assert!(same(&o.2, &outs[0].2), "backward-weight {g:?} {t:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn supports_only_3x3_stride1_small_padding() {
+    let g = geom(1, 2, (5, 5), 2, (1, 1));
+    assert!(winograd::supports(&g));
+    assert!(!winograd::supports(&Conv2dGeom { sh: 2, ..g }));
+    assert!(!winograd::supports(&Conv2dGeom { kw: 5, ..g }));
+    assert!(!winograd::supports(&Conv2dGeom { ph: 3, ..g }));
+    assert!(!winograd::supports(&Conv2dGeom { h: 1, ph: 0, ..g }));
+}
+
+fn any_geom() -> impl Strategy<Value = Conv2dGeom> {
+    (
+        (1..=3usize, 1..=20usize, 1..=20usize),
+        (1..=14usize, 1..=14usize),
+        (0..=2usize, 0..=2usize),
+    )
+        .prop_map(|((n, ci, co), (h, w), (ph, pw))| {
+            geom(
+                n,
+                ci,
+                (h.max(3 - 2 * ph.min(1)), w.max(3 - 2 * pw.min(1))),
+                co,
+                (ph, pw),
+            )
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
+
+    /// Random shapes, both tiles, all passes, every microkernel path, within tolerance.
+    #[test]
+    fn random_shapes_match_oracle(g in any_geom(), f4 in any::<bool>(), seed in any::<u64>()) {
+        let t = if f4 { Tile::F4 } else { Tile::F2 };
+        for isa in available() {
+            check(Micro::for_isa(isa), &g, t, seed);
+        }
+    }
+}
