@@ -14,6 +14,12 @@
 //! `LIEPOSENET_ISA=avx512|avx2|portable` (read once) forces a path at or below what the CPU has,
 //! so the tests can cover every path the machine runs; [`Micro::for_isa`] gives any path directly.
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+#[cfg(target_arch = "aarch64")]
+mod neon;
 mod portable;
 
 use std::sync::OnceLock;
@@ -51,9 +57,13 @@ impl Isa {
     pub fn supported(self) -> bool {
         match self {
             Isa::Portable => true,
-            Isa::Avx2 => false,
-            Isa::Avx512 => false,
-            Isa::Neon => false,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => std::arch::is_aarch64_feature_detected!("neon"),
+            _ => false,
         }
     }
 }
@@ -94,7 +104,9 @@ pub fn active() -> Isa {
 
 /// Tile kernel: `C[0..mr, 0..nr] (+)= A_panel · B_panel` over `kc` steps; C has row stride
 /// `rsc` and column stride 1; `accumulate` adds to C, otherwise C is overwritten (its old
-/// contents, NaN included, are ignored).
+/// contents, NaN included, are ignored). Accumulating kernels start their sums from C's
+/// values, so a product split into K-blocks gives exactly the bits of one pass, and full and
+/// edge tiles do the same arithmetic: results never depend on how a driver blocks or splits.
 pub(crate) type TileFn =
     unsafe fn(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool);
 
@@ -119,6 +131,13 @@ impl Micro {
         );
         match isa {
             Isa::Portable => &portable::MICRO,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => &avx2::MICRO,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => &avx512::MICRO,
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => &neon::MICRO,
+            #[allow(unreachable_patterns)]
             _ => unreachable!("unsupported ISA passed the support check"),
         }
     }
@@ -147,9 +166,11 @@ impl Micro {
     }
 
     /// Edge tile: only rows `0..m_eff` and columns `0..n_eff` of C are read or written.
+    /// Same bits as the matching part of a full tile.
     ///
     /// # Safety
     /// As [`Micro::tile`], with `c` valid for `m_eff` rows of `n_eff` floats.
+    #[allow(clippy::too_many_arguments)]
     pub unsafe fn tile_partial(
         &self,
         kc: usize,
@@ -165,13 +186,18 @@ impl Micro {
             return self.tile(kc, a, b, c, rsc, accumulate);
         }
         let mut buf = [0.0f32; MAX_TILE];
-        (self.tile)(kc, a, b, buf.as_mut_ptr(), self.nr, false);
-        for i in 0..m_eff {
-            let row = c.add(i * rsc);
-            for j in 0..n_eff {
-                let v = buf[i * self.nr + j];
-                *row.add(j) = if accumulate { *row.add(j) + v } else { v };
+        if accumulate {
+            for i in 0..m_eff {
+                std::ptr::copy_nonoverlapping(
+                    c.add(i * rsc),
+                    buf.as_mut_ptr().add(i * self.nr),
+                    n_eff,
+                );
             }
+        }
+        (self.tile)(kc, a, b, buf.as_mut_ptr(), self.nr, accumulate);
+        for i in 0..m_eff {
+            std::ptr::copy_nonoverlapping(buf.as_ptr().add(i * self.nr), c.add(i * rsc), n_eff);
         }
     }
 
@@ -198,7 +224,15 @@ impl Micro {
         pack_panels(self.nr, n, k, b, csb, rsb, out)
     }
 
+    /// K-block length for drivers: one `kc × nr` B micro-panel stays in L1 (≈ 36 KiB) while
+    /// the tiles of a column of A panels stream past it.
+    pub fn kc(&self) -> usize {
+        (9216 / self.nr).clamp(64, 1024)
+    }
+
     /// `C (m × n, row stride rsc) (+)= A · B` from packed operands, on the calling thread.
+    /// K is blocked internally (bit-exact, see [`TileFn`]).
+    #[allow(clippy::too_many_arguments)]
     pub fn gemm_packed(
         &self,
         m: usize,
@@ -225,32 +259,71 @@ impl Micro {
             c.len() >= (m - 1) * rsc + n && rsc >= n,
             "gemm_packed: C too short"
         );
+        // SAFETY: lengths checked above; `c` is borrowed mutably, so nothing else sees it.
+        unsafe {
+            self.gemm_packed_raw(
+                m,
+                n,
+                k,
+                pa.as_ptr(),
+                pb.as_ptr(),
+                c.as_mut_ptr(),
+                rsc,
+                accumulate,
+            )
+        }
+    }
+
+    /// [`Micro::gemm_packed`] on raw pointers, for drivers whose tasks write disjoint strided
+    /// blocks of one output.
+    ///
+    /// # Safety
+    /// `pa` must hold `packed_a_len(m, k)` floats, `pb` `packed_b_len(k, n)`; `c` must be valid
+    /// for reads and writes of `m` rows of `n` floats at row stride `rsc`, touched by no one
+    /// else during the call and overlapping neither panel.
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn gemm_packed_raw(
+        &self,
+        m: usize,
+        n: usize,
+        k: usize,
+        pa: *const f32,
+        pb: *const f32,
+        c: *mut f32,
+        rsc: usize,
+        accumulate: bool,
+    ) {
+        if m == 0 || n == 0 {
+            return;
+        }
         if k == 0 {
             if !accumulate {
                 for i in 0..m {
-                    c[i * rsc..i * rsc + n].fill(0.0);
+                    std::ptr::write_bytes(c.add(i * rsc), 0, n);
                 }
             }
             return;
         }
-        for jp in 0..n.div_ceil(self.nr) {
-            let j0 = jp * self.nr;
-            let nn = self.nr.min(n - j0);
-            for ip in 0..m.div_ceil(self.mr) {
-                let i0 = ip * self.mr;
-                let mm = self.mr.min(m - i0);
-                // SAFETY: panel offsets are inside pa/pb (lengths checked above); the C tile
-                // rows i0..i0+mm, columns j0..j0+nn lie inside c (checked above).
-                unsafe {
+        let kc = self.kc();
+        let (mp, np) = (m.div_ceil(self.mr), n.div_ceil(self.nr));
+        for k0 in (0..k).step_by(kc) {
+            let kb = kc.min(k - k0);
+            for jp in 0..np {
+                let j0 = jp * self.nr;
+                let nn = self.nr.min(n - j0);
+                let b = pb.add(jp * k * self.nr + k0 * self.nr);
+                for ip in 0..mp {
+                    let i0 = ip * self.mr;
+                    let mm = self.mr.min(m - i0);
                     self.tile_partial(
-                        k,
-                        pa.as_ptr().add(ip * k * self.mr),
-                        pb.as_ptr().add(jp * k * self.nr),
-                        c.as_mut_ptr().add(i0 * rsc + j0),
+                        kb,
+                        pa.add(ip * k * self.mr + k0 * self.mr),
+                        b,
+                        c.add(i0 * rsc + j0),
                         rsc,
                         mm,
                         nn,
-                        accumulate,
+                        accumulate || k0 > 0,
                     );
                 }
             }
@@ -271,23 +344,79 @@ fn pack_panels(
 ) {
     let panels = rows.div_ceil(w);
     assert!(out.len() >= panels * k * w, "pack: output too short");
-    if rows > 0 && k > 0 {
-        assert!(
-            src.len() > (rows - 1) * rs + (k - 1) * cs,
-            "pack: source too short"
-        );
+    if rows == 0 || k == 0 {
+        return;
     }
-    for q in 0..panels {
-        let dst = &mut out[q * k * w..(q + 1) * k * w];
+    assert!(
+        src.len() > (rows - 1) * rs + (k - 1) * cs,
+        "pack: source too short"
+    );
+    // SAFETY: every source offset r * rs + p * cs (r < rows, p < k) is inside `src`
+    // (checked above) and the output holds `panels * k * w` floats.
+    unsafe {
+        pack_panels_raw(
+            w,
+            rows,
+            k,
+            src.as_ptr(),
+            rs as isize,
+            cs as isize,
+            1.0,
+            out.as_mut_ptr(),
+        )
+    }
+}
+
+/// Raw packer behind [`Micro::pack_a`] / [`Micro::pack_b`] and the GEMM driver, scaling by
+/// `alpha` on the way. Fast paths for lanes contiguous in memory (a step is one copy) and for
+/// steps contiguous (a lane is one sequential read).
+///
+/// # Safety
+/// `src + r * rs + p * cs` must be readable for `r < rows`, `p < k`; `out` must be writable for
+/// `rows.div_ceil(w) * k * w` floats and not overlap the source.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn pack_panels_raw(
+    w: usize,
+    rows: usize,
+    k: usize,
+    src: *const f32,
+    rs: isize,
+    cs: isize,
+    alpha: f32,
+    out: *mut f32,
+) {
+    for q in 0..rows.div_ceil(w) {
+        let dst = out.add(q * k * w);
         let lanes = w.min(rows - q * w);
-        for p in 0..k {
-            let d = &mut dst[p * w..(p + 1) * w];
-            for (l, v) in d.iter_mut().enumerate() {
-                *v = if l < lanes {
-                    src[(q * w + l) * rs + p * cs]
-                } else {
-                    0.0
-                };
+        let base = src.offset((q * w) as isize * rs);
+        if lanes < w {
+            for p in 0..k {
+                std::ptr::write_bytes(dst.add(p * w + lanes), 0, w - lanes);
+            }
+        }
+        if rs == 1 && alpha == 1.0 {
+            for p in 0..k {
+                std::ptr::copy_nonoverlapping(base.offset(p as isize * cs), dst.add(p * w), lanes);
+            }
+        } else if rs == 1 {
+            for p in 0..k {
+                let s = base.offset(p as isize * cs);
+                for l in 0..lanes {
+                    *dst.add(p * w + l) = alpha * *s.add(l);
+                }
+            }
+        } else if cs == 1 {
+            for l in 0..lanes {
+                let s = base.offset(l as isize * rs);
+                for p in 0..k {
+                    *dst.add(p * w + l) = alpha * *s.add(p);
+                }
+            }
+        } else {
+            for p in 0..k {
+                for l in 0..lanes {
+                    *dst.add(p * w + l) = alpha * *base.offset(l as isize * rs + p as isize * cs);
+                }
             }
         }
     }
