@@ -727,3 +727,59 @@ fn bw_tile_body<K: Kind>(
         }
     }
 }
+
+/// Cost-model constants, in nanoseconds per unit of work on one core, calibrated with
+/// `benches/winograd.rs` (see [`choose`]).
+mod model {
+    /// Direct convolution (im2col + GEMM), per direct FLOP.
+    pub const DIRECT_NS_PER_FLOP: f64 = 1.0 / 120.0;
+    /// Winograd's ξ-wise GEMMs, per FLOP actually issued (padded to the tile shape).
+    pub const WINO_NS_PER_FLOP: f64 = 1.0 / 120.0;
+    /// Data transforms (input, output or their adjoints), per transformed value written.
+    pub const NS_PER_TRANSFORMED: f64 = 0.3;
+    /// Weight transform (or its adjoint), per transformed value.
+    pub const NS_PER_WEIGHT_VALUE: f64 = 1.0;
+}
+
+/// Modelled time (ns, one core) of one pass by Winograd with `tile`.
+fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
+    let (m, t) = (tile.m(), (tile.alpha() * tile.alpha()) as f64);
+    // Backward-data is the forward conv from c_out to c_in producing the h × w plane.
+    let (ci, co, oh, ow) = match pass {
+        Pass::BackwardData => (g.c_out, g.c_in, g.h, g.w),
+        _ => (g.c_in, g.c_out, g.out_h(), g.out_w()),
+    };
+    let tiles = (g.n * oh.div_ceil(m) * ow.div_ceil(m)) as f64;
+    let up = |v: usize, q: usize| v.div_ceil(q) as f64 * q as f64;
+    let gemm = match pass {
+        // M = c_out (padded to mr), N = tiles (padded to nr per block), K = c_in.
+        Pass::Forward | Pass::BackwardData => {
+            2.0 * t * up(co, mr) * ci as f64 * up(tiles as usize, nr)
+        }
+        // M = c_out, N = c_in, K = tiles.
+        Pass::BackwardWeight => 2.0 * t * up(co, mr) * up(ci, nr) * tiles,
+    };
+    let data = t * tiles * (ci + co) as f64;
+    let weights = t * (ci * co) as f64;
+    gemm * model::WINO_NS_PER_FLOP
+        + data * model::NS_PER_TRANSFORMED
+        + weights * model::NS_PER_WEIGHT_VALUE
+}
+
+/// The tile for one pass of `g`, or `None` where the direct kernel is modelled cheaper (or
+/// Winograd does not apply). The model counts the ξ-wise GEMM FLOPs with the padding of tiles
+/// past the plane's edges and of channels to the microkernel's tile shape, the data and
+/// weight transforms, and compares with the direct kernel's FLOPs at its measured rate.
+pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
+    if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
+        return None;
+    }
+    let micro = Micro::active();
+    let direct = g.flops() * model::DIRECT_NS_PER_FLOP;
+    [Tile::F2, Tile::F4]
+        .into_iter()
+        .map(|t| (t, cost(g, pass, t, micro.mr, micro.nr)))
+        .filter(|&(_, c)| c < direct)
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(t, _)| t)
+}

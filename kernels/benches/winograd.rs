@@ -1,0 +1,183 @@
+//! Winograd F2 / F4 against the direct (im2col + GEMM) kernels on ResNet34's 3×3 stride-1
+//! layers, in GFLOP/s-equivalent (direct-convolution FLOPs / time), at 1 and 2 threads.
+//! The three methods run round-robin inside one loop, so machine noise hits them alike;
+//! figures are medians. Run:
+//!     cargo bench -p lieposenet-kernels --bench winograd
+//! Env: BENCH_BATCH (default 32), BENCH_REPS (default 7), BENCH_THREADS (default "1,2"),
+//! BENCH_INPUT ("128x171", "64x85" or "both", the default), BENCH_LAYERS (e.g. "1,4"; default
+//! all), BENCH_PASSES (e.g. "fwd,bwd-w"; default all).
+
+use lieposenet_kernels::winograd::{self, Pass, Tile};
+use lieposenet_kernels::{
+    conv2d_backward_data, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
+};
+use std::hint::black_box;
+use std::time::Instant;
+
+fn fill(len: usize, seed: u32) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(2654435761) | 1;
+    (0..len)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        })
+        .collect()
+}
+
+fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// Median seconds of each closure, run round-robin `reps` times after one warm-up each.
+fn time_round_robin(reps: usize, fs: &mut [&mut dyn FnMut()]) -> Vec<f64> {
+    for f in fs.iter_mut() {
+        f();
+    }
+    let mut t = vec![Vec::new(); fs.len()];
+    for _ in 0..reps {
+        for (i, f) in fs.iter_mut().enumerate() {
+            let s = Instant::now();
+            f();
+            t[i].push(s.elapsed().as_secs_f64());
+        }
+    }
+    t.into_iter()
+        .map(|mut v| {
+            v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+            v[v.len() / 2]
+        })
+        .collect()
+}
+
+fn main() {
+    let batch: usize = env("BENCH_BATCH", 32);
+    let reps: usize = env("BENCH_REPS", 7);
+    let threads: String = env("BENCH_THREADS", "1,2".to_string());
+    let input: String = env("BENCH_INPUT", "both".to_string());
+    let mut planes: Vec<(&str, [(usize, usize, usize); 4])> = Vec::new();
+    if input == "both" || input == "128x171" {
+        planes.push((
+            "128x171",
+            [(64, 32, 43), (128, 16, 22), (256, 8, 11), (512, 4, 6)],
+        ));
+    }
+    if input == "both" || input == "64x85" {
+        planes.push((
+            "64x85",
+            [(64, 16, 22), (128, 8, 11), (256, 4, 6), (512, 2, 3)],
+        ));
+    }
+    println!(
+        "isa {:?}, batch {batch}, reps {reps}",
+        lieposenet_kernels::micro::active()
+    );
+    for nt in threads
+        .split(',')
+        .filter_map(|s| s.trim().parse::<usize>().ok())
+    {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(nt)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            for (name, layers) in &planes {
+                println!(
+                    "\n{nt} thread(s), input {name}: GFLOP/s-equivalent (direct FLOPs / time)"
+                );
+                println!(
+                    "{:<18} {:<6} {:>8} {:>8} {:>8}  {:>7} {:>7}  choose",
+                    "layer", "pass", "direct", "F2", "F4", "F2/dir", "F4/dir"
+                );
+                let only: String = env("BENCH_LAYERS", String::new());
+                for (li, &(c, h, w)) in layers.iter().enumerate() {
+                    if !only.is_empty()
+                        && !only.split(',').any(|s| s.trim() == (li + 1).to_string())
+                    {
+                        continue;
+                    }
+                    bench_layer(batch, reps, li + 1, c, h, w);
+                }
+            }
+        });
+    }
+}
+
+fn bench_layer(batch: usize, reps: usize, layer: usize, c: usize, h: usize, w: usize) {
+    let g = Conv2dGeom {
+        n: batch,
+        c_in: c,
+        h,
+        w,
+        c_out: c,
+        kh: 3,
+        kw: 3,
+        sh: 1,
+        sw: 1,
+        ph: 1,
+        pw: 1,
+    };
+    let x = fill(g.x_len(), 3);
+    let wt = fill(g.w_len(), 4);
+    let dy = fill(g.y_len(), 5);
+    // One output buffer per method, so the closures borrow disjoint buffers.
+    let [y0, y1, y2] = &mut std::array::from_fn(|_| vec![0.0f32; g.y_len()]);
+    let [dx0, dx1, dx2] = &mut std::array::from_fn(|_| vec![0.0f32; g.x_len()]);
+    let [dw0, dw1, dw2] = &mut std::array::from_fn(|_| vec![0.0f32; g.w_len()]);
+    let f = g.flops();
+    let passes: String = env("BENCH_PASSES", "fwd,bwd-d,bwd-w".to_string());
+    for pass in [Pass::Forward, Pass::BackwardData, Pass::BackwardWeight] {
+        if !passes.split(',').any(|s| s.trim() == pass_name(pass)) {
+            continue;
+        }
+        let t = match pass {
+            Pass::Forward => time_round_robin(
+                reps,
+                &mut [
+                    &mut || conv2d_forward(&g, &x, &wt, black_box(y0)),
+                    &mut || winograd::forward(&g, Tile::F2, &x, &wt, black_box(y1)),
+                    &mut || winograd::forward(&g, Tile::F4, &x, &wt, black_box(y2)),
+                ],
+            ),
+            Pass::BackwardData => time_round_robin(
+                reps,
+                &mut [
+                    &mut || conv2d_backward_data(&g, &dy, &wt, black_box(dx0)),
+                    &mut || winograd::backward_data(&g, Tile::F2, &dy, &wt, black_box(dx1)),
+                    &mut || winograd::backward_data(&g, Tile::F4, &dy, &wt, black_box(dx2)),
+                ],
+            ),
+            Pass::BackwardWeight => time_round_robin(
+                reps,
+                &mut [
+                    &mut || conv2d_backward_weight(&g, &x, &dy, black_box(dw0)),
+                    &mut || winograd::backward_weight(&g, Tile::F2, &x, &dy, black_box(dw1)),
+                    &mut || winograd::backward_weight(&g, Tile::F4, &x, &dy, black_box(dw2)),
+                ],
+            ),
+        };
+        let gf: Vec<f64> = t.iter().map(|s| f / s / 1e9).collect();
+        println!(
+            "l{layer} {c:>3}ch {h:>2}x{w:<3}   {:<6} {:>8.1} {:>8.1} {:>8.1}  {:>7.2} {:>7.2}  {:?}",
+            pass_name(pass),
+            gf[0],
+            gf[1],
+            gf[2],
+            gf[1] / gf[0],
+            gf[2] / gf[0],
+            winograd::choose(&g, pass)
+        );
+    }
+}
+
+fn pass_name(p: Pass) -> &'static str {
+    match p {
+        Pass::Forward => "fwd",
+        Pass::BackwardData => "bwd-d",
+        Pass::BackwardWeight => "bwd-w",
+    }
+}
