@@ -35,7 +35,7 @@ mod transform;
 use crate::micro::{Isa, Micro};
 use crate::Conv2dGeom;
 use rayon::prelude::*;
-use transform::{Kind, AMAX, F2, F4, LANES, V};
+use transform::{Kind, AMAX, F2, F4, LANES, V, Z};
 
 /// Output tile size of the Winograd algorithm.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -111,9 +111,10 @@ pub fn forward_with(
     if y.is_empty() {
         return;
     }
-    let kk = g.c_in * 9;
-    let wt = |co: usize, ci: usize| -> [f64; 9] {
-        std::array::from_fn(|k| w[co * kk + ci * 9 + k] as f64)
+    let wt = Weights {
+        w,
+        stored_c_in: g.c_in,
+        flipped: false,
     };
     match tile {
         Tile::F2 => conv_core::<F2>(micro, g, &wt, x, y),
@@ -156,9 +157,10 @@ pub fn backward_data_with(
         pw: 2 - g.pw,
     };
     debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
-    let kk = g.c_in * 9;
-    let wt = |o: usize, i: usize| -> [f64; 9] {
-        std::array::from_fn(|k| w[i * kk + o * 9 + (8 - k)] as f64)
+    let wt = Weights {
+        w,
+        stored_c_in: g.c_in,
+        flipped: true,
     };
     match tile {
         Tile::F2 => conv_core::<F2>(micro, &gt, &wt, dy, dx),
@@ -268,64 +270,102 @@ impl Window {
         Window { iy0, ix0, interior }
     }
 
-    /// Copies the α × α window of `plane` (row length `w`, `h` rows; zeros outside) into lane
-    /// `l` of `d`.
-    #[inline(always)]
-    fn gather(&self, plane: &[f32], h: usize, w: usize, a: usize, d: &mut [V; 36], l: usize) {
-        if self.interior {
-            let base = self.iy0 as usize * w + self.ix0 as usize;
-            for i in 0..a {
-                let row = &plane[base + i * w..base + i * w + a];
-                for j in 0..a {
-                    d[i * a + j][l] = row[j];
-                }
-            }
-        } else {
-            for i in 0..a {
-                let iy = self.iy0 + i as isize;
-                for j in 0..a {
-                    let ix = self.ix0 + j as isize;
-                    let inside = iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w;
-                    d[i * a + j][l] = if inside {
-                        plane[iy as usize * w + ix as usize]
-                    } else {
-                        0.0
-                    };
-                }
+    /// Copies the α × α window of `plane` (row length `w`, `h` rows; zeros outside) into
+    /// `patch[i * α + j]`. Used for windows that touch the padding.
+    fn fill_patch(&self, plane: &[f32], h: usize, w: usize, a: usize, patch: &mut [f32; PATCH]) {
+        patch[..a * a].fill(0.0);
+        // Columns j_lo..j_hi of the window are inside the image.
+        let j_lo = (-self.ix0).max(0) as usize;
+        let j_hi = (w as isize - self.ix0).clamp(0, a as isize) as usize;
+        if j_lo >= j_hi {
+            return;
+        }
+        let x0 = (self.ix0 + j_lo as isize) as usize;
+        for i in 0..a {
+            let iy = self.iy0 + i as isize;
+            if iy >= 0 && (iy as usize) < h {
+                let src = &plane[iy as usize * w + x0..][..j_hi - j_lo];
+                patch[i * a + j_lo..i * a + j_hi].copy_from_slice(src);
             }
         }
     }
 }
 
-/// Defines `$name::<K>(isa, args..)`, which runs the `#[inline(always)]` body `$body::<K>` compiled
-/// for the widest vector ISA the active microkernel uses, so the lane loops of the transforms
-/// become AVX-512 or AVX2 code. The transforms use no FMA contraction, so every variant gives
-/// the same bits.
+/// Floats of a zero-padded window copy: α rows of stride α, plus the over-read of
+/// [`load_tiles`] past the last row.
+const PATCH: usize = (AMAX - 1) * AMAX + LANES;
+
+/// Loads the α × α tile of every lane: lane `l` reads `src[l][i * rs[l] + j]`. Each tile row
+/// is read as [`LANES`] contiguous floats (whole-vector loads) and the 8 × 8 block of rows is
+/// transposed in registers, instead of assembling every vector from scattered lanes.
+///
+/// # Safety
+/// Every `src[l]` must hold at least `(α - 1) · rs[l] + LANES` floats.
+#[inline(always)]
+unsafe fn load_tiles(a: usize, src: &[&[f32]; LANES], rs: &[usize; LANES]) -> [[V; AMAX]; AMAX] {
+    let mut d = [[Z; AMAX]; AMAX];
+    for (i, di) in d.iter_mut().enumerate().take(a) {
+        let rows: [V; LANES] = std::array::from_fn(|l| {
+            // SAFETY: i·rs[l] + LANES ≤ (α - 1)·rs[l] + LANES floats are readable (contract).
+            unsafe { (src[l].as_ptr().add(i * rs[l]) as *const V).read_unaligned() }
+        });
+        for (j, dij) in di.iter_mut().enumerate().take(a) {
+            *dij = std::array::from_fn(|l| rows[l][j]);
+        }
+    }
+    d
+}
+
+/// The weight tensor as the convolution at hand sees it: `[c_out, c_in, 3, 3]` directly, or
+/// (backward-data) the flipped, transposed kernel of a `[c_in, c_out, 3, 3]` tensor.
+#[derive(Clone, Copy)]
+struct Weights<'a> {
+    w: &'a [f32],
+    /// The second dimension of the stored tensor.
+    stored_c_in: usize,
+    flipped: bool,
+}
+
+impl Weights<'_> {
+    /// Tap `k = ky * 3 + kx` of the kernel from input channel `ci` to output channel `co`.
+    #[inline(always)]
+    fn at(&self, co: usize, ci: usize, k: usize) -> f32 {
+        if self.flipped {
+            self.w[(ci * self.stored_c_in + co) * 9 + 8 - k]
+        } else {
+            self.w[(co * self.stored_c_in + ci) * 9 + k]
+        }
+    }
+}
+
+/// Whether this CPU runs AVX2 + FMA code (every AVX-512 CPU does; checked anyway).
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+}
+
+/// Defines `$name::<K>(isa, args..)`, which runs the `#[inline(always)]` body `$body::<K>`
+/// compiled for AVX2 + FMA on the AVX2 and AVX-512 paths, so the 8-lane loops of the transforms
+/// become ymm code. (Compiled for AVX-512 instead, LLVM turns the F4 transposes into gathers and
+/// scatters, which measured 1.5–2× slower.) The transforms use no FMA contraction, so every
+/// variant gives the same bits.
 macro_rules! isa_dispatch {
     ($name:ident => $body:ident ($($arg:ident : $ty:ty),* $(,)?)) => {
         #[allow(clippy::too_many_arguments)]
         fn $name<K: Kind>(isa: Isa, $($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
-                #[target_feature(enable = "avx512f")]
-                #[allow(clippy::too_many_arguments)]
-                unsafe fn v512<K: Kind>($($arg: $ty),*) {
-                    $body::<K>($($arg),*)
-                }
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
                 unsafe fn v256<K: Kind>($($arg: $ty),*) {
                     $body::<K>($($arg),*)
                 }
-                match isa {
-                    // SAFETY: `isa` is the active microkernel's, which `Micro::for_isa` hands
-                    // out only when the CPU supports it.
-                    Isa::Avx512 => return unsafe { v512::<K>($($arg),*) },
-                    // SAFETY: as above.
-                    Isa::Avx2 => return unsafe { v256::<K>($($arg),*) },
-                    _ => {}
+                if matches!(isa, Isa::Avx512 | Isa::Avx2) && has_avx2_fma() {
+                    // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+                    return unsafe { v256::<K>($($arg),*) };
                 }
             }
+            let _ = isa;
             $body::<K>($($arg),*)
         }
     };
@@ -334,28 +374,60 @@ macro_rules! isa_dispatch {
 /// Transforms every kernel into packed A panels, panel-major: panel `p` (rows `p·mr ..`) holds,
 /// for each ξ, `c_in` steps of `mr` floats, at `((p · T + ξ) · c_in + ci) · mr + lane`. Rows past
 /// `c_out` stay zero.
-fn transform_weights<K: Kind>(
-    micro: &Micro,
-    c_out: usize,
-    c_in: usize,
-    wt: &(dyn Fn(usize, usize) -> [f64; 9] + Sync),
-) -> Vec<f32> {
+fn transform_weights<K: Kind>(micro: &Micro, c_out: usize, c_in: usize, wt: &Weights) -> Vec<f32> {
     let (mr, t) = (micro.mr, K::A * K::A);
     let panel = t * c_in * mr;
     let mut u = vec![0.0f32; c_out.div_ceil(mr) * panel];
-    u.par_chunks_mut(panel).enumerate().for_each(|(p, up)| {
-        let mut ut = [0.0f64; AMAX * AMAX];
-        for lane in 0..mr.min(c_out - p * mr) {
-            let co = p * mr + lane;
-            for ci in 0..c_in {
-                transform::weight_2d::<K>(&wt(co, ci), &mut ut);
-                for (xi, &v) in ut[..t].iter().enumerate() {
-                    up[(xi * c_in + ci) * mr + lane] = v as f32;
+    let isa = micro.isa;
+    u.par_chunks_mut(panel)
+        .enumerate()
+        .for_each(|(p, up)| weight_panel::<K>(isa, wt, p, mr, c_out, c_in, up));
+    u
+}
+
+isa_dispatch!(weight_panel => weight_panel_body(
+    wt: &Weights, p: usize, mr: usize, c_out: usize, c_in: usize, up: &mut [f32],
+));
+
+/// One packed A panel of `U`: output channels `p·mr ..`, lanes of up to [`LANES`] of them.
+#[inline(always)]
+fn weight_panel_body<K: Kind>(
+    wt: &Weights,
+    p: usize,
+    mr: usize,
+    c_out: usize,
+    c_in: usize,
+    up: &mut [f32],
+) {
+    let a = K::A;
+    for c0 in (0..mr).step_by(LANES) {
+        let lanes = LANES.min(mr - c0).min(c_out.saturating_sub(p * mr + c0));
+        if lanes == 0 {
+            break;
+        }
+        let co0 = p * mr + c0;
+        for ci in 0..c_in {
+            let mut g = [[Z; AMAX]; AMAX];
+            for (ky, gy) in g.iter_mut().enumerate().take(3) {
+                for (kx, gyx) in gy.iter_mut().enumerate().take(3) {
+                    *gyx = std::array::from_fn(|l| {
+                        if l < lanes {
+                            wt.at(co0 + l, ci, ky * 3 + kx)
+                        } else {
+                            0.0
+                        }
+                    });
+                }
+            }
+            let u2 = transform::weight_2d::<K>(g);
+            for (i, ui) in u2.iter().enumerate().take(a) {
+                for (j, uij) in ui.iter().enumerate().take(a) {
+                    let off = ((i * a + j) * c_in + ci) * mr + c0;
+                    up[off..off + lanes].copy_from_slice(&uij[..lanes]);
                 }
             }
         }
-    });
-    u
+    }
 }
 
 /// The forward blocking: `nb` tiles per block (a multiple of `nr`), `cobp` c_out panels per task.
@@ -390,13 +462,7 @@ impl FwdPlan {
 }
 
 /// Forward Winograd convolution of geometry `g` (3×3, stride 1) with kernels from `wt(co, ci)`.
-fn conv_core<K: Kind>(
-    micro: &Micro,
-    g: &Conv2dGeom,
-    wt: &(dyn Fn(usize, usize) -> [f64; 9] + Sync),
-    x: &[f32],
-    y: &mut [f32],
-) {
+fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y: &mut [f32]) {
     let (mr, nr, t) = (micro.mr, micro.nr, K::A * K::A);
     let (c_in, c_out) = (g.c_in, g.c_out);
     let tl = Tiles::new(g, K::M);
@@ -473,15 +539,18 @@ fn input_block_body<K: Kind>(
     v: &mut [f32],
 ) {
     let (a, t) = (K::A, K::A * K::A);
-    let plane = tl.h * tl.w;
+    let (h, w) = (tl.h, tl.w);
+    let plane = h * w;
     let nbr = npan * nr;
     let xi_stride = npan * c_in * nr;
-    let mut d = [[0.0f32; LANES]; 36];
+    let zeros = [0.0f32; PATCH];
+    let mut patch = [[0.0f32; PATCH]; LANES];
     for j0 in (0..nbr).step_by(LANES) {
         let lanes = LANES.min(nbr - j0);
+        let valid = lanes.min(nt.saturating_sub(j0));
         let mut win = [Window::default(); LANES];
-        let mut img = [usize::MAX; LANES];
-        for l in 0..lanes.min(nt.saturating_sub(j0)) {
+        let mut img = [0usize; LANES];
+        for l in 0..valid {
             let (i, oy0, ox0) = tl.locate(t0 + j0 + l);
             img[l] = i;
             win[l] = Window::new(tl, a, oy0, ox0);
@@ -489,28 +558,47 @@ fn input_block_body<K: Kind>(
         // A chunk inside one panel stores 8 contiguous floats per ξ.
         let whole = lanes == LANES && (j0 % nr) + LANES <= nr;
         for ci in 0..c_in {
-            for l in 0..LANES {
-                if img[l] == usize::MAX {
-                    for e in d.iter_mut().take(t) {
-                        e[l] = 0.0;
-                    }
-                } else {
+            // Windows touching the padding (or whose over-read would pass the end of x) are
+            // copied to zero-padded patches first ...
+            let mut off = [0usize; LANES];
+            let mut direct = [false; LANES];
+            for l in 0..valid {
+                off[l] = (img[l] * c_in + ci) * plane
+                    + (win[l].iy0.max(0) as usize) * w
+                    + win[l].ix0.max(0) as usize;
+                direct[l] = win[l].interior && off[l] + (a - 1) * w + LANES <= x.len();
+                if !direct[l] {
                     let p = &x[(img[l] * c_in + ci) * plane..][..plane];
-                    win[l].gather(p, tl.h, tl.w, a, &mut d, l);
+                    win[l].fill_patch(p, h, w, a, &mut patch[l]);
                 }
             }
-            transform::input_2d::<K>(&mut d);
+            // ... so that every lane then reads a plain strided α × α window.
+            let mut src: [&[f32]; LANES] = [&zeros; LANES];
+            let mut rs = [a; LANES];
+            for l in 0..valid {
+                if direct[l] {
+                    src[l] = &x[off[l]..off[l] + (a - 1) * w + LANES];
+                    rs[l] = w;
+                } else {
+                    src[l] = &patch[l];
+                }
+            }
+            // SAFETY: direct windows are sliced to (α-1)·w + LANES floats with row stride w;
+            // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
+            let d = transform::input_2d::<K>(unsafe { load_tiles(a, &src, &rs) });
             if whole {
                 let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
-                for (xi, dv) in d.iter().enumerate().take(t) {
-                    v[xi * xi_stride + off..][..LANES].copy_from_slice(dv);
+                for (i, di) in d.iter().enumerate().take(a) {
+                    for (jj, dv) in di.iter().enumerate().take(a) {
+                        v[(i * a + jj) * xi_stride + off..][..LANES].copy_from_slice(dv);
+                    }
                 }
             } else {
                 for l in 0..lanes {
-                    let j = j0 + l;
-                    let off = (j / nr * c_in + ci) * nr + j % nr;
-                    for (xi, dv) in d.iter().enumerate().take(t) {
-                        v[xi * xi_stride + off] = dv[l];
+                    let jt = j0 + l;
+                    let off = (jt / nr * c_in + ci) * nr + jt % nr;
+                    for xi in 0..t {
+                        v[xi * xi_stride + off] = d[xi / a][xi % a][l];
                     }
                 }
             }
@@ -539,10 +627,8 @@ fn output_block_body<K: Kind>(
     c: &[f32],
     y: SendPtr,
 ) {
-    let (m, t) = (K::M, K::A * K::A);
+    let (a, m) = (K::A, K::M);
     let (oh, ow) = (tl.oh, tl.ow);
-    let mut mv = [[0.0f32; LANES]; 36];
-    let mut out = [[0.0f32; LANES]; 16];
     for j0 in (0..nt).step_by(LANES) {
         let lanes = LANES.min(nt - j0);
         let mut org = [(0usize, 0usize, 0usize); LANES];
@@ -551,20 +637,35 @@ fn output_block_body<K: Kind>(
         }
         for co in co0..co1 {
             let row = (co - co0) * nbr + j0;
-            for (xi, e) in mv.iter_mut().enumerate().take(t) {
-                let src = &c[xi * rows * nbr + row..];
-                e[..lanes].copy_from_slice(&src[..lanes]);
+            let mut mv = [[Z; AMAX]; AMAX];
+            for (i, mi) in mv.iter_mut().enumerate().take(a) {
+                for (jj, mij) in mi.iter_mut().enumerate().take(a) {
+                    let src = &c[(i * a + jj) * rows * nbr + row..][..lanes];
+                    mij[..lanes].copy_from_slice(src);
+                }
             }
-            transform::output_2d::<K>(&mv, &mut out);
+            let out = transform::output_2d::<K>(mv);
             for (l, &(img, oy0, ox0)) in org.iter().enumerate().take(lanes) {
                 let base = (img * c_out + co) * oh * ow;
-                for r in 0..m.min(oh - oy0) {
-                    for cc in 0..m.min(ow - ox0) {
+                if oy0 + m <= oh && ox0 + m <= ow {
+                    // A whole tile: fixed bounds, so the stores unroll.
+                    for (r, orow) in out.iter().enumerate().take(m) {
+                        for (cc, ov) in orow.iter().enumerate().take(m) {
+                            // SAFETY: as below, with the whole m × m tile inside the plane.
+                            unsafe {
+                                *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = ov[l];
+                            }
+                        }
+                    }
+                    continue;
+                }
+                for (r, orow) in out.iter().enumerate().take(m.min(oh - oy0)) {
+                    for (cc, ov) in orow.iter().enumerate().take(m.min(ow - ox0)) {
                         // SAFETY: (img, co, oy0 + r, ox0 + cc) is inside y's [n, c_out, oh, ow]
                         // (bounds above), and this (tile, channel) pair belongs to this task
                         // alone (tasks are disjoint tile blocks × channel blocks).
                         unsafe {
-                            *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = out[r * m + cc][l];
+                            *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = ov[l];
                         }
                     }
                 }
@@ -624,19 +725,41 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
     let du = &du;
     dw.par_chunks_mut(c_in * 9)
         .enumerate()
-        .for_each(|(co, row)| {
-            let mut u = [0.0f64; AMAX * AMAX];
-            let mut gk = [0.0f64; 9];
-            for ci in 0..c_in {
-                for (xi, e) in u.iter_mut().enumerate().take(t) {
-                    *e = du[(xi * co_r + co) * ci_r + ci] as f64;
-                }
-                transform::weight_adjoint_2d::<K>(&u, &mut gk);
-                for (o, &v) in row[ci * 9..ci * 9 + 9].iter_mut().zip(&gk) {
-                    *o = v as f32;
-                }
+        .for_each(|(co, row)| bw_weights_row::<K>(isa, du, co, co_r, ci_r, c_in, row));
+}
+
+isa_dispatch!(bw_weights_row => bw_weights_row_body(
+    du: &[f32], co: usize, co_r: usize, ci_r: usize, c_in: usize, row: &mut [f32],
+));
+
+/// `dW[co, ci] = Gᵀ dU[·, co, ci] G` for all `ci` (lanes over consecutive `ci`).
+#[inline(always)]
+fn bw_weights_row_body<K: Kind>(
+    du: &[f32],
+    co: usize,
+    co_r: usize,
+    ci_r: usize,
+    c_in: usize,
+    row: &mut [f32],
+) {
+    let a = K::A;
+    for c0 in (0..c_in).step_by(LANES) {
+        let lanes = LANES.min(c_in - c0);
+        let mut u = [[Z; AMAX]; AMAX];
+        for (i, ui) in u.iter_mut().enumerate().take(a) {
+            for (j, uij) in ui.iter_mut().enumerate().take(a) {
+                let src = &du[((i * a + j) * co_r + co) * ci_r + c0..][..lanes];
+                uij[..lanes].copy_from_slice(src);
             }
-        });
+        }
+        let gk = transform::weight_adjoint_2d::<K>(u);
+        for l in 0..lanes {
+            let dst = &mut row[(c0 + l) * 9..(c0 + l) * 9 + 9];
+            for (k, o) in dst.iter_mut().enumerate() {
+                *o = gk[k / 3][k % 3][l];
+            }
+        }
+    }
 }
 
 isa_dispatch!(bw_tile => bw_tile_body(
@@ -664,21 +787,42 @@ fn bw_tile_body<K: Kind>(
     vp: SendPtr,
     mp: SendPtr,
 ) {
-    let (a, m, t) = (K::A, K::M, K::A * K::A);
+    let (a, m) = (K::A, K::M);
     let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
     let (img, oy0, ox0) = tl.locate(t0 + j);
     let win = Window::new(tl, a, oy0, ox0);
-    let plane = tl.h * tl.w;
-    let mut d = [[0.0f32; LANES]; 36];
+    let (h, w) = (tl.h, tl.w);
+    let plane = h * w;
+    let zeros = [0.0f32; PATCH];
+    let mut patch = [[0.0f32; PATCH]; LANES];
     for c0 in (0..c_in).step_by(LANES) {
         let lanes = LANES.min(c_in - c0);
-        for l in 0..lanes {
-            let p = &x[(img * c_in + c0 + l) * plane..][..plane];
-            win.gather(p, tl.h, tl.w, a, &mut d, l);
+        // Windows touching the padding (or whose over-read would pass the end of x) are
+        // copied to zero-padded patches.
+        let last = (img * c_in + c0 + lanes - 1) * plane;
+        let direct = win.interior
+            && last + win.iy0 as usize * w + win.ix0 as usize + (a - 1) * w + LANES <= x.len();
+        if !direct {
+            for (l, pl) in patch.iter_mut().enumerate().take(lanes) {
+                win.fill_patch(&x[(img * c_in + c0 + l) * plane..][..plane], h, w, a, pl);
+            }
         }
-        transform::input_2d::<K>(&mut d);
+        let mut src: [&[f32]; LANES] = [&zeros; LANES];
+        let mut rs = [a; LANES];
+        for l in 0..lanes {
+            if direct {
+                let off = (img * c_in + c0 + l) * plane + win.iy0 as usize * w + win.ix0 as usize;
+                src[l] = &x[off..off + (a - 1) * w + LANES];
+                rs[l] = w;
+            } else {
+                src[l] = &patch[l];
+            }
+        }
+        // SAFETY: direct windows are sliced to (α-1)·w + LANES floats with row stride w;
+        // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
+        let d = transform::input_2d::<K>(unsafe { load_tiles(a, &src, &rs) });
         let whole = lanes == LANES && (c0 % nr) + LANES <= nr;
-        for (xi, dv) in d.iter().enumerate().take(t) {
+        for (xi, dv) in d.iter().take(a).flat_map(|r| r.iter().take(a)).enumerate() {
             if whole {
                 let off = ((xi * ci_pan + c0 / nr) * k + j) * nr + c0 % nr;
                 for (l, &val) in dv.iter().enumerate() {
@@ -698,31 +842,39 @@ fn bw_tile_body<K: Kind>(
     }
     let (oh, ow) = (tl.oh, tl.ow);
     let (rh, rw) = (m.min(oh - oy0), m.min(ow - ox0));
-    let mut yv = [[0.0f32; LANES]; 16];
-    let mut dm = [[0.0f32; LANES]; 36];
     for o0 in (0..c_out).step_by(LANES) {
         let lanes = LANES.min(c_out - o0);
-        for l in 0..lanes {
-            let p = &dy[(img * c_out + o0 + l) * oh * ow..][..oh * ow];
-            for r in 0..m {
-                for cc in 0..m {
-                    // Outputs past the plane were dropped by the forward: zero gradient.
-                    yv[r * m + cc][l] = if r < rh && cc < rw {
-                        p[(oy0 + r) * ow + ox0 + cc]
+        let base = (img * c_out + o0) * oh * ow + oy0 * ow + ox0;
+        let mut yv = [[Z; AMAX]; AMAX];
+        // Outputs past the plane were dropped by the forward: their gradient is zero.
+        for (r, yr) in yv.iter_mut().enumerate().take(rh) {
+            for (cc, yrc) in yr.iter_mut().enumerate().take(rw) {
+                *yrc = std::array::from_fn(|l| {
+                    if l < lanes {
+                        dy[base + l * oh * ow + r * ow + cc]
                     } else {
                         0.0
-                    };
-                }
+                    }
+                });
             }
         }
-        transform::output_adjoint_2d::<K>(&yv, &mut dm);
-        for (xi, dv) in dm.iter().enumerate().take(t) {
-            for (l, &val) in dv.iter().enumerate().take(lanes) {
-                let co = o0 + l;
-                let off = ((xi * co_pan + co / mr) * k + j) * mr + co % mr;
-                // SAFETY: `off` is (ξ, panel, column j, lane) of the chunk's packed dM, inside
-                // `mp` (t · co_r · k floats); tile j belongs to this task alone.
-                unsafe { *mp.get().add(off) = val };
+        let dm = transform::output_adjoint_2d::<K>(yv);
+        let whole = lanes == LANES && (o0 % mr) + LANES <= mr;
+        for (xi, dv) in dm.iter().take(a).flat_map(|r| r.iter().take(a)).enumerate() {
+            if whole {
+                let off = ((xi * co_pan + o0 / mr) * k + j) * mr + o0 % mr;
+                for (l, &val) in dv.iter().enumerate() {
+                    // SAFETY: `off + l` is (ξ, panel, column j, lane) of the chunk's packed dM,
+                    // inside `mp` (t · co_r · k floats); tile j belongs to this task alone.
+                    unsafe { *mp.get().add(off + l) = val };
+                }
+            } else {
+                for (l, &val) in dv.iter().enumerate().take(lanes) {
+                    let co = o0 + l;
+                    let off = ((xi * co_pan + co / mr) * k + j) * mr + co % mr;
+                    // SAFETY: as above.
+                    unsafe { *mp.get().add(off) = val };
+                }
             }
         }
     }

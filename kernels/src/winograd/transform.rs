@@ -12,25 +12,51 @@
 
 /// Lanes processed at once by the data transforms.
 pub(crate) const LANES: usize = 8;
-/// One value per lane.
+/// One value per lane. Transforms pass whole `V`s by value (never single lanes through
+/// memory), which LLVM keeps in vector registers.
 pub(crate) type V = [f32; LANES];
 /// Largest α (F4).
 pub(crate) const AMAX: usize = 6;
+/// The zero vector.
+pub(crate) const Z: V = [0.0; LANES];
 
-/// A tile size: its transforms on lane vectors and its G matrix.
+#[inline(always)]
+fn add(a: V, b: V) -> V {
+    std::array::from_fn(|l| a[l] + b[l])
+}
+
+#[inline(always)]
+fn sub(a: V, b: V) -> V {
+    std::array::from_fn(|l| a[l] - b[l])
+}
+
+#[inline(always)]
+fn mul(k: f32, a: V) -> V {
+    std::array::from_fn(|l| k * a[l])
+}
+
+#[inline(always)]
+fn neg(a: V) -> V {
+    std::array::from_fn(|l| -a[l])
+}
+
+/// A tile size: its 1-D transforms on lane vectors. Arrays are `AMAX` long; only the first
+/// `A` (or `M`, or 3) entries are meaningful.
 pub(crate) trait Kind {
     /// Output tile side.
     const M: usize;
     /// Input tile side, `M + 2`.
     const A: usize;
-    /// G (α × 3), the kernel transform.
-    const G: [[f64; 3]; AMAX];
     /// `Bᵀ x` (α → α).
-    fn bt(x: &[V; AMAX]) -> [V; AMAX];
-    /// `Aᵀ x` (α → m; the first `M` outputs are meaningful).
-    fn at(x: &[V; AMAX]) -> [V; AMAX];
-    /// `A x` (m → α), the adjoint of [`Kind::at`]; the first `M` inputs are read.
-    fn a(x: &[V; AMAX]) -> [V; AMAX];
+    fn bt(x: [V; AMAX]) -> [V; AMAX];
+    /// `Aᵀ x` (α → m).
+    fn at(x: [V; AMAX]) -> [V; AMAX];
+    /// `A x` (m → α), the adjoint of [`Kind::at`].
+    fn a(x: [V; AMAX]) -> [V; AMAX];
+    /// `G x` (3 → α), the kernel transform.
+    fn g(x: [V; AMAX]) -> [V; AMAX];
+    /// `Gᵀ x` (α → 3), its adjoint.
+    fn gt(x: [V; AMAX]) -> [V; AMAX];
 }
 
 pub(crate) struct F2;
@@ -39,224 +65,186 @@ pub(crate) struct F4;
 impl Kind for F2 {
     const M: usize = 2;
     const A: usize = 4;
-    const G: [[f64; 3]; AMAX] = [
-        [1.0, 0.0, 0.0],
-        [0.5, 0.5, 0.5],
-        [0.5, -0.5, 0.5],
-        [0.0, 0.0, 1.0],
-        [0.0; 3],
-        [0.0; 3],
-    ];
 
+    /// Rows of Bᵀ: [1 0 −1 0], [0 1 1 0], [0 −1 1 0], [0 1 0 −1].
     #[inline(always)]
-    fn bt(x: &[V; AMAX]) -> [V; AMAX] {
-        let mut r = [[0.0; LANES]; AMAX];
-        for l in 0..LANES {
-            let (d0, d1, d2, d3) = (x[0][l], x[1][l], x[2][l], x[3][l]);
-            r[0][l] = d0 - d2;
-            r[1][l] = d1 + d2;
-            r[2][l] = d2 - d1;
-            r[3][l] = d1 - d3;
-        }
-        r
+    fn bt(x: [V; AMAX]) -> [V; AMAX] {
+        let [d0, d1, d2, d3, _, _] = x;
+        [sub(d0, d2), add(d1, d2), sub(d2, d1), sub(d1, d3), Z, Z]
+    }
+
+    /// Rows of Aᵀ: [1 1 1 0], [0 1 −1 −1].
+    #[inline(always)]
+    fn at(x: [V; AMAX]) -> [V; AMAX] {
+        let [m0, m1, m2, m3, _, _] = x;
+        [add(add(m0, m1), m2), sub(sub(m1, m2), m3), Z, Z, Z, Z]
     }
 
     #[inline(always)]
-    fn at(x: &[V; AMAX]) -> [V; AMAX] {
-        let mut r = [[0.0; LANES]; AMAX];
-        for l in 0..LANES {
-            let (m0, m1, m2, m3) = (x[0][l], x[1][l], x[2][l], x[3][l]);
-            r[0][l] = m0 + m1 + m2;
-            r[1][l] = m1 - m2 - m3;
-        }
-        r
+    fn a(x: [V; AMAX]) -> [V; AMAX] {
+        let [y0, y1, ..] = x;
+        [y0, add(y0, y1), sub(y0, y1), neg(y1), Z, Z]
+    }
+
+    /// Rows of G: [1 0 0], [½ ½ ½], [½ −½ ½], [0 0 1].
+    #[inline(always)]
+    fn g(x: [V; AMAX]) -> [V; AMAX] {
+        let [g0, g1, g2, ..] = x;
+        let e = mul(0.5, add(g0, g2));
+        let o = mul(0.5, g1);
+        [g0, add(e, o), sub(e, o), g2, Z, Z]
     }
 
     #[inline(always)]
-    fn a(x: &[V; AMAX]) -> [V; AMAX] {
-        let mut r = [[0.0; LANES]; AMAX];
-        for l in 0..LANES {
-            let (y0, y1) = (x[0][l], x[1][l]);
-            r[0][l] = y0;
-            r[1][l] = y0 + y1;
-            r[2][l] = y0 - y1;
-            r[3][l] = -y1;
-        }
-        r
+    fn gt(x: [V; AMAX]) -> [V; AMAX] {
+        let [u0, u1, u2, u3, _, _] = x;
+        let s = mul(0.5, add(u1, u2));
+        let d = mul(0.5, sub(u1, u2));
+        [add(u0, s), d, add(s, u3), Z, Z, Z]
     }
 }
 
 impl Kind for F4 {
     const M: usize = 4;
     const A: usize = 6;
-    const G: [[f64; 3]; AMAX] = [
-        [1.0 / 4.0, 0.0, 0.0],
-        [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
-        [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
-        [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
-        [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
-        [0.0, 0.0, 1.0],
-    ];
 
     /// Rows of Bᵀ: [4 0 −5 0 1 0], [0 −4 −4 1 1 0], [0 4 −4 −1 1 0], [0 −2 −1 2 1 0],
     /// [0 2 −1 −2 1 0], [0 4 0 −5 0 1]; pairs of rows share their even/odd halves.
     #[inline(always)]
-    fn bt(x: &[V; AMAX]) -> [V; AMAX] {
-        let mut r = [[0.0; LANES]; AMAX];
-        for l in 0..LANES {
-            let (d0, d1, d2, d3, d4, d5) = (x[0][l], x[1][l], x[2][l], x[3][l], x[4][l], x[5][l]);
-            let a = d4 - 4.0 * d2;
-            let b = d3 - 4.0 * d1;
-            let c = d4 - d2;
-            let e = 2.0 * (d3 - d1);
-            r[0][l] = 4.0 * d0 - 5.0 * d2 + d4;
-            r[1][l] = a + b;
-            r[2][l] = a - b;
-            r[3][l] = c + e;
-            r[4][l] = c - e;
-            r[5][l] = 4.0 * d1 - 5.0 * d3 + d5;
-        }
-        r
+    fn bt(x: [V; AMAX]) -> [V; AMAX] {
+        let [d0, d1, d2, d3, d4, d5] = x;
+        let a = sub(d4, mul(4.0, d2));
+        let b = sub(d3, mul(4.0, d1));
+        let c = sub(d4, d2);
+        let e = mul(2.0, sub(d3, d1));
+        [
+            add(sub(mul(4.0, d0), mul(5.0, d2)), d4),
+            add(a, b),
+            sub(a, b),
+            add(c, e),
+            sub(c, e),
+            add(sub(mul(4.0, d1), mul(5.0, d3)), d5),
+        ]
     }
 
     /// Rows of Aᵀ: [1 1 1 1 1 0], [0 1 −1 2 −2 0], [0 1 1 4 4 0], [0 1 −1 8 −8 1].
     #[inline(always)]
-    fn at(x: &[V; AMAX]) -> [V; AMAX] {
-        let mut r = [[0.0; LANES]; AMAX];
-        for l in 0..LANES {
-            let (m0, m1, m2, m3, m4, m5) = (x[0][l], x[1][l], x[2][l], x[3][l], x[4][l], x[5][l]);
-            let s12 = m1 + m2;
-            let d12 = m1 - m2;
-            let s34 = m3 + m4;
-            let d34 = m3 - m4;
-            r[0][l] = m0 + s12 + s34;
-            r[1][l] = d12 + 2.0 * d34;
-            r[2][l] = s12 + 4.0 * s34;
-            r[3][l] = d12 + 8.0 * d34 + m5;
-        }
-        r
+    fn at(x: [V; AMAX]) -> [V; AMAX] {
+        let [m0, m1, m2, m3, m4, m5] = x;
+        let s12 = add(m1, m2);
+        let d12 = sub(m1, m2);
+        let s34 = add(m3, m4);
+        let d34 = sub(m3, m4);
+        [
+            add(add(m0, s12), s34),
+            add(d12, mul(2.0, d34)),
+            add(s12, mul(4.0, s34)),
+            add(add(d12, mul(8.0, d34)), m5),
+            Z,
+            Z,
+        ]
     }
 
     #[inline(always)]
-    fn a(x: &[V; AMAX]) -> [V; AMAX] {
-        let mut r = [[0.0; LANES]; AMAX];
-        for l in 0..LANES {
-            let (y0, y1, y2, y3) = (x[0][l], x[1][l], x[2][l], x[3][l]);
-            let e = y0 + y2;
-            let o = y1 + y3;
-            let e4 = y0 + 4.0 * y2;
-            let o8 = 2.0 * y1 + 8.0 * y3;
-            r[0][l] = y0;
-            r[1][l] = e + o;
-            r[2][l] = e - o;
-            r[3][l] = e4 + o8;
-            r[4][l] = e4 - o8;
-            r[5][l] = y3;
-        }
-        r
+    fn a(x: [V; AMAX]) -> [V; AMAX] {
+        let [y0, y1, y2, y3, _, _] = x;
+        let e = add(y0, y2);
+        let o = add(y1, y3);
+        let e4 = add(y0, mul(4.0, y2));
+        let o8 = add(mul(2.0, y1), mul(8.0, y3));
+        [y0, add(e, o), sub(e, o), add(e4, o8), sub(e4, o8), y3]
+    }
+
+    /// Rows of G: [¼ 0 0], [−⅙ −⅙ −⅙], [−⅙ ⅙ −⅙], [1/24 1/12 ⅙], [1/24 −1/12 ⅙], [0 0 1].
+    #[inline(always)]
+    fn g(x: [V; AMAX]) -> [V; AMAX] {
+        let [g0, g1, g2, ..] = x;
+        let e6 = mul(-1.0 / 6.0, add(g0, g2));
+        let o6 = mul(-1.0 / 6.0, g1);
+        let e24 = add(mul(1.0 / 24.0, g0), mul(1.0 / 6.0, g2));
+        let o12 = mul(1.0 / 12.0, g1);
+        [
+            mul(0.25, g0),
+            add(e6, o6),
+            sub(e6, o6),
+            add(e24, o12),
+            sub(e24, o12),
+            g2,
+        ]
+    }
+
+    #[inline(always)]
+    fn gt(x: [V; AMAX]) -> [V; AMAX] {
+        let [u0, u1, u2, u3, u4, u5] = x;
+        let s12 = add(u1, u2);
+        let d12 = sub(u1, u2);
+        let s34 = add(u3, u4);
+        let d34 = sub(u3, u4);
+        [
+            add(
+                add(mul(0.25, u0), mul(-1.0 / 6.0, s12)),
+                mul(1.0 / 24.0, s34),
+            ),
+            add(mul(-1.0 / 6.0, d12), mul(1.0 / 12.0, d34)),
+            add(add(mul(-1.0 / 6.0, s12), mul(1.0 / 6.0, s34)), u5),
+            Z,
+            Z,
+            Z,
+        ]
     }
 }
 
-/// `Bᵀ d B` on an α × α tile (`d[i * α + j]`, row i, column j), in place.
+/// Applies `f` along both axes of a square tile `x[i][j]`: first along j (within each row),
+/// then along i (within each column). `f` maps `n_in` entries to `n_out`.
 #[inline(always)]
-pub(crate) fn input_2d<K: Kind>(d: &mut [V; AMAX * AMAX]) {
-    let a = K::A;
-    let mut col = [[0.0; LANES]; AMAX];
-    for j in 0..a {
-        for i in 0..a {
-            col[i] = d[i * a + j];
-        }
-        let t = K::bt(&col);
-        for i in 0..a {
-            d[i * a + j] = t[i];
+fn two_d(
+    x: [[V; AMAX]; AMAX],
+    n_in: usize,
+    n_out: usize,
+    f: impl Fn([V; AMAX]) -> [V; AMAX],
+) -> [[V; AMAX]; AMAX] {
+    let mut t = [[Z; AMAX]; AMAX];
+    for i in 0..n_in {
+        t[i] = f(x[i]);
+    }
+    let mut out = [[Z; AMAX]; AMAX];
+    for j in 0..n_out {
+        let col = f(std::array::from_fn(|i| t[i][j]));
+        for i in 0..n_out {
+            out[i][j] = col[i];
         }
     }
-    for i in 0..a {
-        let mut row = [[0.0; LANES]; AMAX];
-        row[..a].copy_from_slice(&d[i * a..i * a + a]);
-        let t = K::bt(&row);
-        d[i * a..i * a + a].copy_from_slice(&t[..a]);
-    }
+    out
 }
 
-/// `Aᵀ m A`: α × α (`m[i * α + j]`) to m × m (`out[r * M + c]`).
+/// `Bᵀ d B` on an α × α tile `d[i][j]` (row i, column j).
 #[inline(always)]
-pub(crate) fn output_2d<K: Kind>(m: &[V; AMAX * AMAX], out: &mut [V; 16]) {
-    let (a, mm) = (K::A, K::M);
-    let mut t = [[0.0; LANES]; AMAX * AMAX];
-    let mut col = [[0.0; LANES]; AMAX];
-    for j in 0..a {
-        for i in 0..a {
-            col[i] = m[i * a + j];
-        }
-        let r = K::at(&col);
-        for i in 0..mm {
-            t[i * a + j] = r[i];
-        }
-    }
-    for i in 0..mm {
-        let mut row = [[0.0; LANES]; AMAX];
-        row[..a].copy_from_slice(&t[i * a..i * a + a]);
-        let r = K::at(&row);
-        out[i * mm..i * mm + mm].copy_from_slice(&r[..mm]);
-    }
+pub(crate) fn input_2d<K: Kind>(d: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d(d, K::A, K::A, K::bt)
 }
 
-/// `A y Aᵀ`, the adjoint of [`output_2d`]: m × m (`y[r * M + c]`) to α × α (`out[i * α + j]`).
+/// `Aᵀ m A`: α × α to m × m.
 #[inline(always)]
-pub(crate) fn output_adjoint_2d<K: Kind>(y: &[V; 16], out: &mut [V; AMAX * AMAX]) {
-    let (a, mm) = (K::A, K::M);
-    let mut t = [[0.0; LANES]; AMAX * 4];
-    let mut col = [[0.0; LANES]; AMAX];
-    for c in 0..mm {
-        for r in 0..mm {
-            col[r] = y[r * mm + c];
-        }
-        let v = K::a(&col);
-        for i in 0..a {
-            t[i * mm + c] = v[i];
-        }
-    }
-    for i in 0..a {
-        let mut row = [[0.0; LANES]; AMAX];
-        row[..mm].copy_from_slice(&t[i * mm..i * mm + mm]);
-        let v = K::a(&row);
-        out[i * a..i * a + a].copy_from_slice(&v[..a]);
-    }
+pub(crate) fn output_2d<K: Kind>(m: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d(m, K::A, K::M, K::at)
 }
 
-/// `U = G g Gᵀ` in f64: a 3×3 kernel (`g[ky * 3 + kx]`) to α × α (`u[i * α + j]`).
-pub(crate) fn weight_2d<K: Kind>(g: &[f64; 9], u: &mut [f64; AMAX * AMAX]) {
-    let a = K::A;
-    // t = G g (α × 3)
-    let mut t = [[0.0f64; 3]; AMAX];
-    for (i, ti) in t.iter_mut().enumerate().take(a) {
-        for (c, tc) in ti.iter_mut().enumerate() {
-            *tc = (0..3).map(|k| K::G[i][k] * g[k * 3 + c]).sum();
-        }
-    }
-    for i in 0..a {
-        for j in 0..a {
-            u[i * a + j] = (0..3).map(|k| t[i][k] * K::G[j][k]).sum();
-        }
-    }
+/// `A y Aᵀ`, the adjoint of [`output_2d`]: m × m to α × α.
+#[inline(always)]
+pub(crate) fn output_adjoint_2d<K: Kind>(y: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d(y, K::M, K::A, K::a)
 }
 
-/// `dg = Gᵀ dU G` in f64, the adjoint of [`weight_2d`].
-pub(crate) fn weight_adjoint_2d<K: Kind>(du: &[f64; AMAX * AMAX], dg: &mut [f64; 9]) {
-    let a = K::A;
-    // t = Gᵀ dU (3 × α)
-    let mut t = [[0.0f64; AMAX]; 3];
-    for (k, tk) in t.iter_mut().enumerate() {
-        for (j, tj) in tk.iter_mut().enumerate().take(a) {
-            *tj = (0..a).map(|i| K::G[i][k] * du[i * a + j]).sum();
-        }
-    }
-    for k in 0..3 {
-        for c in 0..3 {
-            dg[k * 3 + c] = (0..a).map(|j| t[k][j] * K::G[j][c]).sum();
-        }
-    }
+/// `U = G g Gᵀ`: a 3 × 3 kernel `g[ky][kx]` to α × α.
+#[inline(always)]
+pub(crate) fn weight_2d<K: Kind>(g: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d(g, 3, K::A, K::g)
+}
+
+/// `dg = Gᵀ dU G`, the adjoint of [`weight_2d`]: α × α to 3 × 3.
+#[inline(always)]
+pub(crate) fn weight_adjoint_2d<K: Kind>(du: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d(du, K::A, 3, K::gt)
 }
 
 #[cfg(test)]
@@ -264,24 +252,23 @@ mod tests {
     use super::*;
 
     fn lanes(v: &[f64]) -> [V; AMAX] {
-        let mut x = [[0.0; LANES]; AMAX];
+        let mut x = [Z; AMAX];
         for (i, &s) in v.iter().enumerate() {
             x[i] = [s as f32; LANES];
         }
         x
     }
 
-    /// 1-D identity: Aᵀ[(G g) ⊙ (Bᵀ d)] is the 3-tap correlation of d with g, on small
-    /// integers (exact in f32 up to G's fractions).
+    /// 1-D identity: Aᵀ[(G g) ⊙ (Bᵀ d)] is the 3-tap correlation of d with g.
     fn check_1d<K: Kind>() {
         let d: Vec<f64> = (0..K::A).map(|i| (i as f64 * 7.0 % 5.0) - 2.0).collect();
         let g = [0.5, -1.25, 2.0];
-        let v = K::bt(&lanes(&d));
-        let gg: Vec<f64> = (0..K::A)
-            .map(|i| (0..3).map(|k| K::G[i][k] * g[k]).sum())
+        let v = K::bt(lanes(&d));
+        let gg = K::g(lanes(&g));
+        let prod: Vec<f64> = (0..K::A)
+            .map(|i| gg[i][0] as f64 * v[i][0] as f64)
             .collect();
-        let prod: Vec<f64> = (0..K::A).map(|i| gg[i] * v[i][0] as f64).collect();
-        let y = K::at(&lanes(&prod));
+        let y = K::at(lanes(&prod));
         for o in 0..K::M {
             let want: f64 = (0..3).map(|k| g[k] * d[o + k]).sum();
             assert!(
@@ -292,38 +279,33 @@ mod tests {
         }
     }
 
-    /// ⟨Aᵀ x, y⟩ = ⟨x, A y⟩.
-    fn check_adjoint<K: Kind>() {
-        let x: Vec<f64> = (0..K::A).map(|i| i as f64 - 1.5).collect();
-        let y: Vec<f64> = (0..K::M).map(|i| 2.0 * i as f64 + 0.25).collect();
-        let ax = K::at(&lanes(&x));
-        let ay = K::a(&lanes(&y));
-        let l: f64 = (0..K::M).map(|i| ax[i][0] as f64 * y[i]).sum();
-        let r: f64 = (0..K::A).map(|i| x[i] * ay[i][0] as f64).sum();
-        assert!((l - r).abs() < 1e-9, "{l} vs {r}");
+    /// ⟨f x, y⟩ = ⟨x, f* y⟩ for (Aᵀ, A) and (G, Gᵀ).
+    fn check_adjoint(
+        n: usize,
+        m: usize,
+        f: fn([V; AMAX]) -> [V; AMAX],
+        fa: fn([V; AMAX]) -> [V; AMAX],
+    ) {
+        let x: Vec<f64> = (0..n).map(|i| i as f64 - 1.5).collect();
+        let y: Vec<f64> = (0..m).map(|i| 2.0 * i as f64 + 0.25).collect();
+        let fx = f(lanes(&x));
+        let fy = fa(lanes(&y));
+        let l: f64 = (0..m).map(|i| fx[i][0] as f64 * y[i]).sum();
+        let r: f64 = (0..n).map(|i| x[i] * fy[i][0] as f64).sum();
+        assert!((l - r).abs() < 1e-4 * l.abs().max(1.0), "{l} vs {r}");
     }
 
     #[test]
     fn f2_identities() {
         check_1d::<F2>();
-        check_adjoint::<F2>();
+        check_adjoint(4, 2, F2::at, F2::a);
+        check_adjoint(3, 4, F2::g, F2::gt);
     }
 
     #[test]
     fn f4_identities() {
         check_1d::<F4>();
-        check_adjoint::<F4>();
-    }
-
-    #[test]
-    fn weight_adjoint() {
-        let g: [f64; 9] = std::array::from_fn(|i| i as f64 * 0.3 - 1.0);
-        let du: [f64; 36] = std::array::from_fn(|i| (i as f64 * 0.7).sin());
-        let (mut u, mut dg) = ([0.0; 36], [0.0; 9]);
-        weight_2d::<F4>(&g, &mut u);
-        weight_adjoint_2d::<F4>(&du, &mut dg);
-        let l: f64 = u.iter().zip(&du).map(|(a, b)| a * b).sum();
-        let r: f64 = g.iter().zip(&dg).map(|(a, b)| a * b).sum();
-        assert!((l - r).abs() < 1e-12);
+        check_adjoint(6, 4, F4::at, F4::a);
+        check_adjoint(3, 6, F4::g, F4::gt);
     }
 }
