@@ -1,0 +1,937 @@
+//! Winograd convolution for 3×3, stride-1 layers: forward, backward-data and backward-weight.
+//!
+//! Tiles: F(2×2,3×3) (points 0, ±1, ∞; 16 transformed values per tile, 2.25× fewer multiplies
+//! than direct) and F(4×4,3×3) (points 0, ±1, ±2, ∞; 36 values, 4× fewer). See [`transform`]
+//! for the matrices. Output tiles cover the output plane from its top-left corner; tiles that
+//! stick out of the bottom or right edge read zeros past the image and drop their outputs past
+//! the plane (that waste is part of the cost model in [`choose`]).
+//!
+//! Forward (and backward-data, which is the forward convolution of `dy` padded by `2 - p` with
+//! the flipped, transposed kernel): the transformed weights `U[ξ]` (c_out × c_in per ξ) are
+//! written once per call straight into the microkernel's packed A panels. Tiles are cut into
+//! blocks of whole B panels (`nr` tiles); one task owns a (tile block, c_out block) pair and runs
+//! the fused chain input transform → one GEMM per ξ → output transform on buffers sized to stay
+//! near the core's L2, writing its own output pixels only.
+//!
+//! Backward-weight is the exact gradient of that forward: `dM = A dY Aᵀ` per tile (the adjoint of
+//! the output transform), `dU[ξ] = Σ_tiles dM[ξ] V[ξ]ᵀ` (GEMMs whose K dimension is the tiles)
+//! and `dW = Gᵀ dU G`. Tiles are processed in fixed chunks: the chunk's `dM` and `V` are written
+//! as packed A and B panels, then one task per ξ accumulates into `dU[ξ]`.
+//!
+//! Determinism: every partition (blocks, chunks, tasks) is a function of the geometry and the
+//! microkernel's tile shape only, every output element is written by one task, and every sum
+//! runs in a fixed order (backward-weight: chunk after chunk, K order inside the microkernel),
+//! so results are bit-identical for any thread count.
+//!
+//! Scratch memory (f32 words; `T` = 16 or 36, `r(c)` = c rounded up to the tile shape):
+//! forward / backward-data hold `U` (`T · r(c_out) · c_in`) plus, per worker thread, one block
+//! buffer pair bounded by [`BLOCK_BUDGET`] (at least one panel of `nr` tiles);
+//! backward-weight holds `dU` (`T · r(c_out) · r(c_in)`) plus the chunk panels
+//! (`T · (r(c_in) + r(c_out)) · kt` with `kt` from [`BW_CHUNK_BUDGET`]). The largest ResNet34 case,
+//! 512 channels with F4, is 37.7 MB for `U` or `dU`.
+
+mod transform;
+
+use crate::micro::{Isa, Micro};
+use crate::Conv2dGeom;
+use rayon::prelude::*;
+use transform::{Kind, AMAX, F2, F4, LANES, V, Z};
+
+/// Output tile size of the Winograd algorithm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Tile {
+    /// F(2×2, 3×3): 4×4 input tiles, 16 GEMMs.
+    F2,
+    /// F(4×4, 3×3): 6×6 input tiles, 36 GEMMs.
+    F4,
+}
+
+impl Tile {
+    /// Output tile side.
+    pub fn m(self) -> usize {
+        match self {
+            Tile::F2 => 2,
+            Tile::F4 => 4,
+        }
+    }
+
+    /// Input tile side, `m + 2`.
+    pub fn alpha(self) -> usize {
+        self.m() + 2
+    }
+}
+
+/// Which of the three convolution kernels a choice is for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Pass {
+    Forward,
+    BackwardData,
+    BackwardWeight,
+}
+
+/// Float budget of one forward task's transformed-input block plus GEMM-output block (1 MiB,
+/// below a core's L2), which bounds how many tiles a block holds.
+pub const BLOCK_BUDGET: usize = 1 << 18;
+/// Float budget of backward-weight's per-chunk `V` and `dM` panels (8 MiB).
+pub const BW_CHUNK_BUDGET: usize = 1 << 21;
+/// Forward / backward-data aim for at least this many tasks (fixed, not the thread count).
+const TARGET_TASKS: usize = 8;
+/// Backward-weight transform tasks cover this many tiles each.
+const BW_TILES_PER_TASK: usize = 4;
+
+/// Whether the Winograd kernels handle `g`: a 3×3 kernel, stride 1, padding at most 2 on each
+/// side (backward-data pads `dy` by `2 - p`), and at least one output pixel.
+pub fn supports(g: &Conv2dGeom) -> bool {
+    g.kh == 3
+        && g.kw == 3
+        && g.sh == 1
+        && g.sw == 1
+        && g.ph <= 2
+        && g.pw <= 2
+        && g.h + 2 * g.ph >= 3
+        && g.w + 2 * g.pw >= 3
+}
+
+/// `y = conv(x, w)` by Winograd; `y` is overwritten. Panics unless [`supports`]`(g)`.
+pub fn forward(g: &Conv2dGeom, tile: Tile, x: &[f32], w: &[f32], y: &mut [f32]) {
+    forward_with(Micro::active(), g, tile, x, w, y)
+}
+
+/// [`forward`] on an explicit microkernel (the tests run every path the CPU has).
+pub fn forward_with(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    x: &[f32],
+    w: &[f32],
+    y: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
+    if y.is_empty() {
+        return;
+    }
+    let wt = Weights {
+        w,
+        stored_c_in: g.c_in,
+        flipped: false,
+    };
+    match tile {
+        Tile::F2 => conv_core::<F2>(micro, g, &wt, x, y),
+        Tile::F4 => conv_core::<F4>(micro, g, &wt, x, y),
+    }
+}
+
+/// `dx = conv_backward_data(dy, w)` by Winograd; `dx` is overwritten.
+pub fn backward_data(g: &Conv2dGeom, tile: Tile, dy: &[f32], w: &[f32], dx: &mut [f32]) {
+    backward_data_with(Micro::active(), g, tile, dy, w, dx)
+}
+
+/// [`backward_data`] on an explicit microkernel.
+pub fn backward_data_with(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    dy: &[f32],
+    w: &[f32],
+    dx: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(dx.len(), w.len(), dy.len(), ["dx", "w", "dy"]);
+    if dx.is_empty() {
+        return;
+    }
+    // dx[ci, iy, ix] = Σ dy[co, iy + ph - ky, ix + pw - kx] w[co, ci, ky, kx]: a stride-1
+    // correlation of dy (padded by 2 - p) with w'[ci, co, a, b] = w[co, ci, 2 - a, 2 - b].
+    let gt = Conv2dGeom {
+        n: g.n,
+        c_in: g.c_out,
+        h: g.out_h(),
+        w: g.out_w(),
+        c_out: g.c_in,
+        kh: 3,
+        kw: 3,
+        sh: 1,
+        sw: 1,
+        ph: 2 - g.ph,
+        pw: 2 - g.pw,
+    };
+    debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
+    let wt = Weights {
+        w,
+        stored_c_in: g.c_in,
+        flipped: true,
+    };
+    match tile {
+        Tile::F2 => conv_core::<F2>(micro, &gt, &wt, dy, dx),
+        Tile::F4 => conv_core::<F4>(micro, &gt, &wt, dy, dx),
+    }
+}
+
+/// `dw = conv_backward_weight(x, dy)` by Winograd (the exact gradient of the Winograd forward
+/// in `w`, which equals the true one in exact arithmetic); `dw` is overwritten.
+pub fn backward_weight(g: &Conv2dGeom, tile: Tile, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    backward_weight_with(Micro::active(), g, tile, x, dy, dw)
+}
+
+/// [`backward_weight`] on an explicit microkernel.
+pub fn backward_weight_with(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
+    if dw.is_empty() {
+        return;
+    }
+    if g.n == 0 {
+        dw.fill(0.0);
+        return;
+    }
+    match tile {
+        Tile::F2 => bw_core::<F2>(micro, g, x, dy, dw),
+        Tile::F4 => bw_core::<F4>(micro, g, x, dy, dw),
+    }
+}
+
+/// A `*mut f32` that may cross threads; only dereferenced on elements that one task owns.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: every use writes elements no other task touches (see each use).
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    // A method, so that closures capture the Sync wrapper rather than the raw field.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// The output tiling of one convolution (forward geometry).
+#[derive(Clone, Copy, Debug)]
+struct Tiles {
+    m: usize,
+    h: usize,
+    w: usize,
+    ph: usize,
+    pw: usize,
+    oh: usize,
+    ow: usize,
+    tw: usize,
+    per_img: usize,
+    count: usize,
+}
+
+impl Tiles {
+    fn new(g: &Conv2dGeom, m: usize) -> Tiles {
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let (th, tw) = (oh.div_ceil(m), ow.div_ceil(m));
+        Tiles {
+            m,
+            h: g.h,
+            w: g.w,
+            ph: g.ph,
+            pw: g.pw,
+            oh,
+            ow,
+            tw,
+            per_img: th * tw,
+            count: g.n * th * tw,
+        }
+    }
+
+    /// Image and output origin of tile `t`.
+    #[inline(always)]
+    fn locate(&self, t: usize) -> (usize, usize, usize) {
+        let (img, r) = (t / self.per_img, t % self.per_img);
+        (img, (r / self.tw) * self.m, (r % self.tw) * self.m)
+    }
+}
+
+/// Where one lane's input tile lies in its plane: top-left input coordinate (may be negative
+/// in the padding) and whether the whole α × α window is inside the image.
+#[derive(Clone, Copy, Default)]
+struct Window {
+    iy0: isize,
+    ix0: isize,
+    interior: bool,
+}
+
+impl Window {
+    #[inline(always)]
+    fn new(tl: &Tiles, a: usize, oy0: usize, ox0: usize) -> Window {
+        let iy0 = oy0 as isize - tl.ph as isize;
+        let ix0 = ox0 as isize - tl.pw as isize;
+        let interior = iy0 >= 0 && ix0 >= 0 && iy0 as usize + a <= tl.h && ix0 as usize + a <= tl.w;
+        Window { iy0, ix0, interior }
+    }
+
+    /// Copies the α × α window of `plane` (row length `w`, `h` rows; zeros outside) into
+    /// `patch[i * α + j]`. Used for windows that touch the padding.
+    fn fill_patch(&self, plane: &[f32], h: usize, w: usize, a: usize, patch: &mut [f32; PATCH]) {
+        patch[..a * a].fill(0.0);
+        // Columns j_lo..j_hi of the window are inside the image.
+        let j_lo = (-self.ix0).max(0) as usize;
+        let j_hi = (w as isize - self.ix0).clamp(0, a as isize) as usize;
+        if j_lo >= j_hi {
+            return;
+        }
+        let x0 = (self.ix0 + j_lo as isize) as usize;
+        for i in 0..a {
+            let iy = self.iy0 + i as isize;
+            if iy >= 0 && (iy as usize) < h {
+                let src = &plane[iy as usize * w + x0..][..j_hi - j_lo];
+                patch[i * a + j_lo..i * a + j_hi].copy_from_slice(src);
+            }
+        }
+    }
+}
+
+/// Floats of a zero-padded window copy: α rows of stride α, plus the over-read of
+/// [`load_tiles`] past the last row.
+const PATCH: usize = (AMAX - 1) * AMAX + LANES;
+
+/// Loads the α × α tile of every lane: lane `l` reads `src[l][i * rs[l] + j]`. Each tile row
+/// is read as [`LANES`] contiguous floats (whole-vector loads) and the 8 × 8 block of rows is
+/// transposed in registers, instead of assembling every vector from scattered lanes.
+///
+/// # Safety
+/// Every `src[l]` must hold at least `(α - 1) · rs[l] + LANES` floats.
+#[inline(always)]
+unsafe fn load_tiles(a: usize, src: &[&[f32]; LANES], rs: &[usize; LANES]) -> [[V; AMAX]; AMAX] {
+    let mut d = [[Z; AMAX]; AMAX];
+    for (i, di) in d.iter_mut().enumerate().take(a) {
+        let rows: [V; LANES] = std::array::from_fn(|l| {
+            // SAFETY: i·rs[l] + LANES ≤ (α - 1)·rs[l] + LANES floats are readable (contract).
+            unsafe { (src[l].as_ptr().add(i * rs[l]) as *const V).read_unaligned() }
+        });
+        for (j, dij) in di.iter_mut().enumerate().take(a) {
+            *dij = std::array::from_fn(|l| rows[l][j]);
+        }
+    }
+    d
+}
+
+/// The weight tensor as the convolution at hand sees it: `[c_out, c_in, 3, 3]` directly, or
+/// (backward-data) the flipped, transposed kernel of a `[c_in, c_out, 3, 3]` tensor.
+#[derive(Clone, Copy)]
+struct Weights<'a> {
+    w: &'a [f32],
+    /// The second dimension of the stored tensor.
+    stored_c_in: usize,
+    flipped: bool,
+}
+
+impl Weights<'_> {
+    /// Tap `k = ky * 3 + kx` of the kernel from input channel `ci` to output channel `co`.
+    #[inline(always)]
+    fn at(&self, co: usize, ci: usize, k: usize) -> f32 {
+        if self.flipped {
+            self.w[(ci * self.stored_c_in + co) * 9 + 8 - k]
+        } else {
+            self.w[(co * self.stored_c_in + ci) * 9 + k]
+        }
+    }
+}
+
+/// Whether this CPU runs AVX2 + FMA code (every AVX-512 CPU does; checked anyway).
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+}
+
+/// Defines `$name::<K>(isa, args..)`, which runs the `#[inline(always)]` body `$body::<K>`
+/// compiled for AVX2 + FMA on the AVX2 and AVX-512 paths, so the 8-lane loops of the transforms
+/// become ymm code. (Compiled for AVX-512 instead, LLVM turns the F4 transposes into gathers and
+/// scatters, which measured 1.5–2× slower.) The transforms use no FMA contraction, so every
+/// variant gives the same bits.
+macro_rules! isa_dispatch {
+    ($name:ident => $body:ident ($($arg:ident : $ty:ty),* $(,)?)) => {
+        #[allow(clippy::too_many_arguments)]
+        fn $name<K: Kind>(isa: Isa, $($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn v256<K: Kind>($($arg: $ty),*) {
+                    $body::<K>($($arg),*)
+                }
+                if matches!(isa, Isa::Avx512 | Isa::Avx2) && has_avx2_fma() {
+                    // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+                    return unsafe { v256::<K>($($arg),*) };
+                }
+            }
+            let _ = isa;
+            $body::<K>($($arg),*)
+        }
+    };
+}
+
+/// Transforms every kernel into packed A panels, panel-major: panel `p` (rows `p·mr ..`) holds,
+/// for each ξ, `c_in` steps of `mr` floats, at `((p · T + ξ) · c_in + ci) · mr + lane`. Rows past
+/// `c_out` stay zero.
+fn transform_weights<K: Kind>(micro: &Micro, c_out: usize, c_in: usize, wt: &Weights) -> Vec<f32> {
+    let (mr, t) = (micro.mr, K::A * K::A);
+    let panel = t * c_in * mr;
+    let mut u = vec![0.0f32; c_out.div_ceil(mr) * panel];
+    let isa = micro.isa;
+    u.par_chunks_mut(panel)
+        .enumerate()
+        .for_each(|(p, up)| weight_panel::<K>(isa, wt, p, mr, c_out, c_in, up));
+    u
+}
+
+isa_dispatch!(weight_panel => weight_panel_body(
+    wt: &Weights, p: usize, mr: usize, c_out: usize, c_in: usize, up: &mut [f32],
+));
+
+/// One packed A panel of `U`: output channels `p·mr ..`, lanes of up to [`LANES`] of them.
+#[inline(always)]
+fn weight_panel_body<K: Kind>(
+    wt: &Weights,
+    p: usize,
+    mr: usize,
+    c_out: usize,
+    c_in: usize,
+    up: &mut [f32],
+) {
+    let a = K::A;
+    for c0 in (0..mr).step_by(LANES) {
+        let lanes = LANES.min(mr - c0).min(c_out.saturating_sub(p * mr + c0));
+        if lanes == 0 {
+            break;
+        }
+        let co0 = p * mr + c0;
+        for ci in 0..c_in {
+            let mut g = [[Z; AMAX]; AMAX];
+            for (ky, gy) in g.iter_mut().enumerate().take(3) {
+                for (kx, gyx) in gy.iter_mut().enumerate().take(3) {
+                    *gyx = std::array::from_fn(|l| {
+                        if l < lanes {
+                            wt.at(co0 + l, ci, ky * 3 + kx)
+                        } else {
+                            0.0
+                        }
+                    });
+                }
+            }
+            let u2 = transform::weight_2d::<K>(g);
+            for (i, ui) in u2.iter().enumerate().take(a) {
+                for (j, uij) in ui.iter().enumerate().take(a) {
+                    let off = ((i * a + j) * c_in + ci) * mr + c0;
+                    up[off..off + lanes].copy_from_slice(&uij[..lanes]);
+                }
+            }
+        }
+    }
+}
+
+/// The forward blocking: `nb` tiles per block (a multiple of `nr`), `cobp` c_out panels per task.
+#[derive(Clone, Copy, Debug)]
+struct FwdPlan {
+    nb: usize,
+    nblocks: usize,
+    cobp: usize,
+    ncob: usize,
+}
+
+impl FwdPlan {
+    fn new(micro: &Micro, t: usize, count: usize, c_in: usize, c_out: usize) -> FwdPlan {
+        let (mr, nr) = (micro.mr, micro.nr);
+        let co_panels = c_out.div_ceil(mr);
+        // Tiles whose transformed input and GEMM output fit the budget (whole c_out) ...
+        let fit = BLOCK_BUDGET / (t * (c_in + co_panels * mr));
+        let mut nb = (fit / nr).max(1) * nr;
+        // ... but no larger than needed for TARGET_TASKS blocks.
+        nb = nb.min(count.div_ceil(TARGET_TASKS).div_ceil(nr).max(1) * nr);
+        let nblocks = count.div_ceil(nb);
+        // Few blocks (small planes, deep layers): split c_out too.
+        let ncob_want = TARGET_TASKS.div_ceil(nblocks).min(co_panels).max(1);
+        let cobp = co_panels.div_ceil(ncob_want);
+        FwdPlan {
+            nb,
+            nblocks,
+            cobp,
+            ncob: co_panels.div_ceil(cobp),
+        }
+    }
+}
+
+/// Forward Winograd convolution of geometry `g` (3×3, stride 1) with kernels from `wt(co, ci)`.
+fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y: &mut [f32]) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::A * K::A);
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let tl = Tiles::new(g, K::M);
+    let u = transform_weights::<K>(micro, c_out, c_in, wt);
+    if tl.count == 0 {
+        return;
+    }
+    let plan = FwdPlan::new(micro, t, tl.count, c_in, c_out);
+    let co_panels = c_out.div_ceil(mr);
+    let yp = SendPtr(y.as_mut_ptr());
+    let isa = micro.isa;
+
+    (0..plan.nblocks * plan.ncob).into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(v, c): &mut (Vec<f32>, Vec<f32>), task| {
+            let (blk, cb) = (task / plan.ncob, task % plan.ncob);
+            let t0 = blk * plan.nb;
+            let nt = plan.nb.min(tl.count - t0);
+            let npan = nt.div_ceil(nr);
+            let nbr = npan * nr;
+            let p0 = cb * plan.cobp;
+            let np = plan.cobp.min(co_panels - p0);
+            v.resize(t * npan * c_in * nr, 0.0);
+            c.resize(t * np * mr * nbr, 0.0);
+
+            input_block::<K>(isa, &tl, c_in, x, t0, nt, nr, npan, v);
+
+            for xi in 0..t {
+                for jp in 0..npan {
+                    for ip in 0..np {
+                        // SAFETY: the A panel ((p0+ip)·T + ξ) of `u` holds c_in·mr floats, the
+                        // B panel (ξ·npan + jp) of `v` c_in·nr floats, and the C tile (rows
+                        // ip·mr.., columns jp·nr.. of the ξ-th np·mr × nbr block) lies in `c`:
+                        // all by the sizes set above.
+                        unsafe {
+                            micro.tile(
+                                c_in,
+                                u.as_ptr().add(((p0 + ip) * t + xi) * c_in * mr),
+                                v.as_ptr().add((xi * npan + jp) * c_in * nr),
+                                c.as_mut_ptr().add((xi * np * mr + ip * mr) * nbr + jp * nr),
+                                nbr,
+                                false,
+                            );
+                        }
+                    }
+                }
+            }
+
+            let co0 = p0 * mr;
+            let co1 = ((p0 + np) * mr).min(c_out);
+            output_block::<K>(isa, &tl, c_out, co0, co1, t0, nt, nbr, np * mr, c, yp);
+        },
+    );
+}
+
+isa_dispatch!(input_block => input_block_body(
+    tl: &Tiles, c_in: usize, x: &[f32], t0: usize, nt: usize, nr: usize, npan: usize,
+    v: &mut [f32],
+));
+
+/// Input transform of tiles `t0 .. t0 + nt` into packed B panels: `V[ξ]` is `npan` panels of
+/// `c_in` steps of `nr` tiles, at `((ξ · npan + j / nr) · c_in + ci) · nr + j % nr`. Lanes past
+/// `nt` get zeros.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn input_block_body<K: Kind>(
+    tl: &Tiles,
+    c_in: usize,
+    x: &[f32],
+    t0: usize,
+    nt: usize,
+    nr: usize,
+    npan: usize,
+    v: &mut [f32],
+) {
+    let (a, t) = (K::A, K::A * K::A);
+    let (h, w) = (tl.h, tl.w);
+    let plane = h * w;
+    let nbr = npan * nr;
+    let xi_stride = npan * c_in * nr;
+    let zeros = [0.0f32; PATCH];
+    let mut patch = [[0.0f32; PATCH]; LANES];
+    for j0 in (0..nbr).step_by(LANES) {
+        let lanes = LANES.min(nbr - j0);
+        let valid = lanes.min(nt.saturating_sub(j0));
+        let mut win = [Window::default(); LANES];
+        let mut img = [0usize; LANES];
+        for l in 0..valid {
+            let (i, oy0, ox0) = tl.locate(t0 + j0 + l);
+            img[l] = i;
+            win[l] = Window::new(tl, a, oy0, ox0);
+        }
+        // A chunk inside one panel stores 8 contiguous floats per ξ.
+        let whole = lanes == LANES && (j0 % nr) + LANES <= nr;
+        for ci in 0..c_in {
+            // Windows touching the padding (or whose over-read would pass the end of x) are
+            // copied to zero-padded patches first ...
+            let mut off = [0usize; LANES];
+            let mut direct = [false; LANES];
+            for l in 0..valid {
+                off[l] = (img[l] * c_in + ci) * plane
+                    + (win[l].iy0.max(0) as usize) * w
+                    + win[l].ix0.max(0) as usize;
+                direct[l] = win[l].interior && off[l] + (a - 1) * w + LANES <= x.len();
+                if !direct[l] {
+                    let p = &x[(img[l] * c_in + ci) * plane..][..plane];
+                    win[l].fill_patch(p, h, w, a, &mut patch[l]);
+                }
+            }
+            // ... so that every lane then reads a plain strided α × α window.
+            let mut src: [&[f32]; LANES] = [&zeros; LANES];
+            let mut rs = [a; LANES];
+            for l in 0..valid {
+                if direct[l] {
+                    src[l] = &x[off[l]..off[l] + (a - 1) * w + LANES];
+                    rs[l] = w;
+                } else {
+                    src[l] = &patch[l];
+                }
+            }
+            // SAFETY: direct windows are sliced to (α-1)·w + LANES floats with row stride w;
+            // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
+            let d = transform::input_2d::<K>(unsafe { load_tiles(a, &src, &rs) });
+            if whole {
+                let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
+                for (i, di) in d.iter().enumerate().take(a) {
+                    for (jj, dv) in di.iter().enumerate().take(a) {
+                        v[(i * a + jj) * xi_stride + off..][..LANES].copy_from_slice(dv);
+                    }
+                }
+            } else {
+                for l in 0..lanes {
+                    let jt = j0 + l;
+                    let off = (jt / nr * c_in + ci) * nr + jt % nr;
+                    for xi in 0..t {
+                        v[xi * xi_stride + off] = d[xi / a][xi % a][l];
+                    }
+                }
+            }
+        }
+    }
+}
+
+isa_dispatch!(output_block => output_block_body(
+    tl: &Tiles, c_out: usize, co0: usize, co1: usize, t0: usize, nt: usize, nbr: usize,
+    rows: usize, c: &[f32], y: SendPtr,
+));
+
+/// Output transform of the GEMM block `c` (`c[(ξ · rows + co - co0) · nbr + j]`) into `y`
+/// for channels `co0..co1` and tiles `t0 .. t0 + nt`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn output_block_body<K: Kind>(
+    tl: &Tiles,
+    c_out: usize,
+    co0: usize,
+    co1: usize,
+    t0: usize,
+    nt: usize,
+    nbr: usize,
+    rows: usize,
+    c: &[f32],
+    y: SendPtr,
+) {
+    let (a, m) = (K::A, K::M);
+    let (oh, ow) = (tl.oh, tl.ow);
+    for j0 in (0..nt).step_by(LANES) {
+        let lanes = LANES.min(nt - j0);
+        let mut org = [(0usize, 0usize, 0usize); LANES];
+        for (l, o) in org.iter_mut().enumerate().take(lanes) {
+            *o = tl.locate(t0 + j0 + l);
+        }
+        for co in co0..co1 {
+            let row = (co - co0) * nbr + j0;
+            let mut mv = [[Z; AMAX]; AMAX];
+            for (i, mi) in mv.iter_mut().enumerate().take(a) {
+                for (jj, mij) in mi.iter_mut().enumerate().take(a) {
+                    let src = &c[(i * a + jj) * rows * nbr + row..][..lanes];
+                    mij[..lanes].copy_from_slice(src);
+                }
+            }
+            let out = transform::output_2d::<K>(mv);
+            for (l, &(img, oy0, ox0)) in org.iter().enumerate().take(lanes) {
+                let base = (img * c_out + co) * oh * ow;
+                if oy0 + m <= oh && ox0 + m <= ow {
+                    // A whole tile: fixed bounds, so the stores unroll.
+                    for (r, orow) in out.iter().enumerate().take(m) {
+                        for (cc, ov) in orow.iter().enumerate().take(m) {
+                            // SAFETY: as below, with the whole m × m tile inside the plane.
+                            unsafe {
+                                *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = ov[l];
+                            }
+                        }
+                    }
+                    continue;
+                }
+                for (r, orow) in out.iter().enumerate().take(m.min(oh - oy0)) {
+                    for (cc, ov) in orow.iter().enumerate().take(m.min(ow - ox0)) {
+                        // SAFETY: (img, co, oy0 + r, ox0 + cc) is inside y's [n, c_out, oh, ow]
+                        // (bounds above), and this (tile, channel) pair belongs to this task
+                        // alone (tasks are disjoint tile blocks × channel blocks).
+                        unsafe {
+                            *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = ov[l];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Backward-weight (see the module comment).
+fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::A * K::A);
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
+    let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
+    let tl = Tiles::new(g, K::M);
+    let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(64, 1024);
+    let isa = micro.isa;
+
+    let mut du = vec![0.0f32; t * co_r * ci_r];
+    let mut vp = vec![0.0f32; t * ci_r * kt.min(tl.count)];
+    let mut mp = vec![0.0f32; t * co_r * kt.min(tl.count)];
+    for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
+        let k = kt.min(tl.count - t0);
+        let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
+        (0..k.div_ceil(BW_TILES_PER_TASK))
+            .into_par_iter()
+            .for_each(|task| {
+                let j1 = ((task + 1) * BW_TILES_PER_TASK).min(k);
+                for j in task * BW_TILES_PER_TASK..j1 {
+                    bw_tile::<K>(isa, &tl, c_in, c_out, x, dy, t0, j, k, mr, nr, vpp, mpp);
+                }
+            });
+        du.par_chunks_mut(co_r * ci_r)
+            .enumerate()
+            .for_each(|(xi, d)| {
+                for ip in 0..co_pan {
+                    for jp in 0..ci_pan {
+                        // SAFETY: A panel (ξ·co_pan + ip) of `mp` holds k·mr floats, B panel
+                        // (ξ·ci_pan + jp) of `vp` k·nr floats (the chunk layout written above),
+                        // and the C tile at rows ip·mr, columns jp·nr of dU[ξ] (co_r × ci_r,
+                        // row stride ci_r) lies inside `d`.
+                        unsafe {
+                            micro.tile(
+                                k,
+                                mp.as_ptr().add((xi * co_pan + ip) * k * mr),
+                                vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
+                                d.as_mut_ptr().add(ip * mr * ci_r + jp * nr),
+                                ci_r,
+                                chunk > 0,
+                            );
+                        }
+                    }
+                }
+            });
+    }
+
+    let du = &du;
+    dw.par_chunks_mut(c_in * 9)
+        .enumerate()
+        .for_each(|(co, row)| bw_weights_row::<K>(isa, du, co, co_r, ci_r, c_in, row));
+}
+
+isa_dispatch!(bw_weights_row => bw_weights_row_body(
+    du: &[f32], co: usize, co_r: usize, ci_r: usize, c_in: usize, row: &mut [f32],
+));
+
+/// `dW[co, ci] = Gᵀ dU[·, co, ci] G` for all `ci` (lanes over consecutive `ci`).
+#[inline(always)]
+fn bw_weights_row_body<K: Kind>(
+    du: &[f32],
+    co: usize,
+    co_r: usize,
+    ci_r: usize,
+    c_in: usize,
+    row: &mut [f32],
+) {
+    let a = K::A;
+    for c0 in (0..c_in).step_by(LANES) {
+        let lanes = LANES.min(c_in - c0);
+        let mut u = [[Z; AMAX]; AMAX];
+        for (i, ui) in u.iter_mut().enumerate().take(a) {
+            for (j, uij) in ui.iter_mut().enumerate().take(a) {
+                let src = &du[((i * a + j) * co_r + co) * ci_r + c0..][..lanes];
+                uij[..lanes].copy_from_slice(src);
+            }
+        }
+        let gk = transform::weight_adjoint_2d::<K>(u);
+        for l in 0..lanes {
+            let dst = &mut row[(c0 + l) * 9..(c0 + l) * 9 + 9];
+            for (k, o) in dst.iter_mut().enumerate() {
+                *o = gk[k / 3][k % 3][l];
+            }
+        }
+    }
+}
+
+isa_dispatch!(bw_tile => bw_tile_body(
+    tl: &Tiles, c_in: usize, c_out: usize, x: &[f32], dy: &[f32], t0: usize, j: usize,
+    k: usize, mr: usize, nr: usize, vp: SendPtr, mp: SendPtr,
+));
+
+/// Backward-weight transforms of tile `t0 + j` (chunk column `j` of `k`): `V = Bᵀ d B` of every
+/// input channel into B panels over c_in (`vp[((ξ · ci_pan + ci / nr) · k + j) · nr + ci % nr]`)
+/// and `dM = A dY Aᵀ` of every output channel into A panels over c_out
+/// (`mp[((ξ · co_pan + co / mr) · k + j) · mr + co % mr]`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn bw_tile_body<K: Kind>(
+    tl: &Tiles,
+    c_in: usize,
+    c_out: usize,
+    x: &[f32],
+    dy: &[f32],
+    t0: usize,
+    j: usize,
+    k: usize,
+    mr: usize,
+    nr: usize,
+    vp: SendPtr,
+    mp: SendPtr,
+) {
+    let (a, m) = (K::A, K::M);
+    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
+    let (img, oy0, ox0) = tl.locate(t0 + j);
+    let win = Window::new(tl, a, oy0, ox0);
+    let (h, w) = (tl.h, tl.w);
+    let plane = h * w;
+    let zeros = [0.0f32; PATCH];
+    let mut patch = [[0.0f32; PATCH]; LANES];
+    for c0 in (0..c_in).step_by(LANES) {
+        let lanes = LANES.min(c_in - c0);
+        // Windows touching the padding (or whose over-read would pass the end of x) are
+        // copied to zero-padded patches.
+        let last = (img * c_in + c0 + lanes - 1) * plane;
+        let direct = win.interior
+            && last + win.iy0 as usize * w + win.ix0 as usize + (a - 1) * w + LANES <= x.len();
+        if !direct {
+            for (l, pl) in patch.iter_mut().enumerate().take(lanes) {
+                win.fill_patch(&x[(img * c_in + c0 + l) * plane..][..plane], h, w, a, pl);
+            }
+        }
+        let mut src: [&[f32]; LANES] = [&zeros; LANES];
+        let mut rs = [a; LANES];
+        for l in 0..lanes {
+            if direct {
+                let off = (img * c_in + c0 + l) * plane + win.iy0 as usize * w + win.ix0 as usize;
+                src[l] = &x[off..off + (a - 1) * w + LANES];
+                rs[l] = w;
+            } else {
+                src[l] = &patch[l];
+            }
+        }
+        // SAFETY: direct windows are sliced to (α-1)·w + LANES floats with row stride w;
+        // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
+        let d = transform::input_2d::<K>(unsafe { load_tiles(a, &src, &rs) });
+        let whole = lanes == LANES && (c0 % nr) + LANES <= nr;
+        for (xi, dv) in d.iter().take(a).flat_map(|r| r.iter().take(a)).enumerate() {
+            if whole {
+                let off = ((xi * ci_pan + c0 / nr) * k + j) * nr + c0 % nr;
+                for (l, &val) in dv.iter().enumerate() {
+                    // SAFETY: `off + l` is (ξ, panel, column j, lane) of the chunk's packed V,
+                    // inside `vp` (t · ci_r · k floats); tile j belongs to this task alone.
+                    unsafe { *vp.get().add(off + l) = val };
+                }
+            } else {
+                for (l, &val) in dv.iter().enumerate().take(lanes) {
+                    let ci = c0 + l;
+                    let off = ((xi * ci_pan + ci / nr) * k + j) * nr + ci % nr;
+                    // SAFETY: as above.
+                    unsafe { *vp.get().add(off) = val };
+                }
+            }
+        }
+    }
+    let (oh, ow) = (tl.oh, tl.ow);
+    let (rh, rw) = (m.min(oh - oy0), m.min(ow - ox0));
+    for o0 in (0..c_out).step_by(LANES) {
+        let lanes = LANES.min(c_out - o0);
+        let base = (img * c_out + o0) * oh * ow + oy0 * ow + ox0;
+        let mut yv = [[Z; AMAX]; AMAX];
+        // Outputs past the plane were dropped by the forward: their gradient is zero.
+        for (r, yr) in yv.iter_mut().enumerate().take(rh) {
+            for (cc, yrc) in yr.iter_mut().enumerate().take(rw) {
+                *yrc = std::array::from_fn(|l| {
+                    if l < lanes {
+                        dy[base + l * oh * ow + r * ow + cc]
+                    } else {
+                        0.0
+                    }
+                });
+            }
+        }
+        let dm = transform::output_adjoint_2d::<K>(yv);
+        let whole = lanes == LANES && (o0 % mr) + LANES <= mr;
+        for (xi, dv) in dm.iter().take(a).flat_map(|r| r.iter().take(a)).enumerate() {
+            if whole {
+                let off = ((xi * co_pan + o0 / mr) * k + j) * mr + o0 % mr;
+                for (l, &val) in dv.iter().enumerate() {
+                    // SAFETY: `off + l` is (ξ, panel, column j, lane) of the chunk's packed dM,
+                    // inside `mp` (t · co_r · k floats); tile j belongs to this task alone.
+                    unsafe { *mp.get().add(off + l) = val };
+                }
+            } else {
+                for (l, &val) in dv.iter().enumerate().take(lanes) {
+                    let co = o0 + l;
+                    let off = ((xi * co_pan + co / mr) * k + j) * mr + co % mr;
+                    // SAFETY: as above.
+                    unsafe { *mp.get().add(off) = val };
+                }
+            }
+        }
+    }
+}
+
+/// Cost-model constants, in nanoseconds per unit of work on one core, calibrated with
+/// `benches/winograd.rs` (see [`choose`]).
+mod model {
+    /// Direct convolution (im2col + GEMM), per direct FLOP.
+    pub const DIRECT_NS_PER_FLOP: f64 = 1.0 / 120.0;
+    /// Winograd's ξ-wise GEMMs, per FLOP actually issued (padded to the tile shape).
+    pub const WINO_NS_PER_FLOP: f64 = 1.0 / 120.0;
+    /// Data transforms (input, output or their adjoints), per transformed value written.
+    pub const NS_PER_TRANSFORMED: f64 = 0.3;
+    /// Weight transform (or its adjoint), per transformed value.
+    pub const NS_PER_WEIGHT_VALUE: f64 = 1.0;
+}
+
+/// Modelled time (ns, one core) of one pass by Winograd with `tile`.
+fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
+    let (m, t) = (tile.m(), (tile.alpha() * tile.alpha()) as f64);
+    // Backward-data is the forward conv from c_out to c_in producing the h × w plane.
+    let (ci, co, oh, ow) = match pass {
+        Pass::BackwardData => (g.c_out, g.c_in, g.h, g.w),
+        _ => (g.c_in, g.c_out, g.out_h(), g.out_w()),
+    };
+    let tiles = (g.n * oh.div_ceil(m) * ow.div_ceil(m)) as f64;
+    let up = |v: usize, q: usize| v.div_ceil(q) as f64 * q as f64;
+    let gemm = match pass {
+        // M = c_out (padded to mr), N = tiles (padded to nr per block), K = c_in.
+        Pass::Forward | Pass::BackwardData => {
+            2.0 * t * up(co, mr) * ci as f64 * up(tiles as usize, nr)
+        }
+        // M = c_out, N = c_in, K = tiles.
+        Pass::BackwardWeight => 2.0 * t * up(co, mr) * up(ci, nr) * tiles,
+    };
+    let data = t * tiles * (ci + co) as f64;
+    let weights = t * (ci * co) as f64;
+    gemm * model::WINO_NS_PER_FLOP
+        + data * model::NS_PER_TRANSFORMED
+        + weights * model::NS_PER_WEIGHT_VALUE
+}
+
+/// The tile for one pass of `g`, or `None` where the direct kernel is modelled cheaper (or
+/// Winograd does not apply). The model counts the ξ-wise GEMM FLOPs with the padding of tiles
+/// past the plane's edges and of channels to the microkernel's tile shape, the data and
+/// weight transforms, and compares with the direct kernel's FLOPs at its measured rate.
+pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
+    if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
+        return None;
+    }
+    let micro = Micro::active();
+    let direct = g.flops() * model::DIRECT_NS_PER_FLOP;
+    [Tile::F2, Tile::F4]
+        .into_iter()
+        .map(|t| (t, cost(g, pass, t, micro.mr, micro.nr)))
+        .filter(|&(_, c)| c < direct)
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(t, _)| t)
+}

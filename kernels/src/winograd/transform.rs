@@ -1,0 +1,311 @@
+//! The Winograd transforms of F(2×2,3×3) and F(4×4,3×3) (Lavin & Gray, 2015).
+//!
+//! A 1-D F(m, 3) computes `m` outputs of a 3-tap correlation from `α = m + 2` inputs:
+//! `y = Aᵀ[(G g) ⊙ (Bᵀ d)]`; the 2-D tile nests it: `Y = Aᵀ[(G g Gᵀ) ⊙ (Bᵀ d B)]A`.
+//! Interpolation points: F(2,3) uses 0, ±1, ∞; F(4,3) uses 0, ±1, ±2, ∞, the best-conditioned
+//! small-integer set for α = 6 (every entry of Bᵀ and Aᵀ is an integer of magnitude ≤ 8, so the
+//! data transforms are exact-ish integer combinations and only G carries fractions).
+//!
+//! The data transforms work on [`V`], a vector of [`LANES`] independent problems (tiles or
+//! channels), written as plain per-lane loops that the compiler turns into SIMD; the weight
+//! transforms run once per kernel in f64 (their cost is negligible next to the GEMMs).
+
+/// Lanes processed at once by the data transforms.
+pub(crate) const LANES: usize = 8;
+/// One value per lane. Transforms pass whole `V`s by value (never single lanes through
+/// memory), which LLVM keeps in vector registers.
+pub(crate) type V = [f32; LANES];
+/// Largest α (F4).
+pub(crate) const AMAX: usize = 6;
+/// The zero vector.
+pub(crate) const Z: V = [0.0; LANES];
+
+#[inline(always)]
+fn add(a: V, b: V) -> V {
+    std::array::from_fn(|l| a[l] + b[l])
+}
+
+#[inline(always)]
+fn sub(a: V, b: V) -> V {
+    std::array::from_fn(|l| a[l] - b[l])
+}
+
+#[inline(always)]
+fn mul(k: f32, a: V) -> V {
+    std::array::from_fn(|l| k * a[l])
+}
+
+#[inline(always)]
+fn neg(a: V) -> V {
+    std::array::from_fn(|l| -a[l])
+}
+
+/// A tile size: its 1-D transforms on lane vectors. Arrays are `AMAX` long; only the first
+/// `A` (or `M`, or 3) entries are meaningful.
+pub(crate) trait Kind {
+    /// Output tile side.
+    const M: usize;
+    /// Input tile side, `M + 2`.
+    const A: usize;
+    /// `Bᵀ x` (α → α).
+    fn bt(x: [V; AMAX]) -> [V; AMAX];
+    /// `Aᵀ x` (α → m).
+    fn at(x: [V; AMAX]) -> [V; AMAX];
+    /// `A x` (m → α), the adjoint of [`Kind::at`].
+    fn a(x: [V; AMAX]) -> [V; AMAX];
+    /// `G x` (3 → α), the kernel transform.
+    fn g(x: [V; AMAX]) -> [V; AMAX];
+    /// `Gᵀ x` (α → 3), its adjoint.
+    fn gt(x: [V; AMAX]) -> [V; AMAX];
+}
+
+pub(crate) struct F2;
+pub(crate) struct F4;
+
+impl Kind for F2 {
+    const M: usize = 2;
+    const A: usize = 4;
+
+    /// Rows of Bᵀ: [1 0 −1 0], [0 1 1 0], [0 −1 1 0], [0 1 0 −1].
+    #[inline(always)]
+    fn bt(x: [V; AMAX]) -> [V; AMAX] {
+        let [d0, d1, d2, d3, _, _] = x;
+        [sub(d0, d2), add(d1, d2), sub(d2, d1), sub(d1, d3), Z, Z]
+    }
+
+    /// Rows of Aᵀ: [1 1 1 0], [0 1 −1 −1].
+    #[inline(always)]
+    fn at(x: [V; AMAX]) -> [V; AMAX] {
+        let [m0, m1, m2, m3, _, _] = x;
+        [add(add(m0, m1), m2), sub(sub(m1, m2), m3), Z, Z, Z, Z]
+    }
+
+    #[inline(always)]
+    fn a(x: [V; AMAX]) -> [V; AMAX] {
+        let [y0, y1, ..] = x;
+        [y0, add(y0, y1), sub(y0, y1), neg(y1), Z, Z]
+    }
+
+    /// Rows of G: [1 0 0], [½ ½ ½], [½ −½ ½], [0 0 1].
+    #[inline(always)]
+    fn g(x: [V; AMAX]) -> [V; AMAX] {
+        let [g0, g1, g2, ..] = x;
+        let e = mul(0.5, add(g0, g2));
+        let o = mul(0.5, g1);
+        [g0, add(e, o), sub(e, o), g2, Z, Z]
+    }
+
+    #[inline(always)]
+    fn gt(x: [V; AMAX]) -> [V; AMAX] {
+        let [u0, u1, u2, u3, _, _] = x;
+        let s = mul(0.5, add(u1, u2));
+        let d = mul(0.5, sub(u1, u2));
+        [add(u0, s), d, add(s, u3), Z, Z, Z]
+    }
+}
+
+impl Kind for F4 {
+    const M: usize = 4;
+    const A: usize = 6;
+
+    /// Rows of Bᵀ: [4 0 −5 0 1 0], [0 −4 −4 1 1 0], [0 4 −4 −1 1 0], [0 −2 −1 2 1 0],
+    /// [0 2 −1 −2 1 0], [0 4 0 −5 0 1]; pairs of rows share their even/odd halves.
+    #[inline(always)]
+    fn bt(x: [V; AMAX]) -> [V; AMAX] {
+        let [d0, d1, d2, d3, d4, d5] = x;
+        let a = sub(d4, mul(4.0, d2));
+        let b = sub(d3, mul(4.0, d1));
+        let c = sub(d4, d2);
+        let e = mul(2.0, sub(d3, d1));
+        [
+            add(sub(mul(4.0, d0), mul(5.0, d2)), d4),
+            add(a, b),
+            sub(a, b),
+            add(c, e),
+            sub(c, e),
+            add(sub(mul(4.0, d1), mul(5.0, d3)), d5),
+        ]
+    }
+
+    /// Rows of Aᵀ: [1 1 1 1 1 0], [0 1 −1 2 −2 0], [0 1 1 4 4 0], [0 1 −1 8 −8 1].
+    #[inline(always)]
+    fn at(x: [V; AMAX]) -> [V; AMAX] {
+        let [m0, m1, m2, m3, m4, m5] = x;
+        let s12 = add(m1, m2);
+        let d12 = sub(m1, m2);
+        let s34 = add(m3, m4);
+        let d34 = sub(m3, m4);
+        [
+            add(add(m0, s12), s34),
+            add(d12, mul(2.0, d34)),
+            add(s12, mul(4.0, s34)),
+            add(add(d12, mul(8.0, d34)), m5),
+            Z,
+            Z,
+        ]
+    }
+
+    #[inline(always)]
+    fn a(x: [V; AMAX]) -> [V; AMAX] {
+        let [y0, y1, y2, y3, _, _] = x;
+        let e = add(y0, y2);
+        let o = add(y1, y3);
+        let e4 = add(y0, mul(4.0, y2));
+        let o8 = add(mul(2.0, y1), mul(8.0, y3));
+        [y0, add(e, o), sub(e, o), add(e4, o8), sub(e4, o8), y3]
+    }
+
+    /// Rows of G: [¼ 0 0], [−⅙ −⅙ −⅙], [−⅙ ⅙ −⅙], [1/24 1/12 ⅙], [1/24 −1/12 ⅙], [0 0 1].
+    #[inline(always)]
+    fn g(x: [V; AMAX]) -> [V; AMAX] {
+        let [g0, g1, g2, ..] = x;
+        let e6 = mul(-1.0 / 6.0, add(g0, g2));
+        let o6 = mul(-1.0 / 6.0, g1);
+        let e24 = add(mul(1.0 / 24.0, g0), mul(1.0 / 6.0, g2));
+        let o12 = mul(1.0 / 12.0, g1);
+        [
+            mul(0.25, g0),
+            add(e6, o6),
+            sub(e6, o6),
+            add(e24, o12),
+            sub(e24, o12),
+            g2,
+        ]
+    }
+
+    #[inline(always)]
+    fn gt(x: [V; AMAX]) -> [V; AMAX] {
+        let [u0, u1, u2, u3, u4, u5] = x;
+        let s12 = add(u1, u2);
+        let d12 = sub(u1, u2);
+        let s34 = add(u3, u4);
+        let d34 = sub(u3, u4);
+        [
+            add(
+                add(mul(0.25, u0), mul(-1.0 / 6.0, s12)),
+                mul(1.0 / 24.0, s34),
+            ),
+            add(mul(-1.0 / 6.0, d12), mul(1.0 / 12.0, d34)),
+            add(add(mul(-1.0 / 6.0, s12), mul(1.0 / 6.0, s34)), u5),
+            Z,
+            Z,
+            Z,
+        ]
+    }
+}
+
+/// Applies `f` along both axes of a square tile `x[i][j]`: first along j (within each row),
+/// then along i (within each column). `f` maps `n_in` entries to `n_out`.
+#[inline(always)]
+fn two_d(
+    x: [[V; AMAX]; AMAX],
+    n_in: usize,
+    n_out: usize,
+    f: impl Fn([V; AMAX]) -> [V; AMAX],
+) -> [[V; AMAX]; AMAX] {
+    let mut t = [[Z; AMAX]; AMAX];
+    for i in 0..n_in {
+        t[i] = f(x[i]);
+    }
+    let mut out = [[Z; AMAX]; AMAX];
+    for j in 0..n_out {
+        let col = f(std::array::from_fn(|i| t[i][j]));
+        for i in 0..n_out {
+            out[i][j] = col[i];
+        }
+    }
+    out
+}
+
+/// `Bᵀ d B` on an α × α tile `d[i][j]` (row i, column j).
+#[inline(always)]
+pub(crate) fn input_2d<K: Kind>(d: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d(d, K::A, K::A, K::bt)
+}
+
+/// `Aᵀ m A`: α × α to m × m.
+#[inline(always)]
+pub(crate) fn output_2d<K: Kind>(m: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d(m, K::A, K::M, K::at)
+}
+
+/// `A y Aᵀ`, the adjoint of [`output_2d`]: m × m to α × α.
+#[inline(always)]
+pub(crate) fn output_adjoint_2d<K: Kind>(y: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d(y, K::M, K::A, K::a)
+}
+
+/// `U = G g Gᵀ`: a 3 × 3 kernel `g[ky][kx]` to α × α.
+#[inline(always)]
+pub(crate) fn weight_2d<K: Kind>(g: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d(g, 3, K::A, K::g)
+}
+
+/// `dg = Gᵀ dU G`, the adjoint of [`weight_2d`]: α × α to 3 × 3.
+#[inline(always)]
+pub(crate) fn weight_adjoint_2d<K: Kind>(du: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d(du, K::A, 3, K::gt)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lanes(v: &[f64]) -> [V; AMAX] {
+        let mut x = [Z; AMAX];
+        for (i, &s) in v.iter().enumerate() {
+            x[i] = [s as f32; LANES];
+        }
+        x
+    }
+
+    /// 1-D identity: Aᵀ[(G g) ⊙ (Bᵀ d)] is the 3-tap correlation of d with g.
+    fn check_1d<K: Kind>() {
+        let d: Vec<f64> = (0..K::A).map(|i| (i as f64 * 7.0 % 5.0) - 2.0).collect();
+        let g = [0.5, -1.25, 2.0];
+        let v = K::bt(lanes(&d));
+        let gg = K::g(lanes(&g));
+        let prod: Vec<f64> = (0..K::A)
+            .map(|i| gg[i][0] as f64 * v[i][0] as f64)
+            .collect();
+        let y = K::at(lanes(&prod));
+        for o in 0..K::M {
+            let want: f64 = (0..3).map(|k| g[k] * d[o + k]).sum();
+            assert!(
+                (y[o][0] as f64 - want).abs() < 1e-5,
+                "{o}: {} vs {want}",
+                y[o][0]
+            );
+        }
+    }
+
+    /// ⟨f x, y⟩ = ⟨x, f* y⟩ for (Aᵀ, A) and (G, Gᵀ).
+    fn check_adjoint(
+        n: usize,
+        m: usize,
+        f: fn([V; AMAX]) -> [V; AMAX],
+        fa: fn([V; AMAX]) -> [V; AMAX],
+    ) {
+        let x: Vec<f64> = (0..n).map(|i| i as f64 - 1.5).collect();
+        let y: Vec<f64> = (0..m).map(|i| 2.0 * i as f64 + 0.25).collect();
+        let fx = f(lanes(&x));
+        let fy = fa(lanes(&y));
+        let l: f64 = (0..m).map(|i| fx[i][0] as f64 * y[i]).sum();
+        let r: f64 = (0..n).map(|i| x[i] * fy[i][0] as f64).sum();
+        assert!((l - r).abs() < 1e-4 * l.abs().max(1.0), "{l} vs {r}");
+    }
+
+    #[test]
+    fn f2_identities() {
+        check_1d::<F2>();
+        check_adjoint(4, 2, F2::at, F2::a);
+        check_adjoint(3, 4, F2::g, F2::gt);
+    }
+
+    #[test]
+    fn f4_identities() {
+        check_1d::<F4>();
+        check_adjoint(6, 4, F4::at, F4::a);
+        check_adjoint(3, 6, F4::g, F4::gt);
+    }
+}
