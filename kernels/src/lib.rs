@@ -23,7 +23,6 @@ pub mod naive;
 pub mod pool;
 pub mod winograd;
 
-pub use conv::{conv2d_backward_data, conv2d_backward_weight, conv2d_forward};
 pub use pool::{
     global_avgpool_backward, global_avgpool_forward, maxpool2d_backward, maxpool2d_forward,
 };
@@ -161,12 +160,105 @@ impl Pool2dGeom {
 /// padding is at least the kernel size): the output is `-inf` and receives no gradient.
 pub const NO_ARGMAX: u32 = u32::MAX;
 
-/// Which algorithm the public convolution entry points use for a geometry (for benches and
-/// breakdowns).
-pub fn conv_algorithm(g: &Conv2dGeom) -> &'static str {
-    if g.kh == 1 && g.kw == 1 && g.sh == 1 && g.sw == 1 && g.ph == 0 && g.pw == 0 {
-        "gemm (pointwise)"
-    } else {
-        "im2col + gemm"
+/// How the public convolution entry points pick between Winograd and the direct driver.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WinogradPolicy {
+    /// [`winograd::choose`]'s per-layer cost model (the default).
+    Auto,
+    /// Always the direct driver.
+    Off,
+    /// That tile wherever Winograd applies.
+    F2,
+    F4,
+}
+
+impl WinogradPolicy {
+    pub fn parse(s: &str) -> Option<WinogradPolicy> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "" | "auto" => Some(WinogradPolicy::Auto),
+            "off" | "direct" | "none" => Some(WinogradPolicy::Off),
+            "f2" => Some(WinogradPolicy::F2),
+            "f4" => Some(WinogradPolicy::F4),
+            _ => None,
+        }
     }
+}
+
+static POLICY: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(u8::MAX);
+
+/// The policy in use: set by [`set_winograd_policy`], else `LIEPOSENET_WINOGRAD`
+/// (`auto`, `off`, `f2`, `f4`; read once), else `Auto`.
+pub fn winograd_policy() -> WinogradPolicy {
+    use std::sync::atomic::Ordering;
+    const ALL: [WinogradPolicy; 4] = [
+        WinogradPolicy::Auto,
+        WinogradPolicy::Off,
+        WinogradPolicy::F2,
+        WinogradPolicy::F4,
+    ];
+    let v = POLICY.load(Ordering::Relaxed);
+    if let Some(&p) = ALL.get(v as usize) {
+        return p;
+    }
+    let s = std::env::var("LIEPOSENET_WINOGRAD").unwrap_or_default();
+    let p = WinogradPolicy::parse(&s)
+        .unwrap_or_else(|| panic!("LIEPOSENET_WINOGRAD={s:?}: expected auto, off, f2 or f4"));
+    let _ = POLICY.compare_exchange(u8::MAX, p as u8, Ordering::Relaxed, Ordering::Relaxed);
+    ALL[POLICY.load(Ordering::Relaxed) as usize]
+}
+
+/// Overrides the policy for the rest of the process (benches and tests that compare paths).
+pub fn set_winograd_policy(p: WinogradPolicy) {
+    POLICY.store(p as u8, std::sync::atomic::Ordering::Relaxed);
+}
+
+fn winograd_tile(g: &Conv2dGeom, pass: winograd::Pass) -> Option<winograd::Tile> {
+    match winograd_policy() {
+        WinogradPolicy::Auto => winograd::choose(g, pass),
+        WinogradPolicy::Off => None,
+        WinogradPolicy::F2 => winograd::supports(g).then_some(winograd::Tile::F2),
+        WinogradPolicy::F4 => winograd::supports(g).then_some(winograd::Tile::F4),
+    }
+}
+
+/// `y = conv(x, w)`, overwritten: Winograd for the 3×3 stride-1 layers where it pays
+/// ([`winograd::choose`]), the direct implicit-GEMM driver ([`conv`]) for everything else.
+pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
+    match winograd_tile(g, winograd::Pass::Forward) {
+        Some(t) => winograd::forward(g, t, x, w, y),
+        None => conv::conv2d_forward(g, x, w, y),
+    }
+}
+
+/// `dx` = the adjoint of [`conv2d_forward`] in `x` applied to `dy`, overwritten.
+pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32]) {
+    match winograd_tile(g, winograd::Pass::BackwardData) {
+        Some(t) => winograd::backward_data(g, t, dy, w, dx),
+        None => conv::conv2d_backward_data(g, dy, w, dx),
+    }
+}
+
+/// `dw` = the gradient of `Σ dy·conv(x, w)` in `w`, overwritten.
+pub fn conv2d_backward_weight(g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    match winograd_tile(g, winograd::Pass::BackwardWeight) {
+        Some(t) => winograd::backward_weight(g, t, x, dy, dw),
+        None => conv::conv2d_backward_weight(g, x, dy, dw),
+    }
+}
+
+/// The algorithm [`conv2d_forward`], [`conv2d_backward_data`] and [`conv2d_backward_weight`]
+/// use for a geometry, as `"fwd / bwd-data / bwd-weight"` (for benches and breakdowns).
+pub fn conv_algorithm(g: &Conv2dGeom) -> String {
+    use winograd::Pass;
+    let name = |p: Pass| match winograd_tile(g, p) {
+        Some(winograd::Tile::F2) => "wino F2",
+        Some(winograd::Tile::F4) => "wino F4",
+        None => "direct",
+    };
+    format!(
+        "{} / {} / {}",
+        name(Pass::Forward),
+        name(Pass::BackwardData),
+        name(Pass::BackwardWeight)
+    )
 }
