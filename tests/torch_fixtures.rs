@@ -89,7 +89,7 @@ fn every_file_parses_and_names_its_case() {
         total += std::fs::metadata(&path).unwrap().len();
         n += 1;
     }
-    assert_eq!(n, 18, "expected 18 fixture files");
+    assert_eq!(n, 19, "expected 19 fixture files");
     assert!(total < 3 << 20, "fixtures grew to {total} bytes");
 }
 
