@@ -96,6 +96,14 @@ struct TrainArgs {
     /// Hide the progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Also checkpoint every N training steps inside an epoch (0: only at epoch ends).
+    /// Default: every 10 minutes of training.
+    #[arg(long)]
+    checkpoint_every: Option<usize>,
+    /// Skip a batch whose loss or gradient is NaN/infinite (counted in metrics.json) instead of
+    /// stopping the run.
+    #[arg(long)]
+    skip_nonfinite: bool,
 }
 
 #[derive(Args)]
@@ -217,6 +225,8 @@ fn train(a: TrainArgs) -> Result<()> {
             .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss))),
     };
     let mut t = Trainer::new(cfg, a.resume)?;
+    t.options.checkpoint_every = a.checkpoint_every;
+    t.options.skip_nonfinite = a.skip_nonfinite;
     eprintln!(
         "{} + {} head, loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{}",
         t.cfg.arch,
@@ -228,13 +238,15 @@ fn train(a: TrainArgs) -> Result<()> {
         t.cfg.batch,
         t.cfg.lr,
         rayon::current_num_threads(),
-        if t.epoch > 0 {
+        if let Some(p) = &t.progress {
+            format!(", resuming epoch {} at step {}", t.epoch + 1, p.step + 1)
+        } else if t.epoch > 0 {
             format!(", resuming after epoch {}", t.epoch)
         } else {
             String::new()
         }
     );
-    if t.epoch == 0 {
+    if t.epoch == 0 && t.progress.is_none() {
         let (mt, mr, _) = t.evaluate()?;
         println!("epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°");
     }

@@ -3,7 +3,9 @@
 
 use crate::autodiff::Tape;
 use crate::data::{self, Loader, LoaderConfig, Sample, Split};
+use crate::guard::{self, check_finite, EpochProgress, NonFinite};
 use crate::io::Checkpoint;
+use crate::lock::RunLock;
 use crate::loss::{self, PoseLoss};
 use crate::metrics;
 use crate::model::{Activation, PoseNet, PoseNetConfig};
@@ -80,6 +82,30 @@ pub struct EpochMetrics {
     pub scenes: BTreeMap<String, (f64, f64)>,
     pub epoch_seconds: f64,
     pub train_img_per_s: f64,
+    /// Batches skipped for a non-finite loss or gradient (`--skip-nonfinite`).
+    #[serde(default)]
+    pub skipped_batches: usize,
+}
+
+/// How a run behaves under faults; not part of the run's identity (not in the checkpoint).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunOptions {
+    /// A mid-epoch checkpoint every N training steps (`Some(0)`: only at epoch ends); `None`:
+    /// one after each `checkpoint_minutes` of training.
+    pub checkpoint_every: Option<usize>,
+    pub checkpoint_minutes: f64,
+    /// Skip (and count) a batch whose loss or gradient is not finite, instead of stopping.
+    pub skip_nonfinite: bool,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            checkpoint_every: None,
+            checkpoint_minutes: 10.0,
+            skip_nonfinite: false,
+        }
+    }
 }
 
 /// Median errors of `predictions` against the samples' poses, overall and per scene.
@@ -126,6 +152,11 @@ pub struct Trainer {
     /// Epochs completed.
     pub epoch: usize,
     pub history: Vec<EpochMetrics>,
+    pub options: RunOptions,
+    /// Where a mid-epoch checkpoint left the current epoch (taken by `run`).
+    pub progress: Option<EpochProgress>,
+    /// The run folder's lock, held from `new` until the trainer is dropped.
+    _lock: RunLock,
 }
 
 fn loader(samples: Vec<Sample>, cfg: &TrainConfig, train: bool) -> Result<Loader> {
@@ -153,7 +184,9 @@ fn loader(samples: Vec<Sample>, cfg: &TrainConfig, train: bool) -> Result<Loader
 
 impl Trainer {
     /// A fresh run (or, with `resume`, the state of the checkpoint in `cfg.out`).
+    /// Takes the lock of `cfg.out` first: a second trainer on the same folder is refused.
     pub fn new(cfg: TrainConfig, resume: bool) -> Result<Trainer> {
+        let lock = RunLock::acquire(&cfg.out)?;
         let ckpt_path = cfg.out.join("checkpoint.safetensors");
         let mut cfg = cfg;
         let ckpt = if resume && ckpt_path.exists() {
@@ -166,9 +199,11 @@ impl Trainer {
                     )
                 })?;
             // The run's shape comes from the checkpoint; only the epoch budget may grow.
-            let epochs = cfg.epochs;
+            let (epochs, out) = (cfg.epochs, cfg.out.clone());
             cfg = saved;
             cfg.epochs = epochs.max(c.epoch);
+            // The folder being resumed is where the run continues, wherever it was first made.
+            cfg.out = out;
             Some(c)
         } else {
             None
@@ -202,6 +237,9 @@ impl Trainer {
             adam: Adam::new(0.9, 0.999, 1e-8),
             epoch: 0,
             history: Vec::new(),
+            options: RunOptions::default(),
+            progress: None,
+            _lock: lock,
             net,
         };
         if let Some(c) = ckpt {
@@ -227,7 +265,13 @@ impl Trainer {
                 .find(|(n, _)| *n == p.name)
                 .ok_or_else(|| anyhow!("checkpoint lacks loss parameter {}", p.name))?;
             if t.len() != p.value.len() {
-                bail!("checkpoint: loss parameter {} has the wrong size", p.name);
+                bail!(
+                    "checkpoint: loss parameter {} has {} values, the loss {} needs {}",
+                    p.name,
+                    t.len(),
+                    self.cfg.loss,
+                    p.value.len()
+                );
             }
             p.value.copy_from_slice(t.data());
         }
@@ -249,10 +293,26 @@ impl Trainer {
         if let Some(h) = c.extra.get("history") {
             self.history = serde_json::from_str(h).context("checkpoint: metrics history")?;
         }
+        self.progress = match c.extra.get("epoch_progress") {
+            None => None,
+            Some(p) => {
+                let p: EpochProgress =
+                    serde_json::from_str(p).context("checkpoint: `epoch_progress`")?;
+                if p.epoch != c.epoch {
+                    bail!(
+                        "checkpoint: `epoch_progress` is for epoch {} but {} epochs are complete",
+                        p.epoch,
+                        c.epoch
+                    );
+                }
+                Some(p)
+            }
+        };
         Ok(())
     }
 
-    fn checkpoint(&self) -> Result<Checkpoint> {
+    /// The whole state; `progress` marks a checkpoint taken inside an epoch.
+    fn checkpoint(&self, progress: Option<&EpochProgress>) -> Result<Checkpoint> {
         let mut adam_m = Vec::new();
         let mut adam_v = Vec::new();
         for (n, st) in &self.adam.state {
@@ -268,6 +328,9 @@ impl Trainer {
         }
         let mut extra = BTreeMap::new();
         extra.insert("history".into(), serde_json::to_string(&self.history)?);
+        if let Some(p) = progress {
+            extra.insert("epoch_progress".into(), serde_json::to_string(p)?);
+        }
         Ok(Checkpoint {
             model: self.net.state_dict(),
             loss_params: self
@@ -290,16 +353,25 @@ impl Trainer {
         })
     }
 
+    fn save_checkpoint(&self, progress: Option<&EpochProgress>) -> Result<()> {
+        guard::trace(|| "checkpoint begin".into());
+        self.checkpoint(progress)?
+            .save(&self.cfg.out.join("checkpoint.safetensors"))?;
+        guard::trace(|| "checkpoint end".into());
+        Ok(())
+    }
+
     /// One optimisation step on a batch; returns the batch loss (with the constant).
+    ///
+    /// If the network's outputs, the loss or any gradient is NaN or infinite, returns a
+    /// [`NonFinite`] error before any parameter or optimiser state changes.
     pub fn step(&mut self, b: data::Batch, lr: f64, step_seed: u64) -> Result<f64> {
         let k = self.loss.num_outputs();
         let mut tape = Tape::new();
         let x = tape.input(Tensor::from_vec(&[b.n, 3, b.h, b.w], b.images));
         let out = self.net.forward(&mut tape, x, Mode::Train, step_seed);
         let outv = tape.value(&out).data().to_vec();
-        if outv.iter().any(|v| !v.is_finite()) {
-            bail!("the network produced non-finite outputs (diverged); lower the learning rate");
-        }
+        check_finite(|| "the network's output".into(), &outv)?;
         let mut d_out = vec![0.0f32; b.n * k];
         let mut d_params: Vec<Vec<f32>> = self
             .loss
@@ -310,8 +382,23 @@ impl Trainer {
         let value = self
             .loss
             .value_and_grad(&outv, &b.poses, &mut d_out, &mut d_params);
+        if !value.is_finite() {
+            return Err(NonFinite {
+                what: format!("the loss value ({value})"),
+            }
+            .into());
+        }
+        check_finite(|| "the loss gradient w.r.t. the outputs".into(), &d_out)?;
+        for (p, g) in self.loss.params().iter().zip(&d_params) {
+            check_finite(|| format!("the gradient of {}", p.name), g)?;
+        }
         let grads = tape.backward(out, Tensor::from_vec(&[b.n, k], d_out), &self.net.params);
         drop(tape);
+        for (id, p) in self.net.params.iter().filter(|(_, p)| p.trainable) {
+            if let Some(g) = grads.get(id) {
+                check_finite(|| format!("the gradient of {}", p.name), g.data())?;
+            }
+        }
         let wd = self.cfg.weight_decay;
         self.adam.begin_step();
         let ids: Vec<_> = self
@@ -348,7 +435,9 @@ impl Trainer {
         Ok(median_errors(self.test.samples(), &preds))
     }
 
-    /// Trains from the current epoch to `cfg.epochs`, calling `on_epoch` after each.
+    /// Trains from the current epoch (or the mid-epoch position of the checkpoint resumed from)
+    /// to `cfg.epochs`, calling `on_epoch` after each. Checkpoints after every epoch and, per
+    /// [`RunOptions`], inside epochs; stops on a non-finite loss or gradient unless told to skip.
     pub fn run(&mut self, progress: bool, mut on_epoch: impl FnMut(&EpochMetrics)) -> Result<()> {
         std::fs::create_dir_all(&self.cfg.out)
             .with_context(|| format!("{}: cannot create the run folder", self.cfg.out.display()))?;
@@ -356,10 +445,33 @@ impl Trainer {
             step_size: self.cfg.lr_step,
             gamma: self.cfg.lr_gamma,
         };
+        // A kill between the checkpoint and the metrics files leaves the metrics one epoch
+        // behind; the history in the checkpoint is the truth, so write it out again.
+        if !self.history.is_empty() {
+            self.write_metrics()?;
+        }
+        let mut last_save = Instant::now();
         while self.epoch < self.cfg.epochs {
             let e = self.epoch;
             let lr = sched.lr(self.cfg.lr, e);
             let nb = self.train.num_batches();
+            let order = self.train.order(e);
+            let mut prog = match self.progress.take() {
+                None => EpochProgress::start(e, &order),
+                Some(p) => {
+                    if p.order_fingerprint != guard::fingerprint(&order) || p.step > nb {
+                        bail!(
+                            "{}: the checkpoint stopped at batch {} of epoch {}, but this build \
+                             shuffles that epoch differently (or it has fewer than {} batches)",
+                            self.cfg.out.display(),
+                            p.step,
+                            e + 1,
+                            p.step
+                        );
+                    }
+                    p
+                }
+            };
             let bar = if progress {
                 let b = indicatif::ProgressBar::new(self.train.len() as u64);
                 b.set_style(
@@ -370,46 +482,102 @@ impl Trainer {
                     .progress_chars("=> "),
                 );
                 b.set_prefix(format!("{}/{}", e + 1, self.cfg.epochs));
+                b.set_position((prog.step * self.cfg.batch).min(self.train.len()) as u64);
+                b.reset_eta();
                 b
             } else {
                 indicatif::ProgressBar::hidden()
             };
             let t0 = Instant::now();
-            let (mut loss_sum, mut n_img) = (0.0, 0usize);
-            let mut iter = self.train.epoch(e);
-            for bi in 0..nb {
+            let secs_before = prog.seconds;
+            let mut iter = self.train.epoch_from(e, prog.step);
+            for bi in prog.step..nb {
                 let b = iter
                     .next()
                     .ok_or_else(|| anyhow!("the loader ended early"))??;
                 let n = b.n;
+                let frames = b.indices.clone();
                 let seed = self.cfg.seed ^ ((e as u64) << 32) ^ bi as u64;
-                let l = self.step(b, lr, seed)?;
-                loss_sum += l * n as f64;
-                n_img += n;
+                guard::trace(|| format!("step {} {}", e + 1, bi + 1));
+                match self.step(b, lr, seed) {
+                    Ok(l) => prog.add_loss(l, n),
+                    Err(err) => {
+                        let Some(nf) = err.downcast_ref::<NonFinite>() else {
+                            return Err(err);
+                        };
+                        let at = format!("epoch {}, step {} of {nb}", e + 1, bi + 1);
+                        let names = self.frame_names(&frames);
+                        if !self.options.skip_nonfinite {
+                            bail!(
+                                "{at}: {nf}; the weights were not updated (the last checkpoint \
+                                 in {} is intact). The batch's frames: {names}. Lower the \
+                                 learning rate, check these frames' poses, or pass \
+                                 --skip-nonfinite to skip such batches (counted in metrics.json)",
+                                self.cfg.out.display()
+                            );
+                        }
+                        prog.skipped += 1;
+                        bar.suspend(|| eprintln!("warning: {at}: {nf}; batch skipped ({names})"));
+                    }
+                }
+                prog.step = bi + 1;
                 bar.inc(n as u64);
-                bar.set_message(format!("loss {:.4}", loss_sum / n_img as f64));
+                bar.set_message(format!(
+                    "loss {:.4}",
+                    prog.loss_sum() / prog.images.max(1) as f64
+                ));
+                let due = match self.options.checkpoint_every {
+                    Some(0) => false,
+                    Some(k) => prog.step % k == 0,
+                    None => {
+                        last_save.elapsed().as_secs_f64() >= 60.0 * self.options.checkpoint_minutes
+                    }
+                };
+                if due && prog.step < nb {
+                    prog.seconds = secs_before + t0.elapsed().as_secs_f64();
+                    self.save_checkpoint(Some(&prog))?;
+                    last_save = Instant::now();
+                }
             }
             drop(iter);
-            let secs = t0.elapsed().as_secs_f64();
+            let secs = secs_before + t0.elapsed().as_secs_f64();
             bar.finish_and_clear();
+            guard::trace(|| "eval begin".into());
             let (mt, mr, scenes) = self.evaluate()?;
+            guard::trace(|| "eval end".into());
             self.epoch += 1;
             let m = EpochMetrics {
                 epoch: self.epoch,
-                train_loss: loss_sum / n_img.max(1) as f64,
+                train_loss: prog.loss_sum() / prog.images.max(1) as f64,
                 median_t_m: mt,
                 median_r_deg: mr,
                 scenes,
                 epoch_seconds: secs,
-                train_img_per_s: n_img as f64 / secs,
+                train_img_per_s: prog.images as f64 / secs,
+                skipped_batches: prog.skipped,
             };
             self.history.push(m.clone());
+            // Checkpoint first: it holds the history, so the metrics can always be rebuilt.
+            self.save_checkpoint(None)?;
             self.write_metrics()?;
-            self.checkpoint()?
-                .save(&self.cfg.out.join("checkpoint.safetensors"))?;
+            last_save = Instant::now();
             on_epoch(&m);
         }
         Ok(())
+    }
+
+    /// The image files of a batch, for messages (the first 16, then a count).
+    fn frame_names(&self, indices: &[usize]) -> String {
+        let s = self.train.samples();
+        let mut names: Vec<String> = indices
+            .iter()
+            .take(16)
+            .map(|&i| s[i].image.display().to_string())
+            .collect();
+        if indices.len() > 16 {
+            names.push(format!("… ({} frames in all)", indices.len()));
+        }
+        names.join(", ")
     }
 
     /// `metrics.json` (the whole history) and `metrics.csv`, both written atomically.

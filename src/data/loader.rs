@@ -141,12 +141,19 @@ impl Loader {
 
     /// The batches of one epoch, prepared in the background.
     pub fn epoch(&self, epoch: usize) -> EpochIter {
+        self.epoch_from(epoch, 0)
+    }
+
+    /// The batches of one epoch from batch `start` on (resuming mid-epoch): the same batches,
+    /// in the same order, as the tail of [`Loader::epoch`]; the skipped ones are never decoded.
+    pub fn epoch_from(&self, epoch: usize, start: usize) -> EpochIter {
         let order = self.order(epoch);
         let b = self.cfg.batch_size;
         let mut chunks: Vec<Vec<usize>> = order.chunks(b).map(|c| c.to_vec()).collect();
         if self.cfg.drop_last && chunks.last().is_some_and(|c| c.len() < b) {
             chunks.pop();
         }
+        chunks.drain(..start.min(chunks.len()));
         let expected = chunks.len();
         let (tx, rx) = sync_channel(self.cfg.prefetch.max(1));
         let samples = Arc::clone(&self.samples);

@@ -129,6 +129,12 @@ pub fn load_split(root: &Path, scenes: &[String], split: Split) -> Result<Vec<Sa
 pub fn read_split_file(path: &Path) -> Result<Vec<u32>, DataError> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| DataError::io(path, "cannot read split file", &e))?;
+    parse_split_text(&text, path)
+}
+
+/// [`read_split_file`] on text in memory (the fuzz target's entry point); `path` is only used
+/// in error messages.
+pub fn parse_split_text(text: &str, path: &Path) -> Result<Vec<u32>, DataError> {
     let mut seqs = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();
