@@ -79,6 +79,10 @@ struct TrainArgs {
     /// ImageNet weights for the backbone: torchvision .pth or safetensors.
     #[arg(long)]
     pretrained: Option<PathBuf>,
+    /// Read a --pretrained .pth even if its pickle names globals beyond a state dict's
+    /// (e.g. os.system); they are never executed, only refused by default.
+    #[arg(long)]
+    allow_pickle_globals: bool,
     /// Continue from OUT/checkpoint.safetensors if it exists.
     #[arg(long)]
     resume: bool,
@@ -216,6 +220,7 @@ fn train(a: TrainArgs) -> Result<()> {
         size: a.size.unwrap_or(if builtin { 64 } else { 256 }),
         seed: a.seed,
         pretrained: a.pretrained.clone(),
+        allow_pickle_globals: a.allow_pickle_globals,
         lr_step: a.lr_step,
         lr_gamma: a.lr_gamma,
         jitter: a.jitter,

@@ -36,6 +36,9 @@ pub struct TrainConfig {
     pub size: usize,
     pub seed: u64,
     pub pretrained: Option<PathBuf>,
+    /// Read a `--pretrained` `.pth` even if its pickle names globals a state dict does not need.
+    #[serde(default)]
+    pub allow_pickle_globals: bool,
     /// StepLR: halve (`lr_gamma`) every `lr_step` epochs; 0 = constant.
     pub lr_step: usize,
     pub lr_gamma: f64,
@@ -60,6 +63,7 @@ impl Default for TrainConfig {
             size: 256,
             seed: 0,
             pretrained: None,
+            allow_pickle_globals: false,
             lr_step: 0,
             lr_gamma: 0.5,
             jitter: false,
@@ -246,7 +250,12 @@ impl Trainer {
             t.restore(c)
                 .with_context(|| format!("{}: cannot resume", ckpt_path.display()))?;
         } else if let Some(p) = t.cfg.pretrained.clone() {
-            let w = crate::io::load_weights(&p)?;
+            let globals = if t.cfg.allow_pickle_globals {
+                crate::io::Globals::Any
+            } else {
+                crate::io::Globals::StateDictOnly
+            };
+            let w = crate::io::load_weights_with(&p, globals)?;
             t.net
                 .load_backbone(&w)
                 .map_err(|e| anyhow!("{}: {e}", p.display()))?;

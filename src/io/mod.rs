@@ -11,7 +11,10 @@ pub mod pth;
 pub mod safetensors_io;
 
 pub use checkpoint::Checkpoint;
-pub use pth::{load_pth, load_pth_key, parse_pth_bytes, parse_pth_bytes_key};
+pub use pth::{
+    load_pth, load_pth_key, load_pth_with, parse_pth_bytes, parse_pth_bytes_key,
+    parse_pth_bytes_with, Globals,
+};
 pub use safetensors_io::{load_safetensors, parse_safetensors_bytes, save_safetensors};
 
 use anyhow::{anyhow, Context, Result};
@@ -31,14 +34,28 @@ pub type Metadata = std::collections::BTreeMap<String, String>;
 /// (its `model` tensors), recognised by content: a zip magic means `.pth`, an 8-byte length
 /// followed by `{` means safetensors.
 pub fn load_weights(path: &Path) -> Result<Vec<(String, Tensor)>> {
+    load_weights_with(path, Globals::StateDictOnly)
+}
+
+/// [`load_weights`] with a choice of the pickle [`Globals`] a `.pth` may name.
+pub fn load_weights_with(path: &Path, globals: Globals) -> Result<Vec<(String, Tensor)>> {
     let bytes = fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
-    parse_weights_bytes(&bytes, &path.display().to_string())
+    parse_weights_bytes_with(&bytes, &path.display().to_string(), globals)
 }
 
 /// [`load_weights`] on bytes already in memory; `name` is used in error messages.
 pub fn parse_weights_bytes(bytes: &[u8], name: &str) -> Result<Vec<(String, Tensor)>> {
+    parse_weights_bytes_with(bytes, name, Globals::StateDictOnly)
+}
+
+/// [`load_weights_with`] on bytes already in memory.
+pub fn parse_weights_bytes_with(
+    bytes: &[u8],
+    name: &str,
+    globals: Globals,
+) -> Result<Vec<(String, Tensor)>> {
     if bytes.starts_with(b"PK") || pth::is_legacy_pth(bytes) {
-        return parse_pth_bytes(bytes, name);
+        return parse_pth_bytes_with(bytes, name, None, globals);
     }
     if bytes.len() >= 9 && bytes[8] == b'{' {
         let (tensors, meta) = parse_safetensors_bytes(bytes, name)?;

@@ -48,7 +48,82 @@ pub fn parse_pth_bytes_key(
     name_for_errors: &str,
     key: Option<&str>,
 ) -> Result<Vec<(String, Tensor)>> {
-    parse(bytes, key).map_err(|e| anyhow!("{name_for_errors}: {e}"))
+    parse_pth_bytes_with(bytes, name_for_errors, key, Globals::StateDictOnly)
+}
+
+/// Which pickle globals (the classes and functions a pickle names) a `.pth` may mention.
+///
+/// Our interpreter never executes anything, but a file that names `os.system` or
+/// `builtins.eval` was not written as a plain state dict, and PyTorch's `weights_only` loader
+/// refuses it. By default we do the same, naming the globals; [`Globals::Any`] reads the
+/// tensors anyway (the foreign objects stay inert placeholders).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Globals {
+    /// Only what `torch.save(model.state_dict())` writes (see [`is_state_dict_global`]).
+    #[default]
+    StateDictOnly,
+    /// Any global; unknown objects are skipped.
+    Any,
+}
+
+/// The globals a state dict needs: `collections.OrderedDict`, torch's tensor and parameter
+/// rebuild functions, `torch.nn.parameter.Parameter`, `torch.Tensor`, `torch.Size`,
+/// `torch.device` and the storage classes (`torch.FloatStorage`, …, `torch.UntypedStorage`).
+pub fn is_state_dict_global(module: &str, name: &str) -> bool {
+    match module {
+        "collections" => name == "OrderedDict",
+        "torch._utils" => matches!(
+            name,
+            "_rebuild_tensor"
+                | "_rebuild_tensor_v2"
+                | "_rebuild_parameter"
+                | "_rebuild_parameter_with_state"
+        ),
+        "torch._tensor" => name == "_rebuild_from_type_v2",
+        "torch.nn.parameter" => name == "Parameter",
+        "torch.storage" => matches!(name, "UntypedStorage" | "TypedStorage"),
+        "torch" => {
+            matches!(name, "Tensor" | "Size" | "device")
+                || (name.ends_with("Storage")
+                    && name.len() > "Storage".len()
+                    && name.bytes().all(|b| b.is_ascii_alphanumeric()))
+        }
+        _ => false,
+    }
+}
+
+/// [`parse_pth_bytes_key`] with a choice of [`Globals`].
+pub fn parse_pth_bytes_with(
+    bytes: &[u8],
+    name_for_errors: &str,
+    key: Option<&str>,
+    globals: Globals,
+) -> Result<Vec<(String, Tensor)>> {
+    parse(bytes, key, globals).map_err(|e| anyhow!("{name_for_errors}: {e}"))
+}
+
+/// [`load_pth_key`] (`key: None` selects automatically) with a choice of [`Globals`].
+pub fn load_pth_with(
+    path: &Path,
+    key: Option<&str>,
+    globals: Globals,
+) -> Result<Vec<(String, Tensor)>> {
+    let bytes = read_file(path)?;
+    parse_pth_bytes_with(&bytes, &path.display().to_string(), key, globals)
+}
+
+/// The globals of `pk` outside [`is_state_dict_global`], as `module.name`, once each, in order.
+fn foreign_globals(pk: &Pickle) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for o in &pk.objs {
+        if let Object::Global { module, name } = o {
+            let full = format!("{module}.{name}");
+            if !is_state_dict_global(module, name) && !out.contains(&full) {
+                out.push(full);
+            }
+        }
+    }
+    out
 }
 
 fn read_file(path: &Path) -> Result<Vec<u8>> {
@@ -64,7 +139,11 @@ pub(crate) fn is_legacy_pth(bytes: &[u8]) -> bool {
     bytes.starts_with(&MAGIC)
 }
 
-fn parse(bytes: &[u8], key: Option<&str>) -> Result<Vec<(String, Tensor)>, String> {
+fn parse(
+    bytes: &[u8],
+    key: Option<&str>,
+    globals: Globals,
+) -> Result<Vec<(String, Tensor)>, String> {
     if bytes.is_empty() {
         return Err("file is empty".into());
     }
@@ -81,6 +160,27 @@ fn parse(bytes: &[u8], key: Option<&str>) -> Result<Vec<(String, Tensor)>, Strin
     let mut zip = Archive::open(bytes)?;
     let pkl = zip.read_entry(&format!("{}data.pkl", zip.prefix))?;
     let pk = pickle::parse(&pkl).map_err(|e| format!("{}data.pkl: {e}", zip.prefix))?;
+    if globals == Globals::StateDictOnly {
+        let foreign = foreign_globals(&pk);
+        if !foreign.is_empty() {
+            let shown: Vec<&str> = foreign.iter().take(8).map(String::as_str).collect();
+            return Err(format!(
+                "{}data.pkl names {} global{} that a state dict does not need: {}{}. Nothing \
+                 was executed; PyTorch's weights_only loader refuses such files too. If you \
+                 trust the file, allow them (--allow-pickle-globals, or Globals::Any) to read \
+                 its tensors anyway",
+                zip.prefix,
+                foreign.len(),
+                if foreign.len() == 1 { "" } else { "s" },
+                shown.join(", "),
+                if foreign.len() > shown.len() {
+                    ", …"
+                } else {
+                    ""
+                }
+            ));
+        }
+    }
     let dict = select(&pk, pk.root, key)?;
     let items = dict_items(&pk, dict).expect("select returns a dict");
     let tensors: Vec<(&str, &TensorRef)> = items

@@ -1,0 +1,198 @@
+//! Hostile weight files: huge tensor claims in `.pth` and safetensors headers are refused before
+//! anything of that size is allocated (a counting allocator measures the peak), and a `.pth`
+//! whose pickle names globals outside a state dict (`os.system`, `builtins.eval`) is refused by
+//! name unless the caller allows them.
+
+mod io_common;
+
+use io_common::*;
+use lieposenet::io::{
+    parse_pth_bytes, parse_pth_bytes_with, parse_safetensors_bytes, parse_weights_bytes,
+    Checkpoint, Globals,
+};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+use std::sync::Mutex;
+
+struct Counting;
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        let now = LIVE.fetch_add(l.size(), Relaxed) + l.size();
+        PEAK.fetch_max(now, Relaxed);
+        System.alloc(l)
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        LIVE.fetch_sub(l.size(), Relaxed);
+        System.dealloc(p, l)
+    }
+}
+
+#[global_allocator]
+static A: Counting = Counting;
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// Peak bytes allocated above the current level while `f` runs.
+fn peak_during<T>(f: impl FnOnce() -> T) -> (T, usize) {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let base = LIVE.load(Relaxed);
+    PEAK.store(base, Relaxed);
+    let r = f();
+    (r, PEAK.load(Relaxed).saturating_sub(base))
+}
+
+/// A safetensors file whose header claims tensor `w` of `shape` at `offsets`, followed by
+/// `data_len` bytes.
+fn safetensors_claiming(shape: &[u64], offsets: (u64, u64), data_len: usize) -> Vec<u8> {
+    let hdr = format!(
+        r#"{{"w":{{"dtype":"F32","shape":{shape:?},"data_offsets":[{},{}]}}}}"#,
+        offsets.0, offsets.1
+    );
+    let mut b = (hdr.len() as u64).to_le_bytes().to_vec();
+    b.extend(hdr.as_bytes());
+    b.extend(vec![0u8; data_len]);
+    b
+}
+
+const MIB: usize = 1 << 20;
+
+#[test]
+fn safetensors_huge_claims_allocate_nothing_of_that_size() {
+    let cases: Vec<(Vec<u8>, &str)> = vec![
+        // 1 GiB of f32 claimed, 64 bytes present.
+        (
+            safetensors_claiming(&[1 << 28], (0, 1 << 30), 64),
+            "the header claims 1073741824 bytes of tensor data but the file holds 64",
+        ),
+        // Shape and offsets disagree (4 GiB shape, 16-byte range).
+        (safetensors_claiming(&[1 << 30], (0, 16), 16), "safetensors"),
+        // A shape whose element count overflows.
+        (
+            safetensors_claiming(&[1 << 62, 1 << 62], (0, 16), 16),
+            "safetensors",
+        ),
+    ];
+    for (i, (bytes, want)) in cases.iter().enumerate() {
+        let name = format!("huge{i}.safetensors");
+        let (r, peak) = peak_during(|| parse_safetensors_bytes(bytes, &name));
+        let e = format!("{:#}", r.unwrap_err());
+        assert!(e.starts_with(&name), "{e}");
+        assert!(e.contains(want), "{e}");
+        assert!(peak < MIB, "case {i}: peak {peak} bytes for a refused file");
+        // The checkpoint and the generic weight readers refuse it the same way.
+        let (r, peak) = peak_during(|| Checkpoint::from_bytes(bytes, &name));
+        assert!(r.is_err() && peak < MIB, "checkpoint case {i}: peak {peak}");
+        let (r, peak) = peak_during(|| parse_weights_bytes(bytes, &name));
+        assert!(r.is_err() && peak < MIB, "weights case {i}: peak {peak}");
+    }
+    // A header length field of 2^60.
+    let mut b = (1u64 << 60).to_le_bytes().to_vec();
+    b.extend(b"{}");
+    let (r, peak) = peak_during(|| parse_safetensors_bytes(&b, "len.safetensors"));
+    let e = r.unwrap_err().to_string();
+    assert!(e.starts_with("len.safetensors: "), "{e}");
+    assert!(peak < MIB, "peak {peak}");
+}
+
+#[test]
+fn pth_huge_claims_allocate_nothing_of_that_size() {
+    let vals = [1.0f32; 4];
+    // (size, stride, storage numel): 1 GiB tensors over a 16-byte storage.
+    let cases: [(&[u64], &[u64], u64, &str); 3] = [
+        (&[1 << 28], &[1], 1 << 28, "too short"),
+        (&[1 << 28], &[1], 4, "storage too short"),
+        (&[1 << 14, 1 << 14], &[0, 0], 4, "overlapping views"),
+    ];
+    for (i, (size, stride, numel, want)) in cases.into_iter().enumerate() {
+        let pkl = state_dict_pickle(&[Entry {
+            name: "w",
+            storage_class: "FloatStorage",
+            class_as_string: false,
+            key: "0",
+            numel,
+            offset: 0,
+            size,
+            stride,
+        }]);
+        let z = pth_archive("archive", pkl, &[("0", f32_bytes(&vals))], Some("little"));
+        let name = format!("huge{i}.pth");
+        let (r, peak) = peak_during(|| parse_pth_bytes(&z, &name));
+        let e = r.unwrap_err().to_string();
+        assert!(e.starts_with(&name) && e.contains(want), "{e}");
+        assert!(peak < MIB, "case {i}: peak {peak} bytes for a refused file");
+    }
+}
+
+/// A state dict with tensor `w` and, beside it, `hook = os.system("echo pwned")` (GLOBAL) and
+/// `calc = builtins.eval("1+1")` (STACK_GLOBAL), the way a malicious `torch.save` would hold them.
+fn pickle_with_foreign_globals() -> Vec<u8> {
+    let mut p = state_dict_pickle(&[Entry {
+        name: "w",
+        storage_class: "FloatStorage",
+        class_as_string: false,
+        key: "0",
+        numel: 4,
+        offset: 0,
+        size: &[4],
+        stride: &[1],
+    }]);
+    assert_eq!(p.split_off(p.len() - 2), b"u.");
+    let s = |p: &mut Vec<u8>, s: &str| {
+        p.push(b'X');
+        p.extend((s.len() as u32).to_le_bytes());
+        p.extend(s.as_bytes());
+    };
+    s(&mut p, "hook");
+    p.extend(b"cos\nsystem\n(");
+    s(&mut p, "echo pwned");
+    p.extend(b"tR");
+    s(&mut p, "calc");
+    s(&mut p, "builtins");
+    s(&mut p, "eval");
+    p.push(0x93); // STACK_GLOBAL
+    p.push(b'(');
+    s(&mut p, "1+1");
+    p.extend(b"tR");
+    p.extend(b"u.");
+    p
+}
+
+#[test]
+fn pickle_globals_outside_a_state_dict_are_refused_by_name() {
+    let vals = [1.0f32, 2.0, 3.0, 4.0];
+    let z = pth_archive(
+        "archive",
+        pickle_with_foreign_globals(),
+        &[("0", f32_bytes(&vals))],
+        Some("little"),
+    );
+    let e = parse_pth_bytes(&z, "evil.pth").unwrap_err().to_string();
+    assert!(
+        e.starts_with(
+            "evil.pth: archive/data.pkl names 2 globals that a state dict does not need: \
+             os.system, builtins.eval. Nothing was executed"
+        ),
+        "{e}"
+    );
+    assert!(e.contains("--allow-pickle-globals"), "{e}");
+    let e = parse_weights_bytes(&z, "evil.pth").unwrap_err().to_string();
+    assert!(e.contains("os.system, builtins.eval"), "{e}");
+    // Allowed: the tensors are read, the foreign objects stay inert and are skipped.
+    let got = parse_pth_bytes_with(&z, "evil.pth", None, Globals::Any).unwrap();
+    assert_eq!(got.len(), 1);
+    assert_eq!(got[0].0, "w");
+    assert_eq!(got[0].1.data(), &vals);
+    // Real torch.save files name only state-dict globals and load by default.
+    for f in [
+        "dtypes.pth",
+        "module.pth",
+        "nested.pth",
+        "resnet34_stem_layer1.pth",
+    ] {
+        let bytes = std::fs::read(fixture(f)).unwrap();
+        parse_pth_bytes(&bytes, f).unwrap_or_else(|e| panic!("{f}: {e}"));
+    }
+}
