@@ -8,6 +8,8 @@ pub mod autodiff;
 pub mod bench;
 pub mod data;
 pub mod eval;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod guard;
 pub mod io;
 pub mod lie;

@@ -1,19 +1,9 @@
-//! Fuzzes the 7-Scenes pose-file parser: any input either fails with a message or yields a finite
-//! rigid pose; it never panics. Run: `cargo +nightly fuzz run pose_txt` from the repo root.
+//! The 7-Scenes pose-file parser: any input either fails with a message or yields a finite
+//! rigid pose.
+//! The body is `lieposenet::fuzzing::pose_txt`, which `tests/fuzz_replay.rs` also runs on the corpus.
+//! Run: `cargo +nightly fuzz run pose_txt fuzz/corpus/pose_txt fuzz/seeds/pose_txt` from the repository root.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use lieposenet::data::parse_pose_text;
 
-fuzz_target!(|data: &[u8]| {
-    let text = String::from_utf8_lossy(data);
-    match parse_pose_text(&text) {
-        Ok(p) => {
-            assert!(p.t.iter().all(|v| v.is_finite()));
-            let n: f64 = p.q.iter().map(|v| v * v).sum();
-            assert!((n - 1.0).abs() < 1e-9, "quaternion norm² {n}");
-            assert!(p.q[0] >= 0.0);
-        }
-        Err(msg) => assert!(!msg.is_empty()),
-    }
-});
+fuzz_target!(|data: &[u8]| lieposenet::fuzzing::pose_txt(data));

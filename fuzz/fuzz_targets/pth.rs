@@ -1,11 +1,9 @@
-//! Arbitrary bytes as a `.pth` file, and through `load_weights`' format detection: errors are
-//! fine, panics and runaway allocations are not.
+//! Arbitrary bytes as a `.pth` (both global policies) and through `load_weights`' format
+//! detection: errors name the file; no panic, no runaway allocation.
+//! The body is `lieposenet::fuzzing::pth`, which `tests/fuzz_replay.rs` also runs on the corpus.
+//! Run: `cargo +nightly fuzz run pth fuzz/corpus/pth fuzz/seeds/pth` from the repository root.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| {
-    let _ = lieposenet::io::parse_pth_bytes(data, "fuzz.pth");
-    let _ = lieposenet::io::parse_pth_bytes_key(data, "fuzz.pth", Some("state_dict"));
-    let _ = lieposenet::io::parse_weights_bytes(data, "fuzz.bin");
-});
+fuzz_target!(|data: &[u8]| lieposenet::fuzzing::pth(data));

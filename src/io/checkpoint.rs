@@ -12,7 +12,7 @@ use anyhow::{anyhow, bail, Result};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
 
-use super::safetensors_io::{parse_safetensors_bytes, save_safetensors};
+use super::safetensors_io::{parse_safetensors_bytes, safetensors_to_bytes, save_safetensors};
 use crate::Tensor;
 
 pub const FORMAT: &str = "lieposenet-checkpoint";
@@ -46,6 +46,20 @@ impl Checkpoint {
     pub fn save(&self, path: &Path) -> Result<()> {
         self.validate()
             .map_err(|e| anyhow!("{}: refusing to save checkpoint: {e}", path.display()))?;
+        let (tensors, meta) = self.parts()?;
+        save_safetensors(path, &tensors, &meta)
+    }
+
+    /// The bytes [`Checkpoint::save`] would write.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        self.validate()
+            .map_err(|e| anyhow!("refusing to serialise checkpoint: {e}"))?;
+        let (tensors, meta) = self.parts()?;
+        safetensors_to_bytes(&tensors, &meta)
+    }
+
+    /// Named tensors in file order and the metadata map.
+    fn parts(&self) -> Result<(Vec<(String, &Tensor)>, BTreeMap<String, String>)> {
         let mut tensors: Vec<(String, &Tensor)> = Vec::new();
         tensors.extend(self.model.iter().map(|(n, t)| (format!("{MODEL}{n}"), t)));
         tensors.extend(self.loss_params.iter().map(|(n, t)| (n.clone(), t)));
@@ -58,7 +72,7 @@ impl Checkpoint {
         meta.insert("adam_step".to_string(), self.adam_step.to_string());
         meta.insert("config".to_string(), serde_json::to_string(&self.config)?);
         meta.insert("extra".to_string(), serde_json::to_string(&self.extra)?);
-        save_safetensors(path, &tensors, &meta)
+        Ok((tensors, meta))
     }
 
     pub fn load(path: &Path) -> Result<Checkpoint> {

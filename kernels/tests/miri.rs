@@ -1,0 +1,178 @@
+//! The kernels' public entry points on tiny shapes, small enough to run under Miri, which checks
+//! the `unsafe` inside them (shared output pointers of parallel tiles, packing, microkernels)
+//! for out-of-bounds access, aliasing violations, data races and uninitialised reads:
+//!
+//!     LIEPOSENET_ISA=portable MIRIFLAGS=-Zmiri-disable-isolation \
+//!         cargo +nightly miri test -p lieposenet-kernels --test miri
+//!
+//! (`.ci/run` does this when Miri is installed.) Each case is also checked against the naive
+//! twin, so the file is an ordinary test on stable too.
+
+use lieposenet_kernels::{
+    conv2d_backward_data, conv2d_backward_weight, conv2d_forward, gemm, global_avgpool_backward,
+    global_avgpool_forward, maxpool2d_backward, maxpool2d_forward, naive, Conv2dGeom, Pool2dGeom,
+};
+
+/// Deterministic values in [-1, 1) (no dependency on the common test helpers).
+fn vals(n: usize, seed: u32) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0
+        })
+        .collect()
+}
+
+fn close(a: &[f32], b: &[f32], what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!(
+            (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+            "{what}: element {i}: {x} vs naive {y}"
+        );
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn geom(
+    n: usize,
+    c_in: usize,
+    h: usize,
+    w: usize,
+    c_out: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+) -> Conv2dGeom {
+    Conv2dGeom {
+        n,
+        c_in,
+        h,
+        w,
+        c_out,
+        kh: k,
+        kw: k,
+        sh: s,
+        sw: s,
+        ph: p,
+        pw: p,
+    }
+}
+
+#[test]
+fn conv_forward_and_backward_on_tiny_shapes() {
+    let cases = [
+        geom(2, 3, 6, 5, 4, 3, 1, 1), // 3×3 same
+        geom(1, 2, 7, 7, 3, 3, 2, 1), // strided
+        geom(2, 4, 4, 3, 5, 1, 1, 0), // 1×1: the plain-GEMM path
+        geom(1, 3, 5, 6, 2, 1, 2, 0), // 1×1 strided
+        geom(1, 1, 9, 8, 2, 7, 2, 3), // stem-like 7×7
+    ];
+    for (i, g) in cases.iter().enumerate() {
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let x = vals(g.n * g.c_in * g.h * g.w, 1 + i as u32);
+        let w = vals(g.c_out * g.c_in * g.kh * g.kw, 100 + i as u32);
+        let dy = vals(g.n * g.c_out * oh * ow, 200 + i as u32);
+        let mut y = vec![f32::NAN; dy.len()];
+        let mut y0 = vec![0.0; dy.len()];
+        conv2d_forward(g, &x, &w, &mut y);
+        naive::conv2d_forward(g, &x, &w, &mut y0);
+        close(&y, &y0, &format!("forward {g:?}"));
+        let mut dx = vec![f32::NAN; x.len()];
+        let mut dx0 = vec![0.0; x.len()];
+        conv2d_backward_data(g, &dy, &w, &mut dx);
+        naive::conv2d_backward_data(g, &dy, &w, &mut dx0);
+        close(&dx, &dx0, &format!("backward data {g:?}"));
+        let mut dw = vec![f32::NAN; w.len()];
+        let mut dw0 = vec![0.0; w.len()];
+        conv2d_backward_weight(g, &x, &dy, &mut dw);
+        naive::conv2d_backward_weight(g, &x, &dy, &mut dw0);
+        close(&dw, &dw0, &format!("backward weight {g:?}"));
+    }
+}
+
+#[test]
+fn pooling_on_tiny_shapes() {
+    let g = Pool2dGeom {
+        n: 2,
+        c: 3,
+        h: 5,
+        w: 6,
+        k: 3,
+        s: 2,
+        p: 1,
+    };
+    let x = vals(g.n * g.c * g.h * g.w, 7);
+    let len = g.n * g.c * g.out_h() * g.out_w();
+    let (mut y, mut a) = (vec![0.0; len], vec![0u32; len]);
+    let (mut y0, mut a0) = (vec![0.0; len], vec![0u32; len]);
+    maxpool2d_forward(&g, &x, &mut y, &mut a);
+    naive::maxpool2d_forward(&g, &x, &mut y0, &mut a0);
+    assert_eq!(y, y0);
+    assert_eq!(a, a0);
+    let dy = vals(len, 8);
+    let mut dx = vec![f32::NAN; x.len()];
+    let mut dx0 = vec![0.0; x.len()];
+    maxpool2d_backward(&g, &dy, &a, &mut dx);
+    naive::maxpool2d_backward(&g, &dy, &a0, &mut dx0);
+    close(&dx, &dx0, "maxpool backward");
+
+    let (n, c, hw) = (2, 3, 10);
+    let x = vals(n * c * hw, 9);
+    let (mut y, mut y0) = (vec![0.0; n * c], vec![0.0; n * c]);
+    global_avgpool_forward(n, c, hw, &x, &mut y);
+    naive::global_avgpool_forward(n, c, hw, &x, &mut y0);
+    close(&y, &y0, "avgpool forward");
+    let dy = vals(n * c, 10);
+    let (mut dx, mut dx0) = (vec![f32::NAN; x.len()], vec![0.0; x.len()]);
+    global_avgpool_backward(n, c, hw, &dy, &mut dx);
+    naive::global_avgpool_backward(n, c, hw, &dy, &mut dx0);
+    close(&dx, &dx0, "avgpool backward");
+}
+
+/// Row-major C = A·B over all index triples, in f64.
+fn matmul(m: usize, k: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f32> {
+    let mut c = vec![0.0; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            c[i * n + j] = (0..k)
+                .map(|p| f64::from(a[i * k + p]) * f64::from(b[p * n + j]))
+                .sum::<f64>() as f32;
+        }
+    }
+    c
+}
+
+#[test]
+fn sgemm_on_tiny_shapes_with_strides() {
+    for (m, k, n) in [(1, 1, 1), (3, 5, 2), (9, 4, 17), (16, 8, 5)] {
+        let a = vals(m * k, (m * 31 + k) as u32);
+        let b = vals(k * n, (n * 17 + k) as u32);
+        let want = matmul(m, k, n, &a, &b);
+        // Row-major everything, beta = 0 over a NaN-filled C.
+        let mut c = vec![f32::NAN; m * n];
+        gemm::sgemm(
+            m, k, n, 1.0, &a, k as isize, 1, &b, n as isize, 1, 0.0, &mut c, n as isize, 1,
+        );
+        close(&c, &want, &format!("sgemm {m}x{k}x{n}"));
+        // A transposed in storage, C column-major, and beta = 1 accumulating.
+        let at: Vec<f32> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect();
+        let mut cc = vec![0.5f32; m * n];
+        gemm::sgemm(
+            m, k, n, 2.0, &at, 1, m as isize, &b, n as isize, 1, 1.0, &mut cc, 1, m as isize,
+        );
+        for i in 0..m {
+            for j in 0..n {
+                let got = cc[j * m + i];
+                let w = 0.5 + 2.0 * want[i * n + j];
+                assert!(
+                    (got - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                    "sgemm transposed {m}x{k}x{n} at ({i},{j}): {got} vs {w}"
+                );
+            }
+        }
+    }
+}
