@@ -302,6 +302,32 @@ fn mid_epoch_checkpoint_resumes_at_its_step() {
             "trace: step 1 6"
         ]
     );
+
+    // A loss parameter of the wrong length is an error on resume, not skipped.
+    let mut c = Checkpoint::load(&dir.join("checkpoint.safetensors")).unwrap();
+    let name = c.loss_params[0].0.clone();
+    let n = c.loss_params[0].1.len();
+    let longer = || lieposenet::Tensor::from_vec(&[n + 1], vec![0.5; n + 1]);
+    c.loss_params[0].1 = longer();
+    for list in [&mut c.adam_m, &mut c.adam_v] {
+        for (m, v) in list.iter_mut() {
+            if *m == name {
+                *v = longer();
+            }
+        }
+    }
+    let bad = tmp("bad-loss-param");
+    c.save(&bad.join("checkpoint.safetensors")).unwrap();
+    let o = train(scene(), &bad, &["--resume"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains(&format!(
+            "cannot resume: checkpoint: loss parameter {name} has {} values, the loss lie-full needs {n}",
+            n + 1
+        )),
+        "{err}"
+    );
 }
 
 #[test]

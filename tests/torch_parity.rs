@@ -257,8 +257,8 @@ fn check_summary_tols(
             .map(|k| (ours[k] - r[k]).abs() / r[k].abs().max(mean_abs))
             .fold(0.0, f64::max);
         eprintln!("PARITY {what}: sum {e_sum:.1e} abs {e_abs:.1e} samples {e_s:.1e}");
-        return;
     }
+    // The report prints and then checks like any run: a report never turns a failure green.
     assert!(
         (ours[0] - r[0]).abs() <= tol * abs,
         "{what} sum: {} vs {}",
