@@ -30,9 +30,17 @@ pub fn restore(path: &Path) -> Result<Restored> {
     let mut loss = loss::build(&cfg.loss).map_err(|e| anyhow!("{}: {e}", file.display()))?;
     for p in loss.params_mut() {
         if let Some((_, t)) = c.loss_params.iter().find(|(n, _)| *n == p.name) {
-            if t.len() == p.value.len() {
-                p.value.copy_from_slice(t.data());
+            if t.len() != p.value.len() {
+                return Err(anyhow!(
+                    "{}: loss parameter {} has {} values, the loss {} needs {}",
+                    file.display(),
+                    p.name,
+                    t.len(),
+                    cfg.loss,
+                    p.value.len()
+                ));
             }
+            p.value.copy_from_slice(t.data());
         }
     }
     let ncfg = PoseNetConfig {

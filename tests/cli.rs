@@ -71,6 +71,23 @@ fn synth_train_eval_predict_report() {
         "{table}"
     );
     assert!(table.contains("| scene |"), "{table}");
+    // The table's numbers are the medians the training run recorded after its last epoch.
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("runs/a/metrics.json")).unwrap())
+            .unwrap();
+    let last = m["epochs"].as_array().unwrap().last().unwrap().clone();
+    let sc = &last["scenes"]["scene"];
+    let (t, r) = (sc[0].as_f64().unwrap(), sc[1].as_f64().unwrap());
+    let row = format!("| scene | {t:.2} m, {r:.2}° |");
+    assert!(table.contains(&row), "want {row} in\n{table}");
+    let (t, r) = (
+        last["median_t_m"].as_f64().unwrap(),
+        last["median_r_deg"].as_f64().unwrap(),
+    );
+    assert!(
+        table.contains(&format!("| **Average** | **{t:.2} m, {r:.2}°** |")),
+        "{table}"
+    );
 
     let j = ok(&run(
         &[
@@ -92,6 +109,48 @@ fn synth_train_eval_predict_report() {
         .collect();
     assert!((q.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-6);
     assert_eq!(p["covariance_rho_phi"].as_array().unwrap().len(), 6);
+    // …and they are what a forward pass of the restored network gives, here in the test.
+    let mut r = lieposenet::eval::restore(&d.join("runs/a")).unwrap();
+    let img =
+        lieposenet::data::transform::decode_image(&d.join("scene/seq-03/frame-000000.color.png"))
+            .unwrap();
+    let img = lieposenet::data::transform::resize_shorter(img, Some(32));
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let mut x = vec![0.0f32; 3 * h * w];
+    lieposenet::data::transform::normalize_into(&img, &mut x);
+    let y = r
+        .net
+        .predict(lieposenet::Tensor::from_vec(&[1, 3, h, w], x));
+    let want = r.loss.predict(y.data());
+    let got_t: Vec<f64> = p["translation"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    for i in 0..3 {
+        assert!(
+            (got_t[i] - want.t[i]).abs() <= 1e-6 * (1.0 + want.t[i].abs()),
+            "t {got_t:?} vs {:?}",
+            want.t
+        );
+    }
+    for i in 0..4 {
+        assert!((q[i] - want.q[i]).abs() <= 1e-6, "q {q:?} vs {:?}", want.q);
+    }
+    // Not a constant: another frame predicts another pose.
+    let mut img2 = vec![0.0f32; 3 * h * w];
+    let other =
+        lieposenet::data::transform::decode_image(&d.join("scene/seq-03/frame-000008.color.png"))
+            .unwrap();
+    lieposenet::data::transform::normalize_into(
+        &lieposenet::data::transform::resize_shorter(other, Some(32)),
+        &mut img2,
+    );
+    let y2 = r
+        .net
+        .predict(lieposenet::Tensor::from_vec(&[1, 3, h, w], img2));
+    assert_ne!(y.data(), y2.data(), "the network ignores its input");
 
     let r = ok(&run(&["report", "runs/a", "--out", "rep"], &d));
     assert!(r.contains("wrote"), "{r}");
