@@ -57,24 +57,40 @@ fn objective(build: Build, params: &ParamStore, x: &Tensor, r: &Tensor) -> f64 {
 }
 
 /// Compares the tape's gradients of L = Σ y·r (w.r.t. the input and every trainable parameter)
-/// with central differences of step `h`.
+/// with five-point central differences of step `h`.
 ///
-/// Tolerance: the ops run in f32, so each evaluation of L carries a rounding error of about
-/// √N·|y|·6e-8; divided by 2h = 2e-2 that is ≲ 1e-4 for these small tensors, and the O(h²)
-/// truncation error of a central difference on smooth ops is of the same order. `tol` (a few
-/// 1e-3, relative to max(1, |g|)) therefore passes only when the analytic gradient is right to
-/// about three significant digits, which any wrong term (a missing factor, a dropped sum) fails
-/// by orders of magnitude.
+/// Measure: each entry's error is relative, |a − n| / max(|n|, floor), with one floor per
+/// gradient tensor (the input's, each parameter's) set by that tensor's own scale and by the
+/// finite difference's noise: floor = max(1e-2·max|n|, noise). The noise bound: each f32
+/// evaluation of L is off by about Σ|yᵢ·rᵢ|·6e-8 per rounding, a few dozen roundings deep,
+/// so ~1e-6·Σ|yᵢrᵢ|, and the five-point difference multiplies it by 1.5/h. So an entry at its tensor's scale is
+/// held to `tol` relative, and only entries 100× smaller than the largest (or below the noise)
+/// are judged against the floor — no entry is ever compared absolutely against 1.
+///
+/// Tolerance: the five-point difference's O(h⁴) truncation error on smooth ops is far below
+/// 1e-4 relative at h = 1e-2; `tol` (a few 1e-3) therefore passes only when the analytic gradient
+/// is right to about three significant digits, which any wrong term (a missing factor, a
+/// dropped sum) fails by orders of magnitude.
 pub fn check_gradients(build: Build, params: &ParamStore, x: &Tensor, h: f32, tol: f64) {
     let mut rng = Rng::new(77);
     // Shape of y from one forward.
-    let r = {
+    let (r, yr_abs) = {
         let mut p = params.clone();
         let mut tape = Tape::inference();
         let xv = tape.input(x.clone());
         let y = build(&mut tape, &mut p, xv);
-        rng.tensor(tape.value(&y).shape(), 1.0)
+        let r = rng.tensor(tape.value(&y).shape(), 1.0);
+        let s: f64 = tape
+            .value(&y)
+            .data()
+            .iter()
+            .zip(r.data())
+            .map(|(&a, &b)| (a as f64 * b as f64).abs())
+            .sum();
+        (r, s)
     };
+    // The five-point stencil's weights sum to 18/12h in absolute value.
+    let noise = 1e-6 * yr_abs * 1.5 / h as f64;
     // Analytic.
     let mut p = params.clone();
     let mut tape = Tape::new();
@@ -87,24 +103,29 @@ pub fn check_gradients(build: Build, params: &ParamStore, x: &Tensor, h: f32, to
         .cloned()
         .unwrap_or_else(|| Tensor::zeros(x.shape()));
 
-    let mut worst = 0.0f64;
-    let mut check = |what: &str, i: usize, analytic: f64, numeric: f64| {
-        let err = (analytic - numeric).abs() / numeric.abs().max(1.0);
-        worst = worst.max(err);
-        assert!(
-            err <= tol,
-            "{what}[{i}]: analytic {analytic:.6e} vs finite difference {numeric:.6e} (rel err {err:.2e} > {tol:.1e})"
-        );
+    let check = |what: &str, analytic: &[f32], numeric: &[f64]| {
+        let scale = numeric.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let floor = (1e-2 * scale).max(noise).max(1e-30);
+        for (i, (&a, &n)) in analytic.iter().zip(numeric).enumerate() {
+            let err = (a as f64 - n).abs() / n.abs().max(floor);
+            assert!(
+                err <= tol,
+                "{what}[{i}]: analytic {a:.6e} vs finite difference {n:.6e} (rel err {err:.2e} > \
+                 {tol:.1e}; floor {floor:.1e}, largest {scale:.1e})"
+            );
+        }
     };
-    for i in 0..x.len() {
-        let mut xp = x.clone();
-        xp.data_mut()[i] += h;
-        let mut xm = x.clone();
-        xm.data_mut()[i] -= h;
-        let fd = (objective(build, params, &xp, &r) - objective(build, params, &xm, &r))
-            / (2.0 * h as f64);
-        check("d/dx", i, gx.data()[i] as f64, fd);
-    }
+    let fd_x: Vec<f64> = (0..x.len())
+        .map(|i| {
+            let at = |d: f32| {
+                let mut xd = x.clone();
+                xd.data_mut()[i] += d;
+                objective(build, params, &xd, &r)
+            };
+            five_point(at, h)
+        })
+        .collect();
+    check("d/dx", gx.data(), &fd_x);
     for (id, prm) in params.iter() {
         if !prm.trainable {
             continue;
@@ -113,17 +134,25 @@ pub fn check_gradients(build: Build, params: &ParamStore, x: &Tensor, h: f32, to
             .get(id)
             .unwrap_or_else(|| panic!("no gradient for parameter {}", prm.name))
             .clone();
-        for i in 0..prm.value.len() {
-            let mut pp = params.clone();
-            pp.get_mut(id).data_mut()[i] += h;
-            let mut pm = params.clone();
-            pm.get_mut(id).data_mut()[i] -= h;
-            let fd =
-                (objective(build, &pp, x, &r) - objective(build, &pm, x, &r)) / (2.0 * h as f64);
-            check(&prm.name, i, g.data()[i] as f64, fd);
-        }
+        let fd: Vec<f64> = (0..prm.value.len())
+            .map(|i| {
+                let at = |d: f32| {
+                    let mut pd = params.clone();
+                    pd.get_mut(id).data_mut()[i] += d;
+                    objective(build, &pd, x, &r)
+                };
+                five_point(at, h)
+            })
+            .collect();
+        check(&prm.name, g.data(), &fd);
     }
-    let _ = worst;
+}
+
+/// The five-point central difference (f(−2h) − 8f(−h) + 8f(h) − f(2h)) / 12h: O(h⁴)
+/// truncation error, where the plain central difference's O(h²) term (h²/6 · f⁽³⁾) would
+/// dominate a relative check on curved graphs such as BN(train) followed by tanh.
+fn five_point(f: impl Fn(f32) -> f64, h: f32) -> f64 {
+    (f(-2.0 * h) - 8.0 * f(-h) + 8.0 * f(h) - f(2.0 * h)) / (12.0 * h as f64)
 }
 
 /// Adds a parameter to a store and returns its id.
