@@ -13,8 +13,11 @@ use crate::loss::{build, LOSS_NAMES};
 use crate::Pose;
 use nalgebra::{Matrix3, Vector3, Vector4};
 
+/// A target: its name in `fuzz/` and its body.
+pub type Target = (&'static str, fn(&[u8]));
+
 /// Every target by name, for the replay test.
-pub const TARGETS: [(&str, fn(&[u8])); 9] = [
+pub const TARGETS: [Target; 9] = [
     ("pth", pth),
     ("pth_pickle", pth_pickle),
     ("safetensors", safetensors),
@@ -293,9 +296,8 @@ pub fn se3_log(data: &[u8]) {
     let q = Vector4::new(v[9], v[10], v[11], v[12]);
     let t = Vector3::new(v[13], v[14], v[15]);
     let n = q.norm();
-    if !(n.is_finite() && n > 1e-150 && n < 1e150)
-        || !t.iter().all(|x| x.is_finite() && x.abs() < 1e6)
-    {
+    let rigid = n.is_finite() && n > 1e-150 && n < 1e150;
+    if !rigid || !t.iter().all(|x| x.is_finite() && x.abs() < 1e6) {
         return;
     }
     let tr = Se3::from_quat(&quat::normalize(&q).q, t);

@@ -107,7 +107,7 @@ mod tests {
 
     #[test]
     fn check_finite_names_the_first_bad_entry() {
-        assert!(check_finite(|| "x".into(), &[0.0, 1.0, -3.5e38]).is_ok());
+        assert!(check_finite(|| "x".into(), &[0.0, 1.0, -3.4e38]).is_ok());
         let e = check_finite(
             || "the gradient of fc.bias".into(),
             &[1.0, f32::NAN, f32::INFINITY],

@@ -25,7 +25,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Train a PoseNet; without --data, on a built-in synthetic scene.
-    Train(TrainArgs),
+    Train(Box<TrainArgs>),
     /// Evaluate trained runs on a test split and print the paper's Table I as Markdown.
     Eval(EvalArgs),
     /// Predict poses of images with a trained checkpoint; prints JSON.
@@ -269,7 +269,7 @@ fn main() {
     let cli = Cli::parse();
     let r = match cli.cmd {
         None => train(cli.train),
-        Some(Cmd::Train(a)) => train(a),
+        Some(Cmd::Train(a)) => train(*a),
         Some(Cmd::Eval(a)) => set_threads(a.threads).and_then(|_| {
             let t = lieposenet::eval::table(&a.runs, a.data.as_deref(), &a.scenes)?;
             print!("{t}");

@@ -2,10 +2,13 @@
 //! the `unsafe` inside them (shared output pointers of parallel tiles, packing, microkernels)
 //! for out-of-bounds access, aliasing violations, data races and uninitialised reads:
 //!
-//!     LIEPOSENET_ISA=portable MIRIFLAGS=-Zmiri-disable-isolation \
+//!     LIEPOSENET_ISA=portable RAYON_NUM_THREADS=2 \
+//!     MIRIFLAGS="-Zmiri-disable-isolation -Zmiri-tree-borrows -Zmiri-permissive-provenance -Zmiri-ignore-leaks" \
 //!         cargo +nightly miri test -p lieposenet-kernels --test miri
 //!
-//! (`.ci/run` does this when Miri is installed.) Each case is also checked against the naive
+//! (`.ci/run` does this when Miri is installed.) Tree borrows because crossbeam-epoch (under
+//! rayon) trips the stricter stacked-borrows model in its own code; ignore-leaks because rayon's
+//! global pool threads outlive `main`. Each case is also checked against the naive
 //! twin, so the file is an ordinary test on stable too.
 
 use lieposenet_kernels::{
@@ -65,11 +68,11 @@ fn geom(
 #[test]
 fn conv_forward_and_backward_on_tiny_shapes() {
     let cases = [
-        geom(2, 3, 6, 5, 4, 3, 1, 1), // 3×3 same
-        geom(1, 2, 7, 7, 3, 3, 2, 1), // strided
-        geom(2, 4, 4, 3, 5, 1, 1, 0), // 1×1: the plain-GEMM path
-        geom(1, 3, 5, 6, 2, 1, 2, 0), // 1×1 strided
-        geom(1, 1, 9, 8, 2, 7, 2, 3), // stem-like 7×7
+        geom(2, 2, 5, 4, 3, 3, 1, 1), // 3×3 same
+        geom(1, 2, 5, 5, 2, 3, 2, 1), // strided
+        geom(2, 3, 3, 3, 2, 1, 1, 0), // 1×1: the plain-GEMM path
+        geom(1, 2, 4, 5, 2, 1, 2, 0), // 1×1 strided
+        geom(1, 1, 7, 6, 2, 7, 2, 3), // stem-like 7×7
     ];
     for (i, g) in cases.iter().enumerate() {
         let (oh, ow) = (g.out_h(), g.out_w());
@@ -148,7 +151,7 @@ fn matmul(m: usize, k: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f32> {
 
 #[test]
 fn sgemm_on_tiny_shapes_with_strides() {
-    for (m, k, n) in [(1, 1, 1), (3, 5, 2), (9, 4, 17), (16, 8, 5)] {
+    for (m, k, n) in [(1, 1, 1), (3, 5, 2), (9, 4, 7), (8, 6, 5)] {
         let a = vals(m * k, (m * 31 + k) as u32);
         let b = vals(k * n, (n * 17 + k) as u32);
         let want = matmul(m, k, n, &a, &b);

@@ -19,6 +19,9 @@ pub const FORMAT: &str = "lieposenet-checkpoint";
 pub const FORMAT_VERSION: u32 = 1;
 
 const MODEL: &str = "model.";
+
+/// Named tensors borrowed from a checkpoint, in file order.
+type TensorRefs<'a> = Vec<(String, &'a Tensor)>;
 const LOSS: &str = "loss.";
 const ADAM_M: &str = "adam.m.";
 const ADAM_V: &str = "adam.v.";
@@ -59,7 +62,7 @@ impl Checkpoint {
     }
 
     /// Named tensors in file order and the metadata map.
-    fn parts(&self) -> Result<(Vec<(String, &Tensor)>, BTreeMap<String, String>)> {
+    fn parts(&self) -> Result<(TensorRefs<'_>, BTreeMap<String, String>)> {
         let mut tensors: Vec<(String, &Tensor)> = Vec::new();
         tensors.extend(self.model.iter().map(|(n, t)| (format!("{MODEL}{n}"), t)));
         tensors.extend(self.loss_params.iter().map(|(n, t)| (n.clone(), t)));
