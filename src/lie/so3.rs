@@ -60,7 +60,14 @@ pub fn log<T: Real>(r: &Matrix3<T>) -> Vector3<T> {
     if c > lit::<T>(-0.5) {
         // θ·s/|s| rather than s/(sin θ/θ): equal for a rotation, and |φ| = θ ≤ π for any input.
         return if sn > T::zero() {
-            s * (theta / sn)
+            // θ/|s| overflows for a subnormal |s| (a non-rotation input with trace 1, found by
+            // fuzzing); then normalise first.
+            let k = theta / sn;
+            if k.is_finite() {
+                s * k
+            } else {
+                (s / sn) * theta
+            }
         } else {
             Vector3::zeros()
         };
