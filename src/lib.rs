@@ -8,8 +8,12 @@ pub mod autodiff;
 pub mod bench;
 pub mod data;
 pub mod eval;
+#[doc(hidden)]
+pub mod fuzzing;
+pub mod guard;
 pub mod io;
 pub mod lie;
+pub mod lock;
 pub mod loss;
 pub mod metrics;
 pub mod model;

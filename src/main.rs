@@ -25,7 +25,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Train a PoseNet; without --data, on a built-in synthetic scene.
-    Train(TrainArgs),
+    Train(Box<TrainArgs>),
     /// Evaluate trained runs on a test split and print the paper's Table I as Markdown.
     Eval(EvalArgs),
     /// Predict poses of images with a trained checkpoint; prints JSON.
@@ -79,6 +79,10 @@ struct TrainArgs {
     /// ImageNet weights for the backbone: torchvision .pth or safetensors.
     #[arg(long)]
     pretrained: Option<PathBuf>,
+    /// Read a --pretrained .pth even if its pickle names globals beyond a state dict's
+    /// (e.g. os.system); they are never executed, only refused by default.
+    #[arg(long)]
+    allow_pickle_globals: bool,
     /// Continue from OUT/checkpoint.safetensors if it exists.
     #[arg(long)]
     resume: bool,
@@ -96,6 +100,14 @@ struct TrainArgs {
     /// Hide the progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Also checkpoint every N training steps inside an epoch (0: only at epoch ends).
+    /// Default: every 10 minutes of training.
+    #[arg(long)]
+    checkpoint_every: Option<usize>,
+    /// Skip a batch whose loss or gradient is NaN/infinite (counted in metrics.json) instead of
+    /// stopping the run.
+    #[arg(long)]
+    skip_nonfinite: bool,
 }
 
 #[derive(Args)]
@@ -208,6 +220,7 @@ fn train(a: TrainArgs) -> Result<()> {
         size: a.size.unwrap_or(if builtin { 64 } else { 256 }),
         seed: a.seed,
         pretrained: a.pretrained.clone(),
+        allow_pickle_globals: a.allow_pickle_globals,
         lr_step: a.lr_step,
         lr_gamma: a.lr_gamma,
         jitter: a.jitter,
@@ -217,6 +230,8 @@ fn train(a: TrainArgs) -> Result<()> {
             .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss))),
     };
     let mut t = Trainer::new(cfg, a.resume)?;
+    t.options.checkpoint_every = a.checkpoint_every;
+    t.options.skip_nonfinite = a.skip_nonfinite;
     eprintln!(
         "{} + {} head, loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{}",
         t.cfg.arch,
@@ -228,13 +243,15 @@ fn train(a: TrainArgs) -> Result<()> {
         t.cfg.batch,
         t.cfg.lr,
         rayon::current_num_threads(),
-        if t.epoch > 0 {
+        if let Some(p) = &t.progress {
+            format!(", resuming epoch {} at step {}", t.epoch + 1, p.step + 1)
+        } else if t.epoch > 0 {
             format!(", resuming after epoch {}", t.epoch)
         } else {
             String::new()
         }
     );
-    if t.epoch == 0 {
+    if t.epoch == 0 && t.progress.is_none() {
         let (mt, mr, _) = t.evaluate()?;
         println!("epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°");
     }
@@ -252,7 +269,7 @@ fn main() {
     let cli = Cli::parse();
     let r = match cli.cmd {
         None => train(cli.train),
-        Some(Cmd::Train(a)) => train(a),
+        Some(Cmd::Train(a)) => train(*a),
         Some(Cmd::Eval(a)) => set_threads(a.threads).and_then(|_| {
             let t = lieposenet::eval::table(&a.runs, a.data.as_deref(), &a.scenes)?;
             print!("{t}");
