@@ -5,6 +5,7 @@
 //! [`io`] checkpoints and [`train`] metrics.
 
 pub mod autodiff;
+pub mod baseline;
 pub mod bench;
 pub mod data;
 pub mod eval;
@@ -19,6 +20,7 @@ pub mod optim;
 pub mod params;
 pub mod pose;
 pub mod report;
+pub mod seeds;
 pub mod tensor;
 pub mod train;
 

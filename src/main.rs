@@ -34,6 +34,8 @@ enum Cmd {
     Synth(SynthArgs),
     /// Plot median rotation error against epoch (Fig. 4) and the 10-epoch bars (Fig. 3).
     Report(ReportArgs),
+    /// Write a run's network as a plain torchvision-named state dict (safetensors).
+    Export(ExportArgs),
     /// Time training and inference steps of ResNet34 PoseNet on random input.
     Bench(lieposenet::bench::BenchArgs),
 }
@@ -63,7 +65,7 @@ struct TrainArgs {
     /// Default 64 (paper); 16 on the built-in scene.
     #[arg(long)]
     batch: Option<usize>,
-    /// Default 1e-4 (paper); 1e-3 on the built-in scene, trained from scratch.
+    /// Default 1e-4 (paper), on the built-in scene too.
     #[arg(long)]
     lr: Option<f64>,
     #[arg(long, default_value_t = 5e-4)]
@@ -76,6 +78,10 @@ struct TrainArgs {
     threads: Option<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Train once per seed (comma separated), one after another, into OUT/seed-N; `eval` and
+    /// `report` on those folders show mean ± std over the seeds.
+    #[arg(long, value_delimiter = ',', conflicts_with = "seed")]
+    seeds: Vec<u64>,
     /// ImageNet weights for the backbone: torchvision .pth or safetensors.
     #[arg(long)]
     pretrained: Option<PathBuf>,
@@ -87,6 +93,11 @@ struct TrainArgs {
     lr_step: usize,
     #[arg(long, default_value_t = 0.5)]
     lr_gamma: f64,
+    /// Initial weights (without --pretrained): torchvision's scheme (conv Kaiming fan-out,
+    /// PyTorch-default linear layers) or the reference code's (Kaiming fan-in everywhere, zero
+    /// biases).
+    #[arg(long, default_value = "torchvision", value_parser = lieposenet::model::Init::NAMES)]
+    init: String,
     /// Colour jitter 0.2 (off in the paper).
     #[arg(long)]
     jitter: bool,
@@ -110,6 +121,15 @@ struct EvalArgs {
     scenes: Vec<String>,
     #[arg(long)]
     threads: Option<usize>,
+}
+
+#[derive(Args)]
+struct ExportArgs {
+    /// A run folder or checkpoint file.
+    run: PathBuf,
+    /// Output file (.safetensors).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -168,22 +188,48 @@ fn set_threads(n: Option<usize>) -> Result<()> {
     Ok(())
 }
 
-/// The built-in scene: rendered once into runs/synth-small.
+/// The built-in scene: rendered once into runs/room-scan.
 fn builtin_scene() -> Result<PathBuf> {
-    let dir = PathBuf::from("runs/synth-small");
+    let dir = PathBuf::from("runs/room-scan");
+    let cfg = SynthConfig::room_scan();
     if !dir.join("TrainSplit.txt").exists() {
         eprintln!(
             "rendering the built-in synthetic scene into {} …",
             dir.display()
         );
-        let s = data::render_scene(&dir, &SynthConfig::small())?;
-        eprintln!("{s:?}");
+        data::render_scene(&dir, &cfg)?;
     }
+    eprintln!("built-in scene ({}): {}", dir.display(), cfg.describe());
     Ok(dir)
 }
 
 fn train(a: TrainArgs) -> Result<()> {
     set_threads(a.threads)?;
+    if a.seeds.is_empty() {
+        return train_one(a);
+    }
+    let base = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss)));
+    let mut dirs = Vec::new();
+    for &seed in &a.seeds {
+        let out = base.join(format!("seed-{seed}"));
+        println!("== seed {seed} → {}", out.display());
+        train_one(TrainArgs {
+            seed,
+            seeds: vec![],
+            out: Some(out.clone()),
+            ..a.clone()
+        })?;
+        dirs.push(out);
+    }
+    let groups = lieposenet::seeds::load_groups(&dirs)?;
+    print!("\n{}", lieposenet::seeds::per_epoch_tables(&groups));
+    Ok(())
+}
+
+fn train_one(a: TrainArgs) -> Result<()> {
     let builtin = a.data.is_none();
     let data = match &a.data {
         Some(d) => d.clone(),
@@ -203,7 +249,7 @@ fn train(a: TrainArgs) -> Result<()> {
         dropout: a.dropout,
         epochs: a.epochs.unwrap_or(10),
         batch: a.batch.unwrap_or(if builtin { 16 } else { 64 }),
-        lr: a.lr.unwrap_or(if builtin { 1e-3 } else { 1e-4 }),
+        lr: a.lr.unwrap_or(1e-4),
         weight_decay: a.weight_decay,
         size: a.size.unwrap_or(if builtin { 64 } else { 256 }),
         seed: a.seed,
@@ -211,6 +257,7 @@ fn train(a: TrainArgs) -> Result<()> {
         lr_step: a.lr_step,
         lr_gamma: a.lr_gamma,
         jitter: a.jitter,
+        init: lieposenet::model::Init::parse(&a.init).map_err(|e| anyhow!(e))?,
         out: a
             .out
             .clone()
@@ -218,9 +265,14 @@ fn train(a: TrainArgs) -> Result<()> {
     };
     let mut t = Trainer::new(cfg, a.resume)?;
     eprintln!(
-        "{} + {} head, loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{}",
+        "{} + {} head ({} init), loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{}",
         t.cfg.arch,
         t.cfg.hidden,
+        if t.cfg.init == lieposenet::model::Init::Reference {
+            "reference"
+        } else {
+            "torchvision"
+        },
         t.cfg.loss,
         t.train.len(),
         t.test.len(),
@@ -234,16 +286,49 @@ fn train(a: TrainArgs) -> Result<()> {
             String::new()
         }
     );
+    let bl = t.baseline.clone();
+    println!(
+        "test split: {:.0} % of test frames lie within {} m and {}° of a training frame",
+        100.0 * bl.share_near,
+        lieposenet::baseline::NEAR_M,
+        lieposenet::baseline::NEAR_DEG
+    );
+    println!(
+        "constant mean-pose predictor (mean training pose for every test frame): \
+         test median {:.3} m  {:.2}°",
+        bl.median_t_m, bl.median_r_deg
+    );
     if t.epoch == 0 {
         let (mt, mr, _) = t.evaluate()?;
         println!("epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°");
     }
+    let started = std::time::Instant::now();
     t.run(!a.quiet, |m| {
         println!(
-            "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°",
-            m.epoch, m.train_loss, m.train_img_per_s, m.epoch_seconds, m.median_t_m, m.median_r_deg
+            "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°{}",
+            m.epoch,
+            m.train_loss,
+            m.train_img_per_s,
+            m.epoch_seconds,
+            m.median_t_m,
+            m.median_r_deg,
+            bl.flag(m.median_t_m, m.median_r_deg)
         );
     })?;
+    if let Some(m) = t.history.last() {
+        println!(
+            "final: test median {:.3} m  {:.2}°  vs constant predictor {:.3} m  {:.2}° \
+             ({:.0} % and {:.0} % of it), {:.0} s training{}",
+            m.median_t_m,
+            m.median_r_deg,
+            bl.median_t_m,
+            bl.median_r_deg,
+            100.0 * m.median_t_m / bl.median_t_m,
+            100.0 * m.median_r_deg / bl.median_r_deg,
+            started.elapsed().as_secs_f64(),
+            bl.flag(m.median_t_m, m.median_r_deg)
+        );
+    }
     println!("metrics and checkpoint in {}", t.cfg.out.display());
     Ok(())
 }
@@ -274,11 +359,19 @@ fn main() {
                 ..SynthConfig::default()
             };
             data::render_scene(&a.out, &cfg)
-                .map(|s| println!("{s:?}"))
+                .map(|s| println!("{}: {s}", a.out.display()))
                 .map_err(anyhow::Error::from)
         }
-        Some(Cmd::Report(a)) => lieposenet::report::report(&a.runs, &a.out, a.bar_epoch)
-            .map(|files| files.iter().for_each(|f| println!("wrote {}", f.display()))),
+        Some(Cmd::Report(a)) => {
+            lieposenet::report::report(&a.runs, &a.out, a.bar_epoch).and_then(|files| {
+                files.iter().for_each(|f| println!("wrote {}", f.display()));
+                let groups = lieposenet::seeds::load_groups(&a.runs)?;
+                print!("\n{}", lieposenet::seeds::per_epoch_tables(&groups));
+                Ok(())
+            })
+        }
+        Some(Cmd::Export(a)) => lieposenet::eval::export(&a.run, &a.out)
+            .map(|n| println!("wrote {} ({n} tensors, torchvision names)", a.out.display())),
         Some(Cmd::Bench(a)) => lieposenet::bench::run(&a),
     };
     if let Err(e) = r {

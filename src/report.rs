@@ -51,11 +51,61 @@ pub struct EpochPoint {
     pub median_r_deg: Option<f64>,
 }
 
-/// A run's name (its folder's name) and its epochs sorted by epoch number.
+/// A run's name (its folder's name) and its epochs sorted by epoch number. For a group of
+/// seeds ([`crate::seeds`]) the epochs hold the means and `band` the rotation error's
+/// `(epoch, mean − std, mean + std)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunMetrics {
     pub name: String,
     pub epochs: Vec<EpochPoint>,
+    pub band: Vec<(usize, f64, f64)>,
+}
+
+/// Colour of the constant predictor's line in Fig. 4.
+pub const CONSTANT_COLOUR: [u8; 3] = [90, 90, 90];
+
+/// Runs of one configuration (differing only in seed) become one line: the mean per epoch,
+/// with a ±1 std band for rotation. Single runs stay as they are.
+fn merge_seeds(
+    runs: &[PathBuf],
+    single: Vec<RunMetrics>,
+) -> Result<(Vec<RunMetrics>, Option<(f64, f64)>)> {
+    let groups = crate::seeds::load_groups(runs)?;
+    let constant = groups
+        .iter()
+        .find_map(|g| g.baseline())
+        .map(|b| (b.median_t_m, b.median_r_deg));
+    if groups.len() == single.len() {
+        return Ok((single, constant));
+    }
+    let merged = groups
+        .iter()
+        .map(|g| {
+            let mut band = Vec::new();
+            let epochs = g
+                .epochs()
+                .into_iter()
+                .map(|e| {
+                    let (t, r) = g.at(e);
+                    if let Some(r) = r {
+                        band.push((e, r.mean - r.std, r.mean + r.std));
+                    }
+                    EpochPoint {
+                        epoch: e,
+                        median_t_m: t.map(|t| t.mean),
+                        median_r_deg: r.map(|r| r.mean),
+                    }
+                })
+                .collect();
+            let name = if g.runs.len() > 1 {
+                format!("{} ({} seeds)", g.name, g.runs.len())
+            } else {
+                g.name.clone()
+            };
+            RunMetrics { name, epochs, band }
+        })
+        .collect();
+    Ok((merged, constant))
 }
 
 /// Reads RUN/metrics.json for each run, writes OUT/fig4_rotation_vs_epoch.png and
@@ -71,12 +121,29 @@ pub fn report(runs: &[PathBuf], out: &Path, bar_epoch: usize) -> Result<Vec<Path
         .iter()
         .map(|r| load_run(r))
         .collect::<Result<Vec<_>>>()?;
+    let (metrics, constant) = merge_seeds(runs, metrics)?;
     fs::create_dir_all(out).with_context(|| format!("creating output folder {}", out.display()))?;
 
     let fig4 = out.join(FIG4_FILE);
-    write_png_atomic(&fig4_rotation_vs_epoch(&metrics).img, &fig4)?;
+    write_png_atomic(
+        &fig4_rotation_vs_epoch(&metrics, constant.map(|c| c.1)).img,
+        &fig4,
+    )?;
+    // The constant predictor is one more bar, at every epoch the same.
+    let mut bars = metrics.clone();
+    if let Some((t, r)) = constant {
+        bars.push(RunMetrics {
+            name: "constant".into(),
+            epochs: vec![EpochPoint {
+                epoch: bar_epoch,
+                median_t_m: Some(t),
+                median_r_deg: Some(r),
+            }],
+            band: vec![],
+        });
+    }
     let fig3 = out.join(FIG3_FILE);
-    write_png_atomic(&fig3_errors_at_epoch(&metrics, bar_epoch).img, &fig3)?;
+    write_png_atomic(&fig3_errors_at_epoch(&bars, bar_epoch).img, &fig3)?;
     Ok(vec![fig4, fig3])
 }
 
@@ -98,6 +165,7 @@ pub fn load_run(run: &Path) -> Result<RunMetrics> {
     Ok(RunMetrics {
         name: run_name(run),
         epochs,
+        band: vec![],
     })
 }
 
@@ -248,9 +316,13 @@ impl Axes {
     }
 }
 
-/// Fig. 4: median rotation error against epoch, one polyline per run.
-fn fig4_rotation_vs_epoch(runs: &[RunMetrics]) -> Canvas {
-    let names: Vec<String> = runs.iter().map(|r| r.name.clone()).collect();
+/// Fig. 4: median rotation error against epoch, one polyline per run (a ±1 std band behind a
+/// group of seeds), and the constant predictor's error as a dashed grey line.
+fn fig4_rotation_vs_epoch(runs: &[RunMetrics], constant_r: Option<f64>) -> Canvas {
+    let mut names: Vec<String> = runs.iter().map(|r| r.name.clone()).collect();
+    if constant_r.is_some() {
+        names.push("constant predictor".into());
+    }
     let legend_w = names.iter().map(|n| text_width(n)).max().unwrap_or(0) + 70;
     let (plot_left, plot_w) = (110, 640);
     let width = plot_left + plot_w + 30 + legend_w + 20;
@@ -269,7 +341,13 @@ fn fig4_rotation_vs_epoch(runs: &[RunMetrics]) -> Canvas {
     };
     let y_max = runs
         .iter()
-        .flat_map(|r| r.epochs.iter().filter_map(|e| e.median_r_deg))
+        .flat_map(|r| {
+            r.epochs
+                .iter()
+                .filter_map(|e| e.median_r_deg)
+                .chain(r.band.iter().map(|b| b.2))
+        })
+        .chain(constant_r)
         .fold(0.0, f64::max);
     let (y_step, y_top) = nice_axis(y_max, 6);
     let ax = Axes {
@@ -299,6 +377,33 @@ fn fig4_rotation_vs_epoch(runs: &[RunMetrics]) -> Canvas {
     c.text_centered(ax.left + ax.w / 2, ax.bottom() + 44, "Epoch", BLACK);
     ax.draw_frame(&mut c);
 
+    // Bands first, so every line stays on top; a light tint of the run's colour.
+    for (i, run) in runs.iter().enumerate() {
+        let col = run_color(i);
+        let tint = col.map(|v| (v as u32 * 3 / 10 + 255 * 7 / 10) as u8);
+        for w in run.band.windows(2) {
+            let (x0, x1) = (ax.px(w[0].0 as f64), ax.px(w[1].0 as f64));
+            for x in x0..=x1 {
+                let f = if x1 > x0 {
+                    (x - x0) as f64 / (x1 - x0) as f64
+                } else {
+                    0.0
+                };
+                let lo = (w[0].1 + f * (w[1].1 - w[0].1)).max(0.0);
+                let hi = w[0].2 + f * (w[1].2 - w[0].2);
+                let (ylo, yhi) = (ax.py(lo), ax.py(hi));
+                c.fill_rect(x, yhi, 1, ylo - yhi + 1, tint);
+            }
+        }
+    }
+    if let Some(r) = constant_r {
+        let y = ax.py(r);
+        let mut x = ax.left;
+        while x < ax.left + ax.w {
+            c.fill_rect(x, y - 1, 12.min(ax.left + ax.w - x), 3, CONSTANT_COLOUR);
+            x += 20;
+        }
+    }
     for (i, run) in runs.iter().enumerate() {
         let (col, marker) = (run_color(i), run_marker(i));
         // A missing (null) value breaks the line instead of bridging the gap.
@@ -319,11 +424,17 @@ fn fig4_rotation_vs_epoch(runs: &[RunMetrics]) -> Canvas {
 
     // Legend to the right of the plot, so it never hides a line.
     let (lx, ly) = (ax.left + ax.w + 30, ax.top);
-    let rows = runs.len() as i32;
+    let rows = names.len() as i32;
     c.fill_rect(lx, ly, legend_w, rows * 26 + 12, [250, 250, 250]);
     c.rect_outline(lx, ly, legend_w, rows * 26 + 12, [170, 170, 170]);
     for (i, name) in names.iter().enumerate() {
         let y = ly + 19 + i as i32 * 26;
+        if i == runs.len() {
+            c.fill_rect(lx + 10, y - 1, 12, 3, CONSTANT_COLOUR);
+            c.fill_rect(lx + 30, y - 1, 12, 3, CONSTANT_COLOUR);
+            c.text(lx + 56, y - 3 * S, name, BLACK);
+            continue;
+        }
         c.line(lx + 10, y, lx + 46, y, 3, run_color(i));
         c.marker(lx + 28, y, 5, run_marker(i), run_color(i));
         c.text(lx + 56, y - 3 * S, name, BLACK);

@@ -2,11 +2,12 @@
 //! with per-epoch evaluation on the test split, metrics files and atomic checkpoints.
 
 use crate::autodiff::Tape;
+use crate::baseline::Baseline;
 use crate::data::{self, Loader, LoaderConfig, Sample, Split};
 use crate::io::Checkpoint;
 use crate::loss::{self, PoseLoss};
 use crate::metrics;
-use crate::model::{Activation, PoseNet, PoseNetConfig};
+use crate::model::{init, Activation, Init, PoseNet, PoseNetConfig};
 use crate::ops::Mode;
 use crate::optim::{Adam, Moments, StepLr};
 use crate::tensor::Tensor;
@@ -39,6 +40,10 @@ pub struct TrainConfig {
     pub lr_gamma: f64,
     pub jitter: bool,
     pub out: PathBuf,
+    /// Initial weights when not loading `pretrained`: torchvision's scheme or the reference
+    /// code's (see [`crate::model::init`]).
+    #[serde(default)]
+    pub init: Init,
 }
 
 impl Default for TrainConfig {
@@ -62,6 +67,7 @@ impl Default for TrainConfig {
             lr_gamma: 0.5,
             jitter: false,
             out: PathBuf::from("runs/run"),
+            init: Init::Torchvision,
         }
     }
 }
@@ -126,6 +132,8 @@ pub struct Trainer {
     /// Epochs completed.
     pub epoch: usize,
     pub history: Vec<EpochMetrics>,
+    /// The constant mean-pose predictor on this run's test split, and the split's coverage.
+    pub baseline: Baseline,
 }
 
 fn loader(samples: Vec<Sample>, cfg: &TrainConfig, train: bool) -> Result<Loader> {
@@ -188,13 +196,18 @@ impl Trainer {
             dropout: cfg.dropout,
             outputs: loss.num_outputs(),
         };
-        let net = PoseNet::new(&ncfg, cfg.seed).map_err(|e| anyhow!(e))?;
+        let mut net = PoseNet::new(&ncfg, cfg.seed).map_err(|e| anyhow!(e))?;
+        if cfg.init == Init::Reference {
+            init::reference_init(&mut net, cfg.seed);
+        }
         let train_s = data::load_split(&cfg.data, &cfg.scenes, Split::Train)?;
         let test_s = data::load_split(&cfg.data, &cfg.scenes, Split::Test)?;
         if train_s.is_empty() || test_s.is_empty() {
             bail!("{}: the train or test split is empty", cfg.data.display());
         }
+        let baseline = Baseline::of(&train_s, &test_s);
         let mut t = Trainer {
+            baseline,
             train: loader(train_s, &cfg, true)?,
             test: loader(test_s, &cfg, false)?,
             cfg,
@@ -415,7 +428,12 @@ impl Trainer {
     /// `metrics.json` (the whole history) and `metrics.csv`, both written atomically.
     fn write_metrics(&self) -> Result<()> {
         let out = &self.cfg.out;
-        let json = serde_json::json!({ "config": self.cfg, "loss": self.cfg.loss, "epochs": self.history });
+        let json = serde_json::json!({
+            "config": self.cfg,
+            "loss": self.cfg.loss,
+            "epochs": self.history,
+            "constant_baseline": self.baseline,
+        });
         write_file_atomic(
             &out.join("metrics.json"),
             serde_json::to_string_pretty(&json)?.as_bytes(),

@@ -99,6 +99,75 @@ fn synth_train_eval_predict_report() {
 }
 
 #[test]
+fn seeds_baseline_and_export() {
+    let d = tmp("seeds");
+    ok(&run(
+        &[
+            "synth", "--out", "scene", "--width", "64", "--height", "48", "--frames", "16",
+        ],
+        &d,
+    ));
+    let out = ok(&run(
+        &[
+            "train", "--data", "scene", "--loss", "lie-l1", "--arch", "resnet18", "--hidden", "64",
+            "--size", "32", "--batch", "8", "--epochs", "2", "--seeds", "0,1", "--out", "runs/s",
+            "--quiet",
+        ],
+        &d,
+    ));
+    // The constant predictor is printed before training and beside the final result.
+    assert!(out.contains("constant mean-pose predictor"), "{out}");
+    assert!(out.contains("vs constant predictor"), "{out}");
+    assert!(out.contains("== seed 1"), "{out}");
+    // Per-epoch mean ± std over the two seeds, with the constant as the last column.
+    assert!(out.contains("| s | 2 |") && out.contains(" ± "), "{out}");
+    let m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(d.join("runs/s/seed-1/metrics.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(m["config"]["seed"], 1);
+    assert!(m["constant_baseline"]["median_t_m"].as_f64().unwrap() > 0.0);
+
+    let table = ok(&run(&["eval", "runs/s/seed-0", "runs/s/seed-1"], &d));
+    assert!(
+        table.contains("2 seeds") && table.contains(" ± "),
+        "{table}"
+    );
+    assert!(table.contains("constant (mean training pose)"), "{table}");
+    let r = ok(&run(
+        &["report", "runs/s/seed-0", "runs/s/seed-1", "--out", "rep"],
+        &d,
+    ));
+    assert!(r.contains("| s | 2 |"), "{r}");
+
+    // Export: the checkpoint's network, plain torchvision names, nothing else.
+    ok(&run(
+        &["export", "runs/s/seed-0", "--out", "model.safetensors"],
+        &d,
+    ));
+    let (exported, meta) = lieposenet::io::load_safetensors(&d.join("model.safetensors")).unwrap();
+    let ckpt =
+        lieposenet::io::Checkpoint::load(&d.join("runs/s/seed-0/checkpoint.safetensors")).unwrap();
+    assert_eq!(exported.len(), ckpt.model.len());
+    for ((n, t), (n2, t2)) in exported.iter().zip(&ckpt.model) {
+        assert_eq!(n, n2);
+        assert_eq!(t.data(), t2.data(), "{n}");
+    }
+    for name in [
+        "conv1.weight",
+        "layer4.1.bn2.running_var",
+        "fc.weight",
+        "pose_head.bias",
+    ] {
+        assert!(exported.iter().any(|(n, _)| n == name), "{name} missing");
+    }
+    assert!(exported.iter().all(|(n, _)| !n.starts_with("model.")
+        && !n.starts_with("loss.")
+        && !n.starts_with("adam.")));
+    assert_eq!(meta.get("outputs").map(String::as_str), Some("7"));
+}
+
+#[test]
 fn bad_input_gives_a_clear_error() {
     let d = tmp("bad");
     let o = run(&["train", "--data", "nowhere", "--epochs", "1"], &d);

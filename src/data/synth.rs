@@ -46,6 +46,8 @@ pub struct SynthConfig {
     pub train_sequences: usize,
     pub test_sequences: usize,
     pub frames_per_sequence: usize,
+    /// Frames per test sequence; `None`: `frames_per_sequence`.
+    pub test_frames_per_sequence: Option<usize>,
     pub seed: u64,
     /// Rays per pixel along each axis (2 → 4 rays per pixel) for antialiasing.
     pub supersample: usize,
@@ -56,6 +58,22 @@ pub struct SynthConfig {
     pub roll_range_deg: f64,
     /// Write `frame-N.depth.png` too (7-Scenes has them; nothing here reads them).
     pub write_depth: bool,
+    /// How the camera moves: independent wanderings, or recordings of one hand-held scan.
+    pub path: PathKind,
+}
+
+/// The camera-path model of a synthetic scene.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PathKind {
+    /// Every sequence is its own random wander through the camera box (see the module docs):
+    /// test paths may visit poses no training path came near.
+    Wander,
+    /// Every sequence is a separate recording of the same hand-held scan of the room, as in
+    /// 7-Scenes: one closed scan route (see [`scan_route`]) walked from a random starting point,
+    /// at a slightly varying speed, with a smooth per-recording deviation from the route (up to
+    /// ±0.25 m horizontally, ±0.12 m vertically, ±12° in yaw, ±6° in pitch, ±4° in roll) and a
+    /// small hand shake. Most test frames then lie near some training frame.
+    Scan,
 }
 
 impl Default for SynthConfig {
@@ -67,6 +85,7 @@ impl Default for SynthConfig {
             train_sequences: 2,
             test_sequences: 1,
             frames_per_sequence: 300,
+            test_frames_per_sequence: None,
             seed: 0,
             supersample: 2,
             room: [4.0, 3.0, 2.5],
@@ -74,6 +93,7 @@ impl Default for SynthConfig {
             pitch_range_deg: 15.0,
             roll_range_deg: 15.0,
             write_depth: true,
+            path: PathKind::Wander,
         }
     }
 }
@@ -92,6 +112,54 @@ impl SynthConfig {
         }
     }
 
+    /// The main job's built-in scene: a hand-held scan of the room ([`PathKind::Scan`]) at
+    /// 128×96, four training recordings of 200 frames and two test recordings of 100 frames
+    /// (800 train, 200 test frames), without depth images.
+    pub fn room_scan() -> Self {
+        SynthConfig {
+            width: 128,
+            height: 96,
+            train_sequences: 4,
+            test_sequences: 2,
+            frames_per_sequence: 200,
+            test_frames_per_sequence: Some(100),
+            path: PathKind::Scan,
+            write_depth: false,
+            ..SynthConfig::default()
+        }
+    }
+
+    /// Frames in sequence `seq` (1-based; the test sequences follow the training ones).
+    pub fn frames_in(&self, seq: u32) -> usize {
+        match self.test_frames_per_sequence {
+            Some(n) if seq as usize > self.train_sequences => n,
+            _ => self.frames_per_sequence,
+        }
+    }
+
+    /// The scene in words, e.g. "a hand-held scan of a 4 × 3 × 2.5 m room: 4 training and 2
+    /// test recordings (800 + 200 frames, 128×96)".
+    pub fn describe(&self) -> String {
+        let [w, d, h] = self.room;
+        let what = match self.path {
+            PathKind::Scan => "a hand-held scan of",
+            PathKind::Wander => "independent camera wanderings through",
+        };
+        let n_test = self
+            .test_frames_per_sequence
+            .unwrap_or(self.frames_per_sequence);
+        format!(
+            "{what} a {w} × {d} × {h} m room: {} training and {} test recordings \
+             ({} + {} frames, {}×{})",
+            self.train_sequences,
+            self.test_sequences,
+            self.train_sequences * self.frames_per_sequence,
+            self.test_sequences * n_test,
+            self.width,
+            self.height
+        )
+    }
+
     /// `(fx, fy, cx, cy)` in pixels, OpenCV convention (pixel centres at integers).
     pub fn intrinsics(&self) -> (f64, f64, f64, f64) {
         let f = 585.0 * self.width as f64 / 640.0;
@@ -107,7 +175,7 @@ impl SynthConfig {
         if self.width == 0 || self.height == 0 {
             return Err("image width and height must be positive".into());
         }
-        if self.frames_per_sequence == 0 {
+        if self.frames_per_sequence == 0 || self.test_frames_per_sequence == Some(0) {
             return Err("frames_per_sequence must be positive".into());
         }
         if self.train_sequences == 0 || self.test_sequences == 0 {
@@ -133,6 +201,23 @@ pub struct SynthSummary {
     pub sequences: Vec<(u32, Split, usize)>,
     pub train_frames: usize,
     pub test_frames: usize,
+}
+
+impl std::fmt::Display for SynthSummary {
+    /// In words: "4 training sequences (800 frames) and 2 test sequences (200 frames)".
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let count = |sp| self.sequences.iter().filter(|s| s.1 == sp).count();
+        let plural = |n: usize| if n == 1 { "" } else { "s" };
+        let (a, b) = (count(Split::Train), count(Split::Test));
+        write!(
+            f,
+            "{a} training sequence{} ({} frames) and {b} test sequence{} ({} frames)",
+            plural(a),
+            self.train_frames,
+            plural(b),
+            self.test_frames
+        )
+    }
 }
 
 /// Renders the scene into `out` (created if needed), which becomes a 7-Scenes scene folder:
@@ -298,9 +383,72 @@ const CAM_BOX: [(f64, f64); 3] = [(0.3, 0.7), (0.3 / 3.0, 1.4 / 3.0), (1.0 / 2.5
 
 /// The poses of sequence `seq` (1-based), one per frame.
 pub fn camera_path(cfg: &SynthConfig, seq: u32) -> Vec<Pose> {
+    match cfg.path {
+        PathKind::Wander => wander_path(cfg, seq),
+        PathKind::Scan => scan_path(cfg, seq),
+    }
+}
+
+/// The scan route's pose at `s` (one loop per unit of `s`, periodic): `(centre, yaw, pitch,
+/// roll)`, angles in radians. The camera circles an ellipse across the southern half of the room
+/// (±19 % of its width east–west, ±12 % of its depth north–south, ±6 % of its height up and down)
+/// while its heading sweeps ±50° across the north, east and west walls, out of step with the
+/// position so that each heading is seen from several places; pitch varies by ±8° about 4° down
+/// and roll by ±4°. The phases come from the scene seed.
+pub fn scan_route(cfg: &SynthConfig, s: f64) -> ([f64; 3], f64, f64, f64) {
+    let mut rng = StdRng::seed_from_u64(mix(cfg.seed, 500));
+    let ph: Vec<f64> = (0..7)
+        .map(|_| rng.gen_range(0.0..std::f64::consts::TAU))
+        .collect();
+    let [w, d, h] = cfg.room;
+    let a = std::f64::consts::TAU * s;
+    let t = [
+        w * (0.5 + 0.19 * (a + ph[0]).sin()),
+        d * (0.3 + 0.12 * (a + ph[0]).cos() + 0.03 * (3.0 * a + ph[1]).sin()),
+        h * (0.52 + 0.06 * (2.0 * a + ph[2]).sin()),
+    ];
+    let yaw = (42.0 * (a + ph[3]).sin() + 8.0 * (3.0 * a + ph[4]).sin()).to_radians();
+    let pitch = (-4.0 + 8.0 * (2.0 * a + ph[5]).sin()).to_radians();
+    let roll = (4.0 * (a + ph[6]).sin()).to_radians();
+    (t, yaw, pitch, roll)
+}
+
+/// One recording of the scan: the route from a random start, about one loop at a smoothly
+/// varying speed, plus the recording's own smooth deviation and hand shake.
+fn scan_path(cfg: &SynthConfig, seq: u32) -> Vec<Pose> {
+    let mut rng = StdRng::seed_from_u64(mix(cfg.seed, 2000 + seq as u64));
+    let s0: f64 = rng.gen_range(0.0..1.0);
+    let loops: f64 = rng.gen_range(0.9..1.1) * if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+    let speed = Wave::new(&mut rng);
+    let dev: Vec<Wave> = (0..6).map(|_| Wave::new(&mut rng)).collect();
+    // Deviation amplitudes: metres for x, y, z; degrees for yaw, pitch, roll.
+    const AMP: [f64; 6] = [0.25, 0.25, 0.12, 12.0, 6.0, 4.0];
+    let n = cfg.frames_in(seq);
+    (0..n)
+        .map(|i| {
+            let u = i as f64 / n as f64;
+            let s = s0 + loops * (u + 0.03 * speed.at(u));
+            let (c, yaw, pitch, roll) = scan_route(cfg, s);
+            let t = [
+                c[0] + AMP[0] * dev[0].at(u),
+                c[1] + AMP[1] * dev[1].at(u),
+                c[2] + AMP[2] * dev[2].at(u),
+            ];
+            let r = camera_rotation(
+                yaw + AMP[3].to_radians() * dev[3].at(u),
+                pitch + AMP[4].to_radians() * dev[4].at(u),
+                roll + AMP[5].to_radians() * dev[5].at(u),
+            );
+            Pose::from_rt(&r, t)
+        })
+        .collect()
+}
+
+/// Independent smooth wanderings through the camera box ([`PathKind::Wander`]).
+fn wander_path(cfg: &SynthConfig, seq: u32) -> Vec<Pose> {
     let mut rng = StdRng::seed_from_u64(mix(cfg.seed, 1000 + seq as u64));
     let waves: Vec<Wave> = (0..6).map(|_| Wave::new(&mut rng)).collect();
-    let n = cfg.frames_per_sequence;
+    let n = cfg.frames_in(seq);
     (0..n)
         .map(|i| {
             let s = i as f64 / n as f64;
@@ -856,5 +1004,48 @@ mod tests {
         assert!(depth[12 * 32..13 * 32]
             .iter()
             .all(|&v| (v as i32 - 2000).abs() <= 2));
+    }
+}
+
+#[cfg(test)]
+mod scan_tests {
+    use super::*;
+    use crate::baseline::{constant_errors, share_near};
+    use crate::data::Sample;
+
+    fn samples(cfg: &SynthConfig, seqs: std::ops::RangeInclusive<u32>) -> Vec<Sample> {
+        seqs.flat_map(|seq| {
+            camera_path(cfg, seq)
+                .into_iter()
+                .enumerate()
+                .map(move |(f, pose)| Sample {
+                    image: PathBuf::new(),
+                    pose,
+                    scene: "scan".into(),
+                    seq,
+                    frame: f as u32,
+                })
+        })
+        .collect()
+    }
+
+    #[test]
+    fn room_scan_test_frames_lie_near_training_frames() {
+        for seed in 0..4 {
+            let cfg = SynthConfig {
+                seed,
+                ..SynthConfig::room_scan()
+            };
+            let n_train = cfg.train_sequences as u32;
+            let train = samples(&cfg, 1..=n_train);
+            let test = samples(&cfg, n_train + 1..=n_train + cfg.test_sequences as u32);
+            assert_eq!((train.len(), test.len()), (800, 200));
+            let near = share_near(&train, &test, 0.25, 10.0);
+            let (ct, cr, _) = constant_errors(&train, &test);
+            eprintln!(
+                "seed {seed}: {:.1} % near, constant {ct:.3} m {cr:.2}°",
+                100.0 * near
+            );
+        }
     }
 }

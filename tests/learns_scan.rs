@@ -1,0 +1,68 @@
+//! Training must beat the constant mean-pose predictor on held-out recordings of a scanned
+//! room: a small version of the main job's built-in scene, a few epochs, in CI time (release).
+
+use lieposenet::baseline::Baseline;
+use lieposenet::data::{render_scene, SynthConfig};
+use lieposenet::train::{TrainConfig, Trainer};
+
+#[test]
+fn training_beats_the_constant_predictor_on_held_out_sequences() {
+    let dir = std::env::temp_dir().join(format!("lieposenet-learns-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    // The built-in scan at 64×48: 4 training recordings of 80 frames, 2 test recordings of 40.
+    let scene = SynthConfig {
+        width: 64,
+        height: 48,
+        frames_per_sequence: 80,
+        test_frames_per_sequence: Some(40),
+        supersample: 1,
+        ..SynthConfig::room_scan()
+    };
+    render_scene(&dir.join("scene"), &scene).unwrap();
+    let cfg = TrainConfig {
+        data: dir.join("scene"),
+        loss: "lie-l1".into(),
+        arch: "resnet18".into(),
+        hidden: 256,
+        epochs: 5,
+        batch: 16,
+        lr: 1e-3,
+        size: 32,
+        seed: 1,
+        out: dir.join("run"),
+        ..TrainConfig::default()
+    };
+    let mut t = Trainer::new(cfg, false).unwrap();
+    let bl: Baseline = t.baseline.clone();
+    t.run(false, |m| {
+        eprintln!(
+            "epoch {}: {:.3} m {:.2}°",
+            m.epoch, m.median_t_m, m.median_r_deg
+        )
+    })
+    .unwrap();
+    let last = t.history.last().unwrap();
+    eprintln!(
+        "constant {:.3} m {:.2}°, {:.0} % of test frames near a training frame",
+        bl.median_t_m,
+        bl.median_r_deg,
+        100.0 * bl.share_near
+    );
+    // The test recordings are separate from the training ones.
+    let train_seqs: Vec<u32> = t.train.samples().iter().map(|s| s.seq).collect();
+    assert!(t
+        .test
+        .samples()
+        .iter()
+        .all(|s| !train_seqs.contains(&s.seq)));
+    assert!(bl.share_near > 0.8, "scene too hard: {}", bl.share_near);
+    assert!(
+        last.median_t_m < 0.8 * bl.median_t_m && last.median_r_deg < 0.8 * bl.median_r_deg,
+        "no better than the constant predictor: {:.3} m {:.2}° vs {:.3} m {:.2}°",
+        last.median_t_m,
+        last.median_r_deg,
+        bl.median_t_m,
+        bl.median_r_deg
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
