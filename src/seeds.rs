@@ -2,7 +2,7 @@
 //!
 //! A run folder's `metrics.json` holds its configuration, its per-epoch test errors and the
 //! constant predictor's errors on the same split (`constant_baseline`). Runs whose
-//! configurations are equal once `seed` and `out` are left out form one [`Group`];
+//! configurations are equal once `seed`, `out` and `epochs` are left out form one [`Group`];
 //! `lieposenet train --seeds 0,1,2 --out runs/X` writes such a group as `runs/X/seed-0`, ….
 
 use crate::baseline::Baseline;
@@ -15,7 +15,8 @@ pub struct RunRecord {
     pub dir: PathBuf,
     pub loss: String,
     pub seed: Option<u64>,
-    /// The configuration without `seed` and `out`, as JSON text: equal keys, same experiment.
+    /// The configuration without `seed`, `out` and `epochs`, as JSON text: equal keys, same
+    /// experiment.
     pub key: String,
     /// `(epoch, median m, median °)`; `None` for a value written as `null` (non-finite).
     pub epochs: Vec<(usize, Option<f64>, Option<f64>)>,
@@ -32,8 +33,11 @@ pub fn load(run: &Path) -> Result<RunRecord> {
     let mut cfg = v.get("config").cloned().unwrap_or(serde_json::Value::Null);
     let seed = cfg.get("seed").and_then(|s| s.as_u64());
     if let Some(o) = cfg.as_object_mut() {
+        // A longer run of the same experiment logs the same epochs first: the epoch budget is
+        // not part of the key either.
         o.remove("seed");
         o.remove("out");
+        o.remove("epochs");
     }
     let loss = v
         .get("loss")
