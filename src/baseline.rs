@@ -30,8 +30,8 @@ pub fn mean_pose(poses: &[Pose]) -> Pose {
     let mut t = [0.0; 3];
     let mut m = Matrix4::<f64>::zeros();
     for p in poses {
-        for i in 0..3 {
-            t[i] += p.t[i] / n;
+        for (ti, pi) in t.iter_mut().zip(p.t) {
+            *ti += pi / n;
         }
         let q = nalgebra::Vector4::from(p.q);
         m += q * q.transpose();

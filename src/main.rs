@@ -22,6 +22,8 @@ struct Cli {
     train: TrainArgs,
 }
 
+// Parsed once per process; the size of the `Train` variant does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Cmd {
     /// Train a PoseNet; without --data, on a built-in synthetic scene.

@@ -64,12 +64,12 @@ pub struct RunMetrics {
 /// Colour of the constant predictor's line in Fig. 4.
 pub const CONSTANT_COLOUR: [u8; 3] = [90, 90, 90];
 
+/// The lines to draw and the constant predictor's `(median m, median °)`, if recorded.
+type Merged = (Vec<RunMetrics>, Option<(f64, f64)>);
+
 /// Runs of one configuration (differing only in seed) become one line: the mean per epoch,
 /// with a ±1 std band for rotation. Single runs stay as they are.
-fn merge_seeds(
-    runs: &[PathBuf],
-    single: Vec<RunMetrics>,
-) -> Result<(Vec<RunMetrics>, Option<(f64, f64)>)> {
+fn merge_seeds(runs: &[PathBuf], single: Vec<RunMetrics>) -> Result<Merged> {
     let groups = crate::seeds::load_groups(runs)?;
     let constant = groups
         .iter()

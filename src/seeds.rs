@@ -9,6 +9,9 @@ use crate::baseline::Baseline;
 use anyhow::{anyhow, Context, Result};
 use std::path::{Path, PathBuf};
 
+/// `(epoch, median translation m, median rotation °)`.
+pub type EpochErrors = (usize, Option<f64>, Option<f64>);
+
 /// One run's record, read from RUN/metrics.json.
 #[derive(Clone, Debug)]
 pub struct RunRecord {
@@ -19,7 +22,7 @@ pub struct RunRecord {
     /// experiment.
     pub key: String,
     /// `(epoch, median m, median °)`; `None` for a value written as `null` (non-finite).
-    pub epochs: Vec<(usize, Option<f64>, Option<f64>)>,
+    pub epochs: Vec<EpochErrors>,
     pub baseline: Option<Baseline>,
 }
 
@@ -117,7 +120,7 @@ impl Group {
 
     /// Over the runs that logged a finite value at `epoch`: translation (m) and rotation (°).
     pub fn at(&self, epoch: usize) -> (Option<Stat>, Option<Stat>) {
-        let pick = |f: fn(&(usize, Option<f64>, Option<f64>)) -> Option<f64>| -> Vec<f64> {
+        let pick = |f: fn(&EpochErrors) -> Option<f64>| -> Vec<f64> {
             self.runs
                 .iter()
                 .filter_map(|r| r.epochs.iter().find(|x| x.0 == epoch).and_then(f))
