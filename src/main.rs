@@ -162,6 +162,9 @@ struct SynthArgs {
     frames: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Camera paths of a hand-held scan (the main job's scene) instead of independent wanderings.
+    #[arg(long)]
+    scan: bool,
 }
 
 #[derive(Args)]
@@ -358,6 +361,11 @@ fn main() {
                 test_sequences: a.test_seqs,
                 frames_per_sequence: a.frames,
                 seed: a.seed,
+                path: if a.scan {
+                    data::synth::PathKind::Scan
+                } else {
+                    data::synth::PathKind::Wander
+                },
                 ..SynthConfig::default()
             };
             data::render_scene(&a.out, &cfg)
