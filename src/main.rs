@@ -22,6 +22,8 @@ struct Cli {
     train: TrainArgs,
 }
 
+// Parsed once per process; the size of the `Train` variant does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Cmd {
     /// Train a PoseNet; without --data, on a built-in synthetic scene.
@@ -34,6 +36,8 @@ enum Cmd {
     Synth(SynthArgs),
     /// Plot median rotation error against epoch (Fig. 4) and the 10-epoch bars (Fig. 3).
     Report(ReportArgs),
+    /// Write a run's network as a plain torchvision-named state dict (safetensors).
+    Export(ExportArgs),
     /// Time training and inference steps of ResNet34 PoseNet on random input.
     Bench(lieposenet::bench::BenchArgs),
 }
@@ -63,7 +67,7 @@ struct TrainArgs {
     /// Default 64 (paper); 16 on the built-in scene.
     #[arg(long)]
     batch: Option<usize>,
-    /// Default 1e-4 (paper); 1e-3 on the built-in scene, trained from scratch.
+    /// Default 1e-4 (paper), on the built-in scene too.
     #[arg(long)]
     lr: Option<f64>,
     #[arg(long, default_value_t = 5e-4)]
@@ -76,6 +80,10 @@ struct TrainArgs {
     threads: Option<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Train once per seed (comma separated), one after another, into OUT/seed-N; `eval` and
+    /// `report` on those folders show mean ± std over the seeds.
+    #[arg(long, value_delimiter = ',', conflicts_with = "seed")]
+    seeds: Vec<u64>,
     /// ImageNet weights for the backbone: torchvision .pth or safetensors.
     #[arg(long)]
     pretrained: Option<PathBuf>,
@@ -91,6 +99,11 @@ struct TrainArgs {
     lr_step: usize,
     #[arg(long, default_value_t = 0.5)]
     lr_gamma: f64,
+    /// Initial weights (without --pretrained): torchvision's scheme (conv Kaiming fan-out,
+    /// PyTorch-default linear layers) or the reference code's (Kaiming fan-in everywhere, zero
+    /// biases).
+    #[arg(long, default_value = "torchvision", value_parser = lieposenet::model::Init::NAMES)]
+    init: String,
     /// Colour jitter 0.2 (off in the paper).
     #[arg(long)]
     jitter: bool,
@@ -125,6 +138,15 @@ struct EvalArgs {
 }
 
 #[derive(Args)]
+struct ExportArgs {
+    /// A run folder or checkpoint file.
+    run: PathBuf,
+    /// Output file (.safetensors).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
 struct PredictArgs {
     /// A checkpoint file or run folder.
     #[arg(long)]
@@ -152,6 +174,9 @@ struct SynthArgs {
     frames: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Camera paths of a hand-held scan (the main job's scene) instead of independent wanderings.
+    #[arg(long)]
+    scan: bool,
 }
 
 #[derive(Args)]
@@ -180,22 +205,48 @@ fn set_threads(n: Option<usize>) -> Result<()> {
     Ok(())
 }
 
-/// The built-in scene: rendered once into runs/synth-small.
+/// The built-in scene: rendered once into runs/room-scan.
 fn builtin_scene() -> Result<PathBuf> {
-    let dir = PathBuf::from("runs/synth-small");
+    let dir = PathBuf::from("runs/room-scan");
+    let cfg = SynthConfig::room_scan();
     if !dir.join("TrainSplit.txt").exists() {
         eprintln!(
             "rendering the built-in synthetic scene into {} …",
             dir.display()
         );
-        let s = data::render_scene(&dir, &SynthConfig::small())?;
-        eprintln!("{s:?}");
+        data::render_scene(&dir, &cfg)?;
     }
+    eprintln!("built-in scene ({}): {}", dir.display(), cfg.describe());
     Ok(dir)
 }
 
 fn train(a: TrainArgs) -> Result<()> {
     set_threads(a.threads)?;
+    if a.seeds.is_empty() {
+        return train_one(a);
+    }
+    let base = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss)));
+    let mut dirs = Vec::new();
+    for &seed in &a.seeds {
+        let out = base.join(format!("seed-{seed}"));
+        println!("== seed {seed} → {}", out.display());
+        train_one(TrainArgs {
+            seed,
+            seeds: vec![],
+            out: Some(out.clone()),
+            ..a.clone()
+        })?;
+        dirs.push(out);
+    }
+    let groups = lieposenet::seeds::load_groups(&dirs)?;
+    print!("\n{}", lieposenet::seeds::per_epoch_tables(&groups));
+    Ok(())
+}
+
+fn train_one(a: TrainArgs) -> Result<()> {
     let builtin = a.data.is_none();
     let data = match &a.data {
         Some(d) => d.clone(),
@@ -215,7 +266,7 @@ fn train(a: TrainArgs) -> Result<()> {
         dropout: a.dropout,
         epochs: a.epochs.unwrap_or(10),
         batch: a.batch.unwrap_or(if builtin { 16 } else { 64 }),
-        lr: a.lr.unwrap_or(if builtin { 1e-3 } else { 1e-4 }),
+        lr: a.lr.unwrap_or(1e-4),
         weight_decay: a.weight_decay,
         size: a.size.unwrap_or(if builtin { 64 } else { 256 }),
         seed: a.seed,
@@ -224,6 +275,7 @@ fn train(a: TrainArgs) -> Result<()> {
         lr_step: a.lr_step,
         lr_gamma: a.lr_gamma,
         jitter: a.jitter,
+        init: lieposenet::model::Init::parse(&a.init).map_err(|e| anyhow!(e))?,
         out: a
             .out
             .clone()
@@ -233,9 +285,14 @@ fn train(a: TrainArgs) -> Result<()> {
     t.options.checkpoint_every = a.checkpoint_every;
     t.options.skip_nonfinite = a.skip_nonfinite;
     eprintln!(
-        "{} + {} head, loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{}",
+        "{} + {} head ({} init), loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{}",
         t.cfg.arch,
         t.cfg.hidden,
+        if t.cfg.init == lieposenet::model::Init::Reference {
+            "reference"
+        } else {
+            "torchvision"
+        },
         t.cfg.loss,
         t.train.len(),
         t.test.len(),
@@ -251,16 +308,49 @@ fn train(a: TrainArgs) -> Result<()> {
             String::new()
         }
     );
+    let bl = t.baseline.clone();
+    println!(
+        "test split: {:.0} % of test frames lie within {} m and {}° of a training frame",
+        100.0 * bl.share_near,
+        lieposenet::baseline::NEAR_M,
+        lieposenet::baseline::NEAR_DEG
+    );
+    println!(
+        "constant mean-pose predictor (mean training pose for every test frame): \
+         test median {:.3} m  {:.2}°",
+        bl.median_t_m, bl.median_r_deg
+    );
     if t.epoch == 0 && t.progress.is_none() {
         let (mt, mr, _) = t.evaluate()?;
         println!("epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°");
     }
+    let started = std::time::Instant::now();
     t.run(!a.quiet, |m| {
         println!(
-            "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°",
-            m.epoch, m.train_loss, m.train_img_per_s, m.epoch_seconds, m.median_t_m, m.median_r_deg
+            "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°{}",
+            m.epoch,
+            m.train_loss,
+            m.train_img_per_s,
+            m.epoch_seconds,
+            m.median_t_m,
+            m.median_r_deg,
+            bl.flag(m.median_t_m, m.median_r_deg)
         );
     })?;
+    if let Some(m) = t.history.last() {
+        println!(
+            "final: test median {:.3} m  {:.2}°  vs constant predictor {:.3} m  {:.2}° \
+             ({:.0} % and {:.0} % of it), {:.0} s training{}",
+            m.median_t_m,
+            m.median_r_deg,
+            bl.median_t_m,
+            bl.median_r_deg,
+            100.0 * m.median_t_m / bl.median_t_m,
+            100.0 * m.median_r_deg / bl.median_r_deg,
+            started.elapsed().as_secs_f64(),
+            bl.flag(m.median_t_m, m.median_r_deg)
+        );
+    }
     println!("metrics and checkpoint in {}", t.cfg.out.display());
     Ok(())
 }
@@ -288,14 +378,27 @@ fn main() {
                 test_sequences: a.test_seqs,
                 frames_per_sequence: a.frames,
                 seed: a.seed,
+                path: if a.scan {
+                    data::synth::PathKind::Scan
+                } else {
+                    data::synth::PathKind::Wander
+                },
                 ..SynthConfig::default()
             };
             data::render_scene(&a.out, &cfg)
-                .map(|s| println!("{s:?}"))
+                .map(|s| println!("{}: {s}", a.out.display()))
                 .map_err(anyhow::Error::from)
         }
-        Some(Cmd::Report(a)) => lieposenet::report::report(&a.runs, &a.out, a.bar_epoch)
-            .map(|files| files.iter().for_each(|f| println!("wrote {}", f.display()))),
+        Some(Cmd::Report(a)) => {
+            lieposenet::report::report(&a.runs, &a.out, a.bar_epoch).and_then(|files| {
+                files.iter().for_each(|f| println!("wrote {}", f.display()));
+                let groups = lieposenet::seeds::load_groups(&a.runs)?;
+                print!("\n{}", lieposenet::seeds::per_epoch_tables(&groups));
+                Ok(())
+            })
+        }
+        Some(Cmd::Export(a)) => lieposenet::eval::export(&a.run, &a.out)
+            .map(|n| println!("wrote {} ({n} tensors, torchvision names)", a.out.display())),
         Some(Cmd::Bench(a)) => lieposenet::bench::run(&a),
     };
     if let Err(e) = r {
