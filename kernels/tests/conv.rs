@@ -362,3 +362,29 @@ fn wrong_buffer_length_panics() {
     let mut y = vec![0.0; 8];
     lieposenet_kernels::conv2d_forward(&g, &[0.0; 9], &[0.0; 9], &mut y);
 }
+
+/// Forward and backward-weight sum every output element over K in one fixed order, whatever
+/// the blocking: every tuning gives the default tuning's bits. (Backward-data's col2im order
+/// follows the column chunks, so it is only bit-stable per tuning, as tested above.)
+#[test]
+fn forward_and_weight_bits_independent_of_tuning() {
+    for g in [
+        geom(3, 4, (11, 13), 5, (3, 3), (1, 1), (1, 1)),
+        geom(2, 3, (23, 17), 9, (7, 7), (2, 2), (3, 3)),
+        geom(5, 6, (2, 3), 17, (3, 3), (1, 1), (1, 1)),
+    ] {
+        let d = data(&g, 5);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let run = |t: &Tuning| {
+            let mut y = vec![0.0; g.y_len()];
+            let mut dw = vec![0.0; g.w_len()];
+            conv2d_forward_tuned(&g, t, &d.x, &d.w, &mut y);
+            conv2d_backward_weight_tuned(&g, t, &d.x, &d.dy, &mut dw);
+            (bits(&y), bits(&dw))
+        };
+        let want = run(&Tuning::default());
+        for t in tunings() {
+            assert!(run(&t) == want, "{g:?} {t:?}");
+        }
+    }
+}
