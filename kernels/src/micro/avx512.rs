@@ -1,7 +1,9 @@
 //! AVX-512F microkernel: `MR` rows of A broadcast against `NV` 16-float vectors of B, so a
 //! tile keeps `MR * NV` accumulators in zmm registers (of 32). 8×48 was the fastest shape
-//! measured on an Ice Lake Xeon (see `kernels/benches/gemm.rs`), and 8 divides every ResNet
-//! channel count, the M dimension of the convolution GEMMs.
+//! measured on an Ice Lake Xeon (one thread, panels in cache, kc 96–192): ≈ 187–190 GFLOP/s,
+//! against 14×32 ≈ 168–176, 12×32 ≈ 167–171, 6×64 ≈ 180–186 (falling to ≈ 127 at kc 192),
+//! 8×32 ≈ 145–152; and 8 divides every ResNet channel count, the M of the conv GEMMs. Its
+//! `kc × 48` B micro-panel must stay in L1, hence `Micro::kc` = 192.
 
 use super::{Isa, Micro};
 use core::arch::x86_64::*;
