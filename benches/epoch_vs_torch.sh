@@ -2,15 +2,15 @@
 # One real training epoch, lieposenet beside PyTorch (DataLoader, same threads), on a
 # 7-Scenes-sized synthetic scene rendered once into runs/synth-epoch (640×480 frames).
 #   bash benches/epoch_vs_torch.sh [FRAMES_PER_SEQUENCE BATCH THREADS MAX_STEPS]
-#   (default 1334 16 2 all: 3 training sequences, about 4000 training frames as in 7-Scenes)
+#   (default 2000 16 2 all: 2 training sequences, 4000 training frames as in 7-Scenes)
 # MAX_STEPS times only the first steps of the epoch and extrapolates (says so in the JSON).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-FRAMES=${1:-1334}; B=${2:-16}; T=${3:-2}; MAX=${4:-}
+FRAMES=${1:-2000}; B=${2:-16}; T=${3:-2}; MAX=${4:-}
 PY=$(bash benches/torch_venv.sh)
 cargo build --release -q
 DIR=runs/synth-epoch-$FRAMES
-[ -f "$DIR/done" ] || { ./target/release/lieposenet synth --out "$DIR" --width 640 --height 480 --frames "$FRAMES" && touch "$DIR/done"; }
+[ -f "$DIR/done" ] || { ./target/release/lieposenet synth --out "$DIR" --width 640 --height 480 --train-seqs 2 --test-seqs 1 --frames "$FRAMES" && touch "$DIR/done"; }
 lscpu | sed -n 's/^Model name: *//p'
 EXTRA=(); [ -n "$MAX" ] && EXTRA=(--max-steps "$MAX")
 o=$(./target/release/lieposenet bench --epoch --data "$DIR" --batch "$B" --threads "$T" "${EXTRA[@]}")
