@@ -319,3 +319,18 @@ proptest! {
         }
     }
 }
+
+/// The cached `U` / `dU` buffer holds stale values from a larger earlier layer: a small layer
+/// after a large one must still be exact to tolerance (and never read past its own data).
+#[test]
+fn small_layer_after_large_layer() {
+    let micro = Micro::active();
+    let big = geom(1, 96, (6, 7), 80, (1, 1));
+    let small = geom(2, 5, (5, 6), 3, (1, 1));
+    for t in [Tile::F4, Tile::F2] {
+        check(micro, &big, t, 1);
+        check(micro, &small, t, 2);
+        check(micro, &big, t, 3);
+        check(micro, &small, t, 4);
+    }
+}

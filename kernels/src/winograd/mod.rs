@@ -35,6 +35,7 @@ mod transform;
 use crate::micro::{Isa, Micro};
 use crate::Conv2dGeom;
 use rayon::prelude::*;
+use std::sync::Mutex;
 use transform::{Kind, AMAX, F2, F4, LANES, V, Z};
 
 /// Output tile size of the Winograd algorithm.
@@ -211,6 +212,28 @@ impl SendPtr {
     }
 }
 
+/// The one cached large buffer (`U` or `dU`): the page faults of a fresh 17–38 MB allocation
+/// per call measured as a large share of the weight transform. Holds at most one layer's
+/// buffer (the largest seen); a call that finds it taken (concurrent convolutions) allocates.
+static SCRATCH: Mutex<Vec<f32>> = Mutex::new(Vec::new());
+
+/// A buffer of at least `n` floats, contents unspecified (stale or zero).
+fn take_scratch(n: usize) -> Vec<f32> {
+    let mut v = std::mem::take(&mut *SCRATCH.lock().unwrap_or_else(|e| e.into_inner()));
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+    v
+}
+
+/// Returns a buffer to the cache, keeping the larger of it and what the cache holds.
+fn give_scratch(v: Vec<f32>) {
+    let mut g = SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
+    if v.len() > g.len() {
+        *g = v;
+    }
+}
+
 /// The output tiling of one convolution (forward geometry).
 #[derive(Clone, Copy, Debug)]
 struct Tiles {
@@ -377,9 +400,12 @@ macro_rules! isa_dispatch {
 fn transform_weights<K: Kind>(micro: &Micro, c_out: usize, c_in: usize, wt: &Weights) -> Vec<f32> {
     let (mr, t) = (micro.mr, K::A * K::A);
     let panel = t * c_in * mr;
-    let mut u = vec![0.0f32; c_out.div_ceil(mr) * panel];
+    // Padding rows (past c_out) may hold stale values from an earlier call: they only reach
+    // GEMM output rows that the output transform never reads.
+    let mut u = take_scratch(c_out.div_ceil(mr) * panel);
     let isa = micro.isa;
-    u.par_chunks_mut(panel)
+    u[..c_out.div_ceil(mr) * panel]
+        .par_chunks_mut(panel)
         .enumerate()
         .for_each(|(p, up)| weight_panel::<K>(isa, wt, p, mr, c_out, c_in, up));
     u
@@ -468,6 +494,7 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
     let tl = Tiles::new(g, K::M);
     let u = transform_weights::<K>(micro, c_out, c_in, wt);
     if tl.count == 0 {
+        give_scratch(u);
         return;
     }
     let plan = FwdPlan::new(micro, t, tl.count, c_in, c_out);
@@ -516,6 +543,7 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
             output_block::<K>(isa, &tl, c_out, co0, co1, t0, nt, nbr, np * mr, c, yp);
         },
     );
+    give_scratch(u);
 }
 
 isa_dispatch!(input_block => input_block_body(
@@ -684,7 +712,9 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
     let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(64, 1024);
     let isa = micro.isa;
 
-    let mut du = vec![0.0f32; t * co_r * ci_r];
+    // Chunk 0 overwrites dU (accumulate = false); padding rows and columns (stale from an
+    // earlier call) are never read by the final transform.
+    let mut du = take_scratch(t * co_r * ci_r);
     let mut vp = vec![0.0f32; t * ci_r * kt.min(tl.count)];
     let mut mp = vec![0.0f32; t * co_r * kt.min(tl.count)];
     for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
@@ -698,7 +728,8 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
                     bw_tile::<K>(isa, &tl, c_in, c_out, x, dy, t0, j, k, mr, nr, vpp, mpp);
                 }
             });
-        du.par_chunks_mut(co_r * ci_r)
+        du[..t * co_r * ci_r]
+            .par_chunks_mut(co_r * ci_r)
             .enumerate()
             .for_each(|(xi, d)| {
                 for ip in 0..co_pan {
@@ -722,10 +753,11 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
             });
     }
 
-    let du = &du;
+    let dur = &du;
     dw.par_chunks_mut(c_in * 9)
         .enumerate()
-        .for_each(|(co, row)| bw_weights_row::<K>(isa, du, co, co_r, ci_r, c_in, row));
+        .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
+    give_scratch(du);
 }
 
 isa_dispatch!(bw_weights_row => bw_weights_row_body(

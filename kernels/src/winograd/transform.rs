@@ -6,9 +6,10 @@
 //! small-integer set for α = 6 (every entry of Bᵀ and Aᵀ is an integer of magnitude ≤ 8, so the
 //! data transforms are exact-ish integer combinations and only G carries fractions).
 //!
-//! The data transforms work on [`V`], a vector of [`LANES`] independent problems (tiles or
-//! channels), written as plain per-lane loops that the compiler turns into SIMD; the weight
-//! transforms run once per kernel in f64 (their cost is negligible next to the GEMMs).
+//! All transforms work on [`V`], a vector of [`LANES`] independent problems (tiles, channels
+//! or kernels), passed by value so that LLVM keeps them in vector registers; the 2-D transforms
+//! apply a 1-D one along rows, then along columns. Everything is f32 without FMA contraction,
+//! so every instruction set gives the same bits.
 
 /// Lanes processed at once by the data transforms.
 pub(crate) const LANES: usize = 8;
