@@ -26,6 +26,9 @@ fn fill(len: usize, seed: u32) -> Vec<f32> {
         .collect()
 }
 
+/// Channels, height, width of one 3×3/1 layer's input.
+type Layer = (usize, usize, usize);
+
 fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
     std::env::var(name)
         .ok()
@@ -59,7 +62,7 @@ fn main() {
     let reps: usize = env("BENCH_REPS", 7);
     let threads: String = env("BENCH_THREADS", "1,2".to_string());
     let input: String = env("BENCH_INPUT", "both".to_string());
-    let mut planes: Vec<(&str, [(usize, usize, usize); 4])> = Vec::new();
+    let mut planes: Vec<(&str, [Layer; 4])> = Vec::new();
     if input == "both" || input == "128x171" {
         planes.push((
             "128x171",

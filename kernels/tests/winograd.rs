@@ -334,3 +334,50 @@ fn small_layer_after_large_layer() {
         check(micro, &small, t, 4);
     }
 }
+
+/// `choose`: Winograd for every ResNet34 3×3/1 layer at batch 32 (both bench inputs), direct
+/// for layer 4 at batch 1 (the weight transform outweighs the convolution), and `None` for
+/// geometries Winograd does not handle.
+#[test]
+fn choose_follows_the_cost_model() {
+    use lieposenet_kernels::winograd::{choose, Pass};
+    let passes = [Pass::Forward, Pass::BackwardData, Pass::BackwardWeight];
+    for (c, h, w) in [
+        (64, 32, 43),
+        (128, 16, 22),
+        (256, 8, 11),
+        (512, 4, 6),
+        (64, 16, 22),
+        (128, 8, 11),
+        (256, 4, 6),
+        (512, 2, 3),
+    ] {
+        let g = geom(32, c, (h, w), c, (1, 1));
+        for p in passes {
+            let t = choose(&g, p);
+            println!("{c}ch {h}x{w} batch 32 {p:?}: {t:?}");
+            assert!(t.is_some(), "{g:?} {p:?}");
+        }
+    }
+    for (h, w) in [(2, 3), (4, 6)] {
+        let g = geom(1, 512, (h, w), 512, (1, 1));
+        for p in passes {
+            assert_eq!(choose(&g, p), None, "{g:?} {p:?}");
+        }
+    }
+    let g = geom(32, 64, (32, 43), 64, (1, 1));
+    assert_eq!(choose(&Conv2dGeom { sh: 2, ..g }, Pass::Forward), None);
+    assert_eq!(
+        choose(
+            &Conv2dGeom {
+                kh: 1,
+                kw: 1,
+                ph: 0,
+                pw: 0,
+                ..g
+            },
+            Pass::Forward
+        ),
+        None
+    );
+}

@@ -76,7 +76,8 @@ pub const BLOCK_BUDGET: usize = 1 << 18;
 /// Float budget of backward-weight's per-chunk `V` and `dM` panels (8 MiB).
 pub const BW_CHUNK_BUDGET: usize = 1 << 21;
 /// Forward / backward-data aim for at least this many tasks (fixed, not the thread count).
-const TARGET_TASKS: usize = 8;
+/// Splitting c_out repeats the input transform per c_out block, so this stays small.
+const TARGET_TASKS: usize = 4;
 /// Backward-weight transform tasks cover this many tiles each.
 const BW_TILES_PER_TASK: usize = 4;
 
@@ -467,7 +468,10 @@ struct FwdPlan {
 
 impl FwdPlan {
     fn new(micro: &Micro, t: usize, count: usize, c_in: usize, c_out: usize) -> FwdPlan {
-        let (mr, nr) = (micro.mr, micro.nr);
+        FwdPlan::new_mn(micro.mr, micro.nr, t, count, c_in, c_out)
+    }
+
+    fn new_mn(mr: usize, nr: usize, t: usize, count: usize, c_in: usize, c_out: usize) -> FwdPlan {
         let co_panels = c_out.div_ceil(mr);
         // Tiles whose transformed input and GEMM output fit the budget (whole c_out) ...
         let fit = BLOCK_BUDGET / (t * (c_in + co_panels * mr));
@@ -622,11 +626,10 @@ fn input_block_body<K: Kind>(
                     }
                 }
             } else {
-                for l in 0..lanes {
-                    let jt = j0 + l;
+                for jt in j0..j0 + lanes {
                     let off = (jt / nr * c_in + ci) * nr + jt % nr;
                     for xi in 0..t {
-                        v[xi * xi_stride + off] = d[xi / a][xi % a][l];
+                        v[xi * xi_stride + off] = d[xi / a][xi % a][jt - j0];
                     }
                 }
             }
@@ -912,20 +915,28 @@ fn bw_tile_body<K: Kind>(
     }
 }
 
-/// Cost-model constants, in nanoseconds per unit of work on one core, calibrated with
-/// `benches/winograd.rs` (see [`choose`]).
+/// Cost-model constants in nanoseconds, least-squares fits (relative error weighting) to the
+/// medians of `benches/winograd.rs` at 1 thread, batch 32, both inputs (48 Winograd and 24
+/// direct timings) on the project's 2-core Ice Lake Xeon with AVX-512 microkernels, measured
+/// while the machine was shared (load average ≈ 20), so the absolute values run several times
+/// slow; [`choose`] only compares them with each other.
 mod model {
-    /// Direct convolution (im2col + GEMM), per direct FLOP.
-    pub const DIRECT_NS_PER_FLOP: f64 = 1.0 / 120.0;
-    /// Winograd's ξ-wise GEMMs, per FLOP actually issued (padded to the tile shape).
-    pub const WINO_NS_PER_FLOP: f64 = 1.0 / 120.0;
-    /// Data transforms (input, output or their adjoints), per transformed value written.
-    pub const NS_PER_TRANSFORMED: f64 = 0.3;
+    /// Winograd's ξ-wise GEMMs, per FLOP issued (tiles and channels padded to the tile shape).
+    pub const WINO_NS_PER_FLOP: f64 = 0.0450;
+    /// Data transforms (input, output or their adjoints), per transformed value.
+    pub const NS_PER_TRANSFORMED: f64 = 3.84;
     /// Weight transform (or its adjoint), per transformed value.
-    pub const NS_PER_WEIGHT_VALUE: f64 = 1.0;
+    pub const NS_PER_WEIGHT_VALUE: f64 = 7.36;
+    /// Direct forward / backward-data (im2col + GEMM): per FLOP, and per image × weight (the
+    /// weight matrix is re-read per image, which dominates on small planes).
+    pub const DIRECT_NS_PER_FLOP: f64 = 0.0330;
+    pub const DIRECT_NS_PER_IMAGE_WEIGHT: f64 = 4.18;
+    /// Direct backward-weight, likewise.
+    pub const DIRECT_BW_NS_PER_FLOP: f64 = 0.0524;
+    pub const DIRECT_BW_NS_PER_IMAGE_WEIGHT: f64 = 0.252;
 }
 
-/// Modelled time (ns, one core) of one pass by Winograd with `tile`.
+/// Modelled time (ns) of one pass by Winograd with `tile`.
 fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
     let (m, t) = (tile.m(), (tile.alpha() * tile.alpha()) as f64);
     // Backward-data is the forward conv from c_out to c_in producing the h × w plane.
@@ -933,33 +944,58 @@ fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
         Pass::BackwardData => (g.c_out, g.c_in, g.h, g.w),
         _ => (g.c_in, g.c_out, g.out_h(), g.out_w()),
     };
-    let tiles = (g.n * oh.div_ceil(m) * ow.div_ceil(m)) as f64;
+    let tiles = g.n * oh.div_ceil(m) * ow.div_ceil(m);
     let up = |v: usize, q: usize| v.div_ceil(q) as f64 * q as f64;
     let gemm = match pass {
-        // M = c_out (padded to mr), N = tiles (padded to nr per block), K = c_in.
-        Pass::Forward | Pass::BackwardData => {
-            2.0 * t * up(co, mr) * ci as f64 * up(tiles as usize, nr)
-        }
-        // M = c_out, N = c_in, K = tiles.
-        Pass::BackwardWeight => 2.0 * t * up(co, mr) * up(ci, nr) * tiles,
+        // M = c_out (padded to mr), N = tiles (padded to nr), K = c_in.
+        Pass::Forward | Pass::BackwardData => 2.0 * t * up(co, mr) * ci as f64 * up(tiles, nr),
+        // M = c_out, N = c_in (padded to nr), K = tiles.
+        Pass::BackwardWeight => 2.0 * t * up(co, mr) * up(ci, nr) * tiles as f64,
     };
-    let data = t * tiles * (ci + co) as f64;
+    // The forward's input transform runs once per c_out block.
+    let ncob = match pass {
+        Pass::Forward | Pass::BackwardData => {
+            FwdPlan::new_mn(mr, nr, t as usize, tiles.max(1), ci, co).ncob
+        }
+        Pass::BackwardWeight => 1,
+    };
+    let data = t * tiles as f64 * (ci * ncob + co) as f64;
     let weights = t * (ci * co) as f64;
     gemm * model::WINO_NS_PER_FLOP
         + data * model::NS_PER_TRANSFORMED
         + weights * model::NS_PER_WEIGHT_VALUE
 }
 
+/// Modelled time (ns) of the direct kernel.
+fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
+    let image_weights = (g.n * g.w_len()) as f64;
+    match pass {
+        Pass::Forward | Pass::BackwardData => {
+            g.flops() * model::DIRECT_NS_PER_FLOP
+                + image_weights * model::DIRECT_NS_PER_IMAGE_WEIGHT
+        }
+        Pass::BackwardWeight => {
+            g.flops() * model::DIRECT_BW_NS_PER_FLOP
+                + image_weights * model::DIRECT_BW_NS_PER_IMAGE_WEIGHT
+        }
+    }
+}
+
 /// The tile for one pass of `g`, or `None` where the direct kernel is modelled cheaper (or
-/// Winograd does not apply). The model counts the ξ-wise GEMM FLOPs with the padding of tiles
-/// past the plane's edges and of channels to the microkernel's tile shape, the data and
-/// weight transforms, and compares with the direct kernel's FLOPs at its measured rate.
+/// Winograd does not apply). The model ([`model`]) counts the ξ-wise GEMM FLOPs including the
+/// padding of edge tiles past the plane and of channels and tiles to the microkernel's tile
+/// shape, the data transforms (per value) and the weight transform (per value), against the
+/// direct kernel's FLOPs and its per-image weight traffic. On ResNet34 at batch 32 it picks F4
+/// for layers 1–3 at 128×171 (F2 for layer 4, whose 4×6 plane wastes a third of an F4 tile)
+/// and F2 for layers 3–4 at 64×85, and picks direct for deep layers at batch 1, where the
+/// weight transform costs more than the convolution; on the bench's 48 timings its choice was
+/// the fastest measured in 41 and within 1.1× in all but one (1.44×, a noisy 2-thread entry).
 pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
     if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
         return None;
     }
     let micro = Micro::active();
-    let direct = g.flops() * model::DIRECT_NS_PER_FLOP;
+    let direct = direct_cost(g, pass);
     [Tile::F2, Tile::F4]
         .into_iter()
         .map(|t| (t, cost(g, pass, t, micro.mr, micro.nr)))
