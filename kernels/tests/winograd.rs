@@ -335,9 +335,9 @@ fn small_layer_after_large_layer() {
     }
 }
 
-/// `choose`: Winograd for every ResNet34 3×3/1 layer at batch 32 (both bench inputs), direct
-/// for layer 4 at batch 1 (the weight transform outweighs the convolution), and `None` for
-/// geometries Winograd does not handle.
+/// `choose`: Winograd for the ResNet34 3×3/1 layers at batch 32 (both bench inputs) except
+/// layer 4's 2×3 plane, direct for layer 4 at batch 1 (the weight transform outweighs the
+/// convolution) and at 2×3, and `None` for geometries Winograd does not handle.
 #[test]
 fn choose_follows_the_cost_model() {
     use lieposenet_kernels::winograd::{choose, Pass};
@@ -350,7 +350,6 @@ fn choose_follows_the_cost_model() {
         (64, 16, 22),
         (128, 8, 11),
         (256, 4, 6),
-        (512, 2, 3),
     ] {
         let g = geom(32, c, (h, w), c, (1, 1));
         for p in passes {
@@ -359,8 +358,8 @@ fn choose_follows_the_cost_model() {
             assert!(t.is_some(), "{g:?} {p:?}");
         }
     }
-    for (h, w) in [(2, 3), (4, 6)] {
-        let g = geom(1, 512, (h, w), 512, (1, 1));
+    for (n, h, w) in [(1, 2, 3), (1, 4, 6), (32, 2, 3)] {
+        let g = geom(n, 512, (h, w), 512, (1, 1));
         for p in passes {
             assert_eq!(choose(&g, p), None, "{g:?} {p:?}");
         }

@@ -922,18 +922,18 @@ fn bw_tile_body<K: Kind>(
 /// slow; [`choose`] only compares them with each other.
 mod model {
     /// Winograd's ξ-wise GEMMs, per FLOP issued (tiles and channels padded to the tile shape).
-    pub const WINO_NS_PER_FLOP: f64 = 0.0450;
+    pub const WINO_NS_PER_FLOP: f64 = 0.0445;
     /// Data transforms (input, output or their adjoints), per transformed value.
-    pub const NS_PER_TRANSFORMED: f64 = 3.84;
+    pub const NS_PER_TRANSFORMED: f64 = 3.61;
     /// Weight transform (or its adjoint), per transformed value.
-    pub const NS_PER_WEIGHT_VALUE: f64 = 7.36;
-    /// Direct forward / backward-data (im2col + GEMM): per FLOP, and per image × weight (the
-    /// weight matrix is re-read per image, which dominates on small planes).
-    pub const DIRECT_NS_PER_FLOP: f64 = 0.0330;
-    pub const DIRECT_NS_PER_IMAGE_WEIGHT: f64 = 4.18;
-    /// Direct backward-weight, likewise.
-    pub const DIRECT_BW_NS_PER_FLOP: f64 = 0.0524;
-    pub const DIRECT_BW_NS_PER_IMAGE_WEIGHT: f64 = 0.252;
+    pub const NS_PER_WEIGHT_VALUE: f64 = 5.75;
+    /// Direct forward / backward-data (implicit-im2col GEMM): per FLOP, and per image × weight
+    /// (the weights are streamed once per pixel block, which shows on small planes).
+    pub const DIRECT_NS_PER_FLOP: f64 = 0.0370;
+    pub const DIRECT_NS_PER_IMAGE_WEIGHT: f64 = 0.236;
+    /// Direct backward-weight, likewise (the fit found no per-image term).
+    pub const DIRECT_BW_NS_PER_FLOP: f64 = 0.0451;
+    pub const DIRECT_BW_NS_PER_IMAGE_WEIGHT: f64 = 0.0;
 }
 
 /// Modelled time (ns) of one pass by Winograd with `tile`.
@@ -984,12 +984,13 @@ fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
 /// The tile for one pass of `g`, or `None` where the direct kernel is modelled cheaper (or
 /// Winograd does not apply). The model ([`model`]) counts the ξ-wise GEMM FLOPs including the
 /// padding of edge tiles past the plane and of channels and tiles to the microkernel's tile
-/// shape, the data transforms (per value) and the weight transform (per value), against the
-/// direct kernel's FLOPs and its per-image weight traffic. On ResNet34 at batch 32 it picks F4
-/// for layers 1–3 at 128×171 (F2 for layer 4, whose 4×6 plane wastes a third of an F4 tile)
-/// and F2 for layers 3–4 at 64×85, and picks direct for deep layers at batch 1, where the
-/// weight transform costs more than the convolution; on the bench's 48 timings its choice was
-/// the fastest measured in 41 and within 1.1× in all but one (1.44×, a noisy 2-thread entry).
+/// shape, the data transforms per value (the forward's input transform once per c_out block)
+/// and the weight transform per value, against the direct kernel's FLOPs and its per-image
+/// weight traffic. On ResNet34 at batch 32 it picks F4 for layers 1–3 at 128×171 and layers
+/// 1–2 at 64×85, F2 for 4×6 planes (where an F4 tile wastes a third), and direct for the 2×3
+/// plane of layer 4 at 64×85 and for layer 4 at batch 1 (the weight transform costs more than
+/// the convolution). On the bench's 48 timings (1 and 2 threads) its choice among direct, F2
+/// and F4 was the fastest measured in 45 and within 1.11× of it in the other 3.
 pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
     if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
         return None;
