@@ -25,10 +25,13 @@
 //!
 //! Scratch memory (f32 words; `T` = 16 or 36, `r(c)` = c rounded up to the tile shape):
 //! forward / backward-data hold `U` (`T · r(c_out) · c_in`) plus, per worker thread, one block
-//! buffer pair bounded by [`BLOCK_BUDGET`] (at least one panel of `nr` tiles);
+//! pair (`V` and the GEMM output) of at most max([`BLOCK_BUDGET`], `T · (c_in + r(c_out)) · nr`);
 //! backward-weight holds `dU` (`T · r(c_out) · r(c_in)`) plus the chunk panels
-//! (`T · (r(c_in) + r(c_out)) · kt` with `kt` from [`BW_CHUNK_BUDGET`]). The largest ResNet34 case,
-//! 512 channels with F4, is 37.7 MB for `U` or `dU`.
+//! (`T · (r(c_in) + r(c_out)) · kt`, about [`BW_CHUNK_BUDGET`]). One `U`/`dU` buffer (the
+//! largest so far) is cached between calls. With the 8×48 AVX-512 kernel and `choose`'s tiles
+//! on ResNet34: `U` is 0.6 / 2.4 / 9.4 / 16.8 MB for layers 1–4 (F4, F4, F4, F2; F4 on 512
+//! channels would need 37.7 MB), block pairs at most 3.5 MB per thread, and backward-weight
+//! peaks at 25.7 MB (layer 4: 17.3 MB `dU` + 8.4 MB chunk).
 
 mod transform;
 
