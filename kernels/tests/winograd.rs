@@ -319,3 +319,64 @@ proptest! {
         }
     }
 }
+
+/// The cached `U` / `dU` buffer holds stale values from a larger earlier layer: a small layer
+/// after a large one must still be exact to tolerance (and never read past its own data).
+#[test]
+fn small_layer_after_large_layer() {
+    let micro = Micro::active();
+    let big = geom(1, 96, (6, 7), 80, (1, 1));
+    let small = geom(2, 5, (5, 6), 3, (1, 1));
+    for t in [Tile::F4, Tile::F2] {
+        check(micro, &big, t, 1);
+        check(micro, &small, t, 2);
+        check(micro, &big, t, 3);
+        check(micro, &small, t, 4);
+    }
+}
+
+/// `choose`: Winograd for the ResNet34 3×3/1 layers at batch 32 (both bench inputs) except
+/// layer 4's 2×3 plane, direct for layer 4 at batch 1 (the weight transform outweighs the
+/// convolution) and at 2×3, and `None` for geometries Winograd does not handle.
+#[test]
+fn choose_follows_the_cost_model() {
+    use lieposenet_kernels::winograd::{choose, Pass};
+    let passes = [Pass::Forward, Pass::BackwardData, Pass::BackwardWeight];
+    for (c, h, w) in [
+        (64, 32, 43),
+        (128, 16, 22),
+        (256, 8, 11),
+        (512, 4, 6),
+        (64, 16, 22),
+        (128, 8, 11),
+        (256, 4, 6),
+    ] {
+        let g = geom(32, c, (h, w), c, (1, 1));
+        for p in passes {
+            let t = choose(&g, p);
+            println!("{c}ch {h}x{w} batch 32 {p:?}: {t:?}");
+            assert!(t.is_some(), "{g:?} {p:?}");
+        }
+    }
+    for (n, h, w) in [(1, 2, 3), (1, 4, 6), (32, 2, 3)] {
+        let g = geom(n, 512, (h, w), 512, (1, 1));
+        for p in passes {
+            assert_eq!(choose(&g, p), None, "{g:?} {p:?}");
+        }
+    }
+    let g = geom(32, 64, (32, 43), 64, (1, 1));
+    assert_eq!(choose(&Conv2dGeom { sh: 2, ..g }, Pass::Forward), None);
+    assert_eq!(
+        choose(
+            &Conv2dGeom {
+                kh: 1,
+                kw: 1,
+                ph: 0,
+                pw: 0,
+                ..g
+            },
+            Pass::Forward
+        ),
+        None
+    );
+}

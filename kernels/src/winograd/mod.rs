@@ -25,16 +25,20 @@
 //!
 //! Scratch memory (f32 words; `T` = 16 or 36, `r(c)` = c rounded up to the tile shape):
 //! forward / backward-data hold `U` (`T · r(c_out) · c_in`) plus, per worker thread, one block
-//! buffer pair bounded by [`BLOCK_BUDGET`] (at least one panel of `nr` tiles);
+//! pair (`V` and the GEMM output) of at most max([`BLOCK_BUDGET`], `T · (c_in + r(c_out)) · nr`);
 //! backward-weight holds `dU` (`T · r(c_out) · r(c_in)`) plus the chunk panels
-//! (`T · (r(c_in) + r(c_out)) · kt` with `kt` from [`BW_CHUNK_BUDGET`]). The largest ResNet34 case,
-//! 512 channels with F4, is 37.7 MB for `U` or `dU`.
+//! (`T · (r(c_in) + r(c_out)) · kt`, about [`BW_CHUNK_BUDGET`]). One `U`/`dU` buffer (the
+//! largest so far) is cached between calls. With the 8×48 AVX-512 kernel and `choose`'s tiles
+//! on ResNet34: `U` is 0.6 / 2.4 / 9.4 / 16.8 MB for layers 1–4 (F4, F4, F4, F2; F4 on 512
+//! channels would need 37.7 MB), block pairs at most 3.5 MB per thread, and backward-weight
+//! peaks at 25.7 MB (layer 4: 17.3 MB `dU` + 8.4 MB chunk).
 
 mod transform;
 
 use crate::micro::{Isa, Micro};
 use crate::Conv2dGeom;
 use rayon::prelude::*;
+use std::sync::Mutex;
 use transform::{Kind, AMAX, F2, F4, LANES, V, Z};
 
 /// Output tile size of the Winograd algorithm.
@@ -75,7 +79,8 @@ pub const BLOCK_BUDGET: usize = 1 << 18;
 /// Float budget of backward-weight's per-chunk `V` and `dM` panels (8 MiB).
 pub const BW_CHUNK_BUDGET: usize = 1 << 21;
 /// Forward / backward-data aim for at least this many tasks (fixed, not the thread count).
-const TARGET_TASKS: usize = 8;
+/// Splitting c_out repeats the input transform per c_out block, so this stays small.
+const TARGET_TASKS: usize = 4;
 /// Backward-weight transform tasks cover this many tiles each.
 const BW_TILES_PER_TASK: usize = 4;
 
@@ -208,6 +213,28 @@ impl SendPtr {
     // A method, so that closures capture the Sync wrapper rather than the raw field.
     fn get(self) -> *mut f32 {
         self.0
+    }
+}
+
+/// The one cached large buffer (`U` or `dU`): the page faults of a fresh 17–38 MB allocation
+/// per call measured as a large share of the weight transform. Holds at most one layer's
+/// buffer (the largest seen); a call that finds it taken (concurrent convolutions) allocates.
+static SCRATCH: Mutex<Vec<f32>> = Mutex::new(Vec::new());
+
+/// A buffer of at least `n` floats, contents unspecified (stale or zero).
+fn take_scratch(n: usize) -> Vec<f32> {
+    let mut v = std::mem::take(&mut *SCRATCH.lock().unwrap_or_else(|e| e.into_inner()));
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+    v
+}
+
+/// Returns a buffer to the cache, keeping the larger of it and what the cache holds.
+fn give_scratch(v: Vec<f32>) {
+    let mut g = SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
+    if v.len() > g.len() {
+        *g = v;
     }
 }
 
@@ -377,9 +404,12 @@ macro_rules! isa_dispatch {
 fn transform_weights<K: Kind>(micro: &Micro, c_out: usize, c_in: usize, wt: &Weights) -> Vec<f32> {
     let (mr, t) = (micro.mr, K::A * K::A);
     let panel = t * c_in * mr;
-    let mut u = vec![0.0f32; c_out.div_ceil(mr) * panel];
+    // Padding rows (past c_out) may hold stale values from an earlier call: they only reach
+    // GEMM output rows that the output transform never reads.
+    let mut u = take_scratch(c_out.div_ceil(mr) * panel);
     let isa = micro.isa;
-    u.par_chunks_mut(panel)
+    u[..c_out.div_ceil(mr) * panel]
+        .par_chunks_mut(panel)
         .enumerate()
         .for_each(|(p, up)| weight_panel::<K>(isa, wt, p, mr, c_out, c_in, up));
     u
@@ -441,7 +471,10 @@ struct FwdPlan {
 
 impl FwdPlan {
     fn new(micro: &Micro, t: usize, count: usize, c_in: usize, c_out: usize) -> FwdPlan {
-        let (mr, nr) = (micro.mr, micro.nr);
+        FwdPlan::new_mn(micro.mr, micro.nr, t, count, c_in, c_out)
+    }
+
+    fn new_mn(mr: usize, nr: usize, t: usize, count: usize, c_in: usize, c_out: usize) -> FwdPlan {
         let co_panels = c_out.div_ceil(mr);
         // Tiles whose transformed input and GEMM output fit the budget (whole c_out) ...
         let fit = BLOCK_BUDGET / (t * (c_in + co_panels * mr));
@@ -468,6 +501,7 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
     let tl = Tiles::new(g, K::M);
     let u = transform_weights::<K>(micro, c_out, c_in, wt);
     if tl.count == 0 {
+        give_scratch(u);
         return;
     }
     let plan = FwdPlan::new(micro, t, tl.count, c_in, c_out);
@@ -516,6 +550,7 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
             output_block::<K>(isa, &tl, c_out, co0, co1, t0, nt, nbr, np * mr, c, yp);
         },
     );
+    give_scratch(u);
 }
 
 isa_dispatch!(input_block => input_block_body(
@@ -594,11 +629,10 @@ fn input_block_body<K: Kind>(
                     }
                 }
             } else {
-                for l in 0..lanes {
-                    let jt = j0 + l;
+                for jt in j0..j0 + lanes {
                     let off = (jt / nr * c_in + ci) * nr + jt % nr;
                     for xi in 0..t {
-                        v[xi * xi_stride + off] = d[xi / a][xi % a][l];
+                        v[xi * xi_stride + off] = d[xi / a][xi % a][jt - j0];
                     }
                 }
             }
@@ -684,7 +718,9 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
     let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(64, 1024);
     let isa = micro.isa;
 
-    let mut du = vec![0.0f32; t * co_r * ci_r];
+    // Chunk 0 overwrites dU (accumulate = false); padding rows and columns (stale from an
+    // earlier call) are never read by the final transform.
+    let mut du = take_scratch(t * co_r * ci_r);
     let mut vp = vec![0.0f32; t * ci_r * kt.min(tl.count)];
     let mut mp = vec![0.0f32; t * co_r * kt.min(tl.count)];
     for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
@@ -698,7 +734,8 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
                     bw_tile::<K>(isa, &tl, c_in, c_out, x, dy, t0, j, k, mr, nr, vpp, mpp);
                 }
             });
-        du.par_chunks_mut(co_r * ci_r)
+        du[..t * co_r * ci_r]
+            .par_chunks_mut(co_r * ci_r)
             .enumerate()
             .for_each(|(xi, d)| {
                 for ip in 0..co_pan {
@@ -722,10 +759,11 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
             });
     }
 
-    let du = &du;
+    let dur = &du;
     dw.par_chunks_mut(c_in * 9)
         .enumerate()
-        .for_each(|(co, row)| bw_weights_row::<K>(isa, du, co, co_r, ci_r, c_in, row));
+        .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
+    give_scratch(du);
 }
 
 isa_dispatch!(bw_weights_row => bw_weights_row_body(
@@ -880,20 +918,28 @@ fn bw_tile_body<K: Kind>(
     }
 }
 
-/// Cost-model constants, in nanoseconds per unit of work on one core, calibrated with
-/// `benches/winograd.rs` (see [`choose`]).
+/// Cost-model constants in nanoseconds, least-squares fits (relative error weighting) to the
+/// medians of `benches/winograd.rs` at 1 thread, batch 32, both inputs (48 Winograd and 24
+/// direct timings) on the project's 2-core Ice Lake Xeon with AVX-512 microkernels, measured
+/// while the machine was shared (load average ≈ 20), so the absolute values run several times
+/// slow; [`choose`] only compares them with each other.
 mod model {
-    /// Direct convolution (im2col + GEMM), per direct FLOP.
-    pub const DIRECT_NS_PER_FLOP: f64 = 1.0 / 120.0;
-    /// Winograd's ξ-wise GEMMs, per FLOP actually issued (padded to the tile shape).
-    pub const WINO_NS_PER_FLOP: f64 = 1.0 / 120.0;
-    /// Data transforms (input, output or their adjoints), per transformed value written.
-    pub const NS_PER_TRANSFORMED: f64 = 0.3;
+    /// Winograd's ξ-wise GEMMs, per FLOP issued (tiles and channels padded to the tile shape).
+    pub const WINO_NS_PER_FLOP: f64 = 0.0445;
+    /// Data transforms (input, output or their adjoints), per transformed value.
+    pub const NS_PER_TRANSFORMED: f64 = 3.61;
     /// Weight transform (or its adjoint), per transformed value.
-    pub const NS_PER_WEIGHT_VALUE: f64 = 1.0;
+    pub const NS_PER_WEIGHT_VALUE: f64 = 5.75;
+    /// Direct forward / backward-data (implicit-im2col GEMM): per FLOP, and per image × weight
+    /// (the weights are streamed once per pixel block, which shows on small planes).
+    pub const DIRECT_NS_PER_FLOP: f64 = 0.0370;
+    pub const DIRECT_NS_PER_IMAGE_WEIGHT: f64 = 0.236;
+    /// Direct backward-weight, likewise (the fit found no per-image term).
+    pub const DIRECT_BW_NS_PER_FLOP: f64 = 0.0451;
+    pub const DIRECT_BW_NS_PER_IMAGE_WEIGHT: f64 = 0.0;
 }
 
-/// Modelled time (ns, one core) of one pass by Winograd with `tile`.
+/// Modelled time (ns) of one pass by Winograd with `tile`.
 fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
     let (m, t) = (tile.m(), (tile.alpha() * tile.alpha()) as f64);
     // Backward-data is the forward conv from c_out to c_in producing the h × w plane.
@@ -901,33 +947,59 @@ fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
         Pass::BackwardData => (g.c_out, g.c_in, g.h, g.w),
         _ => (g.c_in, g.c_out, g.out_h(), g.out_w()),
     };
-    let tiles = (g.n * oh.div_ceil(m) * ow.div_ceil(m)) as f64;
+    let tiles = g.n * oh.div_ceil(m) * ow.div_ceil(m);
     let up = |v: usize, q: usize| v.div_ceil(q) as f64 * q as f64;
     let gemm = match pass {
-        // M = c_out (padded to mr), N = tiles (padded to nr per block), K = c_in.
-        Pass::Forward | Pass::BackwardData => {
-            2.0 * t * up(co, mr) * ci as f64 * up(tiles as usize, nr)
-        }
-        // M = c_out, N = c_in, K = tiles.
-        Pass::BackwardWeight => 2.0 * t * up(co, mr) * up(ci, nr) * tiles,
+        // M = c_out (padded to mr), N = tiles (padded to nr), K = c_in.
+        Pass::Forward | Pass::BackwardData => 2.0 * t * up(co, mr) * ci as f64 * up(tiles, nr),
+        // M = c_out, N = c_in (padded to nr), K = tiles.
+        Pass::BackwardWeight => 2.0 * t * up(co, mr) * up(ci, nr) * tiles as f64,
     };
-    let data = t * tiles * (ci + co) as f64;
+    // The forward's input transform runs once per c_out block.
+    let ncob = match pass {
+        Pass::Forward | Pass::BackwardData => {
+            FwdPlan::new_mn(mr, nr, t as usize, tiles.max(1), ci, co).ncob
+        }
+        Pass::BackwardWeight => 1,
+    };
+    let data = t * tiles as f64 * (ci * ncob + co) as f64;
     let weights = t * (ci * co) as f64;
     gemm * model::WINO_NS_PER_FLOP
         + data * model::NS_PER_TRANSFORMED
         + weights * model::NS_PER_WEIGHT_VALUE
 }
 
+/// Modelled time (ns) of the direct kernel.
+fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
+    let image_weights = (g.n * g.w_len()) as f64;
+    match pass {
+        Pass::Forward | Pass::BackwardData => {
+            g.flops() * model::DIRECT_NS_PER_FLOP
+                + image_weights * model::DIRECT_NS_PER_IMAGE_WEIGHT
+        }
+        Pass::BackwardWeight => {
+            g.flops() * model::DIRECT_BW_NS_PER_FLOP
+                + image_weights * model::DIRECT_BW_NS_PER_IMAGE_WEIGHT
+        }
+    }
+}
+
 /// The tile for one pass of `g`, or `None` where the direct kernel is modelled cheaper (or
-/// Winograd does not apply). The model counts the ξ-wise GEMM FLOPs with the padding of tiles
-/// past the plane's edges and of channels to the microkernel's tile shape, the data and
-/// weight transforms, and compares with the direct kernel's FLOPs at its measured rate.
+/// Winograd does not apply). The model ([`model`]) counts the ξ-wise GEMM FLOPs including the
+/// padding of edge tiles past the plane and of channels and tiles to the microkernel's tile
+/// shape, the data transforms per value (the forward's input transform once per c_out block)
+/// and the weight transform per value, against the direct kernel's FLOPs and its per-image
+/// weight traffic. On ResNet34 at batch 32 it picks F4 for layers 1–3 at 128×171 and layers
+/// 1–2 at 64×85, F2 for 4×6 planes (where an F4 tile wastes a third), and direct for the 2×3
+/// plane of layer 4 at 64×85 and for layer 4 at batch 1 (the weight transform costs more than
+/// the convolution). On the bench's 48 timings (1 and 2 threads) its choice among direct, F2
+/// and F4 was the fastest measured in 45 and within 1.11× of it in the other 3.
 pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
     if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
         return None;
     }
     let micro = Micro::active();
-    let direct = g.flops() * model::DIRECT_NS_PER_FLOP;
+    let direct = direct_cost(g, pass);
     [Tile::F2, Tile::F4]
         .into_iter()
         .map(|t| (t, cost(g, pass, t, micro.mr, micro.nr)))
