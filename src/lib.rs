@@ -7,6 +7,7 @@
 pub mod autodiff;
 pub mod bench;
 pub mod data;
+pub mod dist;
 pub mod eval;
 pub mod io;
 pub mod lie;

@@ -96,6 +96,14 @@ struct TrainArgs {
     /// Hide the progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Under mpirun: batch-norm statistics over the whole global batch (every rank's shard),
+    /// so N ranks train as one process with the whole batch would.
+    #[arg(long)]
+    sync_bn: bool,
+    /// Under mpirun: seconds a collective may wait for the other ranks before every rank is
+    /// stopped with an error.
+    #[arg(long, default_value_t = 600.0)]
+    comm_timeout: f64,
 }
 
 #[derive(Args)]
@@ -182,12 +190,51 @@ fn builtin_scene() -> Result<PathBuf> {
     Ok(dir)
 }
 
+/// `train`, as one process or as one rank under mpirun; a rank that fails ends every rank.
 fn train(a: TrainArgs) -> Result<()> {
-    set_threads(a.threads)?;
+    let comm = lieposenet::dist::init(a.comm_timeout)?;
+    if comm.size() == 1 {
+        return train_on(a, comm);
+    }
+    let (rank, size) = (comm.rank(), comm.size());
+    match train_on(a, comm.clone()) {
+        Ok(()) => {
+            comm.close();
+            Ok(())
+        }
+        Err(e) => {
+            eprintln!("error: rank {rank} of {size}: {e:#}");
+            comm.abort(1)
+        }
+    }
+}
+
+fn train_on(a: TrainArgs, comm: std::sync::Arc<dyn lieposenet::dist::Comm>) -> Result<()> {
+    let root = comm.is_root();
+    // Ranks sharing a node share its cores unless told otherwise.
+    let local_ranks = std::env::var("OMPI_COMM_WORLD_LOCAL_SIZE")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .unwrap_or(1);
+    let threads = a.threads.or_else(|| {
+        (local_ranks > 1).then(|| {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            (cores / local_ranks).max(1)
+        })
+    });
+    set_threads(threads)?;
     let builtin = a.data.is_none();
     let data = match &a.data {
         Some(d) => d.clone(),
-        None => builtin_scene()?,
+        None if root => {
+            let d = builtin_scene()?;
+            comm.barrier();
+            d
+        }
+        None => {
+            comm.barrier();
+            builtin_scene()?
+        }
     };
     let cfg = TrainConfig {
         data,
@@ -211,14 +258,29 @@ fn train(a: TrainArgs) -> Result<()> {
         lr_step: a.lr_step,
         lr_gamma: a.lr_gamma,
         jitter: a.jitter,
+        sync_bn: a.sync_bn,
         out: a
             .out
             .clone()
             .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss))),
     };
-    let mut t = Trainer::new(cfg, a.resume)?;
-    eprintln!(
-        "{} + {} head, loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{}",
+    let mut t = Trainer::with_comm(cfg, a.resume, comm)?;
+    let ranks = if t.comm.size() > 1 {
+        format!(
+            " per rank × {} ranks{}",
+            t.comm.size(),
+            if t.cfg.sync_bn {
+                ", sync batch-norm"
+            } else {
+                ""
+            }
+        )
+    } else {
+        String::new()
+    };
+    if root {
+        eprintln!(
+        "{} + {} head, loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{ranks}{}",
         t.cfg.arch,
         t.cfg.hidden,
         t.cfg.loss,
@@ -234,17 +296,31 @@ fn train(a: TrainArgs) -> Result<()> {
             String::new()
         }
     );
+    }
     if t.epoch == 0 {
         let (mt, mr, _) = t.evaluate()?;
-        println!("epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°");
+        if root {
+            println!(
+                "epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°"
+            );
+        }
     }
     t.run(!a.quiet, |m| {
-        println!(
-            "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°",
-            m.epoch, m.train_loss, m.train_img_per_s, m.epoch_seconds, m.median_t_m, m.median_r_deg
-        );
+        if root {
+            println!(
+                "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°",
+                m.epoch,
+                m.train_loss,
+                m.train_img_per_s,
+                m.epoch_seconds,
+                m.median_t_m,
+                m.median_r_deg
+            );
+        }
     })?;
-    println!("metrics and checkpoint in {}", t.cfg.out.display());
+    if root {
+        println!("metrics and checkpoint in {}", t.cfg.out.display());
+    }
     Ok(())
 }
 

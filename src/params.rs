@@ -130,16 +130,76 @@ impl ParamStore {
     }
 }
 
+/// Called with a parameter's gradient once it is final (see [`Gradients::on_ready`]).
+pub type ReadyHook = Box<dyn FnMut(ParamId, &Tensor) + Send>;
+
 /// Gradients of the trainable parameters, indexed like the [`ParamStore`] they belong to.
-#[derive(Debug, Default)]
+#[derive(Default)]
 pub struct Gradients {
     grads: Vec<Option<Tensor>>,
+    /// Contributions accumulated so far, per parameter.
+    counts: Vec<u32>,
+    /// Contributions expected per parameter, and the hook run when the last one arrives.
+    ready: Option<(Vec<u32>, ReadyHook)>,
+}
+
+impl std::fmt::Debug for Gradients {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Gradients")
+            .field("grads", &self.grads)
+            .field("counts", &self.counts)
+            .field("ready_hook", &self.ready.is_some())
+            .finish()
+    }
 }
 
 impl Gradients {
     pub fn new(n: usize) -> Gradients {
         Gradients {
             grads: (0..n).map(|_| None).collect(),
+            counts: vec![0; n],
+            ready: None,
+        }
+    }
+
+    /// Runs `hook` on a parameter's gradient as soon as its last contribution has been
+    /// accumulated, `expected[id]` being how many it gets (a parameter used k times in the graph
+    /// gets k; [`Gradients::contributions`] after one backward gives the counts). Lets a caller
+    /// start work on finished gradients (e.g. reducing them across processes) while backward
+    /// goes on.
+    pub fn on_ready(mut self, expected: Vec<u32>, hook: ReadyHook) -> Gradients {
+        self.ready = Some((expected, hook));
+        self
+    }
+
+    /// How many contributions each parameter's gradient has received.
+    pub fn contributions(&self) -> &[u32] {
+        &self.counts
+    }
+
+    /// The gradient of `id`, writable (to replace it by a reduced one).
+    pub fn get_mut(&mut self, id: ParamId) -> Option<&mut Tensor> {
+        self.grads.get_mut(id.0).and_then(|g| g.as_mut())
+    }
+
+    fn grow(&mut self, id: ParamId) {
+        if self.grads.len() <= id.0 {
+            self.grads.resize_with(id.0 + 1, || None);
+        }
+        if self.counts.len() <= id.0 {
+            self.counts.resize(id.0 + 1, 0);
+        }
+    }
+
+    /// Counts a contribution to `id` and runs the ready hook if it was the last expected one.
+    fn contributed(&mut self, id: ParamId) {
+        self.counts[id.0] += 1;
+        if let Some((expected, hook)) = &mut self.ready {
+            if expected.get(id.0) == Some(&self.counts[id.0]) {
+                if let Some(g) = &self.grads[id.0] {
+                    hook(id, g);
+                }
+            }
         }
     }
     pub fn get(&self, id: ParamId) -> Option<&Tensor> {
@@ -155,24 +215,22 @@ impl Gradients {
 
     /// Adds `g` into the gradient of `id` in place (the first contribution is moved in).
     pub fn accumulate(&mut self, id: ParamId, g: Tensor) {
-        if self.grads.len() <= id.0 {
-            self.grads.resize_with(id.0 + 1, || None);
-        }
+        self.grow(id);
         match &mut self.grads[id.0] {
             Some(acc) => add_into(acc.data_mut(), g.data()),
             slot @ None => *slot = Some(g),
         }
+        self.contributed(id);
     }
 
     /// Adds a slice into the gradient of `id`, creating it with `shape` if absent.
     pub fn accumulate_slice(&mut self, id: ParamId, shape: &[usize], g: &[f32]) {
-        if self.grads.len() <= id.0 {
-            self.grads.resize_with(id.0 + 1, || None);
-        }
+        self.grow(id);
         match &mut self.grads[id.0] {
             Some(acc) => add_into(acc.data_mut(), g),
             slot @ None => *slot = Some(Tensor::from_vec(shape, g.to_vec())),
         }
+        self.contributed(id);
     }
 }
 

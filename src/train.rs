@@ -3,6 +3,7 @@
 
 use crate::autodiff::Tape;
 use crate::data::{self, Loader, LoaderConfig, Sample, Split};
+use crate::dist::{self, Comm, GradSync};
 use crate::io::Checkpoint;
 use crate::loss::{self, PoseLoss};
 use crate::metrics;
@@ -14,6 +15,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Everything a run depends on; stored in each checkpoint.
@@ -39,6 +41,10 @@ pub struct TrainConfig {
     pub lr_gamma: f64,
     pub jitter: bool,
     pub out: PathBuf,
+    /// Data-parallel runs: batch-norm statistics over the whole global batch (every rank's
+    /// shard) instead of each rank's own.
+    #[serde(default)]
+    pub sync_bn: bool,
 }
 
 impl Default for TrainConfig {
@@ -62,6 +68,7 @@ impl Default for TrainConfig {
             lr_gamma: 0.5,
             jitter: false,
             out: PathBuf::from("runs/run"),
+            sync_bn: false,
         }
     }
 }
@@ -126,6 +133,9 @@ pub struct Trainer {
     /// Epochs completed.
     pub epoch: usize,
     pub history: Vec<EpochMetrics>,
+    /// The ranks of a data-parallel run ([`dist::Local`] for one process).
+    pub comm: Arc<dyn Comm>,
+    grad_sync: GradSync,
 }
 
 fn loader(samples: Vec<Sample>, cfg: &TrainConfig, train: bool) -> Result<Loader> {
@@ -154,6 +164,12 @@ fn loader(samples: Vec<Sample>, cfg: &TrainConfig, train: bool) -> Result<Loader
 impl Trainer {
     /// A fresh run (or, with `resume`, the state of the checkpoint in `cfg.out`).
     pub fn new(cfg: TrainConfig, resume: bool) -> Result<Trainer> {
+        Trainer::with_comm(cfg, resume, Arc::new(dist::Local))
+    }
+
+    /// [`Trainer::new`] as one rank of a data-parallel run: this rank trains on its shard of
+    /// every global batch of `cfg.batch` samples (see [`dist`]).
+    pub fn with_comm(cfg: TrainConfig, resume: bool, comm: Arc<dyn Comm>) -> Result<Trainer> {
         let ckpt_path = cfg.out.join("checkpoint.safetensors");
         let mut cfg = cfg;
         let ckpt = if resume && ckpt_path.exists() {
@@ -194,8 +210,23 @@ impl Trainer {
         if train_s.is_empty() || test_s.is_empty() {
             bail!("{}: the train or test split is empty", cfg.data.display());
         }
+        if cfg.batch < comm.size() {
+            bail!(
+                "the global batch ({}) must be at least the number of ranks ({})",
+                cfg.batch,
+                comm.size()
+            );
+        }
+        let mut train = loader(train_s, &cfg, true)?;
+        train.shard(comm.rank(), comm.size());
+        if cfg.sync_bn && comm.size() > 1 {
+            let c = Arc::clone(&comm);
+            crate::ops::batch_norm::set_channel_reducer(Some(Arc::new(move |b| {
+                c.all_reduce_f64(b)
+            })));
+        }
         let mut t = Trainer {
-            train: loader(train_s, &cfg, true)?,
+            train,
             test: loader(test_s, &cfg, false)?,
             cfg,
             loss,
@@ -203,6 +234,8 @@ impl Trainer {
             epoch: 0,
             history: Vec::new(),
             net,
+            grad_sync: GradSync::new(Arc::clone(&comm), GradSync::DEFAULT_BUCKET_BYTES),
+            comm,
         };
         if let Some(c) = ckpt {
             t.restore(c)
@@ -213,7 +246,21 @@ impl Trainer {
                 .load_backbone(&w)
                 .map_err(|e| anyhow!("{}: {e}", p.display()))?;
         }
+        if t.comm.size() > 1 {
+            t.check_same_weights(if t.epoch > 0 {
+                "after loading the checkpoint"
+            } else {
+                "at the start"
+            })?;
+        }
         Ok(t)
+    }
+
+    /// Stops with an error when the ranks' weights (and loss parameters) are not identical.
+    pub fn check_same_weights(&self, when: &str) -> Result<()> {
+        let lp: Vec<&[f32]> = self.loss.params().iter().map(|p| &p.value[..]).collect();
+        let h = dist::weights_hash(&self.net.params, &lp);
+        dist::check_same_weights(&*self.comm, h, when)
     }
 
     fn restore(&mut self, c: Checkpoint) -> Result<()> {
@@ -246,6 +293,14 @@ impl Trainer {
             );
         }
         self.epoch = c.epoch;
+        let ranks = c.extra.get("ranks").map_or("1", String::as_str);
+        if ranks != self.comm.size().to_string() && self.comm.is_root() {
+            eprintln!(
+                "note: the checkpoint was written by a run of {ranks} rank(s), this one has {}: \
+                 training goes on, but not bit-identically to an uninterrupted {ranks}-rank run",
+                self.comm.size()
+            );
+        }
         if let Some(h) = c.extra.get("history") {
             self.history = serde_json::from_str(h).context("checkpoint: metrics history")?;
         }
@@ -268,6 +323,7 @@ impl Trainer {
         }
         let mut extra = BTreeMap::new();
         extra.insert("history".into(), serde_json::to_string(&self.history)?);
+        extra.insert("ranks".into(), self.comm.size().to_string());
         Ok(Checkpoint {
             model: self.net.state_dict(),
             loss_params: self
@@ -307,10 +363,41 @@ impl Trainer {
             .iter()
             .map(|p| vec![0.0; p.value.len()])
             .collect();
-        let value = self
+        let mut value = self
             .loss
             .value_and_grad(&outv, &b.poses, &mut d_out, &mut d_params);
-        let grads = tape.backward(out, Tensor::from_vec(&[b.n, k], d_out), &self.net.params);
+        let size = self.comm.size();
+        let (grads, d_params) = if size == 1 {
+            let g = tape.backward(out, Tensor::from_vec(&[b.n, k], d_out), &self.net.params);
+            (g, d_params)
+        } else {
+            // This rank's loss is the mean over its shard; weighted by n·R/m, the mean over
+            // ranks of the gradients is the gradient of the mean over the global batch.
+            let s = (b.n * size) as f32 / b.global_n as f32;
+            if s != 1.0 {
+                d_out.iter_mut().for_each(|v| *v *= s);
+                d_params.iter_mut().flatten().for_each(|v| *v *= s);
+                value *= s as f64;
+            }
+            // The loss parameters' gradients and the loss are ready first: their own bucket.
+            let mut first: Vec<f32> = d_params.iter().flatten().copied().collect();
+            first.push(value as f32);
+            let first = self.comm.start_all_reduce_f32(first);
+            let g0 = self.grad_sync.gradients(&self.net.params);
+            let seed = Tensor::from_vec(&[b.n, k], d_out);
+            let mut g = tape.backward_into(out, seed, &self.net.params, g0);
+            self.grad_sync.finish(&mut g, &self.net.params)?;
+            let mut first = first.wait();
+            let inv = 1.0 / size as f32;
+            value = (first.pop().expect("loss value") * inv) as f64;
+            let mut it = first.into_iter();
+            for p in d_params.iter_mut() {
+                for (d, v) in p.iter_mut().zip(it.by_ref()) {
+                    *d = v * inv;
+                }
+            }
+            (g, d_params)
+        };
         drop(tape);
         let wd = self.cfg.weight_decay;
         self.adam.begin_step();
@@ -338,14 +425,59 @@ impl Trainer {
         for (p, g) in self.loss.params_mut().iter_mut().zip(&d_params) {
             self.adam.update(&p.name, &mut p.value, g, lr, wd);
         }
+        if size > 1 && !self.cfg.sync_bn {
+            // Per-rank batch-norm statistics: rank 0's running statistics are everyone's (as
+            // DistributedDataParallel broadcasts its buffers).
+            self.broadcast_buffers();
+        }
         Ok(value + self.loss.constant())
+    }
+
+    fn broadcast_buffers(&mut self) {
+        let mut buf: Vec<f32> = Vec::new();
+        for (_, p) in self.net.params.iter().filter(|(_, p)| !p.trainable) {
+            buf.extend_from_slice(p.value.data());
+        }
+        self.comm.broadcast_f32(&mut buf);
+        let mut off = 0;
+        for (_, p) in self.net.params.iter_mut().filter(|(_, p)| !p.trainable) {
+            let d = p.value.data_mut();
+            d.copy_from_slice(&buf[off..off + d.len()]);
+            off += d.len();
+        }
     }
 
     /// Evaluates on the test split.
     pub fn evaluate(&mut self) -> Result<(f64, f64, SceneErrors)> {
-        let outs = predict_outputs(&mut self.net, &self.test)?;
+        let outs = if self.comm.size() == 1 {
+            predict_outputs(&mut self.net, &self.test)?
+        } else {
+            self.predict_sharded()?
+        };
         let preds: Vec<crate::Pose> = outs.iter().map(|o| self.loss.predict(o)).collect();
         Ok(median_errors(self.test.samples(), &preds))
+    }
+
+    /// This rank's contiguous part of the test split, predicted in batches, gathered from every
+    /// rank in rank order (so in sample order).
+    fn predict_sharded(&mut self) -> Result<Vec<Vec<f32>>> {
+        let k = self.net.cfg.outputs;
+        let mine = dist::shard_range(self.test.len(), self.comm.rank(), self.comm.size());
+        let idx: Vec<usize> = mine.collect();
+        let mut flat = Vec::with_capacity(idx.len() * k);
+        for chunk in idx.chunks(self.cfg.batch.max(1)) {
+            let b = self.test.batch_of(chunk, 0)?;
+            let y = self
+                .net
+                .predict(Tensor::from_vec(&[b.n, 3, b.h, b.w], b.images));
+            flat.extend_from_slice(y.data());
+        }
+        let all = self.comm.all_gather_f32(&flat);
+        Ok(all
+            .concat()
+            .chunks(k)
+            .map(|c| c.to_vec())
+            .collect::<Vec<_>>())
     }
 
     /// Trains from the current epoch to `cfg.epochs`, calling `on_epoch` after each.
@@ -360,7 +492,9 @@ impl Trainer {
             let e = self.epoch;
             let lr = sched.lr(self.cfg.lr, e);
             let nb = self.train.num_batches();
-            let bar = if progress {
+            let root = self.comm.is_root();
+            let waited0 = self.comm.wait_seconds();
+            let bar = if progress && root {
                 let b = indicatif::ProgressBar::new(self.train.len() as u64);
                 b.set_style(
                     indicatif::ProgressStyle::with_template(
@@ -381,8 +515,11 @@ impl Trainer {
                 let b = iter
                     .next()
                     .ok_or_else(|| anyhow!("the loader ended early"))??;
-                let n = b.n;
-                let seed = self.cfg.seed ^ ((e as u64) << 32) ^ bi as u64;
+                let n = b.global_n;
+                let seed = self.cfg.seed
+                    ^ ((e as u64) << 32)
+                    ^ bi as u64
+                    ^ ((self.comm.rank() as u64) << 56);
                 let l = self.step(b, lr, seed)?;
                 loss_sum += l * n as f64;
                 n_img += n;
@@ -392,6 +529,14 @@ impl Trainer {
             drop(iter);
             let secs = t0.elapsed().as_secs_f64();
             bar.finish_and_clear();
+            if self.comm.size() > 1 && root {
+                let w = self.comm.wait_seconds() - waited0;
+                eprintln!(
+                    "rank 0 of {}: {w:.2} s of {secs:.2} s training waiting on communication ({:.1}%)",
+                    self.comm.size(),
+                    100.0 * w / secs
+                );
+            }
             let (mt, mr, scenes) = self.evaluate()?;
             self.epoch += 1;
             let m = EpochMetrics {
@@ -404,9 +549,14 @@ impl Trainer {
                 train_img_per_s: n_img as f64 / secs,
             };
             self.history.push(m.clone());
-            self.write_metrics()?;
-            self.checkpoint()?
-                .save(&self.cfg.out.join("checkpoint.safetensors"))?;
+            if self.comm.size() > 1 {
+                self.check_same_weights(&format!("after epoch {}", self.epoch))?;
+            }
+            if root {
+                self.write_metrics()?;
+                self.checkpoint()?
+                    .save(&self.cfg.out.join("checkpoint.safetensors"))?;
+            }
             on_epoch(&m);
         }
         Ok(())

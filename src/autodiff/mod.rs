@@ -268,13 +268,24 @@ impl Tape {
     /// closure that reads it has run, and each intermediate gradient once its op has used it;
     /// gradients of leaves made with [`Tape::leaf`] stay readable with [`Tape::grad`].
     pub fn backward(&mut self, root: Var, seed: Tensor, params: &ParamStore) -> Gradients {
+        self.backward_into(root, seed, params, Gradients::new(params.len()))
+    }
+
+    /// [`Tape::backward`] accumulating into `pgrads`, which may carry a ready hook
+    /// ([`Gradients::on_ready`]) that sees each parameter's gradient as soon as it is final.
+    pub fn backward_into(
+        &mut self,
+        root: Var,
+        seed: Tensor,
+        params: &ParamStore,
+        mut pgrads: Gradients,
+    ) -> Gradients {
         assert!(self.is_recording(), "backward on an inference tape");
         assert_eq!(
             seed.shape(),
             &self.nodes[root.0].shape[..],
             "backward: seed shape must match the root"
         );
-        let mut pgrads = Gradients::new(params.len());
         let root_id = root.0;
         self.release(root);
         self.grads[root_id] = Some(seed);

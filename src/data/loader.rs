@@ -33,6 +33,9 @@ pub struct Batch {
     pub poses: Vec<Pose>,
     /// Positions of these samples in the loader's sample list.
     pub indices: Vec<usize>,
+    /// Samples in the global batch this one is a shard of (`n` when the loader is not sharded,
+    /// see [`Loader::shard`]).
+    pub global_n: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -65,6 +68,8 @@ pub struct Loader {
     samples: Arc<Vec<Sample>>,
     cfg: LoaderConfig,
     cache: Option<Arc<Vec<RgbImage>>>,
+    /// (rank, ranks): each batch is this rank's shard of the global batch.
+    shard: (usize, usize),
 }
 
 impl Loader {
@@ -74,7 +79,16 @@ impl Loader {
             samples: Arc::new(samples),
             cfg,
             cache: None,
+            shard: (0, 1),
         }
+    }
+
+    /// Data-parallel sharding: each batch of [`Loader::epoch`] becomes rank `rank`'s part of
+    /// the global batch of `batch_size` (positions `dist::shard_range`), and a final batch
+    /// smaller than `ranks` is dropped.
+    pub fn shard(&mut self, rank: usize, ranks: usize) {
+        assert!(rank < ranks, "shard: rank {rank} of {ranks}");
+        self.shard = (rank, ranks);
     }
 
     pub fn samples(&self) -> &[Sample] {
@@ -97,6 +111,8 @@ impl Loader {
     pub fn num_batches(&self) -> usize {
         let (n, b) = (self.samples.len(), self.cfg.batch_size);
         if self.cfg.drop_last {
+            n / b
+        } else if self.shard.1 > 1 && n % b != 0 && n % b < self.shard.1 {
             n / b
         } else {
             n.div_ceil(b)
@@ -144,9 +160,19 @@ impl Loader {
         let order = self.order(epoch);
         let b = self.cfg.batch_size;
         let mut chunks: Vec<Vec<usize>> = order.chunks(b).map(|c| c.to_vec()).collect();
-        if self.cfg.drop_last && chunks.last().is_some_and(|c| c.len() < b) {
+        let (rank, ranks) = self.shard;
+        if (self.cfg.drop_last && chunks.last().is_some_and(|c| c.len() < b))
+            || chunks.last().is_some_and(|c| c.len() < ranks)
+        {
             chunks.pop();
         }
+        let chunks: Vec<(Vec<usize>, usize)> = chunks
+            .into_iter()
+            .map(|c| {
+                let m = c.len();
+                (c[crate::dist::shard_range(m, rank, ranks)].to_vec(), m)
+            })
+            .collect();
         let expected = chunks.len();
         let (tx, rx) = sync_channel(self.cfg.prefetch.max(1));
         let samples = Arc::clone(&self.samples);
@@ -156,7 +182,7 @@ impl Loader {
             .name("lieposenet-loader".into())
             .spawn(move || {
                 let mut dims = None;
-                for idx in chunks {
+                for (idx, global_n) in chunks {
                     let r = make_batch(
                         &samples,
                         cache.as_deref(),
@@ -164,7 +190,8 @@ impl Loader {
                         &tcfg,
                         epoch as u64,
                         &mut dims,
-                    );
+                    )
+                    .map(|b| Batch { global_n, ..b });
                     let failed = r.is_err();
                     // A send error means the consumer dropped the iterator: stop quietly.
                     if tx.send(r).is_err() || failed {
@@ -250,6 +277,7 @@ fn make_batch(
         w,
         poses: idx.iter().map(|&i| samples[i].pose).collect(),
         indices: idx.to_vec(),
+        global_n: idx.len(),
     })
 }
 

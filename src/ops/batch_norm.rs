@@ -10,6 +10,70 @@ use crate::autodiff::{Tape, Var};
 use crate::params::{ParamId, ParamStore};
 use crate::tensor::Tensor;
 use rayon::prelude::*;
+use std::sync::{Arc, RwLock};
+
+/// Sync batch-norm's one hook: replaces a buffer of per-channel f64 sums by their sums over
+/// every process of a data-parallel run (see `dist`). While one is set, training-mode
+/// batch-norm normalises with the statistics of the whole global batch and its backward uses
+/// the whole batch's Σdy and Σdy·x̂.
+pub type ChannelReducer = Arc<dyn Fn(&mut [f64]) + Send + Sync>;
+
+static REDUCER: RwLock<Option<ChannelReducer>> = RwLock::new(None);
+
+/// Sets (or, with `None`, clears) the process-wide [`ChannelReducer`].
+pub fn set_channel_reducer(r: Option<ChannelReducer>) {
+    *REDUCER.write().unwrap_or_else(|e| e.into_inner()) = r;
+}
+
+pub(crate) fn channel_reducer() -> Option<ChannelReducer> {
+    REDUCER.read().unwrap_or_else(|e| e.into_inner()).clone()
+}
+
+/// Training statistics over every process's batch: `sum(ch)` and `sq(ch, m)` are this
+/// process's Σx and Σ(x−m)² for channel `ch`. Two reductions (the sums with the count, then
+/// the centred squares), so the variance is as accurate as the single-process two-pass one.
+/// Returns the mean, the biased variance and the global count.
+pub(crate) fn reduced_stats(
+    c: usize,
+    local_count: usize,
+    reduce: &ChannelReducer,
+    sum: impl Fn(usize) -> f64 + Sync,
+    sq: impl Fn(usize, f32) -> f64 + Sync,
+) -> (Vec<f64>, Vec<f64>, usize) {
+    let mut s: Vec<f64> = (0..c).into_par_iter().map(&sum).collect();
+    s.push(local_count as f64);
+    reduce(&mut s);
+    let count = s[c];
+    let m: Vec<f64> = s[..c].iter().map(|&v| v / count).collect();
+    let mut q: Vec<f64> = (0..c)
+        .into_par_iter()
+        .map(|ch| sq(ch, m[ch] as f32))
+        .collect();
+    reduce(&mut q);
+    // The centring used the rounded mean; correct the variance for it exactly.
+    let v = q
+        .iter()
+        .zip(&m)
+        .map(|(&q, &m)| {
+            let dm = m - m as f32 as f64;
+            (q / count - dm * dm).max(0.0)
+        })
+        .collect();
+    (m, v, count as usize)
+}
+
+/// Local per-channel sums `(Σdy, Σdy·x̂)` → the sums over every process, when a reducer is set.
+pub(crate) fn reduce_sums(
+    reduce: Option<&ChannelReducer>,
+    a: &[f64],
+    b: &[f64],
+) -> Option<(Vec<f64>, Vec<f64>)> {
+    let r = reduce?;
+    let mut buf = [a, b].concat();
+    r(&mut buf);
+    let b2 = buf.split_off(a.len());
+    Some((buf, b2))
+}
 
 /// The four tensors of one batch-norm layer.
 #[derive(Clone, Copy, Debug)]
@@ -66,14 +130,35 @@ pub fn batch_norm2d(
         &[c],
         "batch_norm2d: weight must have one value per channel"
     );
+    let reducer = channel_reducer().filter(|_| mode == Mode::Train);
+    let mut count = n * hw;
     let (mean, invstd): (Vec<f32>, Vec<f32>) = match mode {
         Mode::Train => {
-            let count = n * hw;
+            let xv = tape.value(&x).data();
+            let (m, v) = match &reducer {
+                Some(r) => {
+                    let planes = |ch: usize| (0..n).map(move |i| &xv[(i * c + ch) * hw..][..hw]);
+                    let (m, v, total) = reduced_stats(
+                        c,
+                        count,
+                        r,
+                        |ch| planes(ch).flatten().map(|&v| v as f64).sum(),
+                        |ch, m| {
+                            planes(ch)
+                                .flatten()
+                                .map(|&v| ((v - m) as f64).powi(2))
+                                .sum()
+                        },
+                    );
+                    count = total;
+                    (m, v)
+                }
+                None => channel_stats(xv, n, c, hw),
+            };
             assert!(
                 count > 1,
                 "batch_norm2d: training mode needs more than one value per channel, got input {s:?}"
             );
-            let (m, v) = channel_stats(tape.value(&x).data(), n, c, hw);
             let mom = p.momentum as f64;
             let unbias = count as f64 / (count - 1) as f64;
             let rm = params.get_mut(p.running_mean).data_mut();
@@ -140,10 +225,14 @@ pub fn batch_norm2d(
                 (a, b)
             })
             .unzip();
+        // dx needs the sums over the whole (global) batch; the parameter gradients stay local
+        // (they are reduced with the other gradients).
+        let global = reduce_sums(reducer.as_ref(), &sdy, &sdyx);
         if ctx.needs_grad(xid) {
+            let (gy, gyx) = global.as_ref().map_or((&sdy, &sdyx), |(a, b)| (a, b));
             let gamma = ctx.params.get(p.weight).data();
             let mut dx = Tensor::zeros(&[n, c, s[2], s[3]]);
-            let cnt = (n * hw) as f64;
+            let cnt = count as f64;
             dx.data_mut()
                 .par_chunks_mut(hw)
                 .enumerate()
@@ -153,8 +242,8 @@ pub fn batch_norm2d(
                     let k = gamma[ch] * invstd[ch];
                     match mode {
                         Mode::Train => {
-                            let mdy = (sdy[ch] / cnt) as f32;
-                            let mdyx = (sdyx[ch] / cnt) as f32;
+                            let mdy = (gy[ch] / cnt) as f32;
+                            let mdyx = (gyx[ch] / cnt) as f32;
                             for (j, d) in dxp.iter_mut().enumerate() {
                                 let xh = (xv[o + j] - mean[ch]) * invstd[ch];
                                 *d = k * (dyv[o + j] - mdy - xh * mdyx);

@@ -9,7 +9,7 @@
 //! Inference also gets [`conv_bn_eval`]: the batch-norm folded into the convolution's weights and
 //! a bias, with the bias, residual and ReLU applied in one pass over the convolution's output.
 
-use super::batch_norm::BatchNormParams;
+use super::batch_norm::{channel_reducer, reduce_sums, reduced_stats, BatchNormParams};
 use super::conv2d::{geometry, ConvCfg};
 use super::Mode;
 use crate::autodiff::{Tape, Var};
@@ -70,24 +70,49 @@ fn channel_stats(x: &[f32], n: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64
         .unzip()
 }
 
-/// Normalisation constants for `mode`: `(mean, 1/σ)` per channel. In training mode this also
-/// updates the running statistics, exactly as `batch_norm2d` does.
+/// Normalisation constants for `mode`: `(mean, 1/σ)` per channel, and the number of values per
+/// channel they were computed from. In training mode this also updates the running
+/// statistics, exactly as `batch_norm2d` does; with a channel reducer set (sync batch-norm) the
+/// statistics and the count are those of every process's batch together.
 fn norm_constants(
     params: &mut ParamStore,
     x: &[f32],
     shape: &[usize],
     p: &BatchNormParams,
     mode: Mode,
-) -> (Vec<f32>, Vec<f32>) {
+) -> (Vec<f32>, Vec<f32>, usize) {
     let (n, c, hw) = (shape[0], shape[1], shape[2] * shape[3]);
-    match mode {
+    let mut count = n * hw;
+    let (mean, invstd) = match mode {
         Mode::Train => {
-            let count = n * hw;
+            let (m, v) = match channel_reducer() {
+                Some(r) => {
+                    let planes = |ch: usize| (0..n).map(move |i| &x[(i * c + ch) * hw..][..hw]);
+                    let (m, v, total) = reduced_stats(
+                        c,
+                        count,
+                        &r,
+                        |ch| planes(ch).map(|p| sum_f64(p, |_, v| v)).sum(),
+                        |ch, m| {
+                            planes(ch)
+                                .map(|p| {
+                                    sum_f64(p, |_, v| {
+                                        let d = v - m;
+                                        d * d
+                                    })
+                                })
+                                .sum()
+                        },
+                    );
+                    count = total;
+                    (m, v)
+                }
+                None => channel_stats(x, n, c, hw),
+            };
             assert!(
                 count > 1,
                 "batch_norm2d: training mode needs more than one value per channel, got input {shape:?}"
             );
-            let (m, v) = channel_stats(x, n, c, hw);
             let mom = p.momentum as f64;
             let unbias = count as f64 / (count - 1) as f64;
             let rm = params.get_mut(p.running_mean).data_mut();
@@ -114,7 +139,8 @@ fn norm_constants(
                 .map(|&v| 1.0 / (v + p.eps).sqrt())
                 .collect(),
         ),
-    }
+    };
+    (mean, invstd, count)
 }
 
 /// relu(batch_norm2d(x)).
@@ -163,7 +189,8 @@ fn bn_tail(
         &[c],
         "batch_norm2d: weight must have one value per channel"
     );
-    let (mean, invstd) = norm_constants(params, tape.value(&x).data(), &s, &p, mode);
+    let (mean, invstd, count) = norm_constants(params, tape.value(&x).data(), &s, &p, mode);
+    let reducer = channel_reducer().filter(|_| mode == Mode::Train);
     let gamma = params.get(p.weight).data();
     let beta = params.get(p.bias).data();
     let scale: Vec<f32> = (0..c).map(|ch| gamma[ch] * invstd[ch]).collect();
@@ -249,9 +276,13 @@ fn bn_tail(
                 .unzip();
             let needs_x = ctx.needs_grad(xid);
             let needs_r = rid.is_some_and(|r| ctx.needs_grad(r));
+            // dx needs the sums over the whole (global) batch; the parameter gradients stay
+            // local (they are reduced with the other gradients).
+            let global = reduce_sums(reducer.as_ref(), &sdz, &sdzx);
             if needs_x {
+                let (gz, gzx) = global.as_ref().map_or((&sdz, &sdzx), |(a, b)| (a, b));
                 let gamma = ctx.params.get(p.weight).data();
-                let cnt = (n * hw) as f64;
+                let cnt = count as f64;
                 // dx as a function of (plane, element, dz): each element reads only its own
                 // dz, so it may overwrite dz in place.
                 let dx_of = |plane: usize, j: usize, d: f32| -> f32 {
@@ -259,8 +290,8 @@ fn bn_tail(
                     let kk = gamma[ch] * invstd[ch];
                     match mode {
                         Mode::Train => {
-                            let mdz = (sdz[ch] / cnt) as f32;
-                            let mdzx = (sdzx[ch] / cnt) as f32;
+                            let mdz = (gz[ch] / cnt) as f32;
+                            let mdzx = (gzx[ch] / cnt) as f32;
                             let xh = (xv[plane * hw + j] - mean[ch]) * invstd[ch];
                             kk * (d - mdz - xh * mdzx)
                         }
