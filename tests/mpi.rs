@@ -10,8 +10,9 @@
 use lieposenet::data::{render_scene, SynthConfig};
 use lieposenet::io::Checkpoint;
 use lieposenet::train::{TrainConfig, Trainer};
+use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
@@ -274,20 +275,15 @@ fn bin() -> &'static str {
 }
 
 fn train_args(out: &Path, epochs: usize) -> Vec<String> {
+    let data = scene().display().to_string();
+    let (epochs, out) = (epochs.to_string(), out.display().to_string());
     [
-        "train", "--data", "", "--loss", "lie-full", "--arch", "resnet18", "--hidden", "64",
-        "--size", "32", "--batch", "8", "--lr", "1e-3", "--seed", "5", "--quiet", "--epochs", "",
-        "--out", "",
+        "train", "--data", &data, "--loss", "lie-full", "--arch", "resnet18", "--hidden", "64",
+        "--size", "32", "--batch", "8", "--lr", "1e-3", "--seed", "5", "--quiet", "--epochs",
+        &epochs, "--out", &out,
     ]
     .iter()
     .map(|s| s.to_string())
-    .enumerate()
-    .map(|(i, s)| match i {
-        2 => scene().display().to_string(),
-        18 => epochs.to_string(),
-        20 => out.display().to_string(),
-        _ => s,
-    })
     .collect()
 }
 
@@ -308,10 +304,21 @@ fn ranks_of(pid: u32) -> Vec<(u32, usize)> {
     out
 }
 
-fn wait_for(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
+/// Waits until `f()` holds, failing if `job` ends first or `limit` passes.
+fn wait_for(job: &mut Child, what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
     let t = Instant::now();
     while !f() {
-        assert!(t.elapsed() < limit, "timed out waiting for {what}");
+        if let Some(st) = job.try_wait().unwrap() {
+            let mut err = String::new();
+            if let Some(e) = job.stderr.as_mut() {
+                let _ = e.read_to_string(&mut err);
+            }
+            panic!("the job ended ({st}) before {what}: {err}");
+        }
+        if t.elapsed() > limit {
+            let _ = job.kill();
+            panic!("timed out waiting for {what}");
+        }
         std::thread::sleep(Duration::from_millis(50));
     }
 }
@@ -332,7 +339,7 @@ fn a_killed_rank_ends_the_job_and_the_resumed_run_matches_an_unbroken_one() {
     check(&o, "unbroken run");
     // Broken: rank 1 is killed (SIGKILL) once epoch 1's checkpoint exists.
     let b = tmp("broken");
-    let job = mpirun(2)
+    let mut job = mpirun(2)
         .arg(bin())
         .args(train_args(&b, 3))
         .stdout(Stdio::piped())
@@ -340,9 +347,12 @@ fn a_killed_rank_ends_the_job_and_the_resumed_run_matches_an_unbroken_one() {
         .spawn()
         .unwrap();
     let ckpt = b.join("checkpoint.safetensors");
-    wait_for("epoch 1's checkpoint", Duration::from_secs(120), || {
-        ckpt.exists() && epoch_of(&ckpt) >= 1
-    });
+    wait_for(
+        &mut job,
+        "epoch 1's checkpoint",
+        Duration::from_secs(120),
+        || ckpt.exists() && epoch_of(&ckpt) >= 1,
+    );
     let ranks = ranks_of(job.id());
     let &(victim, _) = ranks
         .iter()
@@ -396,7 +406,7 @@ fn a_stuck_rank_ends_the_job_by_timeout_with_an_error() {
     let d = tmp("stuck");
     let mut args = train_args(&d, 50);
     args.extend(["--comm-timeout".into(), "10".into()]);
-    let job = mpirun(2)
+    let mut job = mpirun(2)
         .arg(bin())
         .args(&args)
         .stdout(Stdio::piped())
@@ -404,9 +414,12 @@ fn a_stuck_rank_ends_the_job_by_timeout_with_an_error() {
         .spawn()
         .unwrap();
     let ckpt = d.join("checkpoint.safetensors");
-    wait_for("epoch 1's checkpoint", Duration::from_secs(120), || {
-        ckpt.exists()
-    });
+    wait_for(
+        &mut job,
+        "epoch 1's checkpoint",
+        Duration::from_secs(120),
+        || ckpt.exists(),
+    );
     let ranks = ranks_of(job.id());
     let &(victim, _) = ranks.iter().find(|(_, r)| *r == 1).expect("rank 1");
     Command::new("kill")
