@@ -110,9 +110,9 @@ impl Loader {
     /// Batches per epoch.
     pub fn num_batches(&self) -> usize {
         let (n, b) = (self.samples.len(), self.cfg.batch_size);
-        if self.cfg.drop_last {
-            n / b
-        } else if self.shard.1 > 1 && n % b != 0 && n % b < self.shard.1 {
+        // Sharded, a final batch smaller than the rank count is dropped too.
+        let ranks = self.shard.1;
+        if self.cfg.drop_last || (ranks > 1 && n % b != 0 && n % b < ranks) {
             n / b
         } else {
             n.div_ceil(b)
