@@ -627,3 +627,48 @@ mod mpi_comm {
         drop::<Universe>(universe);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_cover_the_batch_in_order_with_sizes_within_one() {
+        for m in 1..40 {
+            for size in 1..=m.min(9) {
+                let shards: Vec<_> = (0..size).map(|r| shard_range(m, r, size)).collect();
+                assert_eq!(shards[0].start, 0);
+                assert_eq!(shards[size - 1].end, m);
+                for w in shards.windows(2) {
+                    assert_eq!(w[0].end, w[1].start, "m {m} size {size}");
+                }
+                let lens: Vec<usize> = shards.iter().map(|s| s.len()).collect();
+                let (lo, hi) = (lens.iter().min().unwrap(), lens.iter().max().unwrap());
+                assert!(hi - lo <= 1 && *lo >= 1, "m {m} size {size}: {lens:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn weights_hash_sees_a_one_bit_change() {
+        let mut p = ParamStore::new();
+        let id = p.add("w", Tensor::from_vec(&[3], vec![1.0, 2.0, 3.0]), true);
+        let h = weights_hash(&p, &[&[0.5]]);
+        assert_eq!(h, weights_hash(&p, &[&[0.5]]));
+        assert_ne!(h, weights_hash(&p, &[&[0.500_000_06]]));
+        p.get_mut(id).data_mut()[1] = f32::from_bits(2.0f32.to_bits() ^ 1);
+        assert_ne!(h, weights_hash(&p, &[&[0.5]]));
+    }
+
+    #[test]
+    fn one_process_leaves_gradients_alone() {
+        let mut p = ParamStore::new();
+        let id = p.add("w", Tensor::zeros(&[2]), true);
+        let mut s = GradSync::new(Arc::new(Local), 8);
+        let mut g = s.gradients(&p);
+        g.accumulate(id, Tensor::from_vec(&[2], vec![1.5, -2.0]));
+        s.finish(&mut g, &p).unwrap();
+        assert_eq!(g.get(id).unwrap().data(), &[1.5, -2.0]);
+        assert!(check_same_weights(&Local, 7, "now").is_ok());
+    }
+}

@@ -241,3 +241,32 @@ pub(crate) fn add_into(acc: &mut [f32], g: &[f32]) {
         *a += *b;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::{Arc, Mutex};
+
+    #[test]
+    fn ready_hook_runs_once_per_parameter_after_its_last_contribution() {
+        let seen = Arc::new(Mutex::new(Vec::new()));
+        let s2 = Arc::clone(&seen);
+        let mut g = Gradients::new(3).on_ready(
+            vec![2, 1, 0],
+            Box::new(move |id, t| s2.lock().unwrap().push((id.0, t.data().to_vec()))),
+        );
+        g.accumulate(ParamId(0), Tensor::from_vec(&[2], vec![1.0, 2.0]));
+        assert!(
+            seen.lock().unwrap().is_empty(),
+            "fired before the last contribution"
+        );
+        g.accumulate_slice(ParamId(1), &[1], &[5.0]);
+        g.accumulate_slice(ParamId(0), &[2], &[0.5, 0.5]);
+        assert_eq!(
+            *seen.lock().unwrap(),
+            vec![(1, vec![5.0]), (0, vec![1.5, 2.5])],
+            "each gradient once, final, in the order finished"
+        );
+        assert_eq!(g.contributions(), &[2, 1, 0]);
+    }
+}
