@@ -8,6 +8,7 @@ pub mod autodiff;
 pub mod baseline;
 pub mod bench;
 pub mod data;
+pub mod dist;
 pub mod eval;
 #[doc(hidden)]
 pub mod fuzzing;

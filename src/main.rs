@@ -121,6 +121,14 @@ struct TrainArgs {
     /// stopping the run.
     #[arg(long)]
     skip_nonfinite: bool,
+    /// Under mpirun: batch-norm statistics over the whole global batch (every rank's shard),
+    /// so N ranks train as one process with the whole batch would.
+    #[arg(long)]
+    sync_bn: bool,
+    /// Under mpirun: seconds a collective may wait for the other ranks before every rank is
+    /// stopped with an error.
+    #[arg(long, default_value_t = 600.0)]
+    comm_timeout: f64,
 }
 
 #[derive(Args)]
@@ -220,10 +228,41 @@ fn builtin_scene() -> Result<PathBuf> {
     Ok(dir)
 }
 
+/// `train`, as one process or as one rank under mpirun; a rank that fails ends every rank.
 fn train(a: TrainArgs) -> Result<()> {
-    set_threads(a.threads)?;
+    let comm = lieposenet::dist::init(a.comm_timeout)?;
+    if comm.size() == 1 {
+        return train_seeds(a, comm);
+    }
+    let (rank, size) = (comm.rank(), comm.size());
+    match train_seeds(a, comm.clone()) {
+        Ok(()) => {
+            comm.close();
+            Ok(())
+        }
+        Err(e) => {
+            eprintln!("error: rank {rank} of {size}: {e:#}");
+            comm.abort(1)
+        }
+    }
+}
+
+/// One run, or (`--seeds`) one run per seed followed by their mean ± std per epoch.
+fn train_seeds(a: TrainArgs, comm: std::sync::Arc<dyn lieposenet::dist::Comm>) -> Result<()> {
+    // Ranks sharing a node share its cores unless told otherwise.
+    let local_ranks = std::env::var("OMPI_COMM_WORLD_LOCAL_SIZE")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .unwrap_or(1);
+    let threads = a.threads.or_else(|| {
+        (local_ranks > 1).then(|| {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            (cores / local_ranks).max(1)
+        })
+    });
+    set_threads(threads)?;
     if a.seeds.is_empty() {
-        return train_one(a);
+        return train_one(a, comm);
     }
     let base = a
         .out
@@ -232,25 +271,41 @@ fn train(a: TrainArgs) -> Result<()> {
     let mut dirs = Vec::new();
     for &seed in &a.seeds {
         let out = base.join(format!("seed-{seed}"));
-        println!("== seed {seed} → {}", out.display());
-        train_one(TrainArgs {
-            seed,
-            seeds: vec![],
-            out: Some(out.clone()),
-            ..a.clone()
-        })?;
+        if comm.is_root() {
+            println!("== seed {seed} → {}", out.display());
+        }
+        train_one(
+            TrainArgs {
+                seed,
+                seeds: vec![],
+                out: Some(out.clone()),
+                ..a.clone()
+            },
+            comm.clone(),
+        )?;
         dirs.push(out);
     }
-    let groups = lieposenet::seeds::load_groups(&dirs)?;
-    print!("\n{}", lieposenet::seeds::per_epoch_tables(&groups));
+    if comm.is_root() {
+        let groups = lieposenet::seeds::load_groups(&dirs)?;
+        print!("\n{}", lieposenet::seeds::per_epoch_tables(&groups));
+    }
     Ok(())
 }
 
-fn train_one(a: TrainArgs) -> Result<()> {
+fn train_one(a: TrainArgs, comm: std::sync::Arc<dyn lieposenet::dist::Comm>) -> Result<()> {
+    let root = comm.is_root();
     let builtin = a.data.is_none();
     let data = match &a.data {
         Some(d) => d.clone(),
-        None => builtin_scene()?,
+        None if root => {
+            let d = builtin_scene()?;
+            comm.barrier();
+            d
+        }
+        None => {
+            comm.barrier();
+            builtin_scene()?
+        }
     };
     let cfg = TrainConfig {
         data,
@@ -276,16 +331,31 @@ fn train_one(a: TrainArgs) -> Result<()> {
         lr_gamma: a.lr_gamma,
         jitter: a.jitter,
         init: lieposenet::model::Init::parse(&a.init).map_err(|e| anyhow!(e))?,
+        sync_bn: a.sync_bn,
         out: a
             .out
             .clone()
             .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss))),
     };
-    let mut t = Trainer::new(cfg, a.resume)?;
+    let mut t = Trainer::with_comm(cfg, a.resume, comm)?;
     t.options.checkpoint_every = a.checkpoint_every;
     t.options.skip_nonfinite = a.skip_nonfinite;
-    eprintln!(
-        "{} + {} head ({} init), loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{}",
+    let ranks = if t.comm.size() > 1 {
+        format!(
+            " per rank × {} ranks{}",
+            t.comm.size(),
+            if t.cfg.sync_bn {
+                ", sync batch-norm"
+            } else {
+                ""
+            }
+        )
+    } else {
+        String::new()
+    };
+    if root {
+        eprintln!(
+        "{} + {} head ({} init), loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{ranks}{}",
         t.cfg.arch,
         t.cfg.hidden,
         if t.cfg.init == lieposenet::model::Init::Reference {
@@ -308,35 +378,47 @@ fn train_one(a: TrainArgs) -> Result<()> {
             String::new()
         }
     );
+    }
     let bl = t.baseline.clone();
-    println!(
-        "test split: {:.0} % of test frames lie within {} m and {}° of a training frame",
-        100.0 * bl.share_near,
-        lieposenet::baseline::NEAR_M,
-        lieposenet::baseline::NEAR_DEG
-    );
-    println!(
-        "constant mean-pose predictor (mean training pose for every test frame): \
-         test median {:.3} m  {:.2}°",
-        bl.median_t_m, bl.median_r_deg
-    );
+    if root {
+        println!(
+            "test split: {:.0} % of test frames lie within {} m and {}° of a training frame",
+            100.0 * bl.share_near,
+            lieposenet::baseline::NEAR_M,
+            lieposenet::baseline::NEAR_DEG
+        );
+        println!(
+            "constant mean-pose predictor (mean training pose for every test frame): \
+             test median {:.3} m  {:.2}°",
+            bl.median_t_m, bl.median_r_deg
+        );
+    }
     if t.epoch == 0 && t.progress.is_none() {
         let (mt, mr, _) = t.evaluate()?;
-        println!("epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°");
+        if root {
+            println!(
+                "epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°"
+            );
+        }
     }
     let started = std::time::Instant::now();
     t.run(!a.quiet, |m| {
-        println!(
-            "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°{}",
-            m.epoch,
-            m.train_loss,
-            m.train_img_per_s,
-            m.epoch_seconds,
-            m.median_t_m,
-            m.median_r_deg,
-            bl.flag(m.median_t_m, m.median_r_deg)
-        );
+        if root {
+            println!(
+                "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°{}",
+                m.epoch,
+                m.train_loss,
+                m.train_img_per_s,
+                m.epoch_seconds,
+                m.median_t_m,
+                m.median_r_deg,
+                bl.flag(m.median_t_m, m.median_r_deg)
+            );
+        }
     })?;
+    if !root {
+        return Ok(());
+    }
     if let Some(m) = t.history.last() {
         println!(
             "final: test median {:.3} m  {:.2}°  vs constant predictor {:.3} m  {:.2}° \

@@ -4,6 +4,7 @@
 use crate::autodiff::Tape;
 use crate::baseline::Baseline;
 use crate::data::{self, Loader, LoaderConfig, Sample, Split};
+use crate::dist::{self, Comm, GradSync};
 use crate::guard::{self, check_finite, EpochProgress, NonFinite};
 use crate::io::Checkpoint;
 use crate::lock::RunLock;
@@ -17,6 +18,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Everything a run depends on; stored in each checkpoint.
@@ -49,6 +51,10 @@ pub struct TrainConfig {
     /// code's (see [`crate::model::init`]).
     #[serde(default)]
     pub init: Init,
+    /// Data-parallel runs: batch-norm statistics over the whole global batch (every rank's
+    /// shard) instead of each rank's own.
+    #[serde(default)]
+    pub sync_bn: bool,
 }
 
 impl Default for TrainConfig {
@@ -74,6 +80,7 @@ impl Default for TrainConfig {
             jitter: false,
             out: PathBuf::from("runs/run"),
             init: Init::Torchvision,
+            sync_bn: false,
         }
     }
 }
@@ -165,10 +172,13 @@ pub struct Trainer {
     pub options: RunOptions,
     /// Where a mid-epoch checkpoint left the current epoch (taken by `run`).
     pub progress: Option<EpochProgress>,
-    /// The run folder's lock, held from `new` until the trainer is dropped.
-    _lock: RunLock,
+    /// The run folder's lock, held from `new` until the trainer is dropped (rank 0 only).
+    _lock: Option<RunLock>,
     /// The constant mean-pose predictor on this run's test split, and the split's coverage.
     pub baseline: Baseline,
+    /// The ranks of a data-parallel run ([`dist::Local`] for one process).
+    pub comm: Arc<dyn Comm>,
+    grad_sync: GradSync,
 }
 
 fn loader(samples: Vec<Sample>, cfg: &TrainConfig, train: bool) -> Result<Loader> {
@@ -198,7 +208,18 @@ impl Trainer {
     /// A fresh run (or, with `resume`, the state of the checkpoint in `cfg.out`).
     /// Takes the lock of `cfg.out` first: a second trainer on the same folder is refused.
     pub fn new(cfg: TrainConfig, resume: bool) -> Result<Trainer> {
-        let lock = RunLock::acquire(&cfg.out)?;
+        Trainer::with_comm(cfg, resume, Arc::new(dist::Local))
+    }
+
+    /// [`Trainer::new`] as one rank of a data-parallel run: this rank trains on its shard of
+    /// every global batch of `cfg.batch` samples (see [`dist`]). Rank 0 alone holds the run
+    /// folder's lock (it alone writes there).
+    pub fn with_comm(cfg: TrainConfig, resume: bool, comm: Arc<dyn Comm>) -> Result<Trainer> {
+        let lock = if comm.is_root() {
+            Some(RunLock::acquire(&cfg.out)?)
+        } else {
+            None
+        };
         let ckpt_path = cfg.out.join("checkpoint.safetensors");
         let mut cfg = cfg;
         let ckpt = if resume && ckpt_path.exists() {
@@ -244,10 +265,25 @@ impl Trainer {
         if train_s.is_empty() || test_s.is_empty() {
             bail!("{}: the train or test split is empty", cfg.data.display());
         }
+        if cfg.batch < comm.size() {
+            bail!(
+                "the global batch ({}) must be at least the number of ranks ({})",
+                cfg.batch,
+                comm.size()
+            );
+        }
         let baseline = Baseline::of(&train_s, &test_s);
+        let mut train = loader(train_s, &cfg, true)?;
+        train.shard(comm.rank(), comm.size());
+        if cfg.sync_bn && comm.size() > 1 {
+            let c = Arc::clone(&comm);
+            crate::ops::batch_norm::set_channel_reducer(Some(Arc::new(move |b| {
+                c.all_reduce_f64(b)
+            })));
+        }
         let mut t = Trainer {
             baseline,
-            train: loader(train_s, &cfg, true)?,
+            train,
             test: loader(test_s, &cfg, false)?,
             cfg,
             loss,
@@ -258,6 +294,8 @@ impl Trainer {
             progress: None,
             _lock: lock,
             net,
+            grad_sync: GradSync::new(Arc::clone(&comm), GradSync::DEFAULT_BUCKET_BYTES),
+            comm,
         };
         if let Some(c) = ckpt {
             t.restore(c)
@@ -273,7 +311,21 @@ impl Trainer {
                 .load_backbone(&w)
                 .map_err(|e| anyhow!("{}: {e}", p.display()))?;
         }
+        if t.comm.size() > 1 {
+            t.check_same_weights(if t.epoch > 0 {
+                "after loading the checkpoint"
+            } else {
+                "at the start"
+            })?;
+        }
         Ok(t)
+    }
+
+    /// Stops with an error when the ranks' weights (and loss parameters) are not identical.
+    pub fn check_same_weights(&self, when: &str) -> Result<()> {
+        let lp: Vec<&[f32]> = self.loss.params().iter().map(|p| &p.value[..]).collect();
+        let h = dist::weights_hash(&self.net.params, &lp);
+        dist::check_same_weights(&*self.comm, h, when)
     }
 
     fn restore(&mut self, c: Checkpoint) -> Result<()> {
@@ -312,6 +364,14 @@ impl Trainer {
             );
         }
         self.epoch = c.epoch;
+        let ranks = c.extra.get("ranks").map_or("1", String::as_str);
+        if ranks != self.comm.size().to_string() && self.comm.is_root() {
+            eprintln!(
+                "note: the checkpoint was written by a run of {ranks} rank(s), this one has {}: \
+                 training goes on, but not bit-identically to an uninterrupted {ranks}-rank run",
+                self.comm.size()
+            );
+        }
         if let Some(h) = c.extra.get("history") {
             self.history = serde_json::from_str(h).context("checkpoint: metrics history")?;
         }
@@ -353,6 +413,7 @@ impl Trainer {
         if let Some(p) = progress {
             extra.insert("epoch_progress".into(), serde_json::to_string(p)?);
         }
+        extra.insert("ranks".into(), self.comm.size().to_string());
         Ok(Checkpoint {
             model: self.net.state_dict(),
             loss_params: self
@@ -401,20 +462,62 @@ impl Trainer {
             .iter()
             .map(|p| vec![0.0; p.value.len()])
             .collect();
-        let value = self
+        let mut value = self
             .loss
             .value_and_grad(&outv, &b.poses, &mut d_out, &mut d_params);
-        if !value.is_finite() {
-            return Err(NonFinite {
-                what: format!("the loss value ({value})"),
+        let size = self.comm.size();
+        let (grads, d_params) = if size == 1 {
+            if !value.is_finite() {
+                return Err(NonFinite {
+                    what: format!("the loss value ({value})"),
+                }
+                .into());
             }
-            .into());
-        }
-        check_finite(|| "the loss gradient w.r.t. the outputs".into(), &d_out)?;
-        for (p, g) in self.loss.params().iter().zip(&d_params) {
-            check_finite(|| format!("the gradient of {}", p.name), g)?;
-        }
-        let grads = tape.backward(out, Tensor::from_vec(&[b.n, k], d_out), &self.net.params);
+            check_finite(|| "the loss gradient w.r.t. the outputs".into(), &d_out)?;
+            for (p, g) in self.loss.params().iter().zip(&d_params) {
+                check_finite(|| format!("the gradient of {}", p.name), g)?;
+            }
+            let g = tape.backward(out, Tensor::from_vec(&[b.n, k], d_out), &self.net.params);
+            (g, d_params)
+        } else {
+            // This rank's loss is the mean over its shard; weighted by n·R/m, the mean over
+            // ranks of the gradients is the gradient of the mean over the global batch.
+            let s = (b.n * size) as f32 / b.global_n as f32;
+            if s != 1.0 {
+                d_out.iter_mut().for_each(|v| *v *= s);
+                d_params.iter_mut().flatten().for_each(|v| *v *= s);
+                value *= s as f64;
+            }
+            // The loss parameters' gradients and the loss are ready first: their own bucket.
+            let mut first: Vec<f32> = d_params.iter().flatten().copied().collect();
+            first.push(value as f32);
+            let first = self.comm.start_all_reduce_f32(first);
+            let g0 = self.grad_sync.gradients(&self.net.params);
+            let seed = Tensor::from_vec(&[b.n, k], d_out);
+            let mut g = tape.backward_into(out, seed, &self.net.params, g0);
+            self.grad_sync.finish(&mut g, &self.net.params)?;
+            let mut first = first.wait();
+            let inv = 1.0 / size as f32;
+            value = (first.pop().expect("loss value") * inv) as f64;
+            let mut it = first.into_iter();
+            for p in d_params.iter_mut() {
+                for (d, v) in p.iter_mut().zip(it.by_ref()) {
+                    *d = v * inv;
+                }
+            }
+            // Checked after the reduction, which spreads a non-finite value to every rank: all
+            // ranks then stop (or skip) together instead of one leaving the others waiting.
+            if !value.is_finite() {
+                return Err(NonFinite {
+                    what: format!("the loss value ({value})"),
+                }
+                .into());
+            }
+            for (p, g) in self.loss.params().iter().zip(&d_params) {
+                check_finite(|| format!("the gradient of {}", p.name), g)?;
+            }
+            (g, d_params)
+        };
         drop(tape);
         for (id, p) in self.net.params.iter().filter(|(_, p)| p.trainable) {
             if let Some(g) = grads.get(id) {
@@ -447,14 +550,59 @@ impl Trainer {
         for (p, g) in self.loss.params_mut().iter_mut().zip(&d_params) {
             self.adam.update(&p.name, &mut p.value, g, lr, wd);
         }
+        if size > 1 && !self.cfg.sync_bn {
+            // Per-rank batch-norm statistics: rank 0's running statistics are everyone's (as
+            // DistributedDataParallel broadcasts its buffers).
+            self.broadcast_buffers();
+        }
         Ok(value + self.loss.constant())
+    }
+
+    fn broadcast_buffers(&mut self) {
+        let mut buf: Vec<f32> = Vec::new();
+        for (_, p) in self.net.params.iter().filter(|(_, p)| !p.trainable) {
+            buf.extend_from_slice(p.value.data());
+        }
+        self.comm.broadcast_f32(&mut buf);
+        let mut off = 0;
+        for (_, p) in self.net.params.iter_mut().filter(|(_, p)| !p.trainable) {
+            let d = p.value.data_mut();
+            d.copy_from_slice(&buf[off..off + d.len()]);
+            off += d.len();
+        }
     }
 
     /// Evaluates on the test split.
     pub fn evaluate(&mut self) -> Result<(f64, f64, SceneErrors)> {
-        let outs = predict_outputs(&mut self.net, &self.test)?;
+        let outs = if self.comm.size() == 1 {
+            predict_outputs(&mut self.net, &self.test)?
+        } else {
+            self.predict_sharded()?
+        };
         let preds: Vec<crate::Pose> = outs.iter().map(|o| self.loss.predict(o)).collect();
         Ok(median_errors(self.test.samples(), &preds))
+    }
+
+    /// This rank's contiguous part of the test split, predicted in batches, gathered from every
+    /// rank in rank order (so in sample order).
+    fn predict_sharded(&mut self) -> Result<Vec<Vec<f32>>> {
+        let k = self.net.cfg.outputs;
+        let mine = dist::shard_range(self.test.len(), self.comm.rank(), self.comm.size());
+        let idx: Vec<usize> = mine.collect();
+        let mut flat = Vec::with_capacity(idx.len() * k);
+        for chunk in idx.chunks(self.cfg.batch.max(1)) {
+            let b = self.test.batch_of(chunk, 0)?;
+            let y = self
+                .net
+                .predict(Tensor::from_vec(&[b.n, 3, b.h, b.w], b.images));
+            flat.extend_from_slice(y.data());
+        }
+        let all = self.comm.all_gather_f32(&flat);
+        Ok(all
+            .concat()
+            .chunks(k)
+            .map(|c| c.to_vec())
+            .collect::<Vec<_>>())
     }
 
     /// Trains from the current epoch (or the mid-epoch position of the checkpoint resumed from)
@@ -494,7 +642,9 @@ impl Trainer {
                     p
                 }
             };
-            let bar = if progress {
+            let root = self.comm.is_root();
+            let waited0 = self.comm.wait_seconds();
+            let bar = if progress && root {
                 let b = indicatif::ProgressBar::new(self.train.len() as u64);
                 b.set_style(
                     indicatif::ProgressStyle::with_template(
@@ -517,9 +667,13 @@ impl Trainer {
                 let b = iter
                     .next()
                     .ok_or_else(|| anyhow!("the loader ended early"))??;
-                let n = b.n;
+                // Images of the global batch (every rank's shard).
+                let n = b.global_n;
                 let frames = b.indices.clone();
-                let seed = self.cfg.seed ^ ((e as u64) << 32) ^ bi as u64;
+                let seed = self.cfg.seed
+                    ^ ((e as u64) << 32)
+                    ^ bi as u64
+                    ^ ((self.comm.rank() as u64) << 56);
                 guard::trace(|| format!("step {} {}", e + 1, bi + 1));
                 match self.step(b, lr, seed) {
                     Ok(l) => prog.add_loss(l, n),
@@ -557,13 +711,23 @@ impl Trainer {
                 };
                 if due && prog.step < nb {
                     prog.seconds = secs_before + t0.elapsed().as_secs_f64();
-                    self.save_checkpoint(Some(&prog))?;
+                    if root {
+                        self.save_checkpoint(Some(&prog))?;
+                    }
                     last_save = Instant::now();
                 }
             }
             drop(iter);
             let secs = secs_before + t0.elapsed().as_secs_f64();
             bar.finish_and_clear();
+            if self.comm.size() > 1 && root {
+                let w = self.comm.wait_seconds() - waited0;
+                eprintln!(
+                    "rank 0 of {}: {w:.2} s of {secs:.2} s training waiting on communication ({:.1}%)",
+                    self.comm.size(),
+                    100.0 * w / secs
+                );
+            }
             guard::trace(|| "eval begin".into());
             let (mt, mr, scenes) = self.evaluate()?;
             guard::trace(|| "eval end".into());
@@ -579,9 +743,14 @@ impl Trainer {
                 skipped_batches: prog.skipped,
             };
             self.history.push(m.clone());
-            // Checkpoint first: it holds the history, so the metrics can always be rebuilt.
-            self.save_checkpoint(None)?;
-            self.write_metrics()?;
+            if self.comm.size() > 1 {
+                self.check_same_weights(&format!("after epoch {}", self.epoch))?;
+            }
+            if root {
+                // Checkpoint first: it holds the history, so the metrics can always be rebuilt.
+                self.save_checkpoint(None)?;
+                self.write_metrics()?;
+            }
             last_save = Instant::now();
             on_epoch(&m);
         }
