@@ -274,10 +274,10 @@ mod tests {
         assert!((t.unwrap().mean - 1.2).abs() < 1e-12);
         let table = per_epoch_tables(&g);
         assert!(
-            table.contains("| l1 | 2 | 25.00 ± 7.07° | 12.00 ± 2.83° | 20.00° |"),
+            table.contains("| l1 | 2 | 25.00 ± 7.07° (≥ const) | 12.00 ± 2.83° | 20.00° |"),
             "{table}"
         );
-        // Run "other" ends above the constant's 20°: flagged.
+        // Means at or above the constant's 20° are flagged.
         assert!(
             table.contains("| other | 1 | 25.00° (≥ const) | 21.00° (≥ const) | 20.00° |"),
             "{table}"
