@@ -160,8 +160,9 @@ pub fn split_file(data: &[u8]) {
 }
 
 /// Image decode (PNG / JPEG) + torchvision-style resize + normalisation. The first byte picks
-/// the target size (1..=64); pictures declaring more than 4 M pixels in or out are skipped
-/// before decoding, so the fuzzer's memory limit measures our code, not the picture's size.
+/// the target size (1..=64); pictures declaring more than 1 M pixels in, or 256 k out, are
+/// skipped before decoding, so the fuzzer's time and memory limits measure our code, not the
+/// picture's size (a 9×39431 JPEG resized to 17×74480 took 10 s under ASan on a loaded machine).
 pub fn image_resize(data: &[u8]) {
     let Some((&sel, bytes)) = data.split_first() else {
         return;
@@ -171,7 +172,7 @@ pub fn image_resize(data: &[u8]) {
         if let Ok((w, h)) = r.into_dimensions() {
             let (w, h) = (w.max(1) as usize, h.max(1) as usize);
             let out = resized_size(w, h, size);
-            if w as u64 * h as u64 > 1 << 22 || out.0 as u64 * out.1 as u64 > 1 << 22 {
+            if w as u64 * h as u64 > 1 << 20 || out.0 as u64 * out.1 as u64 > 1 << 18 {
                 return;
             }
         }

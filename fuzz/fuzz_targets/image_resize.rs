@@ -1,6 +1,7 @@
 //! Image decode (PNG / JPEG) + torchvision-style resize + normalisation. The first byte picks
-//! the target size (1..=64); pictures declaring more than 4 M pixels in or out are skipped
-//! before decoding, so the fuzzer's memory limit measures our code, not the picture's size.
+//! the target size (1..=64); pictures declaring more than 1 M pixels in, or 256 k out, are
+//! skipped before decoding, so the fuzzer's time and memory limits measure our code, not the
+//! picture's size (a 9×39431 JPEG resized to 17×74480 took 10 s under ASan on a loaded machine).
 //! The body is `lieposenet::fuzzing::image_resize`, which `tests/fuzz_replay.rs` also runs on the corpus.
 //! Run: `cargo +nightly fuzz run image_resize fuzz/corpus/image_resize fuzz/seeds/image_resize` from the repository root.
 #![no_main]
