@@ -74,7 +74,9 @@ fn conv_forward_and_backward_on_tiny_shapes() {
         geom(1, 2, 4, 5, 2, 1, 2, 0), // 1×1 strided
         geom(1, 1, 7, 6, 2, 7, 2, 3), // stem-like 7×7
     ];
-    for (i, g) in cases.iter().enumerate() {
+    // Under Miri (~10⁴× slower) the first three: tiled 3×3, strided, and the plain-GEMM path.
+    let n = if cfg!(miri) { 3 } else { cases.len() };
+    for (i, g) in cases.iter().take(n).enumerate() {
         let (oh, ow) = (g.out_h(), g.out_w());
         let x = vals(g.n * g.c_in * g.h * g.w, 1 + i as u32);
         let w = vals(g.c_out * g.c_in * g.kh * g.kw, 100 + i as u32);
