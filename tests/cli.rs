@@ -78,14 +78,15 @@ fn synth_train_eval_predict_report() {
     let last = m["epochs"].as_array().unwrap().last().unwrap().clone();
     let sc = &last["scenes"]["scene"];
     let (t, r) = (sc[0].as_f64().unwrap(), sc[1].as_f64().unwrap());
-    let row = format!("| scene | {t:.2} m, {r:.2}° |");
+    // (A result no better than the constant predictor carries a "(≥ const)" flag after it.)
+    let row = format!("| scene | {t:.2} m, {r:.2}°");
     assert!(table.contains(&row), "want {row} in\n{table}");
     let (t, r) = (
         last["median_t_m"].as_f64().unwrap(),
         last["median_r_deg"].as_f64().unwrap(),
     );
     assert!(
-        table.contains(&format!("| **Average** | **{t:.2} m, {r:.2}°** |")),
+        table.contains(&format!("| **Average** | **{t:.2} m, {r:.2}°")),
         "{table}"
     );
 
