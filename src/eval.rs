@@ -15,6 +15,8 @@ pub struct Restored {
     pub net: PoseNet,
     pub loss: Box<dyn loss::PoseLoss>,
     pub epoch: usize,
+    /// lie-full: the covariance calibration stored by `eval --uncertainty --calibrate`.
+    pub calibration: Option<crate::uncertainty::Calibration>,
 }
 
 /// Loads a checkpoint file, or `RUN/checkpoint.safetensors` when given a run folder.
@@ -45,11 +47,19 @@ pub fn restore(path: &Path) -> Result<Restored> {
     let mut net = PoseNet::new(&ncfg, 0).map_err(|e| anyhow!("{}: {e}", file.display()))?;
     net.load_all(&c.model)
         .map_err(|e| anyhow!("{}: {e}", file.display()))?;
+    let calibration = match c.extra.get(crate::uncertainty::CHECKPOINT_KEY) {
+        Some(j) => Some(
+            serde_json::from_str(j)
+                .with_context(|| format!("{}: invalid covariance calibration", file.display()))?,
+        ),
+        None => None,
+    };
     Ok(Restored {
         cfg,
         net,
         loss,
         epoch: c.epoch,
+        calibration,
     })
 }
 
@@ -141,7 +151,7 @@ pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json:
             "quaternion_wxyz": pose.q,
         });
         if let Some(c) = r.loss.covariance(y.data()) {
-            j["covariance_rho_phi"] = serde_json::json!(c);
+            crate::uncertainty::describe_covariance(&mut j, &c, r.calibration.as_ref());
         }
         out.push(j);
     }

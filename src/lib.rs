@@ -21,6 +21,7 @@ pub mod pose;
 pub mod report;
 pub mod tensor;
 pub mod train;
+pub mod uncertainty;
 
 pub use autodiff::{Tape, Var};
 pub use params::{Gradients, ParamId, ParamStore};

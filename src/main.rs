@@ -96,6 +96,14 @@ struct TrainArgs {
     /// Hide the progress bar.
     #[arg(long)]
     quiet: bool,
+    /// lie-full: initial learned variance floor `loss.base` (log-variance). The reference's −3
+    /// (σ ≥ 0.22 m / 13°) swamps the network's own variances; see src/uncertainty.rs.
+    #[arg(long, default_value_t = lieposenet::uncertainty::FLOOR_INIT, allow_hyphen_values = true)]
+    floor_init: f32,
+    /// Share of each training sequence (its last frames) kept out of training to fit the
+    /// covariance calibration later (`eval --uncertainty --calibrate`).
+    #[arg(long, default_value_t = 0.0)]
+    holdout: f64,
 }
 
 #[derive(Args)]
@@ -110,6 +118,14 @@ struct EvalArgs {
     scenes: Vec<String>,
     #[arg(long)]
     threads: Option<usize>,
+    /// lie-full runs: calibration (coverage against χ²), Spearman between predicted spread and
+    /// error, sparsification curves and AUSE, instead of Table I.
+    #[arg(long)]
+    uncertainty: bool,
+    /// With --uncertainty: first fit the covariance scale on the run's held-out training frames
+    /// (`train --holdout`) and store it in the checkpoint; `predict` and `eval` then apply it.
+    #[arg(long, requires = "uncertainty")]
+    calibrate: bool,
 }
 
 #[derive(Args)]
@@ -215,6 +231,8 @@ fn train(a: TrainArgs) -> Result<()> {
             .out
             .clone()
             .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss))),
+        floor_init: (a.loss == "lie-full").then_some(a.floor_init),
+        calib_holdout: a.holdout,
     };
     let mut t = Trainer::new(cfg, a.resume)?;
     eprintln!(
@@ -254,7 +272,11 @@ fn main() {
         None => train(cli.train),
         Some(Cmd::Train(a)) => train(a),
         Some(Cmd::Eval(a)) => set_threads(a.threads).and_then(|_| {
-            let t = lieposenet::eval::table(&a.runs, a.data.as_deref(), &a.scenes)?;
+            let t = if a.uncertainty {
+                lieposenet::uncertainty::report(&a.runs, a.data.as_deref(), &a.scenes, a.calibrate)?
+            } else {
+                lieposenet::eval::table(&a.runs, a.data.as_deref(), &a.scenes)?
+            };
             print!("{t}");
             Ok(())
         }),

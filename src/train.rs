@@ -39,6 +39,14 @@ pub struct TrainConfig {
     pub lr_gamma: f64,
     pub jitter: bool,
     pub out: PathBuf,
+    /// lie-full: initial value of the learned variance floor `loss.base` (None: the loss's own
+    /// default, the reference's −3). See `uncertainty.rs` for why the CLI starts it lower.
+    #[serde(default)]
+    pub floor_init: Option<f32>,
+    /// Share of each training sequence (its last frames) kept out of training, for fitting the
+    /// covariance calibration (`eval --uncertainty --calibrate`); 0 trains on everything.
+    #[serde(default)]
+    pub calib_holdout: f64,
 }
 
 impl Default for TrainConfig {
@@ -62,6 +70,8 @@ impl Default for TrainConfig {
             lr_gamma: 0.5,
             jitter: false,
             out: PathBuf::from("runs/run"),
+            floor_init: None,
+            calib_holdout: 0.0,
         }
     }
 }
@@ -180,7 +190,8 @@ impl Trainer {
                 cfg.size
             );
         }
-        let loss = loss::build(&cfg.loss).map_err(|e| anyhow!(e))?;
+        let mut loss = loss::build(&cfg.loss).map_err(|e| anyhow!(e))?;
+        crate::uncertainty::set_floor_init(loss.as_mut(), cfg.floor_init)?;
         let ncfg = PoseNetConfig {
             arch: cfg.arch.clone(),
             hidden: cfg.hidden,
@@ -190,6 +201,7 @@ impl Trainer {
         };
         let net = PoseNet::new(&ncfg, cfg.seed).map_err(|e| anyhow!(e))?;
         let train_s = data::load_split(&cfg.data, &cfg.scenes, Split::Train)?;
+        let (train_s, _) = crate::uncertainty::holdout_split(train_s, cfg.calib_holdout)?;
         let test_s = data::load_split(&cfg.data, &cfg.scenes, Split::Test)?;
         if train_s.is_empty() || test_s.is_empty() {
             bail!("{}: the train or test split is empty", cfg.data.display());

@@ -1,0 +1,786 @@
+//! How far to trust a `lie-full` covariance: calibration against χ², ranking (Spearman),
+//! sparsification and AUSE, and a maximum-likelihood scale fitted on held-out training frames.
+//!
+//! For one image with predicted mean μ, covariance Σ (order [ρ, φ]) and ground truth X:
+//! `δ = log_SE3(μ⁻¹X)`, `d² = δᵀΣ⁻¹δ`. If the model is calibrated, δ ~ N(0, Σ) and d² ~ χ²₆, so
+//! the share of frames with `d² ≤ χ²₆(p)` should be p; the 3×3 blocks Σ_ρρ, Σ_φφ with the
+//! matching parts of δ give χ²₃.
+//!
+//! ## The variance floor
+//! The loss uses `lv = logsumexp(p, base)`, variance `e^p + e^base`. Its gradient reaches the
+//! network through `σ(p − base)` and the floor through `1 − σ(p − base)`. Started at the
+//! reference's `base = −3` (σ ≥ 0.22 m / 0.22 rad ≈ 13°), the floor sits at the scale of the
+//! errors themselves: once the network's variance falls below it, `σ(p − base) → 0`, the
+//! network's own variances stop receiving gradient, and Σ becomes the floor for every frame (wide
+//! and unranked). Under Adam the floor moves at most about `lr` per step, so in a few hundred
+//! steps it cannot get out of the way (and the coupled weight decay pulls it towards 0, i.e.
+//! up). The CLI therefore starts the floor far below any error a pose regressor reaches
+//! (`--floor-init`, default [`FLOOR_INIT`]), leaving it a numerical guard.
+
+use crate::data::Sample;
+use crate::lie::Se3;
+use crate::loss::PoseLoss;
+use crate::metrics;
+use crate::pose::Pose;
+use anyhow::{bail, Result};
+use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// Default initial `loss.base` of `train`: σ floor e^{−4.5} ≈ 0.011 m / 0.011 rad (0.6°).
+pub const FLOOR_INIT: f32 = -9.0;
+
+/// Sets lie-full's initial floor (`loss.base`, all six entries); `None` keeps the loss default.
+pub fn set_floor_init(loss: &mut dyn PoseLoss, floor: Option<f32>) -> Result<()> {
+    let Some(f) = floor else { return Ok(()) };
+    if !f.is_finite() {
+        bail!("--floor-init must be finite (got {f})");
+    }
+    match loss.params_mut().iter_mut().find(|p| p.name == "loss.base") {
+        Some(p) => p.value.iter_mut().for_each(|v| *v = f),
+        None => bail!("--floor-init applies to lie-full only, not {}", loss.name()),
+    }
+    Ok(())
+}
+
+/// Splits the training samples into (train, held out): the last `frac` of the frames of every
+/// (scene, sequence), rounded up, are held out. Order within each part is kept.
+pub fn holdout_split(samples: Vec<Sample>, frac: f64) -> Result<(Vec<Sample>, Vec<Sample>)> {
+    if !(0.0..1.0).contains(&frac) {
+        bail!("the calibration hold-out must be in [0, 1) (got {frac})");
+    }
+    if frac == 0.0 {
+        return Ok((samples, Vec::new()));
+    }
+    let mut frames: BTreeMap<(String, u32), Vec<u32>> = BTreeMap::new();
+    for s in &samples {
+        frames
+            .entry((s.scene.clone(), s.seq))
+            .or_default()
+            .push(s.frame);
+    }
+    // First held-out frame number of each sequence.
+    let cut: BTreeMap<(String, u32), u32> = frames
+        .into_iter()
+        .map(|(k, mut f)| {
+            f.sort_unstable();
+            // Never the whole sequence: a one-frame sequence stays in training.
+            let n_held = ((f.len() as f64 * frac).ceil() as usize).min(f.len() - 1);
+            let first = if n_held == 0 {
+                u32::MAX
+            } else {
+                f[f.len() - n_held]
+            };
+            (k, first)
+        })
+        .collect();
+    let (held, train): (Vec<Sample>, Vec<Sample>) = samples
+        .into_iter()
+        .partition(|s| s.frame >= cut[&(s.scene.clone(), s.seq)]);
+    Ok((train, held))
+}
+
+// ---------------------------------------------------------------------------------------------
+// χ² distribution.
+
+/// `ln Γ(x)` for x > 0 (Lanczos, g = 7, 9 terms; |error| < 1e-13 for the half-integers used here).
+fn ln_gamma(x: f64) -> f64 {
+    const C: [f64; 9] = [
+        0.999_999_999_999_809_9,
+        676.520_368_121_885_1,
+        -1_259.139_216_722_402_8,
+        771.323_428_777_653_1,
+        -176.615_029_162_140_6,
+        12.507_343_278_686_905,
+        -0.138_571_095_265_720_12,
+        9.984_369_578_019_572e-6,
+        1.505_632_735_149_311_6e-7,
+    ];
+    if x < 0.5 {
+        let pi = std::f64::consts::PI;
+        return (pi / (pi * x).sin()).ln() - ln_gamma(1.0 - x);
+    }
+    let x = x - 1.0;
+    let mut a = C[0];
+    let t = x + 7.5;
+    for (i, &c) in C.iter().enumerate().skip(1) {
+        a += c / (x + i as f64);
+    }
+    0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + a.ln()
+}
+
+/// Regularised lower incomplete gamma `P(a, x)`: series for x < a + 1, Lentz's continued
+/// fraction for the upper tail otherwise.
+fn gamma_p(a: f64, x: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    let lnpre = a * x.ln() - x - ln_gamma(a);
+    if x < a + 1.0 {
+        let (mut term, mut sum, mut n) = (1.0 / a, 1.0 / a, a);
+        for _ in 0..500 {
+            n += 1.0;
+            term *= x / n;
+            sum += term;
+            if term.abs() < sum.abs() * 1e-16 {
+                break;
+            }
+        }
+        (sum.ln() + lnpre).exp()
+    } else {
+        let tiny = 1e-300;
+        let mut b = x + 1.0 - a;
+        let mut c = 1.0 / tiny;
+        let mut d = 1.0 / b;
+        let mut h = d;
+        for i in 1..500 {
+            let an = -(i as f64) * (i as f64 - a);
+            b += 2.0;
+            d = an * d + b;
+            if d.abs() < tiny {
+                d = tiny;
+            }
+            c = b + an / c;
+            if c.abs() < tiny {
+                c = tiny;
+            }
+            d = 1.0 / d;
+            let del = d * c;
+            h *= del;
+            if (del - 1.0).abs() < 1e-16 {
+                break;
+            }
+        }
+        1.0 - (h.ln() + lnpre).exp()
+    }
+}
+
+/// CDF of χ² with `k` degrees of freedom.
+pub fn chi2_cdf(x: f64, k: usize) -> f64 {
+    gamma_p(k as f64 / 2.0, x / 2.0)
+}
+
+/// Quantile of χ²ₖ: the x with `chi2_cdf(x, k) = p`, by bisection (the CDF is monotone).
+pub fn chi2_quantile(p: f64, k: usize) -> f64 {
+    assert!(p > 0.0 && p < 1.0 && k > 0, "chi2_quantile({p}, {k})");
+    let (mut lo, mut hi) = (0.0, k as f64 + 10.0);
+    while chi2_cdf(hi, k) < p {
+        hi *= 2.0;
+    }
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if chi2_cdf(mid, k) < p {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+        if hi - lo < 1e-12 * hi {
+            break;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// The nominal probabilities of the calibration table: 50 %, 1σ, 90 %, 2σ, 99 %.
+pub const LEVELS: [f64; 5] = [0.5, 0.683, 0.9, 0.954, 0.99];
+
+// ---------------------------------------------------------------------------------------------
+// One frame.
+
+/// What the uncertainty metrics need of one test frame.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub scene: String,
+    /// `δ = log_SE3(μ⁻¹X)`, `[ρ, φ]`.
+    pub delta: Vector6<f64>,
+    /// Predicted Σ, `[ρ, φ]` order.
+    pub sigma: Matrix6<f64>,
+    /// Translation error, m.
+    pub t_err: f64,
+    /// Rotation error, degrees.
+    pub r_err: f64,
+}
+
+impl Frame {
+    /// From the predicted pose, its covariance and the ground truth.
+    pub fn new(scene: &str, pred: &Pose, sigma: &[[f64; 6]; 6], truth: &Pose) -> Frame {
+        let delta = (Se3::from_pose(pred).inverse() * Se3::from_pose(truth)).log();
+        Frame {
+            scene: scene.to_string(),
+            delta,
+            sigma: Matrix6::from_fn(|i, j| sigma[i][j]),
+            t_err: metrics::translation_error(pred, truth),
+            r_err: metrics::rotation_error_deg(pred, truth),
+        }
+    }
+
+    /// `(d²₆, d²_ρ, d²_φ)`: Mahalanobis distances of δ, its ρ part and its φ part.
+    pub fn mahalanobis(&self) -> (f64, f64, f64) {
+        (
+            quad_inv(&self.sigma, &self.delta),
+            quad_inv3(
+                &self.sigma.fixed_view::<3, 3>(0, 0).into(),
+                &self.delta.fixed_rows::<3>(0).into(),
+            ),
+            quad_inv3(
+                &self.sigma.fixed_view::<3, 3>(3, 3).into(),
+                &self.delta.fixed_rows::<3>(3).into(),
+            ),
+        )
+    }
+
+    /// 1σ spread of translation (m) and rotation (rad): `√tr Σ_ρρ`, `√tr Σ_φφ`.
+    pub fn spread(&self) -> (f64, f64) {
+        let s = &self.sigma;
+        (
+            (s[(0, 0)] + s[(1, 1)] + s[(2, 2)]).sqrt(),
+            (s[(3, 3)] + s[(4, 4)] + s[(5, 5)]).sqrt(),
+        )
+    }
+}
+
+/// `xᵀΣ⁻¹x` by Cholesky; +∞ when Σ is not positive definite.
+fn quad_inv(s: &Matrix6<f64>, x: &Vector6<f64>) -> f64 {
+    match s.cholesky() {
+        Some(c) => x.dot(&c.solve(x)),
+        None => f64::INFINITY,
+    }
+}
+
+fn quad_inv3(s: &Matrix3<f64>, x: &Vector3<f64>) -> f64 {
+    match s.cholesky() {
+        Some(c) => x.dot(&c.solve(x)),
+        None => f64::INFINITY,
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Calibration.
+
+/// Share of `d2` at or under the χ²ₖ quantile of each level.
+pub fn coverage(d2: &[f64], k: usize, levels: &[f64]) -> Vec<f64> {
+    levels
+        .iter()
+        .map(|&p| {
+            let q = chi2_quantile(p, k);
+            d2.iter().filter(|&&d| d <= q).count() as f64 / d2.len().max(1) as f64
+        })
+        .collect()
+}
+
+/// Whether the regions hold the share they claim.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Verdict {
+    /// Coverage within 3 binomial standard errors of nominal at every level.
+    Calibrated,
+    /// Coverage below nominal: Σ too small.
+    OverConfident,
+    /// Coverage above nominal: Σ too wide.
+    UnderConfident,
+}
+
+impl std::fmt::Display for Verdict {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Verdict::Calibrated => "calibrated",
+            Verdict::OverConfident => "over-confident (Σ too small)",
+            Verdict::UnderConfident => "under-confident (Σ too wide)",
+        })
+    }
+}
+
+/// Verdict from the coverage at `levels` over `n` frames: a level is off when it lies more than
+/// 3 binomial standard errors `√(p(1−p)/n)` from p; the sign of the largest deviation decides.
+pub fn verdict(cov: &[f64], levels: &[f64], n: usize) -> Verdict {
+    let mut worst = 0.0f64;
+    for (&c, &p) in cov.iter().zip(levels) {
+        let z = (c - p) / (p * (1.0 - p) / n.max(1) as f64).sqrt();
+        if z.abs() > worst.abs() {
+            worst = z;
+        }
+    }
+    if worst < -3.0 {
+        Verdict::OverConfident
+    } else if worst > 3.0 {
+        Verdict::UnderConfident
+    } else {
+        Verdict::Calibrated
+    }
+}
+
+/// Post-hoc calibration: `Σ' = D Σ D`, `D = diag(√s_ρ·I₃, √s_φ·I₃)`, i.e. Σ_ρρ scaled by s_ρ,
+/// Σ_φφ by s_φ and the cross block by √(s_ρ s_φ).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    pub scale_rho: f64,
+    pub scale_phi: f64,
+    /// Frames it was fitted on.
+    pub frames: usize,
+    /// 90th percentiles of `√tr Σ'_ρρ` (m) and `√tr Σ'_φφ` (rad) on the test split after
+    /// calibration: `predict` flags frames above them (top decile).
+    #[serde(default)]
+    pub top_decile: Option<(f64, f64)>,
+}
+
+/// Key of the calibration in a checkpoint's `extra` map.
+pub const CHECKPOINT_KEY: &str = "uncertainty_calibration";
+
+impl Calibration {
+    pub fn identity() -> Self {
+        Calibration {
+            scale_rho: 1.0,
+            scale_phi: 1.0,
+            frames: 0,
+            top_decile: None,
+        }
+    }
+
+    /// `D Σ D`.
+    pub fn apply(&self, sigma: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
+        let d = |i: usize| {
+            if i < 3 {
+                self.scale_rho.sqrt()
+            } else {
+                self.scale_phi.sqrt()
+            }
+        };
+        std::array::from_fn(|i| std::array::from_fn(|j| d(i) * sigma[i][j] * d(j)))
+    }
+
+    pub fn apply_frame(&self, f: &Frame) -> Frame {
+        let s: [[f64; 6]; 6] = std::array::from_fn(|i| std::array::from_fn(|j| f.sigma[(i, j)]));
+        let s = self.apply(&s);
+        Frame {
+            sigma: Matrix6::from_fn(|i, j| s[i][j]),
+            ..f.clone()
+        }
+    }
+
+    /// Maximum-likelihood fit of `(s_ρ, s_φ)` under δ ~ N(0, DΣD). With `a = s_ρ^{−½}`,
+    /// `b = s_φ^{−½}` and δ's Mahalanobis parts `A = δ_ρᵀPδ_ρ`, `B = δ_ρᵀPδ_φ`, `C = δ_φᵀPδ_φ`
+    /// (P = Σ⁻¹), the NLL is `½Σ(a²A + 2abB + b²C) − 3N(ln a + ln b)`: convex for a, b > 0, so
+    /// Newton's method on (ln a, ln b) from the closed-form one-scale fit converges to the unique
+    /// minimum. Frames whose Σ is not positive definite are skipped.
+    pub fn fit(frames: &[Frame]) -> Result<Calibration> {
+        let (mut sa, mut sb, mut sc, mut n) = (0.0, 0.0, 0.0, 0usize);
+        for f in frames {
+            let Some(c) = f.sigma.cholesky() else {
+                continue;
+            };
+            let p = c.inverse();
+            let r: Vector3<f64> = f.delta.fixed_rows::<3>(0).into();
+            let q: Vector3<f64> = f.delta.fixed_rows::<3>(3).into();
+            let prr: Matrix3<f64> = p.fixed_view::<3, 3>(0, 0).into();
+            let prq: Matrix3<f64> = p.fixed_view::<3, 3>(0, 3).into();
+            let pqq: Matrix3<f64> = p.fixed_view::<3, 3>(3, 3).into();
+            sa += r.dot(&(prr * r));
+            sb += r.dot(&(prq * q));
+            sc += q.dot(&(pqq * q));
+            n += 1;
+        }
+        if n == 0 {
+            bail!("no frames with a positive-definite covariance to calibrate on");
+        }
+        if !(sa > 0.0 && sc > 0.0) {
+            bail!("calibration frames have zero error; nothing to fit");
+        }
+        let nf = n as f64;
+        // One common scale: s = mean d² / 6, i.e. a = b = √(6N / Σd²).
+        let a0 = (6.0 * nf / (sa + 2.0 * sb + sc)).sqrt();
+        let (mut u, mut v) = (a0.ln(), a0.ln());
+        for _ in 0..100 {
+            let (a, b) = (u.exp(), v.exp());
+            // f(u, v) = ½(e^{2u}A + 2e^{u+v}B + e^{2v}C) − 3N(u + v)
+            let gu = a * a * sa + a * b * sb - 3.0 * nf;
+            let gv = b * b * sc + a * b * sb - 3.0 * nf;
+            let huu = 2.0 * a * a * sa + a * b * sb;
+            let hvv = 2.0 * b * b * sc + a * b * sb;
+            let huv = a * b * sb;
+            let det = huu * hvv - huv * huv;
+            if det <= 0.0 {
+                break;
+            }
+            let du = (hvv * gu - huv * gv) / det;
+            let dv = (huu * gv - huv * gu) / det;
+            // Damped: at most a factor e per step.
+            let m = du.abs().max(dv.abs()).max(1.0);
+            u -= du / m;
+            v -= dv / m;
+            if du.abs().max(dv.abs()) < 1e-12 {
+                break;
+            }
+        }
+        Ok(Calibration {
+            scale_rho: (-2.0 * u).exp(),
+            scale_phi: (-2.0 * v).exp(),
+            frames: n,
+            top_decile: None,
+        })
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Ranking.
+
+/// Ranks 1..n, ties given their average rank.
+fn ranks(x: &[f64]) -> Vec<f64> {
+    let mut idx: Vec<usize> = (0..x.len()).collect();
+    idx.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
+    let mut r = vec![0.0; x.len()];
+    let mut i = 0;
+    while i < idx.len() {
+        let mut j = i;
+        while j + 1 < idx.len() && x[idx[j + 1]] == x[idx[i]] {
+            j += 1;
+        }
+        let avg = (i + j) as f64 / 2.0 + 1.0;
+        for &k in &idx[i..=j] {
+            r[k] = avg;
+        }
+        i = j + 1;
+    }
+    r
+}
+
+/// Spearman's rank correlation (Pearson on average ranks); NaN for fewer than 2 points or a
+/// constant input.
+pub fn spearman(x: &[f64], y: &[f64]) -> f64 {
+    assert_eq!(x.len(), y.len(), "spearman: lengths differ");
+    let n = x.len();
+    if n < 2 {
+        return f64::NAN;
+    }
+    let (rx, ry) = (ranks(x), ranks(y));
+    let m = (n as f64 + 1.0) / 2.0;
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (a, b) in rx.iter().zip(&ry) {
+        sxy += (a - m) * (b - m);
+        sxx += (a - m) * (a - m);
+        syy += (b - m) * (b - m);
+    }
+    sxy / (sxx * syy).sqrt()
+}
+
+/// The kept fractions of the sparsification curves: 100 %, 90 %, … 10 %.
+pub const KEPT: [f64; 10] = [1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1];
+
+/// Sparsification: for each kept fraction, the median error of the `⌈fraction·n⌉` frames with the
+/// smallest `unc` (ties broken by frame order), and the same with frames ordered by `err`
+/// itself (the oracle). Returns (curve, oracle).
+pub fn sparsification(unc: &[f64], err: &[f64], kept: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    assert_eq!(unc.len(), err.len(), "sparsification: lengths differ");
+    let curve = |key: &[f64]| -> Vec<f64> {
+        let mut idx: Vec<usize> = (0..key.len()).collect();
+        idx.sort_by(|&a, &b| key[a].total_cmp(&key[b]));
+        kept.iter()
+            .map(|&f| {
+                let m = ((f * key.len() as f64).ceil() as usize).clamp(1, key.len().max(1));
+                let mut e: Vec<f64> = idx.iter().take(m).map(|&i| err[i]).collect();
+                if e.is_empty() {
+                    f64::NAN
+                } else {
+                    metrics::median(&mut e)
+                }
+            })
+            .collect()
+    };
+    (curve(unc), curve(err))
+}
+
+/// Area between a sparsification curve and its oracle over the removed fraction `1 − kept`
+/// (trapezoids; same units as the error). 0 is a perfect ranking.
+pub fn ause(curve: &[f64], oracle: &[f64], kept: &[f64]) -> f64 {
+    let gap: Vec<f64> = curve.iter().zip(oracle).map(|(c, o)| c - o).collect();
+    (1..kept.len())
+        .map(|i| 0.5 * (gap[i] + gap[i - 1]) * (kept[i - 1] - kept[i]).abs())
+        .sum()
+}
+
+// ---------------------------------------------------------------------------------------------
+// `eval --uncertainty` and `--calibrate`.
+
+/// The constant predictor: mean training translation and the sign-aligned, normalised mean of
+/// the training quaternions (the chordal L2 mean for rotations close together).
+pub fn mean_pose(samples: &[Sample]) -> Pose {
+    let n = samples.len().max(1) as f64;
+    let mut t = [0.0; 3];
+    let mut q = [0.0; 4];
+    let q0 = samples
+        .first()
+        .map(|s| s.pose.q)
+        .unwrap_or([1.0, 0.0, 0.0, 0.0]);
+    for s in samples {
+        let sign = if (0..4).map(|i| s.pose.q[i] * q0[i]).sum::<f64>() < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
+        (0..3).for_each(|i| t[i] += s.pose.t[i] / n);
+        (0..4).for_each(|i| q[i] += sign * s.pose.q[i]);
+    }
+    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if norm > 0.0 {
+        q.iter_mut().for_each(|v| *v /= norm);
+    } else {
+        q = [1.0, 0.0, 0.0, 0.0];
+    }
+    if q[0] < 0.0 {
+        q.iter_mut().for_each(|v| *v = -*v);
+    }
+    Pose { t, q }
+}
+
+/// A restored run's frames: prediction, covariance and error of each sample (evaluation mode).
+pub fn frames_of(r: &mut crate::eval::Restored, samples: Vec<Sample>) -> Result<Vec<Frame>> {
+    use crate::data::{Loader, LoaderConfig};
+    let mut lc = LoaderConfig {
+        batch_size: 16,
+        shuffle: false,
+        ..LoaderConfig::default()
+    };
+    lc.transform.resize = Some(r.cfg.size);
+    let l = Loader::new(samples, lc);
+    let outs = crate::train::predict_outputs(&mut r.net, &l)?;
+    l.samples()
+        .iter()
+        .zip(&outs)
+        .map(|(s, o)| {
+            let sigma = r
+                .loss
+                .covariance(o)
+                .ok_or_else(|| anyhow::anyhow!("{} predicts no covariance", r.loss.name()))?;
+            Ok(Frame::new(&s.scene, &r.loss.predict(o), &sigma, &s.pose))
+        })
+        .collect()
+}
+
+/// 90th percentile (nearest rank) of `x`.
+fn p90(x: &mut [f64]) -> f64 {
+    x.sort_by(f64::total_cmp);
+    x[((0.9 * x.len() as f64).ceil() as usize).clamp(1, x.len()) - 1]
+}
+
+fn pct(v: f64) -> String {
+    format!("{:.1} %", 100.0 * v)
+}
+
+/// Markdown for one group of test frames (a scene, or all of them).
+fn section(
+    title: &str,
+    frames: &[Frame],
+    cal: Option<&Calibration>,
+    constant: (f64, f64),
+) -> String {
+    let n = frames.len();
+    let mut s = format!("#### {title}: {n} test frames\n\n");
+    let cols = |fr: &[Frame]| {
+        let (a, b, c) = {
+            let m: Vec<_> = fr.iter().map(Frame::mahalanobis).collect();
+            (
+                m.iter().map(|v| v.0).collect::<Vec<_>>(),
+                m.iter().map(|v| v.1).collect::<Vec<_>>(),
+                m.iter().map(|v| v.2).collect::<Vec<_>>(),
+            )
+        };
+        [
+            coverage(&a, 6, &LEVELS),
+            coverage(&b, 3, &LEVELS),
+            coverage(&c, 3, &LEVELS),
+        ]
+    };
+    let raw = cols(frames);
+    let calibrated = cal.map(|c| {
+        let f: Vec<Frame> = frames.iter().map(|f| c.apply_frame(f)).collect();
+        cols(&f)
+    });
+    s.push_str("| nominal p | 6-D (χ²₆) | ρ block (χ²₃) | φ block (χ²₃) |");
+    if calibrated.is_some() {
+        s.push_str(" 6-D calibrated | ρ calibrated | φ calibrated |");
+    }
+    s.push('\n');
+    s.push_str(if calibrated.is_some() {
+        "|---|---|---|---|---|---|---|\n"
+    } else {
+        "|---|---|---|---|\n"
+    });
+    for (i, &p) in LEVELS.iter().enumerate() {
+        s.push_str(&format!("| {} |", pct(p)));
+        for c in raw.iter().chain(calibrated.iter().flatten()) {
+            s.push_str(&format!(" {} |", pct(c[i])));
+        }
+        s.push('\n');
+    }
+    s.push_str("| verdict |");
+    for c in raw.iter().chain(calibrated.iter().flatten()) {
+        s.push_str(&format!(" {} |", verdict(c, &LEVELS, n)));
+    }
+    s.push_str("\n\n");
+
+    let (st, sr): (Vec<f64>, Vec<f64>) = frames.iter().map(Frame::spread).unzip();
+    let te: Vec<f64> = frames.iter().map(|f| f.t_err).collect();
+    let re: Vec<f64> = frames.iter().map(|f| f.r_err).collect();
+    s.push_str(&format!(
+        "Spearman ρ (network's own Σ, before calibration): √tr Σ_ρρ vs translation error **{:.3}**, \
+         √tr Σ_φφ vs rotation error **{:.3}**.\n\n",
+        spearman(&st, &te),
+        spearman(&sr, &re)
+    ));
+    let (ct, ot) = sparsification(&st, &te, &KEPT);
+    let (cr, or) = sparsification(&sr, &re, &KEPT);
+    s.push_str("| most certain | median t (m) | oracle t (m) | median r (°) | oracle r (°) |\n");
+    s.push_str("|---|---|---|---|---|\n");
+    for i in 0..KEPT.len() {
+        s.push_str(&format!(
+            "| {:.0} % | {:.3} | {:.3} | {:.2} | {:.2} |\n",
+            100.0 * KEPT[i],
+            ct[i],
+            ot[i],
+            cr[i],
+            or[i]
+        ));
+    }
+    s.push_str(&format!(
+        "| AUSE | {:.3} m | | {:.2}° | |\n| constant mean-pose predictor (all frames) | {:.3} | | {:.2} | |\n\n",
+        ause(&ct, &ot, &KEPT),
+        ause(&cr, &or, &KEPT),
+        constant.0,
+        constant.1
+    ));
+    s
+}
+
+/// `eval --uncertainty`: calibration, ranking and sparsification of each lie-full run on its
+/// test split, per scene and overall, as Markdown. With `calibrate`, first fits the per-block
+/// scale on the run's held-out training frames and stores it (with the test split's top-decile
+/// spreads, for `predict`) in the checkpoint.
+pub fn report(
+    runs: &[std::path::PathBuf],
+    data_dir: Option<&std::path::Path>,
+    scenes: &[String],
+    calibrate: bool,
+) -> Result<String> {
+    use crate::data::{load_split, Split};
+    let mut md = String::new();
+    for run in runs {
+        let mut r = crate::eval::restore(run)?;
+        let name = format!("{} ({}, {} ep)", r.cfg.loss, run.display(), r.epoch);
+        if r.loss.name() != "lie-full" {
+            md.push_str(&format!(
+                "### {name}\n\nNo uncertainty to evaluate: `{}` predicts a pose only; `lie-full` is the loss \
+                 that predicts a covariance.\n\n",
+                r.loss.name()
+            ));
+            continue;
+        }
+        let dir = data_dir
+            .map(std::path::Path::to_path_buf)
+            .unwrap_or(r.cfg.data.clone());
+        let sc = if scenes.is_empty() {
+            r.cfg.scenes.clone()
+        } else {
+            scenes.to_vec()
+        };
+        let (train, held) =
+            holdout_split(load_split(&dir, &sc, Split::Train)?, r.cfg.calib_holdout)?;
+        let test = frames_of(&mut r, load_split(&dir, &sc, Split::Test)?)?;
+        if calibrate {
+            if held.is_empty() {
+                bail!(
+                    "{}: the run kept no training frames out (train it with --holdout 0.2 to calibrate)",
+                    run.display()
+                );
+            }
+            let held = frames_of(&mut r, held)?;
+            let mut c = Calibration::fit(&held)?;
+            let (mut st, mut sr): (Vec<f64>, Vec<f64>) =
+                test.iter().map(|f| c.apply_frame(f).spread()).unzip();
+            c.top_decile = Some((p90(&mut st), p90(&mut sr)));
+            let file = if run.is_dir() {
+                run.join("checkpoint.safetensors")
+            } else {
+                run.clone()
+            };
+            let mut ck = crate::io::Checkpoint::load(&file)?;
+            ck.extra
+                .insert(CHECKPOINT_KEY.into(), serde_json::to_string(&c)?);
+            ck.save(&file)?;
+            r.calibration = Some(c);
+        }
+        md.push_str(&format!("### {name}\n\n"));
+        match &r.calibration {
+            Some(c) => md.push_str(&format!(
+                "Calibration (maximum likelihood on {} held-out training frames, stored in the checkpoint): \
+                 Σ_ρρ × {:.3}, Σ_φφ × {:.3}, cross block × {:.3}.\n\n",
+                c.frames,
+                c.scale_rho,
+                c.scale_phi,
+                (c.scale_rho * c.scale_phi).sqrt()
+            )),
+            None => md.push_str("No calibration stored (`eval --uncertainty --calibrate` fits one).\n\n"),
+        }
+        let constant = mean_pose(&train);
+        let const_err = |fr: &[&Frame], samples: &[Sample]| -> (f64, f64) {
+            let keep: std::collections::BTreeSet<&str> =
+                fr.iter().map(|f| f.scene.as_str()).collect();
+            let (mut t, mut r): (Vec<f64>, Vec<f64>) = samples
+                .iter()
+                .filter(|s| keep.contains(s.scene.as_str()))
+                .map(|s| {
+                    (
+                        metrics::translation_error(&constant, &s.pose),
+                        metrics::rotation_error_deg(&constant, &s.pose),
+                    )
+                })
+                .unzip();
+            (metrics::median(&mut t), metrics::median(&mut r))
+        };
+        let test_samples = load_split(&dir, &sc, Split::Test)?;
+        let mut by_scene: BTreeMap<&str, Vec<&Frame>> = BTreeMap::new();
+        for f in &test {
+            by_scene.entry(f.scene.as_str()).or_default().push(f);
+        }
+        for (scene, fr) in &by_scene {
+            let owned: Vec<Frame> = fr.iter().map(|f| (*f).clone()).collect();
+            md.push_str(&section(
+                scene,
+                &owned,
+                r.calibration.as_ref(),
+                const_err(fr, &test_samples),
+            ));
+        }
+        if by_scene.len() > 1 {
+            let all: Vec<&Frame> = test.iter().collect();
+            md.push_str(&section(
+                "all scenes",
+                &test,
+                r.calibration.as_ref(),
+                const_err(&all, &test_samples),
+            ));
+        }
+    }
+    Ok(md)
+}
+
+/// `predict`'s uncertainty fields for one image: Σ (calibrated when a calibration is stored),
+/// per-axis 1σ in metres and degrees, the spreads `√tr Σ_ρρ` (m) and `√tr Σ_φφ` (°), and, when
+/// the calibration recorded the test split's top decile, whether this frame is in it.
+pub fn describe_covariance(
+    j: &mut serde_json::Value,
+    sigma: &[[f64; 6]; 6],
+    cal: Option<&Calibration>,
+) {
+    let s = cal.map(|c| c.apply(sigma)).unwrap_or(*sigma);
+    let sd: Vec<f64> = (0..6).map(|i| s[i][i].max(0.0).sqrt()).collect();
+    let spread_t = (s[0][0] + s[1][1] + s[2][2]).max(0.0).sqrt();
+    let spread_r = (s[3][3] + s[4][4] + s[5][5]).max(0.0).sqrt();
+    j["covariance_rho_phi"] = serde_json::json!(s);
+    j["covariance_calibrated"] = serde_json::json!(cal.is_some());
+    j["sigma_translation_m"] = serde_json::json!(&sd[..3]);
+    j["sigma_rotation_deg"] =
+        serde_json::json!(sd[3..].iter().map(|v| v.to_degrees()).collect::<Vec<_>>());
+    j["spread_translation_m"] = serde_json::json!(spread_t);
+    j["spread_rotation_deg"] = serde_json::json!(spread_r.to_degrees());
+    if let Some((t90, r90)) = cal.and_then(|c| c.top_decile) {
+        j["uncertain_top_decile"] = serde_json::json!(spread_t > t90 || spread_r > r90);
+    }
+}

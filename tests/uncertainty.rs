@@ -1,0 +1,252 @@
+//! Uncertainty metrics on synthetic outputs with a known Σ: χ² quantiles, coverage, the
+//! over-confidence verdict, the maximum-likelihood calibration, Spearman, sparsification, AUSE.
+
+use lieposenet::data::Sample;
+use lieposenet::pose::Pose;
+use lieposenet::uncertainty::{
+    ause, chi2_cdf, chi2_quantile, coverage, holdout_split, sparsification, spearman, verdict,
+    Calibration, Frame, Verdict, KEPT, LEVELS,
+};
+use nalgebra::{Matrix6, Vector6};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+
+#[test]
+fn chi2_quantiles_match_tables() {
+    // R: qchisq(c(.5, .9, .99), 6) and qchisq(c(.5, .9, .99), 3).
+    let table = [
+        (0.5, 6, 5.348_120_627),
+        (0.9, 6, 10.644_640_68),
+        (0.99, 6, 16.811_893_83),
+        (0.5, 3, 2.365_973_884),
+        (0.9, 3, 6.251_388_631),
+        (0.99, 3, 11.344_866_73),
+    ];
+    for (p, k, want) in table {
+        let got = chi2_quantile(p, k);
+        assert!(
+            (got - want).abs() < 1e-7,
+            "χ²_{k}({p}) = {got}, want {want}"
+        );
+    }
+    // Closed forms: χ²₂ CDF is 1 − e^{−x/2}; χ²₆ is 1 − e^{−y}(1 + y + y²/2), y = x/2.
+    for x in [0.01, 0.5, 3.0, 9.0, 40.0] {
+        let y: f64 = x / 2.0;
+        assert!((chi2_cdf(x, 2) - (1.0 - (-y).exp())).abs() < 1e-13);
+        let c6 = 1.0 - (-y).exp() * (1.0 + y + y * y / 2.0);
+        assert!((chi2_cdf(x, 6) - c6).abs() < 1e-13, "x {x}");
+    }
+    for &p in &LEVELS {
+        for k in [3, 6] {
+            assert!((chi2_cdf(chi2_quantile(p, k), k) - p).abs() < 1e-10);
+        }
+    }
+}
+
+/// A fixed, strongly correlated SPD Σ with translation and rotation parts of different scales.
+fn known_sigma(rng: &mut StdRng) -> Matrix6<f64> {
+    let a = Matrix6::from_fn(|_, _| rng.gen_range(-1.0..1.0));
+    let d = Matrix6::from_diagonal(&Vector6::new(0.3, 0.2, 0.5, 0.05, 0.08, 0.03));
+    d * (a * a.transpose() + Matrix6::identity() * 0.2) * d
+}
+
+/// `n` frames with δ ~ N(0, scale·DΣD scaled per block) and predicted Σ.
+fn frames(n: usize, s_rho: f64, s_phi: f64, seed: u64) -> Vec<Frame> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let sigma = known_sigma(&mut rng);
+    let d = Matrix6::from_diagonal(&Vector6::new(
+        s_rho.sqrt(),
+        s_rho.sqrt(),
+        s_rho.sqrt(),
+        s_phi.sqrt(),
+        s_phi.sqrt(),
+        s_phi.sqrt(),
+    ));
+    let l = (d * sigma * d).cholesky().unwrap().l();
+    (0..n)
+        .map(|_| {
+            let z = Vector6::from_fn(|_, _| rng.sample::<f64, _>(StandardNormal));
+            let delta = l * z;
+            Frame {
+                scene: "s".into(),
+                delta,
+                sigma,
+                t_err: delta.fixed_rows::<3>(0).norm(),
+                r_err: delta.fixed_rows::<3>(3).norm().to_degrees(),
+            }
+        })
+        .collect()
+}
+
+fn d2s(f: &[Frame]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let m: Vec<_> = f.iter().map(Frame::mahalanobis).collect();
+    (
+        m.iter().map(|v| v.0).collect(),
+        m.iter().map(|v| v.1).collect(),
+        m.iter().map(|v| v.2).collect(),
+    )
+}
+
+#[test]
+fn samples_from_sigma_are_covered_at_nominal_rates() {
+    let n = 4000;
+    let f = frames(n, 1.0, 1.0, 11);
+    let (full, rho, phi) = d2s(&f);
+    for (d2, k) in [(&full, 6), (&rho, 3), (&phi, 3)] {
+        let cov = coverage(d2, k, &LEVELS);
+        for (&c, &p) in cov.iter().zip(&LEVELS) {
+            let se = (p * (1.0 - p) / n as f64).sqrt();
+            assert!(
+                (c - p).abs() < 3.0 * se,
+                "k {k}: coverage {c} at {p} (se {se})"
+            );
+        }
+        assert_eq!(verdict(&cov, &LEVELS, n), Verdict::Calibrated);
+    }
+    let c = Calibration::fit(&f).unwrap();
+    assert!(
+        (c.scale_rho - 1.0).abs() < 0.06 && (c.scale_phi - 1.0).abs() < 0.06,
+        "{c:?}"
+    );
+}
+
+#[test]
+fn four_times_wider_errors_are_over_confident_and_calibration_recovers_four() {
+    let n = 3000;
+    let f = frames(n, 4.0, 4.0, 12);
+    let (full, _, _) = d2s(&f);
+    let cov = coverage(&full, 6, &LEVELS);
+    assert_eq!(verdict(&cov, &LEVELS, n), Verdict::OverConfident);
+    // At 4Σ the nominal 50 % region holds P(χ²₆ ≤ 5.35/4).
+    let want = chi2_cdf(chi2_quantile(0.5, 6) / 4.0, 6);
+    assert!((cov[0] - want).abs() < 0.03, "{} vs {want}", cov[0]);
+
+    // Fit on one half (the "held-out training frames"), check on the other.
+    let (fit_on, check) = f.split_at(n / 2);
+    let c = Calibration::fit(fit_on).unwrap();
+    assert!((c.scale_rho / 4.0 - 1.0).abs() < 0.08, "{c:?}");
+    assert!((c.scale_phi / 4.0 - 1.0).abs() < 0.08, "{c:?}");
+    assert_eq!(c.frames, n / 2);
+    let fixed: Vec<Frame> = check.iter().map(|f| c.apply_frame(f)).collect();
+    let (full, _, _) = d2s(&fixed);
+    let cov = coverage(&full, 6, &LEVELS);
+    assert_eq!(
+        verdict(&cov, &LEVELS, check.len()),
+        Verdict::Calibrated,
+        "{cov:?}"
+    );
+}
+
+#[test]
+fn per_block_scales_are_recovered_and_wide_sigma_is_under_confident() {
+    let f = frames(4000, 9.0, 0.25, 13);
+    let c = Calibration::fit(&f).unwrap();
+    assert!((c.scale_rho / 9.0 - 1.0).abs() < 0.08, "{c:?}");
+    assert!((c.scale_phi / 0.25 - 1.0).abs() < 0.08, "{c:?}");
+    // Σ 4× wider than the errors.
+    let g = frames(2000, 0.25, 0.25, 14);
+    let (full, _, _) = d2s(&g);
+    assert_eq!(
+        verdict(&coverage(&full, 6, &LEVELS), &LEVELS, g.len()),
+        Verdict::UnderConfident
+    );
+    // Applying the calibration scales the blocks as DΣD.
+    let s = [[1.0; 6]; 6];
+    let c = Calibration {
+        scale_rho: 4.0,
+        scale_phi: 9.0,
+        ..Calibration::identity()
+    };
+    let t = c.apply(&s);
+    assert_eq!((t[0][1], t[0][4], t[4][0], t[5][5]), (4.0, 6.0, 6.0, 9.0));
+}
+
+#[test]
+fn calibration_needs_errors() {
+    let mut f = frames(5, 1.0, 1.0, 15);
+    f.iter_mut().for_each(|f| f.delta = Vector6::zeros());
+    assert!(Calibration::fit(&f).is_err());
+    assert!(Calibration::fit(&[]).is_err());
+}
+
+#[test]
+fn spearman_on_hand_made_cases() {
+    let x = [1.0, 2.0, 3.0, 4.0, 5.0];
+    let cubes: Vec<f64> = x.iter().map(|v: &f64| v.powi(3)).collect();
+    assert!((spearman(&x, &cubes) - 1.0).abs() < 1e-12);
+    let rev: Vec<f64> = x.iter().map(|v| -v.exp()).collect();
+    assert!((spearman(&x, &rev) + 1.0).abs() < 1e-12);
+    // Ties take average ranks: x ranks [1, 2.5, 2.5, 4] against [1, 2, 3, 4]: 4.5/√(4.5·5).
+    let r = spearman(&[1.0, 2.0, 2.0, 3.0], &[1.0, 2.0, 3.0, 4.0]);
+    assert!((r - 4.5 / (22.5f64).sqrt()).abs() < 1e-12, "{r}");
+    // [1, 2, 3] against [2, 3, 1]: d = [−1, −1, 2], 1 − 6·6/(3·8) = −0.5.
+    assert!((spearman(&[1.0, 2.0, 3.0], &[2.0, 3.0, 1.0]) + 0.5).abs() < 1e-12);
+    assert!(spearman(&[1.0, 1.0], &[1.0, 2.0]).is_nan());
+}
+
+#[test]
+fn sparsification_and_ause_on_hand_made_cases() {
+    let err: Vec<f64> = (1..=10).map(f64::from).collect();
+    // Uncertainty equal to the error: the curve is the oracle.
+    let (c, o) = sparsification(&err, &err, &KEPT);
+    assert_eq!(c, o);
+    assert_eq!(ause(&c, &o, &KEPT), 0.0);
+    assert_eq!(o, vec![5.5, 5.0, 4.5, 4.0, 3.5, 3.0, 2.5, 2.0, 1.5, 1.0]);
+    // Reversed: keeping the m most certain keeps the m largest errors, median 10 − (m−1)/2,
+    // so the gap to the oracle is 10 − m (m = 10 … 1): area 0.1·Σ(2k+1)/2, k = 0..8 = 4.05.
+    let unc: Vec<f64> = err.iter().map(|e| -e).collect();
+    let (c, o) = sparsification(&unc, &err, &KEPT);
+    assert_eq!(c, vec![5.5, 6.0, 6.5, 7.0, 7.5, 8.0, 8.5, 9.0, 9.5, 10.0]);
+    assert!((ause(&c, &o, &KEPT) - 4.05).abs() < 1e-12);
+    // Uncertainty with no information (constant): flat curve at the overall median.
+    let (c, _) = sparsification(&[1.0; 10], &err, &KEPT);
+    assert_eq!(c[0], 5.5);
+}
+
+#[test]
+fn frame_from_poses() {
+    let pred = Pose {
+        t: [0.0; 3],
+        q: [1.0, 0.0, 0.0, 0.0],
+    };
+    let truth = Pose {
+        t: [1.0, -2.0, 0.5],
+        q: [1.0, 0.0, 0.0, 0.0],
+    };
+    let mut sigma = [[0.0; 6]; 6];
+    (0..6).for_each(|i| sigma[i][i] = if i < 3 { 0.25 } else { 0.01 });
+    let f = Frame::new("s", &pred, &sigma, &truth);
+    assert!((f.delta - Vector6::new(1.0, -2.0, 0.5, 0.0, 0.0, 0.0)).norm() < 1e-12);
+    let (d6, dr, dp) = f.mahalanobis();
+    assert!((d6 - 5.25 / 0.25).abs() < 1e-9 && (dr - d6).abs() < 1e-9 && dp.abs() < 1e-12);
+    assert!((f.t_err - 5.25f64.sqrt()).abs() < 1e-12 && f.r_err.abs() < 1e-9);
+    let (st, sr) = f.spread();
+    assert!((st - 0.75f64.sqrt()).abs() < 1e-12 && (sr - 0.03f64.sqrt()).abs() < 1e-12);
+}
+
+#[test]
+fn holdout_keeps_the_last_frames_of_each_sequence() {
+    let mk = |seq, frame| Sample {
+        image: format!("seq-{seq}/frame-{frame}.png").into(),
+        pose: Pose {
+            t: [0.0; 3],
+            q: [1.0, 0.0, 0.0, 0.0],
+        },
+        scene: "s".into(),
+        seq,
+        frame,
+    };
+    let samples: Vec<Sample> = (1..=2)
+        .flat_map(|s| (0..10).map(move |f| (s, f)))
+        .map(|(s, f)| mk(s, f))
+        .chain([mk(3, 0)])
+        .collect();
+    let (train, held) = holdout_split(samples.clone(), 0.2).unwrap();
+    let held_ids: Vec<(u32, u32)> = held.iter().map(|s| (s.seq, s.frame)).collect();
+    assert_eq!(held_ids, vec![(1, 8), (1, 9), (2, 8), (2, 9)]);
+    assert_eq!(train.len(), 17); // the one-frame sequence stays in training
+    let (all, none) = holdout_split(samples.clone(), 0.0).unwrap();
+    assert_eq!((all.len(), none.len()), (21, 0));
+    assert!(holdout_split(samples, 1.0).is_err());
+}
