@@ -182,7 +182,11 @@ pub fn conv_geometries(net: &PoseNet, n: usize, h: usize, w: usize) -> Vec<(Stri
     let p = &net.params;
     let mut out = Vec::new();
     let mut add = |name: &str, wid, cfg: crate::ops::conv2d::ConvCfg, h: usize, w: usize| {
-        let g = crate::ops::conv2d::geometry(&[n, p.get(wid).shape()[1], h, w], p.get(wid).shape(), cfg);
+        let g = crate::ops::conv2d::geometry(
+            &[n, p.get(wid).shape()[1], h, w],
+            p.get(wid).shape(),
+            cfg,
+        );
         out.push((name.to_string(), g));
         (g.out_h(), g.out_w())
     };
@@ -193,8 +197,20 @@ pub fn conv_geometries(net: &PoseNet, n: usize, h: usize, w: usize) -> Vec<(Stri
     for (si, stage) in bb.stages.iter().enumerate() {
         for (bi, blk) in stage.iter().enumerate() {
             let pre = format!("layer{}.{bi}", si + 1);
-            let (oh, ow) = add(&format!("{pre}.conv1"), blk.conv1.weight, blk.conv1.cfg, h, w);
-            add(&format!("{pre}.conv2"), blk.conv2.weight, blk.conv2.cfg, oh, ow);
+            let (oh, ow) = add(
+                &format!("{pre}.conv1"),
+                blk.conv1.weight,
+                blk.conv1.cfg,
+                h,
+                w,
+            );
+            add(
+                &format!("{pre}.conv2"),
+                blk.conv2.weight,
+                blk.conv2.cfg,
+                oh,
+                ow,
+            );
             if let Some((c, _)) = &blk.downsample {
                 add(&format!("{pre}.downsample.0"), c.weight, c.cfg, h, w);
             }
@@ -257,7 +273,9 @@ fn run_layers(a: &BenchArgs) -> Result<()> {
         let mut dx = vec![0.0f32; g.x_len()];
         let mut dw = vec![0.0f32; g.w_len()];
         let reps = a.steps.max(3);
-        let fwd = median_secs(reps, || lieposenet_kernels::conv2d_forward(g, &x, &wt, &mut y));
+        let fwd = median_secs(reps, || {
+            lieposenet_kernels::conv2d_forward(g, &x, &wt, &mut y)
+        });
         // The stem's input is the image: training never asks for its gradient.
         let bwd_data = (g.c_in != 3).then(|| {
             median_secs(reps, || {
@@ -286,10 +304,9 @@ fn run_layers(a: &BenchArgs) -> Result<()> {
 /// `bench --epoch`: one real training epoch (loader with PNG decode and resize, train steps,
 /// no evaluation) over the training split in --data; one JSON line.
 fn run_epoch(a: &BenchArgs) -> Result<()> {
-    let data = a
-        .data
-        .clone()
-        .ok_or_else(|| anyhow!("bench --epoch needs --data DIR (render one with `lieposenet synth`)"))?;
+    let data = a.data.clone().ok_or_else(|| {
+        anyhow!("bench --epoch needs --data DIR (render one with `lieposenet synth`)")
+    })?;
     let out = std::env::temp_dir().join(format!("lieposenet-bench-epoch-{}", std::process::id()));
     let cfg = crate::train::TrainConfig {
         data,

@@ -77,7 +77,10 @@ pub fn report(runs: &[PathBuf], out: &Path, bar_epoch: usize) -> Result<Vec<Path
     write_png_atomic(&fig4_rotation_vs_epoch(&metrics).img, &fig4)?;
     let fig3 = out.join(FIG3_FILE);
     write_png_atomic(&fig3_errors_at_epoch(&metrics, bar_epoch).img, &fig3)?;
-    Ok(vec![fig4, fig3])
+    let mut files = vec![fig4, fig3];
+    // lie-full runs evaluated with `eval --uncertainty`: reliability and sparsification (SVG).
+    files.extend(crate::uncertainty::figures(runs, out)?);
+    Ok(files)
 }
 
 /// Reads and checks RUN/metrics.json.

@@ -26,6 +26,7 @@ use anyhow::{bail, Result};
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 /// Default initial `loss.base` of `train`: σ floor e^{−4.5} ≈ 0.011 m / 0.011 rad (0.6°).
 pub const FLOOR_INIT: f32 = -9.0;
@@ -322,6 +323,9 @@ pub struct Calibration {
     pub top_decile: Option<(f64, f64)>,
 }
 
+/// `eval --uncertainty` writes the overall [`Summary`] of a run folder here; `report` plots it.
+pub const SUMMARY_FILE: &str = "uncertainty.json";
+
 /// Key of the calibration in a checkpoint's `extra` map.
 pub const CHECKPOINT_KEY: &str = "uncertainty_calibration";
 
@@ -564,89 +568,128 @@ fn pct(v: f64) -> String {
     format!("{:.1} %", 100.0 * v)
 }
 
-/// Markdown for one group of test frames (a scene, or all of them).
-fn section(
-    title: &str,
-    frames: &[Frame],
-    cal: Option<&Calibration>,
-    constant: (f64, f64),
-) -> String {
-    let n = frames.len();
-    let mut s = format!("#### {title}: {n} test frames\n\n");
-    let cols = |fr: &[Frame]| {
-        let (a, b, c) = {
-            let m: Vec<_> = fr.iter().map(Frame::mahalanobis).collect();
-            (
-                m.iter().map(|v| v.0).collect::<Vec<_>>(),
-                m.iter().map(|v| v.1).collect::<Vec<_>>(),
-                m.iter().map(|v| v.2).collect::<Vec<_>>(),
-            )
-        };
-        [
-            coverage(&a, 6, &LEVELS),
-            coverage(&b, 3, &LEVELS),
-            coverage(&c, 3, &LEVELS),
-        ]
-    };
-    let raw = cols(frames);
-    let calibrated = cal.map(|c| {
-        let f: Vec<Frame> = frames.iter().map(|f| c.apply_frame(f)).collect();
-        cols(&f)
-    });
-    s.push_str("| nominal p | 6-D (χ²₆) | ρ block (χ²₃) | φ block (χ²₃) |");
-    if calibrated.is_some() {
-        s.push_str(" 6-D calibrated | ρ calibrated | φ calibrated |");
+/// Everything `eval --uncertainty` measures on one group of test frames (a scene, or all);
+/// written to `RUN/uncertainty.json` for `report`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Summary {
+    pub title: String,
+    pub frames: usize,
+    pub levels: Vec<f64>,
+    /// Coverage of the 6-D, ρ and φ regions, before calibration.
+    pub coverage: [Vec<f64>; 3],
+    /// The same with the stored calibration applied.
+    pub coverage_calibrated: Option<[Vec<f64>; 3]>,
+    pub spearman_t: f64,
+    pub spearman_r: f64,
+    pub kept: Vec<f64>,
+    /// Sparsification by √tr Σ_ρρ (m) and its oracle.
+    pub sparse_t: (Vec<f64>, Vec<f64>),
+    /// Sparsification by √tr Σ_φφ (°) and its oracle.
+    pub sparse_r: (Vec<f64>, Vec<f64>),
+    pub ause_t: f64,
+    pub ause_r: f64,
+    /// Constant mean-pose predictor's median errors (m, °) on the same frames.
+    pub constant: (f64, f64),
+}
+
+fn coverages(fr: &[Frame]) -> [Vec<f64>; 3] {
+    let m: Vec<_> = fr.iter().map(Frame::mahalanobis).collect();
+    let col = |k: usize| -> Vec<f64> { m.iter().map(|v| [v.0, v.1, v.2][k]).collect() };
+    [
+        coverage(&col(0), 6, &LEVELS),
+        coverage(&col(1), 3, &LEVELS),
+        coverage(&col(2), 3, &LEVELS),
+    ]
+}
+
+impl Summary {
+    pub fn of(
+        title: &str,
+        frames: &[Frame],
+        cal: Option<&Calibration>,
+        constant: (f64, f64),
+    ) -> Summary {
+        let (st, sr): (Vec<f64>, Vec<f64>) = frames.iter().map(Frame::spread).unzip();
+        let te: Vec<f64> = frames.iter().map(|f| f.t_err).collect();
+        let re: Vec<f64> = frames.iter().map(|f| f.r_err).collect();
+        let sparse_t = sparsification(&st, &te, &KEPT);
+        let sparse_r = sparsification(&sr, &re, &KEPT);
+        Summary {
+            title: title.to_string(),
+            frames: frames.len(),
+            levels: LEVELS.to_vec(),
+            coverage: coverages(frames),
+            coverage_calibrated: cal
+                .map(|c| coverages(&frames.iter().map(|f| c.apply_frame(f)).collect::<Vec<_>>())),
+            spearman_t: spearman(&st, &te),
+            spearman_r: spearman(&sr, &re),
+            kept: KEPT.to_vec(),
+            ause_t: ause(&sparse_t.0, &sparse_t.1, &KEPT),
+            ause_r: ause(&sparse_r.0, &sparse_r.1, &KEPT),
+            sparse_t,
+            sparse_r,
+            constant,
+        }
     }
-    s.push('\n');
-    s.push_str(if calibrated.is_some() {
-        "|---|---|---|---|---|---|---|\n"
-    } else {
-        "|---|---|---|---|\n"
-    });
-    for (i, &p) in LEVELS.iter().enumerate() {
-        s.push_str(&format!("| {} |", pct(p)));
-        for c in raw.iter().chain(calibrated.iter().flatten()) {
-            s.push_str(&format!(" {} |", pct(c[i])));
+
+    /// The Markdown section: calibration table, Spearman, sparsification with AUSE.
+    pub fn markdown(&self) -> String {
+        let n = self.frames;
+        let mut s = format!("#### {}: {n} test frames\n\n", self.title);
+        let cal = self.coverage_calibrated.is_some();
+        s.push_str("| nominal p | 6-D (χ²₆) | ρ block (χ²₃) | φ block (χ²₃) |");
+        if cal {
+            s.push_str(" 6-D calibrated | ρ calibrated | φ calibrated |");
         }
         s.push('\n');
-    }
-    s.push_str("| verdict |");
-    for c in raw.iter().chain(calibrated.iter().flatten()) {
-        s.push_str(&format!(" {} |", verdict(c, &LEVELS, n)));
-    }
-    s.push_str("\n\n");
-
-    let (st, sr): (Vec<f64>, Vec<f64>) = frames.iter().map(Frame::spread).unzip();
-    let te: Vec<f64> = frames.iter().map(|f| f.t_err).collect();
-    let re: Vec<f64> = frames.iter().map(|f| f.r_err).collect();
-    s.push_str(&format!(
-        "Spearman ρ (network's own Σ, before calibration): √tr Σ_ρρ vs translation error **{:.3}**, \
-         √tr Σ_φφ vs rotation error **{:.3}**.\n\n",
-        spearman(&st, &te),
-        spearman(&sr, &re)
-    ));
-    let (ct, ot) = sparsification(&st, &te, &KEPT);
-    let (cr, or) = sparsification(&sr, &re, &KEPT);
-    s.push_str("| most certain | median t (m) | oracle t (m) | median r (°) | oracle r (°) |\n");
-    s.push_str("|---|---|---|---|---|\n");
-    for i in 0..KEPT.len() {
+        s.push_str(if cal {
+            "|---|---|---|---|---|---|---|\n"
+        } else {
+            "|---|---|---|---|\n"
+        });
+        let cols: Vec<&Vec<f64>> = self
+            .coverage
+            .iter()
+            .chain(self.coverage_calibrated.iter().flatten())
+            .collect();
+        for (i, &p) in self.levels.iter().enumerate() {
+            s.push_str(&format!("| {} |", pct(p)));
+            for c in &cols {
+                s.push_str(&format!(" {} |", pct(c[i])));
+            }
+            s.push('\n');
+        }
+        s.push_str("| verdict |");
+        for c in &cols {
+            s.push_str(&format!(" {} |", verdict(c, &self.levels, n)));
+        }
+        s.push_str("\n\n");
         s.push_str(&format!(
-            "| {:.0} % | {:.3} | {:.3} | {:.2} | {:.2} |\n",
-            100.0 * KEPT[i],
-            ct[i],
-            ot[i],
-            cr[i],
-            or[i]
+            "Spearman ρ (network's own Σ, before calibration): √tr Σ_ρρ vs translation error \
+             **{:.3}**, √tr Σ_φφ vs rotation error **{:.3}**.\n\n",
+            self.spearman_t, self.spearman_r
         ));
+        s.push_str(
+            "| most certain | median t (m) | oracle t (m) | median r (°) | oracle r (°) |\n",
+        );
+        s.push_str("|---|---|---|---|---|\n");
+        for i in 0..self.kept.len() {
+            s.push_str(&format!(
+                "| {:.0} % | {:.3} | {:.3} | {:.2} | {:.2} |\n",
+                100.0 * self.kept[i],
+                self.sparse_t.0[i],
+                self.sparse_t.1[i],
+                self.sparse_r.0[i],
+                self.sparse_r.1[i]
+            ));
+        }
+        s.push_str(&format!(
+            "| AUSE | {:.3} m | | {:.2}° | |\n| constant mean-pose predictor (all frames) | {:.3} | | \
+             {:.2} | |\n\n",
+            self.ause_t, self.ause_r, self.constant.0, self.constant.1
+        ));
+        s
     }
-    s.push_str(&format!(
-        "| AUSE | {:.3} m | | {:.2}° | |\n| constant mean-pose predictor (all frames) | {:.3} | | {:.2} | |\n\n",
-        ause(&ct, &ot, &KEPT),
-        ause(&cr, &or, &KEPT),
-        constant.0,
-        constant.1
-    ));
-    s
 }
 
 /// `eval --uncertainty`: calibration, ranking and sparsification of each lie-full run on its
@@ -741,21 +784,29 @@ pub fn report(
         }
         for (scene, fr) in &by_scene {
             let owned: Vec<Frame> = fr.iter().map(|f| (*f).clone()).collect();
-            md.push_str(&section(
+            let sum = Summary::of(
                 scene,
                 &owned,
                 r.calibration.as_ref(),
                 const_err(fr, &test_samples),
-            ));
+            );
+            md.push_str(&sum.markdown());
         }
+        let all: Vec<&Frame> = test.iter().collect();
+        let overall = Summary::of(
+            "all scenes",
+            &test,
+            r.calibration.as_ref(),
+            const_err(&all, &test_samples),
+        );
         if by_scene.len() > 1 {
-            let all: Vec<&Frame> = test.iter().collect();
-            md.push_str(&section(
-                "all scenes",
-                &test,
-                r.calibration.as_ref(),
-                const_err(&all, &test_samples),
-            ));
+            md.push_str(&overall.markdown());
+        }
+        if run.is_dir() {
+            let json = serde_json::to_string_pretty(&overall)?;
+            crate::io::write_atomic(&run.join(SUMMARY_FILE), |w| {
+                Ok(w.write_all(json.as_bytes())?)
+            })?;
         }
     }
     Ok(md)
@@ -783,4 +834,167 @@ pub fn describe_covariance(
     if let Some((t90, r90)) = cal.and_then(|c| c.top_decile) {
         j["uncertain_top_decile"] = serde_json::json!(spread_t > t90 || spread_r > r90);
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Figures (`report`): reliability diagram and sparsification curves, SVG through plotters.
+
+fn plot_err<E: std::fmt::Debug>(what: &Path) -> impl FnOnce(E) -> anyhow::Error + '_ {
+    move |e| anyhow::anyhow!("{}: cannot draw: {e:?}", what.display())
+}
+
+/// Observed against nominal coverage (6-D, ρ, φ; calibrated 6-D when stored) with the diagonal.
+pub fn reliability_svg(s: &Summary, file: &Path) -> Result<()> {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(file, (560, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err(file))?;
+    let mut ch = ChartBuilder::on(&root)
+        .caption(
+            format!("Reliability: {} ({} frames)", s.title, s.frames),
+            ("sans-serif", 20),
+        )
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..1.0f64, 0.0..1.0f64)
+        .map_err(plot_err(file))?;
+    ch.configure_mesh()
+        .x_desc("nominal coverage p")
+        .y_desc("observed share inside the p-region")
+        .draw()
+        .map_err(plot_err(file))?;
+    ch.draw_series(LineSeries::new([(0.0, 0.0), (1.0, 1.0)], BLACK.mix(0.4)))
+        .map_err(plot_err(file))?
+        .label("ideal")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.mix(0.4)));
+    let mut series: Vec<(&str, &Vec<f64>, RGBColor)> = vec![
+        ("6-D (χ²₆)", &s.coverage[0], RGBColor(31, 119, 180)),
+        ("ρ block (χ²₃)", &s.coverage[1], RGBColor(44, 160, 44)),
+        ("φ block (χ²₃)", &s.coverage[2], RGBColor(214, 39, 40)),
+    ];
+    if let Some(c) = &s.coverage_calibrated {
+        series.push(("6-D calibrated", &c[0], RGBColor(255, 127, 14)));
+    }
+    for (name, cov, col) in series {
+        let pts: Vec<(f64, f64)> = s.levels.iter().copied().zip(cov.iter().copied()).collect();
+        ch.draw_series(LineSeries::new(pts.clone(), col.stroke_width(2)))
+            .map_err(plot_err(file))?
+            .label(name)
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], col.stroke_width(2)));
+        ch.draw_series(pts.into_iter().map(|p| Circle::new(p, 4, col.filled())))
+            .map_err(plot_err(file))?;
+    }
+    ch.configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_err(file))?;
+    root.present().map_err(plot_err(file))?;
+    Ok(())
+}
+
+/// Median error of the most-certain share of frames, by predicted spread and by the oracle,
+/// translation and rotation side by side, with the constant predictor's median as a line.
+pub fn sparsification_svg(s: &Summary, file: &Path) -> Result<()> {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(file, (1000, 440)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err(file))?;
+    let panels = root.split_evenly((1, 2));
+    let parts = [
+        (
+            "translation",
+            "median error (m)",
+            &s.sparse_t,
+            s.constant.0,
+            s.ause_t,
+        ),
+        (
+            "rotation",
+            "median error (°)",
+            &s.sparse_r,
+            s.constant.1,
+            s.ause_r,
+        ),
+    ];
+    for (area, (what, ylab, (curve, oracle), constant, ause)) in panels.iter().zip(parts) {
+        let ymax = curve
+            .iter()
+            .chain(oracle.iter())
+            .chain([&constant])
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(0.0, f64::max)
+            * 1.1;
+        let mut ch = ChartBuilder::on(area)
+            .caption(
+                format!("Sparsification, {what} (AUSE {ause:.3})"),
+                ("sans-serif", 18),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(55)
+            .build_cartesian_2d(0.0..100.0f64, 0.0..ymax.max(1e-9))
+            .map_err(plot_err(file))?;
+        ch.configure_mesh()
+            .x_desc("most certain frames kept (%)")
+            .y_desc(ylab)
+            .draw()
+            .map_err(plot_err(file))?;
+        let xs: Vec<f64> = s.kept.iter().map(|k| 100.0 * k).collect();
+        let lines = [
+            ("by predicted spread", curve, RGBColor(31, 119, 180)),
+            ("oracle (by true error)", oracle, RGBColor(44, 160, 44)),
+        ];
+        for (name, ys, col) in lines {
+            ch.draw_series(LineSeries::new(
+                xs.iter().copied().zip(ys.iter().copied()),
+                col.stroke_width(2),
+            ))
+            .map_err(plot_err(file))?
+            .label(name)
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], col.stroke_width(2)));
+        }
+        ch.draw_series(LineSeries::new(
+            [(0.0, constant), (100.0, constant)],
+            BLACK.mix(0.5),
+        ))
+        .map_err(plot_err(file))?
+        .label("constant mean-pose predictor")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.mix(0.5)));
+        ch.configure_series_labels()
+            .position(SeriesLabelPosition::LowerLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(plot_err(file))?;
+    }
+    root.present().map_err(plot_err(file))?;
+    Ok(())
+}
+
+/// For each run folder holding `uncertainty.json`: `OUT/reliability-RUN.svg` and
+/// `OUT/sparsification-RUN.svg`. Runs without it are skipped.
+pub fn figures(runs: &[PathBuf], out: &Path) -> Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    for run in runs {
+        let f = run.join(SUMMARY_FILE);
+        if !f.exists() {
+            continue;
+        }
+        let text = std::fs::read_to_string(&f)
+            .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", f.display()))?;
+        let s: Summary = serde_json::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: invalid uncertainty summary: {e}", f.display()))?;
+        let name = run
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_else(|| "run".into());
+        let rel = out.join(format!("reliability-{name}.svg"));
+        reliability_svg(&s, &rel)?;
+        let sp = out.join(format!("sparsification-{name}.svg"));
+        sparsification_svg(&s, &sp)?;
+        files.extend([rel, sp]);
+    }
+    Ok(files)
 }
