@@ -96,8 +96,8 @@ struct TrainArgs {
     /// Hide the progress bar.
     #[arg(long)]
     quiet: bool,
-    /// lie-full: initial learned variance floor `loss.base` (log-variance). The reference's −3
-    /// (σ ≥ 0.22 m / 13°) swamps the network's own variances; see src/uncertainty.rs.
+    /// lie-full: initial learned variance floor `loss.base` (log-variance; the reference's −3 is
+    /// σ ≥ 0.22 m / 13°, which Adam barely moves in 10 epochs); see src/uncertainty.rs.
     #[arg(long, default_value_t = lieposenet::uncertainty::FLOOR_INIT, allow_hyphen_values = true)]
     floor_init: f32,
     /// Share of each training sequence (its last frames) kept out of training to fit the

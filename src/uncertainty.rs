@@ -14,8 +14,11 @@
 //! network's own variances stop receiving gradient, and Σ becomes the floor for every frame (wide
 //! and unranked). Under Adam the floor moves at most about `lr` per step, so in a few hundred
 //! steps it cannot get out of the way (and the coupled weight decay pulls it towards 0, i.e.
-//! up). The CLI therefore starts the floor far below any error a pose regressor reaches
-//! (`--floor-init`, default [`FLOOR_INIT`]), leaving it a numerical guard.
+//! up): measured, `base` moved by at most 0.12 from −3 in 8 epochs (120 steps) on the built-in
+//! scene. `--floor-init` sets its start; the default stays the reference's −3 ([`FLOOR_INIT`])
+//! because one 8-epoch run with −9 (σ floor 0.011) traded rotation ranking for translation
+//! ranking and became over-confident (README, "How far to trust lie-full's Σ"); one seed each
+//! is not enough to change the paper's setting.
 
 use crate::data::Sample;
 use crate::lie::Se3;
@@ -28,8 +31,8 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-/// Default initial `loss.base` of `train`: σ floor e^{−4.5} ≈ 0.011 m / 0.011 rad (0.6°).
-pub const FLOOR_INIT: f32 = -9.0;
+/// Default initial `loss.base` of `train`: the reference's −3 (σ floor e^{−1.5} ≈ 0.22 m / 13°).
+pub const FLOOR_INIT: f32 = -3.0;
 
 /// Sets lie-full's initial floor (`loss.base`, all six entries); `None` keeps the loss default.
 pub fn set_floor_init(loss: &mut dyn PoseLoss, floor: Option<f32>) -> Result<()> {
