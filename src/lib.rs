@@ -28,6 +28,7 @@ pub mod report;
 pub mod seeds;
 pub mod tensor;
 pub mod train;
+pub mod uncertainty;
 
 pub use autodiff::{Tape, Var};
 pub use params::{Gradients, ParamId, ParamStore};
