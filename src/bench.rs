@@ -316,6 +316,8 @@ fn run_epoch(a: &BenchArgs) -> Result<()> {
         epochs: 1,
         batch: a.batch,
         size: a.resize,
+        // PNG decode and resize inside the timed epoch, as PyTorch's DataLoader does them.
+        stream: true,
         out: out.clone(),
         ..Default::default()
     };

@@ -348,6 +348,7 @@ fn train_one(a: TrainArgs, comm: std::sync::Arc<dyn lieposenet::dist::Comm>) -> 
         jitter: a.jitter,
         init: lieposenet::model::Init::parse(&a.init).map_err(|e| anyhow!(e))?,
         sync_bn: a.sync_bn,
+        stream: false,
         out: a
             .out
             .clone()

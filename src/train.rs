@@ -55,6 +55,11 @@ pub struct TrainConfig {
     /// shard) instead of each rank's own.
     #[serde(default)]
     pub sync_bn: bool,
+    /// Decode every batch from disk, as for a dataset too large to cache (the epoch benchmark
+    /// times this, like PyTorch's DataLoader); otherwise datasets under 2 GB of pixels are decoded
+    /// once and kept.
+    #[serde(default)]
+    pub stream: bool,
     /// lie-full: initial value of the learned variance floor `loss.base` (None: the loss's own
     /// default, the reference's −3). See `uncertainty.rs` for why the CLI starts it lower.
     #[serde(default)]
@@ -89,6 +94,7 @@ impl Default for TrainConfig {
             out: PathBuf::from("runs/run"),
             init: Init::Torchvision,
             sync_bn: false,
+            stream: false,
             floor_init: None,
             calib_holdout: 0.0,
         }
@@ -208,7 +214,7 @@ fn loader(samples: Vec<Sample>, cfg: &TrainConfig, train: bool) -> Result<Loader
     let mut l = Loader::new(samples, lc);
     // Small datasets (the synthetic scenes) are decoded once; 7-Scenes streams from disk.
     let (w, h) = (cfg.size * 4 / 3 + 1, cfg.size);
-    if l.len() * 3 * w * h < (2usize << 30) {
+    if !cfg.stream && l.len() * 3 * w * h < (2usize << 30) {
         l.cache_in_memory()?;
     }
     Ok(l)
