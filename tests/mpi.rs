@@ -248,8 +248,11 @@ fn with_sync_bn_two_ranks_match_one_process_with_the_whole_batch() {
     );
 
     // Three steps: the few flipped weights change the next gradients, and Adam's normalised
-    // steps spread that; the typical difference must stay small (mean < 1e-5) and far (≥ 50×)
+    // steps spread that; the typical difference must stay small (mean < 5e-5) and far (≥ 50×)
     // below that of per-rank batch-norm statistics, the computation sync batch-norm replaces.
+    // How small depends on the kernels' per-op rounding, which decides how many signs flip:
+    // measured mean 3.9e-6 with direct convolutions only, 1.3e-5 with Winograd F(4×4,3×3) on
+    // the 3×3 layers (per-rank statistics: 1.2e-3).
     let sync = run_ranks(&tmp("sync3"), 1, true, scene());
     let plain = run_ranks(&tmp("plain3"), 1, false, scene());
     let reference = one_process(scene(), "sync3-one");
@@ -263,7 +266,7 @@ fn with_sync_bn_two_ranks_match_one_process_with_the_whole_batch() {
         100.0 * pbig
     );
     assert!(sync[0] == sync[1], "sync batch-norm ranks differ");
-    assert!(smean < 1e-5, "3 steps: mean relative difference {smean:e}");
+    assert!(smean < 5e-5, "3 steps: mean relative difference {smean:e}");
     assert!(
         pmean > 50.0 * smean,
         "per-rank batch-norm ({pmean:e}) is about as close to one process as sync ({smean:e})"
