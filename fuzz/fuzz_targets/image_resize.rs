@@ -8,4 +8,11 @@
 
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| lieposenet::fuzzing::image_resize(data));
+fuzz_target!(|data: &[u8]| {
+    // `decode_image_bytes` turns a panic inside the third-party decoders into an error naming the
+    // file (catch_unwind); libfuzzer-sys's panic hook would abort before the unwind got there.
+    // This hook only prints: a panic that escapes still aborts at the fuzzer's FFI boundary.
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| std::panic::set_hook(Box::new(|info| eprintln!("{info}"))));
+    lieposenet::fuzzing::image_resize(data)
+});

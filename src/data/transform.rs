@@ -73,8 +73,18 @@ pub fn decode_image(path: &Path) -> Result<RgbImage, DataError> {
 pub fn decode_image_bytes(bytes: &[u8], path: &Path) -> Result<RgbImage, DataError> {
     let fmt = image::guess_format(bytes)
         .map_err(|_| DataError::new(path, "not a PNG or JPEG file (unrecognised header)"))?;
-    let img = image::load_from_memory_with_format(bytes, fmt)
-        .map_err(|e| DataError::new(path, format!("cannot decode {fmt:?} image: {e}")))?;
+    // The decoders are third-party code: one (zune-jpeg 0.5's AVX2 IDCT) panics on some corrupt
+    // JPEGs (found by fuzzing, kept in fuzz/regressions/image_resize). A corrupt frame must be an
+    // error naming the file, not a crash of the whole run.
+    let decoded = std::panic::catch_unwind(|| image::load_from_memory_with_format(bytes, fmt))
+        .map_err(|_| {
+            DataError::new(
+                path,
+                format!("cannot decode {fmt:?} image: the decoder failed on corrupt data"),
+            )
+        })?;
+    let img =
+        decoded.map_err(|e| DataError::new(path, format!("cannot decode {fmt:?} image: {e}")))?;
     Ok(img.into_rgb8())
 }
 
