@@ -80,10 +80,14 @@ fn training_peak_is_bounded_by_saved_activations() {
         "after forward the tape holds {after_forward} B, expected ≤ {} B",
         must_keep + ACT
     );
-    // Backward adds a few transient buffers (dy, dx, im2col columns) and the weight gradients.
+    // Backward adds a few transient buffers (dy, dx, packed panels) and the weight gradients;
+    // the convolution kernels add scratch per worker thread (Winograd's block buffers are capped
+    // at BLOCK_BUDGET floats each), how much depending on how many workers took part.
     let weight_grads = DEPTH * C * C * 9 * 4;
+    let kernel_scratch =
+        rayon::current_num_threads() * lieposenet_kernels::winograd::BLOCK_BUDGET * 4;
     assert!(
-        peak <= must_keep + 4 * ACT + weight_grads + (1 << 20),
+        peak <= must_keep + 4 * ACT + weight_grads + kernel_scratch + (1 << 20),
         "peak {peak} B exceeds the bound"
     );
     // Everything the sweep saved is gone; only the parameter gradients remain.
