@@ -112,10 +112,15 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         .map(|i| ((i * 2654435761) % 1000) as f32 / 500.0 - 1.0)
         .collect();
     let k = a.outputs;
-    let mut train_step = |net: &mut PoseNet| {
+    // Seconds spent in forward, backward and the optimiser over the timed steps.
+    let mut phases = [0.0f64; 3];
+    let mut train_step = |net: &mut PoseNet, phases: &mut [f64; 3]| {
+        let t = Instant::now();
         let mut tape = Tape::new();
         let xv = tape.input(Tensor::from_vec(&[a.batch, 3, h, w], x.clone()));
         let out = net.forward(&mut tape, xv, Mode::Train, 0);
+        phases[0] += t.elapsed().as_secs_f64();
+        let t = Instant::now();
         // MSE against zeros, as the PyTorch counterpart does.
         let n = (a.batch * k) as f32;
         let g: Vec<f32> = tape
@@ -125,6 +130,12 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             .map(|v| 2.0 * v / n)
             .collect();
         let grads = tape.backward(out, Tensor::from_vec(&[a.batch, k], g), &net.params);
+        {
+            let _t = crate::profile::scope("free the tape");
+            drop(tape);
+        }
+        phases[1] += t.elapsed().as_secs_f64();
+        let t = Instant::now();
         adam.begin_step();
         let ids: Vec<_> = net
             .params
@@ -143,15 +154,19 @@ pub fn run(a: &BenchArgs) -> Result<()> {
                 5e-4,
             );
         }
+        drop(grads);
+        phases[2] += t.elapsed().as_secs_f64();
     };
     // Two warm-up steps, as in the PyTorch script.
     for _ in 0..2 {
-        train_step(&mut net);
+        train_step(&mut net, &mut [0.0; 3]);
     }
+    crate::profile::reset();
     let t0 = Instant::now();
     for _ in 0..a.steps {
-        train_step(&mut net);
+        train_step(&mut net, &mut phases);
     }
+    let profile = crate::profile::take();
     let train_s = t0.elapsed().as_secs_f64() / a.steps as f64;
     let img = Tensor::from_vec(&[a.batch, 3, h, w], x.clone());
     net.predict(img.clone());
@@ -171,6 +186,15 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         "train_gflop_s": 3.0 * 2.0 * macs * a.batch as f64 / train_s / 1e9,
         "infer_gflop_s": 2.0 * macs * a.batch as f64 / infer_s / 1e9,
         "peak_rss_mb": peak_rss_mb(),
+        "train_profile_s": profile
+            .iter()
+            .map(|(name, s, calls)| serde_json::json!({"op": name, "s_per_step": s / a.steps as f64, "calls_per_step": *calls as f64 / a.steps as f64}))
+            .collect::<Vec<_>>(),
+        "train_phase_s": {
+            "forward": phases[0] / a.steps as f64,
+            "backward": phases[1] / a.steps as f64,
+            "optimiser": phases[2] / a.steps as f64,
+        },
     });
     println!("{j}");
     Ok(())

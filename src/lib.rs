@@ -24,6 +24,7 @@ pub mod ops;
 pub mod optim;
 pub mod params;
 pub mod pose;
+pub mod profile;
 pub mod report;
 pub mod seeds;
 pub mod tensor;

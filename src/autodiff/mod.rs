@@ -95,7 +95,10 @@ impl<'a> BackCtx<'a> {
         }
         debug_assert_eq!(g.shape(), &self.nodes[id].shape[..]);
         match &mut self.grads[id] {
-            Some(acc) => crate::params::add_into(acc.data_mut(), g.data()),
+            Some(acc) => {
+                let _t = crate::profile::scope("gradient sums");
+                crate::params::add_into(acc.data_mut(), g.data())
+            }
             slot @ None => *slot = Some(g),
         }
     }

@@ -46,6 +46,45 @@ fn sum_f64(v: &[f32], f: impl Fn(usize, f32) -> f32) -> f64 {
     total
 }
 
+/// ReLU's mask applied to `dz` in place (zero where the output `y` is ≤ 0), returning
+/// `(Σdz, Σdz·x̂)` with `x̂ = (x − m)·is`: one pass, summed like [`sum_f64`] (f32 lanes over
+/// short chunks, chunk sums in f64).
+#[inline]
+fn masked_sums(dz: &mut [f32], y: &[f32], x: &[f32], m: f32, is: f32) -> (f64, f64) {
+    const CHUNK: usize = 256;
+    let (mut ta, mut tb) = (0.0f64, 0.0f64);
+    for ((dc, yc), xc) in dz.chunks_mut(CHUNK).zip(y.chunks(CHUNK)).zip(x.chunks(CHUNK)) {
+        let (mut la, mut lb) = ([0.0f32; 16], [0.0f32; 16]);
+        let mut di = dc.chunks_exact_mut(16);
+        let (mut yi, mut xi) = (yc.chunks_exact(16), xc.chunks_exact(16));
+        for ((d, y), x) in (&mut di).zip(&mut yi).zip(&mut xi) {
+            for l in 0..16 {
+                let v = if y[l] <= 0.0 { 0.0 } else { d[l] };
+                d[l] = v;
+                la[l] += v;
+                lb[l] += v * ((x[l] - m) * is);
+            }
+        }
+        let (mut sa, mut sb) = (0.0f32, 0.0f32);
+        for ((d, &y), &x) in di
+            .into_remainder()
+            .iter_mut()
+            .zip(yi.remainder())
+            .zip(xi.remainder())
+        {
+            let v = if y <= 0.0 { 0.0 } else { *d };
+            *d = v;
+            sa += v;
+            sb += v * ((x - m) * is);
+        }
+        sa += la.iter().sum::<f32>();
+        sb += lb.iter().sum::<f32>();
+        ta += sa as f64;
+        tb += sb as f64;
+    }
+    (ta, tb)
+}
+
 /// Per-channel mean and biased variance (two passes, centred second pass).
 fn channel_stats(x: &[f32], n: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64>) {
     (0..c)
@@ -184,6 +223,7 @@ fn bn_tail(
         );
     }
     let (n, c, hw) = (s[0], s[1], s[2] * s[3]);
+    let _t = crate::profile::scope("bn(+add)+relu forward");
     assert_eq!(
         params.get(p.weight).shape(),
         &[c],
@@ -230,6 +270,7 @@ fn bn_tail(
                 }
             });
     }
+    drop(_t);
     let trainable = params.param(p.weight).trainable || params.param(p.bias).trainable;
     let xid = x.id();
     let rid = residual.as_ref().map(|r| r.id());
@@ -241,37 +282,31 @@ fn bn_tail(
         &[xid, Tape::OUTPUT],
         trainable,
         move |mut dy, ctx| {
-            // dz = dy where the output is positive (ReLU's gradient, 0 at 0), in place.
-            {
+            let _t = crate::profile::scope("bn(+add)+relu backward");
+            // One pass per plane: dz = dy where the output is positive (ReLU's gradient, 0 at
+            // 0), in place, and the plane's Σdz and Σdz·x̂.
+            let xv = ctx.saved(xid).data();
+            let plane_sums: Vec<(f64, f64)> = {
                 let yv = ctx.output().data();
                 dy.data_mut()
-                    .par_chunks_mut(1 << 14)
-                    .zip(yv.par_chunks(1 << 14))
-                    .for_each(|(d, y)| {
-                        for (d, &y) in d.iter_mut().zip(y) {
-                            if y <= 0.0 {
-                                *d = 0.0;
-                            }
-                        }
-                    });
-            }
+                    .par_chunks_mut(hw)
+                    .enumerate()
+                    .map(|(plane, d)| {
+                        let ch = plane % c;
+                        let o = plane * hw;
+                        masked_sums(d, &yv[o..o + hw], &xv[o..o + hw], mean[ch], invstd[ch])
+                    })
+                    .collect()
+            };
             let dz = dy;
-            let xv = ctx.saved(xid).data();
             let dzv = dz.data();
-            // Per-channel Σdz and Σdz·x̂.
+            // Per-channel Σdz and Σdz·x̂, images added in order.
             let (sdz, sdzx): (Vec<f64>, Vec<f64>) = (0..c)
-                .into_par_iter()
                 .map(|ch| {
-                    let (m, is) = (mean[ch], invstd[ch]);
-                    let (mut a, mut b) = (0.0f64, 0.0f64);
-                    for i in 0..n {
-                        let o = (i * c + ch) * hw;
-                        let dp = &dzv[o..o + hw];
-                        let xp = &xv[o..o + hw];
-                        a += sum_f64(dp, |_, d| d);
-                        b += sum_f64(dp, |j, d| d * ((xp[j] - m) * is));
-                    }
-                    (a, b)
+                    (0..n).fold((0.0f64, 0.0f64), |(a, b), i| {
+                        let (pa, pb) = plane_sums[i * c + ch];
+                        (a + pa, b + pb)
+                    })
                 })
                 .unzip();
             let needs_x = ctx.needs_grad(xid);
@@ -283,19 +318,39 @@ fn bn_tail(
                 let (gz, gzx) = global.as_ref().map_or((&sdz, &sdzx), |(a, b)| (a, b));
                 let gamma = ctx.params.get(p.weight).data();
                 let cnt = count as f64;
-                // dx as a function of (plane, element, dz): each element reads only its own
-                // dz, so it may overwrite dz in place.
-                let dx_of = |plane: usize, j: usize, d: f32| -> f32 {
+                // dx = k·(dz − mean(dz) − x̂·mean(dz·x̂)) in training, k·dz in eval, with
+                // k = γ/σ; each element reads only its own dz, so dz may be overwritten.
+                let dx_plane = |plane: usize, out: &mut [f32], dzp: Option<&[f32]>| {
                     let ch = plane % c;
                     let kk = gamma[ch] * invstd[ch];
-                    match mode {
-                        Mode::Train => {
-                            let mdz = (gz[ch] / cnt) as f32;
-                            let mdzx = (gzx[ch] / cnt) as f32;
-                            let xh = (xv[plane * hw + j] - mean[ch]) * invstd[ch];
-                            kk * (d - mdz - xh * mdzx)
+                    let xp = &xv[plane * hw..][..hw];
+                    let (m, is) = (mean[ch], invstd[ch]);
+                    let (mdz, mdzx) = match mode {
+                        Mode::Train => ((gz[ch] / cnt) as f32, (gzx[ch] / cnt) as f32),
+                        Mode::Eval => (0.0, 0.0),
+                    };
+                    let train = mode == Mode::Train;
+                    match (dzp, train) {
+                        (Some(dzp), true) => {
+                            for ((o, &d), &x) in out.iter_mut().zip(dzp).zip(xp) {
+                                *o = kk * (d - mdz - ((x - m) * is) * mdzx);
+                            }
                         }
-                        Mode::Eval => kk * d,
+                        (None, true) => {
+                            for (o, &x) in out.iter_mut().zip(xp) {
+                                *o = kk * (*o - mdz - ((x - m) * is) * mdzx);
+                            }
+                        }
+                        (Some(dzp), false) => {
+                            for (o, &d) in out.iter_mut().zip(dzp) {
+                                *o = kk * d;
+                            }
+                        }
+                        (None, false) => {
+                            for o in out.iter_mut() {
+                                *o = kk * *o;
+                            }
+                        }
                     }
                 };
                 if needs_r {
@@ -305,22 +360,14 @@ fn bn_tail(
                         .par_chunks_mut(hw)
                         .zip(dzv.par_chunks(hw))
                         .enumerate()
-                        .for_each(|(plane, (dxp, dzp))| {
-                            for (j, (o, &d)) in dxp.iter_mut().zip(dzp).enumerate() {
-                                *o = dx_of(plane, j, d);
-                            }
-                        });
+                        .for_each(|(plane, (dxp, dzp))| dx_plane(plane, dxp, Some(dzp)));
                     ctx.accumulate(xid, dx);
                 } else {
                     let mut buf = dz;
                     buf.data_mut()
                         .par_chunks_mut(hw)
                         .enumerate()
-                        .for_each(|(plane, p)| {
-                            for (j, o) in p.iter_mut().enumerate() {
-                                *o = dx_of(plane, j, *o);
-                            }
-                        });
+                        .for_each(|(plane, p)| dx_plane(plane, p, None));
                     ctx.accumulate(xid, buf);
                     write_param_grads(ctx, &p, c, &sdz, &sdzx);
                     return;

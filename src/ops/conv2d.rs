@@ -64,17 +64,21 @@ pub fn geometry(xs: &[usize], ws: &[usize], cfg: ConvCfg) -> Conv2dGeom {
 pub fn conv2d(tape: &mut Tape, params: &ParamStore, x: Var, w: ParamId, cfg: ConvCfg) -> Var {
     let weight = params.get(w);
     let g = geometry(tape.shape(&x), weight.shape(), cfg);
+    let _t = crate::profile::scope("conv forward");
     let mut y = Tensor::zeros(&[g.n, g.c_out, g.out_h(), g.out_w()]);
     k::conv2d_forward(&g, tape.value(&x).data(), weight.data(), y.data_mut());
+    drop(_t);
     let trainable = params.param(w).trainable;
     let xid = x.id();
     tape.record(y, vec![x], &[xid], trainable, move |dy, ctx| {
         if ctx.needs_grad(xid) {
+            let _t = crate::profile::scope("conv backward-data");
             let mut dx = Tensor::zeros(&[g.n, g.c_in, g.h, g.w]);
             k::conv2d_backward_data(&g, dy.data(), ctx.params.get(w).data(), dx.data_mut());
             ctx.accumulate(xid, dx);
         }
         if trainable {
+            let _t = crate::profile::scope("conv backward-weight");
             let mut dw = Tensor::zeros(&[g.c_out, g.c_in, g.kh, g.kw]);
             k::conv2d_backward_weight(&g, ctx.saved(xid).data(), dy.data(), dw.data_mut());
             ctx.param_grads.accumulate(w, dw);

@@ -44,6 +44,7 @@ pub fn linear(tape: &mut Tape, params: &ParamStore, x: Var, w: ParamId, b: Optio
     let bt = b.map(|b| params.param(b).trainable).unwrap_or(false);
     let xid = x.id();
     tape.record(y, vec![x], &[xid], wt || bt, move |dy, ctx| {
+        let _t = crate::profile::scope("linear backward");
         if ctx.needs_grad(xid) {
             let mut dx = Tensor::zeros(&[bsz, nin]);
             // dx[B,in] = dy[B,out] · W[out,in]

@@ -22,12 +22,15 @@ pub fn max_pool2d(tape: &mut Tape, x: Var, kernel: usize, stride: usize, padding
         s: stride,
         p: padding,
     };
+    let _t = crate::profile::scope("max-pool forward");
     let mut y = Tensor::zeros(&[g.n, g.c, g.out_h(), g.out_w()]);
     let mut arg = vec![0u32; y.len()];
     k::maxpool2d_forward(&g, tape.value(&x).data(), y.data_mut(), &mut arg);
+    drop(_t);
     let xid = x.id();
     tape.record(y, vec![x], &[], false, move |dy, ctx| {
         if ctx.needs_grad(xid) {
+            let _t = crate::profile::scope("max-pool backward");
             let mut dx = Tensor::zeros(&s);
             k::maxpool2d_backward(&g, dy.data(), &arg, dx.data_mut());
             ctx.accumulate(xid, dx);

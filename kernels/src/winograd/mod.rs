@@ -279,47 +279,75 @@ impl Tiles {
     }
 }
 
-/// Where one lane's input tile lies in its plane: top-left input coordinate (may be negative
-/// in the padding) and whether the whole α × α window is inside the image.
-#[derive(Clone, Copy, Default)]
-struct Window {
-    iy0: isize,
-    ix0: isize,
-    interior: bool,
+/// The input planes copied once into zero-padded planes, so that every tile's α × α window
+/// (and the whole-row over-read of [`load_tiles`]) lies inside one buffer: no tile needs a
+/// bounds check or a padded copy of its own. Padded plane `p` starts at `p · hp · wp`; input
+/// pixel (iy, ix) sits at row `iy + ph`, column `ix + pw`.
+struct Padded {
+    data: Vec<f32>,
+    hp: usize,
+    wp: usize,
 }
 
-impl Window {
+impl Padded {
+    fn new(x: &[f32], planes: usize, tl: &Tiles, a: usize) -> Padded {
+        let th = tl.per_img / tl.tw.max(1);
+        let hp = ((th.max(1) - 1) * tl.m + a).max(tl.ph + tl.h);
+        let wp = ((tl.tw.max(1) - 1) * tl.m + a).max(tl.pw + tl.w);
+        let pl = hp * wp;
+        let mut data = take_pad_scratch(planes * pl + LANES);
+        let (h, w, ph, pw) = (tl.h, tl.w, tl.ph, tl.pw);
+        data[..planes * pl]
+            .par_chunks_mut(pl)
+            .zip(x.par_chunks(h * w))
+            .for_each(|(dst, src)| {
+                dst[..ph * wp].fill(0.0);
+                for (iy, srow) in src.chunks_exact(w).enumerate() {
+                    let drow = &mut dst[(iy + ph) * wp..][..wp];
+                    drow[..pw].fill(0.0);
+                    drow[pw..pw + w].copy_from_slice(srow);
+                    drow[pw + w..].fill(0.0);
+                }
+                dst[(ph + h) * wp..].fill(0.0);
+            });
+        // The over-read past the last plane.
+        data[planes * pl..planes * pl + LANES].fill(0.0);
+        Padded { data, hp, wp }
+    }
+
+    /// Offset of the window of the tile with output origin (oy0, ox0) in padded plane `plane`.
     #[inline(always)]
-    fn new(tl: &Tiles, a: usize, oy0: usize, ox0: usize) -> Window {
-        let iy0 = oy0 as isize - tl.ph as isize;
-        let ix0 = ox0 as isize - tl.pw as isize;
-        let interior = iy0 >= 0 && ix0 >= 0 && iy0 as usize + a <= tl.h && ix0 as usize + a <= tl.w;
-        Window { iy0, ix0, interior }
+    fn window(&self, plane: usize, oy0: usize, ox0: usize) -> usize {
+        plane * self.hp * self.wp + oy0 * self.wp + ox0
     }
 
-    /// Copies the α × α window of `plane` (row length `w`, `h` rows; zeros outside) into
-    /// `patch[i * α + j]`. Used for windows that touch the padding.
-    fn fill_patch(&self, plane: &[f32], h: usize, w: usize, a: usize, patch: &mut [f32; PATCH]) {
-        patch[..a * a].fill(0.0);
-        // Columns j_lo..j_hi of the window are inside the image.
-        let j_lo = (-self.ix0).max(0) as usize;
-        let j_hi = (w as isize - self.ix0).clamp(0, a as isize) as usize;
-        if j_lo >= j_hi {
-            return;
-        }
-        let x0 = (self.ix0 + j_lo as isize) as usize;
-        for i in 0..a {
-            let iy = self.iy0 + i as isize;
-            if iy >= 0 && (iy as usize) < h {
-                let src = &plane[iy as usize * w + x0..][..j_hi - j_lo];
-                patch[i * a + j_lo..i * a + j_hi].copy_from_slice(src);
-            }
-        }
+    /// The α-row window at `off` with its over-read: `(α - 1) · wp + LANES` floats.
+    #[inline(always)]
+    fn rows(&self, off: usize, a: usize) -> &[f32] {
+        &self.data[off..off + (a - 1) * self.wp + LANES]
     }
 }
 
-/// Floats of a zero-padded window copy: α rows of stride α, plus the over-read of
-/// [`load_tiles`] past the last row.
+/// The cached buffer of [`Padded`] planes (same reasoning as [`SCRATCH`]).
+static PAD_SCRATCH: Mutex<Vec<f32>> = Mutex::new(Vec::new());
+
+fn take_pad_scratch(n: usize) -> Vec<f32> {
+    let mut v = std::mem::take(&mut *PAD_SCRATCH.lock().unwrap_or_else(|e| e.into_inner()));
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+    v
+}
+
+fn give_pad_scratch(v: Vec<f32>) {
+    let mut g = PAD_SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
+    if v.len() > g.len() {
+        *g = v;
+    }
+}
+
+/// Floats of the zero tile that lanes past the last tile read: α rows of stride α, plus the
+/// over-read of [`load_tiles`] past the last row.
 const PATCH: usize = (AMAX - 1) * AMAX + LANES;
 
 /// Loads the α × α tile of every lane: lane `l` reads `src[l][i * rs[l] + j]`. Each tile row
@@ -453,7 +481,9 @@ fn weight_panel_body<K: Kind>(
             for (i, ui) in u2.iter().enumerate().take(a) {
                 for (j, uij) in ui.iter().enumerate().take(a) {
                     let off = ((i * a + j) * c_in + ci) * mr + c0;
-                    up[off..off + lanes].copy_from_slice(&uij[..lanes]);
+                    for (d, &s) in up[off..off + lanes].iter_mut().zip(&uij[..lanes]) {
+                        *d = s;
+                    }
                 }
             }
         }
@@ -508,6 +538,7 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
     let co_panels = c_out.div_ceil(mr);
     let yp = SendPtr(y.as_mut_ptr());
     let isa = micro.isa;
+    let xp = Padded::new(x, g.n * c_in, &tl, K::A);
 
     (0..plan.nblocks * plan.ncob).into_par_iter().for_each_init(
         || (Vec::new(), Vec::new()),
@@ -522,7 +553,7 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
             v.resize(t * npan * c_in * nr, 0.0);
             c.resize(t * np * mr * nbr, 0.0);
 
-            input_block::<K>(isa, &tl, c_in, x, t0, nt, nr, npan, v);
+            input_block::<K>(isa, &tl, c_in, &xp, t0, nt, nr, npan, v);
 
             for xi in 0..t {
                 for jp in 0..npan {
@@ -551,10 +582,11 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
         },
     );
     give_scratch(u);
+    give_pad_scratch(xp.data);
 }
 
 isa_dispatch!(input_block => input_block_body(
-    tl: &Tiles, c_in: usize, x: &[f32], t0: usize, nt: usize, nr: usize, npan: usize,
+    tl: &Tiles, c_in: usize, xp: &Padded, t0: usize, nt: usize, nr: usize, npan: usize,
     v: &mut [f32],
 ));
 
@@ -566,7 +598,7 @@ isa_dispatch!(input_block => input_block_body(
 fn input_block_body<K: Kind>(
     tl: &Tiles,
     c_in: usize,
-    x: &[f32],
+    xp: &Padded,
     t0: usize,
     nt: usize,
     nr: usize,
@@ -574,58 +606,39 @@ fn input_block_body<K: Kind>(
     v: &mut [f32],
 ) {
     let (a, t) = (K::A, K::A * K::A);
-    let (h, w) = (tl.h, tl.w);
-    let plane = h * w;
     let nbr = npan * nr;
     let xi_stride = npan * c_in * nr;
     let zeros = [0.0f32; PATCH];
-    let mut patch = [[0.0f32; PATCH]; LANES];
     for j0 in (0..nbr).step_by(LANES) {
         let lanes = LANES.min(nbr - j0);
         let valid = lanes.min(nt.saturating_sub(j0));
-        let mut win = [Window::default(); LANES];
-        let mut img = [0usize; LANES];
-        for l in 0..valid {
+        // Window offsets in channel 0's padded plane; channel ci adds ci planes.
+        let mut base = [0usize; LANES];
+        for (l, b) in base.iter_mut().enumerate().take(valid) {
             let (i, oy0, ox0) = tl.locate(t0 + j0 + l);
-            img[l] = i;
-            win[l] = Window::new(tl, a, oy0, ox0);
+            *b = xp.window(i * c_in, oy0, ox0);
         }
+        let pl = xp.hp * xp.wp;
         // A chunk inside one panel stores 8 contiguous floats per ξ.
         let whole = lanes == LANES && (j0 % nr) + LANES <= nr;
         for ci in 0..c_in {
-            // Windows touching the padding (or whose over-read would pass the end of x) are
-            // copied to zero-padded patches first ...
-            let mut off = [0usize; LANES];
-            let mut direct = [false; LANES];
-            for l in 0..valid {
-                off[l] = (img[l] * c_in + ci) * plane
-                    + (win[l].iy0.max(0) as usize) * w
-                    + win[l].ix0.max(0) as usize;
-                direct[l] = win[l].interior && off[l] + (a - 1) * w + LANES <= x.len();
-                if !direct[l] {
-                    let p = &x[(img[l] * c_in + ci) * plane..][..plane];
-                    win[l].fill_patch(p, h, w, a, &mut patch[l]);
-                }
-            }
-            // ... so that every lane then reads a plain strided α × α window.
+            // Every lane reads a plain strided α × α window; lanes past the last tile read zeros.
             let mut src: [&[f32]; LANES] = [&zeros; LANES];
             let mut rs = [a; LANES];
             for l in 0..valid {
-                if direct[l] {
-                    src[l] = &x[off[l]..off[l] + (a - 1) * w + LANES];
-                    rs[l] = w;
-                } else {
-                    src[l] = &patch[l];
-                }
+                src[l] = xp.rows(base[l] + ci * pl, a);
+                rs[l] = xp.wp;
             }
-            // SAFETY: direct windows are sliced to (α-1)·w + LANES floats with row stride w;
-            // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
+            // SAFETY: windows are sliced to (α-1)·wp + LANES floats with row stride wp; the
+            // zero tile holds PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
             let d = transform::input_2d::<K>(unsafe { load_tiles(a, &src, &rs) });
             if whole {
                 let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
                 for (i, di) in d.iter().enumerate().take(a) {
                     for (jj, dv) in di.iter().enumerate().take(a) {
-                        v[(i * a + jj) * xi_stride + off..][..LANES].copy_from_slice(dv);
+                        let dst = &mut v[(i * a + jj) * xi_stride + off..][..LANES];
+                        // SAFETY: `dst` is LANES floats long (sliced just above).
+                        unsafe { (dst.as_mut_ptr() as *mut V).write_unaligned(*dv) };
                     }
                 }
             } else {
@@ -675,7 +688,14 @@ fn output_block_body<K: Kind>(
             for (i, mi) in mv.iter_mut().enumerate().take(a) {
                 for (jj, mij) in mi.iter_mut().enumerate().take(a) {
                     let src = &c[(i * a + jj) * rows * nbr + row..][..lanes];
-                    mij[..lanes].copy_from_slice(src);
+                    if lanes == LANES {
+                        // SAFETY: `src` is LANES floats long.
+                        *mij = unsafe { (src.as_ptr() as *const V).read_unaligned() };
+                    } else {
+                        for (d, &s) in mij.iter_mut().zip(src) {
+                            *d = s;
+                        }
+                    }
                 }
             }
             let out = transform::output_2d::<K>(mv);
@@ -717,6 +737,7 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
     let tl = Tiles::new(g, K::M);
     let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(64, 1024);
     let isa = micro.isa;
+    let xp = Padded::new(x, g.n * c_in, &tl, K::A);
 
     // Chunk 0 overwrites dU (accumulate = false); padding rows and columns (stale from an
     // earlier call) are never read by the final transform.
@@ -731,7 +752,7 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
             .for_each(|task| {
                 let j1 = ((task + 1) * BW_TILES_PER_TASK).min(k);
                 for j in task * BW_TILES_PER_TASK..j1 {
-                    bw_tile::<K>(isa, &tl, c_in, c_out, x, dy, t0, j, k, mr, nr, vpp, mpp);
+                    bw_tile::<K>(isa, &tl, c_in, c_out, &xp, dy, t0, j, k, mr, nr, vpp, mpp);
                 }
             });
         du[..t * co_r * ci_r]
@@ -764,6 +785,7 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
         .enumerate()
         .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
     give_scratch(du);
+    give_pad_scratch(xp.data);
 }
 
 isa_dispatch!(bw_weights_row => bw_weights_row_body(
@@ -787,7 +809,14 @@ fn bw_weights_row_body<K: Kind>(
         for (i, ui) in u.iter_mut().enumerate().take(a) {
             for (j, uij) in ui.iter_mut().enumerate().take(a) {
                 let src = &du[((i * a + j) * co_r + co) * ci_r + c0..][..lanes];
-                uij[..lanes].copy_from_slice(src);
+                if lanes == LANES {
+                    // SAFETY: `src` is LANES floats long.
+                    *uij = unsafe { (src.as_ptr() as *const V).read_unaligned() };
+                } else {
+                    for (d, &s) in uij.iter_mut().zip(src) {
+                        *d = s;
+                    }
+                }
             }
         }
         let gk = transform::weight_adjoint_2d::<K>(u);
@@ -801,7 +830,7 @@ fn bw_weights_row_body<K: Kind>(
 }
 
 isa_dispatch!(bw_tile => bw_tile_body(
-    tl: &Tiles, c_in: usize, c_out: usize, x: &[f32], dy: &[f32], t0: usize, j: usize,
+    tl: &Tiles, c_in: usize, c_out: usize, xp: &Padded, dy: &[f32], t0: usize, j: usize,
     k: usize, mr: usize, nr: usize, vp: SendPtr, mp: SendPtr,
 ));
 
@@ -815,7 +844,7 @@ fn bw_tile_body<K: Kind>(
     tl: &Tiles,
     c_in: usize,
     c_out: usize,
-    x: &[f32],
+    xp: &Padded,
     dy: &[f32],
     t0: usize,
     j: usize,
@@ -828,52 +857,37 @@ fn bw_tile_body<K: Kind>(
     let (a, m) = (K::A, K::M);
     let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
     let (img, oy0, ox0) = tl.locate(t0 + j);
-    let win = Window::new(tl, a, oy0, ox0);
-    let (h, w) = (tl.h, tl.w);
-    let plane = h * w;
+    let pl = xp.hp * xp.wp;
+    let base = xp.window(img * c_in, oy0, ox0);
     let zeros = [0.0f32; PATCH];
-    let mut patch = [[0.0f32; PATCH]; LANES];
     for c0 in (0..c_in).step_by(LANES) {
         let lanes = LANES.min(c_in - c0);
-        // Windows touching the padding (or whose over-read would pass the end of x) are
-        // copied to zero-padded patches.
-        let last = (img * c_in + c0 + lanes - 1) * plane;
-        let direct = win.interior
-            && last + win.iy0 as usize * w + win.ix0 as usize + (a - 1) * w + LANES <= x.len();
-        if !direct {
-            for (l, pl) in patch.iter_mut().enumerate().take(lanes) {
-                win.fill_patch(&x[(img * c_in + c0 + l) * plane..][..plane], h, w, a, pl);
-            }
-        }
         let mut src: [&[f32]; LANES] = [&zeros; LANES];
         let mut rs = [a; LANES];
         for l in 0..lanes {
-            if direct {
-                let off = (img * c_in + c0 + l) * plane + win.iy0 as usize * w + win.ix0 as usize;
-                src[l] = &x[off..off + (a - 1) * w + LANES];
-                rs[l] = w;
-            } else {
-                src[l] = &patch[l];
-            }
+            src[l] = xp.rows(base + (c0 + l) * pl, a);
+            rs[l] = xp.wp;
         }
-        // SAFETY: direct windows are sliced to (α-1)·w + LANES floats with row stride w;
-        // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
+        // SAFETY: windows are sliced to (α-1)·wp + LANES floats with row stride wp; the zero
+        // tile holds PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
         let d = transform::input_2d::<K>(unsafe { load_tiles(a, &src, &rs) });
         let whole = lanes == LANES && (c0 % nr) + LANES <= nr;
+        // Offsets of (ξ = 0, panel, column j, lane) per lane; ξ adds `xi_step`.
+        let xi_step = ci_pan * k * nr;
+        let lane_off: [usize; LANES] = std::array::from_fn(|l| {
+            let ci = c0 + l.min(lanes - 1);
+            (ci / nr * k + j) * nr + ci % nr
+        });
         for (xi, dv) in d.iter().take(a).flat_map(|r| r.iter().take(a)).enumerate() {
             if whole {
-                let off = ((xi * ci_pan + c0 / nr) * k + j) * nr + c0 % nr;
-                for (l, &val) in dv.iter().enumerate() {
-                    // SAFETY: `off + l` is (ξ, panel, column j, lane) of the chunk's packed V,
-                    // inside `vp` (t · ci_r · k floats); tile j belongs to this task alone.
-                    unsafe { *vp.get().add(off + l) = val };
-                }
+                // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
+                // j, lanes c0 % nr ..) of the chunk's packed V, inside `vp` (t · ci_r · k
+                // floats); tile j belongs to this task alone.
+                unsafe { (vp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv) };
             } else {
                 for (l, &val) in dv.iter().enumerate().take(lanes) {
-                    let ci = c0 + l;
-                    let off = ((xi * ci_pan + ci / nr) * k + j) * nr + ci % nr;
-                    // SAFETY: as above.
-                    unsafe { *vp.get().add(off) = val };
+                    // SAFETY: as above, one lane.
+                    unsafe { *vp.get().add(xi * xi_step + lane_off[l]) = val };
                 }
             }
         }
@@ -885,33 +899,36 @@ fn bw_tile_body<K: Kind>(
         let base = (img * c_out + o0) * oh * ow + oy0 * ow + ox0;
         let mut yv = [[Z; AMAX]; AMAX];
         // Outputs past the plane were dropped by the forward: their gradient is zero.
+        let planes: [&[f32]; LANES] = std::array::from_fn(|l| {
+            let o = base + l.min(lanes - 1) * oh * ow;
+            &dy[o..o + (rh - 1) * ow + rw]
+        });
         for (r, yr) in yv.iter_mut().enumerate().take(rh) {
             for (cc, yrc) in yr.iter_mut().enumerate().take(rw) {
-                *yrc = std::array::from_fn(|l| {
-                    if l < lanes {
-                        dy[base + l * oh * ow + r * ow + cc]
-                    } else {
-                        0.0
-                    }
-                });
+                *yrc = std::array::from_fn(|l| planes[l][r * ow + cc]);
+                // Lanes past c_out read a duplicate of the last channel: zero them.
+                for v in yrc.iter_mut().skip(lanes) {
+                    *v = 0.0;
+                }
             }
         }
         let dm = transform::output_adjoint_2d::<K>(yv);
         let whole = lanes == LANES && (o0 % mr) + LANES <= mr;
+        let xi_step = co_pan * k * mr;
+        let lane_off: [usize; LANES] = std::array::from_fn(|l| {
+            let co = o0 + l.min(lanes - 1);
+            (co / mr * k + j) * mr + co % mr
+        });
         for (xi, dv) in dm.iter().take(a).flat_map(|r| r.iter().take(a)).enumerate() {
             if whole {
-                let off = ((xi * co_pan + o0 / mr) * k + j) * mr + o0 % mr;
-                for (l, &val) in dv.iter().enumerate() {
-                    // SAFETY: `off + l` is (ξ, panel, column j, lane) of the chunk's packed dM,
-                    // inside `mp` (t · co_r · k floats); tile j belongs to this task alone.
-                    unsafe { *mp.get().add(off + l) = val };
-                }
+                // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
+                // j, lanes o0 % mr ..) of the chunk's packed dM, inside `mp` (t · co_r · k
+                // floats); tile j belongs to this task alone.
+                unsafe { (mp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv) };
             } else {
                 for (l, &val) in dv.iter().enumerate().take(lanes) {
-                    let co = o0 + l;
-                    let off = ((xi * co_pan + co / mr) * k + j) * mr + co % mr;
-                    // SAFETY: as above.
-                    unsafe { *mp.get().add(off) = val };
+                    // SAFETY: as above, one lane.
+                    unsafe { *mp.get().add(xi * xi_step + lane_off[l]) = val };
                 }
             }
         }
