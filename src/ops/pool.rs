@@ -25,6 +25,7 @@ pub fn max_pool2d(tape: &mut Tape, x: Var, kernel: usize, stride: usize, padding
     let _t = crate::profile::scope("max-pool forward");
     let mut y = Tensor::zeros(&[g.n, g.c, g.out_h(), g.out_w()]);
     let mut arg = vec![0u32; y.len()];
+    let _t2 = crate::profile::scope("max-pool forward kernel");
     k::maxpool2d_forward(&g, tape.value(&x).data(), y.data_mut(), &mut arg);
     drop(_t);
     let xid = x.id();
