@@ -279,6 +279,45 @@ impl Tiles {
     }
 }
 
+/// Where one lane's input tile lies in its plane: top-left input coordinate (may be negative
+/// in the padding) and whether the whole α × α window is inside the image.
+#[derive(Clone, Copy, Default)]
+struct Window {
+    iy0: isize,
+    ix0: isize,
+    interior: bool,
+}
+
+impl Window {
+    #[inline(always)]
+    fn new(tl: &Tiles, a: usize, oy0: usize, ox0: usize) -> Window {
+        let iy0 = oy0 as isize - tl.ph as isize;
+        let ix0 = ox0 as isize - tl.pw as isize;
+        let interior = iy0 >= 0 && ix0 >= 0 && iy0 as usize + a <= tl.h && ix0 as usize + a <= tl.w;
+        Window { iy0, ix0, interior }
+    }
+
+    /// Copies the α × α window of `plane` (row length `w`, `h` rows; zeros outside) into
+    /// `patch[i * α + j]`. Used for windows that touch the padding.
+    fn fill_patch(&self, plane: &[f32], h: usize, w: usize, a: usize, patch: &mut [f32; PATCH]) {
+        patch[..a * a].fill(0.0);
+        // Columns j_lo..j_hi of the window are inside the image.
+        let j_lo = (-self.ix0).max(0) as usize;
+        let j_hi = (w as isize - self.ix0).clamp(0, a as isize) as usize;
+        if j_lo >= j_hi {
+            return;
+        }
+        let x0 = (self.ix0 + j_lo as isize) as usize;
+        for i in 0..a {
+            let iy = self.iy0 + i as isize;
+            if iy >= 0 && (iy as usize) < h {
+                let src = &plane[iy as usize * w + x0..][..j_hi - j_lo];
+                patch[i * a + j_lo..i * a + j_hi].copy_from_slice(src);
+            }
+        }
+    }
+}
+
 /// The input planes copied once into zero-padded planes, so that every tile's α × α window
 /// (and the whole-row over-read of [`load_tiles`]) lies inside one buffer: no tile needs a
 /// bounds check or a padded copy of its own. Padded plane `p` starts at `p · hp · wp`; input
@@ -295,7 +334,9 @@ impl Padded {
         let hp = ((th.max(1) - 1) * tl.m + a).max(tl.ph + tl.h);
         let wp = ((tl.tw.max(1) - 1) * tl.m + a).max(tl.pw + tl.w);
         let pl = hp * wp;
-        let mut data = take_pad_scratch(planes * pl + LANES);
+        // Not cached between calls: a cached copy of layer 1's input would sit in memory
+        // through the next forward pass and raise the step's peak.
+        let mut data = vec![0.0f32; planes * pl + LANES];
         let (h, w, ph, pw) = (tl.h, tl.w, tl.ph, tl.pw);
         data[..planes * pl]
             .par_chunks_mut(pl)
@@ -328,23 +369,6 @@ impl Padded {
     }
 }
 
-/// The cached buffer of [`Padded`] planes (same reasoning as [`SCRATCH`]).
-static PAD_SCRATCH: Mutex<Vec<f32>> = Mutex::new(Vec::new());
-
-fn take_pad_scratch(n: usize) -> Vec<f32> {
-    let mut v = std::mem::take(&mut *PAD_SCRATCH.lock().unwrap_or_else(|e| e.into_inner()));
-    if v.len() < n {
-        v.resize(n, 0.0);
-    }
-    v
-}
-
-fn give_pad_scratch(v: Vec<f32>) {
-    let mut g = PAD_SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
-    if v.len() > g.len() {
-        *g = v;
-    }
-}
 
 /// Floats of the zero tile that lanes past the last tile read: α rows of stride α, plus the
 /// over-read of [`load_tiles`] past the last row.
@@ -538,7 +562,6 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
     let co_panels = c_out.div_ceil(mr);
     let yp = SendPtr(y.as_mut_ptr());
     let isa = micro.isa;
-    let xp = Padded::new(x, g.n * c_in, &tl, K::A);
 
     (0..plan.nblocks * plan.ncob).into_par_iter().for_each_init(
         || (Vec::new(), Vec::new()),
@@ -553,7 +576,7 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
             v.resize(t * npan * c_in * nr, 0.0);
             c.resize(t * np * mr * nbr, 0.0);
 
-            input_block::<K>(isa, &tl, c_in, &xp, t0, nt, nr, npan, v);
+            input_block::<K>(isa, &tl, c_in, x, t0, nt, nr, npan, v);
 
             for xi in 0..t {
                 for jp in 0..npan {
@@ -582,11 +605,10 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
         },
     );
     give_scratch(u);
-    give_pad_scratch(xp.data);
 }
 
 isa_dispatch!(input_block => input_block_body(
-    tl: &Tiles, c_in: usize, xp: &Padded, t0: usize, nt: usize, nr: usize, npan: usize,
+    tl: &Tiles, c_in: usize, x: &[f32], t0: usize, nt: usize, nr: usize, npan: usize,
     v: &mut [f32],
 ));
 
@@ -598,7 +620,7 @@ isa_dispatch!(input_block => input_block_body(
 fn input_block_body<K: Kind>(
     tl: &Tiles,
     c_in: usize,
-    xp: &Padded,
+    x: &[f32],
     t0: usize,
     nt: usize,
     nr: usize,
@@ -606,31 +628,52 @@ fn input_block_body<K: Kind>(
     v: &mut [f32],
 ) {
     let (a, t) = (K::A, K::A * K::A);
+    let (h, w) = (tl.h, tl.w);
+    let plane = h * w;
     let nbr = npan * nr;
     let xi_stride = npan * c_in * nr;
     let zeros = [0.0f32; PATCH];
+    let mut patch = [[0.0f32; PATCH]; LANES];
     for j0 in (0..nbr).step_by(LANES) {
         let lanes = LANES.min(nbr - j0);
         let valid = lanes.min(nt.saturating_sub(j0));
-        // Window offsets in channel 0's padded plane; channel ci adds ci planes.
-        let mut base = [0usize; LANES];
-        for (l, b) in base.iter_mut().enumerate().take(valid) {
+        let mut win = [Window::default(); LANES];
+        let mut img = [0usize; LANES];
+        for l in 0..valid {
             let (i, oy0, ox0) = tl.locate(t0 + j0 + l);
-            *b = xp.window(i * c_in, oy0, ox0);
+            img[l] = i;
+            win[l] = Window::new(tl, a, oy0, ox0);
         }
-        let pl = xp.hp * xp.wp;
         // A chunk inside one panel stores 8 contiguous floats per ξ.
         let whole = lanes == LANES && (j0 % nr) + LANES <= nr;
         for ci in 0..c_in {
-            // Every lane reads a plain strided α × α window; lanes past the last tile read zeros.
+            // Windows touching the padding (or whose over-read would pass the end of x) are
+            // copied to zero-padded patches first ...
+            let mut off = [0usize; LANES];
+            let mut direct = [false; LANES];
+            for l in 0..valid {
+                off[l] = (img[l] * c_in + ci) * plane
+                    + (win[l].iy0.max(0) as usize) * w
+                    + win[l].ix0.max(0) as usize;
+                direct[l] = win[l].interior && off[l] + (a - 1) * w + LANES <= x.len();
+                if !direct[l] {
+                    let p = &x[(img[l] * c_in + ci) * plane..][..plane];
+                    win[l].fill_patch(p, h, w, a, &mut patch[l]);
+                }
+            }
+            // ... so that every lane then reads a plain strided α × α window.
             let mut src: [&[f32]; LANES] = [&zeros; LANES];
             let mut rs = [a; LANES];
             for l in 0..valid {
-                src[l] = xp.rows(base[l] + ci * pl, a);
-                rs[l] = xp.wp;
+                if direct[l] {
+                    src[l] = &x[off[l]..off[l] + (a - 1) * w + LANES];
+                    rs[l] = w;
+                } else {
+                    src[l] = &patch[l];
+                }
             }
-            // SAFETY: windows are sliced to (α-1)·wp + LANES floats with row stride wp; the
-            // zero tile holds PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
+            // SAFETY: direct windows are sliced to (α-1)·w + LANES floats with row stride w;
+            // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
             let d = transform::input_2d::<K>(unsafe { load_tiles(a, &src, &rs) });
             if whole {
                 let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
@@ -785,7 +828,6 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
         .enumerate()
         .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
     give_scratch(du);
-    give_pad_scratch(xp.data);
 }
 
 isa_dispatch!(bw_weights_row => bw_weights_row_body(
