@@ -170,11 +170,13 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let train_s = t0.elapsed().as_secs_f64() / a.steps as f64;
     let img = Tensor::from_vec(&[a.batch, 3, h, w], x.clone());
     net.predict(img.clone());
+    crate::profile::reset();
     let t0 = Instant::now();
     for _ in 0..a.steps {
         net.predict(img.clone());
     }
     let infer_s = t0.elapsed().as_secs_f64() / a.steps as f64;
+    let infer_profile = crate::profile::take();
     let macs = forward_macs(&net, h, w);
     let j = serde_json::json!({
         "engine": "lieposenet",
@@ -187,6 +189,10 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         "infer_gflop_s": 2.0 * macs * a.batch as f64 / infer_s / 1e9,
         "peak_rss_mb": peak_rss_mb(),
         "train_profile_s": profile
+            .iter()
+            .map(|(name, s, calls)| serde_json::json!({"op": name, "s_per_step": s / a.steps as f64, "calls_per_step": *calls as f64 / a.steps as f64}))
+            .collect::<Vec<_>>(),
+        "infer_profile_s": infer_profile
             .iter()
             .map(|(name, s, calls)| serde_json::json!({"op": name, "s_per_step": s / a.steps as f64, "calls_per_step": *calls as f64 / a.steps as f64}))
             .collect::<Vec<_>>(),

@@ -230,6 +230,16 @@ pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
     }
 }
 
+/// [`conv2d_forward`] with output channel `co`'s kernel scaled by `scale[co]` (inference's
+/// folded batch-norm): the same bits as [`conv2d_forward`] on the weights `w[co, ..] *
+/// scale[co]`, without writing a scaled copy of them.
+pub fn conv2d_forward_scaled(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: &[f32], y: &mut [f32]) {
+    match winograd_tile(g, winograd::Pass::Forward) {
+        Some(t) => winograd::forward_scaled(micro::Micro::active(), g, t, x, w, scale, y),
+        None => conv::conv2d_forward_scaled(g, x, w, scale, y),
+    }
+}
+
 /// `dx` = the adjoint of [`conv2d_forward`] in `x` applied to `dy`, overwritten.
 pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::BackwardData) {

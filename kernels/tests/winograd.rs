@@ -380,3 +380,45 @@ fn choose_follows_the_cost_model() {
         None
     );
 }
+
+/// The scaled forward (inference's folded batch-norm) gives exactly the bits of the plain
+/// forward on pre-scaled weights: on both Winograd tiles, every microkernel path, and through
+/// the public entry on whatever path the policy picks (direct included), with channel counts
+/// that are not multiples of the tile shape.
+#[test]
+fn scaled_forward_equals_forward_on_scaled_weights() {
+    let mut rng = Rng::new(77);
+    for (c_in, hw, c_out) in [(3, (5, 7), 5), (16, (9, 6), 13), (64, (8, 11), 64)] {
+        let g = geom(2, c_in, hw, c_out, (1, 1));
+        let x = rng.vec(g.x_len());
+        let w = rng.vec(g.w_len());
+        let scale: Vec<f32> = (0..c_out).map(|i| 0.25 + 0.1 * i as f32).collect();
+        let ws: Vec<f32> = w
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| v * scale[i / (c_in * 9)])
+            .collect();
+        for isa in available() {
+            let micro = Micro::for_isa(isa);
+            for t in [Tile::F2, Tile::F4] {
+                let mut a = vec![0.0; g.y_len()];
+                let mut b = vec![f32::NAN; g.y_len()];
+                winograd::forward_with(micro, &g, t, &x, &ws, &mut a);
+                winograd::forward_scaled(micro, &g, t, &x, &w, &scale, &mut b);
+                let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
+                assert!(same, "{isa:?} {t:?} {g:?}: scaled forward differs");
+            }
+        }
+        // The direct driver (used where Winograd does not pay), and the public entry.
+        let mut a = vec![0.0; g.y_len()];
+        let mut b = vec![f32::NAN; g.y_len()];
+        lieposenet_kernels::conv::conv2d_forward(&g, &x, &ws, &mut a);
+        lieposenet_kernels::conv::conv2d_forward_scaled(&g, &x, &w, &scale, &mut b);
+        let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
+        assert!(same, "direct {g:?}: scaled forward differs");
+        lieposenet_kernels::conv2d_forward(&g, &x, &ws, &mut a);
+        lieposenet_kernels::conv2d_forward_scaled(&g, &x, &w, &scale, &mut b);
+        let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
+        assert!(same, "public entry {g:?}: scaled forward differs");
+    }
+}

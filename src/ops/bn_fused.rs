@@ -418,7 +418,7 @@ pub fn conv_bn_eval(
     );
     let weight = params.get(w);
     let g = geometry(tape.shape(&x), weight.shape(), cfg);
-    let per_out = g.c_in * g.kh * g.kw;
+    let t_fold = crate::profile::scope("inference: fold bn into weights");
     let gamma = params.get(bn.weight).data();
     let beta = params.get(bn.bias).data();
     let rm = params.get(bn.running_mean).data();
@@ -427,13 +427,14 @@ pub fn conv_bn_eval(
         .map(|o| gamma[o] / (rv[o] + bn.eps).sqrt())
         .collect();
     let bias: Vec<f32> = (0..g.c_out).map(|o| beta[o] - rm[o] * scale[o]).collect();
-    let mut wf = weight.data().to_vec();
-    wf.par_chunks_mut(per_out)
-        .zip(&scale)
-        .for_each(|(row, &s)| row.iter_mut().for_each(|v| *v *= s));
+    drop(t_fold);
+    let t_conv = crate::profile::scope("inference: conv");
     let mut y = Tensor::zeros(&[g.n, g.c_out, g.out_h(), g.out_w()]);
-    k::conv2d_forward(&g, tape.value(&x).data(), &wf, y.data_mut());
+    // The scale is applied as the kernels pack the weights: no scaled copy is written.
+    k::conv2d_forward_scaled(&g, tape.value(&x).data(), weight.data(), &scale, y.data_mut());
+    drop(t_conv);
     let hw = g.out_h() * g.out_w();
+    let _t = crate::profile::scope("inference: bias+residual+relu");
     {
         let r = residual.as_ref().map(|r| tape.value(r).data());
         y.data_mut()

@@ -107,8 +107,26 @@ pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
     conv2d_forward_tuned(g, &Tuning::default(), x, w, y)
 }
 
+/// [`conv2d_forward`] with output channel `co`'s kernel scaled by `scale[co]`: the same bits
+/// as [`conv2d_forward`] on `w[co, ..] * scale[co]` (the scale is applied while packing).
+pub fn conv2d_forward_scaled(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: &[f32], y: &mut [f32]) {
+    assert_eq!(scale.len(), g.c_out, "conv2d: one scale per output channel");
+    forward_impl(g, &Tuning::default(), x, w, Some(scale), y)
+}
+
 /// [`conv2d_forward`] under an explicit work split.
 pub fn conv2d_forward_tuned(g: &Conv2dGeom, t: &Tuning, x: &[f32], w: &[f32], y: &mut [f32]) {
+    forward_impl(g, t, x, w, None, y)
+}
+
+fn forward_impl(
+    g: &Conv2dGeom,
+    t: &Tuning,
+    x: &[f32],
+    w: &[f32],
+    scale: Option<&[f32]>,
+    y: &mut [f32],
+) {
     g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
     if y.is_empty() {
         return;
@@ -117,7 +135,23 @@ pub fn conv2d_forward_tuned(g: &Conv2dGeom, t: &Tuning, x: &[f32], w: &[f32], y:
     let p = g.out_h() * g.out_w();
     let kk = g.c_in * g.kh * g.kw;
     let nt = g.n * p;
-    let pa = pack_a_par(mk, g.c_out, kk, w, kk, 1);
+    let mut pa = pack_a_par(mk, g.c_out, kk, w, kk, 1);
+    if let Some(s) = scale {
+        // Row i of A is output channel i: scale it in the packed panels (lane i % mr of
+        // panel i / mr); padding rows stay zero.
+        let panel = kk * mk.mr;
+        if panel > 0 {
+            pa.par_chunks_mut(panel).enumerate().for_each(|(q, dst)| {
+                for step in dst.chunks_exact_mut(mk.mr) {
+                    for (i, v) in step.iter_mut().enumerate() {
+                        if let Some(&f) = s.get(q * mk.mr + i) {
+                            *v *= f;
+                        }
+                    }
+                }
+            });
+        }
+    }
     let want = nt.div_ceil(t.min_tasks.max(1));
     let nb = round_block(
         want.min(t.col_budget / kk.max(1))

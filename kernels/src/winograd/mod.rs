@@ -102,6 +102,35 @@ pub fn forward(g: &Conv2dGeom, tile: Tile, x: &[f32], w: &[f32], y: &mut [f32]) 
     forward_with(Micro::active(), g, tile, x, w, y)
 }
 
+/// [`forward`] with the kernel of output channel `co` scaled by `scale[co]`: the same bits as
+/// [`forward`] on the weights `w[co, ..] * scale[co]`, without writing them out.
+pub fn forward_scaled(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    x: &[f32],
+    w: &[f32],
+    scale: &[f32],
+    y: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
+    assert_eq!(scale.len(), g.c_out, "winograd: one scale per output channel");
+    if y.is_empty() {
+        return;
+    }
+    let wt = Weights {
+        w,
+        stored_c_in: g.c_in,
+        flipped: false,
+        scale: Some(scale),
+    };
+    match tile {
+        Tile::F2 => conv_core::<F2>(micro, g, &wt, x, y),
+        Tile::F4 => conv_core::<F4>(micro, g, &wt, x, y),
+    }
+}
+
 /// [`forward`] on an explicit microkernel (the tests run every path the CPU has).
 pub fn forward_with(
     micro: &Micro,
@@ -120,6 +149,7 @@ pub fn forward_with(
         w,
         stored_c_in: g.c_in,
         flipped: false,
+        scale: None,
     };
     match tile {
         Tile::F2 => conv_core::<F2>(micro, g, &wt, x, y),
@@ -166,6 +196,7 @@ pub fn backward_data_with(
         w,
         stored_c_in: g.c_in,
         flipped: true,
+        scale: None,
     };
     match tile {
         Tile::F2 => conv_core::<F2>(micro, &gt, &wt, dy, dx),
@@ -403,16 +434,23 @@ struct Weights<'a> {
     /// The second dimension of the stored tensor.
     stored_c_in: usize,
     flipped: bool,
+    /// Per output channel factor (inference's folded batch-norm), applied to each tap before
+    /// the transform: the same bits as transforming pre-scaled weights.
+    scale: Option<&'a [f32]>,
 }
 
 impl Weights<'_> {
     /// Tap `k = ky * 3 + kx` of the kernel from input channel `ci` to output channel `co`.
     #[inline(always)]
     fn at(&self, co: usize, ci: usize, k: usize) -> f32 {
-        if self.flipped {
+        let v = if self.flipped {
             self.w[(ci * self.stored_c_in + co) * 9 + 8 - k]
         } else {
             self.w[(co * self.stored_c_in + ci) * 9 + k]
+        };
+        match self.scale {
+            Some(s) => v * s[co],
+            None => v,
         }
     }
 }
