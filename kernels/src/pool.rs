@@ -28,6 +28,13 @@ pub fn maxpool2d_forward(g: &Pool2dGeom, x: &[f32], y: &mut [f32], argmax: &mut 
     }
     let (oh, ow) = (g.out_h(), g.out_w());
     let plane = g.h * g.w;
+    #[cfg(target_arch = "x86_64")]
+    let simd = g.k == 3
+        && g.s == 2
+        && matches!(crate::micro::active(), crate::micro::Isa::Avx2 | crate::micro::Isa::Avx512)
+        && is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let simd = false;
     y.par_chunks_mut(oh * ow)
         .zip(argmax.par_chunks_mut(oh * ow))
         .enumerate()
@@ -35,7 +42,17 @@ pub fn maxpool2d_forward(g: &Pool2dGeom, x: &[f32], y: &mut [f32], argmax: &mut 
             let xs = &x[pl * plane..][..plane];
             for oy in 0..oh {
                 let (iy0, iy1) = window(oy, g.k, g.s, g.p, g.h);
+                // Interior windows of the ResNet stem's 3×3 / 2 pool, 8 outputs per step.
+                let (v0, v1) = if simd && iy1 - iy0 == 3 {
+                    // SAFETY: AVX2 is present (`simd`), and k = 3, s = 2 (checked with it).
+                    unsafe { max3s2_row_avx2(g, xs, iy0, &mut ys[oy * ow..][..ow], &mut am[oy * ow..][..ow]) }
+                } else {
+                    (0, 0)
+                };
                 for ox in 0..ow {
+                    if (v0..v1).contains(&ox) {
+                        continue;
+                    }
                     let (ix0, ix1) = window(ox, g.k, g.s, g.p, g.w);
                     let mut best = f32::NEG_INFINITY;
                     let mut idx = NO_ARGMAX;
@@ -56,6 +73,71 @@ pub fn maxpool2d_forward(g: &Pool2dGeom, x: &[f32], y: &mut [f32], argmax: &mut 
                 }
             }
         });
+}
+
+/// The interior outputs of one row of a 3×3 / 2 max-pool whose three input rows start at
+/// `iy0`, 8 at a time: the scalar kernel's row-major scan (strictly greater or NaN replaces) as
+/// compares and blends on 8 lanes, so the same values and indices. Returns the range of outputs
+/// it wrote; the caller does the rest.
+///
+/// # Safety
+/// The CPU must support AVX2; `g.k == 3`, `g.s == 2`, and rows `iy0..iy0 + 3` inside the plane.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn max3s2_row_avx2(
+    g: &Pool2dGeom,
+    xs: &[f32],
+    iy0: usize,
+    ys: &mut [f32],
+    am: &mut [u32],
+) -> (usize, usize) {
+    use core::arch::x86_64::*;
+    let ow = ys.len();
+    // First output whose window starts inside the image; a step of 8 outputs reads 18 floats
+    // from its window start (two 8-float loads at offsets up to 2 past it).
+    let ox0 = g.p.div_ceil(2);
+    let mut ox = ox0;
+    let lane2 = _mm256_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14);
+    while ox + 8 <= ow && 2 * ox - g.p + 18 <= g.w {
+        let ix0 = 2 * ox - g.p;
+        let mut best = _mm256_set1_ps(f32::NEG_INFINITY);
+        let mut idx = _mm256_add_epi32(_mm256_set1_epi32((iy0 * g.w + ix0) as i32), lane2);
+        for iy in iy0..iy0 + 3 {
+            let row = &xs[iy * g.w + ix0..][..18];
+            for dx in 0..3 {
+                // SAFETY: dx + 16 ≤ 18 floats of `row` are read.
+                let (lo, hi) = unsafe {
+                    (
+                        _mm256_loadu_ps(row.as_ptr().add(dx)),
+                        _mm256_loadu_ps(row.as_ptr().add(dx + 8)),
+                    )
+                };
+                // Even elements of lo:hi, in order: x[ix0 + dx + 2l] for l = 0..8.
+                let ev = _mm256_shuffle_ps::<0b10_00_10_00>(lo, hi);
+                let v = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(
+                    _mm256_castps_pd(ev),
+                ));
+                let take = _mm256_or_ps(
+                    _mm256_cmp_ps::<_CMP_GT_OQ>(v, best),
+                    _mm256_cmp_ps::<_CMP_UNORD_Q>(v, v),
+                );
+                best = _mm256_blendv_ps(best, v, take);
+                let cand = _mm256_add_epi32(_mm256_set1_epi32((iy * g.w + ix0 + dx) as i32), lane2);
+                idx = _mm256_castps_si256(_mm256_blendv_ps(
+                    _mm256_castsi256_ps(idx),
+                    _mm256_castsi256_ps(cand),
+                    take,
+                ));
+            }
+        }
+        // SAFETY: ox + 8 ≤ ow = ys.len() = am.len().
+        unsafe {
+            _mm256_storeu_ps(ys.as_mut_ptr().add(ox), best);
+            _mm256_storeu_si256(am.as_mut_ptr().add(ox) as *mut __m256i, idx);
+        }
+        ox += 8;
+    }
+    (ox0, ox)
 }
 
 /// `dx[argmax] += dy` per plane, in output order (as PyTorch); `dx` is overwritten.

@@ -60,6 +60,29 @@ fn any_pool() -> impl Strategy<Value = Pool2dGeom> {
 proptest! {
     #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
+    /// ResNet's 3×3 / 2 pool on rows wide enough for the 8-output SIMD step (and its edges):
+    /// the same maxima and winners as the naive kernel, on tie-heavy data with NaN and -inf.
+    #[test]
+    fn stem_pool_wide_rows_match_naive(
+        h in 3..9usize, w in 17..70usize, p in 0..=1usize, seed in any::<u64>(), levels in 1..4u64,
+    ) {
+        let g = pg(2, 3, h, w, 3, 2, p);
+        let mut r = Rng::new(seed);
+        let len = g.n * g.c * g.h * g.w;
+        let mut x = r.ties(len, levels);
+        for v in x.iter_mut() {
+            match r.next_u64() % 16 {
+                0 => *v = f32::NAN,
+                1 => *v = f32::NEG_INFINITY,
+                _ => {}
+            }
+        }
+        let (yf, af) = fast(&g, &x);
+        let (ys, as_) = slow(&g, &x);
+        prop_assert_eq!(bits(&yf), bits(&ys));
+        prop_assert_eq!(&af, &as_);
+    }
+
     /// Same maxima and the same winners, bit for bit, on tie-heavy data with NaN and -inf.
     #[test]
     fn maxpool_matches_naive(g in any_pool(), seed in any::<u64>(), levels in 1..4u64) {
