@@ -17,6 +17,7 @@ pub mod io;
 pub mod lie;
 pub mod lock;
 pub mod loss;
+pub mod memory;
 pub mod metrics;
 pub mod model;
 pub mod nn;

@@ -457,6 +457,7 @@ fn train_one(a: TrainArgs, comm: std::sync::Arc<dyn lieposenet::dist::Comm>) -> 
 }
 
 fn main() {
+    lieposenet::memory::tune_allocator();
     let cli = Cli::parse();
     let r = match cli.cmd {
         None => train(cli.train),

@@ -348,7 +348,7 @@ fn bn_tail(
                         }
                         (None, false) => {
                             for o in out.iter_mut() {
-                                *o = kk * *o;
+                                *o *= kk;
                             }
                         }
                     }
