@@ -31,7 +31,10 @@ pub fn maxpool2d_forward(g: &Pool2dGeom, x: &[f32], y: &mut [f32], argmax: &mut 
     #[cfg(target_arch = "x86_64")]
     let simd = g.k == 3
         && g.s == 2
-        && matches!(crate::micro::active(), crate::micro::Isa::Avx2 | crate::micro::Isa::Avx512)
+        && matches!(
+            crate::micro::active(),
+            crate::micro::Isa::Avx2 | crate::micro::Isa::Avx512
+        )
         && is_x86_feature_detected!("avx2");
     #[cfg(not(target_arch = "x86_64"))]
     let simd = false;
@@ -45,7 +48,15 @@ pub fn maxpool2d_forward(g: &Pool2dGeom, x: &[f32], y: &mut [f32], argmax: &mut 
                 // Interior windows of the ResNet stem's 3×3 / 2 pool, 8 outputs per step.
                 let (v0, v1) = if simd && iy1 - iy0 == 3 {
                     // SAFETY: AVX2 is present (`simd`), and k = 3, s = 2 (checked with it).
-                    unsafe { max3s2_row_avx2(g, xs, iy0, &mut ys[oy * ow..][..ow], &mut am[oy * ow..][..ow]) }
+                    unsafe {
+                        max3s2_row_avx2(
+                            g,
+                            xs,
+                            iy0,
+                            &mut ys[oy * ow..][..ow],
+                            &mut am[oy * ow..][..ow],
+                        )
+                    }
                 } else {
                     (0, 0)
                 };
@@ -114,9 +125,8 @@ unsafe fn max3s2_row_avx2(
                 };
                 // Even elements of lo:hi, in order: x[ix0 + dx + 2l] for l = 0..8.
                 let ev = _mm256_shuffle_ps::<0b10_00_10_00>(lo, hi);
-                let v = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(
-                    _mm256_castps_pd(ev),
-                ));
+                let v =
+                    _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(ev)));
                 let take = _mm256_or_ps(
                     _mm256_cmp_ps::<_CMP_GT_OQ>(v, best),
                     _mm256_cmp_ps::<_CMP_UNORD_Q>(v, v),

@@ -45,6 +45,8 @@ fn tiny_many_groups() -> Tuning {
         kb_max_blocks: 5,
         bw_target_tasks: 64,
         bw_chunk: 1,
+        a_split: usize::MAX,
+        super_budget: 1,
     }
 }
 
@@ -58,11 +60,40 @@ fn tiny_one_group() -> Tuning {
         kb_max_blocks: 1,
         bw_target_tasks: 1,
         bw_chunk: 5,
+        a_split: usize::MAX,
+        super_budget: 1 << 20,
     }
 }
 
-fn tunings() -> [Tuning; 3] {
-    [Tuning::default(), tiny_many_groups(), tiny_one_group()]
+/// Row splits (output channels / input-channel groups) on any weights: one-panel super-blocks
+/// and one panel per task ...
+fn rows_many() -> Tuning {
+    Tuning {
+        a_split: 0,
+        super_budget: 1,
+        min_tasks: 64,
+        ..Tuning::default()
+    }
+}
+
+/// ... and odd super-blocks spanning images, one task.
+fn rows_one() -> Tuning {
+    Tuning {
+        a_split: 0,
+        super_budget: 40,
+        min_tasks: 1,
+        ..Tuning::default()
+    }
+}
+
+fn tunings() -> [Tuning; 5] {
+    [
+        Tuning::default(),
+        tiny_many_groups(),
+        tiny_one_group(),
+        rows_many(),
+        rows_one(),
+    ]
 }
 
 /// Random geometries over the ranges of the brief; `h`, `w` are raised where needed so that

@@ -53,7 +53,11 @@ fn sum_f64(v: &[f32], f: impl Fn(usize, f32) -> f32) -> f64 {
 fn masked_sums(dz: &mut [f32], y: &[f32], x: &[f32], m: f32, is: f32) -> (f64, f64) {
     const CHUNK: usize = 256;
     let (mut ta, mut tb) = (0.0f64, 0.0f64);
-    for ((dc, yc), xc) in dz.chunks_mut(CHUNK).zip(y.chunks(CHUNK)).zip(x.chunks(CHUNK)) {
+    for ((dc, yc), xc) in dz
+        .chunks_mut(CHUNK)
+        .zip(y.chunks(CHUNK))
+        .zip(x.chunks(CHUNK))
+    {
         let (mut la, mut lb) = ([0.0f32; 16], [0.0f32; 16]);
         let mut di = dc.chunks_exact_mut(16);
         let (mut yi, mut xi) = (yc.chunks_exact(16), xc.chunks_exact(16));
@@ -431,7 +435,13 @@ pub fn conv_bn_eval(
     let t_conv = crate::profile::scope("inference: conv");
     let mut y = Tensor::zeros(&[g.n, g.c_out, g.out_h(), g.out_w()]);
     // The scale is applied as the kernels pack the weights: no scaled copy is written.
-    k::conv2d_forward_scaled(&g, tape.value(&x).data(), weight.data(), &scale, y.data_mut());
+    k::conv2d_forward_scaled(
+        &g,
+        tape.value(&x).data(),
+        weight.data(),
+        &scale,
+        y.data_mut(),
+    );
     drop(t_conv);
     let hw = g.out_h() * g.out_w();
     let _t = crate::profile::scope("inference: bias+residual+relu");

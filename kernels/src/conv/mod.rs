@@ -22,7 +22,10 @@ mod pack;
 
 use crate::micro::Micro;
 use crate::Conv2dGeom;
-use pack::{col2im_add, image_runs, pack_channels, pack_channels_t, pack_cols, pack_cols_t};
+use pack::{
+    col2im_add, col2im_add_raw, image_runs, pack_channels, pack_channels_t, pack_cols, pack_cols_t,
+    segments,
+};
 use rayon::prelude::*;
 
 /// Knobs of the work split. [`Tuning::default`] is what the public kernels use; tests shrink it
@@ -47,6 +50,14 @@ pub struct Tuning {
     pub bw_target_tasks: usize,
     /// Backward-weight: pixels per K chunk (packed together, then one GEMM).
     pub bw_chunk: usize,
+    /// Forward / backward-data: packed weights (floats) above which tasks split the weights'
+    /// rows instead of the pixels. Splitting pixels makes every task stream all the weights,
+    /// which on deep layers with small planes (layer4: 9.4 MB of weights for 192 columns)
+    /// costs more than the arithmetic; split by rows, the pixels' packed B is made once and
+    /// every weight is read once per super-block.
+    pub a_split: usize,
+    /// ... and the packed B of one super-block (floats) stays within this.
+    pub super_budget: usize,
 }
 
 impl Default for Tuning {
@@ -59,6 +70,8 @@ impl Default for Tuning {
             kb_max_blocks: 6,
             bw_target_tasks: 4,
             bw_chunk: 384,
+            a_split: 1 << 18,      // 1 MiB
+            super_budget: 1 << 20, // 4 MiB
         }
     }
 }
@@ -152,6 +165,9 @@ fn forward_impl(
             });
         }
     }
+    if pa.len() > t.a_split && g.c_out > mk.mr {
+        return forward_row_split(g, t, mk, x, &pa, SendPtr(y.as_mut_ptr()));
+    }
     let want = nt.div_ceil(t.min_tasks.max(1));
     let nb = round_block(
         want.min(t.col_budget / kk.max(1))
@@ -228,6 +244,9 @@ pub fn conv2d_backward_data_tuned(
     let x_plane = g.c_in * g.h * g.w;
     // Wᵀ: kk × c_out, element (r, co) at w[co * kk + r].
     let pa = pack_a_par(mk, kk, g.c_out, w, 1, kk);
+    if pa.len() > t.a_split && kk > mk.mr {
+        return backward_data_row_split(g, t, mk, dy, &pa, dx);
+    }
     // Whole images per task (so tasks never add into the same pixel), grouped when planes
     // are small; the chunk of columns per GEMM stays inside the budget.
     let imgs = t
@@ -256,6 +275,153 @@ pub fn conv2d_backward_data_tuned(
             }
         },
     );
+}
+
+/// Columns per super-block: whole panels, `k` packed steps each within the budget.
+fn super_cols(t: &Tuning, mk: &Micro, k: usize, nt: usize) -> usize {
+    round_block((t.super_budget / k.max(1)).max(mk.nr).min(nt), mk.nr)
+}
+
+/// Forward with tasks over blocks of output channels (see [`Tuning::a_split`]): per
+/// super-block of columns, its B panels are packed in parallel, then each task multiplies its
+/// rows of the packed weights `pa` against all of them. Same bits as the pixel split.
+fn forward_row_split(g: &Conv2dGeom, t: &Tuning, mk: &Micro, x: &[f32], pa: &[f32], yp: SendPtr) {
+    let p = g.out_h() * g.out_w();
+    let kk = g.c_in * g.kh * g.kw;
+    let nt = g.n * p;
+    let nbs = super_cols(t, mk, kk, nt);
+    let co_panels = g.c_out.div_ceil(mk.mr);
+    let mbp = co_panels.div_ceil(t.min_tasks.max(1)).max(1);
+    let mut pb = Vec::new();
+    for s0 in (0..nt).step_by(nbs) {
+        let s1 = (s0 + nbs).min(nt);
+        let cols = s1 - s0;
+        pb.resize(mk.packed_b_len(kk, cols), 0.0);
+        pb.par_chunks_mut(kk * mk.nr)
+            .enumerate()
+            .for_each_init(Vec::new, |segs, (q, dst)| {
+                let c0 = s0 + q * mk.nr;
+                pack_cols(g, mk.nr, x, (c0, (c0 + mk.nr).min(s1)), segs, dst);
+            });
+        let (img, q0) = (s0 / p, s0 % p);
+        let one_image = (s1 - 1) / p == img;
+        let pb = &pb;
+        (0..co_panels.div_ceil(mbp)).into_par_iter().for_each_init(
+            Vec::new,
+            |cbuf: &mut Vec<f32>, mb| {
+                let i0 = mb * mbp * mk.mr;
+                let rows = (mbp * mk.mr).min(g.c_out - i0);
+                // Panel i0 / mr of the packed weights starts at i0 · kk.
+                let a = &pa[i0 * kk..];
+                if one_image {
+                    // SAFETY: a, pb hold the packed operands of rows i0.., all columns; C is
+                    // rows i0..i0+rows, pixels q0..q0+cols of image `img`: inside y, and
+                    // only this task writes them.
+                    unsafe {
+                        mk.gemm_packed_raw(
+                            rows,
+                            cols,
+                            kk,
+                            a.as_ptr(),
+                            pb.as_ptr(),
+                            yp.get().add((img * g.c_out + i0) * p + q0),
+                            p,
+                            false,
+                        );
+                    }
+                    return;
+                }
+                cbuf.resize(rows * cols, 0.0);
+                mk.gemm_packed(rows, cols, kk, a, pb, cbuf, cols, false);
+                for (img, q0, len, col) in image_runs(p, s0, s1) {
+                    for r in 0..rows {
+                        let src = &cbuf[r * cols + col - s0..][..len];
+                        // SAFETY: pixels q0..q0+len of plane (img, i0 + r) are inside y and
+                        // belong to this task's rows only.
+                        unsafe {
+                            std::ptr::copy_nonoverlapping(
+                                src.as_ptr(),
+                                yp.get().add((img * g.c_out + i0 + r) * p + q0),
+                                len,
+                            );
+                        }
+                    }
+                }
+            },
+        );
+    }
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+/// Backward-data with tasks over groups of input channels (see [`Tuning::a_split`]): per
+/// super-block of columns, dy's B panels are packed in parallel, then each task computes its
+/// channels' rows of the column matrix and adds them into its own planes of `dx`. Each dx
+/// element gets its terms in the order of the pixel split with the same super-blocks.
+fn backward_data_row_split(
+    g: &Conv2dGeom,
+    t: &Tuning,
+    mk: &Micro,
+    dy: &[f32],
+    pa: &[f32],
+    dx: &mut [f32],
+) {
+    let p = g.out_h() * g.out_w();
+    let khw = g.kh * g.kw;
+    let nt = g.n * p;
+    dx.par_chunks_mut(g.h * g.w)
+        .for_each(|plane| plane.fill(0.0));
+    if nt == 0 {
+        return;
+    }
+    // Channel groups whose rows are whole A panels (row c · khw must be a multiple of mr).
+    let unit = mk.mr / gcd(mk.mr, khw);
+    let units = g.c_in.div_ceil(unit);
+    let upt = units.div_ceil(t.min_tasks.max(1)).max(1);
+    let nbs = super_cols(t, mk, g.c_out, nt);
+    let dxp = SendPtr(dx.as_mut_ptr());
+    let mut pb = Vec::new();
+    for s0 in (0..nt).step_by(nbs) {
+        let s1 = (s0 + nbs).min(nt);
+        let cols = s1 - s0;
+        pb.resize(mk.packed_b_len(g.c_out, cols), 0.0);
+        pb.par_chunks_mut(g.c_out * mk.nr)
+            .enumerate()
+            .for_each(|(q, dst)| {
+                let c0 = s0 + q * mk.nr;
+                pack_channels(mk.nr, g.c_out, p, dy, (c0, (c0 + mk.nr).min(s1)), dst);
+            });
+        let pb = &pb;
+        (0..units.div_ceil(upt)).into_par_iter().for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(dcol, segs): &mut (Vec<f32>, Vec<_>), gi| {
+                let c0 = gi * upt * unit;
+                let c1 = ((gi + 1) * upt * unit).min(g.c_in);
+                let (r0, r1) = (c0 * khw, c1 * khw);
+                dcol.resize((r1 - r0) * cols, 0.0);
+                mk.gemm_packed(
+                    r1 - r0,
+                    cols,
+                    g.c_out,
+                    &pa[r0 * g.c_out..],
+                    pb,
+                    dcol,
+                    cols,
+                    false,
+                );
+                segments(g, s0, s1, segs);
+                // SAFETY: dcol holds rows r0..r1 over the super-block's columns; channels
+                // c0..c1 of every image are this task's alone, inside dx.
+                unsafe { col2im_add_raw(g, dcol, (c0, c1), segs, dxp.get(), 0) };
+            },
+        );
+    }
 }
 
 /// `dw = conv_backward_weight(x, dy)` (the gradient of `⟨conv(x, w), dy⟩` in `w`);

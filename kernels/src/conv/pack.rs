@@ -102,8 +102,51 @@ fn seg_valid(s: &Seg, (lo, hi): (usize, usize)) -> (usize, usize) {
     (lo.clamp(a, b) - a, hi.clamp(a, b) - a)
 }
 
+/// `n` floats from `src` to `dst` without a call into the C library: the runs here are
+/// mostly a few pixels long (one output row of a small plane), where `memcpy`'s dispatch
+/// costs more than the copy.
+#[inline(always)]
+unsafe fn copy_short(src: *const f32, dst: *mut f32, n: usize) {
+    if n > 64 {
+        return std::ptr::copy_nonoverlapping(src, dst, n);
+    }
+    let mut t = 0;
+    while t + 8 <= n {
+        (dst.add(t) as *mut [f32; 8])
+            .write_unaligned((src.add(t) as *const [f32; 8]).read_unaligned());
+        t += 8;
+    }
+    if t + 4 <= n {
+        (dst.add(t) as *mut [f32; 4])
+            .write_unaligned((src.add(t) as *const [f32; 4]).read_unaligned());
+        t += 4;
+    }
+    while t < n {
+        *dst.add(t) = *src.add(t);
+        t += 1;
+    }
+}
+
+/// `n` zeros at `dst`, likewise without a call for short runs.
+#[inline(always)]
+unsafe fn zero_short(dst: *mut f32, n: usize) {
+    if n > 64 {
+        return std::ptr::write_bytes(dst, 0, n);
+    }
+    let mut t = 0;
+    while t + 8 <= n {
+        (dst.add(t) as *mut [f32; 8]).write_unaligned([0.0; 8]);
+        t += 8;
+    }
+    while t < n {
+        *dst.add(t) = 0.0;
+        t += 1;
+    }
+}
+
 /// Writes rows `r0..r1` of the column matrix over the columns of `segs` (the first at `j0`):
 /// element `(r, j)` goes to `out[(r - r0) * rstride + j - j0]`; taps that read padding give 0.
+/// Row by row, so each row of `out` is written front to back.
 ///
 /// # Safety
 /// `out` must be writable at every such offset, and `segs` must describe columns of `g`'s
@@ -119,35 +162,31 @@ unsafe fn im2col_block(
 ) {
     debug_assert_eq!(x.len(), g.x_len());
     let vox = valid_ox_all(g);
-    for s in segs {
-        let mut tap = taps(g, r0);
-        for r in r0..r1 {
-            let (ci, ky, kx) = tap;
-            next_tap(g, &mut tap);
-            let d = out.add((r - r0) * rstride + s.col - j0);
+    let mut tap = taps(g, r0);
+    for r in r0..r1 {
+        let (ci, ky, kx) = tap;
+        next_tap(g, &mut tap);
+        let row = out.add((r - r0) * rstride);
+        let (vlo, vhi) = vox[kx];
+        for s in segs {
+            let d = row.add(s.col - j0);
             let iy = (s.oy * g.sh + ky) as isize - g.ph as isize;
-            if iy < 0 || iy as usize >= g.h {
-                std::ptr::write_bytes(d, 0, s.len);
+            // Columns t of the segment whose tap reads inside the image row.
+            let tlo = vlo.clamp(s.ox0, s.ox0 + s.len) - s.ox0;
+            let thi = vhi.clamp(s.ox0, s.ox0 + s.len) - s.ox0;
+            if iy < 0 || iy as usize >= g.h || tlo >= thi {
+                zero_short(d, s.len);
                 continue;
             }
-            let (tlo, thi) = seg_valid(s, vox[kx]);
-            if tlo >= thi {
-                std::ptr::write_bytes(d, 0, s.len);
-                continue;
-            }
-            if tlo > 0 {
-                std::ptr::write_bytes(d, 0, tlo);
-            }
-            if thi < s.len {
-                std::ptr::write_bytes(d.add(thi), 0, s.len - thi);
-            }
+            zero_short(d, tlo);
+            zero_short(d.add(thi), s.len - thi);
             // Input column of t = tlo; in range by `valid_ox`.
             let ix0 = (s.ox0 + tlo) * g.sw + kx - g.pw;
             let src = x
                 .as_ptr()
                 .add(((s.img * g.c_in + ci) * g.h + iy as usize) * g.w + ix0);
             if g.sw == 1 {
-                std::ptr::copy_nonoverlapping(src, d.add(tlo), thi - tlo);
+                copy_short(src, d.add(tlo), thi - tlo);
             } else {
                 for t in 0..thi - tlo {
                     *d.add(tlo + t) = *src.add(t * g.sw);
@@ -277,7 +316,6 @@ pub(crate) fn col2im_add(
     let ncols = j1 - j0;
     let kk = g.c_in * g.kh * g.kw;
     assert!(col.len() >= kk * ncols, "col2im: column block too short");
-    let vox = valid_ox_all(g);
     segments(g, j0, j1, segs);
     let x_plane = g.c_in * g.h * g.w;
     if let (Some(first), Some(last)) = (segs.first(), segs.last()) {
@@ -286,9 +324,41 @@ pub(crate) fn col2im_add(
             "col2im: dx does not hold the images of these columns"
         );
     }
+    // SAFETY: lengths checked above; `dx` is borrowed mutably.
+    unsafe { col2im_add_raw(g, col, (0, g.c_in), segs, dx.as_mut_ptr(), dx_img0) }
+}
+
+/// [`col2im_add`] for the input channels `c0..c1` only: `col` holds their rows of the column
+/// matrix (`(c1 - c0) * kh * kw` rows) over the columns of `segs`, which must already hold
+/// `segments(g, j0, j1)`. Each dx element receives its terms in the same order as from a call
+/// over all channels.
+///
+/// # Safety
+/// `col` must hold that many rows of `segs`' column count; `dx` must be valid for reads and
+/// writes of channels `c0..c1` of every image the segments name (counted from `dx_img0`), and
+/// no one else may touch those planes during the call.
+pub(crate) unsafe fn col2im_add_raw(
+    g: &Conv2dGeom,
+    col: &[f32],
+    (c0, c1): (usize, usize),
+    segs: &[Seg],
+    dx: *mut f32,
+    dx_img0: usize,
+) {
+    let (Some(first), Some(last)) = (segs.first(), segs.last()) else {
+        return;
+    };
+    let (j0, ncols) = (first.col, last.col + last.len - first.col);
+    let khw = g.kh * g.kw;
+    let (r0, r1) = (c0 * khw, c1 * khw);
+    assert!(
+        col.len() >= (r1 - r0) * ncols,
+        "col2im: column block too short"
+    );
+    let vox = valid_ox_all(g);
     for s in segs.iter() {
-        let mut tap = (0, 0, 0);
-        for r in 0..kk {
+        let mut tap = (c0, 0, 0);
+        for r in r0..r1 {
             let (ci, ky, kx) = tap;
             next_tap(g, &mut tap);
             let iy = (s.oy * g.sh + ky) as isize - g.ph as isize;
@@ -301,14 +371,14 @@ pub(crate) fn col2im_add(
             }
             let ix0 = (s.ox0 + tlo) * g.sw + kx - g.pw;
             let n = thi - tlo;
-            // SAFETY: the source run is columns s.col - j0 + tlo.. of row r (< kk) of `col`
+            // SAFETY: the source run is columns s.col - j0 + tlo.. of row r - r0 of `col`
             // (checked length); the destination is input row iy, columns ix0 + t * sw with
-            // t < n, which valid_ox keeps inside the row, of image s.img (inside dx, checked).
+            // t < n, which valid_ox keeps inside the row, of plane (s.img, ci): valid and
+            // ours by the caller's contract.
             unsafe {
-                let src = col.as_ptr().add(r * ncols + s.col - j0 + tlo);
-                let dst = dx
-                    .as_mut_ptr()
-                    .add((((s.img - dx_img0) * g.c_in + ci) * g.h + iy as usize) * g.w + ix0);
+                let src = col.as_ptr().add((r - r0) * ncols + s.col - j0 + tlo);
+                let dst =
+                    dx.add((((s.img - dx_img0) * g.c_in + ci) * g.h + iy as usize) * g.w + ix0);
                 if g.sw == 1 {
                     for t in 0..n {
                         *dst.add(t) += *src.add(t);

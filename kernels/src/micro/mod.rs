@@ -239,6 +239,31 @@ impl Micro {
     /// Packs A (`m × k`, element (i, p) at `a[i * rsa + p * csa]`) into `out`
     /// (`packed_a_len(m, k)` floats).
     pub fn pack_a(&self, m: usize, k: usize, a: &[f32], rsa: usize, csa: usize, out: &mut [f32]) {
+        if csa == 1 && m > 0 && k > 0 {
+            // Rows of A contiguous (the conv weights): an mr-row panel is a transpose of mr
+            // rows, done in registers by the ISA's packer instead of lane-by-lane stores.
+            assert!(
+                out.len() >= self.packed_a_len(m, k),
+                "pack: output too short"
+            );
+            assert!(a.len() >= (m - 1) * rsa + k, "pack: source too short");
+            for q in 0..m.div_ceil(self.mr) {
+                let rows = self.mr.min(m - q * self.mr);
+                // SAFETY: rows q·mr.. (< m) of k floats at stride rsa lie inside `a` (checked
+                // above); panel q's k·mr floats lie inside `out`.
+                unsafe {
+                    self.pack_t(
+                        a.as_ptr().add(q * self.mr * rsa),
+                        rsa,
+                        rows,
+                        k,
+                        out.as_mut_ptr().add(q * k * self.mr),
+                        self.mr,
+                    )
+                };
+            }
+            return;
+        }
         pack_panels(self.mr, m, k, a, rsa, csa, out)
     }
 
@@ -441,8 +466,28 @@ pub(crate) unsafe fn pack_panels_raw(
             }
         }
         if rs == 1 && alpha == 1.0 {
-            for p in 0..k {
-                std::ptr::copy_nonoverlapping(base.offset(p as isize * cs), dst.add(p * w), lanes);
+            // Whole steps of the common lane counts as one fixed-size move each (a memcpy
+            // call per step costs more than the copy).
+            if lanes == 8 {
+                for p in 0..k {
+                    (dst.add(p * w) as *mut [f32; 8]).write_unaligned(
+                        (base.offset(p as isize * cs) as *const [f32; 8]).read_unaligned(),
+                    );
+                }
+            } else if lanes == 6 {
+                for p in 0..k {
+                    (dst.add(p * w) as *mut [f32; 6]).write_unaligned(
+                        (base.offset(p as isize * cs) as *const [f32; 6]).read_unaligned(),
+                    );
+                }
+            } else {
+                for p in 0..k {
+                    std::ptr::copy_nonoverlapping(
+                        base.offset(p as isize * cs),
+                        dst.add(p * w),
+                        lanes,
+                    );
+                }
             }
         } else if rs == 1 {
             for p in 0..k {

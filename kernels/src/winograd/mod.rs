@@ -18,6 +18,11 @@
 //! and `dW = Gᵀ dU G`. Tiles are processed in fixed chunks: the chunk's `dM` and `V` are written
 //! as packed A and B panels, then one task per ξ accumulates into `dU[ξ]`.
 //!
+//! Data transforms: the 2-D transforms run along rows, then combine whole rows (no transpose
+//! in between, see `transform`); moving tile rows into lane vectors and output rows back out
+//! uses the AVX register transposes of `simd` on the AVX2 and AVX-512 paths (bit-identical to
+//! the scalar moves, which the portable path keeps; a unit test compares them).
+//!
 //! Determinism: every partition (blocks, chunks, tasks) is a function of the geometry and the
 //! microkernel's tile shape only, every output element is written by one task, and every sum
 //! runs in a fixed order (backward-weight: chunk after chunk, K order inside the microkernel),
@@ -33,6 +38,8 @@
 //! channels would need 37.7 MB), block pairs at most 3.5 MB per thread, and backward-weight
 //! peaks at 25.7 MB (layer 4: 17.3 MB `dU` + 8.4 MB chunk).
 
+#[cfg(target_arch = "x86_64")]
+mod simd;
 mod transform;
 
 use crate::micro::{Isa, Micro};
@@ -115,7 +122,11 @@ pub fn forward_scaled(
 ) {
     assert!(supports(g), "winograd: unsupported geometry {g:?}");
     g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
-    assert_eq!(scale.len(), g.c_out, "winograd: one scale per output channel");
+    assert_eq!(
+        scale.len(),
+        g.c_out,
+        "winograd: one scale per output channel"
+    );
     if y.is_empty() {
         return;
     }
@@ -400,7 +411,6 @@ impl Padded {
     }
 }
 
-
 /// Floats of the zero tile that lanes past the last tile read: α rows of stride α, plus the
 /// over-read of [`load_tiles`] past the last row.
 const PATCH: usize = (AMAX - 1) * AMAX + LANES;
@@ -412,13 +422,24 @@ const PATCH: usize = (AMAX - 1) * AMAX + LANES;
 /// # Safety
 /// Every `src[l]` must hold at least `(α - 1) · rs[l] + LANES` floats.
 #[inline(always)]
-unsafe fn load_tiles(a: usize, src: &[&[f32]; LANES], rs: &[usize; LANES]) -> [[V; AMAX]; AMAX] {
+unsafe fn load_tiles<const S: bool>(
+    a: usize,
+    src: &[&[f32]; LANES],
+    rs: &[usize; LANES],
+) -> [[V; AMAX]; AMAX] {
     let mut d = [[Z; AMAX]; AMAX];
     for (i, di) in d.iter_mut().enumerate().take(a) {
         let rows: [V; LANES] = std::array::from_fn(|l| {
             // SAFETY: i·rs[l] + LANES ≤ (α - 1)·rs[l] + LANES floats are readable (contract).
             unsafe { (src[l].as_ptr().add(i * rs[l]) as *const V).read_unaligned() }
         });
+        #[cfg(target_arch = "x86_64")]
+        if S {
+            // SAFETY: S is true only inside the AVX2 + FMA dispatch.
+            let cols = unsafe { simd::transpose8(&rows) };
+            di[..a].copy_from_slice(&cols[..a]);
+            continue;
+        }
         for (j, dij) in di.iter_mut().enumerate().take(a) {
             *dij = std::array::from_fn(|l| rows[l][j]);
         }
@@ -461,6 +482,23 @@ fn has_avx2_fma() -> bool {
     is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
 }
 
+/// Unit tests switch the SIMD data movement off to compare it with the scalar code bit for
+/// bit on the same microkernel.
+#[cfg(test)]
+static FORCE_SCALAR: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+#[inline(always)]
+fn scalar_forced() -> bool {
+    #[cfg(test)]
+    {
+        FORCE_SCALAR.load(std::sync::atomic::Ordering::Relaxed)
+    }
+    #[cfg(not(test))]
+    {
+        false
+    }
+}
+
 /// Defines `$name::<K>(isa, args..)`, which runs the `#[inline(always)]` body `$body::<K>`
 /// compiled for AVX2 + FMA on the AVX2 and AVX-512 paths, so the 8-lane loops of the transforms
 /// become ymm code. (Compiled for AVX-512 instead, LLVM turns the F4 transposes into gathers and
@@ -475,15 +513,15 @@ macro_rules! isa_dispatch {
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
                 unsafe fn v256<K: Kind>($($arg: $ty),*) {
-                    $body::<K>($($arg),*)
+                    $body::<K, true>($($arg),*)
                 }
-                if matches!(isa, Isa::Avx512 | Isa::Avx2) && has_avx2_fma() {
+                if matches!(isa, Isa::Avx512 | Isa::Avx2) && has_avx2_fma() && !scalar_forced() {
                     // SAFETY: the CPU supports AVX2 and FMA (checked just above).
                     return unsafe { v256::<K>($($arg),*) };
                 }
             }
             let _ = isa;
-            $body::<K>($($arg),*)
+            $body::<K, false>($($arg),*)
         }
     };
 }
@@ -511,7 +549,7 @@ isa_dispatch!(weight_panel => weight_panel_body(
 
 /// One packed A panel of `U`: output channels `p·mr ..`, lanes of up to [`LANES`] of them.
 #[inline(always)]
-fn weight_panel_body<K: Kind>(
+fn weight_panel_body<K: Kind, const S: bool>(
     wt: &Weights,
     p: usize,
     mr: usize,
@@ -655,7 +693,7 @@ isa_dispatch!(input_block => input_block_body(
 /// `nt` get zeros.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn input_block_body<K: Kind>(
+fn input_block_body<K: Kind, const S: bool>(
     tl: &Tiles,
     c_in: usize,
     x: &[f32],
@@ -712,7 +750,7 @@ fn input_block_body<K: Kind>(
             }
             // SAFETY: direct windows are sliced to (α-1)·w + LANES floats with row stride w;
             // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
-            let d = transform::input_2d::<K>(unsafe { load_tiles(a, &src, &rs) });
+            let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(a, &src, &rs) });
             if whole {
                 let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
                 for (i, di) in d.iter().enumerate().take(a) {
@@ -743,7 +781,7 @@ isa_dispatch!(output_block => output_block_body(
 /// for channels `co0..co1` and tiles `t0 .. t0 + nt`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn output_block_body<K: Kind>(
+fn output_block_body<K: Kind, const S: bool>(
     tl: &Tiles,
     c_out: usize,
     co0: usize,
@@ -763,6 +801,13 @@ fn output_block_body<K: Kind>(
         for (l, o) in org.iter_mut().enumerate().take(lanes) {
             *o = tl.locate(t0 + j0 + l);
         }
+        // Offset of a whole tile's top-left output in channel 0's plane.
+        let offs: [Option<usize>; LANES] = std::array::from_fn(|l| {
+            let (img, oy0, ox0) = org[l];
+            (l < lanes && oy0 + m <= oh && ox0 + m <= ow)
+                .then(|| img * c_out * oh * ow + oy0 * ow + ox0)
+        });
+        let all_whole = offs.iter().all(|o| o.is_some());
         for co in co0..co1 {
             let row = (co - co0) * nbr + j0;
             let mut mv = [[Z; AMAX]; AMAX];
@@ -780,6 +825,44 @@ fn output_block_body<K: Kind>(
                 }
             }
             let out = transform::output_2d::<K>(mv);
+            #[cfg(target_arch = "x86_64")]
+            if S && m == 4 && lanes == LANES {
+                // Whole tiles' rows as one 4-float store per lane, from an in-register
+                // transpose; lanes with a partial tile write to `spill` and take the scalar
+                // path after.
+                let mut spill = [0.0f32; 4];
+                let plane = co * oh * ow;
+                for (r, orow) in out.iter().enumerate().take(m) {
+                    let dst: [*mut f32; LANES] = std::array::from_fn(|l| match offs[l] {
+                        // SAFETY: row oy0 + r, columns ox0..ox0 + 4 of plane (img, co) are
+                        // inside y and belong to this task (see below).
+                        Some(o) => unsafe { y.get().add(o + plane + r * ow) },
+                        None => spill.as_mut_ptr(),
+                    });
+                    let cols = [orow[0], orow[1], orow[2], orow[3]];
+                    // SAFETY: inside the AVX2 + FMA dispatch (S); every pointer is valid for
+                    // 4 floats.
+                    unsafe { simd::store_rows4(&cols, &dst) };
+                }
+                if all_whole {
+                    continue;
+                }
+                for (l, &(img, oy0, ox0)) in org.iter().enumerate() {
+                    if offs[l].is_some() {
+                        continue;
+                    }
+                    let base = (img * c_out + co) * oh * ow;
+                    for (r, orow) in out.iter().enumerate().take(m.min(oh - oy0)) {
+                        for (cc, ov) in orow.iter().enumerate().take(m.min(ow - ox0)) {
+                            // SAFETY: as below.
+                            unsafe {
+                                *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = ov[l];
+                            }
+                        }
+                    }
+                }
+                continue;
+            }
             for (l, &(img, oy0, ox0)) in org.iter().enumerate().take(lanes) {
                 let base = (img * c_out + co) * oh * ow;
                 if oy0 + m <= oh && ox0 + m <= ow {
@@ -874,7 +957,7 @@ isa_dispatch!(bw_weights_row => bw_weights_row_body(
 
 /// `dW[co, ci] = Gᵀ dU[·, co, ci] G` for all `ci` (lanes over consecutive `ci`).
 #[inline(always)]
-fn bw_weights_row_body<K: Kind>(
+fn bw_weights_row_body<K: Kind, const S: bool>(
     du: &[f32],
     co: usize,
     co_r: usize,
@@ -914,13 +997,35 @@ isa_dispatch!(bw_tile => bw_tile_body(
     k: usize, mr: usize, nr: usize, vp: SendPtr, mp: SendPtr,
 ));
 
+/// Gathers the rh × rw dy tile of 8 channel planes into lane vectors (lanes past `lanes`
+/// zero).
+#[inline(always)]
+fn bw_gather_dy(
+    yv: &mut [[V; AMAX]; AMAX],
+    planes: &[&[f32]; LANES],
+    rh: usize,
+    rw: usize,
+    ow: usize,
+    lanes: usize,
+) {
+    for (r, yr) in yv.iter_mut().enumerate().take(rh) {
+        for (cc, yrc) in yr.iter_mut().enumerate().take(rw) {
+            *yrc = std::array::from_fn(|l| planes[l][r * ow + cc]);
+            // Lanes past c_out read a duplicate of the last channel: zero them.
+            for v in yrc.iter_mut().skip(lanes) {
+                *v = 0.0;
+            }
+        }
+    }
+}
+
 /// Backward-weight transforms of tile `t0 + j` (chunk column `j` of `k`): `V = Bᵀ d B` of every
 /// input channel into B panels over c_in (`vp[((ξ · ci_pan + ci / nr) · k + j) · nr + ci % nr]`)
 /// and `dM = A dY Aᵀ` of every output channel into A panels over c_out
 /// (`mp[((ξ · co_pan + co / mr) · k + j) · mr + co % mr]`).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn bw_tile_body<K: Kind>(
+fn bw_tile_body<K: Kind, const S: bool>(
     tl: &Tiles,
     c_in: usize,
     c_out: usize,
@@ -950,7 +1055,7 @@ fn bw_tile_body<K: Kind>(
         }
         // SAFETY: windows are sliced to (α-1)·wp + LANES floats with row stride wp; the zero
         // tile holds PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
-        let d = transform::input_2d::<K>(unsafe { load_tiles(a, &src, &rs) });
+        let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(a, &src, &rs) });
         let whole = lanes == LANES && (c0 % nr) + LANES <= nr;
         // Offsets of (ξ = 0, panel, column j, lane) per lane; ξ adds `xi_step`.
         let xi_step = ci_pan * k * nr;
@@ -963,7 +1068,9 @@ fn bw_tile_body<K: Kind>(
                 // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
                 // j, lanes c0 % nr ..) of the chunk's packed V, inside `vp` (t · ci_r · k
                 // floats); tile j belongs to this task alone.
-                unsafe { (vp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv) };
+                unsafe {
+                    (vp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv)
+                };
             } else {
                 for (l, &val) in dv.iter().enumerate().take(lanes) {
                     // SAFETY: as above, one lane.
@@ -983,15 +1090,20 @@ fn bw_tile_body<K: Kind>(
             let o = base + l.min(lanes - 1) * oh * ow;
             &dy[o..o + (rh - 1) * ow + rw]
         });
-        for (r, yr) in yv.iter_mut().enumerate().take(rh) {
-            for (cc, yrc) in yr.iter_mut().enumerate().take(rw) {
-                *yrc = std::array::from_fn(|l| planes[l][r * ow + cc]);
-                // Lanes past c_out read a duplicate of the last channel: zero them.
-                for v in yrc.iter_mut().skip(lanes) {
-                    *v = 0.0;
-                }
+        #[cfg(target_arch = "x86_64")]
+        if S && m == 4 && rh == 4 && rw == 4 && lanes == LANES {
+            for (r, yr) in yv.iter_mut().enumerate().take(4) {
+                let src: [*const f32; LANES] =
+                    std::array::from_fn(|l| planes[l][r * ow..][..4].as_ptr());
+                // SAFETY: inside the AVX2 + FMA dispatch (S); each pointer has 4 floats.
+                let cols = unsafe { simd::load_rows4(&src) };
+                yr[..4].copy_from_slice(&cols);
             }
+        } else {
+            bw_gather_dy(&mut yv, &planes, rh, rw, ow, lanes);
         }
+        #[cfg(not(target_arch = "x86_64"))]
+        bw_gather_dy(&mut yv, &planes, rh, rw, ow, lanes);
         let dm = transform::output_adjoint_2d::<K>(yv);
         let whole = lanes == LANES && (o0 % mr) + LANES <= mr;
         let xi_step = co_pan * k * mr;
@@ -1004,7 +1116,9 @@ fn bw_tile_body<K: Kind>(
                 // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
                 // j, lanes o0 % mr ..) of the chunk's packed dM, inside `mp` (t · co_r · k
                 // floats); tile j belongs to this task alone.
-                unsafe { (mp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv) };
+                unsafe {
+                    (mp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv)
+                };
             } else {
                 for (l, &val) in dv.iter().enumerate().take(lanes) {
                     // SAFETY: as above, one lane.
@@ -1103,4 +1217,73 @@ pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
         .filter(|&(_, c)| c < direct)
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map(|(t, _)| t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fill(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2654435761) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+
+    /// The register transposes (tile loads, output stores, dy loads) give exactly the bits
+    /// of the scalar data movement, on every 3-kernel pass, both tiles, full and partial edge
+    /// tiles and channel counts that are not multiples of 8. (The only test in this binary
+    /// that runs Winograd, so the switch cannot leak into another test.)
+    #[test]
+    fn simd_data_movement_equals_scalar() {
+        use std::sync::atomic::Ordering;
+        for isa in crate::micro::available() {
+            if !matches!(isa, Isa::Avx2 | Isa::Avx512) {
+                continue;
+            }
+            let micro = Micro::for_isa(isa);
+            for (n, c_in, h, w, c_out, p) in [
+                (2, 16, 12, 17, 24, 1),
+                (3, 5, 9, 7, 11, 1),
+                (1, 9, 8, 8, 8, 0),
+                (2, 8, 6, 13, 16, 2),
+            ] {
+                let g = Conv2dGeom {
+                    n,
+                    c_in,
+                    h,
+                    w,
+                    c_out,
+                    kh: 3,
+                    kw: 3,
+                    sh: 1,
+                    sw: 1,
+                    ph: p,
+                    pw: p,
+                };
+                let (x, wt, dy) = (fill(g.x_len(), 1), fill(g.w_len(), 2), fill(g.y_len(), 3));
+                for tile in [Tile::F2, Tile::F4] {
+                    let run = || {
+                        let mut y = vec![0.0; g.y_len()];
+                        let mut dx = vec![0.0; g.x_len()];
+                        let mut dw = vec![0.0; g.w_len()];
+                        forward_with(micro, &g, tile, &x, &wt, &mut y);
+                        backward_data_with(micro, &g, tile, &dy, &wt, &mut dx);
+                        backward_weight_with(micro, &g, tile, &x, &dy, &mut dw);
+                        [y, dx, dw].map(|v| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>())
+                    };
+                    FORCE_SCALAR.store(true, Ordering::Relaxed);
+                    let scalar = run();
+                    FORCE_SCALAR.store(false, Ordering::Relaxed);
+                    let simd = run();
+                    assert!(scalar == simd, "{isa:?} {tile:?} {g:?}");
+                }
+            }
+        }
+    }
 }

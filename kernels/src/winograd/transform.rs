@@ -21,24 +21,77 @@ pub(crate) const AMAX: usize = 6;
 /// The zero vector.
 pub(crate) const Z: V = [0.0; LANES];
 
-#[inline(always)]
-fn add(a: V, b: V) -> V {
-    std::array::from_fn(|l| a[l] + b[l])
+/// What the 1-D transforms combine: one lane vector, or a whole tile row of them (the column
+/// pass of a 2-D transform combines rows, element by element, so it needs no transpose).
+pub(crate) trait Lin: Copy {
+    const ZERO: Self;
+    fn add(self, o: Self) -> Self;
+    fn sub(self, o: Self) -> Self;
+    fn scale(self, k: f32) -> Self;
+    fn neg(self) -> Self;
+}
+
+impl Lin for V {
+    const ZERO: V = Z;
+    #[inline(always)]
+    fn add(self, o: V) -> V {
+        std::array::from_fn(|l| self[l] + o[l])
+    }
+    #[inline(always)]
+    fn sub(self, o: V) -> V {
+        std::array::from_fn(|l| self[l] - o[l])
+    }
+    #[inline(always)]
+    fn scale(self, k: f32) -> V {
+        std::array::from_fn(|l| k * self[l])
+    }
+    #[inline(always)]
+    fn neg(self) -> V {
+        std::array::from_fn(|l| -self[l])
+    }
+}
+
+/// A tile row: `AMAX` lane vectors.
+pub(crate) type Row = [V; AMAX];
+
+impl Lin for Row {
+    const ZERO: Row = [Z; AMAX];
+    #[inline(always)]
+    fn add(self, o: Row) -> Row {
+        std::array::from_fn(|j| self[j].add(o[j]))
+    }
+    #[inline(always)]
+    fn sub(self, o: Row) -> Row {
+        std::array::from_fn(|j| self[j].sub(o[j]))
+    }
+    #[inline(always)]
+    fn scale(self, k: f32) -> Row {
+        std::array::from_fn(|j| self[j].scale(k))
+    }
+    #[inline(always)]
+    fn neg(self) -> Row {
+        std::array::from_fn(|j| self[j].neg())
+    }
 }
 
 #[inline(always)]
-fn sub(a: V, b: V) -> V {
-    std::array::from_fn(|l| a[l] - b[l])
+fn add<E: Lin>(a: E, b: E) -> E {
+    a.add(b)
 }
 
 #[inline(always)]
-fn mul(k: f32, a: V) -> V {
-    std::array::from_fn(|l| k * a[l])
+fn sub<E: Lin>(a: E, b: E) -> E {
+    a.sub(b)
 }
 
 #[inline(always)]
-fn neg(a: V) -> V {
-    std::array::from_fn(|l| -a[l])
+fn mul<E: Lin>(k: f32, a: E) -> E {
+    a.scale(k)
+}
+
+#[inline(always)]
+fn neg<E: Lin>(a: E) -> E {
+    a.neg()
 }
 
 /// A tile size: its 1-D transforms on lane vectors. Arrays are `AMAX` long; only the first
@@ -49,15 +102,15 @@ pub(crate) trait Kind {
     /// Input tile side, `M + 2`.
     const A: usize;
     /// `Bᵀ x` (α → α).
-    fn bt(x: [V; AMAX]) -> [V; AMAX];
+    fn bt<E: Lin>(x: [E; AMAX]) -> [E; AMAX];
     /// `Aᵀ x` (α → m).
-    fn at(x: [V; AMAX]) -> [V; AMAX];
+    fn at<E: Lin>(x: [E; AMAX]) -> [E; AMAX];
     /// `A x` (m → α), the adjoint of [`Kind::at`].
-    fn a(x: [V; AMAX]) -> [V; AMAX];
+    fn a<E: Lin>(x: [E; AMAX]) -> [E; AMAX];
     /// `G x` (3 → α), the kernel transform.
-    fn g(x: [V; AMAX]) -> [V; AMAX];
+    fn g<E: Lin>(x: [E; AMAX]) -> [E; AMAX];
     /// `Gᵀ x` (α → 3), its adjoint.
-    fn gt(x: [V; AMAX]) -> [V; AMAX];
+    fn gt<E: Lin>(x: [E; AMAX]) -> [E; AMAX];
 }
 
 pub(crate) struct F2;
@@ -69,39 +122,53 @@ impl Kind for F2 {
 
     /// Rows of Bᵀ: [1 0 −1 0], [0 1 1 0], [0 −1 1 0], [0 1 0 −1].
     #[inline(always)]
-    fn bt(x: [V; AMAX]) -> [V; AMAX] {
+    fn bt<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
         let [d0, d1, d2, d3, _, _] = x;
-        [sub(d0, d2), add(d1, d2), sub(d2, d1), sub(d1, d3), Z, Z]
+        [
+            sub(d0, d2),
+            add(d1, d2),
+            sub(d2, d1),
+            sub(d1, d3),
+            E::ZERO,
+            E::ZERO,
+        ]
     }
 
     /// Rows of Aᵀ: [1 1 1 0], [0 1 −1 −1].
     #[inline(always)]
-    fn at(x: [V; AMAX]) -> [V; AMAX] {
+    fn at<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
         let [m0, m1, m2, m3, _, _] = x;
-        [add(add(m0, m1), m2), sub(sub(m1, m2), m3), Z, Z, Z, Z]
+        [
+            add(add(m0, m1), m2),
+            sub(sub(m1, m2), m3),
+            E::ZERO,
+            E::ZERO,
+            E::ZERO,
+            E::ZERO,
+        ]
     }
 
     #[inline(always)]
-    fn a(x: [V; AMAX]) -> [V; AMAX] {
+    fn a<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
         let [y0, y1, ..] = x;
-        [y0, add(y0, y1), sub(y0, y1), neg(y1), Z, Z]
+        [y0, add(y0, y1), sub(y0, y1), neg(y1), E::ZERO, E::ZERO]
     }
 
     /// Rows of G: [1 0 0], [½ ½ ½], [½ −½ ½], [0 0 1].
     #[inline(always)]
-    fn g(x: [V; AMAX]) -> [V; AMAX] {
+    fn g<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
         let [g0, g1, g2, ..] = x;
         let e = mul(0.5, add(g0, g2));
         let o = mul(0.5, g1);
-        [g0, add(e, o), sub(e, o), g2, Z, Z]
+        [g0, add(e, o), sub(e, o), g2, E::ZERO, E::ZERO]
     }
 
     #[inline(always)]
-    fn gt(x: [V; AMAX]) -> [V; AMAX] {
+    fn gt<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
         let [u0, u1, u2, u3, _, _] = x;
         let s = mul(0.5, add(u1, u2));
         let d = mul(0.5, sub(u1, u2));
-        [add(u0, s), d, add(s, u3), Z, Z, Z]
+        [add(u0, s), d, add(s, u3), E::ZERO, E::ZERO, E::ZERO]
     }
 }
 
@@ -112,7 +179,7 @@ impl Kind for F4 {
     /// Rows of Bᵀ: [4 0 −5 0 1 0], [0 −4 −4 1 1 0], [0 4 −4 −1 1 0], [0 −2 −1 2 1 0],
     /// [0 2 −1 −2 1 0], [0 4 0 −5 0 1]; pairs of rows share their even/odd halves.
     #[inline(always)]
-    fn bt(x: [V; AMAX]) -> [V; AMAX] {
+    fn bt<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
         let [d0, d1, d2, d3, d4, d5] = x;
         let a = sub(d4, mul(4.0, d2));
         let b = sub(d3, mul(4.0, d1));
@@ -130,7 +197,7 @@ impl Kind for F4 {
 
     /// Rows of Aᵀ: [1 1 1 1 1 0], [0 1 −1 2 −2 0], [0 1 1 4 4 0], [0 1 −1 8 −8 1].
     #[inline(always)]
-    fn at(x: [V; AMAX]) -> [V; AMAX] {
+    fn at<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
         let [m0, m1, m2, m3, m4, m5] = x;
         let s12 = add(m1, m2);
         let d12 = sub(m1, m2);
@@ -141,13 +208,13 @@ impl Kind for F4 {
             add(d12, mul(2.0, d34)),
             add(s12, mul(4.0, s34)),
             add(add(d12, mul(8.0, d34)), m5),
-            Z,
-            Z,
+            E::ZERO,
+            E::ZERO,
         ]
     }
 
     #[inline(always)]
-    fn a(x: [V; AMAX]) -> [V; AMAX] {
+    fn a<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
         let [y0, y1, y2, y3, _, _] = x;
         let e = add(y0, y2);
         let o = add(y1, y3);
@@ -158,7 +225,7 @@ impl Kind for F4 {
 
     /// Rows of G: [¼ 0 0], [−⅙ −⅙ −⅙], [−⅙ ⅙ −⅙], [1/24 1/12 ⅙], [1/24 −1/12 ⅙], [0 0 1].
     #[inline(always)]
-    fn g(x: [V; AMAX]) -> [V; AMAX] {
+    fn g<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
         let [g0, g1, g2, ..] = x;
         let e6 = mul(-1.0 / 6.0, add(g0, g2));
         let o6 = mul(-1.0 / 6.0, g1);
@@ -175,7 +242,7 @@ impl Kind for F4 {
     }
 
     #[inline(always)]
-    fn gt(x: [V; AMAX]) -> [V; AMAX] {
+    fn gt<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
         let [u0, u1, u2, u3, u4, u5] = x;
         let s12 = add(u1, u2);
         let d12 = sub(u1, u2);
@@ -188,64 +255,76 @@ impl Kind for F4 {
             ),
             add(mul(-1.0 / 6.0, d12), mul(1.0 / 12.0, d34)),
             add(add(mul(-1.0 / 6.0, s12), mul(1.0 / 6.0, s34)), u5),
-            Z,
-            Z,
-            Z,
+            E::ZERO,
+            E::ZERO,
+            E::ZERO,
         ]
     }
 }
 
-/// Applies `f` along both axes of a square tile `x[i][j]`: first along j (within each row),
-/// then along i (within each column). `f` maps `n_in` entries to `n_out`.
+/// One 1-D transform, for any [`Lin`] element.
+pub(crate) trait Op {
+    fn apply<E: Lin>(x: [E; AMAX]) -> [E; AMAX];
+}
+
+macro_rules! op {
+    ($name:ident, $f:ident) => {
+        pub(crate) struct $name<K>(std::marker::PhantomData<K>);
+        impl<K: Kind> Op for $name<K> {
+            #[inline(always)]
+            fn apply<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
+                K::$f(x)
+            }
+        }
+    };
+}
+op!(Bt, bt);
+op!(At, at);
+op!(Aa, a);
+op!(Gg, g);
+op!(Gt, gt);
+
+/// Applies `F` along both axes of a square tile `x[i][j]`: first along j (within each of the
+/// first `n_in` rows), then along i, combining whole rows. Each output entry is the same
+/// expression of the same row results as a column-by-column pass, so the bits are those of
+/// transposing, transforming and transposing back, with no data movement.
 #[inline(always)]
-fn two_d(
-    x: [[V; AMAX]; AMAX],
-    n_in: usize,
-    n_out: usize,
-    f: impl Fn([V; AMAX]) -> [V; AMAX],
-) -> [[V; AMAX]; AMAX] {
+fn two_d<F: Op>(x: [[V; AMAX]; AMAX], n_in: usize) -> [[V; AMAX]; AMAX] {
     let mut t = [[Z; AMAX]; AMAX];
     for i in 0..n_in {
-        t[i] = f(x[i]);
+        t[i] = F::apply(x[i]);
     }
-    let mut out = [[Z; AMAX]; AMAX];
-    for j in 0..n_out {
-        let col = f(std::array::from_fn(|i| t[i][j]));
-        for i in 0..n_out {
-            out[i][j] = col[i];
-        }
-    }
-    out
+    F::apply::<Row>(t)
 }
 
 /// `Bᵀ d B` on an α × α tile `d[i][j]` (row i, column j).
 #[inline(always)]
 pub(crate) fn input_2d<K: Kind>(d: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
-    two_d(d, K::A, K::A, K::bt)
+    two_d::<Bt<K>>(d, K::A)
 }
 
 /// `Aᵀ m A`: α × α to m × m.
 #[inline(always)]
 pub(crate) fn output_2d<K: Kind>(m: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
-    two_d(m, K::A, K::M, K::at)
+    two_d::<At<K>>(m, K::A)
 }
 
 /// `A y Aᵀ`, the adjoint of [`output_2d`]: m × m to α × α.
 #[inline(always)]
 pub(crate) fn output_adjoint_2d<K: Kind>(y: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
-    two_d(y, K::M, K::A, K::a)
+    two_d::<Aa<K>>(y, K::M)
 }
 
 /// `U = G g Gᵀ`: a 3 × 3 kernel `g[ky][kx]` to α × α.
 #[inline(always)]
 pub(crate) fn weight_2d<K: Kind>(g: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
-    two_d(g, 3, K::A, K::g)
+    two_d::<Gg<K>>(g, 3)
 }
 
 /// `dg = Gᵀ dU G`, the adjoint of [`weight_2d`]: α × α to 3 × 3.
 #[inline(always)]
 pub(crate) fn weight_adjoint_2d<K: Kind>(du: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
-    two_d(du, K::A, 3, K::gt)
+    two_d::<Gt<K>>(du, K::A)
 }
 
 #[cfg(test)]
@@ -264,12 +343,12 @@ mod tests {
     fn check_1d<K: Kind>() {
         let d: Vec<f64> = (0..K::A).map(|i| (i as f64 * 7.0 % 5.0) - 2.0).collect();
         let g = [0.5, -1.25, 2.0];
-        let v = K::bt(lanes(&d));
-        let gg = K::g(lanes(&g));
+        let v = K::bt::<V>(lanes(&d));
+        let gg = K::g::<V>(lanes(&g));
         let prod: Vec<f64> = (0..K::A)
             .map(|i| gg[i][0] as f64 * v[i][0] as f64)
             .collect();
-        let y = K::at(lanes(&prod));
+        let y = K::at::<V>(lanes(&prod));
         for o in 0..K::M {
             let want: f64 = (0..3).map(|k| g[k] * d[o + k]).sum();
             assert!(
@@ -299,14 +378,14 @@ mod tests {
     #[test]
     fn f2_identities() {
         check_1d::<F2>();
-        check_adjoint(4, 2, F2::at, F2::a);
-        check_adjoint(3, 4, F2::g, F2::gt);
+        check_adjoint(4, 2, F2::at::<V>, F2::a::<V>);
+        check_adjoint(3, 4, F2::g::<V>, F2::gt::<V>);
     }
 
     #[test]
     fn f4_identities() {
         check_1d::<F4>();
-        check_adjoint(6, 4, F4::at, F4::a);
-        check_adjoint(3, 6, F4::g, F4::gt);
+        check_adjoint(6, 4, F4::at::<V>, F4::a::<V>);
+        check_adjoint(3, 6, F4::g::<V>, F4::gt::<V>);
     }
 }
