@@ -342,19 +342,29 @@ impl Window {
     /// Copies the α × α window of `plane` (row length `w`, `h` rows; zeros outside) into
     /// `patch[i * α + j]`. Used for windows that touch the padding.
     fn fill_patch(&self, plane: &[f32], h: usize, w: usize, a: usize, patch: &mut [f32; PATCH]) {
-        patch[..a * a].fill(0.0);
+        // Loops of fixed length over at most 6 floats: as slice fills and copies they became
+        // calls into memset / memcpy, which cost more than the copies (3 % of a training
+        // step at 128×171, where 39 % of layer1's tiles touch the border).
+        for v in patch.iter_mut().take(AMAX * AMAX) {
+            *v = 0.0;
+        }
         // Columns j_lo..j_hi of the window are inside the image.
         let j_lo = (-self.ix0).max(0) as usize;
         let j_hi = (w as isize - self.ix0).clamp(0, a as isize) as usize;
         if j_lo >= j_hi {
             return;
         }
-        let x0 = (self.ix0 + j_lo as isize) as usize;
+        let (x0, n) = ((self.ix0 + j_lo as isize) as usize, j_hi - j_lo);
         for i in 0..a {
             let iy = self.iy0 + i as isize;
             if iy >= 0 && (iy as usize) < h {
-                let src = &plane[iy as usize * w + x0..][..j_hi - j_lo];
-                patch[i * a + j_lo..i * a + j_hi].copy_from_slice(src);
+                let src = &plane[iy as usize * w + x0..][..n];
+                let dst = &mut patch[i * a + j_lo..][..n];
+                for j in 0..AMAX {
+                    if j < n {
+                        dst[j] = src[j];
+                    }
+                }
             }
         }
     }
@@ -460,22 +470,6 @@ struct Weights<'a> {
     scale: Option<&'a [f32]>,
 }
 
-impl Weights<'_> {
-    /// Tap `k = ky * 3 + kx` of the kernel from input channel `ci` to output channel `co`.
-    #[inline(always)]
-    fn at(&self, co: usize, ci: usize, k: usize) -> f32 {
-        let v = if self.flipped {
-            self.w[(ci * self.stored_c_in + co) * 9 + 8 - k]
-        } else {
-            self.w[(co * self.stored_c_in + ci) * 9 + k]
-        };
-        match self.scale {
-            Some(s) => v * s[co],
-            None => v,
-        }
-    }
-}
-
 /// Whether this CPU runs AVX2 + FMA code (every AVX-512 CPU does; checked anyway).
 #[cfg(target_arch = "x86_64")]
 fn has_avx2_fma() -> bool {
@@ -564,25 +558,54 @@ fn weight_panel_body<K: Kind, const S: bool>(
             break;
         }
         let co0 = p * mr + c0;
+        // Tap (co, ci, k) of the kernel as the convolution sees it sits at
+        // co·s_co + ci·s_ci + k·s_k + off (a flipped kernel reads its taps backwards).
+        let (s_co, s_ci, s_k, off0) = if wt.flipped {
+            (9, wt.stored_c_in * 9, -1isize, 8)
+        } else {
+            (wt.stored_c_in * 9, 9, 1, 0)
+        };
+        let last = (co0 + lanes - 1) * s_co + (c_in - 1) * s_ci + off0.max(8);
+        assert!(last < wt.w.len(), "winograd: weights too short");
+        let scale: V = std::array::from_fn(|l| match wt.scale {
+            Some(sc) if l < lanes => sc[co0 + l],
+            _ => 1.0,
+        });
         for ci in 0..c_in {
             let mut g = [[Z; AMAX]; AMAX];
             for (ky, gy) in g.iter_mut().enumerate().take(3) {
                 for (kx, gyx) in gy.iter_mut().enumerate().take(3) {
-                    *gyx = std::array::from_fn(|l| {
+                    let k = (ky * 3 + kx) as isize;
+                    let at = (ci * s_ci + off0) as isize + k * s_k;
+                    let raw: V = std::array::from_fn(|l| {
                         if l < lanes {
-                            wt.at(co0 + l, ci, ky * 3 + kx)
+                            // SAFETY: at + (co0 + l)·s_co ≤ `last` < len (checked above).
+                            unsafe { *wt.w.get_unchecked(((co0 + l) * s_co) + at as usize) }
                         } else {
                             0.0
                         }
                     });
+                    // Scaled before the transform: the bits of transforming scaled weights.
+                    *gyx = match wt.scale {
+                        Some(_) => std::array::from_fn(|l| raw[l] * scale[l]),
+                        None => raw,
+                    };
                 }
             }
             let u2 = transform::weight_2d::<K>(g);
             for (i, ui) in u2.iter().enumerate().take(a) {
                 for (j, uij) in ui.iter().enumerate().take(a) {
                     let off = ((i * a + j) * c_in + ci) * mr + c0;
-                    for (d, &s) in up[off..off + lanes].iter_mut().zip(&uij[..lanes]) {
-                        *d = s;
+                    let dst = &mut up[off..off + lanes];
+                    if lanes == LANES {
+                        // SAFETY: `dst` is LANES floats long.
+                        unsafe { (dst.as_mut_ptr() as *mut V).write_unaligned(*uij) };
+                    } else {
+                        for l in 0..LANES {
+                            if l < lanes {
+                                dst[l] = uij[l];
+                            }
+                        }
                     }
                 }
             }
