@@ -18,10 +18,52 @@ use crate::tensor::Tensor;
 use lieposenet_kernels as k;
 use rayon::prelude::*;
 
+/// `fn $name(args) -> R` running `$body` (an `#[inline(always)]` fn of this module) from a
+/// copy compiled for AVX2 + FMA when [`k::micro::simd_ok`], else from the baseline build: the
+/// element-wise passes get 8-lane code while the crate targets the baseline CPU. Rust never
+/// contracts a multiply and an add into an FMA, so both copies give the same bits.
+macro_rules! simd_fn {
+    ($(#[$m:meta])* fn $name:ident($($a:ident: $t:ty),* $(,)?) -> $r:ty => $body:ident) => {
+        $(#[$m])*
+        #[allow(clippy::too_many_arguments)]
+        fn $name($($a: $t),*) -> $r {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn avx2($($a: $t),*) -> $r {
+                    $body($($a),*)
+                }
+                if k::micro::simd_ok() {
+                    // SAFETY: the active kernels path runs on AVX2 + FMA, so this CPU has both.
+                    return unsafe { avx2($($a),*) };
+                }
+            }
+            $body($($a),*)
+        }
+    };
+}
+
 /// Sum of a slice in f64, fast: f32 lanes over short chunks (where f32 loses nothing that
 /// matters), chunk sums added in f64 (where a 256×341 plane in f32 would lose digits).
 #[inline]
-fn sum_f64(v: &[f32], f: impl Fn(usize, f32) -> f32) -> f64 {
+fn sum_f64<F: Fn(usize, f32) -> f32>(v: &[f32], f: F) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2<F: Fn(usize, f32) -> f32>(v: &[f32], f: F) -> f64 {
+            sum_f64_body(v, f)
+        }
+        if k::micro::simd_ok() {
+            // SAFETY: as in `simd_fn!`.
+            return unsafe { avx2(v, f) };
+        }
+    }
+    sum_f64_body(v, f)
+}
+
+#[inline(always)]
+fn sum_f64_body(v: &[f32], f: impl Fn(usize, f32) -> f32) -> f64 {
     const CHUNK: usize = 256;
     let mut total = 0.0f64;
     for (ci, c) in v.chunks(CHUNK).enumerate() {
@@ -46,11 +88,16 @@ fn sum_f64(v: &[f32], f: impl Fn(usize, f32) -> f32) -> f64 {
     total
 }
 
-/// ReLU's mask applied to `dz` in place (zero where the output `y` is ≤ 0), returning
-/// `(Σdz, Σdz·x̂)` with `x̂ = (x − m)·is`: one pass, summed like [`sum_f64`] (f32 lanes over
-/// short chunks, chunk sums in f64).
-#[inline]
-fn masked_sums(dz: &mut [f32], y: &[f32], x: &[f32], m: f32, is: f32) -> (f64, f64) {
+simd_fn!(
+    /// ReLU's mask applied to `dz` in place (zero where the output `y` is ≤ 0), returning
+    /// `(Σdz, Σdz·x̂)` with `x̂ = (x − m)·is`: one pass, summed like [`sum_f64`] (f32 lanes
+    /// over short chunks, chunk sums in f64).
+    fn masked_sums(dz: &mut [f32], y: &[f32], x: &[f32], m: f32, is: f32) -> (f64, f64)
+        => masked_sums_body
+);
+
+#[inline(always)]
+fn masked_sums_body(dz: &mut [f32], y: &[f32], x: &[f32], m: f32, is: f32) -> (f64, f64) {
     const CHUNK: usize = 256;
     let (mut ta, mut tb) = (0.0f64, 0.0f64);
     for ((dc, yc), xc) in dz
@@ -257,21 +304,13 @@ fn bn_tail(
             .enumerate()
             .for_each(|(plane, (yp, xp))| {
                 let ch = plane % c;
+                let res = match (res_in_y, rv) {
+                    (true, _) => Res::InPlace,
+                    (false, Some(rv)) => Res::From(&rv[plane * hw..][..hw]),
+                    (false, None) => Res::None,
+                };
                 let (a, b) = (scale[ch], shift[ch]);
-                if res_in_y {
-                    for (o, &v) in yp.iter_mut().zip(xp) {
-                        *o = (v * a + b + *o).max(0.0);
-                    }
-                } else if let Some(rv) = rv {
-                    let rp = &rv[plane * hw..][..hw];
-                    for ((o, &v), &r) in yp.iter_mut().zip(xp).zip(rp) {
-                        *o = (v * a + b + r).max(0.0);
-                    }
-                } else {
-                    for (o, &v) in yp.iter_mut().zip(xp) {
-                        *o = (v * a + b).max(0.0);
-                    }
-                }
+                out_loop(yp, xp, a, b, res);
             });
     }
     drop(_t);
@@ -334,28 +373,7 @@ fn bn_tail(
                         Mode::Eval => (0.0, 0.0),
                     };
                     let train = mode == Mode::Train;
-                    match (dzp, train) {
-                        (Some(dzp), true) => {
-                            for ((o, &d), &x) in out.iter_mut().zip(dzp).zip(xp) {
-                                *o = kk * (d - mdz - ((x - m) * is) * mdzx);
-                            }
-                        }
-                        (None, true) => {
-                            for (o, &x) in out.iter_mut().zip(xp) {
-                                *o = kk * (*o - mdz - ((x - m) * is) * mdzx);
-                            }
-                        }
-                        (Some(dzp), false) => {
-                            for (o, &d) in out.iter_mut().zip(dzp) {
-                                *o = kk * d;
-                            }
-                        }
-                        (None, false) => {
-                            for o in out.iter_mut() {
-                                *o *= kk;
-                            }
-                        }
-                    }
+                    dx_loop(out, dzp, xp, kk, (m, is), (mdz, mdzx), train);
                 };
                 if needs_r {
                     // dz also goes to the residual, so dx needs its own buffer.
@@ -383,6 +401,89 @@ fn bn_tail(
             }
         },
     )
+}
+
+/// Where the residual of [`out_loop`] comes from.
+#[derive(Clone, Copy)]
+enum Res<'a> {
+    None,
+    /// Already in the output buffer.
+    InPlace,
+    From(&'a [f32]),
+}
+
+simd_fn!(
+    /// One plane of the fused forward: `y = max(x·a + b (+ residual), 0)`.
+    fn out_loop(yp: &mut [f32], xp: &[f32], a: f32, b: f32, res: Res<'_>) -> () => out_loop_body
+);
+
+#[inline(always)]
+fn out_loop_body(yp: &mut [f32], xp: &[f32], a: f32, b: f32, res: Res<'_>) {
+    match res {
+        Res::InPlace => {
+            for (o, &v) in yp.iter_mut().zip(xp) {
+                *o = (v * a + b + *o).max(0.0);
+            }
+        }
+        Res::From(rp) => {
+            for ((o, &v), &r) in yp.iter_mut().zip(xp).zip(rp) {
+                *o = (v * a + b + r).max(0.0);
+            }
+        }
+        Res::None => {
+            for (o, &v) in yp.iter_mut().zip(xp) {
+                *o = (v * a + b).max(0.0);
+            }
+        }
+    }
+}
+
+simd_fn!(
+    /// One plane of batch-norm's `dx` (see `bn_tail`): `out = k·(dz − mdz − x̂·mdzx)` in training,
+/// `k·dz` in eval, with `dz` in `dzp` or already in `out`.
+    fn dx_loop(
+        out: &mut [f32],
+        dzp: Option<&[f32]>,
+        xp: &[f32],
+        kk: f32,
+        ms: (f32, f32),
+        md: (f32, f32),
+        train: bool,
+    ) -> () => dx_loop_body
+);
+
+#[inline(always)]
+fn dx_loop_body(
+    out: &mut [f32],
+    dzp: Option<&[f32]>,
+    xp: &[f32],
+    kk: f32,
+    (m, is): (f32, f32),
+    (mdz, mdzx): (f32, f32),
+    train: bool,
+) {
+    match (dzp, train) {
+        (Some(dzp), true) => {
+            for ((o, &d), &x) in out.iter_mut().zip(dzp).zip(xp) {
+                *o = kk * (d - mdz - ((x - m) * is) * mdzx);
+            }
+        }
+        (None, true) => {
+            for (o, &x) in out.iter_mut().zip(xp) {
+                *o = kk * (*o - mdz - ((x - m) * is) * mdzx);
+            }
+        }
+        (Some(dzp), false) => {
+            for (o, &d) in out.iter_mut().zip(dzp) {
+                *o = kk * d;
+            }
+        }
+        (None, false) => {
+            for o in out.iter_mut() {
+                *o *= kk;
+            }
+        }
+    }
 }
 
 fn write_param_grads(

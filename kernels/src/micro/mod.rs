@@ -102,6 +102,13 @@ pub fn active() -> Isa {
     })
 }
 
+/// Whether code outside the kernels may take its AVX2 + FMA builds: the [`active`] path is
+/// AVX2 or AVX-512 (so `LIEPOSENET_ISA=portable` keeps every loop on the baseline build).
+#[inline]
+pub fn simd_ok() -> bool {
+    matches!(active(), Isa::Avx2 | Isa::Avx512)
+}
+
 /// Tile kernel: `C[0..mr, 0..nr] (+)= A_panel · B_panel` over `kc` steps; C has row stride
 /// `rsc` and column stride 1; `accumulate` adds to C, otherwise C is overwritten (its old
 /// contents, NaN included, are ignored). Accumulating kernels start their sums from C's
