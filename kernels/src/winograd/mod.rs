@@ -711,6 +711,41 @@ isa_dispatch!(input_block => input_block_body(
     v: &mut [f32],
 ));
 
+/// Stores the transformed tiles `d` of lanes `j0..j0 + lanes` (channel `ci`) into the block's
+/// B panels: `v[ξ · xi_stride + (j / nr · c_in + ci) · nr + j % nr]`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn store_v_block<K: Kind>(
+    d: &[[V; AMAX]; AMAX],
+    v: &mut [f32],
+    whole: bool,
+    j0: usize,
+    lanes: usize,
+    nr: usize,
+    c_in: usize,
+    ci: usize,
+    xi_stride: usize,
+) {
+    let (a, t) = (K::A, K::A * K::A);
+    if whole {
+        let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
+        for (i, di) in d.iter().enumerate().take(a) {
+            for (jj, dv) in di.iter().enumerate().take(a) {
+                let dst = &mut v[(i * a + jj) * xi_stride + off..][..LANES];
+                // SAFETY: `dst` is LANES floats long (sliced just above).
+                unsafe { (dst.as_mut_ptr() as *mut V).write_unaligned(*dv) };
+            }
+        }
+    } else {
+        for jt in j0..j0 + lanes {
+            let off = (jt / nr * c_in + ci) * nr + jt % nr;
+            for xi in 0..t {
+                v[xi * xi_stride + off] = d[xi / a][xi % a][jt - j0];
+            }
+        }
+    }
+}
+
 /// Input transform of tiles `t0 .. t0 + nt` into packed B panels: `V[ξ]` is `npan` panels of
 /// `c_in` steps of `nr` tiles, at `((ξ · npan + j / nr) · c_in + ci) · nr + j % nr`. Lanes past
 /// `nt` get zeros.
@@ -726,11 +761,113 @@ fn input_block_body<K: Kind, const S: bool>(
     npan: usize,
     v: &mut [f32],
 ) {
-    let (a, t) = (K::A, K::A * K::A);
+    let a = K::A;
     let (h, w) = (tl.h, tl.w);
     let plane = h * w;
     let nbr = npan * nr;
     let xi_stride = npan * c_in * nr;
+    #[cfg(target_arch = "x86_64")]
+    if S {
+        // Channel by channel, then group by group: each plane is read front to back and each
+        // panel row of V written in order. Every lane's window rows come straight from x by
+        // masked loads (columns outside the image or past α read as zero, rows outside it are
+        // zero): no patch copies, whose scalar stores then vector loads stalled store
+        // forwarding.
+        struct Group {
+            lanes: usize,
+            valid: usize,
+            whole: bool,
+            /// Per lane: first element of the window's top-left (may lie in the padding),
+            /// valid window rows, valid columns.
+            start: [isize; LANES],
+            rows: [(usize, usize); LANES],
+            masks: [[i32; LANES]; LANES],
+            /// The whole 8-float row read is inside the image row's plane and x: a plain load
+            /// (columns past α are ignored by the transform).
+            plain: [bool; LANES],
+        }
+        let groups: Vec<Group> = (0..nbr)
+            .step_by(LANES)
+            .map(|j0| {
+                let lanes = LANES.min(nbr - j0);
+                let valid = lanes.min(nt.saturating_sub(j0));
+                let mut gr = Group {
+                    lanes,
+                    valid,
+                    whole: lanes == LANES && (j0 % nr) + LANES <= nr,
+                    start: [0; LANES],
+                    rows: [(0, 0); LANES],
+                    masks: [[0; LANES]; LANES],
+                    plain: [false; LANES],
+                };
+                for l in 0..valid {
+                    let (img, oy0, ox0) = tl.locate(t0 + j0 + l);
+                    let wn = Window::new(tl, a, oy0, ox0);
+                    let lo = (-wn.iy0).clamp(0, a as isize) as usize;
+                    let hi = (h as isize - wn.iy0).clamp(lo as isize, a as isize) as usize;
+                    gr.rows[l] = (lo, hi);
+                    gr.start[l] = ((img * c_in * plane) as isize) + wn.iy0 * w as isize + wn.ix0;
+                    for (j, mk) in gr.masks[l].iter_mut().enumerate() {
+                        let ix = wn.ix0 + j as isize;
+                        *mk = if j < a && ix >= 0 && ix < w as isize {
+                            -1
+                        } else {
+                            0
+                        };
+                    }
+                    // Columns 0..α inside the image, and the 8-float read of the last
+                    // channel's last window row still inside x.
+                    let last = gr.start[l]
+                        + (((c_in - 1) * plane + (hi.max(1) - 1) * w) as isize)
+                        + LANES as isize;
+                    gr.plain[l] = wn.ix0 >= 0
+                        && wn.ix0 + a as isize <= w as isize
+                        && last <= x.len() as isize;
+                }
+                gr
+            })
+            .collect();
+        for ci in 0..c_in {
+            for (gi, gr) in groups.iter().enumerate() {
+                let mut d = [[Z; AMAX]; AMAX];
+                for (i, di) in d.iter_mut().enumerate().take(a) {
+                    let rows: [V; LANES] = std::array::from_fn(|l| {
+                        let (lo, hi) = gr.rows[l];
+                        if l >= gr.valid || i < lo || i >= hi {
+                            return Z;
+                        }
+                        let off = gr.start[l] + ((ci * plane + i * w) as isize);
+                        // SAFETY: AVX2 is present (S); row iy0 + i is inside the image, and
+                        // the mask enables exactly the columns inside it, so every element
+                        // read lies in x (masked-off lanes are not accessed).
+                        unsafe {
+                            if gr.plain[l] {
+                                (x.as_ptr().offset(off) as *const V).read_unaligned()
+                            } else {
+                                simd::load_masked(x.as_ptr().wrapping_offset(off), &gr.masks[l])
+                            }
+                        }
+                    });
+                    // SAFETY: AVX2 is present (S).
+                    let cols = unsafe { simd::transpose8(&rows) };
+                    di[..a].copy_from_slice(&cols[..a]);
+                }
+                let d = transform::input_2d::<K>(d);
+                store_v_block::<K>(
+                    &d,
+                    v,
+                    gr.whole,
+                    gi * LANES,
+                    gr.lanes,
+                    nr,
+                    c_in,
+                    ci,
+                    xi_stride,
+                );
+            }
+        }
+        return;
+    }
     let zeros = [0.0f32; PATCH];
     let mut patch = [[0.0f32; PATCH]; LANES];
     for j0 in (0..nbr).step_by(LANES) {
@@ -774,23 +911,7 @@ fn input_block_body<K: Kind, const S: bool>(
             // SAFETY: direct windows are sliced to (α-1)·w + LANES floats with row stride w;
             // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
             let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(a, &src, &rs) });
-            if whole {
-                let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
-                for (i, di) in d.iter().enumerate().take(a) {
-                    for (jj, dv) in di.iter().enumerate().take(a) {
-                        let dst = &mut v[(i * a + jj) * xi_stride + off..][..LANES];
-                        // SAFETY: `dst` is LANES floats long (sliced just above).
-                        unsafe { (dst.as_mut_ptr() as *mut V).write_unaligned(*dv) };
-                    }
-                }
-            } else {
-                for jt in j0..j0 + lanes {
-                    let off = (jt / nr * c_in + ci) * nr + jt % nr;
-                    for xi in 0..t {
-                        v[xi * xi_stride + off] = d[xi / a][xi % a][jt - j0];
-                    }
-                }
-            }
+            store_v_block::<K>(&d, v, whole, j0, lanes, nr, c_in, ci, xi_stride);
         }
     }
 }

@@ -105,3 +105,16 @@ pub(super) unsafe fn load_rows4(src: &[*const f32; 8]) -> [V; 4] {
     }
     out
 }
+
+/// 8 floats from `ptr`, lanes whose `mask` entry is 0 read as 0 without touching memory.
+///
+/// # Safety
+/// AVX as above; `ptr + l` must be readable for every lane `l` with a nonzero mask entry.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn load_masked(ptr: *const f32, mask: &[i32; 8]) -> V {
+    let m = _mm256_loadu_si256(mask.as_ptr() as *const __m256i);
+    let mut out = [0.0f32; 8];
+    _mm256_storeu_ps(out.as_mut_ptr(), _mm256_maskload_ps(ptr, m));
+    out
+}
