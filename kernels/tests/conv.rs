@@ -47,6 +47,7 @@ fn tiny_many_groups() -> Tuning {
         bw_chunk: 1,
         a_split: usize::MAX,
         super_budget: 1,
+        taps: None,
     }
 }
 
@@ -62,6 +63,7 @@ fn tiny_one_group() -> Tuning {
         bw_chunk: 5,
         a_split: usize::MAX,
         super_budget: 1 << 20,
+        taps: None,
     }
 }
 
@@ -129,12 +131,27 @@ fn data(g: &Conv2dGeom, seed: u64) -> Data {
     }
 }
 
+/// The forward by kernel taps, forced on any geometry, with one task or many.
+fn tap_tunings() -> [Tuning; 2] {
+    [
+        Tuning {
+            taps: Some(true),
+            ..Tuning::default()
+        },
+        Tuning {
+            taps: Some(true),
+            min_tasks: 64,
+            ..Tuning::default()
+        },
+    ]
+}
+
 fn check_forward(g: &Conv2dGeom, d: &Data) {
     let mut want = vec![0.0; g.y_len()];
     let mut mag = vec![0.0; g.y_len()];
     naive::conv2d_forward(g, &d.x, &d.w, &mut want);
     naive::conv2d_forward(g, &abs(&d.x), &abs(&d.w), &mut mag);
-    for t in tunings() {
+    for t in tunings().into_iter().chain(tap_tunings()) {
         let mut got = vec![f32::NAN; g.y_len()]; // must be overwritten
         conv2d_forward_tuned(g, &t, &d.x, &d.w, &mut got);
         assert_close(
@@ -297,7 +314,7 @@ fn bitwise_independent_of_thread_count() {
     ];
     for g in shapes {
         let d = data(&g, 99);
-        for t in tunings() {
+        for t in tunings().into_iter().chain(tap_tunings()) {
             let run = |threads: usize| {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
@@ -368,6 +385,24 @@ fn hand_computed_channels() {
     assert_eq!(y, want);
     lieposenet_kernels::conv2d_forward(&g, &x, &w, &mut y);
     assert_eq!(y, want);
+}
+
+/// Layer4 of ResNet34 at 64×85 input (2×3 pixels, half the taps in the padding) takes the
+/// tap path by default, and matches the naive kernel there.
+#[test]
+fn small_plane_layer_takes_the_tap_path() {
+    let g = geom(2, 128, (2, 3), 256, (3, 3), (1, 1), (1, 1));
+    assert!(lieposenet_kernels::conv::taps::pays(&g));
+    assert!(!lieposenet_kernels::conv::taps::pays(&geom(
+        2,
+        128,
+        (16, 22),
+        256,
+        (3, 3),
+        (1, 1),
+        (1, 1)
+    )));
+    check_forward(&g, &data(&g, 7));
 }
 
 #[test]

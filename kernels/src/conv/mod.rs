@@ -19,6 +19,7 @@
 //! thread count (on one ISA path: the paths' roundings differ).
 
 mod pack;
+pub mod taps;
 
 use crate::micro::Micro;
 use crate::Conv2dGeom;
@@ -58,6 +59,9 @@ pub struct Tuning {
     pub a_split: usize,
     /// ... and the packed B of one super-block (floats) stays within this.
     pub super_budget: usize,
+    /// Forward by one GEMM per kernel tap over the pixels it reads inside the image
+    /// ([`taps`]): `None` decides by the geometry ([`taps::pays`]), `Some` forces it.
+    pub taps: Option<bool>,
 }
 
 impl Default for Tuning {
@@ -72,6 +76,7 @@ impl Default for Tuning {
             bw_chunk: 384,
             a_split: 1 << 18,      // 1 MiB
             super_budget: 1 << 20, // 4 MiB
+            taps: None,
         }
     }
 }
@@ -104,14 +109,35 @@ fn round_block(len: usize, nr: usize) -> usize {
 /// Packs the `m × k` matrix (element (i, p) at `a[i * rs + p * cs]`) into A panels, one rayon
 /// task per panel.
 fn pack_a_par(mk: &Micro, m: usize, k: usize, a: &[f32], rs: usize, cs: usize) -> Vec<f32> {
-    let mut out = vec![0.0; mk.packed_a_len(m, k)];
-    let panel = k * mk.mr;
-    if panel > 0 {
-        out.par_chunks_mut(panel).enumerate().for_each(|(q, dst)| {
-            let rows = mk.mr.min(m - q * mk.mr);
-            mk.pack_a(rows, k, &a[q * mk.mr * rs..], rs, cs, dst);
-        });
+    let len = mk.packed_a_len(m, k);
+    if m == 0 || k == 0 {
+        return vec![0.0; len];
     }
+    assert!(
+        a.len() > (m - 1) * rs + (k - 1) * cs,
+        "pack: source too short"
+    );
+    // Every float of every panel is written below (padding lanes as zeros), so the buffer
+    // starts uninitialised and takes its length once packed: a memset of the whole packed
+    // weights (9 MB on layer4) per call costs about as much as a third of the packing.
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    let op = SendPtr(out.as_mut_ptr());
+    let mr = mk.mr;
+    (0..m.div_ceil(mr)).into_par_iter().for_each(|q| {
+        let rows = mr.min(m - q * mr);
+        // SAFETY: rows q·mr.. of A lie inside `a` (checked above); panel q's k·mr floats lie
+        // inside the buffer's capacity and belong to this task alone.
+        unsafe {
+            let (src, dst) = (a.as_ptr().add(q * mr * rs), op.get().add(q * k * mr));
+            if cs == 1 {
+                mk.pack_t(src, rs, rows, k, dst, mr);
+            } else {
+                crate::micro::pack_panels_raw(mr, rows, k, src, rs as isize, cs as isize, 1.0, dst);
+            }
+        }
+    });
+    // SAFETY: all `len` floats were written above.
+    unsafe { out.set_len(len) };
     out
 }
 
@@ -145,6 +171,9 @@ fn forward_impl(
         return;
     }
     let mk = Micro::active();
+    if t.taps.unwrap_or_else(|| taps::pays(g)) {
+        return taps::forward(g, mk, t.min_tasks, x, w, scale, y);
+    }
     let p = g.out_h() * g.out_w();
     let kk = g.c_in * g.kh * g.kw;
     let nt = g.n * p;

@@ -1,0 +1,261 @@
+//! Forward convolution as one GEMM per kernel tap, over only the output pixels whose tap reads
+//! inside the image. On small planes most of a 3×3 kernel's taps read padding (layer4 of
+//! ResNet34 at 64×85 input: 2×3 pixels, 48 % of the im2col matrix is zeros); the im2col GEMM
+//! multiplies those zeros, this one skips them.
+//!
+//! `y = Σ_tap W_tap · X_tap` in tap order, where `W_tap` (c_out × c_in) holds that tap of every
+//! kernel and `X_tap` the input pixels the tap reads for the valid output pixels, packed
+//! straight from `x` (no bounds checks: every read is inside the image). Tasks own blocks of
+//! output channels; each sums its channels' taps in a fixed order into its own buffer, so the
+//! bits are independent of the thread count.
+
+use super::SendPtr;
+use crate::micro::Micro;
+use crate::Conv2dGeom;
+use rayon::prelude::*;
+
+/// Output rows `lo..hi` (or columns) whose tap `k` reads inside `0..len`.
+fn valid(out: usize, len: usize, k: usize, s: usize, p: usize) -> (usize, usize) {
+    let off = k as isize - p as isize; // input = o·s + off
+    let ceil_div = |a: isize, b: isize| (a + b - 1).div_euclid(b);
+    let lo = ceil_div(-off, s as isize).clamp(0, out as isize);
+    let hi = ceil_div(len as isize - off, s as isize).clamp(lo, out as isize);
+    (lo as usize, hi as usize)
+}
+
+/// Share of the im2col matrix's entries that read inside the image.
+pub(crate) fn valid_fraction(g: &Conv2dGeom) -> f64 {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let ry: usize = (0..g.kh)
+        .map(|k| {
+            let (a, b) = valid(oh, g.h, k, g.sh, g.ph);
+            b - a
+        })
+        .sum();
+    let rx: usize = (0..g.kw)
+        .map(|k| {
+            let (a, b) = valid(ow, g.w, k, g.sw, g.pw);
+            b - a
+        })
+        .sum();
+    (ry * rx) as f64 / ((g.kh * oh) * (g.kw * ow)) as f64
+}
+
+/// Whether the forward pass takes this path: a kernel with several taps, at most 90 % of its
+/// reads inside the image, and weights of at least 1 MiB (below that the im2col path's extra
+/// work is small and its single GEMM cheaper to set up).
+pub fn pays(g: &Conv2dGeom) -> bool {
+    g.kh * g.kw > 1 && g.c_out * g.c_in * g.kh * g.kw >= 1 << 18 && valid_fraction(g) <= 0.9
+}
+
+/// One tap's valid output pixels: rows `y0..y1`, columns `x0..x1` of every image.
+#[derive(Clone, Copy)]
+struct Tap {
+    ky: usize,
+    kx: usize,
+    y0: usize,
+    y1: usize,
+    x0: usize,
+    x1: usize,
+}
+
+impl Tap {
+    fn cols(&self, n: usize) -> usize {
+        n * (self.y1 - self.y0) * (self.x1 - self.x0)
+    }
+}
+
+/// `y = conv(x, w)` (each output channel's kernel scaled by `scale` if given), by taps.
+/// `min_tasks` output-channel blocks at least (fewer if c_out is small).
+pub(crate) fn forward(
+    g: &Conv2dGeom,
+    mk: &Micro,
+    min_tasks: usize,
+    x: &[f32],
+    w: &[f32],
+    scale: Option<&[f32]>,
+    y: &mut [f32],
+) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (p, khw, mr, nr) = (oh * ow, g.kh * g.kw, mk.mr, mk.nr);
+    let taps: Vec<Tap> = (0..g.kh)
+        .flat_map(|ky| (0..g.kw).map(move |kx| (ky, kx)))
+        .filter_map(|(ky, kx)| {
+            let (y0, y1) = valid(oh, g.h, ky, g.sh, g.ph);
+            let (x0, x1) = valid(ow, g.w, kx, g.sw, g.pw);
+            (y1 > y0 && x1 > x0).then_some(Tap {
+                ky,
+                kx,
+                y0,
+                y1,
+                x0,
+                x1,
+            })
+        })
+        .collect();
+    // Packed W_tap for every tap (tap-major), one pass over w: panel q of tap t at
+    // t·pa_len + q·c_in·mr.
+    let co_panels = g.c_out.div_ceil(mr);
+    let pa_len = mk.packed_a_len(g.c_out, g.c_in);
+    // Every element is written below (padding lanes by pack_t's zeros), so the buffer starts
+    // uninitialised and takes its length once written: no 9 MB memset on layer4.
+    let mut pa: Vec<f32> = Vec::with_capacity(khw * pa_len);
+    let pap = SendPtr(pa.as_mut_ptr());
+    (0..co_panels)
+        .into_par_iter()
+        .for_each_init(Vec::new, |tmp: &mut Vec<f32>, q| {
+            let lanes = mr.min(g.c_out - q * mr);
+            let f: Vec<f32> = (0..mr)
+                .map(|l| match scale {
+                    Some(s) if l < lanes => s[q * mr + l],
+                    _ => 1.0,
+                })
+                .collect();
+            tmp.resize(khw * mr, 0.0);
+            let base = &w[q * mr * g.c_in * khw..];
+            for ci in 0..g.c_in {
+                // The mr kernels' taps at step ci, transposed in registers: tmp[t·mr + l].
+                assert!(base.len() >= (lanes - 1) * g.c_in * khw + (ci + 1) * khw);
+                // SAFETY: rows l < lanes of khw floats at stride c_in·khw from ci·khw lie in
+                // `base` (checked just above); tmp holds khw·mr floats.
+                unsafe {
+                    mk.pack_t(
+                        base.as_ptr().add(ci * khw),
+                        g.c_in * khw,
+                        lanes,
+                        khw,
+                        tmp.as_mut_ptr(),
+                        mr,
+                    )
+                };
+                for (t, step) in tmp.chunks_exact(mr).enumerate() {
+                    let dst = t * pa_len + (q * g.c_in + ci) * mr;
+                    if scale.is_none() && mr == 8 {
+                        // SAFETY: as below, the 8 lanes of one step.
+                        unsafe {
+                            (pap.get().add(dst) as *mut [f32; 8]).write_unaligned(
+                                (step.as_ptr() as *const [f32; 8]).read_unaligned(),
+                            )
+                        };
+                        continue;
+                    }
+                    for (l, (&v, &fl)) in step.iter().zip(&f).enumerate() {
+                        let v = if scale.is_some() { v * fl } else { v };
+                        // SAFETY: panel q of tap t, step ci, lane l: inside `pa`, and panel q is
+                        // this task's alone.
+                        unsafe { *pap.get().add(dst + l) = v };
+                    }
+                }
+            }
+        });
+    // SAFETY: the loop above wrote all khw · pa_len floats (every tap, panel, step and lane).
+    unsafe { pa.set_len(khw * pa_len) };
+    // Packed X_tap for every tap, panels in parallel.
+    let pb_off: Vec<usize> = taps
+        .iter()
+        .scan(0, |acc, tp| {
+            let o = *acc;
+            *acc += mk.packed_b_len(g.c_in, tp.cols(g.n));
+            Some(o)
+        })
+        .collect();
+    let pb_total = taps.last().map_or(0, |tp| {
+        pb_off[taps.len() - 1] + mk.packed_b_len(g.c_in, tp.cols(g.n))
+    });
+    let mut pb = vec![0.0f32; pb_total];
+    let pbp = SendPtr(pb.as_mut_ptr());
+    let jobs: Vec<(usize, usize)> = taps
+        .iter()
+        .enumerate()
+        .flat_map(|(ti, tp)| (0..tp.cols(g.n).div_ceil(nr)).map(move |q| (ti, q)))
+        .collect();
+    jobs.par_iter().for_each(|&(ti, q)| {
+        let tp = taps[ti];
+        let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
+        let cols = tp.cols(g.n);
+        let (c0, c1) = (q * nr, ((q + 1) * nr).min(cols));
+        // SAFETY: panel q of tap ti: c_in·nr floats at pb_off[ti] + q·c_in·nr, this job's.
+        let dst = unsafe {
+            std::slice::from_raw_parts_mut(pbp.get().add(pb_off[ti] + q * g.c_in * nr), g.c_in * nr)
+        };
+        if c1 - c0 < nr {
+            dst.fill(0.0);
+        }
+        let mut c = c0;
+        while c < c1 {
+            // A run of columns along one output row.
+            let (img, r) = (c / (ry * rx), c % (ry * rx));
+            let (oy, ox) = (tp.y0 + r / rx, tp.x0 + r % rx);
+            let len = (tp.x1 - ox).min(c1 - c);
+            let iy = oy * g.sh + tp.ky - g.ph;
+            let ix = ox * g.sw + tp.kx - g.pw;
+            for ci in 0..g.c_in {
+                let src = &x[((img * g.c_in + ci) * g.h + iy) * g.w + ix..];
+                let d = &mut dst[ci * nr + c - c0..][..len];
+                if g.sw == 1 {
+                    for (o, &v) in d.iter_mut().zip(src) {
+                        *o = v;
+                    }
+                } else {
+                    for (t, o) in d.iter_mut().enumerate() {
+                        *o = src[t * g.sw];
+                    }
+                }
+            }
+            c += len;
+        }
+    });
+    // Tasks over blocks of output channels.
+    let mbp = co_panels.div_ceil(min_tasks.max(1)).max(1);
+    let nt = g.n * p;
+    let yp = SendPtr(y.as_mut_ptr());
+    (0..co_panels.div_ceil(mbp)).into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(acc, tmp): &mut (Vec<f32>, Vec<f32>), mb| {
+            let i0 = mb * mbp * mr;
+            let rows = (mbp * mr).min(g.c_out - i0);
+            acc.clear();
+            acc.resize(rows * nt, 0.0);
+            for (ti, tp) in taps.iter().enumerate() {
+                let cols = tp.cols(g.n);
+                tmp.resize(rows * cols, 0.0);
+                let t = tp.ky * g.kw + tp.kx;
+                mk.gemm_packed(
+                    rows,
+                    cols,
+                    g.c_in,
+                    &pa[t * pa_len + i0 * g.c_in..],
+                    &pb[pb_off[ti]..],
+                    tmp,
+                    cols,
+                    false,
+                );
+                let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
+                for r in 0..rows {
+                    let src = &tmp[r * cols..][..cols];
+                    let dst = &mut acc[r * nt..][..nt];
+                    for (k, run) in src.chunks_exact(rx).enumerate() {
+                        let (img, yy) = (k / ry, k % ry);
+                        let j = img * p + (tp.y0 + yy) * ow + tp.x0;
+                        for (o, &v) in dst[j..j + rx].iter_mut().zip(run) {
+                            *o += v;
+                        }
+                    }
+                }
+            }
+            for r in 0..rows {
+                for img in 0..g.n {
+                    let src = &acc[r * nt + img * p..][..p];
+                    // SAFETY: plane (img, i0 + r) of y: inside y, and this task's rows only.
+                    unsafe {
+                        std::ptr::copy_nonoverlapping(
+                            src.as_ptr(),
+                            yp.get().add((img * g.c_out + i0 + r) * p),
+                            p,
+                        )
+                    };
+                }
+            }
+        },
+    );
+}
