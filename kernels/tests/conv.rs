@@ -170,7 +170,7 @@ fn check_backward_data(g: &Conv2dGeom, d: &Data) {
     naive::conv2d_backward_data(g, &d.dy, &d.w, &mut want);
     naive::conv2d_backward_data(g, &abs(&d.dy), &abs(&d.w), &mut mag);
     let terms = g.c_out * g.kh * g.kw;
-    for t in tunings() {
+    for t in tunings().into_iter().chain(tap_tunings()) {
         let mut got = vec![f32::NAN; g.x_len()];
         conv2d_backward_data_tuned(g, &t, &d.dy, &d.w, &mut got);
         assert_close(
@@ -403,6 +403,7 @@ fn small_plane_layer_takes_the_tap_path() {
         (1, 1)
     )));
     check_forward(&g, &data(&g, 7));
+    check_backward_data(&g, &data(&g, 8));
 }
 
 #[test]

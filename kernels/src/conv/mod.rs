@@ -270,6 +270,9 @@ pub fn conv2d_backward_data_tuned(
     let mk = Micro::active();
     let p = g.out_h() * g.out_w();
     let kk = g.c_in * g.kh * g.kw;
+    if t.taps.unwrap_or_else(|| taps::pays(g)) {
+        return taps::backward_data(g, mk, t.min_tasks, dy, w, dx);
+    }
     let x_plane = g.c_in * g.h * g.w;
     // Wᵀ: kk × c_out, element (r, co) at w[co * kk + r].
     let pa = pack_a_par(mk, kk, g.c_out, w, 1, kk);

@@ -106,7 +106,7 @@ fn seg_valid(s: &Seg, (lo, hi): (usize, usize)) -> (usize, usize) {
 /// mostly a few pixels long (one output row of a small plane), where `memcpy`'s dispatch
 /// costs more than the copy.
 #[inline(always)]
-unsafe fn copy_short(src: *const f32, dst: *mut f32, n: usize) {
+pub(crate) unsafe fn copy_short(src: *const f32, dst: *mut f32, n: usize) {
     if n > 64 {
         return std::ptr::copy_nonoverlapping(src, dst, n);
     }

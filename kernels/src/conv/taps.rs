@@ -78,21 +78,7 @@ pub(crate) fn forward(
 ) {
     let (oh, ow) = (g.out_h(), g.out_w());
     let (p, khw, mr, nr) = (oh * ow, g.kh * g.kw, mk.mr, mk.nr);
-    let taps: Vec<Tap> = (0..g.kh)
-        .flat_map(|ky| (0..g.kw).map(move |kx| (ky, kx)))
-        .filter_map(|(ky, kx)| {
-            let (y0, y1) = valid(oh, g.h, ky, g.sh, g.ph);
-            let (x0, x1) = valid(ow, g.w, kx, g.sw, g.pw);
-            (y1 > y0 && x1 > x0).then_some(Tap {
-                ky,
-                kx,
-                y0,
-                y1,
-                x0,
-                x1,
-            })
-        })
-        .collect();
+    let taps = tap_list(g);
     // Packed W_tap for every tap (tap-major), one pass over w: panel q of tap t at
     // t·pa_len + q·c_in·mr.
     let co_panels = g.c_out.div_ceil(mr);
@@ -151,17 +137,7 @@ pub(crate) fn forward(
     // SAFETY: the loop above wrote all khw · pa_len floats (every tap, panel, step and lane).
     unsafe { pa.set_len(khw * pa_len) };
     // Packed X_tap for every tap, panels in parallel.
-    let pb_off: Vec<usize> = taps
-        .iter()
-        .scan(0, |acc, tp| {
-            let o = *acc;
-            *acc += mk.packed_b_len(g.c_in, tp.cols(g.n));
-            Some(o)
-        })
-        .collect();
-    let pb_total = taps.last().map_or(0, |tp| {
-        pb_off[taps.len() - 1] + mk.packed_b_len(g.c_in, tp.cols(g.n))
-    });
+    let (pb_off, pb_total) = panel_offsets(mk, &taps, g.n, g.c_in);
     let mut pb = vec![0.0f32; pb_total];
     let pbp = SendPtr(pb.as_mut_ptr());
     let jobs: Vec<(usize, usize)> = taps
@@ -193,9 +169,9 @@ pub(crate) fn forward(
                 let src = &x[((img * g.c_in + ci) * g.h + iy) * g.w + ix..];
                 let d = &mut dst[ci * nr + c - c0..][..len];
                 if g.sw == 1 {
-                    for (o, &v) in d.iter_mut().zip(src) {
-                        *o = v;
-                    }
+                    assert!(src.len() >= len);
+                    // SAFETY: both runs hold `len` floats (checked / sliced just above).
+                    unsafe { super::pack::copy_short(src.as_ptr(), d.as_mut_ptr(), len) };
                 } else {
                     for (t, o) in d.iter_mut().enumerate() {
                         *o = src[t * g.sw];
@@ -252,6 +228,190 @@ pub(crate) fn forward(
                             src.as_ptr(),
                             yp.get().add((img * g.c_out + i0 + r) * p),
                             p,
+                        )
+                    };
+                }
+            }
+        },
+    );
+}
+
+/// The taps with at least one valid output pixel, in kernel order.
+fn tap_list(g: &Conv2dGeom) -> Vec<Tap> {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    (0..g.kh)
+        .flat_map(|ky| (0..g.kw).map(move |kx| (ky, kx)))
+        .filter_map(|(ky, kx)| {
+            let (y0, y1) = valid(oh, g.h, ky, g.sh, g.ph);
+            let (x0, x1) = valid(ow, g.w, kx, g.sw, g.pw);
+            (y1 > y0 && x1 > x0).then_some(Tap {
+                ky,
+                kx,
+                y0,
+                y1,
+                x0,
+                x1,
+            })
+        })
+        .collect()
+}
+
+/// Offsets of each tap's packed panels (`k` steps each) in one buffer, and the total.
+fn panel_offsets(mk: &Micro, taps: &[Tap], n: usize, k: usize) -> (Vec<usize>, usize) {
+    let mut off = Vec::with_capacity(taps.len());
+    let mut total = 0;
+    for tp in taps {
+        off.push(total);
+        total += mk.packed_b_len(k, tp.cols(n));
+    }
+    (off, total)
+}
+
+/// `dx = conv_backward_data(dy, w)` by taps (the adjoint of [`forward`]): per tap,
+/// `dX_tap = W_tapᵀ · dY_tap` over the tap's valid output pixels, added into the input pixels
+/// the tap read. Tasks own blocks of input channels; each adds its taps in a fixed order.
+pub(crate) fn backward_data(
+    g: &Conv2dGeom,
+    mk: &Micro,
+    min_tasks: usize,
+    dy: &[f32],
+    w: &[f32],
+    dx: &mut [f32],
+) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (khw, mr, nr) = (g.kh * g.kw, mk.mr, mk.nr);
+    let hw = g.h * g.w;
+    let taps = tap_list(g);
+    // Packed W_tapᵀ (c_in × c_out) for every tap, tap-major: panel q (input channels
+    // q·mr..) of tap t at t·pa_len + q·c_out·mr.
+    let ci_panels = g.c_in.div_ceil(mr);
+    let pa_len = mk.packed_a_len(g.c_in, g.c_out);
+    // Every element is written below (padding lanes by pack_t's zeros).
+    let mut pa: Vec<f32> = Vec::with_capacity(khw * pa_len);
+    let pap = SendPtr(pa.as_mut_ptr());
+    // Tasks over groups of 8 panels, output channels inside: each output channel's taps for
+    // the group's input channels are one contiguous run of w (a panel per task walking all
+    // output channels would read w at a stride of c_in·khw floats, past what prefetchers
+    // follow).
+    const GROUP: usize = 8;
+    (0..ci_panels.div_ceil(GROUP))
+        .into_par_iter()
+        .for_each_init(Vec::new, |tmp: &mut Vec<f32>, gi| {
+            tmp.resize(khw * mr, 0.0);
+            for co in 0..g.c_out {
+                for q in gi * GROUP..((gi + 1) * GROUP).min(ci_panels) {
+                    let lanes = mr.min(g.c_in - q * mr);
+                    let src = &w[(co * g.c_in + q * mr) * khw..][..lanes * khw];
+                    // SAFETY: `src` holds the lanes' khw taps at stride khw; tmp holds
+                    // khw·mr floats.
+                    unsafe { mk.pack_t(src.as_ptr(), khw, lanes, khw, tmp.as_mut_ptr(), mr) };
+                    for (t, step) in tmp.chunks_exact(mr).enumerate() {
+                        let dst = t * pa_len + (q * g.c_out + co) * mr;
+                        // SAFETY: panel q of tap t, step co: mr floats inside the capacity,
+                        // this task's alone (its panels).
+                        unsafe {
+                            if mr == 8 {
+                                (pap.get().add(dst) as *mut [f32; 8]).write_unaligned(
+                                    (step.as_ptr() as *const [f32; 8]).read_unaligned(),
+                                );
+                            } else {
+                                std::ptr::copy_nonoverlapping(
+                                    step.as_ptr(),
+                                    pap.get().add(dst),
+                                    mr,
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    // SAFETY: all khw · pa_len floats were written above.
+    unsafe { pa.set_len(khw * pa_len) };
+    // Packed dY_tap for every tap (c_out steps), panels in parallel.
+    let (pb_off, pb_total) = panel_offsets(mk, &taps, g.n, g.c_out);
+    let mut pb = vec![0.0f32; pb_total];
+    let pbp = SendPtr(pb.as_mut_ptr());
+    let jobs: Vec<(usize, usize)> = taps
+        .iter()
+        .enumerate()
+        .flat_map(|(ti, tp)| (0..tp.cols(g.n).div_ceil(nr)).map(move |q| (ti, q)))
+        .collect();
+    jobs.par_iter().for_each(|&(ti, q)| {
+        let tp = taps[ti];
+        let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
+        let cols = tp.cols(g.n);
+        let (c0, c1) = (q * nr, ((q + 1) * nr).min(cols));
+        // SAFETY: panel q of tap ti: c_out·nr floats at pb_off[ti] + q·c_out·nr, this job's.
+        let dst = unsafe {
+            std::slice::from_raw_parts_mut(
+                pbp.get().add(pb_off[ti] + q * g.c_out * nr),
+                g.c_out * nr,
+            )
+        };
+        let mut c = c0;
+        while c < c1 {
+            let (img, r) = (c / (ry * rx), c % (ry * rx));
+            let (oy, ox) = (tp.y0 + r / rx, tp.x0 + r % rx);
+            let len = (tp.x1 - ox).min(c1 - c);
+            for co in 0..g.c_out {
+                let src = &dy[((img * g.c_out + co) * oh + oy) * ow + ox..][..len];
+                let d = &mut dst[co * nr + c - c0..][..len];
+                // SAFETY: both runs are `len` floats long (sliced just above).
+                unsafe { super::pack::copy_short(src.as_ptr(), d.as_mut_ptr(), len) };
+            }
+            c += len;
+        }
+    });
+    // Tasks over blocks of input channels.
+    let mbp = ci_panels.div_ceil(min_tasks.max(1)).max(1);
+    let nx = g.n * hw;
+    let dxp = SendPtr(dx.as_mut_ptr());
+    (0..ci_panels.div_ceil(mbp)).into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(acc, tmp): &mut (Vec<f32>, Vec<f32>), mb| {
+            let i0 = mb * mbp * mr;
+            let rows = (mbp * mr).min(g.c_in - i0);
+            acc.clear();
+            acc.resize(rows * nx, 0.0);
+            for (ti, tp) in taps.iter().enumerate() {
+                let cols = tp.cols(g.n);
+                tmp.resize(rows * cols, 0.0);
+                let t = tp.ky * g.kw + tp.kx;
+                mk.gemm_packed(
+                    rows,
+                    cols,
+                    g.c_out,
+                    &pa[t * pa_len + i0 * g.c_out..],
+                    &pb[pb_off[ti]..],
+                    tmp,
+                    cols,
+                    false,
+                );
+                let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
+                for r in 0..rows {
+                    let src = &tmp[r * cols..][..cols];
+                    let dst = &mut acc[r * nx..][..nx];
+                    for (k, run) in src.chunks_exact(rx).enumerate() {
+                        let (img, yy) = (k / ry, k % ry);
+                        let iy = (tp.y0 + yy) * g.sh + tp.ky - g.ph;
+                        let ix = tp.x0 * g.sw + tp.kx - g.pw;
+                        let row = &mut dst[img * hw + iy * g.w..][..g.w];
+                        for (t, &v) in run.iter().enumerate() {
+                            row[ix + t * g.sw] += v;
+                        }
+                    }
+                }
+            }
+            for r in 0..rows {
+                for img in 0..g.n {
+                    let src = &acc[r * nx + img * hw..][..hw];
+                    // SAFETY: plane (img, i0 + r) of dx: inside dx, and this task's only.
+                    unsafe {
+                        std::ptr::copy_nonoverlapping(
+                            src.as_ptr(),
+                            dxp.get().add((img * g.c_in + i0 + r) * hw),
+                            hw,
                         )
                     };
                 }

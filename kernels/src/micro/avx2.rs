@@ -152,13 +152,18 @@ unsafe fn pack_t_avx(
                 }
             }
         }
-        // Rows past the last full band, and the zero lanes.
-        for p in 0..cols {
-            let d = dst.add(p * w);
-            for l in r8..rows {
-                *d.add(l) = *src.add(l * ss + p);
+        // Rows past the last full band, and the zero lanes (none for a full panel: no call
+        // into memset per column then).
+        if r8 < rows || rows < w {
+            for p in 0..cols {
+                let d = dst.add(p * w);
+                for l in r8..rows {
+                    *d.add(l) = *src.add(l * ss + p);
+                }
+                for l in rows..w {
+                    *d.add(l) = 0.0;
+                }
             }
-            std::ptr::write_bytes(d.add(rows), 0, w - rows);
         }
     }
 }

@@ -405,7 +405,9 @@ pub(crate) unsafe fn pack_t_scalar(
         for l in 0..rows {
             *d.add(l) = *src.add(l * ss + p);
         }
-        std::ptr::write_bytes(d.add(rows), 0, w - rows);
+        if rows < w {
+            std::ptr::write_bytes(d.add(rows), 0, w - rows);
+        }
     }
 }
 
