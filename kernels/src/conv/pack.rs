@@ -127,6 +127,25 @@ pub(crate) unsafe fn copy_short(src: *const f32, dst: *mut f32, n: usize) {
     }
 }
 
+/// `dst[t] = src[2t]` for `t < 8 · groups`, 8 at a time by register deinterleaves.
+///
+/// # Safety
+/// AVX2 must be present; `src` readable for `16 · groups` floats, `dst` writable for
+/// `8 · groups`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn evens_avx2(src: *const f32, dst: *mut f32, groups: usize) {
+    use core::arch::x86_64::*;
+    for gi in 0..groups {
+        let a = _mm256_loadu_ps(src.add(16 * gi));
+        let b = _mm256_loadu_ps(src.add(16 * gi + 8));
+        // [a0 a2 b0 b2 | a4 a6 b4 b6], then the 64-bit pairs reordered to a0 a2 a4 a6 b0 ..
+        let e = _mm256_shuffle_ps::<0x88>(a, b);
+        let e = _mm256_castpd_ps(_mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(e)));
+        _mm256_storeu_ps(dst.add(8 * gi), e);
+    }
+}
+
 /// `n` zeros at `dst`, likewise without a call for short runs.
 #[inline(always)]
 unsafe fn zero_short(dst: *mut f32, n: usize) {
@@ -162,6 +181,8 @@ unsafe fn im2col_block(
 ) {
     debug_assert_eq!(x.len(), g.x_len());
     let vox = valid_ox_all(g);
+    let x_end = x.as_ptr().add(x.len());
+    let simd = crate::micro::simd_ok();
     let mut tap = taps(g, r0);
     for r in r0..r1 {
         let (ci, ky, kx) = tap;
@@ -185,11 +206,30 @@ unsafe fn im2col_block(
             let src = x
                 .as_ptr()
                 .add(((s.img * g.c_in + ci) * g.h + iy as usize) * g.w + ix0);
+            let n = thi - tlo;
             if g.sw == 1 {
-                copy_short(src, d.add(tlo), thi - tlo);
+                copy_short(src, d.add(tlo), n);
             } else {
-                for t in 0..thi - tlo {
+                // Stride 2 (stem, downsampling layers): whole groups of 8 by register
+                // deinterleaves where the 16-float reads stay inside x.
+                let mut t = 0;
+                #[cfg(target_arch = "x86_64")]
+                if g.sw == 2 && simd {
+                    let avail = x_end.offset_from(src).max(0) as usize;
+                    let groups = n.min(avail / 2) / 8;
+                    let groups = if 16 * groups <= avail {
+                        groups
+                    } else {
+                        groups.saturating_sub(1)
+                    };
+                    if groups > 0 {
+                        evens_avx2(src, d.add(tlo), groups);
+                        t = 8 * groups;
+                    }
+                }
+                while t < n {
                     *d.add(tlo + t) = *src.add(t * g.sw);
+                    t += 1;
                 }
             }
         }
