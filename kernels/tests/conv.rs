@@ -262,6 +262,8 @@ fn resnet_shapes_and_corners() {
         geom(1, 3, (2, 17), 2, (1, 7), (1, 3), (0, 3)),  // rectangular everything
         geom(2, 2, (9, 9), 2, (2, 2), (3, 3), (0, 0)),   // stride > kernel: unread pixels
         geom(1, 1, (1, 40), 1, (1, 7), (1, 1), (0, 3)),  // one-row image
+        geom(1, 2, (5, 71), 4, (3, 3), (2, 2), (1, 1)),  // stride-2 rows of 36: SIMD gathers
+        geom(1, 1, (3, 34), 2, (1, 1), (2, 2), (0, 0)),  // ... whose last read ends at x's end
     ];
     for (i, g) in cases.iter().enumerate() {
         let d = data(g, 1000 + i as u64);
