@@ -1250,6 +1250,13 @@ fn bw_tile_body<K: Kind, const S: bool>(
         bw_gather_dy(&mut yv, &planes, rh, rw, ow, lanes);
         let dm = transform::output_adjoint_2d::<K>(yv);
         let whole = lanes == LANES && (o0 % mr) + LANES <= mr;
+        // Lanes in the first panel when all 8 fit in it and the next one (else 0).
+        let first = mr - o0 % mr;
+        let split = if !whole && lanes == LANES && first < LANES && LANES - first <= mr {
+            first
+        } else {
+            0
+        };
         let xi_step = co_pan * k * mr;
         let lane_off: [usize; LANES] = std::array::from_fn(|l| {
             let co = o0 + l.min(lanes - 1);
@@ -1263,11 +1270,40 @@ fn bw_tile_body<K: Kind, const S: bool>(
                 unsafe {
                     (mp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv)
                 };
+            } else if split > 0 {
+                // The 8 lanes straddle two panels (AVX2's mr = 6): two contiguous runs, each
+                // one fixed-size move.
+                // SAFETY: as above; lanes 0..split are contiguous from lane_off[0], lanes
+                // split..8 from lane_off[split] (each inside one panel).
+                unsafe {
+                    store_run(mp.get().add(xi * xi_step + lane_off[0]), &dv[..split]);
+                    store_run(mp.get().add(xi * xi_step + lane_off[split]), &dv[split..]);
+                }
             } else {
                 for (l, &val) in dv.iter().enumerate().take(lanes) {
                     // SAFETY: as above, one lane.
                     unsafe { *mp.get().add(xi * xi_step + lane_off[l]) = val };
                 }
+            }
+        }
+    }
+}
+
+/// Writes `src` (2, 4 or 6 floats as one move; other lengths float by float) to `dst`.
+///
+/// # Safety
+/// `dst` must be writable for `src.len()` floats.
+#[inline(always)]
+unsafe fn store_run(dst: *mut f32, src: &[f32]) {
+    match src.len() {
+        2 => (dst as *mut [f32; 2]).write_unaligned([src[0], src[1]]),
+        4 => (dst as *mut [f32; 4]).write_unaligned([src[0], src[1], src[2], src[3]]),
+        6 => {
+            (dst as *mut [f32; 6]).write_unaligned([src[0], src[1], src[2], src[3], src[4], src[5]])
+        }
+        _ => {
+            for (t, &v) in src.iter().enumerate() {
+                *dst.add(t) = v;
             }
         }
     }
