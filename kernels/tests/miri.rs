@@ -181,3 +181,29 @@ fn sgemm_on_tiny_shapes_with_strides() {
         }
     }
 }
+
+/// The forward and backward-data by kernel taps (forced: the default picks it only for large
+/// weights), whose packed weights start uninitialised and are written in full before use.
+#[test]
+fn conv_by_taps_on_a_tiny_shape() {
+    use lieposenet_kernels::conv::{conv2d_backward_data_tuned, conv2d_forward_tuned, Tuning};
+    let g = geom(2, 3, 3, 4, 9, 3, 1, 1);
+    let t = Tuning {
+        taps: Some(true),
+        min_tasks: 2,
+        ..Tuning::default()
+    };
+    let (x, w, dy) = (
+        vals(g.x_len(), 21),
+        vals(g.w_len(), 22),
+        vals(g.y_len(), 23),
+    );
+    let (mut y, mut want) = (vec![0.0; g.y_len()], vec![0.0; g.y_len()]);
+    conv2d_forward_tuned(&g, &t, &x, &w, &mut y);
+    naive::conv2d_forward(&g, &x, &w, &mut want);
+    close(&y, &want, "taps forward");
+    let (mut dx, mut want) = (vec![0.0; g.x_len()], vec![0.0; g.x_len()]);
+    conv2d_backward_data_tuned(&g, &t, &dy, &w, &mut dx);
+    naive::conv2d_backward_data(&g, &dy, &w, &mut want);
+    close(&dx, &want, "taps backward-data");
+}
