@@ -57,6 +57,19 @@ fn any_pool() -> impl Strategy<Value = Pool2dGeom> {
         })
 }
 
+/// Tie-heavy values with about one NaN and one -inf in 16.
+fn ties_with_specials(r: &mut Rng, len: usize, levels: u64) -> Vec<f32> {
+    let mut x = r.ties(len, levels);
+    for v in x.iter_mut() {
+        match r.next_u64() % 16 {
+            0 => *v = f32::NAN,
+            1 => *v = f32::NEG_INFINITY,
+            _ => {}
+        }
+    }
+    x
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
@@ -69,14 +82,7 @@ proptest! {
         let g = pg(2, 3, h, w, 3, 2, p);
         let mut r = Rng::new(seed);
         let len = g.n * g.c * g.h * g.w;
-        let mut x = r.ties(len, levels);
-        for v in x.iter_mut() {
-            match r.next_u64() % 16 {
-                0 => *v = f32::NAN,
-                1 => *v = f32::NEG_INFINITY,
-                _ => {}
-            }
-        }
+        let x = ties_with_specials(&mut r, len, levels);
         let (yf, af) = fast(&g, &x);
         let (ys, as_) = slow(&g, &x);
         prop_assert_eq!(bits(&yf), bits(&ys));
@@ -88,14 +94,7 @@ proptest! {
     fn maxpool_matches_naive(g in any_pool(), seed in any::<u64>(), levels in 1..4u64) {
         let mut r = Rng::new(seed);
         let len = g.n * g.c * g.h * g.w;
-        let mut x = r.ties(len, levels);
-        for v in x.iter_mut() {
-            match r.next_u64() % 16 {
-                0 => *v = f32::NAN,
-                1 => *v = f32::NEG_INFINITY,
-                _ => {}
-            }
-        }
+        let x = ties_with_specials(&mut r, len, levels);
         let (yf, af) = fast(&g, &x);
         let (ys, as_) = slow(&g, &x);
         prop_assert_eq!(bits(&yf), bits(&ys));

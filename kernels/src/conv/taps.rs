@@ -181,59 +181,26 @@ pub(crate) fn forward(
             c += len;
         }
     });
-    // Tasks over blocks of output channels.
-    let mbp = co_panels.div_ceil(min_tasks.max(1)).max(1);
-    let nt = g.n * p;
-    let yp = SendPtr(y.as_mut_ptr());
-    (0..co_panels.div_ceil(mbp)).into_par_iter().for_each_init(
-        || (Vec::new(), Vec::new()),
-        |(acc, tmp): &mut (Vec<f32>, Vec<f32>), mb| {
-            let i0 = mb * mbp * mr;
-            let rows = (mbp * mr).min(g.c_out - i0);
-            acc.clear();
-            acc.resize(rows * nt, 0.0);
-            for (ti, tp) in taps.iter().enumerate() {
-                let cols = tp.cols(g.n);
-                tmp.resize(rows * cols, 0.0);
-                let t = tp.ky * g.kw + tp.kx;
-                mk.gemm_packed(
-                    rows,
-                    cols,
-                    g.c_in,
-                    &pa[t * pa_len + i0 * g.c_in..],
-                    &pb[pb_off[ti]..],
-                    tmp,
-                    cols,
-                    false,
-                );
-                let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
-                for r in 0..rows {
-                    let src = &tmp[r * cols..][..cols];
-                    let dst = &mut acc[r * nt..][..nt];
-                    for (k, run) in src.chunks_exact(rx).enumerate() {
-                        let (img, yy) = (k / ry, k % ry);
-                        let j = img * p + (tp.y0 + yy) * ow + tp.x0;
-                        for (o, &v) in dst[j..j + rx].iter_mut().zip(run) {
-                            *o += v;
-                        }
-                    }
-                }
-            }
-            for r in 0..rows {
-                for img in 0..g.n {
-                    let src = &acc[r * nt + img * p..][..p];
-                    // SAFETY: plane (img, i0 + r) of y: inside y, and this task's rows only.
-                    unsafe {
-                        std::ptr::copy_nonoverlapping(
-                            src.as_ptr(),
-                            yp.get().add((img * g.c_out + i0 + r) * p),
-                            p,
-                        )
-                    };
-                }
-            }
-        },
-    );
+    // Tasks over blocks of output channels; tap (img, row yy, run) adds into output pixel j.
+    let ops = TapGemms {
+        mk,
+        taps: &taps,
+        n: g.n,
+        rows: g.c_out,
+        k: g.c_in,
+        pa: &pa,
+        pa_len,
+        pb: &pb,
+        pb_off: &pb_off,
+        plane: p,
+        kw: g.kw,
+    };
+    ops.run(min_tasks, y, |tp, img, yy, run, acc| {
+        let j = img * p + (tp.y0 + yy) * ow + tp.x0;
+        for (o, &v) in acc[j..j + run.len()].iter_mut().zip(run) {
+            *o += v;
+        }
+    });
 }
 
 /// The taps with at least one valid output pixel, in kernel order.
@@ -363,59 +330,107 @@ pub(crate) fn backward_data(
             c += len;
         }
     });
-    // Tasks over blocks of input channels.
-    let mbp = ci_panels.div_ceil(min_tasks.max(1)).max(1);
-    let nx = g.n * hw;
-    let dxp = SendPtr(dx.as_mut_ptr());
-    (0..ci_panels.div_ceil(mbp)).into_par_iter().for_each_init(
-        || (Vec::new(), Vec::new()),
-        |(acc, tmp): &mut (Vec<f32>, Vec<f32>), mb| {
-            let i0 = mb * mbp * mr;
-            let rows = (mbp * mr).min(g.c_in - i0);
-            acc.clear();
-            acc.resize(rows * nx, 0.0);
-            for (ti, tp) in taps.iter().enumerate() {
-                let cols = tp.cols(g.n);
-                tmp.resize(rows * cols, 0.0);
-                let t = tp.ky * g.kw + tp.kx;
-                mk.gemm_packed(
-                    rows,
-                    cols,
-                    g.c_out,
-                    &pa[t * pa_len + i0 * g.c_out..],
-                    &pb[pb_off[ti]..],
-                    tmp,
-                    cols,
-                    false,
-                );
-                let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
-                for r in 0..rows {
-                    let src = &tmp[r * cols..][..cols];
-                    let dst = &mut acc[r * nx..][..nx];
-                    for (k, run) in src.chunks_exact(rx).enumerate() {
-                        let (img, yy) = (k / ry, k % ry);
-                        let iy = (tp.y0 + yy) * g.sh + tp.ky - g.ph;
-                        let ix = tp.x0 * g.sw + tp.kx - g.pw;
-                        let row = &mut dst[img * hw + iy * g.w..][..g.w];
-                        for (t, &v) in run.iter().enumerate() {
-                            row[ix + t * g.sw] += v;
+    // Tasks over blocks of input channels; tap (img, row yy, run) adds into the input pixels
+    // it read.
+    let ops = TapGemms {
+        mk,
+        taps: &taps,
+        n: g.n,
+        rows: g.c_in,
+        k: g.c_out,
+        pa: &pa,
+        pa_len,
+        pb: &pb,
+        pb_off: &pb_off,
+        plane: hw,
+        kw: g.kw,
+    };
+    ops.run(min_tasks, dx, |tp, img, yy, run, acc| {
+        let iy = (tp.y0 + yy) * g.sh + tp.ky - g.ph;
+        let ix = tp.x0 * g.sw + tp.kx - g.pw;
+        let row = &mut acc[img * hw + iy * g.w..][..g.w];
+        for (t, &v) in run.iter().enumerate() {
+            row[ix + t * g.sw] += v;
+        }
+    });
+}
+
+/// The GEMM stage both passes share: tasks over blocks of the `rows` output channels (of the
+/// pass), each summing, tap after tap, `W_tap[rows] · B_tap` into its own planes of `plane`
+/// floats per image, then copying them out. `add(tap, img, yy, run, acc)` adds one run of a
+/// tap's product (image `img`, the tap's valid row `yy`) into one channel's planes `acc`.
+struct TapGemms<'a> {
+    mk: &'a Micro,
+    taps: &'a [Tap],
+    n: usize,
+    rows: usize,
+    k: usize,
+    pa: &'a [f32],
+    pa_len: usize,
+    pb: &'a [f32],
+    pb_off: &'a [usize],
+    plane: usize,
+    kw: usize,
+}
+
+impl TapGemms<'_> {
+    fn run(
+        &self,
+        min_tasks: usize,
+        out: &mut [f32],
+        add: impl Fn(&Tap, usize, usize, &[f32], &mut [f32]) + Sync,
+    ) {
+        let mr = self.mk.mr;
+        let panels = self.rows.div_ceil(mr);
+        let mbp = panels.div_ceil(min_tasks.max(1)).max(1);
+        let per_row = self.n * self.plane;
+        assert_eq!(out.len(), self.rows * per_row, "taps: output length");
+        let op = SendPtr(out.as_mut_ptr());
+        (0..panels.div_ceil(mbp)).into_par_iter().for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(acc, tmp): &mut (Vec<f32>, Vec<f32>), mb| {
+                let i0 = mb * mbp * mr;
+                let rows = (mbp * mr).min(self.rows - i0);
+                acc.clear();
+                acc.resize(rows * per_row, 0.0);
+                for (ti, tp) in self.taps.iter().enumerate() {
+                    let cols = tp.cols(self.n);
+                    tmp.resize(rows * cols, 0.0);
+                    let t = tp.ky * self.kw + tp.kx;
+                    self.mk.gemm_packed(
+                        rows,
+                        cols,
+                        self.k,
+                        &self.pa[t * self.pa_len + i0 * self.k..],
+                        &self.pb[self.pb_off[ti]..],
+                        tmp,
+                        cols,
+                        false,
+                    );
+                    let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
+                    for r in 0..rows {
+                        let src = &tmp[r * cols..][..cols];
+                        let dst = &mut acc[r * per_row..][..per_row];
+                        for (q, run) in src.chunks_exact(rx).enumerate() {
+                            add(tp, q / ry, q % ry, run, dst);
                         }
                     }
                 }
-            }
-            for r in 0..rows {
-                for img in 0..g.n {
-                    let src = &acc[r * nx + img * hw..][..hw];
-                    // SAFETY: plane (img, i0 + r) of dx: inside dx, and this task's only.
-                    unsafe {
-                        std::ptr::copy_nonoverlapping(
-                            src.as_ptr(),
-                            dxp.get().add((img * g.c_in + i0 + r) * hw),
-                            hw,
-                        )
-                    };
+                for r in 0..rows {
+                    for img in 0..self.n {
+                        let src = &acc[r * per_row + img * self.plane..][..self.plane];
+                        // SAFETY: plane (img, i0 + r) of the [n, rows, plane] output: inside
+                        // it (length checked above), and this task's rows only.
+                        unsafe {
+                            std::ptr::copy_nonoverlapping(
+                                src.as_ptr(),
+                                op.get().add((img * self.rows + i0 + r) * self.plane),
+                                self.plane,
+                            )
+                        };
+                    }
                 }
-            }
-        },
-    );
+            },
+        );
+    }
 }

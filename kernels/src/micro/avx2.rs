@@ -91,6 +91,39 @@ pub(super) unsafe fn pack_t(
     unsafe { pack_t_avx(src, ss, rows, cols, dst, w) }
 }
 
+/// 8 × 8 transpose in registers: output `j` holds element `j` of every input row.
+/// Interleave pairs of rows, then pairs of pairs, then swap 128-bit halves.
+#[inline]
+#[target_feature(enable = "avx")]
+pub(crate) fn transpose8x8(r: [__m256; 8]) -> [__m256; 8] {
+    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+    [
+        _mm256_permute2f128_ps::<0x20>(u0, u4),
+        _mm256_permute2f128_ps::<0x20>(u1, u5),
+        _mm256_permute2f128_ps::<0x20>(u2, u6),
+        _mm256_permute2f128_ps::<0x20>(u3, u7),
+        _mm256_permute2f128_ps::<0x31>(u0, u4),
+        _mm256_permute2f128_ps::<0x31>(u1, u5),
+        _mm256_permute2f128_ps::<0x31>(u2, u6),
+        _mm256_permute2f128_ps::<0x31>(u3, u7),
+    ]
+}
+
 #[target_feature(enable = "avx")]
 unsafe fn pack_t_avx(
     src: *const f32,
@@ -117,33 +150,11 @@ unsafe fn pack_t_avx(
                     _mm256_loadu_ps(s.add(6 * ss)),
                     _mm256_loadu_ps(s.add(7 * ss)),
                 ];
-                // Interleave pairs of rows, then pairs of pairs, then swap 128-bit halves:
-                // output j holds column j of the 8 rows.
-                let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-                let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-                let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-                let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-                let t4 = _mm256_unpacklo_ps(r[4], r[5]);
-                let t5 = _mm256_unpackhi_ps(r[4], r[5]);
-                let t6 = _mm256_unpacklo_ps(r[6], r[7]);
-                let t7 = _mm256_unpackhi_ps(r[6], r[7]);
-                let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-                let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-                let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-                let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-                let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-                let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-                let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-                let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+                let o = transpose8x8(r);
                 let d = dst.add(p0 * w + l0);
-                _mm256_storeu_ps(d, _mm256_permute2f128_ps::<0x20>(u0, u4));
-                _mm256_storeu_ps(d.add(w), _mm256_permute2f128_ps::<0x20>(u1, u5));
-                _mm256_storeu_ps(d.add(2 * w), _mm256_permute2f128_ps::<0x20>(u2, u6));
-                _mm256_storeu_ps(d.add(3 * w), _mm256_permute2f128_ps::<0x20>(u3, u7));
-                _mm256_storeu_ps(d.add(4 * w), _mm256_permute2f128_ps::<0x31>(u0, u4));
-                _mm256_storeu_ps(d.add(5 * w), _mm256_permute2f128_ps::<0x31>(u1, u5));
-                _mm256_storeu_ps(d.add(6 * w), _mm256_permute2f128_ps::<0x31>(u2, u6));
-                _mm256_storeu_ps(d.add(7 * w), _mm256_permute2f128_ps::<0x31>(u3, u7));
+                for (q, v) in o.into_iter().enumerate() {
+                    _mm256_storeu_ps(d.add(q * w), v);
+                }
             }
             // Columns past the last full block of this band of 8 rows.
             for p in c8..cols {

@@ -15,7 +15,7 @@
 //! so the tests can cover every path the machine runs; [`Micro::for_isa`] gives any path directly.
 
 #[cfg(target_arch = "x86_64")]
-mod avx2;
+pub(crate) mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 #[cfg(target_arch = "aarch64")]
