@@ -2,7 +2,8 @@
 //! sgemm 1024³ as the machine's ceiling. Run:
 //!     cargo bench -p lieposenet-kernels --bench conv
 //! Env: BENCH_BATCH (default 32), BENCH_SECS per kernel (default 0.3), RAYON_NUM_THREADS,
-//! LIEPOSENET_ISA. Times are the best call of each kernel (the least disturbed one on a
+//! LIEPOSENET_ISA, BENCH_ONLY (run only the shapes whose name contains it) and BENCH_PASS
+//! (`fwd`, `bwd-data` or `bwd-wt`: time only that pass, e.g. under a profiler). Times are the best call of each kernel (the least disturbed one on a
 //! shared machine); compare engines only side by side in one run of one script.
 //! Its PyTorch counterpart is benches/torch_conv.py at the repo root (same shapes, order).
 
@@ -125,7 +126,9 @@ fn main() {
     );
     let mut total = [0.0f64; 3];
     let mut total_flops = 0.0;
-    for sp in &SHAPES {
+    let only: String = env("BENCH_ONLY", String::new());
+    let pass: String = env("BENCH_PASS", String::new());
+    for sp in SHAPES.iter().filter(|s| s.name.contains(only.as_str())) {
         let g = Conv2dGeom {
             n: batch,
             c_in: sp.c_in,
@@ -145,14 +148,28 @@ fn main() {
         let mut y = vec![0.0; g.y_len()];
         let mut dx = vec![0.0; g.x_len()];
         let mut dw = vec![0.0; g.w_len()];
+        // A pass left out by BENCH_PASS shows as infinite time (0 GFLOP/s).
+        let on = |name: &str| pass.is_empty() || pass == name;
         let t = [
-            time(secs, || conv2d_forward(&g, &x, &wt, black_box(&mut y))),
-            time(secs, || {
-                conv2d_backward_data(&g, &dy, &wt, black_box(&mut dx))
-            }),
-            time(secs, || {
-                conv2d_backward_weight(&g, &x, &dy, black_box(&mut dw))
-            }),
+            if on("fwd") {
+                time(secs, || conv2d_forward(&g, &x, &wt, black_box(&mut y)))
+            } else {
+                f64::INFINITY
+            },
+            if on("bwd-data") {
+                time(secs, || {
+                    conv2d_backward_data(&g, &dy, &wt, black_box(&mut dx))
+                })
+            } else {
+                f64::INFINITY
+            },
+            if on("bwd-wt") {
+                time(secs, || {
+                    conv2d_backward_weight(&g, &x, &dy, black_box(&mut dw))
+                })
+            } else {
+                f64::INFINITY
+            },
         ];
         let f = g.flops();
         total_flops += f;

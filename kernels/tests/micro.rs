@@ -24,8 +24,8 @@ proptest! {
         let a: Vec<f32> = (0..m * k).map(val).collect();
         let b: Vec<f32> = (0..k * n).map(|i| val(i + 7777)).collect();
         let want = reference(m, n, k, &a, &b);
-        for isa in available() {
-            let mk = Micro::for_isa(isa);
+        for mk in Micro::all() {
+            let isa = (mk.isa, mk.mr, mk.nr);
             let mut pa = vec![f32::NAN; mk.packed_a_len(m, k)];
             let mut pb = vec![f32::NAN; mk.packed_b_len(k, n)];
             mk.pack_a(m, k, &a, k, 1, &mut pa);
@@ -57,8 +57,8 @@ fn k_blocks_and_edge_tiles_are_bit_exact() {
     let val = |i: usize| (((i as u64 * 2654435761) % 2001) as f32 - 1000.0) / 1000.0;
     let a: Vec<f32> = (0..m * k).map(val).collect();
     let b: Vec<f32> = (0..k * n).map(|i| val(i + 31)).collect();
-    for isa in available() {
-        let mk = Micro::for_isa(isa);
+    for mk in Micro::all() {
+        let isa = (mk.isa, mk.mr, mk.nr);
         // A is read column-major here, through the strided packer.
         let at: Vec<f32> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect();
         let mut pa = vec![0.0; mk.packed_a_len(m, k)];
@@ -118,8 +118,18 @@ fn detects_simd_paths_where_present() {
     for isa in avail {
         let mk = Micro::for_isa(isa);
         assert_eq!(mk.isa, isa);
+    }
+    for mk in Micro::all() {
         assert!(mk.mr * mk.nr <= lieposenet_kernels::micro::MAX_TILE);
     }
+    // The narrow AVX-512 kernel is among the tested ones where the CPU has AVX-512.
+    #[cfg(target_arch = "x86_64")]
+    assert_eq!(
+        Micro::all()
+            .iter()
+            .any(|m| m.isa == Isa::Avx512 && m.nr == 32),
+        is_x86_feature_detected!("avx512f")
+    );
 }
 
 /// The transposing packer equals the plain double loop on every path, edges included.

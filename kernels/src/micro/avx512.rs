@@ -21,6 +21,30 @@ pub(super) static MICRO: Micro = Micro {
     pack_t: super::avx2::pack_t,
 };
 
+/// 8×32 tiles: for GEMMs whose N is a multiple of 32 but not of 48 (64 input channels in
+/// Winograd backward-weight, where 8×48 tiles would multiply a third padding).
+pub(super) static MICRO_8X32: Micro = Micro {
+    isa: Isa::Avx512,
+    mr: 8,
+    nr: 32,
+    tile: tile_8x32,
+    pack_t: super::avx2::pack_t,
+};
+
+/// # Safety
+/// As [`tile`].
+unsafe fn tile_8x32(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+) {
+    // SAFETY: forwarded contract; AVX-512F is present (see `tile`).
+    unsafe { kernel::<8, 2>(kc, a, b, c, rsc, accumulate) }
+}
+
 /// # Safety
 /// See [`super::TileFn`]; the CPU must support AVX-512F (checked by [`Isa::supported`]
 /// before [`Micro::for_isa`] hands this kernel out).

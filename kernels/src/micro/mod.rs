@@ -160,6 +160,35 @@ impl Micro {
         Micro::for_isa(active())
     }
 
+    /// Every kernel this CPU runs: each path's default and its narrower variants.
+    pub fn all() -> Vec<&'static Micro> {
+        let mut v: Vec<&'static Micro> = Vec::new();
+        for isa in available() {
+            let m = Micro::for_isa(isa);
+            for k in [m, m.for_columns(64)] {
+                if !v.iter().any(|o| std::ptr::eq(*o, k)) {
+                    v.push(k);
+                }
+            }
+        }
+        v
+    }
+
+    /// This kernel, or a narrower one of the same path when `n` columns would leave more than
+    /// an eighth of this one's work as padding (AVX-512: 8×32 instead of 8×48 for n = 64,
+    /// measured +10 % on layer 1's Winograd backward-weight; at n = 128 or 256 it was even).
+    pub fn for_columns(&'static self, n: usize) -> &'static Micro {
+        #[cfg(target_arch = "x86_64")]
+        if self.isa == Isa::Avx512
+            && (n.div_ceil(self.nr) * self.nr - n) * 8 > n
+            && n.div_ceil(32) * 32 < n.div_ceil(self.nr) * self.nr
+        {
+            return &avx512::MICRO_8X32;
+        }
+        let _ = n;
+        self
+    }
+
     /// Full tile: `C[mr × nr] (+)= A_panel · B_panel`.
     ///
     /// # Safety

@@ -90,6 +90,12 @@ pub const BW_CHUNK_BUDGET: usize = 1 << 21;
 const TARGET_TASKS: usize = 4;
 /// Backward-weight transform tasks cover this many tiles each.
 const BW_TILES_PER_TASK: usize = 4;
+/// Backward-weight keeps one dU per task when dU has at most this many floats (1 MiB) ...
+const BW_PRIVATE_DU: usize = 1 << 18;
+/// ... over this many fixed tile ranges ...
+const BW_PRIVATE_TASKS: usize = 8;
+/// ... transformed and multiplied this many tiles at a time.
+const BW_SUB_TILES: usize = 32;
 
 /// Whether the Winograd kernels handle `g`: a 3×3 kernel, stride 1, padding at most 2 on each
 /// side (backward-data pads `dy` by `2 - p`), and at least one output pixel.
@@ -218,7 +224,7 @@ pub fn backward_data_with(
 /// `dw = conv_backward_weight(x, dy)` by Winograd (the exact gradient of the Winograd forward
 /// in `w`, which equals the true one in exact arithmetic); `dw` is overwritten.
 pub fn backward_weight(g: &Conv2dGeom, tile: Tile, x: &[f32], dy: &[f32], dw: &mut [f32]) {
-    backward_weight_with(Micro::active(), g, tile, x, dy, dw)
+    backward_weight_with(Micro::active().for_columns(g.c_in), g, tile, x, dy, dw)
 }
 
 /// [`backward_weight`] on an explicit microkernel.
@@ -1046,6 +1052,9 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
     let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(64, 1024);
     let isa = micro.isa;
     let xp = Padded::new(x, g.n * c_in, &tl, K::A);
+    if bw_private_pays(t, co_r * ci_r, tl.count) {
+        return bw_private::<K>(micro, g, &tl, &xp, dy, dw);
+    }
 
     // Chunk 0 overwrites dU (accumulate = false); padding rows and columns (stale from an
     // earlier call) are never read by the final transform.
@@ -1093,6 +1102,97 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
         .enumerate()
         .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
     give_scratch(du);
+}
+
+/// Whether backward-weight takes [`bw_private`]: dU (`t` transform points of `cc` padded
+/// channel pairs) small enough to keep one per task, and enough tiles that every task range
+/// holds a sub-chunk (only measured to pay on layer 1; layer 2's 2.6 MB dU did not).
+fn bw_private_pays(t: usize, cc: usize, tiles: usize) -> bool {
+    t * cc <= BW_PRIVATE_DU && tiles >= BW_PRIVATE_TASKS * BW_SUB_TILES
+}
+
+/// Backward-weight for few channels and many tiles (layer 1): the shared-chunk scheme above
+/// writes 2.25× the input and dy as transformed panels per call, which on layer 1 leave the
+/// cache and come back for the GEMM (measured: two thirds of the call in the transforms).
+/// Here each of [`BW_PRIVATE_TASKS`] fixed tile ranges transforms [`BW_SUB_TILES`] tiles at a
+/// time into panels that stay in its core's L2 and multiplies them at once into its own dU;
+/// the task dUs are then summed in task order. The partition depends on the geometry only, so
+/// the bits do not depend on the thread count.
+fn bw_private<K: Kind>(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tl: &Tiles,
+    xp: &Padded,
+    dy: &[f32],
+    dw: &mut [f32],
+) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::A * K::A);
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
+    let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
+    let isa = micro.isa;
+    let du_len = t * co_r * ci_r;
+    let per = tl.count.div_ceil(BW_PRIVATE_TASKS);
+    // Every part is overwritten by its first sub-chunk (each range holds at least one tile:
+    // bw_core asks for count ≥ tasks · sub-tiles), so stale scratch contents never show.
+    let mut parts = take_scratch(BW_PRIVATE_TASKS * du_len);
+    parts[..BW_PRIVATE_TASKS * du_len]
+        .par_chunks_mut(du_len)
+        .enumerate()
+        .for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(vp, mp): &mut (Vec<f32>, Vec<f32>), (p, dup)| {
+                vp.resize(t * ci_r * BW_SUB_TILES, 0.0);
+                mp.resize(t * co_r * BW_SUB_TILES, 0.0);
+                let (a0, a1) = (p * per, ((p + 1) * per).min(tl.count));
+                for (si, s0) in (a0..a1).step_by(BW_SUB_TILES).enumerate() {
+                    let k = BW_SUB_TILES.min(a1 - s0);
+                    let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
+                    for j in 0..k {
+                        bw_tile::<K>(isa, tl, c_in, c_out, xp, dy, s0, j, k, mr, nr, vpp, mpp);
+                    }
+                    for xi in 0..t {
+                        for jp in 0..ci_pan {
+                            for ip in 0..co_pan {
+                                // SAFETY: as in bw_core: A panel (ξ, ip) of `mp` holds k·mr
+                                // floats, B panel (ξ, jp) of `vp` k·nr, and the C tile at rows
+                                // ip·mr, columns jp·nr of this part's dU[ξ] lies in `dup`.
+                                unsafe {
+                                    micro.tile(
+                                        k,
+                                        mp.as_ptr().add((xi * co_pan + ip) * k * mr),
+                                        vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
+                                        dup.as_mut_ptr()
+                                            .add(xi * co_r * ci_r + ip * mr * ci_r + jp * nr),
+                                        ci_r,
+                                        si > 0,
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
+            },
+        );
+    // dU = Σ parts in task order, then dW from dU as in bw_core.
+    let mut du = vec![0.0f32; du_len];
+    let pr = &parts;
+    du.par_chunks_mut(co_r * ci_r)
+        .enumerate()
+        .for_each(|(xi, d)| {
+            let off = xi * co_r * ci_r;
+            d.copy_from_slice(&pr[off..off + d.len()]);
+            for p in 1..BW_PRIVATE_TASKS {
+                for (o, &v) in d.iter_mut().zip(&pr[p * du_len + off..][..co_r * ci_r]) {
+                    *o += v;
+                }
+            }
+        });
+    give_scratch(parts);
+    let dur = &du;
+    dw.par_chunks_mut(c_in * 9)
+        .enumerate()
+        .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
 }
 
 isa_dispatch!(bw_weights_row => bw_weights_row_body(
@@ -1419,6 +1519,68 @@ mod tests {
     /// of the scalar data movement, on every 3-kernel pass, both tiles, full and partial edge
     /// tiles and channel counts that are not multiples of 8. (The only test in this binary
     /// that runs Winograd, so the switch cannot leak into another test.)
+    #[test]
+    fn backward_weight_private_path_matches_naive_for_any_thread_count() {
+        // Many tiles, few channels: layer 1's path. Both tiles, every microkernel.
+        let g = Conv2dGeom {
+            n: 4,
+            c_in: 16,
+            h: 32,
+            w: 34,
+            c_out: 24,
+            kh: 3,
+            kw: 3,
+            sh: 1,
+            sw: 1,
+            ph: 1,
+            pw: 1,
+        };
+        let (x, dy) = (fill(g.x_len(), 5), fill(g.y_len(), 6));
+        let mut want = vec![0.0; g.w_len()];
+        crate::naive::conv2d_backward_weight(&g, &x, &dy, &mut want);
+        let mag = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        for micro in Micro::all() {
+            let isa = (micro.isa, micro.mr, micro.nr);
+            for tile in [Tile::F2, Tile::F4] {
+                let (a, m) = (tile.alpha(), tile.m());
+                let (co_r, ci_r) = (
+                    g.c_out.div_ceil(micro.mr) * micro.mr,
+                    g.c_in.div_ceil(micro.nr) * micro.nr,
+                );
+                let tiles = g.n * g.out_h().div_ceil(m) * g.out_w().div_ceil(m);
+                assert!(
+                    bw_private_pays(a * a, co_r * ci_r, tiles),
+                    "{isa:?} {tile:?}"
+                );
+                let run = |threads: usize| {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap();
+                    let mut dw = vec![0.0; g.w_len()];
+                    pool.install(|| backward_weight_with(micro, &g, tile, &x, &dy, &mut dw));
+                    dw
+                };
+                let one = run(1);
+                for (i, (&got, &w)) in one.iter().zip(&want).enumerate() {
+                    assert!(
+                        (got - w).abs() <= 1e-4 * mag,
+                        "{isa:?} {tile:?} dw[{i}]: {got} vs {w}"
+                    );
+                }
+                for threads in [2, 3] {
+                    let other = run(threads);
+                    assert!(
+                        one.iter()
+                            .zip(&other)
+                            .all(|(p, q)| p.to_bits() == q.to_bits()),
+                        "{isa:?} {tile:?}: 1 vs {threads} threads"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn simd_data_movement_equals_scalar() {
         use std::sync::atomic::Ordering;
