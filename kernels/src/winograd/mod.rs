@@ -37,7 +37,7 @@
 //! on ResNet34: `U` is 0.6 / 2.4 / 9.4 / 16.8 MB for layers 1–4 (F4, F4, F4, F2; F4 on 512
 //! channels would need 37.7 MB), block pairs at most 3.5 MB per thread, and backward-weight
 //! peaks at 25.7 MB (layer 4: 17.3 MB `dU` + 8.4 MB chunk). On layer 1, backward-weight
-//! instead keeps one `dU` per fixed tile range (8 × 0.9 MB with the 8×32 kernel it takes
+//! instead keeps one `dU` per fixed tile range (8 × 0.6 MB with the 8×32 kernel it takes
 //! there) and, per worker thread, panels for 32 tiles (`T · (r(c_in) + r(c_out)) · 32`).
 
 #[cfg(target_arch = "x86_64")]
