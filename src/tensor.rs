@@ -1,6 +1,27 @@
 //! `Tensor`: an owned, contiguous, row-major f32 array with a shape (NCHW for images).
 
+use rayon::prelude::*;
 use std::fmt;
+
+/// Floats at or above which [`zeroed`] clears in parallel (1 MiB).
+const PAR_ZERO: usize = 1 << 18;
+
+/// `n` zeros. Large buffers are cleared by all workers: the allocator keeps freed activation
+/// blocks for reuse (see `memory`), so `calloc` must clear them, on one thread, while the
+/// others wait for the convolution that will overwrite them (measured: a serial memset of
+/// every forward output, ~200 MB per step at 128×171).
+pub fn zeroed(n: usize) -> Vec<f32> {
+    if n < PAR_ZERO {
+        return vec![0.0; n];
+    }
+    let mut v: Vec<f32> = Vec::with_capacity(n);
+    v.spare_capacity_mut()[..n]
+        .par_chunks_mut(1 << 16)
+        .for_each(|c| c.iter_mut().for_each(|e| _ = e.write(0.0)));
+    // SAFETY: all n elements were initialised just above.
+    unsafe { v.set_len(n) };
+    v
+}
 
 /// A contiguous f32 tensor. Images are NCHW; a matrix is `[rows, cols]`; a scalar has shape `[]`.
 #[derive(Clone, PartialEq)]
@@ -35,7 +56,7 @@ impl Tensor {
     pub fn zeros(shape: &[usize]) -> Tensor {
         Tensor {
             shape: shape.to_vec(),
-            data: vec![0.0; shape.iter().product()],
+            data: zeroed(shape.iter().product()),
         }
     }
 
@@ -149,6 +170,23 @@ impl fmt::Debug for Tensor {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn zeroed_is_all_zeros_on_both_sides_of_the_parallel_threshold() {
+        for n in [
+            0,
+            1,
+            super::PAR_ZERO - 1,
+            super::PAR_ZERO,
+            super::PAR_ZERO + 12345,
+        ] {
+            // Dirty the allocator's free blocks first, so a reused block would show.
+            drop(vec![7.0f32; n]);
+            let v = super::zeroed(n);
+            assert_eq!(v.len(), n);
+            assert!(v.iter().all(|&x| x.to_bits() == 0), "n = {n}");
+        }
+    }
     use super::*;
 
     #[test]
