@@ -47,6 +47,8 @@ fn tiny_many_groups() -> Tuning {
         bw_chunk: 1,
         a_split: usize::MAX,
         super_budget: 1,
+        bw_private: 0,
+        bw_ranges: 1,
         taps: None,
     }
 }
@@ -63,7 +65,29 @@ fn tiny_one_group() -> Tuning {
         bw_chunk: 5,
         a_split: usize::MAX,
         super_budget: 1 << 20,
+        bw_private: 0,
+        bw_ranges: 1,
         taps: None,
+    }
+}
+
+/// Backward-weight by pixel ranges on any dW: more ranges than pixels, one-pixel chunks ...
+fn ranges_many() -> Tuning {
+    Tuning {
+        bw_private: usize::MAX,
+        bw_ranges: 13,
+        bw_chunk: 1,
+        ..Tuning::default()
+    }
+}
+
+/// ... and uneven chunks in two ranges.
+fn ranges_two() -> Tuning {
+    Tuning {
+        bw_private: usize::MAX,
+        bw_ranges: 2,
+        bw_chunk: 7,
+        ..Tuning::default()
     }
 }
 
@@ -88,13 +112,15 @@ fn rows_one() -> Tuning {
     }
 }
 
-fn tunings() -> [Tuning; 5] {
+fn tunings() -> [Tuning; 7] {
     [
         Tuning::default(),
         tiny_many_groups(),
         tiny_one_group(),
         rows_many(),
         rows_one(),
+        ranges_many(),
+        ranges_two(),
     ]
 }
 
@@ -433,8 +459,10 @@ fn wrong_buffer_length_panics() {
 }
 
 /// Forward and backward-weight sum every output element over K in one fixed order, whatever
-/// the blocking: every tuning gives the default tuning's bits. (Backward-data's col2im order
-/// follows the column chunks, so it is only bit-stable per tuning, as tested above.)
+/// the blocking: every tuning gives the default tuning's bits, except that backward-weight by
+/// pixel ranges (small dW) sums range by range, so its bits follow the range count only (not
+/// the chunking). (Backward-data's col2im order follows the column chunks, so it is only
+/// bit-stable per tuning, as tested above.)
 #[test]
 fn forward_and_weight_bits_independent_of_tuning() {
     for g in [
@@ -452,8 +480,24 @@ fn forward_and_weight_bits_independent_of_tuning() {
             (bits(&y), bits(&dw))
         };
         let want = run(&Tuning::default());
+        let kk = g.c_in * g.kh * g.kw;
         for t in tunings() {
-            assert!(run(&t) == want, "{g:?} {t:?}");
+            let got = run(&t);
+            assert!(got.0 == want.0, "forward {g:?} {t:?}");
+            // The tuning that sums dW in the same order with default blocks otherwise.
+            let same_order = if g.c_out * kk <= t.bw_private {
+                Tuning {
+                    bw_private: usize::MAX,
+                    bw_ranges: t.bw_ranges,
+                    ..Tuning::default()
+                }
+            } else {
+                Tuning {
+                    bw_private: 0,
+                    ..Tuning::default()
+                }
+            };
+            assert!(got.1 == run(&same_order).1, "backward-weight {g:?} {t:?}");
         }
     }
 }

@@ -59,6 +59,11 @@ pub struct Tuning {
     pub a_split: usize,
     /// ... and the packed B of one super-block (floats) stays within this.
     pub super_budget: usize,
+    /// Backward-weight: dW of at most this many floats (c_out · c_in · kh · kw) is summed by
+    /// [`Tuning::bw_ranges`] fixed pixel ranges into one small dW each (0: never) ...
+    pub bw_private: usize,
+    /// ... this many ranges, summed in range order at the end.
+    pub bw_ranges: usize,
     /// Forward by one GEMM per kernel tap over the pixels it reads inside the image
     /// ([`taps`]): `None` decides by the geometry ([`taps::pays`]), `Some` forces it.
     pub taps: Option<bool>,
@@ -76,6 +81,8 @@ impl Default for Tuning {
             bw_chunk: 384,
             a_split: 1 << 18,      // 1 MiB
             super_budget: 1 << 20, // 4 MiB
+            bw_private: 96 << 10,  // 384 KiB: the stem, layer 2-3 downsamples, layer 2 3×3/2
+            bw_ranges: 8,
             taps: None,
         }
     }
@@ -482,6 +489,9 @@ pub fn conv2d_backward_weight_tuned(
         dw.fill(0.0);
         return;
     }
+    if g.c_out * kk <= t.bw_private {
+        return backward_weight_ranges(g, t, mk.for_columns(kk), x, dy, dw);
+    }
     // dW column blocks (whole B panels), then output-channel blocks (whole A panels).
     let kb = round_block(
         kk.div_ceil(t.kb_max_blocks.max(1)).max(t.kb_min).min(kk),
@@ -523,6 +533,67 @@ pub fn conv2d_backward_weight_tuned(
             }
         },
     );
+}
+
+/// Backward-weight for small dW over many pixels (the stem: 64 × 147 over 176 k pixels at
+/// 128×171): fixed pixel ranges, each packing its dy and im2col columns once for all of dW
+/// and summing into its own dW, then the ranges added in order. The block split packed every
+/// im2col column once per output-channel block and every dy row once per dW column block, and
+/// its 147 columns in 8×48 tiles multiplied 30 % padding.
+fn backward_weight_ranges(
+    g: &Conv2dGeom,
+    t: &Tuning,
+    mk: &Micro,
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+) {
+    let p = g.out_h() * g.out_w();
+    let kk = g.c_in * g.kh * g.kw;
+    let nt = g.n * p;
+    let ranges = t.bw_ranges.max(1);
+    let per = nt.div_ceil(ranges);
+    let chunk = t.bw_chunk.max(1);
+    let len = g.c_out * kk;
+    // Zeros: a range past the pixels (tiny inputs) adds nothing.
+    let mut parts = vec![0.0f32; ranges * len];
+    parts.par_chunks_mut(len).enumerate().for_each_init(
+        || (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+        |(pa, pb, segs, rows): &mut (Vec<f32>, Vec<f32>, _, Vec<f32>), (ri, part)| {
+            let (a0, a1) = (ri * per, ((ri + 1) * per).min(nt));
+            for j0 in (a0..a1).step_by(chunk) {
+                let j1 = (j0 + chunk).min(a1);
+                let cols = j1 - j0;
+                pa.resize(mk.packed_a_len(g.c_out, cols), 0.0);
+                pb.resize(mk.packed_b_len(cols, kk), 0.0);
+                pack_channels_t(mk, g.c_out, p, dy, (0, g.c_out), (j0, j1), pa);
+                pack_cols_t(g, mk, x, (0, kk), (j0, j1), segs, rows, pb);
+                // SAFETY: the packed operands have the lengths resized above; C is this
+                // range's own c_out × kk dW (row stride kk). Later chunks add in order.
+                unsafe {
+                    mk.gemm_packed_raw(
+                        g.c_out,
+                        kk,
+                        cols,
+                        pa.as_ptr(),
+                        pb.as_ptr(),
+                        part.as_mut_ptr(),
+                        kk,
+                        j0 > a0,
+                    );
+                }
+            }
+        },
+    );
+    let parts = &parts;
+    dw.par_chunks_mut(kk).enumerate().for_each(|(co, row)| {
+        row.copy_from_slice(&parts[co * kk..][..kk]);
+        for ri in 1..ranges {
+            for (o, &v) in row.iter_mut().zip(&parts[ri * len + co * kk..][..kk]) {
+                *o += v;
+            }
+        }
+    });
 }
 
 #[cfg(test)]
