@@ -5,6 +5,7 @@
 
 use crate::tensor::Tensor;
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Index of a tensor in a [`ParamStore`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -23,15 +24,33 @@ pub struct Param {
 pub struct ParamStore {
     params: Vec<Param>,
     index: HashMap<String, usize>,
+    /// Changes with every mutable access: a number no other store state ever had (a clone
+    /// shares it until either side changes), so caches of values derived from the tensors
+    /// (inference's prepared weights) can tell when they are stale.
+    version: u64,
 }
+
+/// Source of [`ParamStore::version`]s: unique across all stores of the process.
+static NEXT_VERSION: AtomicU64 = AtomicU64::new(1);
 
 impl ParamStore {
     pub fn new() -> ParamStore {
         ParamStore::default()
     }
 
+    /// The state's version (see the field): equal versions mean equal contents.
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// Marks the contents as changed (every `&mut` access calls it).
+    fn touch(&mut self) {
+        self.version = NEXT_VERSION.fetch_add(1, Ordering::Relaxed);
+    }
+
     /// Registers a tensor; names must be unique (a duplicate is a model-building bug).
     pub fn add(&mut self, name: &str, value: Tensor, trainable: bool) -> ParamId {
+        self.touch();
         assert!(
             !self.index.contains_key(name),
             "parameter {name} registered twice"
@@ -56,6 +75,7 @@ impl ParamStore {
         &self.params[id.0].value
     }
     pub fn get_mut(&mut self, id: ParamId) -> &mut Tensor {
+        self.touch();
         &mut self.params[id.0].value
     }
     pub fn param(&self, id: ParamId) -> &Param {
@@ -71,6 +91,7 @@ impl ParamStore {
         self.params.iter().enumerate().map(|(i, p)| (ParamId(i), p))
     }
     pub fn iter_mut(&mut self) -> impl Iterator<Item = (ParamId, &mut Param)> {
+        self.touch();
         self.params
             .iter_mut()
             .enumerate()
@@ -93,6 +114,7 @@ impl ParamStore {
         tensors: &[(String, Tensor)],
         allow_missing: &dyn Fn(&str) -> bool,
     ) -> Result<Vec<String>, String> {
+        self.touch();
         let mut seen = vec![false; self.params.len()];
         let mut unused = Vec::new();
         for (name, t) in tensors {

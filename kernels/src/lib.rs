@@ -240,6 +240,80 @@ pub fn conv2d_forward_scaled(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: &[f32]
     }
 }
 
+/// How [`conv2d_forward`] runs a geometry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum FwdAlgo {
+    Winograd(winograd::Tile),
+    Taps,
+    Im2col,
+}
+
+fn fwd_algo(g: &Conv2dGeom) -> FwdAlgo {
+    match winograd_tile(g, winograd::Pass::Forward) {
+        Some(t) => FwdAlgo::Winograd(t),
+        None if conv::forward_by_taps(g) => FwdAlgo::Taps,
+        None => FwdAlgo::Im2col,
+    }
+}
+
+/// A convolution's weights (with inference's folded batch-norm scale) packed or transformed
+/// once for the algorithm [`conv2d_forward_scaled`] picks, so repeated inference calls skip
+/// that work: [`conv2d_forward_prepared`] gives the same bits. Valid for the geometries
+/// [`PreparedConv::fits`] accepts (same weight shape, algorithm and microkernel).
+#[derive(Debug)]
+pub struct PreparedConv {
+    algo: FwdAlgo,
+    isa: micro::Isa,
+    dims: [usize; 4],
+    data: Vec<f32>,
+}
+
+impl PreparedConv {
+    /// Prepares `w` (c_out × c_in × kh × kw) scaled per output channel by `scale` for `g`.
+    pub fn new(g: &Conv2dGeom, w: &[f32], scale: &[f32]) -> PreparedConv {
+        let algo = fwd_algo(g);
+        let data = match algo {
+            FwdAlgo::Winograd(t) => {
+                winograd::prepare_forward_scaled(micro::Micro::active(), g, t, w, scale)
+            }
+            FwdAlgo::Taps | FwdAlgo::Im2col => conv::prepare_forward_scaled(g, w, scale),
+        };
+        PreparedConv {
+            algo,
+            isa: micro::active(),
+            dims: [g.c_out, g.c_in, g.kh, g.kw],
+            data,
+        }
+    }
+
+    /// Whether these prepared weights serve `g`'s forward.
+    pub fn fits(&self, g: &Conv2dGeom) -> bool {
+        self.dims == [g.c_out, g.c_in, g.kh, g.kw]
+            && self.algo == fwd_algo(g)
+            && self.isa == micro::active()
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.data.len() * std::mem::size_of::<f32>()
+    }
+}
+
+/// [`conv2d_forward_scaled`] on weights prepared by [`PreparedConv::new`]: the same bits.
+/// Panics unless `p.fits(g)`.
+pub fn conv2d_forward_prepared(g: &Conv2dGeom, p: &PreparedConv, x: &[f32], y: &mut [f32]) {
+    assert!(
+        p.fits(g),
+        "conv2d_forward_prepared: weights prepared for another geometry"
+    );
+    match p.algo {
+        FwdAlgo::Winograd(t) => {
+            winograd::forward_prepared(micro::Micro::active(), g, t, &p.data, x, y)
+        }
+        FwdAlgo::Taps | FwdAlgo::Im2col => conv::forward_prepared(g, &p.data, x, y),
+    }
+}
+
 /// `dx` = the adjoint of [`conv2d_forward`] in `x` applied to `dy`, overwritten.
 pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::BackwardData) {

@@ -501,3 +501,55 @@ fn forward_and_weight_bits_independent_of_tuning() {
         }
     }
 }
+
+/// Inference's prepared weights give the bits of the unprepared scaled forward on every
+/// algorithm (Winograd F4 and F2, taps, im2col, row split), are reused across inputs, and
+/// are refused for a geometry that runs another algorithm.
+#[test]
+fn prepared_forward_equals_scaled_forward() {
+    use lieposenet_kernels::{conv2d_forward_prepared, conv2d_forward_scaled, PreparedConv};
+    let cases = [
+        geom(32, 64, (16, 22), 64, (3, 3), (1, 1), (1, 1)), // Winograd F4
+        geom(32, 256, (4, 6), 256, (3, 3), (1, 1), (1, 1)), // Winograd F2 (small plane)
+        geom(2, 512, (2, 3), 512, (3, 3), (1, 1), (1, 1)),  // taps (mostly padding)
+        geom(2, 3, (21, 19), 16, (7, 7), (2, 2), (3, 3)),   // im2col, stem-like
+        geom(2, 160, (7, 9), 280, (3, 3), (2, 2), (1, 1)),  // im2col, row split
+        geom(2, 8, (9, 9), 12, (1, 1), (2, 2), (0, 0)),     // 1x1 stride 2
+    ];
+    let fwd = |g: &Conv2dGeom| {
+        let a = lieposenet_kernels::conv_algorithm(g);
+        a.split(" / ").next().unwrap().to_string()
+    };
+    let algos: Vec<String> = cases.iter().map(fwd).collect();
+    for a in ["wino F4", "wino F2", "direct"] {
+        assert!(algos.iter().any(|b| b == a), "no case runs {a}: {algos:?}");
+    }
+    for g in &cases {
+        let mut r = Rng::new(g.c_in as u64 * 31 + g.h as u64);
+        let w = r.vec(g.w_len());
+        let scale: Vec<f32> = (0..g.c_out).map(|i| 0.5 + (i % 7) as f32 * 0.25).collect();
+        let p = PreparedConv::new(g, &w, &scale);
+        assert!(p.fits(g), "{g:?}");
+        for _ in 0..2 {
+            let x = r.vec(g.x_len());
+            let mut want = vec![0.0; g.y_len()];
+            conv2d_forward_scaled(g, &x, &w, &scale, &mut want);
+            let mut got = vec![f32::NAN; g.y_len()];
+            conv2d_forward_prepared(g, &p, &x, &mut got);
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{g:?}: prepared forward differs"
+            );
+        }
+    }
+    // A small plane runs the F4 layer another way: not the same prepared weights.
+    let big = cases[0];
+    let tiny = geom(32, 64, (1, 1), 64, (3, 3), (1, 1), (1, 1));
+    let p = PreparedConv::new(&big, &Rng::new(5).vec(big.w_len()), &[1.0; 64]);
+    assert_ne!(fwd(&tiny), fwd(&big));
+    assert!(!p.fits(&tiny), "another algorithm");
+    let other = geom(32, 64, (16, 22), 65, (3, 3), (1, 1), (1, 1));
+    assert!(!p.fits(&other), "another weight shape");
+}

@@ -181,9 +181,13 @@ fn forward_impl(
     if t.taps.unwrap_or_else(|| taps::pays(g)) {
         return taps::forward(g, mk, t.min_tasks, x, w, scale, y);
     }
-    let p = g.out_h() * g.out_w();
+    let pa = pack_weights(g, mk, w, scale);
+    forward_packed(g, t, mk, x, &pa, y);
+}
+
+/// The forward's packed (and scaled) weights on the im2col path.
+fn pack_weights(g: &Conv2dGeom, mk: &Micro, w: &[f32], scale: Option<&[f32]>) -> Vec<f32> {
     let kk = g.c_in * g.kh * g.kw;
-    let nt = g.n * p;
     let mut pa = pack_a_par(mk, g.c_out, kk, w, kk, 1);
     if let Some(s) = scale {
         // Row i of A is output channel i: scale it in the packed panels (lane i % mr of
@@ -201,8 +205,55 @@ fn forward_impl(
             });
         }
     }
+    pa
+}
+
+/// Whether the default forward of `g` runs by taps (else im2col).
+pub(crate) fn forward_by_taps(g: &Conv2dGeom) -> bool {
+    Tuning::default().taps.unwrap_or_else(|| taps::pays(g))
+}
+
+/// Weights packed once for [`forward_prepared`] (inference reuses them across calls): by taps
+/// or for im2col, as the default forward of `g` runs.
+pub fn prepare_forward_scaled(g: &Conv2dGeom, w: &[f32], scale: &[f32]) -> Vec<f32> {
+    assert_eq!(w.len(), g.w_len(), "conv: w");
+    assert_eq!(scale.len(), g.c_out, "conv: one scale per output channel");
+    let mk = Micro::active();
+    if forward_by_taps(g) {
+        taps::pack_weights(g, mk, w, Some(scale))
+    } else {
+        pack_weights(g, mk, w, Some(scale))
+    }
+}
+
+/// [`conv2d_forward_scaled`] on weights from [`prepare_forward_scaled`]: the same bits.
+pub fn forward_prepared(g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut [f32]) {
+    assert_eq!(x.len(), g.x_len(), "conv: x");
+    assert_eq!(y.len(), g.y_len(), "conv: y");
+    if y.is_empty() {
+        return;
+    }
+    let (mk, t) = (Micro::active(), Tuning::default());
+    if forward_by_taps(g) {
+        taps::forward_packed(g, mk, t.min_tasks, x, pa, y)
+    } else {
+        let kk = g.c_in * g.kh * g.kw;
+        assert_eq!(
+            pa.len(),
+            mk.packed_a_len(g.c_out, kk),
+            "conv: packed weights of another shape"
+        );
+        forward_packed(g, &t, mk, x, pa, y)
+    }
+}
+
+/// The im2col forward on packed weights.
+fn forward_packed(g: &Conv2dGeom, t: &Tuning, mk: &Micro, x: &[f32], pa: &[f32], y: &mut [f32]) {
+    let p = g.out_h() * g.out_w();
+    let kk = g.c_in * g.kh * g.kw;
+    let nt = g.n * p;
     if pa.len() > t.a_split && g.c_out > mk.mr {
-        return forward_row_split(g, t, mk, x, &pa, SendPtr(y.as_mut_ptr()));
+        return forward_row_split(g, t, mk, x, pa, SendPtr(y.as_mut_ptr()));
     }
     let want = nt.div_ceil(t.min_tasks.max(1));
     let nb = round_block(
@@ -238,7 +289,7 @@ fn forward_impl(
                 return;
             }
             cbuf.resize(g.c_out * cols, 0.0);
-            mk.gemm_packed(g.c_out, cols, kk, &pa, pb, cbuf, cols, false);
+            mk.gemm_packed(g.c_out, cols, kk, pa, pb, cbuf, cols, false);
             for (img, q0, len, col) in image_runs(p, j0, j1) {
                 for co in 0..g.c_out {
                     let src = &cbuf[co * cols + col - j0..][..len];

@@ -76,9 +76,24 @@ pub(crate) fn forward(
     scale: Option<&[f32]>,
     y: &mut [f32],
 ) {
-    let (oh, ow) = (g.out_h(), g.out_w());
-    let (p, khw, mr, nr) = (oh * ow, g.kh * g.kw, mk.mr, mk.nr);
-    let taps = tap_list(g);
+    let pa = pack_weights(g, mk, w, scale);
+    forward_packed(g, mk, min_tasks, x, &pa, y);
+}
+
+/// Floats of [`pack_weights`]' result.
+pub(crate) fn packed_len(g: &Conv2dGeom, mk: &Micro) -> usize {
+    g.kh * g.kw * mk.packed_a_len(g.c_out, g.c_in)
+}
+
+/// The packed `W_tap` of every tap (each output channel's kernel scaled by `scale` if given):
+/// what [`forward_packed`] multiplies; depends on the weights and the kernel shape only.
+pub(crate) fn pack_weights(
+    g: &Conv2dGeom,
+    mk: &Micro,
+    w: &[f32],
+    scale: Option<&[f32]>,
+) -> Vec<f32> {
+    let (khw, mr) = (g.kh * g.kw, mk.mr);
     // Packed W_tap for every tap (tap-major), one pass over w: panel q of tap t at
     // t·pa_len + q·c_in·mr.
     let co_panels = g.c_out.div_ceil(mr);
@@ -136,6 +151,27 @@ pub(crate) fn forward(
         });
     // SAFETY: the loop above wrote all khw · pa_len floats (every tap, panel, step and lane).
     unsafe { pa.set_len(khw * pa_len) };
+    pa
+}
+
+/// [`forward`] on weights packed by [`pack_weights`].
+pub(crate) fn forward_packed(
+    g: &Conv2dGeom,
+    mk: &Micro,
+    min_tasks: usize,
+    x: &[f32],
+    pa: &[f32],
+    y: &mut [f32],
+) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (p, nr) = (oh * ow, mk.nr);
+    let pa_len = mk.packed_a_len(g.c_out, g.c_in);
+    assert_eq!(
+        pa.len(),
+        packed_len(g, mk),
+        "taps: packed weights of another shape"
+    );
+    let taps = tap_list(g);
     // Packed X_tap for every tap, panels in parallel.
     let (pb_off, pb_total) = panel_offsets(mk, &taps, g.n, g.c_in);
     let mut pb = vec![0.0f32; pb_total];
@@ -188,7 +224,7 @@ pub(crate) fn forward(
         n: g.n,
         rows: g.c_out,
         k: g.c_in,
-        pa: &pa,
+        pa,
         pa_len,
         pb: &pb,
         pb_off: &pb_off,

@@ -532,17 +532,93 @@ macro_rules! isa_dispatch {
 /// for each ξ, `c_in` steps of `mr` floats, at `((p · T + ξ) · c_in + ci) · mr + lane`. Rows past
 /// `c_out` stay zero.
 fn transform_weights<K: Kind>(micro: &Micro, c_out: usize, c_in: usize, wt: &Weights) -> Vec<f32> {
-    let (mr, t) = (micro.mr, K::A * K::A);
-    let panel = t * c_in * mr;
     // Padding rows (past c_out) may hold stale values from an earlier call: they only reach
     // GEMM output rows that the output transform never reads.
-    let mut u = take_scratch(c_out.div_ceil(mr) * panel);
+    let mut u = take_scratch(u_len::<K>(micro, c_out, c_in));
+    transform_weights_into::<K>(micro, c_out, c_in, wt, &mut u);
+    u
+}
+
+/// Floats of the transformed weights `U`.
+fn u_len<K: Kind>(micro: &Micro, c_out: usize, c_in: usize) -> usize {
+    c_out.div_ceil(micro.mr) * K::A * K::A * c_in * micro.mr
+}
+
+/// Writes `U` into the front of `u` (at least [`u_len`] floats).
+fn transform_weights_into<K: Kind>(
+    micro: &Micro,
+    c_out: usize,
+    c_in: usize,
+    wt: &Weights,
+    u: &mut [f32],
+) {
+    let (mr, t) = (micro.mr, K::A * K::A);
+    let panel = t * c_in * mr;
     let isa = micro.isa;
     u[..c_out.div_ceil(mr) * panel]
         .par_chunks_mut(panel)
         .enumerate()
         .for_each(|(p, up)| weight_panel::<K>(isa, wt, p, mr, c_out, c_in, up));
+}
+
+/// The transformed weights of [`forward_scaled`], to keep and reuse across calls with the same
+/// weights and scale (inference): pass them to [`forward_prepared`].
+pub fn prepare_forward_scaled(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    w: &[f32],
+    scale: &[f32],
+) -> Vec<f32> {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    assert_eq!(w.len(), g.w_len(), "winograd: w");
+    assert_eq!(
+        scale.len(),
+        g.c_out,
+        "winograd: one scale per output channel"
+    );
+    let wt = Weights {
+        w,
+        stored_c_in: g.c_in,
+        flipped: false,
+        scale: Some(scale),
+    };
+    let mut u = match tile {
+        Tile::F2 => vec![0.0; u_len::<F2>(micro, g.c_out, g.c_in)],
+        Tile::F4 => vec![0.0; u_len::<F4>(micro, g.c_out, g.c_in)],
+    };
+    match tile {
+        Tile::F2 => transform_weights_into::<F2>(micro, g.c_out, g.c_in, &wt, &mut u),
+        Tile::F4 => transform_weights_into::<F4>(micro, g.c_out, g.c_in, &wt, &mut u),
+    }
     u
+}
+
+/// [`forward_scaled`] from weights transformed once by [`prepare_forward_scaled`] (same
+/// microkernel, tile and weight shape): the same bits.
+pub fn forward_prepared(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    u: &[f32],
+    x: &[f32],
+    y: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    let need = match tile {
+        Tile::F2 => u_len::<F2>(micro, g.c_out, g.c_in),
+        Tile::F4 => u_len::<F4>(micro, g.c_out, g.c_in),
+    };
+    assert_eq!(u.len(), need, "winograd: prepared weights of another shape");
+    assert_eq!(x.len(), g.x_len(), "winograd: x");
+    assert_eq!(y.len(), g.y_len(), "winograd: y");
+    if y.is_empty() {
+        return;
+    }
+    match tile {
+        Tile::F2 => conv_core_u::<F2>(micro, g, u, x, y),
+        Tile::F4 => conv_core_u::<F4>(micro, g, u, x, y),
+    }
 }
 
 isa_dispatch!(weight_panel => weight_panel_body(
@@ -657,12 +733,17 @@ impl FwdPlan {
 
 /// Forward Winograd convolution of geometry `g` (3×3, stride 1) with kernels from `wt(co, ci)`.
 fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y: &mut [f32]) {
+    let u = transform_weights::<K>(micro, g.c_out, g.c_in, wt);
+    conv_core_u::<K>(micro, g, &u, x, y);
+    give_scratch(u);
+}
+
+/// [`conv_core`] after the weight transform.
+fn conv_core_u<K: Kind>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y: &mut [f32]) {
     let (mr, nr, t) = (micro.mr, micro.nr, K::A * K::A);
     let (c_in, c_out) = (g.c_in, g.c_out);
     let tl = Tiles::new(g, K::M);
-    let u = transform_weights::<K>(micro, c_out, c_in, wt);
     if tl.count == 0 {
-        give_scratch(u);
         return;
     }
     let plan = FwdPlan::new(micro, t, tl.count, c_in, c_out);
@@ -711,7 +792,6 @@ fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y:
             output_block::<K>(isa, &tl, c_out, co0, co1, t0, nt, nbr, np * mr, c, yp);
         },
     );
-    give_scratch(u);
 }
 
 isa_dispatch!(input_block => input_block_body(

@@ -1,0 +1,109 @@
+//! Inference's prepared (packed, batch-norm-folded) convolution weights: reused while the
+//! parameters are unchanged, rebuilt after any change, freed when training resumes. One test
+//! in its own binary, since the cache is process-wide and other tests would race with it.
+
+mod common;
+use common::{assert_close, param, Rng};
+use lieposenet::ops::{self, bn_fused, conv2d::ConvCfg, BatchNormParams, Mode};
+use lieposenet::{ParamStore, Tape, Tensor};
+
+/// conv → BN(eval) → ReLU without the fold (and without the cache): the reference.
+fn chain(store: &ParamStore, w: lieposenet::ParamId, p: BatchNormParams, x: &Tensor) -> Tensor {
+    let mut ps = store.clone();
+    let mut t = Tape::inference();
+    let xv = t.input(x.clone());
+    let y = ops::conv2d(&mut t, &ps, xv, w, ConvCfg::new(1, 1));
+    let y = ops::batch_norm2d(&mut t, &mut ps, y, p, Mode::Eval);
+    let y = ops::relu(&mut t, y);
+    t.value(&y).clone()
+}
+
+fn folded(store: &ParamStore, w: lieposenet::ParamId, p: &BatchNormParams, x: &Tensor) -> Tensor {
+    let mut t = Tape::inference();
+    let xv = t.input(x.clone());
+    let y = ops::conv_bn_eval(&mut t, store, xv, w, ConvCfg::new(1, 1), p, None, true);
+    t.value(&y).clone()
+}
+
+#[test]
+fn prepared_weights_follow_every_change_of_the_parameters() {
+    let mut rng = Rng::new(3);
+    let (c_in, c_out) = (32, 48);
+    let mut store = ParamStore::new();
+    let mut gamma = rng.tensor(&[c_out], 0.3);
+    gamma.data_mut().iter_mut().for_each(|v| *v += 1.0);
+    let p = BatchNormParams {
+        weight: store.add("bn.weight", gamma, true),
+        bias: store.add("bn.bias", rng.tensor(&[c_out], 0.5), true),
+        running_mean: store.add("bn.running_mean", rng.tensor(&[c_out], 0.2), false),
+        running_var: store.add("bn.running_var", Tensor::full(&[c_out], 1.3), false),
+        momentum: 0.1,
+        eps: 1e-5,
+    };
+    let w = param(
+        &mut store,
+        "conv.weight",
+        rng.tensor(&[c_out, c_in, 3, 3], 0.2),
+    );
+    let x = rng.tensor(&[16, c_in, 14, 15], 1.0);
+
+    // First batch prepares, the second reuses: the same bits, and memory is held.
+    bn_fused::release_prepared();
+    let v0 = store.version();
+    let first = folded(&store, w, &p, &x);
+    assert!(bn_fused::prepared_bytes() > 0, "nothing was prepared");
+    let again = folded(&store, w, &p, &x);
+    assert_eq!(first, again);
+    assert_eq!(store.version(), v0, "inference must not count as a change");
+    assert_close("fold", &first, &chain(&store, w, p, &x), 1e-5);
+
+    // A changed weight, a changed batch-norm statistic, a loaded state: each is seen at once.
+    store.get_mut(w).data_mut()[5] += 0.5;
+    assert_ne!(store.version(), v0);
+    let y = folded(&store, w, &p, &x);
+    assert_ne!(y, first);
+    assert_close("after get_mut", &y, &chain(&store, w, p, &x), 1e-5);
+    for (_, prm) in store.iter_mut() {
+        if prm.name == "bn.running_var" {
+            prm.value.data_mut()[0] = 4.0;
+        }
+    }
+    let y2 = folded(&store, w, &p, &x);
+    assert_ne!(y2, y);
+    assert_close("after iter_mut", &y2, &chain(&store, w, p, &x), 1e-5);
+    let named: Vec<(String, Tensor)> = store
+        .iter()
+        .map(|(_, prm)| {
+            let mut t = prm.value.clone();
+            if prm.name == "conv.weight" {
+                t.data_mut().iter_mut().for_each(|v| *v *= -1.0);
+            }
+            (prm.name.clone(), t)
+        })
+        .collect();
+    store.load_named(&named, &|_| false).unwrap();
+    let y3 = folded(&store, w, &p, &x);
+    assert_ne!(y3, y2);
+    assert_close("after load_named", &y3, &chain(&store, w, p, &x), 1e-5);
+
+    // A clone shares the state (and may share the prepared weights) until either changes.
+    let mut other = store.clone();
+    assert_eq!(other.version(), store.version());
+    assert_eq!(folded(&other, w, &p, &x), y3);
+    other.get_mut(w).data_mut()[0] = 9.0;
+    assert_ne!(other.version(), store.version());
+    assert_close(
+        "clone",
+        &folded(&other, w, &p, &x),
+        &chain(&other, w, p, &x),
+        1e-5,
+    );
+    assert_eq!(folded(&store, w, &p, &x), y3);
+
+    // A training-mode convolution frees the prepared weights.
+    assert!(bn_fused::prepared_bytes() > 0);
+    let mut t = Tape::new();
+    let xv = t.input(x.clone());
+    let _ = ops::conv2d(&mut t, &store, xv, w, ConvCfg::new(1, 1));
+    assert_eq!(bn_fused::prepared_bytes(), 0);
+}
