@@ -2,7 +2,7 @@
 //! sgemm 1024³ as the machine's ceiling. Run:
 //!     cargo bench -p lieposenet-kernels --bench conv
 //! Env: BENCH_BATCH (default 32), BENCH_SECS per kernel (default 0.3), RAYON_NUM_THREADS,
-//! LIEPOSENET_ISA, BENCH_ONLY (run only the shapes whose name contains it) and BENCH_PASS
+//! LIEPOSENET_ISA, BENCH_INPUT ("H W", default "128 171"), BENCH_ONLY (run only the shapes whose name contains it) and BENCH_PASS
 //! (`fwd`, `bwd-data` or `bwd-wt`: time only that pass, e.g. under a profiler). Times are the best call of each kernel (the least disturbed one on a
 //! shared machine); compare engines only side by side in one run of one script.
 //! Its PyTorch counterpart is benches/torch_conv.py at the repo root (same shapes, order).
@@ -15,6 +15,7 @@ use std::hint::black_box;
 use std::time::Instant;
 
 /// One square-kernel conv layer shape (the batch is chosen at run time).
+#[derive(Clone, Copy)]
 struct Shape {
     name: &'static str,
     c_in: usize,
@@ -96,8 +97,9 @@ fn main() {
     let batch: usize = env("BENCH_BATCH", 32);
     let secs: f64 = env("BENCH_SECS", 0.3);
     println!(
-        "rayon threads: {}, batch {batch}, input 128x171",
-        rayon::current_num_threads()
+        "rayon threads: {}, batch {batch}, input {}",
+        rayon::current_num_threads(),
+        env("BENCH_INPUT", "128x171".to_string())
     );
 
     let nn = 1024;
@@ -128,7 +130,32 @@ fn main() {
     let mut total_flops = 0.0;
     let only: String = env("BENCH_ONLY", String::new());
     let pass: String = env("BENCH_PASS", String::new());
-    for sp in SHAPES.iter().filter(|s| s.name.contains(only.as_str())) {
+    // BENCH_INPUT="H W": the same layers at another input size (each stride-2 stage maps a
+    // side h to (h - 1) / 2 + 1, as ResNet34's convolutions and max-pool do).
+    let input: Vec<usize> = env("BENCH_INPUT", "128 171".to_string())
+        .split_whitespace()
+        .filter_map(|v| v.parse().ok())
+        .collect();
+    assert_eq!(input.len(), 2, "BENCH_INPUT: expected \"H W\"");
+    let half = |v: usize| (v - 1) / 2 + 1;
+    let side = |base: usize, v: usize| {
+        // Stage of a 128x171 side: 128 -> 0, 32 -> 2, 16 -> 3, 8 -> 4, 4 -> 5.
+        let stage = [128usize, 64, 32, 16, 8, 4]
+            .iter()
+            .position(|&b| b == base)
+            .unwrap();
+        (0..stage).fold(v, |x, _| half(x))
+    };
+    for sp0 in SHAPES.iter().filter(|s| s.name.contains(only.as_str())) {
+        let sp = &Shape {
+            h: side(sp0.h, input[0]),
+            w: if sp0.w == 171 {
+                input[1]
+            } else {
+                side(sp0.h, input[1])
+            },
+            ..*sp0
+        };
         let g = Conv2dGeom {
             n: batch,
             c_in: sp.c_in,

@@ -288,6 +288,9 @@ fn give_scratch(v: Vec<f32>) {
     }
 }
 
+/// Backward-weight's chunk panels (`V`, `dM`), the largest pair seen, cached between calls.
+static BW_PANELS: Mutex<(Vec<f32>, Vec<f32>)> = Mutex::new((Vec::new(), Vec::new()));
+
 /// The output tiling of one convolution (forward geometry).
 #[derive(Clone, Copy, Debug)]
 struct Tiles {
@@ -1141,8 +1144,13 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
     // Chunk 0 overwrites dU (accumulate = false); padding rows and columns (stale from an
     // earlier call) are never read by the final transform.
     let mut du = take_scratch(t * co_r * ci_r);
-    let mut vp = vec![0.0f32; t * ci_r * kt.min(tl.count)];
-    let mut mp = vec![0.0f32; t * co_r * kt.min(tl.count)];
+    // Cached between calls (contents stale): bw_tile writes every element the GEMM reads
+    // except padding lanes, which reach only dU's padding. A fresh zeroed 8 MB pair per call
+    // was a serial memset.
+    let (mut vp, mut mp) =
+        std::mem::take(&mut *BW_PANELS.lock().unwrap_or_else(|e| e.into_inner()));
+    vp.resize(vp.len().max(t * ci_r * kt.min(tl.count)), 0.0);
+    mp.resize(mp.len().max(t * co_r * kt.min(tl.count)), 0.0);
     for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
         let k = kt.min(tl.count - t0);
         let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
@@ -1184,6 +1192,10 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
         .enumerate()
         .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
     give_scratch(du);
+    let mut cache = BW_PANELS.lock().unwrap_or_else(|e| e.into_inner());
+    if vp.len() + mp.len() >= cache.0.len() + cache.1.len() {
+        *cache = (vp, mp);
+    }
 }
 
 /// Whether backward-weight takes [`bw_private`]: dU (`t` transform points of `cc` padded
