@@ -399,23 +399,35 @@ impl Padded {
         let pl = hp * wp;
         // Not cached between calls: a cached copy of layer 1's input would sit in memory
         // through the next forward pass and raise the step's peak.
-        let mut data = vec![0.0f32; planes * pl + LANES];
+        // Written once, in parallel, element by element: a zeroed allocation first was a
+        // serial memset of the whole copy (13 MB on layer 1 at 128×171).
+        let len = planes * pl + LANES;
+        let mut data: Vec<f32> = Vec::with_capacity(len);
         let (h, w, ph, pw) = (tl.h, tl.w, tl.ph, tl.pw);
-        data[..planes * pl]
-            .par_chunks_mut(pl)
+        let zero = |d: &mut [std::mem::MaybeUninit<f32>]| {
+            d.iter_mut().for_each(|v| _ = v.write(0.0));
+        };
+        let spare = &mut data.spare_capacity_mut()[..len];
+        let (body, tail) = spare.split_at_mut(planes * pl);
+        body.par_chunks_mut(pl)
             .zip(x.par_chunks(h * w))
             .for_each(|(dst, src)| {
-                dst[..ph * wp].fill(0.0);
+                zero(&mut dst[..ph * wp]);
                 for (iy, srow) in src.chunks_exact(w).enumerate() {
                     let drow = &mut dst[(iy + ph) * wp..][..wp];
-                    drow[..pw].fill(0.0);
-                    drow[pw..pw + w].copy_from_slice(srow);
-                    drow[pw + w..].fill(0.0);
+                    zero(&mut drow[..pw]);
+                    for (d, &v) in drow[pw..pw + w].iter_mut().zip(srow) {
+                        d.write(v);
+                    }
+                    zero(&mut drow[pw + w..]);
                 }
-                dst[(ph + h) * wp..].fill(0.0);
+                zero(&mut dst[(ph + h) * wp..]);
             });
         // The over-read past the last plane.
-        data[planes * pl..planes * pl + LANES].fill(0.0);
+        zero(tail);
+        // SAFETY: every element of the `len` floats was written above: each plane's top rows,
+        // every row's left padding, pixels and right padding, the bottom rows, and the tail.
+        unsafe { data.set_len(len) };
         Padded { data, hp, wp }
     }
 
