@@ -207,3 +207,48 @@ fn conv_by_taps_on_a_tiny_shape() {
     naive::conv2d_backward_data(&g, &dy, &w, &mut want);
     close(&dx, &want, "taps backward-data");
 }
+
+/// Winograd's three passes on both tiles (the padded input copy written through
+/// `MaybeUninit`, cached scratch panels, per-range dU on enough tiles), and inference's
+/// prepared weights.
+#[test]
+fn winograd_and_prepared_weights_on_tiny_shapes() {
+    use lieposenet_kernels::winograd::{self, Tile};
+    use lieposenet_kernels::{conv2d_forward_prepared, conv2d_forward_scaled, PreparedConv};
+    // F2 on 6×6 × 2 images is 18 tiles: backward-weight's per-range path (whose sub-chunks
+    // are 2 tiles under Miri, so 16 tiles reach it).
+    let cases = [
+        (geom(1, 2, 6, 5, 3, 3, 1, 1), Tile::F4),
+        (geom(2, 1, 6, 6, 1, 3, 1, 1), Tile::F2),
+    ];
+    for (i, (g, tile)) in cases.iter().enumerate() {
+        let x = vals(g.x_len(), 300 + i as u32);
+        let w = vals(g.w_len(), 310 + i as u32);
+        let dy = vals(g.y_len(), 320 + i as u32);
+        let mut y = vec![f32::NAN; g.y_len()];
+        let mut y0 = vec![0.0; g.y_len()];
+        winograd::forward(g, *tile, &x, &w, &mut y);
+        naive::conv2d_forward(g, &x, &w, &mut y0);
+        close(&y, &y0, &format!("winograd forward {g:?}"));
+        let mut dx = vec![f32::NAN; g.x_len()];
+        let mut dx0 = vec![0.0; g.x_len()];
+        winograd::backward_data(g, *tile, &dy, &w, &mut dx);
+        naive::conv2d_backward_data(g, &dy, &w, &mut dx0);
+        close(&dx, &dx0, &format!("winograd backward data {g:?}"));
+        let mut dw = vec![f32::NAN; g.w_len()];
+        let mut dw0 = vec![0.0; g.w_len()];
+        winograd::backward_weight(g, *tile, &x, &dy, &mut dw);
+        naive::conv2d_backward_weight(g, &x, &dy, &mut dw0);
+        close(&dw, &dw0, &format!("winograd backward weight {g:?}"));
+        let scale = vec![0.5; g.c_out];
+        let p = PreparedConv::new(g, &w, &scale);
+        let mut yp = vec![f32::NAN; g.y_len()];
+        let mut ys = vec![f32::NAN; g.y_len()];
+        conv2d_forward_prepared(g, &p, &x, &mut yp);
+        conv2d_forward_scaled(g, &x, &w, &scale, &mut ys);
+        assert!(
+            yp.iter().zip(&ys).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "prepared forward {g:?}"
+        );
+    }
+}

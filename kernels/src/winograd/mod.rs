@@ -96,8 +96,9 @@ const BW_TILES_PER_TASK: usize = 4;
 const BW_PRIVATE_DU: usize = 1 << 18;
 /// ... over this many fixed tile ranges ...
 const BW_PRIVATE_TASKS: usize = 8;
-/// ... transformed and multiplied this many tiles at a time.
-const BW_SUB_TILES: usize = 32;
+/// ... transformed and multiplied this many tiles at a time (2 under Miri, so that its tiny
+/// shapes reach this path).
+const BW_SUB_TILES: usize = if cfg!(miri) { 2 } else { 32 };
 
 /// Whether the Winograd kernels handle `g`: a 3×3 kernel, stride 1, padding at most 2 on each
 /// side (backward-data pads `dy` by `2 - p`), and at least one output pixel.
