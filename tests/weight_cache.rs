@@ -1,6 +1,6 @@
 //! Inference's prepared (packed, batch-norm-folded) convolution weights: reused while the
-//! parameters are unchanged, rebuilt after any change, freed when training resumes. One test
-//! in its own binary, since the cache is process-wide and other tests would race with it.
+//! parameters are unchanged, rebuilt after any change, freed when training resumes. In a
+//! binary of its own, its tests one at a time (the cache is process-wide).
 
 mod common;
 use common::{assert_close, param, Rng};
@@ -25,8 +25,12 @@ fn folded(store: &ParamStore, w: lieposenet::ParamId, p: &BatchNormParams, x: &T
     t.value(&y).clone()
 }
 
+/// The tests take turns: each asserts on the one process-wide cache.
+static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn prepared_weights_follow_every_change_of_the_parameters() {
+    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
     let mut rng = Rng::new(3);
     let (c_in, c_out) = (32, 48);
     let mut store = ParamStore::new();
@@ -106,4 +110,33 @@ fn prepared_weights_follow_every_change_of_the_parameters() {
     let xv = t.input(x.clone());
     let _ = ops::conv2d(&mut t, &store, xv, w, ConvCfg::new(1, 1));
     assert_eq!(bn_fused::prepared_bytes(), 0);
+}
+
+/// The network's own inference path keeps the parameters' version, so every batch after the
+/// first reuses the prepared weights, and gives the same outputs as the first.
+#[test]
+fn predict_reuses_prepared_weights() {
+    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
+    use lieposenet::model::posenet::{PoseNet, PoseNetConfig};
+    let cfg = PoseNetConfig {
+        arch: "resnet18".into(),
+        hidden: 64,
+        outputs: 7,
+        ..Default::default()
+    };
+    let mut net = PoseNet::new(&cfg, 1).unwrap();
+    let mut rng = Rng::new(9);
+    let img = rng.tensor(&[2, 3, 48, 64], 1.0);
+    let v = net.params.version();
+    let first = net.predict(img.clone());
+    assert_eq!(
+        net.params.version(),
+        v,
+        "predict changed the parameters' version"
+    );
+    let held = bn_fused::prepared_bytes();
+    assert!(held > 0, "predict prepared no weights");
+    let second = net.predict(img);
+    assert_eq!(first, second);
+    assert_eq!(bn_fused::prepared_bytes(), held);
 }

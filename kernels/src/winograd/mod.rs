@@ -292,6 +292,16 @@ fn give_scratch(v: Vec<f32>) {
 /// Backward-weight's chunk panels (`V`, `dM`), the largest pair seen, cached between calls.
 static BW_PANELS: Mutex<(Vec<f32>, Vec<f32>)> = Mutex::new((Vec::new(), Vec::new()));
 
+/// Frees backward-weight's cached panels (up to 8.4 MB on ResNet34). A training forward calls
+/// it, so the panels live only through the backward pass that reuses them and never add to
+/// the forward's peak (all activations held).
+pub fn release_backward_scratch() {
+    let mut c = BW_PANELS.lock().unwrap_or_else(|e| e.into_inner());
+    if !c.0.is_empty() || !c.1.is_empty() {
+        *c = (Vec::new(), Vec::new());
+    }
+}
+
 /// The output tiling of one convolution (forward geometry).
 #[derive(Clone, Copy, Debug)]
 struct Tiles {
