@@ -62,10 +62,8 @@ pub fn geometry(xs: &[usize], ws: &[usize], cfg: ConvCfg) -> Conv2dGeom {
 
 /// y = conv2d(x, params[w]).
 pub fn conv2d(tape: &mut Tape, params: &ParamStore, x: Var, w: ParamId, cfg: ConvCfg) -> Var {
-    // Training changes the weights: inference's prepared copies would only hold memory; and
-    // backward-weight's cached panels are not needed again before the backward pass.
+    // Training changes the weights: inference's prepared copies would only hold memory.
     super::bn_fused::release_prepared();
-    k::winograd::release_backward_scratch();
     let weight = params.get(w);
     let g = geometry(tape.shape(&x), weight.shape(), cfg);
     let _t = crate::profile::scope("conv forward");

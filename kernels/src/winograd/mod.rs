@@ -289,17 +289,17 @@ fn give_scratch(v: Vec<f32>) {
     }
 }
 
-/// Backward-weight's chunk panels (`V`, `dM`), the largest pair seen, cached between calls.
-static BW_PANELS: Mutex<(Vec<f32>, Vec<f32>)> = Mutex::new((Vec::new(), Vec::new()));
-
-/// Frees backward-weight's cached panels (up to 8.4 MB on ResNet34). A training forward calls
-/// it, so the panels live only through the backward pass that reuses them and never add to
-/// the forward's peak (all activations held).
-pub fn release_backward_scratch() {
-    let mut c = BW_PANELS.lock().unwrap_or_else(|e| e.into_inner());
-    if !c.0.is_empty() || !c.1.is_empty() {
-        *c = (Vec::new(), Vec::new());
-    }
+/// `n` zeros, cleared by all workers: backward-weight's 8 MB chunk panels as a serial
+/// memset per call cost 5 % of layers 3-4's backward-weight; cached between calls instead,
+/// they added 8-12 MB to a training step's peak.
+fn zeroed_par(n: usize) -> Vec<f32> {
+    let mut v: Vec<f32> = Vec::with_capacity(n);
+    v.spare_capacity_mut()[..n]
+        .par_chunks_mut(1 << 16)
+        .for_each(|c| c.iter_mut().for_each(|e| _ = e.write(0.0)));
+    // SAFETY: all n elements were initialised just above.
+    unsafe { v.set_len(n) };
+    v
 }
 
 /// The output tiling of one convolution (forward geometry).
@@ -1167,13 +1167,8 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
     // Chunk 0 overwrites dU (accumulate = false); padding rows and columns (stale from an
     // earlier call) are never read by the final transform.
     let mut du = take_scratch(t * co_r * ci_r);
-    // Cached between calls (contents stale): bw_tile writes every element the GEMM reads
-    // except padding lanes, which reach only dU's padding. A fresh zeroed 8 MB pair per call
-    // was a serial memset.
-    let (mut vp, mut mp) =
-        std::mem::take(&mut *BW_PANELS.lock().unwrap_or_else(|e| e.into_inner()));
-    vp.resize(vp.len().max(t * ci_r * kt.min(tl.count)), 0.0);
-    mp.resize(mp.len().max(t * co_r * kt.min(tl.count)), 0.0);
+    let mut vp = zeroed_par(t * ci_r * kt.min(tl.count));
+    let mut mp = zeroed_par(t * co_r * kt.min(tl.count));
     for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
         let k = kt.min(tl.count - t0);
         let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
@@ -1215,10 +1210,6 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
         .enumerate()
         .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
     give_scratch(du);
-    let mut cache = BW_PANELS.lock().unwrap_or_else(|e| e.into_inner());
-    if vp.len() + mp.len() >= cache.0.len() + cache.1.len() {
-        *cache = (vp, mp);
-    }
 }
 
 /// Whether backward-weight takes [`bw_private`]: dU (`t` transform points of `cc` padded
