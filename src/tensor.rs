@@ -1,6 +1,5 @@
 //! `Tensor`: an owned, contiguous, row-major f32 array with a shape (NCHW for images).
 
-use rayon::prelude::*;
 use std::fmt;
 
 /// Floats at or above which [`zeroed`] clears in parallel (1 MiB).
@@ -14,13 +13,7 @@ pub fn zeroed(n: usize) -> Vec<f32> {
     if n < PAR_ZERO {
         return vec![0.0; n];
     }
-    let mut v: Vec<f32> = Vec::with_capacity(n);
-    v.spare_capacity_mut()[..n]
-        .par_chunks_mut(1 << 16)
-        .for_each(|c| c.iter_mut().for_each(|e| _ = e.write(0.0)));
-    // SAFETY: all n elements were initialised just above.
-    unsafe { v.set_len(n) };
-    v
+    lieposenet_kernels::zeroed_par(n)
 }
 
 /// A contiguous f32 tensor. Images are NCHW; a matrix is `[rows, cols]`; a scalar has shape `[]`.

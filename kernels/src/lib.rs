@@ -240,6 +240,19 @@ pub fn conv2d_forward_scaled(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: &[f32]
     }
 }
 
+/// `n` zeros, cleared by all rayon workers (large buffers: a serial memset of a reused
+/// allocator block keeps the other cores waiting).
+pub fn zeroed_par(n: usize) -> Vec<f32> {
+    let mut v: Vec<f32> = Vec::with_capacity(n);
+    use rayon::prelude::*;
+    v.spare_capacity_mut()[..n]
+        .par_chunks_mut(1 << 16)
+        .for_each(|c| c.iter_mut().for_each(|e| _ = e.write(0.0)));
+    // SAFETY: all n elements were initialised just above.
+    unsafe { v.set_len(n) };
+    v
+}
+
 /// How [`conv2d_forward`] runs a geometry.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum FwdAlgo {

@@ -289,19 +289,6 @@ fn give_scratch(v: Vec<f32>) {
     }
 }
 
-/// `n` zeros, cleared by all workers: backward-weight's 8 MB chunk panels as a serial
-/// memset per call cost 5 % of layers 3-4's backward-weight; cached between calls instead,
-/// they added 8-12 MB to a training step's peak.
-fn zeroed_par(n: usize) -> Vec<f32> {
-    let mut v: Vec<f32> = Vec::with_capacity(n);
-    v.spare_capacity_mut()[..n]
-        .par_chunks_mut(1 << 16)
-        .for_each(|c| c.iter_mut().for_each(|e| _ = e.write(0.0)));
-    // SAFETY: all n elements were initialised just above.
-    unsafe { v.set_len(n) };
-    v
-}
-
 /// The output tiling of one convolution (forward geometry).
 #[derive(Clone, Copy, Debug)]
 struct Tiles {
@@ -1167,8 +1154,10 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
     // Chunk 0 overwrites dU (accumulate = false); padding rows and columns (stale from an
     // earlier call) are never read by the final transform.
     let mut du = take_scratch(t * co_r * ci_r);
-    let mut vp = zeroed_par(t * ci_r * kt.min(tl.count));
-    let mut mp = zeroed_par(t * co_r * kt.min(tl.count));
+    // Cleared by all workers: as a serial memset per call the 8 MB pair cost 5 % of layers
+    // 3-4's backward-weight; cached between calls instead, it added 8-12 MB to a step's peak.
+    let mut vp = crate::zeroed_par(t * ci_r * kt.min(tl.count));
+    let mut mp = crate::zeroed_par(t * co_r * kt.min(tl.count));
     for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
         let k = kt.min(tl.count - t0);
         let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
