@@ -401,7 +401,13 @@ mod mpi_comm {
             let default = std::panic::take_hook();
             std::panic::set_hook(Box::new(move |info| {
                 default(info);
-                eprintln!("error: rank {rank} of {size} panicked; aborting every rank");
+                // Straight to the process's stderr: under the test harness `eprintln!` and the
+                // default hook write into a capture buffer that MPI_Abort would discard.
+                use std::io::Write;
+                let _ = writeln!(
+                    std::io::stderr().lock(),
+                    "error: rank {rank} of {size} panicked: {info}; aborting every rank"
+                );
                 abort_world(101);
             }));
             Ok(MpiComm {

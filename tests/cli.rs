@@ -1,6 +1,8 @@
 //! The command line end to end on a tiny scene: synth → train → eval → predict → report, and
 //! clear errors for bad input.
 
+mod scratch;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -27,10 +29,7 @@ fn ok(o: &Output) -> String {
 }
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lieposenet-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    scratch::dir("cli", name)
 }
 
 #[test]

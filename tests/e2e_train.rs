@@ -1,16 +1,15 @@
 //! End to end, in release mode: train a small PoseNet on a tiny synthetic scene; errors fall;
 //! training is deterministic; resuming from a checkpoint continues exactly.
 
+mod scratch;
+
 use lieposenet::data::{render_scene, SynthConfig};
 use lieposenet::train::{TrainConfig, Trainer};
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lieposenet-e2e-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    scratch::dir("e2e", name)
 }
 
 /// One tiny scene shared by the tests: 64×48 images, 2×40 train and 30 test frames.

@@ -9,6 +9,8 @@
 //!
 //! The kill moments are random; the seed is printed and `LIEPOSENET_KILL_SEED` replays it.
 
+mod scratch;
+
 use lieposenet::io::Checkpoint;
 use rand::{Rng, SeedableRng};
 use std::io::{BufRead, BufReader};
@@ -18,10 +20,7 @@ use std::sync::OnceLock;
 use std::time::Duration;
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lieposenet-faults-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    scratch::dir("faults", name)
 }
 
 fn bin() -> Command {

@@ -1,14 +1,15 @@
 //! Training must beat the constant mean-pose predictor on held-out recordings of a scanned
 //! room: a small version of the main job's built-in scene, a few epochs, in CI time (release).
 
+mod scratch;
+
 use lieposenet::baseline::Baseline;
 use lieposenet::data::{render_scene, SynthConfig};
 use lieposenet::train::{TrainConfig, Trainer};
 
 #[test]
 fn training_beats_the_constant_predictor_on_held_out_sequences() {
-    let dir = std::env::temp_dir().join(format!("lieposenet-learns-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = scratch::dir("learns", "scan");
     // The built-in scan at 64×48: 4 training recordings of 80 frames, 2 test recordings of 40.
     let scene = SynthConfig {
         width: 64,

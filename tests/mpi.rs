@@ -7,6 +7,8 @@
 //! `rank_child` (which dumps each rank's final weights), or the `lieposenet` binary.
 #![cfg(feature = "mpi")]
 
+mod scratch;
+
 use lieposenet::data::{render_scene, SynthConfig};
 use lieposenet::io::Checkpoint;
 use lieposenet::train::{TrainConfig, Trainer};
@@ -17,10 +19,7 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lieposenet-mpi-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    scratch::dir("mpi", name)
 }
 
 /// 64×48 images, 2×12 train frames (3 global batches of 8), 12 test frames.
@@ -101,7 +100,7 @@ fn check(o: &Output, what: &str) {
 }
 
 /// One rank of a run started by [`run_ranks`]: trains, then writes its weights as JSON to
-/// `OUT/rank-R.json`. Ignored unless started that way.
+/// `OUT/rank-R.bin`. Ignored unless started that way.
 #[test]
 #[ignore]
 fn rank_child() {
@@ -120,9 +119,45 @@ fn rank_child() {
     let mut t =
         Trainer::with_comm(config(&data, out.clone(), epochs, sync_bn), false, comm).unwrap();
     t.run(false, |_| {}).unwrap();
-    let file = out.join(format!("rank-{}.json", t.comm.rank()));
-    std::fs::write(file, serde_json::to_vec(&weights(&t)).unwrap()).unwrap();
+    let file = out.join(format!("rank-{}.bin", t.comm.rank()));
+    std::fs::write(&file, encode(&weights(&t))).unwrap_or_else(|e| panic!("{file:?}: {e}"));
     t.comm.close();
+}
+
+/// Weight lists as bytes: per tensor the name's length (u32), the name, the element count
+/// (u64) and the f32 values, little-endian (a third of the JSON it replaces: 45 vs 136 MB).
+fn encode(w: &[(String, Vec<f32>)]) -> Vec<u8> {
+    let mut b = Vec::new();
+    for (n, v) in w {
+        b.extend_from_slice(&(n.len() as u32).to_le_bytes());
+        b.extend_from_slice(n.as_bytes());
+        b.extend_from_slice(&(v.len() as u64).to_le_bytes());
+        for x in v {
+            b.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    b
+}
+
+fn decode(mut b: &[u8]) -> Vec<(String, Vec<f32>)> {
+    fn take<'a>(b: &mut &'a [u8], n: usize) -> &'a [u8] {
+        assert!(b.len() >= n, "rank dump truncated");
+        let (h, t) = b.split_at(n);
+        *b = t;
+        h
+    }
+    let mut w = Vec::new();
+    while !b.is_empty() {
+        let len = u32::from_le_bytes(take(&mut b, 4).try_into().unwrap()) as usize;
+        let name = String::from_utf8(take(&mut b, len).to_vec()).unwrap();
+        let count = u64::from_le_bytes(take(&mut b, 8).try_into().unwrap()) as usize;
+        let v = take(&mut b, 4 * count)
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        w.push((name, v));
+    }
+    w
 }
 
 /// Runs [`rank_child`] on 2 ranks; returns each rank's weights.
@@ -145,9 +180,8 @@ fn run_ranks(
     check(&o, "mpirun -n 2 rank_child");
     (0..2)
         .map(|r| {
-            let f = out.join(format!("rank-{r}.json"));
-            serde_json::from_slice(&std::fs::read(&f).unwrap_or_else(|e| panic!("{f:?}: {e}")))
-                .unwrap()
+            let f = out.join(format!("rank-{r}.bin"));
+            decode(&std::fs::read(&f).unwrap_or_else(|e| panic!("{f:?}: {e}")))
         })
         .collect()
 }

@@ -1,5 +1,7 @@
 //! `report`: figures are decoded and measured; bad input names the file at fault.
 
+mod scratch;
+
 use std::fs;
 use std::path::{Path, PathBuf};
 
@@ -10,12 +12,7 @@ fn temp_dir(tag: &str) -> PathBuf {
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()
         .as_nanos();
-    let d = std::env::temp_dir().join(format!(
-        "lieposenet-report-{tag}-{}-{nanos}",
-        std::process::id()
-    ));
-    fs::create_dir_all(&d).unwrap();
-    d
+    scratch::dir("report", &format!("{tag}-{nanos}"))
 }
 
 /// Writes ROOT/NAME/metrics.json in the trainer's format with one epoch per (t, r) pair.
