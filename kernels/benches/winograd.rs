@@ -1,11 +1,13 @@
-//! Winograd F2 / F4 against the direct (im2col + GEMM) kernels on ResNet34's 3×3 stride-1
+//! Winograd F2 / F4 / F2x3 / F4x3 against the direct (implicit-GEMM) kernels on ResNet34's 3×3 stride-1
 //! layers, in GFLOP/s-equivalent (direct-convolution FLOPs / time), at 1 and 2 threads.
 //! The three methods run round-robin inside one loop, so machine noise hits them alike;
 //! figures are medians. Run:
-//!     cargo bench -p lieposenet-kernels --bench winograd
+//!     LIEPOSENET_WINOGRAD=off cargo bench -p lieposenet-kernels --bench winograd
+//! (`off` makes the "direct" column the direct kernel; otherwise it is the automatic choice).
 //! Env: BENCH_BATCH (default 32), BENCH_REPS (default 7), BENCH_THREADS (default "1,2"),
 //! BENCH_INPUT ("128x171", "64x85" or "both", the default), BENCH_LAYERS (e.g. "1,4"; default
-//! all), BENCH_PASSES (e.g. "fwd,bwd-w"; default all).
+//! all), BENCH_PASSES (e.g. "fwd,bwd-w"; default all), BENCH_PREPARED=1 (forward from weights
+//! transformed once, as inference runs it).
 
 use lieposenet_kernels::winograd::{self, Pass, Tile};
 use lieposenet_kernels::{
@@ -93,8 +95,8 @@ fn main() {
                     "\n{nt} thread(s), input {name}: GFLOP/s-equivalent (direct FLOPs / time)"
                 );
                 println!(
-                    "{:<18} {:<6} {:>8} {:>8} {:>8}  {:>7} {:>7}  choose",
-                    "layer", "pass", "direct", "F2", "F4", "F2/dir", "F4/dir"
+                    "{:<18} {:<6} {:>8} {:>8} {:>8} {:>8} {:>8}  choose",
+                    "layer", "pass", "direct", "F2", "F4", "F2x3", "F4x3"
                 );
                 let only: String = env("BENCH_LAYERS", String::new());
                 for (li, &(c, h, w)) in layers.iter().enumerate() {
@@ -127,52 +129,79 @@ fn bench_layer(batch: usize, reps: usize, layer: usize, c: usize, h: usize, w: u
     let x = fill(g.x_len(), 3);
     let wt = fill(g.w_len(), 4);
     let dy = fill(g.y_len(), 5);
+    const N: usize = 1 + Tile::ALL.len();
     // One output buffer per method, so the closures borrow disjoint buffers.
-    let [y0, y1, y2] = &mut std::array::from_fn(|_| vec![0.0f32; g.y_len()]);
-    let [dx0, dx1, dx2] = &mut std::array::from_fn(|_| vec![0.0f32; g.x_len()]);
-    let [dw0, dw1, dw2] = &mut std::array::from_fn(|_| vec![0.0f32; g.w_len()]);
+    let mut ys: [Vec<f32>; N] = std::array::from_fn(|_| vec![0.0f32; g.y_len()]);
+    let mut dxs: [Vec<f32>; N] = std::array::from_fn(|_| vec![0.0f32; g.x_len()]);
+    let mut dws: [Vec<f32>; N] = std::array::from_fn(|_| vec![0.0f32; g.w_len()]);
     let f = g.flops();
     let passes: String = env("BENCH_PASSES", "fwd,bwd-d,bwd-w".to_string());
+    let prepared = env("BENCH_PREPARED", 0u8) == 1;
     for pass in [Pass::Forward, Pass::BackwardData, Pass::BackwardWeight] {
         if !passes.split(',').any(|s| s.trim() == pass_name(pass)) {
             continue;
         }
-        let t = match pass {
-            Pass::Forward => time_round_robin(
-                reps,
-                &mut [
-                    &mut || conv2d_forward(&g, &x, &wt, black_box(y0)),
-                    &mut || winograd::forward(&g, Tile::F2, &x, &wt, black_box(y1)),
-                    &mut || winograd::forward(&g, Tile::F4, &x, &wt, black_box(y2)),
-                ],
-            ),
-            Pass::BackwardData => time_round_robin(
-                reps,
-                &mut [
-                    &mut || conv2d_backward_data(&g, &dy, &wt, black_box(dx0)),
-                    &mut || winograd::backward_data(&g, Tile::F2, &dy, &wt, black_box(dx1)),
-                    &mut || winograd::backward_data(&g, Tile::F4, &dy, &wt, black_box(dx2)),
-                ],
-            ),
-            Pass::BackwardWeight => time_round_robin(
-                reps,
-                &mut [
-                    &mut || conv2d_backward_weight(&g, &x, &dy, black_box(dw0)),
-                    &mut || winograd::backward_weight(&g, Tile::F2, &x, &dy, black_box(dw1)),
-                    &mut || winograd::backward_weight(&g, Tile::F4, &x, &dy, black_box(dw2)),
-                ],
-            ),
-        };
+        let (x, wt, dy, g) = (&x, &wt, &dy, &g);
+        let mut fs: Vec<Box<dyn FnMut() + '_>> = Vec::new();
+        match pass {
+            Pass::Forward if prepared => {
+                // Inference: weights transformed once (BN scale 1), outside the timing.
+                let micro = lieposenet_kernels::micro::Micro::active();
+                let ones = vec![1.0f32; g.c_out];
+                for (i, y) in ys.iter_mut().enumerate() {
+                    let u = (i > 0).then(|| {
+                        winograd::prepare_forward_scaled(micro, g, Tile::ALL[i - 1], wt, &ones)
+                    });
+                    fs.push(Box::new(move || match &u {
+                        None => conv2d_forward(g, x, wt, black_box(y)),
+                        Some(u) => winograd::forward_prepared(
+                            micro,
+                            g,
+                            Tile::ALL[i - 1],
+                            u,
+                            x,
+                            black_box(y),
+                        ),
+                    }));
+                }
+            }
+            Pass::Forward => {
+                for (i, y) in ys.iter_mut().enumerate() {
+                    fs.push(Box::new(move || match i {
+                        0 => conv2d_forward(g, x, wt, black_box(y)),
+                        _ => winograd::forward(g, Tile::ALL[i - 1], x, wt, black_box(y)),
+                    }));
+                }
+            }
+            Pass::BackwardData => {
+                for (i, dx) in dxs.iter_mut().enumerate() {
+                    fs.push(Box::new(move || match i {
+                        0 => conv2d_backward_data(g, dy, wt, black_box(dx)),
+                        _ => winograd::backward_data(g, Tile::ALL[i - 1], dy, wt, black_box(dx)),
+                    }));
+                }
+            }
+            Pass::BackwardWeight => {
+                for (i, dw) in dws.iter_mut().enumerate() {
+                    fs.push(Box::new(move || match i {
+                        0 => conv2d_backward_weight(g, x, dy, black_box(dw)),
+                        _ => winograd::backward_weight(g, Tile::ALL[i - 1], x, dy, black_box(dw)),
+                    }));
+                }
+            }
+        }
+        let mut refs: Vec<&mut dyn FnMut()> = fs.iter_mut().map(|f| &mut **f as _).collect();
+        let t = time_round_robin(reps, &mut refs);
         let gf: Vec<f64> = t.iter().map(|s| f / s / 1e9).collect();
         println!(
-            "l{layer} {c:>3}ch {h:>2}x{w:<3}   {:<6} {:>8.1} {:>8.1} {:>8.1}  {:>7.2} {:>7.2}  {:?}",
+            "l{layer} {c:>3}ch {h:>2}x{w:<3}   {:<6} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1}  {:?}",
             pass_name(pass),
             gf[0],
             gf[1],
             gf[2],
-            gf[1] / gf[0],
-            gf[2] / gf[0],
-            winograd::choose(&g, pass)
+            gf[3],
+            gf[4],
+            winograd::choose(g, pass)
         );
     }
 }

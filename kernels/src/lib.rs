@@ -350,6 +350,8 @@ pub fn conv_algorithm(g: &Conv2dGeom) -> String {
     let name = |p: Pass| match winograd_tile(g, p) {
         Some(winograd::Tile::F2) => "wino F2",
         Some(winograd::Tile::F4) => "wino F4",
+        Some(winograd::Tile::F2x3) => "wino F2x3",
+        Some(winograd::Tile::F4x3) => "wino F4x3",
         None => "direct",
     };
     format!(

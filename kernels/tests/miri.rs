@@ -208,18 +208,21 @@ fn conv_by_taps_on_a_tiny_shape() {
     close(&dx, &want, "taps backward-data");
 }
 
-/// Winograd's three passes on both tiles (the padded input copy written through
-/// `MaybeUninit`, cached scratch panels, per-range dU on enough tiles), and inference's
-/// prepared weights.
+/// Winograd's three passes on square and rectangular tiles (the padded input copy written
+/// through `MaybeUninit`, cached scratch panels; backward-weight's one-chunk, chunked and
+/// per-range paths), and inference's prepared weights.
 #[test]
 fn winograd_and_prepared_weights_on_tiny_shapes() {
     use lieposenet_kernels::winograd::{self, Tile};
     use lieposenet_kernels::{conv2d_forward_prepared, conv2d_forward_scaled, PreparedConv};
     // F2 on 6×6 × 2 images is 18 tiles: backward-weight's per-range path (whose sub-chunks
-    // are 2 tiles under Miri, so 16 tiles reach it).
+    // are 2 tiles under Miri, so 16 tiles reach it). F4x3 there is 8 tiles, two chunks of 4
+    // under Miri; the others fit one chunk.
     let cases = [
         (geom(1, 2, 6, 5, 3, 3, 1, 1), Tile::F4),
         (geom(2, 1, 6, 6, 1, 3, 1, 1), Tile::F2),
+        (geom(2, 1, 6, 6, 1, 3, 1, 1), Tile::F4x3),
+        (geom(1, 2, 2, 3, 3, 3, 1, 1), Tile::F2x3),
     ];
     for (i, (g, tile)) in cases.iter().enumerate() {
         let x = vals(g.x_len(), 300 + i as u32);

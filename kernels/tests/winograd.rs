@@ -1,4 +1,4 @@
-//! Winograd F(2×2,3×3) and F(4×4,3×3), all three passes, against an f64 direct-convolution
+//! Winograd F(2×2,3×3), F(4×4,3×3), F(2×3,3×3) and F(4×3,3×3), all three passes, against an f64 direct-convolution
 //! oracle: every ResNet34 3×3 stride-1 channel count (small planes), random shapes (proptest),
 //! edge tiles, every microkernel path this CPU runs, and bitwise determinism across thread
 //! counts.
@@ -28,11 +28,15 @@ const KAPPA_F2: f64 = 2.0;
 /// output transforms mix values of very different size, and measured errors (see
 /// `resnet34_shapes`, printed with --nocapture) reach a few times F2's.
 const KAPPA_F4: f64 = 16.0;
+/// F(2×3,3×3): F(3,3) along columns holds entries up to 3 (Bᵀ) and 4 (Aᵀ) and G fractions
+/// down to 1/6, between F2 and F4. F(4×3,3×3) takes F4's bound (its rows are F4's).
+const KAPPA_F3: f64 = 8.0;
 
 fn kappa(t: Tile) -> f64 {
     match t {
         Tile::F2 => KAPPA_F2,
-        Tile::F4 => KAPPA_F4,
+        Tile::F4 | Tile::F4x3 => KAPPA_F4,
+        Tile::F2x3 => KAPPA_F3,
     }
 }
 
@@ -195,7 +199,7 @@ fn resnet34_shapes() {
     for isa in available() {
         let micro = Micro::for_isa(isa);
         for g in &shapes {
-            for t in [Tile::F2, Tile::F4] {
+            for t in Tile::ALL {
                 let e = check(micro, g, t, 7 + g.c_in as u64);
                 println!(
                     "{:>8} c={:<3} {:>2}x{:<2} {:?}: max err / (mag·eps): fwd {:6.2} (K={}), \
@@ -217,6 +221,39 @@ fn resnet34_shapes() {
     }
 }
 
+/// Backward-weight's three schemes: more tiles than one chunk holds with a dU too large to
+/// keep per task (the chunked path), one chunk (the per-c_out-panel path) and many tiles on
+/// few channels (per-range dUs); each within tolerance of the oracle and bit-identical for 1,
+/// 2 and 3 threads, on every tile.
+#[test]
+fn backward_weight_schemes() {
+    let micro = Micro::active();
+    for g in [
+        geom(2, 128, (26, 40), 128, (1, 1)),
+        geom(2, 96, (4, 6), 80, (1, 1)),
+        geom(8, 8, (30, 31), 16, (1, 1)),
+    ] {
+        let mut r = Rng::new(5);
+        let (x, dy) = (r.vec(g.x_len()), r.vec(g.y_len()));
+        for t in Tile::ALL {
+            check(micro, &g, t, 11);
+            let runs: Vec<Vec<u32>> = [1, 2, 3]
+                .iter()
+                .map(|&n| {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(n)
+                        .build()
+                        .unwrap();
+                    let mut dw = vec![0.0; g.w_len()];
+                    pool.install(|| winograd::backward_weight(&g, t, &x, &dy, &mut dw));
+                    dw.iter().map(|v| v.to_bits()).collect()
+                })
+                .collect();
+            assert!(runs[0] == runs[1] && runs[0] == runs[2], "{t:?} {g:?}");
+        }
+    }
+}
+
 /// Paddings 0, 1, 2 in each direction, planes smaller than, equal to and one past a tile.
 #[test]
 fn paddings_and_edge_tiles() {
@@ -229,7 +266,7 @@ fn paddings_and_edge_tiles() {
                         continue;
                     }
                     let g = geom(2, 5, (h, w), 3, (ph, pw));
-                    for t in [Tile::F2, Tile::F4] {
+                    for t in Tile::ALL {
                         check(micro, &g, t, (h * 31 + w * 7 + ph * 3 + pw) as u64);
                     }
                 }
@@ -250,7 +287,7 @@ fn thread_count_determinism() {
     for g in &shapes {
         let mut r = Rng::new(99);
         let (x, w, dy) = (r.vec(g.x_len()), r.vec(g.w_len()), r.vec(g.y_len()));
-        for t in [Tile::F2, Tile::F4] {
+        for t in Tile::ALL {
             let outs: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = [1, 2, 3]
                 .iter()
                 .map(|&n| {
@@ -310,10 +347,10 @@ fn any_geom() -> impl Strategy<Value = Conv2dGeom> {
 proptest! {
     #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
 
-    /// Random shapes, both tiles, all passes, every microkernel path, within tolerance.
+    /// Random shapes, every tile, all passes, every microkernel path, within tolerance.
     #[test]
-    fn random_shapes_match_oracle(g in any_geom(), f4 in any::<bool>(), seed in any::<u64>()) {
-        let t = if f4 { Tile::F4 } else { Tile::F2 };
+    fn random_shapes_match_oracle(g in any_geom(), ti in 0..Tile::ALL.len(), seed in any::<u64>()) {
+        let t = Tile::ALL[ti];
         for isa in available() {
             check(Micro::for_isa(isa), &g, t, seed);
         }
@@ -327,7 +364,7 @@ fn small_layer_after_large_layer() {
     let micro = Micro::active();
     let big = geom(1, 96, (6, 7), 80, (1, 1));
     let small = geom(2, 5, (5, 6), 3, (1, 1));
-    for t in [Tile::F4, Tile::F2] {
+    for t in Tile::ALL {
         check(micro, &big, t, 1);
         check(micro, &small, t, 2);
         check(micro, &big, t, 3);
@@ -336,8 +373,9 @@ fn small_layer_after_large_layer() {
 }
 
 /// `choose`: Winograd for the ResNet34 3×3/1 layers at batch 32 (both bench inputs) except
-/// layer 4's 2×3 plane, direct for layer 4 at batch 1 (the weight transform outweighs the
-/// convolution) and at 2×3, and `None` for geometries Winograd does not handle.
+/// layer 4's 2×3 plane (direct there, but for backward-weight's one-tile F2x3), direct for
+/// layer 4 at batch 1 (the weight transform outweighs the convolution), and `None` for
+/// geometries Winograd does not handle.
 #[test]
 fn choose_follows_the_cost_model() {
     use lieposenet_kernels::winograd::{choose, Pass};
@@ -358,11 +396,20 @@ fn choose_follows_the_cost_model() {
             assert!(t.is_some(), "{g:?} {p:?}");
         }
     }
-    for (n, h, w) in [(1, 2, 3), (1, 4, 6), (32, 2, 3)] {
+    for (n, h, w) in [(1, 2, 3), (1, 4, 6)] {
         let g = geom(n, 512, (h, w), 512, (1, 1));
         for p in passes {
             assert_eq!(choose(&g, p), None, "{g:?} {p:?}");
         }
+    }
+    // Layer 4 at 64×85: direct or the one-tile F2x3 (on the AVX-512 kernel the transformed
+    // weights outweigh the GEMM savings on 32 tiles in forward and backward-data; measured
+    // on the AVX2 kernel, F2x3 was fastest in all three passes). Never a square tile, which
+    // would compute a third more outputs than the plane has.
+    let g = geom(32, 512, (2, 3), 512, (1, 1));
+    for p in passes {
+        let t = choose(&g, p);
+        assert!(matches!(t, None | Some(Tile::F2x3)), "{p:?}: {t:?}");
     }
     let g = geom(32, 64, (32, 43), 64, (1, 1));
     assert_eq!(choose(&Conv2dGeom { sh: 2, ..g }, Pass::Forward), None);
@@ -400,7 +447,7 @@ fn scaled_forward_equals_forward_on_scaled_weights() {
             .collect();
         for isa in available() {
             let micro = Micro::for_isa(isa);
-            for t in [Tile::F2, Tile::F4] {
+            for t in Tile::ALL {
                 let mut a = vec![0.0; g.y_len()];
                 let mut b = vec![f32::NAN; g.y_len()];
                 winograd::forward_with(micro, &g, t, &x, &ws, &mut a);

@@ -1,8 +1,10 @@
 //! Winograd convolution for 3×3, stride-1 layers: forward, backward-data and backward-weight.
 //!
 //! Tiles: F(2×2,3×3) (points 0, ±1, ∞; 16 transformed values per tile, 2.25× fewer multiplies
-//! than direct) and F(4×4,3×3) (points 0, ±1, ±2, ∞; 36 values, 4× fewer). See [`transform`]
-//! for the matrices. Output tiles cover the output plane from its top-left corner; tiles that
+//! than direct), F(4×4,3×3) (points 0, ±1, ±2, ∞; 36 values, 4× fewer) and the rectangular
+//! F(2×3,3×3) and F(4×3,3×3) (F(3,3) along columns, points 0, ±1, 2, ∞; 20 and 30 values),
+//! which cover planes 3 or 6 wide (ResNet34's layers 3-4 at 64×85, layer 4 at 128×171) without
+//! computing outputs past the plane. See [`transform`] for the matrices. Output tiles cover the output plane from its top-left corner; tiles that
 //! stick out of the bottom or right edge read zeros past the image and drop their outputs past
 //! the plane (that waste is part of the cost model in [`choose`]).
 //!
@@ -32,7 +34,8 @@
 //! forward / backward-data hold `U` (`T · r(c_out) · c_in`) plus, per worker thread, one block
 //! pair (`V` and the GEMM output) of at most max([`BLOCK_BUDGET`], `T · (c_in + r(c_out)) · nr`);
 //! backward-weight holds `dU` (`T · r(c_out) · r(c_in)`) plus the chunk panels
-//! (`T · (r(c_in) + r(c_out)) · kt`, about [`BW_CHUNK_BUDGET`]). One `U`/`dU` buffer (the
+//! (`T · (r(c_in) + r(c_out)) · kt`, about [`BW_CHUNK_BUDGET`]), except when all tiles fit one
+//! chunk: then each c_out panel's task holds only its own `T · mr · r(c_in)` rows of dU. One `U`/`dU` buffer (the
 //! largest so far) is cached between calls. With the 8×48 AVX-512 kernel and `choose`'s tiles
 //! on ResNet34: `U` is 0.6 / 2.4 / 9.4 / 16.8 MB for layers 1–4 (F4, F4, F4, F2; F4 on 512
 //! channels would need 37.7 MB), block pairs at most 3.5 MB per thread, and backward-weight
@@ -48,29 +51,68 @@ use crate::micro::{Isa, Micro};
 use crate::Conv2dGeom;
 use rayon::prelude::*;
 use std::sync::Mutex;
-use transform::{Kind, AMAX, F2, F4, LANES, V, Z};
+use transform::{Shape, Tile2, AMAX, F2, F3, F4, LANES, V, Z};
 
-/// Output tile size of the Winograd algorithm.
+/// Output tile size of the Winograd algorithm (rows × columns).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Tile {
     /// F(2×2, 3×3): 4×4 input tiles, 16 GEMMs.
     F2,
     /// F(4×4, 3×3): 6×6 input tiles, 36 GEMMs.
     F4,
+    /// F(2×3, 3×3): 4×5 input tiles, 20 GEMMs (a 2×3 plane in one tile).
+    F2x3,
+    /// F(4×3, 3×3): 6×5 input tiles, 30 GEMMs (a 4×6 plane in two).
+    F4x3,
+}
+
+type S2 = Tile2<F2, F2>;
+type S4 = Tile2<F4, F4>;
+type S2x3 = Tile2<F2, F3>;
+type S4x3 = Tile2<F4, F3>;
+
+/// Runs `$f::<S>($args)` for the [`Shape`] of `$tile`.
+macro_rules! by_tile {
+    ($tile:expr, $f:ident ($($arg:expr),* $(,)?)) => {
+        match $tile {
+            Tile::F2 => $f::<S2>($($arg),*),
+            Tile::F4 => $f::<S4>($($arg),*),
+            Tile::F2x3 => $f::<S2x3>($($arg),*),
+            Tile::F4x3 => $f::<S4x3>($($arg),*),
+        }
+    };
 }
 
 impl Tile {
-    /// Output tile side.
-    pub fn m(self) -> usize {
+    /// Every tile, for tests and the chooser.
+    pub const ALL: [Tile; 4] = [Tile::F2, Tile::F4, Tile::F2x3, Tile::F4x3];
+
+    /// Output tile rows and columns.
+    pub fn m(self) -> (usize, usize) {
         match self {
-            Tile::F2 => 2,
-            Tile::F4 => 4,
+            Tile::F2 => (2, 2),
+            Tile::F4 => (4, 4),
+            Tile::F2x3 => (2, 3),
+            Tile::F4x3 => (4, 3),
         }
     }
 
-    /// Input tile side, `m + 2`.
-    pub fn alpha(self) -> usize {
-        self.m() + 2
+    /// Input tile rows and columns, `m + 2` each.
+    pub fn alpha(self) -> (usize, usize) {
+        let (mh, mw) = self.m();
+        (mh + 2, mw + 2)
+    }
+
+    /// Transformed values per tile, `αh · αw`.
+    pub fn points(self) -> usize {
+        let (ah, aw) = self.alpha();
+        ah * aw
+    }
+
+    /// Output tiles covering an `oh × ow` plane.
+    pub fn count(self, oh: usize, ow: usize) -> usize {
+        let (mh, mw) = self.m();
+        oh.div_ceil(mh) * ow.div_ceil(mw)
     }
 }
 
@@ -87,6 +129,10 @@ pub enum Pass {
 pub const BLOCK_BUDGET: usize = 1 << 18;
 /// Float budget of backward-weight's per-chunk `V` and `dM` panels (8 MiB).
 pub const BW_CHUNK_BUDGET: usize = 1 << 21;
+/// Tiles per backward-weight chunk, at least and at most (4 under Miri, so that its tiny
+/// shapes reach the chunked path).
+const BW_CHUNK_MIN: usize = if cfg!(miri) { 1 } else { 64 };
+const BW_CHUNK_MAX: usize = if cfg!(miri) { 4 } else { 1024 };
 /// Forward / backward-data aim for at least this many tasks (fixed, not the thread count).
 /// Splitting c_out repeats the input transform per c_out block, so this stays small.
 const TARGET_TASKS: usize = 4;
@@ -145,10 +191,7 @@ pub fn forward_scaled(
         flipped: false,
         scale: Some(scale),
     };
-    match tile {
-        Tile::F2 => conv_core::<F2>(micro, g, &wt, x, y),
-        Tile::F4 => conv_core::<F4>(micro, g, &wt, x, y),
-    }
+    by_tile!(tile, conv_core(micro, g, &wt, x, y))
 }
 
 /// [`forward`] on an explicit microkernel (the tests run every path the CPU has).
@@ -171,10 +214,7 @@ pub fn forward_with(
         flipped: false,
         scale: None,
     };
-    match tile {
-        Tile::F2 => conv_core::<F2>(micro, g, &wt, x, y),
-        Tile::F4 => conv_core::<F4>(micro, g, &wt, x, y),
-    }
+    by_tile!(tile, conv_core(micro, g, &wt, x, y))
 }
 
 /// `dx = conv_backward_data(dy, w)` by Winograd; `dx` is overwritten.
@@ -218,10 +258,7 @@ pub fn backward_data_with(
         flipped: true,
         scale: None,
     };
-    match tile {
-        Tile::F2 => conv_core::<F2>(micro, &gt, &wt, dy, dx),
-        Tile::F4 => conv_core::<F4>(micro, &gt, &wt, dy, dx),
-    }
+    by_tile!(tile, conv_core(micro, &gt, &wt, dy, dx))
 }
 
 /// `dw = conv_backward_weight(x, dy)` by Winograd (the exact gradient of the Winograd forward
@@ -248,10 +285,7 @@ pub fn backward_weight_with(
         dw.fill(0.0);
         return;
     }
-    match tile {
-        Tile::F2 => bw_core::<F2>(micro, g, x, dy, dw),
-        Tile::F4 => bw_core::<F4>(micro, g, x, dy, dw),
-    }
+    by_tile!(tile, bw_core(micro, g, x, dy, dw))
 }
 
 /// A `*mut f32` that may cross threads; only dereferenced on elements that one task owns.
@@ -292,7 +326,8 @@ fn give_scratch(v: Vec<f32>) {
 /// The output tiling of one convolution (forward geometry).
 #[derive(Clone, Copy, Debug)]
 struct Tiles {
-    m: usize,
+    mh: usize,
+    mw: usize,
     h: usize,
     w: usize,
     ph: usize,
@@ -305,11 +340,12 @@ struct Tiles {
 }
 
 impl Tiles {
-    fn new(g: &Conv2dGeom, m: usize) -> Tiles {
+    fn new(g: &Conv2dGeom, mh: usize, mw: usize) -> Tiles {
         let (oh, ow) = (g.out_h(), g.out_w());
-        let (th, tw) = (oh.div_ceil(m), ow.div_ceil(m));
+        let (th, tw) = (oh.div_ceil(mh), ow.div_ceil(mw));
         Tiles {
-            m,
+            mh,
+            mw,
             h: g.h,
             w: g.w,
             ph: g.ph,
@@ -326,12 +362,12 @@ impl Tiles {
     #[inline(always)]
     fn locate(&self, t: usize) -> (usize, usize, usize) {
         let (img, r) = (t / self.per_img, t % self.per_img);
-        (img, (r / self.tw) * self.m, (r % self.tw) * self.m)
+        (img, (r / self.tw) * self.mh, (r % self.tw) * self.mw)
     }
 }
 
 /// Where one lane's input tile lies in its plane: top-left input coordinate (may be negative
-/// in the padding) and whether the whole α × α window is inside the image.
+/// in the padding) and whether the whole αh × αw window is inside the image.
 #[derive(Clone, Copy, Default)]
 struct Window {
     iy0: isize,
@@ -341,16 +377,26 @@ struct Window {
 
 impl Window {
     #[inline(always)]
-    fn new(tl: &Tiles, a: usize, oy0: usize, ox0: usize) -> Window {
+    fn new(tl: &Tiles, ah: usize, aw: usize, oy0: usize, ox0: usize) -> Window {
         let iy0 = oy0 as isize - tl.ph as isize;
         let ix0 = ox0 as isize - tl.pw as isize;
-        let interior = iy0 >= 0 && ix0 >= 0 && iy0 as usize + a <= tl.h && ix0 as usize + a <= tl.w;
+        let interior =
+            iy0 >= 0 && ix0 >= 0 && iy0 as usize + ah <= tl.h && ix0 as usize + aw <= tl.w;
         Window { iy0, ix0, interior }
     }
 
-    /// Copies the α × α window of `plane` (row length `w`, `h` rows; zeros outside) into
-    /// `patch[i * α + j]`. Used for windows that touch the padding.
-    fn fill_patch(&self, plane: &[f32], h: usize, w: usize, a: usize, patch: &mut [f32; PATCH]) {
+    /// Copies the αh × αw window of `plane` (row length `w`, `h` rows; zeros outside) into
+    /// `patch[i * αw + j]`. Used for windows that touch the padding.
+    #[allow(clippy::too_many_arguments)]
+    fn fill_patch(
+        &self,
+        plane: &[f32],
+        h: usize,
+        w: usize,
+        ah: usize,
+        aw: usize,
+        patch: &mut [f32; PATCH],
+    ) {
         // Loops of fixed length over at most 6 floats: as slice fills and copies they became
         // calls into memset / memcpy, which cost more than the copies (3 % of a training
         // step at 128×171, where 39 % of layer1's tiles touch the border).
@@ -359,16 +405,16 @@ impl Window {
         }
         // Columns j_lo..j_hi of the window are inside the image.
         let j_lo = (-self.ix0).max(0) as usize;
-        let j_hi = (w as isize - self.ix0).clamp(0, a as isize) as usize;
+        let j_hi = (w as isize - self.ix0).clamp(0, aw as isize) as usize;
         if j_lo >= j_hi {
             return;
         }
         let (x0, n) = ((self.ix0 + j_lo as isize) as usize, j_hi - j_lo);
-        for i in 0..a {
+        for i in 0..ah {
             let iy = self.iy0 + i as isize;
             if iy >= 0 && (iy as usize) < h {
                 let src = &plane[iy as usize * w + x0..][..n];
-                let dst = &mut patch[i * a + j_lo..][..n];
+                let dst = &mut patch[i * aw + j_lo..][..n];
                 for j in 0..AMAX {
                     if j < n {
                         dst[j] = src[j];
@@ -390,10 +436,10 @@ struct Padded {
 }
 
 impl Padded {
-    fn new(x: &[f32], planes: usize, tl: &Tiles, a: usize) -> Padded {
+    fn new(x: &[f32], planes: usize, tl: &Tiles, ah: usize, aw: usize) -> Padded {
         let th = tl.per_img / tl.tw.max(1);
-        let hp = ((th.max(1) - 1) * tl.m + a).max(tl.ph + tl.h);
-        let wp = ((tl.tw.max(1) - 1) * tl.m + a).max(tl.pw + tl.w);
+        let hp = ((th.max(1) - 1) * tl.mh + ah).max(tl.ph + tl.h);
+        let wp = ((tl.tw.max(1) - 1) * tl.mw + aw).max(tl.pw + tl.w);
         let pl = hp * wp;
         // Not cached between calls: a cached copy of layer 1's input would sit in memory
         // through the next forward pass and raise the step's peak.
@@ -435,10 +481,10 @@ impl Padded {
         plane * self.hp * self.wp + oy0 * self.wp + ox0
     }
 
-    /// The α-row window at `off` with its over-read: `(α - 1) · wp + LANES` floats.
+    /// The αh-row window at `off` with its over-read: `(αh - 1) · wp + LANES` floats.
     #[inline(always)]
-    fn rows(&self, off: usize, a: usize) -> &[f32] {
-        &self.data[off..off + (a - 1) * self.wp + LANES]
+    fn rows(&self, off: usize, ah: usize) -> &[f32] {
+        &self.data[off..off + (ah - 1) * self.wp + LANES]
     }
 }
 
@@ -446,32 +492,33 @@ impl Padded {
 /// over-read of [`load_tiles`] past the last row.
 const PATCH: usize = (AMAX - 1) * AMAX + LANES;
 
-/// Loads the α × α tile of every lane: lane `l` reads `src[l][i * rs[l] + j]`. Each tile row
+/// Loads the αh × αw tile of every lane: lane `l` reads `src[l][i * rs[l] + j]`. Each tile row
 /// is read as [`LANES`] contiguous floats (whole-vector loads) and the 8 × 8 block of rows is
 /// transposed in registers, instead of assembling every vector from scattered lanes.
 ///
 /// # Safety
-/// Every `src[l]` must hold at least `(α - 1) · rs[l] + LANES` floats.
+/// Every `src[l]` must hold at least `(αh - 1) · rs[l] + LANES` floats.
 #[inline(always)]
 unsafe fn load_tiles<const S: bool>(
-    a: usize,
+    ah: usize,
+    aw: usize,
     src: &[&[f32]; LANES],
     rs: &[usize; LANES],
 ) -> [[V; AMAX]; AMAX] {
     let mut d = [[Z; AMAX]; AMAX];
-    for (i, di) in d.iter_mut().enumerate().take(a) {
+    for (i, di) in d.iter_mut().enumerate().take(ah) {
         let rows: [V; LANES] = std::array::from_fn(|l| {
-            // SAFETY: i·rs[l] + LANES ≤ (α - 1)·rs[l] + LANES floats are readable (contract).
+            // SAFETY: i·rs[l] + LANES ≤ (αh - 1)·rs[l] + LANES floats are readable (contract).
             unsafe { (src[l].as_ptr().add(i * rs[l]) as *const V).read_unaligned() }
         });
         #[cfg(target_arch = "x86_64")]
         if S {
             // SAFETY: S is true only inside the AVX2 + FMA dispatch.
             let cols = unsafe { simd::transpose8(&rows) };
-            di[..a].copy_from_slice(&cols[..a]);
+            di[..aw].copy_from_slice(&cols[..aw]);
             continue;
         }
-        for (j, dij) in di.iter_mut().enumerate().take(a) {
+        for (j, dij) in di.iter_mut().enumerate().take(aw) {
             *dij = std::array::from_fn(|l| rows[l][j]);
         }
     }
@@ -522,12 +569,12 @@ fn scalar_forced() -> bool {
 macro_rules! isa_dispatch {
     ($name:ident => $body:ident ($($arg:ident : $ty:ty),* $(,)?)) => {
         #[allow(clippy::too_many_arguments)]
-        fn $name<K: Kind>(isa: Isa, $($arg: $ty),*) {
+        fn $name<K: Shape>(isa: Isa, $($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
-                unsafe fn v256<K: Kind>($($arg: $ty),*) {
+                unsafe fn v256<K: Shape>($($arg: $ty),*) {
                     $body::<K, true>($($arg),*)
                 }
                 if matches!(isa, Isa::Avx512 | Isa::Avx2) && has_avx2_fma() && !scalar_forced() {
@@ -544,7 +591,7 @@ macro_rules! isa_dispatch {
 /// Transforms every kernel into packed A panels, panel-major: panel `p` (rows `p·mr ..`) holds,
 /// for each ξ, `c_in` steps of `mr` floats, at `((p · T + ξ) · c_in + ci) · mr + lane`. Rows past
 /// `c_out` stay zero.
-fn transform_weights<K: Kind>(micro: &Micro, c_out: usize, c_in: usize, wt: &Weights) -> Vec<f32> {
+fn transform_weights<K: Shape>(micro: &Micro, c_out: usize, c_in: usize, wt: &Weights) -> Vec<f32> {
     // Padding rows (past c_out) may hold stale values from an earlier call: they only reach
     // GEMM output rows that the output transform never reads.
     let mut u = take_scratch(u_len::<K>(micro, c_out, c_in));
@@ -553,19 +600,19 @@ fn transform_weights<K: Kind>(micro: &Micro, c_out: usize, c_in: usize, wt: &Wei
 }
 
 /// Floats of the transformed weights `U`.
-fn u_len<K: Kind>(micro: &Micro, c_out: usize, c_in: usize) -> usize {
-    c_out.div_ceil(micro.mr) * K::A * K::A * c_in * micro.mr
+fn u_len<K: Shape>(micro: &Micro, c_out: usize, c_in: usize) -> usize {
+    c_out.div_ceil(micro.mr) * K::T * c_in * micro.mr
 }
 
 /// Writes `U` into the front of `u` (at least [`u_len`] floats).
-fn transform_weights_into<K: Kind>(
+fn transform_weights_into<K: Shape>(
     micro: &Micro,
     c_out: usize,
     c_in: usize,
     wt: &Weights,
     u: &mut [f32],
 ) {
-    let (mr, t) = (micro.mr, K::A * K::A);
+    let (mr, t) = (micro.mr, K::T);
     let panel = t * c_in * mr;
     let isa = micro.isa;
     u[..c_out.div_ceil(mr) * panel]
@@ -596,14 +643,11 @@ pub fn prepare_forward_scaled(
         flipped: false,
         scale: Some(scale),
     };
-    let mut u = match tile {
-        Tile::F2 => vec![0.0; u_len::<F2>(micro, g.c_out, g.c_in)],
-        Tile::F4 => vec![0.0; u_len::<F4>(micro, g.c_out, g.c_in)],
-    };
-    match tile {
-        Tile::F2 => transform_weights_into::<F2>(micro, g.c_out, g.c_in, &wt, &mut u),
-        Tile::F4 => transform_weights_into::<F4>(micro, g.c_out, g.c_in, &wt, &mut u),
-    }
+    let mut u = vec![0.0; by_tile!(tile, u_len(micro, g.c_out, g.c_in))];
+    by_tile!(
+        tile,
+        transform_weights_into(micro, g.c_out, g.c_in, &wt, &mut u)
+    );
     u
 }
 
@@ -618,20 +662,14 @@ pub fn forward_prepared(
     y: &mut [f32],
 ) {
     assert!(supports(g), "winograd: unsupported geometry {g:?}");
-    let need = match tile {
-        Tile::F2 => u_len::<F2>(micro, g.c_out, g.c_in),
-        Tile::F4 => u_len::<F4>(micro, g.c_out, g.c_in),
-    };
+    let need = by_tile!(tile, u_len(micro, g.c_out, g.c_in));
     assert_eq!(u.len(), need, "winograd: prepared weights of another shape");
     assert_eq!(x.len(), g.x_len(), "winograd: x");
     assert_eq!(y.len(), g.y_len(), "winograd: y");
     if y.is_empty() {
         return;
     }
-    match tile {
-        Tile::F2 => conv_core_u::<F2>(micro, g, u, x, y),
-        Tile::F4 => conv_core_u::<F4>(micro, g, u, x, y),
-    }
+    by_tile!(tile, conv_core_u(micro, g, u, x, y))
 }
 
 isa_dispatch!(weight_panel => weight_panel_body(
@@ -640,7 +678,7 @@ isa_dispatch!(weight_panel => weight_panel_body(
 
 /// One packed A panel of `U`: output channels `p·mr ..`, lanes of up to [`LANES`] of them.
 #[inline(always)]
-fn weight_panel_body<K: Kind, const S: bool>(
+fn weight_panel_body<K: Shape, const S: bool>(
     wt: &Weights,
     p: usize,
     mr: usize,
@@ -648,7 +686,7 @@ fn weight_panel_body<K: Kind, const S: bool>(
     c_in: usize,
     up: &mut [f32],
 ) {
-    let a = K::A;
+    let aw = K::AW;
     for c0 in (0..mr).step_by(LANES) {
         let lanes = LANES.min(mr - c0).min(c_out.saturating_sub(p * mr + c0));
         if lanes == 0 {
@@ -690,9 +728,9 @@ fn weight_panel_body<K: Kind, const S: bool>(
                 }
             }
             let u2 = transform::weight_2d::<K>(g);
-            for (i, ui) in u2.iter().enumerate().take(a) {
-                for (j, uij) in ui.iter().enumerate().take(a) {
-                    let off = ((i * a + j) * c_in + ci) * mr + c0;
+            for (i, ui) in u2.iter().enumerate().take(K::AH) {
+                for (j, uij) in ui.iter().enumerate().take(aw) {
+                    let off = ((i * aw + j) * c_in + ci) * mr + c0;
                     let dst = &mut up[off..off + lanes];
                     if lanes == LANES {
                         // SAFETY: `dst` is LANES floats long.
@@ -745,17 +783,17 @@ impl FwdPlan {
 }
 
 /// Forward Winograd convolution of geometry `g` (3×3, stride 1) with kernels from `wt(co, ci)`.
-fn conv_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y: &mut [f32]) {
+fn conv_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y: &mut [f32]) {
     let u = transform_weights::<K>(micro, g.c_out, g.c_in, wt);
     conv_core_u::<K>(micro, g, &u, x, y);
     give_scratch(u);
 }
 
 /// [`conv_core`] after the weight transform.
-fn conv_core_u<K: Kind>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y: &mut [f32]) {
-    let (mr, nr, t) = (micro.mr, micro.nr, K::A * K::A);
+fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y: &mut [f32]) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
     let (c_in, c_out) = (g.c_in, g.c_out);
-    let tl = Tiles::new(g, K::M);
+    let tl = Tiles::new(g, K::MH, K::MW);
     if tl.count == 0 {
         return;
     }
@@ -816,7 +854,7 @@ isa_dispatch!(input_block => input_block_body(
 /// B panels: `v[ξ · xi_stride + (j / nr · c_in + ci) · nr + j % nr]`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn store_v_block<K: Kind>(
+fn store_v_block<K: Shape>(
     d: &[[V; AMAX]; AMAX],
     v: &mut [f32],
     whole: bool,
@@ -827,12 +865,12 @@ fn store_v_block<K: Kind>(
     ci: usize,
     xi_stride: usize,
 ) {
-    let (a, t) = (K::A, K::A * K::A);
+    let (aw, t) = (K::AW, K::T);
     if whole {
         let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
-        for (i, di) in d.iter().enumerate().take(a) {
-            for (jj, dv) in di.iter().enumerate().take(a) {
-                let dst = &mut v[(i * a + jj) * xi_stride + off..][..LANES];
+        for (i, di) in d.iter().enumerate().take(K::AH) {
+            for (jj, dv) in di.iter().enumerate().take(aw) {
+                let dst = &mut v[(i * aw + jj) * xi_stride + off..][..LANES];
                 // SAFETY: `dst` is LANES floats long (sliced just above).
                 unsafe { (dst.as_mut_ptr() as *mut V).write_unaligned(*dv) };
             }
@@ -841,7 +879,7 @@ fn store_v_block<K: Kind>(
         for jt in j0..j0 + lanes {
             let off = (jt / nr * c_in + ci) * nr + jt % nr;
             for xi in 0..t {
-                v[xi * xi_stride + off] = d[xi / a][xi % a][jt - j0];
+                v[xi * xi_stride + off] = d[xi / aw][xi % aw][jt - j0];
             }
         }
     }
@@ -852,7 +890,7 @@ fn store_v_block<K: Kind>(
 /// `nt` get zeros.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn input_block_body<K: Kind, const S: bool>(
+fn input_block_body<K: Shape, const S: bool>(
     tl: &Tiles,
     c_in: usize,
     x: &[f32],
@@ -862,7 +900,7 @@ fn input_block_body<K: Kind, const S: bool>(
     npan: usize,
     v: &mut [f32],
 ) {
-    let a = K::A;
+    let (ah, aw) = (K::AH, K::AW);
     let (h, w) = (tl.h, tl.w);
     let plane = h * w;
     let nbr = npan * nr;
@@ -903,26 +941,26 @@ fn input_block_body<K: Kind, const S: bool>(
                 };
                 for l in 0..valid {
                     let (img, oy0, ox0) = tl.locate(t0 + j0 + l);
-                    let wn = Window::new(tl, a, oy0, ox0);
-                    let lo = (-wn.iy0).clamp(0, a as isize) as usize;
-                    let hi = (h as isize - wn.iy0).clamp(lo as isize, a as isize) as usize;
+                    let wn = Window::new(tl, ah, aw, oy0, ox0);
+                    let lo = (-wn.iy0).clamp(0, ah as isize) as usize;
+                    let hi = (h as isize - wn.iy0).clamp(lo as isize, ah as isize) as usize;
                     gr.rows[l] = (lo, hi);
                     gr.start[l] = ((img * c_in * plane) as isize) + wn.iy0 * w as isize + wn.ix0;
                     for (j, mk) in gr.masks[l].iter_mut().enumerate() {
                         let ix = wn.ix0 + j as isize;
-                        *mk = if j < a && ix >= 0 && ix < w as isize {
+                        *mk = if j < aw && ix >= 0 && ix < w as isize {
                             -1
                         } else {
                             0
                         };
                     }
-                    // Columns 0..α inside the image, and the 8-float read of the last
+                    // Columns 0..αw inside the image, and the 8-float read of the last
                     // channel's last window row still inside x.
                     let last = gr.start[l]
                         + (((c_in - 1) * plane + (hi.max(1) - 1) * w) as isize)
                         + LANES as isize;
                     gr.plain[l] = wn.ix0 >= 0
-                        && wn.ix0 + a as isize <= w as isize
+                        && wn.ix0 + aw as isize <= w as isize
                         && last <= x.len() as isize;
                 }
                 gr
@@ -931,7 +969,7 @@ fn input_block_body<K: Kind, const S: bool>(
         for ci in 0..c_in {
             for (gi, gr) in groups.iter().enumerate() {
                 let mut d = [[Z; AMAX]; AMAX];
-                for (i, di) in d.iter_mut().enumerate().take(a) {
+                for (i, di) in d.iter_mut().enumerate().take(ah) {
                     let rows: [V; LANES] = std::array::from_fn(|l| {
                         let (lo, hi) = gr.rows[l];
                         if l >= gr.valid || i < lo || i >= hi {
@@ -951,7 +989,7 @@ fn input_block_body<K: Kind, const S: bool>(
                     });
                     // SAFETY: AVX2 is present (S).
                     let cols = unsafe { simd::transpose8(&rows) };
-                    di[..a].copy_from_slice(&cols[..a]);
+                    di[..aw].copy_from_slice(&cols[..aw]);
                 }
                 let d = transform::input_2d::<K>(d);
                 store_v_block::<K>(
@@ -979,7 +1017,7 @@ fn input_block_body<K: Kind, const S: bool>(
         for l in 0..valid {
             let (i, oy0, ox0) = tl.locate(t0 + j0 + l);
             img[l] = i;
-            win[l] = Window::new(tl, a, oy0, ox0);
+            win[l] = Window::new(tl, ah, aw, oy0, ox0);
         }
         // A chunk inside one panel stores 8 contiguous floats per ξ.
         let whole = lanes == LANES && (j0 % nr) + LANES <= nr;
@@ -992,26 +1030,26 @@ fn input_block_body<K: Kind, const S: bool>(
                 off[l] = (img[l] * c_in + ci) * plane
                     + (win[l].iy0.max(0) as usize) * w
                     + win[l].ix0.max(0) as usize;
-                direct[l] = win[l].interior && off[l] + (a - 1) * w + LANES <= x.len();
+                direct[l] = win[l].interior && off[l] + (ah - 1) * w + LANES <= x.len();
                 if !direct[l] {
                     let p = &x[(img[l] * c_in + ci) * plane..][..plane];
-                    win[l].fill_patch(p, h, w, a, &mut patch[l]);
+                    win[l].fill_patch(p, h, w, ah, aw, &mut patch[l]);
                 }
             }
-            // ... so that every lane then reads a plain strided α × α window.
+            // ... so that every lane then reads a plain strided αh × αw window.
             let mut src: [&[f32]; LANES] = [&zeros; LANES];
-            let mut rs = [a; LANES];
+            let mut rs = [aw; LANES];
             for l in 0..valid {
                 if direct[l] {
-                    src[l] = &x[off[l]..off[l] + (a - 1) * w + LANES];
+                    src[l] = &x[off[l]..off[l] + (ah - 1) * w + LANES];
                     rs[l] = w;
                 } else {
                     src[l] = &patch[l];
                 }
             }
-            // SAFETY: direct windows are sliced to (α-1)·w + LANES floats with row stride w;
-            // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
-            let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(a, &src, &rs) });
+            // SAFETY: direct windows are sliced to (αh-1)·w + LANES floats with row stride w;
+            // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride αw.
+            let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(ah, aw, &src, &rs) });
             store_v_block::<K>(&d, v, whole, j0, lanes, nr, c_in, ci, xi_stride);
         }
     }
@@ -1026,7 +1064,7 @@ isa_dispatch!(output_block => output_block_body(
 /// for channels `co0..co1` and tiles `t0 .. t0 + nt`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn output_block_body<K: Kind, const S: bool>(
+fn output_block_body<K: Shape, const S: bool>(
     tl: &Tiles,
     c_out: usize,
     co0: usize,
@@ -1038,7 +1076,7 @@ fn output_block_body<K: Kind, const S: bool>(
     c: &[f32],
     y: SendPtr,
 ) {
-    let (a, m) = (K::A, K::M);
+    let (aw, mh, mw) = (K::AW, K::MH, K::MW);
     let (oh, ow) = (tl.oh, tl.ow);
     for j0 in (0..nt).step_by(LANES) {
         let lanes = LANES.min(nt - j0);
@@ -1049,16 +1087,16 @@ fn output_block_body<K: Kind, const S: bool>(
         // Offset of a whole tile's top-left output in channel 0's plane.
         let offs: [Option<usize>; LANES] = std::array::from_fn(|l| {
             let (img, oy0, ox0) = org[l];
-            (l < lanes && oy0 + m <= oh && ox0 + m <= ow)
+            (l < lanes && oy0 + mh <= oh && ox0 + mw <= ow)
                 .then(|| img * c_out * oh * ow + oy0 * ow + ox0)
         });
         let all_whole = offs.iter().all(|o| o.is_some());
         for co in co0..co1 {
             let row = (co - co0) * nbr + j0;
             let mut mv = [[Z; AMAX]; AMAX];
-            for (i, mi) in mv.iter_mut().enumerate().take(a) {
-                for (jj, mij) in mi.iter_mut().enumerate().take(a) {
-                    let src = &c[(i * a + jj) * rows * nbr + row..][..lanes];
+            for (i, mi) in mv.iter_mut().enumerate().take(K::AH) {
+                for (jj, mij) in mi.iter_mut().enumerate().take(aw) {
+                    let src = &c[(i * aw + jj) * rows * nbr + row..][..lanes];
                     if lanes == LANES {
                         // SAFETY: `src` is LANES floats long.
                         *mij = unsafe { (src.as_ptr() as *const V).read_unaligned() };
@@ -1071,13 +1109,13 @@ fn output_block_body<K: Kind, const S: bool>(
             }
             let out = transform::output_2d::<K>(mv);
             #[cfg(target_arch = "x86_64")]
-            if S && m == 4 && lanes == LANES {
+            if S && mw == 4 && lanes == LANES {
                 // Whole tiles' rows as one 4-float store per lane, from an in-register
                 // transpose; lanes with a partial tile write to `spill` and take the scalar
                 // path after.
                 let mut spill = [0.0f32; 4];
                 let plane = co * oh * ow;
-                for (r, orow) in out.iter().enumerate().take(m) {
+                for (r, orow) in out.iter().enumerate().take(mh) {
                     let dst: [*mut f32; LANES] = std::array::from_fn(|l| match offs[l] {
                         // SAFETY: row oy0 + r, columns ox0..ox0 + 4 of plane (img, co) are
                         // inside y and belong to this task (see below).
@@ -1097,8 +1135,8 @@ fn output_block_body<K: Kind, const S: bool>(
                         continue;
                     }
                     let base = (img * c_out + co) * oh * ow;
-                    for (r, orow) in out.iter().enumerate().take(m.min(oh - oy0)) {
-                        for (cc, ov) in orow.iter().enumerate().take(m.min(ow - ox0)) {
+                    for (r, orow) in out.iter().enumerate().take(mh.min(oh - oy0)) {
+                        for (cc, ov) in orow.iter().enumerate().take(mw.min(ow - ox0)) {
                             // SAFETY: as below.
                             unsafe {
                                 *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = ov[l];
@@ -1110,11 +1148,11 @@ fn output_block_body<K: Kind, const S: bool>(
             }
             for (l, &(img, oy0, ox0)) in org.iter().enumerate().take(lanes) {
                 let base = (img * c_out + co) * oh * ow;
-                if oy0 + m <= oh && ox0 + m <= ow {
+                if oy0 + mh <= oh && ox0 + mw <= ow {
                     // A whole tile: fixed bounds, so the stores unroll.
-                    for (r, orow) in out.iter().enumerate().take(m) {
-                        for (cc, ov) in orow.iter().enumerate().take(m) {
-                            // SAFETY: as below, with the whole m × m tile inside the plane.
+                    for (r, orow) in out.iter().enumerate().take(mh) {
+                        for (cc, ov) in orow.iter().enumerate().take(mw) {
+                            // SAFETY: as below, with the whole mh × mw tile inside the plane.
                             unsafe {
                                 *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = ov[l];
                             }
@@ -1122,8 +1160,8 @@ fn output_block_body<K: Kind, const S: bool>(
                     }
                     continue;
                 }
-                for (r, orow) in out.iter().enumerate().take(m.min(oh - oy0)) {
-                    for (cc, ov) in orow.iter().enumerate().take(m.min(ow - ox0)) {
+                for (r, orow) in out.iter().enumerate().take(mh.min(oh - oy0)) {
+                    for (cc, ov) in orow.iter().enumerate().take(mw.min(ow - ox0)) {
                         // SAFETY: (img, co, oy0 + r, ox0 + cc) is inside y's [n, c_out, oh, ow]
                         // (bounds above), and this (tile, channel) pair belongs to this task
                         // alone (tasks are disjoint tile blocks × channel blocks).
@@ -1138,17 +1176,21 @@ fn output_block_body<K: Kind, const S: bool>(
 }
 
 /// Backward-weight (see the module comment).
-fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
-    let (mr, nr, t) = (micro.mr, micro.nr, K::A * K::A);
+fn bw_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
     let (c_in, c_out) = (g.c_in, g.c_out);
     let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
     let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
-    let tl = Tiles::new(g, K::M);
-    let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(64, 1024);
+    let tl = Tiles::new(g, K::MH, K::MW);
+    let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(BW_CHUNK_MIN, BW_CHUNK_MAX);
     let isa = micro.isa;
-    let xp = Padded::new(x, g.n * c_in, &tl, K::A);
+    let xp = Padded::new(x, g.n * c_in, &tl, K::AH, K::AW);
     if bw_private_pays(t, co_r * ci_r, tl.count) {
         return bw_private::<K>(micro, g, &tl, &xp, dy, dw);
+    }
+
+    if tl.count <= kt {
+        return bw_one_chunk::<K>(micro, g, &tl, &xp, dy, dw);
     }
 
     // Chunk 0 overwrites dU (accumulate = false); padding rows and columns (stale from an
@@ -1201,6 +1243,69 @@ fn bw_core<K: Kind>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &m
     give_scratch(du);
 }
 
+/// Backward-weight when all tiles fit one chunk (small planes: layers 3-4 at 64×85, layer 4
+/// at 128×171): the chunk's panels are written once, then one task per c_out panel multiplies
+/// them into its own `mr` rows of dU for every ξ and transforms those rows into dW at once.
+/// dU is never held whole (30 · 512 · 528 floats, 32 MB, for F4x3 on layer 4, which raised
+/// the step's peak); each task's slab stays in its core's L2. Every dU element is the same
+/// single K-ordered microkernel sum as in the chunked path, so the bits are the same.
+fn bw_one_chunk<K: Shape>(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tl: &Tiles,
+    xp: &Padded,
+    dy: &[f32],
+    dw: &mut [f32],
+) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
+    let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
+    let isa = micro.isa;
+    let k = tl.count;
+    let mut vp = crate::zeroed_par(t * ci_r * k);
+    let mut mp = crate::zeroed_par(t * co_r * k);
+    let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
+    (0..k.div_ceil(BW_TILES_PER_TASK))
+        .into_par_iter()
+        .for_each(|task| {
+            let j1 = ((task + 1) * BW_TILES_PER_TASK).min(k);
+            for j in task * BW_TILES_PER_TASK..j1 {
+                bw_tile::<K>(isa, tl, c_in, c_out, xp, dy, 0, j, k, mr, nr, vpp, mpp);
+            }
+        });
+    let (vp, mp) = (&vp, &mp);
+    dw.par_chunks_mut(mr * c_in * 9).enumerate().for_each_init(
+        Vec::new,
+        |slab: &mut Vec<f32>, (ip, rows)| {
+            // This panel's dU rows for every ξ: slab[(ξ · mr + r) · ci_r + ci]. Every
+            // element is overwritten (accumulate = false) before it is read.
+            slab.resize(t * mr * ci_r, 0.0);
+            for xi in 0..t {
+                for jp in 0..ci_pan {
+                    // SAFETY: A panel (ξ·co_pan + ip) of `mp` holds k·mr floats, B panel
+                    // (ξ·ci_pan + jp) of `vp` k·nr floats (bw_tile's layout), and the C tile
+                    // at rows ξ·mr.., columns jp·nr.. of the slab (row stride ci_r) lies in it.
+                    unsafe {
+                        micro.tile(
+                            k,
+                            mp.as_ptr().add((xi * co_pan + ip) * k * mr),
+                            vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
+                            slab.as_mut_ptr().add(xi * mr * ci_r + jp * nr),
+                            ci_r,
+                            false,
+                        );
+                    }
+                }
+            }
+            let sl = &slab[..];
+            for (r, row) in rows.chunks_mut(c_in * 9).enumerate() {
+                bw_weights_row::<K>(isa, sl, r, mr, ci_r, c_in, row);
+            }
+        },
+    );
+}
+
 /// Whether backward-weight takes [`bw_private`]: dU (`t` transform points of `cc` padded
 /// channel pairs) small enough to keep one per task, and enough tiles that every task range
 /// holds a sub-chunk (only measured to pay on layer 1; layer 2's 2.6 MB dU did not).
@@ -1215,7 +1320,7 @@ fn bw_private_pays(t: usize, cc: usize, tiles: usize) -> bool {
 /// time into panels that stay in its core's L2 and multiplies them at once into its own dU;
 /// the task dUs are then summed in task order. The partition depends on the geometry only, so
 /// the bits do not depend on the thread count.
-fn bw_private<K: Kind>(
+fn bw_private<K: Shape>(
     micro: &Micro,
     g: &Conv2dGeom,
     tl: &Tiles,
@@ -1223,7 +1328,7 @@ fn bw_private<K: Kind>(
     dy: &[f32],
     dw: &mut [f32],
 ) {
-    let (mr, nr, t) = (micro.mr, micro.nr, K::A * K::A);
+    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
     let (c_in, c_out) = (g.c_in, g.c_out);
     let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
     let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
@@ -1298,7 +1403,7 @@ isa_dispatch!(bw_weights_row => bw_weights_row_body(
 
 /// `dW[co, ci] = Gᵀ dU[·, co, ci] G` for all `ci` (lanes over consecutive `ci`).
 #[inline(always)]
-fn bw_weights_row_body<K: Kind, const S: bool>(
+fn bw_weights_row_body<K: Shape, const S: bool>(
     du: &[f32],
     co: usize,
     co_r: usize,
@@ -1306,13 +1411,13 @@ fn bw_weights_row_body<K: Kind, const S: bool>(
     c_in: usize,
     row: &mut [f32],
 ) {
-    let a = K::A;
+    let aw = K::AW;
     for c0 in (0..c_in).step_by(LANES) {
         let lanes = LANES.min(c_in - c0);
         let mut u = [[Z; AMAX]; AMAX];
-        for (i, ui) in u.iter_mut().enumerate().take(a) {
-            for (j, uij) in ui.iter_mut().enumerate().take(a) {
-                let src = &du[((i * a + j) * co_r + co) * ci_r + c0..][..lanes];
+        for (i, ui) in u.iter_mut().enumerate().take(K::AH) {
+            for (j, uij) in ui.iter_mut().enumerate().take(aw) {
+                let src = &du[((i * aw + j) * co_r + co) * ci_r + c0..][..lanes];
                 if lanes == LANES {
                     // SAFETY: `src` is LANES floats long.
                     *uij = unsafe { (src.as_ptr() as *const V).read_unaligned() };
@@ -1366,7 +1471,7 @@ fn bw_gather_dy(
 /// (`mp[((ξ · co_pan + co / mr) · k + j) · mr + co % mr]`).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn bw_tile_body<K: Kind, const S: bool>(
+fn bw_tile_body<K: Shape, const S: bool>(
     tl: &Tiles,
     c_in: usize,
     c_out: usize,
@@ -1380,7 +1485,7 @@ fn bw_tile_body<K: Kind, const S: bool>(
     vp: SendPtr,
     mp: SendPtr,
 ) {
-    let (a, m) = (K::A, K::M);
+    let (ah, aw, mh, mw) = (K::AH, K::AW, K::MH, K::MW);
     let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
     let (img, oy0, ox0) = tl.locate(t0 + j);
     let pl = xp.hp * xp.wp;
@@ -1389,14 +1494,14 @@ fn bw_tile_body<K: Kind, const S: bool>(
     for c0 in (0..c_in).step_by(LANES) {
         let lanes = LANES.min(c_in - c0);
         let mut src: [&[f32]; LANES] = [&zeros; LANES];
-        let mut rs = [a; LANES];
+        let mut rs = [aw; LANES];
         for l in 0..lanes {
-            src[l] = xp.rows(base + (c0 + l) * pl, a);
+            src[l] = xp.rows(base + (c0 + l) * pl, ah);
             rs[l] = xp.wp;
         }
-        // SAFETY: windows are sliced to (α-1)·wp + LANES floats with row stride wp; the zero
-        // tile holds PATCH = (AMAX-1)·AMAX + LANES floats, stride α.
-        let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(a, &src, &rs) });
+        // SAFETY: windows are sliced to (αh-1)·wp + LANES floats with row stride wp; the zero
+        // tile holds PATCH = (AMAX-1)·AMAX + LANES floats, stride αw.
+        let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(ah, aw, &src, &rs) });
         let whole = lanes == LANES && (c0 % nr) + LANES <= nr;
         // Offsets of (ξ = 0, panel, column j, lane) per lane; ξ adds `xi_step`.
         let xi_step = ci_pan * k * nr;
@@ -1404,7 +1509,12 @@ fn bw_tile_body<K: Kind, const S: bool>(
             let ci = c0 + l.min(lanes - 1);
             (ci / nr * k + j) * nr + ci % nr
         });
-        for (xi, dv) in d.iter().take(a).flat_map(|r| r.iter().take(a)).enumerate() {
+        for (xi, dv) in d
+            .iter()
+            .take(ah)
+            .flat_map(|r| r.iter().take(aw))
+            .enumerate()
+        {
             if whole {
                 // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
                 // j, lanes c0 % nr ..) of the chunk's packed V, inside `vp` (t · ci_r · k
@@ -1421,7 +1531,7 @@ fn bw_tile_body<K: Kind, const S: bool>(
         }
     }
     let (oh, ow) = (tl.oh, tl.ow);
-    let (rh, rw) = (m.min(oh - oy0), m.min(ow - ox0));
+    let (rh, rw) = (mh.min(oh - oy0), mw.min(ow - ox0));
     for o0 in (0..c_out).step_by(LANES) {
         let lanes = LANES.min(c_out - o0);
         let base = (img * c_out + o0) * oh * ow + oy0 * ow + ox0;
@@ -1432,8 +1542,8 @@ fn bw_tile_body<K: Kind, const S: bool>(
             &dy[o..o + (rh - 1) * ow + rw]
         });
         #[cfg(target_arch = "x86_64")]
-        if S && m == 4 && rh == 4 && rw == 4 && lanes == LANES {
-            for (r, yr) in yv.iter_mut().enumerate().take(4) {
+        if S && mw == 4 && rh == mh && rw == 4 && lanes == LANES {
+            for (r, yr) in yv.iter_mut().enumerate().take(mh) {
                 let src: [*const f32; LANES] =
                     std::array::from_fn(|l| planes[l][r * ow..][..4].as_ptr());
                 // SAFETY: inside the AVX2 + FMA dispatch (S); each pointer has 4 floats.
@@ -1459,7 +1569,12 @@ fn bw_tile_body<K: Kind, const S: bool>(
             let co = o0 + l.min(lanes - 1);
             (co / mr * k + j) * mr + co % mr
         });
-        for (xi, dv) in dm.iter().take(a).flat_map(|r| r.iter().take(a)).enumerate() {
+        for (xi, dv) in dm
+            .iter()
+            .take(ah)
+            .flat_map(|r| r.iter().take(aw))
+            .enumerate()
+        {
             if whole {
                 // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
                 // j, lanes o0 % mr ..) of the chunk's packed dM, inside `mp` (t · co_r · k
@@ -1506,36 +1621,35 @@ unsafe fn store_run(dst: *mut f32, src: &[f32]) {
     }
 }
 
-/// Cost-model constants in nanoseconds, least-squares fits (relative error weighting) to the
-/// medians of `benches/winograd.rs` at 1 thread, batch 32, both inputs (48 Winograd and 24
-/// direct timings) on the project's 2-core Ice Lake Xeon with AVX-512 microkernels, measured
-/// while the machine was shared (load average ≈ 20), so the absolute values run several times
-/// slow; [`choose`] only compares them with each other.
+/// Cost-model constants in nanoseconds: least-squares fits (relative error weighting) to the
+/// medians of `benches/winograd.rs` (`LIEPOSENET_WINOGRAD=off`, so its "direct" column is the
+/// direct kernel) at 2 threads, batch 32, both inputs, two runs: 192 Winograd timings (4 tiles)
+/// and 48 direct ones, on the 2-core Xeon with AVX-512 of 2026-12-17 (lscpu family 6 model
+/// 167). With them [`choose`] picked the fastest measured method in 48 of 48 cases at 2 threads
+/// and in 22 of 24 at 1 thread (the other two within 1.11× of the fastest). A per-image weight
+/// term for the direct kernel (an earlier fit's) came out negative here and was dropped.
 mod model {
     /// Winograd's ξ-wise GEMMs, per FLOP issued (tiles and channels padded to the tile shape).
-    pub const WINO_NS_PER_FLOP: f64 = 0.0445;
+    pub const WINO_NS_PER_FLOP: f64 = 0.00451;
     /// Data transforms (input, output or their adjoints), per transformed value.
-    pub const NS_PER_TRANSFORMED: f64 = 3.61;
+    pub const NS_PER_TRANSFORMED: f64 = 0.420;
     /// Weight transform (or its adjoint), per transformed value.
-    pub const NS_PER_WEIGHT_VALUE: f64 = 5.75;
-    /// Direct forward / backward-data (implicit-im2col GEMM): per FLOP, and per image × weight
-    /// (the weights are streamed once per pixel block, which shows on small planes).
-    pub const DIRECT_NS_PER_FLOP: f64 = 0.0370;
-    pub const DIRECT_NS_PER_IMAGE_WEIGHT: f64 = 0.236;
-    /// Direct backward-weight, likewise (the fit found no per-image term).
-    pub const DIRECT_BW_NS_PER_FLOP: f64 = 0.0451;
-    pub const DIRECT_BW_NS_PER_IMAGE_WEIGHT: f64 = 0.0;
+    pub const NS_PER_WEIGHT_VALUE: f64 = 0.524;
+    /// Direct forward / backward-data (implicit-GEMM), per FLOP.
+    pub const DIRECT_NS_PER_FLOP: f64 = 0.00525;
+    /// Direct backward-weight, per FLOP.
+    pub const DIRECT_BW_NS_PER_FLOP: f64 = 0.00533;
 }
 
 /// Modelled time (ns) of one pass by Winograd with `tile`.
 fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
-    let (m, t) = (tile.m(), (tile.alpha() * tile.alpha()) as f64);
+    let t = tile.points() as f64;
     // Backward-data is the forward conv from c_out to c_in producing the h × w plane.
     let (ci, co, oh, ow) = match pass {
         Pass::BackwardData => (g.c_out, g.c_in, g.h, g.w),
         _ => (g.c_in, g.c_out, g.out_h(), g.out_w()),
     };
-    let tiles = g.n * oh.div_ceil(m) * ow.div_ceil(m);
+    let tiles = g.n * tile.count(oh, ow);
     let up = |v: usize, q: usize| v.div_ceil(q) as f64 * q as f64;
     let gemm = match pass {
         // M = c_out (padded to mr), N = tiles (padded to nr), K = c_in.
@@ -1559,16 +1673,9 @@ fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
 
 /// Modelled time (ns) of the direct kernel.
 fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
-    let image_weights = (g.n * g.w_len()) as f64;
     match pass {
-        Pass::Forward | Pass::BackwardData => {
-            g.flops() * model::DIRECT_NS_PER_FLOP
-                + image_weights * model::DIRECT_NS_PER_IMAGE_WEIGHT
-        }
-        Pass::BackwardWeight => {
-            g.flops() * model::DIRECT_BW_NS_PER_FLOP
-                + image_weights * model::DIRECT_BW_NS_PER_IMAGE_WEIGHT
-        }
+        Pass::Forward | Pass::BackwardData => g.flops() * model::DIRECT_NS_PER_FLOP,
+        Pass::BackwardWeight => g.flops() * model::DIRECT_BW_NS_PER_FLOP,
     }
 }
 
@@ -1576,19 +1683,23 @@ fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
 /// Winograd does not apply). The model ([`model`]) counts the ξ-wise GEMM FLOPs including the
 /// padding of edge tiles past the plane and of channels and tiles to the microkernel's tile
 /// shape, the data transforms per value (the forward's input transform once per c_out block)
-/// and the weight transform per value, against the direct kernel's FLOPs and its per-image
-/// weight traffic. On ResNet34 at batch 32 it picks F4 for layers 1–3 at 128×171 and layers
-/// 1–2 at 64×85, F2 for 4×6 planes (where an F4 tile wastes a third), and direct for the 2×3
-/// plane of layer 4 at 64×85 and for layer 4 at batch 1 (the weight transform costs more than
-/// the convolution). On the bench's 48 timings (1 and 2 threads) its choice among direct, F2
-/// and F4 was the fastest measured in 45 and within 1.11× of it in the other 3.
+/// and the weight transform per value, against the direct kernel's FLOPs. On ResNet34 at
+/// batch 32 it picks F4 for layers 1–3 at 128×171 and layers 1–2 at 64×85; on 4×6 planes F2
+/// for forward and backward-data and F4x3 for backward-weight (whose dU per tile point is
+/// summed over fewer tiles); on layer 4's 2×3 plane at 64×85 direct for forward and
+/// backward-data and F2x3 (the whole plane in one tile) for backward-weight; and direct for
+/// layer 4 at batch 1 (the weight transform costs more than the convolution).
 pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
     if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
         return None;
     }
-    let micro = Micro::active();
+    // Backward-weight's columns are c_in: it runs the kernel `for_columns` picks for them.
+    let micro = match pass {
+        Pass::BackwardWeight => Micro::active().for_columns(g.c_in),
+        _ => Micro::active(),
+    };
     let direct = direct_cost(g, pass);
-    [Tile::F2, Tile::F4]
+    Tile::ALL
         .into_iter()
         .map(|t| (t, cost(g, pass, t, micro.mr, micro.nr)))
         .filter(|&(_, c)| c < direct)
@@ -1638,15 +1749,14 @@ mod tests {
         let mag = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
         for micro in Micro::all() {
             let isa = (micro.isa, micro.mr, micro.nr);
-            for tile in [Tile::F2, Tile::F4] {
-                let (a, m) = (tile.alpha(), tile.m());
+            for tile in Tile::ALL {
                 let (co_r, ci_r) = (
                     g.c_out.div_ceil(micro.mr) * micro.mr,
                     g.c_in.div_ceil(micro.nr) * micro.nr,
                 );
-                let tiles = g.n * g.out_h().div_ceil(m) * g.out_w().div_ceil(m);
+                let tiles = g.n * tile.count(g.out_h(), g.out_w());
                 assert!(
-                    bw_private_pays(a * a, co_r * ci_r, tiles),
+                    bw_private_pays(tile.points(), co_r * ci_r, tiles),
                     "{isa:?} {tile:?}"
                 );
                 let run = |threads: usize| {
@@ -1706,7 +1816,7 @@ mod tests {
                     pw: p,
                 };
                 let (x, wt, dy) = (fill(g.x_len(), 1), fill(g.w_len(), 2), fill(g.y_len(), 3));
-                for tile in [Tile::F2, Tile::F4] {
+                for tile in Tile::ALL {
                     let run = || {
                         let mut y = vec![0.0; g.y_len()];
                         let mut dx = vec![0.0; g.x_len()];

@@ -1,10 +1,14 @@
-//! The Winograd transforms of F(2×2,3×3) and F(4×4,3×3) (Lavin & Gray, 2015).
+//! The Winograd transforms of F(2,3), F(3,3) and F(4,3) (Lavin & Gray, 2015) and the 2-D tiles
+//! nested from them, square (F(2×2,3×3), F(4×4,3×3)) or not (F(2×3,3×3), F(4×3,3×3)).
 //!
 //! A 1-D F(m, 3) computes `m` outputs of a 3-tap correlation from `α = m + 2` inputs:
-//! `y = Aᵀ[(G g) ⊙ (Bᵀ d)]`; the 2-D tile nests it: `Y = Aᵀ[(G g Gᵀ) ⊙ (Bᵀ d B)]A`.
-//! Interpolation points: F(2,3) uses 0, ±1, ∞; F(4,3) uses 0, ±1, ±2, ∞, the best-conditioned
-//! small-integer set for α = 6 (every entry of Bᵀ and Aᵀ is an integer of magnitude ≤ 8, so the
-//! data transforms are exact-ish integer combinations and only G carries fractions).
+//! `y = Aᵀ[(G g) ⊙ (Bᵀ d)]`; a 2-D tile nests one along rows and one along columns:
+//! `Y = A_rᵀ[(G_r g G_cᵀ) ⊙ (B_rᵀ d B_c)]A_c`.
+//! Interpolation points: F(2,3) uses 0, ±1, ∞; F(3,3) 0, ±1, 2, ∞; F(4,3) 0, ±1, ±2, ∞, the
+//! best-conditioned small-integer set for α = 6 (every entry of Bᵀ and Aᵀ is an integer of
+//! magnitude ≤ 8, so the data transforms are exact-ish integer combinations and only G carries
+//! fractions). F(3,3) exists for planes 3 wide (ResNet34's layer 4 at 64×85 is 2×3, layer 3 is
+//! 4×6): a square tile would compute a third more outputs than the plane has.
 //!
 //! All transforms work on [`V`], a vector of [`LANES`] independent problems (tiles, channels
 //! or kernels), passed by value so that LLVM keeps them in vector registers; the 2-D transforms
@@ -114,6 +118,7 @@ pub(crate) trait Kind {
 }
 
 pub(crate) struct F2;
+pub(crate) struct F3;
 pub(crate) struct F4;
 
 impl Kind for F2 {
@@ -169,6 +174,87 @@ impl Kind for F2 {
         let s = mul(0.5, add(u1, u2));
         let d = mul(0.5, sub(u1, u2));
         [add(u0, s), d, add(s, u3), E::ZERO, E::ZERO, E::ZERO]
+    }
+}
+
+impl Kind for F3 {
+    const M: usize = 3;
+    const A: usize = 5;
+
+    /// Rows of Bᵀ: [2 −1 −2 1 0], [0 −2 −1 1 0], [0 2 −3 1 0], [0 −1 0 1 0], [0 2 −1 −2 1].
+    #[inline(always)]
+    fn bt<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
+        let [d0, d1, d2, d3, d4, _] = x;
+        let s = sub(d3, d1);
+        [
+            add(sub(mul(2.0, d0), d1), sub(d3, mul(2.0, d2))),
+            sub(s, add(d1, d2)),
+            add(sub(mul(2.0, d1), mul(3.0, d2)), d3),
+            s,
+            add(sub(mul(2.0, d1), d2), sub(d4, mul(2.0, d3))),
+            E::ZERO,
+        ]
+    }
+
+    /// Rows of Aᵀ: [1 1 1 1 0], [0 1 −1 2 0], [0 1 1 4 1].
+    #[inline(always)]
+    fn at<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
+        let [m0, m1, m2, m3, m4, _] = x;
+        let s12 = add(m1, m2);
+        [
+            add(add(m0, s12), m3),
+            add(sub(m1, m2), mul(2.0, m3)),
+            add(add(s12, mul(4.0, m3)), m4),
+            E::ZERO,
+            E::ZERO,
+            E::ZERO,
+        ]
+    }
+
+    #[inline(always)]
+    fn a<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
+        let [y0, y1, y2, ..] = x;
+        let e = add(y0, y2);
+        [
+            y0,
+            add(e, y1),
+            sub(e, y1),
+            add(add(y0, mul(2.0, y1)), mul(4.0, y2)),
+            y2,
+            E::ZERO,
+        ]
+    }
+
+    /// Rows of G: [½ 0 0], [−½ −½ −½], [−⅙ ⅙ −⅙], [⅙ ⅓ ⅔], [0 0 1].
+    #[inline(always)]
+    fn g<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
+        let [g0, g1, g2, ..] = x;
+        [
+            mul(0.5, g0),
+            mul(-0.5, add(add(g0, g1), g2)),
+            mul(-1.0 / 6.0, add(sub(g0, g1), g2)),
+            add(
+                add(mul(1.0 / 6.0, g0), mul(1.0 / 3.0, g1)),
+                mul(2.0 / 3.0, g2),
+            ),
+            g2,
+            E::ZERO,
+        ]
+    }
+
+    #[inline(always)]
+    fn gt<E: Lin>(x: [E; AMAX]) -> [E; AMAX] {
+        let [u0, u1, u2, u3, u4, _] = x;
+        let h1 = mul(-0.5, u1);
+        let s2 = mul(1.0 / 6.0, u2);
+        [
+            add(add(mul(0.5, u0), h1), sub(mul(1.0 / 6.0, u3), s2)),
+            add(add(h1, s2), mul(1.0 / 3.0, u3)),
+            add(sub(h1, s2), add(mul(2.0 / 3.0, u3), u4)),
+            E::ZERO,
+            E::ZERO,
+            E::ZERO,
+        ]
     }
 }
 
@@ -284,47 +370,68 @@ op!(Aa, a);
 op!(Gg, g);
 op!(Gt, gt);
 
-/// Applies `F` along both axes of a square tile `x[i][j]`: first along j (within each of the
-/// first `n_in` rows), then along i, combining whole rows. Each output entry is the same
-/// expression of the same row results as a column-by-column pass, so the bits are those of
-/// transposing, transforming and transposing back, with no data movement.
+/// A 2-D tile: `R` along the rows of the plane (index i, height), `C` along its columns
+/// (index j, width). Tiles are `AH × AW` inputs and `MH × MW` outputs.
+pub(crate) trait Shape {
+    type R: Kind;
+    type C: Kind;
+    const MH: usize = Self::R::M;
+    const MW: usize = Self::C::M;
+    const AH: usize = Self::R::A;
+    const AW: usize = Self::C::A;
+    /// Transformed values per tile (one GEMM each).
+    const T: usize = Self::AH * Self::AW;
+}
+
+/// The tile nesting `R` (rows) and `C` (columns).
+pub(crate) struct Tile2<R, C>(std::marker::PhantomData<(R, C)>);
+
+impl<R: Kind, C: Kind> Shape for Tile2<R, C> {
+    type R = R;
+    type C = C;
+}
+
+/// Applies `Fc` along j within each of the first `n_in` rows of `x[i][j]`, then `Fr` along i,
+/// combining whole rows. Each output entry is the same expression of the same row results as
+/// a column-by-column pass, so the bits are those of transposing, transforming and
+/// transposing back, with no data movement.
 #[inline(always)]
-fn two_d<F: Op>(x: [[V; AMAX]; AMAX], n_in: usize) -> [[V; AMAX]; AMAX] {
+fn two_d<Fc: Op, Fr: Op>(x: [[V; AMAX]; AMAX], n_in: usize) -> [[V; AMAX]; AMAX] {
     let mut t = [[Z; AMAX]; AMAX];
     for i in 0..n_in {
-        t[i] = F::apply(x[i]);
+        t[i] = Fc::apply(x[i]);
     }
-    F::apply::<Row>(t)
+    Fr::apply::<Row>(t)
 }
 
-/// `Bᵀ d B` on an α × α tile `d[i][j]` (row i, column j).
+/// `B_rᵀ d B_c` on an αh × αw tile `d[i][j]` (row i, column j).
 #[inline(always)]
-pub(crate) fn input_2d<K: Kind>(d: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
-    two_d::<Bt<K>>(d, K::A)
+pub(crate) fn input_2d<K: Shape>(d: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d::<Bt<K::C>, Bt<K::R>>(d, K::AH)
 }
 
-/// `Aᵀ m A`: α × α to m × m.
+/// `A_rᵀ m A_c`: αh × αw to mh × mw.
 #[inline(always)]
-pub(crate) fn output_2d<K: Kind>(m: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
-    two_d::<At<K>>(m, K::A)
+pub(crate) fn output_2d<K: Shape>(m: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d::<At<K::C>, At<K::R>>(m, K::AH)
 }
 
-/// `A y Aᵀ`, the adjoint of [`output_2d`]: m × m to α × α.
+/// `A_r y A_cᵀ`, the adjoint of [`output_2d`]: mh × mw to αh × αw.
 #[inline(always)]
-pub(crate) fn output_adjoint_2d<K: Kind>(y: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
-    two_d::<Aa<K>>(y, K::M)
+pub(crate) fn output_adjoint_2d<K: Shape>(y: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d::<Aa<K::C>, Aa<K::R>>(y, K::MH)
 }
 
-/// `U = G g Gᵀ`: a 3 × 3 kernel `g[ky][kx]` to α × α.
+/// `U = G_r g G_cᵀ`: a 3 × 3 kernel `g[ky][kx]` to αh × αw.
 #[inline(always)]
-pub(crate) fn weight_2d<K: Kind>(g: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
-    two_d::<Gg<K>>(g, 3)
+pub(crate) fn weight_2d<K: Shape>(g: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d::<Gg<K::C>, Gg<K::R>>(g, 3)
 }
 
-/// `dg = Gᵀ dU G`, the adjoint of [`weight_2d`]: α × α to 3 × 3.
+/// `dg = G_rᵀ dU G_c`, the adjoint of [`weight_2d`]: αh × αw to 3 × 3.
 #[inline(always)]
-pub(crate) fn weight_adjoint_2d<K: Kind>(du: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
-    two_d::<Gt<K>>(du, K::A)
+pub(crate) fn weight_adjoint_2d<K: Shape>(du: [[V; AMAX]; AMAX]) -> [[V; AMAX]; AMAX] {
+    two_d::<Gt<K::C>, Gt<K::R>>(du, K::AH)
 }
 
 #[cfg(test)]
@@ -380,6 +487,13 @@ mod tests {
         check_1d::<F2>();
         check_adjoint(4, 2, F2::at::<V>, F2::a::<V>);
         check_adjoint(3, 4, F2::g::<V>, F2::gt::<V>);
+    }
+
+    #[test]
+    fn f3_identities() {
+        check_1d::<F3>();
+        check_adjoint(5, 3, F3::at::<V>, F3::a::<V>);
+        check_adjoint(3, 5, F3::g::<V>, F3::gt::<V>);
     }
 
     #[test]
