@@ -93,12 +93,19 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             .build_global()
             .map_err(|e| anyhow!("threads: {e}"))?;
     }
-    if a.layers {
-        return run_layers(a);
-    }
-    if a.epoch {
-        return run_epoch(a);
-    }
+    // On a pool worker, as the commands run (see `pool`).
+    crate::pool::run(|| {
+        if a.layers {
+            run_layers(a)
+        } else if a.epoch {
+            run_epoch(a)
+        } else {
+            run_steps(a)
+        }
+    })
+}
+
+fn run_steps(a: &BenchArgs) -> Result<()> {
     let (h, w) = (a.size[0], a.size[1]);
     let cfg = PoseNetConfig {
         arch: a.arch.clone(),

@@ -277,6 +277,14 @@ fn train_seeds(a: TrainArgs, comm: std::sync::Arc<dyn lieposenet::dist::Comm>) -
         })
     });
     set_threads(threads)?;
+    // The whole run on a pool worker: its parallel loops start without a wake-up round trip.
+    lieposenet::pool::run(move || train_seeds_on_pool(a, comm))
+}
+
+fn train_seeds_on_pool(
+    a: TrainArgs,
+    comm: std::sync::Arc<dyn lieposenet::dist::Comm>,
+) -> Result<()> {
     if a.seeds.is_empty() {
         return train_one(a, comm);
     }
@@ -463,16 +471,24 @@ fn main() {
         None => train(cli.train),
         Some(Cmd::Train(a)) => train(*a),
         Some(Cmd::Eval(a)) => set_threads(a.threads).and_then(|_| {
-            let t = if a.uncertainty {
-                lieposenet::uncertainty::report(&a.runs, a.data.as_deref(), &a.scenes, a.calibrate)?
-            } else {
-                lieposenet::eval::table(&a.runs, a.data.as_deref(), &a.scenes)?
-            };
+            let t = lieposenet::pool::run(|| {
+                if a.uncertainty {
+                    lieposenet::uncertainty::report(
+                        &a.runs,
+                        a.data.as_deref(),
+                        &a.scenes,
+                        a.calibrate,
+                    )
+                } else {
+                    lieposenet::eval::table(&a.runs, a.data.as_deref(), &a.scenes)
+                }
+            })?;
             print!("{t}");
             Ok(())
         }),
         Some(Cmd::Predict(a)) => set_threads(a.threads).and_then(|_| {
-            let j = lieposenet::eval::predict_json(&a.checkpoint, &a.images)?;
+            let j =
+                lieposenet::pool::run(|| lieposenet::eval::predict_json(&a.checkpoint, &a.images))?;
             println!("{}", serde_json::to_string_pretty(&j)?);
             Ok(())
         }),

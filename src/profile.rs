@@ -1,6 +1,8 @@
 //! Wall-clock time per op kind, for `lieposenet bench` with `LIEPOSENET_PROFILE=1`: where a
-//! training step spends its time outside the convolution kernels. Off (one relaxed load per
-//! scope) unless the variable is set.
+//! training step spends its time outside the convolution kernels; `LIEPOSENET_PROFILE=2` also
+//! splits the convolutions by geometry (their in-network times, which differ from isolated
+//! ones by the state of the caches). Off (one relaxed load per scope) unless the variable is
+//! set.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, OnceLock};
@@ -14,6 +16,29 @@ pub fn enabled() -> bool {
     static ENV: OnceLock<bool> = OnceLock::new();
     FORCE.load(Ordering::Relaxed)
         || *ENV.get_or_init(|| std::env::var_os("LIEPOSENET_PROFILE").is_some_and(|v| v != "0"))
+}
+
+/// Whether convolutions are timed per geometry (`LIEPOSENET_PROFILE=2`).
+pub fn detailed() -> bool {
+    static ENV: OnceLock<bool> = OnceLock::new();
+    *ENV.get_or_init(|| std::env::var("LIEPOSENET_PROFILE").is_ok_and(|v| v == "2"))
+}
+
+/// `prefix` alone, or (when [`detailed`]) `prefix` and `detail()` as one name that lives for
+/// the process (each distinct name is leaked once: a few dozen per network).
+pub fn label(prefix: &'static str, detail: impl FnOnce() -> String) -> &'static str {
+    if !detailed() {
+        return prefix;
+    }
+    static NAMES: Mutex<Vec<&'static str>> = Mutex::new(Vec::new());
+    let name = format!("{prefix} {}", detail());
+    let mut names = NAMES.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(&n) = names.iter().find(|n| **n == name) {
+        return n;
+    }
+    let n: &'static str = Box::leak(name.into_boxed_str());
+    names.push(n);
+    n
 }
 
 /// Turns timing on from code (the bench's `--profile`).

@@ -312,12 +312,8 @@ impl Iterator for EpochIter {
         if self.done {
             return None;
         }
-        match self
-            .rx
-            .as_ref()
-            .expect("receiver present until drop")
-            .recv()
-        {
+        // On a rayon worker, waiting also runs the loader's decode jobs (see `pool`).
+        match crate::pool::recv(self.rx.as_ref().expect("receiver present until drop")) {
             Ok(item) => {
                 self.received += 1;
                 if item.is_err() || self.received == self.expected {
@@ -349,7 +345,7 @@ impl Drop for EpochIter {
         // Close the channel first so a producer blocked on `send` wakes up and exits.
         drop(self.rx.take());
         if let Some(h) = self.handle.take() {
-            let _ = h.join();
+            let _ = crate::pool::join(h);
         }
     }
 }

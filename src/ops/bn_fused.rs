@@ -535,7 +535,12 @@ pub fn conv_bn_eval(
         .collect();
     let bias: Vec<f32> = (0..g.c_out).map(|o| beta[o] - rm[o] * scale[o]).collect();
     drop(t_fold);
-    let t_conv = crate::profile::scope("inference: conv");
+    let t_conv = crate::profile::scope(crate::profile::label("inference: conv", || {
+        format!(
+            "{}x{}/{} {}->{} at {}x{}",
+            g.kh, g.kw, g.sh, g.c_in, g.c_out, g.h, g.w
+        )
+    }));
     let mut y = Tensor::zeros(&[g.n, g.c_out, g.out_h(), g.out_w()]);
     // The scale is applied as the kernels pack the weights: no scaled copy is written. Packed
     // once per state of the parameters and reused by every later batch.

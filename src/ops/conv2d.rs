@@ -66,7 +66,13 @@ pub fn conv2d(tape: &mut Tape, params: &ParamStore, x: Var, w: ParamId, cfg: Con
     super::bn_fused::release_prepared();
     let weight = params.get(w);
     let g = geometry(tape.shape(&x), weight.shape(), cfg);
-    let _t = crate::profile::scope("conv forward");
+    let detail = move || {
+        format!(
+            "{}x{}/{} {}->{} at {}x{}",
+            g.kh, g.kw, g.sh, g.c_in, g.c_out, g.h, g.w
+        )
+    };
+    let _t = crate::profile::scope(crate::profile::label("conv forward", detail));
     let mut y = Tensor::zeros(&[g.n, g.c_out, g.out_h(), g.out_w()]);
     k::conv2d_forward(&g, tape.value(&x).data(), weight.data(), y.data_mut());
     drop(_t);
@@ -74,13 +80,13 @@ pub fn conv2d(tape: &mut Tape, params: &ParamStore, x: Var, w: ParamId, cfg: Con
     let xid = x.id();
     tape.record(y, vec![x], &[xid], trainable, move |dy, ctx| {
         if ctx.needs_grad(xid) {
-            let _t = crate::profile::scope("conv backward-data");
+            let _t = crate::profile::scope(crate::profile::label("conv backward-data", detail));
             let mut dx = Tensor::zeros(&[g.n, g.c_in, g.h, g.w]);
             k::conv2d_backward_data(&g, dy.data(), ctx.params.get(w).data(), dx.data_mut());
             ctx.accumulate(xid, dx);
         }
         if trainable {
-            let _t = crate::profile::scope("conv backward-weight");
+            let _t = crate::profile::scope(crate::profile::label("conv backward-weight", detail));
             let mut dw = Tensor::zeros(&[g.c_out, g.c_in, g.kh, g.kw]);
             k::conv2d_backward_weight(&g, ctx.saved(xid).data(), dy.data(), dw.data_mut());
             ctx.param_grads.accumulate(w, dw);
