@@ -45,14 +45,17 @@ pub fn maxpool2d_forward(g: &Pool2dGeom, x: &[f32], y: &mut [f32], argmax: &mut 
             let xs = &x[pl * plane..][..plane];
             for oy in 0..oh {
                 let (iy0, iy1) = window(oy, g.k, g.s, g.p, g.h);
-                // Interior windows of the ResNet stem's 3×3 / 2 pool, 8 outputs per step.
-                let (v0, v1) = if simd && iy1 - iy0 == 3 {
-                    // SAFETY: AVX2 is present (`simd`), and k = 3, s = 2 (checked with it).
+                // The ResNet stem's 3×3 / 2 pool, 8 outputs per step (all but the windows
+                // starting left of the image).
+                let (v0, v1) = if simd && iy1 > iy0 {
+                    // SAFETY: AVX2 is present (`simd`), k = 3, s = 2 (checked with it), and
+                    // rows iy0..iy1 are the window's rows inside the plane.
                     unsafe {
                         max3s2_row_avx2(
                             g,
                             xs,
                             iy0,
+                            iy1,
                             &mut ys[oy * ow..][..ow],
                             &mut am[oy * ow..][..ow],
                         )
@@ -86,37 +89,40 @@ pub fn maxpool2d_forward(g: &Pool2dGeom, x: &[f32], y: &mut [f32], argmax: &mut 
         });
 }
 
-/// The interior outputs of one row of a 3×3 / 2 max-pool whose three input rows start at
-/// `iy0`, 8 at a time: the scalar kernel's row-major scan (strictly greater or NaN replaces) as
-/// compares and blends on 8 lanes, so the same values and indices. Returns the range of outputs
-/// it wrote; the caller does the rest.
+/// The outputs `ox0..` of one row of a 3×3 / 2 max-pool whose window rows are
+/// `iy0..iy1` (clipped to the image), 8 at a time: the scalar kernel's row-major scan
+/// (strictly greater or NaN replaces) as compares and blends on 8 lanes, so the same values and
+/// indices. `ox0` is the first output whose window starts inside the image (the caller does
+/// the outputs before it and those whose window starts past the right edge); windows that
+/// cross the right edge read `-inf` past it, which never replaces, as the scalar kernel skips
+/// those columns. Returns the range of outputs written.
 ///
 /// # Safety
-/// The CPU must support AVX2; `g.k == 3`, `g.s == 2`, and rows `iy0..iy0 + 3` inside the plane.
+/// The CPU must support AVX2; `g.k == 3`, `g.s == 2`, and rows `iy0..iy1` inside the plane.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn max3s2_row_avx2(
     g: &Pool2dGeom,
     xs: &[f32],
     iy0: usize,
+    iy1: usize,
     ys: &mut [f32],
     am: &mut [u32],
 ) -> (usize, usize) {
     use core::arch::x86_64::*;
     let ow = ys.len();
-    // First output whose window starts inside the image; a step of 8 outputs reads 18 floats
-    // from its window start (two 8-float loads at offsets up to 2 past it).
     let ox0 = g.p.div_ceil(2);
     let mut ox = ox0;
-    let lane2 = _mm256_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14);
-    while ox + 8 <= ow && 2 * ox - g.p + 18 <= g.w {
-        let ix0 = 2 * ox - g.p;
+    // A step of 8 outputs reads 18 floats from its window start in each row.
+    let block = |rows: &[&[f32]], ix0: usize| -> (__m256, __m256i) {
+        let lane2 = _mm256_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14);
         let mut best = _mm256_set1_ps(f32::NEG_INFINITY);
         let mut idx = _mm256_add_epi32(_mm256_set1_epi32((iy0 * g.w + ix0) as i32), lane2);
-        for iy in iy0..iy0 + 3 {
-            let row = &xs[iy * g.w + ix0..][..18];
+        for (r, row) in rows.iter().enumerate() {
+            let iy = iy0 + r;
+            let row = &row[..18];
             for dx in 0..3 {
-                // SAFETY: dx + 16 ≤ 18 floats of `row` are read.
+                // SAFETY: dx + 16 ≤ 18 floats of `row` are read; AVX2 is present (contract).
                 let (lo, hi) = unsafe {
                     (
                         _mm256_loadu_ps(row.as_ptr().add(dx)),
@@ -140,12 +146,45 @@ unsafe fn max3s2_row_avx2(
                 ));
             }
         }
+        (best, idx)
+    };
+    let nrows = iy1 - iy0;
+    while ox + 8 <= ow && 2 * ox - g.p + 18 <= g.w {
+        let ix0 = 2 * ox - g.p;
+        let rows: [&[f32]; 3] = std::array::from_fn(|r| {
+            let iy = iy0 + r.min(nrows - 1);
+            &xs[iy * g.w + ix0..][..18]
+        });
+        let (best, idx) = block(&rows[..nrows], ix0);
         // SAFETY: ox + 8 ≤ ow = ys.len() = am.len().
         unsafe {
             _mm256_storeu_ps(ys.as_mut_ptr().add(ox), best);
             _mm256_storeu_si256(am.as_mut_ptr().add(ox) as *mut __m256i, idx);
         }
         ox += 8;
+    }
+    // The last outputs whose window starts inside the image (with padding 2 or more, later
+    // ones lie wholly in it: the caller's): rows copied with -inf past the right edge.
+    let ox_end = ow.min((g.w + g.p).div_ceil(2));
+    while ox < ox_end {
+        let ix0 = 2 * ox - g.p;
+        let n = (g.w - ix0).min(18);
+        let mut pad = [[f32::NEG_INFINITY; 18]; 3];
+        for (r, pr) in pad.iter_mut().enumerate().take(nrows) {
+            pr[..n].copy_from_slice(&xs[(iy0 + r) * g.w + ix0..][..n]);
+        }
+        let rows: [&[f32]; 3] = [&pad[0], &pad[1], &pad[2]];
+        let (best, idx) = block(&rows[..nrows], ix0);
+        let (mut bv, mut iv) = ([0.0f32; 8], [0u32; 8]);
+        // SAFETY: both buffers hold 8 lanes.
+        unsafe {
+            _mm256_storeu_ps(bv.as_mut_ptr(), best);
+            _mm256_storeu_si256(iv.as_mut_ptr() as *mut __m256i, idx);
+        }
+        let lanes = (ox_end - ox).min(8);
+        ys[ox..ox + lanes].copy_from_slice(&bv[..lanes]);
+        am[ox..ox + lanes].copy_from_slice(&iv[..lanes]);
+        ox += lanes;
     }
     (ox0, ox)
 }
