@@ -503,14 +503,15 @@ fn forward_and_weight_bits_independent_of_tuning() {
 }
 
 /// Inference's prepared weights give the bits of the unprepared scaled forward on every
-/// algorithm (Winograd F4 and F2, taps, im2col, row split), are reused across inputs, and
-/// are refused for a geometry that runs another algorithm.
+/// algorithm (Winograd F4 and the small-plane tile, taps, im2col, row split; and, forced, on
+/// every Winograd tile), are reused across inputs, and are refused for a geometry that runs
+/// another algorithm.
 #[test]
 fn prepared_forward_equals_scaled_forward() {
     use lieposenet_kernels::{conv2d_forward_prepared, conv2d_forward_scaled, PreparedConv};
     let cases = [
         geom(32, 64, (16, 22), 64, (3, 3), (1, 1), (1, 1)), // Winograd F4
-        geom(32, 256, (4, 6), 256, (3, 3), (1, 1), (1, 1)), // Winograd F2 (small plane)
+        geom(32, 256, (4, 6), 256, (3, 3), (1, 1), (1, 1)), // F2 (F4x3 on the AVX2 kernel)
         geom(2, 512, (2, 3), 512, (3, 3), (1, 1), (1, 1)),  // taps (mostly padding)
         geom(2, 3, (21, 19), 16, (7, 7), (2, 2), (3, 3)),   // im2col, stem-like
         geom(2, 160, (7, 9), 280, (3, 3), (2, 2), (1, 1)),  // im2col, row split
@@ -521,8 +522,38 @@ fn prepared_forward_equals_scaled_forward() {
         a.split(" / ").next().unwrap().to_string()
     };
     let algos: Vec<String> = cases.iter().map(fwd).collect();
-    for a in ["wino F4", "wino F2", "direct"] {
+    for a in ["wino F4", "direct"] {
         assert!(algos.iter().any(|b| b == a), "no case runs {a}: {algos:?}");
+    }
+    // The small-plane case picks its tile by the cost model of this CPU's microkernel.
+    assert!(
+        matches!(algos[1].as_str(), "wino F2" | "wino F4x3"),
+        "{algos:?}"
+    );
+    // Every Winograd tile, forced: prepared = scaled, bit for bit.
+    {
+        use lieposenet_kernels::micro::Micro;
+        use lieposenet_kernels::winograd::{self, Tile};
+        let g = geom(3, 16, (7, 9), 24, (3, 3), (1, 1), (1, 1));
+        let mut r = Rng::new(77);
+        let (w, x) = (r.vec(g.w_len()), r.vec(g.x_len()));
+        let scale: Vec<f32> = (0..g.c_out)
+            .map(|i| 0.75 + (i % 5) as f32 * 0.125)
+            .collect();
+        let micro = Micro::active();
+        for tile in Tile::ALL {
+            let u = winograd::prepare_forward_scaled(micro, &g, tile, &w, &scale);
+            let mut want = vec![0.0; g.y_len()];
+            winograd::forward_scaled(micro, &g, tile, &x, &w, &scale, &mut want);
+            let mut got = vec![f32::NAN; g.y_len()];
+            winograd::forward_prepared(micro, &g, tile, &u, &x, &mut got);
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{tile:?}: prepared forward differs"
+            );
+        }
     }
     for g in &cases {
         let mut r = Rng::new(g.c_in as u64 * 31 + g.h as u64);
