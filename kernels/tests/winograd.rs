@@ -221,6 +221,15 @@ fn resnet34_shapes() {
     }
 }
 
+/// Runs `f` on a fresh pool of `n` worker threads.
+fn on_threads<R: Send>(n: usize, f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build()
+        .unwrap()
+        .install(f)
+}
+
 /// Backward-weight's three schemes: more tiles than one chunk holds with a dU too large to
 /// keep per task (the chunked path), one chunk (the per-c_out-panel path) and many tiles on
 /// few channels (per-range dUs); each within tolerance of the oracle and bit-identical for 1,
@@ -240,12 +249,8 @@ fn backward_weight_schemes() {
             let runs: Vec<Vec<u32>> = [1, 2, 3]
                 .iter()
                 .map(|&n| {
-                    let pool = rayon::ThreadPoolBuilder::new()
-                        .num_threads(n)
-                        .build()
-                        .unwrap();
                     let mut dw = vec![0.0; g.w_len()];
-                    pool.install(|| winograd::backward_weight(&g, t, &x, &dy, &mut dw));
+                    on_threads(n, || winograd::backward_weight(&g, t, &x, &dy, &mut dw));
                     dw.iter().map(|v| v.to_bits()).collect()
                 })
                 .collect();
@@ -291,11 +296,7 @@ fn thread_count_determinism() {
             let outs: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = [1, 2, 3]
                 .iter()
                 .map(|&n| {
-                    let pool = rayon::ThreadPoolBuilder::new()
-                        .num_threads(n)
-                        .build()
-                        .unwrap();
-                    pool.install(|| {
+                    on_threads(n, || {
                         let mut y = vec![0.0; g.y_len()];
                         let mut dx = vec![0.0; g.x_len()];
                         let mut dw = vec![0.0; g.w_len()];

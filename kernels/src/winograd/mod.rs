@@ -1202,15 +1202,9 @@ fn bw_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &
     let mut mp = crate::zeroed_par(t * co_r * kt.min(tl.count));
     for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
         let k = kt.min(tl.count - t0);
-        let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
-        (0..k.div_ceil(BW_TILES_PER_TASK))
-            .into_par_iter()
-            .for_each(|task| {
-                let j1 = ((task + 1) * BW_TILES_PER_TASK).min(k);
-                for j in task * BW_TILES_PER_TASK..j1 {
-                    bw_tile::<K>(isa, &tl, c_in, c_out, &xp, dy, t0, j, k, mr, nr, vpp, mpp);
-                }
-            });
+        bw_chunk_panels::<K>(
+            isa, &tl, c_in, c_out, &xp, dy, t0, k, mr, nr, &mut vp, &mut mp,
+        );
         du[..t * co_r * ci_r]
             .par_chunks_mut(co_r * ci_r)
             .enumerate()
@@ -1243,6 +1237,34 @@ fn bw_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &
     give_scratch(du);
 }
 
+/// Writes the packed `V` and `dM` panels of tiles `t0 .. t0 + k` (chunk columns `0..k`, see
+/// [`bw_tile_body`]) into `vp` and `mp`, tasks of [`BW_TILES_PER_TASK`] tiles.
+#[allow(clippy::too_many_arguments)]
+fn bw_chunk_panels<K: Shape>(
+    isa: Isa,
+    tl: &Tiles,
+    c_in: usize,
+    c_out: usize,
+    xp: &Padded,
+    dy: &[f32],
+    t0: usize,
+    k: usize,
+    mr: usize,
+    nr: usize,
+    vp: &mut [f32],
+    mp: &mut [f32],
+) {
+    let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
+    (0..k.div_ceil(BW_TILES_PER_TASK))
+        .into_par_iter()
+        .for_each(|task| {
+            let j1 = ((task + 1) * BW_TILES_PER_TASK).min(k);
+            for j in task * BW_TILES_PER_TASK..j1 {
+                bw_tile::<K>(isa, tl, c_in, c_out, xp, dy, t0, j, k, mr, nr, vpp, mpp);
+            }
+        });
+}
+
 /// Backward-weight when all tiles fit one chunk (small planes: layers 3-4 at 64×85, layer 4
 /// at 128×171): the chunk's panels are written once, then one task per c_out panel multiplies
 /// them into its own `mr` rows of dU for every ξ and transforms those rows into dW at once.
@@ -1265,15 +1287,7 @@ fn bw_one_chunk<K: Shape>(
     let k = tl.count;
     let mut vp = crate::zeroed_par(t * ci_r * k);
     let mut mp = crate::zeroed_par(t * co_r * k);
-    let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
-    (0..k.div_ceil(BW_TILES_PER_TASK))
-        .into_par_iter()
-        .for_each(|task| {
-            let j1 = ((task + 1) * BW_TILES_PER_TASK).min(k);
-            for j in task * BW_TILES_PER_TASK..j1 {
-                bw_tile::<K>(isa, tl, c_in, c_out, xp, dy, 0, j, k, mr, nr, vpp, mpp);
-            }
-        });
+    bw_chunk_panels::<K>(isa, tl, c_in, c_out, xp, dy, 0, k, mr, nr, &mut vp, &mut mp);
     let (vp, mp) = (&vp, &mp);
     dw.par_chunks_mut(mr * c_in * 9).enumerate().for_each_init(
         Vec::new,
