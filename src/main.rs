@@ -36,7 +36,7 @@ enum Cmd {
     Synth(SynthArgs),
     /// Plot median rotation error against epoch (Fig. 4) and the 10-epoch bars (Fig. 3).
     Report(ReportArgs),
-    /// Write a run's network as a plain torchvision-named state dict (safetensors).
+    /// Write a run's network as a plain torchvision-named state dict (.safetensors or .pth).
     Export(ExportArgs),
     /// Time training and inference steps of ResNet34 PoseNet on random input.
     Bench(lieposenet::bench::BenchArgs),
@@ -165,7 +165,7 @@ struct EvalArgs {
 struct ExportArgs {
     /// A run folder or checkpoint file.
     run: PathBuf,
-    /// Output file (.safetensors).
+    /// Output file: `.safetensors`, or `.pth` for `torch.load(f, weights_only=True)`.
     #[arg(long)]
     out: PathBuf,
 }

@@ -224,6 +224,31 @@ fn seeds_baseline_and_export() {
         && !n.starts_with("loss.")
         && !n.starts_with("adam.")));
     assert_eq!(meta.get("outputs").map(String::as_str), Some("7"));
+
+    // The same as a PyTorch `.pth`, read back by our own reader: every tensor bit for bit.
+    let o = ok(&run(&["export", "runs/s/seed-0", "--out", "model.pth"], &d));
+    assert!(o.contains("model.pth"), "{o}");
+    let pth = lieposenet::io::load_pth(&d.join("model.pth")).unwrap();
+    assert_eq!(pth.len(), ckpt.model.len());
+    for ((n, t), (n2, t2)) in pth.iter().zip(&ckpt.model) {
+        assert_eq!(n, n2);
+        assert_eq!(t.shape(), t2.shape(), "{n}");
+        let bits =
+            |t: &lieposenet::Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(t), bits(t2), "{n}");
+    }
+
+    // Any other extension: an error naming the file and the formats, and no file.
+    for name in ["model.onnx", "model"] {
+        let o = run(&["export", "runs/s/seed-0", "--out", name], &d);
+        assert!(!o.status.success(), "{name}");
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            e.contains(name) && e.contains(".safetensors or .pth"),
+            "{name}: {e}"
+        );
+        assert!(!d.join(name).exists(), "{name}");
+    }
 }
 
 #[test]

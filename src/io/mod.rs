@@ -1,6 +1,7 @@
 //! Reading and writing weights: PyTorch `.pth` import, safetensors, and training checkpoints.
 //!
 //! - [`pth`]: `torch.save` zip archives, parsed by our own pickle interpreter ([`pickle`]).
+//! - [`pth_write`]: state dicts written as `torch.save` zip archives (`torch.load` reads them).
 //! - [`safetensors_io`]: safetensors files of our f32 tensors, written atomically.
 //! - [`checkpoint`]: model + loss parameters + Adam state + epoch/config in one safetensors file.
 //! - [`load_weights`]: any of the three, decided by the file's content, not its extension.
@@ -8,6 +9,7 @@
 pub mod checkpoint;
 mod pickle;
 pub mod pth;
+pub mod pth_write;
 pub mod safetensors_io;
 
 pub use checkpoint::Checkpoint;
@@ -15,6 +17,7 @@ pub use pth::{
     load_pth, load_pth_key, load_pth_with, parse_pth_bytes, parse_pth_bytes_key,
     parse_pth_bytes_with, Globals,
 };
+pub use pth_write::{pth_to_bytes, save_pth};
 pub use safetensors_io::{load_safetensors, parse_safetensors_bytes, save_safetensors};
 
 use anyhow::{anyhow, Context, Result};
