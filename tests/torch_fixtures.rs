@@ -89,7 +89,8 @@ fn every_file_parses_and_names_its_case() {
         total += std::fs::metadata(&path).unwrap().len();
         n += 1;
     }
-    assert_eq!(n, 19, "expected 19 fixture files");
+    // 15 op and block cases, and the ResNet34 step (f32 and f64) for three seeds.
+    assert_eq!(n, 23, "expected 23 fixture files");
     assert!(total < 3 << 20, "fixtures grew to {total} bytes");
 }
 
@@ -236,7 +237,14 @@ fn formula(name: &str, shape: &[usize], j: usize) -> Vec<f32> {
 
 #[test]
 fn resnet34_formula_reproduces_stored_weight_summaries() {
-    let f = load("resnet34_step");
+    // The weights do not depend on the seed (only x and target do): the first fixture's.
+    let first = std::fs::read_dir(dir())
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with("resnet34_step_s") && !n.ends_with("_f64.safetensors"))
+        .min()
+        .expect("a resnet34_step_s<seed> fixture");
+    let f = load(first.strip_suffix(".safetensors").unwrap());
     let names: Vec<&str> = f.meta["names"].split(',').collect();
     let shapes: HashMap<String, Vec<usize>> = serde_json::from_str(&f.meta["shapes"]).unwrap();
     assert_eq!(names.len(), shapes.len());

@@ -4,7 +4,7 @@
 //! Tolerance 1e-4, norm-wise relative (see `common::rel_err`), unless a test says otherwise.
 
 mod common;
-use common::{assert_close, fixture};
+use common::{assert_close, fixture, step_fixtures};
 use lieposenet::model::{BasicBlock, PoseNet, PoseNetConfig};
 use lieposenet::ops::{self, conv2d::ConvCfg, BatchNormParams, Mode};
 use lieposenet::optim::Adam;
@@ -297,10 +297,12 @@ fn resnet34_posenet_training_step_matches_pytorch() {
 /// The same step on the paths training uses by default (`auto`: F(4×4,3×3) where the cost
 /// model picks it) and on the direct driver alone. On this fixture (2 images, so batch-norm over
 /// as few as 8 values per channel in layer4) their larger per-op rounding — direct: 576-term f32
-/// sums, F4: transform rounding, both measured in `kernels/tests` against f64 — flips ReLUs at
-/// pre-activations within rounding of 0, which moves gradient sums by ~1e-3 of Σ|g| and sampled
-/// entries by a few % of the mean |g| (measured: direct 1.0e-3 / 2.2e-2, auto 2.0e-3 / 7.0e-2);
-/// an indexing or formula bug moves them by O(1). So these runs are held to 1e-2 and 0.2.
+/// sums, F4: transform rounding, both measured in `kernels/tests` against f64 — can flip a ReLU
+/// whose input is a few times PyTorch's rounding from 0, even on the seeds the margin rule
+/// keeps: measured on the portable kernel, `auto` on seed 1613 flips the layer2.3 ReLU at 5.1×
+/// PyTorch's RMS error (samples 2.7e-2 off, as `tie_flip.py 1613` predicts for that flip), while
+/// on AVX-512 and AVX2 every seed stays within 3× PyTorch float32's deviation. An indexing or
+/// formula bug moves them by O(1). So these runs are held to 1e-2 and 0.2.
 #[test]
 fn resnet34_step_on_direct_and_auto_paths_has_no_gross_error() {
     resnet34_step(WinogradPolicy::Auto);
@@ -313,7 +315,13 @@ fn resnet34_step(policy: WinogradPolicy) {
     static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
     set_winograd_policy(policy);
-    let (t, m) = fixture("resnet34_step");
+    for case in step_fixtures() {
+        resnet34_step_case(policy, &case);
+    }
+}
+
+fn resnet34_step_case(policy: WinogradPolicy, case: &str) {
+    let (t, m) = fixture(case);
     let names: Vec<&str> = m["names"].split(',').collect();
     let cfg = PoseNetConfig {
         arch: "resnet34".into(),
@@ -379,7 +387,7 @@ fn resnet34_step(policy: WinogradPolicy) {
     // PyTorch's own float32 run against it: ours may deviate from exact arithmetic at most
     // F64_FACTOR times as much as PyTorch float32 does, per kind of number (sum, sum of |g|,
     // sampled entries), worst case over all gradients.
-    let (t64, _) = fixture("resnet34_step_f64");
+    let (t64, _) = fixture(&format!("{case}_f64"));
     let dev = |ours: &[f64], r: &Tensor, n: usize| -> [f64; 3] {
         let r: Vec<f64> = r.data().iter().map(|&v| v as f64).collect();
         let abs = r[1].max(1e-30);
@@ -411,7 +419,7 @@ fn resnet34_step(policy: WinogradPolicy) {
         }
     }
     eprintln!(
-        "{policy:?}: gradients vs float64 (sum, sum|g|, samples): ours {worst_ours:?} at {worst_at:?}, PyTorch float32 {worst_torch:?}"
+        "{case} {policy:?}: gradients vs float64 (sum, sum|g|, samples): ours {worst_ours:?} at {worst_at:?}, PyTorch float32 {worst_torch:?}"
     );
     let bound = |k: usize| match policy {
         WinogradPolicy::F2 => F64_FACTOR * worst_torch[k].max(1e-6),
@@ -420,7 +428,7 @@ fn resnet34_step(policy: WinogradPolicy) {
     for k in 0..3 {
         assert!(
             worst_ours[k] <= bound(k),
-            "{policy:?}: gradient deviation from float64 ({}) {:.2e} at {} is over {:.2e} (PyTorch float32: {:.2e})",
+            "{case} {policy:?}: gradient deviation from float64 ({}) {:.2e} at {} is over {:.2e} (PyTorch float32: {:.2e})",
             ["sum", "sum|g|", "samples"][k],
             worst_ours[k],
             worst_at[k],
