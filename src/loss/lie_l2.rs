@@ -3,69 +3,20 @@
 //! `φ = log_SO3(R_predᵀ R_gt)`, R_pred from the normalised raw quaternion.
 //! Initial values s_t = −3, s_r = −3 (REFERENCE.md).
 
-use super::{lie_rot_residual, pose_from_tq, two_term, LossParam, Penalty, PoseLoss, Weights};
+use super::learned::{Kind, Learned};
+use super::{lie_rot_residual, Penalty, RotResidual};
 use crate::pose::Pose;
 
-#[derive(Clone, Debug)]
-pub struct LieL2Loss {
-    params: Vec<LossParam>,
-}
+pub struct LieL2;
 
-impl LieL2Loss {
-    pub fn new() -> Self {
-        Self::with_init(-3.0, -3.0)
-    }
-    pub fn with_init(s_t: f32, s_r: f32) -> Self {
-        LieL2Loss {
-            params: vec![
-                LossParam::new("loss.s_t", vec![s_t]),
-                LossParam::new("loss.s_r", vec![s_r]),
-            ],
-        }
+impl Kind for LieL2 {
+    const NAME: &'static str = "lie-l2";
+    const OUTPUTS: usize = 7;
+    const PENALTY: Penalty = Penalty::L2;
+    const INIT: (f32, f32) = (-3.0, -3.0);
+    fn residual(out: &[f64], target: &Pose) -> RotResidual {
+        lie_rot_residual(out, target)
     }
 }
 
-impl Default for LieL2Loss {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl PoseLoss for LieL2Loss {
-    fn name(&self) -> &'static str {
-        "lie-l2"
-    }
-    fn num_outputs(&self) -> usize {
-        7
-    }
-    fn params(&self) -> &[LossParam] {
-        &self.params
-    }
-    fn params_mut(&mut self) -> &mut [LossParam] {
-        &mut self.params
-    }
-    fn value_and_grad_f64(
-        &self,
-        outputs: &[f64],
-        params: &[Vec<f64>],
-        targets: &[Pose],
-        d_out: &mut [f64],
-        d_params: &mut [Vec<f64>],
-    ) -> f64 {
-        two_term(
-            self.name(),
-            7,
-            Weights::Learned,
-            Penalty::L2,
-            outputs,
-            params,
-            targets,
-            d_out,
-            d_params,
-            lie_rot_residual,
-        )
-    }
-    fn predict(&self, output: &[f32]) -> Pose {
-        pose_from_tq(&output[..3], &output[3..7])
-    }
-}
+pub type LieL2Loss = Learned<LieL2>;

@@ -11,6 +11,7 @@
 //! the B×3 translations), except `lie-full`, which is a mean over the batch of per-image NLLs.
 //! Everything is computed in f64 and cast to f32 at the boundary.
 
+mod learned;
 mod lie_full;
 mod lie_l1;
 mod lie_l2;
@@ -18,6 +19,7 @@ mod logq;
 mod posenet;
 mod posenet_learned;
 
+pub use learned::{Kind as LearnedKind, Learned};
 pub use lie_full::LieFullLoss;
 pub use lie_l1::LieL1Loss;
 pub use lie_l2::LieL2Loss;
@@ -212,7 +214,7 @@ fn target_rt(p: &Pose) -> (Matrix3<f64>, Vector3<f64>) {
 
 /// Elementwise penalty of the homoscedastic losses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Penalty {
+pub enum Penalty {
     /// |x| (gradient sign(x), 0 at 0 like PyTorch).
     L1,
     /// x².
@@ -253,7 +255,7 @@ enum Weights {
 
 /// One image's rotation residual: `n` values with their Jacobian (`n × m`) with respect to the
 /// `m` rotation outputs, which follow the 3 translation outputs.
-struct RotResidual {
+pub struct RotResidual {
     r: [f64; 4],
     jac: [[f64; 4]; 4],
     n: usize,

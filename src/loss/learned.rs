@@ -1,0 +1,113 @@
+//! The homoscedastic two-term losses with learned weights (`posenet-learned`, `logq`, `lie-l1`,
+//! `lie-l2`): `e^{−s_t} m_t + s_t + e^{−s_r} m_r + s_r` over a translation and a rotation
+//! penalty. One generic implementation carries the parameters and the value-and-gradient
+//! plumbing; a loss is a [`Kind`]: its name, head, penalty, initial weights, rotation residual
+//! and how its head's output becomes a pose.
+
+use std::marker::PhantomData;
+
+use super::{pose_from_tq, two_term, LossParam, Penalty, PoseLoss, RotResidual, Weights};
+use crate::pose::Pose;
+
+/// What distinguishes one learned two-term loss.
+pub trait Kind: Send + Sync + 'static {
+    /// `"lie-l1"` etc.
+    const NAME: &'static str;
+    /// Network outputs per image (`t(3)` then the rotation part).
+    const OUTPUTS: usize;
+    /// Elementwise penalty of both terms.
+    const PENALTY: Penalty;
+    /// Initial `(s_t, s_r)` (REFERENCE.md).
+    const INIT: (f32, f32);
+    /// The rotation residual of one image's outputs against its target, with its Jacobian.
+    fn residual(out: &[f64], target: &Pose) -> RotResidual;
+    /// One image's outputs -> pose; the default reads a `t(3), q(4)` head.
+    fn predict(output: &[f32]) -> Pose {
+        pose_from_tq(&output[..3], &output[3..7])
+    }
+}
+
+/// A learned two-term loss of kind `K`, with parameters `loss.s_t`, `loss.s_r`.
+pub struct Learned<K: Kind> {
+    params: Vec<LossParam>,
+    kind: PhantomData<K>,
+}
+
+impl<K: Kind> Learned<K> {
+    /// With the kind's initial weights.
+    pub fn new() -> Self {
+        Self::with_init(K::INIT.0, K::INIT.1)
+    }
+    pub fn with_init(s_t: f32, s_r: f32) -> Self {
+        Learned {
+            params: vec![
+                LossParam::new("loss.s_t", vec![s_t]),
+                LossParam::new("loss.s_r", vec![s_r]),
+            ],
+            kind: PhantomData,
+        }
+    }
+}
+
+impl<K: Kind> Default for Learned<K> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+// By hand: derives would ask for `K: Clone + Debug` though only the parameters are held.
+impl<K: Kind> Clone for Learned<K> {
+    fn clone(&self) -> Self {
+        Learned {
+            params: self.params.clone(),
+            kind: PhantomData,
+        }
+    }
+}
+
+impl<K: Kind> std::fmt::Debug for Learned<K> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct(K::NAME)
+            .field("params", &self.params)
+            .finish()
+    }
+}
+
+impl<K: Kind> PoseLoss for Learned<K> {
+    fn name(&self) -> &'static str {
+        K::NAME
+    }
+    fn num_outputs(&self) -> usize {
+        K::OUTPUTS
+    }
+    fn params(&self) -> &[LossParam] {
+        &self.params
+    }
+    fn params_mut(&mut self) -> &mut [LossParam] {
+        &mut self.params
+    }
+    fn value_and_grad_f64(
+        &self,
+        outputs: &[f64],
+        params: &[Vec<f64>],
+        targets: &[Pose],
+        d_out: &mut [f64],
+        d_params: &mut [Vec<f64>],
+    ) -> f64 {
+        two_term(
+            K::NAME,
+            K::OUTPUTS,
+            Weights::Learned,
+            K::PENALTY,
+            outputs,
+            params,
+            targets,
+            d_out,
+            d_params,
+            K::residual,
+        )
+    }
+    fn predict(&self, output: &[f32]) -> Pose {
+        K::predict(output)
+    }
+}
