@@ -137,6 +137,10 @@ struct TrainArgs {
     /// covariance calibration later (`eval --uncertainty --calibrate`).
     #[arg(long, default_value_t = 0.0)]
     holdout: f64,
+    /// Learning rate of the loss's own parameters (lie-full's variance floor, posenet-learned's
+    /// s_x / s_q); default: --lr, as in the reference.
+    #[arg(long)]
+    loss_lr: Option<f64>,
 }
 
 #[derive(Args)]
@@ -363,6 +367,7 @@ fn train_one(a: TrainArgs, comm: std::sync::Arc<dyn lieposenet::dist::Comm>) -> 
             .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss))),
         floor_init: (a.loss == "lie-full").then_some(a.floor_init),
         calib_holdout: a.holdout,
+        loss_lr: a.loss_lr,
     };
     let mut t = Trainer::with_comm(cfg, a.resume, comm)?;
     t.options.checkpoint_every = a.checkpoint_every;

@@ -68,6 +68,12 @@ pub struct TrainConfig {
     /// covariance calibration (`eval --uncertainty --calibrate`); 0 trains on everything.
     #[serde(default)]
     pub calib_holdout: f64,
+    /// Learning rate of the loss's own parameters (lie-full's variance floor, PoseNet-learned's
+    /// s_x / s_q); None: the network's (the reference's single group). Adam moves a parameter
+    /// by about its lr per step whatever its gradient, so at the network's 1e-4 a floor started
+    /// at −3 cannot reach the error scale in a few hundred steps.
+    #[serde(default)]
+    pub loss_lr: Option<f64>,
 }
 
 impl Default for TrainConfig {
@@ -97,6 +103,7 @@ impl Default for TrainConfig {
             stream: false,
             floor_init: None,
             calib_holdout: 0.0,
+            loss_lr: None,
         }
     }
 }
@@ -257,6 +264,9 @@ impl Trainer {
         } else {
             None
         };
+        if let Some(l) = cfg.loss_lr.filter(|l| !(l.is_finite() && *l > 0.0)) {
+            bail!("--loss-lr must be a positive finite number (got {l})");
+        }
         if cfg.batch == 0 || cfg.size < 32 {
             bail!(
                 "batch must be ≥ 1 and size ≥ 32 (got batch {}, size {})",
@@ -564,9 +574,11 @@ impl Trainer {
                 wd,
             );
         }
-        // The loss parameters are their own group (same lr and decay, as in the reference).
+        // The loss parameters are their own group (same decay as in the reference; the same lr
+        // unless --loss-lr, scaled by the schedule as the network's is).
+        let loss_lr = self.cfg.loss_lr.map_or(lr, |l| l * lr / self.cfg.lr);
         for (p, g) in self.loss.params_mut().iter_mut().zip(&d_params) {
-            self.adam.update(&p.name, &mut p.value, g, lr, wd);
+            self.adam.update(&p.name, &mut p.value, g, loss_lr, wd);
         }
         if size > 1 && !self.cfg.sync_bn {
             // Per-rank batch-norm statistics: rank 0's running statistics are everyone's (as

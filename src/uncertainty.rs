@@ -18,7 +18,9 @@
 //! scene. `--floor-init` sets its start; the default stays the reference's −3 ([`FLOOR_INIT`])
 //! because one 8-epoch run with −9 (σ floor 0.011) traded rotation ranking for translation
 //! ranking and became over-confident (README, "How far to trust lie-full's Σ"); one seed each
-//! is not enough to change the paper's setting.
+//! is not enough to change the paper's setting. `--loss-lr` gives the loss's parameters their
+//! own Adam step: at 1e-2 the floor does learn on the built-in scene (−3 → −4.7 … −6.7 in 10
+//! epochs), though the network's own Σ then still did not rank the errors there (README).
 
 use crate::data::Sample;
 use crate::lie::Se3;

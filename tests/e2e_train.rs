@@ -110,3 +110,39 @@ fn same_seed_same_result_and_resume_continues_exactly() {
     assert_eq!(a.loss.params(), c.loss.params());
     assert_eq!(c.history.len(), 2);
 }
+
+/// `loss_lr` is the step of the loss's own parameters: under Adam each step moves a parameter
+/// by at most about its learning rate, so after one epoch (5 steps) lie-full's floor has moved
+/// by at most ~5·lr at the network's rate and visibly more at a 100× larger one.
+#[test]
+fn loss_lr_sets_the_step_of_the_loss_parameters() {
+    let moved = |loss_lr: Option<f64>, name: &str| -> f64 {
+        let mut cfg = config(tmp(name), "lie-full", 1);
+        cfg.loss_lr = loss_lr;
+        let mut t = Trainer::new(cfg, false).unwrap();
+        let before = t.loss.params()[0].value.clone();
+        t.run(false, |_| {}).unwrap();
+        let after = &t.loss.params()[0].value;
+        assert_eq!(t.loss.params()[0].name, "loss.base");
+        before
+            .iter()
+            .zip(after)
+            .map(|(a, b)| (a - b).abs() as f64)
+            .fold(0.0, f64::max)
+    };
+    let lr = config(tmp("unused"), "lie-full", 1).lr;
+    let same = moved(None, "llr-default");
+    let fast = moved(Some(100.0 * lr), "llr-fast");
+    eprintln!("floor moved by {same:.2e} at lr {lr}, {fast:.2e} at 100 lr");
+    assert!(same > 0.0 && same <= 5.5 * lr, "{same}");
+    assert!(
+        fast > 20.0 * same && fast <= 5.5 * 100.0 * lr,
+        "{fast} vs {same}"
+    );
+    let mut bad = config(tmp("llr-bad"), "lie-full", 1);
+    bad.loss_lr = Some(0.0);
+    let e = Trainer::new(bad, false)
+        .err()
+        .expect("loss_lr 0 must be refused");
+    assert!(e.to_string().contains("--loss-lr"), "{e}");
+}
