@@ -189,6 +189,8 @@ fn bench_layer(batch: usize, reps: usize, layer: usize, c: usize, h: usize, w: u
                     }));
                 }
             }
+            // Timed as `Forward if prepared` (BENCH_PREPARED=1).
+            Pass::Inference => unreachable!("not in the pass list"),
         }
         let mut refs: Vec<&mut dyn FnMut()> = fs.iter_mut().map(|f| &mut **f as _).collect();
         let t = time_round_robin(reps, &mut refs);
@@ -201,7 +203,10 @@ fn bench_layer(batch: usize, reps: usize, layer: usize, c: usize, h: usize, w: u
             gf[2],
             gf[3],
             gf[4],
-            winograd::choose(g, pass)
+            match pass {
+                Pass::Forward if prepared => winograd::choose(g, Pass::Inference),
+                _ => winograd::choose(g, pass),
+            }
         );
     }
 }
@@ -211,5 +216,6 @@ fn pass_name(p: Pass) -> &'static str {
         Pass::Forward => "fwd",
         Pass::BackwardData => "bwd-d",
         Pass::BackwardWeight => "bwd-w",
+        Pass::Inference => "infer",
     }
 }

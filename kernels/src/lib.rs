@@ -230,11 +230,13 @@ pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
     }
 }
 
-/// [`conv2d_forward`] with output channel `co`'s kernel scaled by `scale[co]` (inference's
-/// folded batch-norm): the same bits as [`conv2d_forward`] on the weights `w[co, ..] *
-/// scale[co]`, without writing a scaled copy of them.
+/// Inference's forward with output channel `co`'s kernel scaled by `scale[co]` (the folded
+/// batch-norm), without writing a scaled copy of the weights: the algorithm chosen for weights
+/// prepared once ([`winograd::Pass::Inference`], which may differ from [`conv2d_forward`]'s
+/// where the weight transform is what made a tile lose), and the same bits as that
+/// algorithm on the weights `w[co, ..] * scale[co]` and as [`conv2d_forward_prepared`].
 pub fn conv2d_forward_scaled(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: &[f32], y: &mut [f32]) {
-    match winograd_tile(g, winograd::Pass::Forward) {
+    match winograd_tile(g, winograd::Pass::Inference) {
         Some(t) => winograd::forward_scaled(micro::Micro::active(), g, t, x, w, scale, y),
         None => conv::conv2d_forward_scaled(g, x, w, scale, y),
     }
@@ -253,7 +255,7 @@ pub fn zeroed_par(n: usize) -> Vec<f32> {
     v
 }
 
-/// How [`conv2d_forward`] runs a geometry.
+/// How a forward runs a geometry.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum FwdAlgo {
     Winograd(winograd::Tile),
@@ -261,8 +263,9 @@ enum FwdAlgo {
     Im2col,
 }
 
+/// How inference ([`PreparedConv`], [`conv2d_forward_scaled`]) runs a geometry.
 fn fwd_algo(g: &Conv2dGeom) -> FwdAlgo {
-    match winograd_tile(g, winograd::Pass::Forward) {
+    match winograd_tile(g, winograd::Pass::Inference) {
         Some(t) => FwdAlgo::Winograd(t),
         None if conv::forward_by_taps(g) => FwdAlgo::Taps,
         None => FwdAlgo::Im2col,
@@ -284,6 +287,9 @@ pub struct PreparedConv {
 impl PreparedConv {
     /// Prepares `w` (c_out × c_in × kh × kw) scaled per output channel by `scale` for `g`.
     pub fn new(g: &Conv2dGeom, w: &[f32], scale: &[f32]) -> PreparedConv {
+        // Inference from here on: the training transforms' cached buffer (up to one layer's
+        // U or dU, 21 MB at layer 4) would only add to its memory.
+        winograd::release_scratch();
         let algo = fwd_algo(g);
         let data = match algo {
             FwdAlgo::Winograd(t) => {

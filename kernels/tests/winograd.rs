@@ -408,9 +408,25 @@ fn choose_follows_the_cost_model() {
     // on the AVX2 kernel, F2x3 was fastest in all three passes). Never a square tile, which
     // would compute a third more outputs than the plane has.
     let g = geom(32, 512, (2, 3), 512, (1, 1));
-    for p in passes {
+    for p in passes.into_iter().chain([Pass::Inference]) {
         let t = choose(&g, p);
+        println!("512ch 2x3 batch 32 {p:?}: {t:?}");
         assert!(matches!(t, None | Some(Tile::F2x3)), "{p:?}: {t:?}");
+    }
+    // Inference (weights transformed once) takes Winograd wherever the forward does.
+    for (c, h, w) in [
+        (64, 16, 22),
+        (128, 8, 11),
+        (256, 4, 6),
+        (512, 2, 3),
+        (512, 4, 6),
+    ] {
+        let g = geom(32, c, (h, w), c, (1, 1));
+        let t = choose(&g, Pass::Inference);
+        println!("{c}ch {h}x{w} batch 32 Inference: {t:?}");
+        if choose(&g, Pass::Forward).is_some() {
+            assert!(t.is_some(), "{g:?}");
+        }
     }
     let g = geom(32, 64, (32, 43), 64, (1, 1));
     assert_eq!(choose(&Conv2dGeom { sh: 2, ..g }, Pass::Forward), None);
@@ -430,9 +446,9 @@ fn choose_follows_the_cost_model() {
 }
 
 /// The scaled forward (inference's folded batch-norm) gives exactly the bits of the plain
-/// forward on pre-scaled weights: on both Winograd tiles, every microkernel path, and through
-/// the public entry on whatever path the policy picks (direct included), with channel counts
-/// that are not multiples of the tile shape.
+/// forward on pre-scaled weights: on every Winograd tile, every microkernel path, and through
+/// the public entry on whatever path inference's choice and the policy pick (direct
+/// included), with channel counts that are not multiples of the tile shape.
 #[test]
 fn scaled_forward_equals_forward_on_scaled_weights() {
     let mut rng = Rng::new(77);
@@ -464,9 +480,23 @@ fn scaled_forward_equals_forward_on_scaled_weights() {
         lieposenet_kernels::conv::conv2d_forward_scaled(&g, &x, &w, &scale, &mut b);
         let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
         assert!(same, "direct {g:?}: scaled forward differs");
-        lieposenet_kernels::conv2d_forward(&g, &x, &ws, &mut a);
+        // The public entry runs inference's choice (weights prepared once), on any policy.
+        use lieposenet_kernels::WinogradPolicy;
+        let tile = match lieposenet_kernels::winograd_policy() {
+            WinogradPolicy::Auto => winograd::choose(&g, winograd::Pass::Inference),
+            WinogradPolicy::Off => None,
+            WinogradPolicy::F2 => Some(Tile::F2),
+            WinogradPolicy::F4 => Some(Tile::F4),
+        };
+        match tile {
+            Some(t) => winograd::forward(&g, t, &x, &ws, &mut a),
+            None => lieposenet_kernels::conv::conv2d_forward(&g, &x, &ws, &mut a),
+        }
         lieposenet_kernels::conv2d_forward_scaled(&g, &x, &w, &scale, &mut b);
         let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
-        assert!(same, "public entry {g:?}: scaled forward differs");
+        assert!(
+            same,
+            "public entry {g:?} ({tile:?}): scaled forward differs"
+        );
     }
 }

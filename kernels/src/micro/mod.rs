@@ -177,7 +177,7 @@ impl Micro {
     /// This kernel, or a narrower one of the same path when `n` columns would leave more than
     /// an eighth of this one's work as padding (AVX-512: 8×32 instead of 8×48 for n = 64,
     /// measured +10 % on layer 1's Winograd backward-weight; at n = 128 or 256 it was even).
-    pub fn for_columns(&'static self, n: usize) -> &'static Micro {
+    pub fn for_columns(&self, n: usize) -> &Micro {
         #[cfg(target_arch = "x86_64")]
         if self.isa == Isa::Avx512
             && (n.div_ceil(self.nr) * self.nr - n) * 8 > n

@@ -122,7 +122,14 @@ pub enum Pass {
     Forward,
     BackwardData,
     BackwardWeight,
+    /// The forward from weights transformed once and reused ([`prepare_forward_scaled`],
+    /// inference): modelled without the weight transform.
+    Inference,
 }
+
+/// Transformed weights of at most this many bytes are kept for inference whatever their ratio
+/// to the weights (see [`choose`]).
+pub const INFERENCE_U_SMALL: usize = 4 << 20;
 
 /// Float budget of one forward task's transformed-input block plus GEMM-output block (1 MiB,
 /// below a core's L2), which bounds how many tiles a block holds.
@@ -313,6 +320,14 @@ fn take_scratch(n: usize) -> Vec<f32> {
         v.resize(n, 0.0);
     }
     v
+}
+
+/// Frees the cached buffer (inference, which prepares its weights once, has no use for it;
+/// the next training call allocates it again).
+pub fn release_scratch() {
+    drop(std::mem::take(
+        &mut *SCRATCH.lock().unwrap_or_else(|e| e.into_inner()),
+    ));
 }
 
 /// Returns a buffer to the cache, keeping the larger of it and what the cache holds.
@@ -791,12 +806,16 @@ fn conv_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y
 
 /// [`conv_core`] after the weight transform.
 fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y: &mut [f32]) {
-    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
-    let (c_in, c_out) = (g.c_in, g.c_out);
     let tl = Tiles::new(g, K::MH, K::MW);
     if tl.count == 0 {
         return;
     }
+    // The tiles are the GEMM's columns: on small planes (64 tiles at layer 4, or layer 3 in
+    // F4x3) a narrower kernel pads less. Same mr, so `u`'s panels serve both; same bits (every
+    // kernel sums each element over K in order).
+    let micro = micro.for_columns(tl.count);
+    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
+    let (c_in, c_out) = (g.c_in, g.c_out);
     let plan = FwdPlan::new(micro, t, tl.count, c_in, c_out);
     let co_panels = c_out.div_ceil(mr);
     let yp = SendPtr(y.as_mut_ptr());
@@ -1667,19 +1686,24 @@ fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
     let up = |v: usize, q: usize| v.div_ceil(q) as f64 * q as f64;
     let gemm = match pass {
         // M = c_out (padded to mr), N = tiles (padded to nr), K = c_in.
-        Pass::Forward | Pass::BackwardData => 2.0 * t * up(co, mr) * ci as f64 * up(tiles, nr),
+        Pass::Forward | Pass::BackwardData | Pass::Inference => {
+            2.0 * t * up(co, mr) * ci as f64 * up(tiles, nr)
+        }
         // M = c_out, N = c_in (padded to nr), K = tiles.
         Pass::BackwardWeight => 2.0 * t * up(co, mr) * up(ci, nr) * tiles as f64,
     };
     // The forward's input transform runs once per c_out block.
     let ncob = match pass {
-        Pass::Forward | Pass::BackwardData => {
+        Pass::Forward | Pass::BackwardData | Pass::Inference => {
             FwdPlan::new_mn(mr, nr, t as usize, tiles.max(1), ci, co).ncob
         }
         Pass::BackwardWeight => 1,
     };
     let data = t * tiles as f64 * (ci * ncob + co) as f64;
-    let weights = t * (ci * co) as f64;
+    let weights = match pass {
+        Pass::Inference => 0.0,
+        _ => t * (ci * co) as f64,
+    };
     gemm * model::WINO_NS_PER_FLOP
         + data * model::NS_PER_TRANSFORMED
         + weights * model::NS_PER_WEIGHT_VALUE
@@ -1688,7 +1712,9 @@ fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
 /// Modelled time (ns) of the direct kernel.
 fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
     match pass {
-        Pass::Forward | Pass::BackwardData => g.flops() * model::DIRECT_NS_PER_FLOP,
+        Pass::Forward | Pass::BackwardData | Pass::Inference => {
+            g.flops() * model::DIRECT_NS_PER_FLOP
+        }
         Pass::BackwardWeight => g.flops() * model::DIRECT_BW_NS_PER_FLOP,
     }
 }
@@ -1696,13 +1722,16 @@ fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
 /// The tile for one pass of `g`, or `None` where the direct kernel is modelled cheaper (or
 /// Winograd does not apply). The model ([`model`]) counts the ξ-wise GEMM FLOPs including the
 /// padding of edge tiles past the plane and of channels and tiles to the microkernel's tile
-/// shape, the data transforms per value (the forward's input transform once per c_out block)
-/// and the weight transform per value, against the direct kernel's FLOPs. On ResNet34 at
-/// batch 32 it picks F4 for layers 1–3 at 128×171 and layers 1–2 at 64×85; on 4×6 planes F2
-/// for forward and backward-data and F4x3 for backward-weight (whose dU per tile point is
-/// summed over fewer tiles); on layer 4's 2×3 plane at 64×85 direct for forward and
-/// backward-data and F2x3 (the whole plane in one tile) for backward-weight; and direct for
-/// layer 4 at batch 1 (the weight transform costs more than the convolution).
+/// shape (forward and backward-data take the narrower AVX-512 kernel where the tile count
+/// suits it better, see [`Micro::for_columns`]), the data transforms per value (the forward's
+/// input transform once per c_out block) and the weight transform per value (not for
+/// [`Pass::Inference`], whose weights are transformed once), against the direct kernel's
+/// FLOPs. On ResNet34 at batch 32 on the AVX-512 kernel it picks F4 for layers 1–3 at
+/// 128×171 and layers 1–2 at 64×85; F4x3 on 4×6 planes (64 tiles at 64×85, no padding on the
+/// 8×32 kernel) in training; on layer 4's 2×3 plane at 64×85 direct for forward and
+/// backward-data and F2x3 (the whole plane in one tile) for backward-weight and inference;
+/// and direct for layer 4 at batch 1 in training (the weight transform costs more than the
+/// convolution). Inference also bounds the transformed weights it keeps (see the body).
 pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
     if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
         return None;
@@ -1713,9 +1742,27 @@ pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
         _ => Micro::active(),
     };
     let direct = direct_cost(g, pass);
+    // Inference keeps every layer's transformed weights for the whole run: a tile whose U
+    // exceeds both 2.5× the weights and 4 MiB is not taken (F(2×2) and F(2×3) hold 1.8× and
+    // 2.2×; F(4×3) 3.3× and F(4×4) 4×, which on layers 3–4 would add 40–60 MB at 64×85).
+    let fits_memory = |t: Tile| {
+        let (u, w) = (t.points() * g.c_in * g.c_out, 9 * g.c_in * g.c_out);
+        pass != Pass::Inference || 2 * u <= 5 * w || u * 4 <= INFERENCE_U_SMALL
+    };
     Tile::ALL
         .into_iter()
-        .map(|t| (t, cost(g, pass, t, micro.mr, micro.nr)))
+        .filter(|&t| fits_memory(t))
+        .map(|t| {
+            // Forward and backward-data run the kernel their tile count picks (`conv_core_u`).
+            let m = match pass {
+                Pass::BackwardWeight => micro,
+                Pass::Forward | Pass::Inference => {
+                    micro.for_columns(g.n * t.count(g.out_h(), g.out_w()))
+                }
+                Pass::BackwardData => micro.for_columns(g.n * t.count(g.h, g.w)),
+            };
+            (t, cost(g, pass, t, m.mr, m.nr))
+        })
         .filter(|&(_, c)| c < direct)
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map(|(t, _)| t)
