@@ -127,10 +127,6 @@ pub enum Pass {
     Inference,
 }
 
-/// Transformed weights of at most this many bytes are kept for inference whatever their ratio
-/// to the weights (see [`choose`]).
-pub const INFERENCE_U_SMALL: usize = 4 << 20;
-
 /// Float budget of one forward task's transformed-input block plus GEMM-output block (1 MiB,
 /// below a core's L2), which bounds how many tiles a block holds.
 pub const BLOCK_BUDGET: usize = 1 << 18;
@@ -1722,19 +1718,42 @@ fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
 /// The tile for one pass of `g`, or `None` where the direct kernel is modelled cheaper (or
 /// Winograd does not apply). The model ([`model`]) counts the ξ-wise GEMM FLOPs including the
 /// padding of edge tiles past the plane and of channels and tiles to the microkernel's tile
-/// shape (forward and backward-data take the narrower AVX-512 kernel where the tile count
-/// suits it better, see [`Micro::for_columns`]), the data transforms per value (the forward's
-/// input transform once per c_out block) and the weight transform per value (not for
-/// [`Pass::Inference`], whose weights are transformed once), against the direct kernel's
-/// FLOPs. On ResNet34 at batch 32 on the AVX-512 kernel it picks F4 for layers 1–3 at
-/// 128×171 and layers 1–2 at 64×85; F4x3 on 4×6 planes (64 tiles at 64×85, no padding on the
-/// 8×32 kernel) in training; on layer 4's 2×3 plane at 64×85 direct for forward and
-/// backward-data and F2x3 (the whole plane in one tile) for backward-weight and inference;
-/// and direct for layer 4 at batch 1 in training (the weight transform costs more than the
-/// convolution). Inference also bounds the transformed weights it keeps (see the body).
+/// shape, the data transforms per value (the forward's input transform once per c_out block)
+/// and the weight transform per value, against the direct kernel's FLOPs. On ResNet34 at
+/// batch 32 it picks F4 for layers 1–3 at 128×171 and layers 1–2 at 64×85; on 4×6 planes F2
+/// for forward and backward-data and F4x3 for backward-weight (whose dU per tile point is
+/// summed over fewer tiles); on layer 4's 2×3 plane at 64×85 direct for forward and
+/// backward-data and F2x3 (the whole plane in one tile) for backward-weight; and direct for
+/// layer 4 at batch 1 (the weight transform costs more than the convolution).
+/// [`Pass::Inference`] (weights transformed once) follows the forward except where that is
+/// direct: there (layer 4 at 64×85) it models the tiles without the weight transform (F2x3
+/// there, on the 8×32 kernel that suits its 32 tiles).
 pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
     if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
         return None;
+    }
+    if pass == Pass::Inference {
+        // Inference runs the training forward's tile; only where that is the direct kernel
+        // (the weight transform per call is what made Winograd lose: layer 4 at 64×85) does it
+        // take the tile that pays once the weights are transformed once — within a memory
+        // bound, since it keeps every layer's transformed weights for the whole run: U at
+        // most 2.5× the weights (F(2×2) and F(2×3) hold 1.8× and 2.2×, F(4×3) 3.3×, F(4×4) 4×).
+        if let Some(t) = choose(g, Pass::Forward) {
+            return Some(t);
+        }
+        let micro = Micro::active();
+        let direct = direct_cost(g, pass);
+        return Tile::ALL
+            .into_iter()
+            .filter(|t| 2 * t.points() <= 5 * 9)
+            .map(|t| {
+                // `conv_core_u` runs the kernel the tile count suits.
+                let m = micro.for_columns(g.n * t.count(g.out_h(), g.out_w()));
+                (t, cost(g, pass, t, m.mr, m.nr))
+            })
+            .filter(|&(_, c)| c < direct)
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(t, _)| t);
     }
     // Backward-weight's columns are c_in: it runs the kernel `for_columns` picks for them.
     let micro = match pass {
@@ -1742,27 +1761,9 @@ pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
         _ => Micro::active(),
     };
     let direct = direct_cost(g, pass);
-    // Inference keeps every layer's transformed weights for the whole run: a tile whose U
-    // exceeds both 2.5× the weights and 4 MiB is not taken (F(2×2) and F(2×3) hold 1.8× and
-    // 2.2×; F(4×3) 3.3× and F(4×4) 4×, which on layers 3–4 would add 40–60 MB at 64×85).
-    let fits_memory = |t: Tile| {
-        let (u, w) = (t.points() * g.c_in * g.c_out, 9 * g.c_in * g.c_out);
-        pass != Pass::Inference || 2 * u <= 5 * w || u * 4 <= INFERENCE_U_SMALL
-    };
     Tile::ALL
         .into_iter()
-        .filter(|&t| fits_memory(t))
-        .map(|t| {
-            // Forward and backward-data run the kernel their tile count picks (`conv_core_u`).
-            let m = match pass {
-                Pass::BackwardWeight => micro,
-                Pass::Forward | Pass::Inference => {
-                    micro.for_columns(g.n * t.count(g.out_h(), g.out_w()))
-                }
-                Pass::BackwardData => micro.for_columns(g.n * t.count(g.h, g.w)),
-            };
-            (t, cost(g, pass, t, m.mr, m.nr))
-        })
+        .map(|t| (t, cost(g, pass, t, micro.mr, micro.nr)))
         .filter(|&(_, c)| c < direct)
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map(|(t, _)| t)
