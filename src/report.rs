@@ -5,8 +5,10 @@
 //! * Fig. 3 (`fig3_errors_at_epoch.png`): bars of each run's median rotation error (left panel)
 //!   and median translation error (right panel, same width) at one epoch.
 //!
-//! There is no font or plotting crate: a tiny RGB `Canvas` and a built-in 5×7 bitmap font do
-//! the drawing. Colours are exact (no anti-aliasing), so run `i` is drawn in `PALETTE[i % 10]`.
+//! Each figure is also written as SVG beside its PNG. Drawn with `plotters`: PNG through its
+//! bitmap backend with the font shipped in `src/fonts` (so it looks the same on every machine),
+//! SVG through its SVG backend. Lines, markers and bars are drawn without anti-aliasing, so
+//! run `i` is exactly `PALETTE[i % 10]` in the PNG (the tests count those pixels).
 
 use std::fs;
 use std::io::Write;
@@ -35,11 +37,6 @@ pub const FIG_HEIGHT: u32 = 560;
 pub const FIG4_FILE: &str = "fig4_rotation_vs_epoch.png";
 pub const FIG3_FILE: &str = "fig3_errors_at_epoch.png";
 
-const WHITE: [u8; 3] = [255, 255, 255];
-const BLACK: [u8; 3] = [0, 0, 0];
-const GRID: [u8; 3] = [225, 225, 225];
-/// Text scale: 5×7 glyphs drawn 2× are readable at a glance.
-const S: i32 = 2;
 /// Names longer than this are cut with ".." so one long folder name cannot blow up the figure.
 const MAX_NAME: usize = 32;
 
@@ -124,10 +121,13 @@ pub fn report(runs: &[PathBuf], out: &Path, bar_epoch: usize) -> Result<Vec<Path
     let (metrics, constant) = merge_seeds(runs, metrics)?;
     fs::create_dir_all(out).with_context(|| format!("creating output folder {}", out.display()))?;
 
-    let fig4 = out.join(FIG4_FILE);
-    write_png_atomic(
-        &fig4_rotation_vs_epoch(&metrics, constant.map(|c| c.1)).img,
-        &fig4,
+    let fig4_png = out.join(FIG4_FILE);
+    let cr = constant.map(|c| c.1);
+    let fig4_svg = write_figure(
+        &fig4_png,
+        (1000, FIG_HEIGHT),
+        |a| fig4(a, &metrics, cr, &fig4_png),
+        |a| fig4(a, &metrics, cr, &fig4_png),
     )?;
     // The constant predictor is one more bar, at every epoch the same.
     let mut bars = metrics.clone();
@@ -142,9 +142,15 @@ pub fn report(runs: &[PathBuf], out: &Path, bar_epoch: usize) -> Result<Vec<Path
             band: vec![],
         });
     }
-    let fig3 = out.join(FIG3_FILE);
-    write_png_atomic(&fig3_errors_at_epoch(&bars, bar_epoch).img, &fig3)?;
-    let mut files = vec![fig4, fig3];
+    let fig3_png = out.join(FIG3_FILE);
+    let width = (2 * (150 + 130 * bars.len() as u32)).max(900);
+    let fig3_svg = write_figure(
+        &fig3_png,
+        (width, FIG_HEIGHT),
+        |a| fig3(a, &bars, bar_epoch, &fig3_png),
+        |a| fig3(a, &bars, bar_epoch, &fig3_png),
+    )?;
+    let mut files = vec![fig4_png, fig3_png, fig4_svg, fig3_svg];
     // lie-full runs evaluated with `eval --uncertainty`: reliability and sparsification (SVG).
     files.extend(crate::uncertainty::figures(runs, out)?);
     Ok(files)
@@ -254,83 +260,89 @@ fn write_png_atomic(img: &RgbImage, path: &Path) -> Result<()> {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Figures
+// Figures (plotters: PNG through its bitmap backend with the shipped font, and SVG)
 // ---------------------------------------------------------------------------------------------
 
-fn run_color(i: usize) -> [u8; 3] {
-    PALETTE[i % PALETTE.len()]
+/// The figures' font, DejaVu Sans Mono (`src/fonts`, its licence beside it): shipped so a PNG
+/// looks the same on every machine. SVG files name the family and leave drawing to the viewer.
+static FONT: &[u8] = include_bytes!("fonts/DejaVuSansMono.ttf");
+/// The family name every figure asks for (and the one [`FONT`] is registered under).
+pub(crate) const FAMILY: &str = "sans-serif";
+
+/// Registers [`FONT`] with plotters once; every figure calls this before drawing text.
+pub(crate) fn figure_font() -> Result<()> {
+    use std::sync::OnceLock;
+    static OK: OnceLock<bool> = OnceLock::new();
+    let ok = *OK.get_or_init(|| {
+        plotters::style::register_font(FAMILY, plotters::style::FontStyle::Normal, FONT).is_ok()
+    });
+    if !ok {
+        bail!("the figures' built-in font (src/fonts/DejaVuSansMono.ttf) could not be read");
+    }
+    Ok(())
 }
 
-/// Marker shape of run `i`: shapes cycle too, so colour-blind readers and runs past the
-/// tenth still tell the lines apart.
-fn run_marker(i: usize) -> Marker {
-    [
-        Marker::Circle,
-        Marker::Square,
-        Marker::Triangle,
-        Marker::Diamond,
-    ][i % 4]
+fn plot_err<E: std::fmt::Debug>(what: &Path) -> impl FnOnce(E) -> anyhow::Error + '_ {
+    move |e| anyhow!("{}: cannot draw: {e:?}", what.display())
 }
 
-/// Plot area in canvas pixels, with data ranges mapped linearly onto it.
-struct Axes {
-    left: i32,
-    top: i32,
-    w: i32,
-    h: i32,
-    x: (f64, f64),
-    y: (f64, f64),
+fn run_color(i: usize) -> plotters::style::RGBColor {
+    let [r, g, b] = PALETTE[i % PALETTE.len()];
+    plotters::style::RGBColor(r, g, b)
 }
 
-impl Axes {
-    fn px(&self, x: f64) -> i32 {
-        self.left + ((x - self.x.0) / (self.x.1 - self.x.0) * self.w as f64).round() as i32
+/// Names longer than [`MAX_NAME`] are cut with "..", so one long folder name cannot crowd the
+/// figure.
+fn short(name: &str) -> String {
+    if name.chars().count() <= MAX_NAME {
+        return name.to_string();
     }
-    fn py(&self, y: f64) -> i32 {
-        self.top + self.h - ((y - self.y.0) / (self.y.1 - self.y.0) * self.h as f64).round() as i32
-    }
-    fn bottom(&self) -> i32 {
-        self.top + self.h
-    }
-
-    /// Horizontal grid lines, y ticks with labels, the frame and the y-axis title.
-    fn draw_y(&self, c: &mut Canvas, step: f64, title: &str) {
-        let decimals = decimals_for(step);
-        let n = ((self.y.1 - self.y.0) / step).round() as i32;
-        for k in 0..=n {
-            let v = self.y.0 + k as f64 * step;
-            let y = self.py(v);
-            c.fill_rect(self.left, y, self.w, 1, GRID);
-            c.fill_rect(self.left - 6, y, 6, 2, BLACK);
-            let label = format!("{v:.decimals$}");
-            c.text_right(self.left - 10, y - 3 * S, &label, BLACK);
-        }
-        let widest = (0..=n)
-            .map(|k| text_width(&format!("{:.decimals$}", self.y.0 + k as f64 * step)))
-            .max()
-            .unwrap_or(0);
-        let x = self.left - 10 - widest - 10 - 8 * S;
-        c.text_vertical(x, self.top + self.h / 2, title, BLACK);
-    }
-
-    fn draw_frame(&self, c: &mut Canvas) {
-        c.fill_rect(self.left - 1, self.top, 2, self.h + 1, BLACK);
-        c.fill_rect(self.left - 1, self.bottom(), self.w + 2, 2, BLACK);
-    }
+    let head: String = name.chars().take(MAX_NAME - 2).collect();
+    format!("{head}..")
 }
 
-/// Fig. 4: median rotation error against epoch, one polyline per run (a ±1 std band behind a
-/// group of seeds), and the constant predictor's error as a dashed grey line.
-fn fig4_rotation_vs_epoch(runs: &[RunMetrics], constant_r: Option<f64>) -> Canvas {
-    let mut names: Vec<String> = runs.iter().map(|r| r.name.clone()).collect();
-    if constant_r.is_some() {
-        names.push("constant predictor".into());
+/// Draws `draw` into an RGB buffer of `size` and writes it as PNG (atomically), and the same
+/// figure as SVG beside it.
+fn write_figure(
+    png: &Path,
+    size: (u32, u32),
+    draw: impl Fn(
+        &plotters::drawing::DrawingArea<plotters::prelude::BitMapBackend, plotters::coord::Shift>,
+    ) -> Result<()>,
+    draw_svg: impl Fn(
+        &plotters::drawing::DrawingArea<plotters::prelude::SVGBackend, plotters::coord::Shift>,
+    ) -> Result<()>,
+) -> Result<PathBuf> {
+    use plotters::prelude::*;
+    figure_font()?;
+    let mut buf = vec![255u8; size.0 as usize * size.1 as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
+        draw(&root)?;
+        root.present().map_err(plot_err(png))?;
     }
-    let legend_w = names.iter().map(|n| text_width(n)).max().unwrap_or(0) + 70;
-    let (plot_left, plot_w) = (110, 640);
-    let width = plot_left + plot_w + 30 + legend_w + 20;
-    let mut c = Canvas::new(width as u32, FIG_HEIGHT);
+    let img = RgbImage::from_raw(size.0, size.1, buf)
+        .ok_or_else(|| anyhow!("{}: figure buffer of the wrong size", png.display()))?;
+    write_png_atomic(&img, png)?;
+    let svg = png.with_extension("svg");
+    {
+        let root = SVGBackend::new(&svg, size).into_drawing_area();
+        draw_svg(&root)?;
+        root.present().map_err(plot_err(&svg))?;
+    }
+    Ok(svg)
+}
 
+/// Fig. 4: median rotation error against epoch, one line with markers per run (a ±1 std band
+/// behind a group of seeds), and the constant predictor's error as a dashed grey line.
+fn fig4<DB: plotters::prelude::DrawingBackend>(
+    root: &plotters::drawing::DrawingArea<DB, plotters::coord::Shift>,
+    runs: &[RunMetrics],
+    constant_r: Option<f64>,
+    file: &Path,
+) -> Result<()> {
+    use plotters::prelude::*;
+    root.fill(&WHITE).map_err(plot_err(file))?;
     let lo = runs.iter().map(|r| r.epochs[0].epoch).min().unwrap_or(1);
     let hi = runs
         .iter()
@@ -353,96 +365,102 @@ fn fig4_rotation_vs_epoch(runs: &[RunMetrics], constant_r: Option<f64>) -> Canva
         .chain(constant_r)
         .fold(0.0, f64::max);
     let (y_step, y_top) = nice_axis(y_max, 6);
-    let ax = Axes {
-        left: plot_left,
-        top: 70,
-        w: plot_w,
-        h: FIG_HEIGHT as i32 - 70 - 90,
-        x: (x_lo, x_hi),
-        y: (0.0, y_top),
-    };
-
-    c.text_centered(
-        ax.left + ax.w / 2,
-        20,
-        "Median rotation error (°) against epoch",
-        BLACK,
-    );
-    ax.draw_y(&mut c, y_step, "Median rotation error (°)");
-    // Whole-number epoch ticks at a round step.
-    let x_step = nice_axis(x_hi - x_lo, 10).0.max(1.0).round() as usize;
-    let first = (x_lo as usize).div_ceil(x_step) * x_step;
-    for e in (first..=x_hi as usize).step_by(x_step) {
-        let x = ax.px(e as f64);
-        c.fill_rect(x, ax.bottom(), 2, 6, BLACK);
-        c.text_centered(x, ax.bottom() + 12, &e.to_string(), BLACK);
-    }
-    c.text_centered(ax.left + ax.w / 2, ax.bottom() + 44, "Epoch", BLACK);
-    ax.draw_frame(&mut c);
-
-    // Bands first, so every line stays on top; a light tint of the run's colour.
+    let dec = decimals_for(y_step);
+    let mut ch = ChartBuilder::on(root)
+        .caption("Median rotation error (°) against epoch", (FAMILY, 22))
+        .margin(16)
+        .x_label_area_size(45)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x_lo..x_hi, 0.0..y_top)
+        .map_err(plot_err(file))?;
+    ch.configure_mesh()
+        .x_desc("Epoch")
+        .y_desc("Median rotation error (°)")
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .y_label_formatter(&|v| format!("{v:.dec$}"))
+        .label_style((FAMILY, 15))
+        .axis_desc_style((FAMILY, 16))
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(plot_err(file))?;
+    // Bands first, so every line stays on top: a light tint of the run's colour.
     for (i, run) in runs.iter().enumerate() {
-        let col = run_color(i);
-        let tint = col.map(|v| (v as u32 * 3 / 10 + 255 * 7 / 10) as u8);
-        for w in run.band.windows(2) {
-            let (x0, x1) = (ax.px(w[0].0 as f64), ax.px(w[1].0 as f64));
-            for x in x0..=x1 {
-                let f = if x1 > x0 {
-                    (x - x0) as f64 / (x1 - x0) as f64
-                } else {
-                    0.0
-                };
-                let lo = (w[0].1 + f * (w[1].1 - w[0].1)).max(0.0);
-                let hi = w[0].2 + f * (w[1].2 - w[0].2);
-                let (ylo, yhi) = (ax.py(lo), ax.py(hi));
-                c.fill_rect(x, yhi, 1, ylo - yhi + 1, tint);
-            }
-        }
-    }
-    if let Some(r) = constant_r {
-        let y = ax.py(r);
-        let mut x = ax.left;
-        while x < ax.left + ax.w {
-            c.fill_rect(x, y - 1, 12.min(ax.left + ax.w - x), 3, CONSTANT_COLOUR);
-            x += 20;
-        }
-    }
-    for (i, run) in runs.iter().enumerate() {
-        let (col, marker) = (run_color(i), run_marker(i));
-        // A missing (null) value breaks the line instead of bridging the gap.
-        let mut prev: Option<(i32, i32)> = None;
-        for e in &run.epochs {
-            let p = e.median_r_deg.map(|r| (ax.px(e.epoch as f64), ax.py(r)));
-            if let (Some(a), Some(b)) = (prev, p) {
-                c.line(a.0, a.1, b.0, b.1, 3, col);
-            }
-            prev = p;
-        }
-        for e in &run.epochs {
-            if let Some(r) = e.median_r_deg {
-                c.marker(ax.px(e.epoch as f64), ax.py(r), 5, marker, col);
-            }
-        }
-    }
-
-    // Legend to the right of the plot, so it never hides a line.
-    let (lx, ly) = (ax.left + ax.w + 30, ax.top);
-    let rows = names.len() as i32;
-    c.fill_rect(lx, ly, legend_w, rows * 26 + 12, [250, 250, 250]);
-    c.rect_outline(lx, ly, legend_w, rows * 26 + 12, [170, 170, 170]);
-    for (i, name) in names.iter().enumerate() {
-        let y = ly + 19 + i as i32 * 26;
-        if i == runs.len() {
-            c.fill_rect(lx + 10, y - 1, 12, 3, CONSTANT_COLOUR);
-            c.fill_rect(lx + 30, y - 1, 12, 3, CONSTANT_COLOUR);
-            c.text(lx + 56, y - 3 * S, name, BLACK);
+        if run.band.len() < 2 {
             continue;
         }
-        c.line(lx + 10, y, lx + 46, y, 3, run_color(i));
-        c.marker(lx + 28, y, 5, run_marker(i), run_color(i));
-        c.text(lx + 56, y - 3 * S, name, BLACK);
+        let c = run_color(i);
+        let tint = RGBColor(
+            (c.0 as u32 * 3 / 10 + 255 * 7 / 10) as u8,
+            (c.1 as u32 * 3 / 10 + 255 * 7 / 10) as u8,
+            (c.2 as u32 * 3 / 10 + 255 * 7 / 10) as u8,
+        );
+        let outline: Vec<(f64, f64)> = run
+            .band
+            .iter()
+            .map(|b| (b.0 as f64, b.2))
+            .chain(run.band.iter().rev().map(|b| (b.0 as f64, b.1.max(0.0))))
+            .collect();
+        ch.draw_series(std::iter::once(Polygon::new(outline, tint.filled())))
+            .map_err(plot_err(file))?;
     }
-    c
+    if let Some(r) = constant_r {
+        let grey = RGBColor(CONSTANT_COLOUR[0], CONSTANT_COLOUR[1], CONSTANT_COLOUR[2]);
+        // Dashes of a twentieth of the axis.
+        let step = (x_hi - x_lo) / 40.0;
+        let dashes = (0..20).map(|k| {
+            let a = x_lo + 2.0 * k as f64 * step;
+            PathElement::new([(a, r), ((a + step).min(x_hi), r)], grey.stroke_width(3))
+        });
+        ch.draw_series(dashes)
+            .map_err(plot_err(file))?
+            .label("constant predictor")
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], grey.stroke_width(3)));
+    }
+    for (i, run) in runs.iter().enumerate() {
+        let col = run_color(i);
+        // A missing (null) value breaks the line instead of bridging the gap.
+        let mut pieces: Vec<Vec<(f64, f64)>> = vec![vec![]];
+        for e in &run.epochs {
+            match e.median_r_deg {
+                Some(r) => pieces
+                    .last_mut()
+                    .expect("one piece")
+                    .push((e.epoch as f64, r)),
+                None => pieces.push(vec![]),
+            }
+        }
+        for p in pieces.iter().filter(|p| p.len() > 1) {
+            ch.draw_series(LineSeries::new(p.clone(), col.stroke_width(3)))
+                .map_err(plot_err(file))?;
+        }
+        let points: Vec<(f64, f64)> = pieces.into_iter().flatten().collect();
+        // Marker shapes cycle too, so colour-blind readers and runs past the tenth still tell
+        // the lines apart.
+        let anno = match i % 3 {
+            0 => ch.draw_series(points.iter().map(|&p| Circle::new(p, 5, col.filled()))),
+            1 => ch.draw_series(
+                points
+                    .iter()
+                    .map(|&p| TriangleMarker::new(p, 7, col.filled())),
+            ),
+            _ => ch.draw_series(
+                points
+                    .iter()
+                    .map(|&p| Cross::new(p, 5, col.stroke_width(3))),
+            ),
+        };
+        anno.map_err(plot_err(file))?
+            .label(short(&run.name))
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], col.stroke_width(3)));
+    }
+    ch.configure_series_labels()
+        .position(SeriesLabelPosition::MiddleRight)
+        .label_font((FAMILY, 15))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_err(file))?;
+    Ok(())
 }
 
 /// The epoch whose value a bar shows: `want` itself, else the last logged epoch before it
@@ -457,30 +475,30 @@ fn bar_point(run: &RunMetrics, want: usize) -> &EpochPoint {
 
 /// Fig. 3: bars of each run's median rotation (left panel) and translation (right panel)
 /// error at `want`; a run without that epoch uses the nearest and its label says which.
-fn fig3_errors_at_epoch(runs: &[RunMetrics], want: usize) -> Canvas {
+fn fig3<DB: plotters::prelude::DrawingBackend>(
+    root: &plotters::drawing::DrawingArea<DB, plotters::coord::Shift>,
+    runs: &[RunMetrics],
+    want: usize,
+    file: &Path,
+) -> Result<()> {
+    use plotters::prelude::*;
+    root.fill(&WHITE).map_err(plot_err(file))?;
+    let root = root
+        .titled(&format!("Median errors at epoch {want}"), (FAMILY, 22))
+        .map_err(plot_err(file))?;
     let points: Vec<&EpochPoint> = runs.iter().map(|r| bar_point(r, want)).collect();
-    let labels: Vec<(String, Option<String>)> = runs
+    let labels: Vec<String> = runs
         .iter()
         .zip(&points)
         .map(|(r, p)| {
-            let note = (p.epoch != want).then(|| format!("(epoch {})", p.epoch));
-            (r.name.clone(), note)
+            let name = short(&r.name);
+            if p.epoch != want {
+                format!("{name} (epoch {})", p.epoch)
+            } else {
+                name
+            }
         })
         .collect();
-    let label_w = labels
-        .iter()
-        .map(|(n, note)| text_width(n).max(note.as_deref().map_or(0, text_width)))
-        .max()
-        .unwrap_or(0);
-    let slot = (label_w + 16).max(80);
-    let n = runs.len() as i32;
-    let (margin_l, margin_r) = (110, 30);
-    let panel_w = margin_l + n * slot + margin_r;
-    let title = format!("Median errors at epoch {want}");
-    let width = (2 * panel_w).max(text_width(&title) + 40);
-    let mut c = Canvas::new(width as u32, FIG_HEIGHT);
-    c.text_centered(width / 2, 16, &title, BLACK);
-
     type Get = fn(&EpochPoint) -> Option<f64>;
     let panels: [(&str, &str, Get, usize); 2] = [
         (
@@ -496,43 +514,74 @@ fn fig3_errors_at_epoch(runs: &[RunMetrics], want: usize) -> Canvas {
             2,
         ),
     ];
-    for (k, (name, y_title, get, decimals)) in panels.into_iter().enumerate() {
-        // Panels are centred, so the rotation panel is the left half and translation the right.
-        let left = (width - 2 * panel_w) / 2 + k as i32 * panel_w + margin_l;
+    let n = runs.len();
+    for (area, (name, y_title, get, decimals)) in root.split_evenly((1, 2)).iter().zip(panels) {
         let values: Vec<Option<f64>> = points.iter().map(|p| get(p)).collect();
         // Headroom above the tallest bar for its value label.
         let y_max = values.iter().flatten().fold(0.0, |m: f64, v| m.max(*v)) * 1.12;
         let (step, top) = nice_axis(y_max, 6);
-        let ax = Axes {
-            left,
-            top: 80,
-            w: n * slot,
-            h: FIG_HEIGHT as i32 - 80 - 80,
-            x: (0.0, n as f64),
-            y: (0.0, top),
-        };
-        c.text_centered(ax.left + ax.w / 2, 50, name, BLACK);
-        ax.draw_y(&mut c, step, y_title);
+        let dec = decimals_for(step);
+        let mut ch = ChartBuilder::on(area)
+            .caption(name, (FAMILY, 18))
+            .margin(14)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d((0..n.saturating_sub(1)).into_segmented(), 0.0..top)
+            .map_err(plot_err(file))?;
+        let labels = &labels;
+        ch.configure_mesh()
+            .disable_x_mesh()
+            .light_line_style(WHITE)
+            .y_desc(y_title)
+            .y_label_formatter(&|v| format!("{v:.dec$}"))
+            .x_labels(n + 1)
+            .x_label_formatter(&|v| match v {
+                SegmentValue::CenterOf(i) if *i < n => labels[*i].clone(),
+                _ => String::new(),
+            })
+            .label_style((FAMILY, 14))
+            .axis_desc_style((FAMILY, 16))
+            .draw()
+            .map_err(plot_err(file))?;
         for (i, v) in values.iter().enumerate() {
-            let cx = ax.px(i as f64 + 0.5);
-            let bar_w = (slot * 3 / 5).min(60);
+            let at = SegmentValue::CenterOf(i);
             match v {
                 Some(v) => {
-                    let y = ax.py(*v);
-                    c.fill_rect(cx - bar_w / 2, y, bar_w, ax.bottom() - y, run_color(i));
-                    c.text_centered(cx, y - 8 * S, &format!("{v:.decimals$}"), BLACK);
+                    let mut bar = Rectangle::new(
+                        [
+                            (SegmentValue::Exact(i), 0.0),
+                            (SegmentValue::Exact(i + 1), *v),
+                        ],
+                        run_color(i).filled(),
+                    );
+                    bar.set_margin(0, 0, 14, 14);
+                    ch.draw_series(std::iter::once(bar))
+                        .map_err(plot_err(file))?;
+                    let style = TextStyle::from((FAMILY, 15).into_font()).pos(
+                        plotters::style::text_anchor::Pos::new(
+                            plotters::style::text_anchor::HPos::Center,
+                            plotters::style::text_anchor::VPos::Bottom,
+                        ),
+                    );
+                    ch.draw_series(std::iter::once(Text::new(
+                        format!("{v:.decimals$}"),
+                        (at, *v),
+                        style,
+                    )))
+                    .map_err(plot_err(file))?;
                 }
-                None => c.text_centered(cx, ax.bottom() - 10 * S, "n/a", BLACK),
-            }
-            let (label, note) = &labels[i];
-            c.text_centered(cx, ax.bottom() + 12, label, BLACK);
-            if let Some(note) = note {
-                c.text_centered(cx, ax.bottom() + 12 + 10 * S, note, BLACK);
+                None => {
+                    ch.draw_series(std::iter::once(Text::new(
+                        "n/a".to_string(),
+                        (at, top * 0.05),
+                        (FAMILY, 15).into_font(),
+                    )))
+                    .map_err(plot_err(file))?;
+                }
             }
         }
-        ax.draw_frame(&mut c);
     }
-    c
+    Ok(())
 }
 
 /// A round tick step (1, 2 or 5 × 10^k) giving about `target` ticks over [0, max], and the
@@ -560,231 +609,6 @@ fn decimals_for(step: f64) -> usize {
     (-step.log10().floor()).max(0.0) as usize
 }
 
-// ---------------------------------------------------------------------------------------------
-// Canvas
-// ---------------------------------------------------------------------------------------------
-
-#[derive(Clone, Copy)]
-enum Marker {
-    Circle,
-    Square,
-    Triangle,
-    Diamond,
-}
-
-/// An RGB image with clipped drawing primitives; coordinates are signed so shapes may run
-/// off the edge.
-struct Canvas {
-    img: RgbImage,
-}
-
-impl Canvas {
-    fn new(w: u32, h: u32) -> Self {
-        Canvas {
-            img: RgbImage::from_pixel(w, h, image::Rgb(WHITE)),
-        }
-    }
-
-    fn put(&mut self, x: i32, y: i32, col: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as u32) < self.img.width() && (y as u32) < self.img.height() {
-            self.img.put_pixel(x as u32, y as u32, image::Rgb(col));
-        }
-    }
-
-    fn fill_rect(&mut self, x: i32, y: i32, w: i32, h: i32, col: [u8; 3]) {
-        for yy in y..y + h {
-            for xx in x..x + w {
-                self.put(xx, yy, col);
-            }
-        }
-    }
-
-    fn rect_outline(&mut self, x: i32, y: i32, w: i32, h: i32, col: [u8; 3]) {
-        self.fill_rect(x, y, w, 1, col);
-        self.fill_rect(x, y + h - 1, w, 1, col);
-        self.fill_rect(x, y, 1, h, col);
-        self.fill_rect(x + w - 1, y, 1, h, col);
-    }
-
-    /// A segment `thick` pixels wide with round ends: every pixel whose centre lies within
-    /// thick/2 of the segment, so consecutive segments join without gaps.
-    fn line(&mut self, x0: i32, y0: i32, x1: i32, y1: i32, thick: i32, col: [u8; 3]) {
-        let r = thick as f64 / 2.0;
-        let (ax, ay, bx, by) = (x0 as f64, y0 as f64, x1 as f64, y1 as f64);
-        let (dx, dy) = (bx - ax, by - ay);
-        let len2 = dx * dx + dy * dy;
-        let pad = thick / 2 + 1;
-        for y in y0.min(y1) - pad..=y0.max(y1) + pad {
-            for x in x0.min(x1) - pad..=x0.max(x1) + pad {
-                let (px, py) = (x as f64, y as f64);
-                let t = if len2 > 0.0 {
-                    (((px - ax) * dx + (py - ay) * dy) / len2).clamp(0.0, 1.0)
-                } else {
-                    0.0
-                };
-                let (ex, ey) = (ax + t * dx - px, ay + t * dy - py);
-                if ex * ex + ey * ey <= r * r {
-                    self.put(x, y, col);
-                }
-            }
-        }
-    }
-
-    fn marker(&mut self, cx: i32, cy: i32, r: i32, shape: Marker, col: [u8; 3]) {
-        for dy in -r..=r {
-            for dx in -r..=r {
-                let inside = match shape {
-                    Marker::Circle => dx * dx + dy * dy <= r * r + r / 2,
-                    Marker::Square => dx.abs() < r && dy.abs() < r,
-                    Marker::Diamond => dx.abs() + dy.abs() <= r,
-                    // Upward triangle: half-width grows from 0 at the top to r at the bottom.
-                    Marker::Triangle => 2 * dx.abs() <= dy + r,
-                };
-                if inside {
-                    self.put(cx + dx, cy + dy, col);
-                }
-            }
-        }
-    }
-
-    /// Text with its top-left corner at (x, y).
-    fn text(&mut self, x: i32, y: i32, s: &str, col: [u8; 3]) {
-        self.glyphs(s, col, |gx, gy| (x + gx, y + gy));
-    }
-
-    fn text_centered(&mut self, cx: i32, y: i32, s: &str, col: [u8; 3]) {
-        self.text(cx - text_width(s) / 2, y, s, col);
-    }
-
-    fn text_right(&mut self, right: i32, y: i32, s: &str, col: [u8; 3]) {
-        self.text(right - text_width(s), y, s, col);
-    }
-
-    /// Text turned 90° anticlockwise (read bottom to top), centred on `cy`, its glyph tops
-    /// at column `x`.
-    fn text_vertical(&mut self, x: i32, cy: i32, s: &str, col: [u8; 3]) {
-        let base = cy + text_width(s) / 2;
-        self.glyphs(s, col, |gx, gy| (x + gy, base - gx - S + 1));
-    }
-
-    /// Draws each lit font pixel as an S×S block at `to(x, y)` (unrotated text offsets of the
-    /// block's top-left corner).
-    fn glyphs(&mut self, s: &str, col: [u8; 3], to: impl Fn(i32, i32) -> (i32, i32)) {
-        for (k, ch) in s.chars().enumerate() {
-            let rows = glyph(ch);
-            for (r, bits) in rows.iter().enumerate() {
-                for c in 0..5 {
-                    if bits & (0b10000 >> c) != 0 {
-                        let (gx, gy) = ((k as i32 * 6 + c) * S, r as i32 * S);
-                        for by in 0..S {
-                            for bx in 0..S {
-                                let (px, py) = to(gx + bx, gy + by);
-                                self.put(px, py, col);
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// Width in pixels of `s` drawn at scale S: 5 columns plus 1 of spacing per glyph.
-fn text_width(s: &str) -> i32 {
-    let n = s.chars().count() as i32;
-    if n == 0 {
-        0
-    } else {
-        (n * 6 - 1) * S
-    }
-}
-
-/// 5×7 glyphs plus an 8th row for the descenders of g j p q y; one byte per row, bit 4 the
-/// leftmost column. Unknown characters draw as '?'.
-fn glyph(c: char) -> [u8; 8] {
-    match c {
-        ' ' => [0; 8],
-        '0' => [0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E, 0x00],
-        '1' => [0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E, 0x00],
-        '2' => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F, 0x00],
-        '3' => [0x1F, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0E, 0x00],
-        '4' => [0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02, 0x00],
-        '5' => [0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E, 0x00],
-        '6' => [0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E, 0x00],
-        '7' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08, 0x00],
-        '8' => [0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E, 0x00],
-        '9' => [0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C, 0x00],
-        'A' => [0x0E, 0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x00],
-        'B' => [0x1E, 0x11, 0x11, 0x1E, 0x11, 0x11, 0x1E, 0x00],
-        'C' => [0x0E, 0x11, 0x10, 0x10, 0x10, 0x11, 0x0E, 0x00],
-        'D' => [0x1C, 0x12, 0x11, 0x11, 0x11, 0x12, 0x1C, 0x00],
-        'E' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x1F, 0x00],
-        'F' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x10, 0x00],
-        'G' => [0x0E, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0F, 0x00],
-        'H' => [0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11, 0x00],
-        'I' => [0x0E, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E, 0x00],
-        'J' => [0x07, 0x02, 0x02, 0x02, 0x02, 0x12, 0x0C, 0x00],
-        'K' => [0x11, 0x12, 0x14, 0x18, 0x14, 0x12, 0x11, 0x00],
-        'L' => [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F, 0x00],
-        'M' => [0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11, 0x00],
-        'N' => [0x11, 0x11, 0x19, 0x15, 0x13, 0x11, 0x11, 0x00],
-        'O' => [0x0E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E, 0x00],
-        'P' => [0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10, 0x00],
-        'Q' => [0x0E, 0x11, 0x11, 0x11, 0x15, 0x12, 0x0D, 0x00],
-        'R' => [0x1E, 0x11, 0x11, 0x1E, 0x14, 0x12, 0x11, 0x00],
-        'S' => [0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E, 0x00],
-        'T' => [0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04, 0x00],
-        'U' => [0x11, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E, 0x00],
-        'V' => [0x11, 0x11, 0x11, 0x11, 0x11, 0x0A, 0x04, 0x00],
-        'W' => [0x11, 0x11, 0x11, 0x15, 0x15, 0x15, 0x0A, 0x00],
-        'X' => [0x11, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x11, 0x00],
-        'Y' => [0x11, 0x11, 0x11, 0x0A, 0x04, 0x04, 0x04, 0x00],
-        'Z' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x10, 0x1F, 0x00],
-        'a' => [0x00, 0x00, 0x0E, 0x01, 0x0F, 0x11, 0x0F, 0x00],
-        'b' => [0x10, 0x10, 0x16, 0x19, 0x11, 0x11, 0x1E, 0x00],
-        'c' => [0x00, 0x00, 0x0E, 0x10, 0x10, 0x11, 0x0E, 0x00],
-        'd' => [0x01, 0x01, 0x0D, 0x13, 0x11, 0x11, 0x0F, 0x00],
-        'e' => [0x00, 0x00, 0x0E, 0x11, 0x1F, 0x10, 0x0E, 0x00],
-        'f' => [0x06, 0x09, 0x08, 0x1C, 0x08, 0x08, 0x08, 0x00],
-        'g' => [0x00, 0x00, 0x0F, 0x11, 0x11, 0x0F, 0x01, 0x0E],
-        'h' => [0x10, 0x10, 0x16, 0x19, 0x11, 0x11, 0x11, 0x00],
-        'i' => [0x04, 0x00, 0x0C, 0x04, 0x04, 0x04, 0x0E, 0x00],
-        'j' => [0x02, 0x00, 0x06, 0x02, 0x02, 0x02, 0x12, 0x0C],
-        'k' => [0x10, 0x10, 0x12, 0x14, 0x18, 0x14, 0x12, 0x00],
-        // A hooked l, so "l1" and "11" differ.
-        'l' => [0x08, 0x08, 0x08, 0x08, 0x08, 0x09, 0x06, 0x00],
-        'm' => [0x00, 0x00, 0x1A, 0x15, 0x15, 0x11, 0x11, 0x00],
-        'n' => [0x00, 0x00, 0x16, 0x19, 0x11, 0x11, 0x11, 0x00],
-        'o' => [0x00, 0x00, 0x0E, 0x11, 0x11, 0x11, 0x0E, 0x00],
-        'p' => [0x00, 0x00, 0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10],
-        'q' => [0x00, 0x00, 0x0F, 0x11, 0x11, 0x0F, 0x01, 0x01],
-        'r' => [0x00, 0x00, 0x16, 0x19, 0x10, 0x10, 0x10, 0x00],
-        's' => [0x00, 0x00, 0x0E, 0x10, 0x0E, 0x01, 0x1E, 0x00],
-        't' => [0x08, 0x08, 0x1C, 0x08, 0x08, 0x09, 0x06, 0x00],
-        'u' => [0x00, 0x00, 0x11, 0x11, 0x11, 0x13, 0x0D, 0x00],
-        'v' => [0x00, 0x00, 0x11, 0x11, 0x11, 0x0A, 0x04, 0x00],
-        'w' => [0x00, 0x00, 0x11, 0x11, 0x15, 0x15, 0x0A, 0x00],
-        'x' => [0x00, 0x00, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x00],
-        'y' => [0x00, 0x00, 0x11, 0x11, 0x11, 0x0F, 0x01, 0x0E],
-        'z' => [0x00, 0x00, 0x1F, 0x02, 0x04, 0x08, 0x1F, 0x00],
-        '.' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C, 0x00],
-        ',' => [0x00, 0x00, 0x00, 0x00, 0x0C, 0x04, 0x08, 0x00],
-        '-' => [0x00, 0x00, 0x00, 0x1F, 0x00, 0x00, 0x00, 0x00],
-        '+' => [0x00, 0x04, 0x04, 0x1F, 0x04, 0x04, 0x00, 0x00],
-        '(' => [0x02, 0x04, 0x08, 0x08, 0x08, 0x04, 0x02, 0x00],
-        ')' => [0x08, 0x04, 0x02, 0x02, 0x02, 0x04, 0x08, 0x00],
-        ':' => [0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x00, 0x00],
-        '/' => [0x00, 0x01, 0x02, 0x04, 0x08, 0x10, 0x00, 0x00],
-        '_' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x1F, 0x00],
-        '%' => [0x18, 0x19, 0x02, 0x04, 0x08, 0x13, 0x03, 0x00],
-        '°' => [0x0C, 0x12, 0x12, 0x0C, 0x00, 0x00, 0x00, 0x00],
-        '=' => [0x00, 0x00, 0x1F, 0x00, 0x1F, 0x00, 0x00, 0x00],
-        '[' => [0x0E, 0x08, 0x08, 0x08, 0x08, 0x08, 0x0E, 0x00],
-        ']' => [0x0E, 0x02, 0x02, 0x02, 0x02, 0x02, 0x0E, 0x00],
-        _ => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x00, 0x04, 0x00],
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -801,32 +625,11 @@ mod tests {
     }
 
     #[test]
-    fn every_listed_character_has_its_own_glyph() {
-        let unknown = glyph('\u{1F600}');
-        for c in ('0'..='9')
-            .chain('A'..='Z')
-            .chain('a'..='z')
-            .chain(".,-+():/_%°=[]".chars())
-        {
-            assert_ne!(glyph(c), unknown, "{c:?} falls back to '?'");
-            assert!(
-                glyph(c).iter().all(|r| r & !0x1F == 0),
-                "{c:?} is wider than 5"
-            );
-        }
-    }
-
-    #[test]
-    fn text_width_matches_drawn_pixels() {
-        let mut c = Canvas::new(200, 40);
-        c.text(10, 10, "H-H", BLACK);
-        let xs: Vec<u32> = c
-            .img
-            .enumerate_pixels()
-            .filter(|p| p.2 .0 == BLACK)
-            .map(|p| p.0)
-            .collect();
-        let (lo, hi) = (*xs.iter().min().unwrap(), *xs.iter().max().unwrap());
-        assert_eq!((lo, hi - lo + 1), (10, text_width("H-H") as u32));
+    fn the_shipped_font_loads_and_long_names_are_cut() {
+        figure_font().unwrap();
+        assert_eq!(short("abc"), "abc");
+        let long = "x".repeat(40);
+        assert_eq!(short(&long).chars().count(), MAX_NAME);
+        assert!(short(&long).ends_with(".."));
     }
 }

@@ -81,13 +81,36 @@ fn figures_are_written_and_show_every_run() {
     // A nested output folder that does not exist yet.
     let out = root.join("figs").join("paper");
     let written = report(&runs, &out, 10).unwrap();
-    assert_eq!(written, vec![out.join(FIG4_FILE), out.join(FIG3_FILE)]);
+    let svg = |f: &str| f.replace(".png", ".svg");
+    assert_eq!(
+        written,
+        vec![
+            out.join(FIG4_FILE),
+            out.join(FIG3_FILE),
+            out.join(svg(FIG4_FILE)),
+            out.join(svg(FIG3_FILE)),
+        ]
+    );
     let mut left: Vec<_> = fs::read_dir(&out)
         .unwrap()
         .map(|e| e.unwrap().file_name().into_string().unwrap())
         .collect();
     left.sort();
-    assert_eq!(left, vec![FIG3_FILE, FIG4_FILE], "no temp files remain");
+    let (f3, f4) = (svg(FIG3_FILE), svg(FIG4_FILE));
+    assert_eq!(
+        left,
+        vec![FIG3_FILE, f3.as_str(), FIG4_FILE, f4.as_str()],
+        "no temp files remain"
+    );
+    // The SVG twins name every run (legend of Fig. 4, bar labels of Fig. 3).
+    for f in [&written[2], &written[3]] {
+        let text = fs::read_to_string(f).unwrap();
+        assert!(text.starts_with("<svg"), "{}", f.display());
+        for r in &runs {
+            let name = r.file_name().unwrap().to_str().unwrap();
+            assert!(text.contains(name), "{} lacks {name}", f.display());
+        }
+    }
 
     let fig4 = image::open(&written[0]).unwrap().to_rgb8();
     assert_eq!(fig4.height(), FIG_HEIGHT);
