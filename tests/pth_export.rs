@@ -13,6 +13,7 @@
 mod common;
 mod scratch;
 
+use common::formula;
 use lieposenet::io::Checkpoint;
 use lieposenet::model::{Activation, PoseNet, PoseNetConfig};
 use lieposenet::train::TrainConfig;
@@ -29,36 +30,6 @@ const INPUT: [usize; 4] = [2, 3, 64, 64];
 /// Norm-wise relative tolerance on the outputs (max |ours − torch| / max |torch|); the fixture
 /// records the measured value and PyTorch's own float32-vs-float64 deviation.
 const TOL: f64 = 1e-4;
-
-/// Weights of the j-th state-dict entry: the formula of tests/fixtures/README.md
-/// (`resnet34_step`), so every BN running statistic and bias is non-trivial and a swapped or
-/// dropped tensor changes the outputs.
-fn formula(name: &str, shape: &[usize], j: usize) -> Tensor {
-    let numel: usize = shape.iter().product();
-    let data = (0..numel)
-        .map(|i| {
-            let q = ((i as u64 * i as u64) % 9973) as f64;
-            let s = ((0.37 * i as f64 + 1.1 * j as f64) + 0.01 * q).sin();
-            let v = if shape.len() >= 2 {
-                (2.0 / (numel / shape[0]) as f64).sqrt() * s
-            } else if name == "fc.bias" || name == "pose_head.bias" {
-                0.01 * s
-            } else if name.ends_with(".weight") {
-                1.0 + 0.1 * s
-            } else if name.ends_with(".bias") {
-                0.1 * s
-            } else if name.ends_with("running_mean") {
-                0.05 * s
-            } else if name.ends_with("running_var") {
-                1.0 + 0.2 * s * s
-            } else {
-                panic!("no formula for {name}")
-            };
-            v as f32
-        })
-        .collect();
-    Tensor::from_vec(shape, data)
-}
 
 fn fixture_net() -> PoseNet {
     let cfg = PoseNetConfig {

@@ -4,7 +4,7 @@
 //! Tolerance 1e-4, norm-wise relative (see `common::rel_err`), unless a test says otherwise.
 
 mod common;
-use common::{assert_close, fixture, step_fixtures};
+use common::{assert_close, fixture, formula, step_fixtures};
 use lieposenet::model::{BasicBlock, PoseNet, PoseNetConfig};
 use lieposenet::ops::{self, conv2d::ConvCfg, BatchNormParams, Mode};
 use lieposenet::optim::Adam;
@@ -194,34 +194,6 @@ fn basic_blocks_match_torchvision() {
         }
         assert!(n_grads >= 6, "{case}: only {n_grads} gradients compared");
     }
-}
-
-/// The fixture's weight formula (see make_fixtures.py): element i of the j-th state-dict entry.
-fn formula(name: &str, shape: &[usize], j: usize) -> Tensor {
-    let numel: usize = shape.iter().product();
-    let data = (0..numel)
-        .map(|i| {
-            let q = ((i as u64 * i as u64) % 9973) as f64;
-            let s = ((0.37 * i as f64 + 1.1 * j as f64) + 0.01 * q).sin();
-            let v = if shape.len() >= 2 {
-                (2.0 / (numel / shape[0]) as f64).sqrt() * s
-            } else if name == "fc.bias" || name == "pose_head.bias" {
-                0.01 * s
-            } else if name.ends_with(".weight") {
-                1.0 + 0.1 * s
-            } else if name.ends_with(".bias") {
-                0.1 * s
-            } else if name.ends_with("running_mean") {
-                0.05 * s
-            } else if name.ends_with("running_var") {
-                1.0 + 0.2 * s * s
-            } else {
-                panic!("no formula for {name}")
-            };
-            v as f32
-        })
-        .collect();
-    Tensor::from_vec(shape, data)
 }
 
 /// [Σt, Σ|t|, t[idx_0..8]] as the fixture stores it.

@@ -230,3 +230,34 @@ pub fn assert_close(what: &str, a: &Tensor, b: &Tensor, tol: f64) {
         "{what}: relative error {e:.2e} > {tol:.0e}\n ours  {a:?}\n torch {b:?}"
     );
 }
+
+/// The ResNet34 step fixture's weight formula (tests/fixtures/README.md, `resnet34_step_s<seed>`;
+/// make_fixtures.py): element i of the j-th state-dict entry. Every BN running statistic and
+/// bias is non-trivial, so a swapped or dropped tensor changes a network's outputs.
+#[allow(dead_code)]
+pub fn formula(name: &str, shape: &[usize], j: usize) -> Tensor {
+    let numel: usize = shape.iter().product();
+    let data = (0..numel)
+        .map(|i| {
+            let q = ((i as u64 * i as u64) % 9973) as f64;
+            let s = ((0.37 * i as f64 + 1.1 * j as f64) + 0.01 * q).sin();
+            let v = if shape.len() >= 2 {
+                (2.0 / (numel / shape[0]) as f64).sqrt() * s
+            } else if name == "fc.bias" || name == "pose_head.bias" {
+                0.01 * s
+            } else if name.ends_with(".weight") {
+                1.0 + 0.1 * s
+            } else if name.ends_with(".bias") {
+                0.1 * s
+            } else if name.ends_with("running_mean") {
+                0.05 * s
+            } else if name.ends_with("running_var") {
+                1.0 + 0.2 * s * s
+            } else {
+                panic!("no formula for {name}")
+            };
+            v as f32
+        })
+        .collect();
+    Tensor::from_vec(shape, data)
+}
