@@ -231,15 +231,17 @@ fn on_threads<R: Send>(n: usize, f: impl FnOnce() -> R + Send) -> R {
 }
 
 /// Backward-weight's three schemes: more tiles than one chunk holds with a dU too large to
-/// keep per task (the chunked path), one chunk (the per-c_out-panel path) and many tiles on
-/// few channels (per-range dUs); each within tolerance of the oracle and bit-identical for 1,
-/// 2 and 3 threads, on every tile.
+/// keep per task (the chunked path), one chunk (tasks over groups of c_out panels: 10 panels
+/// in groups of 4, 4, 2; and 37 channels, whose last group is one partial panel) and many
+/// tiles on few channels (per-range dUs); each within tolerance of the oracle and
+/// bit-identical for 1, 2 and 3 threads, on every tile.
 #[test]
 fn backward_weight_schemes() {
     let micro = Micro::active();
     for g in [
         geom(2, 128, (26, 40), 128, (1, 1)),
         geom(2, 96, (4, 6), 80, (1, 1)),
+        geom(2, 40, (4, 6), 37, (1, 1)),
         geom(8, 8, (30, 31), 16, (1, 1)),
     ] {
         let mut r = Rng::new(5);

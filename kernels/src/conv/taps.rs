@@ -63,6 +63,13 @@ impl Tap {
     fn cols(&self, n: usize) -> usize {
         n * (self.y1 - self.y0) * (self.x1 - self.x0)
     }
+
+    /// The kernel this tap's GEMM runs on: its column count decides (layer4 at 64×85 has taps
+    /// of 64 and 128 columns, a third and an eighth padding in 48-wide tiles). Every kernel
+    /// sums over K in order, so the choice changes no bit.
+    fn micro<'a>(&self, mk: &'a Micro, n: usize) -> &'a Micro {
+        mk.for_columns(self.cols(n))
+    }
 }
 
 /// `y = conv(x, w)` (each output channel's kernel scaled by `scale` if given), by taps.
@@ -164,7 +171,7 @@ pub(crate) fn forward_packed(
     y: &mut [f32],
 ) {
     let (oh, ow) = (g.out_h(), g.out_w());
-    let (p, nr) = (oh * ow, mk.nr);
+    let p = oh * ow;
     let pa_len = mk.packed_a_len(g.c_out, g.c_in);
     assert_eq!(
         pa.len(),
@@ -179,10 +186,14 @@ pub(crate) fn forward_packed(
     let jobs: Vec<(usize, usize)> = taps
         .iter()
         .enumerate()
-        .flat_map(|(ti, tp)| (0..tp.cols(g.n).div_ceil(nr)).map(move |q| (ti, q)))
+        .flat_map(|(ti, tp)| {
+            let nr = tp.micro(mk, g.n).nr;
+            (0..tp.cols(g.n).div_ceil(nr)).map(move |q| (ti, q))
+        })
         .collect();
     jobs.par_iter().for_each(|&(ti, q)| {
         let tp = taps[ti];
+        let nr = tp.micro(mk, g.n).nr;
         let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
         let cols = tp.cols(g.n);
         let (c0, c1) = (q * nr, ((q + 1) * nr).min(cols));
@@ -265,7 +276,7 @@ fn panel_offsets(mk: &Micro, taps: &[Tap], n: usize, k: usize) -> (Vec<usize>, u
     let mut total = 0;
     for tp in taps {
         off.push(total);
-        total += mk.packed_b_len(k, tp.cols(n));
+        total += tp.micro(mk, n).packed_b_len(k, tp.cols(n));
     }
     (off, total)
 }
@@ -282,7 +293,7 @@ pub(crate) fn backward_data(
     dx: &mut [f32],
 ) {
     let (oh, ow) = (g.out_h(), g.out_w());
-    let (khw, mr, nr) = (g.kh * g.kw, mk.mr, mk.nr);
+    let (khw, mr) = (g.kh * g.kw, mk.mr);
     let hw = g.h * g.w;
     let taps = tap_list(g);
     // Packed W_tapᵀ (c_in × c_out) for every tap, tap-major: panel q (input channels
@@ -338,10 +349,14 @@ pub(crate) fn backward_data(
     let jobs: Vec<(usize, usize)> = taps
         .iter()
         .enumerate()
-        .flat_map(|(ti, tp)| (0..tp.cols(g.n).div_ceil(nr)).map(move |q| (ti, q)))
+        .flat_map(|(ti, tp)| {
+            let nr = tp.micro(mk, g.n).nr;
+            (0..tp.cols(g.n).div_ceil(nr)).map(move |q| (ti, q))
+        })
         .collect();
     jobs.par_iter().for_each(|&(ti, q)| {
         let tp = taps[ti];
+        let nr = tp.micro(mk, g.n).nr;
         let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
         let cols = tp.cols(g.n);
         let (c0, c1) = (q * nr, ((q + 1) * nr).min(cols));
@@ -433,7 +448,7 @@ impl TapGemms<'_> {
                     let cols = tp.cols(self.n);
                     tmp.resize(rows * cols, 0.0);
                     let t = tp.ky * self.kw + tp.kx;
-                    self.mk.gemm_packed(
+                    tp.micro(self.mk, self.n).gemm_packed(
                         rows,
                         cols,
                         self.k,

@@ -141,6 +141,8 @@ const BW_CHUNK_MAX: usize = if cfg!(miri) { 4 } else { 1024 };
 const TARGET_TASKS: usize = 4;
 /// Backward-weight transform tasks cover this many tiles each.
 const BW_TILES_PER_TASK: usize = 4;
+/// Floats of one [`bw_one_chunk`] task's dU slab (1.2 MB: well inside a core's L2).
+const BW_SLAB_BUDGET: usize = 300_000;
 /// Backward-weight keeps one dU per task when dU has at most this many floats (1 MiB) ...
 const BW_PRIVATE_DU: usize = 1 << 18;
 /// ... over this many fixed tile ranges ...
@@ -1281,8 +1283,9 @@ fn bw_chunk_panels<K: Shape>(
 }
 
 /// Backward-weight when all tiles fit one chunk (small planes: layers 3-4 at 64×85, layer 4
-/// at 128×171): the chunk's panels are written once, then one task per c_out panel multiplies
-/// them into its own `mr` rows of dU for every ξ and transforms those rows into dW at once.
+/// at 128×171): the chunk's panels are written once, then one task per group of c_out panels
+/// ([`bw_group_panels`]) multiplies them into its own rows of dU for every ξ and transforms
+/// those rows into dW at once.
 /// dU is never held whole (30 · 512 · 528 floats, 32 MB, for F4x3 on layer 4, which raised
 /// the step's peak); each task's slab stays in its core's L2. Every dU element is the same
 /// single K-ordered microkernel sum as in the chunked path, so the bits are the same.
@@ -1304,35 +1307,56 @@ fn bw_one_chunk<K: Shape>(
     let mut mp = crate::zeroed_par(t * co_r * k);
     bw_chunk_panels::<K>(isa, tl, c_in, c_out, xp, dy, 0, k, mr, nr, &mut vp, &mut mp);
     let (vp, mp) = (&vp, &mp);
-    dw.par_chunks_mut(mr * c_in * 9).enumerate().for_each_init(
+    let gp = bw_group_panels(t, mr, ci_r, co_pan);
+    let gm = gp * mr;
+    dw.par_chunks_mut(gm * c_in * 9).enumerate().for_each_init(
         Vec::new,
-        |slab: &mut Vec<f32>, (ip, rows)| {
-            // This panel's dU rows for every ξ: slab[(ξ · mr + r) · ci_r + ci]. Every
+        |slab: &mut Vec<f32>, (gi, rows)| {
+            // This group's dU rows for every ξ: slab[(ξ · gm + r) · ci_r + ci]. Every
             // element is overwritten (accumulate = false) before it is read.
-            slab.resize(t * mr * ci_r, 0.0);
+            slab.resize(t * gm * ci_r, 0.0);
+            let p0 = gi * gp;
+            let np = gp.min(co_pan - p0);
             for xi in 0..t {
                 for jp in 0..ci_pan {
-                    // SAFETY: A panel (ξ·co_pan + ip) of `mp` holds k·mr floats, B panel
-                    // (ξ·ci_pan + jp) of `vp` k·nr floats (bw_tile's layout), and the C tile
-                    // at rows ξ·mr.., columns jp·nr.. of the slab (row stride ci_r) lies in it.
-                    unsafe {
-                        micro.tile(
-                            k,
-                            mp.as_ptr().add((xi * co_pan + ip) * k * mr),
-                            vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
-                            slab.as_mut_ptr().add(xi * mr * ci_r + jp * nr),
-                            ci_r,
-                            false,
-                        );
+                    // One B panel, in L1, against the group's A panels.
+                    for ip in 0..np {
+                        // SAFETY: A panel (ξ·co_pan + p0 + ip) of `mp` holds k·mr floats, B
+                        // panel (ξ·ci_pan + jp) of `vp` k·nr floats (bw_tile's layout), and the
+                        // C tile at rows ξ·gm + ip·mr.., columns jp·nr.. of the slab (row
+                        // stride ci_r) lies in it.
+                        unsafe {
+                            micro.tile(
+                                k,
+                                mp.as_ptr().add((xi * co_pan + p0 + ip) * k * mr),
+                                vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
+                                slab.as_mut_ptr().add((xi * gm + ip * mr) * ci_r + jp * nr),
+                                ci_r,
+                                false,
+                            );
+                        }
                     }
                 }
             }
             let sl = &slab[..];
             for (r, row) in rows.chunks_mut(c_in * 9).enumerate() {
-                bw_weights_row::<K>(isa, sl, r, mr, ci_r, c_in, row);
+                bw_weights_row::<K>(isa, sl, r, gm, ci_r, c_in, row);
             }
         },
     );
+}
+
+/// c_out panels per task of [`bw_one_chunk`]. Each task reads every transformed input panel
+/// once, so grouping panels cuts that traffic: one panel per task read the 4 MB of panels 16
+/// times on layer 2 at 64×85 (13 % of the call, measured), whose panels do not fit L2. Up to
+/// 4 panels, while the task's dU slab (`t` points × the group's rows × `ci_r`) stays within
+/// [`BW_SLAB_BUDGET`] (layer 4's F2x3 slab at 4 panels ran slower than at 2).
+fn bw_group_panels(t: usize, mr: usize, ci_r: usize, co_pan: usize) -> usize {
+    (1..=4)
+        .rev()
+        .find(|&gp| gp == 1 || t * gp * mr * ci_r <= BW_SLAB_BUDGET)
+        .unwrap_or(1)
+        .min(co_pan.max(1))
 }
 
 /// Whether backward-weight takes [`bw_private`]: dU (`t` transform points of `cc` padded
