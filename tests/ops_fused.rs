@@ -165,3 +165,40 @@ fn folded_inference_equals_conv_then_bn_eval() {
         assert_close(&format!("fold k{k} s{s}"), &fused, &chain, 1e-5);
     }
 }
+
+/// The inference stem (pool before the folded bias and ReLU) equals conv → batch-norm (eval)
+/// → ReLU → max-pool, the training graph's order, on a plane with negative and tied values.
+#[test]
+fn folded_stem_pools_before_bias_and_relu() {
+    let mut rng = Rng::new(11);
+    let (c_in, c_out) = (3, 8);
+    let (mut store, p) = bn_store(&mut rng, c_out);
+    *store.get_mut(p.running_var) = {
+        let mut v = rng.tensor(&[c_out], 0.5);
+        v.data_mut().iter_mut().for_each(|x| *x += 1.0);
+        v
+    };
+    let w = param(
+        &mut store,
+        "conv.weight",
+        rng.tensor(&[c_out, c_in, 7, 7], 0.3),
+    );
+    let cfg = ConvCfg::new(2, 3);
+    let x = rng.tensor(&[2, c_in, 30, 37], 1.0);
+    let mut t = Tape::inference();
+    let xv = t.input(x.clone());
+    let y = ops::conv_bn_relu_maxpool_eval(&mut t, &store, xv, w, cfg, &p, (3, 2, 1));
+    let fused = t.value(&y).clone();
+    let mut ps = store.clone();
+    let mut t = Tape::inference();
+    let xv = t.input(x);
+    let y = ops::conv2d(&mut t, &ps, xv, w, cfg);
+    let y = ops::batch_norm2d(&mut t, &mut ps, y, p, Mode::Eval);
+    let y = ops::relu(&mut t, y);
+    let y = ops::max_pool2d(&mut t, y, 3, 2, 1);
+    let chain = t.value(&y).clone();
+    assert_eq!(fused.shape(), &[2, c_out, 8, 10]);
+    // Some outputs are clipped by the ReLU, some are not: both branches are compared.
+    assert!(chain.data().iter().any(|&v| v == 0.0) && chain.data().iter().any(|&v| v > 0.0));
+    assert_close("stem fold + pool", &fused, &chain, 1e-5);
+}

@@ -25,6 +25,7 @@ pub mod winograd;
 
 pub use pool::{
     global_avgpool_backward, global_avgpool_forward, maxpool2d_backward, maxpool2d_forward,
+    maxpool2d_forward_values,
 };
 
 /// Geometry of a 2-D convolution: no bias, dilation 1, groups 1.

@@ -189,6 +189,103 @@ unsafe fn max3s2_row_avx2(
     (ox0, ox)
 }
 
+/// The larger of two values, NaN if either is: the argmax scan's "strictly greater or NaN
+/// replaces" as a commutative select.
+#[inline(always)]
+fn max_nan(a: f32, b: f32) -> f32 {
+    if b > a || b.is_nan() {
+        b
+    } else {
+        a
+    }
+}
+
+/// Planes per rayon task of [`maxpool2d_forward_values`] (a 16×22 output plane is ~1 µs).
+const POOL_MIN_PLANES: usize = 16;
+
+/// [`maxpool2d_forward`]'s maxima without the winners (inference has no backward): each
+/// output row is the maximum over the window's rows, column by column, then over each
+/// window's columns of that row, with padding as `-inf`. The same values as
+/// [`maxpool2d_forward`] (a NaN in a window gives NaN; of equal maxima, zeros of both signs
+/// compare equal, so such a window may give either sign), in about a third of its time on the
+/// ResNet stem (no index bookkeeping, two short passes the compiler vectorises).
+pub fn maxpool2d_forward_values(g: &Pool2dGeom, x: &[f32], y: &mut [f32]) {
+    g.check_lens(x.len(), y.len(), ["x", "y"]);
+    if y.is_empty() {
+        return;
+    }
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let plane = g.h * g.w;
+    // Padded row: p cells of -inf, the w column maxima, then -inf up to the last window's end.
+    let padded = (ow - 1) * g.s + g.k;
+    let buf_len = padded.max(g.p + g.w);
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = is_x86_feature_detected!("avx2")
+        && matches!(
+            crate::micro::active(),
+            crate::micro::Isa::Avx2 | crate::micro::Isa::Avx512
+        );
+    y.par_chunks_mut(oh * ow)
+        .enumerate()
+        .with_min_len(POOL_MIN_PLANES)
+        .for_each_init(
+            || vec![f32::NEG_INFINITY; buf_len],
+            |buf, (pl, ys)| {
+                let xs = &x[pl * plane..][..plane];
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    #[target_feature(enable = "avx2")]
+                    unsafe fn plane_avx2(
+                        g: &Pool2dGeom,
+                        xs: &[f32],
+                        buf: &mut [f32],
+                        ys: &mut [f32],
+                    ) {
+                        pool_plane_values(g, xs, buf, ys)
+                    }
+                    // SAFETY: AVX2 is present (checked above); the body is safe code.
+                    unsafe { plane_avx2(g, xs, buf, ys) };
+                    return;
+                }
+                pool_plane_values(g, xs, buf, ys)
+            },
+        );
+}
+
+/// One plane of [`maxpool2d_forward_values`]; `buf` holds the padded row, `-inf` outside the
+/// image's columns. Inlined into an AVX2 copy where the CPU has it (the same values: selects
+/// and compares only).
+#[inline(always)]
+fn pool_plane_values(g: &Pool2dGeom, xs: &[f32], buf: &mut [f32], ys: &mut [f32]) {
+    let ow = g.out_w();
+    for (oy, yrow) in ys.chunks_exact_mut(ow).enumerate() {
+        let (iy0, iy1) = window(oy, g.k, g.s, g.p, g.h);
+        let cols = &mut buf[g.p..g.p + g.w];
+        if iy0 == iy1 {
+            cols.fill(f32::NEG_INFINITY);
+        } else {
+            cols.copy_from_slice(&xs[iy0 * g.w..][..g.w]);
+            for iy in iy0 + 1..iy1 {
+                for (c, &v) in cols.iter_mut().zip(&xs[iy * g.w..][..g.w]) {
+                    *c = max_nan(*c, v);
+                }
+            }
+        }
+        let b = &buf[..];
+        if g.k == 3 && g.s == 2 {
+            // The stem's pool: three fixed reads per output.
+            for (ox, o) in yrow.iter_mut().enumerate() {
+                *o = max_nan(max_nan(b[2 * ox], b[2 * ox + 1]), b[2 * ox + 2]);
+            }
+        } else {
+            for (ox, o) in yrow.iter_mut().enumerate() {
+                let win = &b[ox * g.s..ox * g.s + g.k];
+                *o = win.iter().fold(f32::NEG_INFINITY, |m, &v| max_nan(m, v));
+            }
+        }
+    }
+}
+
 /// `dx[argmax] += dy` per plane, in output order (as PyTorch); `dx` is overwritten.
 pub fn maxpool2d_backward(g: &Pool2dGeom, dy: &[f32], argmax: &[u32], dx: &mut [f32]) {
     g.check_lens(dx.len(), dy.len(), ["dx", "dy"]);

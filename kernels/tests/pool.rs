@@ -5,8 +5,8 @@ mod common;
 
 use common::{assert_close, Rng};
 use lieposenet_kernels::{
-    global_avgpool_backward, global_avgpool_forward, maxpool2d_backward, maxpool2d_forward, naive,
-    Pool2dGeom, NO_ARGMAX,
+    global_avgpool_backward, global_avgpool_forward, maxpool2d_backward, maxpool2d_forward,
+    maxpool2d_forward_values, naive, Pool2dGeom, NO_ARGMAX,
 };
 use proptest::prelude::*;
 
@@ -87,6 +87,24 @@ proptest! {
         let (ys, as_) = slow(&g, &x);
         prop_assert_eq!(bits(&yf), bits(&ys));
         prop_assert_eq!(&af, &as_);
+    }
+
+    /// The values-only pool (inference) gives the argmax kernel's maxima: equal, or NaN where
+    /// it is NaN, on tie-heavy data with NaN and -inf, on every geometry and on the stem's.
+    #[test]
+    fn maxpool_values_match_argmax_kernel(g in any_pool(), h in 3..9usize, w in 17..70usize,
+                                          seed in any::<u64>(), levels in 1..4u64) {
+        let mut r = Rng::new(seed);
+        for g in [g, pg(2, 3, h, w, 3, 2, 1)] {
+            let len = g.n * g.c * g.h * g.w;
+            let x = ties_with_specials(&mut r, len, levels);
+            let (want, _) = fast(&g, &x);
+            let mut got = vec![0.5; want.len()];
+            maxpool2d_forward_values(&g, &x, &mut got);
+            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                prop_assert!(a == b || (a.is_nan() && b.is_nan()), "{:?} at {}: {} vs {}", g, i, a, b);
+            }
+        }
     }
 
     /// Same maxima and the same winners, bit for bit, on tie-heavy data with NaN and -inf.

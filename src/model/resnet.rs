@@ -193,13 +193,20 @@ impl ResNet {
 
     /// Stem only: conv1 → bn1 → ReLU → max-pool 3×3/2/1.
     pub fn stem(&self, tape: &mut Tape, store: &mut ParamStore, x: Var, mode: Mode) -> Var {
-        let x = if mode == Mode::Eval && !tape.is_recording() {
+        if mode == Mode::Eval && !tape.is_recording() {
             let c = &self.conv1;
-            ops::conv_bn_eval(tape, store, x, c.weight, c.cfg, &self.bn1.p, None, true)
-        } else {
-            let x = self.conv1.forward(tape, store, x);
-            ops::batch_norm_relu(tape, store, x, self.bn1.p, mode)
-        };
+            return ops::conv_bn_relu_maxpool_eval(
+                tape,
+                store,
+                x,
+                c.weight,
+                c.cfg,
+                &self.bn1.p,
+                (3, 2, 1),
+            );
+        }
+        let x = self.conv1.forward(tape, store, x);
+        let x = ops::batch_norm_relu(tape, store, x, self.bn1.p, mode);
         ops::max_pool2d(tape, x, 3, 2, 1)
     }
 

@@ -519,12 +519,104 @@ pub fn conv_bn_eval(
     residual: Option<Var>,
     relu: bool,
 ) -> Var {
+    let (mut y, bias) = folded_conv(tape, params, &x, w, cfg, bn);
+    let c_out = bias.len();
+    let hw = y.shape()[2] * y.shape()[3];
+    let _t = crate::profile::scope("inference: bias+residual+relu");
+    {
+        let r = residual.as_ref().map(|r| tape.value(r).data());
+        y.data_mut()
+            .par_chunks_mut(hw)
+            .enumerate()
+            .for_each(|(plane, yp)| {
+                let b = bias[plane % c_out];
+                match r {
+                    Some(r) => {
+                        let rp = &r[plane * hw..][..hw];
+                        for (o, &rv) in yp.iter_mut().zip(rp) {
+                            let v = *o + b + rv;
+                            *o = if relu { v.max(0.0) } else { v };
+                        }
+                    }
+                    None => bias_relu(yp, b, relu),
+                }
+            });
+    }
+    let mut inputs = vec![x];
+    inputs.extend(residual);
+    tape.record(y, inputs, &[], false, |_, _| {
+        unreachable!("inference tapes run no backward")
+    })
+}
+
+/// `v + b`, then ReLU if asked, in place.
+fn bias_relu(v: &mut [f32], b: f32, relu: bool) {
+    for o in v.iter_mut() {
+        let s = *o + b;
+        *o = if relu { s.max(0.0) } else { s };
+    }
+}
+
+/// Inference only: the ResNet stem, `maxpool(relu(bn(conv(x, w))))` with the batch-norm
+/// folded as in [`conv_bn_eval`], pooled before the bias and ReLU: both are monotone and the
+/// bias is constant over a plane, so `max(relu(v + b)) = relu(max(v) + b)` holds exactly
+/// (rounding is monotone too), and the bias-and-ReLU pass runs over the pooled quarter of the
+/// output. The pool keeps no winners (no backward).
+#[allow(clippy::too_many_arguments)]
+pub fn conv_bn_relu_maxpool_eval(
+    tape: &mut Tape,
+    params: &ParamStore,
+    x: Var,
+    w: ParamId,
+    cfg: ConvCfg,
+    bn: &BatchNormParams,
+    (kernel, stride, padding): (usize, usize, usize),
+) -> Var {
+    let (y, bias) = folded_conv(tape, params, &x, w, cfg, bn);
+    let s = y.shape();
+    let g = k::Pool2dGeom {
+        n: s[0],
+        c: s[1],
+        h: s[2],
+        w: s[3],
+        k: kernel,
+        s: stride,
+        p: padding,
+    };
+    assert!(
+        padding * 2 <= kernel,
+        "max_pool2d: padding must be at most half the kernel"
+    );
+    let _t = crate::profile::scope("inference: max-pool, bias+relu");
+    let mut out = Tensor::zeros(&[g.n, g.c, g.out_h(), g.out_w()]);
+    k::maxpool2d_forward_values(&g, y.data(), out.data_mut());
+    drop(y);
+    let ohw = g.out_h() * g.out_w();
+    out.data_mut()
+        .par_chunks_mut(ohw)
+        .enumerate()
+        .for_each(|(plane, yp)| bias_relu(yp, bias[plane % g.c], true));
+    tape.record(out, vec![x], &[], false, |_, _| {
+        unreachable!("inference tapes run no backward")
+    })
+}
+
+/// The convolution of [`conv_bn_eval`] with the batch-norm's scale folded into its weights,
+/// and the folded bias per output channel (not yet applied).
+fn folded_conv(
+    tape: &Tape,
+    params: &ParamStore,
+    x: &Var,
+    w: ParamId,
+    cfg: ConvCfg,
+    bn: &BatchNormParams,
+) -> (Tensor, Vec<f32>) {
     assert!(
         !tape.is_recording(),
         "conv_bn_eval folds batch-norm for inference only"
     );
     let weight = params.get(w);
-    let g = geometry(tape.shape(&x), weight.shape(), cfg);
+    let g = geometry(tape.shape(x), weight.shape(), cfg);
     let t_fold = crate::profile::scope("inference: fold bn into weights");
     let gamma = params.get(bn.weight).data();
     let beta = params.get(bn.bias).data();
@@ -535,7 +627,7 @@ pub fn conv_bn_eval(
         .collect();
     let bias: Vec<f32> = (0..g.c_out).map(|o| beta[o] - rm[o] * scale[o]).collect();
     drop(t_fold);
-    let t_conv = crate::profile::scope(crate::profile::label("inference: conv", || {
+    let _t_conv = crate::profile::scope(crate::profile::label("inference: conv", || {
         format!(
             "{}x{}/{} {}->{} at {}x{}",
             g.kh, g.kw, g.sh, g.c_in, g.c_out, g.h, g.w
@@ -547,47 +639,16 @@ pub fn conv_bn_eval(
     match prepared(params, w, &g, || {
         k::PreparedConv::new(&g, weight.data(), &scale)
     }) {
-        Some(p) => k::conv2d_forward_prepared(&g, &p, tape.value(&x).data(), y.data_mut()),
+        Some(p) => k::conv2d_forward_prepared(&g, &p, tape.value(x).data(), y.data_mut()),
         None => k::conv2d_forward_scaled(
             &g,
-            tape.value(&x).data(),
+            tape.value(x).data(),
             weight.data(),
             &scale,
             y.data_mut(),
         ),
     }
-    drop(t_conv);
-    let hw = g.out_h() * g.out_w();
-    let _t = crate::profile::scope("inference: bias+residual+relu");
-    {
-        let r = residual.as_ref().map(|r| tape.value(r).data());
-        y.data_mut()
-            .par_chunks_mut(hw)
-            .enumerate()
-            .for_each(|(plane, yp)| {
-                let b = bias[plane % g.c_out];
-                match r {
-                    Some(r) => {
-                        let rp = &r[plane * hw..][..hw];
-                        for (o, &rv) in yp.iter_mut().zip(rp) {
-                            let v = *o + b + rv;
-                            *o = if relu { v.max(0.0) } else { v };
-                        }
-                    }
-                    None => {
-                        for o in yp.iter_mut() {
-                            let v = *o + b;
-                            *o = if relu { v.max(0.0) } else { v };
-                        }
-                    }
-                }
-            });
-    }
-    let mut inputs = vec![x];
-    inputs.extend(residual);
-    tape.record(y, inputs, &[], false, |_, _| {
-        unreachable!("inference tapes run no backward")
-    })
+    (y, bias)
 }
 
 /// Inference's prepared convolution weights (packed or Winograd-transformed, batch-norm

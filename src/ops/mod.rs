@@ -15,7 +15,7 @@ pub mod unary;
 
 pub use add::add;
 pub use batch_norm::{batch_norm2d, BatchNormParams};
-pub use bn_fused::{batch_norm_add_relu, batch_norm_relu, conv_bn_eval};
+pub use bn_fused::{batch_norm_add_relu, batch_norm_relu, conv_bn_eval, conv_bn_relu_maxpool_eval};
 pub use conv2d::conv2d;
 pub use dropout::dropout;
 pub use linear::linear;
