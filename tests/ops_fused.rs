@@ -199,6 +199,6 @@ fn folded_stem_pools_before_bias_and_relu() {
     let chain = t.value(&y).clone();
     assert_eq!(fused.shape(), &[2, c_out, 8, 10]);
     // Some outputs are clipped by the ReLU, some are not: both branches are compared.
-    assert!(chain.data().iter().any(|&v| v == 0.0) && chain.data().iter().any(|&v| v > 0.0));
+    assert!(chain.data().contains(&0.0) && chain.data().iter().any(|&v| v > 0.0));
     assert_close("stem fold + pool", &fused, &chain, 1e-5);
 }
