@@ -98,6 +98,55 @@ fn k_blocks_and_edge_tiles_are_bit_exact() {
     }
 }
 
+/// Edge tiles (masked loads and stores on the SIMD paths, a buffer elsewhere) give the bits of
+/// the same elements computed in full tiles over the panels' zero padding, accumulating or
+/// not, and leave C's elements past the edge untouched.
+#[test]
+fn edge_tiles_equal_full_tiles() {
+    let (m, n, k) = (37, 101, 50);
+    let val = |i: usize| (((i as u64 * 2654435761) % 2001) as f32 - 1000.0) / 1000.0;
+    let a: Vec<f32> = (0..m * k).map(val).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| val(i + 77)).collect();
+    for mk in Micro::all() {
+        let isa = (mk.isa, mk.mr, mk.nr);
+        let (mf, nf) = (m.div_ceil(mk.mr) * mk.mr, n.div_ceil(mk.nr) * mk.nr);
+        let mut pa = vec![0.0; mk.packed_a_len(m, k)];
+        let mut pb = vec![0.0; mk.packed_b_len(k, n)];
+        mk.pack_a(m, k, &a, k, 1, &mut pa);
+        mk.pack_b(k, n, &b, n, 1, &mut pb);
+        for acc in [false, true] {
+            let init = |i: usize| if acc { val(i + 5) } else { f32::NAN };
+            let mut full: Vec<f32> = (0..mf * nf).map(|i| init((i / nf) * n + i % nf)).collect();
+            mk.gemm_packed(mf, nf, k, &pa, &pb, &mut full, nf, acc);
+            let rsc = n + 5;
+            let mut edge: Vec<f32> = (0..m * rsc)
+                .map(|i| {
+                    if i % rsc < n {
+                        init((i / rsc) * n + i % rsc)
+                    } else {
+                        -7.0
+                    }
+                })
+                .collect();
+            mk.gemm_packed(m, n, k, &pa, &pb, &mut edge, rsc, acc);
+            for i in 0..m {
+                for j in 0..rsc {
+                    let got = edge[i * rsc + j];
+                    if j < n {
+                        assert_eq!(
+                            got.to_bits(),
+                            full[i * nf + j].to_bits(),
+                            "{isa:?} acc {acc} ({i},{j})"
+                        );
+                    } else {
+                        assert_eq!(got, -7.0, "{isa:?} wrote past the edge at ({i},{j})");
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// This machine's SIMD paths are found (so the tests above really cover them).
 #[test]
 fn detects_simd_paths_where_present() {

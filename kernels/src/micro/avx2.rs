@@ -14,6 +14,7 @@ pub(super) static MICRO: Micro = Micro {
     mr: MR,
     nr: NR,
     tile,
+    partial: Some(partial),
     pack_t,
 };
 
@@ -23,6 +24,83 @@ pub(super) static MICRO: Micro = Micro {
 unsafe fn tile(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool) {
     // SAFETY: forwarded contract; AVX2 and FMA are present (see above).
     unsafe { kernel::<MR, NV>(kc, a, b, c, rsc, accumulate) }
+}
+
+/// # Safety
+/// See [`super::PartialFn`]; AVX2 and FMA are present (see `tile`).
+#[allow(clippy::too_many_arguments)]
+unsafe fn partial(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+    m_eff: usize,
+    n_eff: usize,
+) {
+    // SAFETY: forwarded contract.
+    unsafe { kernel_masked::<MR, NV>(kc, a, b, c, rsc, accumulate, m_eff, n_eff) }
+}
+
+/// [`kernel`] on an edge tile: C's rows `0..m_eff`, columns `0..n_eff` loaded and stored
+/// under masks (AVX `vmaskmov`: masked-off lanes are never accessed); the same FMAs in the
+/// same order, so the same bits.
+///
+/// # Safety
+/// AVX2 and FMA must be available; `a` holds `kc * M` floats, `b` `kc * 8 V`, and `c` is
+/// valid for `m_eff <= M` rows of `n_eff <= 8 V` floats at row stride `rsc`.
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_masked<const M: usize, const V: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+    m_eff: usize,
+    n_eff: usize,
+) {
+    let nr = V * 8;
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    // Lane l of vector v is active when v·8 + l < n_eff (sign bit set).
+    let masks: [__m256i; V] = core::array::from_fn(|v| {
+        let cols = n_eff.saturating_sub(v * 8).min(8) as i32;
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(cols), lane)
+    });
+    let mut acc = [[_mm256_setzero_ps(); V]; M];
+    // SAFETY (whole body): C is only touched under the masks, rows i < m_eff; steps p < kc of
+    // both panels are read.
+    unsafe {
+        if accumulate {
+            for (i, row) in acc.iter_mut().enumerate().take(m_eff) {
+                for (v, r) in row.iter_mut().enumerate() {
+                    *r = _mm256_maskload_ps(c.add(i * rsc + v * 8), masks[v]);
+                }
+            }
+        }
+        let (mut pa, mut pb) = (a, b);
+        for _ in 0..kc {
+            let mut bv = [_mm256_setzero_ps(); V];
+            for (v, r) in bv.iter_mut().enumerate() {
+                *r = _mm256_loadu_ps(pb.add(v * 8));
+            }
+            for (i, row) in acc.iter_mut().enumerate() {
+                let ai = _mm256_broadcast_ss(&*pa.add(i));
+                for (r, bb) in row.iter_mut().zip(&bv) {
+                    *r = _mm256_fmadd_ps(ai, *bb, *r);
+                }
+            }
+            pa = pa.add(M);
+            pb = pb.add(nr);
+        }
+        for (i, row) in acc.iter().enumerate().take(m_eff) {
+            for (v, r) in row.iter().enumerate() {
+                _mm256_maskstore_ps(c.add(i * rsc + v * 8), masks[v], *r);
+            }
+        }
+    }
 }
 
 /// `C[M × 8 V] (+)= A_panel · B_panel`; with `accumulate` the accumulators start from C.

@@ -17,6 +17,7 @@ pub(super) static MICRO: Micro = Micro {
     mr: MR,
     nr: NR,
     tile,
+    partial: Some(partial),
     // AVX-512F implies AVX2 on every CPU that has it; the 8×8 ymm transpose is enough here.
     pack_t: super::avx2::pack_t,
 };
@@ -28,6 +29,7 @@ pub(super) static MICRO_8X32: Micro = Micro {
     mr: 8,
     nr: 32,
     tile: tile_8x32,
+    partial: Some(partial_8x32),
     pack_t: super::avx2::pack_t,
 };
 
@@ -43,6 +45,40 @@ unsafe fn tile_8x32(
 ) {
     // SAFETY: forwarded contract; AVX-512F is present (see `tile`).
     unsafe { kernel::<8, 2>(kc, a, b, c, rsc, accumulate) }
+}
+
+/// # Safety
+/// See [`super::PartialFn`]; AVX-512F is present (see `tile`).
+#[allow(clippy::too_many_arguments)]
+unsafe fn partial(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+    m_eff: usize,
+    n_eff: usize,
+) {
+    // SAFETY: forwarded contract.
+    unsafe { kernel_masked::<MR, NV>(kc, a, b, c, rsc, accumulate, m_eff, n_eff) }
+}
+
+/// # Safety
+/// As [`partial`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn partial_8x32(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+    m_eff: usize,
+    n_eff: usize,
+) {
+    // SAFETY: forwarded contract.
+    unsafe { kernel_masked::<8, 2>(kc, a, b, c, rsc, accumulate, m_eff, n_eff) }
 }
 
 /// # Safety
@@ -98,6 +134,64 @@ unsafe fn kernel<const M: usize, const V: usize>(
         for (i, row) in acc.iter().enumerate() {
             for (v, r) in row.iter().enumerate() {
                 _mm512_storeu_ps(c.add(i * rsc + v * 16), *r);
+            }
+        }
+    }
+}
+
+/// [`kernel`] on an edge tile: C's rows `0..m_eff`, columns `0..n_eff` loaded and stored under
+/// masks (other rows and lanes are computed from the panels' zero padding and dropped). The
+/// same FMAs in the same order as [`kernel`], so the same bits.
+///
+/// # Safety
+/// AVX-512F must be available; `a` holds `kc * M` floats, `b` `kc * 16 V`, and `c` is valid
+/// for `m_eff <= M` rows of `n_eff <= 16 V` floats at row stride `rsc`.
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_masked<const M: usize, const V: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+    m_eff: usize,
+    n_eff: usize,
+) {
+    let nr = V * 16;
+    let masks: [__mmask16; V] = core::array::from_fn(|v| {
+        let cols = n_eff.saturating_sub(v * 16).min(16);
+        ((1u32 << cols) - 1) as __mmask16
+    });
+    let mut acc = [[_mm512_setzero_ps(); V]; M];
+    // SAFETY (whole body): C is only touched under masks that cover rows i < m_eff and columns
+    // < n_eff (masked-off lanes are never accessed); steps p < kc of both panels are read.
+    unsafe {
+        if accumulate {
+            for (i, row) in acc.iter_mut().enumerate().take(m_eff) {
+                for (v, r) in row.iter_mut().enumerate() {
+                    *r = _mm512_maskz_loadu_ps(masks[v], c.add(i * rsc + v * 16));
+                }
+            }
+        }
+        let (mut pa, mut pb) = (a, b);
+        for _ in 0..kc {
+            let mut bv = [_mm512_setzero_ps(); V];
+            for (v, r) in bv.iter_mut().enumerate() {
+                *r = _mm512_loadu_ps(pb.add(v * 16));
+            }
+            for (i, row) in acc.iter_mut().enumerate() {
+                let ai = _mm512_set1_ps(*pa.add(i));
+                for (r, bb) in row.iter_mut().zip(&bv) {
+                    *r = _mm512_fmadd_ps(ai, *bb, *r);
+                }
+            }
+            pa = pa.add(M);
+            pb = pb.add(nr);
+        }
+        for (i, row) in acc.iter().enumerate().take(m_eff) {
+            for (v, r) in row.iter().enumerate() {
+                _mm512_mask_storeu_ps(c.add(i * rsc + v * 16), masks[v], *r);
             }
         }
     }

@@ -117,6 +117,19 @@ pub fn simd_ok() -> bool {
 pub(crate) type TileFn =
     unsafe fn(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool);
 
+/// Edge-tile kernel: as [`TileFn`], reading and writing only rows `0..m_eff` and columns
+/// `0..n_eff` of C (masked loads and stores), with the same arithmetic, so the same bits.
+pub(crate) type PartialFn = unsafe fn(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+    m_eff: usize,
+    n_eff: usize,
+);
+
 /// Transposing packer: `dst[p * w + l] = src[l * ss + p]` for `p < cols`, `l < rows`, and zero
 /// for lanes `rows <= l < w`: rows of a matrix (pixels contiguous) become panel steps.
 pub(crate) type PackTFn =
@@ -131,6 +144,9 @@ pub struct Micro {
     pub mr: usize,
     pub nr: usize,
     tile: TileFn,
+    /// Edge tiles straight into C where the ISA has masked loads and stores; else through a
+    /// buffer.
+    partial: Option<PartialFn>,
     pack_t: PackTFn,
 }
 
@@ -227,6 +243,12 @@ impl Micro {
         if m_eff == self.mr && n_eff == self.nr {
             return self.tile(kc, a, b, c, rsc, accumulate);
         }
+        if let Some(f) = self.partial {
+            return f(kc, a, b, c, rsc, accumulate, m_eff, n_eff);
+        }
+        // Only the tile's mr × nr floats are used (zeroed: the kernel reads the columns past
+        // n_eff when accumulating; a memset of all MAX_TILE floats per edge tile cost a fifth
+        // of a 64 × 147 GEMM).
         let mut buf = [0.0f32; MAX_TILE];
         if accumulate {
             for i in 0..m_eff {

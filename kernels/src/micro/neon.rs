@@ -13,6 +13,7 @@ pub(super) static MICRO: Micro = Micro {
     mr: MR,
     nr: NR,
     tile,
+    partial: None,
     pack_t: pack_t_scalar,
 };
 

@@ -11,6 +11,7 @@ pub(super) static MICRO: Micro = Micro {
     mr: MR,
     nr: NR,
     tile,
+    partial: None,
     pack_t: pack_t_scalar,
 };
 
