@@ -303,11 +303,13 @@ pub(crate) fn backward_data(
     // Every element is written below (padding lanes by pack_t's zeros).
     let mut pa: Vec<f32> = Vec::with_capacity(khw * pa_len);
     let pap = SendPtr(pa.as_mut_ptr());
-    // Tasks over groups of 8 panels, output channels inside: each output channel's taps for
+    // Tasks over groups of 2 panels, output channels inside: each output channel's taps for
     // the group's input channels are one contiguous run of w (a panel per task walking all
     // output channels would read w at a stride of c_in·khw floats, past what prefetchers
-    // follow).
-    const GROUP: usize = 8;
+    // follow). This pass is bound by memory (layer 4: 9.4 MB read and written per call, as
+    // long as its GEMMs); measured in the network at 64×85, layer 4 per call: groups of 8
+    // panels 3.1–3.4 ms, of 2 2.3–2.5 ms, of 32 (two tasks, no slack) 2.2–2.6 ms.
+    const GROUP: usize = 2;
     (0..ci_panels.div_ceil(GROUP))
         .into_par_iter()
         .for_each_init(Vec::new, |tmp: &mut Vec<f32>, gi| {
@@ -316,6 +318,19 @@ pub(crate) fn backward_data(
                 for q in gi * GROUP..((gi + 1) * GROUP).min(ci_panels) {
                     let lanes = mr.min(g.c_in - q * mr);
                     let src = &w[(co * g.c_in + q * mr) * khw..][..lanes * khw];
+                    if mr == 8 && khw == 9 && lanes == 8 {
+                        // 3×3 kernels, full panel: a fixed 8 × 9 transpose (the general
+                        // transposing packer does the ninth tap as a scalar edge; measured
+                        // 0.3 ms less per layer-4 call).
+                        let s: &[f32; 72] = src.try_into().expect("72 floats");
+                        for t in 0..9 {
+                            let v: [f32; 8] = std::array::from_fn(|l| s[l * 9 + t]);
+                            let dst = t * pa_len + (q * g.c_out + co) * 8;
+                            // SAFETY: as below: panel q of tap t, step co, this task's.
+                            unsafe { (pap.get().add(dst) as *mut [f32; 8]).write_unaligned(v) };
+                        }
+                        continue;
+                    }
                     // SAFETY: `src` holds the lanes' khw taps at stride khw; tmp holds
                     // khw·mr floats.
                     unsafe { mk.pack_t(src.as_ptr(), khw, lanes, khw, tmp.as_mut_ptr(), mr) };
