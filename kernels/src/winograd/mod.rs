@@ -311,15 +311,16 @@ impl SendPtr {
 /// buffer (the largest seen); a call that finds it taken (concurrent convolutions) allocates.
 static SCRATCH: Mutex<Vec<f32>> = Mutex::new(Vec::new());
 
-/// Buffers up to this many floats (8 MiB) stay cached ...
-const SCRATCH_KEEP_MAX: usize = 2 << 20;
+/// Buffers up to this many floats (12 MiB) stay cached ...
+const SCRATCH_KEEP_MAX: usize = 3 << 20;
 /// ... and from this many (32 MiB, the training process's mmap threshold: `src/memory.rs`) on.
 /// Between the two, a freed buffer stays in the allocator's heap, which hands it out again
 /// without page faults, while a cached one is pinned through the step's memory peak. Measured
 /// (`lieposenet bench`, Xeon model 167): caching layer 4's 16.8 MB U at 128×171 held the peak
-/// RSS 7–14 MB higher (794 against 780 MB on one thread), for a memset of each fresh buffer
-/// (training within noise, about 1–2 % at 128×171); at 256×341, whose layer-4 U (38 MB) is
-/// mapped afresh per call, not caching raised the peak by 9–32 MB.
+/// RSS 7–10 MB higher (794 against 784 MB on one thread), for a memset of each fresh buffer
+/// (training within noise); at 256×341, whose layer-4 U (38 MB) is mapped afresh per call, not
+/// caching raised the peak by 9–32 MB, and freeing its layer-3 U (9.4 MB: a lower bound of
+/// 8 MiB) by 5 MB.
 const MMAP_FLOATS: usize = 8 << 20;
 
 /// A buffer of at least `n` floats, contents unspecified (stale or zero).
