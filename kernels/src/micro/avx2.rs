@@ -62,45 +62,8 @@ unsafe fn kernel_masked<const M: usize, const V: usize>(
     m_eff: usize,
     n_eff: usize,
 ) {
-    let nr = V * 8;
-    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    // Lane l of vector v is active when v·8 + l < n_eff (sign bit set).
-    let masks: [__m256i; V] = core::array::from_fn(|v| {
-        let cols = n_eff.saturating_sub(v * 8).min(8) as i32;
-        _mm256_cmpgt_epi32(_mm256_set1_epi32(cols), lane)
-    });
-    let mut acc = [[_mm256_setzero_ps(); V]; M];
-    // SAFETY (whole body): C is only touched under the masks, rows i < m_eff; steps p < kc of
-    // both panels are read.
-    unsafe {
-        if accumulate {
-            for (i, row) in acc.iter_mut().enumerate().take(m_eff) {
-                for (v, r) in row.iter_mut().enumerate() {
-                    *r = _mm256_maskload_ps(c.add(i * rsc + v * 8), masks[v]);
-                }
-            }
-        }
-        let (mut pa, mut pb) = (a, b);
-        for _ in 0..kc {
-            let mut bv = [_mm256_setzero_ps(); V];
-            for (v, r) in bv.iter_mut().enumerate() {
-                *r = _mm256_loadu_ps(pb.add(v * 8));
-            }
-            for (i, row) in acc.iter_mut().enumerate() {
-                let ai = _mm256_broadcast_ss(&*pa.add(i));
-                for (r, bb) in row.iter_mut().zip(&bv) {
-                    *r = _mm256_fmadd_ps(ai, *bb, *r);
-                }
-            }
-            pa = pa.add(M);
-            pb = pb.add(nr);
-        }
-        for (i, row) in acc.iter().enumerate().take(m_eff) {
-            for (v, r) in row.iter().enumerate() {
-                _mm256_maskstore_ps(c.add(i * rsc + v * 8), masks[v], *r);
-            }
-        }
-    }
+    // SAFETY: forwarded contract.
+    unsafe { kernel_body::<M, V, true>(kc, a, b, c, rsc, accumulate, m_eff, n_eff) }
 }
 
 /// `C[M × 8 V] (+)= A_panel · B_panel`; with `accumulate` the accumulators start from C.
@@ -117,15 +80,49 @@ unsafe fn kernel<const M: usize, const V: usize>(
     rsc: usize,
     accumulate: bool,
 ) {
+    // SAFETY: forwarded contract (a full tile: every row and column).
+    unsafe { kernel_body::<M, V, false>(kc, a, b, c, rsc, accumulate, M, V * 8) }
+}
+
+/// The one body of [`kernel`] and [`kernel_masked`]: with `MASKED`, C is touched only in rows
+/// `0..m_eff` and, under masks, columns `0..n_eff`; without, in the whole tile.
+///
+/// # Safety
+/// As [`kernel_masked`] (with `m_eff = M`, `n_eff = 8 V` when not `MASKED`).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_body<const M: usize, const V: usize, const MASKED: bool>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+    m_eff: usize,
+    n_eff: usize,
+) {
     let nr = V * 8;
+    let rows = if MASKED { m_eff } else { M };
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    // Lane l of vector v is active when v·8 + l < n_eff (sign bit set).
+    let masks: [__m256i; V] = core::array::from_fn(|v| {
+        let cols = n_eff.saturating_sub(v * 8).min(8) as i32;
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(cols), lane)
+    });
     let mut acc = [[_mm256_setzero_ps(); V]; M];
-    // SAFETY (whole body): every pointer offset stays inside the extents the caller
-    // guarantees: rows i < M of C at stride rsc, columns < 8 V; steps p < kc of both panels.
+    // SAFETY (whole body): C is only touched in rows i < rows and (masked) columns < n_eff,
+    // inside the extents the caller guarantees; steps p < kc of both panels are read.
     unsafe {
         if accumulate {
-            for (i, row) in acc.iter_mut().enumerate() {
+            for (i, row) in acc.iter_mut().enumerate().take(rows) {
                 for (v, r) in row.iter_mut().enumerate() {
-                    *r = _mm256_loadu_ps(c.add(i * rsc + v * 8));
+                    let p = c.add(i * rsc + v * 8);
+                    *r = if MASKED {
+                        _mm256_maskload_ps(p, masks[v])
+                    } else {
+                        _mm256_loadu_ps(p)
+                    };
                 }
             }
         }
@@ -144,9 +141,14 @@ unsafe fn kernel<const M: usize, const V: usize>(
             pa = pa.add(M);
             pb = pb.add(nr);
         }
-        for (i, row) in acc.iter().enumerate() {
+        for (i, row) in acc.iter().enumerate().take(rows) {
             for (v, r) in row.iter().enumerate() {
-                _mm256_storeu_ps(c.add(i * rsc + v * 8), *r);
+                let p = c.add(i * rsc + v * 8);
+                if MASKED {
+                    _mm256_maskstore_ps(p, masks[v], *r);
+                } else {
+                    _mm256_storeu_ps(p, *r);
+                }
             }
         }
     }

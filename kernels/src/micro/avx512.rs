@@ -104,39 +104,8 @@ unsafe fn kernel<const M: usize, const V: usize>(
     rsc: usize,
     accumulate: bool,
 ) {
-    let nr = V * 16;
-    let mut acc = [[_mm512_setzero_ps(); V]; M];
-    // SAFETY (whole body): every pointer offset stays inside the extents the caller
-    // guarantees: rows i < M of C at stride rsc, columns < 16 V; steps p < kc of both panels.
-    unsafe {
-        if accumulate {
-            for (i, row) in acc.iter_mut().enumerate() {
-                for (v, r) in row.iter_mut().enumerate() {
-                    *r = _mm512_loadu_ps(c.add(i * rsc + v * 16));
-                }
-            }
-        }
-        let (mut pa, mut pb) = (a, b);
-        for _ in 0..kc {
-            let mut bv = [_mm512_setzero_ps(); V];
-            for (v, r) in bv.iter_mut().enumerate() {
-                *r = _mm512_loadu_ps(pb.add(v * 16));
-            }
-            for (i, row) in acc.iter_mut().enumerate() {
-                let ai = _mm512_set1_ps(*pa.add(i));
-                for (r, bb) in row.iter_mut().zip(&bv) {
-                    *r = _mm512_fmadd_ps(ai, *bb, *r);
-                }
-            }
-            pa = pa.add(M);
-            pb = pb.add(nr);
-        }
-        for (i, row) in acc.iter().enumerate() {
-            for (v, r) in row.iter().enumerate() {
-                _mm512_storeu_ps(c.add(i * rsc + v * 16), *r);
-            }
-        }
-    }
+    // SAFETY: forwarded contract (a full tile: every row and column).
+    unsafe { kernel_body::<M, V, false>(kc, a, b, c, rsc, accumulate, M, V * 16) }
 }
 
 /// [`kernel`] on an edge tile: C's rows `0..m_eff`, columns `0..n_eff` loaded and stored under
@@ -158,19 +127,47 @@ unsafe fn kernel_masked<const M: usize, const V: usize>(
     m_eff: usize,
     n_eff: usize,
 ) {
+    // SAFETY: forwarded contract.
+    unsafe { kernel_body::<M, V, true>(kc, a, b, c, rsc, accumulate, m_eff, n_eff) }
+}
+
+/// The one body of [`kernel`] and [`kernel_masked`]: with `MASKED`, C is touched only in rows
+/// `0..m_eff` and, under masks, columns `0..n_eff`; without, in the whole tile.
+///
+/// # Safety
+/// As [`kernel_masked`] (with `m_eff = M`, `n_eff = 16 V` when not `MASKED`).
+#[target_feature(enable = "avx512f")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_body<const M: usize, const V: usize, const MASKED: bool>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+    m_eff: usize,
+    n_eff: usize,
+) {
     let nr = V * 16;
+    let rows = if MASKED { m_eff } else { M };
     let masks: [__mmask16; V] = core::array::from_fn(|v| {
         let cols = n_eff.saturating_sub(v * 16).min(16);
         ((1u32 << cols) - 1) as __mmask16
     });
     let mut acc = [[_mm512_setzero_ps(); V]; M];
-    // SAFETY (whole body): C is only touched under masks that cover rows i < m_eff and columns
-    // < n_eff (masked-off lanes are never accessed); steps p < kc of both panels are read.
+    // SAFETY (whole body): C is only touched in rows i < rows and (masked) columns < n_eff,
+    // inside the extents the caller guarantees; steps p < kc of both panels are read.
     unsafe {
         if accumulate {
-            for (i, row) in acc.iter_mut().enumerate().take(m_eff) {
+            for (i, row) in acc.iter_mut().enumerate().take(rows) {
                 for (v, r) in row.iter_mut().enumerate() {
-                    *r = _mm512_maskz_loadu_ps(masks[v], c.add(i * rsc + v * 16));
+                    let p = c.add(i * rsc + v * 16);
+                    *r = if MASKED {
+                        _mm512_maskz_loadu_ps(masks[v], p)
+                    } else {
+                        _mm512_loadu_ps(p)
+                    };
                 }
             }
         }
@@ -189,9 +186,14 @@ unsafe fn kernel_masked<const M: usize, const V: usize>(
             pa = pa.add(M);
             pb = pb.add(nr);
         }
-        for (i, row) in acc.iter().enumerate().take(m_eff) {
+        for (i, row) in acc.iter().enumerate().take(rows) {
             for (v, r) in row.iter().enumerate() {
-                _mm512_mask_storeu_ps(c.add(i * rsc + v * 16), masks[v], *r);
+                let p = c.add(i * rsc + v * 16);
+                if MASKED {
+                    _mm512_mask_storeu_ps(p, masks[v], *r);
+                } else {
+                    _mm512_storeu_ps(p, *r);
+                }
             }
         }
     }
