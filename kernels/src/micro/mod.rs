@@ -246,9 +246,8 @@ impl Micro {
         if let Some(f) = self.partial {
             return f(kc, a, b, c, rsc, accumulate, m_eff, n_eff);
         }
-        // Only the tile's mr × nr floats are used (zeroed: the kernel reads the columns past
-        // n_eff when accumulating; a memset of all MAX_TILE floats per edge tile cost a fifth
-        // of a 64 × 147 GEMM).
+        // Paths without masked loads and stores (portable, NEON: small tiles) go through a
+        // zeroed buffer, since the kernel reads the columns past n_eff when accumulating.
         let mut buf = [0.0f32; MAX_TILE];
         if accumulate {
             for i in 0..m_eff {
