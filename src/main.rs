@@ -133,10 +133,14 @@ struct TrainArgs {
     /// σ ≥ 0.22 m / 13°, which Adam barely moves in 10 epochs); see src/uncertainty.rs.
     #[arg(long, default_value_t = lieposenet::uncertainty::FLOOR_INIT, allow_hyphen_values = true)]
     floor_init: f32,
-    /// Share of each training sequence (its last frames) kept out of training to fit the
-    /// covariance calibration later (`eval --uncertainty --calibrate`).
+    /// Share of each training sequence kept out of training to fit the covariance calibration
+    /// later (`eval --uncertainty --calibrate`), in --holdout-blocks runs of frames.
     #[arg(long, default_value_t = 0.0)]
     holdout: f64,
+    /// Runs of consecutive frames the --holdout share of each sequence is split into, each the end
+    /// of an equal part of the sequence (1: the sequence's end)
+    #[arg(long, default_value_t = lieposenet::uncertainty::HOLDOUT_BLOCKS)]
+    holdout_blocks: usize,
     /// Learning rate of the loss's own parameters (lie-full's variance floor, posenet-learned's
     /// s_x / s_q); default: --lr, as in the reference.
     #[arg(long)]
@@ -367,6 +371,7 @@ fn train_one(a: TrainArgs, comm: std::sync::Arc<dyn lieposenet::dist::Comm>) -> 
             .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss))),
         floor_init: (a.loss == "lie-full").then_some(a.floor_init),
         calib_holdout: a.holdout,
+        calib_holdout_blocks: a.holdout_blocks,
         loss_lr: a.loss_lr,
     };
     let mut t = Trainer::with_comm(cfg, a.resume, comm)?;

@@ -64,16 +64,24 @@ pub struct TrainConfig {
     /// default, the reference's −3). See `uncertainty.rs` for why the CLI starts it lower.
     #[serde(default)]
     pub floor_init: Option<f32>,
-    /// Share of each training sequence (its last frames) kept out of training, for fitting the
+    /// Share of each training sequence kept out of training (see `calib_holdout_blocks`), for fitting the
     /// covariance calibration (`eval --uncertainty --calibrate`); 0 trains on everything.
     #[serde(default)]
     pub calib_holdout: f64,
+    /// Held-out runs per sequence (see [`crate::uncertainty::holdout_split`]); runs saved before
+    /// it was recorded held out one, their sequences' ends.
+    #[serde(default = "legacy_holdout_blocks")]
+    pub calib_holdout_blocks: usize,
     /// Learning rate of the loss's own parameters (lie-full's variance floor, PoseNet-learned's
     /// s_x / s_q); None: the network's (the reference's single group). Adam moves a parameter
     /// by about its lr per step whatever its gradient, so at the network's 1e-4 a floor started
     /// at −3 cannot reach the error scale in a few hundred steps.
     #[serde(default)]
     pub loss_lr: Option<f64>,
+}
+
+fn legacy_holdout_blocks() -> usize {
+    crate::uncertainty::HOLDOUT_BLOCKS_LEGACY
 }
 
 impl Default for TrainConfig {
@@ -103,6 +111,7 @@ impl Default for TrainConfig {
             stream: false,
             floor_init: None,
             calib_holdout: 0.0,
+            calib_holdout_blocks: crate::uncertainty::HOLDOUT_BLOCKS,
             loss_lr: None,
         }
     }
@@ -288,7 +297,11 @@ impl Trainer {
             init::reference_init(&mut net, cfg.seed);
         }
         let train_s = data::load_split(&cfg.data, &cfg.scenes, Split::Train)?;
-        let (train_s, _) = crate::uncertainty::holdout_split(train_s, cfg.calib_holdout)?;
+        let (train_s, _) = crate::uncertainty::holdout_split(
+            train_s,
+            cfg.calib_holdout,
+            cfg.calib_holdout_blocks,
+        )?;
         let test_s = data::load_split(&cfg.data, &cfg.scenes, Split::Test)?;
         if train_s.is_empty() || test_s.is_empty() {
             bail!("{}: the train or test split is empty", cfg.data.display());

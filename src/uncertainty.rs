@@ -10,17 +10,22 @@
 //! The loss uses `lv = logsumexp(p, base)`, variance `e^p + e^base`. Its gradient reaches the
 //! network through `σ(p − base)` and the floor through `1 − σ(p − base)`. Started at the
 //! reference's `base = −3` (σ ≥ 0.22 m / 0.22 rad ≈ 13°), the floor sits at the scale of the
-//! errors themselves: once the network's variance falls below it, `σ(p − base) → 0`, the
-//! network's own variances stop receiving gradient, and Σ becomes the floor for every frame (wide
-//! and unranked). Under Adam the floor moves at most about `lr` per step, so in a few hundred
-//! steps it cannot get out of the way (and the coupled weight decay pulls it towards 0, i.e.
-//! up): measured, `base` moved by at most 0.12 from −3 in 8 epochs (120 steps) on the built-in
-//! scene. `--floor-init` sets its start; the default stays the reference's −3 ([`FLOOR_INIT`])
-//! because one 8-epoch run with −9 (σ floor 0.011) traded rotation ranking for translation
-//! ranking and became over-confident (README, "How far to trust lie-full's Σ"); one seed each
-//! is not enough to change the paper's setting. `--loss-lr` gives the loss's parameters their
-//! own Adam step: at 1e-2 the floor does learn on the built-in scene (−3 → −4.7 … −6.7 in 10
-//! epochs), though the network's own Σ then still did not rank the errors there (README).
+//! errors themselves: training frames' residuals soon fall below it, the NLL keeps pushing the
+//! variance down, and only the network's `p` can move fast, so it runs away below the floor
+//! (measured on the built-in scene after 10 epochs: `p` ≈ −8.6 under a floor of −3.05). There
+//! `σ(p − base)` ≈ e^{−5.6}: the network's own variances no longer receive gradient, Σ is the
+//! floor for every frame, far too wide and unranked (Spearman −0.22 / −0.12). Under Adam the floor
+//! moves at most about `lr` per step, so it cannot get out of the way in a few hundred steps.
+//! Hence [`FLOOR_INIT`] = −9, below any error the network reaches: the network's variances carry
+//! Σ from the first step, and on the built-in scene they rank the test errors (Spearman 0.39–0.60
+//! over five runs, README). `--floor-init -3` gives the reference's start, `--loss-lr` the
+//! loss's parameters their own Adam step.
+//!
+//! ## The calibration hold-out
+//! `train --holdout` keeps frames of every training sequence out of training, [`HOLDOUT_BLOCKS`]
+//! runs of consecutive frames each ([`holdout_split`]); `eval --uncertainty --calibrate` fits the
+//! scales there by maximum likelihood. The held-out frames stand in for the test recordings, so
+//! they should lie as far from the kept ones as the test frames do.
 
 use crate::data::Sample;
 use crate::lie::Se3;
@@ -33,8 +38,10 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-/// Default initial `loss.base` of `train`: the reference's −3 (σ floor e^{−1.5} ≈ 0.22 m / 13°).
-pub const FLOOR_INIT: f32 = -3.0;
+/// Default initial `loss.base` of `train`: −9 (σ floor e^{−4.5} ≈ 0.011 m / 0.64°), below the
+/// errors' scale, so the network's own variances carry Σ (module docs). The reference's −3 is
+/// `--floor-init -3`.
+pub const FLOOR_INIT: f32 = -9.0;
 
 /// Sets lie-full's initial floor (`loss.base`, all six entries); `None` keeps the loss default.
 pub fn set_floor_init(loss: &mut dyn PoseLoss, floor: Option<f32>) -> Result<()> {
@@ -49,11 +56,31 @@ pub fn set_floor_init(loss: &mut dyn PoseLoss, floor: Option<f32>) -> Result<()>
     Ok(())
 }
 
-/// Splits the training samples into (train, held out): the last `frac` of the frames of every
-/// (scene, sequence), rounded up, are held out. Order within each part is kept.
-pub fn holdout_split(samples: Vec<Sample>, frac: f64) -> Result<(Vec<Sample>, Vec<Sample>)> {
+/// Held-out blocks per sequence of runs that did not record theirs: the whole share at its end.
+pub const HOLDOUT_BLOCKS_LEGACY: usize = 1;
+/// Held-out blocks per sequence of new runs. A sequence's last fifth is where a hand-held scan
+/// wanders furthest from the rest: on the built-in scene its frames lie a median 0.10 m / 2.9°
+/// from the nearest kept frame, while the test recordings' lie 0.08 m / 1.8° from it. The tails
+/// of two halves sit 0.08 m / 2.5° away, closer to what the test split asks, so a scale fitted
+/// there transfers to it.
+pub const HOLDOUT_BLOCKS: usize = 2;
+
+/// Splits the training samples into (train, held out). Each (scene, sequence) is cut into
+/// `blocks` equal runs of consecutive frames, and the last frames of every run are held out,
+/// `frac` of the sequence in all (rounded up, never the whole sequence). `blocks = 1` holds out
+/// the sequence's end. Order within each part is kept.
+pub fn holdout_split(
+    samples: Vec<Sample>,
+    frac: f64,
+    blocks: usize,
+) -> Result<(Vec<Sample>, Vec<Sample>)> {
     if !(0.0..1.0).contains(&frac) {
         bail!("the calibration hold-out must be in [0, 1) (got {frac})");
+    }
+    if blocks == 0 {
+        bail!(
+            "the calibration hold-out needs at least one block per sequence (--holdout-blocks 0)"
+        );
     }
     if frac == 0.0 {
         return Ok((samples, Vec::new()));
@@ -65,24 +92,28 @@ pub fn holdout_split(samples: Vec<Sample>, frac: f64) -> Result<(Vec<Sample>, Ve
             .or_default()
             .push(s.frame);
     }
-    // First held-out frame number of each sequence.
-    let cut: BTreeMap<(String, u32), u32> = frames
+    // Held-out frame numbers of each sequence.
+    let held_of: BTreeMap<(String, u32), std::collections::BTreeSet<u32>> = frames
         .into_iter()
         .map(|(k, mut f)| {
             f.sort_unstable();
+            let n = f.len();
             // Never the whole sequence: a one-frame sequence stays in training.
-            let n_held = ((f.len() as f64 * frac).ceil() as usize).min(f.len() - 1);
-            let first = if n_held == 0 {
-                u32::MAX
-            } else {
-                f[f.len() - n_held]
-            };
-            (k, first)
+            let n_held = ((n as f64 * frac).ceil() as usize).min(n - 1);
+            let b = blocks.min(n_held.max(1));
+            let mut held = std::collections::BTreeSet::new();
+            for j in 0..b {
+                // Run j is positions [j n / b, (j+1) n / b); its share of n_held ends it.
+                let end = (j + 1) * n / b;
+                let h = (j + 1) * n_held / b - j * n_held / b;
+                held.extend(f[end - h..end].iter().copied());
+            }
+            (k, held)
         })
         .collect();
     let (held, train): (Vec<Sample>, Vec<Sample>) = samples
         .into_iter()
-        .partition(|s| s.frame >= cut[&(s.scene.clone(), s.seq)]);
+        .partition(|s| held_of[&(s.scene.clone(), s.seq)].contains(&s.frame));
     Ok((train, held))
 }
 
@@ -728,8 +759,11 @@ pub fn report(
         } else {
             scenes.to_vec()
         };
-        let (train, held) =
-            holdout_split(load_split(&dir, &sc, Split::Train)?, r.cfg.calib_holdout)?;
+        let (train, held) = holdout_split(
+            load_split(&dir, &sc, Split::Train)?,
+            r.cfg.calib_holdout,
+            r.cfg.calib_holdout_blocks,
+        )?;
         let test = frames_of(&mut r, load_split(&dir, &sc, Split::Test)?)?;
         if calibrate {
             if held.is_empty() {

@@ -299,3 +299,29 @@ fn degenerate_inputs_stay_finite() {
     assert_eq!(l.value_and_grad(&[], &[], &mut [], &mut dp), 0.0);
     assert_eq!(dp[0], vec![0.0; 6]);
 }
+
+/// Why `train` starts lie-full's floor at −9 (src/uncertainty.rs): the network's log-variance
+/// outputs get their gradient through σ(p − base). At the state a built-in-scene run reached from
+/// the reference's −3 (outputs p ≈ −8.6 under a floor still at −3.05) that share is e^{−5.6}:
+/// the network's variances are frozen out and Σ is the floor. Under the floor −9 the same
+/// residuals reach the network almost whole.
+#[test]
+fn lie_full_floor_decides_who_learns_the_variance() {
+    let x = Se3::exp(&nalgebra::Vector6::new(0.05, -0.02, 0.03, 0.01, 0.02, -0.01));
+    let share = |p: f64, base: f32| -> f64 {
+        let mut l = loss::build("lie-full").unwrap();
+        l.params_mut()[0].value.iter_mut().for_each(|b| *b = base);
+        let mut out = vec![0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0];
+        out.extend([p; 6]);
+        out.extend([0.0; 15]);
+        let (_, d, dp) = eval(l.as_ref(), &out, &[x.to_pose()]);
+        // d lv_i is split between the network's p_i and the floor: their ratio is e^{p − base}.
+        (0..6)
+            .map(|i| d[7 + i].abs() / (d[7 + i].abs() + dp[0][i].abs()))
+            .fold(0.0, f64::max)
+    };
+    let frozen = share(-8.6, -3.05);
+    assert!(frozen < 5e-3, "{frozen}");
+    let learning = share(-5.0, lieposenet::uncertainty::FLOOR_INIT);
+    assert!(learning > 0.98, "{learning}");
+}

@@ -226,7 +226,7 @@ fn frame_from_poses() {
 }
 
 #[test]
-fn holdout_keeps_the_last_frames_of_each_sequence() {
+fn holdout_keeps_the_last_frames_of_each_run_of_each_sequence() {
     let mk = |seq, frame| Sample {
         image: format!("seq-{seq}/frame-{frame}.png").into(),
         pose: Pose {
@@ -242,11 +242,45 @@ fn holdout_keeps_the_last_frames_of_each_sequence() {
         .map(|(s, f)| mk(s, f))
         .chain([mk(3, 0)])
         .collect();
-    let (train, held) = holdout_split(samples.clone(), 0.2).unwrap();
-    let held_ids: Vec<(u32, u32)> = held.iter().map(|s| (s.seq, s.frame)).collect();
-    assert_eq!(held_ids, vec![(1, 8), (1, 9), (2, 8), (2, 9)]);
+    let ids = |v: &[Sample]| -> Vec<(u32, u32)> { v.iter().map(|s| (s.seq, s.frame)).collect() };
+    // One block: the end of each sequence (how runs saved before blocks were recorded split).
+    let (train, held) = holdout_split(samples.clone(), 0.2, 1).unwrap();
+    assert_eq!(ids(&held), vec![(1, 8), (1, 9), (2, 8), (2, 9)]);
     assert_eq!(train.len(), 17); // the one-frame sequence stays in training
-    let (all, none) = holdout_split(samples.clone(), 0.0).unwrap();
+                                 // Two blocks: the last frame of each half.
+    let (train, held) = holdout_split(samples.clone(), 0.2, 2).unwrap();
+    assert_eq!(ids(&held), vec![(1, 4), (1, 9), (2, 4), (2, 9)]);
+    assert_eq!(train.len(), 17);
+    // 30 % of 10 frames in two halves: 1 + 2 frames; the order of the samples is kept.
+    let (train, held) = holdout_split(samples.clone(), 0.3, 2).unwrap();
+    assert_eq!(
+        ids(&held),
+        vec![(1, 4), (1, 8), (1, 9), (2, 4), (2, 8), (2, 9)]
+    );
+    assert_eq!(
+        ids(&train)[..7],
+        [(1, 0), (1, 1), (1, 2), (1, 3), (1, 5), (1, 6), (1, 7)]
+    );
+    // More blocks than held-out frames: one frame per block, still never the whole sequence.
+    let (_, held) = holdout_split(samples.clone(), 0.1, 4).unwrap();
+    assert_eq!(ids(&held), vec![(1, 9), (2, 9)]);
+    let (all, none) = holdout_split(samples.clone(), 0.0, 2).unwrap();
     assert_eq!((all.len(), none.len()), (21, 0));
-    assert!(holdout_split(samples, 1.0).is_err());
+    assert!(holdout_split(samples.clone(), 1.0, 2).is_err());
+    assert!(holdout_split(samples, 0.2, 0).is_err());
+}
+
+#[test]
+fn runs_saved_before_holdout_blocks_keep_their_split() {
+    use lieposenet::train::TrainConfig;
+    use lieposenet::uncertainty::{HOLDOUT_BLOCKS, HOLDOUT_BLOCKS_LEGACY};
+    let new = TrainConfig::default();
+    assert_eq!(new.calib_holdout_blocks, HOLDOUT_BLOCKS);
+    // A configuration written before the field existed held out each sequence's end: reading
+    // it back must give that split, or `--calibrate` would fit on frames the run trained on.
+    let mut j = serde_json::to_value(&new).unwrap();
+    j.as_object_mut().unwrap().remove("calib_holdout_blocks");
+    let old: TrainConfig = serde_json::from_value(j).unwrap();
+    assert_eq!(old.calib_holdout_blocks, HOLDOUT_BLOCKS_LEGACY);
+    assert_eq!(HOLDOUT_BLOCKS_LEGACY, 1);
 }
