@@ -73,13 +73,16 @@ impl Adam {
         let step = (lr / bc1) as f32;
         let rbc2 = (1.0 / bc2.sqrt()) as f32;
         let (eps, wd) = (self.eps as f32, wd as f32);
+        let c = AdamConsts {
+            b1,
+            b2,
+            step,
+            rbc2,
+            eps,
+            wd,
+        };
         let upd = |value: &mut [f32], grad: &[f32], m: &mut [f32], v: &mut [f32]| {
-            for (((p, &g), m), v) in value.iter_mut().zip(grad).zip(m).zip(v) {
-                let g = g + wd * *p;
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *p -= step * *m / (v.sqrt() * rbc2 + eps);
-            }
+            adam_chunk(value, grad, m, v, &c)
         };
         // Elementwise, so splitting over threads changes no result; ResNet34's 21 M weights
         // make this a measurable share of a step.
@@ -95,6 +98,47 @@ impl Adam {
         } else {
             upd(value, grad, &mut st.m, &mut st.v);
         }
+    }
+}
+
+/// One step's constants of [`Adam::update`].
+struct AdamConsts {
+    b1: f32,
+    b2: f32,
+    step: f32,
+    rbc2: f32,
+    eps: f32,
+    wd: f32,
+}
+
+/// The update over one chunk, from a copy compiled for AVX2 when the kernels run on it: the
+/// baseline build's 4-lane SSE square roots and divisions made this a compute-bound pass. Rust
+/// never contracts a multiply and an add into an FMA, and `sqrt` and `/` round exactly in every
+/// width, so both copies give the same bits.
+fn adam_chunk(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &AdamConsts) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &AdamConsts) {
+            adam_chunk_body(p, g, m, v, c)
+        }
+        if lieposenet_kernels::micro::simd_ok() {
+            // SAFETY: the active kernels path runs on AVX2 + FMA, so this CPU has both.
+            return unsafe { avx2(p, g, m, v, c) };
+        }
+    }
+    adam_chunk_body(p, g, m, v, c)
+}
+
+#[inline(always)]
+fn adam_chunk_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &AdamConsts) {
+    let n = p.len().min(g.len()).min(m.len()).min(v.len());
+    let (p, g, m, v) = (&mut p[..n], &g[..n], &mut m[..n], &mut v[..n]);
+    for i in 0..n {
+        let gi = g[i] + c.wd * p[i];
+        m[i] = c.b1 * m[i] + (1.0 - c.b1) * gi;
+        v[i] = c.b2 * v[i] + (1.0 - c.b2) * gi * gi;
+        p[i] -= c.step * m[i] / (v[i].sqrt() * c.rbc2 + c.eps);
     }
 }
 
