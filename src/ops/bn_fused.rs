@@ -276,7 +276,9 @@ fn bn_tail(
         );
     }
     let (n, c, hw) = (s[0], s[1], s[2] * s[3]);
-    let _t = crate::profile::scope("bn(+add)+relu forward");
+    let (sh, sw) = (s[2], s[3]);
+    let shape = move || format!("{c}x{sh}x{sw} at n {n}");
+    let _t = crate::profile::scope(crate::profile::label("bn(+add)+relu forward", shape));
     assert_eq!(
         params.get(p.weight).shape(),
         &[c],
@@ -327,7 +329,7 @@ fn bn_tail(
         &[xid, Tape::OUTPUT],
         trainable,
         move |mut dy, ctx| {
-            let _t = crate::profile::scope("bn(+add)+relu backward");
+            let _t = crate::profile::scope(crate::profile::label("bn(+add)+relu backward", shape));
             // One pass per plane: dz = dy where the output is positive (ReLU's gradient, 0 at
             // 0), in place, and the plane's Σdz and Σdz·x̂.
             let xv = ctx.saved(xid).data();
