@@ -1,8 +1,8 @@
 //! Wall-clock time per op kind, for `lieposenet bench` with `LIEPOSENET_PROFILE=1`: where a
 //! training step spends its time outside the convolution kernels; `LIEPOSENET_PROFILE=2` also
-//! splits the convolutions by geometry and batch-norm by shape (their in-network times, which differ from isolated
-//! ones by the state of the caches). Off (one relaxed load per scope) unless the variable is
-//! set.
+//! splits the convolutions by geometry and batch-norm by shape (their in-network times, which
+//! differ from isolated ones by the state of the caches). Off (one relaxed load per scope)
+//! unless the variable is set.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, OnceLock};

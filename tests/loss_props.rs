@@ -307,7 +307,9 @@ fn degenerate_inputs_stay_finite() {
 /// residuals reach the network almost whole.
 #[test]
 fn lie_full_floor_decides_who_learns_the_variance() {
-    let x = Se3::exp(&nalgebra::Vector6::new(0.05, -0.02, 0.03, 0.01, 0.02, -0.01));
+    let x = Se3::exp(&nalgebra::Vector6::new(
+        0.05, -0.02, 0.03, 0.01, 0.02, -0.01,
+    ));
     let share = |p: f64, base: f32| -> f64 {
         let mut l = loss::build("lie-full").unwrap();
         l.params_mut()[0].value.iter_mut().for_each(|b| *b = base);
