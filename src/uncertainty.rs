@@ -539,37 +539,6 @@ pub fn ause(curve: &[f64], oracle: &[f64], kept: &[f64]) -> f64 {
 // ---------------------------------------------------------------------------------------------
 // `eval --uncertainty` and `--calibrate`.
 
-/// The constant predictor: mean training translation and the sign-aligned, normalised mean of
-/// the training quaternions (the chordal L2 mean for rotations close together).
-pub fn mean_pose(samples: &[Sample]) -> Pose {
-    let n = samples.len().max(1) as f64;
-    let mut t = [0.0; 3];
-    let mut q = [0.0; 4];
-    let q0 = samples
-        .first()
-        .map(|s| s.pose.q)
-        .unwrap_or([1.0, 0.0, 0.0, 0.0]);
-    for s in samples {
-        let sign = if (0..4).map(|i| s.pose.q[i] * q0[i]).sum::<f64>() < 0.0 {
-            -1.0
-        } else {
-            1.0
-        };
-        (0..3).for_each(|i| t[i] += s.pose.t[i] / n);
-        (0..4).for_each(|i| q[i] += sign * s.pose.q[i]);
-    }
-    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-    if norm > 0.0 {
-        q.iter_mut().for_each(|v| *v /= norm);
-    } else {
-        q = [1.0, 0.0, 0.0, 0.0];
-    }
-    if q[0] < 0.0 {
-        q.iter_mut().for_each(|v| *v = -*v);
-    }
-    Pose { t, q }
-}
-
 /// A restored run's frames: prediction, covariance and error of each sample (evaluation mode).
 pub fn frames_of(r: &mut crate::eval::Restored, samples: Vec<Sample>) -> Result<Vec<Frame>> {
     use crate::data::{Loader, LoaderConfig};
@@ -800,7 +769,9 @@ pub fn report(
             )),
             None => md.push_str("No calibration stored (`eval --uncertainty --calibrate` fits one).\n\n"),
         }
-        let constant = mean_pose(&train);
+        // The same constant predictor as `eval`'s and the training log's: each scene predicted
+        // by its own training frames' mean pose (chordal L2 mean rotation).
+        let constant = crate::baseline::mean_poses_by_scene(&train);
         let const_err = |fr: &[&Frame], samples: &[Sample]| -> (f64, f64) {
             let keep: std::collections::BTreeSet<&str> =
                 fr.iter().map(|f| f.scene.as_str()).collect();
@@ -808,9 +779,10 @@ pub fn report(
                 .iter()
                 .filter(|s| keep.contains(s.scene.as_str()))
                 .map(|s| {
+                    let c = constant.get(&s.scene).copied().unwrap_or(Pose::IDENTITY);
                     (
-                        metrics::translation_error(&constant, &s.pose),
-                        metrics::rotation_error_deg(&constant, &s.pose),
+                        metrics::translation_error(&c, &s.pose),
+                        metrics::rotation_error_deg(&c, &s.pose),
                     )
                 })
                 .unzip();

@@ -12,7 +12,7 @@ fn tmp(name: &str) -> PathBuf {
     scratch::dir("e2e", name)
 }
 
-/// One tiny scene shared by the tests: 64×48 images, 2×40 train and 30 test frames.
+/// One tiny scene shared by the tests: 64×48 images, 2×40 train and 40 test frames.
 fn scene() -> &'static PathBuf {
     static S: OnceLock<PathBuf> = OnceLock::new();
     S.get_or_init(|| {
@@ -145,4 +145,41 @@ fn loss_lr_sets_the_step_of_the_loss_parameters() {
         .err()
         .expect("loss_lr 0 must be refused");
     assert!(e.to_string().contains("--loss-lr"), "{e}");
+}
+
+/// `eval --uncertainty --calibrate` end to end on a lie-full run trained with a hold-out: the
+/// scale is fitted on exactly the held-out frames (2 sequences × 8 of 40, two blocks each) and
+/// stored in the checkpoint, `RUN/uncertainty.json` is written, and the constant predictor it
+/// shows is the training log's (each scene's mean training pose, chordal mean rotation).
+#[test]
+fn eval_uncertainty_calibrates_on_the_held_out_frames() {
+    use lieposenet::uncertainty::{self, Summary, SUMMARY_FILE};
+    let out = tmp("unc");
+    let mut cfg = config(out.clone(), "lie-full", 1);
+    cfg.calib_holdout = 0.2;
+    cfg.floor_init = Some(uncertainty::FLOOR_INIT);
+    let mut t = Trainer::new(cfg, false).unwrap();
+    assert_eq!(t.train.len(), 64, "2 × 40 frames less 2 × 8 held out");
+    t.run(false, |_| {}).unwrap();
+    let (ct, cr) = (t.baseline.median_t_m, t.baseline.median_r_deg);
+    drop(t);
+    let md = uncertainty::report(std::slice::from_ref(&out), None, &[], true).unwrap();
+    assert!(
+        md.contains("maximum likelihood on 16 held-out training frames"),
+        "{md}"
+    );
+    let r = lieposenet::eval::restore(&out).unwrap();
+    let c = r.calibration.expect("calibration stored in the checkpoint");
+    assert_eq!(c.frames, 16);
+    assert!(c.scale_rho.is_finite() && c.scale_rho > 0.0, "{c:?}");
+    assert!(c.scale_phi.is_finite() && c.scale_phi > 0.0, "{c:?}");
+    let all: Summary =
+        serde_json::from_str(&std::fs::read_to_string(out.join(SUMMARY_FILE)).unwrap()).unwrap();
+    assert_eq!(all.frames, 40);
+    assert!(all.coverage_calibrated.is_some());
+    assert!(
+        (all.constant.0 - ct).abs() < 1e-12 && (all.constant.1 - cr).abs() < 1e-9,
+        "constant {:?} vs the training log's ({ct}, {cr})",
+        all.constant
+    );
 }
