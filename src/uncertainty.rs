@@ -17,8 +17,8 @@
 //! floor for every frame, far too wide and unranked (Spearman −0.22 / −0.12). Under Adam the floor
 //! moves at most about `lr` per step, so it cannot get out of the way in a few hundred steps.
 //! Hence [`FLOOR_INIT`] = −9, below any error the network reaches: the network's variances carry
-//! Σ from the first step, and on the built-in scene they rank the test errors (Spearman 0.39–0.60
-//! over five runs, README). `--floor-init -3` gives the reference's start, `--loss-lr` the
+//! Σ from the first step, and on the built-in scene they rank the test errors in most runs
+//! (Spearman ≥ 0.3 in translation and rotation in six of nine, up to 0.60; README). `--floor-init -3` gives the reference's start, `--loss-lr` the
 //! loss's parameters their own Adam step.
 //!
 //! ## The calibration hold-out
