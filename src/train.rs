@@ -190,6 +190,31 @@ pub fn predict_outputs(net: &mut PoseNet, loader: &Loader) -> Result<Vec<Vec<f32
     Ok(out)
 }
 
+/// The network's part of an optimisation step (after [`Adam::begin_step`]): one Adam update of
+/// every trainable parameter with its gradient, in the store's order. [`Trainer::step`] runs
+/// it; the PyTorch parity test runs it on PyTorch's step to check the deltas it makes.
+pub fn update_network(
+    adam: &mut Adam,
+    params: &mut crate::params::ParamStore,
+    grads: &crate::params::Gradients,
+    lr: f64,
+    wd: f64,
+) -> Result<()> {
+    let ids: Vec<_> = params
+        .iter()
+        .filter(|(_, p)| p.trainable)
+        .map(|(id, _)| id)
+        .collect();
+    for id in ids {
+        let g = grads
+            .get(id)
+            .ok_or_else(|| anyhow!("no gradient reached {}", params.param(id).name))?;
+        let name = params.param(id).name.clone();
+        adam.update(&name, params.get_mut(id).data_mut(), g.data(), lr, wd);
+    }
+    Ok(())
+}
+
 /// A training run in progress: model, loss, optimiser and data.
 pub struct Trainer {
     pub cfg: TrainConfig,
@@ -567,26 +592,7 @@ impl Trainer {
         }
         let wd = self.cfg.weight_decay;
         self.adam.begin_step();
-        let ids: Vec<_> = self
-            .net
-            .params
-            .iter()
-            .filter(|(_, p)| p.trainable)
-            .map(|(id, _)| id)
-            .collect();
-        for id in ids {
-            let g = grads
-                .get(id)
-                .ok_or_else(|| anyhow!("no gradient reached {}", self.net.params.param(id).name))?;
-            let name = self.net.params.param(id).name.clone();
-            self.adam.update(
-                &name,
-                self.net.params.get_mut(id).data_mut(),
-                g.data(),
-                lr,
-                wd,
-            );
-        }
+        update_network(&mut self.adam, &mut self.net.params, &grads, lr, wd)?;
         // The loss parameters are their own group (same decay as in the reference; the same lr
         // unless --loss-lr, scaled by the schedule as the network's is).
         let loss_lr = self.cfg.loss_lr.map_or(lr, |l| l * lr / self.cfg.lr);

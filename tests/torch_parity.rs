@@ -427,39 +427,59 @@ fn resnet34_step_case(policy: WinogradPolicy, case: &str) {
         names.iter().filter(|n| !n.contains("running")).count()
     );
 
-    // One Adam step (lr 1e-4, wd 5e-4) on those gradients. Compared only where the gradients
-    // hold PyTorch's precision: Adam's first step is ≈ lr·sign(g), so a gradient entry within
-    // rounding of 0 moves its weight by ±lr on either side.
+    // One Adam step (lr 1e-4, wd 5e-4) on those gradients, by the update `Trainer::step` runs
+    // (`train::update_network`). Its deltas (after − before, ~1e-4 against weights up to 1)
+    // are checked, not the weights after, which would hide an error as large as the update.
+    // Adam's first step is ≈ lr·sign(g), so a gradient entry within rounding of 0 moves its
+    // weight by ±lr on either side: like the gradients, the deltas are measured against
+    // PyTorch's float64 step beside PyTorch's own float32 one, on the F2 path.
     if policy != WinogradPolicy::F2 {
         return;
     }
-    let mut adam = Adam::default();
-    adam.begin_step();
-    let ids: Vec<_> = net
+    let before: Vec<(String, Vec<f32>)> = net
         .params
         .iter()
         .filter(|(_, p)| p.trainable)
-        .map(|(id, _)| id)
+        .map(|(_, p)| (p.name.clone(), p.value.data().to_vec()))
         .collect();
-    for id in ids {
-        let g = grads.get(id).unwrap().clone();
-        let name = net.params.param(id).name.clone();
-        adam.update(
-            &name,
-            net.params.get_mut(id).data_mut(),
-            g.data(),
-            1e-4,
-            5e-4,
+    let mut adam = Adam::default();
+    adam.begin_step();
+    lieposenet::train::update_network(&mut adam, &mut net.params, &grads, 1e-4, 5e-4).unwrap();
+    let (mut worst_ours, mut worst_torch) = ([0.0f64; 3], [0.0f64; 3]);
+    let mut worst_at = [String::new(), String::new(), String::new()];
+    for (name, b) in &before {
+        let after = net.params.by_name(name).unwrap();
+        let delta = Tensor::from_vec(
+            after.shape(),
+            after.data().iter().zip(b).map(|(a, b)| a - b).collect(),
         );
-        let p = net.params.get(id);
-        check_summary(
-            &format!("adam {name}"),
-            &summary(p),
-            &t[&format!("adam.{name}")],
-            p.len(),
-            TOL,
+        let key = format!("adamdelta.{name}");
+        let torch32: Vec<f64> = t[&key].data().iter().map(|&v| v as f64).collect();
+        let o = dev(&summary(&delta), &t64[&key], delta.len());
+        let q = dev(&torch32, &t64[&key], delta.len());
+        for k in 0..3 {
+            if o[k] > worst_ours[k] {
+                worst_ours[k] = o[k];
+                worst_at[k] = name.clone();
+            }
+            worst_torch[k] = worst_torch[k].max(q[k]);
+        }
+    }
+    eprintln!(
+        "{case}: Adam deltas vs float64 (sum, sum|d|, samples): ours {worst_ours:?} at {worst_at:?}, PyTorch float32 {worst_torch:?}"
+    );
+    for k in 0..3 {
+        let bound = F64_FACTOR * worst_torch[k].max(1e-6);
+        assert!(
+            worst_ours[k] <= bound,
+            "{case}: Adam delta deviation from float64 ({}) {:.2e} at {} is over {bound:.2e} (PyTorch float32: {:.2e})",
+            ["sum", "sum|d|", "samples"][k],
+            worst_ours[k],
+            worst_at[k],
+            worst_torch[k]
         );
     }
+    assert_eq!(before.len(), compared);
 }
 
 #[test]
