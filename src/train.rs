@@ -64,8 +64,9 @@ pub struct TrainConfig {
     /// default, the reference's −3). See `uncertainty.rs` for why the CLI starts it lower.
     #[serde(default)]
     pub floor_init: Option<f32>,
-    /// Share of each training sequence kept out of training (see `calib_holdout_blocks`), for fitting the
-    /// covariance calibration (`eval --uncertainty --calibrate`); 0 trains on everything.
+    /// Share of each training sequence kept out of training (see `calib_holdout_blocks`), for
+    /// fitting the covariance calibration (`eval --uncertainty --calibrate`); 0 trains on
+    /// everything.
     #[serde(default)]
     pub calib_holdout: f64,
     /// Held-out runs per sequence (see [`crate::uncertainty::holdout_split`]); runs saved before

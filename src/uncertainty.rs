@@ -18,8 +18,9 @@
 //! moves at most about `lr` per step, so it cannot get out of the way in a few hundred steps.
 //! Hence [`FLOOR_INIT`] = −9, below any error the network reaches: the network's variances carry
 //! Σ from the first step, and on the built-in scene they rank the test errors in most runs
-//! (Spearman ≥ 0.3 in translation and rotation in six of nine, up to 0.60; README). `--floor-init -3` gives the reference's start, `--loss-lr` the
-//! loss's parameters their own Adam step.
+//! (Spearman ≥ 0.3 in translation and rotation in six of nine, up to 0.60; README).
+//! `--floor-init -3` gives the reference's start, `--loss-lr` the loss's parameters their own
+//! Adam step.
 //!
 //! ## The calibration hold-out
 //! `train --holdout` keeps frames of every training sequence out of training, [`HOLDOUT_BLOCKS`]
@@ -771,44 +772,23 @@ pub fn report(
         }
         // The same constant predictor as `eval`'s and the training log's: each scene predicted
         // by its own training frames' mean pose (chordal L2 mean rotation).
-        let constant = crate::baseline::mean_poses_by_scene(&train);
-        let const_err = |fr: &[&Frame], samples: &[Sample]| -> (f64, f64) {
-            let keep: std::collections::BTreeSet<&str> =
-                fr.iter().map(|f| f.scene.as_str()).collect();
-            let (mut t, mut r): (Vec<f64>, Vec<f64>) = samples
-                .iter()
-                .filter(|s| keep.contains(s.scene.as_str()))
-                .map(|s| {
-                    let c = constant.get(&s.scene).copied().unwrap_or(Pose::IDENTITY);
-                    (
-                        metrics::translation_error(&c, &s.pose),
-                        metrics::rotation_error_deg(&c, &s.pose),
-                    )
-                })
-                .unzip();
-            (metrics::median(&mut t), metrics::median(&mut r))
-        };
         let test_samples = load_split(&dir, &sc, Split::Test)?;
+        let (const_t, const_r, const_scenes) =
+            crate::baseline::constant_errors(&train, &test_samples);
         let mut by_scene: BTreeMap<&str, Vec<&Frame>> = BTreeMap::new();
         for f in &test {
             by_scene.entry(f.scene.as_str()).or_default().push(f);
         }
         for (scene, fr) in &by_scene {
             let owned: Vec<Frame> = fr.iter().map(|f| (*f).clone()).collect();
-            let sum = Summary::of(
-                scene,
-                &owned,
-                r.calibration.as_ref(),
-                const_err(fr, &test_samples),
-            );
+            let sum = Summary::of(scene, &owned, r.calibration.as_ref(), const_scenes[*scene]);
             md.push_str(&sum.markdown());
         }
-        let all: Vec<&Frame> = test.iter().collect();
         let overall = Summary::of(
             "all scenes",
             &test,
             r.calibration.as_ref(),
-            const_err(&all, &test_samples),
+            (const_t, const_r),
         );
         if by_scene.len() > 1 {
             md.push_str(&overall.markdown());

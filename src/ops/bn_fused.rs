@@ -20,32 +20,6 @@ use rayon::prelude::*;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
-/// `fn $name(args) -> R` running `$body` (an `#[inline(always)]` fn of this module) from a
-/// copy compiled for AVX2 + FMA when [`k::micro::simd_ok`], else from the baseline build: the
-/// element-wise passes get 8-lane code while the crate targets the baseline CPU. Rust never
-/// contracts a multiply and an add into an FMA, so both copies give the same bits.
-macro_rules! simd_fn {
-    ($(#[$m:meta])* fn $name:ident($($a:ident: $t:ty),* $(,)?) -> $r:ty => $body:ident) => {
-        $(#[$m])*
-        #[allow(clippy::too_many_arguments)]
-        fn $name($($a: $t),*) -> $r {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx2,fma")]
-                #[allow(clippy::too_many_arguments)]
-                unsafe fn avx2($($a: $t),*) -> $r {
-                    $body($($a),*)
-                }
-                if k::micro::simd_ok() {
-                    // SAFETY: the active kernels path runs on AVX2 + FMA, so this CPU has both.
-                    return unsafe { avx2($($a),*) };
-                }
-            }
-            $body($($a),*)
-        }
-    };
-}
-
 /// Sum of a slice in f64, fast: f32 lanes over short chunks (where f32 loses nothing that
 /// matters), chunk sums added in f64 (where a 256×341 plane in f32 would lose digits).
 #[inline]
@@ -57,7 +31,7 @@ fn sum_f64<F: Fn(usize, f32) -> f32>(v: &[f32], f: F) -> f64 {
             sum_f64_body(v, f)
         }
         if k::micro::simd_ok() {
-            // SAFETY: as in `simd_fn!`.
+            // SAFETY: as in `crate::simd_fn!`.
             return unsafe { avx2(v, f) };
         }
     }

@@ -111,24 +111,13 @@ struct AdamConsts {
     wd: f32,
 }
 
-/// The update over one chunk, from a copy compiled for AVX2 when the kernels run on it: the
-/// baseline build's 4-lane SSE square roots and divisions made this a compute-bound pass. Rust
-/// never contracts a multiply and an add into an FMA, and `sqrt` and `/` round exactly in every
-/// width, so both copies give the same bits.
-fn adam_chunk(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &AdamConsts) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn avx2(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &AdamConsts) {
-            adam_chunk_body(p, g, m, v, c)
-        }
-        if lieposenet_kernels::micro::simd_ok() {
-            // SAFETY: the active kernels path runs on AVX2 + FMA, so this CPU has both.
-            return unsafe { avx2(p, g, m, v, c) };
-        }
-    }
-    adam_chunk_body(p, g, m, v, c)
-}
+crate::simd_fn!(
+    /// The update over one chunk, from the AVX2 build when the kernels run on it: 8 lanes
+    /// instead of the baseline's 4 made one update of 21.8 M weights about a tenth faster, and
+    /// `sqrt` and `/` round exactly in every width, so both copies give the same bits.
+    fn adam_chunk(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &AdamConsts) -> ()
+        => adam_chunk_body
+);
 
 #[inline(always)]
 fn adam_chunk_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &AdamConsts) {
