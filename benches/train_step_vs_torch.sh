@@ -3,7 +3,8 @@
 # over the grid of issue 7 (or one row), printing a Markdown table with ratios.
 #   bash benches/train_step_vs_torch.sh                 # the whole grid
 #   bash benches/train_step_vs_torch.sh H W BATCH THREADS [ARCH]   # one row
-# Env: REPS (alternating rounds per row, default 1; the table shows the best of them),
+# Env: REPS (alternating rounds per row, default 1; the table shows the best of them, and each
+#      round's own ratio with their median),
 #      STEPS (timed steps per run, default 5), PY (a python with torch; default: .venv-torch,
 #      created when missing).
 set -euo pipefail
@@ -30,15 +31,15 @@ for row in "${ROWS[@]}"; do
   done
 done
 "$PY" - "$OUT" "$CPU" <<'PYEOF'
-import json, sys, collections
+import json, sys, collections, statistics
 rows = collections.OrderedDict()
 for line in open(sys.argv[1]):
     key, o, t = line.rstrip("\n").split("|")
     rows.setdefault(key, []).append((json.loads(o), json.loads(t)))
 print(f"CPU: {sys.argv[2]}; PyTorch {json.loads(line.split('|')[2])['torch']}")
 print()
-print("| input, batch, threads | train img/s ours / PyTorch | ratio | inference img/s ours / PyTorch | ratio | peak RSS ours / PyTorch |")
-print("|---|---|---|---|---|---|")
+print("| input, batch, threads | train img/s ours / PyTorch | ratio | inference img/s ours / PyTorch | ratio | peak RSS ours / PyTorch | rounds' ratios train / inference (median) |")
+print("|---|---|---|---|---|---|---|")
 for key, runs in rows.items():
     h, w, b, t, arch = key.split()
     best = lambda eng, k: max(r[eng][k] for r in runs)
@@ -46,6 +47,11 @@ for key, runs in rows.items():
     oi, ti = best(0, "infer_img_s"), best(1, "infer_img_s")
     om = min(r[0]["peak_rss_mb"] for r in runs)
     tm = min(r[1]["peak_rss_mb"] for r in runs)
-    print(f"| {h}×{w}, {b}, {t} | {ot:.2f} / {tt:.2f} | {ot / tt:.2f}× | {oi:.1f} / {ti:.1f} | {oi / ti:.2f}× | {om:.0f} / {tm:.0f} MB |")
+    # Each round's own ratio (ours against the PyTorch run right after it): on a noisy host
+    # their median is steadier than best against best.
+    rt = [r[0]["train_img_s"] / r[1]["train_img_s"] for r in runs]
+    ri = [r[0]["infer_img_s"] / r[1]["infer_img_s"] for r in runs]
+    rounds = f"{', '.join(f'{x:.2f}' for x in rt)} / {', '.join(f'{x:.2f}' for x in ri)} ({statistics.median(rt):.2f}× / {statistics.median(ri):.2f}×)"
+    print(f"| {h}×{w}, {b}, {t} | {ot:.2f} / {tt:.2f} | {ot / tt:.2f}× | {oi:.1f} / {ti:.1f} | {oi / ti:.2f}× | {om:.0f} / {tm:.0f} MB | {rounds} |")
 PYEOF
 rm -f "$OUT"
