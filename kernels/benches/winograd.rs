@@ -7,7 +7,8 @@
 //! Env: BENCH_BATCH (default 32), BENCH_REPS (default 7), BENCH_THREADS (default "1,2"),
 //! BENCH_INPUT ("128x171", "64x85" or "both", the default), BENCH_LAYERS (e.g. "1,4"; default
 //! all), BENCH_PASSES (e.g. "fwd,bwd-w"; default all), BENCH_PREPARED=1 (forward from weights
-//! transformed once, as inference runs it).
+//! transformed once, as inference runs it), BENCH_TILES (e.g. "F4" or "direct,F4": only those
+//! columns run, the others print "-", so a profile shows one method alone).
 
 use lieposenet_kernels::winograd::{self, Pass, Tile};
 use lieposenet_kernels::{
@@ -192,11 +193,28 @@ fn bench_layer(batch: usize, reps: usize, layer: usize, c: usize, h: usize, w: u
             // Timed as `Forward if prepared` (BENCH_PREPARED=1).
             Pass::Inference => unreachable!("not in the pass list"),
         }
-        let mut refs: Vec<&mut dyn FnMut()> = fs.iter_mut().map(|f| &mut **f as _).collect();
-        let t = time_round_robin(reps, &mut refs);
-        let gf: Vec<f64> = t.iter().map(|s| f / s / 1e9).collect();
+        let tiles: String = env("BENCH_TILES", String::new());
+        let names = ["direct", "F2", "F4", "F2x3", "F4x3"];
+        let on: Vec<bool> = names
+            .iter()
+            .map(|n| tiles.is_empty() || tiles.split(',').any(|s| s.trim() == *n))
+            .collect();
+        let mut refs: Vec<&mut dyn FnMut()> = fs
+            .iter_mut()
+            .zip(&on)
+            .filter(|(_, &o)| o)
+            .map(|(f, _)| &mut **f as _)
+            .collect();
+        let mut t = time_round_robin(reps, &mut refs).into_iter();
+        let gf: Vec<String> = on
+            .iter()
+            .map(|&o| match o {
+                true => format!("{:.1}", f / t.next().unwrap() / 1e9),
+                false => "-".to_string(),
+            })
+            .collect();
         println!(
-            "l{layer} {c:>3}ch {h:>2}x{w:<3}   {:<6} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1}  {:?}",
+            "l{layer} {c:>3}ch {h:>2}x{w:<3}   {:<6} {:>8} {:>8} {:>8} {:>8} {:>8}  {:?}",
             pass_name(pass),
             gf[0],
             gf[1],

@@ -23,7 +23,10 @@
 //! Data transforms: the 2-D transforms run along rows, then combine whole rows (no transpose
 //! in between, see `transform`); moving tile rows into lane vectors and output rows back out
 //! uses the AVX register transposes of `simd` on the AVX2 and AVX-512 paths (bit-identical to
-//! the scalar moves, which the portable path keeps; a unit test compares them).
+//! the scalar moves, which the portable path keeps; a unit test compares them). There the
+//! forward (and backward-data) input and 4-wide output transforms run on ymm registers from
+//! masked loads to masked stores, with no tile array zero-filled per group: on a Skylake-SP
+//! Xeon that made layers 1–3's forward 1.2–1.7× faster (`benches/winograd.rs`).
 //!
 //! Determinism: every partition (blocks, chunks, tasks) is a function of the geometry and the
 //! microkernel's tile shape only, every output element is written by one task, and every sum
@@ -845,10 +848,11 @@ fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y:
             let nbr = npan * nr;
             let p0 = cb * plan.cobp;
             let np = plan.cobp.min(co_panels - p0);
-            v.resize(t * npan * c_in * nr, 0.0);
-            c.resize(t * np * mr * nbr, 0.0);
+            let (vxs, cxs) = (npan * c_in * nr, np * mr * nbr);
+            v.resize(t * vxs, 0.0);
+            c.resize(t * cxs, 0.0);
 
-            input_block::<K>(isa, &tl, c_in, x, t0, nt, nr, npan, v);
+            input_block::<K>(isa, &tl, c_in, x, t0, nt, nr, npan, vxs, v);
 
             for xi in 0..t {
                 for jp in 0..npan {
@@ -861,8 +865,8 @@ fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y:
                             micro.tile(
                                 c_in,
                                 u.as_ptr().add(((p0 + ip) * t + xi) * c_in * mr),
-                                v.as_ptr().add((xi * npan + jp) * c_in * nr),
-                                c.as_mut_ptr().add((xi * np * mr + ip * mr) * nbr + jp * nr),
+                                v.as_ptr().add(xi * vxs + jp * c_in * nr),
+                                c.as_mut_ptr().add(xi * cxs + ip * mr * nbr + jp * nr),
                                 nbr,
                                 false,
                             );
@@ -873,14 +877,14 @@ fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y:
 
             let co0 = p0 * mr;
             let co1 = ((p0 + np) * mr).min(c_out);
-            output_block::<K>(isa, &tl, c_out, co0, co1, t0, nt, nbr, np * mr, c, yp);
+            output_block::<K>(isa, &tl, c_out, co0, co1, t0, nt, nbr, cxs, c, yp);
         },
     );
 }
 
 isa_dispatch!(input_block => input_block_body(
     tl: &Tiles, c_in: usize, x: &[f32], t0: usize, nt: usize, nr: usize, npan: usize,
-    v: &mut [f32],
+    xi_stride: usize, v: &mut [f32],
 ));
 
 /// Stores the transformed tiles `d` of lanes `j0..j0 + lanes` (channel `ci`) into the block's
@@ -931,111 +935,59 @@ fn input_block_body<K: Shape, const S: bool>(
     nt: usize,
     nr: usize,
     npan: usize,
+    xi_stride: usize,
     v: &mut [f32],
 ) {
     let (ah, aw) = (K::AH, K::AW);
     let (h, w) = (tl.h, tl.w);
     let plane = h * w;
     let nbr = npan * nr;
-    let xi_stride = npan * c_in * nr;
     #[cfg(target_arch = "x86_64")]
     if S {
         // Channel by channel, then group by group: each plane is read front to back and each
         // panel row of V written in order. Every lane's window rows come straight from x by
-        // masked loads (columns outside the image or past α read as zero, rows outside it are
-        // zero): no patch copies, whose scalar stores then vector loads stalled store
-        // forwarding.
-        struct Group {
-            lanes: usize,
-            valid: usize,
-            whole: bool,
-            /// Per lane: first element of the window's top-left (may lie in the padding),
-            /// valid window rows, valid columns.
-            start: [isize; LANES],
-            rows: [(usize, usize); LANES],
-            masks: [[i32; LANES]; LANES],
-            /// The whole 8-float row read is inside the image row's plane and x: a plain load
-            /// (columns past α are ignored by the transform).
-            plain: [bool; LANES],
-        }
-        let groups: Vec<Group> = (0..nbr)
+        // masked loads (columns outside the image or past α, rows outside it and lanes past
+        // the last tile read as zero): no patch copies and no per-lane branches.
+        let groups: Vec<simd::InGroup> = (0..nbr)
             .step_by(LANES)
             .map(|j0| {
-                let lanes = LANES.min(nbr - j0);
-                let valid = lanes.min(nt.saturating_sub(j0));
-                let mut gr = Group {
-                    lanes,
-                    valid,
-                    whole: lanes == LANES && (j0 % nr) + LANES <= nr,
-                    start: [0; LANES],
-                    rows: [(0, 0); LANES],
-                    masks: [[0; LANES]; LANES],
-                    plain: [false; LANES],
+                let valid = LANES.min(nt.saturating_sub(j0));
+                let mut gr = simd::InGroup {
+                    off: [[0; LANES]; AMAX],
+                    mask: [[[0; LANES]; LANES]; AMAX],
                 };
                 for l in 0..valid {
                     let (img, oy0, ox0) = tl.locate(t0 + j0 + l);
                     let wn = Window::new(tl, ah, aw, oy0, ox0);
-                    let lo = (-wn.iy0).clamp(0, ah as isize) as usize;
-                    let hi = (h as isize - wn.iy0).clamp(lo as isize, ah as isize) as usize;
-                    gr.rows[l] = (lo, hi);
-                    gr.start[l] = ((img * c_in * plane) as isize) + wn.iy0 * w as isize + wn.ix0;
-                    for (j, mk) in gr.masks[l].iter_mut().enumerate() {
+                    let start = ((img * c_in * plane) as isize) + wn.iy0 * w as isize + wn.ix0;
+                    let cols: [i32; LANES] = std::array::from_fn(|j| {
                         let ix = wn.ix0 + j as isize;
-                        *mk = if j < aw && ix >= 0 && ix < w as isize {
+                        if j < aw && ix >= 0 && ix < w as isize {
                             -1
                         } else {
                             0
-                        };
+                        }
+                    });
+                    for i in 0..ah {
+                        let iy = wn.iy0 + i as isize;
+                        gr.off[i][l] = start + (i * w) as isize;
+                        if iy >= 0 && iy < h as isize {
+                            gr.mask[i][l] = cols;
+                        }
                     }
-                    // Columns 0..αw inside the image, and the 8-float read of the last
-                    // channel's last window row still inside x.
-                    let last = gr.start[l]
-                        + (((c_in - 1) * plane + (hi.max(1) - 1) * w) as isize)
-                        + LANES as isize;
-                    gr.plain[l] = wn.ix0 >= 0
-                        && wn.ix0 + aw as isize <= w as isize
-                        && last <= x.len() as isize;
                 }
                 gr
             })
             .collect();
         for ci in 0..c_in {
+            let base = x.as_ptr().wrapping_add(ci * plane);
             for (gi, gr) in groups.iter().enumerate() {
-                let mut d = [[Z; AMAX]; AMAX];
-                for (i, di) in d.iter_mut().enumerate().take(ah) {
-                    let rows: [V; LANES] = std::array::from_fn(|l| {
-                        let (lo, hi) = gr.rows[l];
-                        if l >= gr.valid || i < lo || i >= hi {
-                            return Z;
-                        }
-                        let off = gr.start[l] + ((ci * plane + i * w) as isize);
-                        // SAFETY: AVX2 is present (S); row iy0 + i is inside the image, and
-                        // the mask enables exactly the columns inside it, so every element
-                        // read lies in x (masked-off lanes are not accessed).
-                        unsafe {
-                            if gr.plain[l] {
-                                (x.as_ptr().offset(off) as *const V).read_unaligned()
-                            } else {
-                                simd::load_masked(x.as_ptr().wrapping_offset(off), &gr.masks[l])
-                            }
-                        }
-                    });
-                    // SAFETY: AVX2 is present (S).
-                    let cols = unsafe { simd::transpose8(&rows) };
-                    di[..aw].copy_from_slice(&cols[..aw]);
-                }
-                let d = transform::input_2d::<K>(d);
-                store_v_block::<K>(
-                    &d,
-                    v,
-                    gr.whole,
-                    gi * LANES,
-                    gr.lanes,
-                    nr,
-                    c_in,
-                    ci,
-                    xi_stride,
-                );
+                let j0 = gi * LANES;
+                let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
+                assert!(j0 % nr + LANES <= nr && off + (K::T - 1) * xi_stride + LANES <= v.len());
+                // SAFETY: AVX2 + FMA (S); unmasked elements are inside the image planes of x
+                // (masks above); the T stores stay inside v (asserted).
+                unsafe { simd::input_group::<K>(base, gr, v.as_mut_ptr().add(off), xi_stride) };
             }
         }
         return;
@@ -1090,7 +1042,7 @@ fn input_block_body<K: Shape, const S: bool>(
 
 isa_dispatch!(output_block => output_block_body(
     tl: &Tiles, c_out: usize, co0: usize, co1: usize, t0: usize, nt: usize, nbr: usize,
-    rows: usize, c: &[f32], y: SendPtr,
+    xi_stride: usize, c: &[f32], y: SendPtr,
 ));
 
 /// Output transform of the GEMM block `c` (`c[(ξ · rows + co - co0) · nbr + j]`) into `y`
@@ -1105,12 +1057,47 @@ fn output_block_body<K: Shape, const S: bool>(
     t0: usize,
     nt: usize,
     nbr: usize,
-    rows: usize,
+    xi_stride: usize,
     c: &[f32],
     y: SendPtr,
 ) {
     let (aw, mh, mw) = (K::AW, K::MH, K::MW);
     let (oh, ow) = (tl.oh, tl.ow);
+    #[cfg(target_arch = "x86_64")]
+    if S && mw == 4 {
+        // Groups of LANES tiles: plain 4-float stores where every lane is a whole tile,
+        // masked ones (rows and columns past the plane, lanes past nt) elsewhere.
+        let plane = oh * ow;
+        for j0 in (0..nt).step_by(LANES) {
+            let valid = LANES.min(nt - j0);
+            let mut gr = simd::OutGroup {
+                off: [0; LANES],
+                mask: [[[0; 4]; LANES]; 4],
+                whole: valid == LANES,
+            };
+            for l in 0..valid {
+                let (img, oy0, ox0) = tl.locate(t0 + j0 + l);
+                gr.off[l] = (img * c_out * plane + oy0 * ow + ox0) as isize;
+                gr.whole &= oy0 + mh <= oh && ox0 + mw <= ow;
+                for r in 0..mh.min(oh - oy0) {
+                    for cc in 0..mw.min(ow - ox0) {
+                        gr.mask[r][l][cc] = -1;
+                    }
+                }
+            }
+            assert!(j0 + LANES <= nbr && (K::T - 1) * xi_stride + (co1 - co0) * nbr <= c.len());
+            for co in co0..co1 {
+                let src = c[(co - co0) * nbr + j0..].as_ptr();
+                // SAFETY: AVX2 + FMA (S); the T reads of 8 floats stay inside c (asserted);
+                // unmasked outputs are inside plane (img, co) of y, which this task alone
+                // writes for these tiles (tasks are disjoint tile blocks × channel blocks).
+                unsafe {
+                    simd::output_group4::<K>(src, xi_stride, y.get().add(co * plane), ow, &gr)
+                };
+            }
+        }
+        return;
+    }
     for j0 in (0..nt).step_by(LANES) {
         let lanes = LANES.min(nt - j0);
         let mut org = [(0usize, 0usize, 0usize); LANES];
@@ -1129,7 +1116,7 @@ fn output_block_body<K: Shape, const S: bool>(
             let mut mv = [[Z; AMAX]; AMAX];
             for (i, mi) in mv.iter_mut().enumerate().take(K::AH) {
                 for (jj, mij) in mi.iter_mut().enumerate().take(aw) {
-                    let src = &c[(i * aw + jj) * rows * nbr + row..][..lanes];
+                    let src = &c[(i * aw + jj) * xi_stride + row..][..lanes];
                     if lanes == LANES {
                         // SAFETY: `src` is LANES floats long.
                         *mij = unsafe { (src.as_ptr() as *const V).read_unaligned() };

@@ -1,10 +1,11 @@
-//! AVX register transposes for the Winograd data transforms. The transforms' arithmetic is
-//! plain lane-wise code that LLVM vectorises well; moving values between "one vector per tile
-//! row" and "one vector per tile column" is what it does badly (element inserts, blends and
-//! stack round trips), so those moves are written out here. Pure data movement: the bits are
-//! those of the scalar code.
+//! AVX code for the Winograd data transforms. Moving values between "one vector per tile row"
+//! and "one vector per tile column" is what LLVM does badly from the lane-wise code (element
+//! inserts, blends and stack round trips), so those moves are written out here as register
+//! transposes; the forward and backward-data transforms run whole here on [`Y`] registers
+//! (the same 1-D transform code as the scalar path, so the same bits), with masked loads and
+//! stores at the plane's edges instead of per-lane branches.
 
-use super::transform::V;
+use super::transform::{Kind, Lin, Shape, AMAX, LANES, V};
 use core::arch::x86_64::*;
 
 /// 8 × 8 transpose: `out[j][l] = rows[l][j]`.
@@ -81,15 +82,193 @@ pub(super) unsafe fn load_rows4(src: &[*const f32; 8]) -> [V; 4] {
     out
 }
 
-/// 8 floats from `ptr`, lanes whose `mask` entry is 0 read as 0 without touching memory.
+/// One lane vector held in a ymm register, for the transforms' arithmetic on the AVX paths.
+/// Only built from AVX loads (or [`Lin::ZERO`]) inside the AVX2 + FMA dispatch, so its
+/// operations always run on a CPU with AVX. The same IEEE operations as [`V`]'s lane loops
+/// (no FMA), hence the same bits.
+#[derive(Clone, Copy)]
+#[repr(transparent)]
+pub(super) struct Y(__m256);
+
+impl Lin for Y {
+    // SAFETY: `__m256` is 8 f32s; all-zero bits are 0.0 in every lane.
+    const ZERO: Y = Y(unsafe { std::mem::transmute::<[f32; 8], __m256>([0.0; 8]) });
+    #[inline(always)]
+    fn add(self, o: Y) -> Y {
+        // SAFETY: AVX is present wherever a `Y` exists (see the type).
+        Y(unsafe { _mm256_add_ps(self.0, o.0) })
+    }
+    #[inline(always)]
+    fn sub(self, o: Y) -> Y {
+        // SAFETY: as above.
+        Y(unsafe { _mm256_sub_ps(self.0, o.0) })
+    }
+    #[inline(always)]
+    fn scale(self, k: f32) -> Y {
+        // SAFETY: as above.
+        Y(unsafe { _mm256_mul_ps(_mm256_set1_ps(k), self.0) })
+    }
+    #[inline(always)]
+    fn neg(self) -> Y {
+        // SAFETY: as above. Flipping the sign bit is what scalar negation does.
+        Y(unsafe { _mm256_xor_ps(self.0, _mm256_set1_ps(-0.0)) })
+    }
+}
+
+/// Where the [`LANES`] tiles of one group read their input windows: for window row `i` and
+/// lane `l`, the offset of the row's first column from the channel plane's first element
+/// (which may lie in the padding), and the mask of the columns to load. Rows outside the image,
+/// columns outside it or past α, and lanes past the last tile have mask 0: they read as zero
+/// without touching memory.
+pub(super) struct InGroup {
+    pub off: [[isize; LANES]; AMAX],
+    pub mask: [[[i32; LANES]; LANES]; AMAX],
+}
+
+/// Input transform `B_rᵀ d B_c` of one channel of a group of [`LANES`] tiles, read from the
+/// channel plane at `base` as `g` describes, written as 8-float vectors (one per ξ, lane =
+/// tile) to `dst + ξ · xi_stride`. Each window row is 8 masked loads and one 8 × 8 register
+/// transpose; the row pass runs on it at once, the column pass one column at a time, so the
+/// values stay in registers (no tile array zeroed and copied through memory).
 ///
 /// # Safety
-/// AVX as above; `ptr + l` must be readable for every lane `l` with a nonzero mask entry.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn load_masked(ptr: *const f32, mask: &[i32; 8]) -> V {
-    let m = _mm256_loadu_si256(mask.as_ptr() as *const __m256i);
-    let mut out = [0.0f32; 8];
-    _mm256_storeu_ps(out.as_mut_ptr(), _mm256_maskload_ps(ptr, m));
-    out
+/// AVX2 + FMA; every unmasked element of `g` must be readable at `base`; `dst + ξ ·
+/// xi_stride` must be writable for 8 floats for every ξ < T.
+#[inline(always)]
+pub(super) unsafe fn input_group<K: Shape>(
+    base: *const f32,
+    g: &InGroup,
+    dst: *mut f32,
+    xi_stride: usize,
+) {
+    let aw = K::AW;
+    // Six calls rather than a loop over a zeroed array: LLVM then keeps the rows in
+    // registers or plain spills instead of zero-filling a 1152-byte tile per call.
+    let t = [
+        input_row::<K>(base, g, 0),
+        input_row::<K>(base, g, 1),
+        input_row::<K>(base, g, 2),
+        input_row::<K>(base, g, 3),
+        input_row::<K>(base, g, 4),
+        input_row::<K>(base, g, 5),
+    ];
+    #[allow(clippy::needless_range_loop)] // j indexes the inner arrays of t
+    for j in 0..aw {
+        let col = [t[0][j], t[1][j], t[2][j], t[3][j], t[4][j], t[5][j]];
+        let o = <K::R as Kind>::bt::<Y>(col);
+        for (k, ok) in o.iter().enumerate().take(K::AH) {
+            _mm256_storeu_ps(dst.add((k * aw + j) * xi_stride), ok.0);
+        }
+    }
+}
+
+/// Window row `i` of the group's tiles through the row pass `B_cᵀ` (zero past αh).
+///
+/// # Safety
+/// As [`input_group`].
+#[inline(always)]
+unsafe fn input_row<K: Shape>(base: *const f32, g: &InGroup, i: usize) -> [Y; AMAX] {
+    if i >= K::AH {
+        return [Y::ZERO; AMAX];
+    }
+    let mut r = [_mm256_setzero_ps(); 8];
+    for (l, rl) in r.iter_mut().enumerate() {
+        let m = _mm256_loadu_si256(g.mask[i][l].as_ptr() as *const __m256i);
+        *rl = _mm256_maskload_ps(base.wrapping_offset(g.off[i][l]), m);
+    }
+    let c = crate::micro::avx2::transpose8x8(r);
+    let mut row = [Y::ZERO; AMAX];
+    for (j, rj) in row.iter_mut().enumerate().take(K::AW) {
+        *rj = Y(c[j]);
+    }
+    <K::C as Kind>::bt::<Y>(row)
+}
+
+/// Where the [`LANES`] tiles of one group write their 4-wide output rows: per lane the offset
+/// of the tile's top-left output from channel 0's first element, and per output row and lane
+/// the mask of the columns inside the plane (0 for rows past it and lanes past the last tile).
+/// `whole`: every lane is a whole tile, so plain stores.
+pub(super) struct OutGroup {
+    pub off: [isize; LANES],
+    pub mask: [[[i32; 4]; LANES]; 4],
+    pub whole: bool,
+}
+
+/// Output transform `A_rᵀ m A_c` of one channel of a group of [`LANES`] tiles whose output
+/// tiles are 4 wide: `m[ξ]` is the 8-float vector at `src + ξ · xi_stride`; results go to the
+/// channel plane at `y` (row stride `ow`) as [`OutGroup`] says, one 4-float store per tile row
+/// after an in-register transpose.
+///
+/// # Safety
+/// AVX2 + FMA; `src + ξ · xi_stride` readable for 8 floats for every ξ < T; every unmasked
+/// output element inside the memory at `y`.
+#[inline(always)]
+pub(super) unsafe fn output_group4<K: Shape>(
+    src: *const f32,
+    xi_stride: usize,
+    y: *mut f32,
+    ow: usize,
+    g: &OutGroup,
+) {
+    debug_assert_eq!(K::MW, 4);
+    // As in `input_group`: six calls, no zeroed tile array.
+    let t = [
+        output_row::<K>(src, xi_stride, 0),
+        output_row::<K>(src, xi_stride, 1),
+        output_row::<K>(src, xi_stride, 2),
+        output_row::<K>(src, xi_stride, 3),
+        output_row::<K>(src, xi_stride, 4),
+        output_row::<K>(src, xi_stride, 5),
+    ];
+    let cols: [[Y; AMAX]; 4] = [
+        <K::R as Kind>::at::<Y>([t[0][0], t[1][0], t[2][0], t[3][0], t[4][0], t[5][0]]),
+        <K::R as Kind>::at::<Y>([t[0][1], t[1][1], t[2][1], t[3][1], t[4][1], t[5][1]]),
+        <K::R as Kind>::at::<Y>([t[0][2], t[1][2], t[2][2], t[3][2], t[4][2], t[5][2]]),
+        <K::R as Kind>::at::<Y>([t[0][3], t[1][3], t[2][3], t[3][3], t[4][3], t[5][3]]),
+    ];
+    #[allow(clippy::needless_range_loop)] // r indexes the inner arrays of cols
+    for r in 0..K::MH {
+        let t0 = _mm256_unpacklo_ps(cols[0][r].0, cols[1][r].0);
+        let t1 = _mm256_unpackhi_ps(cols[0][r].0, cols[1][r].0);
+        let t2 = _mm256_unpacklo_ps(cols[2][r].0, cols[3][r].0);
+        let t3 = _mm256_unpackhi_ps(cols[2][r].0, cols[3][r].0);
+        // u_k holds lane k (low half) and lane k + 4 (high half).
+        let u = [
+            _mm256_shuffle_ps::<0x44>(t0, t2),
+            _mm256_shuffle_ps::<0xEE>(t0, t2),
+            _mm256_shuffle_ps::<0x44>(t1, t3),
+            _mm256_shuffle_ps::<0xEE>(t1, t3),
+        ];
+        let ro = (r * ow) as isize;
+        for (k, uk) in u.iter().enumerate() {
+            let (lo, hi) = (_mm256_castps256_ps128(*uk), _mm256_extractf128_ps::<1>(*uk));
+            let p = y.wrapping_offset(g.off[k] + ro);
+            let q = y.wrapping_offset(g.off[k + 4] + ro);
+            if g.whole {
+                _mm_storeu_ps(p, lo);
+                _mm_storeu_ps(q, hi);
+            } else {
+                let mp = _mm_loadu_si128(g.mask[r][k].as_ptr() as *const __m128i);
+                let mq = _mm_loadu_si128(g.mask[r][k + 4].as_ptr() as *const __m128i);
+                _mm_maskstore_ps(p, mp, lo);
+                _mm_maskstore_ps(q, mq, hi);
+            }
+        }
+    }
+}
+
+/// Row `i` of the group's GEMM outputs through the row pass `A_cᵀ` (zero past αh).
+///
+/// # Safety
+/// As [`output_group4`].
+#[inline(always)]
+unsafe fn output_row<K: Shape>(src: *const f32, xi_stride: usize, i: usize) -> [Y; AMAX] {
+    if i >= K::AH {
+        return [Y::ZERO; AMAX];
+    }
+    let mut row = [Y::ZERO; AMAX];
+    for (j, rj) in row.iter_mut().enumerate().take(K::AW) {
+        *rj = Y(_mm256_loadu_ps(src.add((i * K::AW + j) * xi_stride)));
+    }
+    <K::C as Kind>::at::<Y>(row)
 }

@@ -58,22 +58,23 @@ impl Lin for V {
 /// A tile row: `AMAX` lane vectors.
 pub(crate) type Row = [V; AMAX];
 
-impl Lin for Row {
-    const ZERO: Row = [Z; AMAX];
+/// A tile row of any element (lane arrays, or the AVX registers of `simd`).
+impl<E: Lin> Lin for [E; AMAX] {
+    const ZERO: [E; AMAX] = [E::ZERO; AMAX];
     #[inline(always)]
-    fn add(self, o: Row) -> Row {
+    fn add(self, o: Self) -> Self {
         std::array::from_fn(|j| self[j].add(o[j]))
     }
     #[inline(always)]
-    fn sub(self, o: Row) -> Row {
+    fn sub(self, o: Self) -> Self {
         std::array::from_fn(|j| self[j].sub(o[j]))
     }
     #[inline(always)]
-    fn scale(self, k: f32) -> Row {
+    fn scale(self, k: f32) -> Self {
         std::array::from_fn(|j| self[j].scale(k))
     }
     #[inline(always)]
-    fn neg(self) -> Row {
+    fn neg(self) -> Self {
         std::array::from_fn(|j| self[j].neg())
     }
 }
