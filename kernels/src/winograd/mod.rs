@@ -1547,7 +1547,42 @@ fn bw_tile_body<K: Shape, const S: bool>(
     let pl = xp.hp * xp.wp;
     let base = xp.window(img * c_in, oy0, ox0);
     let zeros = [0.0f32; PATCH];
-    for c0 in (0..c_in).step_by(LANES) {
+    #[cfg(target_arch = "x86_64")]
+    let whole_in = if S {
+        // Lane l reads channel c0 + l: one offset table for every group of 8 channels.
+        let mut gr = simd::InGroup {
+            off: [[0; LANES]; AMAX],
+            mask: [[[0; LANES]; LANES]; AMAX],
+        };
+        for i in 0..ah {
+            for l in 0..LANES {
+                gr.off[i][l] = (l * pl + i * xp.wp) as isize;
+                gr.mask[i][l][..aw].fill(-1);
+            }
+        }
+        let xi_step = ci_pan * k * nr;
+        let full = c_in / LANES * LANES;
+        for c0 in (0..full).step_by(LANES) {
+            let start = base + c0 * pl;
+            // The last lane's window with its over-read, inside the padded copy.
+            let _ = xp.rows(start + (LANES - 1) * pl, ah);
+            debug_assert!(c0 % nr + LANES <= nr);
+            let off = (c0 / nr * k + j) * nr + c0 % nr;
+            // SAFETY: AVX2 + FMA (S); every lane's αh rows of 8 floats lie in the padded
+            // copy (checked just above for the last lane, the others precede it); the T
+            // vectors at `off` + ξ·xi_step are (ξ, panel, column j, lanes c0 % nr ..) of the
+            // chunk's packed V inside `vp` (t · ci_r · k floats), which tile j owns.
+            unsafe {
+                simd::input_group::<K>(xp.data.as_ptr().add(start), &gr, vp.get().add(off), xi_step)
+            };
+        }
+        full
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let whole_in = 0;
+    for c0 in (whole_in..c_in).step_by(LANES) {
         let lanes = LANES.min(c_in - c0);
         let mut src: [&[f32]; LANES] = [&zeros; LANES];
         let mut rs = [aw; LANES];
@@ -1588,7 +1623,37 @@ fn bw_tile_body<K: Shape, const S: bool>(
     }
     let (oh, ow) = (tl.oh, tl.ow);
     let (rh, rw) = (mh.min(oh - oy0), mw.min(ow - ox0));
-    for o0 in (0..c_out).step_by(LANES) {
+    #[cfg(target_arch = "x86_64")]
+    let whole_out = if S && mw == 4 && mr.is_multiple_of(LANES) {
+        // Rows and columns past the plane masked off (their gradient is zero).
+        let mut mask = [[[0i32; 4]; LANES]; 4];
+        for mr_ in mask.iter_mut().take(rh) {
+            for ml in mr_.iter_mut() {
+                ml[..rw].fill(-1);
+            }
+        }
+        let xi_step = co_pan * k * mr;
+        let full = c_out / LANES * LANES;
+        for o0 in (0..full).step_by(LANES) {
+            let base = (img * c_out + o0) * oh * ow + oy0 * ow + ox0;
+            // The last lane's last row read, inside dy.
+            let _ = &dy[base + (LANES - 1) * oh * ow + (rh - 1) * ow..][..rw];
+            let src: [*const f32; LANES] =
+                std::array::from_fn(|l| dy[base + l * oh * ow..].as_ptr());
+            let off = (o0 / mr * k + j) * mr + o0 % mr;
+            // SAFETY: AVX2 + FMA (S); the unmasked rh × rw elements of each lane lie in dy
+            // (checked above for the last lane); the T vectors at `off` + ξ·xi_step are
+            // (ξ, panel, column j, lanes o0 % mr ..) of the chunk's packed dM inside `mp`
+            // (mr is a multiple of 8, so the 8 lanes are in one panel), which tile j owns.
+            unsafe { simd::adjoint_group4::<K>(&src, ow, &mask, mp.get().add(off), xi_step) };
+        }
+        full
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let whole_out = 0;
+    for o0 in (whole_out..c_out).step_by(LANES) {
         let lanes = LANES.min(c_out - o0);
         let base = (img * c_out + o0) * oh * ow + oy0 * ow + ox0;
         let mut yv = [[Z; AMAX]; AMAX];

@@ -272,3 +272,83 @@ unsafe fn output_row<K: Shape>(src: *const f32, xi_stride: usize, i: usize) -> [
     }
     <K::C as Kind>::at::<Y>(row)
 }
+
+/// Backward-weight's `dM = A_r dY A_cᵀ` of one tile for [`LANES`] output channels (lane =
+/// channel), from 4-wide output tiles: row `r` of lane `l` is read at `src[l] + r · ow` under
+/// `mask[r][l]` (0 past the plane, whose gradient the forward dropped, and past the last
+/// channel); the T results go to `dst + ξ · xi_stride` as 8-float vectors.
+///
+/// # Safety
+/// AVX2 + FMA; every unmasked element readable; `dst + ξ · xi_stride` writable for 8 floats
+/// for every ξ < T.
+#[inline(always)]
+pub(super) unsafe fn adjoint_group4<K: Shape>(
+    src: &[*const f32; LANES],
+    ow: usize,
+    mask: &[[[i32; 4]; LANES]; 4],
+    dst: *mut f32,
+    xi_stride: usize,
+) {
+    debug_assert_eq!(K::MW, 4);
+    let t = [
+        adjoint_row::<K>(src, ow, mask, 0),
+        adjoint_row::<K>(src, ow, mask, 1),
+        adjoint_row::<K>(src, ow, mask, 2),
+        adjoint_row::<K>(src, ow, mask, 3),
+    ];
+    let aw = K::AW;
+    #[allow(clippy::needless_range_loop)] // j indexes the inner arrays of t
+    for j in 0..aw {
+        let col = [t[0][j], t[1][j], t[2][j], t[3][j], Y::ZERO, Y::ZERO];
+        let o = <K::R as Kind>::a::<Y>(col);
+        for (k, ok) in o.iter().enumerate().take(K::AH) {
+            _mm256_storeu_ps(dst.add((k * aw + j) * xi_stride), ok.0);
+        }
+    }
+}
+
+/// Output row `r` of the tile's dY in all lanes, through the row pass `A_c` (zero past mh).
+///
+/// # Safety
+/// As [`adjoint_group4`].
+#[inline(always)]
+unsafe fn adjoint_row<K: Shape>(
+    src: &[*const f32; LANES],
+    ow: usize,
+    mask: &[[[i32; 4]; LANES]; 4],
+    r: usize,
+) -> [Y; AMAX] {
+    if r >= K::MH {
+        return [Y::ZERO; AMAX];
+    }
+    // y_k: lane k in the low half, lane k + 4 in the high half; then a 4 × 4 transpose per
+    // half gives the 4 column vectors.
+    let mut y = [_mm256_setzero_ps(); 4];
+    for (k, yk) in y.iter_mut().enumerate() {
+        let lo = load4(src[k].wrapping_add(r * ow), &mask[r][k]);
+        let hi = load4(src[k + 4].wrapping_add(r * ow), &mask[r][k + 4]);
+        *yk = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(lo), hi);
+    }
+    let t0 = _mm256_unpacklo_ps(y[0], y[1]);
+    let t1 = _mm256_unpackhi_ps(y[0], y[1]);
+    let t2 = _mm256_unpacklo_ps(y[2], y[3]);
+    let t3 = _mm256_unpackhi_ps(y[2], y[3]);
+    let row = [
+        Y(_mm256_shuffle_ps::<0x44>(t0, t2)),
+        Y(_mm256_shuffle_ps::<0xEE>(t0, t2)),
+        Y(_mm256_shuffle_ps::<0x44>(t1, t3)),
+        Y(_mm256_shuffle_ps::<0xEE>(t1, t3)),
+        Y::ZERO,
+        Y::ZERO,
+    ];
+    <K::C as Kind>::a::<Y>(row)
+}
+
+/// 4 floats at `p` under `mask` (masked-off lanes read as zero without touching memory).
+///
+/// # Safety
+/// AVX; the unmasked elements readable.
+#[inline(always)]
+unsafe fn load4(p: *const f32, mask: &[i32; 4]) -> __m128 {
+    _mm_maskload_ps(p, _mm_loadu_si128(mask.as_ptr() as *const __m128i))
+}
