@@ -738,6 +738,58 @@ fn weight_panel_body<K: Shape, const S: bool>(
             Some(sc) if l < lanes => sc[co0 + l],
             _ => 1.0,
         });
+        #[cfg(target_arch = "x86_64")]
+        if S {
+            use core::arch::x86_64::*;
+            // SAFETY (all intrinsics below): AVX2 + FMA (S).
+            let (idx, mask, sc) = unsafe {
+                let idx: [i32; LANES] =
+                    std::array::from_fn(|l| ((co0 + l.min(lanes - 1)) * s_co) as i32);
+                let m: [i32; LANES] = std::array::from_fn(|l| if l < lanes { -1 } else { 0 });
+                (
+                    _mm256_loadu_si256(idx.as_ptr() as *const __m256i),
+                    _mm256_castsi256_ps(_mm256_loadu_si256(m.as_ptr() as *const __m256i)),
+                    wt.scale.map(|_| _mm256_loadu_ps(scale.as_ptr())),
+                )
+            };
+            assert!(
+                (last as u64) < i32::MAX as u64,
+                "winograd: weights too large to gather"
+            );
+            // 8 lanes inside one panel row (AVX-512's mr = 8) go straight to U; AVX2's
+            // mr = 6 through a buffer, `lanes` floats per ξ.
+            let direct = c0 + LANES <= mr;
+            let mut buf = [0.0f32; AMAX * AMAX * LANES];
+            for ci in 0..c_in {
+                let off = ci * mr + c0;
+                let (dst, stride) = match direct {
+                    true => (up[off..].as_mut_ptr(), c_in * mr),
+                    false => (buf.as_mut_ptr(), LANES),
+                };
+                assert!(!direct || off + (K::T - 1) * c_in * mr + LANES <= up.len());
+                // SAFETY: AVX2 + FMA (S); every unmasked tap (co0 + l)·s_co + ci·s_ci + off0 +
+                // k·s_k is ≤ `last` < len (checked above); the T stores of 8 floats at
+                // `dst` + ξ·stride stay inside this panel (asserted) or `buf`.
+                unsafe {
+                    simd::weight_group::<K>(
+                        wt.w.as_ptr().add(ci * s_ci + off0),
+                        idx,
+                        mask,
+                        s_k,
+                        sc,
+                        dst,
+                        stride,
+                    )
+                };
+                if !direct {
+                    for xi in 0..K::T {
+                        let o = xi * c_in * mr + off;
+                        up[o..o + lanes].copy_from_slice(&buf[xi * LANES..][..lanes]);
+                    }
+                }
+            }
+            continue;
+        }
         for ci in 0..c_in {
             let mut g = [[Z; AMAX]; AMAX];
             for (ky, gy) in g.iter_mut().enumerate().take(3) {

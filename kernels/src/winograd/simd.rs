@@ -352,3 +352,57 @@ unsafe fn adjoint_row<K: Shape>(
 unsafe fn load4(p: *const f32, mask: &[i32; 4]) -> __m128 {
     _mm_maskload_ps(p, _mm_loadu_si128(mask.as_ptr() as *const __m128i))
 }
+
+/// Weight transform `U = G_r g G_cᵀ` of one input channel for [`LANES`] output channels (lane
+/// = output channel): tap `k` (row-major in the 3 × 3 kernel) of lane `l` is read at
+/// `w + k · s_k + idx[l]` by one masked gather per tap (lanes off in `mask` read as zero),
+/// multiplied by `scale` when given; the T results go to `dst + ξ · xi_stride`.
+///
+/// # Safety
+/// AVX2 + FMA; every unmasked tap readable; `dst + ξ · xi_stride` writable for 8 floats for
+/// every ξ < T.
+#[inline(always)]
+pub(super) unsafe fn weight_group<K: Shape>(
+    w: *const f32,
+    idx: __m256i,
+    mask: __m256,
+    s_k: isize,
+    scale: Option<__m256>,
+    dst: *mut f32,
+    xi_stride: usize,
+) {
+    let tap = |k: isize| gather_tap(w, k * s_k, idx, mask, scale);
+    let z = Y::ZERO;
+    let t = [
+        <K::C as Kind>::g::<Y>([tap(0), tap(1), tap(2), z, z, z]),
+        <K::C as Kind>::g::<Y>([tap(3), tap(4), tap(5), z, z, z]),
+        <K::C as Kind>::g::<Y>([tap(6), tap(7), tap(8), z, z, z]),
+    ];
+    let aw = K::AW;
+    #[allow(clippy::needless_range_loop)] // j indexes the inner arrays of t
+    for j in 0..aw {
+        let o = <K::R as Kind>::g::<Y>([t[0][j], t[1][j], t[2][j], z, z, z]);
+        for (i, oi) in o.iter().enumerate().take(K::AH) {
+            _mm256_storeu_ps(dst.add((i * aw + j) * xi_stride), oi.0);
+        }
+    }
+}
+
+/// One tap of 8 kernels: `w + off + idx[l]` per lane (masked-off lanes zero), times `scale`.
+///
+/// # Safety
+/// As [`weight_group`].
+#[inline(always)]
+unsafe fn gather_tap(
+    w: *const f32,
+    off: isize,
+    idx: __m256i,
+    mask: __m256,
+    scale: Option<__m256>,
+) -> Y {
+    let raw = _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), w.wrapping_offset(off), idx, mask);
+    match scale {
+        Some(s) => Y(_mm256_mul_ps(raw, s)),
+        None => Y(raw),
+    }
+}
