@@ -1156,13 +1156,6 @@ fn output_block_body<K: Shape, const S: bool>(
         for (l, o) in org.iter_mut().enumerate().take(lanes) {
             *o = tl.locate(t0 + j0 + l);
         }
-        // Offset of a whole tile's top-left output in channel 0's plane.
-        let offs: [Option<usize>; LANES] = std::array::from_fn(|l| {
-            let (img, oy0, ox0) = org[l];
-            (l < lanes && oy0 + mh <= oh && ox0 + mw <= ow)
-                .then(|| img * c_out * oh * ow + oy0 * ow + ox0)
-        });
-        let all_whole = offs.iter().all(|o| o.is_some());
         for co in co0..co1 {
             let row = (co - co0) * nbr + j0;
             let mut mv = [[Z; AMAX]; AMAX];
@@ -1180,44 +1173,6 @@ fn output_block_body<K: Shape, const S: bool>(
                 }
             }
             let out = transform::output_2d::<K>(mv);
-            #[cfg(target_arch = "x86_64")]
-            if S && mw == 4 && lanes == LANES {
-                // Whole tiles' rows as one 4-float store per lane, from an in-register
-                // transpose; lanes with a partial tile write to `spill` and take the scalar
-                // path after.
-                let mut spill = [0.0f32; 4];
-                let plane = co * oh * ow;
-                for (r, orow) in out.iter().enumerate().take(mh) {
-                    let dst: [*mut f32; LANES] = std::array::from_fn(|l| match offs[l] {
-                        // SAFETY: row oy0 + r, columns ox0..ox0 + 4 of plane (img, co) are
-                        // inside y and belong to this task (see below).
-                        Some(o) => unsafe { y.get().add(o + plane + r * ow) },
-                        None => spill.as_mut_ptr(),
-                    });
-                    let cols = [orow[0], orow[1], orow[2], orow[3]];
-                    // SAFETY: inside the AVX2 + FMA dispatch (S); every pointer is valid for
-                    // 4 floats.
-                    unsafe { simd::store_rows4(&cols, &dst) };
-                }
-                if all_whole {
-                    continue;
-                }
-                for (l, &(img, oy0, ox0)) in org.iter().enumerate() {
-                    if offs[l].is_some() {
-                        continue;
-                    }
-                    let base = (img * c_out + co) * oh * ow;
-                    for (r, orow) in out.iter().enumerate().take(mh.min(oh - oy0)) {
-                        for (cc, ov) in orow.iter().enumerate().take(mw.min(ow - ox0)) {
-                            // SAFETY: as below.
-                            unsafe {
-                                *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = ov[l];
-                            }
-                        }
-                    }
-                }
-                continue;
-            }
             for (l, &(img, oy0, ox0)) in org.iter().enumerate().take(lanes) {
                 let base = (img * c_out + co) * oh * ow;
                 if oy0 + mh <= oh && ox0 + mw <= ow {

@@ -24,34 +24,26 @@ pub(super) unsafe fn transpose8(rows: &[V; 8]) -> [V; 8] {
     out
 }
 
-/// Stores one output row `r` of 8 tiles' 4 × 4 outputs: `cols[c][l]` is column `c` of lane
-/// (tile) `l`; lane `l`'s 4 floats go to `dst[l]` (one tile row, contiguous).
-///
-/// # Safety
-/// AVX as above; every `dst[l]` must be valid for writing 4 floats.
+/// 4 × 4 transposes within each 128-bit half: output `k` holds element `k` of the four inputs'
+/// low halves in its low half and of their high halves in its high half (used both ways:
+/// 4 column vectors of 8 lanes to per-lane 4-float rows, lane k low and k + 4 high, and back).
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn store_rows4(cols: &[V; 4], dst: &[*mut f32; 8]) {
-    let c: [__m256; 4] = std::array::from_fn(|i| _mm256_loadu_ps(cols[i].as_ptr()));
+pub(super) fn transpose4_halves(c: [__m256; 4]) -> [__m256; 4] {
     let t0 = _mm256_unpacklo_ps(c[0], c[1]);
     let t1 = _mm256_unpackhi_ps(c[0], c[1]);
     let t2 = _mm256_unpacklo_ps(c[2], c[3]);
     let t3 = _mm256_unpackhi_ps(c[2], c[3]);
-    // u_k holds lane k (low half) and lane k + 4 (high half).
-    let u = [
+    [
         _mm256_shuffle_ps::<0x44>(t0, t2),
         _mm256_shuffle_ps::<0xEE>(t0, t2),
         _mm256_shuffle_ps::<0x44>(t1, t3),
         _mm256_shuffle_ps::<0xEE>(t1, t3),
-    ];
-    for k in 0..4 {
-        _mm_storeu_ps(dst[k], _mm256_castps256_ps128(u[k]));
-        _mm_storeu_ps(dst[k + 4], _mm256_extractf128_ps::<1>(u[k]));
-    }
+    ]
 }
 
-/// The inverse of [`store_rows4`]: lane `l`'s 4 floats from `src[l]` (one tile row of
-/// channel `l`), returned as 4 column vectors `out[c][l]`.
+/// Lane `l`'s 4 floats from `src[l]` (one tile row of channel `l`), returned as 4 column
+/// vectors `out[c][l]`.
 ///
 /// # Safety
 /// AVX as above; every `src[l]` must be valid for reading 4 floats.
@@ -65,16 +57,7 @@ pub(super) unsafe fn load_rows4(src: &[*const f32; 8]) -> [V; 4] {
             _mm_loadu_ps(src[k + 4]),
         )
     });
-    let t0 = _mm256_unpacklo_ps(y[0], y[1]);
-    let t1 = _mm256_unpackhi_ps(y[0], y[1]);
-    let t2 = _mm256_unpacklo_ps(y[2], y[3]);
-    let t3 = _mm256_unpackhi_ps(y[2], y[3]);
-    let c = [
-        _mm256_shuffle_ps::<0x44>(t0, t2),
-        _mm256_shuffle_ps::<0xEE>(t0, t2),
-        _mm256_shuffle_ps::<0x44>(t1, t3),
-        _mm256_shuffle_ps::<0xEE>(t1, t3),
-    ];
+    let c = transpose4_halves(y);
     let mut out = [[0.0f32; 8]; 4];
     for (d, v) in out.iter_mut().zip(c) {
         _mm256_storeu_ps(d.as_mut_ptr(), v);
@@ -228,17 +211,8 @@ pub(super) unsafe fn output_group4<K: Shape>(
     ];
     #[allow(clippy::needless_range_loop)] // r indexes the inner arrays of cols
     for r in 0..K::MH {
-        let t0 = _mm256_unpacklo_ps(cols[0][r].0, cols[1][r].0);
-        let t1 = _mm256_unpackhi_ps(cols[0][r].0, cols[1][r].0);
-        let t2 = _mm256_unpacklo_ps(cols[2][r].0, cols[3][r].0);
-        let t3 = _mm256_unpackhi_ps(cols[2][r].0, cols[3][r].0);
         // u_k holds lane k (low half) and lane k + 4 (high half).
-        let u = [
-            _mm256_shuffle_ps::<0x44>(t0, t2),
-            _mm256_shuffle_ps::<0xEE>(t0, t2),
-            _mm256_shuffle_ps::<0x44>(t1, t3),
-            _mm256_shuffle_ps::<0xEE>(t1, t3),
-        ];
+        let u = transpose4_halves([cols[0][r].0, cols[1][r].0, cols[2][r].0, cols[3][r].0]);
         let ro = (r * ow) as isize;
         for (k, uk) in u.iter().enumerate() {
             let (lo, hi) = (_mm256_castps256_ps128(*uk), _mm256_extractf128_ps::<1>(*uk));
@@ -329,18 +303,8 @@ unsafe fn adjoint_row<K: Shape>(
         let hi = load4(src[k + 4].wrapping_add(r * ow), &mask[r][k + 4]);
         *yk = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(lo), hi);
     }
-    let t0 = _mm256_unpacklo_ps(y[0], y[1]);
-    let t1 = _mm256_unpackhi_ps(y[0], y[1]);
-    let t2 = _mm256_unpacklo_ps(y[2], y[3]);
-    let t3 = _mm256_unpackhi_ps(y[2], y[3]);
-    let row = [
-        Y(_mm256_shuffle_ps::<0x44>(t0, t2)),
-        Y(_mm256_shuffle_ps::<0xEE>(t0, t2)),
-        Y(_mm256_shuffle_ps::<0x44>(t1, t3)),
-        Y(_mm256_shuffle_ps::<0xEE>(t1, t3)),
-        Y::ZERO,
-        Y::ZERO,
-    ];
+    let c = transpose4_halves(y);
+    let row = [Y(c[0]), Y(c[1]), Y(c[2]), Y(c[3]), Y::ZERO, Y::ZERO];
     <K::C as Kind>::a::<Y>(row)
 }
 
