@@ -430,6 +430,18 @@ fn choose_follows_the_cost_model() {
             assert!(t.is_some(), "{g:?}");
         }
     }
+    // Inference keeps each layer's U for the whole run: on the 4×6 and 2×3 planes (layers 3–4,
+    // the large weights) at most 2.5× the weights (F2 or F2x3, never F4x3 or F4), while F4 on
+    // layer 3's 8×11 plane, modelled 1.5–1.8× the bounded tiles' speed, stays where the
+    // forward takes it.
+    for (c, h, w) in [(256, 4, 6), (512, 4, 6), (512, 2, 3)] {
+        let t = choose(&geom(32, c, (h, w), c, (1, 1)), Pass::Inference);
+        assert!(matches!(t, Some(Tile::F2 | Tile::F2x3)), "{c}ch {h}x{w}: {t:?}");
+    }
+    let g = geom(32, 256, (8, 11), 256, (1, 1));
+    if choose(&g, Pass::Forward) == Some(Tile::F4) {
+        assert_eq!(choose(&g, Pass::Inference), Some(Tile::F4));
+    }
     let g = geom(32, 64, (32, 43), 64, (1, 1));
     assert_eq!(choose(&Conv2dGeom { sh: 2, ..g }, Pass::Forward), None);
     assert_eq!(

@@ -1824,35 +1824,49 @@ fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
 /// summed over fewer tiles); on layer 4's 2×3 plane at 64×85 direct for forward and
 /// backward-data and F2x3 (the whole plane in one tile) for backward-weight; and direct for
 /// layer 4 at batch 1 (the weight transform costs more than the convolution).
-/// [`Pass::Inference`] (weights transformed once) follows the forward except where that is
-/// direct: there (layer 4 at 64×85) it models the tiles without the weight transform (F2x3
-/// there, on the 8×32 kernel that suits its 32 tiles).
+/// [`Pass::Inference`] (weights transformed once and kept) follows the forward where that
+/// holds U within 2.5× the weights or is modelled clearly faster than the best tile that does;
+/// where the forward is direct (layer 4 at 64×85) it models the bounded tiles without the weight
+/// transform (F2x3 there, on the 8×32 kernel that suits its 32 tiles).
 pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
     if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
         return None;
     }
     if pass == Pass::Inference {
-        // Inference runs the training forward's tile; only where that is the direct kernel
-        // (the weight transform per call is what made Winograd lose: layer 4 at 64×85) does it
-        // take the tile that pays once the weights are transformed once — within a memory
-        // bound, since it keeps every layer's transformed weights for the whole run: U at
-        // most 2.5× the weights (F(2×2) and F(2×3) hold 1.8× and 2.2×, F(4×3) 3.3×, F(4×4) 4×).
-        if let Some(t) = choose(g, Pass::Forward) {
-            return Some(t);
-        }
+        // Inference keeps every layer's transformed weights for the whole run, so it bounds
+        // them: U at most 2.5× the weights (F(2×2) and F(2×3) hold 1.8× and 2.2×, F(4×3) 3.3×,
+        // F(4×4) 4×). It runs the training forward's tile where that is within the bound,
+        // holds at most 4 MiB (layers 1–2), or is modelled at least 1.4× faster than the best
+        // tile within the bound (F4 on layer 3's 8×11 plane: 1.5–1.8×); otherwise the best bounded
+        // tile (AVX2's F4x3 on layer 3's 4×6 plane at 64×85, modelled 1.33× F2x3's speed and
+        // measured no faster, held 3.3× the weights: +29 MB over F2x3). Where the forward is direct (the weight
+        // transform per call is what made Winograd lose: layer 4 at 64×85 on AVX-512), it
+        // takes the bounded tile that pays once the weights are transformed once.
+        let bounded = |t: Tile| 2 * t.points() <= 5 * 9;
         let micro = Micro::active();
+        // `conv_core_u` runs the kernel the tile count suits.
+        let inference_cost = |t: Tile| {
+            let m = micro.for_columns(g.n * t.count(g.out_h(), g.out_w()));
+            cost(g, pass, t, m.mr, m.nr)
+        };
         let direct = direct_cost(g, pass);
-        return Tile::ALL
+        let best_bounded = Tile::ALL
             .into_iter()
-            .filter(|t| 2 * t.points() <= 5 * 9)
-            .map(|t| {
-                // `conv_core_u` runs the kernel the tile count suits.
-                let m = micro.for_columns(g.n * t.count(g.out_h(), g.out_w()));
-                (t, cost(g, pass, t, m.mr, m.nr))
-            })
+            .filter(|&t| bounded(t))
+            .map(|t| (t, inference_cost(t)))
             .filter(|&(_, c)| c < direct)
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .map(|(t, _)| t);
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        return match (choose(g, Pass::Forward), best_bounded) {
+            (Some(t), Some((b, cb)))
+                if !bounded(t)
+                    && t.points() * g.c_in * g.c_out * 4 > 4 << 20
+                    && inference_cost(t) * 1.4 > cb =>
+            {
+                Some(b)
+            }
+            (Some(t), _) => Some(t),
+            (None, b) => b.map(|(t, _)| t),
+        };
     }
     // Backward-weight's columns are c_in: it runs the kernel `for_columns` picks for them.
     let micro = match pass {
