@@ -436,7 +436,10 @@ fn choose_follows_the_cost_model() {
     // forward takes it.
     for (c, h, w) in [(256, 4, 6), (512, 4, 6), (512, 2, 3)] {
         let t = choose(&geom(32, c, (h, w), c, (1, 1)), Pass::Inference);
-        assert!(matches!(t, Some(Tile::F2 | Tile::F2x3)), "{c}ch {h}x{w}: {t:?}");
+        assert!(
+            matches!(t, Some(Tile::F2 | Tile::F2x3)),
+            "{c}ch {h}x{w}: {t:?}"
+        );
     }
     let g = geom(32, 256, (8, 11), 256, (1, 1));
     if choose(&g, Pass::Forward) == Some(Tile::F4) {
