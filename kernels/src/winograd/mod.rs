@@ -1837,11 +1837,12 @@ pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
         // them: U at most 2.5× the weights (F(2×2) and F(2×3) hold 1.8× and 2.2×, F(4×3) 3.3×,
         // F(4×4) 4×). It runs the training forward's tile where that is within the bound,
         // holds at most 4 MiB (layers 1–2), or is modelled at least 1.4× faster than the best
-        // tile within the bound (F4 on layer 3's 8×11 plane: 1.5–1.8×); otherwise the best bounded
-        // tile (AVX2's F4x3 on layer 3's 4×6 plane at 64×85, modelled 1.33× F2x3's speed and
-        // measured no faster, held 3.3× the weights: +29 MB over F2x3). Where the forward is direct (the weight
-        // transform per call is what made Winograd lose: layer 4 at 64×85 on AVX-512), it
-        // takes the bounded tile that pays once the weights are transformed once.
+        // tile within the bound (F4 on layer 3's 8×11 plane: 1.5–1.8×); otherwise the best
+        // bounded tile (AVX2's F4x3 on layer 3's 4×6 plane at 64×85, modelled 1.33× F2x3's
+        // speed and measured no faster, held 3.3× the weights: +29 MB over F2x3). Where the
+        // forward is direct (the weight transform per call is what made Winograd lose: layer 4
+        // at 64×85 on AVX-512), it takes the bounded tile that pays once the weights are
+        // transformed once.
         let bounded = |t: Tile| 2 * t.points() <= 5 * 9;
         let micro = Micro::active();
         // `conv_core_u` runs the kernel the tile count suits.
