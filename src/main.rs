@@ -246,7 +246,7 @@ fn builtin_scene() -> Result<PathBuf> {
             "rendering the built-in synthetic scene into {} …",
             dir.display()
         );
-        data::render_scene(&dir, &cfg)?;
+        data::render_scene_once(&dir, &cfg)?;
     }
     eprintln!("built-in scene ({}): {}", dir.display(), cfg.describe());
     Ok(dir)

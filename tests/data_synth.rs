@@ -4,7 +4,7 @@ mod data_common;
 
 use data_common::*;
 use lieposenet::data::synth::camera_path;
-use lieposenet::data::{load_split, render_scene, Split, SynthConfig};
+use lieposenet::data::{load_split, render_scene, render_scene_once, Split, SynthConfig};
 
 fn tiny() -> SynthConfig {
     SynthConfig {
@@ -123,4 +123,38 @@ fn bad_config_is_an_error() {
     let s = Scratch::new("synth-bad");
     let e = render_scene(s.path(), &SynthConfig { width: 0, ..tiny() }).unwrap_err();
     assert!(e.msg.contains("width"), "{e}");
+}
+
+/// Two renders of the built-in-scene kind started together into one folder (two trainings
+/// side by side): each sees a complete scene, nothing partial is left beside it, and a later
+/// call renders nothing.
+#[test]
+fn concurrent_renders_into_one_folder_leave_one_complete_scene() {
+    let s = Scratch::new("synth-once");
+    let out = s.path().join("scene");
+    let cfg = tiny();
+    let rendered: Vec<bool> = std::thread::scope(|sc| {
+        let hs: Vec<_> = (0..2)
+            .map(|_| sc.spawn(|| render_scene_once(&out, &cfg).unwrap()))
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert!(
+        rendered.iter().any(|&r| r),
+        "neither call rendered: {rendered:?}"
+    );
+    let train = load_split(&out, &[], Split::Train).unwrap();
+    let test = load_split(&out, &[], Split::Test).unwrap();
+    assert_eq!((train.len(), test.len()), (12, 6));
+    let names: Vec<String> = std::fs::read_dir(s.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["scene"], "left beside the scene: {names:?}");
+    assert!(!render_scene_once(&out, &cfg).unwrap());
+
+    // A render cut short in place (no split file) is replaced by a complete one.
+    std::fs::remove_file(out.join("TrainSplit.txt")).unwrap();
+    assert!(render_scene_once(&out, &cfg).unwrap());
+    assert_eq!(load_split(&out, &[], Split::Train).unwrap().len(), 12);
 }

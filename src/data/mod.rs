@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 pub use loader::{Batch, Loader, LoaderConfig};
 pub use pose_txt::{parse_pose_text, read_pose_file};
 pub use sevenscenes::{load_split, parse_split_text, read_split_file, Sample, Split};
-pub use synth::{render_scene, SynthConfig, SynthSummary};
+pub use synth::{render_scene, render_scene_once, SynthConfig, SynthSummary};
 pub use transform::{ColorJitter, TransformConfig};
 
 /// An error in user data: which file, optionally which line, and what is wrong.

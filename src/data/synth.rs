@@ -290,6 +290,43 @@ pub fn render_scene(out: &Path, cfg: &SynthConfig) -> Result<SynthSummary, DataE
     })
 }
 
+/// Renders the scene into `out` unless a complete one (with its `TrainSplit.txt`) is already
+/// there; returns whether this call rendered it. The frames are written into a sibling folder
+/// and renamed into place, so a second process started meanwhile (two trainings side by side
+/// on the built-in scene) never reads frames still being written, nor rewrites frames the
+/// first one is reading: the later rename fails, and that caller drops its copy and uses the
+/// identical frames of the first.
+pub fn render_scene_once(out: &Path, cfg: &SynthConfig) -> Result<bool, DataError> {
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let done = |d: &Path| d.join(Split::Train.file_name()).is_file();
+    if done(out) {
+        return Ok(false);
+    }
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let mut name = out.file_name().unwrap_or_default().to_owned();
+    name.push(format!(".partial-{}-{call}", std::process::id()));
+    let tmp = out.with_file_name(name);
+    render_scene(&tmp, cfg)?;
+    let mut moved = std::fs::rename(&tmp, out);
+    if moved.is_err() && out.is_dir() && !done(out) {
+        // A render cut short in place (by a version that rendered there directly): replace it.
+        let _ = std::fs::remove_dir_all(out);
+        moved = std::fs::rename(&tmp, out);
+    }
+    if let Err(e) = moved {
+        let _ = std::fs::remove_dir_all(&tmp);
+        if !done(out) {
+            return Err(DataError::io(
+                out,
+                &format!("cannot move the rendered scene here from {}", tmp.display()),
+                &e,
+            ));
+        }
+        return Ok(false);
+    }
+    Ok(true)
+}
+
 fn with_suffix(stem: &Path, suffix: &str) -> PathBuf {
     let mut s = stem.as_os_str().to_owned();
     s.push(suffix);
