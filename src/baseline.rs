@@ -86,6 +86,32 @@ pub fn share_near(train: &[Sample], test: &[Sample], max_m: f64, max_deg: f64) -
     near as f64 / test.len() as f64
 }
 
+/// Each test sample's distance to its nearest training sample of the same scene, in units of
+/// the constant predictor's median errors on that scene (`scale`: scene → (m, °)):
+/// `min ‖Δt‖ / c_t + angle / c_r`. A reference for uncertainty rankings: how far a frame lies from
+/// what was trained on predicts much of its error, but only the true pose gives it, so no image
+/// predictor can use it. NaN for a test sample whose scene has no training sample or scale.
+pub fn novelty(train: &[Sample], test: &[Sample], scale: &SceneErrors) -> Vec<f64> {
+    test.iter()
+        .map(|t| {
+            let Some(&(ct, cr)) = scale.get(&t.scene) else {
+                return f64::NAN;
+            };
+            if !(ct > 0.0 && cr > 0.0) {
+                return f64::NAN;
+            }
+            train
+                .iter()
+                .filter(|r| r.scene == t.scene)
+                .map(|r| {
+                    translation_error(&r.pose, &t.pose) / ct
+                        + rotation_error_deg(&r.pose, &t.pose) / cr
+                })
+                .fold(f64::NAN, f64::min)
+        })
+        .collect()
+}
+
 /// The constant predictor's result and the split's coverage, as stored beside a run's metrics.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Baseline {

@@ -596,6 +596,10 @@ pub struct Summary {
     pub ause_r: f64,
     /// Constant mean-pose predictor's median errors (m, °) on the same frames.
     pub constant: (f64, f64),
+    /// Reference ranking: Spearman between each frame's distance to its nearest training frame
+    /// ([`crate::baseline::novelty`], from the true pose) and its translation / rotation error.
+    #[serde(default)]
+    pub novelty_spearman: Option<(f64, f64)>,
 }
 
 fn coverages(fr: &[Frame]) -> [Vec<f64>; 3] {
@@ -614,6 +618,7 @@ impl Summary {
         frames: &[Frame],
         cal: Option<&Calibration>,
         constant: (f64, f64),
+        novelty: Option<&[f64]>,
     ) -> Summary {
         let (st, sr): (Vec<f64>, Vec<f64>) = frames.iter().map(Frame::spread).unzip();
         let te: Vec<f64> = frames.iter().map(|f| f.t_err).collect();
@@ -635,6 +640,9 @@ impl Summary {
             sparse_t,
             sparse_r,
             constant,
+            novelty_spearman: novelty
+                .filter(|n| n.len() == frames.len() && n.iter().all(|v| v.is_finite()))
+                .map(|n| (spearman(n, &te), spearman(n, &re))),
         }
     }
 
@@ -675,6 +683,13 @@ impl Summary {
              **{:.3}**, √tr Σ_φφ vs rotation error **{:.3}**.\n\n",
             self.spearman_t, self.spearman_r
         ));
+        if let Some((nt, nr)) = self.novelty_spearman {
+            s.push_str(&format!(
+                "Reference, from the true pose (no image predictor sees it): each frame's distance to \
+                 its nearest training frame (m and ° over the constant predictor's median errors) vs \
+                 translation error {nt:.3}, vs rotation error {nr:.3}.\n\n"
+            ));
+        }
         s.push_str(
             "| most certain | median t (m) | oracle t (m) | median r (°) | oracle r (°) |\n",
         );
@@ -775,13 +790,21 @@ pub fn report(
         let test_samples = load_split(&dir, &sc, Split::Test)?;
         let (const_t, const_r, const_scenes) =
             crate::baseline::constant_errors(&train, &test_samples);
-        let mut by_scene: BTreeMap<&str, Vec<&Frame>> = BTreeMap::new();
-        for f in &test {
-            by_scene.entry(f.scene.as_str()).or_default().push(f);
+        let novelty = crate::baseline::novelty(&train, &test_samples, &const_scenes);
+        let mut by_scene: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+        for (i, f) in test.iter().enumerate() {
+            by_scene.entry(f.scene.as_str()).or_default().push(i);
         }
-        for (scene, fr) in &by_scene {
-            let owned: Vec<Frame> = fr.iter().map(|f| (*f).clone()).collect();
-            let sum = Summary::of(scene, &owned, r.calibration.as_ref(), const_scenes[*scene]);
+        for (scene, idx) in &by_scene {
+            let owned: Vec<Frame> = idx.iter().map(|&i| test[i].clone()).collect();
+            let nov: Vec<f64> = idx.iter().map(|&i| novelty[i]).collect();
+            let sum = Summary::of(
+                scene,
+                &owned,
+                r.calibration.as_ref(),
+                const_scenes[*scene],
+                Some(&nov),
+            );
             md.push_str(&sum.markdown());
         }
         let overall = Summary::of(
@@ -789,6 +812,7 @@ pub fn report(
             &test,
             r.calibration.as_ref(),
             (const_t, const_r),
+            Some(&novelty),
         );
         if by_scene.len() > 1 {
             md.push_str(&overall.markdown());

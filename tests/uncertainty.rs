@@ -284,3 +284,43 @@ fn runs_saved_before_holdout_blocks_keep_their_split() {
     assert_eq!(old.calib_holdout_blocks, HOLDOUT_BLOCKS_LEGACY);
     assert_eq!(HOLDOUT_BLOCKS_LEGACY, 1);
 }
+
+/// `baseline::novelty`: nearest same-scene training frame, metres and degrees each over the
+/// scene's constant-predictor error; NaN where the scene has no training frame.
+#[test]
+fn novelty_is_the_scaled_distance_to_the_nearest_training_frame() {
+    use lieposenet::baseline::novelty;
+    use std::collections::BTreeMap;
+    let at = |scene: &str, x: f64, yaw_deg: f64| {
+        let h = yaw_deg.to_radians() / 2.0;
+        Sample {
+            image: "x.png".into(),
+            pose: Pose {
+                t: [x, 0.0, 0.0],
+                q: [h.cos(), 0.0, 0.0, h.sin()],
+            },
+            scene: scene.into(),
+            seq: 1,
+            frame: 0,
+        }
+    };
+    let train = vec![at("a", 0.0, 0.0), at("a", 1.0, 10.0), at("b", 5.0, 0.0)];
+    let test = vec![
+        at("a", 0.9, 14.0),
+        at("a", -0.2, 0.0),
+        at("b", 5.0, 30.0),
+        at("c", 0.0, 0.0),
+    ];
+    let scale: BTreeMap<String, (f64, f64)> = [
+        ("a".to_string(), (0.5, 20.0)),
+        ("b".to_string(), (1.0, 10.0)),
+    ]
+    .into();
+    let n = novelty(&train, &test, &scale);
+    // Frame 0: to (1, 10°) 0.1/0.5 + 4/20 = 0.4; to the origin 0.9/0.5 + 14/20 = 2.5.
+    assert!((n[0] - 0.4).abs() < 1e-9, "{}", n[0]);
+    assert!((n[1] - 0.4).abs() < 1e-9, "{}", n[1]);
+    // Scene b's only frame: 30° over 10°; scene a's frames are not candidates.
+    assert!((n[2] - 3.0).abs() < 1e-9, "{}", n[2]);
+    assert!(n[3].is_nan());
+}
