@@ -502,6 +502,52 @@ pub fn spearman(x: &[f64], y: &[f64]) -> f64 {
     sxy / (sxx * syy).sqrt()
 }
 
+/// Frames per block of [`spearman_interval`]: consecutive frames of a recording err alike, so
+/// resampling single frames would overstate how much 200 test frames tell.
+pub const BOOT_BLOCK: usize = 10;
+/// Bootstrap draws of [`spearman_interval`].
+pub const BOOT_DRAWS: usize = 1000;
+
+/// 95 % interval of Spearman's ρ between `x` and `y` by a moving-block bootstrap: each draw
+/// concatenates blocks of `block` consecutive frames starting anywhere (seeded, so repeatable)
+/// up to the original length; the 2.5th and 97.5th percentiles of the draws' ρ. NaN bounds when
+/// there are fewer frames than one block or no draw is defined.
+pub fn spearman_interval(
+    x: &[f64],
+    y: &[f64],
+    block: usize,
+    draws: usize,
+    seed: u64,
+) -> (f64, f64) {
+    use rand::{Rng, SeedableRng};
+    assert_eq!(x.len(), y.len(), "spearman_interval: lengths differ");
+    let n = x.len();
+    if block == 0 || n < block.max(2) || draws == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let (mut bx, mut by) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let mut rho: Vec<f64> = (0..draws)
+        .filter_map(|_| {
+            bx.clear();
+            by.clear();
+            while bx.len() < n {
+                let s = rng.gen_range(0..=n - block);
+                let take = block.min(n - bx.len());
+                bx.extend_from_slice(&x[s..s + take]);
+                by.extend_from_slice(&y[s..s + take]);
+            }
+            Some(spearman(&bx, &by)).filter(|r| r.is_finite())
+        })
+        .collect();
+    if rho.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    rho.sort_by(f64::total_cmp);
+    let q = |p: f64| rho[((p * (rho.len() - 1) as f64).round() as usize).min(rho.len() - 1)];
+    (q(0.025), q(0.975))
+}
+
 /// The kept fractions of the sparsification curves: 100 %, 90 %, … 10 %.
 pub const KEPT: [f64; 10] = [1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1];
 
@@ -600,6 +646,9 @@ pub struct Summary {
     /// ([`crate::baseline::novelty`], from the true pose) and its translation / rotation error.
     #[serde(default)]
     pub novelty_spearman: Option<(f64, f64)>,
+    /// 95 % intervals of `spearman_t` and `spearman_r` ([`spearman_interval`]).
+    #[serde(default)]
+    pub spearman_interval: Option<[(f64, f64); 2]>,
 }
 
 fn coverages(fr: &[Frame]) -> [Vec<f64>; 3] {
@@ -640,6 +689,10 @@ impl Summary {
             sparse_t,
             sparse_r,
             constant,
+            spearman_interval: Some([
+                spearman_interval(&st, &te, BOOT_BLOCK, BOOT_DRAWS, 1),
+                spearman_interval(&sr, &re, BOOT_BLOCK, BOOT_DRAWS, 2),
+            ]),
             novelty_spearman: novelty
                 .filter(|n| n.len() == frames.len() && n.iter().all(|v| v.is_finite()))
                 .map(|n| (spearman(n, &te), spearman(n, &re))),
@@ -683,6 +736,13 @@ impl Summary {
              **{:.3}**, √tr Σ_φφ vs rotation error **{:.3}**.\n\n",
             self.spearman_t, self.spearman_r
         ));
+        if let Some([(tl, th), (rl, rh)]) = self.spearman_interval {
+            s.push_str(&format!(
+                "95 % intervals (block bootstrap over the test frames in recording order, blocks \
+                 of {BOOT_BLOCK} frames, {BOOT_DRAWS} draws): translation [{tl:.3}, {th:.3}], \
+                 rotation [{rl:.3}, {rh:.3}].\n\n"
+            ));
+        }
         if let Some((nt, nr)) = self.novelty_spearman {
             s.push_str(&format!(
                 "Reference, from the true pose (no image predictor sees it): each frame's distance to \
@@ -774,6 +834,12 @@ pub fn report(
             r.calibration = Some(c);
         }
         md.push_str(&format!("### {name}\n\n"));
+        if r.cfg.sigma_from_holdout {
+            md.push_str(
+                "Σ was learned from the held-out frames' residuals (`--sigma-from-holdout`): a \
+                 calibration fitted on them is fitted on frames Σ was trained on.\n\n",
+            );
+        }
         match &r.calibration {
             Some(c) => md.push_str(&format!(
                 "Calibration (maximum likelihood on {} held-out training frames, stored in the checkpoint): \

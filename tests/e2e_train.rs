@@ -183,3 +183,64 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         all.constant
     );
 }
+
+/// `sigma_from_holdout`: the head's covariance rows and the floor learn from a held-out batch
+/// only, the pose rows from the training batch only. One step from the same start: the pose rows
+/// move exactly as without the option (same training batch, same gradient there); the covariance
+/// rows and the floor move the same whichever training batch is given (same step seed, so the
+/// same held-out batch), the covariance rows differently from a plain step. (Adam's first step
+/// moves the floor by lr whatever its gradient's size, so only the equality tells there.)
+#[test]
+fn sigma_from_holdout_splits_what_each_set_of_frames_trains() {
+    let mk = |name: &str, cross: bool| {
+        let mut cfg = config(tmp(name), "lie-full", 1);
+        cfg.calib_holdout = 0.2;
+        cfg.floor_init = Some(lieposenet::uncertainty::FLOOR_INIT);
+        cfg.sigma_from_holdout = cross;
+        Trainer::new(cfg, false).unwrap()
+    };
+    let mut plain = mk("sfh-plain", false);
+    let mut a = mk("sfh-a", true);
+    let mut b = mk("sfh-b", true);
+    let batches: Vec<_> = plain
+        .train
+        .epoch(0)
+        .take(2)
+        .collect::<Result<Vec<_>, _>>()
+        .unwrap();
+    plain.step(batches[0].clone(), 1e-3, 5).unwrap();
+    a.step(batches[0].clone(), 1e-3, 5).unwrap();
+    b.step(batches[1].clone(), 1e-3, 5).unwrap();
+    let head = |t: &Trainer| {
+        let w = t.net.params.get(t.net.pose_head.weight);
+        (w.shape()[1], w.data().to_vec())
+    };
+    let (hid, wp) = head(&plain);
+    let (_, wa) = head(&a);
+    let (_, wb) = head(&b);
+    let (pose, cov) = (7 * hid, wp.len());
+    // (assert! on comparisons: the rows are too long to print)
+    assert!(
+        wp[..pose] == wa[..pose],
+        "pose rows: the training batch's gradient alone"
+    );
+    assert!(
+        wa[pose..cov] == wb[pose..cov],
+        "covariance rows: the held-out batch alone"
+    );
+    assert!(wp[pose..cov] != wa[pose..cov]);
+    assert_eq!(a.loss.params()[0].value, b.loss.params()[0].value, "floor");
+    // The trunk gets no gradient through the covariance rows of the training batch.
+    let first = |t: &Trainer| {
+        let (id, _) = t.net.params.iter().next().unwrap();
+        t.net.params.get(id).data().to_vec()
+    };
+    assert!(first(&plain) != first(&a));
+
+    let mut cfg = config(tmp("sfh-bad"), "lie-full", 1);
+    cfg.sigma_from_holdout = true;
+    let e = Trainer::new(cfg, false)
+        .err()
+        .expect("no hold-out must be refused");
+    assert!(e.to_string().contains("--holdout"), "{e}");
+}

@@ -324,3 +324,29 @@ fn novelty_is_the_scaled_distance_to_the_nearest_training_frame() {
     assert!((n[2] - 3.0).abs() < 1e-9, "{}", n[2]);
     assert!(n[3].is_nan());
 }
+
+/// Block-bootstrap interval of Spearman's ρ: [1, 1] for a perfect ranking; for independent
+/// values it straddles 0 with a width near the ±1.96/√n of the usual approximation (blocks of
+/// independent frames change nothing there); the same seed repeats it; too few frames give NaN.
+#[test]
+fn spearman_interval_brackets_the_sampling_spread() {
+    use lieposenet::uncertainty::spearman_interval;
+    let x: Vec<f64> = (0..200).map(f64::from).collect();
+    let y: Vec<f64> = x.iter().map(|v| 3.0 * v + 1.0).collect();
+    assert_eq!(spearman_interval(&x, &y, 10, 500, 1), (1.0, 1.0));
+    let mut rng = StdRng::seed_from_u64(3);
+    let a: Vec<f64> = (0..200).map(|_| rng.gen::<f64>()).collect();
+    let b: Vec<f64> = (0..200).map(|_| rng.gen::<f64>()).collect();
+    let (lo, hi) = spearman_interval(&a, &b, 10, 1000, 1);
+    let half = 1.96 / 200f64.sqrt();
+    assert!(lo < 0.0 && hi > 0.0, "[{lo}, {hi}]");
+    assert!(
+        (hi - lo - 2.0 * half).abs() < 0.5 * half,
+        "width {} vs {}",
+        hi - lo,
+        2.0 * half
+    );
+    assert_eq!(spearman_interval(&a, &b, 10, 1000, 1), (lo, hi));
+    let (n0, n1) = spearman_interval(&a[..5], &b[..5], 10, 100, 1);
+    assert!(n0.is_nan() && n1.is_nan());
+}
