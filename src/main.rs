@@ -141,11 +141,6 @@ struct TrainArgs {
     /// of an equal part of the sequence (1: the sequence's end)
     #[arg(long, default_value_t = lieposenet::uncertainty::HOLDOUT_BLOCKS)]
     holdout_blocks: usize,
-    /// lie-full with --holdout: the head's covariance rows and the variance floor learn from the
-    /// held-out frames' residuals only (the pose rows and the trunk from the training frames),
-    /// so Σ predicts the error on frames not trained on; see README, "How far to trust".
-    #[arg(long)]
-    sigma_from_holdout: bool,
     /// Learning rate of the loss's own parameters (lie-full's variance floor, posenet-learned's
     /// s_x / s_q); default: --lr, as in the reference.
     #[arg(long)]
@@ -377,7 +372,6 @@ fn train_one(a: TrainArgs, comm: std::sync::Arc<dyn lieposenet::dist::Comm>) -> 
         floor_init: (a.loss == "lie-full").then_some(a.floor_init),
         calib_holdout: a.holdout,
         calib_holdout_blocks: a.holdout_blocks,
-        sigma_from_holdout: a.sigma_from_holdout,
         loss_lr: a.loss_lr,
     };
     let mut t = Trainer::with_comm(cfg, a.resume, comm)?;

@@ -79,11 +79,6 @@ pub struct TrainConfig {
     /// at −3 cannot reach the error scale in a few hundred steps.
     #[serde(default)]
     pub loss_lr: Option<f64>,
-    /// lie-full with a hold-out: the head's covariance rows (outputs 7..) and the variance floor
-    /// learn from the held-out frames' residuals only, one held-out batch per step in evaluation
-    /// mode; the pose rows and the trunk learn from the training batch only.
-    #[serde(default)]
-    pub sigma_from_holdout: bool,
 }
 
 fn legacy_holdout_blocks() -> usize {
@@ -119,7 +114,6 @@ impl Default for TrainConfig {
             calib_holdout: 0.0,
             calib_holdout_blocks: crate::uncertainty::HOLDOUT_BLOCKS,
             loss_lr: None,
-            sigma_from_holdout: false,
         }
     }
 }
@@ -243,9 +237,6 @@ pub struct Trainer {
     /// The ranks of a data-parallel run ([`dist::Local`] for one process).
     pub comm: Arc<dyn Comm>,
     grad_sync: GradSync,
-    /// With `sigma_from_holdout`: the held-out frames, in batches, from whose residuals alone
-    /// the head's covariance rows learn.
-    sigma_held: Vec<data::Batch>,
 }
 
 fn loader(samples: Vec<Sample>, cfg: &TrainConfig, train: bool) -> Result<Loader> {
@@ -332,7 +323,7 @@ impl Trainer {
             init::reference_init(&mut net, cfg.seed);
         }
         let train_s = data::load_split(&cfg.data, &cfg.scenes, Split::Train)?;
-        let (train_s, held_s) = crate::uncertainty::holdout_split(
+        let (train_s, _) = crate::uncertainty::holdout_split(
             train_s,
             cfg.calib_holdout,
             cfg.calib_holdout_blocks,
@@ -349,21 +340,6 @@ impl Trainer {
             );
         }
         let baseline = Baseline::of(&train_s, &test_s);
-        let mut sigma_held = Vec::new();
-        if cfg.sigma_from_holdout {
-            if cfg.loss != "lie-full" {
-                bail!("--sigma-from-holdout needs --loss lie-full (the loss that predicts Σ)");
-            }
-            if held_s.is_empty() {
-                bail!("--sigma-from-holdout needs held-out frames: add --holdout 0.2");
-            }
-            if comm.size() > 1 {
-                bail!("--sigma-from-holdout runs in one process (not under mpirun yet)");
-            }
-            for b in loader(held_s, &cfg, false)?.epoch(0) {
-                sigma_held.push(b?);
-            }
-        }
         let mut train = loader(train_s, &cfg, true)?;
         train.shard(comm.rank(), comm.size());
         if cfg.sync_bn && comm.size() > 1 {
@@ -386,7 +362,6 @@ impl Trainer {
             _lock: lock,
             net,
             grad_sync: GradSync::new(Arc::clone(&comm), GradSync::DEFAULT_BUCKET_BYTES),
-            sigma_held,
             comm,
         };
         if let Some(c) = ckpt {
@@ -542,24 +517,6 @@ impl Trainer {
     /// [`NonFinite`] error before any parameter or optimiser state changes.
     pub fn step(&mut self, b: data::Batch, lr: f64, step_seed: u64) -> Result<f64> {
         let k = self.loss.num_outputs();
-        // sigma_from_holdout: the covariance rows (outputs 7..) and the floor learn from a
-        // held-out batch's residuals only (a batch chosen by the step's seed, so a resumed run
-        // repeats it), the pose rows from the training batch only: trained on the frames it
-        // fits, Σ learns their residuals, far below the error on frames it has not seen. The
-        // held-out batch runs first, on the batch-norm statistics from before this step.
-        // Holds (head input, outputs) until the outputs' gradient replaces them.
-        let mut held: Option<(Tensor, Vec<f32>)> = None;
-        if !self.sigma_held.is_empty() {
-            let hb = &self.sigma_held[(step_seed % self.sigma_held.len() as u64) as usize];
-            let (h, o) = self
-                .net
-                .features_and_outputs(Tensor::from_vec(&[hb.n, 3, hb.h, hb.w], hb.images.clone()));
-            check_finite(
-                || "the network's output on held-out frames".into(),
-                o.data(),
-            )?;
-            held = Some((h, o.data().to_vec()));
-        }
         let mut tape = Tape::new();
         let x = tape.input(Tensor::from_vec(&[b.n, 3, b.h, b.w], b.images));
         let out = self.net.forward(&mut tape, x, Mode::Train, step_seed);
@@ -575,18 +532,6 @@ impl Trainer {
         let mut value = self
             .loss
             .value_and_grad(&outv, &b.poses, &mut d_out, &mut d_params);
-        if let Some((_, d_o)) = held.as_mut() {
-            for r in d_out.chunks_mut(k) {
-                r[7..].iter_mut().for_each(|v| *v = 0.0);
-            }
-            let hb = &self.sigma_held[(step_seed % self.sigma_held.len() as u64) as usize];
-            d_params.iter_mut().flatten().for_each(|v| *v = 0.0);
-            let o = std::mem::replace(d_o, vec![0.0; hb.n * k]);
-            self.loss.value_and_grad(&o, &hb.poses, d_o, &mut d_params);
-            for r in d_o.chunks_mut(k) {
-                r[..7].iter_mut().for_each(|v| *v = 0.0);
-            }
-        }
         let size = self.comm.size();
         let (grads, d_params) = if size == 1 {
             if !value.is_finite() {
@@ -641,35 +586,6 @@ impl Trainer {
             (g, d_params)
         };
         drop(tape);
-        let mut grads = grads;
-        if let Some((h, d_o)) = held {
-            // Linear layer y = W h + b: dW = d_oᵀ h, db = Σ d_o.
-            let (m, hid) = (h.shape()[0], h.shape()[1]);
-            let hd = h.data();
-            let head = self.net.pose_head.clone();
-            if let Some(gw) = grads.get_mut(head.weight) {
-                let gw = gw.data_mut();
-                for i in 0..m {
-                    for j in 7..k {
-                        let d = d_o[i * k + j];
-                        if d != 0.0 {
-                            let row = &mut gw[j * hid..(j + 1) * hid];
-                            for (g, &x) in row.iter_mut().zip(&hd[i * hid..(i + 1) * hid]) {
-                                *g += d * x;
-                            }
-                        }
-                    }
-                }
-            }
-            if let Some(gb) = grads.get_mut(head.bias) {
-                let gb = gb.data_mut();
-                for i in 0..m {
-                    for j in 7..k {
-                        gb[j] += d_o[i * k + j];
-                    }
-                }
-            }
-        }
         for (id, p) in self.net.params.iter().filter(|(_, p)| p.trainable) {
             if let Some(g) = grads.get(id) {
                 check_finite(|| format!("the gradient of {}", p.name), g.data())?;

@@ -834,12 +834,6 @@ pub fn report(
             r.calibration = Some(c);
         }
         md.push_str(&format!("### {name}\n\n"));
-        if r.cfg.sigma_from_holdout {
-            md.push_str(
-                "Σ was learned from the held-out frames' residuals (`--sigma-from-holdout`): a \
-                 calibration fitted on them is fitted on frames Σ was trained on.\n\n",
-            );
-        }
         match &r.calibration {
             Some(c) => md.push_str(&format!(
                 "Calibration (maximum likelihood on {} held-out training frames, stored in the checkpoint): \

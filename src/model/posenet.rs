@@ -113,29 +113,6 @@ impl PoseNet {
         tape.take_or_clone(&out)
     }
 
-    /// The head's input for a batch in evaluation mode (`[N, hidden]`, or `[N, 512]` without
-    /// `fc`), and the outputs `[N, K]` it gives; nothing recorded.
-    pub fn features_and_outputs(&mut self, images: Tensor) -> (Tensor, Tensor) {
-        let mut tape = Tape::inference();
-        let x = tape.input(images);
-        let feat = self
-            .backbone
-            .forward(&mut tape, &mut self.params, x, Mode::Eval);
-        let h = match &self.fc {
-            Some(fc) => {
-                let h = fc.forward(&mut tape, &self.params, feat);
-                match self.cfg.activation {
-                    Activation::Relu => ops::relu(&mut tape, h),
-                    Activation::Tanh => ops::tanh(&mut tape, h),
-                }
-            }
-            None => feat,
-        };
-        let hv = tape.value(&h).clone();
-        let out = self.pose_head.forward(&mut tape, &self.params, h);
-        (hv, tape.take_or_clone(&out))
-    }
-
     /// Loads ImageNet backbone weights (a torchvision state dict): every backbone tensor must be
     /// present; the file's classifier `fc.*` (512→1000) and `num_batches_tracked` counters are
     /// ignored, and the head keeps its fresh initialisation.
