@@ -809,7 +809,9 @@ pub fn report(
             r.cfg.calib_holdout,
             r.cfg.calib_holdout_blocks,
         )?;
-        let test = frames_of(&mut r, load_split(&dir, &sc, Split::Test)?)?;
+        // One read of the test split: `test[i]` is the frame of `test_samples[i]`.
+        let test_samples = load_split(&dir, &sc, Split::Test)?;
+        let test = frames_of(&mut r, test_samples.clone())?;
         if calibrate {
             if held.is_empty() {
                 bail!(
@@ -847,7 +849,6 @@ pub fn report(
         }
         // The same constant predictor as `eval`'s and the training log's: each scene predicted
         // by its own training frames' mean pose (chordal L2 mean rotation).
-        let test_samples = load_split(&dir, &sc, Split::Test)?;
         let (const_t, const_r, const_scenes) =
             crate::baseline::constant_errors(&train, &test_samples);
         let novelty = crate::baseline::novelty(&train, &test_samples, &const_scenes);
