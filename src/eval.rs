@@ -18,6 +18,8 @@ pub struct Restored {
     pub epoch: usize,
     /// lie-full: the covariance calibration stored by `eval --uncertainty --calibrate`.
     pub calibration: Option<crate::uncertainty::Calibration>,
+    /// lie-full: the feature-novelty term stored by `eval --uncertainty --calibrate`.
+    pub novelty: Option<crate::uncertainty::FeatureNovelty>,
 }
 
 /// Loads a checkpoint file, or `RUN/checkpoint.safetensors` when given a run folder.
@@ -63,12 +65,25 @@ pub fn restore(path: &Path) -> Result<Restored> {
         ),
         None => None,
     };
+    let novelty = crate::uncertainty::FeatureNovelty::load(&c)
+        .map_err(|e| anyhow!("{}: {e}", file.display()))?;
+    if let Some(n) = &novelty {
+        let want = if cfg.hidden > 0 { cfg.hidden } else { 512 };
+        if n.dim != want {
+            return Err(anyhow!(
+                "{}: the stored novelty bank has {} features per frame, the network's last layer reads {want}",
+                file.display(),
+                n.dim
+            ));
+        }
+    }
     Ok(Restored {
         cfg,
         net,
         loss,
         epoch: c.epoch,
         calibration,
+        novelty,
     })
 }
 
@@ -234,7 +249,9 @@ pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json:
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
         let mut chw = vec![0.0f32; 3 * h * w];
         data::transform::normalize_into(&rgb, &mut chw);
-        let y = r.net.predict(Tensor::from_vec(&[1, 3, h, w], chw));
+        let (y, feat) = r
+            .net
+            .predict_with_features(Tensor::from_vec(&[1, 3, h, w], chw));
         let pose = r.loss.predict(y.data());
         let mut j = serde_json::json!({
             "image": img.display().to_string(),
@@ -242,6 +259,21 @@ pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json:
             "quaternion_wxyz": pose.q,
         });
         if let Some(c) = r.loss.covariance(y.data()) {
+            // With a stored novelty term, Σ is the predictive one `eval --uncertainty` scores.
+            // (Only with the calibration fitted on that Σ, or none.)
+            let nov = r
+                .novelty
+                .as_ref()
+                .filter(|_| r.calibration.is_none_or(|c| c.with_novelty));
+            let c = match nov {
+                Some(n) => {
+                    let m = nalgebra::Matrix6::from_fn(|i, k| c[i][k]);
+                    j["feature_novelty"] = serde_json::json!(n.nu(feat.data()));
+                    let s = n.add(&m, feat.data());
+                    std::array::from_fn(|i| std::array::from_fn(|k| s[(i, k)]))
+                }
+                None => c,
+            };
             crate::uncertainty::describe_covariance(&mut j, &c, r.calibration.as_ref());
         }
         out.push(j);

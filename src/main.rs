@@ -160,11 +160,14 @@ struct EvalArgs {
     #[arg(long)]
     threads: Option<usize>,
     /// lie-full runs: calibration (coverage against χ²), Spearman between predicted spread and
-    /// error, sparsification curves and AUSE, instead of Table I.
+    /// error, sparsification curves and AUSE, instead of Table I. For runs trained with
+    /// --holdout, Σ is the predictive one: the network's Σ plus a feature-novelty term (how far
+    /// the frame's features lie from the training frames'; src/uncertainty.rs).
     #[arg(long)]
     uncertainty: bool,
     /// With --uncertainty: first fit the covariance scale on the run's held-out training frames
-    /// (`train --holdout`) and store it in the checkpoint; `predict` and `eval` then apply it.
+    /// (`train --holdout`) and store it, with the novelty term's training features, in the
+    /// checkpoint; `predict` and `eval` then apply both.
     #[arg(long, requires = "uncertainty")]
     calibrate: bool,
 }

@@ -191,6 +191,24 @@ pub fn predict_outputs(net: &mut PoseNet, loader: &Loader) -> Result<Vec<Vec<f32
     Ok(out)
 }
 
+/// Per-sample rows: network outputs, and the last layer's input features.
+pub type OutputsAndFeatures = (Vec<Vec<f32>>, Vec<Vec<f32>>);
+
+/// [`predict_outputs`] with each sample's last-layer input features beside its outputs.
+pub fn predict_outputs_features(net: &mut PoseNet, loader: &Loader) -> Result<OutputsAndFeatures> {
+    let (mut out, mut feats) = (Vec::new(), Vec::new());
+    let k = net.cfg.outputs;
+    for batch in loader.epoch(0) {
+        let b = batch?;
+        let imgs = Tensor::from_vec(&[b.n, 3, b.h, b.w], b.images);
+        let (y, f) = net.predict_with_features(imgs);
+        out.extend(y.data().chunks(k).map(|c| c.to_vec()));
+        let fdim = f.len() / b.n.max(1);
+        feats.extend(f.data().chunks(fdim).map(|c| c.to_vec()));
+    }
+    Ok((out, feats))
+}
+
 /// The network's part of an optimisation step (after [`Adam::begin_step`]): one Adam update of
 /// every trainable parameter with its gradient, in the store's order. [`Trainer::step`] runs
 /// it; the PyTorch parity test runs it on PyTorch's step to check the deltas it makes.
@@ -496,6 +514,7 @@ impl Trainer {
                 .collect(),
             adam_m,
             adam_v,
+            novelty: Vec::new(),
             adam_step: self.adam.t,
             epoch: self.epoch,
             config: serde_json::to_value(&self.cfg)?,

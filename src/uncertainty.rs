@@ -17,10 +17,17 @@
 //! floor for every frame, far too wide and unranked (Spearman −0.22 / −0.12). Under Adam the floor
 //! moves at most about `lr` per step, so it cannot get out of the way in a few hundred steps.
 //! Hence [`FLOOR_INIT`] = −9, below any error the network reaches: the network's variances carry
-//! Σ from the first step, and on the built-in scene they rank the test errors in most runs
-//! (Spearman ≥ 0.3 in translation and rotation in six of nine, up to 0.60; README).
+//! Σ from the first step, and on the built-in scene they rank the test errors in some runs
+//! (Spearman ≥ 0.3 in translation and rotation in three of eight seeds, up to 0.60; README).
 //! `--floor-init -3` gives the reference's start, `--loss-lr` the loss's parameters their own
 //! Adam step.
+//!
+//! ## The novelty term
+//! The network's Σ is learnt from the training frames' residuals and varies little between
+//! test frames; most of a test frame's error comes from how far it lies from the training
+//! frames. [`FeatureNovelty`] measures that in the features the network's last layer reads and
+//! adds it to Σ (predictive `Σ = Σ_net + ν²·Σ̄`, its docs say why that form). It needs the
+//! held-out frames to put ν on a scale, so runs trained without `--holdout` keep Σ_net alone.
 //!
 //! ## The calibration hold-out
 //! `train --holdout` keeps frames of every training sequence out of training, [`HOLDOUT_BLOCKS`]
@@ -358,6 +365,10 @@ pub struct Calibration {
     /// calibration: `predict` flags frames above them (top decile).
     #[serde(default)]
     pub top_decile: Option<(f64, f64)>,
+    /// Fitted on the predictive Σ with the [`FeatureNovelty`] term (`Σ_net + ν²·Σ̄`), which
+    /// it then scales; false: on the network's Σ alone.
+    #[serde(default)]
+    pub with_novelty: bool,
 }
 
 /// `eval --uncertainty` writes the overall [`Summary`] of a run folder here; `report` plots it.
@@ -373,6 +384,7 @@ impl Calibration {
             scale_phi: 1.0,
             frames: 0,
             top_decile: None,
+            with_novelty: false,
         }
     }
 
@@ -456,7 +468,198 @@ impl Calibration {
             scale_phi: (-2.0 * v).exp(),
             frames: n,
             top_decile: None,
+            with_novelty: false,
         })
+    }
+}
+
+impl Calibration {
+    /// The frames as this calibration scores them: Σ formed from the network's Σ (`net`) and,
+    /// when the calibration was fitted with it, the novelty term, then scaled.
+    pub fn calibrated(
+        &self,
+        net: &[Frame],
+        feats: &[Vec<f32>],
+        nov: Option<&FeatureNovelty>,
+    ) -> Vec<Frame> {
+        let pre = match nov.filter(|_| self.with_novelty) {
+            Some(n) => with_novelty(net, feats, n),
+            None => net.to_vec(),
+        };
+        pre.iter().map(|f| self.apply_frame(f)).collect()
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Feature novelty.
+
+/// Neighbours a frame's novelty averages over.
+pub const NOVELTY_K: usize = 10;
+/// Most training frames kept in the bank (evenly spaced when there are more), so a checkpoint
+/// grows by at most this × features × 4 bytes (32 MiB at the default 2048 hidden units).
+pub const NOVELTY_BANK_MAX: usize = 4096;
+/// Key of [`NoveltyMeta`] in a checkpoint's `extra` map.
+pub const NOVELTY_KEY: &str = "uncertainty_novelty";
+/// Name of the bank tensor `[frames, features]` in a checkpoint.
+pub const NOVELTY_TENSOR: &str = "novelty.bank";
+
+/// What [`FeatureNovelty`] keeps beside its bank.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NoveltyMeta {
+    pub k: usize,
+    /// Median raw score of the held-out frames: ν = raw score / scale is 1 there.
+    pub scale: f64,
+    /// Mean of the network's Σ over the held-out frames, `[ρ, φ]`.
+    pub sigma_bar: [[f64; 6]; 6],
+    pub held_frames: usize,
+}
+
+/// The network's own measure of how unlike its training frames an image is, added to its Σ.
+///
+/// Why: the lie-full head learns Σ from the training frames' residuals, and those say little
+/// about frames it never saw: its spread varies by 5–10 % between test frames while their
+/// errors vary far more, and how far a frame lies from the training frames (which the head
+/// cannot see) is what sets most of its error. The features the network's last layer reads do
+/// see it: a frame whose features lie far from every training frame's is one the network has
+/// to extrapolate to. So the predictive covariance is `Σ = Σ_net + ν²·Σ̄`, with ν the mean
+/// Euclidean distance from the frame's features to its [`NOVELTY_K`] nearest training frames'
+/// features over the median of that distance on the held-out frames, and Σ̄ the network's mean
+/// Σ there: on a typical held-out frame the two parts weigh the same. Nothing in it looks at
+/// an error; `--calibrate` then scales the sum as before.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FeatureNovelty {
+    /// Row-major `[frames, dim]`.
+    pub bank: Vec<f32>,
+    pub dim: usize,
+    pub meta: NoveltyMeta,
+}
+
+impl FeatureNovelty {
+    /// From the training frames' features (the bank, at most [`NOVELTY_BANK_MAX`] of them,
+    /// evenly spaced), the held-out frames' features and their network Σ.
+    pub fn fit(
+        train: &[Vec<f32>],
+        held: &[Vec<f32>],
+        held_sigma: &[Matrix6<f64>],
+        k: usize,
+    ) -> Result<FeatureNovelty> {
+        let dim = train.first().map_or(0, Vec::len);
+        if train.len() < k || k == 0 || dim == 0 {
+            bail!(
+                "feature novelty needs at least {k} training frames with features (got {})",
+                train.len()
+            );
+        }
+        if held.is_empty() || held.len() != held_sigma.len() {
+            bail!("feature novelty needs held-out frames with their covariance");
+        }
+        if train.iter().chain(held).any(|f| f.len() != dim) {
+            bail!("feature novelty: frames with different feature sizes");
+        }
+        let n = train.len().min(NOVELTY_BANK_MAX);
+        let mut bank = Vec::with_capacity(n * dim);
+        for i in 0..n {
+            bank.extend_from_slice(&train[i * train.len() / n]);
+        }
+        let mut nov = FeatureNovelty {
+            bank,
+            dim,
+            meta: NoveltyMeta {
+                k,
+                scale: 1.0,
+                sigma_bar: [[0.0; 6]; 6],
+                held_frames: held.len(),
+            },
+        };
+        let mut raw: Vec<f64> = held.iter().map(|f| nov.raw_score(f)).collect();
+        raw.sort_by(f64::total_cmp);
+        let m = raw.len();
+        let med = if m % 2 == 1 {
+            raw[m / 2]
+        } else {
+            0.5 * (raw[m / 2 - 1] + raw[m / 2])
+        };
+        if !(med.is_finite() && med > 0.0) {
+            bail!("feature novelty: the held-out frames' features coincide with training frames'");
+        }
+        nov.meta.scale = med;
+        let mut bar = Matrix6::<f64>::zeros();
+        for s in held_sigma {
+            bar += s;
+        }
+        bar /= held_sigma.len() as f64;
+        nov.meta.sigma_bar = std::array::from_fn(|i| std::array::from_fn(|j| bar[(i, j)]));
+        Ok(nov)
+    }
+
+    /// Mean Euclidean distance from `f` to its `k` nearest bank rows.
+    pub fn raw_score(&self, f: &[f32]) -> f64 {
+        assert_eq!(f.len(), self.dim, "feature novelty: feature size");
+        let mut d: Vec<f64> = self
+            .bank
+            .chunks(self.dim)
+            .map(|b| {
+                b.iter()
+                    .zip(f)
+                    .map(|(x, y)| {
+                        let e = f64::from(*x) - f64::from(*y);
+                        e * e
+                    })
+                    .sum::<f64>()
+            })
+            .collect();
+        let k = self.meta.k.min(d.len());
+        d.select_nth_unstable_by(k - 1, f64::total_cmp);
+        d[..k].iter().map(|v| v.sqrt()).sum::<f64>() / k as f64
+    }
+
+    /// ν: the raw score over the held-out frames' median.
+    pub fn nu(&self, f: &[f32]) -> f64 {
+        self.raw_score(f) / self.meta.scale
+    }
+
+    /// `Σ_net + ν²·Σ̄`.
+    pub fn add(&self, sigma: &Matrix6<f64>, f: &[f32]) -> Matrix6<f64> {
+        let v = self.nu(f).powi(2);
+        sigma + Matrix6::from_fn(|i, j| v * self.meta.sigma_bar[i][j])
+    }
+
+    /// Stores the bank and its metadata in a checkpoint (replacing earlier ones).
+    pub fn store(&self, ck: &mut crate::io::Checkpoint) -> Result<()> {
+        let rows = self.bank.len() / self.dim;
+        ck.novelty.retain(|(n, _)| n != NOVELTY_TENSOR);
+        ck.novelty.push((
+            NOVELTY_TENSOR.to_string(),
+            crate::Tensor::from_vec(&[rows, self.dim], self.bank.clone()),
+        ));
+        ck.extra
+            .insert(NOVELTY_KEY.into(), serde_json::to_string(&self.meta)?);
+        Ok(())
+    }
+
+    /// The stored one, if the checkpoint has both parts; an error if they disagree.
+    pub fn load(ck: &crate::io::Checkpoint) -> Result<Option<FeatureNovelty>> {
+        let (Some(meta), Some((_, t))) = (
+            ck.extra.get(NOVELTY_KEY),
+            ck.novelty.iter().find(|(n, _)| n == NOVELTY_TENSOR),
+        ) else {
+            return Ok(None);
+        };
+        let meta: NoveltyMeta = serde_json::from_str(meta)
+            .map_err(|e| anyhow::anyhow!("invalid `{NOVELTY_KEY}`: {e}"))?;
+        let shape = t.shape();
+        if shape.len() != 2 || shape[0] == 0 || shape[1] == 0 || meta.k == 0 {
+            bail!("`{NOVELTY_TENSOR}` has shape {shape:?}; expected [frames, features]");
+        }
+        if !(meta.scale.is_finite() && meta.scale > 0.0) || t.data().iter().any(|v| !v.is_finite())
+        {
+            bail!("`{NOVELTY_TENSOR}` or its scale is not finite and positive");
+        }
+        Ok(Some(FeatureNovelty {
+            bank: t.data().to_vec(),
+            dim: shape[1],
+            meta,
+        }))
     }
 }
 
@@ -519,33 +722,67 @@ pub fn spearman_interval(
     draws: usize,
     seed: u64,
 ) -> (f64, f64) {
-    use rand::{Rng, SeedableRng};
     assert_eq!(x.len(), y.len(), "spearman_interval: lengths differ");
-    let n = x.len();
+    let (mut bx, mut by) = (Vec::with_capacity(x.len()), Vec::with_capacity(x.len()));
+    block_bootstrap_interval(x.len(), block, draws, seed, |idx| {
+        bx.clear();
+        by.clear();
+        bx.extend(idx.iter().map(|&i| x[i]));
+        by.extend(idx.iter().map(|&i| y[i]));
+        Some(spearman(&bx, &by)).filter(|r| r.is_finite())
+    })
+}
+
+/// 95 % interval of a statistic of `n` frames in recording order by a moving-block bootstrap:
+/// each draw concatenates blocks of `block` consecutive indices starting anywhere (seeded) up
+/// to `n`, and `stat` is evaluated on them (`None`: undefined on that draw); the 2.5th and
+/// 97.5th percentiles. NaN bounds for fewer frames than one block or no defined draw.
+pub fn block_bootstrap_interval(
+    n: usize,
+    block: usize,
+    draws: usize,
+    seed: u64,
+    mut stat: impl FnMut(&[usize]) -> Option<f64>,
+) -> (f64, f64) {
+    use rand::{Rng, SeedableRng};
     if block == 0 || n < block.max(2) || draws == 0 {
         return (f64::NAN, f64::NAN);
     }
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let (mut bx, mut by) = (Vec::with_capacity(n), Vec::with_capacity(n));
-    let mut rho: Vec<f64> = (0..draws)
+    let mut idx = Vec::with_capacity(n);
+    let mut v: Vec<f64> = (0..draws)
         .filter_map(|_| {
-            bx.clear();
-            by.clear();
-            while bx.len() < n {
+            idx.clear();
+            while idx.len() < n {
                 let s = rng.gen_range(0..=n - block);
-                let take = block.min(n - bx.len());
-                bx.extend_from_slice(&x[s..s + take]);
-                by.extend_from_slice(&y[s..s + take]);
+                let take = block.min(n - idx.len());
+                idx.extend(s..s + take);
             }
-            Some(spearman(&bx, &by)).filter(|r| r.is_finite())
+            stat(&idx)
         })
         .collect();
-    if rho.is_empty() {
+    if v.is_empty() {
         return (f64::NAN, f64::NAN);
     }
-    rho.sort_by(f64::total_cmp);
-    let q = |p: f64| rho[((p * (rho.len() - 1) as f64).round() as usize).min(rho.len() - 1)];
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
     (q(0.025), q(0.975))
+}
+
+/// 95 % intervals of the 6-D coverage at each of `levels` ([`block_bootstrap_interval`] with
+/// [`BOOT_BLOCK`] and [`BOOT_DRAWS`]).
+pub fn coverage_intervals(frames: &[Frame], levels: &[f64]) -> Vec<(f64, f64)> {
+    let d2: Vec<f64> = frames.iter().map(|f| f.mahalanobis().0).collect();
+    levels
+        .iter()
+        .enumerate()
+        .map(|(i, &p)| {
+            let q = chi2_quantile(p, 6);
+            block_bootstrap_interval(d2.len(), BOOT_BLOCK, BOOT_DRAWS, 10 + i as u64, |idx| {
+                Some(idx.iter().filter(|&&j| d2[j] <= q).count() as f64 / idx.len() as f64)
+            })
+        })
+        .collect()
 }
 
 /// The kept fractions of the sparsification curves: 100 %, 90 %, … 10 %.
@@ -586,8 +823,12 @@ pub fn ause(curve: &[f64], oracle: &[f64], kept: &[f64]) -> f64 {
 // ---------------------------------------------------------------------------------------------
 // `eval --uncertainty` and `--calibrate`.
 
-/// A restored run's frames: prediction, covariance and error of each sample (evaluation mode).
-pub fn frames_of(r: &mut crate::eval::Restored, samples: Vec<Sample>) -> Result<Vec<Frame>> {
+/// A restored run's frames: prediction, the network's own covariance and error of each sample
+/// (evaluation mode), with the features its last layer read.
+pub fn frames_of(
+    r: &mut crate::eval::Restored,
+    samples: Vec<Sample>,
+) -> Result<(Vec<Frame>, Vec<Vec<f32>>)> {
     use crate::data::{Loader, LoaderConfig};
     let mut lc = LoaderConfig {
         batch_size: 16,
@@ -596,8 +837,9 @@ pub fn frames_of(r: &mut crate::eval::Restored, samples: Vec<Sample>) -> Result<
     };
     lc.transform.resize = Some(r.cfg.size);
     let l = Loader::new(samples, lc);
-    let outs = crate::train::predict_outputs(&mut r.net, &l)?;
-    l.samples()
+    let (outs, feats) = crate::train::predict_outputs_features(&mut r.net, &l)?;
+    let frames = l
+        .samples()
         .iter()
         .zip(&outs)
         .map(|(s, o)| {
@@ -606,6 +848,24 @@ pub fn frames_of(r: &mut crate::eval::Restored, samples: Vec<Sample>) -> Result<
                 .covariance(o)
                 .ok_or_else(|| anyhow::anyhow!("{} predicts no covariance", r.loss.name()))?;
             Ok(Frame::new(&s.scene, &r.loss.predict(o), &sigma, &s.pose))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok((frames, feats))
+}
+
+/// The frames with the novelty term added to their Σ.
+pub fn with_novelty(frames: &[Frame], feats: &[Vec<f32>], nov: &FeatureNovelty) -> Vec<Frame> {
+    assert_eq!(
+        frames.len(),
+        feats.len(),
+        "with_novelty: frames and features"
+    );
+    frames
+        .iter()
+        .zip(feats)
+        .map(|(f, x)| Frame {
+            sigma: nov.add(&f.sigma, x),
+            ..f.clone()
         })
         .collect()
 }
@@ -649,6 +909,15 @@ pub struct Summary {
     /// 95 % intervals of `spearman_t` and `spearman_r` ([`spearman_interval`]).
     #[serde(default)]
     pub spearman_interval: Option<[(f64, f64); 2]>,
+    /// When Σ includes the [`FeatureNovelty`] term (then the fields above are of that
+    /// predictive Σ): Spearman of the network's Σ alone, t and r, and their 95 % intervals.
+    #[serde(default)]
+    pub spearman_network: Option<(f64, f64)>,
+    #[serde(default)]
+    pub spearman_network_interval: Option<[(f64, f64); 2]>,
+    /// 95 % intervals of the calibrated 6-D coverage at each level ([`coverage_intervals`]).
+    #[serde(default)]
+    pub coverage_calibrated_interval: Option<Vec<(f64, f64)>>,
 }
 
 fn coverages(fr: &[Frame]) -> [Vec<f64>; 3] {
@@ -665,10 +934,14 @@ impl Summary {
     pub fn of(
         title: &str,
         frames: &[Frame],
-        cal: Option<&Calibration>,
+        calibrated: Option<&[Frame]>,
         constant: (f64, f64),
         novelty: Option<&[f64]>,
+        network: Option<&[Frame]>,
     ) -> Summary {
+        let network = network.filter(|n| n.len() == frames.len());
+        let net_spread: Option<(Vec<f64>, Vec<f64>)> =
+            network.map(|n| n.iter().map(Frame::spread).unzip());
         let (st, sr): (Vec<f64>, Vec<f64>) = frames.iter().map(Frame::spread).unzip();
         let te: Vec<f64> = frames.iter().map(|f| f.t_err).collect();
         let re: Vec<f64> = frames.iter().map(|f| f.r_err).collect();
@@ -679,8 +952,12 @@ impl Summary {
             frames: frames.len(),
             levels: LEVELS.to_vec(),
             coverage: coverages(frames),
-            coverage_calibrated: cal
-                .map(|c| coverages(&frames.iter().map(|f| c.apply_frame(f)).collect::<Vec<_>>())),
+            coverage_calibrated: calibrated
+                .filter(|c| c.len() == frames.len())
+                .map(coverages),
+            coverage_calibrated_interval: calibrated
+                .filter(|c| c.len() == frames.len())
+                .map(|c| coverage_intervals(c, &LEVELS)),
             spearman_t: spearman(&st, &te),
             spearman_r: spearman(&sr, &re),
             kept: KEPT.to_vec(),
@@ -696,6 +973,15 @@ impl Summary {
             novelty_spearman: novelty
                 .filter(|n| n.len() == frames.len() && n.iter().all(|v| v.is_finite()))
                 .map(|n| (spearman(n, &te), spearman(n, &re))),
+            spearman_network: net_spread
+                .as_ref()
+                .map(|(a, b)| (spearman(a, &te), spearman(b, &re))),
+            spearman_network_interval: net_spread.as_ref().map(|(a, b)| {
+                [
+                    spearman_interval(a, &te, BOOT_BLOCK, BOOT_DRAWS, 1),
+                    spearman_interval(b, &re, BOOT_BLOCK, BOOT_DRAWS, 2),
+                ]
+            }),
         }
     }
 
@@ -731,8 +1017,25 @@ impl Summary {
             s.push_str(&format!(" {} |", verdict(c, &self.levels, n)));
         }
         s.push_str("\n\n");
+        if let Some(iv) = &self.coverage_calibrated_interval {
+            let parts: Vec<String> = self
+                .levels
+                .iter()
+                .zip(iv)
+                .map(|(&p, &(lo, hi))| format!("{}: [{}, {}]", pct(p), pct(lo), pct(hi)))
+                .collect();
+            s.push_str(&format!(
+                "95 % intervals of the calibrated 6-D coverage (block bootstrap as below): {}.\n\n",
+                parts.join(", ")
+            ));
+        }
+        let which = if self.spearman_network.is_some() {
+            "predictive Σ (network's Σ + feature-novelty term)"
+        } else {
+            "network's own Σ"
+        };
         s.push_str(&format!(
-            "Spearman ρ (network's own Σ, before calibration): √tr Σ_ρρ vs translation error \
+            "Spearman ρ ({which}, before calibration): √tr Σ_ρρ vs translation error \
              **{:.3}**, √tr Σ_φφ vs rotation error **{:.3}**.\n\n",
             self.spearman_t, self.spearman_r
         ));
@@ -742,6 +1045,17 @@ impl Summary {
                  of {BOOT_BLOCK} frames, {BOOT_DRAWS} draws): translation [{tl:.3}, {th:.3}], \
                  rotation [{rl:.3}, {rh:.3}].\n\n"
             ));
+        }
+        if let Some((nt, nr)) = self.spearman_network {
+            s.push_str(&format!(
+                "The network's Σ alone: translation **{nt:.3}**, rotation **{nr:.3}**"
+            ));
+            if let Some([(tl, th), (rl, rh)]) = self.spearman_network_interval {
+                s.push_str(&format!(
+                    " (95 % intervals [{tl:.3}, {th:.3}] and [{rl:.3}, {rh:.3}])"
+                ));
+            }
+            s.push_str(".\n\n");
         }
         if let Some((nt, nr)) = self.novelty_spearman {
             s.push_str(&format!(
@@ -811,18 +1125,47 @@ pub fn report(
         )?;
         // One read of the test split: `test[i]` is the frame of `test_samples[i]`.
         let test_samples = load_split(&dir, &sc, Split::Test)?;
-        let test = frames_of(&mut r, test_samples.clone())?;
+        let (test_net, test_feats) = frames_of(&mut r, test_samples.clone())?;
+        // The novelty term needs the held-out frames (to put ν on their scale) and the training
+        // frames' features; both come from this run's own split, so it is recomputed here.
+        let mut novelty_note = None;
+        let (nov, held_frames) = if held.is_empty() {
+            novelty_note = Some(
+                "No feature-novelty term: the run kept no training frames out (`train --holdout 0.2`), \
+                 so Σ is the network's alone.",
+            );
+            (None, None)
+        } else {
+            let (held_net, held_feats) = frames_of(&mut r, held)?;
+            let (_, train_feats) = frames_of(&mut r, train.clone())?;
+            let sig: Vec<Matrix6<f64>> = held_net.iter().map(|f| f.sigma).collect();
+            let nov = FeatureNovelty::fit(&train_feats, &held_feats, &sig, NOVELTY_K)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", run.display()))?;
+            (Some(nov), Some((held_net, held_feats)))
+        };
+        let test = match &nov {
+            Some(n) => with_novelty(&test_net, &test_feats, n),
+            None => test_net.clone(),
+        };
         if calibrate {
-            if held.is_empty() {
+            let Some((held_net, held_feats)) = &held_frames else {
                 bail!(
                     "{}: the run kept no training frames out (train it with --holdout 0.2 to calibrate)",
                     run.display()
                 );
-            }
-            let held = frames_of(&mut r, held)?;
-            let mut c = Calibration::fit(&held)?;
-            let (mut st, mut sr): (Vec<f64>, Vec<f64>) =
-                test.iter().map(|f| c.apply_frame(f).spread()).unzip();
+            };
+            let mut c = match &nov {
+                Some(n) => Calibration {
+                    with_novelty: true,
+                    ..Calibration::fit(&with_novelty(held_net, held_feats, n))?
+                },
+                None => Calibration::fit(held_net)?,
+            };
+            let (mut st, mut sr): (Vec<f64>, Vec<f64>) = c
+                .calibrated(&test_net, &test_feats, nov.as_ref())
+                .iter()
+                .map(Frame::spread)
+                .unzip();
             c.top_decile = Some((p90(&mut st), p90(&mut sr)));
             let file = if run.is_dir() {
                 run.join("checkpoint.safetensors")
@@ -832,20 +1175,56 @@ pub fn report(
             let mut ck = crate::io::Checkpoint::load(&file)?;
             ck.extra
                 .insert(CHECKPOINT_KEY.into(), serde_json::to_string(&c)?);
+            if let Some(n) = &nov {
+                n.store(&mut ck)?;
+            }
             ck.save(&file)?;
             r.calibration = Some(c);
+        } else if r
+            .calibration
+            .is_some_and(|c| c.with_novelty != nov.is_some())
+        {
+            // A calibration fitted with (without) the novelty term scales a different Σ than
+            // the one scored here; it is not used until `--calibrate` fits it again.
+            r.calibration = None;
+            novelty_note = Some(
+                "The stored calibration was fitted on a different Σ (an older `--calibrate`); run \
+                 `--calibrate` again to fit it on this one.",
+            );
         }
+        let calibrated: Option<Vec<Frame>> = r
+            .calibration
+            .as_ref()
+            .map(|c| c.calibrated(&test_net, &test_feats, nov.as_ref()));
         md.push_str(&format!("### {name}\n\n"));
         match &r.calibration {
             Some(c) => md.push_str(&format!(
                 "Calibration (maximum likelihood on {} held-out training frames, stored in the checkpoint): \
-                 Σ_ρρ × {:.3}, Σ_φφ × {:.3}, cross block × {:.3}.\n\n",
+                 {}Σ_ρρ × {:.3}, Σ_φφ × {:.3}, cross block × {:.3}.\n\n",
                 c.frames,
+                if c.with_novelty {
+                    "predictive "
+                } else {
+                    ""
+                },
                 c.scale_rho,
                 c.scale_phi,
                 (c.scale_rho * c.scale_phi).sqrt()
             )),
             None => md.push_str("No calibration stored (`eval --uncertainty --calibrate` fits one).\n\n"),
+        }
+        match (&nov, novelty_note) {
+            (_, Some(note)) => md.push_str(&format!("{note}\n\n")),
+            (Some(n), None) => md.push_str(&format!(
+                "Predictive Σ = network's Σ + ν²·Σ̄: ν is each frame's mean feature distance to its {} \
+                 nearest of {} training frames over the median of {} held-out frames ({:.3}), Σ̄ the \
+                 network's mean Σ on those (module docs of `src/uncertainty.rs`).\n\n",
+                n.meta.k,
+                n.bank.len() / n.dim,
+                n.meta.held_frames,
+                n.meta.scale
+            )),
+            (None, None) => {}
         }
         // The same constant predictor as `eval`'s and the training log's: each scene predicted
         // by its own training frames' mean pose (chordal L2 mean rotation).
@@ -858,22 +1237,28 @@ pub fn report(
         }
         for (scene, idx) in &by_scene {
             let owned: Vec<Frame> = idx.iter().map(|&i| test[i].clone()).collect();
-            let nov: Vec<f64> = idx.iter().map(|&i| novelty[i]).collect();
+            let owned_net: Vec<Frame> = idx.iter().map(|&i| test_net[i].clone()).collect();
+            let owned_cal: Option<Vec<Frame>> = calibrated
+                .as_ref()
+                .map(|c| idx.iter().map(|&i| c[i].clone()).collect());
+            let nov_ref: Vec<f64> = idx.iter().map(|&i| novelty[i]).collect();
             let sum = Summary::of(
                 scene,
                 &owned,
-                r.calibration.as_ref(),
+                owned_cal.as_deref(),
                 const_scenes[*scene],
-                Some(&nov),
+                Some(&nov_ref),
+                nov.is_some().then_some(&owned_net[..]),
             );
             md.push_str(&sum.markdown());
         }
         let overall = Summary::of(
             "all scenes",
             &test,
-            r.calibration.as_ref(),
+            calibrated.as_deref(),
             (const_t, const_r),
             Some(&novelty),
+            nov.is_some().then_some(&test_net[..]),
         );
         if by_scene.len() > 1 {
             md.push_str(&overall.markdown());

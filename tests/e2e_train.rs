@@ -168,15 +168,47 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         md.contains("maximum likelihood on 16 held-out training frames"),
         "{md}"
     );
+    // The predictive Σ adds the feature-novelty term: the bank is the 64 kept frames, on the
+    // 16 held-out frames' scale, and the calibration is fitted on that Σ.
+    assert!(
+        md.contains("10 nearest of 64 training frames over the median of 16 held-out frames"),
+        "{md}"
+    );
+    assert!(md.contains("The network's Σ alone"), "{md}");
     let r = lieposenet::eval::restore(&out).unwrap();
     let c = r.calibration.expect("calibration stored in the checkpoint");
     assert_eq!(c.frames, 16);
+    assert!(c.with_novelty);
+    let nov = r.novelty.expect("novelty term stored in the checkpoint");
+    assert_eq!((nov.bank.len() / nov.dim, nov.dim), (64, 256));
+    assert_eq!(nov.meta.held_frames, 16);
     assert!(c.scale_rho.is_finite() && c.scale_rho > 0.0, "{c:?}");
     assert!(c.scale_phi.is_finite() && c.scale_phi > 0.0, "{c:?}");
     let all: Summary =
         serde_json::from_str(&std::fs::read_to_string(out.join(SUMMARY_FILE)).unwrap()).unwrap();
     assert_eq!(all.frames, 40);
     assert!(all.coverage_calibrated.is_some());
+    assert!(all.spearman_network.is_some() && all.spearman_network_interval.is_some());
+    // `predict` gives a test image the same calibrated predictive Σ that `eval` scored.
+    let test = lieposenet::data::load_split(scene(), &[], lieposenet::data::Split::Test).unwrap();
+    let mut r = lieposenet::eval::restore(&out).unwrap();
+    let (net, feats) = uncertainty::frames_of(&mut r, test[..1].to_vec()).unwrap();
+    let want = c.calibrated(&net, &feats, r.novelty.as_ref())[0].sigma;
+    let j = lieposenet::eval::predict_json(&out, &[test[0].image.clone()]).unwrap();
+    let j = &j[0];
+    assert!(j["feature_novelty"].as_f64().unwrap().is_finite(), "{j}");
+    assert_eq!(j["covariance_calibrated"], true);
+    assert!(j["uncertain_top_decile"].is_boolean(), "{j}");
+    for a in 0..6 {
+        for b in 0..6 {
+            let got = j["covariance_rho_phi"][a][b].as_f64().unwrap();
+            let w = want[(a, b)];
+            assert!(
+                (got - w).abs() <= 1e-5 * (w.abs() + want[(a, a)].abs()),
+                "Σ[{a}][{b}]: predict {got}, eval {w}"
+            );
+        }
+    }
     assert!(
         (all.constant.0 - ct).abs() < 1e-12 && (all.constant.1 - cr).abs() < 1e-9,
         "constant {:?} vs the training log's ({ct}, {cr})",

@@ -146,6 +146,7 @@ fn make_seeds() {
             ("fc.bias".into(), t(&[3], 0.3)),
             ("loss.s_t".into(), t(&[1], 0.4)),
         ],
+        novelty: vec![],
         adam_step: 3,
         epoch: 1,
         config: serde_json::json!({"loss": "posenet-learned", "arch": "resnet18", "batch": 4}),

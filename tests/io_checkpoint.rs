@@ -63,6 +63,10 @@ fn sample_checkpoint() -> Checkpoint {
         loss_params,
         adam_m,
         adam_v,
+        novelty: vec![(
+            "novelty.bank".into(),
+            Tensor::from_vec(&[2, 3], vec![0.5, -1.0, 2.0, 0.0, 3.5, 1.25]),
+        )],
         adam_step: 123_456_789_012,
         epoch: 42,
         config: serde_json::json!({"lr": 1e-4, "batch": 8, "loss": {"kind": "lie", "beta": 500}, "scene": "chess"}),

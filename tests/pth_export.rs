@@ -73,6 +73,7 @@ fn write_checkpoint(dir: &Path) -> PathBuf {
         loss_params: vec![],
         adam_m: vec![],
         adam_v: vec![],
+        novelty: vec![],
         adam_step: 0,
         epoch: 0,
         config: serde_json::to_value(&cfg).unwrap(),

@@ -1,11 +1,12 @@
 //! Uncertainty metrics on synthetic outputs with a known Σ: χ² quantiles, coverage, the
-//! over-confidence verdict, the maximum-likelihood calibration, Spearman, sparsification, AUSE.
+//! over-confidence verdict, the maximum-likelihood calibration, Spearman, sparsification, AUSE,
+//! and the feature-novelty term of the predictive Σ.
 
 use lieposenet::data::Sample;
 use lieposenet::pose::Pose;
 use lieposenet::uncertainty::{
     ause, chi2_cdf, chi2_quantile, coverage, holdout_split, sparsification, spearman, verdict,
-    Calibration, Frame, Verdict, KEPT, LEVELS,
+    with_novelty, Calibration, FeatureNovelty, Frame, Verdict, KEPT, LEVELS, NOVELTY_BANK_MAX,
 };
 use nalgebra::{Matrix6, Vector6};
 use rand::rngs::StdRng;
@@ -349,4 +350,133 @@ fn spearman_interval_brackets_the_sampling_spread() {
     assert_eq!(spearman_interval(&a, &b, 10, 1000, 1), (lo, hi));
     let (n0, n1) = spearman_interval(&a[..5], &b[..5], 10, 100, 1);
     assert!(n0.is_nan() && n1.is_nan());
+}
+
+/// The novelty term on hand-made features: ν is the mean distance to the k nearest bank rows
+/// over the held-out frames' median of it, Σ̄ the held-out frames' mean Σ, and the predictive
+/// Σ adds ν²Σ̄; it survives a checkpoint; a far frame gets the larger spread.
+#[test]
+fn feature_novelty_is_the_scaled_distance_to_the_nearest_training_features() {
+    // Bank: points 0, 1, …, 9 on the first axis of a 3-D feature space.
+    let train: Vec<Vec<f32>> = (0..10).map(|i| vec![i as f32, 0.0, 0.0]).collect();
+    // Held-out frames at heights 1, 2, 3 above x = 0: with k = 1 raw scores 1, 2, 3, median 2.
+    let held: Vec<Vec<f32>> = (1..=3).map(|h| vec![0.0, h as f32, 0.0]).collect();
+    let s1 = Matrix6::<f64>::identity() * 0.01;
+    let s2 = Matrix6::<f64>::identity() * 0.03;
+    let sig = vec![s1, s2, s1 * 2.0];
+    let nov = FeatureNovelty::fit(&train, &held, &sig, 1).unwrap();
+    assert_eq!(nov.meta.scale, 2.0);
+    assert_eq!(nov.meta.held_frames, 3);
+    assert!((nov.meta.sigma_bar[0][0] - 0.02).abs() < 1e-15);
+    assert_eq!(nov.meta.sigma_bar[0][1], 0.0);
+    // (4.5, 0, 4): nearest bank rows 4 and 5, both at √(0.25 + 16) = 4.031.
+    let f = [4.5f32, 0.0, 4.0];
+    let d = (0.25f64 + 16.0).sqrt();
+    assert!((nov.raw_score(&f) - d).abs() < 1e-12);
+    assert!((nov.nu(&f) - d / 2.0).abs() < 1e-12);
+    let k2 = FeatureNovelty::fit(&train, &held, &sig, 2).unwrap();
+    // k = 2 averages the two nearest: 4.031 twice for f; held scores (1 + √2)/2 … median
+    // (2 + √5)/2.
+    assert!((k2.raw_score(&f) - d).abs() < 1e-12);
+    assert!((k2.meta.scale - (2.0 + 5f64.sqrt()) / 2.0).abs() < 1e-12);
+    let net = Matrix6::<f64>::identity() * 0.5;
+    let tot = nov.add(&net, &f);
+    let v = (d / 2.0).powi(2);
+    for i in 0..6 {
+        for j in 0..6 {
+            let want = net[(i, j)] + v * nov.meta.sigma_bar[i][j];
+            assert!((tot[(i, j)] - want).abs() < 1e-12, "({i}, {j})");
+        }
+    }
+    // Frames: the one on the bank gets the network's Σ back, the far one a wider Σ.
+    let fr = |s: Matrix6<f64>| Frame {
+        scene: "s".into(),
+        delta: Vector6::zeros(),
+        sigma: s,
+        t_err: 0.0,
+        r_err: 0.0,
+    };
+    let out = with_novelty(
+        &[fr(net), fr(net)],
+        &[vec![3.0, 0.0, 0.0], vec![3.0, 6.0, 0.0]],
+        &nov,
+    );
+    assert_eq!(out[0].sigma, net);
+    assert!(out[1].spread().0 > out[0].spread().0 && out[1].spread().1 > out[0].spread().1);
+    // Stored and read back through a checkpoint.
+    let mut ck = lieposenet::io::Checkpoint {
+        model: vec![],
+        loss_params: vec![],
+        adam_m: vec![],
+        adam_v: vec![],
+        novelty: vec![],
+        adam_step: 0,
+        epoch: 0,
+        config: serde_json::json!({}),
+        extra: Default::default(),
+    };
+    assert_eq!(FeatureNovelty::load(&ck).unwrap(), None);
+    nov.store(&mut ck).unwrap();
+    let back = lieposenet::io::Checkpoint::from_bytes(&ck.to_bytes().unwrap(), "test").unwrap();
+    assert_eq!(FeatureNovelty::load(&back).unwrap(), Some(nov.clone()));
+    // Refused: too few training frames for k, no held-out frames, feature sizes that differ.
+    assert!(FeatureNovelty::fit(&train[..3], &held, &sig, 5).is_err());
+    assert!(FeatureNovelty::fit(&train, &[], &[], 1).is_err());
+    assert!(FeatureNovelty::fit(&train, &[vec![0.0, 1.0]], &sig[..1], 1).is_err());
+}
+
+/// More training frames than the bank keeps: evenly spaced ones, the first included.
+#[test]
+fn feature_novelty_bank_is_capped() {
+    let n = NOVELTY_BANK_MAX + NOVELTY_BANK_MAX / 2;
+    let train: Vec<Vec<f32>> = (0..n).map(|i| vec![i as f32]).collect();
+    let held = vec![vec![-1.0f32]];
+    let nov = FeatureNovelty::fit(&train, &held, &[Matrix6::identity()], 1).unwrap();
+    assert_eq!(nov.bank.len(), NOVELTY_BANK_MAX);
+    assert_eq!(nov.bank[0], 0.0);
+    assert_eq!(nov.bank[1], 1.0);
+    assert_eq!(nov.bank[2], 3.0);
+    assert_eq!(nov.meta.scale, 1.0);
+}
+
+/// Coverage intervals: over 40 sets of 200 frames drawn from their own Σ, each level's 95 %
+/// interval holds the nominal level in at least 85 % of the sets (70 % at 99 %), and it narrows as frames are
+/// added; four-times-wider errors give intervals below the level.
+#[test]
+fn coverage_intervals_hold_the_nominal_level_for_a_calibrated_sigma() {
+    use lieposenet::uncertainty::coverage_intervals;
+    let sets = 40;
+    let mut held = [0usize; 5];
+    let mut width = [0.0f64; 5];
+    for k in 0..sets {
+        let iv = coverage_intervals(&frames(200, 1.0, 1.0, 100 + k), &LEVELS);
+        for (i, (&p, &(lo, hi))) in LEVELS.iter().zip(&iv).enumerate() {
+            held[i] += usize::from(lo <= p && p <= hi);
+            width[i] += (hi - lo) / sets as f64;
+        }
+    }
+    eprintln!("sets holding the level: {held:?} of {sets}");
+    for (i, &p) in LEVELS.iter().enumerate() {
+        // At 99 % the 200 frames hold two misses on average: the percentile bootstrap of so
+        // skewed a count is known to come out too narrow, so its bar is lower.
+        let bar = if p > 0.98 { 70 } else { 85 };
+        assert!(
+            held[i] * 100 >= bar * sets as usize,
+            "{p}: held in {} of {sets}",
+            held[i]
+        );
+    }
+    let big = coverage_intervals(&frames(3200, 1.0, 1.0, 21), &LEVELS);
+    for (i, &(lo, hi)) in big.iter().enumerate() {
+        assert!(
+            hi - lo < 0.5 * width[i],
+            "{}: {hi}-{lo} vs {}",
+            LEVELS[i],
+            width[i]
+        );
+    }
+    let wide = coverage_intervals(&frames(400, 4.0, 4.0, 22), &LEVELS);
+    for (&p, &(_, hi)) in LEVELS.iter().zip(&wide).take(4) {
+        assert!(hi < p, "over-confident Σ: {p} not above [.., {hi}]");
+    }
 }

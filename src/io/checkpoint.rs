@@ -2,7 +2,8 @@
 //!
 //! Layout (format version 1):
 //! - tensors `model.<name>` (torchvision names), `loss.<...>` (as is), `adam.m.<name>` and
-//!   `adam.v.<name>` (keyed by the parameter's own name: a model or a `loss.` name);
+//!   `adam.v.<name>` (keyed by the parameter's own name: a model or a `loss.` name), and
+//!   `novelty.<...>` (data `eval --uncertainty --calibrate` stores for `predict`, not trained);
 //! - metadata `format` = `lieposenet-checkpoint`, `format_version` = `1`, `epoch`,
 //!   `adam_step`, `config` (JSON) and `extra` (a JSON object of strings).
 //!
@@ -25,6 +26,7 @@ type TensorRefs<'a> = Vec<(String, &'a Tensor)>;
 const LOSS: &str = "loss.";
 const ADAM_M: &str = "adam.m.";
 const ADAM_V: &str = "adam.v.";
+const NOVELTY: &str = "novelty.";
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Checkpoint {
@@ -35,6 +37,9 @@ pub struct Checkpoint {
     /// Adam first and second moments, keyed by the same parameter names.
     pub adam_m: Vec<(String, Tensor)>,
     pub adam_v: Vec<(String, Tensor)>,
+    /// Names start with `novelty.`: the training frames' features of
+    /// [`crate::uncertainty::FeatureNovelty`], when `eval --uncertainty --calibrate` stored them.
+    pub novelty: Vec<(String, Tensor)>,
     pub adam_step: u64,
     /// Epochs completed.
     pub epoch: usize,
@@ -68,6 +73,7 @@ impl Checkpoint {
         tensors.extend(self.loss_params.iter().map(|(n, t)| (n.clone(), t)));
         tensors.extend(self.adam_m.iter().map(|(n, t)| (format!("{ADAM_M}{n}"), t)));
         tensors.extend(self.adam_v.iter().map(|(n, t)| (format!("{ADAM_V}{n}"), t)));
+        tensors.extend(self.novelty.iter().map(|(n, t)| (n.clone(), t)));
         let mut meta = BTreeMap::new();
         meta.insert("format".to_string(), FORMAT.to_string());
         meta.insert("format_version".to_string(), FORMAT_VERSION.to_string());
@@ -124,6 +130,7 @@ impl Checkpoint {
             loss_params: Vec::new(),
             adam_m: Vec::new(),
             adam_v: Vec::new(),
+            novelty: Vec::new(),
             adam_step,
             epoch,
             config,
@@ -139,8 +146,10 @@ impl Checkpoint {
                 ck.model.push((p.to_string(), t));
             } else if n.starts_with(LOSS) {
                 ck.loss_params.push((n, t));
+            } else if n.starts_with(NOVELTY) {
+                ck.novelty.push((n, t));
             } else {
-                bail!("{name}: unexpected tensor `{n}` in checkpoint (not model./loss./adam.)");
+                bail!("{name}: unexpected tensor `{n}` in checkpoint (not model./loss./adam./novelty.)");
             }
         }
         ck.validate().map_err(|e| anyhow!("{name}: {e}"))?;
@@ -163,6 +172,17 @@ impl Checkpoint {
         }
         if let Some((n, _)) = self.loss_params.iter().find(|(n, _)| !n.starts_with(LOSS)) {
             return Err(format!("loss parameter `{n}` does not start with `{LOSS}`"));
+        }
+        let mut seen = HashSet::new();
+        for (n, _) in &self.novelty {
+            if !n.starts_with(NOVELTY) {
+                return Err(format!(
+                    "novelty tensor `{n}` does not start with `{NOVELTY}`"
+                ));
+            }
+            if !seen.insert(n.as_str()) {
+                return Err(format!("novelty tensor `{n}` appears twice"));
+            }
         }
         let mut keys: [HashSet<&str>; 2] = Default::default();
         for (i, (group, list)) in [("adam.m", &self.adam_m), ("adam.v", &self.adam_v)]

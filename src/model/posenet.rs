@@ -90,6 +90,19 @@ impl PoseNet {
 
     /// Images `[N, 3, H, W]` → raw outputs `[N, K]`. `seed` drives dropout (per step).
     pub fn forward(&mut self, tape: &mut Tape, x: Var, mode: Mode, seed: u64) -> Var {
+        self.forward_inner(tape, x, mode, seed, false).0
+    }
+
+    /// The forward pass; with `keep`, also a copy of the features the last layer reads (the
+    /// hidden layer's activations, or the pooled trunk features when `hidden = 0`).
+    fn forward_inner(
+        &mut self,
+        tape: &mut Tape,
+        x: Var,
+        mode: Mode,
+        seed: u64,
+        keep: bool,
+    ) -> (Var, Option<Tensor>) {
         let feat = self.backbone.forward(tape, &mut self.params, x, mode);
         let h = match &self.fc {
             Some(fc) => {
@@ -102,7 +115,8 @@ impl PoseNet {
             }
             None => feat,
         };
-        self.pose_head.forward(tape, &self.params, h)
+        let kept = keep.then(|| tape.value(&h).clone());
+        (self.pose_head.forward(tape, &self.params, h), kept)
     }
 
     /// Inference on a batch: evaluation mode, nothing recorded. Returns `[N, K]`.
@@ -111,6 +125,16 @@ impl PoseNet {
         let x = tape.input(images);
         let out = self.forward(&mut tape, x, Mode::Eval, 0);
         tape.take_or_clone(&out)
+    }
+
+    /// [`PoseNet::predict`] that also returns the last layer's input features `[N, F]`
+    /// (F = hidden, or 512 without a hidden layer): what `eval --uncertainty` measures novelty in.
+    pub fn predict_with_features(&mut self, images: Tensor) -> (Tensor, Tensor) {
+        let mut tape = Tape::inference();
+        let x = tape.input(images);
+        let (out, feat) = self.forward_inner(&mut tape, x, Mode::Eval, 0, true);
+        let feat = feat.expect("features kept");
+        (tape.take_or_clone(&out), feat)
     }
 
     /// Loads ImageNet backbone weights (a torchvision state dict): every backbone tensor must be
