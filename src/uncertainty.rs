@@ -1127,7 +1127,7 @@ pub fn report(
         let test_samples = load_split(&dir, &sc, Split::Test)?;
         let (test_net, test_feats) = frames_of(&mut r, test_samples.clone())?;
         // The novelty term needs the held-out frames (to put ν on their scale) and the training
-        // frames' features; both come from this run's own split, so it is recomputed here.
+        // frames' features, from this run's own split: computed here unless stored.
         let mut novelty_note = None;
         let (nov, held_frames) = if held.is_empty() {
             novelty_note = Some(
@@ -1135,6 +1135,10 @@ pub fn report(
                  so Σ is the network's alone.",
             );
             (None, None)
+        } else if let Some(n) = r.novelty.take().filter(|_| !calibrate) {
+            // Stored by `--calibrate` from this checkpoint's weights and split: no pass over the
+            // training frames needed.
+            (Some(n), None)
         } else {
             let (held_net, held_feats) = frames_of(&mut r, held)?;
             let (_, train_feats) = frames_of(&mut r, train.clone())?;

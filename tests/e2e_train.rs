@@ -175,6 +175,9 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         "{md}"
     );
     assert!(md.contains("The network's Σ alone"), "{md}");
+    // A later `eval --uncertainty` reads the stored term instead of recomputing it: same report.
+    let again = uncertainty::report(std::slice::from_ref(&out), None, &[], false).unwrap();
+    assert_eq!(again, md);
     let r = lieposenet::eval::restore(&out).unwrap();
     let c = r.calibration.expect("calibration stored in the checkpoint");
     assert_eq!(c.frames, 16);
