@@ -70,14 +70,8 @@ fn write_checkpoint(dir: &Path) -> PathBuf {
     };
     let ck = Checkpoint {
         model: fixture_net().state_dict(),
-        loss_params: vec![],
-        adam_m: vec![],
-        adam_v: vec![],
-        novelty: vec![],
-        adam_step: 0,
-        epoch: 0,
         config: serde_json::to_value(&cfg).unwrap(),
-        extra: Default::default(),
+        ..Default::default()
     };
     let path = dir.join("checkpoint.safetensors");
     ck.save(&path).unwrap();

@@ -405,15 +405,8 @@ fn feature_novelty_is_the_scaled_distance_to_the_nearest_training_features() {
     assert!(out[1].spread().0 > out[0].spread().0 && out[1].spread().1 > out[0].spread().1);
     // Stored and read back through a checkpoint.
     let mut ck = lieposenet::io::Checkpoint {
-        model: vec![],
-        loss_params: vec![],
-        adam_m: vec![],
-        adam_v: vec![],
-        novelty: vec![],
-        adam_step: 0,
-        epoch: 0,
         config: serde_json::json!({}),
-        extra: Default::default(),
+        ..Default::default()
     };
     assert_eq!(FeatureNovelty::load(&ck).unwrap(), None);
     nov.store(&mut ck).unwrap();

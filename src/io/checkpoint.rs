@@ -28,7 +28,8 @@ const ADAM_M: &str = "adam.m.";
 const ADAM_V: &str = "adam.v.";
 const NOVELTY: &str = "novelty.";
 
-#[derive(Debug, Clone, PartialEq)]
+/// `Default`: an empty checkpoint (no tensors, epoch 0, `null` config), for building one up.
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Checkpoint {
     /// torchvision names: `conv1.weight`, `bn1.running_var`, `fc.weight`, `pose_head.bias`, …
     pub model: Vec<(String, Tensor)>,
