@@ -162,7 +162,9 @@ struct EvalArgs {
     /// lie-full runs: calibration (coverage against χ²), Spearman between predicted spread and
     /// error, sparsification curves and AUSE, instead of Table I. For runs trained with
     /// --holdout, Σ is the predictive one: the network's Σ plus a feature-novelty term (how far
-    /// the frame's features lie from the training frames'; src/uncertainty.rs).
+    /// the frame's features lie from the training frames'; src/uncertainty.rs). Writes the
+    /// summary to RUN/uncertainty.json and every scored frame (errors, δ, ν, d², both Σ) to
+    /// RUN/uncertainty_frames.csv.
     #[arg(long)]
     uncertainty: bool,
     /// With --uncertainty: first fit the covariance scale on the run's held-out training frames

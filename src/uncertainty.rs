@@ -374,6 +374,10 @@ pub struct Calibration {
 /// `eval --uncertainty` writes the overall [`Summary`] of a run folder here; `report` plots it.
 pub const SUMMARY_FILE: &str = "uncertainty.json";
 
+/// `eval --uncertainty` writes every scored frame here (one row each), for users' own plots
+/// and fits: see [`write_frames_csv`].
+pub const FRAMES_FILE: &str = "uncertainty_frames.csv";
+
 /// Key of the calibration in a checkpoint's `extra` map.
 pub const CHECKPOINT_KEY: &str = "uncertainty_calibration";
 
@@ -870,6 +874,58 @@ pub fn with_novelty(frames: &[Frame], feats: &[Vec<f32>], nov: &FeatureNovelty) 
         .collect()
 }
 
+/// One row of [`FRAMES_FILE`]: which split the frame is from, its scored frame (network's Σ),
+/// its feature novelty ν when the run has the term, and the Σ the report scores (predictive,
+/// calibrated when a calibration is applied).
+pub struct FrameRow<'a> {
+    pub split: &'a str,
+    pub net: &'a Frame,
+    pub nu: Option<f64>,
+    pub scored: &'a Frame,
+}
+
+/// Writes the rows as CSV: `split,scene,t_err_m,r_err_deg,delta_0..5` (δ = log(μ⁻¹X), `[ρ, φ]`),
+/// `nu`, `d2` (6-D Mahalanobis distance under the scored Σ), then the upper triangles of the
+/// network's Σ (`net_ij`) and of the scored Σ (`sigma_ij`), row by row.
+pub fn write_frames_csv(path: &Path, rows: &[FrameRow]) -> Result<()> {
+    let mut out = String::from("split,scene,t_err_m,r_err_deg");
+    for i in 0..6 {
+        out.push_str(&format!(",delta_{i}"));
+    }
+    out.push_str(",nu,d2");
+    for pre in ["net", "sigma"] {
+        for i in 0..6 {
+            for j in i..6 {
+                out.push_str(&format!(",{pre}_{i}{j}"));
+            }
+        }
+    }
+    out.push('\n');
+    for r in rows {
+        out.push_str(&format!(
+            "{},{},{:e},{:e}",
+            r.split, r.net.scene, r.net.t_err, r.net.r_err
+        ));
+        for v in r.net.delta.iter() {
+            out.push_str(&format!(",{v:e}"));
+        }
+        match r.nu {
+            Some(v) => out.push_str(&format!(",{v:e}")),
+            None => out.push(','),
+        }
+        out.push_str(&format!(",{:e}", r.scored.mahalanobis().0));
+        for s in [&r.net.sigma, &r.scored.sigma] {
+            for i in 0..6 {
+                for j in i..6 {
+                    out.push_str(&format!(",{:e}", s[(i, j)]));
+                }
+            }
+        }
+        out.push('\n');
+    }
+    crate::io::write_atomic(path, |w| Ok(w.write_all(out.as_bytes())?))
+}
+
 /// 90th percentile (nearest rank) of `x`.
 fn p90(x: &mut [f64]) -> f64 {
     x.sort_by(f64::total_cmp);
@@ -1268,6 +1324,37 @@ pub fn report(
             md.push_str(&overall.markdown());
         }
         if run.is_dir() {
+            let scored = calibrated.as_deref().unwrap_or(&test);
+            let nus: Vec<Option<f64>> = test_feats
+                .iter()
+                .map(|x| nov.as_ref().map(|n| n.nu(x)))
+                .collect();
+            let mut rows: Vec<FrameRow> = (0..test.len())
+                .map(|i| FrameRow {
+                    split: "test",
+                    net: &test_net[i],
+                    nu: nus[i],
+                    scored: &scored[i],
+                })
+                .collect();
+            // The held-out frames, when this run computed them (`--calibrate`, or no stored term).
+            let held_scored: Option<(Vec<Frame>, Vec<f64>)> =
+                held_frames.as_ref().zip(nov.as_ref()).map(|((hn, hf), n)| {
+                    let fr = match &r.calibration {
+                        Some(c) => c.calibrated(hn, hf, Some(n)),
+                        None => with_novelty(hn, hf, n),
+                    };
+                    (fr, hf.iter().map(|x| n.nu(x)).collect())
+                });
+            if let (Some((hn, _)), Some((hs, hnu))) = (&held_frames, &held_scored) {
+                rows.extend((0..hn.len()).map(|i| FrameRow {
+                    split: "held-out",
+                    net: &hn[i],
+                    nu: Some(hnu[i]),
+                    scored: &hs[i],
+                }));
+            }
+            write_frames_csv(&run.join(FRAMES_FILE), &rows)?;
             let json = serde_json::to_string_pretty(&overall)?;
             crate::io::write_atomic(&run.join(SUMMARY_FILE), |w| {
                 Ok(w.write_all(json.as_bytes())?)

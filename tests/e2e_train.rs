@@ -175,6 +175,24 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         "{md}"
     );
     assert!(md.contains("The network's Σ alone"), "{md}");
+    // Every scored frame is exported, test and held-out, with a finite ν and the d² it scored.
+    let csv = std::fs::read_to_string(out.join(uncertainty::FRAMES_FILE)).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(header.len(), 4 + 6 + 2 + 2 * 21, "{header:?}");
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert!(rows.iter().all(|r| r.len() == header.len()));
+    let count = |s: &str| rows.iter().filter(|r| r[0] == s).count();
+    assert_eq!((count("test"), count("held-out")), (40, 16));
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    for r in &rows {
+        let nu: f64 = r[col("nu")].parse().unwrap();
+        let d2: f64 = r[col("d2")].parse().unwrap();
+        assert!(
+            nu.is_finite() && nu > 0.0 && d2.is_finite() && d2 >= 0.0,
+            "{r:?}"
+        );
+    }
     // A later `eval --uncertainty` reads the stored term instead of recomputing it: same report.
     let again = uncertainty::report(std::slice::from_ref(&out), None, &[], false).unwrap();
     assert_eq!(again, md);
@@ -190,6 +208,29 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
     let all: Summary =
         serde_json::from_str(&std::fs::read_to_string(out.join(SUMMARY_FILE)).unwrap()).unwrap();
     assert_eq!(all.frames, 40);
+    // The test rows' d² is the calibrated 6-D distance the report counted.
+    let calibrated = {
+        let mut r = lieposenet::eval::restore(&out).unwrap();
+        let test =
+            lieposenet::data::load_split(scene(), &[], lieposenet::data::Split::Test).unwrap();
+        let (net, feats) = uncertainty::frames_of(&mut r, test).unwrap();
+        c.calibrated(&net, &feats, r.novelty.as_ref())
+    };
+    let csv = std::fs::read_to_string(out.join(uncertainty::FRAMES_FILE)).unwrap();
+    let d2: Vec<f64> = csv
+        .lines()
+        .skip(1)
+        .filter(|l| l.starts_with("test,"))
+        .map(|l| l.split(',').nth(11).unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(d2.len(), 40);
+    for (got, f) in d2.iter().zip(&calibrated) {
+        let want = f.mahalanobis().0;
+        assert!(
+            (got - want).abs() <= 1e-9 * want.max(1.0),
+            "d² {got} vs {want}"
+        );
+    }
     assert!(all.coverage_calibrated.is_some());
     assert!(all.spearman_network.is_some() && all.spearman_network_interval.is_some());
     // `predict` gives a test image the same calibrated predictive Σ that `eval` scored.
