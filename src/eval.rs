@@ -261,15 +261,15 @@ pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json:
         if let Some(c) = r.loss.covariance(y.data()) {
             // With a stored novelty term, Σ is the predictive one `eval --uncertainty` scores.
             // (Only with the calibration fitted on that Σ, or none.)
-            let nov = r
-                .novelty
-                .as_ref()
-                .filter(|_| r.calibration.is_none_or(|c| c.with_novelty));
+            let nov = r.novelty.as_ref().filter(|n| {
+                r.calibration
+                    .is_none_or(|c| c.with_novelty && c.with_neighbours == n.has_poses())
+            });
             let c = match nov {
                 Some(n) => {
                     let m = nalgebra::Matrix6::from_fn(|i, k| c[i][k]);
                     j["feature_novelty"] = serde_json::json!(n.nu(feat.data()));
-                    let s = n.add(&m, feat.data());
+                    let s = n.add(&m, feat.data(), &pose);
                     std::array::from_fn(|i| std::array::from_fn(|k| s[(i, k)]))
                 }
                 None => c,

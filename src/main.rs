@@ -161,8 +161,9 @@ struct EvalArgs {
     threads: Option<usize>,
     /// lie-full runs: calibration (coverage against χ²), Spearman between predicted spread and
     /// error, sparsification curves and AUSE, instead of Table I. For runs trained with
-    /// --holdout, Σ is the predictive one: the network's Σ plus a feature-novelty term (how far
-    /// the frame's features lie from the training frames'; src/uncertainty.rs). Writes the
+    /// --holdout, Σ is the predictive one: the network's Σ plus novelty terms (how far the
+    /// frame's features lie from the training frames', and how widely the poses of the training
+    /// frames with the nearest features spread about the prediction; src/uncertainty.rs). Writes the
     /// summary to RUN/uncertainty.json and every scored frame (errors, δ, ν, d², both Σ) to
     /// RUN/uncertainty_frames.csv.
     #[arg(long)]

@@ -26,7 +26,8 @@
 //! The network's Σ is learnt from the training frames' residuals and varies little between
 //! test frames; most of a test frame's error comes from how far it lies from the training
 //! frames. [`FeatureNovelty`] measures that in the features the network's last layer reads and
-//! adds it to Σ (predictive `Σ = Σ_net + ν²·Σ̄`, its docs say why that form). It needs the
+//! adds it to Σ, with the spread of the poses of the training frames whose features are
+//! nearest (predictive `Σ = Σ_net + ν²·Σ̄ + M`, its docs say why that form). It needs the
 //! held-out frames to put ν on a scale, so runs trained without `--holdout` keep Σ_net alone.
 //!
 //! ## The calibration hold-out
@@ -244,6 +245,8 @@ pub struct Frame {
     pub t_err: f64,
     /// Rotation error, degrees.
     pub r_err: f64,
+    /// The predicted pose μ (the neighbour term of [`FeatureNovelty`] measures from it).
+    pub pred: Pose,
 }
 
 impl Frame {
@@ -256,6 +259,7 @@ impl Frame {
             sigma: Matrix6::from_fn(|i, j| sigma[i][j]),
             t_err: metrics::translation_error(pred, truth),
             r_err: metrics::rotation_error_deg(pred, truth),
+            pred: *pred,
         }
     }
 
@@ -369,6 +373,10 @@ pub struct Calibration {
     /// it then scales; false: on the network's Σ alone.
     #[serde(default)]
     pub with_novelty: bool,
+    /// The predictive Σ it was fitted on also had the neighbour term (`+ M`); false for
+    /// calibrations written before it existed.
+    #[serde(default)]
+    pub with_neighbours: bool,
 }
 
 /// `eval --uncertainty` writes the overall [`Summary`] of a run folder here; `report` plots it.
@@ -389,6 +397,7 @@ impl Calibration {
             frames: 0,
             top_decile: None,
             with_novelty: false,
+            with_neighbours: false,
         }
     }
 
@@ -473,6 +482,7 @@ impl Calibration {
             frames: n,
             top_decile: None,
             with_novelty: false,
+            with_neighbours: false,
         })
     }
 }
@@ -506,6 +516,8 @@ pub const NOVELTY_BANK_MAX: usize = 4096;
 pub const NOVELTY_KEY: &str = "uncertainty_novelty";
 /// Name of the bank tensor `[frames, features]` in a checkpoint.
 pub const NOVELTY_TENSOR: &str = "novelty.bank";
+/// Name of the bank frames' true poses `[frames, 7]` (t, then q as w x y z) in a checkpoint.
+pub const NOVELTY_POSES: &str = "novelty.poses";
 
 /// What [`FeatureNovelty`] keeps beside its bank.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -528,21 +540,35 @@ pub struct NoveltyMeta {
 /// to extrapolate to. So the predictive covariance is `Σ = Σ_net + ν²·Σ̄`, with ν the mean
 /// Euclidean distance from the frame's features to its [`NOVELTY_K`] nearest training frames'
 /// features over the median of that distance on the held-out frames, and Σ̄ the network's mean
-/// Σ there: on a typical held-out frame the two parts weigh the same. Nothing in it looks at
-/// an error; `--calibrate` then scales the sum as before.
+/// Σ there: on a typical held-out frame the two parts weigh the same.
+///
+/// Distance alone misses the frames whose features look familiar but resemble training frames
+/// taken from elsewhere (a wall seen from two places): they lie close to the bank, yet their
+/// pose is ambiguous. The same neighbours show it: with their true poses `X_j` stored beside
+/// the bank, `M = (1/k) Σ_j δ_j δ_jᵀ` with `δ_j = log(μ⁻¹X_j)` is the second moment of where
+/// the frames that look like this one were taken, about the predicted pose μ, in δ's own
+/// coordinates and units. It is large when the neighbours disagree with each other or with
+/// the prediction. So the predictive covariance is `Σ_net + ν²·Σ̄ + M` (no weight fitted: M is
+/// already in m² and rad²). Nothing in it looks at the frame's error; `--calibrate` then
+/// scales the sum as before. Banks stored before the poses were (no [`NOVELTY_POSES`]) give
+/// `Σ_net + ν²·Σ̄`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FeatureNovelty {
     /// Row-major `[frames, dim]`.
     pub bank: Vec<f32>,
     pub dim: usize,
+    /// The bank frames' true poses, row for row; empty without the neighbour term.
+    pub poses: Vec<Pose>,
     pub meta: NoveltyMeta,
 }
 
 impl FeatureNovelty {
     /// From the training frames' features (the bank, at most [`NOVELTY_BANK_MAX`] of them,
-    /// evenly spaced), the held-out frames' features and their network Σ.
+    /// evenly spaced) and their true poses (empty: no neighbour term), the held-out frames'
+    /// features and their network Σ.
     pub fn fit(
         train: &[Vec<f32>],
+        train_poses: &[Pose],
         held: &[Vec<f32>],
         held_sigma: &[Matrix6<f64>],
         k: usize,
@@ -560,14 +586,26 @@ impl FeatureNovelty {
         if train.iter().chain(held).any(|f| f.len() != dim) {
             bail!("feature novelty: frames with different feature sizes");
         }
+        if !train_poses.is_empty() && train_poses.len() != train.len() {
+            bail!(
+                "feature novelty: {} training poses for {} training frames",
+                train_poses.len(),
+                train.len()
+            );
+        }
         let n = train.len().min(NOVELTY_BANK_MAX);
         let mut bank = Vec::with_capacity(n * dim);
+        let mut poses = Vec::new();
         for i in 0..n {
             bank.extend_from_slice(&train[i * train.len() / n]);
+            if !train_poses.is_empty() {
+                poses.push(train_poses[i * train.len() / n]);
+            }
         }
         let mut nov = FeatureNovelty {
             bank,
             dim,
+            poses,
             meta: NoveltyMeta {
                 k,
                 scale: 1.0,
@@ -596,10 +634,10 @@ impl FeatureNovelty {
         Ok(nov)
     }
 
-    /// Mean Euclidean distance from `f` to its `k` nearest bank rows.
-    pub fn raw_score(&self, f: &[f32]) -> f64 {
+    /// The `k` nearest bank rows to `f`: `(squared distance, row)`, in no particular order.
+    fn neighbours(&self, f: &[f32]) -> Vec<(f64, usize)> {
         assert_eq!(f.len(), self.dim, "feature novelty: feature size");
-        let mut d: Vec<f64> = self
+        let mut d: Vec<(f64, usize)> = self
             .bank
             .chunks(self.dim)
             .map(|b| {
@@ -611,10 +649,40 @@ impl FeatureNovelty {
                     })
                     .sum::<f64>()
             })
+            .zip(0..)
             .collect();
         let k = self.meta.k.min(d.len());
-        d.select_nth_unstable_by(k - 1, f64::total_cmp);
-        d[..k].iter().map(|v| v.sqrt()).sum::<f64>() / k as f64
+        // Ties broken by row, so the same frames are chosen on every run.
+        d.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        d.truncate(k);
+        d
+    }
+
+    /// Mean Euclidean distance from `f` to its `k` nearest bank rows.
+    pub fn raw_score(&self, f: &[f32]) -> f64 {
+        let d = self.neighbours(f);
+        d.iter().map(|v| v.0.sqrt()).sum::<f64>() / d.len() as f64
+    }
+
+    /// True when the bank carries its frames' poses (the neighbour term).
+    pub fn has_poses(&self) -> bool {
+        !self.poses.is_empty()
+    }
+
+    /// `M = (1/k) Σ_j δ_j δ_jᵀ`, `δ_j = log(μ⁻¹X_j)` over the `k` nearest bank rows (`[ρ, φ]`,
+    /// m² and rad²); `None` without stored poses.
+    pub fn neighbour_moment(&self, f: &[f32], pred: &Pose) -> Option<Matrix6<f64>> {
+        if !self.has_poses() {
+            return None;
+        }
+        let inv = Se3::from_pose(pred).inverse();
+        let d = self.neighbours(f);
+        let mut m = Matrix6::<f64>::zeros();
+        for &(_, j) in &d {
+            let e = (inv * Se3::from_pose(&self.poses[j])).log();
+            m += e * e.transpose();
+        }
+        Some(m / d.len() as f64)
     }
 
     /// ν: the raw score over the held-out frames' median.
@@ -622,20 +690,37 @@ impl FeatureNovelty {
         self.raw_score(f) / self.meta.scale
     }
 
-    /// `Σ_net + ν²·Σ̄`.
-    pub fn add(&self, sigma: &Matrix6<f64>, f: &[f32]) -> Matrix6<f64> {
+    /// `Σ_net + ν²·Σ̄ + M` for a frame with features `f` predicted at `pred` (M only with
+    /// stored poses).
+    pub fn add(&self, sigma: &Matrix6<f64>, f: &[f32], pred: &Pose) -> Matrix6<f64> {
         let v = self.nu(f).powi(2);
-        sigma + Matrix6::from_fn(|i, j| v * self.meta.sigma_bar[i][j])
+        let s = sigma + Matrix6::from_fn(|i, j| v * self.meta.sigma_bar[i][j]);
+        match self.neighbour_moment(f, pred) {
+            Some(m) => s + m,
+            None => s,
+        }
     }
 
     /// Stores the bank and its metadata in a checkpoint (replacing earlier ones).
     pub fn store(&self, ck: &mut crate::io::Checkpoint) -> Result<()> {
         let rows = self.bank.len() / self.dim;
-        ck.novelty.retain(|(n, _)| n != NOVELTY_TENSOR);
+        ck.novelty
+            .retain(|(n, _)| n != NOVELTY_TENSOR && n != NOVELTY_POSES);
         ck.novelty.push((
             NOVELTY_TENSOR.to_string(),
             crate::Tensor::from_vec(&[rows, self.dim], self.bank.clone()),
         ));
+        if self.has_poses() {
+            let p: Vec<f32> = self
+                .poses
+                .iter()
+                .flat_map(|p| p.t.iter().chain(&p.q).map(|&v| v as f32))
+                .collect();
+            ck.novelty.push((
+                NOVELTY_POSES.to_string(),
+                crate::Tensor::from_vec(&[rows, 7], p),
+            ));
+        }
         ck.extra
             .insert(NOVELTY_KEY.into(), serde_json::to_string(&self.meta)?);
         Ok(())
@@ -659,9 +744,41 @@ impl FeatureNovelty {
         {
             bail!("`{NOVELTY_TENSOR}` or its scale is not finite and positive");
         }
+        let poses = match ck.novelty.iter().find(|(n, _)| n == NOVELTY_POSES) {
+            None => Vec::new(),
+            Some((_, p)) => {
+                if p.shape() != [shape[0], 7] {
+                    bail!(
+                        "`{NOVELTY_POSES}` has shape {:?}; expected [{}, 7] like `{NOVELTY_TENSOR}`",
+                        p.shape(),
+                        shape[0]
+                    );
+                }
+                let rows: Vec<Pose> = p
+                    .data()
+                    .chunks(7)
+                    .map(|r| {
+                        let v: Vec<f64> = r.iter().map(|&x| f64::from(x)).collect();
+                        let n = (v[3] * v[3] + v[4] * v[4] + v[5] * v[5] + v[6] * v[6]).sqrt();
+                        Pose {
+                            t: [v[0], v[1], v[2]],
+                            q: [v[3] / n, v[4] / n, v[5] / n, v[6] / n],
+                        }
+                    })
+                    .collect();
+                if rows
+                    .iter()
+                    .any(|p| !p.t.iter().chain(&p.q).all(|v| v.is_finite()))
+                {
+                    bail!("`{NOVELTY_POSES}` holds a pose that is not finite or a zero quaternion");
+                }
+                rows
+            }
+        };
         Ok(Some(FeatureNovelty {
             bank: t.data().to_vec(),
             dim: shape[1],
+            poses,
             meta,
         }))
     }
@@ -868,7 +985,7 @@ pub fn with_novelty(frames: &[Frame], feats: &[Vec<f32>], nov: &FeatureNovelty) 
         .iter()
         .zip(feats)
         .map(|(f, x)| Frame {
-            sigma: nov.add(&f.sigma, x),
+            sigma: nov.add(&f.sigma, x, &f.pred),
             ..f.clone()
         })
         .collect()
@@ -1086,7 +1203,7 @@ impl Summary {
             ));
         }
         let which = if self.spearman_network.is_some() {
-            "predictive Σ (network's Σ + feature-novelty term)"
+            "predictive Σ (network's Σ + novelty terms)"
         } else {
             "network's own Σ"
         };
@@ -1191,15 +1308,17 @@ pub fn report(
                  so Σ is the network's alone.",
             );
             (None, None)
-        } else if let Some(n) = r.novelty.take().filter(|_| !calibrate) {
+        } else if let Some(n) = r.novelty.take().filter(|n| !calibrate && n.has_poses()) {
             // Stored by `--calibrate` from this checkpoint's weights and split: no pass over the
-            // training frames needed.
+            // training frames needed. (A bank stored without its poses is refitted, so the Σ
+            // scored is the current one.)
             (Some(n), None)
         } else {
             let (held_net, held_feats) = frames_of(&mut r, held)?;
             let (_, train_feats) = frames_of(&mut r, train.clone())?;
             let sig: Vec<Matrix6<f64>> = held_net.iter().map(|f| f.sigma).collect();
-            let nov = FeatureNovelty::fit(&train_feats, &held_feats, &sig, NOVELTY_K)
+            let poses: Vec<Pose> = train.iter().map(|s| s.pose).collect();
+            let nov = FeatureNovelty::fit(&train_feats, &poses, &held_feats, &sig, NOVELTY_K)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", run.display()))?;
             (Some(nov), Some((held_net, held_feats)))
         };
@@ -1217,6 +1336,7 @@ pub fn report(
             let mut c = match &nov {
                 Some(n) => Calibration {
                     with_novelty: true,
+                    with_neighbours: n.has_poses(),
                     ..Calibration::fit(&with_novelty(held_net, held_feats, n))?
                 },
                 None => Calibration::fit(held_net)?,
@@ -1240,10 +1360,10 @@ pub fn report(
             }
             ck.save(&file)?;
             r.calibration = Some(c);
-        } else if r
-            .calibration
-            .is_some_and(|c| c.with_novelty != nov.is_some())
-        {
+        } else if r.calibration.is_some_and(|c| {
+            c.with_novelty != nov.is_some()
+                || c.with_neighbours != nov.as_ref().is_some_and(FeatureNovelty::has_poses)
+        }) {
             // A calibration fitted with (without) the novelty term scales a different Σ than
             // the one scored here; it is not used until `--calibrate` fits it again.
             r.calibration = None;
@@ -1273,18 +1393,25 @@ pub fn report(
             )),
             None => md.push_str("No calibration stored (`eval --uncertainty --calibrate` fits one).\n\n"),
         }
-        match (&nov, novelty_note) {
-            (_, Some(note)) => md.push_str(&format!("{note}\n\n")),
-            (Some(n), None) => md.push_str(&format!(
-                "Predictive Σ = network's Σ + ν²·Σ̄: ν is each frame's mean feature distance to its {} \
+        if let Some(note) = novelty_note {
+            md.push_str(&format!("{note}\n\n"));
+        }
+        if let Some(n) = &nov {
+            md.push_str(&format!(
+                "Predictive Σ = network's Σ + ν²·Σ̄{}: ν is each frame's mean feature distance to its {} \
                  nearest of {} training frames over the median of {} held-out frames ({:.3}), Σ̄ the \
-                 network's mean Σ on those (module docs of `src/uncertainty.rs`).\n\n",
+                 network's mean Σ on those{} (`FeatureNovelty` in `src/uncertainty.rs`).\n\n",
+                if n.has_poses() { " + M" } else { "" },
                 n.meta.k,
                 n.bank.len() / n.dim,
                 n.meta.held_frames,
-                n.meta.scale
-            )),
-            (None, None) => {}
+                n.meta.scale,
+                if n.has_poses() {
+                    ", M the second moment of those neighbours' true poses about the predicted pose"
+                } else {
+                    ""
+                }
+            ));
         }
         // The same constant predictor as `eval`'s and the training log's: each scene predicted
         // by its own training frames' mean pose (chordal L2 mean rotation).

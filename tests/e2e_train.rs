@@ -202,6 +202,10 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
     assert!(c.with_novelty);
     let nov = r.novelty.expect("novelty term stored in the checkpoint");
     assert_eq!((nov.bank.len() / nov.dim, nov.dim), (64, 256));
+    // With the bank frames' true poses, for the neighbour term M.
+    assert_eq!(nov.poses.len(), 64);
+    assert!(c.with_neighbours);
+    assert!(md.contains("Predictive Σ = network's Σ + ν²·Σ̄ + M"), "{md}");
     assert_eq!(nov.meta.held_frames, 16);
     assert!(c.scale_rho.is_finite() && c.scale_rho > 0.0, "{c:?}");
     assert!(c.scale_phi.is_finite() && c.scale_phi > 0.0, "{c:?}");
@@ -258,4 +262,40 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         "constant {:?} vs the training log's ({ct}, {cr})",
         all.constant
     );
+    // A checkpoint calibrated before the neighbour term (bank without poses, calibration
+    // fitted without M): `predict` keeps the Σ that calibration was fitted on, and `eval`
+    // scores the current Σ, not applying the old scales, and says so.
+    let file = out.join("checkpoint.safetensors");
+    let mut ck = lieposenet::io::Checkpoint::load(&file).unwrap();
+    ck.novelty.retain(|(n, _)| n != uncertainty::NOVELTY_POSES);
+    let old = uncertainty::Calibration {
+        with_neighbours: false,
+        ..c
+    };
+    ck.extra.insert(
+        uncertainty::CHECKPOINT_KEY.into(),
+        serde_json::to_string(&old).unwrap(),
+    );
+    ck.save(&file).unwrap();
+    let r = lieposenet::eval::restore(&out).unwrap();
+    let n = r.novelty.as_ref().unwrap();
+    assert!(!n.has_poses());
+    let (net, feats) = {
+        let mut r = lieposenet::eval::restore(&out).unwrap();
+        uncertainty::frames_of(&mut r, test[..1].to_vec()).unwrap()
+    };
+    let want = old.calibrated(&net, &feats, Some(n))[0].sigma;
+    let j = lieposenet::eval::predict_json(&out, &[test[0].image.clone()]).unwrap();
+    let got = j[0]["covariance_rho_phi"][0][0].as_f64().unwrap();
+    assert!(
+        (got - want[(0, 0)]).abs() <= 1e-5 * want[(0, 0)],
+        "{got} vs {}",
+        want[(0, 0)]
+    );
+    let md_old = uncertainty::report(std::slice::from_ref(&out), None, &[], false).unwrap();
+    assert!(
+        md_old.contains("The stored calibration was fitted on a different Σ"),
+        "{md_old}"
+    );
+    assert!(md_old.contains("+ M"), "{md_old}");
 }

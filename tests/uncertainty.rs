@@ -75,6 +75,7 @@ fn frames(n: usize, s_rho: f64, s_phi: f64, seed: u64) -> Vec<Frame> {
                 sigma,
                 t_err: delta.fixed_rows::<3>(0).norm(),
                 r_err: delta.fixed_rows::<3>(3).norm().to_degrees(),
+                pred: Pose::IDENTITY,
             }
         })
         .collect()
@@ -364,7 +365,7 @@ fn feature_novelty_is_the_scaled_distance_to_the_nearest_training_features() {
     let s1 = Matrix6::<f64>::identity() * 0.01;
     let s2 = Matrix6::<f64>::identity() * 0.03;
     let sig = vec![s1, s2, s1 * 2.0];
-    let nov = FeatureNovelty::fit(&train, &held, &sig, 1).unwrap();
+    let nov = FeatureNovelty::fit(&train, &[], &held, &sig, 1).unwrap();
     assert_eq!(nov.meta.scale, 2.0);
     assert_eq!(nov.meta.held_frames, 3);
     assert!((nov.meta.sigma_bar[0][0] - 0.02).abs() < 1e-15);
@@ -374,13 +375,13 @@ fn feature_novelty_is_the_scaled_distance_to_the_nearest_training_features() {
     let d = (0.25f64 + 16.0).sqrt();
     assert!((nov.raw_score(&f) - d).abs() < 1e-12);
     assert!((nov.nu(&f) - d / 2.0).abs() < 1e-12);
-    let k2 = FeatureNovelty::fit(&train, &held, &sig, 2).unwrap();
+    let k2 = FeatureNovelty::fit(&train, &[], &held, &sig, 2).unwrap();
     // k = 2 averages the two nearest: 4.031 twice for f; held scores (1 + √2)/2 … median
     // (2 + √5)/2.
     assert!((k2.raw_score(&f) - d).abs() < 1e-12);
     assert!((k2.meta.scale - (2.0 + 5f64.sqrt()) / 2.0).abs() < 1e-12);
     let net = Matrix6::<f64>::identity() * 0.5;
-    let tot = nov.add(&net, &f);
+    let tot = nov.add(&net, &f, &Pose::IDENTITY);
     let v = (d / 2.0).powi(2);
     for i in 0..6 {
         for j in 0..6 {
@@ -395,6 +396,7 @@ fn feature_novelty_is_the_scaled_distance_to_the_nearest_training_features() {
         sigma: s,
         t_err: 0.0,
         r_err: 0.0,
+        pred: Pose::IDENTITY,
     };
     let out = with_novelty(
         &[fr(net), fr(net)],
@@ -413,9 +415,82 @@ fn feature_novelty_is_the_scaled_distance_to_the_nearest_training_features() {
     let back = lieposenet::io::Checkpoint::from_bytes(&ck.to_bytes().unwrap(), "test").unwrap();
     assert_eq!(FeatureNovelty::load(&back).unwrap(), Some(nov.clone()));
     // Refused: too few training frames for k, no held-out frames, feature sizes that differ.
-    assert!(FeatureNovelty::fit(&train[..3], &held, &sig, 5).is_err());
-    assert!(FeatureNovelty::fit(&train, &[], &[], 1).is_err());
-    assert!(FeatureNovelty::fit(&train, &[vec![0.0, 1.0]], &sig[..1], 1).is_err());
+    assert!(FeatureNovelty::fit(&train[..3], &[], &held, &sig, 5).is_err());
+    assert!(FeatureNovelty::fit(&train, &[], &[], &[], 1).is_err());
+    assert!(FeatureNovelty::fit(&train, &[], &[vec![0.0, 1.0]], &sig[..1], 1).is_err());
+}
+
+/// The neighbour term on hand-made frames: M is the mean outer product of `log(μ⁻¹X_j)` over
+/// the k nearest bank frames' true poses X_j, so it is zero when they all sit at μ and grows
+/// when they disagree; the poses are subsampled with the bank and survive a checkpoint, and a
+/// bank without poses adds no M.
+#[test]
+fn neighbour_term_is_the_second_moment_of_the_nearest_frames_poses() {
+    use lieposenet::lie::Se3;
+    let train: Vec<Vec<f32>> = (0..6).map(|i| vec![i as f32, 0.0]).collect();
+    // Frames 0-2 at the origin; 3-5 spread out (translations and rotations about z).
+    let rz = |a: f64| [(a / 2.0).cos(), 0.0, 0.0, (a / 2.0).sin()];
+    let at = |t: [f64; 3], q: [f64; 4]| Pose { t, q };
+    let poses = vec![
+        Pose::IDENTITY,
+        Pose::IDENTITY,
+        Pose::IDENTITY,
+        at([1.0, 0.0, 0.0], rz(0.0)),
+        at([0.0, -2.0, 0.0], rz(0.3)),
+        at([0.5, 0.5, 0.5], rz(-0.2)),
+    ];
+    let held = vec![vec![0.0f32, 1.0], vec![0.0, 2.0]];
+    let sig = vec![Matrix6::<f64>::identity() * 0.01; 2];
+    let nov = FeatureNovelty::fit(&train, &poses, &held, &sig, 3).unwrap();
+    assert!(nov.has_poses());
+    // Near frames 0-2, predicted at the origin: all three neighbours agree with μ.
+    let m = nov.neighbour_moment(&[1.0, 0.0], &Pose::IDENTITY).unwrap();
+    assert!(m.norm() < 1e-12, "{m}");
+    // Near frames 3-5, predicted at pose 4: the moment of their three logs about it.
+    let mu = poses[4];
+    let m = nov.neighbour_moment(&[4.0, 0.1], &mu).unwrap();
+    let inv = Se3::from_pose(&mu).inverse();
+    let mut want = Matrix6::<f64>::zeros();
+    for p in &poses[3..] {
+        let e: Vector6<f64> = (inv * Se3::from_pose(p)).log();
+        want += e * e.transpose() / 3.0;
+    }
+    assert!((m - want).norm() < 1e-12 * want.norm(), "{m} vs {want}");
+    assert!(want[(0, 0)] > 0.1 && want[(5, 5)] > 0.01, "{want}");
+    // The predictive Σ adds it to Σ_net + ν²Σ̄.
+    let net = Matrix6::<f64>::identity() * 0.5;
+    let f = [4.0f32, 0.1];
+    let v = nov.nu(&f).powi(2);
+    let tot = nov.add(&net, &f, &mu);
+    let without = net + Matrix6::from_fn(|i, j| v * nov.meta.sigma_bar[i][j]);
+    assert!((tot - without - want).norm() < 1e-12);
+    // Through a checkpoint (poses kept as f32: equal to 1e-6).
+    let mut ck = lieposenet::io::Checkpoint {
+        config: serde_json::json!({}),
+        ..Default::default()
+    };
+    nov.store(&mut ck).unwrap();
+    let back = lieposenet::io::Checkpoint::from_bytes(&ck.to_bytes().unwrap(), "test").unwrap();
+    let back = FeatureNovelty::load(&back).unwrap().unwrap();
+    assert_eq!(back.poses.len(), 6);
+    assert!((back.add(&net, &f, &mu) - tot).norm() < 1e-6 * tot.norm());
+    // A bank stored without poses (as before the term existed) adds no M.
+    let old = FeatureNovelty::fit(&train, &[], &held, &sig, 3).unwrap();
+    assert!(!old.has_poses() && old.neighbour_moment(&f, &mu).is_none());
+    assert!((old.add(&net, &f, &mu) - without).norm() < 1e-15);
+    // Refused: a pose count that does not match the frames.
+    assert!(FeatureNovelty::fit(&train, &poses[..5], &held, &sig, 3).is_err());
+    // Subsampled with the bank: row i keeps its own pose.
+    let n = NOVELTY_BANK_MAX + 7;
+    let big: Vec<Vec<f32>> = (0..n).map(|i| vec![i as f32]).collect();
+    let bp: Vec<Pose> = (0..n).map(|i| at([i as f64, 0.0, 0.0], rz(0.0))).collect();
+    let nb = FeatureNovelty::fit(&big, &bp, &[vec![-1.0]], &[Matrix6::identity()], 1).unwrap();
+    assert_eq!(nb.poses.len(), NOVELTY_BANK_MAX);
+    assert!(nb
+        .poses
+        .iter()
+        .zip(nb.bank.iter())
+        .all(|(p, b)| p.t[0] == f64::from(*b)));
 }
 
 /// More training frames than the bank keeps: evenly spaced ones, the first included.
@@ -424,7 +499,7 @@ fn feature_novelty_bank_is_capped() {
     let n = NOVELTY_BANK_MAX + NOVELTY_BANK_MAX / 2;
     let train: Vec<Vec<f32>> = (0..n).map(|i| vec![i as f32]).collect();
     let held = vec![vec![-1.0f32]];
-    let nov = FeatureNovelty::fit(&train, &held, &[Matrix6::identity()], 1).unwrap();
+    let nov = FeatureNovelty::fit(&train, &[], &held, &[Matrix6::identity()], 1).unwrap();
     assert_eq!(nov.bank.len(), NOVELTY_BANK_MAX);
     assert_eq!(nov.bank[0], 0.0);
     assert_eq!(nov.bank[1], 1.0);
