@@ -269,6 +269,16 @@ pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json:
                 Some(n) => {
                     let m = nalgebra::Matrix6::from_fn(|i, k| c[i][k]);
                     j["feature_novelty"] = serde_json::json!(n.nu(feat.data()));
+                    // Where the training frames that look like this one were taken, about the
+                    // prediction (the neighbour term's 1σ, uncalibrated): large for a frame
+                    // that resembles views from elsewhere.
+                    if let Some(mm) = n.neighbour_moment(feat.data(), &pose) {
+                        let tr = |o: usize| {
+                            (mm[(o, o)] + mm[(o + 1, o + 1)] + mm[(o + 2, o + 2)]).sqrt()
+                        };
+                        j["neighbour_spread_translation_m"] = serde_json::json!(tr(0));
+                        j["neighbour_spread_rotation_deg"] = serde_json::json!(tr(3).to_degrees());
+                    }
                     let s = n.add(&m, feat.data(), &pose);
                     std::array::from_fn(|i| std::array::from_fn(|k| s[(i, k)]))
                 }

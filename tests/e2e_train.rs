@@ -245,6 +245,20 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
     let j = lieposenet::eval::predict_json(&out, &[test[0].image.clone()]).unwrap();
     let j = &j[0];
     assert!(j["feature_novelty"].as_f64().unwrap().is_finite(), "{j}");
+    // The neighbour term's own 1σ: √tr M_ρρ (m) and √tr M_φφ (°) for this image's neighbours.
+    let mm = nov
+        .neighbour_moment(&feats[0], &net[0].pred)
+        .expect("poses stored");
+    let want_t = (mm[(0, 0)] + mm[(1, 1)] + mm[(2, 2)]).sqrt();
+    let got_t = j["neighbour_spread_translation_m"].as_f64().unwrap();
+    assert!(
+        (got_t - want_t).abs() <= 1e-5 * want_t.max(1e-3),
+        "{got_t} vs {want_t}"
+    );
+    assert!(
+        j["neighbour_spread_rotation_deg"].as_f64().unwrap() >= 0.0,
+        "{j}"
+    );
     assert_eq!(j["covariance_calibrated"], true);
     assert!(j["uncertain_top_decile"].is_boolean(), "{j}");
     for a in 0..6 {
