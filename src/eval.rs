@@ -268,18 +268,19 @@ pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json:
             let c = match nov {
                 Some(n) => {
                     let m = nalgebra::Matrix6::from_fn(|i, k| c[i][k]);
-                    j["feature_novelty"] = serde_json::json!(n.nu(feat.data()));
+                    let terms = n.terms(feat.data(), &pose);
+                    j["feature_novelty"] = serde_json::json!(terms.0);
                     // Where the training frames that look like this one were taken, about the
                     // prediction (the neighbour term's 1σ, uncalibrated): large for a frame
                     // that resembles views from elsewhere.
-                    if let Some(mm) = n.neighbour_moment(feat.data(), &pose) {
+                    if let Some(mm) = &terms.1 {
                         let tr = |o: usize| {
                             (mm[(o, o)] + mm[(o + 1, o + 1)] + mm[(o + 2, o + 2)]).sqrt()
                         };
                         j["neighbour_spread_translation_m"] = serde_json::json!(tr(0));
                         j["neighbour_spread_rotation_deg"] = serde_json::json!(tr(3).to_degrees());
                     }
-                    let s = n.add(&m, feat.data(), &pose);
+                    let s = n.add_terms(&m, terms);
                     std::array::from_fn(|i| std::array::from_fn(|k| s[(i, k)]))
                 }
                 None => c,

@@ -672,17 +672,23 @@ impl FeatureNovelty {
     /// `M = (1/k) Σ_j δ_j δ_jᵀ`, `δ_j = log(μ⁻¹X_j)` over the `k` nearest bank rows (`[ρ, φ]`,
     /// m² and rad²); `None` without stored poses.
     pub fn neighbour_moment(&self, f: &[f32], pred: &Pose) -> Option<Matrix6<f64>> {
-        if !self.has_poses() {
-            return None;
-        }
-        let inv = Se3::from_pose(pred).inverse();
+        self.terms(f, pred).1
+    }
+
+    /// `(ν, M)` from one search of the bank (M `None` without stored poses).
+    pub fn terms(&self, f: &[f32], pred: &Pose) -> (f64, Option<Matrix6<f64>>) {
         let d = self.neighbours(f);
-        let mut m = Matrix6::<f64>::zeros();
-        for &(_, j) in &d {
-            let e = (inv * Se3::from_pose(&self.poses[j])).log();
-            m += e * e.transpose();
-        }
-        Some(m / d.len() as f64)
+        let nu = d.iter().map(|v| v.0.sqrt()).sum::<f64>() / d.len() as f64 / self.meta.scale;
+        let m = self.has_poses().then(|| {
+            let inv = Se3::from_pose(pred).inverse();
+            let mut m = Matrix6::<f64>::zeros();
+            for &(_, j) in &d {
+                let e = (inv * Se3::from_pose(&self.poses[j])).log();
+                m += e * e.transpose();
+            }
+            m / d.len() as f64
+        });
+        (nu, m)
     }
 
     /// ν: the raw score over the held-out frames' median.
@@ -693,9 +699,18 @@ impl FeatureNovelty {
     /// `Σ_net + ν²·Σ̄ + M` for a frame with features `f` predicted at `pred` (M only with
     /// stored poses).
     pub fn add(&self, sigma: &Matrix6<f64>, f: &[f32], pred: &Pose) -> Matrix6<f64> {
-        let v = self.nu(f).powi(2);
+        self.add_terms(sigma, self.terms(f, pred))
+    }
+
+    /// [`FeatureNovelty::add`] from terms already computed by [`FeatureNovelty::terms`].
+    pub fn add_terms(
+        &self,
+        sigma: &Matrix6<f64>,
+        (nu, m): (f64, Option<Matrix6<f64>>),
+    ) -> Matrix6<f64> {
+        let v = nu * nu;
         let s = sigma + Matrix6::from_fn(|i, j| v * self.meta.sigma_bar[i][j]);
-        match self.neighbour_moment(f, pred) {
+        match m {
             Some(m) => s + m,
             None => s,
         }
