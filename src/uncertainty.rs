@@ -509,6 +509,10 @@ impl Calibration {
 
 /// Neighbours a frame's novelty averages over.
 pub const NOVELTY_K: usize = 10;
+/// Bandwidth of the neighbour term's kernel, as a share of the held-out frames' median
+/// novelty distance (the ν scale): a bank frame whose features lie this much farther than the
+/// nearest one's weighs e^{-1/2} of it.
+pub const NOVELTY_KERNEL: f64 = 0.4;
 /// Most training frames kept in the bank (evenly spaced when there are more), so a checkpoint
 /// grows by at most this × features × 4 bytes (32 MiB at the default 2048 hidden units).
 pub const NOVELTY_BANK_MAX: usize = 4096;
@@ -528,6 +532,11 @@ pub struct NoveltyMeta {
     /// Mean of the network's Σ over the held-out frames, `[ρ, φ]`.
     pub sigma_bar: [[f64; 6]; 6],
     pub held_frames: usize,
+    /// The neighour term's kernel bandwidth over `scale` ([`NOVELTY_KERNEL`]); `None` in
+    /// banks fitted before the kernel, whose M is the plain moment of the `k` nearest frames
+    /// (kept, so their stored calibration still scores the Σ it was fitted on).
+    #[serde(default)]
+    pub kernel: Option<f64>,
 }
 
 /// The network's own measure of how unlike its training frames an image is, added to its Σ.
@@ -544,14 +553,18 @@ pub struct NoveltyMeta {
 ///
 /// Distance alone misses the frames whose features look familiar but resemble training frames
 /// taken from elsewhere (a wall seen from two places): they lie close to the bank, yet their
-/// pose is ambiguous. The same neighbours show it: with their true poses `X_j` stored beside
-/// the bank, `M = (1/k) Σ_j δ_j δ_jᵀ` with `δ_j = log(μ⁻¹X_j)` is the second moment of where
-/// the frames that look like this one were taken, about the predicted pose μ, in δ's own
-/// coordinates and units. It is large when the neighbours disagree with each other or with
-/// the prediction. So the predictive covariance is `Σ_net + ν²·Σ̄ + M` (no weight fitted: M is
+/// pose is ambiguous. The bank shows it: with its frames' true poses `X_j` stored beside it,
+/// `M = Σ_j w_j δ_j δ_jᵀ` with `δ_j = log(μ⁻¹X_j)` is the second moment of where the frames
+/// that look like this one were taken, about the predicted pose μ, in δ's own coordinates and
+/// units. The weights are a kernel on how much farther each bank frame's features lie than the
+/// nearest one's, `w_j ∝ exp(−½((d_j − d_min)/h)²)` with `h` = [`NOVELTY_KERNEL`] × the ν
+/// scale: every frame about as close as the nearest counts, however many there are (a
+/// fixed k = 10 saw only one stretch of one recording, and missed look-alikes a little
+/// farther off). M is large when those frames disagree with each other or with the
+/// prediction. So the predictive covariance is `Σ_net + ν²·Σ̄ + M` (no weight fitted: M is
 /// already in m² and rad²). Nothing in it looks at the frame's error; `--calibrate` then
 /// scales the sum as before. Banks stored before the poses were (no [`NOVELTY_POSES`]) give
-/// `Σ_net + ν²·Σ̄`.
+/// `Σ_net + ν²·Σ̄`; those stored before the kernel keep the moment of their `k` nearest.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FeatureNovelty {
     /// Row-major `[frames, dim]`.
@@ -611,6 +624,7 @@ impl FeatureNovelty {
                 scale: 1.0,
                 sigma_bar: [[0.0; 6]; 6],
                 held_frames: held.len(),
+                kernel: Some(NOVELTY_KERNEL),
             },
         };
         let mut raw: Vec<f64> = held.iter().map(|f| nov.raw_score(f)).collect();
@@ -634,11 +648,10 @@ impl FeatureNovelty {
         Ok(nov)
     }
 
-    /// The `k` nearest bank rows to `f`: `(squared distance, row)`, in no particular order.
-    fn neighbours(&self, f: &[f32]) -> Vec<(f64, usize)> {
+    /// `(squared distance, row)` from `f` to every bank row, in row order.
+    fn distances(&self, f: &[f32]) -> Vec<(f64, usize)> {
         assert_eq!(f.len(), self.dim, "feature novelty: feature size");
-        let mut d: Vec<(f64, usize)> = self
-            .bank
+        self.bank
             .chunks(self.dim)
             .map(|b| {
                 b.iter()
@@ -650,7 +663,11 @@ impl FeatureNovelty {
                     .sum::<f64>()
             })
             .zip(0..)
-            .collect();
+            .collect()
+    }
+
+    /// The `k` nearest of the rows `d` ([`FeatureNovelty::distances`]), in no particular order.
+    fn nearest(&self, mut d: Vec<(f64, usize)>) -> Vec<(f64, usize)> {
         let k = self.meta.k.min(d.len());
         // Ties broken by row, so the same frames are chosen on every run.
         d.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
@@ -660,7 +677,7 @@ impl FeatureNovelty {
 
     /// Mean Euclidean distance from `f` to its `k` nearest bank rows.
     pub fn raw_score(&self, f: &[f32]) -> f64 {
-        let d = self.neighbours(f);
+        let d = self.nearest(self.distances(f));
         d.iter().map(|v| v.0.sqrt()).sum::<f64>() / d.len() as f64
     }
 
@@ -669,24 +686,41 @@ impl FeatureNovelty {
         !self.poses.is_empty()
     }
 
-    /// `M = (1/k) Σ_j δ_j δ_jᵀ`, `δ_j = log(μ⁻¹X_j)` over the `k` nearest bank rows (`[ρ, φ]`,
-    /// m² and rad²); `None` without stored poses.
+    /// `M = Σ_j w_j δ_j δ_jᵀ`, `δ_j = log(μ⁻¹X_j)` over the bank rows weighted by the kernel
+    /// (the `k` nearest, equally, in banks fitted before it; `[ρ, φ]`, m² and rad²); `None`
+    /// without stored poses.
     pub fn neighbour_moment(&self, f: &[f32], pred: &Pose) -> Option<Matrix6<f64>> {
         self.terms(f, pred).1
     }
 
     /// `(ν, M)` from one search of the bank (M `None` without stored poses).
     pub fn terms(&self, f: &[f32], pred: &Pose) -> (f64, Option<Matrix6<f64>>) {
-        let d = self.neighbours(f);
-        let nu = d.iter().map(|v| v.0.sqrt()).sum::<f64>() / d.len() as f64 / self.meta.scale;
+        let all = self.distances(f);
+        let near = self.nearest(all.clone());
+        let nu = near.iter().map(|v| v.0.sqrt()).sum::<f64>() / near.len() as f64 / self.meta.scale;
         let m = self.has_poses().then(|| {
             let inv = Se3::from_pose(pred).inverse();
+            let weighted: Vec<(f64, usize)> = match self.meta.kernel {
+                None => near.iter().map(|&(_, j)| (1.0, j)).collect(),
+                Some(c) => {
+                    let h = c * self.meta.scale;
+                    let dmin = all.iter().map(|v| v.0.sqrt()).fold(f64::INFINITY, f64::min);
+                    // Rows past 6h weigh under e^-18 of the nearest: skipped.
+                    all.iter()
+                        .filter_map(|&(d2, j)| {
+                            let x = (d2.sqrt() - dmin) / h;
+                            (x < 6.0).then(|| ((-0.5 * x * x).exp(), j))
+                        })
+                        .collect()
+                }
+            };
+            let wsum: f64 = weighted.iter().map(|v| v.0).sum();
             let mut m = Matrix6::<f64>::zeros();
-            for &(_, j) in &d {
+            for &(w, j) in &weighted {
                 let e = (inv * Se3::from_pose(&self.poses[j])).log();
-                m += e * e.transpose();
+                m += e * e.transpose() * w;
             }
-            m / d.len() as f64
+            m / wsum
         });
         (nu, m)
     }
@@ -1421,10 +1455,17 @@ pub fn report(
                 n.bank.len() / n.dim,
                 n.meta.held_frames,
                 n.meta.scale,
-                if n.has_poses() {
-                    ", M the second moment of those neighbours' true poses about the predicted pose"
-                } else {
-                    ""
+                match (n.has_poses(), n.meta.kernel) {
+                    (false, _) => String::new(),
+                    (true, None) => ", M the second moment of those neighbours' true poses about the \
+                                     predicted pose"
+                        .to_string(),
+                    (true, Some(c)) => format!(
+                        ", M the second moment of the training frames' true poses about the \
+                         predicted pose, each weighted by exp(−½((d − d_min)/h)²) in its feature \
+                         distance d (h = {c} × {:.3})",
+                        n.meta.scale
+                    ),
                 }
             ));
         }

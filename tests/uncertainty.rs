@@ -7,6 +7,7 @@ use lieposenet::pose::Pose;
 use lieposenet::uncertainty::{
     ause, chi2_cdf, chi2_quantile, coverage, holdout_split, sparsification, spearman, verdict,
     with_novelty, Calibration, FeatureNovelty, Frame, Verdict, KEPT, LEVELS, NOVELTY_BANK_MAX,
+    NOVELTY_KERNEL,
 };
 use nalgebra::{Matrix6, Vector6};
 use rand::rngs::StdRng;
@@ -441,8 +442,12 @@ fn neighbour_term_is_the_second_moment_of_the_nearest_frames_poses() {
     ];
     let held = vec![vec![0.0f32, 1.0], vec![0.0, 2.0]];
     let sig = vec![Matrix6::<f64>::identity() * 0.01; 2];
-    let nov = FeatureNovelty::fit(&train, &poses, &held, &sig, 3).unwrap();
+    let mut nov = FeatureNovelty::fit(&train, &poses, &held, &sig, 3).unwrap();
     assert!(nov.has_poses());
+    assert_eq!(nov.meta.kernel, Some(NOVELTY_KERNEL));
+    // A bank fitted before the kernel (no `kernel` in its metadata) keeps the plain moment of
+    // its k nearest frames: that is checked here; the kernel in the next test.
+    nov.meta.kernel = None;
     // Near frames 0-2, predicted at the origin: all three neighbours agree with μ.
     let m = nov.neighbour_moment(&[1.0, 0.0], &Pose::IDENTITY).unwrap();
     assert!(m.norm() < 1e-12, "{m}");
@@ -474,6 +479,12 @@ fn neighbour_term_is_the_second_moment_of_the_nearest_frames_poses() {
     let back = FeatureNovelty::load(&back).unwrap().unwrap();
     assert_eq!(back.poses.len(), 6);
     assert!((back.add(&net, &f, &mu) - tot).norm() < 1e-6 * tot.norm());
+    assert_eq!(back.meta.kernel, None);
+    // Metadata written before the field existed reads as no kernel.
+    let mut meta = serde_json::to_value(nov.meta).unwrap();
+    meta.as_object_mut().unwrap().remove("kernel");
+    let meta: lieposenet::uncertainty::NoveltyMeta = serde_json::from_value(meta).unwrap();
+    assert_eq!(meta, nov.meta);
     // A bank stored without poses (as before the term existed) adds no M.
     let old = FeatureNovelty::fit(&train, &[], &held, &sig, 3).unwrap();
     assert!(!old.has_poses() && old.neighbour_moment(&f, &mu).is_none());
@@ -491,6 +502,96 @@ fn neighbour_term_is_the_second_moment_of_the_nearest_frames_poses() {
         .iter()
         .zip(nb.bank.iter())
         .all(|(p, b)| p.t[0] == f64::from(*b)));
+}
+
+/// The kernel neighbour term: every bank frame weighted by exp(−½((d − d_min)/h)²) in its
+/// feature distance d, h = NOVELTY_KERNEL × the ν scale; frames as close as the nearest count
+/// fully however many there are, far ones not at all, and it survives a checkpoint.
+#[test]
+fn kernel_neighbour_term_weighs_bank_frames_by_their_extra_feature_distance() {
+    use lieposenet::lie::Se3;
+    let rz = |a: f64| [(a / 2.0).cos(), 0.0, 0.0, (a / 2.0).sin()];
+    // Bank: five frames at feature distance ~1 from the query, taken at five places, and three
+    // far ones (feature distance 50) taken far away.
+    let mut train: Vec<Vec<f32>> = Vec::new();
+    let mut poses = Vec::new();
+    for i in 0..5 {
+        let a = i as f64 * 1.2566;
+        train.push(vec![a.cos() as f32, a.sin() as f32, 0.0]);
+        poses.push(Pose {
+            t: [0.3 * i as f64, -0.1 * i as f64, 0.05],
+            q: rz(0.1 * i as f64),
+        });
+    }
+    for i in 0..3 {
+        train.push(vec![0.0, 0.0, 50.0 + i as f32]);
+        poses.push(Pose {
+            t: [20.0, 0.0, i as f64],
+            q: rz(2.0),
+        });
+    }
+    let held = vec![
+        vec![0.0f32, 0.0, 1.0],
+        vec![0.0, 0.0, 2.0],
+        vec![0.0, 0.0, 3.0],
+    ];
+    let sig = vec![Matrix6::<f64>::identity() * 0.01; 3];
+    let nov = FeatureNovelty::fit(&train, &poses, &held, &sig, 3).unwrap();
+    let h = NOVELTY_KERNEL * nov.meta.scale;
+    assert!(h > 0.1, "{h}");
+    let f = [0.1f32, 0.0, 0.0];
+    let mu = Pose {
+        t: [0.2, 0.0, 0.0],
+        q: rz(0.05),
+    };
+    let m = nov.neighbour_moment(&f, &mu).unwrap();
+    // The explicit weighted moment over the whole bank, in f64.
+    let inv = Se3::from_pose(&mu).inverse();
+    let d: Vec<f64> = train
+        .iter()
+        .map(|b| {
+            b.iter()
+                .zip(&f)
+                .map(|(x, y)| (f64::from(*x) - f64::from(*y)).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .collect();
+    let dmin = d.iter().cloned().fold(f64::INFINITY, f64::min);
+    let w: Vec<f64> = d
+        .iter()
+        .map(|&v| (-0.5 * ((v - dmin) / h).powi(2)).exp())
+        .collect();
+    let ws: f64 = w.iter().sum();
+    let mut want = Matrix6::<f64>::zeros();
+    for (p, wi) in poses.iter().zip(&w) {
+        let e: Vector6<f64> = (inv * Se3::from_pose(p)).log();
+        want += e * e.transpose() * (wi / ws);
+    }
+    assert!((m - want).norm() < 1e-9 * want.norm(), "{m} vs {want}");
+    // All five near frames count (more than k = 3 of them), the far ones do not.
+    assert!(w[..5].iter().all(|&v| v > 0.05), "{w:?}");
+    assert!(w[5..].iter().all(|&v| v == 0.0 || v < 1e-100), "{w:?}");
+    assert!(want[(0, 0)] > 0.05 && want[(0, 0)] < 1.0, "{want}");
+    // Every bank frame taken where μ is: no spread.
+    let same = vec![mu; train.len()];
+    let n0 = FeatureNovelty::fit(&train, &same, &held, &sig, 3).unwrap();
+    assert!(n0.neighbour_moment(&f, &mu).unwrap().norm() < 1e-12);
+    // Added to Σ_net + ν²Σ̄, and kept by a checkpoint (poses as f32).
+    let net = Matrix6::<f64>::identity() * 0.5;
+    let v = nov.nu(&f).powi(2);
+    let tot = nov.add(&net, &f, &mu);
+    let without = net + Matrix6::from_fn(|i, j| v * nov.meta.sigma_bar[i][j]);
+    assert!((tot - without - want).norm() < 1e-9 * want.norm());
+    let mut ck = lieposenet::io::Checkpoint {
+        config: serde_json::json!({}),
+        ..Default::default()
+    };
+    nov.store(&mut ck).unwrap();
+    let back = lieposenet::io::Checkpoint::from_bytes(&ck.to_bytes().unwrap(), "test").unwrap();
+    let back = FeatureNovelty::load(&back).unwrap().unwrap();
+    assert_eq!(back.meta.kernel, Some(NOVELTY_KERNEL));
+    assert!((back.add(&net, &f, &mu) - tot).norm() < 1e-6 * tot.norm());
 }
 
 /// More training frames than the bank keeps: evenly spaced ones, the first included.
