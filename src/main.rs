@@ -163,8 +163,8 @@ struct EvalArgs {
     /// error, sparsification curves and AUSE, instead of Table I. For runs trained with
     /// --holdout, Σ is the predictive one: the network's Σ plus novelty terms (how far the
     /// frame's features lie from the training frames', and how widely the poses of the training
-    /// frames with the nearest features spread about the prediction; src/uncertainty.rs). Writes the
-    /// summary to RUN/uncertainty.json and every scored frame (errors, δ, ν, d², both Σ) to
+    /// frames whose features lie about as close as the nearest one's spread about the
+    /// prediction; src/uncertainty.rs). Writes the summary to RUN/uncertainty.json and every scored frame (errors, δ, ν, d², both Σ) to
     /// RUN/uncertainty_frames.csv.
     #[arg(long)]
     uncertainty: bool,

@@ -532,7 +532,7 @@ pub struct NoveltyMeta {
     /// Mean of the network's Σ over the held-out frames, `[ρ, φ]`.
     pub sigma_bar: [[f64; 6]; 6],
     pub held_frames: usize,
-    /// The neighour term's kernel bandwidth over `scale` ([`NOVELTY_KERNEL`]); `None` in
+    /// The neighbour term's kernel bandwidth over `scale` ([`NOVELTY_KERNEL`]); `None` in
     /// banks fitted before the kernel, whose M is the plain moment of the `k` nearest frames
     /// (kept, so their stored calibration still scores the Σ it was fitted on).
     #[serde(default)]
