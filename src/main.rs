@@ -164,8 +164,8 @@ struct EvalArgs {
     /// --holdout, Σ is the predictive one: the network's Σ plus novelty terms (how far the
     /// frame's features lie from the training frames', and how widely the poses of the training
     /// frames whose features lie about as close as the nearest one's spread about the
-    /// prediction; src/uncertainty.rs). Writes the summary to RUN/uncertainty.json and every scored frame (errors, δ, ν, d², both Σ) to
-    /// RUN/uncertainty_frames.csv.
+    /// prediction; src/uncertainty.rs). Writes the summary to RUN/uncertainty.json and every
+    /// scored frame (errors, δ, ν, d², both Σ) to RUN/uncertainty_frames.csv.
     #[arg(long)]
     uncertainty: bool,
     /// With --uncertainty: first fit the covariance scale on the run's held-out training frames

@@ -559,8 +559,8 @@ pub struct NoveltyMeta {
 /// units. The weights are a kernel on how much farther each bank frame's features lie than the
 /// nearest one's, `w_j ∝ exp(−½((d_j − d_min)/h)²)` with `h` = [`NOVELTY_KERNEL`] × the ν
 /// scale: every frame about as close as the nearest counts, however many there are (a
-/// fixed k = 10 saw only one stretch of one recording, and missed look-alikes a little
-/// farther off). M is large when those frames disagree with each other or with the
+/// fixed k = 10 drew on two or three stretches of the recordings and left out look-alikes a
+/// little farther off). M is large when those frames disagree with each other or with the
 /// prediction. So the predictive covariance is `Σ_net + ν²·Σ̄ + M` (no weight fitted: M is
 /// already in m² and rad²). Nothing in it looks at the frame's error; `--calibrate` then
 /// scales the sum as before. Banks stored before the poses were (no [`NOVELTY_POSES`]) give
@@ -704,7 +704,12 @@ impl FeatureNovelty {
                 None => near.iter().map(|&(_, j)| (1.0, j)).collect(),
                 Some(c) => {
                     let h = c * self.meta.scale;
-                    let dmin = all.iter().map(|v| v.0.sqrt()).fold(f64::INFINITY, f64::min);
+                    // The nearest row is among the k nearest.
+                    let dmin = near
+                        .iter()
+                        .map(|v| v.0)
+                        .fold(f64::INFINITY, f64::min)
+                        .sqrt();
                     // Rows past 6h weigh under e^-18 of the nearest: skipped.
                     all.iter()
                         .filter_map(|&(d2, j)| {

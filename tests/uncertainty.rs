@@ -462,23 +462,12 @@ fn neighbour_term_is_the_second_moment_of_the_nearest_frames_poses() {
     }
     assert!((m - want).norm() < 1e-12 * want.norm(), "{m} vs {want}");
     assert!(want[(0, 0)] > 0.1 && want[(5, 5)] > 0.01, "{want}");
-    // The predictive Σ adds it to Σ_net + ν²Σ̄.
+    // The predictive Σ adds it to Σ_net + ν²Σ̄, and a checkpoint keeps it.
     let net = Matrix6::<f64>::identity() * 0.5;
     let f = [4.0f32, 0.1];
-    let v = nov.nu(&f).powi(2);
-    let tot = nov.add(&net, &f, &mu);
-    let without = net + Matrix6::from_fn(|i, j| v * nov.meta.sigma_bar[i][j]);
-    assert!((tot - without - want).norm() < 1e-12);
-    // Through a checkpoint (poses kept as f32: equal to 1e-6).
-    let mut ck = lieposenet::io::Checkpoint {
-        config: serde_json::json!({}),
-        ..Default::default()
-    };
-    nov.store(&mut ck).unwrap();
-    let back = lieposenet::io::Checkpoint::from_bytes(&ck.to_bytes().unwrap(), "test").unwrap();
-    let back = FeatureNovelty::load(&back).unwrap().unwrap();
+    let without = net + Matrix6::from_fn(|i, j| nov.nu(&f).powi(2) * nov.meta.sigma_bar[i][j]);
+    let back = added_and_kept(&nov, &f, &mu, &want, 1e-12);
     assert_eq!(back.poses.len(), 6);
-    assert!((back.add(&net, &f, &mu) - tot).norm() < 1e-6 * tot.norm());
     assert_eq!(back.meta.kernel, None);
     // Metadata written before the field existed reads as no kernel.
     let mut meta = serde_json::to_value(nov.meta).unwrap();
@@ -578,11 +567,28 @@ fn kernel_neighbour_term_weighs_bank_frames_by_their_extra_feature_distance() {
     let n0 = FeatureNovelty::fit(&train, &same, &held, &sig, 3).unwrap();
     assert!(n0.neighbour_moment(&f, &mu).unwrap().norm() < 1e-12);
     // Added to Σ_net + ν²Σ̄, and kept by a checkpoint (poses as f32).
+    let back = added_and_kept(&nov, &f, &mu, &want, 1e-9 * want.norm());
+    assert_eq!(back.meta.kernel, Some(NOVELTY_KERNEL));
+}
+
+/// Checks that `nov.add` is `Σ_net + ν²Σ̄ + want` (to `tol`) for a fixed Σ_net, and that the
+/// bank read back from a checkpoint gives the same Σ (poses kept as f32: equal to 1e-6);
+/// returns the bank read back.
+fn added_and_kept(
+    nov: &FeatureNovelty,
+    f: &[f32],
+    mu: &Pose,
+    want: &Matrix6<f64>,
+    tol: f64,
+) -> FeatureNovelty {
     let net = Matrix6::<f64>::identity() * 0.5;
-    let v = nov.nu(&f).powi(2);
-    let tot = nov.add(&net, &f, &mu);
+    let v = nov.nu(f).powi(2);
+    let tot = nov.add(&net, f, mu);
     let without = net + Matrix6::from_fn(|i, j| v * nov.meta.sigma_bar[i][j]);
-    assert!((tot - without - want).norm() < 1e-9 * want.norm());
+    assert!(
+        (tot - without - want).norm() < tol,
+        "{tot} vs {without} + {want}"
+    );
     let mut ck = lieposenet::io::Checkpoint {
         config: serde_json::json!({}),
         ..Default::default()
@@ -590,8 +596,8 @@ fn kernel_neighbour_term_weighs_bank_frames_by_their_extra_feature_distance() {
     nov.store(&mut ck).unwrap();
     let back = lieposenet::io::Checkpoint::from_bytes(&ck.to_bytes().unwrap(), "test").unwrap();
     let back = FeatureNovelty::load(&back).unwrap().unwrap();
-    assert_eq!(back.meta.kernel, Some(NOVELTY_KERNEL));
-    assert!((back.add(&net, &f, &mu) - tot).norm() < 1e-6 * tot.norm());
+    assert!((back.add(&net, f, mu) - tot).norm() < 1e-6 * tot.norm());
+    back
 }
 
 /// More training frames than the bank keeps: evenly spaced ones, the first included.
