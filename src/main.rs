@@ -206,8 +206,9 @@ struct SynthArgs {
     height: usize,
     #[arg(long, default_value_t = 2)]
     train_seqs: usize,
-    #[arg(long, default_value_t = 1)]
-    test_seqs: usize,
+    /// Default 1 (2 with --built-in).
+    #[arg(long)]
+    test_seqs: Option<usize>,
     #[arg(long, default_value_t = 300)]
     frames: usize,
     #[arg(long, default_value_t = 0)]
@@ -215,6 +216,11 @@ struct SynthArgs {
     /// Camera paths of a hand-held scan (the main job's scene) instead of independent wanderings.
     #[arg(long)]
     scan: bool,
+    /// The main job's built-in scene itself. With --test-seqs N > 2 its training and test
+    /// recordings come out byte-identical, followed by N − 2 more test recordings of the same
+    /// scan: a wider test split for runs trained on the built-in scene (`eval --data`).
+    #[arg(long, conflicts_with_all = ["width", "height", "train_seqs", "frames", "scan"])]
+    built_in: bool,
 }
 
 #[derive(Args)]
@@ -509,19 +515,27 @@ fn main() {
             Ok(())
         }),
         Some(Cmd::Synth(a)) => {
-            let cfg = SynthConfig {
-                width: a.width,
-                height: a.height,
-                train_sequences: a.train_seqs,
-                test_sequences: a.test_seqs,
-                frames_per_sequence: a.frames,
-                seed: a.seed,
-                path: if a.scan {
-                    data::synth::PathKind::Scan
-                } else {
-                    data::synth::PathKind::Wander
-                },
-                ..SynthConfig::default()
+            let cfg = if a.built_in {
+                SynthConfig {
+                    test_sequences: a.test_seqs.unwrap_or(2),
+                    seed: a.seed,
+                    ..SynthConfig::room_scan()
+                }
+            } else {
+                SynthConfig {
+                    width: a.width,
+                    height: a.height,
+                    train_sequences: a.train_seqs,
+                    test_sequences: a.test_seqs.unwrap_or(1),
+                    frames_per_sequence: a.frames,
+                    seed: a.seed,
+                    path: if a.scan {
+                        data::synth::PathKind::Scan
+                    } else {
+                        data::synth::PathKind::Wander
+                    },
+                    ..SynthConfig::default()
+                }
             };
             data::render_scene(&a.out, &cfg)
                 .map(|s| println!("{}: {s}", a.out.display()))

@@ -266,4 +266,13 @@ fn bad_input_gives_a_clear_error() {
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("ckpt.safetensors"), "{e}");
+    // The built-in scene has its own size: asking for another one with it is refused.
+    let o = run(
+        &["synth", "--built-in", "--width", "64", "--out", "scene"],
+        &d,
+    );
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("--built-in") && e.contains("--width"), "{e}");
+    assert!(!d.join("scene").exists());
 }

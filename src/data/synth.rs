@@ -1066,6 +1066,37 @@ mod scan_tests {
         .collect()
     }
 
+    /// `synth --built-in --test-seqs 12`: the built-in recordings come out as they are, the
+    /// ten added test recordings are new ones of the same scan, and the room renders the same.
+    #[test]
+    fn a_wider_built_in_test_split_keeps_the_built_in_recordings() {
+        let base = SynthConfig::room_scan();
+        let wide = SynthConfig {
+            test_sequences: 12,
+            ..SynthConfig::room_scan()
+        };
+        for seq in 1..=6 {
+            assert_eq!(
+                camera_path(&base, seq),
+                camera_path(&wide, seq),
+                "seq {seq}"
+            );
+        }
+        let train = samples(&wide, 1..=4);
+        let added = samples(&wide, 7..=16);
+        assert_eq!(added.len(), 1000);
+        let start = camera_path(&base, 5)[0];
+        assert!((7..=16).all(|s| camera_path(&wide, s)[0] != start));
+        // As near the training frames as the built-in test recordings are (all within 0.25 m
+        // and 10° of one).
+        assert!(share_near(&train, &added, 0.25, 10.0) > 0.95);
+        let p = camera_path(&base, 5)[50];
+        assert_eq!(
+            Scene::new(&base).render(&p, 32, 24, 1),
+            Scene::new(&wide).render(&p, 32, 24, 1)
+        );
+    }
+
     #[test]
     fn room_scan_test_frames_lie_near_training_frames() {
         for seed in 0..4 {
