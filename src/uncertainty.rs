@@ -424,9 +424,9 @@ impl Calibration {
 
     /// Maximum-likelihood fit of `(s_ρ, s_φ)` under δ ~ N(0, DΣD). With `a = s_ρ^{−½}`,
     /// `b = s_φ^{−½}` and δ's Mahalanobis parts `A = δ_ρᵀPδ_ρ`, `B = δ_ρᵀPδ_φ`, `C = δ_φᵀPδ_φ`
-    /// (P = Σ⁻¹), the NLL is `½Σ(a²A + 2abB + b²C) − 3N(ln a + ln b)`: convex for a, b > 0, so
-    /// Newton's method on (ln a, ln b) from the closed-form one-scale fit converges to the unique
-    /// minimum. Frames whose Σ is not positive definite are skipped.
+    /// (P = Σ⁻¹), the NLL is `½Σ(a²A + 2abB + b²C) − 3N(ln a + ln b)`: strictly convex for
+    /// a, b > 0, so damped Newton in (a, b) from the closed-form one-scale fit converges to the
+    /// unique minimum. Frames whose Σ is not positive definite are skipped.
     pub fn fit(frames: &[Frame]) -> Result<Calibration> {
         let (mut sa, mut sb, mut sc, mut n) = (0.0, 0.0, 0.0, 0usize);
         for f in frames {
@@ -451,34 +451,45 @@ impl Calibration {
             bail!("calibration frames have zero error; nothing to fit");
         }
         let nf = n as f64;
-        // One common scale: s = mean d² / 6, i.e. a = b = √(6N / Σd²).
+        // f(a, b) = ½(a²A + 2abB + b²C) − 3N(ln a + ln b) has the Hessian
+        // [[A + 3N/a², B], [B, C + 3N/b²]], positive definite for a, b > 0 (A C ≥ B²), so
+        // Newton's step in (a, b) always descends; it is halved until it keeps a, b > 0 and
+        // lowers f. (In (ln a, ln b) the Hessian can be indefinite when the blocks need very
+        // different scales.) Start: one common scale, s = mean d² / 6, a = b = √(6N / Σd²).
+        let f = |a: f64, b: f64| {
+            0.5 * (a * a * sa + 2.0 * a * b * sb + b * b * sc) - 3.0 * nf * (a.ln() + b.ln())
+        };
         let a0 = (6.0 * nf / (sa + 2.0 * sb + sc)).sqrt();
-        let (mut u, mut v) = (a0.ln(), a0.ln());
-        for _ in 0..100 {
-            let (a, b) = (u.exp(), v.exp());
-            // f(u, v) = ½(e^{2u}A + 2e^{u+v}B + e^{2v}C) − 3N(u + v)
-            let gu = a * a * sa + a * b * sb - 3.0 * nf;
-            let gv = b * b * sc + a * b * sb - 3.0 * nf;
-            let huu = 2.0 * a * a * sa + a * b * sb;
-            let hvv = 2.0 * b * b * sc + a * b * sb;
-            let huv = a * b * sb;
-            let det = huu * hvv - huv * huv;
-            if det <= 0.0 {
+        let (mut a, mut b) = (a0, a0);
+        for _ in 0..200 {
+            let ga = a * sa + b * sb - 3.0 * nf / a;
+            let gb = b * sc + a * sb - 3.0 * nf / b;
+            let haa = sa + 3.0 * nf / (a * a);
+            let hbb = sc + 3.0 * nf / (b * b);
+            let det = haa * hbb - sb * sb;
+            let da = (hbb * ga - sb * gb) / det;
+            let db = (haa * gb - sb * ga) / det;
+            let f0 = f(a, b);
+            let mut t = 1.0;
+            while t > 1e-12 {
+                let (na, nb) = (a - t * da, b - t * db);
+                if na > 0.0 && nb > 0.0 && f(na, nb) <= f0 {
+                    break;
+                }
+                t *= 0.5;
+            }
+            if t <= 1e-12 {
                 break;
             }
-            let du = (hvv * gu - huv * gv) / det;
-            let dv = (huu * gv - huv * gu) / det;
-            // Damped: at most a factor e per step.
-            let m = du.abs().max(dv.abs()).max(1.0);
-            u -= du / m;
-            v -= dv / m;
-            if du.abs().max(dv.abs()) < 1e-12 {
+            a -= t * da;
+            b -= t * db;
+            if (t * da / a).abs().max((t * db / b).abs()) < 1e-13 {
                 break;
             }
         }
         Ok(Calibration {
-            scale_rho: (-2.0 * u).exp(),
-            scale_phi: (-2.0 * v).exp(),
+            scale_rho: 1.0 / (a * a),
+            scale_phi: 1.0 / (b * b),
             frames: n,
             top_decile: None,
             with_novelty: false,
@@ -995,6 +1006,69 @@ pub fn ause(curve: &[f64], oracle: &[f64], kept: &[f64]) -> f64 {
         .sum()
 }
 
+/// One test recording's share of a report: where in a split Σ holds and where it does not.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordingRow {
+    pub seq: u32,
+    pub frames: usize,
+    /// Median translation (m) and rotation (°) error.
+    pub median_t: f64,
+    pub median_r: f64,
+    /// 6-D coverage at 68.3 % and 95.4 %.
+    pub coverage: [f64; 2],
+}
+
+/// The frames grouped by recording (`seqs[i]` is frame i's), in recording order.
+pub fn by_recording(frames: &[Frame], seqs: &[u32]) -> Vec<RecordingRow> {
+    assert_eq!(
+        frames.len(),
+        seqs.len(),
+        "by_recording: frames and recordings"
+    );
+    let mut groups: BTreeMap<u32, Vec<&Frame>> = BTreeMap::new();
+    for (f, &q) in frames.iter().zip(seqs) {
+        groups.entry(q).or_default().push(f);
+    }
+    groups
+        .into_iter()
+        .map(|(seq, fr)| {
+            let d2: Vec<f64> = fr.iter().map(|f| f.mahalanobis().0).collect();
+            let c = coverage(&d2, 6, &[LEVELS[1], LEVELS[3]]);
+            let mut t: Vec<f64> = fr.iter().map(|f| f.t_err).collect();
+            let mut r: Vec<f64> = fr.iter().map(|f| f.r_err).collect();
+            RecordingRow {
+                seq,
+                frames: fr.len(),
+                median_t: metrics::median(&mut t),
+                median_r: metrics::median(&mut r),
+                coverage: [c[0], c[1]],
+            }
+        })
+        .collect()
+}
+
+/// The per-recording table of a report.
+pub fn recordings_markdown(rows: &[RecordingRow], calibrated: bool) -> String {
+    let mut s = format!(
+        "Per test recording ({} Σ):\n\n| recording | frames | median t (m) | median r (°) | 6-D at \
+         68.3 % | 6-D at 95.4 % |\n|---|---|---|---|---|---|\n",
+        if calibrated { "calibrated" } else { "uncalibrated" }
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| seq-{:02} | {} | {:.3} | {:.2} | {} | {} |\n",
+            r.seq,
+            r.frames,
+            r.median_t,
+            r.median_r,
+            pct(r.coverage[0]),
+            pct(r.coverage[1])
+        ));
+    }
+    s.push('\n');
+    s
+}
+
 // ---------------------------------------------------------------------------------------------
 // `eval --uncertainty` and `--calibrate`.
 
@@ -1053,11 +1127,15 @@ pub struct FrameRow<'a> {
     pub net: &'a Frame,
     pub nu: Option<f64>,
     pub scored: &'a Frame,
+    /// The frame's recording (`seq-NN`) and number in it.
+    pub seq: u32,
+    pub frame: u32,
 }
 
 /// Writes the rows as CSV: `split,scene,t_err_m,r_err_deg,delta_0..5` (δ = log(μ⁻¹X), `[ρ, φ]`),
 /// `nu`, `d2` (6-D Mahalanobis distance under the scored Σ), then the upper triangles of the
-/// network's Σ (`net_ij`) and of the scored Σ (`sigma_ij`), row by row.
+/// network's Σ (`net_ij`) and of the scored Σ (`sigma_ij`), row by row, and last the frame's
+/// recording and number in it (`seq`, `frame`).
 pub fn write_frames_csv(path: &Path, rows: &[FrameRow]) -> Result<()> {
     let mut out = String::from("split,scene,t_err_m,r_err_deg");
     for i in 0..6 {
@@ -1071,7 +1149,7 @@ pub fn write_frames_csv(path: &Path, rows: &[FrameRow]) -> Result<()> {
             }
         }
     }
-    out.push('\n');
+    out.push_str(",seq,frame\n");
     for r in rows {
         out.push_str(&format!(
             "{},{},{:e},{:e}",
@@ -1092,7 +1170,7 @@ pub fn write_frames_csv(path: &Path, rows: &[FrameRow]) -> Result<()> {
                 }
             }
         }
-        out.push('\n');
+        out.push_str(&format!(",{},{}\n", r.seq, r.frame));
     }
     crate::io::write_atomic(path, |w| Ok(w.write_all(out.as_bytes())?))
 }
@@ -1145,6 +1223,12 @@ pub struct Summary {
     /// 95 % intervals of the calibrated 6-D coverage at each level ([`coverage_intervals`]).
     #[serde(default)]
     pub coverage_calibrated_interval: Option<Vec<(f64, f64)>>,
+    /// Diagnostic, from these test frames' own errors (so never a calibration): the per-block
+    /// scales ρ, φ a maximum-likelihood fit on them would choose, and the 6-D coverage at each
+    /// level under those. Beside the calibrated column it splits a miss into what the held-out
+    /// frames' scales get wrong on this split and what no scale per block can fix (Σ's shape).
+    #[serde(default)]
+    pub test_fitted: Option<((f64, f64), Vec<f64>)>,
 }
 
 fn coverages(fr: &[Frame]) -> [Vec<f64>; 3] {
@@ -1185,6 +1269,14 @@ impl Summary {
             coverage_calibrated_interval: calibrated
                 .filter(|c| c.len() == frames.len())
                 .map(|c| coverage_intervals(c, &LEVELS)),
+            test_fitted: calibrated
+                .filter(|c| c.len() == frames.len())
+                .and_then(|_| Calibration::fit(frames).ok())
+                .map(|c| {
+                    let fitted: Vec<Frame> = frames.iter().map(|f| c.apply_frame(f)).collect();
+                    let [six, _, _] = coverages(&fitted);
+                    ((c.scale_rho, c.scale_phi), six)
+                }),
             spearman_t: spearman(&st, &te),
             spearman_r: spearman(&sr, &re),
             kept: KEPT.to_vec(),
@@ -1253,6 +1345,22 @@ impl Summary {
                 .collect();
             s.push_str(&format!(
                 "95 % intervals of the calibrated 6-D coverage (block bootstrap as below): {}.\n\n",
+                parts.join(", ")
+            ));
+        }
+        if let Some(((a, b), six)) = &self.test_fitted {
+            let parts: Vec<String> = self
+                .levels
+                .iter()
+                .zip(six)
+                .map(|(&p, &c)| format!("{}: {}", pct(p), pct(c)))
+                .collect();
+            s.push_str(&format!(
+                "Diagnostic, from these test frames' own errors (not a calibration): scaled as a \
+                 maximum-likelihood fit on them would choose (Σ_ρρ × {a:.3}, Σ_φφ × {b:.3}), the \
+                 6-D coverage would be {}. What the calibrated column misses beyond this, the \
+                 held-out frames' scales got wrong for this split; what this misses, no scale per \
+                 block can fix.\n\n",
                 parts.join(", ")
             ));
         }
@@ -1352,6 +1460,8 @@ pub fn report(
         )?;
         // One read of the test split: `test[i]` is the frame of `test_samples[i]`.
         let test_samples = load_split(&dir, &sc, Split::Test)?;
+        let test_ids: Vec<(u32, u32)> = test_samples.iter().map(|s| (s.seq, s.frame)).collect();
+        let held_ids: Vec<(u32, u32)> = held.iter().map(|s| (s.seq, s.frame)).collect();
         let (test_net, test_feats) = frames_of(&mut r, test_samples.clone())?;
         // The novelty term needs the held-out frames (to put ν on their scale) and the training
         // frames' features, from this run's own split: computed here unless stored.
@@ -1499,6 +1609,12 @@ pub fn report(
                 nov.is_some().then_some(&owned_net[..]),
             );
             md.push_str(&sum.markdown());
+            let scored = owned_cal.as_deref().unwrap_or(&owned);
+            let seqs: Vec<u32> = idx.iter().map(|&i| test_ids[i].0).collect();
+            md.push_str(&recordings_markdown(
+                &by_recording(scored, &seqs),
+                owned_cal.is_some(),
+            ));
         }
         let overall = Summary::of(
             "all scenes",
@@ -1523,6 +1639,8 @@ pub fn report(
                     net: &test_net[i],
                     nu: nus[i],
                     scored: &scored[i],
+                    seq: test_ids[i].0,
+                    frame: test_ids[i].1,
                 })
                 .collect();
             // The held-out frames, when this run computed them (`--calibrate`, or no stored term).
@@ -1540,6 +1658,8 @@ pub fn report(
                     net: &hn[i],
                     nu: Some(hnu[i]),
                     scored: &hs[i],
+                    seq: held_ids[i].0,
+                    frame: held_ids[i].1,
                 }));
             }
             write_frames_csv(&run.join(FRAMES_FILE), &rows)?;

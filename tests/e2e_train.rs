@@ -175,11 +175,27 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         "{md}"
     );
     assert!(md.contains("The network's Σ alone"), "{md}");
+    // The per-recording table counts every test frame once.
+    let per_rec: usize = md
+        .lines()
+        .filter(|l| l.starts_with("| seq-"))
+        .map(|l| {
+            l.split('|')
+                .nth(2)
+                .unwrap()
+                .trim()
+                .parse::<usize>()
+                .unwrap()
+        })
+        .sum();
+    assert!(md.contains("Per test recording (calibrated Σ)"), "{md}");
+    assert_eq!(per_rec, 40, "{md}");
     // Every scored frame is exported, test and held-out, with a finite ν and the d² it scored.
     let csv = std::fs::read_to_string(out.join(uncertainty::FRAMES_FILE)).unwrap();
     let mut lines = csv.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    assert_eq!(header.len(), 4 + 6 + 2 + 2 * 21, "{header:?}");
+    assert_eq!(header.len(), 4 + 6 + 2 + 2 * 21 + 2, "{header:?}");
+    assert_eq!(&header[header.len() - 2..], ["seq", "frame"]);
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     assert!(rows.iter().all(|r| r.len() == header.len()));
     let count = |s: &str| rows.iter().filter(|r| r[0] == s).count();

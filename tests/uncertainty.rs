@@ -5,9 +5,9 @@
 use lieposenet::data::Sample;
 use lieposenet::pose::Pose;
 use lieposenet::uncertainty::{
-    ause, chi2_cdf, chi2_quantile, coverage, holdout_split, sparsification, spearman, verdict,
-    with_novelty, Calibration, FeatureNovelty, Frame, Verdict, KEPT, LEVELS, NOVELTY_BANK_MAX,
-    NOVELTY_KERNEL,
+    ause, by_recording, chi2_cdf, chi2_quantile, coverage, holdout_split, recordings_markdown,
+    sparsification, spearman, verdict, with_novelty, Calibration, FeatureNovelty, Frame, Summary,
+    Verdict, KEPT, LEVELS, NOVELTY_BANK_MAX, NOVELTY_KERNEL,
 };
 use nalgebra::{Matrix6, Vector6};
 use rand::rngs::StdRng;
@@ -143,10 +143,17 @@ fn four_times_wider_errors_are_over_confident_and_calibration_recovers_four() {
 
 #[test]
 fn per_block_scales_are_recovered_and_wide_sigma_is_under_confident() {
-    let f = frames(4000, 9.0, 0.25, 13);
-    let c = Calibration::fit(&f).unwrap();
-    assert!((c.scale_rho / 9.0 - 1.0).abs() < 0.08, "{c:?}");
-    assert!((c.scale_phi / 0.25 - 1.0).abs() < 0.08, "{c:?}");
+    // Several draws: the fit once stopped at the common scale when the blocks needed scales
+    // 36× apart (seed 16), where Newton in log-scales meets an indefinite Hessian.
+    for seed in 13..19 {
+        let f = frames(4000, 9.0, 0.25, seed);
+        let c = Calibration::fit(&f).unwrap();
+        assert!((c.scale_rho / 9.0 - 1.0).abs() < 0.08, "seed {seed}: {c:?}");
+        assert!(
+            (c.scale_phi / 0.25 - 1.0).abs() < 0.08,
+            "seed {seed}: {c:?}"
+        );
+    }
     // Σ 4× wider than the errors.
     let g = frames(2000, 0.25, 0.25, 14);
     let (full, _, _) = d2s(&g);
@@ -163,6 +170,83 @@ fn per_block_scales_are_recovered_and_wide_sigma_is_under_confident() {
     };
     let t = c.apply(&s);
     assert_eq!((t[0][1], t[0][4], t[4][0], t[5][5]), (4.0, 6.0, 6.0, 9.0));
+}
+
+/// The test-fitted diagnostic: errors 9× (ρ) and ¼× (φ) what Σ says, scored with a stored
+/// calibration that leaves Σ as it is. The diagnostic finds the two factors from the frames'
+/// own errors and its coverage is nominal, while the calibrated column stays over-confident;
+/// without a calibration there is no diagnostic.
+#[test]
+fn test_fitted_diagnostic_finds_the_scales_the_errors_need() {
+    let f = frames(3000, 9.0, 0.25, 16);
+    let s = Summary::of("s", &f, Some(&f), (1.0, 1.0), None, None);
+    let ((a, b), six) = s
+        .test_fitted
+        .clone()
+        .expect("a calibrated summary has the diagnostic");
+    assert!((a / 9.0 - 1.0).abs() < 0.08, "{a}");
+    assert!((b / 0.25 - 1.0).abs() < 0.08, "{b}");
+    let n = f.len() as f64;
+    for (&c, &p) in six.iter().zip(&LEVELS) {
+        assert!(
+            (c - p).abs() < 4.0 * (p * (1.0 - p) / n).sqrt(),
+            "{c} at {p}"
+        );
+    }
+    assert_eq!(
+        verdict(
+            &s.coverage_calibrated.as_ref().unwrap()[0],
+            &LEVELS,
+            f.len()
+        ),
+        Verdict::OverConfident
+    );
+    let md = s.markdown();
+    assert!(md.contains("Σ_ρρ × 9.") || md.contains("Σ_ρρ × 8."), "{md}");
+    assert!(md.contains("not a calibration"), "{md}");
+    let bare = Summary::of("s", &f, None, (1.0, 1.0), None, None);
+    assert!(bare.test_fitted.is_none());
+    assert!(!bare.markdown().contains("not a calibration"));
+}
+
+/// Per-recording rows: one recording's errors drawn from its Σ, another's from 9Σ; each row
+/// counts its own frames, in recording order, and only the second falls short of nominal.
+#[test]
+fn per_recording_rows_find_the_recording_where_sigma_fails() {
+    let good = frames(1500, 1.0, 1.0, 17);
+    let bad = frames(500, 9.0, 9.0, 18);
+    let all: Vec<Frame> = bad.iter().chain(&good).cloned().collect();
+    let seqs: Vec<u32> = (0..all.len())
+        .map(|i| if i < 500 { 8 } else { 6 })
+        .collect();
+    let rows = by_recording(&all, &seqs);
+    assert_eq!(
+        rows.iter().map(|r| (r.seq, r.frames)).collect::<Vec<_>>(),
+        [(6, 1500), (8, 500)]
+    );
+    let n = 1500.0;
+    for (&c, p) in rows[0].coverage.iter().zip([0.683, 0.954]) {
+        assert!(
+            (c - p).abs() < 4.0 * (p * (1.0 - p) / n).sqrt(),
+            "{c} at {p}"
+        );
+    }
+    // Under 9Σ the 68.3 % region holds P(χ²₆ ≤ 7.04/9).
+    let want = chi2_cdf(chi2_quantile(0.683, 6) / 9.0, 6);
+    assert!(
+        (rows[1].coverage[0] - want).abs() < 0.05,
+        "{:?} vs {want}",
+        rows[1]
+    );
+    let mut t: Vec<f64> = good.iter().map(|f| f.t_err).collect();
+    t.sort_by(f64::total_cmp);
+    assert!((rows[0].median_t - 0.5 * (t[749] + t[750])).abs() < 1e-12);
+    let md = recordings_markdown(&rows, true);
+    assert!(
+        md.contains("| seq-06 | 1500 |") && md.contains("| seq-08 | 500 |"),
+        "{md}"
+    );
+    assert!(md.contains("calibrated Σ"), "{md}");
 }
 
 #[test]
