@@ -1460,7 +1460,6 @@ pub fn report(
         )?;
         // One read of the test split: `test[i]` is the frame of `test_samples[i]`.
         let test_samples = load_split(&dir, &sc, Split::Test)?;
-        let test_ids: Vec<(u32, u32)> = test_samples.iter().map(|s| (s.seq, s.frame)).collect();
         let held_ids: Vec<(u32, u32)> = held.iter().map(|s| (s.seq, s.frame)).collect();
         let (test_net, test_feats) = frames_of(&mut r, test_samples.clone())?;
         // The novelty term needs the held-out frames (to put ν on their scale) and the training
@@ -1610,7 +1609,7 @@ pub fn report(
             );
             md.push_str(&sum.markdown());
             let scored = owned_cal.as_deref().unwrap_or(&owned);
-            let seqs: Vec<u32> = idx.iter().map(|&i| test_ids[i].0).collect();
+            let seqs: Vec<u32> = idx.iter().map(|&i| test_samples[i].seq).collect();
             md.push_str(&recordings_markdown(
                 &by_recording(scored, &seqs),
                 owned_cal.is_some(),
@@ -1639,8 +1638,8 @@ pub fn report(
                     net: &test_net[i],
                     nu: nus[i],
                     scored: &scored[i],
-                    seq: test_ids[i].0,
-                    frame: test_ids[i].1,
+                    seq: test_samples[i].seq,
+                    frame: test_samples[i].frame,
                 })
                 .collect();
             // The held-out frames, when this run computed them (`--calibrate`, or no stored term).
