@@ -173,6 +173,38 @@ struct EvalArgs {
     /// checkpoint; `predict` and `eval` then apply both.
     #[arg(long, requires = "uncertainty")]
     calibrate: bool,
+    /// With --calibrate: take δ as a multivariate Student-t with this many degrees of freedom
+    /// (its scale matrix the scaled Σ) instead of a Gaussian; `eval` and `predict` then use the
+    /// t's regions. The held-out frames come from the training recordings, and new recordings'
+    /// errors can have a heavier tail than theirs: on the built-in scene's new recordings, 12
+    /// brought the 95.4 % region's coverage from 90–93 % to 94–97 % (README).
+    #[arg(long, default_value = "gaussian", value_parser = parse_dof, requires = "calibrate")]
+    tail_dof: TailDof,
+}
+
+/// `--tail-dof`: degrees of freedom, or None for a Gaussian.
+#[derive(Clone, Copy, Debug)]
+struct TailDof(Option<f64>);
+
+impl std::fmt::Display for TailDof {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0 {
+            Some(v) => write!(f, "{v}"),
+            None => f.write_str("gaussian"),
+        }
+    }
+}
+
+fn parse_dof(s: &str) -> Result<TailDof, String> {
+    if s.eq_ignore_ascii_case("gaussian") {
+        return Ok(TailDof(None));
+    }
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(TailDof(Some(v))),
+        _ => Err(format!(
+            "expected positive degrees of freedom or `gaussian`, got `{s}`"
+        )),
+    }
 }
 
 #[derive(Args)]
@@ -500,6 +532,7 @@ fn main() {
                         a.data.as_deref(),
                         &a.scenes,
                         a.calibrate,
+                        a.tail_dof.0,
                     )
                 } else {
                     lieposenet::eval::table(&a.runs, a.data.as_deref(), &a.scenes)

@@ -206,16 +206,22 @@ pub fn chi2_cdf(x: f64, k: usize) -> f64 {
     gamma_p(k as f64 / 2.0, x / 2.0)
 }
 
-/// Quantile of χ²ₖ: the x with `chi2_cdf(x, k) = p`, by bisection (the CDF is monotone).
+/// Quantile of χ²ₖ: the x with `chi2_cdf(x, k) = p`.
 pub fn chi2_quantile(p: f64, k: usize) -> f64 {
     assert!(p > 0.0 && p < 1.0 && k > 0, "chi2_quantile({p}, {k})");
-    let (mut lo, mut hi) = (0.0, k as f64 + 10.0);
-    while chi2_cdf(hi, k) < p {
+    quantile_of(|x| chi2_cdf(x, k), p, k as f64 + 10.0)
+}
+
+/// The x ≥ 0 with `cdf(x) = p`, by bisection (the CDF is monotone), from `[0, hi]` doubled
+/// until it holds p.
+fn quantile_of(cdf: impl Fn(f64) -> f64, p: f64, mut hi: f64) -> f64 {
+    let mut lo = 0.0;
+    while cdf(hi) < p {
         hi *= 2.0;
     }
     for _ in 0..200 {
         let mid = 0.5 * (lo + hi);
-        if chi2_cdf(mid, k) < p {
+        if cdf(mid) < p {
             lo = mid;
         } else {
             hi = mid;
@@ -225,6 +231,75 @@ pub fn chi2_quantile(p: f64, k: usize) -> f64 {
         }
     }
     0.5 * (lo + hi)
+}
+
+/// Regularised incomplete beta `I_x(a, b)`: its continued fraction (modified Lentz) on the side
+/// of `x = (a + 1) / (a + b + 2)` where it converges quickly, the symmetry
+/// `I_x(a, b) = 1 − I_{1−x}(b, a)` on the other.
+fn beta_i(a: f64, b: f64, x: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    if x >= 1.0 {
+        return 1.0;
+    }
+    let front =
+        (ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * x.ln() + b * (1.0 - x).ln()).exp();
+    if x < (a + 1.0) / (a + b + 2.0) {
+        front * beta_fraction(a, b, x) / a
+    } else {
+        1.0 - front * beta_fraction(b, a, 1.0 - x) / b
+    }
+}
+
+/// The continued fraction `1 / (1 + d₁/(1 + d₂/(1 + …)))` of `I_x(a, b)`, with
+/// `d_{2m} = m(b − m)x / ((a + 2m − 1)(a + 2m))` and
+/// `d_{2m+1} = −(a + m)(a + b + m)x / ((a + 2m)(a + 2m + 1))`.
+fn beta_fraction(a: f64, b: f64, x: f64) -> f64 {
+    let tiny = 1e-300;
+    let clamp = |v: f64| if v.abs() < tiny { tiny } else { v };
+    let mut c = 1.0;
+    let mut d = 1.0 / clamp(1.0 - (a + b) * x / (a + 1.0));
+    let mut h = d;
+    for m in 1..1000 {
+        let m = m as f64;
+        for coef in [
+            m * (b - m) * x / ((a + 2.0 * m - 1.0) * (a + 2.0 * m)),
+            -(a + m) * (a + b + m) * x / ((a + 2.0 * m) * (a + 2.0 * m + 1.0)),
+        ] {
+            d = 1.0 / clamp(1.0 + coef * d);
+            c = clamp(1.0 + coef / c);
+            h *= d * c;
+        }
+        if (d * c - 1.0).abs() < 1e-16 {
+            break;
+        }
+    }
+    h
+}
+
+/// CDF of the squared Mahalanobis distance `d² = δᵀΣ⁻¹δ` of a k-dimensional δ: χ²ₖ when δ is
+/// Gaussian with covariance Σ (`dof` None), and when δ is multivariate Student-t with scale
+/// matrix Σ and `dof` ν degrees of freedom, `d²/k ~ F(k, ν)`, so
+/// `P(d² ≤ x) = I_{x/(x+ν)}(k/2, ν/2)`.
+pub fn region_cdf(x: f64, k: usize, dof: Option<f64>) -> f64 {
+    match dof {
+        None => chi2_cdf(x, k),
+        Some(nu) if x > 0.0 => beta_i(k as f64 / 2.0, nu / 2.0, x / (x + nu)),
+        Some(_) => 0.0,
+    }
+}
+
+/// The `d²` bound of the region that holds p: [`region_cdf`]`(q, k, dof) = p`.
+pub fn region_quantile(p: f64, k: usize, dof: Option<f64>) -> f64 {
+    assert!(p > 0.0 && p < 1.0 && k > 0, "region_quantile({p}, {k})");
+    match dof {
+        None => chi2_quantile(p, k),
+        Some(nu) => {
+            assert!(nu > 0.0, "region_quantile: {nu} degrees of freedom");
+            quantile_of(|x| region_cdf(x, k, dof), p, k as f64 + 10.0)
+        }
+    }
 }
 
 /// The nominal probabilities of the calibration table: 50 %, 1σ, 90 %, 2σ, 99 %.
@@ -306,12 +381,13 @@ fn quad_inv3(s: &Matrix3<f64>, x: &Vector3<f64>) -> f64 {
 // ---------------------------------------------------------------------------------------------
 // Calibration.
 
-/// Share of `d2` at or under the χ²ₖ quantile of each level.
-pub fn coverage(d2: &[f64], k: usize, levels: &[f64]) -> Vec<f64> {
+/// Share of `d2` (of k-dimensional δ) in the region of each level: at or under the χ²ₖ
+/// quantile, or for a Student-t with `dof` degrees of freedom its [`region_quantile`].
+pub fn coverage(d2: &[f64], k: usize, levels: &[f64], dof: Option<f64>) -> Vec<f64> {
     levels
         .iter()
         .map(|&p| {
-            let q = chi2_quantile(p, k);
+            let q = region_quantile(p, k, dof);
             d2.iter().filter(|&&d| d <= q).count() as f64 / d2.len().max(1) as f64
         })
         .collect()
@@ -377,6 +453,11 @@ pub struct Calibration {
     /// calibrations written before it existed.
     #[serde(default)]
     pub with_neighbours: bool,
+    /// δ's distribution: multivariate Student-t with this many degrees of freedom and scale
+    /// matrix Σ' (its regions from [`region_quantile`]); None, and in calibrations written
+    /// before it existed: Gaussian with covariance Σ'.
+    #[serde(default)]
+    pub dof: Option<f64>,
 }
 
 /// `eval --uncertainty` writes the overall [`Summary`] of a run folder here; `report` plots it.
@@ -398,6 +479,7 @@ impl Calibration {
             top_decile: None,
             with_novelty: false,
             with_neighbours: false,
+            dof: None,
         }
     }
 
@@ -422,13 +504,24 @@ impl Calibration {
         }
     }
 
-    /// Maximum-likelihood fit of `(s_ρ, s_φ)` under δ ~ N(0, DΣD). With `a = s_ρ^{−½}`,
-    /// `b = s_φ^{−½}` and δ's Mahalanobis parts `A = δ_ρᵀPδ_ρ`, `B = δ_ρᵀPδ_φ`, `C = δ_φᵀPδ_φ`
-    /// (P = Σ⁻¹), the NLL is `½Σ(a²A + 2abB + b²C) − 3N(ln a + ln b)`: strictly convex for
-    /// a, b > 0, so damped Newton in (a, b) from the closed-form one-scale fit converges to the
-    /// unique minimum. Frames whose Σ is not positive definite are skipped.
+    /// Maximum-likelihood fit of `(s_ρ, s_φ)` under δ ~ N(0, DΣD): [`Calibration::fit_with`]
+    /// with no degrees of freedom.
     pub fn fit(frames: &[Frame]) -> Result<Calibration> {
-        let (mut sa, mut sb, mut sc, mut n) = (0.0, 0.0, 0.0, 0usize);
+        Calibration::fit_with(frames, None)
+    }
+
+    /// Maximum-likelihood fit of `(s_ρ, s_φ)` under δ ~ N(0, DΣD) (`dof` None) or δ
+    /// multivariate Student-t with scale matrix DΣD and `dof` ν degrees of freedom.
+    /// With `a = s_ρ^{−½}`, `b = s_φ^{−½}` and δ's Mahalanobis parts `A = δ_ρᵀPδ_ρ`,
+    /// `B = δ_ρᵀPδ_φ`, `C = δ_φᵀPδ_φ` (P = Σ⁻¹), frame i's `d² = a²A + 2abB + b²C`.
+    /// Gaussian NLL: `½Σd² − 3N(ln a + ln b)`, strictly convex for a, b > 0, so damped Newton in
+    /// (a, b) from the closed-form one-scale fit converges to the unique minimum. Student-t NLL:
+    /// `Σ (ν+6)/2 · ln(1 + d²/ν) − 3N(ln a + ln b)`, minimised by EM: each round weights frame i
+    /// by `(ν + 6) / (ν + d²ᵢ)` at the current scales and solves the weighted Gaussian problem
+    /// (the same Newton), which never raises the NLL. Frames whose Σ is not positive definite
+    /// are skipped.
+    pub fn fit_with(frames: &[Frame], dof: Option<f64>) -> Result<Calibration> {
+        let mut parts: Vec<[f64; 3]> = Vec::with_capacity(frames.len());
         for f in frames {
             let Some(c) = f.sigma.cholesky() else {
                 continue;
@@ -439,63 +532,91 @@ impl Calibration {
             let prr: Matrix3<f64> = p.fixed_view::<3, 3>(0, 0).into();
             let prq: Matrix3<f64> = p.fixed_view::<3, 3>(0, 3).into();
             let pqq: Matrix3<f64> = p.fixed_view::<3, 3>(3, 3).into();
-            sa += r.dot(&(prr * r));
-            sb += r.dot(&(prq * q));
-            sc += q.dot(&(pqq * q));
-            n += 1;
+            parts.push([r.dot(&(prr * r)), r.dot(&(prq * q)), q.dot(&(pqq * q))]);
         }
-        if n == 0 {
+        if parts.is_empty() {
             bail!("no frames with a positive-definite covariance to calibrate on");
         }
+        if let Some(nu) = dof {
+            if !(nu.is_finite() && nu > 0.0) {
+                bail!("a Student-t calibration needs positive degrees of freedom (got {nu})");
+            }
+        }
+        let weighted = |w: &dyn Fn(&[f64; 3]) -> f64| {
+            parts.iter().fold([0.0; 3], |acc, p| {
+                let u = w(p);
+                [acc[0] + u * p[0], acc[1] + u * p[1], acc[2] + u * p[2]]
+            })
+        };
+        let [sa, sb, sc] = weighted(&|_| 1.0);
         if !(sa > 0.0 && sc > 0.0) {
             bail!("calibration frames have zero error; nothing to fit");
         }
-        let nf = n as f64;
-        // f(a, b) = ½(a²A + 2abB + b²C) − 3N(ln a + ln b) has the Hessian
-        // [[A + 3N/a², B], [B, C + 3N/b²]], positive definite for a, b > 0 (A C ≥ B²), so
-        // Newton's step in (a, b) always descends; it is halved until it keeps a, b > 0 and
-        // lowers f. (In (ln a, ln b) the Hessian can be indefinite when the blocks need very
-        // different scales.) Start: one common scale, s = mean d² / 6, a = b = √(6N / Σd²).
-        let f = |a: f64, b: f64| {
-            0.5 * (a * a * sa + 2.0 * a * b * sb + b * b * sc) - 3.0 * nf * (a.ln() + b.ln())
-        };
-        let a0 = (6.0 * nf / (sa + 2.0 * sb + sc)).sqrt();
-        let (mut a, mut b) = (a0, a0);
-        for _ in 0..200 {
-            let ga = a * sa + b * sb - 3.0 * nf / a;
-            let gb = b * sc + a * sb - 3.0 * nf / b;
-            let haa = sa + 3.0 * nf / (a * a);
-            let hbb = sc + 3.0 * nf / (b * b);
-            let det = haa * hbb - sb * sb;
-            let da = (hbb * ga - sb * gb) / det;
-            let db = (haa * gb - sb * ga) / det;
-            let f0 = f(a, b);
-            let mut t = 1.0;
-            while t > 1e-12 {
-                let (na, nb) = (a - t * da, b - t * db);
-                if na > 0.0 && nb > 0.0 && f(na, nb) <= f0 {
+        let nf = parts.len() as f64;
+        let (mut a, mut b) = newton_scales([sa, sb, sc], nf);
+        if let Some(nu) = dof {
+            for _ in 0..1000 {
+                let sums = weighted(&|p| {
+                    (nu + 6.0) / (nu + a * a * p[0] + 2.0 * a * b * p[1] + b * b * p[2])
+                });
+                let (na, nb) = newton_scales(sums, nf);
+                let moved = ((na - a) / a).abs().max(((nb - b) / b).abs());
+                (a, b) = (na, nb);
+                if moved < 1e-12 {
                     break;
                 }
-                t *= 0.5;
-            }
-            if t <= 1e-12 {
-                break;
-            }
-            a -= t * da;
-            b -= t * db;
-            if (t * da / a).abs().max((t * db / b).abs()) < 1e-13 {
-                break;
             }
         }
         Ok(Calibration {
             scale_rho: 1.0 / (a * a),
             scale_phi: 1.0 / (b * b),
-            frames: n,
+            frames: parts.len(),
             top_decile: None,
             with_novelty: false,
             with_neighbours: false,
+            dof,
         })
     }
+}
+
+/// The (a, b) that minimise `½(a²A + 2abB + b²C) − 3N(ln a + ln b)` for sums `[A, B, C]` with
+/// A, C > 0. Its Hessian `[[A + 3N/a², B], [B, C + 3N/b²]]` is positive definite for a, b > 0
+/// (A C ≥ B²), so Newton's step in (a, b) always descends; it is halved until it keeps a, b > 0
+/// and lowers the objective. (In (ln a, ln b) the Hessian can be indefinite when the blocks need
+/// very different scales.) Start: one common scale, a = b = √(6N / (A + 2B + C)).
+fn newton_scales([sa, sb, sc]: [f64; 3], nf: f64) -> (f64, f64) {
+    let f = |a: f64, b: f64| {
+        0.5 * (a * a * sa + 2.0 * a * b * sb + b * b * sc) - 3.0 * nf * (a.ln() + b.ln())
+    };
+    let a0 = (6.0 * nf / (sa + 2.0 * sb + sc)).sqrt();
+    let (mut a, mut b) = (a0, a0);
+    for _ in 0..200 {
+        let ga = a * sa + b * sb - 3.0 * nf / a;
+        let gb = b * sc + a * sb - 3.0 * nf / b;
+        let haa = sa + 3.0 * nf / (a * a);
+        let hbb = sc + 3.0 * nf / (b * b);
+        let det = haa * hbb - sb * sb;
+        let da = (hbb * ga - sb * gb) / det;
+        let db = (haa * gb - sb * ga) / det;
+        let f0 = f(a, b);
+        let mut t = 1.0;
+        while t > 1e-12 {
+            let (na, nb) = (a - t * da, b - t * db);
+            if na > 0.0 && nb > 0.0 && f(na, nb) <= f0 {
+                break;
+            }
+            t *= 0.5;
+        }
+        if t <= 1e-12 {
+            break;
+        }
+        a -= t * da;
+        b -= t * db;
+        if (t * da / a).abs().max((t * db / b).abs()) < 1e-13 {
+            break;
+        }
+    }
+    (a, b)
 }
 
 impl Calibration {
@@ -956,14 +1077,14 @@ pub fn block_bootstrap_interval(
 }
 
 /// 95 % intervals of the 6-D coverage at each of `levels` ([`block_bootstrap_interval`] with
-/// [`BOOT_BLOCK`] and [`BOOT_DRAWS`]).
-pub fn coverage_intervals(frames: &[Frame], levels: &[f64]) -> Vec<(f64, f64)> {
+/// [`BOOT_BLOCK`] and [`BOOT_DRAWS`]), regions as in [`coverage`].
+pub fn coverage_intervals(frames: &[Frame], levels: &[f64], dof: Option<f64>) -> Vec<(f64, f64)> {
     let d2: Vec<f64> = frames.iter().map(|f| f.mahalanobis().0).collect();
     levels
         .iter()
         .enumerate()
         .map(|(i, &p)| {
-            let q = chi2_quantile(p, 6);
+            let q = region_quantile(p, 6, dof);
             block_bootstrap_interval(d2.len(), BOOT_BLOCK, BOOT_DRAWS, 10 + i as u64, |idx| {
                 Some(idx.iter().filter(|&&j| d2[j] <= q).count() as f64 / idx.len() as f64)
             })
@@ -1018,8 +1139,9 @@ pub struct RecordingRow {
     pub coverage: [f64; 2],
 }
 
-/// The frames grouped by recording (`seqs[i]` is frame i's), in recording order.
-pub fn by_recording(frames: &[Frame], seqs: &[u32]) -> Vec<RecordingRow> {
+/// The frames grouped by recording (`seqs[i]` is frame i's), in recording order; regions as in
+/// [`coverage`].
+pub fn by_recording(frames: &[Frame], seqs: &[u32], dof: Option<f64>) -> Vec<RecordingRow> {
     assert_eq!(
         frames.len(),
         seqs.len(),
@@ -1033,7 +1155,7 @@ pub fn by_recording(frames: &[Frame], seqs: &[u32]) -> Vec<RecordingRow> {
         .into_iter()
         .map(|(seq, fr)| {
             let d2: Vec<f64> = fr.iter().map(|f| f.mahalanobis().0).collect();
-            let c = coverage(&d2, 6, &[LEVELS[1], LEVELS[3]]);
+            let c = coverage(&d2, 6, &[LEVELS[1], LEVELS[3]], dof);
             let mut t: Vec<f64> = fr.iter().map(|f| f.t_err).collect();
             let mut r: Vec<f64> = fr.iter().map(|f| f.r_err).collect();
             RecordingRow {
@@ -1196,6 +1318,9 @@ pub struct Summary {
     pub coverage: [Vec<f64>; 3],
     /// The same with the stored calibration applied.
     pub coverage_calibrated: Option<[Vec<f64>; 3]>,
+    /// Degrees of freedom of the calibrated regions (Student-t); None: Gaussian (χ²).
+    #[serde(default)]
+    pub calibrated_dof: Option<f64>,
     pub spearman_t: f64,
     pub spearman_r: f64,
     pub kept: Vec<f64>,
@@ -1231,13 +1356,15 @@ pub struct Summary {
     pub test_fitted: Option<((f64, f64), Vec<f64>)>,
 }
 
-fn coverages(fr: &[Frame]) -> [Vec<f64>; 3] {
+/// Coverage of the 6-D, ρ and φ regions. A block of a multivariate t is a t with the same
+/// degrees of freedom, so the blocks take the same `dof`.
+fn coverages(fr: &[Frame], dof: Option<f64>) -> [Vec<f64>; 3] {
     let m: Vec<_> = fr.iter().map(Frame::mahalanobis).collect();
     let col = |k: usize| -> Vec<f64> { m.iter().map(|v| [v.0, v.1, v.2][k]).collect() };
     [
-        coverage(&col(0), 6, &LEVELS),
-        coverage(&col(1), 3, &LEVELS),
-        coverage(&col(2), 3, &LEVELS),
+        coverage(&col(0), 6, &LEVELS, dof),
+        coverage(&col(1), 3, &LEVELS, dof),
+        coverage(&col(2), 3, &LEVELS, dof),
     ]
 }
 
@@ -1249,6 +1376,7 @@ impl Summary {
         constant: (f64, f64),
         novelty: Option<&[f64]>,
         network: Option<&[Frame]>,
+        dof: Option<f64>,
     ) -> Summary {
         let network = network.filter(|n| n.len() == frames.len());
         let net_spread: Option<(Vec<f64>, Vec<f64>)> =
@@ -1262,19 +1390,20 @@ impl Summary {
             title: title.to_string(),
             frames: frames.len(),
             levels: LEVELS.to_vec(),
-            coverage: coverages(frames),
+            coverage: coverages(frames, None),
             coverage_calibrated: calibrated
                 .filter(|c| c.len() == frames.len())
-                .map(coverages),
+                .map(|c| coverages(c, dof)),
+            calibrated_dof: calibrated.and(dof),
             coverage_calibrated_interval: calibrated
                 .filter(|c| c.len() == frames.len())
-                .map(|c| coverage_intervals(c, &LEVELS)),
+                .map(|c| coverage_intervals(c, &LEVELS, dof)),
             test_fitted: calibrated
                 .filter(|c| c.len() == frames.len())
-                .and_then(|_| Calibration::fit(frames).ok())
+                .and_then(|_| Calibration::fit_with(frames, dof).ok())
                 .map(|c| {
                     let fitted: Vec<Frame> = frames.iter().map(|f| c.apply_frame(f)).collect();
-                    let [six, _, _] = coverages(&fitted);
+                    let [six, _, _] = coverages(&fitted, dof);
                     ((c.scale_rho, c.scale_phi), six)
                 }),
             spearman_t: spearman(&st, &te),
@@ -1311,7 +1440,12 @@ impl Summary {
         let cal = self.coverage_calibrated.is_some();
         s.push_str("| nominal p | 6-D (χ²₆) | ρ block (χ²₃) | φ block (χ²₃) |");
         if cal {
-            s.push_str(" 6-D calibrated | ρ calibrated | φ calibrated |");
+            match self.calibrated_dof {
+                Some(nu) => s.push_str(&format!(
+                    " 6-D calibrated (t, {nu} dof) | ρ calibrated (t) | φ calibrated (t) |"
+                )),
+                None => s.push_str(" 6-D calibrated | ρ calibrated | φ calibrated |"),
+            }
         }
         s.push('\n');
         s.push_str(if cal {
@@ -1357,10 +1491,14 @@ impl Summary {
                 .collect();
             s.push_str(&format!(
                 "Diagnostic, from these test frames' own errors (not a calibration): scaled as a \
-                 maximum-likelihood fit on them would choose (Σ_ρρ × {a:.3}, Σ_φφ × {b:.3}), the \
+                 maximum-likelihood fit on them would choose{} (Σ_ρρ × {a:.3}, Σ_φφ × {b:.3}), the \
                  6-D coverage would be {}. What the calibrated column misses beyond this, the \
                  held-out frames' scales got wrong for this split; what this misses, no scale per \
                  block can fix.\n\n",
+                match self.calibrated_dof {
+                    Some(nu) => format!(" under the same Student-t ({nu} dof)"),
+                    None => String::new(),
+                },
                 parts.join(", ")
             ));
         }
@@ -1431,6 +1569,7 @@ pub fn report(
     data_dir: Option<&std::path::Path>,
     scenes: &[String],
     calibrate: bool,
+    dof: Option<f64>,
 ) -> Result<String> {
     use crate::data::{load_split, Split};
     let mut md = String::new();
@@ -1500,9 +1639,9 @@ pub fn report(
                 Some(n) => Calibration {
                     with_novelty: true,
                     with_neighbours: n.has_poses(),
-                    ..Calibration::fit(&with_novelty(held_net, held_feats, n))?
+                    ..Calibration::fit_with(&with_novelty(held_net, held_feats, n), dof)?
                 },
-                None => Calibration::fit(held_net)?,
+                None => Calibration::fit_with(held_net, dof)?,
             };
             let (mut st, mut sr): (Vec<f64>, Vec<f64>) = c
                 .calibrated(&test_net, &test_feats, nov.as_ref())
@@ -1542,9 +1681,16 @@ pub fn report(
         md.push_str(&format!("### {name}\n\n"));
         match &r.calibration {
             Some(c) => md.push_str(&format!(
-                "Calibration (maximum likelihood on {} held-out training frames, stored in the checkpoint): \
-                 {}Σ_ρρ × {:.3}, Σ_φφ × {:.3}, cross block × {:.3}.\n\n",
+                "Calibration (maximum likelihood on {} held-out training frames, {}, stored in the \
+                 checkpoint): {}Σ_ρρ × {:.3}, Σ_φφ × {:.3}, cross block × {:.3}.\n\n",
                 c.frames,
+                match c.dof {
+                    Some(nu) => format!(
+                        "δ as a Student-t with {nu} degrees of freedom and this scale matrix, so \
+                         the calibrated regions are its own"
+                    ),
+                    None => "δ as a Gaussian".to_string(),
+                },
                 if c.with_novelty {
                     "predictive "
                 } else {
@@ -1554,7 +1700,8 @@ pub fn report(
                 c.scale_phi,
                 (c.scale_rho * c.scale_phi).sqrt()
             )),
-            None => md.push_str("No calibration stored (`eval --uncertainty --calibrate` fits one).\n\n"),
+            None => md
+                .push_str("No calibration stored (`eval --uncertainty --calibrate` fits one).\n\n"),
         }
         if let Some(note) = novelty_note {
             md.push_str(&format!("{note}\n\n"));
@@ -1588,6 +1735,7 @@ pub fn report(
         let (const_t, const_r, const_scenes) =
             crate::baseline::constant_errors(&train, &test_samples);
         let novelty = crate::baseline::novelty(&train, &test_samples, &const_scenes);
+        let cal_dof = r.calibration.as_ref().and_then(|c| c.dof);
         let mut by_scene: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
         for (i, f) in test.iter().enumerate() {
             by_scene.entry(f.scene.as_str()).or_default().push(i);
@@ -1606,12 +1754,13 @@ pub fn report(
                 const_scenes[*scene],
                 Some(&nov_ref),
                 nov.is_some().then_some(&owned_net[..]),
+                cal_dof,
             );
             md.push_str(&sum.markdown());
             let scored = owned_cal.as_deref().unwrap_or(&owned);
             let seqs: Vec<u32> = idx.iter().map(|&i| test_samples[i].seq).collect();
             md.push_str(&recordings_markdown(
-                &by_recording(scored, &seqs),
+                &by_recording(scored, &seqs, owned_cal.as_ref().and(cal_dof)),
                 owned_cal.is_some(),
             ));
         }
@@ -1622,6 +1771,7 @@ pub fn report(
             (const_t, const_r),
             Some(&novelty),
             nov.is_some().then_some(&test_net[..]),
+            cal_dof,
         );
         if by_scene.len() > 1 {
             md.push_str(&overall.markdown());
@@ -1685,6 +1835,15 @@ pub fn describe_covariance(
     let spread_r = (s[3][3] + s[4][4] + s[5][5]).max(0.0).sqrt();
     j["covariance_rho_phi"] = serde_json::json!(s);
     j["covariance_calibrated"] = serde_json::json!(cal.is_some());
+    // With a Student-t calibration Σ is the t's scale matrix: the p-region of the 6-D pose is
+    // δᵀΣ⁻¹δ ≤ 6·F⁻¹(p; 6, ν), which `region_quantile` gives.
+    match cal.and_then(|c| c.dof) {
+        Some(nu) => {
+            j["distribution"] = serde_json::json!("student-t");
+            j["dof"] = serde_json::json!(nu);
+        }
+        None => j["distribution"] = serde_json::json!("gaussian"),
+    }
     j["sigma_translation_m"] = serde_json::json!(&sd[..3]);
     j["sigma_rotation_deg"] =
         serde_json::json!(sd[3..].iter().map(|v| v.to_degrees()).collect::<Vec<_>>());

@@ -275,4 +275,30 @@ fn bad_input_gives_a_clear_error() {
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("--built-in") && e.contains("--width"), "{e}");
     assert!(!d.join("scene").exists());
+    // A Student-t calibration needs positive degrees of freedom, and a calibration to apply to.
+    for (args, want) in [
+        (
+            &[
+                "eval",
+                "--uncertainty",
+                "--calibrate",
+                "--tail-dof",
+                "0",
+                "r",
+            ][..],
+            "expected positive degrees of freedom or `gaussian`, got `0`",
+        ),
+        (
+            &["eval", "--uncertainty", "--tail-dof", "12", "r"][..],
+            "--calibrate",
+        ),
+    ] {
+        let o = run(args, &d);
+        assert!(!o.status.success(), "{args:?}");
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            e.contains("--tail-dof") && e.contains(want),
+            "{args:?}: {e}"
+        );
+    }
 }

@@ -163,11 +163,12 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
     t.run(false, |_| {}).unwrap();
     let (ct, cr) = (t.baseline.median_t_m, t.baseline.median_r_deg);
     drop(t);
-    let md = uncertainty::report(std::slice::from_ref(&out), None, &[], true).unwrap();
+    let md = uncertainty::report(std::slice::from_ref(&out), None, &[], true, Some(12.0)).unwrap();
     assert!(
-        md.contains("maximum likelihood on 16 held-out training frames"),
+        md.contains("maximum likelihood on 16 held-out training frames, δ as a Student-t with 12 degrees of freedom"),
         "{md}"
     );
+    assert!(md.contains("6-D calibrated (t, 12 dof)"), "{md}");
     // The predictive Σ adds the feature-novelty term: the bank is the 64 kept frames, on the
     // 16 held-out frames' scale, and the calibration is fitted on that Σ.
     assert!(
@@ -210,12 +211,13 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         );
     }
     // A later `eval --uncertainty` reads the stored term instead of recomputing it: same report.
-    let again = uncertainty::report(std::slice::from_ref(&out), None, &[], false).unwrap();
+    let again = uncertainty::report(std::slice::from_ref(&out), None, &[], false, None).unwrap();
     assert_eq!(again, md);
     let r = lieposenet::eval::restore(&out).unwrap();
     let c = r.calibration.expect("calibration stored in the checkpoint");
     assert_eq!(c.frames, 16);
     assert!(c.with_novelty);
+    assert_eq!(c.dof, Some(12.0));
     let nov = r.novelty.expect("novelty term stored in the checkpoint");
     assert_eq!((nov.bank.len() / nov.dim, nov.dim), (64, 256));
     // With the bank frames' true poses, for the neighbour term M.
@@ -322,7 +324,7 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         "{got} vs {}",
         want[(0, 0)]
     );
-    let md_old = uncertainty::report(std::slice::from_ref(&out), None, &[], false).unwrap();
+    let md_old = uncertainty::report(std::slice::from_ref(&out), None, &[], false, None).unwrap();
     assert!(
         md_old.contains("The stored calibration was fitted on a different Σ"),
         "{md_old}"

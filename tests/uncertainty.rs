@@ -6,8 +6,8 @@ use lieposenet::data::Sample;
 use lieposenet::pose::Pose;
 use lieposenet::uncertainty::{
     ause, by_recording, chi2_cdf, chi2_quantile, coverage, holdout_split, recordings_markdown,
-    sparsification, spearman, verdict, with_novelty, Calibration, FeatureNovelty, Frame, Summary,
-    Verdict, KEPT, LEVELS, NOVELTY_BANK_MAX, NOVELTY_KERNEL,
+    region_cdf, region_quantile, sparsification, spearman, verdict, with_novelty, Calibration,
+    FeatureNovelty, Frame, Summary, Verdict, KEPT, LEVELS, NOVELTY_BANK_MAX, NOVELTY_KERNEL,
 };
 use nalgebra::{Matrix6, Vector6};
 use rand::rngs::StdRng;
@@ -42,6 +42,49 @@ fn chi2_quantiles_match_tables() {
     for &p in &LEVELS {
         for k in [3, 6] {
             assert!((chi2_cdf(chi2_quantile(p, k), k) - p).abs() < 1e-10);
+        }
+    }
+}
+
+#[test]
+fn student_t_regions_match_tables() {
+    // SciPy 1.x: k * scipy.stats.f.ppf(p, k, nu), and f.cdf(7 / k, k, nu) for P(d² ≤ 7).
+    let quantiles = [
+        (3, 4.0, 0.683, 4.885_461_022_932_038),
+        (3, 12.0, 0.954, 10.809_333_276_899_824),
+        (3, 30.0, 0.5, 2.420_660_624_784_999_5),
+        (6, 12.0, 0.5, 5.660_537_119_442_435),
+        (6, 12.0, 0.683, 7.974_462_512_178_7),
+        (6, 12.0, 0.954, 18.482_329_500_547_216),
+        (6, 30.0, 0.99, 20.840_859_652_002_77),
+        (6, 4.0, 0.99, 91.241_189_166_945_13),
+    ];
+    for (k, nu, p, want) in quantiles {
+        let got = region_quantile(p, k, Some(nu));
+        assert!(
+            ((got - want) / want).abs() < 1e-9,
+            "k {k}, ν {nu}, p {p}: {got}, want {want}"
+        );
+    }
+    let cdfs = [
+        (3, 4.0, 0.784_538_513_974_201_6),
+        (3, 12.0, 0.874_366_844_595_877_5),
+        (6, 12.0, 0.615_314_349_749_349_6),
+        (6, 30.0, 0.650_022_013_179_788_1),
+    ];
+    for (k, nu, want) in cdfs {
+        let got = region_cdf(7.0, k, Some(nu));
+        assert!(
+            (got - want).abs() < 1e-12,
+            "k {k}, ν {nu}: {got}, want {want}"
+        );
+    }
+    // Without degrees of freedom the regions are χ²'s, and a t with very many tends to them.
+    for &p in &LEVELS {
+        for k in [3, 6] {
+            assert_eq!(region_quantile(p, k, None), chi2_quantile(p, k));
+            let far = region_quantile(p, k, Some(1e7));
+            assert!(((far - chi2_quantile(p, k)) / far).abs() < 1e-5, "{p} {k}");
         }
     }
 }
@@ -82,6 +125,70 @@ fn frames(n: usize, s_rho: f64, s_phi: f64, seed: u64) -> Vec<Frame> {
         .collect()
 }
 
+/// `n` frames with δ multivariate Student-t with `nu` degrees of freedom and scale matrix Σ
+/// scaled per block: the Gaussian frames' δ over √(w/ν), w ~ χ²_ν.
+fn t_frames(n: usize, s_rho: f64, s_phi: f64, nu: usize, seed: u64) -> Vec<Frame> {
+    let mut rng = StdRng::seed_from_u64(seed ^ 0x7d);
+    frames(n, s_rho, s_phi, seed)
+        .into_iter()
+        .map(|mut f| {
+            let w: f64 = (0..nu)
+                .map(|_| rng.sample::<f64, _>(StandardNormal).powi(2))
+                .sum();
+            f.delta /= (w / nu as f64).sqrt();
+            f.t_err = f.delta.fixed_rows::<3>(0).norm();
+            f.r_err = f.delta.fixed_rows::<3>(3).norm().to_degrees();
+            f
+        })
+        .collect()
+}
+
+/// Errors from a Student-t whose scale matrix is 4Σ: χ² regions misjudge them even after the
+/// Gaussian fit, while the t fit with the right degrees of freedom recovers the factor 4 from
+/// one half and its regions hold nominal shares of the other half, blocks included.
+#[test]
+fn student_t_fit_recovers_the_scale_and_its_regions_hold() {
+    let (n, nu) = (6000, 5);
+    let f = t_frames(n, 4.0, 4.0, nu, 31);
+    let (fit_on, check) = f.split_at(n / 2);
+    let g = Calibration::fit(fit_on).unwrap();
+    let gauss: Vec<Frame> = check.iter().map(|f| g.apply_frame(f)).collect();
+    let (full, _, _) = d2s(&gauss);
+    assert_ne!(
+        verdict(&coverage(&full, 6, &LEVELS, None), &LEVELS, check.len()),
+        Verdict::Calibrated
+    );
+    let c = Calibration::fit_with(fit_on, Some(nu as f64)).unwrap();
+    assert_eq!((c.dof, c.frames), (Some(nu as f64), n / 2));
+    assert!((c.scale_rho / 4.0 - 1.0).abs() < 0.08, "{c:?}");
+    assert!((c.scale_phi / 4.0 - 1.0).abs() < 0.08, "{c:?}");
+    let fixed: Vec<Frame> = check.iter().map(|f| c.apply_frame(f)).collect();
+    let (full, rho, phi) = d2s(&fixed);
+    for (d2, k) in [(&full, 6), (&rho, 3), (&phi, 3)] {
+        let cov = coverage(d2, k, &LEVELS, c.dof);
+        for (&got, &p) in cov.iter().zip(&LEVELS) {
+            let se = (p * (1.0 - p) / check.len() as f64).sqrt();
+            assert!((got - p).abs() < 3.5 * se, "k {k}: {got} at {p}");
+        }
+    }
+    // On Gaussian errors a t with very many degrees of freedom is the Gaussian fit.
+    let f = frames(2000, 2.0, 0.5, 32);
+    let (g, t) = (
+        Calibration::fit(&f).unwrap(),
+        Calibration::fit_with(&f, Some(1e8)).unwrap(),
+    );
+    assert!(
+        (t.scale_rho / g.scale_rho - 1.0).abs() < 1e-5,
+        "{g:?} {t:?}"
+    );
+    assert!(
+        (t.scale_phi / g.scale_phi - 1.0).abs() < 1e-5,
+        "{g:?} {t:?}"
+    );
+    assert!(Calibration::fit_with(&f, Some(0.0)).is_err());
+    assert!(Calibration::fit_with(&f, Some(f64::NAN)).is_err());
+}
+
 fn d2s(f: &[Frame]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let m: Vec<_> = f.iter().map(Frame::mahalanobis).collect();
     (
@@ -97,7 +204,7 @@ fn samples_from_sigma_are_covered_at_nominal_rates() {
     let f = frames(n, 1.0, 1.0, 11);
     let (full, rho, phi) = d2s(&f);
     for (d2, k) in [(&full, 6), (&rho, 3), (&phi, 3)] {
-        let cov = coverage(d2, k, &LEVELS);
+        let cov = coverage(d2, k, &LEVELS, None);
         for (&c, &p) in cov.iter().zip(&LEVELS) {
             let se = (p * (1.0 - p) / n as f64).sqrt();
             assert!(
@@ -119,7 +226,7 @@ fn four_times_wider_errors_are_over_confident_and_calibration_recovers_four() {
     let n = 3000;
     let f = frames(n, 4.0, 4.0, 12);
     let (full, _, _) = d2s(&f);
-    let cov = coverage(&full, 6, &LEVELS);
+    let cov = coverage(&full, 6, &LEVELS, None);
     assert_eq!(verdict(&cov, &LEVELS, n), Verdict::OverConfident);
     // At 4Σ the nominal 50 % region holds P(χ²₆ ≤ 5.35/4).
     let want = chi2_cdf(chi2_quantile(0.5, 6) / 4.0, 6);
@@ -133,7 +240,7 @@ fn four_times_wider_errors_are_over_confident_and_calibration_recovers_four() {
     assert_eq!(c.frames, n / 2);
     let fixed: Vec<Frame> = check.iter().map(|f| c.apply_frame(f)).collect();
     let (full, _, _) = d2s(&fixed);
-    let cov = coverage(&full, 6, &LEVELS);
+    let cov = coverage(&full, 6, &LEVELS, None);
     assert_eq!(
         verdict(&cov, &LEVELS, check.len()),
         Verdict::Calibrated,
@@ -158,7 +265,7 @@ fn per_block_scales_are_recovered_and_wide_sigma_is_under_confident() {
     let g = frames(2000, 0.25, 0.25, 14);
     let (full, _, _) = d2s(&g);
     assert_eq!(
-        verdict(&coverage(&full, 6, &LEVELS), &LEVELS, g.len()),
+        verdict(&coverage(&full, 6, &LEVELS, None), &LEVELS, g.len()),
         Verdict::UnderConfident
     );
     // Applying the calibration scales the blocks as DΣD.
@@ -179,7 +286,7 @@ fn per_block_scales_are_recovered_and_wide_sigma_is_under_confident() {
 #[test]
 fn test_fitted_diagnostic_finds_the_scales_the_errors_need() {
     let f = frames(3000, 9.0, 0.25, 16);
-    let s = Summary::of("s", &f, Some(&f), (1.0, 1.0), None, None);
+    let s = Summary::of("s", &f, Some(&f), (1.0, 1.0), None, None, None);
     let ((a, b), six) = s
         .test_fitted
         .clone()
@@ -204,7 +311,7 @@ fn test_fitted_diagnostic_finds_the_scales_the_errors_need() {
     let md = s.markdown();
     assert!(md.contains("Σ_ρρ × 9.") || md.contains("Σ_ρρ × 8."), "{md}");
     assert!(md.contains("not a calibration"), "{md}");
-    let bare = Summary::of("s", &f, None, (1.0, 1.0), None, None);
+    let bare = Summary::of("s", &f, None, (1.0, 1.0), None, None, None);
     assert!(bare.test_fitted.is_none());
     assert!(!bare.markdown().contains("not a calibration"));
 }
@@ -219,7 +326,7 @@ fn per_recording_rows_find_the_recording_where_sigma_fails() {
     let seqs: Vec<u32> = (0..all.len())
         .map(|i| if i < 500 { 8 } else { 6 })
         .collect();
-    let rows = by_recording(&all, &seqs);
+    let rows = by_recording(&all, &seqs, None);
     assert_eq!(
         rows.iter().map(|r| (r.seq, r.frames)).collect::<Vec<_>>(),
         [(6, 1500), (8, 500)]
@@ -708,7 +815,7 @@ fn coverage_intervals_hold_the_nominal_level_for_a_calibrated_sigma() {
     let mut held = [0usize; 5];
     let mut width = [0.0f64; 5];
     for k in 0..sets {
-        let iv = coverage_intervals(&frames(200, 1.0, 1.0, 100 + k), &LEVELS);
+        let iv = coverage_intervals(&frames(200, 1.0, 1.0, 100 + k), &LEVELS, None);
         for (i, (&p, &(lo, hi))) in LEVELS.iter().zip(&iv).enumerate() {
             held[i] += usize::from(lo <= p && p <= hi);
             width[i] += (hi - lo) / sets as f64;
@@ -725,7 +832,7 @@ fn coverage_intervals_hold_the_nominal_level_for_a_calibrated_sigma() {
             held[i]
         );
     }
-    let big = coverage_intervals(&frames(3200, 1.0, 1.0, 21), &LEVELS);
+    let big = coverage_intervals(&frames(3200, 1.0, 1.0, 21), &LEVELS, None);
     for (i, &(lo, hi)) in big.iter().enumerate() {
         assert!(
             hi - lo < 0.5 * width[i],
@@ -734,7 +841,7 @@ fn coverage_intervals_hold_the_nominal_level_for_a_calibrated_sigma() {
             width[i]
         );
     }
-    let wide = coverage_intervals(&frames(400, 4.0, 4.0, 22), &LEVELS);
+    let wide = coverage_intervals(&frames(400, 4.0, 4.0, 22), &LEVELS, None);
     for (&p, &(_, hi)) in LEVELS.iter().zip(&wide).take(4) {
         assert!(hi < p, "over-confident Σ: {p} not above [.., {hi}]");
     }
