@@ -186,15 +186,6 @@ struct EvalArgs {
 #[derive(Clone, Copy, Debug)]
 struct TailDof(Option<f64>);
 
-impl std::fmt::Display for TailDof {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self.0 {
-            Some(v) => write!(f, "{v}"),
-            None => f.write_str("gaussian"),
-        }
-    }
-}
-
 fn parse_dof(s: &str) -> Result<TailDof, String> {
     if s.eq_ignore_ascii_case("gaussian") {
         return Ok(TailDof(None));
