@@ -241,8 +241,12 @@ struct SynthArgs {
     scan: bool,
     /// The main job's built-in scene itself. With --test-seqs N > 2 its training and test
     /// recordings come out byte-identical, followed by N − 2 more test recordings of the same
-    /// scan: a wider test split for runs trained on the built-in scene (`eval --data`).
-    #[arg(long, conflicts_with_all = ["width", "height", "train_seqs", "frames", "scan"])]
+    /// scan: a wider test split for runs trained on the built-in scene (`eval --data`). Its seed
+    /// is fixed too: another --seed would render another scene.
+    #[arg(
+        long,
+        conflicts_with_all = ["width", "height", "train_seqs", "frames", "scan", "seed"]
+    )]
     built_in: bool,
 }
 
@@ -542,7 +546,6 @@ fn main() {
             let cfg = if a.built_in {
                 SynthConfig {
                     test_sequences: a.test_seqs.unwrap_or(2),
-                    seed: a.seed,
                     ..SynthConfig::room_scan()
                 }
             } else {

@@ -266,15 +266,14 @@ fn bad_input_gives_a_clear_error() {
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("ckpt.safetensors"), "{e}");
-    // The built-in scene has its own size: asking for another one with it is refused.
-    let o = run(
-        &["synth", "--built-in", "--width", "64", "--out", "scene"],
-        &d,
-    );
-    assert!(!o.status.success());
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(e.contains("--built-in") && e.contains("--width"), "{e}");
-    assert!(!d.join("scene").exists());
+    // The built-in scene has its own size and seed: asking for another one with it is refused.
+    for (flag, value) in [("--width", "64"), ("--seed", "3")] {
+        let o = run(&["synth", "--built-in", flag, value, "--out", "scene"], &d);
+        assert!(!o.status.success());
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(e.contains("--built-in") && e.contains(flag), "{e}");
+        assert!(!d.join("scene").exists());
+    }
     // A Student-t calibration needs positive degrees of freedom, and a calibration to apply to.
     for (args, want) in [
         (
