@@ -15,7 +15,11 @@ per set of recordings, as means over the runs:
   predictor of that size would reach if the size were log-normal with that excess variance and
   the error Gaussian of fixed shape around it (a rough model, not a bound);
 - the Spearman the scored Σ would reach if the errors were drawn from it (its own spread);
-- the lag-5 autocorrelation of log error within recordings.
+- the lag-5 autocorrelation of log error within recordings, and the Spearman within each
+  recording (mean over the set's recordings);
+- the share of log error's variance that lies between the set's recordings, and the Spearman
+  between the recordings' median spread and median error;
+and last, Spearman over random sets of ten recordings.
 
 Needs numpy and scipy: python3 -m venv /tmp/pyv && /tmp/pyv/bin/pip install numpy scipy
 Usage: uncertainty_splits.py runs/w32/s0 runs/w32/s1 ...
@@ -60,11 +64,15 @@ def ceiling(v, rng, n=2000, reps=20):
 def main(runs):
     rng = np.random.default_rng(0)
     acc = {k: [] for k in SETS}
+    rand10, medians = [], {}
     for run in runs:
         seq, te, re, sig = load(run)
         st, sr = spread(sig)
         chol = np.linalg.cholesky(sig)
         recs = np.unique(seq)
+        for _ in range(400):
+            mm = np.isin(seq, rng.choice(recs, 10, replace=False))
+            rand10.append((spearmanr(st[mm], te[mm])[0], spearmanr(sr[mm], re[mm])[0]))
         for name, recs_in in SETS.items():
             m = np.isin(seq, list(recs_in))
             k = len(recs_in)
@@ -88,23 +96,44 @@ def main(runs):
                 own.append((spearmanr(st[m], np.linalg.norm(dd[:, :3], axis=1))[0],
                             spearmanr(sr[m], np.linalg.norm(dd[:, 3:], axis=1))[0]))
             own = np.mean(own, 0)
-            ac = []
+            ac, within = [], []
             for q in recs_in:
                 mq = seq == q
                 ac.append([np.corrcoef(np.log(e[mq])[:-5], np.log(e[mq])[5:])[0, 1] for e in (te, re)])
-            acc[name].append([*obs, *pct, *sd, *fixed, *excess, *own, *np.mean(ac, 0)])
+                within.append((spearmanr(st[mq], te[mq])[0], spearmanr(sr[mq], re[mq])[0]))
+            # Between recordings: their share of log error's variance, and how Σ ranks their medians.
+            share, between = [], []
+            for e, sp in ((te, st), (re, sr)):
+                le = np.log(e)
+                share.append(np.var([le[seq == q].mean() for q in recs_in]) / np.var(le[m]))
+                between.append(spearmanr([np.median(sp[seq == q]) for q in recs_in],
+                                         [np.median(e[seq == q]) for q in recs_in])[0])
+            acc[name].append([*obs, *pct, *sd, *fixed, *excess, *own, *np.mean(ac, 0),
+                              *np.mean(within, 0), *share, *between])
+            medians.setdefault(name, []).append([np.median(te[seq == q]) for q in recs_in])
     print(f"{len(runs)} runs; means over them (translation / rotation)")
     print("| recordings | Spearman | its percentile among random sets | sd of log error | "
           "one fixed Gaussian | excess variance | ceiling | Σ's own spread implies | "
-          "lag-5 autocorrelation |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "lag-5 autocorrelation | Spearman within a recording | share of log error's variance "
+          "between recordings | Spearman of the recordings' medians |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in SETS:
         a = np.array(acc[name])
         m, s = a.mean(0), a.std(0)
         ceil = (ceiling(m[8], rng), ceiling(m[9], rng))
         print(f"| {name} | {m[0]:.2f} ± {s[0]:.2f} / {m[1]:.2f} ± {s[1]:.2f} | {m[2]:.2f} / {m[3]:.2f} "
               f"| {m[4]:.3f} / {m[5]:.3f} | {m[6]:.3f} / {m[7]:.3f} | {m[8]:.3f} / {m[9]:.3f} "
-              f"| {ceil[0]:.2f} / {ceil[1]:.2f} | {m[10]:.2f} / {m[11]:.2f} | {m[12]:.2f} / {m[13]:.2f} |")
+              f"| {ceil[0]:.2f} / {ceil[1]:.2f} | {m[10]:.2f} / {m[11]:.2f} | {m[12]:.2f} / {m[13]:.2f} "
+              f"| {m[14]:.2f} / {m[15]:.2f} | {m[16]:.2f} / {m[17]:.2f} | {m[18]:.2f} / {m[19]:.2f} |")
+    for name, recs_in in SETS.items():
+        med = np.mean(medians[name], 0)
+        print(f"median translation error per recording, {name}: "
+              + ", ".join(f"{q}: {v:.3f}" for q, v in zip(recs_in, med)))
+    r = np.array(rand10)
+    lo, hi = np.percentile(r, [5, 95], axis=0)
+    print(f"\nrandom sets of 10 of the {len(recs)} recordings, 400 per run: Spearman {r[:, 0].mean():.2f} "
+          f"(5–95 %: {lo[0]:.2f}–{hi[0]:.2f}) / {r[:, 1].mean():.2f} ({lo[1]:.2f}–{hi[1]:.2f}); "
+          f"both ≥ 0.3 in {np.mean((r >= 0.3).all(1)):.0%} of them")
 
 
 if __name__ == "__main__":
