@@ -70,18 +70,18 @@ def main(runs):
         st, sr = spread(sig)
         chol = np.linalg.cholesky(sig)
         recs = np.unique(seq)
-        for _ in range(400):
-            mm = np.isin(seq, rng.choice(recs, 10, replace=False))
-            rand10.append((spearmanr(st[mm], te[mm])[0], spearmanr(sr[mm], re[mm])[0]))
+
+        def ranked(mask):
+            return spearmanr(st[mask], te[mask])[0], spearmanr(sr[mask], re[mask])[0]
+
+        def random_sets(k):
+            return [ranked(np.isin(seq, rng.choice(recs, k, replace=False))) for _ in range(400)]
+
+        rand10 += random_sets(10)
         for name, recs_in in SETS.items():
             m = np.isin(seq, list(recs_in))
-            k = len(recs_in)
-            obs = (spearmanr(st[m], te[m])[0], spearmanr(sr[m], re[m])[0])
-            rand = []
-            for _ in range(400):
-                mm = np.isin(seq, rng.choice(recs, k, replace=False))
-                rand.append((spearmanr(st[mm], te[mm])[0], spearmanr(sr[mm], re[mm])[0]))
-            rand = np.array(rand)
+            obs = ranked(m)
+            rand = np.array(random_sets(len(recs_in)))
             pct = [float(np.mean(rand[:, i] <= obs[i])) for i in range(2)]
             # One fixed Gaussian (the set's mean Σ): the log-spread of |δ| without any variation in size.
             d = rng.normal(size=(200000, 6)) @ np.linalg.cholesky(sig[m].mean(0)).T
@@ -100,17 +100,17 @@ def main(runs):
             for q in recs_in:
                 mq = seq == q
                 ac.append([np.corrcoef(np.log(e[mq])[:-5], np.log(e[mq])[5:])[0, 1] for e in (te, re)])
-                within.append((spearmanr(st[mq], te[mq])[0], spearmanr(sr[mq], re[mq])[0]))
+                within.append(ranked(mq))
             # Between recordings: their share of log error's variance, and how Σ ranks their medians.
-            share, between = [], []
+            share, between, med = [], [], []
             for e, sp in ((te, st), (re, sr)):
                 le = np.log(e)
                 share.append(np.var([le[seq == q].mean() for q in recs_in]) / np.var(le[m]))
-                between.append(spearmanr([np.median(sp[seq == q]) for q in recs_in],
-                                         [np.median(e[seq == q]) for q in recs_in])[0])
+                med.append([np.median(e[seq == q]) for q in recs_in])
+                between.append(spearmanr([np.median(sp[seq == q]) for q in recs_in], med[-1])[0])
             acc[name].append([*obs, *pct, *sd, *fixed, *excess, *own, *np.mean(ac, 0),
                               *np.mean(within, 0), *share, *between])
-            medians.setdefault(name, []).append([np.median(te[seq == q]) for q in recs_in])
+            medians.setdefault(name, []).append(med[0])
     print(f"{len(runs)} runs; means over them (translation / rotation)")
     print("| recordings | Spearman | its percentile among random sets | sd of log error | "
           "one fixed Gaussian | excess variance | ceiling | Σ's own spread implies | "
