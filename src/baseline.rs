@@ -9,8 +9,8 @@
 //!   a distance and an angle (0.25 m and 10° by default, [`NEAR_M`], [`NEAR_DEG`]).
 
 use crate::data::Sample;
+use crate::metrics::{median_errors, SceneErrors};
 use crate::metrics::{rotation_error_deg, translation_error};
-use crate::train::{median_errors, SceneErrors};
 use crate::Pose;
 use nalgebra::{Matrix4, SymmetricEigen};
 use serde::{Deserialize, Serialize};

@@ -31,34 +31,38 @@ macro_rules! simd_fn {
 }
 pub(crate) use simd_fn;
 
+// Engine: tensors, the tape, differentiable ops, layers, Adam.
 pub mod autodiff;
-pub mod baseline;
-pub mod bench;
-pub mod data;
-pub mod dist;
-pub mod eval;
-#[doc(hidden)]
-pub mod fuzzing;
-pub mod guard;
-pub mod io;
-pub mod lie;
-pub mod lock;
-pub mod loss;
 pub mod memory;
-pub mod metrics;
-pub mod model;
 pub mod nn;
 pub mod ops;
 pub mod optim;
 pub mod params;
 pub mod pool;
-pub mod pose;
 pub mod profile;
-pub mod report;
-pub mod seeds;
 pub mod tensor;
-pub mod train;
+
+// Domain: SE(3), the pose losses, ResNet/PoseNet, datasets, weights and checkpoints, metrics.
+pub mod baseline;
+pub mod data;
+pub mod io;
+pub mod lie;
+pub mod loss;
+pub mod metrics;
+pub mod model;
+pub mod pose;
+
+// Uncertainty: library code on arrays of frames.
 pub mod uncertainty;
+
+// Running: trainer, checkpoints, restore, predict, MPI, bench.
+pub mod run;
+
+// Reports: Table I, figures, seed groups, `eval --uncertainty`.
+pub mod report;
+
+#[doc(hidden)]
+pub mod fuzzing;
 
 pub use autodiff::{Tape, Var};
 pub use params::{Gradients, ParamId, ParamStore};

@@ -1,6 +1,8 @@
 //! Pose error metrics: translation error (m), rotation angle error (°), median.
 
+use crate::data::Sample;
 use crate::pose::Pose;
+use std::collections::BTreeMap;
 
 /// `‖t₁ − t₂‖` in metres.
 pub fn translation_error(a: &Pose, b: &Pose) -> f64 {
@@ -37,6 +39,29 @@ pub fn median(values: &mut [f64]) -> f64 {
     } else {
         0.5 * (values[n / 2 - 1] + values[n / 2])
     }
+}
+
+/// Per scene: (median translation error in m, median rotation error in °).
+pub type SceneErrors = BTreeMap<String, (f64, f64)>;
+
+/// Median errors of `predictions` against the samples' poses, overall and per scene.
+pub fn median_errors(samples: &[Sample], predictions: &[Pose]) -> (f64, f64, SceneErrors) {
+    let mut by_scene: BTreeMap<String, (Vec<f64>, Vec<f64>)> = BTreeMap::new();
+    let (mut ts, mut rs) = (Vec::new(), Vec::new());
+    for (s, p) in samples.iter().zip(predictions) {
+        let te = translation_error(p, &s.pose);
+        let re = rotation_error_deg(p, &s.pose);
+        ts.push(te);
+        rs.push(re);
+        let e = by_scene.entry(s.scene.clone()).or_default();
+        e.0.push(te);
+        e.1.push(re);
+    }
+    let scenes = by_scene
+        .into_iter()
+        .map(|(k, (mut t, mut r))| (k, (median(&mut t), median(&mut r))))
+        .collect();
+    (median(&mut ts), median(&mut rs), scenes)
 }
 
 #[cfg(test)]

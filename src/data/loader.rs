@@ -84,7 +84,7 @@ impl Loader {
     }
 
     /// Data-parallel sharding: each batch of [`Loader::epoch`] becomes rank `rank`'s part of
-    /// the global batch of `batch_size` (positions `dist::shard_range`), and a final batch
+    /// the global batch of `batch_size` (positions [`super::shard_range`]), and a final batch
     /// smaller than `ranks` is dropped.
     pub fn shard(&mut self, rank: usize, ranks: usize) {
         assert!(rank < ranks, "shard: rank {rank} of {ranks}");
@@ -177,7 +177,7 @@ impl Loader {
             .into_iter()
             .map(|c| {
                 let m = c.len();
-                (c[crate::dist::shard_range(m, rank, ranks)].to_vec(), m)
+                (c[super::shard_range(m, rank, ranks)].to_vec(), m)
             })
             .collect();
         let expected = chunks.len();

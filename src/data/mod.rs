@@ -9,18 +9,22 @@
 //! ```
 //! Every function that reads user data returns a [`DataError`] naming the file (and line) at fault.
 
+pub mod holdout;
 pub mod loader;
 pub mod pose_txt;
 pub mod sevenscenes;
+mod shard;
 pub mod synth;
 pub mod transform;
 
 use std::fmt;
 use std::path::{Path, PathBuf};
 
+pub use holdout::{holdout_split, HoldoutError, HOLDOUT_BLOCKS, HOLDOUT_BLOCKS_LEGACY};
 pub use loader::{Batch, Loader, LoaderConfig};
 pub use pose_txt::{parse_pose_text, read_pose_file};
 pub use sevenscenes::{load_split, parse_split_text, read_split_file, Sample, Split};
+pub use shard::shard_range;
 pub use synth::{render_scene, render_scene_once, SynthConfig, SynthSummary};
 pub use transform::{ColorJitter, TransformConfig};
 

@@ -192,3 +192,30 @@ impl PoseLoss for LieFullLoss {
         }))
     }
 }
+
+/// Default initial `loss.base` of `train`: −9 (σ floor e^{−4.5} ≈ 0.011 m / 0.64°), below the
+/// errors' scale, so the network's own variances carry Σ (`docs/uncertainty.md`, "the variance floor"). The reference's −3 is
+/// `--floor-init -3`.
+pub const FLOOR_INIT: f32 = -9.0;
+
+/// Sets lie-full's initial floor (`loss.base`, all six entries); `None` keeps the loss default.
+pub fn set_floor_init(loss: &mut dyn PoseLoss, floor: Option<f32>) -> Result<(), FloorError> {
+    let Some(f) = floor else { return Ok(()) };
+    if !f.is_finite() {
+        return Err(FloorError::NotFinite(f));
+    }
+    match loss.params_mut().iter_mut().find(|p| p.name == "loss.base") {
+        Some(p) => p.value.iter_mut().for_each(|v| *v = f),
+        None => return Err(FloorError::NotLieFull(loss.name().to_string())),
+    }
+    Ok(())
+}
+
+/// Why `--floor-init` was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum FloorError {
+    #[error("--floor-init must be finite (got {0})")]
+    NotFinite(f32),
+    #[error("--floor-init applies to lie-full only, not {0}")]
+    NotLieFull(String),
+}

@@ -20,7 +20,7 @@ mod posenet;
 mod posenet_learned;
 
 pub use learned::{Kind as LearnedKind, Learned};
-pub use lie_full::LieFullLoss;
+pub use lie_full::{set_floor_init, FloorError, LieFullLoss, FLOOR_INIT};
 pub use lie_l1::LieL1Loss;
 pub use lie_l2::LieL2Loss;
 pub use logq::LogQLoss;

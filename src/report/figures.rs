@@ -49,7 +49,7 @@ pub struct EpochPoint {
 }
 
 /// A run's name (its folder's name) and its epochs sorted by epoch number. For a group of
-/// seeds ([`crate::seeds`]) the epochs hold the means and `band` the rotation error's
+/// seeds ([`super::seeds`]) the epochs hold the means and `band` the rotation error's
 /// `(epoch, mean − std, mean + std)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunMetrics {
@@ -67,7 +67,7 @@ type Merged = (Vec<RunMetrics>, Option<(f64, f64)>);
 /// Runs of one configuration (differing only in seed) become one line: the mean per epoch,
 /// with a ±1 std band for rotation. Single runs stay as they are.
 fn merge_seeds(runs: &[PathBuf], single: Vec<RunMetrics>) -> Result<Merged> {
-    let groups = crate::seeds::load_groups(runs)?;
+    let groups = super::seeds::load_groups(runs)?;
     let constant = groups
         .iter()
         .find_map(|g| g.baseline())
@@ -152,7 +152,7 @@ pub fn report(runs: &[PathBuf], out: &Path, bar_epoch: usize) -> Result<Vec<Path
     )?;
     let mut files = vec![fig4_png, fig3_png, fig4_svg, fig3_svg];
     // lie-full runs evaluated with `eval --uncertainty`: reliability and sparsification (SVG).
-    files.extend(crate::uncertainty::figures(runs, out)?);
+    files.extend(super::uncertainty_figures::figures(runs, out)?);
     Ok(files)
 }
 
@@ -277,7 +277,7 @@ pub(crate) fn figure_font() -> Result<()> {
         plotters::style::register_font(FAMILY, plotters::style::FontStyle::Normal, FONT).is_ok()
     });
     if !ok {
-        bail!("the figures' built-in font (src/fonts/DejaVuSansMono.ttf) could not be read");
+        bail!("the figures' built-in font (src/report/fonts/DejaVuSansMono.ttf) could not be read");
     }
     Ok(())
 }

@@ -121,11 +121,8 @@ impl Comm for Local {
     fn close(&self) {}
 }
 
-/// Positions `start..end` of rank `rank`'s shard of `m` items split over `size` ranks:
-/// `⌊r·m/R⌋ .. ⌊(r+1)·m/R⌋`, contiguous, sizes differing by at most one.
-pub fn shard_range(m: usize, rank: usize, size: usize) -> std::ops::Range<usize> {
-    (rank * m / size)..((rank + 1) * m / size)
-}
+/// The loader shards batches; the trainer shards the test split the same way.
+pub use crate::data::shard_range;
 
 /// Whether this process was started by an MPI launcher as one of several ranks.
 pub fn launched_with_ranks() -> Option<usize> {

@@ -345,7 +345,7 @@ fn run_epoch(a: &BenchArgs) -> Result<()> {
         anyhow!("bench --epoch needs --data DIR (render one with `lieposenet synth`)")
     })?;
     let out = std::env::temp_dir().join(format!("lieposenet-bench-epoch-{}", std::process::id()));
-    let cfg = crate::train::TrainConfig {
+    let cfg = crate::run::TrainConfig {
         data,
         loss: "posenet".into(),
         arch: a.arch.clone(),
@@ -358,7 +358,7 @@ fn run_epoch(a: &BenchArgs) -> Result<()> {
         out: out.clone(),
         ..Default::default()
     };
-    let mut tr = crate::train::Trainer::new(cfg, false)?;
+    let mut tr = crate::run::Trainer::new(cfg, false)?;
     let frames = tr.train.len();
     let steps_total = tr.train.num_batches();
     let limit = a.max_steps.unwrap_or(usize::MAX).min(steps_total);

@@ -1,0 +1,12 @@
+//! What trained runs show: Table I ([`table`]), the paper's figures ([`figures`]), runs grouped
+//! by seed ([`seeds`]), and `eval --uncertainty` with its figures ([`uncertainty`],
+//! [`uncertainty_figures`]). Above [`crate::run`], below the command line.
+
+pub mod figures;
+pub mod seeds;
+pub mod table;
+pub mod uncertainty;
+pub mod uncertainty_figures;
+
+pub use figures::{load_run, report, EpochPoint, RunMetrics};
+pub use table::table;

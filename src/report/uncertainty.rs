@@ -1,0 +1,357 @@
+//! `eval --uncertainty` and `--calibrate`: score each lie-full run's test split, write its summary and frames.
+
+use crate::data::{holdout_split, Sample};
+use crate::pose::Pose;
+use crate::uncertainty::summary::p90;
+use crate::uncertainty::*;
+use anyhow::{bail, Result};
+use nalgebra::Matrix6;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// A restored run's frames: prediction, the network's own covariance and error of each sample
+/// (evaluation mode), with the features its last layer read.
+pub fn frames_of(
+    r: &mut crate::run::restore::Restored,
+    samples: Vec<Sample>,
+) -> Result<(Vec<Frame>, Vec<Vec<f32>>)> {
+    use crate::data::{Loader, LoaderConfig};
+    let mut lc = LoaderConfig {
+        batch_size: 16,
+        shuffle: false,
+        ..LoaderConfig::default()
+    };
+    lc.transform.resize = Some(r.cfg.size);
+    let l = Loader::new(samples, lc);
+    let (outs, feats) = crate::run::infer::predict_outputs_features(&mut r.net, &l)?;
+    let frames = l
+        .samples()
+        .iter()
+        .zip(&outs)
+        .map(|(s, o)| {
+            let sigma = r
+                .loss
+                .covariance(o)
+                .ok_or_else(|| anyhow::anyhow!("{} predicts no covariance", r.loss.name()))?;
+            Ok(Frame::new(&s.scene, &r.loss.predict(o), &sigma, &s.pose))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok((frames, feats))
+}
+
+/// One row of [`FRAMES_FILE`]: which split the frame is from, its scored frame (network's Σ),
+/// its feature novelty ν when the run has the term, and the Σ the report scores (predictive,
+/// calibrated when a calibration is applied).
+pub struct FrameRow<'a> {
+    pub split: &'a str,
+    pub net: &'a Frame,
+    pub nu: Option<f64>,
+    pub scored: &'a Frame,
+    /// The frame's recording (`seq-NN`) and number in it.
+    pub seq: u32,
+    pub frame: u32,
+}
+
+/// Writes the rows as CSV: `split,scene,t_err_m,r_err_deg,delta_0..5` (δ = log(μ⁻¹X), `[ρ, φ]`),
+/// `nu`, `d2` (6-D Mahalanobis distance under the scored Σ), then the upper triangles of the
+/// network's Σ (`net_ij`) and of the scored Σ (`sigma_ij`), row by row, and last the frame's
+/// recording and number in it (`seq`, `frame`).
+pub fn write_frames_csv(path: &Path, rows: &[FrameRow]) -> Result<()> {
+    let mut out = String::from("split,scene,t_err_m,r_err_deg");
+    for i in 0..6 {
+        out.push_str(&format!(",delta_{i}"));
+    }
+    out.push_str(",nu,d2");
+    for pre in ["net", "sigma"] {
+        for i in 0..6 {
+            for j in i..6 {
+                out.push_str(&format!(",{pre}_{i}{j}"));
+            }
+        }
+    }
+    out.push_str(",seq,frame\n");
+    for r in rows {
+        out.push_str(&format!(
+            "{},{},{:e},{:e}",
+            r.split, r.net.scene, r.net.t_err, r.net.r_err
+        ));
+        for v in r.net.delta.iter() {
+            out.push_str(&format!(",{v:e}"));
+        }
+        match r.nu {
+            Some(v) => out.push_str(&format!(",{v:e}")),
+            None => out.push(','),
+        }
+        out.push_str(&format!(",{:e}", r.scored.mahalanobis().0));
+        for s in [&r.net.sigma, &r.scored.sigma] {
+            for i in 0..6 {
+                for j in i..6 {
+                    out.push_str(&format!(",{:e}", s[(i, j)]));
+                }
+            }
+        }
+        out.push_str(&format!(",{},{}\n", r.seq, r.frame));
+    }
+    crate::io::write_atomic(path, |w| Ok(w.write_all(out.as_bytes())?))
+}
+
+/// `eval --uncertainty`: calibration, ranking and sparsification of each lie-full run on its
+/// test split, per scene and overall, as Markdown. With `calibrate`, first fits the per-block
+/// scale on the run's held-out training frames and stores it (with the test split's top-decile
+/// spreads, for `predict`) in the checkpoint.
+pub fn report(
+    runs: &[std::path::PathBuf],
+    data_dir: Option<&std::path::Path>,
+    scenes: &[String],
+    calibrate: bool,
+    dof: Option<f64>,
+) -> Result<String> {
+    use crate::data::{load_split, Split};
+    let mut md = String::new();
+    for run in runs {
+        let mut r = crate::run::restore::restore(run)?;
+        let name = format!("{} ({}, {} ep)", r.cfg.loss, run.display(), r.epoch);
+        if r.loss.name() != "lie-full" {
+            md.push_str(&format!(
+                "### {name}\n\nNo uncertainty to evaluate: `{}` predicts a pose only; `lie-full` is the loss \
+                 that predicts a covariance.\n\n",
+                r.loss.name()
+            ));
+            continue;
+        }
+        let dir = data_dir
+            .map(std::path::Path::to_path_buf)
+            .unwrap_or(r.cfg.data.clone());
+        let sc = if scenes.is_empty() {
+            r.cfg.scenes.clone()
+        } else {
+            scenes.to_vec()
+        };
+        let (train, held) = holdout_split(
+            load_split(&dir, &sc, Split::Train)?,
+            r.cfg.calib_holdout,
+            r.cfg.calib_holdout_blocks,
+        )?;
+        // One read of the test split: `test[i]` is the frame of `test_samples[i]`.
+        let test_samples = load_split(&dir, &sc, Split::Test)?;
+        let held_ids: Vec<(u32, u32)> = held.iter().map(|s| (s.seq, s.frame)).collect();
+        let (test_net, test_feats) = frames_of(&mut r, test_samples.clone())?;
+        // The novelty term needs the held-out frames (to put ν on their scale) and the training
+        // frames' features, from this run's own split: computed here unless stored.
+        let mut novelty_note = None;
+        let (nov, held_frames) = if held.is_empty() {
+            novelty_note = Some(
+                "No feature-novelty term: the run kept no training frames out (`train --holdout 0.2`), \
+                 so Σ is the network's alone.",
+            );
+            (None, None)
+        } else if let Some(n) = r.novelty.take().filter(|n| !calibrate && n.has_poses()) {
+            // Stored by `--calibrate` from this checkpoint's weights and split: no pass over the
+            // training frames needed. (A bank stored without its poses is refitted, so the Σ
+            // scored is the current one.)
+            (Some(n), None)
+        } else {
+            let (held_net, held_feats) = frames_of(&mut r, held)?;
+            let (_, train_feats) = frames_of(&mut r, train.clone())?;
+            let sig: Vec<Matrix6<f64>> = held_net.iter().map(|f| f.sigma).collect();
+            let poses: Vec<Pose> = train.iter().map(|s| s.pose).collect();
+            let nov = FeatureNovelty::fit(&train_feats, &poses, &held_feats, &sig, NOVELTY_K)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", run.display()))?;
+            (Some(nov), Some((held_net, held_feats)))
+        };
+        let test = match &nov {
+            Some(n) => with_novelty(&test_net, &test_feats, n),
+            None => test_net.clone(),
+        };
+        if calibrate {
+            let Some((held_net, held_feats)) = &held_frames else {
+                bail!(
+                    "{}: the run kept no training frames out (train it with --holdout 0.2 to calibrate)",
+                    run.display()
+                );
+            };
+            let mut c = match &nov {
+                Some(n) => Calibration {
+                    with_novelty: true,
+                    with_neighbours: n.has_poses(),
+                    ..Calibration::fit_with(&with_novelty(held_net, held_feats, n), dof)?
+                },
+                None => Calibration::fit_with(held_net, dof)?,
+            };
+            let (mut st, mut sr): (Vec<f64>, Vec<f64>) = c
+                .calibrated(&test_net, &test_feats, nov.as_ref())
+                .iter()
+                .map(Frame::spread)
+                .unzip();
+            c.top_decile = Some((p90(&mut st), p90(&mut sr)));
+            let file = if run.is_dir() {
+                run.join("checkpoint.safetensors")
+            } else {
+                run.clone()
+            };
+            let mut ck = crate::io::Checkpoint::load(&file)?;
+            ck.extra
+                .insert(CHECKPOINT_KEY.into(), serde_json::to_string(&c)?);
+            if let Some(n) = &nov {
+                n.store(&mut ck)?;
+            }
+            ck.save(&file)?;
+            r.calibration = Some(c);
+        } else if r.calibration.is_some_and(|c| {
+            c.with_novelty != nov.is_some()
+                || c.with_neighbours != nov.as_ref().is_some_and(FeatureNovelty::has_poses)
+        }) {
+            // A calibration fitted with (without) the novelty term scales a different Σ than
+            // the one scored here; it is not used until `--calibrate` fits it again.
+            r.calibration = None;
+            novelty_note = Some(
+                "The stored calibration was fitted on a different Σ (an older `--calibrate`); run \
+                 `--calibrate` again to fit it on this one.",
+            );
+        }
+        let calibrated: Option<Vec<Frame>> = r
+            .calibration
+            .as_ref()
+            .map(|c| c.calibrated(&test_net, &test_feats, nov.as_ref()));
+        md.push_str(&format!("### {name}\n\n"));
+        match &r.calibration {
+            Some(c) => md.push_str(&format!(
+                "Calibration (maximum likelihood on {} held-out training frames, {}, stored in the \
+                 checkpoint): {}Σ_ρρ × {:.3}, Σ_φφ × {:.3}, cross block × {:.3}.\n\n",
+                c.frames,
+                match c.dof {
+                    Some(nu) => format!(
+                        "δ as a Student-t with {nu} degrees of freedom and this scale matrix, so \
+                         the calibrated regions are its own"
+                    ),
+                    None => "δ as a Gaussian".to_string(),
+                },
+                if c.with_novelty {
+                    "predictive "
+                } else {
+                    ""
+                },
+                c.scale_rho,
+                c.scale_phi,
+                (c.scale_rho * c.scale_phi).sqrt()
+            )),
+            None => md
+                .push_str("No calibration stored (`eval --uncertainty --calibrate` fits one).\n\n"),
+        }
+        if let Some(note) = novelty_note {
+            md.push_str(&format!("{note}\n\n"));
+        }
+        if let Some(n) = &nov {
+            md.push_str(&format!(
+                "Predictive Σ = network's Σ + ν²·Σ̄{}: ν is each frame's mean feature distance to its {} \
+                 nearest of {} training frames over the median of {} held-out frames ({:.3}), Σ̄ the \
+                 network's mean Σ on those{} (`FeatureNovelty` in `src/uncertainty.rs`).\n\n",
+                if n.has_poses() { " + M" } else { "" },
+                n.meta.k,
+                n.bank.len() / n.dim,
+                n.meta.held_frames,
+                n.meta.scale,
+                match (n.has_poses(), n.meta.kernel) {
+                    (false, _) => String::new(),
+                    (true, None) => ", M the second moment of those neighbours' true poses about the \
+                                     predicted pose"
+                        .to_string(),
+                    (true, Some(c)) => format!(
+                        ", M the second moment of the training frames' true poses about the \
+                         predicted pose, each weighted by exp(−½((d − d_min)/h)²) in its feature \
+                         distance d (h = {c} × {:.3})",
+                        n.meta.scale
+                    ),
+                }
+            ));
+        }
+        // The same constant predictor as `eval`'s and the training log's: each scene predicted
+        // by its own training frames' mean pose (chordal L2 mean rotation).
+        let (const_t, const_r, const_scenes) =
+            crate::baseline::constant_errors(&train, &test_samples);
+        let novelty = crate::baseline::novelty(&train, &test_samples, &const_scenes);
+        let cal_dof = r.calibration.as_ref().and_then(|c| c.dof);
+        let mut by_scene: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+        for (i, f) in test.iter().enumerate() {
+            by_scene.entry(f.scene.as_str()).or_default().push(i);
+        }
+        for (scene, idx) in &by_scene {
+            let owned: Vec<Frame> = idx.iter().map(|&i| test[i].clone()).collect();
+            let owned_net: Vec<Frame> = idx.iter().map(|&i| test_net[i].clone()).collect();
+            let owned_cal: Option<Vec<Frame>> = calibrated
+                .as_ref()
+                .map(|c| idx.iter().map(|&i| c[i].clone()).collect());
+            let nov_ref: Vec<f64> = idx.iter().map(|&i| novelty[i]).collect();
+            let sum = Summary::of(
+                scene,
+                &owned,
+                owned_cal.as_deref(),
+                const_scenes[*scene],
+                Some(&nov_ref),
+                nov.is_some().then_some(&owned_net[..]),
+                cal_dof,
+            );
+            md.push_str(&sum.markdown());
+            let scored = owned_cal.as_deref().unwrap_or(&owned);
+            let seqs: Vec<u32> = idx.iter().map(|&i| test_samples[i].seq).collect();
+            md.push_str(&recordings_markdown(
+                &by_recording(scored, &seqs, owned_cal.as_ref().and(cal_dof)),
+                owned_cal.is_some(),
+            ));
+        }
+        let overall = Summary::of(
+            "all scenes",
+            &test,
+            calibrated.as_deref(),
+            (const_t, const_r),
+            Some(&novelty),
+            nov.is_some().then_some(&test_net[..]),
+            cal_dof,
+        );
+        if by_scene.len() > 1 {
+            md.push_str(&overall.markdown());
+        }
+        if run.is_dir() {
+            let scored = calibrated.as_deref().unwrap_or(&test);
+            let nus: Vec<Option<f64>> = test_feats
+                .iter()
+                .map(|x| nov.as_ref().map(|n| n.nu(x)))
+                .collect();
+            let mut rows: Vec<FrameRow> = (0..test.len())
+                .map(|i| FrameRow {
+                    split: "test",
+                    net: &test_net[i],
+                    nu: nus[i],
+                    scored: &scored[i],
+                    seq: test_samples[i].seq,
+                    frame: test_samples[i].frame,
+                })
+                .collect();
+            // The held-out frames, when this run computed them (`--calibrate`, or no stored term).
+            let held_scored: Option<(Vec<Frame>, Vec<f64>)> =
+                held_frames.as_ref().zip(nov.as_ref()).map(|((hn, hf), n)| {
+                    let fr = match &r.calibration {
+                        Some(c) => c.calibrated(hn, hf, Some(n)),
+                        None => with_novelty(hn, hf, n),
+                    };
+                    (fr, hf.iter().map(|x| n.nu(x)).collect())
+                });
+            if let (Some((hn, _)), Some((hs, hnu))) = (&held_frames, &held_scored) {
+                rows.extend((0..hn.len()).map(|i| FrameRow {
+                    split: "held-out",
+                    net: &hn[i],
+                    nu: Some(hnu[i]),
+                    scored: &hs[i],
+                    seq: held_ids[i].0,
+                    frame: held_ids[i].1,
+                }));
+            }
+            write_frames_csv(&run.join(FRAMES_FILE), &rows)?;
+            let json = serde_json::to_string_pretty(&overall)?;
+            crate::io::write_atomic(&run.join(SUMMARY_FILE), |w| {
+                Ok(w.write_all(json.as_bytes())?)
+            })?;
+        }
+    }
+    Ok(md)
+}

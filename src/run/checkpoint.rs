@@ -1,0 +1,164 @@
+//! Saving and restoring a run: the checkpoint (weights, optimiser, loss parameters, position)
+//! and the metrics files, each written atomically.
+
+use super::guard::{self, EpochProgress};
+use super::trainer::Trainer;
+use crate::io::Checkpoint;
+use crate::optim::Moments;
+use crate::tensor::Tensor;
+use anyhow::{anyhow, bail, Context, Result};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+impl Trainer {
+    pub(super) fn restore(&mut self, c: Checkpoint) -> Result<()> {
+        self.net
+            .load_all(&c.model)
+            .map_err(|e| anyhow!("checkpoint: {e}"))?;
+        for p in self.loss.params_mut() {
+            let (_, t) = c
+                .loss_params
+                .iter()
+                .find(|(n, _)| *n == p.name)
+                .ok_or_else(|| anyhow!("checkpoint lacks loss parameter {}", p.name))?;
+            if t.len() != p.value.len() {
+                bail!(
+                    "checkpoint: loss parameter {} has {} values, the loss {} needs {}",
+                    p.name,
+                    t.len(),
+                    self.cfg.loss,
+                    p.value.len()
+                );
+            }
+            p.value.copy_from_slice(t.data());
+        }
+        self.adam.t = c.adam_step;
+        self.adam.state.clear();
+        for ((n, m), (n2, v)) in c.adam_m.iter().zip(&c.adam_v) {
+            if n != n2 {
+                bail!("checkpoint: Adam moments are out of order at {n}");
+            }
+            self.adam.state.insert(
+                n.clone(),
+                Moments {
+                    m: m.data().to_vec(),
+                    v: v.data().to_vec(),
+                },
+            );
+        }
+        self.epoch = c.epoch;
+        let ranks = c.extra.get("ranks").map_or("1", String::as_str);
+        if ranks != self.comm.size().to_string() && self.comm.is_root() {
+            eprintln!(
+                "note: the checkpoint was written by a run of {ranks} rank(s), this one has {}: \
+                 training goes on, but not bit-identically to an uninterrupted {ranks}-rank run",
+                self.comm.size()
+            );
+        }
+        if let Some(h) = c.extra.get("history") {
+            self.history = serde_json::from_str(h).context("checkpoint: metrics history")?;
+        }
+        self.progress = match c.extra.get("epoch_progress") {
+            None => None,
+            Some(p) => {
+                let p: EpochProgress =
+                    serde_json::from_str(p).context("checkpoint: `epoch_progress`")?;
+                if p.epoch != c.epoch {
+                    bail!(
+                        "checkpoint: `epoch_progress` is for epoch {} but {} epochs are complete",
+                        p.epoch,
+                        c.epoch
+                    );
+                }
+                Some(p)
+            }
+        };
+        Ok(())
+    }
+
+    /// The whole state; `progress` marks a checkpoint taken inside an epoch.
+    fn checkpoint(&self, progress: Option<&EpochProgress>) -> Result<Checkpoint> {
+        let mut adam_m = Vec::new();
+        let mut adam_v = Vec::new();
+        for (n, st) in &self.adam.state {
+            // Moments take their parameter's shape (loss parameters are vectors).
+            let shape = self
+                .net
+                .params
+                .by_name(n)
+                .map(|t| t.shape().to_vec())
+                .unwrap_or_else(|| vec![st.m.len()]);
+            adam_m.push((n.clone(), Tensor::from_vec(&shape, st.m.clone())));
+            adam_v.push((n.clone(), Tensor::from_vec(&shape, st.v.clone())));
+        }
+        let mut extra = BTreeMap::new();
+        extra.insert("history".into(), serde_json::to_string(&self.history)?);
+        if let Some(p) = progress {
+            extra.insert("epoch_progress".into(), serde_json::to_string(p)?);
+        }
+        extra.insert("ranks".into(), self.comm.size().to_string());
+        Ok(Checkpoint {
+            model: self.net.state_dict(),
+            loss_params: self
+                .loss
+                .params()
+                .iter()
+                .map(|p| {
+                    (
+                        p.name.clone(),
+                        Tensor::from_vec(&[p.value.len()], p.value.clone()),
+                    )
+                })
+                .collect(),
+            adam_m,
+            adam_v,
+            novelty: Vec::new(),
+            adam_step: self.adam.t,
+            epoch: self.epoch,
+            config: serde_json::to_value(&self.cfg)?,
+            extra,
+        })
+    }
+
+    pub(super) fn save_checkpoint(&self, progress: Option<&EpochProgress>) -> Result<()> {
+        guard::trace(|| "checkpoint begin".into());
+        self.checkpoint(progress)?
+            .save(&self.cfg.out.join("checkpoint.safetensors"))?;
+        guard::trace(|| "checkpoint end".into());
+        Ok(())
+    }
+    /// `metrics.json` (the whole history) and `metrics.csv`, both written atomically.
+    pub(super) fn write_metrics(&self) -> Result<()> {
+        let out = &self.cfg.out;
+        let json = serde_json::json!({
+            "config": self.cfg,
+            "loss": self.cfg.loss,
+            "epochs": self.history,
+            "constant_baseline": self.baseline,
+        });
+        write_file_atomic(
+            &out.join("metrics.json"),
+            serde_json::to_string_pretty(&json)?.as_bytes(),
+        )?;
+        let mut csv = String::from(
+            "epoch,train_loss,median_t_m,median_r_deg,epoch_seconds,train_img_per_s\n",
+        );
+        for m in &self.history {
+            csv.push_str(&format!(
+                "{},{:.6},{:.6},{:.6},{:.3},{:.3}\n",
+                m.epoch,
+                m.train_loss,
+                m.median_t_m,
+                m.median_r_deg,
+                m.epoch_seconds,
+                m.train_img_per_s
+            ));
+        }
+        write_file_atomic(&out.join("metrics.csv"), csv.as_bytes())
+    }
+}
+
+/// Writes `bytes` atomically (temporary file, fsync, rename), via the checkpoint writer's helper.
+fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    crate::io::write_atomic(path, |w| w.write_all(bytes).map_err(Into::into))
+}

@@ -1,0 +1,65 @@
+//! `predict`: poses (and lie-full's Σ) of single images as JSON.
+
+use super::restore::restore;
+use crate::data;
+use crate::tensor::Tensor;
+use anyhow::Result;
+use std::path::{Path, PathBuf};
+
+/// Each image's predicted pose (translation, quaternion [w,x,y,z], and for `lie-full` the 6×6
+/// covariance in [ρ, φ] order) as JSON.
+pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json::Value> {
+    let mut r = restore(checkpoint)?;
+    let tcfg = crate::data::TransformConfig {
+        resize: Some(r.cfg.size),
+        ..Default::default()
+    };
+    let mut out = Vec::new();
+    for img in images {
+        let rgb = data::transform::decode_image(img)?;
+        let rgb = data::transform::resize_shorter(rgb, tcfg.resize);
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        let mut chw = vec![0.0f32; 3 * h * w];
+        data::transform::normalize_into(&rgb, &mut chw);
+        let (y, feat) = r
+            .net
+            .predict_with_features(Tensor::from_vec(&[1, 3, h, w], chw));
+        let pose = r.loss.predict(y.data());
+        let mut j = serde_json::json!({
+            "image": img.display().to_string(),
+            "translation": pose.t,
+            "quaternion_wxyz": pose.q,
+        });
+        if let Some(c) = r.loss.covariance(y.data()) {
+            // With a stored novelty term, Σ is the predictive one `eval --uncertainty` scores.
+            // (Only with the calibration fitted on that Σ, or none.)
+            let nov = r.novelty.as_ref().filter(|n| {
+                r.calibration
+                    .is_none_or(|c| c.with_novelty && c.with_neighbours == n.has_poses())
+            });
+            let c = match nov {
+                Some(n) => {
+                    let m = nalgebra::Matrix6::from_fn(|i, k| c[i][k]);
+                    let terms = n.terms(feat.data(), &pose);
+                    j["feature_novelty"] = serde_json::json!(terms.0);
+                    // Where the training frames that look like this one were taken, about the
+                    // prediction (the neighbour term's 1σ, uncalibrated): large for a frame
+                    // that resembles views from elsewhere.
+                    if let Some(mm) = &terms.1 {
+                        let tr = |o: usize| {
+                            (mm[(o, o)] + mm[(o + 1, o + 1)] + mm[(o + 2, o + 2)]).sqrt()
+                        };
+                        j["neighbour_spread_translation_m"] = serde_json::json!(tr(0));
+                        j["neighbour_spread_rotation_deg"] = serde_json::json!(tr(3).to_degrees());
+                    }
+                    let s = n.add_terms(&m, terms);
+                    std::array::from_fn(|i| std::array::from_fn(|k| s[(i, k)]))
+                }
+                None => c,
+            };
+            crate::uncertainty::describe_covariance(&mut j, &c, r.calibration.as_ref());
+        }
+        out.push(j);
+    }
+    Ok(serde_json::Value::Array(out))
+}

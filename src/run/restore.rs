@@ -1,0 +1,85 @@
+//! A trained model restored from a checkpoint, with what `eval --uncertainty` stored in it.
+
+use super::config::TrainConfig;
+use crate::io::Checkpoint;
+use crate::loss;
+use crate::model::{PoseNet, PoseNetConfig};
+use anyhow::{anyhow, Context, Result};
+use std::path::{Path, PathBuf};
+
+/// A trained model restored from a checkpoint.
+pub struct Restored {
+    pub cfg: TrainConfig,
+    pub net: PoseNet,
+    pub loss: Box<dyn loss::PoseLoss>,
+    pub epoch: usize,
+    /// lie-full: the covariance calibration stored by `eval --uncertainty --calibrate`.
+    pub calibration: Option<crate::uncertainty::Calibration>,
+    /// lie-full: the feature-novelty term stored by `eval --uncertainty --calibrate`.
+    pub novelty: Option<crate::uncertainty::FeatureNovelty>,
+}
+
+/// Loads a checkpoint file, or `RUN/checkpoint.safetensors` when given a run folder.
+pub fn restore(path: &Path) -> Result<Restored> {
+    let file: PathBuf = if path.is_dir() {
+        path.join("checkpoint.safetensors")
+    } else {
+        path.to_path_buf()
+    };
+    let c = Checkpoint::load(&file)?;
+    let cfg: TrainConfig = serde_json::from_value(c.config.clone())
+        .with_context(|| format!("{}: invalid training configuration", file.display()))?;
+    let mut loss = loss::build(&cfg.loss).map_err(|e| anyhow!("{}: {e}", file.display()))?;
+    for p in loss.params_mut() {
+        if let Some((_, t)) = c.loss_params.iter().find(|(n, _)| *n == p.name) {
+            if t.len() != p.value.len() {
+                return Err(anyhow!(
+                    "{}: loss parameter {} has {} values, the loss {} needs {}",
+                    file.display(),
+                    p.name,
+                    t.len(),
+                    cfg.loss,
+                    p.value.len()
+                ));
+            }
+            p.value.copy_from_slice(t.data());
+        }
+    }
+    let ncfg = PoseNetConfig {
+        arch: cfg.arch.clone(),
+        hidden: cfg.hidden,
+        activation: cfg.activation,
+        dropout: cfg.dropout,
+        outputs: loss.num_outputs(),
+    };
+    let mut net = PoseNet::new(&ncfg, 0).map_err(|e| anyhow!("{}: {e}", file.display()))?;
+    net.load_all(&c.model)
+        .map_err(|e| anyhow!("{}: {e}", file.display()))?;
+    let calibration = match c.extra.get(crate::uncertainty::CHECKPOINT_KEY) {
+        Some(j) => Some(
+            serde_json::from_str(j)
+                .with_context(|| format!("{}: invalid covariance calibration", file.display()))?,
+        ),
+        None => None,
+    };
+    let novelty = crate::uncertainty::FeatureNovelty::load(&c)
+        .map_err(|e| anyhow!("{}: {e}", file.display()))?;
+    if let Some(n) = &novelty {
+        let want = if cfg.hidden > 0 { cfg.hidden } else { 512 };
+        if n.dim != want {
+            return Err(anyhow!(
+                "{}: the stored novelty bank has {} features per frame, the network's last layer reads {want}",
+                file.display(),
+                n.dim
+            ));
+        }
+    }
+    Ok(Restored {
+        cfg,
+        net,
+        loss,
+        epoch: c.epoch,
+        calibration,
+        novelty,
+    })
+}

@@ -1,0 +1,356 @@
+//! The feature-novelty and neighbour terms of the predictive Σ.
+
+use super::frame::Frame;
+use crate::lie::Se3;
+use crate::pose::Pose;
+use anyhow::{bail, Result};
+use nalgebra::Matrix6;
+use serde::{Deserialize, Serialize};
+
+/// Neighbours a frame's novelty averages over.
+pub const NOVELTY_K: usize = 10;
+/// Bandwidth of the neighbour term's kernel, as a share of the held-out frames' median
+/// novelty distance (the ν scale): a bank frame whose features lie this much farther than the
+/// nearest one's weighs e^{-1/2} of it.
+pub const NOVELTY_KERNEL: f64 = 0.4;
+/// Most training frames kept in the bank (evenly spaced when there are more), so a checkpoint
+/// grows by at most this × features × 4 bytes (32 MiB at the default 2048 hidden units).
+pub const NOVELTY_BANK_MAX: usize = 4096;
+/// Key of [`NoveltyMeta`] in a checkpoint's `extra` map.
+pub const NOVELTY_KEY: &str = "uncertainty_novelty";
+/// Name of the bank tensor `[frames, features]` in a checkpoint.
+pub const NOVELTY_TENSOR: &str = "novelty.bank";
+/// Name of the bank frames' true poses `[frames, 7]` (t, then q as w x y z) in a checkpoint.
+pub const NOVELTY_POSES: &str = "novelty.poses";
+
+/// What [`FeatureNovelty`] keeps beside its bank.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NoveltyMeta {
+    pub k: usize,
+    /// Median raw score of the held-out frames: ν = raw score / scale is 1 there.
+    pub scale: f64,
+    /// Mean of the network's Σ over the held-out frames, `[ρ, φ]`.
+    pub sigma_bar: [[f64; 6]; 6],
+    pub held_frames: usize,
+    /// The neighbour term's kernel bandwidth over `scale` ([`NOVELTY_KERNEL`]); `None` in
+    /// banks fitted before the kernel, whose M is the plain moment of the `k` nearest frames
+    /// (kept, so their stored calibration still scores the Σ it was fitted on).
+    #[serde(default)]
+    pub kernel: Option<f64>,
+}
+
+/// The network's own measure of how unlike its training frames an image is, added to its Σ.
+///
+/// Why: the lie-full head learns Σ from the training frames' residuals, and those say little
+/// about frames it never saw: its spread varies by 5–10 % between test frames while their
+/// errors vary far more, and how far a frame lies from the training frames (which the head
+/// cannot see) is what sets most of its error. The features the network's last layer reads do
+/// see it: a frame whose features lie far from every training frame's is one the network has
+/// to extrapolate to. So the predictive covariance is `Σ = Σ_net + ν²·Σ̄`, with ν the mean
+/// Euclidean distance from the frame's features to its [`NOVELTY_K`] nearest training frames'
+/// features over the median of that distance on the held-out frames, and Σ̄ the network's mean
+/// Σ there: on a typical held-out frame the two parts weigh the same.
+///
+/// Distance alone misses the frames whose features look familiar but resemble training frames
+/// taken from elsewhere (a wall seen from two places): they lie close to the bank, yet their
+/// pose is ambiguous. The bank shows it: with its frames' true poses `X_j` stored beside it,
+/// `M = Σ_j w_j δ_j δ_jᵀ` with `δ_j = log(μ⁻¹X_j)` is the second moment of where the frames
+/// that look like this one were taken, about the predicted pose μ, in δ's own coordinates and
+/// units. The weights are a kernel on how much farther each bank frame's features lie than the
+/// nearest one's, `w_j ∝ exp(−½((d_j − d_min)/h)²)` with `h` = [`NOVELTY_KERNEL`] × the ν
+/// scale: every frame about as close as the nearest counts, however many there are (a
+/// fixed k = 10 drew on two or three stretches of the recordings and left out look-alikes a
+/// little farther off). M is large when those frames disagree with each other or with the
+/// prediction. So the predictive covariance is `Σ_net + ν²·Σ̄ + M` (no weight fitted: M is
+/// already in m² and rad²). Nothing in it looks at the frame's error; `--calibrate` then
+/// scales the sum as before. Banks stored before the poses were (no [`NOVELTY_POSES`]) give
+/// `Σ_net + ν²·Σ̄`; those stored before the kernel keep the moment of their `k` nearest.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FeatureNovelty {
+    /// Row-major `[frames, dim]`.
+    pub bank: Vec<f32>,
+    pub dim: usize,
+    /// The bank frames' true poses, row for row; empty without the neighbour term.
+    pub poses: Vec<Pose>,
+    pub meta: NoveltyMeta,
+}
+
+impl FeatureNovelty {
+    /// From the training frames' features (the bank, at most [`NOVELTY_BANK_MAX`] of them,
+    /// evenly spaced) and their true poses (empty: no neighbour term), the held-out frames'
+    /// features and their network Σ.
+    pub fn fit(
+        train: &[Vec<f32>],
+        train_poses: &[Pose],
+        held: &[Vec<f32>],
+        held_sigma: &[Matrix6<f64>],
+        k: usize,
+    ) -> Result<FeatureNovelty> {
+        let dim = train.first().map_or(0, Vec::len);
+        if train.len() < k || k == 0 || dim == 0 {
+            bail!(
+                "feature novelty needs at least {k} training frames with features (got {})",
+                train.len()
+            );
+        }
+        if held.is_empty() || held.len() != held_sigma.len() {
+            bail!("feature novelty needs held-out frames with their covariance");
+        }
+        if train.iter().chain(held).any(|f| f.len() != dim) {
+            bail!("feature novelty: frames with different feature sizes");
+        }
+        if !train_poses.is_empty() && train_poses.len() != train.len() {
+            bail!(
+                "feature novelty: {} training poses for {} training frames",
+                train_poses.len(),
+                train.len()
+            );
+        }
+        let n = train.len().min(NOVELTY_BANK_MAX);
+        let mut bank = Vec::with_capacity(n * dim);
+        let mut poses = Vec::new();
+        for i in 0..n {
+            bank.extend_from_slice(&train[i * train.len() / n]);
+            if !train_poses.is_empty() {
+                poses.push(train_poses[i * train.len() / n]);
+            }
+        }
+        let mut nov = FeatureNovelty {
+            bank,
+            dim,
+            poses,
+            meta: NoveltyMeta {
+                k,
+                scale: 1.0,
+                sigma_bar: [[0.0; 6]; 6],
+                held_frames: held.len(),
+                kernel: Some(NOVELTY_KERNEL),
+            },
+        };
+        let mut raw: Vec<f64> = held.iter().map(|f| nov.raw_score(f)).collect();
+        raw.sort_by(f64::total_cmp);
+        let m = raw.len();
+        let med = if m % 2 == 1 {
+            raw[m / 2]
+        } else {
+            0.5 * (raw[m / 2 - 1] + raw[m / 2])
+        };
+        if !(med.is_finite() && med > 0.0) {
+            bail!("feature novelty: the held-out frames' features coincide with training frames'");
+        }
+        nov.meta.scale = med;
+        let mut bar = Matrix6::<f64>::zeros();
+        for s in held_sigma {
+            bar += s;
+        }
+        bar /= held_sigma.len() as f64;
+        nov.meta.sigma_bar = std::array::from_fn(|i| std::array::from_fn(|j| bar[(i, j)]));
+        Ok(nov)
+    }
+
+    /// `(squared distance, row)` from `f` to every bank row, in row order.
+    fn distances(&self, f: &[f32]) -> Vec<(f64, usize)> {
+        assert_eq!(f.len(), self.dim, "feature novelty: feature size");
+        self.bank
+            .chunks(self.dim)
+            .map(|b| {
+                b.iter()
+                    .zip(f)
+                    .map(|(x, y)| {
+                        let e = f64::from(*x) - f64::from(*y);
+                        e * e
+                    })
+                    .sum::<f64>()
+            })
+            .zip(0..)
+            .collect()
+    }
+
+    /// The `k` nearest of the rows `d` ([`FeatureNovelty::distances`]), in no particular order.
+    fn nearest(&self, mut d: Vec<(f64, usize)>) -> Vec<(f64, usize)> {
+        let k = self.meta.k.min(d.len());
+        // Ties broken by row, so the same frames are chosen on every run.
+        d.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        d.truncate(k);
+        d
+    }
+
+    /// Mean Euclidean distance from `f` to its `k` nearest bank rows.
+    pub fn raw_score(&self, f: &[f32]) -> f64 {
+        let d = self.nearest(self.distances(f));
+        d.iter().map(|v| v.0.sqrt()).sum::<f64>() / d.len() as f64
+    }
+
+    /// True when the bank carries its frames' poses (the neighbour term).
+    pub fn has_poses(&self) -> bool {
+        !self.poses.is_empty()
+    }
+
+    /// `M = Σ_j w_j δ_j δ_jᵀ`, `δ_j = log(μ⁻¹X_j)` over the bank rows weighted by the kernel
+    /// (the `k` nearest, equally, in banks fitted before it; `[ρ, φ]`, m² and rad²); `None`
+    /// without stored poses.
+    pub fn neighbour_moment(&self, f: &[f32], pred: &Pose) -> Option<Matrix6<f64>> {
+        self.terms(f, pred).1
+    }
+
+    /// `(ν, M)` from one search of the bank (M `None` without stored poses).
+    pub fn terms(&self, f: &[f32], pred: &Pose) -> (f64, Option<Matrix6<f64>>) {
+        let all = self.distances(f);
+        let near = self.nearest(all.clone());
+        let nu = near.iter().map(|v| v.0.sqrt()).sum::<f64>() / near.len() as f64 / self.meta.scale;
+        let m = self.has_poses().then(|| {
+            let inv = Se3::from_pose(pred).inverse();
+            let weighted: Vec<(f64, usize)> = match self.meta.kernel {
+                None => near.iter().map(|&(_, j)| (1.0, j)).collect(),
+                Some(c) => {
+                    let h = c * self.meta.scale;
+                    // The nearest row is among the k nearest.
+                    let dmin = near
+                        .iter()
+                        .map(|v| v.0)
+                        .fold(f64::INFINITY, f64::min)
+                        .sqrt();
+                    // Rows past 6h weigh under e^-18 of the nearest: skipped.
+                    all.iter()
+                        .filter_map(|&(d2, j)| {
+                            let x = (d2.sqrt() - dmin) / h;
+                            (x < 6.0).then(|| ((-0.5 * x * x).exp(), j))
+                        })
+                        .collect()
+                }
+            };
+            let wsum: f64 = weighted.iter().map(|v| v.0).sum();
+            let mut m = Matrix6::<f64>::zeros();
+            for &(w, j) in &weighted {
+                let e = (inv * Se3::from_pose(&self.poses[j])).log();
+                m += e * e.transpose() * w;
+            }
+            m / wsum
+        });
+        (nu, m)
+    }
+
+    /// ν: the raw score over the held-out frames' median.
+    pub fn nu(&self, f: &[f32]) -> f64 {
+        self.raw_score(f) / self.meta.scale
+    }
+
+    /// `Σ_net + ν²·Σ̄ + M` for a frame with features `f` predicted at `pred` (M only with
+    /// stored poses).
+    pub fn add(&self, sigma: &Matrix6<f64>, f: &[f32], pred: &Pose) -> Matrix6<f64> {
+        self.add_terms(sigma, self.terms(f, pred))
+    }
+
+    /// [`FeatureNovelty::add`] from terms already computed by [`FeatureNovelty::terms`].
+    pub fn add_terms(
+        &self,
+        sigma: &Matrix6<f64>,
+        (nu, m): (f64, Option<Matrix6<f64>>),
+    ) -> Matrix6<f64> {
+        let v = nu * nu;
+        let s = sigma + Matrix6::from_fn(|i, j| v * self.meta.sigma_bar[i][j]);
+        match m {
+            Some(m) => s + m,
+            None => s,
+        }
+    }
+
+    /// Stores the bank and its metadata in a checkpoint (replacing earlier ones).
+    pub fn store(&self, ck: &mut crate::io::Checkpoint) -> Result<()> {
+        let rows = self.bank.len() / self.dim;
+        ck.novelty
+            .retain(|(n, _)| n != NOVELTY_TENSOR && n != NOVELTY_POSES);
+        ck.novelty.push((
+            NOVELTY_TENSOR.to_string(),
+            crate::Tensor::from_vec(&[rows, self.dim], self.bank.clone()),
+        ));
+        if self.has_poses() {
+            let p: Vec<f32> = self
+                .poses
+                .iter()
+                .flat_map(|p| p.t.iter().chain(&p.q).map(|&v| v as f32))
+                .collect();
+            ck.novelty.push((
+                NOVELTY_POSES.to_string(),
+                crate::Tensor::from_vec(&[rows, 7], p),
+            ));
+        }
+        ck.extra
+            .insert(NOVELTY_KEY.into(), serde_json::to_string(&self.meta)?);
+        Ok(())
+    }
+
+    /// The stored one, if the checkpoint has both parts; an error if they disagree.
+    pub fn load(ck: &crate::io::Checkpoint) -> Result<Option<FeatureNovelty>> {
+        let (Some(meta), Some((_, t))) = (
+            ck.extra.get(NOVELTY_KEY),
+            ck.novelty.iter().find(|(n, _)| n == NOVELTY_TENSOR),
+        ) else {
+            return Ok(None);
+        };
+        let meta: NoveltyMeta = serde_json::from_str(meta)
+            .map_err(|e| anyhow::anyhow!("invalid `{NOVELTY_KEY}`: {e}"))?;
+        let shape = t.shape();
+        if shape.len() != 2 || shape[0] == 0 || shape[1] == 0 || meta.k == 0 {
+            bail!("`{NOVELTY_TENSOR}` has shape {shape:?}; expected [frames, features]");
+        }
+        if !(meta.scale.is_finite() && meta.scale > 0.0) || t.data().iter().any(|v| !v.is_finite())
+        {
+            bail!("`{NOVELTY_TENSOR}` or its scale is not finite and positive");
+        }
+        let poses = match ck.novelty.iter().find(|(n, _)| n == NOVELTY_POSES) {
+            None => Vec::new(),
+            Some((_, p)) => {
+                if p.shape() != [shape[0], 7] {
+                    bail!(
+                        "`{NOVELTY_POSES}` has shape {:?}; expected [{}, 7] like `{NOVELTY_TENSOR}`",
+                        p.shape(),
+                        shape[0]
+                    );
+                }
+                let rows: Vec<Pose> = p
+                    .data()
+                    .chunks(7)
+                    .map(|r| {
+                        let v: Vec<f64> = r.iter().map(|&x| f64::from(x)).collect();
+                        let n = (v[3] * v[3] + v[4] * v[4] + v[5] * v[5] + v[6] * v[6]).sqrt();
+                        Pose {
+                            t: [v[0], v[1], v[2]],
+                            q: [v[3] / n, v[4] / n, v[5] / n, v[6] / n],
+                        }
+                    })
+                    .collect();
+                if rows
+                    .iter()
+                    .any(|p| !p.t.iter().chain(&p.q).all(|v| v.is_finite()))
+                {
+                    bail!("`{NOVELTY_POSES}` holds a pose that is not finite or a zero quaternion");
+                }
+                rows
+            }
+        };
+        Ok(Some(FeatureNovelty {
+            bank: t.data().to_vec(),
+            dim: shape[1],
+            poses,
+            meta,
+        }))
+    }
+}
+
+/// The frames with the novelty term added to their Σ.
+pub fn with_novelty(frames: &[Frame], feats: &[Vec<f32>], nov: &FeatureNovelty) -> Vec<Frame> {
+    assert_eq!(
+        frames.len(),
+        feats.len(),
+        "with_novelty: frames and features"
+    );
+    frames
+        .iter()
+        .zip(feats)
+        .map(|(f, x)| Frame {
+            sigma: nov.add(&f.sigma, x, &f.pred),
+            ..f.clone()
+        })
+        .collect()
+}
