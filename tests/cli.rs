@@ -110,7 +110,7 @@ fn synth_train_eval_predict_report() {
     assert!((q.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-6);
     assert_eq!(p["covariance_rho_phi"].as_array().unwrap().len(), 6);
     // …and they are what a forward pass of the restored network gives, here in the test.
-    let mut r = lieposenet::eval::restore(&d.join("runs/a")).unwrap();
+    let mut r = lieposenet::run::restore(&d.join("runs/a")).unwrap();
     let img =
         lieposenet::data::transform::decode_image(&d.join("scene/seq-03/frame-000000.color.png"))
             .unwrap();

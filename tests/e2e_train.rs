@@ -4,7 +4,7 @@
 mod scratch;
 
 use lieposenet::data::{render_scene, SynthConfig};
-use lieposenet::train::{TrainConfig, Trainer};
+use lieposenet::run::{TrainConfig, Trainer};
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
@@ -153,17 +153,18 @@ fn loss_lr_sets_the_step_of_the_loss_parameters() {
 /// shows is the training log's (each scene's mean training pose, chordal mean rotation).
 #[test]
 fn eval_uncertainty_calibrates_on_the_held_out_frames() {
+    use lieposenet::report::uncertainty as report_unc;
     use lieposenet::uncertainty::{self, Summary, SUMMARY_FILE};
     let out = tmp("unc");
     let mut cfg = config(out.clone(), "lie-full", 1);
     cfg.calib_holdout = 0.2;
-    cfg.floor_init = Some(uncertainty::FLOOR_INIT);
+    cfg.floor_init = Some(lieposenet::loss::FLOOR_INIT);
     let mut t = Trainer::new(cfg, false).unwrap();
     assert_eq!(t.train.len(), 64, "2 × 40 frames less 2 × 8 held out");
     t.run(false, |_| {}).unwrap();
     let (ct, cr) = (t.baseline.median_t_m, t.baseline.median_r_deg);
     drop(t);
-    let md = uncertainty::report(std::slice::from_ref(&out), None, &[], true, Some(12.0)).unwrap();
+    let md = report_unc::report(std::slice::from_ref(&out), None, &[], true, Some(12.0)).unwrap();
     assert!(
         md.contains("maximum likelihood on 16 held-out training frames, δ as a Student-t with 12 degrees of freedom"),
         "{md}"
@@ -211,9 +212,9 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         );
     }
     // A later `eval --uncertainty` reads the stored term instead of recomputing it: same report.
-    let again = uncertainty::report(std::slice::from_ref(&out), None, &[], false, None).unwrap();
+    let again = report_unc::report(std::slice::from_ref(&out), None, &[], false, None).unwrap();
     assert_eq!(again, md);
-    let r = lieposenet::eval::restore(&out).unwrap();
+    let r = lieposenet::run::restore(&out).unwrap();
     let c = r.calibration.expect("calibration stored in the checkpoint");
     assert_eq!(c.frames, 16);
     assert!(c.with_novelty);
@@ -232,10 +233,10 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
     assert_eq!(all.frames, 40);
     // The test rows' d² is the calibrated 6-D distance the report counted.
     let calibrated = {
-        let mut r = lieposenet::eval::restore(&out).unwrap();
+        let mut r = lieposenet::run::restore(&out).unwrap();
         let test =
             lieposenet::data::load_split(scene(), &[], lieposenet::data::Split::Test).unwrap();
-        let (net, feats) = uncertainty::frames_of(&mut r, test).unwrap();
+        let (net, feats) = report_unc::frames_of(&mut r, test).unwrap();
         c.calibrated(&net, &feats, r.novelty.as_ref())
     };
     let csv = std::fs::read_to_string(out.join(uncertainty::FRAMES_FILE)).unwrap();
@@ -257,10 +258,10 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
     assert!(all.spearman_network.is_some() && all.spearman_network_interval.is_some());
     // `predict` gives a test image the same calibrated predictive Σ that `eval` scored.
     let test = lieposenet::data::load_split(scene(), &[], lieposenet::data::Split::Test).unwrap();
-    let mut r = lieposenet::eval::restore(&out).unwrap();
-    let (net, feats) = uncertainty::frames_of(&mut r, test[..1].to_vec()).unwrap();
+    let mut r = lieposenet::run::restore(&out).unwrap();
+    let (net, feats) = report_unc::frames_of(&mut r, test[..1].to_vec()).unwrap();
     let want = c.calibrated(&net, &feats, r.novelty.as_ref())[0].sigma;
-    let j = lieposenet::eval::predict_json(&out, &[test[0].image.clone()]).unwrap();
+    let j = lieposenet::run::predict_json(&out, &[test[0].image.clone()]).unwrap();
     let j = &j[0];
     assert!(j["feature_novelty"].as_f64().unwrap().is_finite(), "{j}");
     // The neighbour term's own 1σ: √tr M_ρρ (m) and √tr M_φφ (°) for this image's neighbours.
@@ -309,22 +310,22 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         serde_json::to_string(&old).unwrap(),
     );
     ck.save(&file).unwrap();
-    let r = lieposenet::eval::restore(&out).unwrap();
+    let r = lieposenet::run::restore(&out).unwrap();
     let n = r.novelty.as_ref().unwrap();
     assert!(!n.has_poses());
     let (net, feats) = {
-        let mut r = lieposenet::eval::restore(&out).unwrap();
-        uncertainty::frames_of(&mut r, test[..1].to_vec()).unwrap()
+        let mut r = lieposenet::run::restore(&out).unwrap();
+        report_unc::frames_of(&mut r, test[..1].to_vec()).unwrap()
     };
     let want = old.calibrated(&net, &feats, Some(n))[0].sigma;
-    let j = lieposenet::eval::predict_json(&out, &[test[0].image.clone()]).unwrap();
+    let j = lieposenet::run::predict_json(&out, &[test[0].image.clone()]).unwrap();
     let got = j[0]["covariance_rho_phi"][0][0].as_f64().unwrap();
     assert!(
         (got - want[(0, 0)]).abs() <= 1e-5 * want[(0, 0)],
         "{got} vs {}",
         want[(0, 0)]
     );
-    let md_old = uncertainty::report(std::slice::from_ref(&out), None, &[], false, None).unwrap();
+    let md_old = report_unc::report(std::slice::from_ref(&out), None, &[], false, None).unwrap();
     assert!(
         md_old.contains("The stored calibration was fitted on a different Σ"),
         "{md_old}"

@@ -5,7 +5,7 @@ mod scratch;
 
 use lieposenet::baseline::Baseline;
 use lieposenet::data::{render_scene, SynthConfig};
-use lieposenet::train::{TrainConfig, Trainer};
+use lieposenet::run::{TrainConfig, Trainer};
 
 #[test]
 fn training_beats_the_constant_predictor_on_held_out_sequences() {

@@ -324,6 +324,6 @@ fn lie_full_floor_decides_who_learns_the_variance() {
     };
     let frozen = share(-8.6, -3.05);
     assert!(frozen < 5e-3, "{frozen}");
-    let learning = share(-5.0, lieposenet::uncertainty::FLOOR_INIT);
+    let learning = share(-5.0, lieposenet::loss::FLOOR_INIT);
     assert!(learning > 0.98, "{learning}");
 }

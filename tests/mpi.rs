@@ -11,7 +11,7 @@ mod scratch;
 
 use lieposenet::data::{render_scene, SynthConfig};
 use lieposenet::io::Checkpoint;
-use lieposenet::train::{TrainConfig, Trainer};
+use lieposenet::run::{TrainConfig, Trainer};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -113,7 +113,7 @@ fn rank_child() {
         .unwrap()
         .parse()
         .unwrap();
-    let comm = lieposenet::dist::init(60.0).unwrap();
+    let comm = lieposenet::run::dist::init(60.0).unwrap();
     assert_eq!(comm.size(), 2, "started without mpirun -n 2");
     let out = PathBuf::from(out);
     let mut t =

@@ -16,7 +16,7 @@ mod scratch;
 use common::formula;
 use lieposenet::io::Checkpoint;
 use lieposenet::model::{Activation, PoseNet, PoseNetConfig};
-use lieposenet::train::TrainConfig;
+use lieposenet::run::TrainConfig;
 use lieposenet::Tensor;
 use std::path::{Path, PathBuf};
 
@@ -107,7 +107,7 @@ fn write_pytorch_fixture_inputs() {
         std::env::var_os("LIEPOSENET_PTH_EXPORT_DIR").expect("set LIEPOSENET_PTH_EXPORT_DIR"),
     );
     let ckpt = write_checkpoint(&dir);
-    lieposenet::eval::export(&ckpt, &dir.join("posenet.pth")).unwrap();
+    lieposenet::run::export(&ckpt, &dir.join("posenet.pth")).unwrap();
     lieposenet::io::save_pth(&dir.join("input.pth"), &[("x", fixture_input())]).unwrap();
     std::fs::remove_file(ckpt).unwrap();
 }
@@ -117,7 +117,7 @@ fn pytorch_loads_our_pth_and_agrees() {
     let d = scratch::dir("pth", "torch");
     let ckpt = write_checkpoint(&d);
     let out = d.join("posenet.pth");
-    let n = lieposenet::eval::export(&ckpt, &out).unwrap();
+    let n = lieposenet::run::export(&ckpt, &out).unwrap();
     let sd = fixture_net().state_dict();
     assert_eq!(n, sd.len());
 
@@ -159,7 +159,7 @@ fn pytorch_loads_our_pth_and_agrees() {
     );
 
     // The restored run predicts what torchvision's resnet34 + heads predicts in eval mode.
-    let mut r = lieposenet::eval::restore(&ckpt).unwrap();
+    let mut r = lieposenet::run::restore(&ckpt).unwrap();
     let y = r.net.predict(x);
     let want = &fix.iter().find(|(n, _)| n == "y").expect("y").1;
     assert_eq!(y.shape(), want.shape());
@@ -182,7 +182,7 @@ fn unknown_extension_is_refused_before_anything_is_read_or_written() {
         // The run does not exist: the extension is checked first.
         let e = format!(
             "{:#}",
-            lieposenet::eval::export(&d.join("no-such-run"), &out).unwrap_err()
+            lieposenet::run::export(&d.join("no-such-run"), &out).unwrap_err()
         );
         assert!(
             e.contains(&out.display().to_string()) && e.contains(".safetensors or .pth"),
@@ -192,7 +192,7 @@ fn unknown_extension_is_refused_before_anything_is_read_or_written() {
     }
     for ok in ["m.pth", "m.PTH", "m.safetensors"] {
         assert!(
-            lieposenet::eval::ExportFormat::from_path(Path::new(ok)).is_ok(),
+            lieposenet::run::ExportFormat::from_path(Path::new(ok)).is_ok(),
             "{ok}"
         );
     }

@@ -444,7 +444,7 @@ fn resnet34_step_case(policy: WinogradPolicy, case: &str) {
         .collect();
     let mut adam = Adam::default();
     adam.begin_step();
-    lieposenet::train::update_network(&mut adam, &mut net.params, &grads, 1e-4, 5e-4).unwrap();
+    lieposenet::run::update_network(&mut adam, &mut net.params, &grads, 1e-4, 5e-4).unwrap();
     let (mut worst_ours, mut worst_torch) = ([0.0f64; 3], [0.0f64; 3]);
     let mut worst_at = [String::new(), String::new(), String::new()];
     for (name, b) in &before {

@@ -2,12 +2,13 @@
 //! over-confidence verdict, the maximum-likelihood calibration, Spearman, sparsification, AUSE,
 //! and the feature-novelty term of the predictive Σ.
 
+use lieposenet::data::holdout_split;
 use lieposenet::data::Sample;
 use lieposenet::pose::Pose;
 use lieposenet::uncertainty::{
-    ause, by_recording, chi2_cdf, chi2_quantile, coverage, holdout_split, recordings_markdown,
-    region_cdf, region_quantile, sparsification, spearman, verdict, with_novelty, Calibration,
-    FeatureNovelty, Frame, Summary, Verdict, KEPT, LEVELS, NOVELTY_BANK_MAX, NOVELTY_KERNEL,
+    ause, by_recording, chi2_cdf, chi2_quantile, coverage, recordings_markdown, region_cdf,
+    region_quantile, sparsification, spearman, verdict, with_novelty, Calibration, FeatureNovelty,
+    Frame, Summary, Verdict, KEPT, LEVELS, NOVELTY_BANK_MAX, NOVELTY_KERNEL,
 };
 use nalgebra::{Matrix6, Vector6};
 use rand::rngs::StdRng;
@@ -466,8 +467,8 @@ fn holdout_keeps_the_last_frames_of_each_run_of_each_sequence() {
 
 #[test]
 fn runs_saved_before_holdout_blocks_keep_their_split() {
-    use lieposenet::train::TrainConfig;
-    use lieposenet::uncertainty::{HOLDOUT_BLOCKS, HOLDOUT_BLOCKS_LEGACY};
+    use lieposenet::data::{HOLDOUT_BLOCKS, HOLDOUT_BLOCKS_LEGACY};
+    use lieposenet::run::TrainConfig;
     let new = TrainConfig::default();
     assert_eq!(new.calib_holdout_blocks, HOLDOUT_BLOCKS);
     // A configuration written before the field existed held out each sequence's end: reading

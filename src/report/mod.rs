@@ -8,5 +8,8 @@ pub mod table;
 pub mod uncertainty;
 pub mod uncertainty_figures;
 
-pub use figures::{load_run, report, EpochPoint, RunMetrics};
+pub use figures::{
+    load_run, report, EpochPoint, RunMetrics, CONSTANT_COLOUR, FIG3_FILE, FIG4_FILE, FIG_HEIGHT,
+    PALETTE,
+};
 pub use table::table;
