@@ -1,6 +1,6 @@
 //! `lieposenet eval`: Table I, or with `--uncertainty` the covariance report.
 
-use super::set_threads;
+use super::threads::set_threads;
 use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;

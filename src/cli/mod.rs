@@ -5,9 +5,10 @@ mod export;
 mod predict;
 mod report;
 mod synth;
+mod threads;
 mod train;
 
-use anyhow::{anyhow, bail, Result};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -57,17 +58,4 @@ pub(crate) fn dispatch(cli: Cli) -> Result<()> {
         Some(Cmd::Export(a)) => export::run(a),
         Some(Cmd::Bench(a)) => lieposenet::run::bench::run(&a),
     }
-}
-
-pub(crate) fn set_threads(n: Option<usize>) -> Result<()> {
-    if let Some(n) = n {
-        if n == 0 {
-            bail!("--threads must be at least 1");
-        }
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .build_global()
-            .map_err(|e| anyhow!("cannot set up {n} threads: {e}"))?;
-    }
-    Ok(())
 }

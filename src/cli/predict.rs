@@ -1,6 +1,6 @@
 //! `lieposenet predict`: poses of images as JSON.
 
-use super::set_threads;
+use super::threads::set_threads;
 use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;

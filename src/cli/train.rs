@@ -1,7 +1,7 @@
 //! `lieposenet train` (and the command-less main job): one run, several seeds, or one rank of
 //! an MPI job.
 
-use super::set_threads;
+use super::threads::set_threads;
 use anyhow::{anyhow, Result};
 use clap::Args;
 use lieposenet::data::{self, SynthConfig};

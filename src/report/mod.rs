@@ -3,6 +3,7 @@
 //! [`uncertainty_figures`]). Above [`crate::run`], below the command line.
 
 pub mod figures;
+mod plot;
 pub mod seeds;
 pub mod table;
 pub mod uncertainty;

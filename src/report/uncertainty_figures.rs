@@ -1,17 +1,14 @@
 //! Figures of `report`: reliability diagram and sparsification curves, SVG through plotters.
 
+use super::plot::{figure_font, plot_err};
 use crate::uncertainty::{Summary, SUMMARY_FILE};
 use anyhow::Result;
 use std::path::{Path, PathBuf};
 
-fn plot_err<E: std::fmt::Debug>(what: &Path) -> impl FnOnce(E) -> anyhow::Error + '_ {
-    move |e| anyhow::anyhow!("{}: cannot draw: {e:?}", what.display())
-}
-
 /// Observed against nominal coverage (6-D, ρ, φ; calibrated 6-D when stored) with the diagonal.
 pub fn reliability_svg(s: &Summary, file: &Path) -> Result<()> {
     use plotters::prelude::*;
-    super::figures::figure_font()?;
+    figure_font()?;
     let root = SVGBackend::new(file, (560, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err(file))?;
     let mut ch = ChartBuilder::on(&root)
@@ -64,7 +61,7 @@ pub fn reliability_svg(s: &Summary, file: &Path) -> Result<()> {
 /// translation and rotation side by side, with the constant predictor's median as a line.
 pub fn sparsification_svg(s: &Summary, file: &Path) -> Result<()> {
     use plotters::prelude::*;
-    super::figures::figure_font()?;
+    figure_font()?;
     let root = SVGBackend::new(file, (1000, 440)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err(file))?;
     let panels = root.split_evenly((1, 2));
