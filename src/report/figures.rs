@@ -15,6 +15,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use super::plot::{figure_font, plot_err, FAMILY};
+use crate::run::metrics_file::{MetricsFile, METRICS_FILE};
 use anyhow::{anyhow, bail, Context, Result};
 use image::{ImageEncoder, RgbImage};
 
@@ -159,9 +160,20 @@ pub fn report(runs: &[PathBuf], out: &Path, bar_epoch: usize) -> Result<Vec<Path
 
 /// Reads and checks RUN/metrics.json.
 pub fn load_run(run: &Path) -> Result<RunMetrics> {
-    let file = run.join("metrics.json");
-    let text = fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
-    let mut epochs = parse_metrics(&text).with_context(|| format!("in {}", file.display()))?;
+    let m = MetricsFile::read(run)?;
+    let file = run.join(METRICS_FILE);
+    let mut epochs: Vec<EpochPoint> = m
+        .epochs
+        .iter()
+        .map(|e| {
+            let (t, r) = e.medians();
+            EpochPoint {
+                epoch: e.epoch,
+                median_t_m: t,
+                median_r_deg: r,
+            }
+        })
+        .collect();
     if epochs.is_empty() {
         bail!(
             "{}: the run has no epochs (\"epochs\" is empty), nothing to plot",
@@ -195,43 +207,6 @@ fn run_name(run: &Path) -> String {
         format!("{cut}..")
     } else {
         name
-    }
-}
-
-fn parse_metrics(text: &str) -> Result<Vec<EpochPoint>> {
-    let v: serde_json::Value = serde_json::from_str(text).context("invalid JSON")?;
-    let epochs = v
-        .get("epochs")
-        .ok_or_else(|| anyhow!("no \"epochs\" field"))?
-        .as_array()
-        .ok_or_else(|| anyhow!("\"epochs\" is not an array"))?;
-    epochs
-        .iter()
-        .enumerate()
-        .map(|(i, e)| {
-            let epoch = e
-                .get("epoch")
-                .and_then(|x| x.as_u64())
-                .ok_or_else(|| anyhow!("epochs[{i}]: \"epoch\" missing or not a whole number"))?;
-            Ok(EpochPoint {
-                epoch: epoch as usize,
-                median_t_m: optional_number(e, "median_t_m", i)?,
-                median_r_deg: optional_number(e, "median_r_deg", i)?,
-            })
-        })
-        .collect()
-}
-
-/// A field that must be present and be a number or `null` (serde_json writes NaN as `null`).
-fn optional_number(e: &serde_json::Value, key: &str, i: usize) -> Result<Option<f64>> {
-    match e.get(key) {
-        None => bail!("epochs[{i}]: no \"{key}\" field"),
-        Some(serde_json::Value::Null) => Ok(None),
-        Some(x) => x
-            .as_f64()
-            .filter(|x| x.is_finite())
-            .map(Some)
-            .ok_or_else(|| anyhow!("epochs[{i}]: \"{key}\" is not a number: {x}")),
     }
 }
 

@@ -6,7 +6,8 @@
 //! `lieposenet train --seeds 0,1,2 --out runs/X` writes such a group as `runs/X/seed-0`, ….
 
 use crate::baseline::Baseline;
-use anyhow::{anyhow, Context, Result};
+use crate::run::metrics_file::MetricsFile;
+use anyhow::Result;
 use std::path::{Path, PathBuf};
 
 /// `(epoch, median translation m, median rotation °)`.
@@ -28,12 +29,8 @@ pub struct RunRecord {
 
 /// Reads RUN/metrics.json.
 pub fn load(run: &Path) -> Result<RunRecord> {
-    let file = run.join("metrics.json");
-    let text =
-        std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", file.display()))?;
-    let mut cfg = v.get("config").cloned().unwrap_or(serde_json::Value::Null);
+    let m = MetricsFile::read(run)?;
+    let mut cfg = m.config;
     let seed = cfg.get("seed").and_then(|s| s.as_u64());
     if let Some(o) = cfg.as_object_mut() {
         // A longer run of the same experiment logs the same epochs first: the epoch budget is
@@ -42,35 +39,21 @@ pub fn load(run: &Path) -> Result<RunRecord> {
         o.remove("out");
         o.remove("epochs");
     }
-    let loss = v
-        .get("loss")
-        .and_then(|l| l.as_str())
-        .unwrap_or("?")
-        .to_string();
-    let num = |e: &serde_json::Value, k: &str| e.get(k).and_then(|x| x.as_f64());
-    let epochs = v
-        .get("epochs")
-        .and_then(|e| e.as_array())
-        .ok_or_else(|| anyhow!("{}: no \"epochs\" array", file.display()))?
+    let epochs = m
+        .epochs
         .iter()
         .map(|e| {
-            (
-                e.get("epoch").and_then(|x| x.as_u64()).unwrap_or(0) as usize,
-                num(e, "median_t_m"),
-                num(e, "median_r_deg"),
-            )
+            let (t, r) = e.medians();
+            (e.epoch, t, r)
         })
         .collect();
-    let baseline = v
-        .get("constant_baseline")
-        .and_then(|b| serde_json::from_value(b.clone()).ok());
     Ok(RunRecord {
         dir: run.to_path_buf(),
-        loss,
+        loss: m.loss,
         seed,
         key: cfg.to_string(),
         epochs,
-        baseline,
+        baseline: m.constant_baseline,
     })
 }
 

@@ -2,6 +2,7 @@
 //! and the metrics files, each written atomically.
 
 use super::guard::{self, EpochProgress};
+use super::metrics_file::{MetricsFile, METRICS_FILE};
 use super::trainer::Trainer;
 use crate::io::Checkpoint;
 use crate::optim::Moments;
@@ -130,16 +131,13 @@ impl Trainer {
     /// `metrics.json` (the whole history) and `metrics.csv`, both written atomically.
     pub(super) fn write_metrics(&self) -> Result<()> {
         let out = &self.cfg.out;
-        let json = serde_json::json!({
-            "config": self.cfg,
-            "loss": self.cfg.loss,
-            "epochs": self.history,
-            "constant_baseline": self.baseline,
-        });
-        write_file_atomic(
-            &out.join("metrics.json"),
-            serde_json::to_string_pretty(&json)?.as_bytes(),
-        )?;
+        let file = MetricsFile {
+            config: &self.cfg,
+            loss: self.cfg.loss.clone(),
+            epochs: self.history.clone(),
+            constant_baseline: Some(self.baseline.clone()),
+        };
+        write_file_atomic(&out.join(METRICS_FILE), file.to_json()?.as_bytes())?;
         let mut csv = String::from(
             "epoch,train_loss,median_t_m,median_r_deg,epoch_seconds,train_img_per_s\n",
         );
