@@ -22,7 +22,7 @@ pub(crate) struct EvalArgs {
     /// --holdout, Σ is the predictive one: the network's Σ plus novelty terms (how far the
     /// frame's features lie from the training frames', and how widely the poses of the training
     /// frames whose features lie about as close as the nearest one's spread about the
-    /// prediction; src/uncertainty.rs). Writes the summary to RUN/uncertainty.json and every
+    /// prediction; src/uncertainty/). Writes the summary to RUN/uncertainty.json and every
     /// scored frame (errors, δ, ν, d², both Σ) to RUN/uncertainty_frames.csv.
     #[arg(long)]
     pub(crate) uncertainty: bool,
@@ -35,7 +35,7 @@ pub(crate) struct EvalArgs {
     /// (its scale matrix the scaled Σ) instead of a Gaussian; `eval` and `predict` then use the
     /// t's regions. The held-out frames come from the training recordings, and new recordings'
     /// errors can have a heavier tail than theirs: on the built-in scene's new recordings, 12
-    /// brought the 95.4 % region's coverage from 90–93 % to 94–97 % (README).
+    /// brought the 95.4 % region's coverage from 90–93 % to 94–97 % (docs/uncertainty.md).
     #[arg(long, default_value = "gaussian", value_parser = parse_dof, requires = "calibrate")]
     pub(crate) tail_dof: TailDof,
 }

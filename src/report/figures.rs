@@ -6,7 +6,7 @@
 //!   and median translation error (right panel, same width) at one epoch.
 //!
 //! Each figure is also written as SVG beside its PNG. Drawn with `plotters`: PNG through its
-//! bitmap backend with the font shipped in `src/fonts` (so it looks the same on every machine),
+//! bitmap backend with the font shipped in `src/report/fonts` (so it looks the same on every machine),
 //! SVG through its SVG backend. Lines, markers and bars are drawn without anti-aliasing, so
 //! run `i` is exactly `PALETTE[i % 10]` in the PNG (the tests count those pixels).
 

@@ -245,7 +245,7 @@ pub fn report(
             md.push_str(&format!(
                 "Predictive Σ = network's Σ + ν²·Σ̄{}: ν is each frame's mean feature distance to its {} \
                  nearest of {} training frames over the median of {} held-out frames ({:.3}), Σ̄ the \
-                 network's mean Σ on those{} (`FeatureNovelty` in `src/uncertainty.rs`).\n\n",
+                 network's mean Σ on those{} (`FeatureNovelty` in `src/uncertainty/novelty.rs`).\n\n",
                 if n.has_poses() { " + M" } else { "" },
                 n.meta.k,
                 n.bank.len() / n.dim,

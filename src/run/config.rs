@@ -45,7 +45,7 @@ pub struct TrainConfig {
     #[serde(default)]
     pub stream: bool,
     /// lie-full: initial value of the learned variance floor `loss.base` (None: the loss's own
-    /// default, the reference's −3). See `uncertainty.rs` for why the CLI starts it lower.
+    /// default, the reference's −3). See `docs/uncertainty.md` for why the CLI starts it lower.
     #[serde(default)]
     pub floor_init: Option<f32>,
     /// Share of each training sequence kept out of training (see `calib_holdout_blocks`), for

@@ -1,9 +1,9 @@
 //! Coverage against the nominal levels, and the post-hoc per-block scale fitted by maximum likelihood.
 
 use super::distributions::region_quantile;
+use super::error::{Result, UncertaintyError};
 use super::frame::Frame;
 use super::novelty::{with_novelty, FeatureNovelty};
-use anyhow::{bail, Result};
 use nalgebra::{Matrix3, Matrix6, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -161,11 +161,15 @@ impl Calibration {
             parts.push([r.dot(&(prr * r)), r.dot(&(prq * q)), q.dot(&(pqq * q))]);
         }
         if parts.is_empty() {
-            bail!("no frames with a positive-definite covariance to calibrate on");
+            return Err(UncertaintyError::Fit(
+                "no frames with a positive-definite covariance to calibrate on".into(),
+            ));
         }
         if let Some(nu) = dof {
             if !(nu.is_finite() && nu > 0.0) {
-                bail!("a Student-t calibration needs positive degrees of freedom (got {nu})");
+                return Err(UncertaintyError::Fit(format!(
+                    "a Student-t calibration needs positive degrees of freedom (got {nu})"
+                )));
             }
         }
         let weighted = |w: &dyn Fn(&[f64; 3]) -> f64| {
@@ -176,7 +180,9 @@ impl Calibration {
         };
         let [sa, sb, sc] = weighted(&|_| 1.0);
         if !(sa > 0.0 && sc > 0.0) {
-            bail!("calibration frames have zero error; nothing to fit");
+            return Err(UncertaintyError::Fit(
+                "calibration frames have zero error; nothing to fit".into(),
+            ));
         }
         let nf = parts.len() as f64;
         let (mut a, mut b) = newton_scales([sa, sb, sc], nf);

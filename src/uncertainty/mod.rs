@@ -45,6 +45,7 @@
 
 pub mod calibration;
 pub mod distributions;
+mod error;
 pub mod frame;
 pub mod novelty;
 pub mod ranking;
@@ -52,6 +53,7 @@ pub mod summary;
 
 pub use calibration::*;
 pub use distributions::*;
+pub use error::UncertaintyError;
 pub use frame::*;
 pub use novelty::*;
 pub use ranking::*;

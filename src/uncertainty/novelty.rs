@@ -1,9 +1,9 @@
 //! The feature-novelty and neighbour terms of the predictive Σ.
 
+use super::error::{Result, UncertaintyError};
 use super::frame::Frame;
 use crate::lie::Se3;
 use crate::pose::Pose;
-use anyhow::{bail, Result};
 use nalgebra::Matrix6;
 use serde::{Deserialize, Serialize};
 
@@ -88,23 +88,27 @@ impl FeatureNovelty {
     ) -> Result<FeatureNovelty> {
         let dim = train.first().map_or(0, Vec::len);
         if train.len() < k || k == 0 || dim == 0 {
-            bail!(
+            return Err(UncertaintyError::Fit(format!(
                 "feature novelty needs at least {k} training frames with features (got {})",
                 train.len()
-            );
+            )));
         }
         if held.is_empty() || held.len() != held_sigma.len() {
-            bail!("feature novelty needs held-out frames with their covariance");
+            return Err(UncertaintyError::Fit(
+                "feature novelty needs held-out frames with their covariance".into(),
+            ));
         }
         if train.iter().chain(held).any(|f| f.len() != dim) {
-            bail!("feature novelty: frames with different feature sizes");
+            return Err(UncertaintyError::Fit(
+                "feature novelty: frames with different feature sizes".into(),
+            ));
         }
         if !train_poses.is_empty() && train_poses.len() != train.len() {
-            bail!(
+            return Err(UncertaintyError::Fit(format!(
                 "feature novelty: {} training poses for {} training frames",
                 train_poses.len(),
                 train.len()
-            );
+            )));
         }
         let n = train.len().min(NOVELTY_BANK_MAX);
         let mut bank = Vec::with_capacity(n * dim);
@@ -136,7 +140,10 @@ impl FeatureNovelty {
             0.5 * (raw[m / 2 - 1] + raw[m / 2])
         };
         if !(med.is_finite() && med > 0.0) {
-            bail!("feature novelty: the held-out frames' features coincide with training frames'");
+            return Err(UncertaintyError::Fit(
+                "feature novelty: the held-out frames' features coincide with training frames'"
+                    .into(),
+            ));
         }
         nov.meta.scale = med;
         let mut bar = Matrix6::<f64>::zeros();
@@ -289,24 +296,28 @@ impl FeatureNovelty {
             return Ok(None);
         };
         let meta: NoveltyMeta = serde_json::from_str(meta)
-            .map_err(|e| anyhow::anyhow!("invalid `{NOVELTY_KEY}`: {e}"))?;
+            .map_err(|e| UncertaintyError::Stored(format!("invalid `{NOVELTY_KEY}`: {e}")))?;
         let shape = t.shape();
         if shape.len() != 2 || shape[0] == 0 || shape[1] == 0 || meta.k == 0 {
-            bail!("`{NOVELTY_TENSOR}` has shape {shape:?}; expected [frames, features]");
+            return Err(UncertaintyError::Stored(format!(
+                "`{NOVELTY_TENSOR}` has shape {shape:?}; expected [frames, features]"
+            )));
         }
         if !(meta.scale.is_finite() && meta.scale > 0.0) || t.data().iter().any(|v| !v.is_finite())
         {
-            bail!("`{NOVELTY_TENSOR}` or its scale is not finite and positive");
+            return Err(UncertaintyError::Stored(format!(
+                "`{NOVELTY_TENSOR}` or its scale is not finite and positive"
+            )));
         }
         let poses = match ck.novelty.iter().find(|(n, _)| n == NOVELTY_POSES) {
             None => Vec::new(),
             Some((_, p)) => {
                 if p.shape() != [shape[0], 7] {
-                    bail!(
+                    return Err(UncertaintyError::Stored(format!(
                         "`{NOVELTY_POSES}` has shape {:?}; expected [{}, 7] like `{NOVELTY_TENSOR}`",
                         p.shape(),
                         shape[0]
-                    );
+                    )));
                 }
                 let rows: Vec<Pose> = p
                     .data()
@@ -324,7 +335,9 @@ impl FeatureNovelty {
                     .iter()
                     .any(|p| !p.t.iter().chain(&p.q).all(|v| v.is_finite()))
                 {
-                    bail!("`{NOVELTY_POSES}` holds a pose that is not finite or a zero quaternion");
+                    return Err(UncertaintyError::Stored(format!(
+                        "`{NOVELTY_POSES}` holds a pose that is not finite or a zero quaternion"
+                    )));
                 }
                 rows
             }
