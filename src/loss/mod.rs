@@ -11,6 +11,7 @@
 //! the B×3 translations), except `lie-full`, which is a mean over the batch of per-image NLLs.
 //! Everything is computed in f64 and cast to f32 at the boundary.
 
+mod kind;
 mod learned;
 mod lie_full;
 mod lie_l1;
@@ -19,6 +20,7 @@ mod logq;
 mod posenet;
 mod posenet_learned;
 
+pub use kind::LossKind;
 pub use learned::{Kind as LearnedKind, Learned};
 pub use lie_full::LieFullLoss;
 pub use lie_l1::LieL1Loss;
@@ -119,31 +121,20 @@ pub trait PoseLoss: Send + Sync {
     }
 }
 
+/// The user-visible loss names, in [`LossKind::ALL`]'s order (a clap `value_parser` list).
 pub const LOSS_NAMES: [&str; 6] = [
-    "posenet",
-    "posenet-learned",
-    "logq",
-    "lie-l1",
-    "lie-l2",
-    "lie-full",
+    LossKind::ALL[0].as_str(),
+    LossKind::ALL[1].as_str(),
+    LossKind::ALL[2].as_str(),
+    LossKind::ALL[3].as_str(),
+    LossKind::ALL[4].as_str(),
+    LossKind::ALL[5].as_str(),
 ];
 
-/// A loss by name, with the default hyper-parameters and initial values of REFERENCE.md.
+/// A loss by name, with the default hyper-parameters and initial values of `docs/reference.md`
+/// (see [`LossKind::build`]).
 pub fn build(name: &str) -> Result<Box<dyn PoseLoss>, String> {
-    Ok(match name {
-        "posenet" => Box::new(PoseNetLoss::new(DEFAULT_BETA)),
-        "posenet-learned" => Box::new(PoseNetLearnedLoss::new()),
-        "logq" => Box::new(LogQLoss::new()),
-        "lie-l1" => Box::new(LieL1Loss::new()),
-        "lie-l2" => Box::new(LieL2Loss::new()),
-        "lie-full" => Box::new(LieFullLoss::new()),
-        _ => {
-            return Err(format!(
-                "unknown loss {name:?}; expected one of {}",
-                LOSS_NAMES.join(", ")
-            ))
-        }
-    })
+    Ok(name.parse::<LossKind>()?.build())
 }
 
 // ---------------------------------------------------------------------------------------------

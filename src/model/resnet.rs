@@ -7,10 +7,16 @@ use crate::ops::{self, Mode};
 use crate::params::ParamStore;
 use rand::Rng;
 
-/// Which ResNet.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Which ResNet; the names are what `--arch` takes and checkpoints store.
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
 pub enum Arch {
+    #[value(name = "resnet18")]
+    #[serde(rename = "resnet18")]
     ResNet18,
+    #[value(name = "resnet34")]
+    #[serde(rename = "resnet34")]
     ResNet34,
 }
 
@@ -22,20 +28,39 @@ impl Arch {
             Arch::ResNet34 => [3, 4, 6, 3],
         }
     }
-    pub fn name(self) -> &'static str {
+    /// Every architecture, in the order the CLI lists them.
+    pub const ALL: [Arch; 2] = [Arch::ResNet18, Arch::ResNet34];
+
+    /// The user-visible name, `"resnet18"` or `"resnet34"`.
+    pub const fn as_str(self) -> &'static str {
         match self {
             Arch::ResNet18 => "resnet18",
             Arch::ResNet34 => "resnet34",
         }
     }
+    /// The same as [`Arch::as_str`] (the older name).
+    pub fn name(self) -> &'static str {
+        self.as_str()
+    }
+    /// The same as `s.parse()`.
     pub fn parse(s: &str) -> Result<Arch, String> {
-        match s {
-            "resnet18" => Ok(Arch::ResNet18),
-            "resnet34" => Ok(Arch::ResNet34),
-            _ => Err(format!(
-                "unknown architecture {s:?} (expected resnet18 or resnet34)"
-            )),
-        }
+        s.parse()
+    }
+}
+
+impl std::fmt::Display for Arch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Arch {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Arch, String> {
+        Arch::ALL
+            .into_iter()
+            .find(|a| a.as_str() == s)
+            .ok_or_else(|| format!("unknown architecture {s:?} (expected resnet18 or resnet34)"))
     }
 }
 
