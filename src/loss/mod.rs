@@ -20,7 +20,7 @@ mod logq;
 mod posenet;
 mod posenet_learned;
 
-pub use kind::LossKind;
+pub use kind::{build, LossKind, LOSS_NAMES};
 pub use learned::{Kind as LearnedKind, Learned};
 pub use lie_full::LieFullLoss;
 pub use lie_l1::LieL1Loss;
@@ -119,22 +119,6 @@ pub trait PoseLoss: Send + Sync {
     fn covariance(&self, _output: &[f32]) -> Option<[[f64; 6]; 6]> {
         None
     }
-}
-
-/// The user-visible loss names, in [`LossKind::ALL`]'s order (a clap `value_parser` list).
-pub const LOSS_NAMES: [&str; 6] = [
-    LossKind::ALL[0].as_str(),
-    LossKind::ALL[1].as_str(),
-    LossKind::ALL[2].as_str(),
-    LossKind::ALL[3].as_str(),
-    LossKind::ALL[4].as_str(),
-    LossKind::ALL[5].as_str(),
-];
-
-/// A loss by name, with the default hyper-parameters and initial values of `docs/reference.md`
-/// (see [`LossKind::build`]).
-pub fn build(name: &str) -> Result<Box<dyn PoseLoss>, String> {
-    Ok(name.parse::<LossKind>()?.build())
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -8,62 +8,31 @@
 //! convolution and linear layer Kaiming-normal with fan-in and the ReLU gain
 //! (std = √(2 / fan_in), fan_in = c_in·k·k or n_in), every linear bias zero; batch-norm as above.
 
-use super::PoseNet;
+use super::cli_enum::cli_enum;
+use super::posenet::PoseNet;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
-use serde::{Deserialize, Serialize};
 
-/// Which initialisation a run starts from; the names are what `--init` takes and checkpoints
-/// store.
-#[derive(
-    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, clap::ValueEnum, Serialize, Deserialize,
-)]
-pub enum Init {
-    #[default]
-    #[value(name = "torchvision")]
-    #[serde(rename = "torchvision")]
-    Torchvision,
-    #[value(name = "reference")]
-    #[serde(rename = "reference")]
-    Reference,
+cli_enum! {
+    /// Which initialisation a run starts from; the names are what `--init` takes and
+    /// checkpoints store.
+    #[derive(Default)]
+    pub enum Init {
+        #[default]
+        Torchvision = "torchvision",
+        Reference = "reference",
+    }
+    parse_error = |s| format!("unknown initialisation {s:?} (expected torchvision or reference)");
 }
 
 impl Init {
-    /// Every scheme, in the order the CLI lists them.
-    pub const ALL: [Init; 2] = [Init::Torchvision, Init::Reference];
     /// The user-visible names, in [`Init::ALL`]'s order (a clap `value_parser` list).
     pub const NAMES: [&'static str; 2] = [Init::ALL[0].as_str(), Init::ALL[1].as_str()];
-
-    /// The user-visible name, `"torchvision"` or `"reference"`.
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            Init::Torchvision => "torchvision",
-            Init::Reference => "reference",
-        }
-    }
 
     /// The same as `s.parse()`.
     pub fn parse(s: &str) -> Result<Init, String> {
         s.parse()
-    }
-}
-
-impl std::fmt::Display for Init {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl std::str::FromStr for Init {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Init, String> {
-        Init::ALL
-            .into_iter()
-            .find(|i| i.as_str() == s)
-            .ok_or_else(|| {
-                format!("unknown initialisation {s:?} (expected torchvision or reference)")
-            })
     }
 }
 

@@ -1,5 +1,6 @@
 //! Networks: torchvision-compatible ResNets and the PoseNet head.
 
+pub(crate) mod cli_enum;
 pub mod init;
 pub mod posenet;
 pub mod resnet;
@@ -30,16 +31,25 @@ mod tests {
 
     #[test]
     fn enum_names_are_the_user_visible_ones() {
-        for a in Arch::ALL {
+        for &a in Arch::ALL {
             agrees(a, a.as_str());
             assert_eq!(a.name(), a.as_str());
         }
-        assert_eq!(Arch::ALL.map(Arch::as_str), ["resnet18", "resnet34"]);
-        for a in Activation::ALL {
+        assert_eq!(
+            Arch::ALL.iter().map(|a| a.as_str()).collect::<Vec<_>>(),
+            ["resnet18", "resnet34"]
+        );
+        for &a in Activation::ALL {
             agrees(a, a.as_str());
         }
-        assert_eq!(Activation::ALL.map(Activation::as_str), ["relu", "tanh"]);
-        for i in Init::ALL {
+        assert_eq!(
+            Activation::ALL
+                .iter()
+                .map(|a| a.as_str())
+                .collect::<Vec<_>>(),
+            ["relu", "tanh"]
+        );
+        for &i in Init::ALL {
             agrees(i, i.as_str());
             assert_eq!(Init::parse(i.as_str()), Ok(i));
         }

@@ -1,6 +1,7 @@
 //! PoseNet: a ResNet trunk, global average pool, then `fc` (512→hidden) → activation → dropout
 //! → `pose_head` (hidden→K). `hidden = 0` gives the paper text's single layer 512→K.
 
+use super::cli_enum::cli_enum;
 use super::resnet::{Arch, ResNet};
 use crate::autodiff::{Tape, Var};
 use crate::nn::Linear;
@@ -11,45 +12,14 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
-/// The hidden layer's non-linearity; the names are what `--activation` takes and checkpoints
-/// store.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum, Serialize, Deserialize)]
-pub enum Activation {
-    #[value(name = "relu")]
-    #[serde(rename = "relu")]
-    Relu,
-    #[value(name = "tanh")]
-    #[serde(rename = "tanh")]
-    Tanh,
-}
-
-impl Activation {
-    /// Every activation, in the order the CLI lists them.
-    pub const ALL: [Activation; 2] = [Activation::Relu, Activation::Tanh];
-
-    /// The user-visible name, `"relu"` or `"tanh"`.
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            Activation::Relu => "relu",
-            Activation::Tanh => "tanh",
-        }
+cli_enum! {
+    /// The hidden layer's non-linearity; the names are what `--activation` takes and
+    /// checkpoints store.
+    pub enum Activation {
+        Relu = "relu",
+        Tanh = "tanh",
     }
-}
-
-impl std::fmt::Display for Activation {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl std::str::FromStr for Activation {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Activation, String> {
-        Activation::ALL
-            .into_iter()
-            .find(|a| a.as_str() == s)
-            .ok_or_else(|| format!("unknown activation {s:?} (expected relu or tanh)"))
-    }
+    parse_error = |s| format!("unknown activation {s:?} (expected relu or tanh)");
 }
 
 /// Everything that fixes the network's shape and initial weights.

@@ -1,23 +1,20 @@
 //! ResNet18/34 backbones exactly as torchvision builds them (BasicBlock, 1×1/2 conv + BN
 //! downsample, torchvision tensor names), ending in global average pooling.
 
+use super::cli_enum::cli_enum;
 use crate::autodiff::{Tape, Var};
 use crate::nn::{BatchNorm2d, Conv2d};
 use crate::ops::{self, Mode};
 use crate::params::ParamStore;
 use rand::Rng;
 
-/// Which ResNet; the names are what `--arch` takes and checkpoints store.
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize, serde::Deserialize,
-)]
-pub enum Arch {
-    #[value(name = "resnet18")]
-    #[serde(rename = "resnet18")]
-    ResNet18,
-    #[value(name = "resnet34")]
-    #[serde(rename = "resnet34")]
-    ResNet34,
+cli_enum! {
+    /// Which ResNet; the names are what `--arch` takes and checkpoints store.
+    pub enum Arch {
+        ResNet18 = "resnet18",
+        ResNet34 = "resnet34",
+    }
+    parse_error = |s| format!("unknown architecture {s:?} (expected resnet18 or resnet34)");
 }
 
 impl Arch {
@@ -28,16 +25,6 @@ impl Arch {
             Arch::ResNet34 => [3, 4, 6, 3],
         }
     }
-    /// Every architecture, in the order the CLI lists them.
-    pub const ALL: [Arch; 2] = [Arch::ResNet18, Arch::ResNet34];
-
-    /// The user-visible name, `"resnet18"` or `"resnet34"`.
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            Arch::ResNet18 => "resnet18",
-            Arch::ResNet34 => "resnet34",
-        }
-    }
     /// The same as [`Arch::as_str`] (the older name).
     pub fn name(self) -> &'static str {
         self.as_str()
@@ -45,22 +32,6 @@ impl Arch {
     /// The same as `s.parse()`.
     pub fn parse(s: &str) -> Result<Arch, String> {
         s.parse()
-    }
-}
-
-impl std::fmt::Display for Arch {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl std::str::FromStr for Arch {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Arch, String> {
-        Arch::ALL
-            .into_iter()
-            .find(|a| a.as_str() == s)
-            .ok_or_else(|| format!("unknown architecture {s:?} (expected resnet18 or resnet34)"))
     }
 }
 
