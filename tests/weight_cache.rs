@@ -4,7 +4,7 @@
 
 mod common;
 use common::{assert_close, param, Rng};
-use lieposenet::ops::{self, bn_fused, conv2d::ConvCfg, BatchNormParams, Mode};
+use lieposenet::ops::{self, conv2d::ConvCfg, weight_cache, BatchNormParams, Mode};
 use lieposenet::{ParamStore, Tape, Tensor};
 
 /// conv → BN(eval) → ReLU without the fold (and without the cache): the reference.
@@ -52,10 +52,10 @@ fn prepared_weights_follow_every_change_of_the_parameters() {
     let x = rng.tensor(&[16, c_in, 14, 15], 1.0);
 
     // First batch prepares, the second reuses: the same bits, and memory is held.
-    bn_fused::release_prepared();
+    weight_cache::release_prepared();
     let v0 = store.version();
     let first = folded(&store, w, &p, &x);
-    assert!(bn_fused::prepared_bytes() > 0, "nothing was prepared");
+    assert!(weight_cache::prepared_bytes() > 0, "nothing was prepared");
     let again = folded(&store, w, &p, &x);
     assert_eq!(first, again);
     assert_eq!(store.version(), v0, "inference must not count as a change");
@@ -105,11 +105,11 @@ fn prepared_weights_follow_every_change_of_the_parameters() {
     assert_eq!(folded(&store, w, &p, &x), y3);
 
     // A training-mode convolution frees the prepared weights.
-    assert!(bn_fused::prepared_bytes() > 0);
+    assert!(weight_cache::prepared_bytes() > 0);
     let mut t = Tape::new();
     let xv = t.input(x.clone());
     let _ = ops::conv2d(&mut t, &store, xv, w, ConvCfg::new(1, 1));
-    assert_eq!(bn_fused::prepared_bytes(), 0);
+    assert_eq!(weight_cache::prepared_bytes(), 0);
 }
 
 /// The network's own inference path keeps the parameters' version, so every batch after the
@@ -134,9 +134,9 @@ fn predict_reuses_prepared_weights() {
         v,
         "predict changed the parameters' version"
     );
-    let held = bn_fused::prepared_bytes();
+    let held = weight_cache::prepared_bytes();
     assert!(held > 0, "predict prepared no weights");
     let second = net.predict(img);
     assert_eq!(first, second);
-    assert_eq!(bn_fused::prepared_bytes(), held);
+    assert_eq!(weight_cache::prepared_bytes(), held);
 }

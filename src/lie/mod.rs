@@ -13,20 +13,10 @@
 //! the axis from the symmetric part of R. All Jacobians are closed-form and finite on 0 ≤ θ ≤ π.
 
 pub mod quat;
+mod real;
 pub mod se3;
 pub(crate) mod series;
 pub mod so3;
 
+pub use real::Real;
 pub use se3::Se3;
-
-use nalgebra::RealField;
-
-/// The scalar types the geometry works in (`f32`, `f64`).
-pub trait Real: RealField + Copy {}
-impl<T: RealField + Copy> Real for T {}
-
-/// An `f64` literal in the working precision.
-#[inline]
-pub(crate) fn lit<T: Real>(x: f64) -> T {
-    nalgebra::convert(x)
-}

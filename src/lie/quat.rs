@@ -3,7 +3,8 @@
 
 use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector3, Vector4};
 
-use super::{lit, series, so3, Real};
+use super::real::{lit, Real};
+use super::{series, so3};
 
 /// Below this norm the raw quaternion's derivative factor `1/|q|` is capped at `1/QUAT_NORM_MIN`,
 /// so a collapsed network output gives a large but finite gradient (pointing the right way);

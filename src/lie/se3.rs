@@ -4,7 +4,8 @@ use std::ops::Mul;
 
 use nalgebra::{Matrix3, Matrix4, Matrix6, Vector3, Vector4, Vector6};
 
-use super::{lit, quat, series, so3, Real};
+use super::real::{lit, Real};
+use super::{quat, series, so3};
 use crate::pose::Pose;
 
 /// A rigid transform `x ↦ R x + t`.

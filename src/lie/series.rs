@@ -6,7 +6,7 @@
 //! forms below lose at most a couple of bits, except `f`, whose closed form cancels ~6× at θ = 2;
 //! it keeps its series (16 terms, rounding ≈ 3 ulps, truncation < 1e-23) up to θ = 3.2.
 
-use super::{lit, Real};
+use super::real::{lit, Real};
 
 const TERMS: usize = 12;
 /// Switch from series to closed form at θ² = 4 (θ = 2).

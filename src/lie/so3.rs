@@ -2,7 +2,8 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use super::{lit, series, Real};
+use super::real::{lit, Real};
+use super::series;
 
 /// `φ^`, the skew matrix with `φ^ v = φ × v`.
 pub fn hat<T: Real>(v: &Vector3<T>) -> Matrix3<T> {

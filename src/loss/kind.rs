@@ -4,10 +4,13 @@
 
 use crate::model::cli_enum::cli_enum;
 
-use super::{
-    LieFullLoss, LieL1Loss, LieL2Loss, LogQLoss, PoseLoss, PoseNetLearnedLoss, PoseNetLoss,
-    DEFAULT_BETA,
-};
+use super::lie_full::LieFullLoss;
+use super::lie_l1::LieL1Loss;
+use super::lie_l2::LieL2Loss;
+use super::logq::LogQLoss;
+use super::pose_loss::PoseLoss;
+use super::posenet::{PoseNetLoss, DEFAULT_BETA};
+use super::posenet_learned::PoseNetLearnedLoss;
 
 cli_enum! {
     /// One of the six pose losses (see the [`crate::loss`] module docs for their output layouts).

@@ -6,7 +6,9 @@
 
 use std::marker::PhantomData;
 
-use super::{pose_from_tq, two_term, LossParam, Penalty, PoseLoss, RotResidual, Weights};
+use super::common::pose_from_tq;
+use super::pose_loss::{LossParam, PoseLoss};
+use super::two_term::{two_term, Penalty, RotResidual, Weights};
 use crate::pose::Pose;
 
 /// What distinguishes one learned two-term loss.

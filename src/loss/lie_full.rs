@@ -15,7 +15,8 @@
 
 use nalgebra::{Matrix6, Vector3, Vector6};
 
-use super::{check_shapes, pose_from_tq, target_rt, LossParam, PoseLoss, QuatHead};
+use super::common::{check_shapes, pose_from_tq, target_rt, QuatHead};
+use super::pose_loss::{LossParam, PoseLoss};
 use crate::lie::{se3, Se3};
 use crate::pose::Pose;
 

@@ -4,7 +4,7 @@
 //! Initial values s_t = −3, s_r = 0 (REFERENCE.md).
 
 use super::learned::{Kind, Learned};
-use super::{lie_rot_residual, Penalty, RotResidual};
+use super::two_term::{lie_rot_residual, Penalty, RotResidual};
 use crate::pose::Pose;
 
 pub struct LieL1;

@@ -7,7 +7,7 @@
 use nalgebra::{Vector3, Vector4};
 
 use super::learned::{Kind, Learned};
-use super::{Penalty, RotResidual};
+use super::two_term::{Penalty, RotResidual};
 use crate::lie::quat;
 use crate::pose::Pose;
 

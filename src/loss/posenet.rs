@@ -3,7 +3,9 @@
 //! As in the paper's text, the *predicted* quaternion is normalised before the comparison; the
 //! target is unit with w ≥ 0 (from its matrix). Means are over batch × components.
 
-use super::{pose_from_tq, quat_residual, two_term, LossParam, Penalty, PoseLoss, Weights};
+use super::common::pose_from_tq;
+use super::pose_loss::{LossParam, PoseLoss};
+use super::two_term::{quat_residual, two_term, Penalty, Weights};
 use crate::pose::Pose;
 
 /// Default β = 500: inside the range Kendall et al. (PoseNet, 2015) report for indoor scenes

@@ -4,7 +4,7 @@
 //! values s_t = 0, s_r = −3 (Kendall & Cipolla 2017, the same as MapNet's defaults for `logq`).
 
 use super::learned::{Kind, Learned};
-use super::{quat_residual, Penalty, RotResidual};
+use super::two_term::{quat_residual, Penalty, RotResidual};
 use crate::pose::Pose;
 
 pub struct PoseNetLearned;

@@ -1,6 +1,6 @@
 //! Elementwise sum of two same-shaped values (the residual connection).
 
-use super::PAR_MIN;
+use super::common::PAR_MIN;
 use crate::autodiff::{Tape, Var};
 use rayon::prelude::*;
 

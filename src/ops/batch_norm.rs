@@ -5,7 +5,7 @@
 //! Saves its input (not the normalised x̂): the next op (ReLU) overwrites the output in place,
 //! and x̂ is recomputed from x, the mean and 1/σ in backward.
 
-use super::Mode;
+use super::common::Mode;
 use crate::autodiff::{Tape, Var};
 use crate::params::{ParamId, ParamStore};
 use crate::tensor::Tensor;

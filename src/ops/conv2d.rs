@@ -63,7 +63,7 @@ pub fn geometry(xs: &[usize], ws: &[usize], cfg: ConvCfg) -> Conv2dGeom {
 /// y = conv2d(x, params[w]).
 pub fn conv2d(tape: &mut Tape, params: &ParamStore, x: Var, w: ParamId, cfg: ConvCfg) -> Var {
     // Training changes the weights: inference's prepared copies would only hold memory.
-    super::bn_fused::release_prepared();
+    super::weight_cache::release_prepared();
     let weight = params.get(w);
     let g = geometry(tape.shape(&x), weight.shape(), cfg);
     let detail = move || {

@@ -2,7 +2,7 @@
 //! 1/(1−p); in evaluation, the identity. The mask comes from a counter-based hash of
 //! (seed, index), so it is the same whatever the thread count.
 
-use super::Mode;
+use super::common::Mode;
 use crate::autodiff::{Tape, Var};
 
 /// SplitMix64 finaliser: a good 64-bit mix of the counter.

@@ -6,29 +6,22 @@
 pub mod add;
 pub mod batch_norm;
 pub mod bn_fused;
+mod common;
 pub mod conv2d;
 pub mod dropout;
 pub mod linear;
 pub mod pool;
 pub mod reduce;
 pub mod unary;
+pub mod weight_cache;
 
 pub use add::add;
 pub use batch_norm::{batch_norm2d, BatchNormParams};
 pub use bn_fused::{batch_norm_add_relu, batch_norm_relu, conv_bn_eval, conv_bn_relu_maxpool_eval};
+pub use common::Mode;
 pub use conv2d::conv2d;
 pub use dropout::dropout;
 pub use linear::linear;
 pub use pool::{global_avg_pool, max_pool2d};
 pub use reduce::{flatten, mean, sum};
 pub use unary::{relu, tanh};
-
-/// Training or evaluation behaviour of batch-norm and dropout.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Mode {
-    Train,
-    Eval,
-}
-
-/// Below this many elements, elementwise loops stay on one thread (rayon overhead dominates).
-pub(crate) const PAR_MIN: usize = 1 << 15;

@@ -1,7 +1,7 @@
 //! Elementwise activations. Both save their output (not input): ReLU's mask and tanh's
 //! derivative 1 − y² are functions of y, so the input can be overwritten in place.
 
-use super::PAR_MIN;
+use super::common::PAR_MIN;
 use crate::autodiff::{Tape, Var};
 use rayon::prelude::*;
 
