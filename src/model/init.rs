@@ -8,32 +8,31 @@
 //! convolution and linear layer Kaiming-normal with fan-in and the ReLU gain
 //! (std = √(2 / fan_in), fan_in = c_in·k·k or n_in), every linear bias zero; batch-norm as above.
 
-use super::PoseNet;
+use super::cli_enum::cli_enum;
+use super::posenet::PoseNet;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
-use serde::{Deserialize, Serialize};
 
-/// Which initialisation a run starts from.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Init {
-    #[default]
-    Torchvision,
-    Reference,
+cli_enum! {
+    /// Which initialisation a run starts from; the names are what `--init` takes and
+    /// checkpoints store.
+    #[derive(Default)]
+    pub enum Init {
+        #[default]
+        Torchvision = "torchvision",
+        Reference = "reference",
+    }
+    parse_error = |s| format!("unknown initialisation {s:?} (expected torchvision or reference)");
 }
 
 impl Init {
-    pub const NAMES: [&'static str; 2] = ["torchvision", "reference"];
+    /// The user-visible names, in [`Init::ALL`]'s order (a clap `value_parser` list).
+    pub const NAMES: [&'static str; 2] = [Init::ALL[0].as_str(), Init::ALL[1].as_str()];
 
+    /// The same as `s.parse()`.
     pub fn parse(s: &str) -> Result<Init, String> {
-        match s {
-            "torchvision" => Ok(Init::Torchvision),
-            "reference" => Ok(Init::Reference),
-            _ => Err(format!(
-                "unknown initialisation {s:?} (expected torchvision or reference)"
-            )),
-        }
+        s.parse()
     }
 }
 

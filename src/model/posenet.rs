@@ -1,6 +1,7 @@
 //! PoseNet: a ResNet trunk, global average pool, then `fc` (512→hidden) → activation → dropout
 //! → `pose_head` (hidden→K). `hidden = 0` gives the paper text's single layer 512→K.
 
+use super::cli_enum::cli_enum;
 use super::resnet::{Arch, ResNet};
 use crate::autodiff::{Tape, Var};
 use crate::nn::Linear;
@@ -11,12 +12,14 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
-/// The hidden layer's non-linearity.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Activation {
-    Relu,
-    Tanh,
+cli_enum! {
+    /// The hidden layer's non-linearity; the names are what `--activation` takes and
+    /// checkpoints store.
+    pub enum Activation {
+        Relu = "relu",
+        Tanh = "tanh",
+    }
+    parse_error = |s| format!("unknown activation {s:?} (expected relu or tanh)");
 }
 
 /// Everything that fixes the network's shape and initial weights.

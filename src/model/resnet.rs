@@ -1,17 +1,20 @@
 //! ResNet18/34 backbones exactly as torchvision builds them (BasicBlock, 1×1/2 conv + BN
 //! downsample, torchvision tensor names), ending in global average pooling.
 
+use super::cli_enum::cli_enum;
 use crate::autodiff::{Tape, Var};
 use crate::nn::{BatchNorm2d, Conv2d};
 use crate::ops::{self, Mode};
 use crate::params::ParamStore;
 use rand::Rng;
 
-/// Which ResNet.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Arch {
-    ResNet18,
-    ResNet34,
+cli_enum! {
+    /// Which ResNet; the names are what `--arch` takes and checkpoints store.
+    pub enum Arch {
+        ResNet18 = "resnet18",
+        ResNet34 = "resnet34",
+    }
+    parse_error = |s| format!("unknown architecture {s:?} (expected resnet18 or resnet34)");
 }
 
 impl Arch {
@@ -22,20 +25,13 @@ impl Arch {
             Arch::ResNet34 => [3, 4, 6, 3],
         }
     }
+    /// The same as [`Arch::as_str`] (the older name).
     pub fn name(self) -> &'static str {
-        match self {
-            Arch::ResNet18 => "resnet18",
-            Arch::ResNet34 => "resnet34",
-        }
+        self.as_str()
     }
+    /// The same as `s.parse()`.
     pub fn parse(s: &str) -> Result<Arch, String> {
-        match s {
-            "resnet18" => Ok(Arch::ResNet18),
-            "resnet34" => Ok(Arch::ResNet34),
-            _ => Err(format!(
-                "unknown architecture {s:?} (expected resnet18 or resnet34)"
-            )),
-        }
+        s.parse()
     }
 }
 
