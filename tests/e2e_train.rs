@@ -35,8 +35,8 @@ fn scene() -> &'static PathBuf {
 fn config(out: PathBuf, loss: &str, epochs: usize) -> TrainConfig {
     TrainConfig {
         data: scene().clone(),
-        loss: loss.into(),
-        arch: "resnet18".into(),
+        loss: loss.parse().unwrap(),
+        arch: lieposenet::model::Arch::ResNet18,
         hidden: 256,
         epochs,
         batch: 16,

@@ -22,8 +22,8 @@ fn training_beats_the_constant_predictor_on_held_out_sequences() {
     render_scene(&dir.join("scene"), &scene).unwrap();
     let cfg = TrainConfig {
         data: dir.join("scene"),
-        loss: "lie-l1".into(),
-        arch: "resnet18".into(),
+        loss: "lie-l1".parse::<lieposenet::loss::LossKind>().unwrap(),
+        arch: lieposenet::model::Arch::ResNet18,
         hidden: 256,
         epochs: 5,
         batch: 16,

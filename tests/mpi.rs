@@ -45,8 +45,8 @@ fn scene() -> &'static PathBuf {
 fn config(data: &Path, out: PathBuf, epochs: usize, sync_bn: bool) -> TrainConfig {
     TrainConfig {
         data: data.to_path_buf(),
-        loss: "lie-full".into(),
-        arch: "resnet18".into(),
+        loss: lieposenet::loss::LossKind::LieFull,
+        arch: lieposenet::model::Arch::ResNet18,
         hidden: 64,
         epochs,
         batch: 8,

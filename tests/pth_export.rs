@@ -21,9 +21,9 @@ use lieposenet::Tensor;
 use std::path::{Path, PathBuf};
 
 /// The network: resnet34, `fc` 512→2048, ReLU, `pose_head` 2048→7 (the lie-l1 loss's outputs).
-const ARCH: &str = "resnet34";
+const ARCH: lieposenet::model::Arch = lieposenet::model::Arch::ResNet34;
 const HIDDEN: usize = 2048;
-const LOSS: &str = "lie-l1";
+const LOSS: lieposenet::loss::LossKind = lieposenet::loss::LossKind::LieL1;
 const OUTPUTS: usize = 7;
 /// The input batch, ImageNet-normalised-like values.
 const INPUT: [usize; 4] = [2, 3, 64, 64];
@@ -33,7 +33,7 @@ const TOL: f64 = 1e-4;
 
 fn fixture_net() -> PoseNet {
     let cfg = PoseNetConfig {
-        arch: ARCH.into(),
+        arch: ARCH,
         hidden: HIDDEN,
         activation: Activation::Relu,
         dropout: 0.0,
@@ -60,8 +60,8 @@ fn fixture_input() -> Tensor {
 /// A checkpoint of the fixture network, as `train` would write it (no Adam state).
 fn write_checkpoint(dir: &Path) -> PathBuf {
     let cfg = TrainConfig {
-        loss: LOSS.into(),
-        arch: ARCH.into(),
+        loss: LOSS,
+        arch: ARCH,
         hidden: HIDDEN,
         activation: Activation::Relu,
         dropout: 0.0,

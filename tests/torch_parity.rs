@@ -296,7 +296,7 @@ fn resnet34_step_case(policy: WinogradPolicy, case: &str) {
     let (t, m) = fixture(case);
     let names: Vec<&str> = m["names"].split(',').collect();
     let cfg = PoseNetConfig {
-        arch: "resnet34".into(),
+        arch: lieposenet::model::Arch::ResNet34,
         hidden: 2048,
         outputs: 28,
         ..Default::default()
@@ -492,7 +492,7 @@ fn torchvision_pth_file_loads_and_gives_pytorch_output() {
     )))
     .expect("load .pth");
     let cfg = PoseNetConfig {
-        arch: "resnet34".into(),
+        arch: lieposenet::model::Arch::ResNet34,
         ..Default::default()
     };
     let mut net = PoseNet::new(&cfg, 0).unwrap();

@@ -119,7 +119,7 @@ fn predict_reuses_prepared_weights() {
     let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
     use lieposenet::model::posenet::{PoseNet, PoseNetConfig};
     let cfg = PoseNetConfig {
-        arch: "resnet18".into(),
+        arch: lieposenet::model::Arch::ResNet18,
         hidden: 64,
         outputs: 7,
         ..Default::default()

@@ -2,10 +2,11 @@
 //! an MPI job.
 
 use super::threads::set_threads;
-use anyhow::{anyhow, Result};
+use anyhow::Result;
 use clap::Args;
 use lieposenet::data::{self, SynthConfig};
-use lieposenet::model::Activation;
+use lieposenet::loss::LossKind;
+use lieposenet::model::{Activation, Arch, Init};
 use lieposenet::run::dist::Comm;
 use lieposenet::run::{TrainConfig, Trainer};
 use std::path::PathBuf;
@@ -19,15 +20,15 @@ pub(crate) struct TrainArgs {
     /// Scenes to use (comma separated); default all found under --data.
     #[arg(long, value_delimiter = ',')]
     pub(crate) scenes: Vec<String>,
-    #[arg(long, default_value = "lie-full", value_parser = lieposenet::loss::LOSS_NAMES)]
-    pub(crate) loss: String,
-    #[arg(long, default_value = "resnet34", value_parser = ["resnet18", "resnet34"])]
-    pub(crate) arch: String,
+    #[arg(long, value_enum, default_value_t = LossKind::LieFull)]
+    pub(crate) loss: LossKind,
+    #[arg(long, value_enum, default_value_t = Arch::ResNet34)]
+    pub(crate) arch: Arch,
     /// Width of the hidden layer of the head (0: a single 512→K layer).
     #[arg(long, default_value_t = 2048)]
     pub(crate) hidden: usize,
-    #[arg(long, default_value = "relu", value_parser = ["relu", "tanh"])]
-    pub(crate) activation: String,
+    #[arg(long, value_enum, default_value_t = Activation::Relu)]
+    pub(crate) activation: Activation,
     #[arg(long, default_value_t = 0.0)]
     pub(crate) dropout: f32,
     /// Default 10 (paper); 10 on the built-in scene too.
@@ -71,8 +72,8 @@ pub(crate) struct TrainArgs {
     /// Initial weights (without --pretrained): torchvision's scheme (conv Kaiming fan-out,
     /// PyTorch-default linear layers) or the reference code's (Kaiming fan-in everywhere, zero
     /// biases).
-    #[arg(long, default_value = "torchvision", value_parser = lieposenet::model::Init::NAMES)]
-    pub(crate) init: String,
+    #[arg(long, value_enum, default_value_t = Init::Torchvision)]
+    pub(crate) init: Init,
     /// Colour jitter 0.2 (off in the paper).
     #[arg(long)]
     pub(crate) jitter: bool,
@@ -218,14 +219,10 @@ fn train_one(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
     let cfg = TrainConfig {
         data,
         scenes: a.scenes.clone(),
-        loss: a.loss.clone(),
-        arch: a.arch.clone(),
+        loss: a.loss,
+        arch: a.arch,
         hidden: a.hidden,
-        activation: if a.activation == "tanh" {
-            Activation::Tanh
-        } else {
-            Activation::Relu
-        },
+        activation: a.activation,
         dropout: a.dropout,
         epochs: a.epochs.unwrap_or(10),
         batch: a.batch.unwrap_or(if builtin { 16 } else { 64 }),
@@ -238,14 +235,14 @@ fn train_one(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
         lr_step: a.lr_step,
         lr_gamma: a.lr_gamma,
         jitter: a.jitter,
-        init: lieposenet::model::Init::parse(&a.init).map_err(|e| anyhow!(e))?,
+        init: a.init,
         sync_bn: a.sync_bn,
         stream: false,
         out: a
             .out
             .clone()
             .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss))),
-        floor_init: (a.loss == "lie-full").then_some(a.floor_init),
+        floor_init: (a.loss == LossKind::LieFull).then_some(a.floor_init),
         calib_holdout: a.holdout,
         calib_holdout_blocks: a.holdout_blocks,
         loss_lr: a.loss_lr,

@@ -75,7 +75,7 @@ mod tests {
     #[test]
     fn reference_init_is_kaiming_fan_in_with_zero_biases() {
         let cfg = PoseNetConfig {
-            arch: "resnet18".into(),
+            arch: crate::model::Arch::ResNet18,
             hidden: 256,
             outputs: 7,
             ..PoseNetConfig::default()

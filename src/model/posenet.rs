@@ -25,7 +25,7 @@ cli_enum! {
 /// Everything that fixes the network's shape and initial weights.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PoseNetConfig {
-    pub arch: String,
+    pub arch: Arch,
     pub hidden: usize,
     pub activation: Activation,
     pub dropout: f32,
@@ -35,7 +35,7 @@ pub struct PoseNetConfig {
 impl Default for PoseNetConfig {
     fn default() -> Self {
         PoseNetConfig {
-            arch: "resnet34".into(),
+            arch: Arch::ResNet34,
             hidden: 2048,
             activation: Activation::Relu,
             dropout: 0.0,
@@ -57,7 +57,7 @@ pub struct PoseNet {
 impl PoseNet {
     /// Builds the network with torchvision's initialisation from `seed`.
     pub fn new(cfg: &PoseNetConfig, seed: u64) -> Result<PoseNet, String> {
-        let arch = Arch::parse(&cfg.arch)?;
+        let arch = cfg.arch;
         if !(0.0..1.0).contains(&cfg.dropout) {
             return Err(format!("dropout must be in [0, 1), got {}", cfg.dropout));
         }

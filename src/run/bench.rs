@@ -17,8 +17,8 @@ pub struct BenchArgs {
     pub size: Vec<usize>,
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
-    #[arg(long, default_value = "resnet34")]
-    pub arch: String,
+    #[arg(long, value_enum, default_value_t = crate::model::Arch::ResNet34)]
+    pub arch: crate::model::Arch,
     #[arg(long, default_value_t = 5)]
     pub steps: usize,
     #[arg(long, default_value_t = 2048)]
@@ -108,7 +108,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
 fn run_steps(a: &BenchArgs) -> Result<()> {
     let (h, w) = (a.size[0], a.size[1]);
     let cfg = PoseNetConfig {
-        arch: a.arch.clone(),
+        arch: a.arch,
         hidden: a.hidden,
         outputs: a.outputs,
         ..Default::default()
@@ -284,7 +284,7 @@ fn describe(g: &Conv2dGeom) -> String {
 fn run_layers(a: &BenchArgs) -> Result<()> {
     let (h, w) = (a.size[0], a.size[1]);
     let cfg = PoseNetConfig {
-        arch: a.arch.clone(),
+        arch: a.arch,
         hidden: a.hidden,
         outputs: a.outputs,
         ..Default::default()
@@ -347,8 +347,8 @@ fn run_epoch(a: &BenchArgs) -> Result<()> {
     let out = std::env::temp_dir().join(format!("lieposenet-bench-epoch-{}", std::process::id()));
     let cfg = crate::run::TrainConfig {
         data,
-        loss: "posenet".into(),
-        arch: a.arch.clone(),
+        loss: crate::loss::LossKind::PoseNet,
+        arch: a.arch,
         hidden: a.hidden,
         epochs: 1,
         batch: a.batch,

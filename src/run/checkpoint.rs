@@ -133,7 +133,7 @@ impl Trainer {
         let out = &self.cfg.out;
         let file = MetricsFile {
             config: &self.cfg,
-            loss: self.cfg.loss.clone(),
+            loss: self.cfg.loss.to_string(),
             epochs: self.history.clone(),
             constant_baseline: Some(self.baseline.clone()),
         };

@@ -1,7 +1,8 @@
 //! What a training run depends on ([`TrainConfig`], stored in every checkpoint) and how it
 //! behaves under faults ([`RunOptions`], not part of its identity).
 
-use crate::model::{Activation, Init};
+use crate::loss::LossKind;
+use crate::model::{Activation, Arch, Init};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -10,8 +11,8 @@ use std::path::PathBuf;
 pub struct TrainConfig {
     pub data: PathBuf,
     pub scenes: Vec<String>,
-    pub loss: String,
-    pub arch: String,
+    pub loss: LossKind,
+    pub arch: Arch,
     pub hidden: usize,
     pub activation: Activation,
     pub dropout: f32,
@@ -74,8 +75,8 @@ impl Default for TrainConfig {
         TrainConfig {
             data: PathBuf::new(),
             scenes: vec![],
-            loss: "lie-full".into(),
-            arch: "resnet34".into(),
+            loss: LossKind::LieFull,
+            arch: Arch::ResNet34,
             hidden: 2048,
             activation: Activation::Relu,
             dropout: 0.0,

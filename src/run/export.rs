@@ -57,8 +57,8 @@ pub fn export(run: &Path, out: &Path) -> Result<usize> {
     match format {
         ExportFormat::Safetensors => {
             let mut meta = std::collections::BTreeMap::new();
-            meta.insert("loss".to_string(), r.cfg.loss.clone());
-            meta.insert("arch".to_string(), r.cfg.arch.clone());
+            meta.insert("loss".to_string(), r.cfg.loss.to_string());
+            meta.insert("arch".to_string(), r.cfg.arch.to_string());
             meta.insert("hidden".to_string(), r.cfg.hidden.to_string());
             meta.insert("outputs".to_string(), r.net.cfg.outputs.to_string());
             meta.insert("image_size".to_string(), r.cfg.size.to_string());

@@ -29,7 +29,7 @@ pub fn restore(path: &Path) -> Result<Restored> {
     let c = Checkpoint::load(&file)?;
     let cfg: TrainConfig = serde_json::from_value(c.config.clone())
         .with_context(|| format!("{}: invalid training configuration", file.display()))?;
-    let mut loss = loss::build(&cfg.loss).map_err(|e| anyhow!("{}: {e}", file.display()))?;
+    let mut loss = cfg.loss.build();
     for p in loss.params_mut() {
         if let Some((_, t)) = c.loss_params.iter().find(|(n, _)| *n == p.name) {
             if t.len() != p.value.len() {
@@ -46,7 +46,7 @@ pub fn restore(path: &Path) -> Result<Restored> {
         }
     }
     let ncfg = PoseNetConfig {
-        arch: cfg.arch.clone(),
+        arch: cfg.arch,
         hidden: cfg.hidden,
         activation: cfg.activation,
         dropout: cfg.dropout,

@@ -10,7 +10,7 @@ use crate::autodiff::Tape;
 use crate::baseline::Baseline;
 use crate::data::{self, Loader, LoaderConfig, Sample, Split};
 use crate::io::Checkpoint;
-use crate::loss::{self, PoseLoss};
+use crate::loss::PoseLoss;
 use crate::metrics::{median_errors, SceneErrors};
 use crate::model::{init, Init, PoseNet, PoseNetConfig};
 use crate::ops::Mode;
@@ -112,10 +112,10 @@ impl Trainer {
                 cfg.size
             );
         }
-        let mut loss = loss::build(&cfg.loss).map_err(|e| anyhow!(e))?;
+        let mut loss = cfg.loss.build();
         crate::loss::set_floor_init(loss.as_mut(), cfg.floor_init)?;
         let ncfg = PoseNetConfig {
-            arch: cfg.arch.clone(),
+            arch: cfg.arch,
             hidden: cfg.hidden,
             activation: cfg.activation,
             dropout: cfg.dropout,
