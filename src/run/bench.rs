@@ -105,15 +105,22 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     })
 }
 
+impl BenchArgs {
+    /// The benchmarked network: seed 0, the asked architecture, head and outputs.
+    fn network(&self) -> Result<PoseNet> {
+        let cfg = PoseNetConfig {
+            arch: self.arch,
+            hidden: self.hidden,
+            outputs: self.outputs,
+            ..Default::default()
+        };
+        PoseNet::new(&cfg, 0).map_err(|e| anyhow!(e))
+    }
+}
+
 fn run_steps(a: &BenchArgs) -> Result<()> {
     let (h, w) = (a.size[0], a.size[1]);
-    let cfg = PoseNetConfig {
-        arch: a.arch,
-        hidden: a.hidden,
-        outputs: a.outputs,
-        ..Default::default()
-    };
-    let mut net = PoseNet::new(&cfg, 0).map_err(|e| anyhow!(e))?;
+    let mut net = a.network()?;
     let mut adam = Adam::default();
     let x: Vec<f32> = (0..a.batch * 3 * h * w)
         .map(|i| ((i * 2654435761) % 1000) as f32 / 500.0 - 1.0)
@@ -283,13 +290,7 @@ fn describe(g: &Conv2dGeom) -> String {
 /// share it), times in milliseconds per call for the whole batch.
 fn run_layers(a: &BenchArgs) -> Result<()> {
     let (h, w) = (a.size[0], a.size[1]);
-    let cfg = PoseNetConfig {
-        arch: a.arch,
-        hidden: a.hidden,
-        outputs: a.outputs,
-        ..Default::default()
-    };
-    let net = PoseNet::new(&cfg, 0).map_err(|e| anyhow!(e))?;
+    let net = a.network()?;
     let mut distinct: Vec<(Vec<String>, Conv2dGeom)> = Vec::new();
     for (name, g) in conv_geometries(&net, a.batch, h, w) {
         match distinct.iter_mut().find(|(_, d)| *d == g) {

@@ -2,7 +2,7 @@
 //! behaves under faults ([`RunOptions`], not part of its identity).
 
 use crate::loss::LossKind;
-use crate::model::{Activation, Arch, Init};
+use crate::model::{Activation, Arch, Init, PoseNetConfig};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -104,6 +104,19 @@ impl Default for TrainConfig {
 }
 
 /// Per scene: (median translation error in m, median rotation error in °).
+impl TrainConfig {
+    /// The network this configuration trains, with `outputs` outputs (the loss's).
+    pub fn network(&self, outputs: usize) -> PoseNetConfig {
+        PoseNetConfig {
+            arch: self.arch,
+            hidden: self.hidden,
+            activation: self.activation,
+            dropout: self.dropout,
+            outputs,
+        }
+    }
+}
+
 /// How a run behaves under faults; not part of the run's identity (not in the checkpoint).
 #[derive(Clone, Debug, PartialEq)]
 pub struct RunOptions {

@@ -343,7 +343,7 @@ mod mpi_comm {
     use super::{Comm, Pending};
     use anyhow::{anyhow, Result};
     use mpi::collective::{CommunicatorCollectives, Root, SystemOperation};
-    use mpi::datatype::PartitionMut;
+    use mpi::datatype::{Equivalence, PartitionMut};
     use mpi::environment::Universe;
     use mpi::request::{LocalScope, Request, Scope};
     use mpi::topology::{Communicator, SimpleCommunicator};
@@ -517,6 +517,22 @@ mod mpi_comm {
         }
     }
 
+    /// The element-wise sum of `buf` over every rank (a non-blocking all-reduce, polled by
+    /// [`complete`] so a dead rank ends the job instead of hanging it).
+    fn sum_all<T: Equivalence + Copy + Default>(
+        world: &SimpleCommunicator,
+        ctx: &Ctx,
+        buf: &[T],
+        what: &str,
+    ) -> Vec<T> {
+        let mut out = vec![T::default(); buf.len()];
+        mpi::request::scope(|sc: &LocalScope<'_>| {
+            let r = world.immediate_all_reduce_into(sc, buf, &mut out[..], SystemOperation::sum());
+            complete(r, ctx, what, buf.len());
+        });
+        out
+    }
+
     struct Ctx {
         rank: usize,
         size: usize,
@@ -542,30 +558,11 @@ mod mpi_comm {
             ctx.seq += 1;
             match job {
                 Job::ReduceF32(buf, reply) => {
-                    let mut out = vec![0.0f32; buf.len()];
-                    mpi::request::scope(|sc: &LocalScope<'_>| {
-                        let r = world.immediate_all_reduce_into(
-                            sc,
-                            &buf[..],
-                            &mut out[..],
-                            SystemOperation::sum(),
-                        );
-                        complete(r, &ctx, "gradient all-reduce", buf.len());
-                    });
-                    let _ = reply.send(out);
+                    let _ = reply.send(sum_all(&world, &ctx, &buf, "gradient all-reduce"));
                 }
                 Job::ReduceF64(buf, reply) => {
-                    let mut out = vec![0.0f64; buf.len()];
-                    mpi::request::scope(|sc: &LocalScope<'_>| {
-                        let r = world.immediate_all_reduce_into(
-                            sc,
-                            &buf[..],
-                            &mut out[..],
-                            SystemOperation::sum(),
-                        );
-                        complete(r, &ctx, "batch-norm statistics all-reduce", buf.len());
-                    });
-                    let _ = reply.send(out);
+                    let what = "batch-norm statistics all-reduce";
+                    let _ = reply.send(sum_all(&world, &ctx, &buf, what));
                 }
                 Job::GatherU64(v, reply) => {
                     let mut out = vec![0u64; size];

@@ -3,7 +3,7 @@
 use super::config::TrainConfig;
 use crate::io::Checkpoint;
 use crate::loss;
-use crate::model::{PoseNet, PoseNetConfig};
+use crate::model::PoseNet;
 use anyhow::{anyhow, Context, Result};
 use std::path::{Path, PathBuf};
 
@@ -45,14 +45,8 @@ pub fn restore(path: &Path) -> Result<Restored> {
             p.value.copy_from_slice(t.data());
         }
     }
-    let ncfg = PoseNetConfig {
-        arch: cfg.arch,
-        hidden: cfg.hidden,
-        activation: cfg.activation,
-        dropout: cfg.dropout,
-        outputs: loss.num_outputs(),
-    };
-    let mut net = PoseNet::new(&ncfg, 0).map_err(|e| anyhow!("{}: {e}", file.display()))?;
+    let mut net = PoseNet::new(&cfg.network(loss.num_outputs()), 0)
+        .map_err(|e| anyhow!("{}: {e}", file.display()))?;
     net.load_all(&c.model)
         .map_err(|e| anyhow!("{}: {e}", file.display()))?;
     let calibration = match c.extra.get(crate::uncertainty::CHECKPOINT_KEY) {

@@ -12,7 +12,7 @@ use crate::data::{self, Loader, LoaderConfig, Sample, Split};
 use crate::io::Checkpoint;
 use crate::loss::PoseLoss;
 use crate::metrics::{median_errors, SceneErrors};
-use crate::model::{init, Init, PoseNet, PoseNetConfig};
+use crate::model::{init, Init, PoseNet};
 use crate::ops::Mode;
 use crate::optim::Adam;
 use crate::tensor::Tensor;
@@ -114,14 +114,8 @@ impl Trainer {
         }
         let mut loss = cfg.loss.build();
         crate::loss::set_floor_init(loss.as_mut(), cfg.floor_init)?;
-        let ncfg = PoseNetConfig {
-            arch: cfg.arch,
-            hidden: cfg.hidden,
-            activation: cfg.activation,
-            dropout: cfg.dropout,
-            outputs: loss.num_outputs(),
-        };
-        let mut net = PoseNet::new(&ncfg, cfg.seed).map_err(|e| anyhow!(e))?;
+        let mut net =
+            PoseNet::new(&cfg.network(loss.num_outputs()), cfg.seed).map_err(|e| anyhow!(e))?;
         if cfg.init == Init::Reference {
             init::reference_init(&mut net, cfg.seed);
         }
