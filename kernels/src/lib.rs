@@ -28,6 +28,22 @@ pub use pool::{
     maxpool2d_forward_values,
 };
 
+/// A `*mut f32` that may cross threads. Used only where tasks write provably disjoint
+/// elements of one output buffer that no set of `&mut` slices can describe (strided blocks,
+/// packed panels): every dereference is on elements one task owns, see each use.
+#[derive(Clone, Copy)]
+pub(crate) struct SendPtr(pub(crate) *mut f32);
+// SAFETY: the pointer is only dereferenced on disjoint elements, see each use.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    // A method (not field access) so closures capture the whole Sync wrapper.
+    #[inline(always)]
+    pub(crate) fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
 /// Geometry of a 2-D convolution: no bias, dilation 1, groups 1.
 ///
 /// Buffers: `x: [n, c_in, h, w]`, `w: [c_out, c_in, kh, kw]`, `y: [n, c_out, out_h, out_w]`,

@@ -29,13 +29,7 @@ pub fn maxpool2d_forward(g: &Pool2dGeom, x: &[f32], y: &mut [f32], argmax: &mut 
     let (oh, ow) = (g.out_h(), g.out_w());
     let plane = g.h * g.w;
     #[cfg(target_arch = "x86_64")]
-    let simd = g.k == 3
-        && g.s == 2
-        && matches!(
-            crate::micro::active(),
-            crate::micro::Isa::Avx2 | crate::micro::Isa::Avx512
-        )
-        && is_x86_feature_detected!("avx2");
+    let simd = g.k == 3 && g.s == 2 && crate::micro::simd_ok();
     #[cfg(not(target_arch = "x86_64"))]
     let simd = false;
     y.par_chunks_mut(oh * ow)
@@ -220,11 +214,7 @@ pub fn maxpool2d_forward_values(g: &Pool2dGeom, x: &[f32], y: &mut [f32]) {
     let padded = (ow - 1) * g.s + g.k;
     let buf_len = padded.max(g.p + g.w);
     #[cfg(target_arch = "x86_64")]
-    let avx2 = is_x86_feature_detected!("avx2")
-        && matches!(
-            crate::micro::active(),
-            crate::micro::Isa::Avx2 | crate::micro::Isa::Avx512
-        );
+    let avx2 = crate::micro::simd_ok();
     y.par_chunks_mut(oh * ow)
         .enumerate()
         .with_min_len(POOL_MIN_PLANES)

@@ -22,7 +22,7 @@ mod pack;
 pub mod taps;
 
 use crate::micro::Micro;
-use crate::Conv2dGeom;
+use crate::{Conv2dGeom, SendPtr};
 use pack::{
     col2im_add, col2im_add_raw, image_runs, pack_channels, pack_channels_t, pack_cols, pack_cols_t,
     segments,
@@ -85,20 +85,6 @@ impl Default for Tuning {
             bw_ranges: 8,
             taps: None,
         }
-    }
-}
-
-/// A `*mut f32` that may cross threads. Used only where tasks write provably disjoint
-/// elements of one output buffer that no set of `&mut` slices can describe (strided blocks).
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: the pointer is only dereferenced on disjoint elements, see each use.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-impl SendPtr {
-    // A method (not field access) so closures capture the whole Sync wrapper.
-    fn get(self) -> *mut f32 {
-        self.0
     }
 }
 

@@ -13,6 +13,12 @@
 //!
 //! `LIEPOSENET_ISA=avx512|avx2|portable` (read once) forces a path at or below what the CPU has,
 //! so the tests can cover every path the machine runs; [`Micro::for_isa`] gives any path directly.
+//!
+//! This is the crate's one run-time ISA decision: every kernel asks [`active`] (or the `isa` of
+//! the [`Micro`] it was handed) and never the CPU directly. Loops outside the microkernels that
+//! have AVX2 + FMA builds (pooling, packing, Winograd's transforms) take them exactly when
+//! [`Isa::simd`] of that path holds ([`simd_ok`] for the active path), so forcing
+//! `LIEPOSENET_ISA=portable` or `avx2` forces every kernel.
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx2;
@@ -66,6 +72,14 @@ impl Isa {
             _ => false,
         }
     }
+
+    /// Whether loops outside the microkernels (pooling, packing, Winograd's transforms) may
+    /// run their AVX2 + FMA builds on this path: it is AVX2 or AVX-512 and the CPU has AVX2 and
+    /// FMA (every AVX-512 CPU does; checked anyway, since those builds are only sound there).
+    #[inline]
+    pub fn simd(self) -> bool {
+        matches!(self, Isa::Avx2 | Isa::Avx512) && Isa::Avx2.supported()
+    }
 }
 
 /// Every path this CPU can run, best last.
@@ -102,11 +116,11 @@ pub fn active() -> Isa {
     })
 }
 
-/// Whether code outside the kernels may take its AVX2 + FMA builds: the [`active`] path is
-/// AVX2 or AVX-512 (so `LIEPOSENET_ISA=portable` keeps every loop on the baseline build).
+/// Whether code outside the kernels may take its AVX2 + FMA builds: [`Isa::simd`] of the
+/// [`active`] path (so `LIEPOSENET_ISA=portable` keeps every loop on the baseline build).
 #[inline]
 pub fn simd_ok() -> bool {
-    matches!(active(), Isa::Avx2 | Isa::Avx512)
+    active().simd()
 }
 
 /// Tile kernel: `C[0..mr, 0..nr] (+)= A_panel · B_panel` over `kc` steps; C has row stride

@@ -1,0 +1,687 @@
+//! Backward-weight: `dM = A dY Aᵀ` and `V = Bᵀ d B` per tile, `dU[ξ] = Σ_tiles dM[ξ] V[ξ]ᵀ`
+//! and `dW = Gᵀ dU G` (see the module comment of [`super`]).
+
+use super::scratch::{give_scratch, take_scratch};
+#[cfg(target_arch = "x86_64")]
+use super::simd;
+use super::tiles::{load_tiles, Padded, Tiles, PATCH};
+use super::transform::{self, Shape, AMAX, LANES, V, Z};
+use super::{supports, Tile};
+use crate::micro::{Isa, Micro};
+use crate::{Conv2dGeom, SendPtr};
+use rayon::prelude::*;
+
+/// Float budget of backward-weight's per-chunk `V` and `dM` panels (8 MiB).
+pub const BW_CHUNK_BUDGET: usize = 1 << 21;
+/// Tiles per backward-weight chunk, at least and at most (4 under Miri, so that its tiny
+/// shapes reach the chunked path).
+const BW_CHUNK_MIN: usize = if cfg!(miri) { 1 } else { 64 };
+const BW_CHUNK_MAX: usize = if cfg!(miri) { 4 } else { 1024 };
+/// Backward-weight transform tasks cover this many tiles each.
+const BW_TILES_PER_TASK: usize = 4;
+/// Floats of one [`bw_one_chunk`] task's dU slab (1.2 MB: well inside a core's L2).
+const BW_SLAB_BUDGET: usize = 300_000;
+/// Backward-weight keeps one dU per task when dU has at most this many floats (1 MiB) ...
+const BW_PRIVATE_DU: usize = 1 << 18;
+/// ... over this many fixed tile ranges ...
+const BW_PRIVATE_TASKS: usize = 8;
+/// ... transformed and multiplied this many tiles at a time (2 under Miri, so that its tiny
+/// shapes reach this path).
+const BW_SUB_TILES: usize = if cfg!(miri) { 2 } else { 32 };
+
+/// `dw = conv_backward_weight(x, dy)` by Winograd (the exact gradient of the Winograd forward
+/// in `w`, which equals the true one in exact arithmetic); `dw` is overwritten.
+pub fn backward_weight(g: &Conv2dGeom, tile: Tile, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    backward_weight_with(Micro::active().for_columns(g.c_in), g, tile, x, dy, dw)
+}
+
+/// [`backward_weight`] on an explicit microkernel.
+pub fn backward_weight_with(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
+    if dw.is_empty() {
+        return;
+    }
+    if g.n == 0 {
+        dw.fill(0.0);
+        return;
+    }
+    by_tile!(tile, bw_core(micro, g, x, dy, dw))
+}
+
+/// Backward-weight (see the module comment).
+fn bw_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
+    let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
+    let tl = Tiles::new(g, K::MH, K::MW);
+    let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(BW_CHUNK_MIN, BW_CHUNK_MAX);
+    let isa = micro.isa;
+    let xp = Padded::new(x, g.n * c_in, &tl, K::AH, K::AW);
+    if bw_private_pays(t, co_r * ci_r, tl.count) {
+        return bw_private::<K>(micro, g, &tl, &xp, dy, dw);
+    }
+
+    if tl.count <= kt {
+        return bw_one_chunk::<K>(micro, g, &tl, &xp, dy, dw);
+    }
+
+    // Chunk 0 overwrites dU (accumulate = false); padding rows and columns (stale from an
+    // earlier call) are never read by the final transform.
+    let mut du = take_scratch(t * co_r * ci_r);
+    // Cleared by all workers: as a serial memset per call the 8 MB pair cost 5 % of layers
+    // 3-4's backward-weight; cached between calls instead, it added 8-12 MB to a step's peak.
+    let mut vp = crate::zeroed_par(t * ci_r * kt.min(tl.count));
+    let mut mp = crate::zeroed_par(t * co_r * kt.min(tl.count));
+    for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
+        let k = kt.min(tl.count - t0);
+        bw_chunk_panels::<K>(
+            isa, &tl, c_in, c_out, &xp, dy, t0, k, mr, nr, &mut vp, &mut mp,
+        );
+        du[..t * co_r * ci_r]
+            .par_chunks_mut(co_r * ci_r)
+            .enumerate()
+            .for_each(|(xi, d)| {
+                for ip in 0..co_pan {
+                    for jp in 0..ci_pan {
+                        // SAFETY: A panel (ξ·co_pan + ip) of `mp` holds k·mr floats, B panel
+                        // (ξ·ci_pan + jp) of `vp` k·nr floats (the chunk layout written above),
+                        // and the C tile at rows ip·mr, columns jp·nr of dU[ξ] (co_r × ci_r,
+                        // row stride ci_r) lies inside `d`.
+                        unsafe {
+                            micro.tile(
+                                k,
+                                mp.as_ptr().add((xi * co_pan + ip) * k * mr),
+                                vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
+                                d.as_mut_ptr().add(ip * mr * ci_r + jp * nr),
+                                ci_r,
+                                chunk > 0,
+                            );
+                        }
+                    }
+                }
+            });
+    }
+
+    let dur = &du;
+    dw.par_chunks_mut(c_in * 9)
+        .enumerate()
+        .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
+    give_scratch(du);
+}
+
+/// Writes the packed `V` and `dM` panels of tiles `t0 .. t0 + k` (chunk columns `0..k`, see
+/// [`bw_tile_body`]) into `vp` and `mp`, tasks of [`BW_TILES_PER_TASK`] tiles.
+#[allow(clippy::too_many_arguments)]
+fn bw_chunk_panels<K: Shape>(
+    isa: Isa,
+    tl: &Tiles,
+    c_in: usize,
+    c_out: usize,
+    xp: &Padded,
+    dy: &[f32],
+    t0: usize,
+    k: usize,
+    mr: usize,
+    nr: usize,
+    vp: &mut [f32],
+    mp: &mut [f32],
+) {
+    let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
+    (0..k.div_ceil(BW_TILES_PER_TASK))
+        .into_par_iter()
+        .for_each(|task| {
+            let j1 = ((task + 1) * BW_TILES_PER_TASK).min(k);
+            for j in task * BW_TILES_PER_TASK..j1 {
+                bw_tile::<K>(isa, tl, c_in, c_out, xp, dy, t0, j, k, mr, nr, vpp, mpp);
+            }
+        });
+}
+
+/// Backward-weight when all tiles fit one chunk (small planes: layers 3-4 at 64×85, layer 4
+/// at 128×171): the chunk's panels are written once, then one task per group of c_out panels
+/// ([`bw_group_panels`]) multiplies them into its own rows of dU for every ξ and transforms
+/// those rows into dW at once.
+/// dU is never held whole (30 · 512 · 528 floats, 32 MB, for F4x3 on layer 4, which raised
+/// the step's peak); each task's slab stays in its core's L2. Every dU element is the same
+/// single K-ordered microkernel sum as in the chunked path, so the bits are the same.
+fn bw_one_chunk<K: Shape>(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tl: &Tiles,
+    xp: &Padded,
+    dy: &[f32],
+    dw: &mut [f32],
+) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
+    let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
+    let isa = micro.isa;
+    let k = tl.count;
+    let mut vp = crate::zeroed_par(t * ci_r * k);
+    let mut mp = crate::zeroed_par(t * co_r * k);
+    bw_chunk_panels::<K>(isa, tl, c_in, c_out, xp, dy, 0, k, mr, nr, &mut vp, &mut mp);
+    let (vp, mp) = (&vp, &mp);
+    let gp = bw_group_panels(t, mr, ci_r, co_pan);
+    let gm = gp * mr;
+    dw.par_chunks_mut(gm * c_in * 9).enumerate().for_each_init(
+        Vec::new,
+        |slab: &mut Vec<f32>, (gi, rows)| {
+            // This group's dU rows for every ξ: slab[(ξ · gm + r) · ci_r + ci]. Every
+            // element is overwritten (accumulate = false) before it is read.
+            slab.resize(t * gm * ci_r, 0.0);
+            let p0 = gi * gp;
+            let np = gp.min(co_pan - p0);
+            for xi in 0..t {
+                for jp in 0..ci_pan {
+                    // One B panel, in L1, against the group's A panels.
+                    for ip in 0..np {
+                        // SAFETY: A panel (ξ·co_pan + p0 + ip) of `mp` holds k·mr floats, B
+                        // panel (ξ·ci_pan + jp) of `vp` k·nr floats (bw_tile's layout), and the
+                        // C tile at rows ξ·gm + ip·mr.., columns jp·nr.. of the slab (row
+                        // stride ci_r) lies in it.
+                        unsafe {
+                            micro.tile(
+                                k,
+                                mp.as_ptr().add((xi * co_pan + p0 + ip) * k * mr),
+                                vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
+                                slab.as_mut_ptr().add((xi * gm + ip * mr) * ci_r + jp * nr),
+                                ci_r,
+                                false,
+                            );
+                        }
+                    }
+                }
+            }
+            let sl = &slab[..];
+            for (r, row) in rows.chunks_mut(c_in * 9).enumerate() {
+                bw_weights_row::<K>(isa, sl, r, gm, ci_r, c_in, row);
+            }
+        },
+    );
+}
+
+/// c_out panels per task of [`bw_one_chunk`]. Each task reads every transformed input panel
+/// once, so grouping panels cuts that traffic: one panel per task read the 4 MB of panels 16
+/// times on layer 2 at 64×85 (13 % of the call, measured), whose panels do not fit L2. Up to
+/// 4 panels, while the task's dU slab (`t` points × the group's rows × `ci_r`) stays within
+/// [`BW_SLAB_BUDGET`] (layer 4's F2x3 slab at 4 panels ran slower than at 2).
+fn bw_group_panels(t: usize, mr: usize, ci_r: usize, co_pan: usize) -> usize {
+    (1..=4)
+        .rev()
+        .find(|&gp| gp == 1 || t * gp * mr * ci_r <= BW_SLAB_BUDGET)
+        .unwrap_or(1)
+        .min(co_pan.max(1))
+}
+
+/// Whether backward-weight takes [`bw_private`]: dU (`t` transform points of `cc` padded
+/// channel pairs) small enough to keep one per task, and enough tiles that every task range
+/// holds a sub-chunk (only measured to pay on layer 1; layer 2's 2.6 MB dU did not).
+pub(super) fn bw_private_pays(t: usize, cc: usize, tiles: usize) -> bool {
+    t * cc <= BW_PRIVATE_DU && tiles >= BW_PRIVATE_TASKS * BW_SUB_TILES
+}
+
+/// Backward-weight for few channels and many tiles (layer 1): the shared-chunk scheme above
+/// writes 2.25× the input and dy as transformed panels per call, which on layer 1 leave the
+/// cache and come back for the GEMM (measured: two thirds of the call in the transforms).
+/// Here each of [`BW_PRIVATE_TASKS`] fixed tile ranges transforms [`BW_SUB_TILES`] tiles at a
+/// time into panels that stay in its core's L2 and multiplies them at once into its own dU;
+/// the task dUs are then summed in task order. The partition depends on the geometry only, so
+/// the bits do not depend on the thread count.
+fn bw_private<K: Shape>(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tl: &Tiles,
+    xp: &Padded,
+    dy: &[f32],
+    dw: &mut [f32],
+) {
+    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
+    let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
+    let isa = micro.isa;
+    let du_len = t * co_r * ci_r;
+    let per = tl.count.div_ceil(BW_PRIVATE_TASKS);
+    // Every part is overwritten by its first sub-chunk (each range holds at least one tile:
+    // bw_core asks for count ≥ tasks · sub-tiles), so stale scratch contents never show.
+    let mut parts = take_scratch(BW_PRIVATE_TASKS * du_len);
+    parts[..BW_PRIVATE_TASKS * du_len]
+        .par_chunks_mut(du_len)
+        .enumerate()
+        .for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(vp, mp): &mut (Vec<f32>, Vec<f32>), (p, dup)| {
+                vp.resize(t * ci_r * BW_SUB_TILES, 0.0);
+                mp.resize(t * co_r * BW_SUB_TILES, 0.0);
+                let (a0, a1) = (p * per, ((p + 1) * per).min(tl.count));
+                for (si, s0) in (a0..a1).step_by(BW_SUB_TILES).enumerate() {
+                    let k = BW_SUB_TILES.min(a1 - s0);
+                    let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
+                    for j in 0..k {
+                        bw_tile::<K>(isa, tl, c_in, c_out, xp, dy, s0, j, k, mr, nr, vpp, mpp);
+                    }
+                    for xi in 0..t {
+                        for jp in 0..ci_pan {
+                            for ip in 0..co_pan {
+                                // SAFETY: as in bw_core: A panel (ξ, ip) of `mp` holds k·mr
+                                // floats, B panel (ξ, jp) of `vp` k·nr, and the C tile at rows
+                                // ip·mr, columns jp·nr of this part's dU[ξ] lies in `dup`.
+                                unsafe {
+                                    micro.tile(
+                                        k,
+                                        mp.as_ptr().add((xi * co_pan + ip) * k * mr),
+                                        vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
+                                        dup.as_mut_ptr()
+                                            .add(xi * co_r * ci_r + ip * mr * ci_r + jp * nr),
+                                        ci_r,
+                                        si > 0,
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
+            },
+        );
+    // dU = Σ parts in task order, then dW from dU as in bw_core.
+    let mut du = vec![0.0f32; du_len];
+    let pr = &parts;
+    du.par_chunks_mut(co_r * ci_r)
+        .enumerate()
+        .for_each(|(xi, d)| {
+            let off = xi * co_r * ci_r;
+            d.copy_from_slice(&pr[off..off + d.len()]);
+            for p in 1..BW_PRIVATE_TASKS {
+                for (o, &v) in d.iter_mut().zip(&pr[p * du_len + off..][..co_r * ci_r]) {
+                    *o += v;
+                }
+            }
+        });
+    give_scratch(parts);
+    let dur = &du;
+    dw.par_chunks_mut(c_in * 9)
+        .enumerate()
+        .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
+}
+
+isa_dispatch!(bw_weights_row => bw_weights_row_body(
+    du: &[f32], co: usize, co_r: usize, ci_r: usize, c_in: usize, row: &mut [f32],
+));
+
+/// `dW[co, ci] = Gᵀ dU[·, co, ci] G` for all `ci` (lanes over consecutive `ci`).
+#[inline(always)]
+fn bw_weights_row_body<K: Shape, const S: bool>(
+    du: &[f32],
+    co: usize,
+    co_r: usize,
+    ci_r: usize,
+    c_in: usize,
+    row: &mut [f32],
+) {
+    let aw = K::AW;
+    for c0 in (0..c_in).step_by(LANES) {
+        let lanes = LANES.min(c_in - c0);
+        let mut u = [[Z; AMAX]; AMAX];
+        for (i, ui) in u.iter_mut().enumerate().take(K::AH) {
+            for (j, uij) in ui.iter_mut().enumerate().take(aw) {
+                let src = &du[((i * aw + j) * co_r + co) * ci_r + c0..][..lanes];
+                if lanes == LANES {
+                    // SAFETY: `src` is LANES floats long.
+                    *uij = unsafe { (src.as_ptr() as *const V).read_unaligned() };
+                } else {
+                    for (d, &s) in uij.iter_mut().zip(src) {
+                        *d = s;
+                    }
+                }
+            }
+        }
+        let gk = transform::weight_adjoint_2d::<K>(u);
+        for l in 0..lanes {
+            let dst = &mut row[(c0 + l) * 9..(c0 + l) * 9 + 9];
+            for (k, o) in dst.iter_mut().enumerate() {
+                *o = gk[k / 3][k % 3][l];
+            }
+        }
+    }
+}
+
+isa_dispatch!(bw_tile => bw_tile_body(
+    tl: &Tiles, c_in: usize, c_out: usize, xp: &Padded, dy: &[f32], t0: usize, j: usize,
+    k: usize, mr: usize, nr: usize, vp: SendPtr, mp: SendPtr,
+));
+
+/// Gathers the rh × rw dy tile of 8 channel planes into lane vectors (lanes past `lanes`
+/// zero).
+#[inline(always)]
+fn bw_gather_dy(
+    yv: &mut [[V; AMAX]; AMAX],
+    planes: &[&[f32]; LANES],
+    rh: usize,
+    rw: usize,
+    ow: usize,
+    lanes: usize,
+) {
+    for (r, yr) in yv.iter_mut().enumerate().take(rh) {
+        for (cc, yrc) in yr.iter_mut().enumerate().take(rw) {
+            *yrc = std::array::from_fn(|l| planes[l][r * ow + cc]);
+            // Lanes past c_out read a duplicate of the last channel: zero them.
+            for v in yrc.iter_mut().skip(lanes) {
+                *v = 0.0;
+            }
+        }
+    }
+}
+
+/// Backward-weight transforms of tile `t0 + j` (chunk column `j` of `k`): `V = Bᵀ d B` of every
+/// input channel into B panels over c_in (`vp[((ξ · ci_pan + ci / nr) · k + j) · nr + ci % nr]`)
+/// and `dM = A dY Aᵀ` of every output channel into A panels over c_out
+/// (`mp[((ξ · co_pan + co / mr) · k + j) · mr + co % mr]`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn bw_tile_body<K: Shape, const S: bool>(
+    tl: &Tiles,
+    c_in: usize,
+    c_out: usize,
+    xp: &Padded,
+    dy: &[f32],
+    t0: usize,
+    j: usize,
+    k: usize,
+    mr: usize,
+    nr: usize,
+    vp: SendPtr,
+    mp: SendPtr,
+) {
+    let (img, oy0, ox0) = tl.locate(t0 + j);
+    bw_tile_input::<K, S>(c_in, xp, xp.window(img * c_in, oy0, ox0), j, k, nr, vp);
+    bw_tile_output::<K, S>(tl, c_out, dy, (img, oy0, ox0), j, k, mr, mp);
+}
+
+/// The `V` half of [`bw_tile_body`]: every input channel's window (channel 0's at `base` in
+/// the padded copy) into chunk column `j` of the B panels in `vp`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn bw_tile_input<K: Shape, const S: bool>(
+    c_in: usize,
+    xp: &Padded,
+    base: usize,
+    j: usize,
+    k: usize,
+    nr: usize,
+    vp: SendPtr,
+) {
+    let (ah, aw) = (K::AH, K::AW);
+    let ci_pan = c_in.div_ceil(nr);
+    let pl = xp.hp * xp.wp;
+    let zeros = [0.0f32; PATCH];
+    #[cfg(target_arch = "x86_64")]
+    let whole_in = if S {
+        // SAFETY: S is true only inside the AVX2 + FMA dispatch.
+        unsafe { bw_input_groups::<K>(c_in, xp, base, j, k, nr, vp) }
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let whole_in = 0;
+    for c0 in (whole_in..c_in).step_by(LANES) {
+        let lanes = LANES.min(c_in - c0);
+        let mut src: [&[f32]; LANES] = [&zeros; LANES];
+        let mut rs = [aw; LANES];
+        for l in 0..lanes {
+            src[l] = xp.rows(base + (c0 + l) * pl, ah);
+            rs[l] = xp.wp;
+        }
+        // SAFETY: windows are sliced to (αh-1)·wp + LANES floats with row stride wp; the zero
+        // tile holds PATCH = (AMAX-1)·AMAX + LANES floats, stride αw.
+        let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(ah, aw, &src, &rs) });
+        let whole = lanes == LANES && (c0 % nr) + LANES <= nr;
+        // Offsets of (ξ = 0, panel, column j, lane) per lane; ξ adds `xi_step`.
+        let xi_step = ci_pan * k * nr;
+        let lane_off: [usize; LANES] = std::array::from_fn(|l| {
+            let ci = c0 + l.min(lanes - 1);
+            (ci / nr * k + j) * nr + ci % nr
+        });
+        for (xi, dv) in d
+            .iter()
+            .take(ah)
+            .flat_map(|r| r.iter().take(aw))
+            .enumerate()
+        {
+            if whole {
+                // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
+                // j, lanes c0 % nr ..) of the chunk's packed V, inside `vp` (t · ci_r · k
+                // floats); tile j belongs to this task alone.
+                unsafe {
+                    (vp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv)
+                };
+            } else {
+                for (l, &val) in dv.iter().enumerate().take(lanes) {
+                    // SAFETY: as above, one lane.
+                    unsafe { *vp.get().add(xi * xi_step + lane_off[l]) = val };
+                }
+            }
+        }
+    }
+}
+
+/// The AVX2 part of [`bw_tile_input`]: the channels of whole groups of 8, straight from the
+/// padded copy by register transposes; returns how many channels it transformed.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA (callers run inside the AVX2 + FMA dispatch).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn bw_input_groups<K: Shape>(
+    c_in: usize,
+    xp: &Padded,
+    base: usize,
+    j: usize,
+    k: usize,
+    nr: usize,
+    vp: SendPtr,
+) -> usize {
+    let (ah, aw) = (K::AH, K::AW);
+    let ci_pan = c_in.div_ceil(nr);
+    let pl = xp.hp * xp.wp;
+    // Lane l reads channel c0 + l: one offset table for every group of 8 channels.
+    let mut gr = simd::InGroup {
+        off: [[0; LANES]; AMAX],
+        mask: [[[0; LANES]; LANES]; AMAX],
+    };
+    for i in 0..ah {
+        for l in 0..LANES {
+            gr.off[i][l] = (l * pl + i * xp.wp) as isize;
+            gr.mask[i][l][..aw].fill(-1);
+        }
+    }
+    let xi_step = ci_pan * k * nr;
+    let full = c_in / LANES * LANES;
+    for c0 in (0..full).step_by(LANES) {
+        let start = base + c0 * pl;
+        // The last lane's window with its over-read, inside the padded copy.
+        let _ = xp.rows(start + (LANES - 1) * pl, ah);
+        debug_assert!(c0 % nr + LANES <= nr);
+        let off = (c0 / nr * k + j) * nr + c0 % nr;
+        // SAFETY: AVX2 + FMA (contract); every lane's αh rows of 8 floats lie in the padded
+        // copy (checked just above for the last lane, the others precede it); the T
+        // vectors at `off` + ξ·xi_step are (ξ, panel, column j, lanes c0 % nr ..) of the
+        // chunk's packed V inside `vp` (t · ci_r · k floats), which tile j owns.
+        unsafe {
+            simd::input_group::<K>(xp.data.as_ptr().add(start), &gr, vp.get().add(off), xi_step)
+        };
+    }
+    full
+}
+
+/// The `dM` half of [`bw_tile_body`]: `dM = A dY Aᵀ` of every output channel of the tile at
+/// (`img`, `oy0`, `ox0`) into chunk column `j` of the A panels in `mp`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn bw_tile_output<K: Shape, const S: bool>(
+    tl: &Tiles,
+    c_out: usize,
+    dy: &[f32],
+    (img, oy0, ox0): (usize, usize, usize),
+    j: usize,
+    k: usize,
+    mr: usize,
+    mp: SendPtr,
+) {
+    let (ah, aw, mh, mw) = (K::AH, K::AW, K::MH, K::MW);
+    let co_pan = c_out.div_ceil(mr);
+    let (oh, ow) = (tl.oh, tl.ow);
+    let (rh, rw) = (mh.min(oh - oy0), mw.min(ow - ox0));
+    #[cfg(target_arch = "x86_64")]
+    let whole_out = if S && mw == 4 && mr.is_multiple_of(LANES) {
+        // SAFETY: S is true only inside the AVX2 + FMA dispatch.
+        unsafe { bw_output_groups::<K>(tl, c_out, dy, (img, oy0, ox0), j, k, mr, mp) }
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let whole_out = 0;
+    for o0 in (whole_out..c_out).step_by(LANES) {
+        let lanes = LANES.min(c_out - o0);
+        let base = (img * c_out + o0) * oh * ow + oy0 * ow + ox0;
+        let mut yv = [[Z; AMAX]; AMAX];
+        // Outputs past the plane were dropped by the forward: their gradient is zero.
+        let planes: [&[f32]; LANES] = std::array::from_fn(|l| {
+            let o = base + l.min(lanes - 1) * oh * ow;
+            &dy[o..o + (rh - 1) * ow + rw]
+        });
+        #[cfg(target_arch = "x86_64")]
+        if S && mw == 4 && rh == mh && rw == 4 && lanes == LANES {
+            for (r, yr) in yv.iter_mut().enumerate().take(mh) {
+                let src: [*const f32; LANES] =
+                    std::array::from_fn(|l| planes[l][r * ow..][..4].as_ptr());
+                // SAFETY: inside the AVX2 + FMA dispatch (S); each pointer has 4 floats.
+                let cols = unsafe { simd::load_rows4(&src) };
+                yr[..4].copy_from_slice(&cols);
+            }
+        } else {
+            bw_gather_dy(&mut yv, &planes, rh, rw, ow, lanes);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        bw_gather_dy(&mut yv, &planes, rh, rw, ow, lanes);
+        let dm = transform::output_adjoint_2d::<K>(yv);
+        let whole = lanes == LANES && (o0 % mr) + LANES <= mr;
+        // Lanes in the first panel when all 8 fit in it and the next one (else 0).
+        let first = mr - o0 % mr;
+        let split = if !whole && lanes == LANES && first < LANES && LANES - first <= mr {
+            first
+        } else {
+            0
+        };
+        let xi_step = co_pan * k * mr;
+        let lane_off: [usize; LANES] = std::array::from_fn(|l| {
+            let co = o0 + l.min(lanes - 1);
+            (co / mr * k + j) * mr + co % mr
+        });
+        for (xi, dv) in dm
+            .iter()
+            .take(ah)
+            .flat_map(|r| r.iter().take(aw))
+            .enumerate()
+        {
+            if whole {
+                // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
+                // j, lanes o0 % mr ..) of the chunk's packed dM, inside `mp` (t · co_r · k
+                // floats); tile j belongs to this task alone.
+                unsafe {
+                    (mp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv)
+                };
+            } else if split > 0 {
+                // The 8 lanes straddle two panels (AVX2's mr = 6): two contiguous runs, each
+                // one fixed-size move.
+                // SAFETY: as above; lanes 0..split are contiguous from lane_off[0], lanes
+                // split..8 from lane_off[split] (each inside one panel).
+                unsafe {
+                    store_run(mp.get().add(xi * xi_step + lane_off[0]), &dv[..split]);
+                    store_run(mp.get().add(xi * xi_step + lane_off[split]), &dv[split..]);
+                }
+            } else {
+                for (l, &val) in dv.iter().enumerate().take(lanes) {
+                    // SAFETY: as above, one lane.
+                    unsafe { *mp.get().add(xi * xi_step + lane_off[l]) = val };
+                }
+            }
+        }
+    }
+}
+
+/// The AVX2 part of [`bw_tile_output`] for 4-wide tiles and `mr` a multiple of 8: the output
+/// channels of whole groups of 8 by masked loads and register transposes; returns how many
+/// channels it transformed.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA (callers run inside the AVX2 + FMA dispatch).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn bw_output_groups<K: Shape>(
+    tl: &Tiles,
+    c_out: usize,
+    dy: &[f32],
+    (img, oy0, ox0): (usize, usize, usize),
+    j: usize,
+    k: usize,
+    mr: usize,
+    mp: SendPtr,
+) -> usize {
+    let co_pan = c_out.div_ceil(mr);
+    let (oh, ow) = (tl.oh, tl.ow);
+    let (rh, rw) = (K::MH.min(oh - oy0), K::MW.min(ow - ox0));
+    // Rows and columns past the plane masked off (their gradient is zero).
+    let mut mask = [[[0i32; 4]; LANES]; 4];
+    for mr_ in mask.iter_mut().take(rh) {
+        for ml in mr_.iter_mut() {
+            ml[..rw].fill(-1);
+        }
+    }
+    let xi_step = co_pan * k * mr;
+    let full = c_out / LANES * LANES;
+    for o0 in (0..full).step_by(LANES) {
+        let base = (img * c_out + o0) * oh * ow + oy0 * ow + ox0;
+        // The last lane's last row read, inside dy.
+        let _ = &dy[base + (LANES - 1) * oh * ow + (rh - 1) * ow..][..rw];
+        let src: [*const f32; LANES] = std::array::from_fn(|l| dy[base + l * oh * ow..].as_ptr());
+        let off = (o0 / mr * k + j) * mr + o0 % mr;
+        // SAFETY: AVX2 + FMA (contract); the unmasked rh × rw elements of each lane lie in dy
+        // (checked above for the last lane); the T vectors at `off` + ξ·xi_step are
+        // (ξ, panel, column j, lanes o0 % mr ..) of the chunk's packed dM inside `mp`
+        // (mr is a multiple of 8, so the 8 lanes are in one panel), which tile j owns.
+        unsafe { simd::adjoint_group4::<K>(&src, ow, &mask, mp.get().add(off), xi_step) };
+    }
+    full
+}
+
+/// Writes `src` (2, 4 or 6 floats as one move; other lengths float by float) to `dst`.
+///
+/// # Safety
+/// `dst` must be writable for `src.len()` floats.
+#[inline(always)]
+unsafe fn store_run(dst: *mut f32, src: &[f32]) {
+    match src.len() {
+        2 => (dst as *mut [f32; 2]).write_unaligned([src[0], src[1]]),
+        4 => (dst as *mut [f32; 4]).write_unaligned([src[0], src[1], src[2], src[3]]),
+        6 => {
+            (dst as *mut [f32; 6]).write_unaligned([src[0], src[1], src[2], src[3], src[4], src[5]])
+        }
+        _ => {
+            for (t, &v) in src.iter().enumerate() {
+                *dst.add(t) = v;
+            }
+        }
+    }
+}

@@ -1,0 +1,151 @@
+//! The cost model that picks a tile, or the direct kernel, per pass and geometry.
+
+use super::forward::FwdPlan;
+use super::{supports, Tile};
+use crate::micro::Micro;
+use crate::Conv2dGeom;
+
+/// Which of the three convolution kernels a choice is for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Pass {
+    Forward,
+    BackwardData,
+    BackwardWeight,
+    /// The forward from weights transformed once and reused ([`prepare_forward_scaled`](super::prepare_forward_scaled),
+    /// inference): modelled without the weight transform.
+    Inference,
+}
+
+/// Cost-model constants in nanoseconds: least-squares fits (relative error weighting) to the
+/// medians of `benches/winograd.rs` (`LIEPOSENET_WINOGRAD=off`, so its "direct" column is the
+/// direct kernel) at 2 threads, batch 32, both inputs, two runs: 192 Winograd timings (4 tiles)
+/// and 48 direct ones, on the 2-core Xeon with AVX-512 of 2026-12-17 (lscpu family 6 model
+/// 167). With them [`choose`] picked the fastest measured method in 48 of 48 cases at 2 threads
+/// and in 22 of 24 at 1 thread (the other two within 1.11× of the fastest). A per-image weight
+/// term for the direct kernel (an earlier fit's) came out negative here and was dropped.
+mod model {
+    /// Winograd's ξ-wise GEMMs, per FLOP issued (tiles and channels padded to the tile shape).
+    pub const WINO_NS_PER_FLOP: f64 = 0.00451;
+    /// Data transforms (input, output or their adjoints), per transformed value.
+    pub const NS_PER_TRANSFORMED: f64 = 0.420;
+    /// Weight transform (or its adjoint), per transformed value.
+    pub const NS_PER_WEIGHT_VALUE: f64 = 0.524;
+    /// Direct forward / backward-data (implicit-GEMM), per FLOP.
+    pub const DIRECT_NS_PER_FLOP: f64 = 0.00525;
+    /// Direct backward-weight, per FLOP.
+    pub const DIRECT_BW_NS_PER_FLOP: f64 = 0.00533;
+}
+
+/// Modelled time (ns) of one pass by Winograd with `tile`.
+fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
+    let t = tile.points() as f64;
+    // Backward-data is the forward conv from c_out to c_in producing the h × w plane.
+    let (ci, co, oh, ow) = match pass {
+        Pass::BackwardData => (g.c_out, g.c_in, g.h, g.w),
+        _ => (g.c_in, g.c_out, g.out_h(), g.out_w()),
+    };
+    let tiles = g.n * tile.count(oh, ow);
+    let up = |v: usize, q: usize| v.div_ceil(q) as f64 * q as f64;
+    let gemm = match pass {
+        // M = c_out (padded to mr), N = tiles (padded to nr), K = c_in.
+        Pass::Forward | Pass::BackwardData | Pass::Inference => {
+            2.0 * t * up(co, mr) * ci as f64 * up(tiles, nr)
+        }
+        // M = c_out, N = c_in (padded to nr), K = tiles.
+        Pass::BackwardWeight => 2.0 * t * up(co, mr) * up(ci, nr) * tiles as f64,
+    };
+    // The forward's input transform runs once per c_out block.
+    let ncob = match pass {
+        Pass::Forward | Pass::BackwardData | Pass::Inference => {
+            FwdPlan::new_mn(mr, nr, t as usize, tiles.max(1), ci, co).ncob
+        }
+        Pass::BackwardWeight => 1,
+    };
+    let data = t * tiles as f64 * (ci * ncob + co) as f64;
+    let weights = match pass {
+        Pass::Inference => 0.0,
+        _ => t * (ci * co) as f64,
+    };
+    gemm * model::WINO_NS_PER_FLOP
+        + data * model::NS_PER_TRANSFORMED
+        + weights * model::NS_PER_WEIGHT_VALUE
+}
+
+/// Modelled time (ns) of the direct kernel.
+fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
+    match pass {
+        Pass::Forward | Pass::BackwardData | Pass::Inference => {
+            g.flops() * model::DIRECT_NS_PER_FLOP
+        }
+        Pass::BackwardWeight => g.flops() * model::DIRECT_BW_NS_PER_FLOP,
+    }
+}
+
+/// The tile for one pass of `g`, or `None` where the direct kernel is modelled cheaper (or
+/// Winograd does not apply). The model ([`model`]) counts the ξ-wise GEMM FLOPs including the
+/// padding of edge tiles past the plane and of channels and tiles to the microkernel's tile
+/// shape, the data transforms per value (the forward's input transform once per c_out block)
+/// and the weight transform per value, against the direct kernel's FLOPs. On ResNet34 at
+/// batch 32 it picks F4 for layers 1–3 at 128×171 and layers 1–2 at 64×85; on 4×6 planes F2
+/// for forward and backward-data and F4x3 for backward-weight (whose dU per tile point is
+/// summed over fewer tiles); on layer 4's 2×3 plane at 64×85 direct for forward and
+/// backward-data and F2x3 (the whole plane in one tile) for backward-weight; and direct for
+/// layer 4 at batch 1 (the weight transform costs more than the convolution).
+/// [`Pass::Inference`] (weights transformed once and kept) follows the forward where that
+/// holds U within 2.5× the weights or is modelled clearly faster than the best tile that does;
+/// where the forward is direct (layer 4 at 64×85) it models the bounded tiles without the weight
+/// transform (F2x3 there, on the 8×32 kernel that suits its 32 tiles).
+pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
+    if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
+        return None;
+    }
+    if pass == Pass::Inference {
+        // Inference keeps every layer's transformed weights for the whole run, so it bounds
+        // them: U at most 2.5× the weights (F(2×2) and F(2×3) hold 1.8× and 2.2×, F(4×3) 3.3×,
+        // F(4×4) 4×). It runs the training forward's tile where that is within the bound,
+        // holds at most 4 MiB (layers 1–2), or is modelled at least 1.4× faster than the best
+        // tile within the bound (F4 on layer 3's 8×11 plane: 1.5–1.8×); otherwise the best
+        // bounded tile (AVX2's F4x3 on layer 3's 4×6 plane at 64×85, modelled 1.33× F2x3's
+        // speed and measured no faster, held 3.3× the weights: +29 MB over F2x3). Where the
+        // forward is direct (the weight transform per call is what made Winograd lose: layer 4
+        // at 64×85 on AVX-512), it takes the bounded tile that pays once the weights are
+        // transformed once.
+        let bounded = |t: Tile| 2 * t.points() <= 5 * 9;
+        let micro = Micro::active();
+        // `conv_core_u` runs the kernel the tile count suits.
+        let inference_cost = |t: Tile| {
+            let m = micro.for_columns(g.n * t.count(g.out_h(), g.out_w()));
+            cost(g, pass, t, m.mr, m.nr)
+        };
+        let direct = direct_cost(g, pass);
+        let best_bounded = Tile::ALL
+            .into_iter()
+            .filter(|&t| bounded(t))
+            .map(|t| (t, inference_cost(t)))
+            .filter(|&(_, c)| c < direct)
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        return match (choose(g, Pass::Forward), best_bounded) {
+            (Some(t), Some((b, cb)))
+                if !bounded(t)
+                    && t.points() * g.c_in * g.c_out * 4 > 4 << 20
+                    && inference_cost(t) * 1.4 > cb =>
+            {
+                Some(b)
+            }
+            (Some(t), _) => Some(t),
+            (None, b) => b.map(|(t, _)| t),
+        };
+    }
+    // Backward-weight's columns are c_in: it runs the kernel `for_columns` picks for them.
+    let micro = match pass {
+        Pass::BackwardWeight => Micro::active().for_columns(g.c_in),
+        _ => Micro::active(),
+    };
+    let direct = direct_cost(g, pass);
+    Tile::ALL
+        .into_iter()
+        .map(|t| (t, cost(g, pass, t, micro.mr, micro.nr)))
+        .filter(|&(_, c)| c < direct)
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(t, _)| t)
+}

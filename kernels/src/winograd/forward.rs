@@ -1,0 +1,520 @@
+//! Forward and backward-data: the fused input transform → one GEMM per ξ → output transform
+//! over blocks of tiles (see the module comment of [`super`]).
+
+use super::scratch::give_scratch;
+#[cfg(target_arch = "x86_64")]
+use super::simd;
+use super::tiles::{load_tiles, Tiles, Window, PATCH};
+use super::transform::{self, Shape, AMAX, LANES, V, Z};
+use super::weights::{transform_weights, u_len, Weights};
+use super::{supports, Tile};
+use crate::micro::Micro;
+use crate::{Conv2dGeom, SendPtr};
+use rayon::prelude::*;
+
+/// Float budget of one forward task's transformed-input block plus GEMM-output block (1 MiB,
+/// below a core's L2), which bounds how many tiles a block holds.
+pub const BLOCK_BUDGET: usize = 1 << 18;
+/// Forward / backward-data aim for at least this many tasks (fixed, not the thread count).
+/// Splitting c_out repeats the input transform per c_out block, so this stays small.
+const TARGET_TASKS: usize = 4;
+
+/// `y = conv(x, w)` by Winograd; `y` is overwritten. Panics unless [`supports`]`(g)`.
+pub fn forward(g: &Conv2dGeom, tile: Tile, x: &[f32], w: &[f32], y: &mut [f32]) {
+    forward_with(Micro::active(), g, tile, x, w, y)
+}
+
+/// [`forward`] with the kernel of output channel `co` scaled by `scale[co]`: the same bits as
+/// [`forward`] on the weights `w[co, ..] * scale[co]`, without writing them out.
+pub fn forward_scaled(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    x: &[f32],
+    w: &[f32],
+    scale: &[f32],
+    y: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
+    assert_eq!(
+        scale.len(),
+        g.c_out,
+        "winograd: one scale per output channel"
+    );
+    if y.is_empty() {
+        return;
+    }
+    let wt = Weights {
+        w,
+        stored_c_in: g.c_in,
+        flipped: false,
+        scale: Some(scale),
+    };
+    by_tile!(tile, conv_core(micro, g, &wt, x, y))
+}
+
+/// [`forward`] on an explicit microkernel (the tests run every path the CPU has).
+pub fn forward_with(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    x: &[f32],
+    w: &[f32],
+    y: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
+    if y.is_empty() {
+        return;
+    }
+    let wt = Weights {
+        w,
+        stored_c_in: g.c_in,
+        flipped: false,
+        scale: None,
+    };
+    by_tile!(tile, conv_core(micro, g, &wt, x, y))
+}
+
+/// `dx = conv_backward_data(dy, w)` by Winograd; `dx` is overwritten.
+pub fn backward_data(g: &Conv2dGeom, tile: Tile, dy: &[f32], w: &[f32], dx: &mut [f32]) {
+    backward_data_with(Micro::active(), g, tile, dy, w, dx)
+}
+
+/// [`backward_data`] on an explicit microkernel.
+pub fn backward_data_with(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    dy: &[f32],
+    w: &[f32],
+    dx: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    g.check_lens(dx.len(), w.len(), dy.len(), ["dx", "w", "dy"]);
+    if dx.is_empty() {
+        return;
+    }
+    // dx[ci, iy, ix] = Σ dy[co, iy + ph - ky, ix + pw - kx] w[co, ci, ky, kx]: a stride-1
+    // correlation of dy (padded by 2 - p) with w'[ci, co, a, b] = w[co, ci, 2 - a, 2 - b].
+    let gt = Conv2dGeom {
+        n: g.n,
+        c_in: g.c_out,
+        h: g.out_h(),
+        w: g.out_w(),
+        c_out: g.c_in,
+        kh: 3,
+        kw: 3,
+        sh: 1,
+        sw: 1,
+        ph: 2 - g.ph,
+        pw: 2 - g.pw,
+    };
+    debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
+    let wt = Weights {
+        w,
+        stored_c_in: g.c_in,
+        flipped: true,
+        scale: None,
+    };
+    by_tile!(tile, conv_core(micro, &gt, &wt, dy, dx))
+}
+
+/// [`forward_scaled`] from weights transformed once by [`prepare_forward_scaled`](super::prepare_forward_scaled) (same
+/// microkernel, tile and weight shape): the same bits.
+pub fn forward_prepared(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    u: &[f32],
+    x: &[f32],
+    y: &mut [f32],
+) {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    let need = by_tile!(tile, u_len(micro, g.c_out, g.c_in));
+    assert_eq!(u.len(), need, "winograd: prepared weights of another shape");
+    assert_eq!(x.len(), g.x_len(), "winograd: x");
+    assert_eq!(y.len(), g.y_len(), "winograd: y");
+    if y.is_empty() {
+        return;
+    }
+    by_tile!(tile, conv_core_u(micro, g, u, x, y))
+}
+
+/// The forward blocking: `nb` tiles per block (a multiple of `nr`), `cobp` c_out panels per task.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct FwdPlan {
+    nb: usize,
+    nblocks: usize,
+    cobp: usize,
+    pub(super) ncob: usize,
+}
+
+impl FwdPlan {
+    fn new(micro: &Micro, t: usize, count: usize, c_in: usize, c_out: usize) -> FwdPlan {
+        FwdPlan::new_mn(micro.mr, micro.nr, t, count, c_in, c_out)
+    }
+
+    pub(super) fn new_mn(
+        mr: usize,
+        nr: usize,
+        t: usize,
+        count: usize,
+        c_in: usize,
+        c_out: usize,
+    ) -> FwdPlan {
+        let co_panels = c_out.div_ceil(mr);
+        // Tiles whose transformed input and GEMM output fit the budget (whole c_out) ...
+        let fit = BLOCK_BUDGET / (t * (c_in + co_panels * mr));
+        let mut nb = (fit / nr).max(1) * nr;
+        // ... but no larger than needed for TARGET_TASKS blocks.
+        nb = nb.min(count.div_ceil(TARGET_TASKS).div_ceil(nr).max(1) * nr);
+        let nblocks = count.div_ceil(nb);
+        // Few blocks (small planes, deep layers): split c_out too.
+        let ncob_want = TARGET_TASKS.div_ceil(nblocks).min(co_panels).max(1);
+        let cobp = co_panels.div_ceil(ncob_want);
+        FwdPlan {
+            nb,
+            nblocks,
+            cobp,
+            ncob: co_panels.div_ceil(cobp),
+        }
+    }
+}
+
+/// Forward Winograd convolution of geometry `g` (3×3, stride 1) with kernels from `wt(co, ci)`.
+fn conv_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y: &mut [f32]) {
+    let u = transform_weights::<K>(micro, g.c_out, g.c_in, wt);
+    conv_core_u::<K>(micro, g, &u, x, y);
+    give_scratch(u);
+}
+
+/// [`conv_core`] after the weight transform.
+fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y: &mut [f32]) {
+    let tl = Tiles::new(g, K::MH, K::MW);
+    if tl.count == 0 {
+        return;
+    }
+    // The tiles are the GEMM's columns: on small planes (64 tiles at layer 4, or layer 3 in
+    // F4x3) a narrower kernel pads less. Same mr, so `u`'s panels serve both; same bits (every
+    // kernel sums each element over K in order).
+    let micro = micro.for_columns(tl.count);
+    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let plan = FwdPlan::new(micro, t, tl.count, c_in, c_out);
+    let co_panels = c_out.div_ceil(mr);
+    let yp = SendPtr(y.as_mut_ptr());
+    let isa = micro.isa;
+
+    (0..plan.nblocks * plan.ncob).into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(v, c): &mut (Vec<f32>, Vec<f32>), task| {
+            let (blk, cb) = (task / plan.ncob, task % plan.ncob);
+            let t0 = blk * plan.nb;
+            let nt = plan.nb.min(tl.count - t0);
+            let npan = nt.div_ceil(nr);
+            let nbr = npan * nr;
+            let p0 = cb * plan.cobp;
+            let np = plan.cobp.min(co_panels - p0);
+            let (vxs, cxs) = (npan * c_in * nr, np * mr * nbr);
+            v.resize(t * vxs, 0.0);
+            c.resize(t * cxs, 0.0);
+
+            input_block::<K>(isa, &tl, c_in, x, t0, nt, nr, npan, vxs, v);
+
+            for xi in 0..t {
+                for jp in 0..npan {
+                    for ip in 0..np {
+                        // SAFETY: the A panel ((p0+ip)·T + ξ) of `u` holds c_in·mr floats, the
+                        // B panel (ξ·npan + jp) of `v` c_in·nr floats, and the C tile (rows
+                        // ip·mr.., columns jp·nr.. of the ξ-th np·mr × nbr block) lies in `c`:
+                        // all by the sizes set above.
+                        unsafe {
+                            micro.tile(
+                                c_in,
+                                u.as_ptr().add(((p0 + ip) * t + xi) * c_in * mr),
+                                v.as_ptr().add(xi * vxs + jp * c_in * nr),
+                                c.as_mut_ptr().add(xi * cxs + ip * mr * nbr + jp * nr),
+                                nbr,
+                                false,
+                            );
+                        }
+                    }
+                }
+            }
+
+            let co0 = p0 * mr;
+            let co1 = ((p0 + np) * mr).min(c_out);
+            output_block::<K>(isa, &tl, c_out, co0, co1, t0, nt, nbr, cxs, c, yp);
+        },
+    );
+}
+
+isa_dispatch!(input_block => input_block_body(
+    tl: &Tiles, c_in: usize, x: &[f32], t0: usize, nt: usize, nr: usize, npan: usize,
+    xi_stride: usize, v: &mut [f32],
+));
+
+/// Stores the transformed tiles `d` of lanes `j0..j0 + lanes` (channel `ci`) into the block's
+/// B panels: `v[ξ · xi_stride + (j / nr · c_in + ci) · nr + j % nr]`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn store_v_block<K: Shape>(
+    d: &[[V; AMAX]; AMAX],
+    v: &mut [f32],
+    whole: bool,
+    j0: usize,
+    lanes: usize,
+    nr: usize,
+    c_in: usize,
+    ci: usize,
+    xi_stride: usize,
+) {
+    let (aw, t) = (K::AW, K::T);
+    if whole {
+        let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
+        for (i, di) in d.iter().enumerate().take(K::AH) {
+            for (jj, dv) in di.iter().enumerate().take(aw) {
+                let dst = &mut v[(i * aw + jj) * xi_stride + off..][..LANES];
+                // SAFETY: `dst` is LANES floats long (sliced just above).
+                unsafe { (dst.as_mut_ptr() as *mut V).write_unaligned(*dv) };
+            }
+        }
+    } else {
+        for jt in j0..j0 + lanes {
+            let off = (jt / nr * c_in + ci) * nr + jt % nr;
+            for xi in 0..t {
+                v[xi * xi_stride + off] = d[xi / aw][xi % aw][jt - j0];
+            }
+        }
+    }
+}
+
+/// Input transform of tiles `t0 .. t0 + nt` into packed B panels: `V[ξ]` is `npan` panels of
+/// `c_in` steps of `nr` tiles, at `((ξ · npan + j / nr) · c_in + ci) · nr + j % nr`. Lanes past
+/// `nt` get zeros.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn input_block_body<K: Shape, const S: bool>(
+    tl: &Tiles,
+    c_in: usize,
+    x: &[f32],
+    t0: usize,
+    nt: usize,
+    nr: usize,
+    npan: usize,
+    xi_stride: usize,
+    v: &mut [f32],
+) {
+    let (ah, aw) = (K::AH, K::AW);
+    let (h, w) = (tl.h, tl.w);
+    let plane = h * w;
+    let nbr = npan * nr;
+    #[cfg(target_arch = "x86_64")]
+    if S {
+        // Channel by channel, then group by group: each plane is read front to back and each
+        // panel row of V written in order. Every lane's window rows come straight from x by
+        // masked loads (columns outside the image or past α, rows outside it and lanes past
+        // the last tile read as zero): no patch copies and no per-lane branches.
+        let groups: Vec<simd::InGroup> = (0..nbr)
+            .step_by(LANES)
+            .map(|j0| {
+                let valid = LANES.min(nt.saturating_sub(j0));
+                let mut gr = simd::InGroup {
+                    off: [[0; LANES]; AMAX],
+                    mask: [[[0; LANES]; LANES]; AMAX],
+                };
+                for l in 0..valid {
+                    let (img, oy0, ox0) = tl.locate(t0 + j0 + l);
+                    let wn = Window::new(tl, ah, aw, oy0, ox0);
+                    let start = ((img * c_in * plane) as isize) + wn.iy0 * w as isize + wn.ix0;
+                    let cols: [i32; LANES] = std::array::from_fn(|j| {
+                        let ix = wn.ix0 + j as isize;
+                        if j < aw && ix >= 0 && ix < w as isize {
+                            -1
+                        } else {
+                            0
+                        }
+                    });
+                    for i in 0..ah {
+                        let iy = wn.iy0 + i as isize;
+                        gr.off[i][l] = start + (i * w) as isize;
+                        if iy >= 0 && iy < h as isize {
+                            gr.mask[i][l] = cols;
+                        }
+                    }
+                }
+                gr
+            })
+            .collect();
+        for ci in 0..c_in {
+            let base = x.as_ptr().wrapping_add(ci * plane);
+            for (gi, gr) in groups.iter().enumerate() {
+                let j0 = gi * LANES;
+                let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
+                assert!(j0 % nr + LANES <= nr && off + (K::T - 1) * xi_stride + LANES <= v.len());
+                // SAFETY: AVX2 + FMA (S); unmasked elements are inside the image planes of x
+                // (masks above); the T stores stay inside v (asserted).
+                unsafe { simd::input_group::<K>(base, gr, v.as_mut_ptr().add(off), xi_stride) };
+            }
+        }
+        return;
+    }
+    let zeros = [0.0f32; PATCH];
+    let mut patch = [[0.0f32; PATCH]; LANES];
+    for j0 in (0..nbr).step_by(LANES) {
+        let lanes = LANES.min(nbr - j0);
+        let valid = lanes.min(nt.saturating_sub(j0));
+        let mut win = [Window::default(); LANES];
+        let mut img = [0usize; LANES];
+        for l in 0..valid {
+            let (i, oy0, ox0) = tl.locate(t0 + j0 + l);
+            img[l] = i;
+            win[l] = Window::new(tl, ah, aw, oy0, ox0);
+        }
+        // A chunk inside one panel stores 8 contiguous floats per ξ.
+        let whole = lanes == LANES && (j0 % nr) + LANES <= nr;
+        for ci in 0..c_in {
+            // Windows touching the padding (or whose over-read would pass the end of x) are
+            // copied to zero-padded patches first ...
+            let mut off = [0usize; LANES];
+            let mut direct = [false; LANES];
+            for l in 0..valid {
+                off[l] = (img[l] * c_in + ci) * plane
+                    + (win[l].iy0.max(0) as usize) * w
+                    + win[l].ix0.max(0) as usize;
+                direct[l] = win[l].interior && off[l] + (ah - 1) * w + LANES <= x.len();
+                if !direct[l] {
+                    let p = &x[(img[l] * c_in + ci) * plane..][..plane];
+                    win[l].fill_patch(p, h, w, ah, aw, &mut patch[l]);
+                }
+            }
+            // ... so that every lane then reads a plain strided αh × αw window.
+            let mut src: [&[f32]; LANES] = [&zeros; LANES];
+            let mut rs = [aw; LANES];
+            for l in 0..valid {
+                if direct[l] {
+                    src[l] = &x[off[l]..off[l] + (ah - 1) * w + LANES];
+                    rs[l] = w;
+                } else {
+                    src[l] = &patch[l];
+                }
+            }
+            // SAFETY: direct windows are sliced to (αh-1)·w + LANES floats with row stride w;
+            // patches and the zero tile hold PATCH = (AMAX-1)·AMAX + LANES floats, stride αw.
+            let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(ah, aw, &src, &rs) });
+            store_v_block::<K>(&d, v, whole, j0, lanes, nr, c_in, ci, xi_stride);
+        }
+    }
+}
+
+isa_dispatch!(output_block => output_block_body(
+    tl: &Tiles, c_out: usize, co0: usize, co1: usize, t0: usize, nt: usize, nbr: usize,
+    xi_stride: usize, c: &[f32], y: SendPtr,
+));
+
+/// Output transform of the GEMM block `c` (`c[(ξ · rows + co - co0) · nbr + j]`) into `y`
+/// for channels `co0..co1` and tiles `t0 .. t0 + nt`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn output_block_body<K: Shape, const S: bool>(
+    tl: &Tiles,
+    c_out: usize,
+    co0: usize,
+    co1: usize,
+    t0: usize,
+    nt: usize,
+    nbr: usize,
+    xi_stride: usize,
+    c: &[f32],
+    y: SendPtr,
+) {
+    let (aw, mh, mw) = (K::AW, K::MH, K::MW);
+    let (oh, ow) = (tl.oh, tl.ow);
+    #[cfg(target_arch = "x86_64")]
+    if S && mw == 4 {
+        // Groups of LANES tiles: plain 4-float stores where every lane is a whole tile,
+        // masked ones (rows and columns past the plane, lanes past nt) elsewhere.
+        let plane = oh * ow;
+        for j0 in (0..nt).step_by(LANES) {
+            let valid = LANES.min(nt - j0);
+            let mut gr = simd::OutGroup {
+                off: [0; LANES],
+                mask: [[[0; 4]; LANES]; 4],
+                whole: valid == LANES,
+            };
+            for l in 0..valid {
+                let (img, oy0, ox0) = tl.locate(t0 + j0 + l);
+                gr.off[l] = (img * c_out * plane + oy0 * ow + ox0) as isize;
+                gr.whole &= oy0 + mh <= oh && ox0 + mw <= ow;
+                for r in 0..mh.min(oh - oy0) {
+                    for cc in 0..mw.min(ow - ox0) {
+                        gr.mask[r][l][cc] = -1;
+                    }
+                }
+            }
+            assert!(j0 + LANES <= nbr && (K::T - 1) * xi_stride + (co1 - co0) * nbr <= c.len());
+            for co in co0..co1 {
+                let src = c[(co - co0) * nbr + j0..].as_ptr();
+                // SAFETY: AVX2 + FMA (S); the T reads of 8 floats stay inside c (asserted);
+                // unmasked outputs are inside plane (img, co) of y, which this task alone
+                // writes for these tiles (tasks are disjoint tile blocks × channel blocks).
+                unsafe {
+                    simd::output_group4::<K>(src, xi_stride, y.get().add(co * plane), ow, &gr)
+                };
+            }
+        }
+        return;
+    }
+    for j0 in (0..nt).step_by(LANES) {
+        let lanes = LANES.min(nt - j0);
+        let mut org = [(0usize, 0usize, 0usize); LANES];
+        for (l, o) in org.iter_mut().enumerate().take(lanes) {
+            *o = tl.locate(t0 + j0 + l);
+        }
+        for co in co0..co1 {
+            let row = (co - co0) * nbr + j0;
+            let mut mv = [[Z; AMAX]; AMAX];
+            for (i, mi) in mv.iter_mut().enumerate().take(K::AH) {
+                for (jj, mij) in mi.iter_mut().enumerate().take(aw) {
+                    let src = &c[(i * aw + jj) * xi_stride + row..][..lanes];
+                    if lanes == LANES {
+                        // SAFETY: `src` is LANES floats long.
+                        *mij = unsafe { (src.as_ptr() as *const V).read_unaligned() };
+                    } else {
+                        for (d, &s) in mij.iter_mut().zip(src) {
+                            *d = s;
+                        }
+                    }
+                }
+            }
+            let out = transform::output_2d::<K>(mv);
+            for (l, &(img, oy0, ox0)) in org.iter().enumerate().take(lanes) {
+                let base = (img * c_out + co) * oh * ow;
+                if oy0 + mh <= oh && ox0 + mw <= ow {
+                    // A whole tile: fixed bounds, so the stores unroll.
+                    for (r, orow) in out.iter().enumerate().take(mh) {
+                        for (cc, ov) in orow.iter().enumerate().take(mw) {
+                            // SAFETY: as below, with the whole mh × mw tile inside the plane.
+                            unsafe {
+                                *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = ov[l];
+                            }
+                        }
+                    }
+                    continue;
+                }
+                for (r, orow) in out.iter().enumerate().take(mh.min(oh - oy0)) {
+                    for (cc, ov) in orow.iter().enumerate().take(mw.min(ow - ox0)) {
+                        // SAFETY: (img, co, oy0 + r, ox0 + cc) is inside y's [n, c_out, oh, ow]
+                        // (bounds above), and this (tile, channel) pair belongs to this task
+                        // alone (tasks are disjoint tile blocks × channel blocks).
+                        unsafe {
+                            *y.get().add(base + (oy0 + r) * ow + ox0 + cc) = ov[l];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,299 @@
+//! The weight transform `U = G g Gᵀ`, written straight into the microkernel's packed A panels.
+
+use super::scratch::take_scratch;
+#[cfg(target_arch = "x86_64")]
+use super::simd;
+use super::transform::{self, Shape, AMAX, LANES, V, Z};
+use super::{supports, Tile};
+use crate::micro::Micro;
+use crate::Conv2dGeom;
+use rayon::prelude::*;
+
+/// (backward-data) the flipped, transposed kernel of a `[c_in, c_out, 3, 3]` tensor.
+#[derive(Clone, Copy)]
+pub(super) struct Weights<'a> {
+    pub(super) w: &'a [f32],
+    /// The second dimension of the stored tensor.
+    pub(super) stored_c_in: usize,
+    pub(super) flipped: bool,
+    /// Per output channel factor (inference's folded batch-norm), applied to each tap before
+    /// the transform: the same bits as transforming pre-scaled weights.
+    pub(super) scale: Option<&'a [f32]>,
+}
+
+/// Transforms every kernel into packed A panels, panel-major: panel `p` (rows `p·mr ..`) holds,
+/// for each ξ, `c_in` steps of `mr` floats, at `((p · T + ξ) · c_in + ci) · mr + lane`. Rows past
+/// `c_out` stay zero.
+pub(super) fn transform_weights<K: Shape>(
+    micro: &Micro,
+    c_out: usize,
+    c_in: usize,
+    wt: &Weights,
+) -> Vec<f32> {
+    // Padding rows (past c_out) may hold stale values from an earlier call: they only reach
+    // GEMM output rows that the output transform never reads.
+    let mut u = take_scratch(u_len::<K>(micro, c_out, c_in));
+    transform_weights_into::<K>(micro, c_out, c_in, wt, &mut u);
+    u
+}
+
+/// Floats of the transformed weights `U`.
+pub(super) fn u_len<K: Shape>(micro: &Micro, c_out: usize, c_in: usize) -> usize {
+    c_out.div_ceil(micro.mr) * K::T * c_in * micro.mr
+}
+
+/// Writes `U` into the front of `u` (at least [`u_len`] floats).
+fn transform_weights_into<K: Shape>(
+    micro: &Micro,
+    c_out: usize,
+    c_in: usize,
+    wt: &Weights,
+    u: &mut [f32],
+) {
+    let (mr, t) = (micro.mr, K::T);
+    let panel = t * c_in * mr;
+    let isa = micro.isa;
+    u[..c_out.div_ceil(mr) * panel]
+        .par_chunks_mut(panel)
+        .enumerate()
+        .for_each(|(p, up)| weight_panel::<K>(isa, wt, p, mr, c_out, c_in, up));
+}
+
+/// The transformed weights of [`forward_scaled`](super::forward_scaled), to keep and reuse across calls with the same
+/// weights and scale (inference): pass them to [`forward_prepared`](super::forward_prepared).
+pub fn prepare_forward_scaled(
+    micro: &Micro,
+    g: &Conv2dGeom,
+    tile: Tile,
+    w: &[f32],
+    scale: &[f32],
+) -> Vec<f32> {
+    assert!(supports(g), "winograd: unsupported geometry {g:?}");
+    assert_eq!(w.len(), g.w_len(), "winograd: w");
+    assert_eq!(
+        scale.len(),
+        g.c_out,
+        "winograd: one scale per output channel"
+    );
+    let wt = Weights {
+        w,
+        stored_c_in: g.c_in,
+        flipped: false,
+        scale: Some(scale),
+    };
+    let mut u = vec![0.0; by_tile!(tile, u_len(micro, g.c_out, g.c_in))];
+    by_tile!(
+        tile,
+        transform_weights_into(micro, g.c_out, g.c_in, &wt, &mut u)
+    );
+    u
+}
+
+isa_dispatch!(weight_panel => weight_panel_body(
+    wt: &Weights, p: usize, mr: usize, c_out: usize, c_in: usize, up: &mut [f32],
+));
+
+/// Where the taps of one group of up to [`LANES`] output channels (`co0 ..`, one per lane)
+/// sit in the stored weights: tap (co, ci, k) of the kernel as the convolution sees it at
+/// `co·s_co + ci·s_ci + k·s_k + off0` (a flipped kernel reads its taps backwards).
+#[derive(Clone, Copy)]
+struct TapGroup {
+    co0: usize,
+    lanes: usize,
+    s_co: usize,
+    s_ci: usize,
+    s_k: isize,
+    off0: usize,
+    /// The largest tap offset any lane reads (checked against the weights' length).
+    last: usize,
+    /// Per lane factor (1 where there is no scale, and past `lanes`).
+    scale: V,
+}
+
+impl TapGroup {
+    #[inline(always)]
+    fn new(wt: &Weights, co0: usize, lanes: usize, c_in: usize) -> TapGroup {
+        let (s_co, s_ci, s_k, off0) = if wt.flipped {
+            (9, wt.stored_c_in * 9, -1isize, 8)
+        } else {
+            (wt.stored_c_in * 9, 9, 1, 0)
+        };
+        let last = (co0 + lanes - 1) * s_co + (c_in - 1) * s_ci + off0.max(8);
+        assert!(last < wt.w.len(), "winograd: weights too short");
+        let scale: V = std::array::from_fn(|l| match wt.scale {
+            Some(sc) if l < lanes => sc[co0 + l],
+            _ => 1.0,
+        });
+        TapGroup {
+            co0,
+            lanes,
+            s_co,
+            s_ci,
+            s_k,
+            off0,
+            last,
+            scale,
+        }
+    }
+}
+
+/// One packed A panel of `U`: output channels `p·mr ..`, lanes of up to [`LANES`] of them.
+#[inline(always)]
+fn weight_panel_body<K: Shape, const S: bool>(
+    wt: &Weights,
+    p: usize,
+    mr: usize,
+    c_out: usize,
+    c_in: usize,
+    up: &mut [f32],
+) {
+    for c0 in (0..mr).step_by(LANES) {
+        let lanes = LANES.min(mr - c0).min(c_out.saturating_sub(p * mr + c0));
+        if lanes == 0 {
+            break;
+        }
+        let tg = TapGroup::new(wt, p * mr + c0, lanes, c_in);
+        #[cfg(target_arch = "x86_64")]
+        if S {
+            // SAFETY: S is true only inside the AVX2 + FMA dispatch.
+            unsafe { weight_group_simd::<K>(wt, &tg, c0, mr, c_in, up) };
+            continue;
+        }
+        weight_group_scalar::<K>(wt, &tg, c0, mr, c_in, up);
+    }
+}
+
+/// The AVX2 part of [`weight_panel_body`]: lanes `c0 .. c0 + lanes` of the panel by gathers.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA (callers run inside the AVX2 + FMA dispatch).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn weight_group_simd<K: Shape>(
+    wt: &Weights,
+    tg: &TapGroup,
+    c0: usize,
+    mr: usize,
+    c_in: usize,
+    up: &mut [f32],
+) {
+    let TapGroup {
+        co0,
+        lanes,
+        s_co,
+        s_ci,
+        s_k,
+        off0,
+        last,
+        scale,
+    } = *tg;
+    use core::arch::x86_64::*;
+    // SAFETY (all intrinsics below): AVX2 + FMA (contract).
+    let (idx, mask, sc) = unsafe {
+        let idx: [i32; LANES] = std::array::from_fn(|l| ((co0 + l.min(lanes - 1)) * s_co) as i32);
+        let m: [i32; LANES] = std::array::from_fn(|l| if l < lanes { -1 } else { 0 });
+        (
+            _mm256_loadu_si256(idx.as_ptr() as *const __m256i),
+            _mm256_castsi256_ps(_mm256_loadu_si256(m.as_ptr() as *const __m256i)),
+            wt.scale.map(|_| _mm256_loadu_ps(scale.as_ptr())),
+        )
+    };
+    assert!(
+        (last as u64) < i32::MAX as u64,
+        "winograd: weights too large to gather"
+    );
+    // 8 lanes inside one panel row (AVX-512's mr = 8) go straight to U; AVX2's
+    // mr = 6 through a buffer, `lanes` floats per ξ.
+    let direct = c0 + LANES <= mr;
+    let mut buf = [0.0f32; AMAX * AMAX * LANES];
+    for ci in 0..c_in {
+        let off = ci * mr + c0;
+        let (dst, stride) = match direct {
+            true => (up[off..].as_mut_ptr(), c_in * mr),
+            false => (buf.as_mut_ptr(), LANES),
+        };
+        assert!(!direct || off + (K::T - 1) * c_in * mr + LANES <= up.len());
+        // SAFETY: AVX2 + FMA (contract); every unmasked tap (co0 + l)·s_co + ci·s_ci + off0 +
+        // k·s_k is ≤ `last` < len (checked in `TapGroup::new`); the T stores of 8 floats at
+        // `dst` + ξ·stride stay inside this panel (asserted) or `buf`.
+        unsafe {
+            simd::weight_group::<K>(
+                wt.w.as_ptr().add(ci * s_ci + off0),
+                idx,
+                mask,
+                s_k,
+                sc,
+                dst,
+                stride,
+            )
+        };
+        if !direct {
+            for xi in 0..K::T {
+                let o = xi * c_in * mr + off;
+                up[o..o + lanes].copy_from_slice(&buf[xi * LANES..][..lanes]);
+            }
+        }
+    }
+}
+
+/// The scalar part of [`weight_panel_body`]: lanes `c0 .. c0 + lanes` of the panel.
+#[inline(always)]
+fn weight_group_scalar<K: Shape>(
+    wt: &Weights,
+    tg: &TapGroup,
+    c0: usize,
+    mr: usize,
+    c_in: usize,
+    up: &mut [f32],
+) {
+    let aw = K::AW;
+    let TapGroup {
+        co0,
+        lanes,
+        s_co,
+        s_ci,
+        s_k,
+        off0,
+        scale,
+        ..
+    } = *tg;
+    for ci in 0..c_in {
+        let mut g = [[Z; AMAX]; AMAX];
+        for (ky, gy) in g.iter_mut().enumerate().take(3) {
+            for (kx, gyx) in gy.iter_mut().enumerate().take(3) {
+                let k = (ky * 3 + kx) as isize;
+                let at = (ci * s_ci + off0) as isize + k * s_k;
+                let raw: V = std::array::from_fn(|l| {
+                    if l < lanes {
+                        // SAFETY: at + (co0 + l)·s_co ≤ `last` < len (checked in `TapGroup::new`).
+                        unsafe { *wt.w.get_unchecked(((co0 + l) * s_co) + at as usize) }
+                    } else {
+                        0.0
+                    }
+                });
+                // Scaled before the transform: the bits of transforming scaled weights.
+                *gyx = match wt.scale {
+                    Some(_) => std::array::from_fn(|l| raw[l] * scale[l]),
+                    None => raw,
+                };
+            }
+        }
+        let u2 = transform::weight_2d::<K>(g);
+        for (i, ui) in u2.iter().enumerate().take(K::AH) {
+            for (j, uij) in ui.iter().enumerate().take(aw) {
+                let off = ((i * aw + j) * c_in + ci) * mr + c0;
+                let dst = &mut up[off..off + lanes];
+                if lanes == LANES {
+                    // SAFETY: `dst` is LANES floats long.
+                    unsafe { (dst.as_mut_ptr() as *mut V).write_unaligned(*uij) };
+                } else {
+                    for l in 0..LANES {
+                        if l < lanes {
+                            dst[l] = uij[l];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
