@@ -180,36 +180,12 @@ pub(crate) fn forward_packed(
     );
     let taps = tap_list(g);
     // Packed X_tap for every tap, panels in parallel.
-    let (pb_off, pb_total) = panel_offsets(mk, &taps, g.n, g.c_in);
-    let mut pb = vec![0.0f32; pb_total];
-    let pbp = SendPtr(pb.as_mut_ptr());
-    let jobs: Vec<(usize, usize)> = taps
-        .iter()
-        .enumerate()
-        .flat_map(|(ti, tp)| {
-            let nr = tp.micro(mk, g.n).nr;
-            (0..tp.cols(g.n).div_ceil(nr)).map(move |q| (ti, q))
-        })
-        .collect();
-    jobs.par_iter().for_each(|&(ti, q)| {
-        let tp = taps[ti];
-        let nr = tp.micro(mk, g.n).nr;
-        let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
-        let cols = tp.cols(g.n);
-        let (c0, c1) = (q * nr, ((q + 1) * nr).min(cols));
-        // SAFETY: panel q of tap ti: c_in·nr floats at pb_off[ti] + q·c_in·nr, this job's.
-        let dst = unsafe {
-            std::slice::from_raw_parts_mut(pbp.get().add(pb_off[ti] + q * g.c_in * nr), g.c_in * nr)
-        };
+    let (pb, pb_off) = pack_tap_b(mk, &taps, g.n, g.c_in, |tp, nr, (c0, c1), dst| {
         if c1 - c0 < nr {
             dst.fill(0.0);
         }
-        let mut c = c0;
-        while c < c1 {
+        for_each_run(tp, (c0, c1), |c, img, oy, ox, len| {
             // A run of columns along one output row.
-            let (img, r) = (c / (ry * rx), c % (ry * rx));
-            let (oy, ox) = (tp.y0 + r / rx, tp.x0 + r % rx);
-            let len = (tp.x1 - ox).min(c1 - c);
             let iy = oy * g.sh + tp.ky - g.ph;
             let ix = ox * g.sw + tp.kx - g.pw;
             for ci in 0..g.c_in {
@@ -225,8 +201,7 @@ pub(crate) fn forward_packed(
                     }
                 }
             }
-            c += len;
-        }
+        });
     });
     // Tasks over blocks of output channels; tap (img, row yy, run) adds into output pixel j.
     let ops = TapGemms {
@@ -293,11 +268,50 @@ pub(crate) fn backward_data(
     dx: &mut [f32],
 ) {
     let (oh, ow) = (g.out_h(), g.out_w());
-    let (khw, mr) = (g.kh * g.kw, mk.mr);
     let hw = g.h * g.w;
     let taps = tap_list(g);
-    // Packed W_tapᵀ (c_in × c_out) for every tap, tap-major: panel q (input channels
-    // q·mr..) of tap t at t·pa_len + q·c_out·mr.
+    let pa = pack_weights_t(g, mk, w);
+    let pa_len = mk.packed_a_len(g.c_in, g.c_out);
+    // Packed dY_tap for every tap (c_out steps), panels in parallel.
+    let (pb, pb_off) = pack_tap_b(mk, &taps, g.n, g.c_out, |tp, nr, (c0, c1), dst| {
+        for_each_run(tp, (c0, c1), |c, img, oy, ox, len| {
+            for co in 0..g.c_out {
+                let src = &dy[((img * g.c_out + co) * oh + oy) * ow + ox..][..len];
+                let d = &mut dst[co * nr + c - c0..][..len];
+                // SAFETY: both runs are `len` floats long (sliced just above).
+                unsafe { super::pack::copy_short(src.as_ptr(), d.as_mut_ptr(), len) };
+            }
+        });
+    });
+    // Tasks over blocks of input channels; tap (img, row yy, run) adds into the input pixels
+    // it read.
+    let ops = TapGemms {
+        mk,
+        taps: &taps,
+        n: g.n,
+        rows: g.c_in,
+        k: g.c_out,
+        pa: &pa,
+        pa_len,
+        pb: &pb,
+        pb_off: &pb_off,
+        plane: hw,
+        kw: g.kw,
+    };
+    ops.run(min_tasks, dx, |tp, img, yy, run, acc| {
+        let iy = (tp.y0 + yy) * g.sh + tp.ky - g.ph;
+        let ix = tp.x0 * g.sw + tp.kx - g.pw;
+        let row = &mut acc[img * hw + iy * g.w..][..g.w];
+        for (t, &v) in run.iter().enumerate() {
+            row[ix + t * g.sw] += v;
+        }
+    });
+}
+
+/// The packed `W_tapᵀ` (c_in × c_out) of every tap, tap-major: panel q (input channels
+/// q·mr..) of tap t at t·pa_len + q·c_out·mr. What [`backward_data`] multiplies.
+fn pack_weights_t(g: &Conv2dGeom, mk: &Micro, w: &[f32]) -> Vec<f32> {
+    let (khw, mr) = (g.kh * g.kw, mk.mr);
     let ci_panels = g.c_in.div_ceil(mr);
     let pa_len = mk.packed_a_len(g.c_in, g.c_out);
     // Every element is written below (padding lanes by pack_t's zeros).
@@ -357,68 +371,58 @@ pub(crate) fn backward_data(
         });
     // SAFETY: all khw · pa_len floats were written above.
     unsafe { pa.set_len(khw * pa_len) };
-    // Packed dY_tap for every tap (c_out steps), panels in parallel.
-    let (pb_off, pb_total) = panel_offsets(mk, &taps, g.n, g.c_out);
+    pa
+}
+
+/// The packed B operand of every tap (`k` steps per panel, [`panel_offsets`]' layout) and
+/// each tap's offset in it; panels are written in parallel, `fill(tap, nr, (c0, c1), panel)`
+/// writing columns `c0..c1` of the tap's `k · nr`-float panel (zero on entry).
+fn pack_tap_b<F>(mk: &Micro, taps: &[Tap], n: usize, k: usize, fill: F) -> (Vec<f32>, Vec<usize>)
+where
+    F: Fn(&Tap, usize, (usize, usize), &mut [f32]) + Sync,
+{
+    let (pb_off, pb_total) = panel_offsets(mk, taps, n, k);
     let mut pb = vec![0.0f32; pb_total];
     let pbp = SendPtr(pb.as_mut_ptr());
     let jobs: Vec<(usize, usize)> = taps
         .iter()
         .enumerate()
         .flat_map(|(ti, tp)| {
-            let nr = tp.micro(mk, g.n).nr;
-            (0..tp.cols(g.n).div_ceil(nr)).map(move |q| (ti, q))
+            let nr = tp.micro(mk, n).nr;
+            (0..tp.cols(n).div_ceil(nr)).map(move |q| (ti, q))
         })
         .collect();
     jobs.par_iter().for_each(|&(ti, q)| {
         let tp = taps[ti];
-        let nr = tp.micro(mk, g.n).nr;
-        let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
-        let cols = tp.cols(g.n);
+        let nr = tp.micro(mk, n).nr;
+        let cols = tp.cols(n);
         let (c0, c1) = (q * nr, ((q + 1) * nr).min(cols));
-        // SAFETY: panel q of tap ti: c_out·nr floats at pb_off[ti] + q·c_out·nr, this job's.
+        // SAFETY: panel q of tap ti: k·nr floats at pb_off[ti] + q·k·nr, this job's.
         let dst = unsafe {
-            std::slice::from_raw_parts_mut(
-                pbp.get().add(pb_off[ti] + q * g.c_out * nr),
-                g.c_out * nr,
-            )
+            std::slice::from_raw_parts_mut(pbp.get().add(pb_off[ti] + q * k * nr), k * nr)
         };
-        let mut c = c0;
-        while c < c1 {
-            let (img, r) = (c / (ry * rx), c % (ry * rx));
-            let (oy, ox) = (tp.y0 + r / rx, tp.x0 + r % rx);
-            let len = (tp.x1 - ox).min(c1 - c);
-            for co in 0..g.c_out {
-                let src = &dy[((img * g.c_out + co) * oh + oy) * ow + ox..][..len];
-                let d = &mut dst[co * nr + c - c0..][..len];
-                // SAFETY: both runs are `len` floats long (sliced just above).
-                unsafe { super::pack::copy_short(src.as_ptr(), d.as_mut_ptr(), len) };
-            }
-            c += len;
-        }
+        fill(&tp, nr, (c0, c1), dst);
     });
-    // Tasks over blocks of input channels; tap (img, row yy, run) adds into the input pixels
-    // it read.
-    let ops = TapGemms {
-        mk,
-        taps: &taps,
-        n: g.n,
-        rows: g.c_in,
-        k: g.c_out,
-        pa: &pa,
-        pa_len,
-        pb: &pb,
-        pb_off: &pb_off,
-        plane: hw,
-        kw: g.kw,
-    };
-    ops.run(min_tasks, dx, |tp, img, yy, run, acc| {
-        let iy = (tp.y0 + yy) * g.sh + tp.ky - g.ph;
-        let ix = tp.x0 * g.sw + tp.kx - g.pw;
-        let row = &mut acc[img * hw + iy * g.w..][..g.w];
-        for (t, &v) in run.iter().enumerate() {
-            row[ix + t * g.sw] += v;
-        }
-    });
+    (pb, pb_off)
+}
+
+/// Columns `c0..c1` of a tap as runs along one output row each:
+/// `f(column, image, oy, ox, len)`.
+#[inline(always)]
+fn for_each_run(
+    tp: &Tap,
+    (c0, c1): (usize, usize),
+    mut f: impl FnMut(usize, usize, usize, usize, usize),
+) {
+    let (ry, rx) = (tp.y1 - tp.y0, tp.x1 - tp.x0);
+    let mut c = c0;
+    while c < c1 {
+        let (img, r) = (c / (ry * rx), c % (ry * rx));
+        let (oy, ox) = (tp.y0 + r / rx, tp.x0 + r % rx);
+        let len = (tp.x1 - ox).min(c1 - c);
+        f(c, img, oy, ox, len);
+        c += len;
+    }
 }
 
 /// The GEMM stage both passes share: tasks over blocks of the `rows` output channels (of the
