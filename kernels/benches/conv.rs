@@ -8,6 +8,7 @@
 //! Its PyTorch counterpart is benches/torch_conv.py at the repo root (same shapes, order).
 
 use lieposenet_kernels::gemm::{sgemm, sgemm_serial};
+use lieposenet_kernels::testdata::fill;
 use lieposenet_kernels::{
     conv2d_backward_data, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
 };
@@ -72,18 +73,6 @@ fn time(secs: f64, mut f: impl FnMut()) -> f64 {
         v.push(t.elapsed().as_secs_f64());
     }
     v.iter().cloned().fold(f64::MAX, f64::min)
-}
-
-fn fill(len: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(2654435761) | 1;
-    (0..len)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        })
-        .collect()
 }
 
 fn env<T: std::str::FromStr>(name: &str, default: T) -> T {

@@ -6,21 +6,10 @@
 //! count; the figure is the best round (least disturbed by other load on a shared machine).
 
 use lieposenet_kernels::gemm::sgemm;
+use lieposenet_kernels::testdata::fill;
 use rayon::prelude::*;
 use std::hint::black_box;
 use std::time::Instant;
-
-fn fill(len: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(2654435761) | 1;
-    (0..len)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        })
-        .collect()
-}
 
 /// matrixmultiply on row blocks of C, split over the current rayon pool like ours.
 fn mm_sgemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {

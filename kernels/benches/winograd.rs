@@ -10,24 +10,13 @@
 //! transformed once, as inference runs it), BENCH_TILES (e.g. "F4" or "direct,F4": only those
 //! columns run, the others print "-", so a profile shows one method alone).
 
+use lieposenet_kernels::testdata::fill;
 use lieposenet_kernels::winograd::{self, Pass, Tile};
 use lieposenet_kernels::{
     conv2d_backward_data, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
 };
 use std::hint::black_box;
 use std::time::Instant;
-
-fn fill(len: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(2654435761) | 1;
-    (0..len)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        })
-        .collect()
-}
 
 /// Channels, height, width of one 3×3/1 layer's input.
 type Layer = (usize, usize, usize);

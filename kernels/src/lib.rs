@@ -21,6 +21,8 @@ pub mod gemm;
 pub mod micro;
 pub mod naive;
 pub mod pool;
+#[doc(hidden)]
+pub mod testdata;
 pub mod winograd;
 
 pub use pool::{

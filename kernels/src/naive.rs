@@ -48,15 +48,16 @@ fn tap(o: usize, k: usize, s: usize, p: usize, len: usize) -> Option<usize> {
     (i >= 0 && (i as usize) < len).then_some(i as usize)
 }
 
-/// Direct convolution: `y[b,co,oy,ox] = Σ x[b,ci,oy*sh+ky-ph,ox*sw+kx-pw] * w[co,ci,ky,kx]`.
-pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
-    g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
+/// Visits every product of a convolution as `f(x index, w index, y index)`, in the order b,
+/// co, oy, ox, ci, ky, kx (taps in the padding skipped): the one loop nest of the three
+/// reference passes. Each output's f64 sum then runs over its products in that order.
+fn for_each_product(g: &Conv2dGeom, mut f: impl FnMut(usize, usize, usize)) {
     let (oh, ow) = (g.out_h(), g.out_w());
     for b in 0..g.n {
         for co in 0..g.c_out {
             for oy in 0..oh {
                 for ox in 0..ow {
-                    let mut sum = 0.0f64;
+                    let yi = ((b * g.c_out + co) * oh + oy) * ow + ox;
                     for ci in 0..g.c_in {
                         for ky in 0..g.kh {
                             let Some(iy) = tap(oy, ky, g.sh, g.ph, g.h) else {
@@ -66,82 +67,48 @@ pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
                                 let Some(ix) = tap(ox, kx, g.sw, g.pw, g.w) else {
                                     continue;
                                 };
-                                let xv = x[((b * g.c_in + ci) * g.h + iy) * g.w + ix];
-                                let wv = w[((co * g.c_in + ci) * g.kh + ky) * g.kw + kx];
-                                sum += xv as f64 * wv as f64;
+                                let xi = ((b * g.c_in + ci) * g.h + iy) * g.w + ix;
+                                f(xi, ((co * g.c_in + ci) * g.kh + ky) * g.kw + kx, yi);
                             }
                         }
                     }
-                    y[((b * g.c_out + co) * oh + oy) * ow + ox] = sum as f32;
                 }
             }
         }
     }
+}
+
+/// Rounds the f64 sums into `out`.
+fn store(out: &mut [f32], acc: Vec<f64>) {
+    for (o, a) in out.iter_mut().zip(acc) {
+        *o = a as f32;
+    }
+}
+
+/// Direct convolution: `y[b,co,oy,ox] = Σ x[b,ci,oy*sh+ky-ph,ox*sw+kx-pw] * w[co,ci,ky,kx]`.
+pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
+    g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
+    let mut acc = vec![0.0f64; y.len()];
+    for_each_product(g, |xi, wi, yi| acc[yi] += x[xi] as f64 * w[wi] as f64);
+    store(y, acc);
 }
 
 /// Scatter form of the adjoint: every product of the forward pass sends `dy * w` back to
 /// the input pixel it read.
 pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32]) {
     g.check_lens(dx.len(), w.len(), dy.len(), ["dx", "w", "dy"]);
-    let (oh, ow) = (g.out_h(), g.out_w());
     let mut acc = vec![0.0f64; dx.len()];
-    for b in 0..g.n {
-        for co in 0..g.c_out {
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    let d = dy[((b * g.c_out + co) * oh + oy) * ow + ox] as f64;
-                    for ci in 0..g.c_in {
-                        for ky in 0..g.kh {
-                            let Some(iy) = tap(oy, ky, g.sh, g.ph, g.h) else {
-                                continue;
-                            };
-                            for kx in 0..g.kw {
-                                let Some(ix) = tap(ox, kx, g.sw, g.pw, g.w) else {
-                                    continue;
-                                };
-                                let wv = w[((co * g.c_in + ci) * g.kh + ky) * g.kw + kx];
-                                acc[((b * g.c_in + ci) * g.h + iy) * g.w + ix] += d * wv as f64;
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-    for (o, a) in dx.iter_mut().zip(acc) {
-        *o = a as f32;
-    }
+    for_each_product(g, |xi, wi, yi| acc[xi] += dy[yi] as f64 * w[wi] as f64);
+    store(dx, acc);
 }
 
-/// `dw[co,ci,ky,kx] = Σ_{b,oy,ox} dy[b,co,oy,ox] * x[b,ci,oy*sh+ky-ph,ox*sw+kx-pw]`.
+/// `dw[co,ci,ky,kx] = Σ_{b,oy,ox} dy[b,co,oy,ox] * x[b,ci,oy*sh+ky-ph,ox*sw+kx-pw]`, each sum
+/// in the order b, oy, ox.
 pub fn conv2d_backward_weight(g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
     g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
-    let (oh, ow) = (g.out_h(), g.out_w());
-    for co in 0..g.c_out {
-        for ci in 0..g.c_in {
-            for ky in 0..g.kh {
-                for kx in 0..g.kw {
-                    let mut sum = 0.0f64;
-                    for b in 0..g.n {
-                        for oy in 0..oh {
-                            let Some(iy) = tap(oy, ky, g.sh, g.ph, g.h) else {
-                                continue;
-                            };
-                            for ox in 0..ow {
-                                let Some(ix) = tap(ox, kx, g.sw, g.pw, g.w) else {
-                                    continue;
-                                };
-                                let d = dy[((b * g.c_out + co) * oh + oy) * ow + ox];
-                                let xv = x[((b * g.c_in + ci) * g.h + iy) * g.w + ix];
-                                sum += d as f64 * xv as f64;
-                            }
-                        }
-                    }
-                    dw[((co * g.c_in + ci) * g.kh + ky) * g.kw + kx] = sum as f32;
-                }
-            }
-        }
-    }
+    let mut acc = vec![0.0f64; dw.len()];
+    for_each_product(g, |xi, wi, yi| acc[wi] += dy[yi] as f64 * x[xi] as f64);
+    store(dw, acc);
 }
 
 /// Max pooling by the PyTorch CPU rule, scanning every window position (padding included,

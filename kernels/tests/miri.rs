@@ -11,6 +11,7 @@
 //! global pool threads outlive `main`. Each case is also checked against the naive
 //! twin, so the file is an ordinary test on stable too.
 
+use lieposenet_kernels::testdata::xorshift32;
 use lieposenet_kernels::{
     conv2d_backward_data, conv2d_backward_weight, conv2d_forward, gemm, global_avgpool_backward,
     global_avgpool_forward, maxpool2d_backward, maxpool2d_forward, naive, Conv2dGeom, Pool2dGeom,
@@ -18,14 +19,9 @@ use lieposenet_kernels::{
 
 /// Deterministic values in [-1, 1) (no dependency on the common test helpers).
 fn vals(n: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0
-        })
+    xorshift32(seed.wrapping_mul(2_654_435_761).wrapping_add(1))
+        .take(n)
+        .map(|s| (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0)
         .collect()
 }
 

@@ -165,6 +165,19 @@ pub struct Micro {
 }
 
 impl Micro {
+    /// A kernel without masked loads and stores (edge tiles go through a buffer) that packs
+    /// with the scalar transposer: the portable and NEON paths.
+    pub(crate) const fn plain(isa: Isa, mr: usize, nr: usize, tile: TileFn) -> Micro {
+        Micro {
+            isa,
+            mr,
+            nr,
+            tile,
+            partial: None,
+            pack_t: pack_t_scalar,
+        }
+    }
+
     /// The kernel of a path; panics if this CPU cannot run it.
     pub fn for_isa(isa: Isa) -> &'static Micro {
         assert!(

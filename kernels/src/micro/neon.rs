@@ -1,21 +1,14 @@
 //! NEON microkernel (aarch64 only): 8 rows of A broadcast against two 4-float vectors of B,
 //! 16 accumulators of the 32 q registers. Written plainly; not measured (no aarch64 machine).
 
-use super::{pack_t_scalar, Isa, Micro};
+use super::{Isa, Micro};
 use core::arch::aarch64::*;
 
 const MR: usize = 8;
 const NV: usize = 2;
 const NR: usize = NV * 4;
 
-pub(super) static MICRO: Micro = Micro {
-    isa: Isa::Neon,
-    mr: MR,
-    nr: NR,
-    tile,
-    partial: None,
-    pack_t: pack_t_scalar,
-};
+pub(super) static MICRO: Micro = Micro::plain(Isa::Neon, MR, NR, tile);
 
 /// # Safety
 /// See [`super::TileFn`]: `a` holds `kc * MR`, `b` `kc * NR` floats; `c` is an `MR × NR` tile

@@ -1,19 +1,12 @@
 //! Portable microkernel: plain Rust on fixed-size arrays, which LLVM vectorises for the
 //! baseline target (SSE2 on x86_64). The reference every SIMD path is tested against.
 
-use super::{pack_t_scalar, Isa, Micro};
+use super::{Isa, Micro};
 
 const MR: usize = 4;
 const NR: usize = 8;
 
-pub(super) static MICRO: Micro = Micro {
-    isa: Isa::Portable,
-    mr: MR,
-    nr: NR,
-    tile,
-    partial: None,
-    pack_t: pack_t_scalar,
-};
+pub(super) static MICRO: Micro = Micro::plain(Isa::Portable, MR, NR, tile);
 
 /// # Safety
 /// See [`super::TileFn`]: `a` holds `kc * MR`, `b` `kc * NR` floats; `c` is an `MR × NR` tile.

@@ -444,33 +444,9 @@ fn bw_tile_input<K: Shape, const S: bool>(
         // SAFETY: windows are sliced to (αh-1)·wp + LANES floats with row stride wp; the zero
         // tile holds PATCH = (AMAX-1)·AMAX + LANES floats, stride αw.
         let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(ah, aw, &src, &rs) });
-        let whole = lanes == LANES && (c0 % nr) + LANES <= nr;
-        // Offsets of (ξ = 0, panel, column j, lane) per lane; ξ adds `xi_step`.
-        let xi_step = ci_pan * k * nr;
-        let lane_off: [usize; LANES] = std::array::from_fn(|l| {
-            let ci = c0 + l.min(lanes - 1);
-            (ci / nr * k + j) * nr + ci % nr
-        });
-        for (xi, dv) in d
-            .iter()
-            .take(ah)
-            .flat_map(|r| r.iter().take(aw))
-            .enumerate()
-        {
-            if whole {
-                // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
-                // j, lanes c0 % nr ..) of the chunk's packed V, inside `vp` (t · ci_r · k
-                // floats); tile j belongs to this task alone.
-                unsafe {
-                    (vp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv)
-                };
-            } else {
-                for (l, &val) in dv.iter().enumerate().take(lanes) {
-                    // SAFETY: as above, one lane.
-                    unsafe { *vp.get().add(xi * xi_step + lane_off[l]) = val };
-                }
-            }
-        }
+        // SAFETY: (ξ, panel, column j, lanes) of the chunk's packed V lie inside `vp`
+        // (t · ci_r · k floats); tile j belongs to this task alone.
+        unsafe { store_column::<K>(&d, vp, (c0, lanes), nr, (j, k), ci_pan * k * nr) };
     }
 }
 
@@ -538,7 +514,7 @@ fn bw_tile_output<K: Shape, const S: bool>(
     mr: usize,
     mp: SendPtr,
 ) {
-    let (ah, aw, mh, mw) = (K::AH, K::AW, K::MH, K::MW);
+    let (mh, mw) = (K::MH, K::MW);
     let co_pan = c_out.div_ceil(mr);
     let (oh, ow) = (tl.oh, tl.ow);
     let (rh, rw) = (mh.min(oh - oy0), mw.min(ow - ox0));
@@ -575,48 +551,9 @@ fn bw_tile_output<K: Shape, const S: bool>(
         #[cfg(not(target_arch = "x86_64"))]
         bw_gather_dy(&mut yv, &planes, rh, rw, ow, lanes);
         let dm = transform::output_adjoint_2d::<K>(yv);
-        let whole = lanes == LANES && (o0 % mr) + LANES <= mr;
-        // Lanes in the first panel when all 8 fit in it and the next one (else 0).
-        let first = mr - o0 % mr;
-        let split = if !whole && lanes == LANES && first < LANES && LANES - first <= mr {
-            first
-        } else {
-            0
-        };
-        let xi_step = co_pan * k * mr;
-        let lane_off: [usize; LANES] = std::array::from_fn(|l| {
-            let co = o0 + l.min(lanes - 1);
-            (co / mr * k + j) * mr + co % mr
-        });
-        for (xi, dv) in dm
-            .iter()
-            .take(ah)
-            .flat_map(|r| r.iter().take(aw))
-            .enumerate()
-        {
-            if whole {
-                // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
-                // j, lanes o0 % mr ..) of the chunk's packed dM, inside `mp` (t · co_r · k
-                // floats); tile j belongs to this task alone.
-                unsafe {
-                    (mp.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv)
-                };
-            } else if split > 0 {
-                // The 8 lanes straddle two panels (AVX2's mr = 6): two contiguous runs, each
-                // one fixed-size move.
-                // SAFETY: as above; lanes 0..split are contiguous from lane_off[0], lanes
-                // split..8 from lane_off[split] (each inside one panel).
-                unsafe {
-                    store_run(mp.get().add(xi * xi_step + lane_off[0]), &dv[..split]);
-                    store_run(mp.get().add(xi * xi_step + lane_off[split]), &dv[split..]);
-                }
-            } else {
-                for (l, &val) in dv.iter().enumerate().take(lanes) {
-                    // SAFETY: as above, one lane.
-                    unsafe { *mp.get().add(xi * xi_step + lane_off[l]) = val };
-                }
-            }
-        }
+        // SAFETY: (ξ, panel, column j, lanes) of the chunk's packed dM lie inside `mp`
+        // (t · co_r · k floats); tile j belongs to this task alone.
+        unsafe { store_column::<K>(&dm, mp, (o0, lanes), mr, (j, k), co_pan * k * mr) };
     }
 }
 
@@ -664,6 +601,63 @@ unsafe fn bw_output_groups<K: Shape>(
         unsafe { simd::adjoint_group4::<K>(&src, ow, &mask, mp.get().add(off), xi_step) };
     }
     full
+}
+
+/// Stores the transformed values `d` of chunk column `j` (of `k`), one lane per channel
+/// `c0 + l` for `l < lanes`, into packed panels `w` channels wide (B panels over c_in with
+/// `w = nr`, A panels over c_out with `w = mr`): channel `c`'s value for ξ goes to
+/// `ξ · xi_step + (c / w · k + j) · w + c % w`.
+///
+/// # Safety
+/// Every such float must lie inside the buffer behind `dst`, and no other task may touch it.
+#[inline(always)]
+unsafe fn store_column<K: Shape>(
+    d: &[[V; AMAX]; AMAX],
+    dst: SendPtr,
+    (c0, lanes): (usize, usize),
+    w: usize,
+    (j, k): (usize, usize),
+    xi_step: usize,
+) {
+    let (ah, aw) = (K::AH, K::AW);
+    let whole = lanes == LANES && (c0 % w) + LANES <= w;
+    // Lanes in the first panel when all 8 fit in it and the next one (else 0).
+    let first = w - c0 % w;
+    let split = if !whole && lanes == LANES && first < LANES && LANES - first <= w {
+        first
+    } else {
+        0
+    };
+    let lane_off: [usize; LANES] = std::array::from_fn(|l| {
+        let c = c0 + l.min(lanes - 1);
+        (c / w * k + j) * w + c % w
+    });
+    for (xi, dv) in d
+        .iter()
+        .take(ah)
+        .flat_map(|r| r.iter().take(aw))
+        .enumerate()
+    {
+        if whole {
+            // SAFETY: the LANES floats at `lane_off[0]` + ξ·xi_step are (ξ, panel, column
+            // j, lanes c0 % w ..) of the panels behind `dst` (contract).
+            unsafe { (dst.get().add(xi * xi_step + lane_off[0]) as *mut V).write_unaligned(*dv) };
+        } else if split > 0 {
+            // The 8 lanes straddle two panels (AVX2's mr = 6): two contiguous runs, each
+            // one fixed-size move.
+            // SAFETY: as above; lanes 0..split are contiguous from lane_off[0], lanes
+            // split..8 from lane_off[split] (each inside one panel).
+            unsafe {
+                store_run(dst.get().add(xi * xi_step + lane_off[0]), &dv[..split]);
+                store_run(dst.get().add(xi * xi_step + lane_off[split]), &dv[split..]);
+            }
+        } else {
+            for (l, &val) in dv.iter().enumerate().take(lanes) {
+                // SAFETY: as above, one lane.
+                unsafe { *dst.get().add(xi * xi_step + lane_off[l]) = val };
+            }
+        }
+    }
 }
 
 /// Writes `src` (2, 4 or 6 floats as one move; other lengths float by float) to `dst`.

@@ -1,18 +1,7 @@
 use super::backward_weight::bw_private_pays;
 use super::*;
 use crate::micro::Micro;
-
-fn fill(n: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(2654435761) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        })
-        .collect()
-}
+use crate::testdata::fill;
 
 /// The register transposes (tile loads, output stores, dy loads) give exactly the bits
 /// of the scalar data movement, on every 3-kernel pass, both tiles, full and partial edge

@@ -247,33 +247,23 @@ fn weight_group_scalar<K: Shape>(
     up: &mut [f32],
 ) {
     let aw = K::AW;
-    let TapGroup {
-        co0,
-        lanes,
-        s_co,
-        s_ci,
-        s_k,
-        off0,
-        scale,
-        ..
-    } = *tg;
     for ci in 0..c_in {
         let mut g = [[Z; AMAX]; AMAX];
         for (ky, gy) in g.iter_mut().enumerate().take(3) {
             for (kx, gyx) in gy.iter_mut().enumerate().take(3) {
                 let k = (ky * 3 + kx) as isize;
-                let at = (ci * s_ci + off0) as isize + k * s_k;
+                let at = (ci * tg.s_ci + tg.off0) as isize + k * tg.s_k;
                 let raw: V = std::array::from_fn(|l| {
-                    if l < lanes {
-                        // SAFETY: at + (co0 + l)·s_co ≤ `last` < len (checked in `TapGroup::new`).
-                        unsafe { *wt.w.get_unchecked(((co0 + l) * s_co) + at as usize) }
+                    if l < tg.lanes {
+                        // SAFETY: at + (co0 + l)·s_co ≤ `last` < len (`TapGroup::new`).
+                        unsafe { *wt.w.get_unchecked(((tg.co0 + l) * tg.s_co) + at as usize) }
                     } else {
                         0.0
                     }
                 });
                 // Scaled before the transform: the bits of transforming scaled weights.
                 *gyx = match wt.scale {
-                    Some(_) => std::array::from_fn(|l| raw[l] * scale[l]),
+                    Some(_) => std::array::from_fn(|l| raw[l] * tg.scale[l]),
                     None => raw,
                 };
             }
@@ -282,13 +272,13 @@ fn weight_group_scalar<K: Shape>(
         for (i, ui) in u2.iter().enumerate().take(K::AH) {
             for (j, uij) in ui.iter().enumerate().take(aw) {
                 let off = ((i * aw + j) * c_in + ci) * mr + c0;
-                let dst = &mut up[off..off + lanes];
-                if lanes == LANES {
+                let dst = &mut up[off..off + tg.lanes];
+                if tg.lanes == LANES {
                     // SAFETY: `dst` is LANES floats long.
                     unsafe { (dst.as_mut_ptr() as *mut V).write_unaligned(*uij) };
                 } else {
                     for l in 0..LANES {
-                        if l < lanes {
+                        if l < tg.lanes {
                             dst[l] = uij[l];
                         }
                     }

@@ -1,0 +1,21 @@
+//! Reproducible test and benchmark data: one xorshift32 generator for the benches, the Miri
+//! test and the unit tests, so that their inputs are defined in one place. Not part of the
+//! kernels' API.
+
+/// The xorshift32 stream (shifts 13, 17, 5) from `state` (a zero state stays zero).
+pub fn xorshift32(mut state: u32) -> impl Iterator<Item = u32> {
+    std::iter::repeat_with(move || {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        state
+    })
+}
+
+/// `len` values in [-0.5, 0.5) from `seed`.
+pub fn fill(len: usize, seed: u32) -> Vec<f32> {
+    xorshift32(seed.wrapping_mul(2654435761) | 1)
+        .take(len)
+        .map(|s| (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5)
+        .collect()
+}
