@@ -10,11 +10,9 @@
 //! transformed once, as inference runs it), BENCH_TILES (e.g. "F4" or "direct,F4": only those
 //! columns run, the others print "-", so a profile shows one method alone).
 
-use lieposenet_kernels::testdata::fill;
+use lieposenet_kernels::testdata::{conv3x3, fill};
 use lieposenet_kernels::winograd::{self, Pass, Tile};
-use lieposenet_kernels::{
-    conv2d_backward_data, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
-};
+use lieposenet_kernels::{conv2d_backward_data, conv2d_backward_weight, conv2d_forward};
 use std::hint::black_box;
 use std::time::Instant;
 
@@ -103,19 +101,7 @@ fn main() {
 }
 
 fn bench_layer(batch: usize, reps: usize, layer: usize, c: usize, h: usize, w: usize) {
-    let g = Conv2dGeom {
-        n: batch,
-        c_in: c,
-        h,
-        w,
-        c_out: c,
-        kh: 3,
-        kw: 3,
-        sh: 1,
-        sw: 1,
-        ph: 1,
-        pw: 1,
-    };
+    let g = conv3x3(batch, c, (h, w), c, (1, 1));
     let x = fill(g.x_len(), 3);
     let wt = fill(g.w_len(), 4);
     let dy = fill(g.y_len(), 5);

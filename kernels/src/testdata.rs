@@ -19,3 +19,26 @@ pub fn fill(len: usize, seed: u32) -> Vec<f32> {
         .map(|s| (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5)
         .collect()
 }
+
+/// The geometry of a 3×3, stride-1 convolution (Winograd's kind) with padding `(ph, pw)`.
+pub fn conv3x3(
+    n: usize,
+    c_in: usize,
+    (h, w): (usize, usize),
+    c_out: usize,
+    (ph, pw): (usize, usize),
+) -> crate::Conv2dGeom {
+    crate::Conv2dGeom {
+        n,
+        c_in,
+        h,
+        w,
+        c_out,
+        kh: 3,
+        kw: 3,
+        sh: 1,
+        sw: 1,
+        ph,
+        pw,
+    }
+}

@@ -70,6 +70,17 @@ fn ties_with_specials(r: &mut Rng, len: usize, levels: u64) -> Vec<f32> {
     x
 }
 
+/// Both kernels on `x`: the same maxima, bit for bit, and the same winners. Returns the fast
+/// kernel's maxima and winners and the naive kernel's winners.
+type Pooled = (Vec<f32>, Vec<u32>, Vec<u32>);
+fn fast_matches_slow(g: &Pool2dGeom, x: &[f32]) -> Result<Pooled, TestCaseError> {
+    let (yf, af) = fast(g, x);
+    let (ys, as_) = slow(g, x);
+    prop_assert_eq!(bits(&yf), bits(&ys));
+    prop_assert_eq!(&af, &as_);
+    Ok((yf, af, as_))
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
@@ -80,13 +91,8 @@ proptest! {
         h in 3..9usize, w in 17..70usize, p in 0..=1usize, seed in any::<u64>(), levels in 1..4u64,
     ) {
         let g = pg(2, 3, h, w, 3, 2, p);
-        let mut r = Rng::new(seed);
-        let len = g.n * g.c * g.h * g.w;
-        let x = ties_with_specials(&mut r, len, levels);
-        let (yf, af) = fast(&g, &x);
-        let (ys, as_) = slow(&g, &x);
-        prop_assert_eq!(bits(&yf), bits(&ys));
-        prop_assert_eq!(&af, &as_);
+        let x = ties_with_specials(&mut Rng::new(seed), g.n * g.c * g.h * g.w, levels);
+        fast_matches_slow(&g, &x)?;
     }
 
     /// The values-only pool (inference) gives the argmax kernel's maxima: equal, or NaN where
@@ -113,10 +119,7 @@ proptest! {
         let mut r = Rng::new(seed);
         let len = g.n * g.c * g.h * g.w;
         let x = ties_with_specials(&mut r, len, levels);
-        let (yf, af) = fast(&g, &x);
-        let (ys, as_) = slow(&g, &x);
-        prop_assert_eq!(bits(&yf), bits(&ys));
-        prop_assert_eq!(&af, &as_);
+        let (yf, af, as_) = fast_matches_slow(&g, &x)?;
 
         let dy = r.vec(yf.len());
         let mut dxf = vec![f32::NAN; len];

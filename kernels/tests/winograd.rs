@@ -17,6 +17,7 @@ mod common;
 
 use common::Rng;
 use lieposenet_kernels::micro::{available, Micro};
+use lieposenet_kernels::testdata::conv3x3 as geom;
 use lieposenet_kernels::winograd::{self, Tile};
 use lieposenet_kernels::Conv2dGeom;
 use proptest::prelude::*;
@@ -37,22 +38,6 @@ fn kappa(t: Tile) -> f64 {
         Tile::F2 => KAPPA_F2,
         Tile::F4 | Tile::F4x3 => KAPPA_F4,
         Tile::F2x3 => KAPPA_F3,
-    }
-}
-
-fn geom(n: usize, c_in: usize, hw: (usize, usize), c_out: usize, p: (usize, usize)) -> Conv2dGeom {
-    Conv2dGeom {
-        n,
-        c_in,
-        h: hw.0,
-        w: hw.1,
-        c_out,
-        kh: 3,
-        kw: 3,
-        sh: 1,
-        sw: 1,
-        ph: p.0,
-        pw: p.1,
     }
 }
 
@@ -146,29 +131,47 @@ struct Errors {
     bwd_weight: (f64, f64),
 }
 
+/// One test case: a geometry, inputs drawn from a seed and their exact results. The oracle
+/// costs far more than the Winograd passes, so each case computes it once for every
+/// microkernel and tile that runs on it.
+struct Case {
+    g: Conv2dGeom,
+    x: Vec<f32>,
+    w: Vec<f32>,
+    dy: Vec<f32>,
+    o: Oracle,
+}
+
+impl Case {
+    fn new(g: &Conv2dGeom, seed: u64) -> Case {
+        let mut r = Rng::new(seed);
+        let (x, w, dy) = (r.vec(g.x_len()), r.vec(g.w_len()), r.vec(g.y_len()));
+        let o = oracle(g, &x, &w, &dy);
+        Case { g: *g, x, w, dy, o }
+    }
+}
+
 /// Runs the three passes with `micro` and returns their errors in units of `mag · ε`.
-fn run(micro: &Micro, g: &Conv2dGeom, t: Tile, seed: u64) -> (Errors, Oracle) {
-    let mut r = Rng::new(seed);
-    let (x, w, dy) = (r.vec(g.x_len()), r.vec(g.w_len()), r.vec(g.y_len()));
-    let o = oracle(g, &x, &w, &dy);
+fn run(micro: &Micro, case: &Case, t: Tile) -> Errors {
+    let Case { g, x, w, dy, o } = case;
     let mut y = vec![f32::NAN; g.y_len()]; // must be overwritten
     let mut dx = vec![f32::NAN; g.x_len()];
     let mut dw = vec![f32::NAN; g.w_len()];
-    winograd::forward_with(micro, g, t, &x, &w, &mut y);
-    winograd::backward_data_with(micro, g, t, &dy, &w, &mut dx);
-    winograd::backward_weight_with(micro, g, t, &x, &dy, &mut dw);
-    let e = Errors {
+    winograd::forward_with(micro, g, t, x, w, &mut y);
+    winograd::backward_data_with(micro, g, t, dy, w, &mut dx);
+    winograd::backward_weight_with(micro, g, t, x, dy, &mut dw);
+    Errors {
         fwd: max_err(&y, &o.y, &o.y_mag),
         bwd_data: max_err(&dx, &o.dx, &o.dx_mag),
         bwd_weight: max_err(&dw, &o.dw, &o.dw_mag),
-    };
-    (e, o)
+    }
 }
 
 /// Asserts each pass within `KAPPA · (K + 16)` in units of ε·(mag + mean(mag)/4)
 /// (K = products per output of that pass).
-fn check(micro: &Micro, g: &Conv2dGeom, t: Tile, seed: u64) -> Errors {
-    let (e, _) = run(micro, g, t, seed);
+fn check(micro: &Micro, case: &Case, t: Tile) -> Errors {
+    let e = run(micro, case, t);
+    let g = &case.g;
     let lim = |terms: usize| kappa(t) * (terms as f64 + 16.0);
     let (kf, kd, kw) = (g.c_in * 9, g.c_out * 9, g.n * g.out_h() * g.out_w());
     for (what, err, k) in [
@@ -196,11 +199,16 @@ fn resnet34_shapes() {
         geom(2, 256, (8, 11), 256, (1, 1)),
         geom(2, 512, (4, 6), 512, (1, 1)),
     ];
+    let cases: Vec<Case> = shapes
+        .iter()
+        .map(|g| Case::new(g, 7 + g.c_in as u64))
+        .collect();
     for isa in available() {
         let micro = Micro::for_isa(isa);
-        for g in &shapes {
+        for case in &cases {
+            let g = &case.g;
             for t in Tile::ALL {
-                let e = check(micro, g, t, 7 + g.c_in as u64);
+                let e = check(micro, case, t);
                 println!(
                     "{:>8} c={:<3} {:>2}x{:<2} {:?}: max err / (mag·eps): fwd {:6.2} (K={}), \
                      bwd-data {:6.2} (K={}), bwd-weight {:6.2} (K={})",
@@ -246,8 +254,9 @@ fn backward_weight_schemes() {
     ] {
         let mut r = Rng::new(5);
         let (x, dy) = (r.vec(g.x_len()), r.vec(g.y_len()));
+        let case = Case::new(&g, 11);
         for t in Tile::ALL {
-            check(micro, &g, t, 11);
+            check(micro, &case, t);
             let runs: Vec<Vec<u32>> = [1, 2, 3]
                 .iter()
                 .map(|&n| {
@@ -264,19 +273,23 @@ fn backward_weight_schemes() {
 /// Paddings 0, 1, 2 in each direction, planes smaller than, equal to and one past a tile.
 #[test]
 fn paddings_and_edge_tiles() {
+    let mut cases = Vec::new();
+    for ph in 0..=2 {
+        for pw in 0..=2 {
+            for (h, w) in [(1, 1), (3, 3), (4, 5), (6, 7), (7, 9), (10, 3)] {
+                if h + 2 * ph < 3 || w + 2 * pw < 3 {
+                    continue;
+                }
+                let g = geom(2, 5, (h, w), 3, (ph, pw));
+                cases.push(Case::new(&g, (h * 31 + w * 7 + ph * 3 + pw) as u64));
+            }
+        }
+    }
     for isa in available() {
         let micro = Micro::for_isa(isa);
-        for ph in 0..=2 {
-            for pw in 0..=2 {
-                for (h, w) in [(1, 1), (3, 3), (4, 5), (6, 7), (7, 9), (10, 3)] {
-                    if h + 2 * ph < 3 || w + 2 * pw < 3 {
-                        continue;
-                    }
-                    let g = geom(2, 5, (h, w), 3, (ph, pw));
-                    for t in Tile::ALL {
-                        check(micro, &g, t, (h * 31 + w * 7 + ph * 3 + pw) as u64);
-                    }
-                }
+        for case in &cases {
+            for t in Tile::ALL {
+                check(micro, case, t);
             }
         }
     }
@@ -354,8 +367,9 @@ proptest! {
     #[test]
     fn random_shapes_match_oracle(g in any_geom(), ti in 0..Tile::ALL.len(), seed in any::<u64>()) {
         let t = Tile::ALL[ti];
+        let case = Case::new(&g, seed);
         for isa in available() {
-            check(Micro::for_isa(isa), &g, t, seed);
+            check(Micro::for_isa(isa), &case, t);
         }
     }
 }
@@ -367,11 +381,16 @@ fn small_layer_after_large_layer() {
     let micro = Micro::active();
     let big = geom(1, 96, (6, 7), 80, (1, 1));
     let small = geom(2, 5, (5, 6), 3, (1, 1));
+    let cases = [
+        Case::new(&big, 1),
+        Case::new(&small, 2),
+        Case::new(&big, 3),
+        Case::new(&small, 4),
+    ];
     for t in Tile::ALL {
-        check(micro, &big, t, 1);
-        check(micro, &small, t, 2);
-        check(micro, &big, t, 3);
-        check(micro, &small, t, 4);
+        for case in &cases {
+            check(micro, case, t);
+        }
     }
 }
 

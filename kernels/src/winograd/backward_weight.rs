@@ -56,12 +56,18 @@ pub fn backward_weight_with(
     by_tile!(tile, bw_core(micro, g, x, dy, dw))
 }
 
+/// The panel shape of a backward-weight call: `[mr, nr, T, c_in panels, c_out panels, c_in
+/// and c_out rounded up to whole panels]` (dU is `T · co_r · ci_r` floats).
+fn bw_dims<K: Shape>(micro: &Micro, g: &Conv2dGeom) -> [usize; 7] {
+    let (mr, nr) = (micro.mr, micro.nr);
+    let (ci_pan, co_pan) = (g.c_in.div_ceil(nr), g.c_out.div_ceil(mr));
+    [mr, nr, K::T, ci_pan, co_pan, ci_pan * nr, co_pan * mr]
+}
+
 /// Backward-weight (see the module comment).
 fn bw_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
-    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
     let (c_in, c_out) = (g.c_in, g.c_out);
-    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
-    let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
+    let [mr, nr, t, ci_pan, co_pan, ci_r, co_r] = bw_dims::<K>(micro, g);
     let tl = Tiles::new(g, K::MH, K::MW);
     let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(BW_CHUNK_MIN, BW_CHUNK_MAX);
     let isa = micro.isa;
@@ -161,10 +167,8 @@ fn bw_one_chunk<K: Shape>(
     dy: &[f32],
     dw: &mut [f32],
 ) {
-    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
     let (c_in, c_out) = (g.c_in, g.c_out);
-    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
-    let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
+    let [mr, nr, t, ci_pan, co_pan, ci_r, co_r] = bw_dims::<K>(micro, g);
     let isa = micro.isa;
     let k = tl.count;
     let mut vp = crate::zeroed_par(t * ci_r * k);
@@ -245,10 +249,8 @@ fn bw_private<K: Shape>(
     dy: &[f32],
     dw: &mut [f32],
 ) {
-    let (mr, nr, t) = (micro.mr, micro.nr, K::T);
     let (c_in, c_out) = (g.c_in, g.c_out);
-    let (ci_pan, co_pan) = (c_in.div_ceil(nr), c_out.div_ceil(mr));
-    let (ci_r, co_r) = (ci_pan * nr, co_pan * mr);
+    let [mr, nr, t, ci_pan, co_pan, ci_r, co_r] = bw_dims::<K>(micro, g);
     let isa = micro.isa;
     let du_len = t * co_r * ci_r;
     let per = tl.count.div_ceil(BW_PRIVATE_TASKS);

@@ -1,7 +1,7 @@
 use super::backward_weight::bw_private_pays;
 use super::*;
 use crate::micro::Micro;
-use crate::testdata::fill;
+use crate::testdata::{conv3x3, fill};
 
 /// The register transposes (tile loads, output stores, dy loads) give exactly the bits
 /// of the scalar data movement, on every 3-kernel pass, both tiles, full and partial edge
@@ -10,19 +10,7 @@ use crate::testdata::fill;
 #[test]
 fn backward_weight_private_path_matches_naive_for_any_thread_count() {
     // Many tiles, few channels: layer 1's path. Both tiles, every microkernel.
-    let g = Conv2dGeom {
-        n: 4,
-        c_in: 16,
-        h: 32,
-        w: 34,
-        c_out: 24,
-        kh: 3,
-        kw: 3,
-        sh: 1,
-        sw: 1,
-        ph: 1,
-        pw: 1,
-    };
+    let g = conv3x3(4, 16, (32, 34), 24, (1, 1));
     let (x, dy) = (fill(g.x_len(), 5), fill(g.y_len(), 6));
     let mut want = vec![0.0; g.w_len()];
     crate::naive::conv2d_backward_weight(&g, &x, &dy, &mut want);
@@ -82,19 +70,7 @@ fn simd_data_movement_equals_scalar() {
             (1, 9, 8, 8, 8, 0),
             (2, 8, 6, 13, 16, 2),
         ] {
-            let g = Conv2dGeom {
-                n,
-                c_in,
-                h,
-                w,
-                c_out,
-                kh: 3,
-                kw: 3,
-                sh: 1,
-                sw: 1,
-                ph: p,
-                pw: p,
-            };
+            let g = conv3x3(n, c_in, (h, w), c_out, (p, p));
             let (x, wt, dy) = (fill(g.x_len(), 1), fill(g.w_len(), 2), fill(g.y_len(), 3));
             for tile in Tile::ALL {
                 let run = || {

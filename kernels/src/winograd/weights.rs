@@ -177,29 +177,20 @@ unsafe fn weight_group_simd<K: Shape>(
     c_in: usize,
     up: &mut [f32],
 ) {
-    let TapGroup {
-        co0,
-        lanes,
-        s_co,
-        s_ci,
-        s_k,
-        off0,
-        last,
-        scale,
-    } = *tg;
     use core::arch::x86_64::*;
     // SAFETY (all intrinsics below): AVX2 + FMA (contract).
     let (idx, mask, sc) = unsafe {
-        let idx: [i32; LANES] = std::array::from_fn(|l| ((co0 + l.min(lanes - 1)) * s_co) as i32);
-        let m: [i32; LANES] = std::array::from_fn(|l| if l < lanes { -1 } else { 0 });
+        let idx: [i32; LANES] =
+            std::array::from_fn(|l| ((tg.co0 + l.min(tg.lanes - 1)) * tg.s_co) as i32);
+        let m: [i32; LANES] = std::array::from_fn(|l| if l < tg.lanes { -1 } else { 0 });
         (
             _mm256_loadu_si256(idx.as_ptr() as *const __m256i),
             _mm256_castsi256_ps(_mm256_loadu_si256(m.as_ptr() as *const __m256i)),
-            wt.scale.map(|_| _mm256_loadu_ps(scale.as_ptr())),
+            wt.scale.map(|_| _mm256_loadu_ps(tg.scale.as_ptr())),
         )
     };
     assert!(
-        (last as u64) < i32::MAX as u64,
+        (tg.last as u64) < i32::MAX as u64,
         "winograd: weights too large to gather"
     );
     // 8 lanes inside one panel row (AVX-512's mr = 8) go straight to U; AVX2's
@@ -218,10 +209,10 @@ unsafe fn weight_group_simd<K: Shape>(
         // `dst` + ξ·stride stay inside this panel (asserted) or `buf`.
         unsafe {
             simd::weight_group::<K>(
-                wt.w.as_ptr().add(ci * s_ci + off0),
+                wt.w.as_ptr().add(ci * tg.s_ci + tg.off0),
                 idx,
                 mask,
-                s_k,
+                tg.s_k,
                 sc,
                 dst,
                 stride,
@@ -230,7 +221,7 @@ unsafe fn weight_group_simd<K: Shape>(
         if !direct {
             for xi in 0..K::T {
                 let o = xi * c_in * mr + off;
-                up[o..o + lanes].copy_from_slice(&buf[xi * LANES..][..lanes]);
+                up[o..o + tg.lanes].copy_from_slice(&buf[xi * LANES..][..tg.lanes]);
             }
         }
     }
