@@ -96,21 +96,14 @@ fn bw_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &
             .par_chunks_mut(co_r * ci_r)
             .enumerate()
             .for_each(|(xi, d)| {
+                let pan = ChunkPanels::new(&mp, &vp, k, co_pan, ci_pan);
                 for ip in 0..co_pan {
                     for jp in 0..ci_pan {
-                        // SAFETY: A panel (ξ·co_pan + ip) of `mp` holds k·mr floats, B panel
-                        // (ξ·ci_pan + jp) of `vp` k·nr floats (the chunk layout written above),
-                        // and the C tile at rows ip·mr, columns jp·nr of dU[ξ] (co_r × ci_r,
-                        // row stride ci_r) lies inside `d`.
+                        // SAFETY: the C tile at rows ip·mr, columns jp·nr of dU[ξ] (co_r ×
+                        // ci_r, row stride ci_r) lies inside `d`, this task's alone.
                         unsafe {
-                            micro.tile(
-                                k,
-                                mp.as_ptr().add((xi * co_pan + ip) * k * mr),
-                                vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
-                                d.as_mut_ptr().add(ip * mr * ci_r + jp * nr),
-                                ci_r,
-                                chunk > 0,
-                            );
+                            let c = d.as_mut_ptr().add(ip * mr * ci_r + jp * nr);
+                            pan.tile(micro, (xi, ip, jp), c, ci_r, chunk > 0);
                         }
                     }
                 }
@@ -122,6 +115,55 @@ fn bw_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &
         .enumerate()
         .for_each(|(co, row)| bw_weights_row::<K>(isa, dur, co, co_r, ci_r, c_in, row));
     give_scratch(du);
+}
+
+/// A chunk's packed panels as [`bw_tile_body`] writes them, `k` tiles deep: `dM` as A panels
+/// over c_out (`co_pan` per ξ) and `V` as B panels over c_in (`ci_pan` per ξ).
+struct ChunkPanels<'a> {
+    mp: &'a [f32],
+    vp: &'a [f32],
+    k: usize,
+    co_pan: usize,
+    ci_pan: usize,
+}
+
+impl<'a> ChunkPanels<'a> {
+    fn new(mp: &'a [f32], vp: &'a [f32], k: usize, co_pan: usize, ci_pan: usize) -> Self {
+        ChunkPanels {
+            mp,
+            vp,
+            k,
+            co_pan,
+            ci_pan,
+        }
+    }
+
+    /// One microkernel tile of `dU[ξ]`: `c (+)= dM panel (ξ, ip) · V panel (ξ, jp)ᵀ` over the
+    /// chunk's `k` tiles, C at row stride `rsc`.
+    ///
+    /// # Safety
+    /// The panels must hold `T · co_pan · k · mr` and `T · ci_pan · k · nr` floats (`micro`'s
+    /// tile shape, as the chunk was written), and `c` must be valid for an `mr × nr` tile at
+    /// row stride `rsc` that no other task touches.
+    #[inline(always)]
+    unsafe fn tile(
+        &self,
+        micro: &Micro,
+        (xi, ip, jp): (usize, usize, usize),
+        c: *mut f32,
+        rsc: usize,
+        accumulate: bool,
+    ) {
+        let (k, mr, nr) = (self.k, micro.mr, micro.nr);
+        micro.tile(
+            k,
+            self.mp.as_ptr().add((xi * self.co_pan + ip) * k * mr),
+            self.vp.as_ptr().add((xi * self.ci_pan + jp) * k * nr),
+            c,
+            rsc,
+            accumulate,
+        );
+    }
 }
 
 /// Writes the packed `V` and `dM` panels of tiles `t0 .. t0 + k` (chunk columns `0..k`, see
@@ -185,23 +227,16 @@ fn bw_one_chunk<K: Shape>(
             slab.resize(t * gm * ci_r, 0.0);
             let p0 = gi * gp;
             let np = gp.min(co_pan - p0);
+            let pan = ChunkPanels::new(mp, vp, k, co_pan, ci_pan);
             for xi in 0..t {
                 for jp in 0..ci_pan {
                     // One B panel, in L1, against the group's A panels.
                     for ip in 0..np {
-                        // SAFETY: A panel (ξ·co_pan + p0 + ip) of `mp` holds k·mr floats, B
-                        // panel (ξ·ci_pan + jp) of `vp` k·nr floats (bw_tile's layout), and the
-                        // C tile at rows ξ·gm + ip·mr.., columns jp·nr.. of the slab (row
-                        // stride ci_r) lies in it.
+                        // SAFETY: the C tile at rows ξ·gm + ip·mr.., columns jp·nr.. of the
+                        // slab (row stride ci_r) lies in it.
                         unsafe {
-                            micro.tile(
-                                k,
-                                mp.as_ptr().add((xi * co_pan + p0 + ip) * k * mr),
-                                vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
-                                slab.as_mut_ptr().add((xi * gm + ip * mr) * ci_r + jp * nr),
-                                ci_r,
-                                false,
-                            );
+                            let c = slab.as_mut_ptr().add((xi * gm + ip * mr) * ci_r + jp * nr);
+                            pan.tile(micro, (xi, p0 + ip, jp), c, ci_r, false);
                         }
                     }
                 }
@@ -272,22 +307,16 @@ fn bw_private<K: Shape>(
                     for j in 0..k {
                         bw_tile::<K>(isa, tl, c_in, c_out, xp, dy, s0, j, k, mr, nr, vpp, mpp);
                     }
+                    let pan = ChunkPanels::new(mp, vp, k, co_pan, ci_pan);
                     for xi in 0..t {
                         for jp in 0..ci_pan {
                             for ip in 0..co_pan {
-                                // SAFETY: as in bw_core: A panel (ξ, ip) of `mp` holds k·mr
-                                // floats, B panel (ξ, jp) of `vp` k·nr, and the C tile at rows
-                                // ip·mr, columns jp·nr of this part's dU[ξ] lies in `dup`.
+                                // SAFETY: the C tile at rows ip·mr, columns jp·nr of this
+                                // part's dU[ξ] lies in `dup`.
                                 unsafe {
-                                    micro.tile(
-                                        k,
-                                        mp.as_ptr().add((xi * co_pan + ip) * k * mr),
-                                        vp.as_ptr().add((xi * ci_pan + jp) * k * nr),
-                                        dup.as_mut_ptr()
-                                            .add(xi * co_r * ci_r + ip * mr * ci_r + jp * nr),
-                                        ci_r,
-                                        si > 0,
-                                    );
+                                    let c = dup.as_mut_ptr();
+                                    let c = c.add(xi * co_r * ci_r + ip * mr * ci_r + jp * nr);
+                                    pan.tile(micro, (xi, ip, jp), c, ci_r, si > 0);
                                 }
                             }
                         }

@@ -98,6 +98,10 @@ isa_dispatch!(weight_panel => weight_panel_body(
 /// `co·s_co + ci·s_ci + k·s_k + off0` (a flipped kernel reads its taps backwards).
 #[derive(Clone, Copy)]
 struct TapGroup {
+    /// The group's first lane in its panel row (`co0 % mr`), the panel width and `c_in`.
+    c0: usize,
+    mr: usize,
+    c_in: usize,
     co0: usize,
     lanes: usize,
     s_co: usize,
@@ -112,7 +116,13 @@ struct TapGroup {
 
 impl TapGroup {
     #[inline(always)]
-    fn new(wt: &Weights, co0: usize, lanes: usize, c_in: usize) -> TapGroup {
+    fn new(
+        wt: &Weights,
+        (c0, mr): (usize, usize),
+        co0: usize,
+        lanes: usize,
+        c_in: usize,
+    ) -> TapGroup {
         let (s_co, s_ci, s_k, off0) = if wt.flipped {
             (9, wt.stored_c_in * 9, -1isize, 8)
         } else {
@@ -125,6 +135,9 @@ impl TapGroup {
             _ => 1.0,
         });
         TapGroup {
+            c0,
+            mr,
+            c_in,
             co0,
             lanes,
             s_co,
@@ -152,14 +165,14 @@ fn weight_panel_body<K: Shape, const S: bool>(
         if lanes == 0 {
             break;
         }
-        let tg = TapGroup::new(wt, p * mr + c0, lanes, c_in);
+        let tg = TapGroup::new(wt, (c0, mr), p * mr + c0, lanes, c_in);
         #[cfg(target_arch = "x86_64")]
         if S {
             // SAFETY: S is true only inside the AVX2 + FMA dispatch.
-            unsafe { weight_group_simd::<K>(wt, &tg, c0, mr, c_in, up) };
+            unsafe { weight_group_simd::<K>(wt, &tg, up) };
             continue;
         }
-        weight_group_scalar::<K>(wt, &tg, c0, mr, c_in, up);
+        weight_group_scalar::<K>(wt, &tg, up);
     }
 }
 
@@ -169,14 +182,8 @@ fn weight_panel_body<K: Shape, const S: bool>(
 /// The CPU must support AVX2 and FMA (callers run inside the AVX2 + FMA dispatch).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-unsafe fn weight_group_simd<K: Shape>(
-    wt: &Weights,
-    tg: &TapGroup,
-    c0: usize,
-    mr: usize,
-    c_in: usize,
-    up: &mut [f32],
-) {
+unsafe fn weight_group_simd<K: Shape>(wt: &Weights, tg: &TapGroup, up: &mut [f32]) {
+    let (c0, mr, c_in) = (tg.c0, tg.mr, tg.c_in);
     use core::arch::x86_64::*;
     // SAFETY (all intrinsics below): AVX2 + FMA (contract).
     let (idx, mask, sc) = unsafe {
@@ -229,14 +236,8 @@ unsafe fn weight_group_simd<K: Shape>(
 
 /// The scalar part of [`weight_panel_body`]: lanes `c0 .. c0 + lanes` of the panel.
 #[inline(always)]
-fn weight_group_scalar<K: Shape>(
-    wt: &Weights,
-    tg: &TapGroup,
-    c0: usize,
-    mr: usize,
-    c_in: usize,
-    up: &mut [f32],
-) {
+fn weight_group_scalar<K: Shape>(wt: &Weights, tg: &TapGroup, up: &mut [f32]) {
+    let (c0, mr, c_in) = (tg.c0, tg.mr, tg.c_in);
     let aw = K::AW;
     for ci in 0..c_in {
         let mut g = [[Z; AMAX]; AMAX];
