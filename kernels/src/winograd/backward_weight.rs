@@ -7,7 +7,7 @@ use super::simd;
 use super::tiles::{load_tiles, Padded, Tiles, PATCH};
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
 use super::{supports, Tile};
-use crate::micro::{Isa, Micro};
+use crate::micro::Micro;
 use crate::{Conv2dGeom, SendPtr};
 use rayon::prelude::*;
 
@@ -64,20 +64,26 @@ fn bw_dims<K: Shape>(micro: &Micro, g: &Conv2dGeom) -> [usize; 7] {
     [mr, nr, K::T, ci_pan, co_pan, ci_pan * nr, co_pan * mr]
 }
 
+/// What every backward-weight scheme reads: the kernel, the geometry, its tiling, the padded
+/// input copy and `dy`.
+#[derive(Clone, Copy)]
+struct BwInputs<'a>(&'a Micro, &'a Conv2dGeom, &'a Tiles, &'a Padded, &'a [f32]);
+
 /// Backward-weight (see the module comment).
 fn bw_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
-    let (c_in, c_out) = (g.c_in, g.c_out);
+    let c_in = g.c_in;
     let [mr, nr, t, ci_pan, co_pan, ci_r, co_r] = bw_dims::<K>(micro, g);
     let tl = Tiles::new(g, K::MH, K::MW);
     let kt = (BW_CHUNK_BUDGET / (t * (ci_r + co_r))).clamp(BW_CHUNK_MIN, BW_CHUNK_MAX);
     let isa = micro.isa;
     let xp = Padded::new(x, g.n * c_in, &tl, K::AH, K::AW);
+    let inputs = BwInputs(micro, g, &tl, &xp, dy);
     if bw_private_pays(t, co_r * ci_r, tl.count) {
-        return bw_private::<K>(micro, g, &tl, &xp, dy, dw);
+        return bw_private::<K>(&inputs, dw);
     }
 
     if tl.count <= kt {
-        return bw_one_chunk::<K>(micro, g, &tl, &xp, dy, dw);
+        return bw_one_chunk::<K>(&inputs, dw);
     }
 
     // Chunk 0 overwrites dU (accumulate = false); padding rows and columns (stale from an
@@ -89,9 +95,7 @@ fn bw_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &
     let mut mp = crate::zeroed_par(t * co_r * kt.min(tl.count));
     for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
         let k = kt.min(tl.count - t0);
-        bw_chunk_panels::<K>(
-            isa, &tl, c_in, c_out, &xp, dy, t0, k, mr, nr, &mut vp, &mut mp,
-        );
+        bw_chunk_panels::<K>(&inputs, t0, k, &mut vp, &mut mp);
         du[..t * co_r * ci_r]
             .par_chunks_mut(co_r * ci_r)
             .enumerate()
@@ -168,28 +172,15 @@ impl<'a> ChunkPanels<'a> {
 
 /// Writes the packed `V` and `dM` panels of tiles `t0 .. t0 + k` (chunk columns `0..k`, see
 /// [`bw_tile_body`]) into `vp` and `mp`, tasks of [`BW_TILES_PER_TASK`] tiles.
-#[allow(clippy::too_many_arguments)]
-fn bw_chunk_panels<K: Shape>(
-    isa: Isa,
-    tl: &Tiles,
-    c_in: usize,
-    c_out: usize,
-    xp: &Padded,
-    dy: &[f32],
-    t0: usize,
-    k: usize,
-    mr: usize,
-    nr: usize,
-    vp: &mut [f32],
-    mp: &mut [f32],
-) {
+fn bw_chunk_panels<K: Shape>(inp: &BwInputs, t0: usize, k: usize, vp: &mut [f32], mp: &mut [f32]) {
+    let isa = inp.0.isa;
     let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
     (0..k.div_ceil(BW_TILES_PER_TASK))
         .into_par_iter()
         .for_each(|task| {
             let j1 = ((task + 1) * BW_TILES_PER_TASK).min(k);
             for j in task * BW_TILES_PER_TASK..j1 {
-                bw_tile::<K>(isa, tl, c_in, c_out, xp, dy, t0, j, k, mr, nr, vpp, mpp);
+                bw_tile::<K>(isa, inp, t0, j, k, vpp, mpp);
             }
         });
 }
@@ -201,21 +192,15 @@ fn bw_chunk_panels<K: Shape>(
 /// dU is never held whole (30 · 512 · 528 floats, 32 MB, for F4x3 on layer 4, which raised
 /// the step's peak); each task's slab stays in its core's L2. Every dU element is the same
 /// single K-ordered microkernel sum as in the chunked path, so the bits are the same.
-fn bw_one_chunk<K: Shape>(
-    micro: &Micro,
-    g: &Conv2dGeom,
-    tl: &Tiles,
-    xp: &Padded,
-    dy: &[f32],
-    dw: &mut [f32],
-) {
-    let (c_in, c_out) = (g.c_in, g.c_out);
+fn bw_one_chunk<K: Shape>(inp: &BwInputs, dw: &mut [f32]) {
+    let BwInputs(micro, g, tl, ..) = *inp;
+    let c_in = g.c_in;
     let [mr, nr, t, ci_pan, co_pan, ci_r, co_r] = bw_dims::<K>(micro, g);
     let isa = micro.isa;
     let k = tl.count;
     let mut vp = crate::zeroed_par(t * ci_r * k);
     let mut mp = crate::zeroed_par(t * co_r * k);
-    bw_chunk_panels::<K>(isa, tl, c_in, c_out, xp, dy, 0, k, mr, nr, &mut vp, &mut mp);
+    bw_chunk_panels::<K>(inp, 0, k, &mut vp, &mut mp);
     let (vp, mp) = (&vp, &mp);
     let gp = bw_group_panels(t, mr, ci_r, co_pan);
     let gm = gp * mr;
@@ -276,15 +261,9 @@ pub(super) fn bw_private_pays(t: usize, cc: usize, tiles: usize) -> bool {
 /// time into panels that stay in its core's L2 and multiplies them at once into its own dU;
 /// the task dUs are then summed in task order. The partition depends on the geometry only, so
 /// the bits do not depend on the thread count.
-fn bw_private<K: Shape>(
-    micro: &Micro,
-    g: &Conv2dGeom,
-    tl: &Tiles,
-    xp: &Padded,
-    dy: &[f32],
-    dw: &mut [f32],
-) {
-    let (c_in, c_out) = (g.c_in, g.c_out);
+fn bw_private<K: Shape>(inp: &BwInputs, dw: &mut [f32]) {
+    let BwInputs(micro, g, tl, ..) = *inp;
+    let c_in = g.c_in;
     let [mr, nr, t, ci_pan, co_pan, ci_r, co_r] = bw_dims::<K>(micro, g);
     let isa = micro.isa;
     let du_len = t * co_r * ci_r;
@@ -305,7 +284,7 @@ fn bw_private<K: Shape>(
                     let k = BW_SUB_TILES.min(a1 - s0);
                     let (vpp, mpp) = (SendPtr(vp.as_mut_ptr()), SendPtr(mp.as_mut_ptr()));
                     for j in 0..k {
-                        bw_tile::<K>(isa, tl, c_in, c_out, xp, dy, s0, j, k, mr, nr, vpp, mpp);
+                        bw_tile::<K>(isa, inp, s0, j, k, vpp, mpp);
                     }
                     let pan = ChunkPanels::new(mp, vp, k, co_pan, ci_pan);
                     for xi in 0..t {
@@ -387,8 +366,7 @@ fn bw_weights_row_body<K: Shape, const S: bool>(
 }
 
 isa_dispatch!(bw_tile => bw_tile_body(
-    tl: &Tiles, c_in: usize, c_out: usize, xp: &Padded, dy: &[f32], t0: usize, j: usize,
-    k: usize, mr: usize, nr: usize, vp: SendPtr, mp: SendPtr,
+    inp: &BwInputs, t0: usize, j: usize, k: usize, vp: SendPtr, mp: SendPtr,
 ));
 
 /// Gathers the rh × rw dy tile of 8 channel planes into lane vectors (lanes past `lanes`
@@ -420,37 +398,33 @@ fn bw_gather_dy(
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn bw_tile_body<K: Shape, const S: bool>(
-    tl: &Tiles,
-    c_in: usize,
-    c_out: usize,
-    xp: &Padded,
-    dy: &[f32],
+    inp: &BwInputs,
     t0: usize,
     j: usize,
     k: usize,
-    mr: usize,
-    nr: usize,
     vp: SendPtr,
     mp: SendPtr,
 ) {
+    let BwInputs(micro, g, tl, xp, dy) = *inp;
+    let (c_in, c_out, mr, nr) = (g.c_in, g.c_out, micro.mr, micro.nr);
     let (img, oy0, ox0) = tl.locate(t0 + j);
-    bw_tile_input::<K, S>(c_in, xp, xp.window(img * c_in, oy0, ox0), j, k, nr, vp);
-    bw_tile_output::<K, S>(tl, c_out, dy, (img, oy0, ox0), j, k, mr, mp);
+    let base = xp.window(img * c_in, oy0, ox0);
+    bw_tile_input::<K, S>(c_in, xp, base, ChunkColumn(vp, nr, j, k));
+    bw_tile_output::<K, S>(tl, c_out, dy, (img, oy0, ox0), ChunkColumn(mp, mr, j, k));
 }
+
+/// Where one tile's transforms go: `(panels, w, j, k)` is column `j` of a chunk `k` tiles
+/// deep, in the packed panels `w` channels wide behind `panels` (V's B panels with `w = nr`,
+/// dM's A panels with `w = mr`).
+#[derive(Clone, Copy)]
+struct ChunkColumn(SendPtr, usize, usize, usize);
 
 /// The `V` half of [`bw_tile_body`]: every input channel's window (channel 0's at `base` in
 /// the padded copy) into chunk column `j` of the B panels in `vp`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn bw_tile_input<K: Shape, const S: bool>(
-    c_in: usize,
-    xp: &Padded,
-    base: usize,
-    j: usize,
-    k: usize,
-    nr: usize,
-    vp: SendPtr,
-) {
+fn bw_tile_input<K: Shape, const S: bool>(c_in: usize, xp: &Padded, base: usize, col: ChunkColumn) {
+    let ChunkColumn(_, nr, _, k) = col;
     let (ah, aw) = (K::AH, K::AW);
     let ci_pan = c_in.div_ceil(nr);
     let pl = xp.hp * xp.wp;
@@ -458,7 +432,7 @@ fn bw_tile_input<K: Shape, const S: bool>(
     #[cfg(target_arch = "x86_64")]
     let whole_in = if S {
         // SAFETY: S is true only inside the AVX2 + FMA dispatch.
-        unsafe { bw_input_groups::<K>(c_in, xp, base, j, k, nr, vp) }
+        unsafe { bw_input_groups::<K>(c_in, xp, base, col) }
     } else {
         0
     };
@@ -477,7 +451,7 @@ fn bw_tile_input<K: Shape, const S: bool>(
         let d = transform::input_2d::<K>(unsafe { load_tiles::<S>(ah, aw, &src, &rs) });
         // SAFETY: (ξ, panel, column j, lanes) of the chunk's packed V lie inside `vp`
         // (t · ci_r · k floats); tile j belongs to this task alone.
-        unsafe { store_column::<K>(&d, vp, (c0, lanes), nr, (j, k), ci_pan * k * nr) };
+        unsafe { store_column::<K>(&d, col, (c0, lanes), ci_pan * k * nr) };
     }
 }
 
@@ -493,11 +467,9 @@ unsafe fn bw_input_groups<K: Shape>(
     c_in: usize,
     xp: &Padded,
     base: usize,
-    j: usize,
-    k: usize,
-    nr: usize,
-    vp: SendPtr,
+    col: ChunkColumn,
 ) -> usize {
+    let ChunkColumn(vp, nr, j, k) = col;
     let (ah, aw) = (K::AH, K::AW);
     let ci_pan = c_in.div_ceil(nr);
     let pl = xp.hp * xp.wp;
@@ -540,11 +512,9 @@ fn bw_tile_output<K: Shape, const S: bool>(
     c_out: usize,
     dy: &[f32],
     (img, oy0, ox0): (usize, usize, usize),
-    j: usize,
-    k: usize,
-    mr: usize,
-    mp: SendPtr,
+    col: ChunkColumn,
 ) {
+    let ChunkColumn(_, mr, _, k) = col;
     let (mh, mw) = (K::MH, K::MW);
     let co_pan = c_out.div_ceil(mr);
     let (oh, ow) = (tl.oh, tl.ow);
@@ -552,7 +522,7 @@ fn bw_tile_output<K: Shape, const S: bool>(
     #[cfg(target_arch = "x86_64")]
     let whole_out = if S && mw == 4 && mr.is_multiple_of(LANES) {
         // SAFETY: S is true only inside the AVX2 + FMA dispatch.
-        unsafe { bw_output_groups::<K>(tl, c_out, dy, (img, oy0, ox0), j, k, mr, mp) }
+        unsafe { bw_output_groups::<K>(tl, c_out, dy, (img, oy0, ox0), col) }
     } else {
         0
     };
@@ -584,7 +554,7 @@ fn bw_tile_output<K: Shape, const S: bool>(
         let dm = transform::output_adjoint_2d::<K>(yv);
         // SAFETY: (ξ, panel, column j, lanes) of the chunk's packed dM lie inside `mp`
         // (t · co_r · k floats); tile j belongs to this task alone.
-        unsafe { store_column::<K>(&dm, mp, (o0, lanes), mr, (j, k), co_pan * k * mr) };
+        unsafe { store_column::<K>(&dm, col, (o0, lanes), co_pan * k * mr) };
     }
 }
 
@@ -602,11 +572,9 @@ unsafe fn bw_output_groups<K: Shape>(
     c_out: usize,
     dy: &[f32],
     (img, oy0, ox0): (usize, usize, usize),
-    j: usize,
-    k: usize,
-    mr: usize,
-    mp: SendPtr,
+    col: ChunkColumn,
 ) -> usize {
+    let ChunkColumn(mp, mr, j, k) = col;
     let co_pan = c_out.div_ceil(mr);
     let (oh, ow) = (tl.oh, tl.ow);
     let (rh, rw) = (K::MH.min(oh - oy0), K::MW.min(ow - ox0));
@@ -644,12 +612,11 @@ unsafe fn bw_output_groups<K: Shape>(
 #[inline(always)]
 unsafe fn store_column<K: Shape>(
     d: &[[V; AMAX]; AMAX],
-    dst: SendPtr,
+    col: ChunkColumn,
     (c0, lanes): (usize, usize),
-    w: usize,
-    (j, k): (usize, usize),
     xi_step: usize,
 ) {
+    let ChunkColumn(dst, w, j, k) = col;
     let (ah, aw) = (K::AH, K::AW);
     let whole = lanes == LANES && (c0 % w) + LANES <= w;
     // Lanes in the first panel when all 8 fit in it and the next one (else 0).
