@@ -42,3 +42,21 @@ pub fn conv3x3(
         pw,
     }
 }
+
+/// The geometry of a convolution with a square `k × k` kernel, stride `s` and padding `p` in
+/// both directions.
+pub fn conv_square(
+    n: usize,
+    c_in: usize,
+    (h, w): (usize, usize),
+    c_out: usize,
+    (k, s, p): (usize, usize, usize),
+) -> crate::Conv2dGeom {
+    crate::Conv2dGeom {
+        kh: k,
+        kw: k,
+        sh: s,
+        sw: s,
+        ..conv3x3(n, c_in, (h, w), c_out, (p, p))
+    }
+}

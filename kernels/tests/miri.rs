@@ -11,10 +11,10 @@
 //! global pool threads outlive `main`. Each case is also checked against the naive
 //! twin, so the file is an ordinary test on stable too.
 
-use lieposenet_kernels::testdata::xorshift32;
+use lieposenet_kernels::testdata::{conv_square as geom, xorshift32};
 use lieposenet_kernels::{
     conv2d_backward_data, conv2d_backward_weight, conv2d_forward, gemm, global_avgpool_backward,
-    global_avgpool_forward, maxpool2d_backward, maxpool2d_forward, naive, Conv2dGeom, Pool2dGeom,
+    global_avgpool_forward, maxpool2d_backward, maxpool2d_forward, naive, Pool2dGeom,
 };
 
 /// Deterministic values in [-1, 1) (no dependency on the common test helpers).
@@ -35,40 +35,14 @@ fn close(a: &[f32], b: &[f32], what: &str) {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn geom(
-    n: usize,
-    c_in: usize,
-    h: usize,
-    w: usize,
-    c_out: usize,
-    k: usize,
-    s: usize,
-    p: usize,
-) -> Conv2dGeom {
-    Conv2dGeom {
-        n,
-        c_in,
-        h,
-        w,
-        c_out,
-        kh: k,
-        kw: k,
-        sh: s,
-        sw: s,
-        ph: p,
-        pw: p,
-    }
-}
-
 #[test]
 fn conv_forward_and_backward_on_tiny_shapes() {
     let cases = [
-        geom(2, 2, 5, 4, 3, 3, 1, 1), // 3×3 same
-        geom(1, 2, 5, 5, 2, 3, 2, 1), // strided
-        geom(2, 3, 3, 3, 2, 1, 1, 0), // 1×1: the plain-GEMM path
-        geom(1, 2, 4, 5, 2, 1, 2, 0), // 1×1 strided
-        geom(1, 1, 7, 6, 2, 7, 2, 3), // stem-like 7×7
+        geom(2, 2, (5, 4), 3, (3, 1, 1)), // 3×3 same
+        geom(1, 2, (5, 5), 2, (3, 2, 1)), // strided
+        geom(2, 3, (3, 3), 2, (1, 1, 0)), // 1×1: the plain-GEMM path
+        geom(1, 2, (4, 5), 2, (1, 2, 0)), // 1×1 strided
+        geom(1, 1, (7, 6), 2, (7, 2, 3)), // stem-like 7×7
     ];
     // Under Miri (~10⁴× slower) the first three: tiled 3×3, strided, and the plain-GEMM path.
     let n = if cfg!(miri) { 3 } else { cases.len() };
@@ -183,7 +157,7 @@ fn sgemm_on_tiny_shapes_with_strides() {
 #[test]
 fn conv_by_taps_on_a_tiny_shape() {
     use lieposenet_kernels::conv::{conv2d_backward_data_tuned, conv2d_forward_tuned, Tuning};
-    let g = geom(2, 3, 3, 4, 9, 3, 1, 1);
+    let g = geom(2, 3, (3, 4), 9, (3, 1, 1));
     let t = Tuning {
         taps: Some(true),
         min_tasks: 2,
@@ -215,10 +189,10 @@ fn winograd_and_prepared_weights_on_tiny_shapes() {
     // are 2 tiles under Miri, so 16 tiles reach it). F4x3 there is 8 tiles, two chunks of 4
     // under Miri; the others fit one chunk.
     let cases = [
-        (geom(1, 2, 6, 5, 3, 3, 1, 1), Tile::F4),
-        (geom(2, 1, 6, 6, 1, 3, 1, 1), Tile::F2),
-        (geom(2, 1, 6, 6, 1, 3, 1, 1), Tile::F4x3),
-        (geom(1, 2, 2, 3, 3, 3, 1, 1), Tile::F2x3),
+        (geom(1, 2, (6, 5), 3, (3, 1, 1)), Tile::F4),
+        (geom(2, 1, (6, 6), 1, (3, 1, 1)), Tile::F2),
+        (geom(2, 1, (6, 6), 1, (3, 1, 1)), Tile::F4x3),
+        (geom(1, 2, (2, 3), 3, (3, 1, 1)), Tile::F2x3),
     ];
     for (i, (g, tile)) in cases.iter().enumerate() {
         let x = vals(g.x_len(), 300 + i as u32);
