@@ -45,7 +45,7 @@
 //! peaks at 25.7 MB (layer 4: 17.3 MB `dU` + 8.4 MB chunk). On layer 1, backward-weight
 //! instead keeps one `dU` per fixed tile range (8 × 0.6 MB with the 8×32 kernel it takes
 //! there) and, per worker thread, panels for 32 tiles (`T · (r(c_in) + r(c_out)) · 32`).
-
+//!
 //! Layout: `tiles` (tile sizes, the output tiling, input windows and the padded input copy),
 //! `weights` (the weight transform into packed A panels), `forward` (forward and
 //! backward-data), `backward_weight`, `cost_model` ([`choose`]), `scratch` (the cached `U` /
