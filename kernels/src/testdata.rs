@@ -1,0 +1,62 @@
+//! Reproducible test and benchmark data: one xorshift32 generator for the benches, the Miri
+//! test and the unit tests, so that their inputs are defined in one place. Not part of the
+//! kernels' API.
+
+/// The xorshift32 stream (shifts 13, 17, 5) from `state` (a zero state stays zero).
+pub fn xorshift32(mut state: u32) -> impl Iterator<Item = u32> {
+    std::iter::repeat_with(move || {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        state
+    })
+}
+
+/// `len` values in [-0.5, 0.5) from `seed`.
+pub fn fill(len: usize, seed: u32) -> Vec<f32> {
+    xorshift32(seed.wrapping_mul(2654435761) | 1)
+        .take(len)
+        .map(|s| (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5)
+        .collect()
+}
+
+/// The geometry of a 3×3, stride-1 convolution (Winograd's kind) with padding `(ph, pw)`.
+pub fn conv3x3(
+    n: usize,
+    c_in: usize,
+    (h, w): (usize, usize),
+    c_out: usize,
+    (ph, pw): (usize, usize),
+) -> crate::Conv2dGeom {
+    crate::Conv2dGeom {
+        n,
+        c_in,
+        h,
+        w,
+        c_out,
+        kh: 3,
+        kw: 3,
+        sh: 1,
+        sw: 1,
+        ph,
+        pw,
+    }
+}
+
+/// The geometry of a convolution with a square `k × k` kernel, stride `s` and padding `p` in
+/// both directions.
+pub fn conv_square(
+    n: usize,
+    c_in: usize,
+    (h, w): (usize, usize),
+    c_out: usize,
+    (k, s, p): (usize, usize, usize),
+) -> crate::Conv2dGeom {
+    crate::Conv2dGeom {
+        kh: k,
+        kw: k,
+        sh: s,
+        sw: s,
+        ..conv3x3(n, c_in, (h, w), c_out, (p, p))
+    }
+}
