@@ -9,7 +9,9 @@
 //!
 //! The kill moments are random; the seed is printed and `LIEPOSENET_KILL_SEED` replays it.
 
-mod scratch;
+mod common;
+
+use common::scratch;
 
 use lieposenet::io::Checkpoint;
 use rand::{Rng, SeedableRng};

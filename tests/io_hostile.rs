@@ -3,46 +3,17 @@
 //! whose pickle names globals outside a state dict (`os.system`, `builtins.eval`) is refused by
 //! name unless the caller allows them.
 
-mod io_common;
+mod common;
 
-use io_common::*;
+use common::alloc::{peak_during, Counting};
+use common::io::*;
 use lieposenet::io::{
     parse_pth_bytes, parse_pth_bytes_with, parse_safetensors_bytes, parse_weights_bytes,
     Checkpoint, Globals,
 };
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
-use std::sync::Mutex;
-
-struct Counting;
-static LIVE: AtomicUsize = AtomicUsize::new(0);
-static PEAK: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        let now = LIVE.fetch_add(l.size(), Relaxed) + l.size();
-        PEAK.fetch_max(now, Relaxed);
-        System.alloc(l)
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        LIVE.fetch_sub(l.size(), Relaxed);
-        System.dealloc(p, l)
-    }
-}
 
 #[global_allocator]
 static A: Counting = Counting;
-
-static SERIAL: Mutex<()> = Mutex::new(());
-
-/// Peak bytes allocated above the current level while `f` runs.
-fn peak_during<T>(f: impl FnOnce() -> T) -> (T, usize) {
-    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let base = LIVE.load(Relaxed);
-    PEAK.store(base, Relaxed);
-    let r = f();
-    (r, PEAK.load(Relaxed).saturating_sub(base))
-}
 
 /// A safetensors file whose header claims tensor `w` of `shape` at `offsets`, followed by
 /// `data_len` bytes.
@@ -107,16 +78,7 @@ fn pth_huge_claims_allocate_nothing_of_that_size() {
         (&[1 << 14, 1 << 14], &[0, 0], 4, "overlapping views"),
     ];
     for (i, (size, stride, numel, want)) in cases.into_iter().enumerate() {
-        let pkl = state_dict_pickle(&[Entry {
-            name: "w",
-            storage_class: "FloatStorage",
-            class_as_string: false,
-            key: "0",
-            numel,
-            offset: 0,
-            size,
-            stride,
-        }]);
+        let pkl = state_dict_pickle(&[Entry::w(numel, size, stride)]);
         let z = pth_archive("archive", pkl, &[("0", f32_bytes(&vals))], Some("little"));
         let name = format!("huge{i}.pth");
         let (r, peak) = peak_during(|| parse_pth_bytes(&z, &name));
@@ -129,16 +91,7 @@ fn pth_huge_claims_allocate_nothing_of_that_size() {
 /// A state dict with tensor `w` and, beside it, `hook = os.system("echo pwned")` (GLOBAL) and
 /// `calc = builtins.eval("1+1")` (STACK_GLOBAL), the way a malicious `torch.save` would hold them.
 fn pickle_with_foreign_globals() -> Vec<u8> {
-    let mut p = state_dict_pickle(&[Entry {
-        name: "w",
-        storage_class: "FloatStorage",
-        class_as_string: false,
-        key: "0",
-        numel: 4,
-        offset: 0,
-        size: &[4],
-        stride: &[1],
-    }]);
+    let mut p = state_dict_pickle(&[Entry::w(4, &[4], &[1])]);
     assert_eq!(p.split_off(p.len() - 2), b"u.");
     let s = |p: &mut Vec<u8>, s: &str| {
         p.push(b'X');

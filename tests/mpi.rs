@@ -7,9 +7,10 @@
 //! `rank_child` (which dumps each rank's final weights), or the `lieposenet` binary.
 #![cfg(feature = "mpi")]
 
-mod scratch;
+mod common;
 
-use lieposenet::data::{render_scene, SynthConfig};
+use common::scratch;
+
 use lieposenet::io::Checkpoint;
 use lieposenet::train::{TrainConfig, Trainer};
 use std::io::Read;
@@ -25,21 +26,7 @@ fn tmp(name: &str) -> PathBuf {
 /// 64×48 images, 2×12 train frames (3 global batches of 8), 12 test frames.
 fn scene() -> &'static PathBuf {
     static S: OnceLock<PathBuf> = OnceLock::new();
-    S.get_or_init(|| {
-        let d = tmp("scene");
-        let cfg = SynthConfig {
-            width: 64,
-            height: 48,
-            train_sequences: 2,
-            test_sequences: 1,
-            frames_per_sequence: 12,
-            supersample: 1,
-            write_depth: false,
-            ..SynthConfig::default()
-        };
-        render_scene(&d, &cfg).unwrap();
-        d
-    })
+    S.get_or_init(|| scratch::tiny_scene(tmp("scene"), 12))
 }
 
 fn config(data: &Path, out: PathBuf, epochs: usize, sync_bn: bool) -> TrainConfig {
@@ -231,21 +218,7 @@ fn differences(a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)]) -> (f64, Stri
 /// A scene of exactly one global batch (2×4 train frames).
 fn one_batch_scene() -> &'static PathBuf {
     static S: OnceLock<PathBuf> = OnceLock::new();
-    S.get_or_init(|| {
-        let d = tmp("scene-1batch");
-        let cfg = SynthConfig {
-            width: 64,
-            height: 48,
-            train_sequences: 2,
-            test_sequences: 1,
-            frames_per_sequence: 4,
-            supersample: 1,
-            write_depth: false,
-            ..SynthConfig::default()
-        };
-        render_scene(&d, &cfg).unwrap();
-        d
-    })
+    S.get_or_init(|| scratch::tiny_scene(tmp("scene-1batch"), 4))
 }
 
 fn one_process(data: &Path, name: &str) -> Vec<(String, Vec<f32>)> {

@@ -3,31 +3,13 @@
 
 use lieposenet::ops::{self, conv2d::ConvCfg};
 use lieposenet::{ParamStore, Tape, Tensor};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
-use std::sync::Mutex;
 
-struct Counting;
-static LIVE: AtomicUsize = AtomicUsize::new(0);
-static PEAK: AtomicUsize = AtomicUsize::new(0);
+mod common;
 
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        let now = LIVE.fetch_add(l.size(), Relaxed) + l.size();
-        PEAK.fetch_max(now, Relaxed);
-        System.alloc(l)
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        LIVE.fetch_sub(l.size(), Relaxed);
-        System.dealloc(p, l)
-    }
-}
+use common::alloc::{Counting, Meter};
 
 #[global_allocator]
 static A: Counting = Counting;
-
-// Both tests read the global counters, so they must not run at the same time.
-static SERIAL: Mutex<()> = Mutex::new(());
 
 const N: usize = 2;
 const C: usize = 8;
@@ -62,16 +44,15 @@ fn forward(tape: &mut Tape, store: &ParamStore, ws: &[lieposenet::ParamId]) -> l
 
 #[test]
 fn training_peak_is_bounded_by_saved_activations() {
-    let _g = SERIAL.lock().unwrap();
+    let mut m = Meter::start();
     let mut store = ParamStore::new();
     let ws = stack(&mut store);
-    let base = LIVE.load(Relaxed);
-    PEAK.store(base, Relaxed);
+    m.restart();
     let mut tape = Tape::new();
     let y = forward(&mut tape, &store, &ws);
-    let after_forward = LIVE.load(Relaxed) - base;
+    let after_forward = m.live();
     let grads = tape.backward(y, Tensor::full(&[N, C, S, S], 1.0), &store);
-    let peak = PEAK.load(Relaxed) - base;
+    let peak = m.peak();
     // Each layer must keep one activation (its conv input = the previous ReLU's output, which
     // the ReLU also reads); the ReLU runs in place on the conv output, so nothing else stays.
     let must_keep = (DEPTH + 1) * ACT;
@@ -98,14 +79,13 @@ fn training_peak_is_bounded_by_saved_activations() {
 
 #[test]
 fn inference_keeps_no_activations() {
-    let _g = SERIAL.lock().unwrap();
+    let mut m = Meter::start();
     let mut store = ParamStore::new();
     let ws = stack(&mut store);
-    let base = LIVE.load(Relaxed);
-    PEAK.store(base, Relaxed);
+    m.restart();
     let mut tape = Tape::inference();
     let y = forward(&mut tape, &store, &ws);
-    let peak = PEAK.load(Relaxed) - base;
+    let peak = m.peak();
     // Only the op being computed: its input, its output and kernel scratch.
     assert!(
         peak <= 3 * ACT + (1 << 20),

@@ -3,7 +3,7 @@
 //! binary of its own, its tests one at a time (the cache is process-wide).
 
 mod common;
-use common::{assert_close, param, Rng};
+use common::{assert_close, bn_store, param, Rng};
 use lieposenet::ops::{self, bn_fused, conv2d::ConvCfg, BatchNormParams, Mode};
 use lieposenet::{ParamStore, Tape, Tensor};
 
@@ -33,17 +33,7 @@ fn prepared_weights_follow_every_change_of_the_parameters() {
     let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
     let mut rng = Rng::new(3);
     let (c_in, c_out) = (32, 48);
-    let mut store = ParamStore::new();
-    let mut gamma = rng.tensor(&[c_out], 0.3);
-    gamma.data_mut().iter_mut().for_each(|v| *v += 1.0);
-    let p = BatchNormParams {
-        weight: store.add("bn.weight", gamma, true),
-        bias: store.add("bn.bias", rng.tensor(&[c_out], 0.5), true),
-        running_mean: store.add("bn.running_mean", rng.tensor(&[c_out], 0.2), false),
-        running_var: store.add("bn.running_var", Tensor::full(&[c_out], 1.3), false),
-        momentum: 0.1,
-        eps: 1e-5,
-    };
+    let (mut store, p) = bn_store(&mut rng, c_out);
     let w = param(
         &mut store,
         "conv.weight",

@@ -1,6 +1,15 @@
-//! Shared test helpers: deterministic random tensors and a finite-difference gradient checker.
+//! Helpers shared by the test binaries; each binary compiles all of them and uses some.
+//! Here: deterministic random tensors, a finite-difference gradient checker and the PyTorch
+//! fixtures; the modules below for the rest.
 #![allow(dead_code)]
 
+pub mod alloc;
+pub mod data;
+pub mod io;
+pub mod lie;
+pub mod scratch;
+
+use lieposenet::ops::BatchNormParams;
 use lieposenet::{ParamId, ParamStore, Tape, Tensor, Var};
 
 /// Deterministic pseudo-random numbers in [-1, 1) (SplitMix64), so tests need no RNG crate setup.
@@ -160,6 +169,23 @@ pub fn param(store: &mut ParamStore, name: &str, t: Tensor) -> ParamId {
     store.add(name, t, true)
 }
 
+/// A store holding one batch-norm layer of `c` channels: γ = 1 + U(±0.3), β = U(±0.5), running
+/// mean U(±0.2), running variance 1.3; momentum 0.1, ε = 1e-5.
+pub fn bn_store(rng: &mut Rng, c: usize) -> (ParamStore, BatchNormParams) {
+    let mut s = ParamStore::new();
+    let mut g = rng.tensor(&[c], 0.3);
+    g.data_mut().iter_mut().for_each(|v| *v += 1.0);
+    let p = BatchNormParams {
+        weight: s.add("bn.weight", g, true),
+        bias: s.add("bn.bias", rng.tensor(&[c], 0.5), true),
+        running_mean: s.add("bn.running_mean", rng.tensor(&[c], 0.2), false),
+        running_var: s.add("bn.running_var", Tensor::full(&[c], 1.3), false),
+        momentum: 0.1,
+        eps: 1e-5,
+    };
+    (s, p)
+}
+
 /// Loads `tests/fixtures/torch/<case>.safetensors`: tensors by key, and the metadata.
 /// The ResNet34 training-step fixtures (`resnet34_step_s<seed>`), one per seed that the
 /// generator's margin rule accepted (no ReLU or max-pool decision within rounding of its
@@ -260,4 +286,23 @@ pub fn formula(name: &str, shape: &[usize], j: usize) -> Tensor {
         })
         .collect();
     Tensor::from_vec(shape, data)
+}
+
+/// The numbers of a JSON array (panics on anything else).
+pub fn json_f64s(v: &serde_json::Value) -> Vec<f64> {
+    let a = v.as_array().unwrap_or_else(|| panic!("not an array: {v}"));
+    a.iter()
+        .map(|x| x.as_f64().unwrap_or_else(|| panic!("not a number: {x}")))
+        .collect()
+}
+
+/// The whole numbers of a JSON array (panics on anything else).
+pub fn json_u64s(v: &serde_json::Value) -> Vec<u64> {
+    let a = v.as_array().unwrap_or_else(|| panic!("not an array: {v}"));
+    a.iter()
+        .map(|x| {
+            x.as_u64()
+                .unwrap_or_else(|| panic!("not a whole number: {x}"))
+        })
+        .collect()
 }

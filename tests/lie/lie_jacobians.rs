@@ -5,10 +5,7 @@
 //! entries of size O(1): 50× the rounding bound, far below any real error. Logs are compared on a
 //! common branch (`unwrap_*`), so steps across θ = π are fine and exact π is tested too.
 
-#[path = "lie_common/mod.rs"]
-mod common;
-
-use common::*;
+use crate::common::lie::*;
 use lieposenet::lie::{quat, se3, so3, Se3};
 use nalgebra::{Vector3, Vector4, Vector6};
 use proptest::prelude::*;

@@ -1,5 +1,4 @@
 //! Shared generators and finite-difference helpers for the lie_* and loss_* tests.
-#![allow(dead_code)]
 
 use std::f64::consts::PI;
 

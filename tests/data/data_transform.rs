@@ -1,11 +1,9 @@
 //! Decoding, resizing and normalisation, checked against torchvision/Pillow reference outputs
 //! (tests/fixtures/data/make_resize_fixtures.py) and simple invariants.
 
-mod data_common;
-
 use std::path::Path;
 
-use data_common::Scratch;
+use crate::common::scratch::Scratch;
 use image::RgbImage;
 use lieposenet::data::transform::{
     decode_image, load_tensor, normalize_into, resize_bilinear, resize_shorter, resized_size,
@@ -146,7 +144,7 @@ fn gradient_stays_monotonic() {
 #[test]
 fn load_tensor_layout_is_chw() {
     let s = Scratch::new("tf-chw");
-    let p = s.path().join("a.png");
+    let p = s.root().join("a.png");
     let img = RgbImage::from_fn(4, 2, |x, y| {
         image::Rgb([(x * 60) as u8, (y * 200) as u8, 7])
     });
@@ -167,7 +165,7 @@ fn load_tensor_layout_is_chw() {
 #[test]
 fn jpeg_decodes() {
     let s = Scratch::new("tf-jpg");
-    let p = s.path().join("a.color.jpg");
+    let p = s.root().join("a.color.jpg");
     RgbImage::from_pixel(16, 8, image::Rgb([10, 200, 90]))
         .save(&p)
         .unwrap();
@@ -183,7 +181,7 @@ fn jpeg_decodes() {
 #[test]
 fn garbage_bytes_give_an_error_naming_the_file() {
     let s = Scratch::new("tf-garbage");
-    let p = s.path().join("frame-000000.color.png");
+    let p = s.root().join("frame-000000.color.png");
     std::fs::write(&p, b"this is not an image at all").unwrap();
     let e = decode_image(&p).unwrap_err();
     assert_eq!(e.path, p);
@@ -193,7 +191,7 @@ fn garbage_bytes_give_an_error_naming_the_file() {
 #[test]
 fn truncated_png_gives_an_error_naming_the_file() {
     let s = Scratch::new("tf-trunc");
-    let p = s.path().join("frame-000001.color.png");
+    let p = s.root().join("frame-000001.color.png");
     pattern(64, 48).save(&p).unwrap();
     let bytes = std::fs::read(&p).unwrap();
     for cut in [8, 40, bytes.len() / 2, bytes.len() - 13] {
@@ -212,7 +210,7 @@ fn truncated_png_gives_an_error_naming_the_file() {
 #[test]
 fn missing_image_file() {
     let s = Scratch::new("tf-missing");
-    let p = s.path().join("nope.png");
+    let p = s.root().join("nope.png");
     let e = decode_image(&p).unwrap_err();
     assert_eq!(e.path, p);
     assert!(e.msg.contains("no such file"), "{e}");

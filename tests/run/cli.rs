@@ -1,7 +1,7 @@
 //! The command line end to end on a tiny scene: synth → train → eval → predict → report, and
 //! clear errors for bad input.
 
-mod scratch;
+use crate::common::{json_f64s, scratch};
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -28,6 +28,16 @@ fn ok(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).to_string()
 }
 
+/// `synth` of a small scene (64×48, 16 frames a recording) into `d/scene`.
+fn synth_small(d: &Path) {
+    ok(&run(
+        &[
+            "synth", "--out", "scene", "--width", "64", "--height", "48", "--frames", "16",
+        ],
+        d,
+    ));
+}
+
 fn tmp(name: &str) -> PathBuf {
     scratch::dir("cli", name)
 }
@@ -35,12 +45,7 @@ fn tmp(name: &str) -> PathBuf {
 #[test]
 fn synth_train_eval_predict_report() {
     let d = tmp("flow");
-    ok(&run(
-        &[
-            "synth", "--out", "scene", "--width", "64", "--height", "48", "--frames", "16",
-        ],
-        &d,
-    ));
+    synth_small(&d);
     assert!(d.join("scene/seq-01/frame-000000.color.png").is_file());
     assert!(d.join("scene/seq-01/frame-000000.pose.txt").is_file());
     let train = [
@@ -101,12 +106,7 @@ fn synth_train_eval_predict_report() {
     let v: serde_json::Value = serde_json::from_str(&j).unwrap();
     let p = &v[0];
     assert_eq!(p["translation"].as_array().unwrap().len(), 3);
-    let q: Vec<f64> = p["quaternion_wxyz"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
+    let q = json_f64s(&p["quaternion_wxyz"]);
     assert!((q.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-6);
     assert_eq!(p["covariance_rho_phi"].as_array().unwrap().len(), 6);
     // …and they are what a forward pass of the restored network gives, here in the test.
@@ -122,12 +122,7 @@ fn synth_train_eval_predict_report() {
         .net
         .predict(lieposenet::Tensor::from_vec(&[1, 3, h, w], x));
     let want = r.loss.predict(y.data());
-    let got_t: Vec<f64> = p["translation"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
+    let got_t = json_f64s(&p["translation"]);
     for i in 0..3 {
         assert!(
             (got_t[i] - want.t[i]).abs() <= 1e-6 * (1.0 + want.t[i].abs()),
@@ -160,12 +155,7 @@ fn synth_train_eval_predict_report() {
 #[test]
 fn seeds_baseline_and_export() {
     let d = tmp("seeds");
-    ok(&run(
-        &[
-            "synth", "--out", "scene", "--width", "64", "--height", "48", "--frames", "16",
-        ],
-        &d,
-    ));
+    synth_small(&d);
     let out = ok(&run(
         &[
             "train", "--data", "scene", "--loss", "lie-l1", "--arch", "resnet18", "--hidden", "64",

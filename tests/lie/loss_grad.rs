@@ -17,10 +17,7 @@
 //! gradient itself is ~1e-7 for the smooth losses) the lie-level Jacobian tests, exact to 1e-7 on
 //! O(1) entries at those angles, carry the accuracy claim.
 
-#[path = "lie_common/mod.rs"]
-mod common;
-
-use common::*;
+use crate::common::lie::*;
 use lieposenet::lie::{quat, so3, Se3};
 use lieposenet::loss;
 use lieposenet::Pose;

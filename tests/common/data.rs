@@ -1,31 +1,8 @@
-//! Helpers shared by the `data_*` integration tests.
-#![allow(dead_code)]
+//! Tiny 7-Scenes style scenes on disk, for the data tests.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use lieposenet::Pose;
-
-/// A fresh, empty scratch folder under the system temp dir, removed on drop.
-pub struct Scratch(pub PathBuf);
-
-impl Scratch {
-    pub fn new(name: &str) -> Scratch {
-        let p = std::env::temp_dir().join(format!("lieposenet-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&p);
-        std::fs::create_dir_all(&p).unwrap();
-        Scratch(p)
-    }
-
-    pub fn path(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 /// 7-Scenes style text of a pose.
 pub fn pose_text(p: &Pose) -> String {

@@ -14,6 +14,8 @@ use lieposenet::lie::{so3, Se3};
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector6};
 use serde_json::Value;
 
+use crate::common::json_f64s;
+
 fn load() -> Value {
     let path = concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -24,19 +26,11 @@ fn load() -> Value {
     serde_json::from_str(&text).expect("fixture is not JSON")
 }
 
-fn nums(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .expect("array")
-        .iter()
-        .map(|x| x.as_f64().expect("number"))
-        .collect()
-}
-
 fn m3(v: &Value) -> Matrix3<f64> {
-    Matrix3::from_row_slice(&nums(v))
+    Matrix3::from_row_slice(&json_f64s(v))
 }
 fn m4(v: &Value) -> Matrix4<f64> {
-    Matrix4::from_row_slice(&nums(v))
+    Matrix4::from_row_slice(&json_f64s(v))
 }
 
 /// Bound on Sophus's cancellation error in the translation part (see the header): 4ε|ρ|/θ.
@@ -61,13 +55,13 @@ fn cases<'a>(f: &'a Value, key: &str) -> &'a Vec<Value> {
 fn so3_matches_sophus() {
     let f = load();
     for c in cases(&f, "so3_exp") {
-        let phi = Vector3::from_column_slice(&nums(&c["phi"]));
+        let phi = Vector3::from_column_slice(&json_f64s(&c["phi"]));
         let e = (so3::exp(&phi) - m3(&c["r"])).abs().max();
         assert!(e < 1e-13, "exp {phi:?}: {e}");
     }
     let mut near_pi = 0;
     for c in cases(&f, "so3_log") {
-        let want = Vector3::from_column_slice(&nums(&c["phi"]));
+        let want = Vector3::from_column_slice(&json_f64s(&c["phi"]));
         let got = so3::log(&m3(&c["r"]));
         near_pi += usize::from(want.norm() > std::f64::consts::PI - 1e-4);
         let e = (got - want).norm();
@@ -81,14 +75,14 @@ fn se3_matches_sophus() {
     let f = load();
     let mut allowance_used = 0;
     for c in cases(&f, "se3_exp") {
-        let x = Vector6::from_column_slice(&nums(&c["xi"]));
+        let x = Vector6::from_column_slice(&json_f64s(&c["xi"]));
         let e = (Se3::exp(&x).matrix() - m4(&c["m"])).abs().max();
         let tight = 1e-13 * (1.0 + x.norm());
         allowance_used += usize::from(e >= tight);
         assert!(e < tight + sophus_cancellation(&x), "exp {x:?}: {e}");
     }
     for c in cases(&f, "se3_log") {
-        let want = Vector6::from_column_slice(&nums(&c["xi"]));
+        let want = Vector6::from_column_slice(&json_f64s(&c["xi"]));
         let got = Se3::from_matrix(&m4(&c["m"])).log();
         let e = (got - want).norm();
         let tight = 1e-11 * (1.0 + want.norm());

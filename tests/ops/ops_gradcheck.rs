@@ -1,9 +1,8 @@
 //! Finite-difference gradient checks of every differentiable op (see `common::check_gradients`
 //! for the tolerance argument).
 
-mod common;
-use common::{check_gradients, param, Rng};
-use lieposenet::ops::{self, conv2d::ConvCfg, BatchNormParams, Mode};
+use crate::common::{bn_store, check_gradients, param, Rng};
+use lieposenet::ops::{self, conv2d::ConvCfg, Mode};
 use lieposenet::{ParamStore, Tape, Tensor};
 
 const H: f32 = 1e-2;
@@ -58,21 +57,6 @@ fn conv2d_rectangular_stride_padding() {
         H,
         TOL,
     );
-}
-
-fn bn_store(rng: &mut Rng, c: usize) -> (ParamStore, BatchNormParams) {
-    let mut s = ParamStore::new();
-    let mut g = rng.tensor(&[c], 0.3);
-    g.data_mut().iter_mut().for_each(|v| *v += 1.0);
-    let p = BatchNormParams {
-        weight: s.add("bn.weight", g, true),
-        bias: s.add("bn.bias", rng.tensor(&[c], 0.5), true),
-        running_mean: s.add("bn.running_mean", rng.tensor(&[c], 0.2), false),
-        running_var: s.add("bn.running_var", Tensor::full(&[c], 1.3), false),
-        momentum: 0.1,
-        eps: 1e-5,
-    };
-    (s, p)
 }
 
 #[test]

@@ -3,24 +3,17 @@
 //! and the inference fold (batch-norm inside the convolution's weights) equals conv → BN(eval).
 //! The unfused ops themselves are finite-difference checked in `ops_gradcheck.rs`.
 
-mod common;
-use common::{assert_close, param, Rng};
+use crate::common::{assert_close, bn_store, param, Rng};
 use lieposenet::ops::{self, conv2d::ConvCfg, BatchNormParams, Mode};
 use lieposenet::{ParamStore, Tape, Tensor};
 
-fn bn_store(rng: &mut Rng, c: usize) -> (ParamStore, BatchNormParams) {
-    let mut s = ParamStore::new();
-    let mut g = rng.tensor(&[c], 0.3);
-    g.data_mut().iter_mut().for_each(|v| *v += 1.0);
-    let p = BatchNormParams {
-        weight: s.add("bn.weight", g, true),
-        bias: s.add("bn.bias", rng.tensor(&[c], 0.5), true),
-        running_mean: s.add("bn.running_mean", rng.tensor(&[c], 0.2), false),
-        running_var: s.add("bn.running_var", Tensor::full(&[c], 1.3), false),
-        momentum: 0.1,
-        eps: 1e-5,
+/// Non-trivial running variances (1 + U(±0.5)), as after training.
+fn trained_running_var(rng: &mut Rng, store: &mut ParamStore, p: &BatchNormParams, c: usize) {
+    *store.get_mut(p.running_var) = {
+        let mut v = rng.tensor(&[c], 0.5);
+        v.data_mut().iter_mut().for_each(|x| *x += 1.0);
+        v
     };
-    (s, p)
 }
 
 struct Out {
@@ -129,12 +122,7 @@ fn folded_inference_equals_conv_then_bn_eval() {
         (8, 16, 1, 2, 0, false, false),
     ] {
         let (mut store, p) = bn_store(&mut rng, c_out);
-        // Non-trivial running statistics, as after training.
-        *store.get_mut(p.running_var) = {
-            let mut v = rng.tensor(&[c_out], 0.5);
-            v.data_mut().iter_mut().for_each(|x| *x += 1.0);
-            v
-        };
+        trained_running_var(&mut rng, &mut store, &p, c_out);
         let w = param(
             &mut store,
             "conv.weight",
@@ -173,11 +161,7 @@ fn folded_stem_pools_before_bias_and_relu() {
     let mut rng = Rng::new(11);
     let (c_in, c_out) = (3, 8);
     let (mut store, p) = bn_store(&mut rng, c_out);
-    *store.get_mut(p.running_var) = {
-        let mut v = rng.tensor(&[c_out], 0.5);
-        v.data_mut().iter_mut().for_each(|x| *x += 1.0);
-        v
-    };
+    trained_running_var(&mut rng, &mut store, &p, c_out);
     let w = param(
         &mut store,
         "conv.weight",

@@ -1,6 +1,6 @@
 //! `report`: figures are decoded and measured; bad input names the file at fault.
 
-mod scratch;
+use crate::common::scratch;
 
 use std::fs;
 use std::path::{Path, PathBuf};

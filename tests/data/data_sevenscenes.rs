@@ -1,8 +1,7 @@
 //! The 7-Scenes reader and pose-file parser on good and bad input.
 
-mod data_common;
-
-use data_common::*;
+use crate::common::data::*;
+use crate::common::scratch::Scratch;
 use lieposenet::data::{load_split, parse_pose_text, read_pose_file, DataError, Split};
 
 fn err_text(e: &DataError) -> String {
@@ -17,7 +16,7 @@ const GOOD: &str = "9.9935108e-001\t-1.5060962e-002\t-3.2796362e-002\t6.3051224e
 #[test]
 fn loads_scene_sorted_with_right_poses() {
     let s = Scratch::new("ss-good");
-    let scene = s.path().join("chess");
+    let scene = s.root().join("chess");
     // Sequences listed out of order in the split file; frames written out of order.
     write_scene(&scene, &[(1, 3), (2, 2), (3, 4)], &[3, 1], &[2], 8, 6);
     let train = load_split(&scene, &[], Split::Train).unwrap();
@@ -46,7 +45,7 @@ fn loads_scene_sorted_with_right_poses() {
 fn folder_of_scenes_and_scene_selection() {
     let s = Scratch::new("ss-multi");
     write_scene(
-        &s.path().join("b_scene"),
+        &s.root().join("b_scene"),
         &[(1, 2), (2, 1)],
         &[1],
         &[2],
@@ -54,21 +53,21 @@ fn folder_of_scenes_and_scene_selection() {
         4,
     );
     write_scene(
-        &s.path().join("a_scene"),
+        &s.root().join("a_scene"),
         &[(1, 3), (2, 1)],
         &[1],
         &[2],
         4,
         4,
     );
-    std::fs::create_dir_all(s.path().join("not_a_scene")).unwrap();
-    let all = load_split(s.path(), &[], Split::Train).unwrap();
+    std::fs::create_dir_all(s.root().join("not_a_scene")).unwrap();
+    let all = load_split(s.root(), &[], Split::Train).unwrap();
     assert_eq!(all.len(), 5);
     assert_eq!(all[0].scene, "a_scene");
     assert_eq!(all[4].scene, "b_scene");
-    let only_b = load_split(s.path(), &["b_scene".to_string()], Split::Train).unwrap();
+    let only_b = load_split(s.root(), &["b_scene".to_string()], Split::Train).unwrap();
     assert_eq!(only_b.len(), 2);
-    let e = load_split(s.path(), &["kitchen".to_string()], Split::Train).unwrap_err();
+    let e = load_split(s.root(), &["kitchen".to_string()], Split::Train).unwrap_err();
     let t = err_text(&e);
     assert!(
         t.contains("kitchen") && t.contains("a_scene") && t.contains("b_scene"),
@@ -79,7 +78,7 @@ fn folder_of_scenes_and_scene_selection() {
 #[test]
 fn missing_root_folder() {
     let s = Scratch::new("ss-missing");
-    let p = s.path().join("nope");
+    let p = s.root().join("nope");
     let e = load_split(&p, &[], Split::Train).unwrap_err();
     assert_eq!(e.path, p);
     assert!(err_text(&e).contains("no such folder"), "{e}");
@@ -88,38 +87,38 @@ fn missing_root_folder() {
 #[test]
 fn folder_without_scenes() {
     let s = Scratch::new("ss-empty");
-    let e = load_split(s.path(), &[], Split::Train).unwrap_err();
-    assert_eq!(e.path, s.path());
+    let e = load_split(s.root(), &[], Split::Train).unwrap_err();
+    assert_eq!(e.path, s.root());
     assert!(e.msg.contains("TrainSplit.txt"), "{e}");
 }
 
 #[test]
 fn missing_split_file() {
     let s = Scratch::new("ss-nosplit");
-    write_scene(s.path(), &[(1, 1)], &[1], &[1], 4, 4);
-    std::fs::remove_file(s.path().join("TestSplit.txt")).unwrap();
-    let e = load_split(s.path(), &[], Split::Test).unwrap_err();
-    assert_eq!(e.path, s.path().join("TestSplit.txt"));
+    write_scene(s.root(), &[(1, 1)], &[1], &[1], 4, 4);
+    std::fs::remove_file(s.root().join("TestSplit.txt")).unwrap();
+    let e = load_split(s.root(), &[], Split::Test).unwrap_err();
+    assert_eq!(e.path, s.root().join("TestSplit.txt"));
     assert!(e.msg.contains("not found"), "{e}");
     // The train split still loads.
-    assert_eq!(load_split(s.path(), &[], Split::Train).unwrap().len(), 1);
+    assert_eq!(load_split(s.root(), &[], Split::Train).unwrap().len(), 1);
 }
 
 #[test]
 fn split_naming_missing_sequence() {
     let s = Scratch::new("ss-noseq");
-    write_scene(s.path(), &[(1, 1)], &[1, 4], &[1], 4, 4);
-    let e = load_split(s.path(), &[], Split::Train).unwrap_err();
-    assert_eq!(e.path, s.path().join("seq-04"));
+    write_scene(s.root(), &[(1, 1)], &[1, 4], &[1], 4, 4);
+    let e = load_split(s.root(), &[], Split::Train).unwrap_err();
+    assert_eq!(e.path, s.root().join("seq-04"));
     assert!(e.msg.contains("TrainSplit.txt"), "{e}");
 }
 
 #[test]
 fn malformed_split_line() {
     let s = Scratch::new("ss-badsplit");
-    write_scene(s.path(), &[(1, 1)], &[1], &[1], 4, 4);
-    std::fs::write(s.path().join("TrainSplit.txt"), "sequence1\n\nseq two\n").unwrap();
-    let e = load_split(s.path(), &[], Split::Train).unwrap_err();
+    write_scene(s.root(), &[(1, 1)], &[1], &[1], 4, 4);
+    std::fs::write(s.root().join("TrainSplit.txt"), "sequence1\n\nseq two\n").unwrap();
+    let e = load_split(s.root(), &[], Split::Train).unwrap_err();
     assert_eq!(e.line, Some(3));
     assert!(err_text(&e).contains("TrainSplit.txt:3:"), "{e}");
     assert!(e.msg.contains("seq two"), "{e}");
@@ -128,29 +127,29 @@ fn malformed_split_line() {
 #[test]
 fn image_without_pose_file() {
     let s = Scratch::new("ss-nopose");
-    write_scene(s.path(), &[(1, 2)], &[1], &[1], 4, 4);
-    let pose = s.path().join("seq-01/frame-000001.pose.txt");
+    write_scene(s.root(), &[(1, 2)], &[1], &[1], 4, 4);
+    let pose = s.root().join("seq-01/frame-000001.pose.txt");
     std::fs::remove_file(&pose).unwrap();
-    let e = load_split(s.path(), &[], Split::Train).unwrap_err();
+    let e = load_split(s.root(), &[], Split::Train).unwrap_err();
     assert_eq!(e.path, pose);
 }
 
 #[test]
 fn empty_sequence_folder() {
     let s = Scratch::new("ss-emptyseq");
-    write_scene(s.path(), &[(1, 1)], &[1, 2], &[1], 4, 4);
-    std::fs::create_dir_all(s.path().join("seq-02")).unwrap();
-    let e = load_split(s.path(), &[], Split::Train).unwrap_err();
-    assert_eq!(e.path, s.path().join("seq-02"));
+    write_scene(s.root(), &[(1, 1)], &[1, 2], &[1], 4, 4);
+    std::fs::create_dir_all(s.root().join("seq-02")).unwrap();
+    let e = load_split(s.root(), &[], Split::Train).unwrap_err();
+    assert_eq!(e.path, s.root().join("seq-02"));
 }
 
 /// Writes `text` as frame 0's pose of a one-frame scene and returns load_split's error.
 fn load_with_pose(name: &str, text: &str) -> (Scratch, DataError) {
     let s = Scratch::new(name);
-    write_scene(s.path(), &[(1, 1)], &[1], &[1], 4, 4);
-    std::fs::write(s.path().join("seq-01/frame-000000.pose.txt"), text).unwrap();
-    let e = load_split(s.path(), &[], Split::Train).unwrap_err();
-    assert_eq!(e.path, s.path().join("seq-01/frame-000000.pose.txt"), "{e}");
+    write_scene(s.root(), &[(1, 1)], &[1], &[1], 4, 4);
+    std::fs::write(s.root().join("seq-01/frame-000000.pose.txt"), text).unwrap();
+    let e = load_split(s.root(), &[], Split::Train).unwrap_err();
+    assert_eq!(e.path, s.root().join("seq-01/frame-000000.pose.txt"), "{e}");
     (s, e)
 }
 
@@ -208,11 +207,11 @@ fn pose_bad_bottom_row() {
 #[test]
 fn pose_not_utf8_and_missing() {
     let s = Scratch::new("pose-bin");
-    let p = s.path().join("x.pose.txt");
+    let p = s.root().join("x.pose.txt");
     std::fs::write(&p, [0xff, 0xfe, 0x00, 0x31]).unwrap();
     let e = read_pose_file(&p).unwrap_err();
     assert_eq!(e.path, p);
-    let q = s.path().join("missing.pose.txt");
+    let q = s.root().join("missing.pose.txt");
     let e = read_pose_file(&q).unwrap_err();
     assert_eq!(e.path, q);
     assert!(e.msg.contains("no such file"), "{e}");

@@ -1,7 +1,7 @@
 //! Training must beat the constant mean-pose predictor on held-out recordings of a scanned
 //! room: a small version of the main job's built-in scene, a few epochs, in CI time (release).
 
-mod scratch;
+use crate::common::scratch;
 
 use lieposenet::baseline::Baseline;
 use lieposenet::data::{render_scene, SynthConfig};

@@ -7,8 +7,6 @@
 //! safetensors, PNG frames) and small generated ones (checkpoints, JPEG frames, pose and split
 //! files, loss and SE(3) inputs).
 
-mod io_common;
-
 use lieposenet::fuzzing::TARGETS;
 use lieposenet::io::Checkpoint;
 use lieposenet::Tensor;
@@ -101,7 +99,7 @@ fn make_seeds() {
         "resnet34_stem_layer1.pth",
     ] {
         let z = fixture(&format!("pth/{f}"));
-        let (_, pkl) = io_common::unzip(&z)
+        let (_, pkl) = crate::common::io::unzip(&z)
             .into_iter()
             .find(|(n, _)| n.ends_with("/data.pkl"))
             .unwrap();

@@ -1,9 +1,7 @@
 //! In-process robustness check standing in for the fuzz targets on stable: truncations and
 //! random byte flips of real fixtures must give `Ok` or `Err`, never a panic.
 
-mod io_common;
-
-use io_common::*;
+use crate::common::io::*;
 use lieposenet::io::{parse_pth_bytes, parse_safetensors_bytes, parse_weights_bytes, Checkpoint};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};

@@ -1,11 +1,8 @@
 //! Group identities of the Lie geometry on random elements over the whole angle range.
 
-#[path = "lie_common/mod.rs"]
-mod common;
-
 use std::f64::consts::PI;
 
-use common::*;
+use crate::common::lie::*;
 use lieposenet::lie::{quat, se3, so3, Se3};
 use nalgebra::{Matrix3, Matrix4, Matrix6, Vector3, Vector4};
 use proptest::prelude::*;

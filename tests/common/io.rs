@@ -1,6 +1,5 @@
-//! Helpers shared by the tests/io_*.rs files: fixture paths, scratch directories, zip surgery
-//! and a tiny writer of torch-style state-dict pickles.
-#![allow(dead_code)]
+//! Helpers for the weight-file tests: fixture paths, zip surgery and a tiny writer of
+//! torch-style state-dict pickles.
 
 use std::io::{Cursor, Read, Write};
 use std::path::{Path, PathBuf};
@@ -9,27 +8,6 @@ pub fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/pth")
         .join(name)
-}
-
-/// A fresh empty directory under the system temp dir, removed on drop.
-pub struct Scratch(pub PathBuf);
-
-impl Scratch {
-    pub fn new(tag: &str) -> Scratch {
-        let p = std::env::temp_dir().join(format!("lieposenet-io-{}-{tag}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&p);
-        std::fs::create_dir_all(&p).unwrap();
-        Scratch(p)
-    }
-    pub fn path(&self, name: &str) -> PathBuf {
-        self.0.join(name)
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
 }
 
 /// All entries of a zip archive, in order.
@@ -77,6 +55,22 @@ pub struct Entry<'a> {
     pub offset: u64,
     pub size: &'a [u64],
     pub stride: &'a [u64],
+}
+
+impl<'a> Entry<'a> {
+    /// The plainest entry: float tensor `w` over storage `0`, from its start.
+    pub fn w(numel: u64, size: &'a [u64], stride: &'a [u64]) -> Entry<'a> {
+        Entry {
+            name: "w",
+            storage_class: "FloatStorage",
+            class_as_string: false,
+            key: "0",
+            numel,
+            offset: 0,
+            size,
+            stride,
+        }
+    }
 }
 
 fn put_str(p: &mut Vec<u8>, s: &str) {

@@ -1,9 +1,9 @@
 //! safetensors read/write, checkpoints, atomic saves and `load_weights`' format detection.
 
-mod io_common;
-
+use crate::common::io::*;
+use crate::common::json_u64s;
+use crate::common::scratch::Scratch;
 use anyhow::anyhow;
-use io_common::*;
 use lieposenet::io::safetensors_io::safetensors_to_bytes;
 use lieposenet::io::{
     load_pth, load_safetensors, load_weights, parse_safetensors_bytes, save_safetensors,
@@ -166,12 +166,7 @@ fn bad_safetensors_name_the_file() {
             .max_by_key(|(_, e)| *e)
             .unwrap();
         let info = v.get_mut(&last_name).unwrap();
-        let shape: Vec<u64> = info["shape"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_u64().unwrap())
-            .collect();
+        let shape = json_u64s(&info["shape"]);
         let start = info["data_offsets"][0].as_u64().unwrap();
         let extra = 4 * shape.iter().skip(1).product::<u64>().max(1);
         let mut s2 = shape.clone();

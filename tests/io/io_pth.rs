@@ -1,9 +1,8 @@
 //! `.pth` import: fixtures written by PyTorch load with exactly the values PyTorch holds, and
 //! every kind of bad input gives an error naming the file.
 
-mod io_common;
-
-use io_common::*;
+use crate::common::io::*;
+use crate::common::scratch::Scratch;
 use lieposenet::io::{
     load_pth, load_pth_key, load_safetensors, parse_pth_bytes, parse_pth_bytes_key,
 };
@@ -326,44 +325,17 @@ fn hostile_sizes_allocate_nothing() {
         (&[2], &[u64::MAX / 2], 4, "storage too short"), // a huge stride
     ];
     for (i, (size, stride, numel, want)) in cases.into_iter().enumerate() {
-        let pkl = state_dict_pickle(&[Entry {
-            name: "w",
-            storage_class: "FloatStorage",
-            class_as_string: false,
-            key: "0",
-            numel,
-            offset: 0,
-            size,
-            stride,
-        }]);
+        let pkl = state_dict_pickle(&[Entry::w(numel, size, stride)]);
         let z = pth_archive("archive", pkl, &[("0", f32_bytes(&vals))], Some("little"));
         let e = err_of(&z, &format!("hostile{i}.pth"));
         assert!(e.contains(want), "{e}");
     }
     // A size-1 dim may carry any stride: it never moves through the storage.
-    let pkl = state_dict_pickle(&[Entry {
-        name: "w",
-        storage_class: "FloatStorage",
-        class_as_string: false,
-        key: "0",
-        numel: 4,
-        offset: 0,
-        size: &[1, 4],
-        stride: &[u64::MAX >> 1, 1],
-    }]);
+    let pkl = state_dict_pickle(&[Entry::w(4, &[1, 4], &[u64::MAX >> 1, 1])]);
     let z = pth_archive("archive", pkl, &[("0", f32_bytes(&vals))], Some("little"));
     assert_eq!(parse_pth_bytes(&z, "size1.pth").unwrap()[0].1.data(), &vals);
     // A storage that claims more elements than its bytes hold.
-    let pkl = state_dict_pickle(&[Entry {
-        name: "w",
-        storage_class: "FloatStorage",
-        class_as_string: false,
-        key: "0",
-        numel: 1 << 50,
-        offset: 0,
-        size: &[4],
-        stride: &[1],
-    }]);
+    let pkl = state_dict_pickle(&[Entry::w(1 << 50, &[4], &[1])]);
     let z = pth_archive("archive", pkl, &[("0", f32_bytes(&vals))], Some("little"));
     assert!(err_of(&z, "bignumel.pth").contains("too short"));
     // Unsupported storage dtypes are reported with their class.

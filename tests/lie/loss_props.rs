@@ -1,12 +1,9 @@
 //! Loss properties beyond gradients: left invariance of lie-full, hand-computed values, defaults,
 //! covariance, prediction, the f32 boundary and degenerate raw quaternions.
 
-#[path = "lie_common/mod.rs"]
-mod common;
-
 use std::f64::consts::PI;
 
-use common::*;
+use crate::common::lie::*;
 use lieposenet::lie::{quat, so3, Se3};
 use lieposenet::loss::{self, PoseLoss, LOSS_NAMES};
 use lieposenet::Pose;

@@ -1,8 +1,7 @@
 //! The synthetic scene renders in the 7-Scenes layout and reads back through load_split.
 
-mod data_common;
-
-use data_common::*;
+use crate::common::data::*;
+use crate::common::scratch::Scratch;
 use lieposenet::data::synth::camera_path;
 use lieposenet::data::{load_split, render_scene, render_scene_once, Split, SynthConfig};
 
@@ -23,19 +22,19 @@ fn tiny() -> SynthConfig {
 fn renders_and_reads_back() {
     let s = Scratch::new("synth-rt");
     let cfg = tiny();
-    let sum = render_scene(s.path(), &cfg).unwrap();
+    let sum = render_scene(s.root(), &cfg).unwrap();
     assert_eq!((sum.train_frames, sum.test_frames), (12, 6));
     assert_eq!(
-        std::fs::read_to_string(s.path().join("TrainSplit.txt")).unwrap(),
+        std::fs::read_to_string(s.root().join("TrainSplit.txt")).unwrap(),
         "sequence1\nsequence2\n"
     );
     assert_eq!(
-        std::fs::read_to_string(s.path().join("TestSplit.txt")).unwrap(),
+        std::fs::read_to_string(s.root().join("TestSplit.txt")).unwrap(),
         "sequence3\n"
     );
 
-    let train = load_split(s.path(), &[], Split::Train).unwrap();
-    let test = load_split(s.path(), &[], Split::Test).unwrap();
+    let train = load_split(s.root(), &[], Split::Train).unwrap();
+    let test = load_split(s.root(), &[], Split::Test).unwrap();
     assert_eq!((train.len(), test.len()), (12, 6));
     for smp in train.iter().chain(&test) {
         let want = camera_path(&cfg, smp.seq)[smp.frame as usize];
@@ -66,38 +65,38 @@ fn rendering_is_deterministic_and_seed_dependent() {
         frames_per_sequence: 3,
         ..tiny()
     };
-    render_scene(a.path(), &cfg).unwrap();
-    render_scene(b.path(), &cfg).unwrap();
+    render_scene(a.root(), &cfg).unwrap();
+    render_scene(b.root(), &cfg).unwrap();
     let f = "seq-01/frame-000002.color.png";
-    let pa = std::fs::read(a.path().join(f)).unwrap();
-    assert_eq!(pa, std::fs::read(b.path().join(f)).unwrap());
+    let pa = std::fs::read(a.root().join(f)).unwrap();
+    assert_eq!(pa, std::fs::read(b.root().join(f)).unwrap());
     let c = Scratch::new("synth-c");
     render_scene(
-        c.path(),
+        c.root(),
         &SynthConfig {
             seed: 4,
             ..cfg.clone()
         },
     )
     .unwrap();
-    assert_ne!(pa, std::fs::read(c.path().join(f)).unwrap());
+    assert_ne!(pa, std::fs::read(c.root().join(f)).unwrap());
     // Re-rendering with fewer frames leaves no stale frames behind.
     render_scene(
-        a.path(),
+        a.root(),
         &SynthConfig {
             frames_per_sequence: 2,
             ..cfg
         },
     )
     .unwrap();
-    assert_eq!(load_split(a.path(), &[], Split::Train).unwrap().len(), 2);
+    assert_eq!(load_split(a.root(), &[], Split::Train).unwrap().len(), 2);
 }
 
 #[test]
 fn images_are_textured_not_flat() {
     let s = Scratch::new("synth-tex");
     render_scene(
-        s.path(),
+        s.root(),
         &SynthConfig {
             train_sequences: 1,
             frames_per_sequence: 2,
@@ -105,7 +104,7 @@ fn images_are_textured_not_flat() {
         },
     )
     .unwrap();
-    let img = image::open(s.path().join("seq-01/frame-000000.color.png"))
+    let img = image::open(s.root().join("seq-01/frame-000000.color.png"))
         .unwrap()
         .into_rgb8();
     let mut colours: Vec<[u8; 3]> = img.pixels().map(|p| p.0).collect();
@@ -121,7 +120,7 @@ fn images_are_textured_not_flat() {
 #[test]
 fn bad_config_is_an_error() {
     let s = Scratch::new("synth-bad");
-    let e = render_scene(s.path(), &SynthConfig { width: 0, ..tiny() }).unwrap_err();
+    let e = render_scene(s.root(), &SynthConfig { width: 0, ..tiny() }).unwrap_err();
     assert!(e.msg.contains("width"), "{e}");
 }
 
@@ -131,7 +130,7 @@ fn bad_config_is_an_error() {
 #[test]
 fn concurrent_renders_into_one_folder_leave_one_complete_scene() {
     let s = Scratch::new("synth-once");
-    let out = s.path().join("scene");
+    let out = s.root().join("scene");
     let cfg = tiny();
     let rendered: Vec<bool> = std::thread::scope(|sc| {
         let hs: Vec<_> = (0..2)
@@ -146,7 +145,7 @@ fn concurrent_renders_into_one_folder_leave_one_complete_scene() {
     let train = load_split(&out, &[], Split::Train).unwrap();
     let test = load_split(&out, &[], Split::Test).unwrap();
     assert_eq!((train.len(), test.len()), (12, 6));
-    let names: Vec<String> = std::fs::read_dir(s.path())
+    let names: Vec<String> = std::fs::read_dir(s.root())
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();

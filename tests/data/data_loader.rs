@@ -1,8 +1,7 @@
 //! The batching loader: determinism, coverage, caching and error propagation.
 
-mod data_common;
-
-use data_common::*;
+use crate::common::data::*;
+use crate::common::scratch::Scratch;
 use lieposenet::data::transform::load_tensor;
 use lieposenet::data::{load_split, ColorJitter, Loader, LoaderConfig, Split, TransformConfig};
 
@@ -22,8 +21,8 @@ fn small_cfg(batch: usize) -> LoaderConfig {
 
 fn scene(name: &str, frames: u32) -> (Scratch, Vec<lieposenet::data::Sample>) {
     let s = Scratch::new(name);
-    write_scene(s.path(), &[(1, frames)], &[1], &[1], 12, 9);
-    let samples = load_split(s.path(), &[], Split::Train).unwrap();
+    write_scene(s.root(), &[(1, frames)], &[1], &[1], 12, 9);
+    let samples = load_split(s.root(), &[], Split::Train).unwrap();
     (s, samples)
 }
 
@@ -140,7 +139,7 @@ fn cache_gives_identical_batches() {
 #[test]
 fn decode_error_is_an_err_item_naming_the_file() {
     let (s, samples) = scene("ld-err", 8);
-    let bad = s.path().join("seq-01/frame-000005.color.png");
+    let bad = s.root().join("seq-01/frame-000005.color.png");
     std::fs::write(&bad, b"\x89PNG\r\n\x1a\ngarbage").unwrap();
     let l = Loader::new(
         samples,
@@ -163,9 +162,9 @@ fn decode_error_is_an_err_item_naming_the_file() {
 #[test]
 fn mixed_image_sizes_are_an_error() {
     let s = Scratch::new("ld-sizes");
-    write_scene(s.path(), &[(1, 3)], &[1], &[1], 12, 9);
-    write_frame(&s.path().join("seq-01"), 1, 1, 9, 12); // portrait: resizes to 6×8
-    let samples = load_split(s.path(), &[], Split::Train).unwrap();
+    write_scene(s.root(), &[(1, 3)], &[1], &[1], 12, 9);
+    write_frame(&s.root().join("seq-01"), 1, 1, 9, 12); // portrait: resizes to 6×8
+    let samples = load_split(s.root(), &[], Split::Train).unwrap();
     let l = Loader::new(
         samples,
         LoaderConfig {

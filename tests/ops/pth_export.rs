@@ -10,10 +10,9 @@
 //! repository root with `.venv-torch/bin/python tests/fixtures/make_pth_export_fixture.py`; it
 //! runs the `#[ignore]`d `write_pytorch_fixture_inputs` below to get the files it loads.
 
-mod common;
-mod scratch;
+use crate::common::scratch;
 
-use common::formula;
+use crate::common::formula;
 use lieposenet::io::Checkpoint;
 use lieposenet::model::{Activation, PoseNet, PoseNetConfig};
 use lieposenet::train::TrainConfig;
@@ -163,7 +162,7 @@ fn pytorch_loads_our_pth_and_agrees() {
     let y = r.net.predict(x);
     let want = &fix.iter().find(|(n, _)| n == "y").expect("y").1;
     assert_eq!(y.shape(), want.shape());
-    let e = common::rel_err(&y, want);
+    let e = crate::common::rel_err(&y, want);
     eprintln!(
         "outputs vs PyTorch {}: relative error {e:.2e} (PyTorch f32 vs f64: {})",
         meta["torch"], meta["f32_vs_f64_rel"]

@@ -1,9 +1,8 @@
 //! End to end, in release mode: train a small PoseNet on a tiny synthetic scene; errors fall;
 //! training is deterministic; resuming from a checkpoint continues exactly.
 
-mod scratch;
+use crate::common::scratch;
 
-use lieposenet::data::{render_scene, SynthConfig};
 use lieposenet::train::{TrainConfig, Trainer};
 use std::path::PathBuf;
 use std::sync::OnceLock;
@@ -15,21 +14,7 @@ fn tmp(name: &str) -> PathBuf {
 /// One tiny scene shared by the tests: 64×48 images, 2×40 train and 40 test frames.
 fn scene() -> &'static PathBuf {
     static S: OnceLock<PathBuf> = OnceLock::new();
-    S.get_or_init(|| {
-        let d = tmp("scene");
-        let cfg = SynthConfig {
-            width: 64,
-            height: 48,
-            train_sequences: 2,
-            test_sequences: 1,
-            frames_per_sequence: 40,
-            supersample: 1,
-            write_depth: false,
-            ..SynthConfig::default()
-        };
-        render_scene(&d, &cfg).unwrap();
-        d
-    })
+    S.get_or_init(|| scratch::tiny_scene(tmp("scene"), 40))
 }
 
 fn config(out: PathBuf, loss: &str, epochs: usize) -> TrainConfig {

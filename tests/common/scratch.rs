@@ -3,7 +3,6 @@
 //! exits, pass or fail (set `LIEPOSENET_KEEP_TMP=1` to keep them for a look). Left-overs of
 //! processes that died without exiting (SIGKILL, power loss) are swept by the next test process.
 //! Without this every run of the suite left about 2 GB behind, until a full disk failed CI.
-#![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -64,4 +63,47 @@ pub fn dir(kind: &str, name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display()));
     d
+}
+
+/// A fresh empty folder `scratch-TAG` in this process's scratch root, removed on drop (for the
+/// tests that make many small ones; the root goes at exit in any case).
+pub struct Scratch(pub PathBuf);
+
+impl Scratch {
+    pub fn new(tag: &str) -> Scratch {
+        Scratch(dir("scratch", tag))
+    }
+
+    /// The folder itself.
+    pub fn root(&self) -> &Path {
+        &self.0
+    }
+
+    /// `name` inside the folder.
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.0.join(name)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Renders a tiny synthetic scene into `dir` and returns it: 64×48 images without depth, two
+/// training recordings and one test recording of `frames` frames each, no supersampling.
+pub fn tiny_scene(dir: PathBuf, frames: usize) -> PathBuf {
+    let cfg = lieposenet::data::SynthConfig {
+        width: 64,
+        height: 48,
+        train_sequences: 2,
+        test_sequences: 1,
+        frames_per_sequence: frames,
+        supersample: 1,
+        write_depth: false,
+        ..lieposenet::data::SynthConfig::default()
+    };
+    lieposenet::data::render_scene(&dir, &cfg).unwrap();
+    dir
 }

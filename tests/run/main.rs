@@ -1,0 +1,13 @@
+//! Runs end to end: the command line, training (release mode), the room-scan learning check,
+//! reports and the uncertainty metrics.
+//!
+//! One test binary for the area (each binary costs a link); the files are its modules.
+
+#[path = "../common/mod.rs"]
+mod common;
+
+mod cli;
+mod e2e_train;
+mod learns_scan;
+mod report;
+mod uncertainty;
