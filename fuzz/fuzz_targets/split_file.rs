@@ -1,6 +1,6 @@
 //! The split-file parser (`TrainSplit.txt`): distinct sequence numbers, or an error naming
 //! the file.
-//! The body is `lieposenet::fuzzing::split_file`, which `tests/fuzz_replay.rs` also runs on the corpus.
+//! The body is `lieposenet::fuzzing::split_file`, which `tests/io/fuzz_replay.rs` also runs on the corpus.
 //! Run: `cargo +nightly fuzz run split_file fuzz/corpus/split_file fuzz/seeds/split_file` from the repository root.
 #![no_main]
 

@@ -2,7 +2,7 @@
 //! crash the fuzzer found (`fuzz/regressions/<target>/`) runs through the same function the
 //! cargo-fuzz target calls (`lieposenet::fuzzing`), on stable Rust.
 //!
-//! `cargo test --release --test fuzz_replay -- --ignored make_seeds` rewrites the seeds:
+//! `cargo test --release --test io -- --ignored make_seeds` rewrites the seeds:
 //! copies of real files from `tests/fixtures/` (torchvision-written `.pth` files, their pickles,
 //! safetensors, PNG frames) and small generated ones (checkpoints, JPEG frames, pose and split
 //! files, loss and SE(3) inputs).
@@ -41,7 +41,7 @@ fn every_seed_and_regression_passes_its_target() {
         let seeds = files(&fuzz_dir("seeds", name));
         assert!(
             !seeds.is_empty(),
-            "fuzz/seeds/{name} is empty: run `cargo test --release --test fuzz_replay -- --ignored make_seeds`"
+            "fuzz/seeds/{name} is empty: run `cargo test --release --test io -- --ignored make_seeds`"
         );
         for f in seeds.iter().chain(&files(&fuzz_dir("regressions", name))) {
             let bytes = std::fs::read(f).unwrap();
