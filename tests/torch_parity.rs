@@ -11,6 +11,7 @@ use lieposenet::optim::Adam;
 use lieposenet::{ParamStore, Tape, Tensor};
 use lieposenet_kernels::{set_winograd_policy, WinogradPolicy};
 use std::collections::HashMap;
+use std::sync::OnceLock;
 
 const TOL: f64 = 1e-4;
 /// See the gradient comparison in `resnet34_posenet_training_step_matches_pytorch`.
@@ -292,31 +293,45 @@ fn resnet34_step(policy: WinogradPolicy) {
     }
 }
 
+/// The fixtures' ResNet34 PoseNet (2048-wide head, 28 outputs) with the formula's weights, and
+/// those weights by state-dict name in state-dict order. Built once per binary: a random
+/// initialisation of its 21 M parameters and the formula for each, for the nine cases
+/// (three seeds under three policies) to clone; the weights depend on neither.
+fn formula_net() -> &'static (PoseNet, Vec<(String, Tensor)>) {
+    static NET: OnceLock<(PoseNet, Vec<(String, Tensor)>)> = OnceLock::new();
+    NET.get_or_init(|| {
+        let cfg = PoseNetConfig {
+            arch: "resnet34".into(),
+            hidden: 2048,
+            outputs: 28,
+            ..Default::default()
+        };
+        let mut net = PoseNet::new(&cfg, 0).unwrap();
+        let weights: Vec<(String, Tensor)> = net
+            .state_dict()
+            .into_iter()
+            .enumerate()
+            .map(|(j, (n, t))| {
+                let w = formula(&n, t.shape(), j);
+                (n, w)
+            })
+            .collect();
+        net.load_all(&weights).unwrap();
+        (net, weights)
+    })
+}
+
 fn resnet34_step_case(policy: WinogradPolicy, case: &str) {
     let (t, m) = fixture(case);
     let names: Vec<&str> = m["names"].split(',').collect();
-    let cfg = PoseNetConfig {
-        arch: "resnet34".into(),
-        hidden: 2048,
-        outputs: 28,
-        ..Default::default()
-    };
-    let mut net = PoseNet::new(&cfg, 0).unwrap();
-    let ours: Vec<String> = net.state_dict().into_iter().map(|(n, _)| n).collect();
+    let (formula_net, weights) = formula_net();
+    let ours: Vec<&str> = weights.iter().map(|(n, _)| n.as_str()).collect();
     assert_eq!(
         ours, names,
         "state-dict names and order must be torchvision's"
     );
-    let weights: Vec<(String, Tensor)> = names
-        .iter()
-        .enumerate()
-        .map(|(j, &n)| {
-            let shape = net.params.by_name(n).unwrap().shape().to_vec();
-            (n.to_string(), formula(n, &shape, j))
-        })
-        .collect();
-    net.load_all(&weights).unwrap();
-    for (n, w) in &weights {
+    let mut net = formula_net.clone();
+    for (n, w) in weights {
         check_summary(
             &format!("weights {n}"),
             &summary(w),
