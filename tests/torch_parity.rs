@@ -4,7 +4,7 @@
 //! Tolerance 1e-4, norm-wise relative (see `common::rel_err`), unless a test says otherwise.
 
 mod common;
-use common::{assert_close, fixture, formula, step_fixtures};
+use common::{assert_close, fixture, formula, step_fixtures, CONV_CASES};
 use lieposenet::model::{BasicBlock, PoseNet, PoseNetConfig};
 use lieposenet::ops::{self, conv2d::ConvCfg, BatchNormParams, Mode};
 use lieposenet::optim::Adam;
@@ -40,14 +40,7 @@ fn meta_usize(m: &HashMap<String, String>, k: &str) -> usize {
 
 #[test]
 fn conv2d_matches_pytorch() {
-    for case in [
-        "conv2d_k7s2p3",
-        "conv2d_k3s1p1",
-        "conv2d_k3s2p1",
-        "conv2d_k1s2p0",
-        "conv2d_k3s1p0_rect",
-        "conv2d_k2s3p1_odd",
-    ] {
+    for case in CONV_CASES {
         let (t, m) = fixture(case);
         let mut store = ParamStore::new();
         let w = store.add("w", t["w"].clone(), true);

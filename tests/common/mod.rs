@@ -186,6 +186,16 @@ pub fn bn_store(rng: &mut Rng, c: usize) -> (ParamStore, BatchNormParams) {
     (s, p)
 }
 
+/// The conv2d fixture cases (tests/fixtures/README.md): kernel, stride and padding in the name.
+pub const CONV_CASES: [&str; 6] = [
+    "conv2d_k7s2p3",
+    "conv2d_k3s1p1",
+    "conv2d_k3s2p1",
+    "conv2d_k1s2p0",
+    "conv2d_k3s1p0_rect",
+    "conv2d_k2s3p1_odd",
+];
+
 /// Loads `tests/fixtures/torch/<case>.safetensors`: tensors by key, and the metadata.
 /// The ResNet34 training-step fixtures (`resnet34_step_s<seed>`), one per seed that the
 /// generator's margin rule accepted (no ReLU or max-pool decision within rounding of its

@@ -11,10 +11,19 @@ const TOL: f64 = 3e-3;
 #[allow(clippy::too_many_arguments)]
 fn conv_case(n: usize, cin: usize, h: usize, w: usize, cout: usize, k: usize, s: usize, p: usize) {
     let mut rng = Rng::new((n * 1000 + cin * 100 + k * 10 + s + p) as u64);
+    check_conv(
+        &mut rng,
+        &[cout, cin, k, k],
+        &[n, cin, h, w],
+        ConvCfg::new(s, p),
+    );
+}
+
+/// Checks conv2d's gradients for a random weight of `w_shape` and input of `x_shape`.
+fn check_conv(rng: &mut Rng, w_shape: &[usize], x_shape: &[usize], cfg: ConvCfg) {
     let mut store = ParamStore::new();
-    let wid = param(&mut store, "w", rng.tensor(&[cout, cin, k, k], 0.5));
-    let x = rng.tensor(&[n, cin, h, w], 1.0);
-    let cfg = ConvCfg::new(s, p);
+    let wid = param(&mut store, "w", rng.tensor(w_shape, 0.5));
+    let x = rng.tensor(x_shape, 1.0);
     check_gradients(
         &|t: &mut Tape, ps: &mut ParamStore, x| ops::conv2d(t, ps, x, wid, cfg),
         &store,
@@ -42,21 +51,11 @@ fn conv2d_1x1_stride2_pad0() {
 }
 #[test]
 fn conv2d_rectangular_stride_padding() {
-    let mut rng = Rng::new(5);
-    let mut store = ParamStore::new();
-    let wid = param(&mut store, "w", rng.tensor(&[2, 2, 2, 3], 0.5));
-    let x = rng.tensor(&[1, 2, 6, 7], 1.0);
     let cfg = ConvCfg {
         stride: (2, 3),
         padding: (1, 2),
     };
-    check_gradients(
-        &|t: &mut Tape, ps: &mut ParamStore, x| ops::conv2d(t, ps, x, wid, cfg),
-        &store,
-        &x,
-        H,
-        TOL,
-    );
+    check_conv(&mut Rng::new(5), &[2, 2, 2, 3], &[1, 2, 6, 7], cfg);
 }
 
 #[test]

@@ -4,6 +4,7 @@
 //! what the README says), and the ResNet34 weight formula rebuilt here matches the stored
 //! summaries (so the Rust model can build the same weights).
 
+use crate::common::CONV_CASES;
 use safetensors::{Dtype, SafeTensors};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -65,15 +66,6 @@ fn load(case: &str) -> Fixture {
     Fixture::load(&dir().join(format!("{case}.safetensors")))
 }
 
-const CONV: [&str; 6] = [
-    "conv2d_k7s2p3",
-    "conv2d_k3s1p1",
-    "conv2d_k3s2p1",
-    "conv2d_k1s2p0",
-    "conv2d_k3s1p0_rect",
-    "conv2d_k2s3p1_odd",
-];
-
 #[test]
 fn every_file_parses_and_names_its_case() {
     let mut n = 0;
@@ -131,7 +123,7 @@ fn elementwise_and_pool_cases_have_matching_shapes() {
 /// Naive direct convolution in f64; checks stride/padding/kernel metadata and the stored y.
 #[test]
 fn conv_fixtures_match_a_naive_f64_conv() {
-    for c in CONV {
+    for c in CONV_CASES {
         let f = load(c);
         let (s, p, k) = (
             f.meta_usize("stride"),
