@@ -42,12 +42,18 @@ fn forward(tape: &mut Tape, store: &ParamStore, ws: &[lieposenet::ParamId]) -> l
     v
 }
 
-#[test]
-fn training_peak_is_bounded_by_saved_activations() {
+/// Takes the allocator's turn, builds the stack's weights, then measures from there on.
+fn measured_stack() -> (Meter, ParamStore, Vec<lieposenet::ParamId>) {
     let mut m = Meter::start();
     let mut store = ParamStore::new();
     let ws = stack(&mut store);
     m.restart();
+    (m, store, ws)
+}
+
+#[test]
+fn training_peak_is_bounded_by_saved_activations() {
+    let (m, store, ws) = measured_stack();
     let mut tape = Tape::new();
     let y = forward(&mut tape, &store, &ws);
     let after_forward = m.live();
@@ -79,10 +85,7 @@ fn training_peak_is_bounded_by_saved_activations() {
 
 #[test]
 fn inference_keeps_no_activations() {
-    let mut m = Meter::start();
-    let mut store = ParamStore::new();
-    let ws = stack(&mut store);
-    m.restart();
+    let (m, store, ws) = measured_stack();
     let mut tape = Tape::inference();
     let y = forward(&mut tape, &store, &ws);
     let peak = m.peak();

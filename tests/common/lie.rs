@@ -31,24 +31,23 @@ pub fn angle() -> impl Strategy<Value = f64> {
 /// Angles for properties that need `|φ| < π` strictly (log's branch is ±π·a at π):
 /// the near-π band stops 1e-10 short of π, where rounding could still flip the branch.
 pub fn angle_open() -> impl Strategy<Value = f64> {
-    prop_oneof![
-        5 => 0.0..PI,
-        1 => 0.0..1e-7,
-        1 => 1e-7..1e-4,
-        1 => (PI - 1e-4)..(PI - 1e-10),
-        1 => Just(0.0),
-    ]
+    angle_short_of_pi(1e-10)
 }
 
 /// Error angles for loss finite differences: the loss is not differentiable where the error
 /// crosses θ = π (log switches branch), so the near-π band stops 1e-5 short of π, 10× the
 /// largest rotation a 1e-6 step in a raw quaternion of norm ≥ 0.5 can make (4e-6).
 pub fn angle_fd() -> impl Strategy<Value = f64> {
+    angle_short_of_pi(1e-5)
+}
+
+/// [`angle`] without π itself: its near-π band stops `gap` short of π.
+fn angle_short_of_pi(gap: f64) -> impl Strategy<Value = f64> {
     prop_oneof![
         5 => 0.0..PI,
         1 => 0.0..1e-7,
         1 => 1e-7..1e-4,
-        1 => (PI - 1e-4)..(PI - 1e-5),
+        1 => (PI - 1e-4)..(PI - gap),
         1 => Just(0.0),
     ]
 }
