@@ -121,7 +121,7 @@ proptest! {
     }
 }
 
-/// Hand-computed values for one image, from the definitions in REFERENCE.md.
+/// Hand-computed values for one image, from the definitions in docs/reference.md.
 #[test]
 fn hand_values() {
     let t_gt = [1.0, 2.0, 3.0];
@@ -175,7 +175,7 @@ fn hand_values() {
     assert!((l.constant() - 6.0 * (2.0 * PI).sqrt().ln()).abs() < 1e-15);
 }
 
-/// Names, output counts, parameter names and initial values per REFERENCE.md.
+/// Names, output counts, parameter names and initial values per docs/reference.md.
 #[test]
 fn defaults() {
     type Params<'a> = &'a [(&'a str, &'a [f32])];
