@@ -1,6 +1,6 @@
 //! The bodies of the fuzz targets in `fuzz/` (one function per target, each taking arbitrary
 //! bytes and panicking only on a real defect), kept in the library so that
-//! `tests/fuzz_replay.rs` replays the committed corpora through exactly the same checks on
+//! `tests/io/fuzz_replay.rs` replays the committed corpora through exactly the same checks on
 //! stable Rust, where cargo-fuzz cannot run.
 
 use std::io::{Cursor, Write};
