@@ -1,7 +1,7 @@
 //! Reference twins of every fast kernel: plain loops, sums in f64, no tiling, no threads.
 //! Same signatures and semantics as the fast kernels; the tests use them as the oracle.
 
-use crate::{Conv2dGeom, Pool2dGeom, NO_ARGMAX};
+use crate::geom::{Conv2dGeom, Pool2dGeom, NO_ARGMAX};
 
 /// `C = alpha * A * B + beta * C` by the triple loop (f64 sums). Same contract as
 /// [`crate::gemm::sgemm`], including that `beta == 0` ignores `C`'s old contents.

@@ -1,7 +1,7 @@
 //! Max pooling with argmax (PyTorch CPU tie rule) and global average pooling, parallel
 //! over `(image, channel)` planes.
 
-use crate::{Pool2dGeom, NO_ARGMAX};
+use crate::geom::{Pool2dGeom, NO_ARGMAX};
 use rayon::prelude::*;
 
 /// Clipped input range `lo..hi` of a window starting at `o*s - p` of size `k`.

@@ -27,8 +27,8 @@ pub fn conv3x3(
     (h, w): (usize, usize),
     c_out: usize,
     (ph, pw): (usize, usize),
-) -> crate::Conv2dGeom {
-    crate::Conv2dGeom {
+) -> crate::geom::Conv2dGeom {
+    crate::geom::Conv2dGeom {
         n,
         c_in,
         h,
@@ -51,8 +51,8 @@ pub fn conv_square(
     (h, w): (usize, usize),
     c_out: usize,
     (k, s, p): (usize, usize, usize),
-) -> crate::Conv2dGeom {
-    crate::Conv2dGeom {
+) -> crate::geom::Conv2dGeom {
+    crate::geom::Conv2dGeom {
         kh: k,
         kw: k,
         sh: s,

@@ -21,8 +21,9 @@
 mod pack;
 pub mod taps;
 
+use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
-use crate::{Conv2dGeom, SendPtr};
+use crate::par::SendPtr;
 use pack::{
     col2im_add, col2im_add_raw, image_runs, pack_channels, pack_channels_t, pack_cols, pack_cols_t,
     segments,
@@ -636,7 +637,7 @@ fn backward_weight_ranges(
 #[cfg(test)]
 mod tests {
     use super::pack::{segments, Seg};
-    use crate::Conv2dGeom;
+    use crate::geom::Conv2dGeom;
 
     /// Segments cover a column range exactly once, in order, one image row at a time.
     #[test]

@@ -6,8 +6,8 @@
 //! matrix: `r = (ci * kh + ky) * kw + kx`, the weight's inner order. A range of columns is
 //! walked as [`Seg`]ments, runs of pixels of one image row.
 
+use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
-use crate::Conv2dGeom;
 
 /// Pixels `ox0..ox0 + len` of row `oy` of image `img`, at columns `col..col + len`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -9,9 +9,9 @@
 //! output channels; each sums its channels' taps in a fixed order into its own buffer, so the
 //! bits are independent of the thread count.
 
+use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
-use crate::Conv2dGeom;
-use crate::SendPtr;
+use crate::par::SendPtr;
 use rayon::prelude::*;
 
 /// Output rows `lo..hi` (or columns) whose tap `k` reads inside `0..len`.

@@ -7,8 +7,9 @@ use super::simd;
 use super::tiles::{load_tiles, Padded, Tiles, PATCH};
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
 use super::{supports, Tile};
+use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
-use crate::{Conv2dGeom, SendPtr};
+use crate::par::SendPtr;
 use rayon::prelude::*;
 
 /// Float budget of backward-weight's per-chunk `V` and `dM` panels (8 MiB).
@@ -91,8 +92,8 @@ fn bw_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &
     let mut du = take_scratch(t * co_r * ci_r);
     // Cleared by all workers: as a serial memset per call the 8 MB pair cost 5 % of layers
     // 3-4's backward-weight; cached between calls instead, it added 8-12 MB to a step's peak.
-    let mut vp = crate::zeroed_par(t * ci_r * kt.min(tl.count));
-    let mut mp = crate::zeroed_par(t * co_r * kt.min(tl.count));
+    let mut vp = crate::par::zeroed_par(t * ci_r * kt.min(tl.count));
+    let mut mp = crate::par::zeroed_par(t * co_r * kt.min(tl.count));
     for (chunk, t0) in (0..tl.count).step_by(kt).enumerate() {
         let k = kt.min(tl.count - t0);
         bw_chunk_panels::<K>(&inputs, t0, k, &mut vp, &mut mp);
@@ -198,8 +199,8 @@ fn bw_one_chunk<K: Shape>(inp: &BwInputs, dw: &mut [f32]) {
     let [mr, nr, t, ci_pan, co_pan, ci_r, co_r] = bw_dims::<K>(micro, g);
     let isa = micro.isa;
     let k = tl.count;
-    let mut vp = crate::zeroed_par(t * ci_r * k);
-    let mut mp = crate::zeroed_par(t * co_r * k);
+    let mut vp = crate::par::zeroed_par(t * ci_r * k);
+    let mut mp = crate::par::zeroed_par(t * co_r * k);
     bw_chunk_panels::<K>(inp, 0, k, &mut vp, &mut mp);
     let (vp, mp) = (&vp, &mp);
     let gp = bw_group_panels(t, mr, ci_r, co_pan);

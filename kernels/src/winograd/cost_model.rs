@@ -2,8 +2,8 @@
 
 use super::forward::FwdPlan;
 use super::{supports, Tile};
+use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
-use crate::Conv2dGeom;
 
 /// Which of the three convolution kernels a choice is for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

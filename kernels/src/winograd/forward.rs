@@ -8,8 +8,9 @@ use super::tiles::{load_tiles, Tiles, Window, PATCH};
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
 use super::weights::{transform_weights, u_len, Weights};
 use super::{supports, Tile};
+use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
-use crate::{Conv2dGeom, SendPtr};
+use crate::par::SendPtr;
 use rayon::prelude::*;
 
 /// Float budget of one forward task's transformed-input block plus GEMM-output block (1 MiB,

@@ -132,8 +132,8 @@ pub use scratch::release_scratch;
 pub use tiles::Tile;
 pub use weights::prepare_forward_scaled;
 
+use crate::geom::Conv2dGeom;
 use crate::micro::Isa;
-use crate::Conv2dGeom;
 
 /// Whether the Winograd kernels handle `g`: a 3×3 kernel, stride 1, padding at most 2 on each
 /// side (backward-data pads `dy` by `2 - p`), and at least one output pixel.

@@ -4,7 +4,7 @@
 #[cfg(target_arch = "x86_64")]
 use super::simd;
 use super::transform::{Tile2, AMAX, F2, F3, F4, LANES, V, Z};
-use crate::Conv2dGeom;
+use crate::geom::Conv2dGeom;
 use rayon::prelude::*;
 
 /// Output tile size of the Winograd algorithm (rows × columns).

@@ -5,8 +5,8 @@ use super::scratch::take_scratch;
 use super::simd;
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
 use super::{supports, Tile};
+use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
-use crate::Conv2dGeom;
 use rayon::prelude::*;
 
 /// (backward-data) the flipped, transposed kernel of a `[c_in, c_out, 3, 3]` tensor.
