@@ -140,3 +140,37 @@ fn predict_reuses_prepared_weights() {
     assert_eq!(first, second);
     assert_eq!(weight_cache::prepared_bytes(), held);
 }
+
+/// A `WeightCacheScope` frees what inference prepared inside it when it is dropped.
+#[test]
+fn weight_cache_scope_frees_on_drop() {
+    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
+    use lieposenet::model::posenet::{PoseNet, PoseNetConfig};
+    let cfg = PoseNetConfig {
+        arch: "resnet18".into(),
+        hidden: 0,
+        outputs: 7,
+        ..Default::default()
+    };
+    let mut net = PoseNet::new(&cfg, 2).unwrap();
+    let img = Rng::new(4).tensor(&[1, 3, 32, 32], 1.0);
+    weight_cache::release_prepared();
+    {
+        let _scope = weight_cache::WeightCacheScope::new();
+        let first = net.predict(img.clone());
+        assert!(
+            weight_cache::prepared_bytes() > 0,
+            "predict prepared no weights"
+        );
+        assert_eq!(net.predict(img.clone()), first);
+        assert!(
+            weight_cache::prepared_bytes() > 0,
+            "freed before the scope ended"
+        );
+    }
+    assert_eq!(
+        weight_cache::prepared_bytes(),
+        0,
+        "the scope left weights behind"
+    );
+}

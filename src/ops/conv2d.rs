@@ -60,18 +60,21 @@ pub fn geometry(xs: &[usize], ws: &[usize], cfg: ConvCfg) -> Conv2dGeom {
     }
 }
 
+/// A convolution's shape for profile labels, e.g. `3x3/1 64->64 at 56x56`.
+pub(crate) fn conv_label(g: &Conv2dGeom) -> String {
+    format!(
+        "{}x{}/{} {}->{} at {}x{}",
+        g.kh, g.kw, g.sh, g.c_in, g.c_out, g.h, g.w
+    )
+}
+
 /// y = conv2d(x, params[w]).
 pub fn conv2d(tape: &mut Tape, params: &ParamStore, x: Var, w: ParamId, cfg: ConvCfg) -> Var {
     // Training changes the weights: inference's prepared copies would only hold memory.
     super::weight_cache::release_prepared();
     let weight = params.get(w);
     let g = geometry(tape.shape(&x), weight.shape(), cfg);
-    let detail = move || {
-        format!(
-            "{}x{}/{} {}->{} at {}x{}",
-            g.kh, g.kw, g.sh, g.c_in, g.c_out, g.h, g.w
-        )
-    };
+    let detail = move || conv_label(&g);
     let _t = crate::profile::scope(crate::profile::label("conv forward", detail));
     let mut y = Tensor::zeros(&[g.n, g.c_out, g.out_h(), g.out_w()]);
     k::conv2d_forward(&g, tape.value(&x).data(), weight.data(), y.data_mut());

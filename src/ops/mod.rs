@@ -5,6 +5,8 @@
 
 pub mod add;
 pub mod batch_norm;
+mod bn_core;
+mod bn_fold;
 pub mod bn_fused;
 mod common;
 pub mod conv2d;
@@ -16,7 +18,8 @@ pub mod unary;
 pub mod weight_cache;
 
 pub use add::add;
-pub use batch_norm::{batch_norm2d, BatchNormParams};
+pub use batch_norm::{batch_norm2d, BatchNormParams, ChannelReducer, ChannelReducerGuard};
+pub use bn_core::channel_reducer_installed;
 pub use bn_fused::{batch_norm_add_relu, batch_norm_relu, conv_bn_eval, conv_bn_relu_maxpool_eval};
 pub use common::Mode;
 pub use conv2d::conv2d;

@@ -8,20 +8,7 @@ use lieposenet_kernels::{self as k, Pool2dGeom};
 /// Max-pool with a square `kernel`, `stride` and `padding` (ResNet: 3, 2, 1).
 pub fn max_pool2d(tape: &mut Tape, x: Var, kernel: usize, stride: usize, padding: usize) -> Var {
     let s = tape.shape(&x).to_vec();
-    assert_eq!(s.len(), 4, "max_pool2d: input must be NCHW, got {s:?}");
-    assert!(
-        padding * 2 <= kernel,
-        "max_pool2d: padding must be at most half the kernel"
-    );
-    let g = Pool2dGeom {
-        n: s[0],
-        c: s[1],
-        h: s[2],
-        w: s[3],
-        k: kernel,
-        s: stride,
-        p: padding,
-    };
+    let g = pool_geometry(&s, kernel, stride, padding);
     let _t = crate::profile::scope("max-pool forward");
     let mut y = Tensor::zeros(&[g.n, g.c, g.out_h(), g.out_w()]);
     let mut arg = vec![0u32; y.len()];
@@ -37,6 +24,29 @@ pub fn max_pool2d(tape: &mut Tape, x: Var, kernel: usize, stride: usize, padding
             ctx.accumulate(xid, dx);
         }
     })
+}
+
+/// Geometry of a max-pool over an NCHW input `s`, checking that it fits.
+pub(crate) fn pool_geometry(
+    s: &[usize],
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+) -> Pool2dGeom {
+    assert_eq!(s.len(), 4, "max_pool2d: input must be NCHW, got {s:?}");
+    assert!(
+        padding * 2 <= kernel,
+        "max_pool2d: padding must be at most half the kernel"
+    );
+    Pool2dGeom {
+        n: s[0],
+        c: s[1],
+        h: s[2],
+        w: s[3],
+        k: kernel,
+        s: stride,
+        p: padding,
+    }
 }
 
 /// Mean over H and W: `[N, C, H, W]` → `[N, C]` (pool and flatten in one).

@@ -81,3 +81,29 @@ pub fn prepared_bytes() -> usize {
     c.as_ref()
         .map_or(0, |c| c.layers.values().map(|p| p.bytes()).sum())
 }
+
+/// Frees the prepared weights when dropped: whoever fills the cache for a while (a trainer's
+/// evaluations, an `eval` run) holds one, so the memory does not outlive it in a process that
+/// goes on to other work.
+#[must_use = "the prepared weights are freed as soon as the scope is dropped"]
+pub struct WeightCacheScope {
+    _private: (),
+}
+
+impl WeightCacheScope {
+    pub fn new() -> WeightCacheScope {
+        WeightCacheScope { _private: () }
+    }
+}
+
+impl Default for WeightCacheScope {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Drop for WeightCacheScope {
+    fn drop(&mut self) {
+        release_prepared();
+    }
+}

@@ -111,7 +111,7 @@ struct AdamConsts {
     wd: f32,
 }
 
-crate::simd_fn!(
+crate::simd::simd_fn!(
     /// The update over one chunk, from the AVX2 build when the kernels run on it: 8 lanes
     /// instead of the baseline's 4 made one update of 21.8 M weights about a tenth faster, and
     /// `sqrt` and `/` round exactly in every width, so both copies give the same bits.
