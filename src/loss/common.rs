@@ -3,21 +3,22 @@
 
 use nalgebra::{Matrix3, Matrix3x4, Vector3, Vector4};
 
+use super::kind::LossKind;
+use super::pose_loss::LossBatch;
 use crate::lie::quat;
 use crate::pose::Pose;
 
-/// Panics (programmer error) unless the buffers fit `targets.len()` images of `k` outputs.
-#[allow(clippy::too_many_arguments)]
-pub(super) fn check_shapes(
-    name: &str,
-    k: usize,
-    outputs: &[f64],
-    n_params: &[usize],
-    params: &[Vec<f64>],
-    targets: &[Pose],
-    d_out: &[f64],
-    d_params: &[Vec<f64>],
-) {
+/// Panics (programmer error) unless the batch's buffers fit `targets.len()` images of `kind`'s
+/// outputs and parameters of lengths `n_params`.
+pub(super) fn check_shapes(kind: LossKind, n_params: &[usize], b: &LossBatch<'_>) {
+    let (name, k) = (kind.as_str(), kind.num_outputs());
+    let LossBatch {
+        outputs,
+        params,
+        targets,
+        ..
+    } = *b;
+    let (d_out, d_params) = (&*b.d_out, &*b.d_params);
     assert_eq!(
         outputs.len(),
         targets.len() * k,

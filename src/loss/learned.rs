@@ -7,16 +7,15 @@
 use std::marker::PhantomData;
 
 use super::common::pose_from_tq;
-use super::pose_loss::{LossParam, PoseLoss};
+use super::kind::LossKind;
+use super::pose_loss::{LossBatch, LossParam, PoseLoss};
 use super::two_term::{two_term, Penalty, RotResidual, Weights};
 use crate::pose::Pose;
 
 /// What distinguishes one learned two-term loss.
 pub trait Kind: Send + Sync + 'static {
-    /// `"lie-l1"` etc.
-    const NAME: &'static str;
-    /// Network outputs per image (`t(3)` then the rotation part).
-    const OUTPUTS: usize;
+    /// Which loss (its name and number of outputs, `t(3)` then the rotation part).
+    const KIND: LossKind;
     /// Elementwise penalty of both terms.
     const PENALTY: Penalty;
     /// Initial `(s_t, s_r)` (REFERENCE.md).
@@ -69,18 +68,15 @@ impl<K: Kind> Clone for Learned<K> {
 
 impl<K: Kind> std::fmt::Debug for Learned<K> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct(K::NAME)
+        f.debug_struct(K::KIND.as_str())
             .field("params", &self.params)
             .finish()
     }
 }
 
 impl<K: Kind> PoseLoss for Learned<K> {
-    fn name(&self) -> &'static str {
-        K::NAME
-    }
-    fn num_outputs(&self) -> usize {
-        K::OUTPUTS
+    fn kind(&self) -> LossKind {
+        K::KIND
     }
     fn params(&self) -> &[LossParam] {
         &self.params
@@ -88,26 +84,8 @@ impl<K: Kind> PoseLoss for Learned<K> {
     fn params_mut(&mut self) -> &mut [LossParam] {
         &mut self.params
     }
-    fn value_and_grad_f64(
-        &self,
-        outputs: &[f64],
-        params: &[Vec<f64>],
-        targets: &[Pose],
-        d_out: &mut [f64],
-        d_params: &mut [Vec<f64>],
-    ) -> f64 {
-        two_term(
-            K::NAME,
-            K::OUTPUTS,
-            Weights::Learned,
-            K::PENALTY,
-            outputs,
-            params,
-            targets,
-            d_out,
-            d_params,
-            K::residual,
-        )
+    fn batch_value_and_grad(&self, b: LossBatch<'_>) -> f64 {
+        two_term(K::KIND, Weights::Learned, K::PENALTY, b, K::residual)
     }
     fn predict(&self, output: &[f32]) -> Pose {
         K::predict(output)

@@ -16,11 +16,12 @@
 use nalgebra::{Matrix6, Vector3, Vector6};
 
 use super::common::{check_shapes, pose_from_tq, target_rt, QuatHead};
-use super::pose_loss::{LossParam, PoseLoss};
+use super::kind::LossKind;
+use super::pose_loss::{LossBatch, LossParam, PoseLoss};
 use crate::lie::{se3, Se3};
 use crate::pose::Pose;
 
-const K: usize = 28;
+const K: usize = LossKind::LieFull.num_outputs();
 /// Index pairs (i, j), i < j, of the 15 off-diagonals, row-major.
 const OFF: [(usize, usize); 15] = {
     let mut out = [(0, 0); 15];
@@ -89,11 +90,8 @@ fn precision_factor(out: &[f64], base: &[f64]) -> ([f64; 6], [f64; 6], Matrix6<f
 }
 
 impl PoseLoss for LieFullLoss {
-    fn name(&self) -> &'static str {
-        "lie-full"
-    }
-    fn num_outputs(&self) -> usize {
-        K
+    fn kind(&self) -> LossKind {
+        LossKind::LieFull
     }
     fn params(&self) -> &[LossParam] {
         &self.params
@@ -102,24 +100,10 @@ impl PoseLoss for LieFullLoss {
         &mut self.params
     }
 
-    fn value_and_grad_f64(
-        &self,
-        outputs: &[f64],
-        params: &[Vec<f64>],
-        targets: &[Pose],
-        d_out: &mut [f64],
-        d_params: &mut [Vec<f64>],
-    ) -> f64 {
-        check_shapes(
-            self.name(),
-            K,
-            outputs,
-            &[6],
-            params,
-            targets,
-            d_out,
-            d_params,
-        );
+    fn batch_value_and_grad(&self, b: LossBatch<'_>) -> f64 {
+        check_shapes(LossKind::LieFull, &[6], &b);
+        let (outputs, params, targets) = (b.outputs, b.params, b.targets);
+        let (d_out, d_params) = (b.d_out, b.d_params);
         let base = &params[0];
         let d_base = &mut d_params[0];
         d_base.iter_mut().for_each(|v| *v = 0.0);

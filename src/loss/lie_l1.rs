@@ -3,6 +3,7 @@
 //! `φ = log_SO3(R_predᵀ R_gt)`, R_pred from the normalised raw quaternion.
 //! Initial values s_t = −3, s_r = 0 (REFERENCE.md).
 
+use super::kind::LossKind;
 use super::learned::{Kind, Learned};
 use super::two_term::{lie_rot_residual, Penalty, RotResidual};
 use crate::pose::Pose;
@@ -10,8 +11,7 @@ use crate::pose::Pose;
 pub struct LieL1;
 
 impl Kind for LieL1 {
-    const NAME: &'static str = "lie-l1";
-    const OUTPUTS: usize = 7;
+    const KIND: LossKind = LossKind::LieL1;
     const PENALTY: Penalty = Penalty::L1;
     const INIT: (f32, f32) = (-3.0, 0.0);
     fn residual(out: &[f64], target: &Pose) -> RotResidual {

@@ -6,6 +6,7 @@
 
 use nalgebra::{Vector3, Vector4};
 
+use super::kind::LossKind;
 use super::learned::{Kind, Learned};
 use super::two_term::{Penalty, RotResidual};
 use crate::lie::quat;
@@ -14,8 +15,7 @@ use crate::pose::Pose;
 pub struct LogQ;
 
 impl Kind for LogQ {
-    const NAME: &'static str = "logq";
-    const OUTPUTS: usize = 6;
+    const KIND: LossKind = LossKind::LogQ;
     const PENALTY: Penalty = Penalty::L1;
     const INIT: (f32, f32) = (0.0, -3.0);
     fn residual(out: &[f64], target: &Pose) -> RotResidual {

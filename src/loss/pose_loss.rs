@@ -1,5 +1,6 @@
 //! [`PoseLoss`], the interface every loss implements, and its learnable [`LossParam`]s.
 
+use super::kind::LossKind;
 use crate::pose::Pose;
 
 /// A learnable loss parameter (`loss.s_t`, `loss.s_r`, `loss.base`).
@@ -18,17 +19,43 @@ impl LossParam {
     }
 }
 
+/// One batch for [`PoseLoss::batch_value_and_grad`]: the network outputs, the loss's parameter
+/// values and the targets, and the buffers the gradient is written to.
+pub struct LossBatch<'a> {
+    /// B·K row-major network outputs.
+    pub outputs: &'a [f64],
+    /// The loss's parameter values; `params[i]` matches `PoseLoss::params()[i]`.
+    pub params: &'a [Vec<f64>],
+    /// B ground-truth poses.
+    pub targets: &'a [Pose],
+    /// Overwritten with d loss / d outputs (B·K).
+    pub d_out: &'a mut [f64],
+    /// Overwritten with d loss / d params (one Vec per param, same lengths as `params`).
+    pub d_params: &'a mut [Vec<f64>],
+}
+
 pub trait PoseLoss: Send + Sync {
-    /// `"lie-full"` etc.
-    fn name(&self) -> &'static str;
-    /// K: 7, 7, 6, 7, 7, 28.
-    fn num_outputs(&self) -> usize;
+    /// Which loss this is.
+    fn kind(&self) -> LossKind;
     fn params(&self) -> &[LossParam];
     fn params_mut(&mut self) -> &mut [LossParam];
 
+    /// The loss in f64 over one batch: returns the batch mean and overwrites the batch's
+    /// gradient buffers. This is the exact computation every other entry point wraps.
+    fn batch_value_and_grad(&self, b: LossBatch<'_>) -> f64;
+
+    /// `"lie-full"` etc.
+    fn name(&self) -> &'static str {
+        self.kind().as_str()
+    }
+    /// K: 7, 7, 6, 7, 7, 28.
+    fn num_outputs(&self) -> usize {
+        self.kind().num_outputs()
+    }
+
     /// The loss in f64 with explicit parameter values (`params[i]` matches `self.params()[i]`):
     /// returns the batch mean and overwrites `d_out` (B·K) and `d_params` with its gradient.
-    /// This is the exact computation; [`PoseLoss::value_and_grad`] wraps it for f32.
+    /// [`PoseLoss::value_and_grad`] wraps it for f32.
     fn value_and_grad_f64(
         &self,
         outputs: &[f64],
@@ -36,7 +63,15 @@ pub trait PoseLoss: Send + Sync {
         targets: &[Pose],
         d_out: &mut [f64],
         d_params: &mut [Vec<f64>],
-    ) -> f64;
+    ) -> f64 {
+        self.batch_value_and_grad(LossBatch {
+            outputs,
+            params,
+            targets,
+            d_out,
+            d_params,
+        })
+    }
 
     /// outputs: B·K row-major network outputs; targets: B ground-truth poses.
     /// Returns the batch-mean loss (without any no-gradient constant); overwrites d_out (B·K)

@@ -4,7 +4,8 @@
 //! target is unit with w ≥ 0 (from its matrix). Means are over batch × components.
 
 use super::common::pose_from_tq;
-use super::pose_loss::{LossParam, PoseLoss};
+use super::kind::LossKind;
+use super::pose_loss::{LossBatch, LossParam, PoseLoss};
 use super::two_term::{quat_residual, two_term, Penalty, Weights};
 use crate::pose::Pose;
 
@@ -15,15 +16,11 @@ pub const DEFAULT_BETA: f64 = 500.0;
 #[derive(Clone, Debug)]
 pub struct PoseNetLoss {
     beta: f64,
-    params: Vec<LossParam>,
 }
 
 impl PoseNetLoss {
     pub fn new(beta: f64) -> Self {
-        PoseNetLoss {
-            beta,
-            params: Vec::new(),
-        }
+        PoseNetLoss { beta }
     }
 
     pub fn beta(&self) -> f64 {
@@ -32,38 +29,19 @@ impl PoseNetLoss {
 }
 
 impl PoseLoss for PoseNetLoss {
-    fn name(&self) -> &'static str {
-        "posenet"
+    fn kind(&self) -> LossKind {
+        LossKind::PoseNet
     }
-    fn num_outputs(&self) -> usize {
-        7
-    }
+    /// None: β is a fixed hyper-parameter.
     fn params(&self) -> &[LossParam] {
-        &self.params
+        &[]
     }
     fn params_mut(&mut self) -> &mut [LossParam] {
-        &mut self.params
+        &mut []
     }
-    fn value_and_grad_f64(
-        &self,
-        outputs: &[f64],
-        params: &[Vec<f64>],
-        targets: &[Pose],
-        d_out: &mut [f64],
-        d_params: &mut [Vec<f64>],
-    ) -> f64 {
-        two_term(
-            self.name(),
-            7,
-            Weights::Fixed { beta: self.beta },
-            Penalty::L2,
-            outputs,
-            params,
-            targets,
-            d_out,
-            d_params,
-            quat_residual,
-        )
+    fn batch_value_and_grad(&self, b: LossBatch<'_>) -> f64 {
+        let weights = Weights::Fixed { beta: self.beta };
+        two_term(LossKind::PoseNet, weights, Penalty::L2, b, quat_residual)
     }
     fn predict(&self, output: &[f32]) -> Pose {
         pose_from_tq(&output[..3], &output[3..7])

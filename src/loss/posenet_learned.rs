@@ -3,6 +3,7 @@
 //! The paper's s_x, s_q are named `loss.s_t`, `loss.s_r` here like the other losses. Initial
 //! values s_t = 0, s_r = −3 (Kendall & Cipolla 2017, the same as MapNet's defaults for `logq`).
 
+use super::kind::LossKind;
 use super::learned::{Kind, Learned};
 use super::two_term::{quat_residual, Penalty, RotResidual};
 use crate::pose::Pose;
@@ -10,8 +11,7 @@ use crate::pose::Pose;
 pub struct PoseNetLearned;
 
 impl Kind for PoseNetLearned {
-    const NAME: &'static str = "posenet-learned";
-    const OUTPUTS: usize = 7;
+    const KIND: LossKind = LossKind::PoseNetLearned;
     const PENALTY: Penalty = Penalty::L2;
     const INIT: (f32, f32) = (0.0, -3.0);
     fn residual(out: &[f64], target: &Pose) -> RotResidual {

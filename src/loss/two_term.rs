@@ -4,6 +4,8 @@
 use nalgebra::Vector4;
 
 use super::common::{check_shapes, target_rt, QuatHead};
+use super::kind::LossKind;
+use super::pose_loss::LossBatch;
 use crate::lie::quat;
 use crate::pose::Pose;
 
@@ -60,24 +62,21 @@ pub struct RotResidual {
 /// The shared core of `posenet`, `posenet-learned`, `logq`, `lie-l1`, `lie-l2`: translation
 /// residual `t_out − t_gt`, a loss-specific rotation residual, an elementwise penalty, the means
 /// over batch × components, then the weighting.
-#[allow(clippy::too_many_arguments)]
 pub(super) fn two_term(
-    name: &str,
-    k: usize,
+    kind: LossKind,
     weights: Weights,
     pen: Penalty,
-    outputs: &[f64],
-    params: &[Vec<f64>],
-    targets: &[Pose],
-    d_out: &mut [f64],
-    d_params: &mut [Vec<f64>],
+    b: LossBatch<'_>,
     rot: impl Fn(&[f64], &Pose) -> RotResidual,
 ) -> f64 {
     let n_params: &[usize] = match weights {
         Weights::Fixed { .. } => &[],
         Weights::Learned => &[1, 1],
     };
-    check_shapes(name, k, outputs, n_params, params, targets, d_out, d_params);
+    check_shapes(kind, n_params, &b);
+    let k = kind.num_outputs();
+    let (outputs, params, targets) = (b.outputs, b.params, b.targets);
+    let (d_out, d_params) = (b.d_out, b.d_params);
     let b = targets.len();
     if b == 0 {
         for d in d_params.iter_mut() {
