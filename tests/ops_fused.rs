@@ -147,7 +147,7 @@ fn folded_inference_equals_conv_then_bn_eval() {
         let mut t = Tape::inference();
         let xv = t.input(x.clone());
         let rv = res.then(|| t.input(r.clone()));
-        let y = ops::conv_bn_eval(&mut t, &store, xv, w, cfg, &p, rv, relu);
+        let y = ops::conv_bn_eval(&mut t, &store, xv, ops::ConvBn { w, cfg, bn: p }, rv, relu);
         let fused = t.value(&y).clone();
         let mut ps = store.clone();
         let mut t = Tape::inference();
@@ -187,7 +187,8 @@ fn folded_stem_pools_before_bias_and_relu() {
     let x = rng.tensor(&[2, c_in, 30, 37], 1.0);
     let mut t = Tape::inference();
     let xv = t.input(x.clone());
-    let y = ops::conv_bn_relu_maxpool_eval(&mut t, &store, xv, w, cfg, &p, (3, 2, 1));
+    let conv_bn = ops::ConvBn { w, cfg, bn: p };
+    let y = ops::conv_bn_relu_maxpool_eval(&mut t, &store, xv, conv_bn, (3, 2, 1));
     let fused = t.value(&y).clone();
     let mut ps = store.clone();
     let mut t = Tape::inference();

@@ -21,7 +21,12 @@ fn chain(store: &ParamStore, w: lieposenet::ParamId, p: BatchNormParams, x: &Ten
 fn folded(store: &ParamStore, w: lieposenet::ParamId, p: &BatchNormParams, x: &Tensor) -> Tensor {
     let mut t = Tape::inference();
     let xv = t.input(x.clone());
-    let y = ops::conv_bn_eval(&mut t, store, xv, w, ConvCfg::new(1, 1), p, None, true);
+    let conv_bn = ops::ConvBn {
+        w,
+        cfg: ConvCfg::new(1, 1),
+        bn: *p,
+    };
+    let y = ops::conv_bn_eval(&mut t, store, xv, conv_bn, None, true);
     t.value(&y).clone()
 }
 

@@ -114,32 +114,16 @@ impl BasicBlock {
     /// Inference: every batch-norm folded into its convolution (see `ops::conv_bn_eval`).
     fn forward_folded(&self, tape: &mut Tape, store: &ParamStore, x: Var) -> Var {
         let identity = tape.share(&x);
-        let c = &self.conv1;
-        let out = ops::conv_bn_eval(tape, store, x, c.weight, c.cfg, &self.bn1.p, None, true);
+        let conv1 = self.conv1.with_bn(&self.bn1);
+        let out = ops::conv_bn_eval(tape, store, x, conv1, None, true);
         let identity = match &self.downsample {
-            Some((conv, bn)) => ops::conv_bn_eval(
-                tape,
-                store,
-                identity,
-                conv.weight,
-                conv.cfg,
-                &bn.p,
-                None,
-                false,
-            ),
+            Some((conv, bn)) => {
+                ops::conv_bn_eval(tape, store, identity, conv.with_bn(bn), None, false)
+            }
             None => identity,
         };
-        let c = &self.conv2;
-        ops::conv_bn_eval(
-            tape,
-            store,
-            out,
-            c.weight,
-            c.cfg,
-            &self.bn2.p,
-            Some(identity),
-            true,
-        )
+        let conv2 = self.conv2.with_bn(&self.bn2);
+        ops::conv_bn_eval(tape, store, out, conv2, Some(identity), true)
     }
 }
 
@@ -190,16 +174,8 @@ impl ResNet {
     /// Stem only: conv1 → bn1 → ReLU → max-pool 3×3/2/1.
     pub fn stem(&self, tape: &mut Tape, store: &mut ParamStore, x: Var, mode: Mode) -> Var {
         if mode == Mode::Eval && !tape.is_recording() {
-            let c = &self.conv1;
-            return ops::conv_bn_relu_maxpool_eval(
-                tape,
-                store,
-                x,
-                c.weight,
-                c.cfg,
-                &self.bn1.p,
-                (3, 2, 1),
-            );
+            let conv1 = self.conv1.with_bn(&self.bn1);
+            return ops::conv_bn_relu_maxpool_eval(tape, store, x, conv1, (3, 2, 1));
         }
         let x = self.conv1.forward(tape, store, x);
         let x = ops::batch_norm_relu(tape, store, x, self.bn1.p, mode);

@@ -15,6 +15,15 @@ pub struct Conv2d {
 }
 
 impl Conv2d {
+    /// This convolution with the batch-norm after it, for the folded inference ops.
+    pub fn with_bn(&self, bn: &BatchNorm2d) -> ops::ConvBn {
+        ops::ConvBn {
+            w: self.weight,
+            cfg: self.cfg,
+            bn: bn.p,
+        }
+    }
+
     /// Kaiming-normal init with fan-out and the ReLU gain, as torchvision's ResNet does:
     /// std = √(2 / (c_out·k·k)).
     #[allow(clippy::too_many_arguments)]

@@ -6,8 +6,8 @@
 //! and x̂ is recomputed from x, the mean and 1/σ in backward.
 
 use super::bn_core::{
-    check_input, norm_constants, reduce_sums, reducer_for, scale_shift, write_param_grads,
-    DxConstants, NormConstants, Summation,
+    check_input, norm_constants, reduce_sums, scale_shift, write_param_grads, DxConstants,
+    NormConstants, Summation,
 };
 use super::common::Mode;
 use crate::autodiff::{BackCtx, Tape, Var};
@@ -30,16 +30,7 @@ pub fn batch_norm2d(
 ) -> Var {
     let s = tape.shape(&x).to_vec();
     let [_, c, hw] = check_input(&s, params, &p);
-    let reducer = reducer_for(mode);
-    let k = norm_constants(
-        params,
-        tape.value(&x).data(),
-        &s,
-        &p,
-        mode,
-        reducer.as_ref(),
-        Summation::F64,
-    );
+    let (reducer, k) = norm_constants(tape, &x, params, &p, mode, Summation::F64);
     let (scale, shift) = scale_shift(params, &p, &k);
     let mut y = Tensor::zeros(&s);
     y.data_mut()

@@ -7,7 +7,7 @@
 //! own, so every result stays bit-for-bit what it was.
 
 use super::common::Mode;
-use crate::autodiff::BackCtx;
+use crate::autodiff::{BackCtx, Tape, Var};
 use crate::params::{ParamId, ParamStore};
 use crate::tensor::Tensor;
 use rayon::prelude::*;
@@ -71,7 +71,7 @@ pub fn channel_reducer_installed() -> bool {
 
 /// The channel reducer that applies to a batch-norm in `mode` (statistics are only shared
 /// between processes in training).
-pub(crate) fn reducer_for(mode: Mode) -> Option<ChannelReducer> {
+fn reducer_for(mode: Mode) -> Option<ChannelReducer> {
     channel_reducer().filter(|_| mode == Mode::Train)
 }
 
@@ -215,11 +215,33 @@ pub(crate) struct NormConstants {
     pub count: usize,
 }
 
-/// The normalisation constants of `x` (`shape` NCHW) for `mode`. In training mode they are the
-/// batch's (every process's batch together when `reducer` is set), summed as `summation` says,
-/// and the running statistics are updated with momentum and the unbiased variance; in
-/// evaluation mode they are the running statistics.
+/// The normalisation constants of the NCHW value `x` for `mode`, and the channel reducer they
+/// were shared through (see [`reducer_for`]). In training mode they are the batch's (every
+/// process's batch together with a reducer), summed as `summation` says, and the running
+/// statistics are updated with momentum and the unbiased variance; in evaluation mode they are
+/// the running statistics.
 pub(crate) fn norm_constants(
+    tape: &Tape,
+    x: &Var,
+    params: &mut ParamStore,
+    p: &BatchNormParams,
+    mode: Mode,
+    summation: Summation,
+) -> (Option<ChannelReducer>, NormConstants) {
+    let reducer = reducer_for(mode);
+    let k = batch_constants(
+        params,
+        tape.value(x).data(),
+        tape.shape(x),
+        p,
+        mode,
+        reducer.as_ref(),
+        summation,
+    );
+    (reducer, k)
+}
+
+fn batch_constants(
     params: &mut ParamStore,
     x: &[f32],
     shape: &[usize],

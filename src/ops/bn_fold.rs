@@ -13,21 +13,27 @@ use crate::tensor::Tensor;
 use lieposenet_kernels as k;
 use rayon::prelude::*;
 
+/// A convolution (without bias) and the batch-norm that follows it, to be folded together.
+#[derive(Clone, Copy, Debug)]
+pub struct ConvBn {
+    /// The convolution's weight `[C_out, C_in, kh, kw]`.
+    pub w: ParamId,
+    pub cfg: ConvCfg,
+    pub bn: BatchNormParams,
+}
+
 /// Inference only: `relu?(bn(conv(x, w)) + residual?)` with the batch-norm folded into the
 /// convolution — weight `w·γ/σ` and bias `β − μγ/σ` per output channel, from the running
 /// statistics — and bias, residual and ReLU applied in one pass over the convolution's output.
-#[allow(clippy::too_many_arguments)]
 pub fn conv_bn_eval(
     tape: &mut Tape,
     params: &ParamStore,
     x: Var,
-    w: ParamId,
-    cfg: ConvCfg,
-    bn: &BatchNormParams,
+    conv_bn: ConvBn,
     residual: Option<Var>,
     relu: bool,
 ) -> Var {
-    let (mut y, bias) = folded_conv(tape, params, &x, w, cfg, bn);
+    let (mut y, bias) = folded_conv(tape, params, &x, &conv_bn);
     let c_out = bias.len();
     let hw = y.shape()[2] * y.shape()[3];
     let _t = crate::profile::scope("inference: bias+residual+relu");
@@ -75,17 +81,14 @@ fn bias_relu(v: &mut [f32], b: f32, relu: bool) {
 /// bias is constant over a plane, so `max(relu(v + b)) = relu(max(v) + b)` holds exactly
 /// (rounding is monotone too), and the bias-and-ReLU pass runs over the pooled quarter of the
 /// output. The pool keeps no winners (no backward).
-#[allow(clippy::too_many_arguments)]
 pub fn conv_bn_relu_maxpool_eval(
     tape: &mut Tape,
     params: &ParamStore,
     x: Var,
-    w: ParamId,
-    cfg: ConvCfg,
-    bn: &BatchNormParams,
+    conv_bn: ConvBn,
     (kernel, stride, padding): (usize, usize, usize),
 ) -> Var {
-    let (y, bias) = folded_conv(tape, params, &x, w, cfg, bn);
+    let (y, bias) = folded_conv(tape, params, &x, &conv_bn);
     let g = pool_geometry(y.shape(), kernel, stride, padding);
     let _t = crate::profile::scope("inference: max-pool, bias+relu");
     let mut out = Tensor::zeros(&[g.n, g.c, g.out_h(), g.out_w()]);
@@ -105,10 +108,9 @@ fn folded_conv(
     tape: &Tape,
     params: &ParamStore,
     x: &Var,
-    w: ParamId,
-    cfg: ConvCfg,
-    bn: &BatchNormParams,
+    conv_bn: &ConvBn,
 ) -> (Tensor, Vec<f32>) {
+    let ConvBn { w, cfg, bn } = *conv_bn;
     assert!(
         !tape.is_recording(),
         "conv_bn_eval folds batch-norm for inference only"

@@ -11,8 +11,8 @@
 //! variants live in `bn_fold.rs` (re-exported here).
 
 use super::bn_core::{
-    check_input, norm_constants, reduce_sums, reducer_for, scale_shift, write_param_grads,
-    BatchNormParams, ChannelReducer, DxConstants, NormConstants, Summation,
+    check_input, norm_constants, reduce_sums, scale_shift, write_param_grads, BatchNormParams,
+    ChannelReducer, DxConstants, NormConstants, Summation,
 };
 use super::common::Mode;
 use crate::autodiff::{BackCtx, Tape, Var};
@@ -20,7 +20,7 @@ use crate::params::ParamStore;
 use crate::tensor::Tensor;
 use rayon::prelude::*;
 
-pub use super::bn_fold::{conv_bn_eval, conv_bn_relu_maxpool_eval};
+pub use super::bn_fold::{conv_bn_eval, conv_bn_relu_maxpool_eval, ConvBn};
 
 /// relu(batch_norm2d(x)).
 pub fn batch_norm_relu(
@@ -64,16 +64,7 @@ fn bn_tail(
     }
     let label = || shape_label(&s);
     let _t = crate::profile::scope(crate::profile::label("bn(+add)+relu forward", label));
-    let reducer = reducer_for(mode);
-    let k = norm_constants(
-        params,
-        tape.value(&x).data(),
-        &s,
-        &p,
-        mode,
-        reducer.as_ref(),
-        Summation::Lanes,
-    );
+    let (reducer, k) = norm_constants(tape, &x, params, &p, mode, Summation::Lanes);
     let (scale, shift) = scale_shift(params, &p, &k);
     let y = fused_forward(tape, &x, residual.as_ref(), hw, c, (&scale, &shift));
     drop(_t);

@@ -20,7 +20,9 @@ pub mod weight_cache;
 pub use add::add;
 pub use batch_norm::{batch_norm2d, BatchNormParams, ChannelReducer, ChannelReducerGuard};
 pub use bn_core::channel_reducer_installed;
-pub use bn_fused::{batch_norm_add_relu, batch_norm_relu, conv_bn_eval, conv_bn_relu_maxpool_eval};
+pub use bn_fused::{
+    batch_norm_add_relu, batch_norm_relu, conv_bn_eval, conv_bn_relu_maxpool_eval, ConvBn,
+};
 pub use common::Mode;
 pub use conv2d::conv2d;
 pub use dropout::dropout;
