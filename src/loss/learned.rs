@@ -18,7 +18,7 @@ pub trait Kind: Send + Sync + 'static {
     const KIND: LossKind;
     /// Elementwise penalty of both terms.
     const PENALTY: Penalty;
-    /// Initial `(s_t, s_r)` (REFERENCE.md).
+    /// Initial `(s_t, s_r)` (`docs/reference.md`).
     const INIT: (f32, f32);
     /// The rotation residual of one image's outputs against its target, with its Jacobian.
     fn residual(out: &[f64], target: &Pose) -> RotResidual;

@@ -1,7 +1,7 @@
 //! `lie-l1` (Table I, "LiePoseNet L1"):
 //! `e^{−s_t} L1(t̂ − t) + s_t + e^{−s_r} L1(φ) + s_r`,
 //! `φ = log_SO3(R_predᵀ R_gt)`, R_pred from the normalised raw quaternion.
-//! Initial values s_t = −3, s_r = 0 (REFERENCE.md).
+//! Initial values s_t = −3, s_r = 0 (`docs/reference.md`).
 
 use super::kind::LossKind;
 use super::learned::{Kind, Learned};

@@ -1,7 +1,7 @@
 //! `lie-l2` (Table I, "LiePoseNet L2"):
 //! `e^{−s_t} MSE(t̂, t) + s_t + e^{−s_r} MSE(φ, 0) + s_r`,
 //! `φ = log_SO3(R_predᵀ R_gt)`, R_pred from the normalised raw quaternion.
-//! Initial values s_t = −3, s_r = −3 (REFERENCE.md).
+//! Initial values s_t = −3, s_r = −3 (`docs/reference.md`).
 
 use super::kind::LossKind;
 use super::learned::{Kind, Learned};

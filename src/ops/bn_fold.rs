@@ -104,12 +104,7 @@ pub fn conv_bn_relu_maxpool_eval(
 
 /// The convolution of [`conv_bn_eval`] with the batch-norm's scale folded into its weights,
 /// and the folded bias per output channel (not yet applied).
-fn folded_conv(
-    tape: &Tape,
-    params: &ParamStore,
-    x: &Var,
-    conv_bn: &ConvBn,
-) -> (Tensor, Vec<f32>) {
+fn folded_conv(tape: &Tape, params: &ParamStore, x: &Var, conv_bn: &ConvBn) -> (Tensor, Vec<f32>) {
     let ConvBn { w, cfg, bn } = *conv_bn;
     assert!(
         !tape.is_recording(),
