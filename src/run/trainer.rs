@@ -13,7 +13,8 @@ use crate::io::Checkpoint;
 use crate::loss::PoseLoss;
 use crate::metrics::{median_errors, SceneErrors};
 use crate::model::{init, Init, PoseNet};
-use crate::ops::Mode;
+use crate::ops::weight_cache::WeightCacheScope;
+use crate::ops::{ChannelReducerGuard, Mode};
 use crate::optim::Adam;
 use crate::tensor::Tensor;
 use anyhow::{anyhow, bail, Context, Result};
@@ -35,6 +36,10 @@ pub struct Trainer {
     pub progress: Option<EpochProgress>,
     /// The run folder's lock, held from `new` until the trainer is dropped (rank 0 only).
     _lock: Option<RunLock>,
+    /// Process-wide state this run set, released when it drops: the cross-rank batch-norm
+    /// reducer (`--sync-bn`) and the prepared inference weights of its evaluations.
+    _channel_reducer: Option<ChannelReducerGuard>,
+    _weight_cache: WeightCacheScope,
     /// The constant mean-pose predictor on this run's test split, and the split's coverage.
     pub baseline: Baseline,
     /// The ranks of a data-parallel run ([`dist::Local`] for one process).
@@ -136,12 +141,11 @@ impl Trainer {
         let baseline = Baseline::of(&train_s, &test_s);
         let mut train = loader(train_s, &cfg, true)?;
         train.shard(comm.rank(), comm.size());
-        if cfg.sync_bn && comm.size() > 1 {
+        // Batch-norm statistics over every rank's shard, for as long as this trainer lives.
+        let channel_reducer = (cfg.sync_bn && comm.size() > 1).then(|| {
             let c = Arc::clone(&comm);
-            crate::ops::batch_norm::set_channel_reducer(Some(Arc::new(move |b| {
-                c.all_reduce_f64(b)
-            })));
-        }
+            ChannelReducerGuard::install(Arc::new(move |b: &mut [f64]| c.all_reduce_f64(b)))
+        });
         let mut t = Trainer {
             baseline,
             train,
@@ -154,6 +158,8 @@ impl Trainer {
             options: RunOptions::default(),
             progress: None,
             _lock: lock,
+            _channel_reducer: channel_reducer,
+            _weight_cache: WeightCacheScope::new(),
             net,
             grad_sync: GradSync::new(Arc::clone(&comm), GradSync::DEFAULT_BUCKET_BYTES),
             comm,
