@@ -169,3 +169,32 @@ fn weight_cache_scope_frees_on_drop() {
         "the scope left weights behind"
     );
 }
+
+#[test]
+fn a_trainer_frees_the_weights_its_evaluations_prepared_when_it_drops() {
+    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
+    let scene = common::scratch::tiny_scene(common::scratch::dir("cache", "scene"), 6);
+    let cfg = lieposenet::run::TrainConfig {
+        data: scene,
+        arch: lieposenet::model::Arch::ResNet18,
+        hidden: 0,
+        epochs: 1,
+        batch: 4,
+        size: 32,
+        out: common::scratch::dir("cache", "run"),
+        ..Default::default()
+    };
+    weight_cache::release_prepared();
+    let mut t = lieposenet::run::Trainer::new(cfg, false).unwrap();
+    t.evaluate().unwrap();
+    assert!(
+        weight_cache::prepared_bytes() > 0,
+        "evaluation prepared no weights"
+    );
+    drop(t);
+    assert_eq!(
+        weight_cache::prepared_bytes(),
+        0,
+        "the trainer's prepared weights outlived it"
+    );
+}
