@@ -15,7 +15,6 @@ pub mod sevenscenes;
 pub mod synth;
 pub mod transform;
 
-use std::fmt;
 use std::path::{Path, PathBuf};
 
 pub use loader::{Batch, Loader, LoaderConfig};
@@ -25,7 +24,8 @@ pub use synth::{render_scene, render_scene_once, SynthConfig, SynthSummary};
 pub use transform::{ColorJitter, TransformConfig};
 
 /// An error in user data: which file, optionally which line, and what is wrong.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("{}: {msg}", location(.path, .line))]
 pub struct DataError {
     pub path: PathBuf,
     /// 1-based line number, where one line is at fault.
@@ -59,13 +59,10 @@ impl DataError {
     }
 }
 
-impl fmt::Display for DataError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self.line {
-            Some(l) => write!(f, "{}:{}: {}", self.path.display(), l, self.msg),
-            None => write!(f, "{}: {}", self.path.display(), self.msg),
-        }
+/// `path` or `path:line`, as compilers print them.
+fn location(path: &Path, line: &Option<usize>) -> String {
+    match line {
+        Some(l) => format!("{}:{l}", path.display()),
+        None => path.display().to_string(),
     }
 }
-
-impl std::error::Error for DataError {}

@@ -9,11 +9,11 @@
 //!
 //! Order within each group is kept (the safetensors writer preserves it).
 
-use anyhow::{anyhow, bail, Result};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
 
 use super::safetensors_io::{parse_safetensors_bytes, safetensors_to_bytes, save_safetensors};
+use super::{read_file, CheckpointError, IoError, WriteError};
 use crate::Tensor;
 
 pub const FORMAT: &str = "lieposenet-checkpoint";
@@ -52,23 +52,28 @@ pub struct Checkpoint {
 
 impl Checkpoint {
     /// Writes the checkpoint atomically; an existing file at `path` survives any failure.
-    pub fn save(&self, path: &Path) -> Result<()> {
-        self.validate()
-            .map_err(|e| anyhow!("{}: refusing to save checkpoint: {e}", path.display()))?;
+    pub fn save(&self, path: &Path) -> Result<(), IoError> {
+        self.validate().map_err(|problem| IoError::RefusedSave {
+            path: path.display().to_string(),
+            problem,
+        })?;
         let (tensors, meta) = self.parts()?;
         save_safetensors(path, &tensors, &meta)
     }
 
     /// The bytes [`Checkpoint::save`] would write.
-    pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        self.validate()
-            .map_err(|e| anyhow!("refusing to serialise checkpoint: {e}"))?;
+    pub fn to_bytes(&self) -> Result<Vec<u8>, IoError> {
+        self.validate().map_err(IoError::RefusedSerialise)?;
         let (tensors, meta) = self.parts()?;
         safetensors_to_bytes(&tensors, &meta)
     }
 
     /// Named tensors in file order and the metadata map.
-    fn parts(&self) -> Result<(TensorRefs<'_>, BTreeMap<String, String>)> {
+    fn parts(&self) -> Result<(TensorRefs<'_>, BTreeMap<String, String>), IoError> {
+        let json = |e: serde_json::Error| IoError::Unwritable {
+            path: String::new(),
+            problem: WriteError::Json(e.to_string()),
+        };
         let mut tensors: Vec<(String, &Tensor)> = Vec::new();
         tensors.extend(self.model.iter().map(|(n, t)| (format!("{MODEL}{n}"), t)));
         tensors.extend(self.loss_params.iter().map(|(n, t)| (n.clone(), t)));
@@ -80,19 +85,24 @@ impl Checkpoint {
         meta.insert("format_version".to_string(), FORMAT_VERSION.to_string());
         meta.insert("epoch".to_string(), self.epoch.to_string());
         meta.insert("adam_step".to_string(), self.adam_step.to_string());
-        meta.insert("config".to_string(), serde_json::to_string(&self.config)?);
-        meta.insert("extra".to_string(), serde_json::to_string(&self.extra)?);
+        meta.insert(
+            "config".to_string(),
+            serde_json::to_string(&self.config).map_err(json)?,
+        );
+        meta.insert(
+            "extra".to_string(),
+            serde_json::to_string(&self.extra).map_err(json)?,
+        );
         Ok((tensors, meta))
     }
 
-    pub fn load(path: &Path) -> Result<Checkpoint> {
-        let bytes =
-            std::fs::read(path).map_err(|e| anyhow!("{}: cannot read: {e}", path.display()))?;
+    pub fn load(path: &Path) -> Result<Checkpoint, IoError> {
+        let bytes = read_file(path)?;
         Self::from_bytes(&bytes, &path.display().to_string())
     }
 
     /// [`Checkpoint::load`] on bytes in memory; `name` is used in error messages.
-    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Checkpoint> {
+    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Checkpoint, IoError> {
         let (tensors, meta) = parse_safetensors_bytes(bytes, name)?;
         Self::from_parts(tensors, &meta, name)
     }
@@ -101,31 +111,44 @@ impl Checkpoint {
         tensors: Vec<(String, Tensor)>,
         meta: &BTreeMap<String, String>,
         name: &str,
-    ) -> Result<Checkpoint> {
-        let field = |k: &str| {
-            meta.get(k)
-                .ok_or_else(|| anyhow!("{name}: checkpoint metadata lacks `{k}`"))
+    ) -> Result<Checkpoint, IoError> {
+        Self::from_parts_or(tensors, meta).map_err(|problem| IoError::Checkpoint {
+            path: name.into(),
+            problem,
+        })
+    }
+
+    /// [`Checkpoint::from_parts`] before the file name is attached.
+    fn from_parts_or(
+        tensors: Vec<(String, Tensor)>,
+        meta: &BTreeMap<String, String>,
+    ) -> Result<Checkpoint, CheckpointError> {
+        let field = |k: &'static str| meta.get(k).ok_or(CheckpointError::MissingField(k));
+        let bad = |what: &'static str, e: &dyn std::fmt::Display| CheckpointError::BadField {
+            what,
+            reason: e.to_string(),
         };
-        let format = meta.get("format").ok_or_else(|| {
-            anyhow!("{name}: not a lieposenet checkpoint (no `format` metadata; a plain state dict? use load_weights)")
-        })?;
+        let format = meta.get("format").ok_or(CheckpointError::NoFormat)?;
         if format != FORMAT {
-            bail!("{name}: not a lieposenet checkpoint (format `{format}`)");
+            return Err(CheckpointError::WrongFormat(format.clone()));
         }
         let version = field("format_version")?;
         if version.parse::<u32>().ok() != Some(FORMAT_VERSION) {
-            bail!("{name}: checkpoint format version `{version}` is not supported (this build reads {FORMAT_VERSION})");
+            return Err(CheckpointError::Version {
+                found: version.clone(),
+                supported: FORMAT_VERSION,
+            });
         }
         let epoch = field("epoch")?
             .parse()
-            .map_err(|e| anyhow!("{name}: bad `epoch`: {e}"))?;
+            .map_err(|e: std::num::ParseIntError| bad("bad `epoch`", &e))?;
         let adam_step = field("adam_step")?
             .parse()
-            .map_err(|e| anyhow!("{name}: bad `adam_step`: {e}"))?;
-        let config = serde_json::from_str(field("config")?)
-            .map_err(|e| anyhow!("{name}: `config` is not JSON: {e}"))?;
+            .map_err(|e: std::num::ParseIntError| bad("bad `adam_step`", &e))?;
+        let config =
+            serde_json::from_str(field("config")?).map_err(|e| bad("`config` is not JSON", &e))?;
         let extra = serde_json::from_str(field("extra")?)
-            .map_err(|e| anyhow!("{name}: `extra` is not a JSON object of strings: {e}"))?;
+            .map_err(|e| bad("`extra` is not a JSON object of strings", &e))?;
         let mut ck = Checkpoint {
             model: Vec::new(),
             loss_params: Vec::new(),
@@ -150,39 +173,43 @@ impl Checkpoint {
             } else if n.starts_with(NOVELTY) {
                 ck.novelty.push((n, t));
             } else {
-                bail!("{name}: unexpected tensor `{n}` in checkpoint (not model./loss./adam./novelty.)");
+                return Err(CheckpointError::UnexpectedTensor(n));
             }
         }
-        ck.validate().map_err(|e| anyhow!("{name}: {e}"))?;
+        ck.validate()?;
         Ok(ck)
     }
 
     /// Names unique per group, loss names under `loss.`, and every Adam moment matching a
     /// parameter's name and shape, with `m` and `v` for the same parameters.
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), CheckpointError> {
         let mut params: HashMap<&str, &[usize]> = HashMap::new();
         for (group, list) in [("model", &self.model), ("loss", &self.loss_params)] {
             for (n, t) in list.iter() {
                 if n.is_empty() {
-                    return Err(format!("empty {group} tensor name"));
+                    return Err(CheckpointError::EmptyName(group));
                 }
                 if params.insert(n, t.shape()).is_some() {
-                    return Err(format!("parameter `{n}` appears twice"));
+                    return Err(CheckpointError::DuplicateParameter(n.clone()));
                 }
             }
         }
         if let Some((n, _)) = self.loss_params.iter().find(|(n, _)| !n.starts_with(LOSS)) {
-            return Err(format!("loss parameter `{n}` does not start with `{LOSS}`"));
+            return Err(CheckpointError::LossPrefix {
+                name: n.clone(),
+                prefix: LOSS,
+            });
         }
         let mut seen = HashSet::new();
         for (n, _) in &self.novelty {
             if !n.starts_with(NOVELTY) {
-                return Err(format!(
-                    "novelty tensor `{n}` does not start with `{NOVELTY}`"
-                ));
+                return Err(CheckpointError::NoveltyPrefix {
+                    name: n.clone(),
+                    prefix: NOVELTY,
+                });
             }
             if !seen.insert(n.as_str()) {
-                return Err(format!("novelty tensor `{n}` appears twice"));
+                return Err(CheckpointError::DuplicateNovelty(n.clone()));
             }
         }
         let mut keys: [HashSet<&str>; 2] = Default::default();
@@ -192,22 +219,32 @@ impl Checkpoint {
         {
             for (n, t) in list.iter() {
                 match params.get(n.as_str()) {
-                    None => return Err(format!("{group} entry `{n}` names no parameter")),
+                    None => {
+                        return Err(CheckpointError::OrphanMoment {
+                            group,
+                            name: n.clone(),
+                        })
+                    }
                     Some(&s) if s != t.shape() => {
-                        return Err(format!(
-                            "{group} entry `{n}` has shape {:?} but the parameter has {s:?}",
-                            t.shape()
-                        ))
+                        return Err(CheckpointError::MomentShape {
+                            group,
+                            name: n.clone(),
+                            shape: t.shape().to_vec(),
+                            param: s.to_vec(),
+                        })
                     }
                     _ => {}
                 }
                 if !keys[i].insert(n) {
-                    return Err(format!("{group} entry `{n}` appears twice"));
+                    return Err(CheckpointError::DuplicateMoment {
+                        group,
+                        name: n.clone(),
+                    });
                 }
             }
         }
         if keys[0] != keys[1] {
-            return Err("adam.m and adam.v cover different parameters".into());
+            return Err(CheckpointError::MomentsDiffer);
         }
         Ok(())
     }

@@ -7,12 +7,15 @@
 //! - [`load_weights`]: any of the three, decided by the file's content, not its extension.
 
 pub mod checkpoint;
+mod error;
 mod pickle;
 pub mod pth;
 pub mod pth_write;
 pub mod safetensors_io;
 
 pub use checkpoint::Checkpoint;
+pub use error::{CheckpointError, IoError, PthError, WriteError};
+pub use pickle::PickleError;
 pub use pth::{
     load_pth, load_pth_key, load_pth_with, parse_pth_bytes, parse_pth_bytes_key,
     parse_pth_bytes_with, Globals,
@@ -20,7 +23,6 @@ pub use pth::{
 pub use pth_write::{pth_to_bytes, save_pth};
 pub use safetensors_io::{load_safetensors, parse_safetensors_bytes, save_safetensors};
 
-use anyhow::{anyhow, Context, Result};
 use std::fs;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -36,18 +38,18 @@ pub type Metadata = std::collections::BTreeMap<String, String>;
 /// Model weights from a `.pth` state dict, a plain safetensors state dict, or a [`Checkpoint`]
 /// (its `model` tensors), recognised by content: a zip magic means `.pth`, an 8-byte length
 /// followed by `{` means safetensors.
-pub fn load_weights(path: &Path) -> Result<Vec<(String, Tensor)>> {
+pub fn load_weights(path: &Path) -> Result<NamedTensors, IoError> {
     load_weights_with(path, Globals::StateDictOnly)
 }
 
 /// [`load_weights`] with a choice of the pickle [`Globals`] a `.pth` may name.
-pub fn load_weights_with(path: &Path, globals: Globals) -> Result<Vec<(String, Tensor)>> {
-    let bytes = fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
+pub fn load_weights_with(path: &Path, globals: Globals) -> Result<NamedTensors, IoError> {
+    let bytes = read_file(path)?;
     parse_weights_bytes_with(&bytes, &path.display().to_string(), globals)
 }
 
 /// [`load_weights`] on bytes already in memory; `name` is used in error messages.
-pub fn parse_weights_bytes(bytes: &[u8], name: &str) -> Result<Vec<(String, Tensor)>> {
+pub fn parse_weights_bytes(bytes: &[u8], name: &str) -> Result<NamedTensors, IoError> {
     parse_weights_bytes_with(bytes, name, Globals::StateDictOnly)
 }
 
@@ -56,7 +58,7 @@ pub fn parse_weights_bytes_with(
     bytes: &[u8],
     name: &str,
     globals: Globals,
-) -> Result<Vec<(String, Tensor)>> {
+) -> Result<NamedTensors, IoError> {
     if bytes.starts_with(b"PK") || pth::is_legacy_pth(bytes) {
         return parse_pth_bytes_with(bytes, name, None, globals);
     }
@@ -68,22 +70,43 @@ pub fn parse_weights_bytes_with(
         return Ok(tensors);
     }
     if bytes.is_empty() {
-        return Err(anyhow!("{name}: file is empty"));
+        return Err(IoError::Empty { path: name.into() });
     }
-    Err(anyhow!(
-        "{name}: neither a PyTorch .pth (zip archive) nor a safetensors file (first bytes {:02x?})",
-        &bytes[..bytes.len().min(8)]
-    ))
+    Err(IoError::UnknownFormat {
+        path: name.into(),
+        head: bytes[..bytes.len().min(8)].to_vec(),
+    })
+}
+
+/// The whole file at `path`.
+pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, IoError> {
+    fs::read(path).map_err(|e| IoError::Read {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    })
 }
 
 /// Writes `path` atomically: the bytes go to a temporary file in the same directory, which is
 /// flushed, fsynced and renamed over `path`. If anything fails, the temporary file is removed
 /// and any previous `path` is left as it was.
-pub fn write_atomic(path: &Path, write: impl FnOnce(&mut dyn Write) -> Result<()>) -> Result<()> {
+pub fn write_atomic(
+    path: &Path,
+    write: impl FnOnce(&mut dyn Write) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    Ok(write_atomic_as(path, write)?)
+}
+
+/// [`write_atomic`] for a writer with its own error type (printed with `{:#}`, so an
+/// `anyhow::Error` shows its whole chain).
+pub(crate) fn write_atomic_as<E: std::fmt::Display>(
+    path: &Path,
+    write: impl FnOnce(&mut dyn Write) -> Result<(), E>,
+) -> Result<(), IoError> {
     static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| anyhow!("{}: not a file path", path.display()))?;
+    let shown = path.display().to_string();
+    let Some(file_name) = path.file_name() else {
+        return Err(IoError::NotAFilePath { path: shown });
+    };
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
@@ -94,32 +117,35 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&mut dyn Write) -> Result<()
         std::process::id(),
         COUNTER.fetch_add(1, Ordering::Relaxed)
     ));
-    let result = (|| -> Result<()> {
+    let result = (|| -> Result<(), String> {
+        let t = tmp.display();
         let file = fs::OpenOptions::new()
             .write(true)
             .create_new(true)
             .open(&tmp)
-            .with_context(|| format!("cannot create temporary file {}", tmp.display()))?;
+            .map_err(|e| format!("cannot create temporary file {t}: {e}"))?;
         let mut w = BufWriter::new(file);
-        write(&mut w)?;
+        write(&mut w).map_err(|e| format!("{e:#}"))?;
         let file = w
             .into_inner()
-            .map_err(|e| anyhow!("cannot write {}: {}", tmp.display(), e.error()))?;
+            .map_err(|e| format!("cannot write {t}: {}", e.error()))?;
         file.sync_all()
-            .with_context(|| format!("cannot fsync {}", tmp.display()))?;
+            .map_err(|e| format!("cannot fsync {t}: {e}"))?;
         drop(file);
-        fs::rename(&tmp, path)
-            .with_context(|| format!("cannot rename {} over the target", tmp.display()))?;
+        fs::rename(&tmp, path).map_err(|e| format!("cannot rename {t} over the target: {e}"))?;
         // Persist the rename itself; not every platform lets a directory be fsynced.
         if let Ok(d) = fs::File::open(&dir) {
             let _ = d.sync_all();
         }
         Ok(())
     })();
-    if result.is_err() {
+    result.map_err(|reason| {
         let _ = fs::remove_file(&tmp);
-    }
-    result.map_err(|e| anyhow!("{}: save failed: {e:#}", path.display()))
+        IoError::Save {
+            path: shown,
+            reason,
+        }
+    })
 }
 
 /// IEEE half → f32, exact (every f16 is representable in f32).

@@ -9,13 +9,12 @@
 //! or strides. Hostile input cannot make us panic or allocate more than the archive's own
 //! content implies: lengths are checked against the bytes present before anything is reserved.
 
-use anyhow::{anyhow, Result};
 use std::collections::HashMap;
 use std::io::{Cursor, Read};
 use std::path::Path;
 
 use super::pickle::{self, DType, Object, Pickle, TensorRef, Value};
-use super::{bf16_to_f32, f16_to_f32};
+use super::{bf16_to_f32, f16_to_f32, read_file, IoError, NamedTensors, PthError};
 use crate::Tensor;
 
 /// Keys tried, in order, when the top-level dict holds no tensors itself (training scripts
@@ -24,21 +23,21 @@ pub const WRAPPER_KEYS: [&str; 5] = ["state_dict", "model_state_dict", "model", 
 
 /// The state dict in a `.pth` file, in file order. If the top level holds no tensors, the first
 /// of [`WRAPPER_KEYS`] present is descended into. Entries that are not tensors are skipped.
-pub fn load_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
+pub fn load_pth(path: &Path) -> Result<NamedTensors, IoError> {
     let bytes = read_file(path)?;
     parse_pth_bytes(&bytes, &path.display().to_string())
 }
 
 /// Like [`load_pth`] but takes the dict at `key`: `"state_dict"`, or a `/`-separated path into
 /// nested dicts such as `"checkpoint/model"`. An empty key means the top level.
-pub fn load_pth_key(path: &Path, key: &str) -> Result<Vec<(String, Tensor)>> {
+pub fn load_pth_key(path: &Path, key: &str) -> Result<NamedTensors, IoError> {
     let bytes = read_file(path)?;
     parse_pth_bytes_key(&bytes, &path.display().to_string(), Some(key))
 }
 
 /// [`load_pth`] on bytes in memory (the fuzz target's entry point); `name_for_errors` stands in
 /// for the file name in messages.
-pub fn parse_pth_bytes(bytes: &[u8], name_for_errors: &str) -> Result<Vec<(String, Tensor)>> {
+pub fn parse_pth_bytes(bytes: &[u8], name_for_errors: &str) -> Result<NamedTensors, IoError> {
     parse_pth_bytes_key(bytes, name_for_errors, None)
 }
 
@@ -47,7 +46,7 @@ pub fn parse_pth_bytes_key(
     bytes: &[u8],
     name_for_errors: &str,
     key: Option<&str>,
-) -> Result<Vec<(String, Tensor)>> {
+) -> Result<NamedTensors, IoError> {
     parse_pth_bytes_with(bytes, name_for_errors, key, Globals::StateDictOnly)
 }
 
@@ -98,8 +97,11 @@ pub fn parse_pth_bytes_with(
     name_for_errors: &str,
     key: Option<&str>,
     globals: Globals,
-) -> Result<Vec<(String, Tensor)>> {
-    parse(bytes, key, globals).map_err(|e| anyhow!("{name_for_errors}: {e}"))
+) -> Result<NamedTensors, IoError> {
+    parse(bytes, key, globals).map_err(|problem| IoError::Pth {
+        path: name_for_errors.into(),
+        problem,
+    })
 }
 
 /// [`load_pth_key`] (`key: None` selects automatically) with a choice of [`Globals`].
@@ -107,7 +109,7 @@ pub fn load_pth_with(
     path: &Path,
     key: Option<&str>,
     globals: Globals,
-) -> Result<Vec<(String, Tensor)>> {
+) -> Result<NamedTensors, IoError> {
     let bytes = read_file(path)?;
     parse_pth_bytes_with(&bytes, &path.display().to_string(), key, globals)
 }
@@ -126,10 +128,6 @@ fn foreign_globals(pk: &Pickle) -> Vec<String> {
     out
 }
 
-fn read_file(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|e| anyhow!("{}: cannot read: {e}", path.display()))
-}
-
 /// A pre-1.6 `torch.save` file: a pickle stream starting with torch's magic number.
 pub(crate) fn is_legacy_pth(bytes: &[u8]) -> bool {
     // PROTO 2, LONG1 of 10 bytes: 0x1950a86a20f9469cfc6c little-endian.
@@ -139,46 +137,29 @@ pub(crate) fn is_legacy_pth(bytes: &[u8]) -> bool {
     bytes.starts_with(&MAGIC)
 }
 
-fn parse(
-    bytes: &[u8],
-    key: Option<&str>,
-    globals: Globals,
-) -> Result<Vec<(String, Tensor)>, String> {
+fn parse(bytes: &[u8], key: Option<&str>, globals: Globals) -> Result<NamedTensors, PthError> {
     if bytes.is_empty() {
-        return Err("file is empty".into());
+        return Err(PthError::Empty);
     }
     if is_legacy_pth(bytes) {
-        return Err(
-            "legacy (pre-1.6) torch.save format is not supported; re-save it with \
-                    a current PyTorch (torch.save(torch.load(f), f))"
-                .into(),
-        );
+        return Err(PthError::Legacy);
     }
     if !bytes.starts_with(b"PK") {
-        return Err("not a zip archive (a torch.save file starts with `PK`)".into());
+        return Err(PthError::NotZip);
     }
     let mut zip = Archive::open(bytes)?;
     let pkl = zip.read_entry(&format!("{}data.pkl", zip.prefix))?;
-    let pk = pickle::parse(&pkl).map_err(|e| format!("{}data.pkl: {e}", zip.prefix))?;
+    let pk = pickle::parse(&pkl).map_err(|error| PthError::Pickle {
+        entry: format!("{}data.pkl", zip.prefix),
+        error,
+    })?;
     if globals == Globals::StateDictOnly {
         let foreign = foreign_globals(&pk);
         if !foreign.is_empty() {
-            let shown: Vec<&str> = foreign.iter().take(8).map(String::as_str).collect();
-            return Err(format!(
-                "{}data.pkl names {} global{} that a state dict does not need: {}{}. Nothing \
-                 was executed; PyTorch's weights_only loader refuses such files too. If you \
-                 trust the file, allow them (--allow-pickle-globals, or Globals::Any) to read \
-                 its tensors anyway",
-                zip.prefix,
-                foreign.len(),
-                if foreign.len() == 1 { "" } else { "s" },
-                shown.join(", "),
-                if foreign.len() > shown.len() {
-                    ", …"
-                } else {
-                    ""
-                }
-            ));
+            return Err(PthError::ForeignGlobals {
+                entry: format!("{}data.pkl", zip.prefix),
+                globals: foreign,
+            });
         }
     }
     let dict = select(&pk, pk.root, key)?;
@@ -210,10 +191,9 @@ fn parse(
         }
     }
     if out.is_empty() {
-        return Err(format!(
-            "the selected dict holds no tensors (keys: {})",
-            key_list(&pk, dict)
-        ));
+        return Err(PthError::NoTensors {
+            keys: key_list(&pk, dict),
+        });
     }
     Ok(out)
 }
@@ -262,25 +242,27 @@ fn has_tensor(pk: &Pickle, dict: Value) -> bool {
 }
 
 /// Picks the dict holding the state dict: by explicit `/`-path, or automatically.
-fn select(pk: &Pickle, root: Value, key: Option<&str>) -> Result<Value, String> {
+fn select(pk: &Pickle, root: Value, key: Option<&str>) -> Result<Value, PthError> {
     if dict_items(pk, root).is_none() {
-        return Err(format!(
-            "the saved object is {}, not a dict of tensors",
-            pk.describe(root)
-        ));
+        return Err(PthError::RootNotDict {
+            found: pk.describe(root),
+        });
     }
     match key {
         Some(path) => {
             let mut cur = root;
             for part in path.split('/').filter(|p| !p.is_empty()) {
-                let next = dict_get(pk, cur, part).ok_or_else(|| {
-                    format!("no key `{part}` (of `{path}`); keys: {}", key_list(pk, cur))
+                let next = dict_get(pk, cur, part).ok_or_else(|| PthError::NoKey {
+                    part: part.into(),
+                    path: path.into(),
+                    keys: key_list(pk, cur),
                 })?;
                 if dict_items(pk, next).is_none() {
-                    return Err(format!(
-                        "`{part}` (of `{path}`) is {}, not a dict",
-                        pk.describe(next)
-                    ));
+                    return Err(PthError::KeyNotDict {
+                        part: part.into(),
+                        path: path.into(),
+                        found: pk.describe(next),
+                    });
                 }
                 cur = next;
             }
@@ -305,12 +287,9 @@ fn select(pk: &Pickle, root: Value, key: Option<&str>) -> Result<Value, String> 
             if has_tensor(pk, cur) {
                 return Ok(cur);
             }
-            Err(format!(
-                "found no state dict: the top-level dict holds no tensors and no `{}` entry \
-                 leads to one (keys: {}); pick one with load_pth_key",
-                WRAPPER_KEYS.join("`/`"),
-                key_list(pk, cur)
-            ))
+            Err(PthError::NoStateDict {
+                keys: key_list(pk, cur),
+            })
         }
     }
 }
@@ -323,9 +302,9 @@ struct Archive<'a> {
 }
 
 impl<'a> Archive<'a> {
-    fn open(bytes: &'a [u8]) -> Result<Archive<'a>, String> {
+    fn open(bytes: &'a [u8]) -> Result<Archive<'a>, PthError> {
         let zip = zip::ZipArchive::new(Cursor::new(bytes))
-            .map_err(|e| format!("not a valid zip archive (truncated or corrupt?): {e}"))?;
+            .map_err(|e| PthError::BadZip(e.to_string()))?;
         // data.pkl sits one folder deep; the folder name varies with how the file was saved.
         let pkl = zip
             .file_names()
@@ -336,7 +315,7 @@ impl<'a> Archive<'a> {
             })
             .min_by_key(|n| n.len())
             .map(str::to_string)
-            .ok_or_else(|| "zip archive has no data.pkl (not a torch.save file)".to_string())?;
+            .ok_or(PthError::NoDataPkl)?;
         let prefix = pkl[..pkl.len() - "data.pkl".len()].to_string();
         let mut a = Archive {
             zip,
@@ -350,21 +329,28 @@ impl<'a> Archive<'a> {
                 b"little" => false,
                 b"big" => true,
                 other => {
-                    return Err(format!(
-                        "{bo}: unknown byte order `{}`",
-                        String::from_utf8_lossy(&other[..other.len().min(16)])
-                    ))
+                    return Err(PthError::ByteOrder {
+                        entry: bo,
+                        found: String::from_utf8_lossy(&other[..other.len().min(16)]).into(),
+                    })
                 }
             };
         }
         Ok(a)
     }
 
-    fn read_entry(&mut self, name: &str) -> Result<Vec<u8>, String> {
+    fn read_entry(&mut self, name: &str) -> Result<Vec<u8>, PthError> {
         let mut f = match self.zip.by_name(name) {
             Ok(f) => f,
-            Err(zip::result::ZipError::FileNotFound) => return Err(format!("{name} is missing")),
-            Err(e) => return Err(format!("cannot open {name}: {e}")),
+            Err(zip::result::ZipError::FileNotFound) => {
+                return Err(PthError::MissingEntry(name.into()))
+            }
+            Err(e) => {
+                return Err(PthError::CannotOpen {
+                    entry: name.into(),
+                    reason: e.to_string(),
+                })
+            }
         };
         let size = f.size();
         // Deflate expands at most ~1032:1, so a larger claim is corrupt; bounding it also bounds
@@ -374,22 +360,27 @@ impl<'a> Archive<'a> {
                 .saturating_mul(1032)
                 .saturating_add(1024)
         {
-            return Err(format!(
-                "{name}: claims {size} bytes from {} compressed (corrupt)",
-                f.compressed_size()
-            ));
+            return Err(PthError::ImplausibleSize {
+                entry: name.into(),
+                size,
+                compressed: f.compressed_size(),
+            });
         }
         let mut buf = Vec::new();
         // One byte past the claimed size lets the zip reader reach its end and check the CRC.
         f.by_ref()
             .take(size.saturating_add(1))
             .read_to_end(&mut buf)
-            .map_err(|e| format!("cannot read {name} (truncated or corrupt?): {e}"))?;
+            .map_err(|e| PthError::CannotReadEntry {
+                entry: name.into(),
+                reason: e.to_string(),
+            })?;
         if buf.len() as u64 != size {
-            return Err(format!(
-                "{name}: holds {} bytes but its header says {size} (corrupt)",
-                buf.len()
-            ));
+            return Err(PthError::SizeMismatch {
+                entry: name.into(),
+                have: buf.len(),
+                size,
+            });
         }
         Ok(buf)
     }
@@ -409,21 +400,31 @@ fn materialize(
     name: &str,
     zip: &mut Archive,
     cache: &mut StorageCache,
-) -> Result<Tensor, String> {
+) -> Result<Tensor, PthError> {
     let Some(Object::Storage { dtype, key, numel }) = pk.objs.get(t.storage) else {
-        return Err(format!("tensor `{name}` has no storage"));
+        return Err(PthError::NoStorage {
+            tensor: name.into(),
+        });
     };
     let dtype = match dtype {
         Ok(d) => *d,
-        Err(class) => return Err(format!("tensor `{name}`: unsupported storage type {class}")),
+        Err(class) => {
+            return Err(PthError::UnsupportedStorage {
+                tensor: name.into(),
+                class: class.clone(),
+            })
+        }
     };
     let n: usize = t
         .size
         .iter()
         .try_fold(1usize, |a, &d| a.checked_mul(d))
-        .ok_or_else(|| format!("tensor `{name}`: size {:?} overflows", t.size))?;
+        .ok_or_else(|| PthError::SizeOverflow {
+            tensor: name.into(),
+            size: t.size.clone(),
+        })?;
     if n == 0 {
-        return Tensor::new(&t.size, Vec::new()).map_err(|e| format!("tensor `{name}`: {e}"));
+        return Tensor::new(&t.size, Vec::new()).map_err(|e| bad_tensor(name, e));
     }
     // Highest element index the view touches.
     let mut last = t.offset;
@@ -431,20 +432,27 @@ fn materialize(
         last = (d - 1)
             .checked_mul(s)
             .and_then(|x| x.checked_add(last))
-            .ok_or_else(|| format!("tensor `{name}`: strides {:?} overflow", t.stride))?;
+            .ok_or_else(|| PthError::StrideOverflow {
+                tensor: name.into(),
+                stride: t.stride.clone(),
+            })?;
     }
     if !cache.by_key.contains_key(key) {
         let entry = format!("{}data/{key}", zip.prefix);
-        let raw = zip
-            .read_entry(&entry)
-            .map_err(|e| format!("storage `{key}` of tensor `{name}`: {e}"))?;
+        let raw = zip.read_entry(&entry).map_err(|e| PthError::StorageEntry {
+            key: key.clone(),
+            tensor: name.into(),
+            error: Box::new(e),
+        })?;
         let declared = usize::try_from(*numel).unwrap_or(usize::MAX);
         let have = raw.len() / dtype.size();
         if have < declared {
-            return Err(format!(
-                "storage `{key}` is too short: {} bytes for {declared} {dtype:?} elements",
-                raw.len()
-            ));
+            return Err(PthError::StorageTooShort {
+                key: key.clone(),
+                bytes: raw.len(),
+                numel: declared,
+                dtype: format!("{dtype:?}"),
+            });
         }
         cache.by_key.insert(
             key.clone(),
@@ -453,23 +461,25 @@ fn materialize(
     }
     let data = &cache.by_key[key];
     if last >= data.len() {
-        return Err(format!(
-            "storage too short for tensor `{name}`: its view (offset {}, size {:?}, stride {:?}) \
-             reaches element {last} but storage `{key}` has {}",
-            t.offset,
-            t.size,
-            t.stride,
-            data.len()
-        ));
+        return Err(PthError::ViewPastStorage {
+            tensor: name.into(),
+            offset: t.offset,
+            size: t.size.clone(),
+            stride: t.stride.clone(),
+            last,
+            key: key.clone(),
+            len: data.len(),
+        });
     }
     if n > data.len() {
         // Only overlapping (e.g. broadcast, stride 0) views get here; state dicts have none,
         // and refusing them bounds the output by the file's size.
-        return Err(format!(
-            "tensor `{name}` has {n} elements but its storage `{key}` only {}: overlapping views \
-             are not supported",
-            data.len()
-        ));
+        return Err(PthError::OverlappingView {
+            tensor: name.into(),
+            numel: n,
+            key: key.clone(),
+            len: data.len(),
+        });
     }
     let out = gather(data, t);
     if let Some(u) = cache.users.get_mut(key) {
@@ -478,7 +488,14 @@ fn materialize(
             cache.by_key.remove(key);
         }
     }
-    Tensor::new(&t.size, out).map_err(|e| format!("tensor `{name}`: {e}"))
+    Tensor::new(&t.size, out).map_err(|e| bad_tensor(name, e))
+}
+
+fn bad_tensor(name: &str, reason: String) -> PthError {
+    PthError::BadTensor {
+        tensor: name.into(),
+        reason,
+    }
 }
 
 /// Copies a strided view into a contiguous row-major buffer. The caller has checked that the

@@ -22,13 +22,13 @@
 //! `load_state_dict` (strict or not) fills a missing one in with 0 for a dict like this, which
 //! carries no `_metadata` versions.
 
-use anyhow::{anyhow, bail, Result};
 use std::borrow::Borrow;
 use std::collections::HashSet;
 use std::io::Write;
 use std::path::Path;
 
-use super::write_atomic;
+use super::pickle::opcodes as op;
+use super::{write_atomic_as, IoError, WriteError};
 use crate::Tensor;
 
 /// The folder every entry sits in (what `torch.save` to a buffer names it).
@@ -38,23 +38,34 @@ const ALIGN: u64 = 64;
 
 /// Saves `tensors` (as float32, in the given order) to `path` as a PyTorch state dict,
 /// atomically: a failure at any point leaves an existing file at `path` untouched.
-pub fn save_pth<S: AsRef<str>, T: Borrow<Tensor>>(path: &Path, tensors: &[(S, T)]) -> Result<()> {
-    check_names(tensors).map_err(|e| anyhow!("{}: {e:#}", path.display()))?;
-    write_atomic(path, |w| write_pth(w, tensors))
+pub fn save_pth<S: AsRef<str>, T: Borrow<Tensor>>(
+    path: &Path,
+    tensors: &[(S, T)],
+) -> Result<(), IoError> {
+    check_names(tensors).map_err(|problem| IoError::Unwritable {
+        path: path.display().to_string(),
+        problem,
+    })?;
+    write_atomic_as(path, |w| write_pth(w, tensors))
 }
 
 /// The bytes [`save_pth`] writes.
-pub fn pth_to_bytes<S: AsRef<str>, T: Borrow<Tensor>>(tensors: &[(S, T)]) -> Result<Vec<u8>> {
+pub fn pth_to_bytes<S: AsRef<str>, T: Borrow<Tensor>>(
+    tensors: &[(S, T)],
+) -> Result<Vec<u8>, IoError> {
     let mut out = Vec::new();
-    write_pth(&mut out, tensors)?;
+    write_pth(&mut out, tensors).map_err(|problem| IoError::Unwritable {
+        path: String::new(),
+        problem,
+    })?;
     Ok(out)
 }
 
-fn check_names<S: AsRef<str>, T: Borrow<Tensor>>(tensors: &[(S, T)]) -> Result<()> {
+fn check_names<S: AsRef<str>, T: Borrow<Tensor>>(tensors: &[(S, T)]) -> Result<(), WriteError> {
     let mut seen = HashSet::new();
     for (name, _) in tensors {
         if !seen.insert(name.as_ref()) {
-            bail!("tensor name `{}` appears twice", name.as_ref());
+            return Err(WriteError::DuplicateName(name.as_ref().into()));
         }
     }
     Ok(())
@@ -63,7 +74,7 @@ fn check_names<S: AsRef<str>, T: Borrow<Tensor>>(tensors: &[(S, T)]) -> Result<(
 fn write_pth<S: AsRef<str>, T: Borrow<Tensor>>(
     w: &mut dyn Write,
     tensors: &[(S, T)],
-) -> Result<()> {
+) -> Result<(), WriteError> {
     check_names(tensors)?;
     let mut zip = ZipWriter::new(w);
     zip.entry("data.pkl", &state_dict_pickle(tensors))?;
@@ -85,30 +96,6 @@ fn contiguous_strides(shape: &[usize]) -> Vec<usize> {
         strides[i] = strides[i + 1] * shape[i + 1].max(1);
     }
     strides
-}
-
-/// Pickle opcodes we emit (protocol 2).
-mod op {
-    pub const PROTO: u8 = 0x80;
-    pub const GLOBAL: u8 = b'c';
-    pub const BINPUT: u8 = b'q';
-    pub const BINGET: u8 = b'h';
-    pub const EMPTY_TUPLE: u8 = b')';
-    pub const TUPLE1: u8 = 0x85;
-    pub const TUPLE2: u8 = 0x86;
-    pub const TUPLE3: u8 = 0x87;
-    pub const TUPLE: u8 = b't';
-    pub const MARK: u8 = b'(';
-    pub const REDUCE: u8 = b'R';
-    pub const BINUNICODE: u8 = b'X';
-    pub const BININT1: u8 = b'K';
-    pub const BININT2: u8 = b'M';
-    pub const BININT: u8 = b'J';
-    pub const LONG1: u8 = 0x8a;
-    pub const NEWFALSE: u8 = 0x89;
-    pub const BINPERSID: u8 = b'Q';
-    pub const SETITEMS: u8 = b'u';
-    pub const STOP: u8 = b'.';
 }
 
 /// Memo slots for the objects every tensor repeats (written once, then fetched).
@@ -269,19 +256,22 @@ impl<'a> ZipWriter<'a> {
         }
     }
 
-    fn put(&mut self, bytes: &[u8]) -> Result<()> {
-        self.w.write_all(bytes)?;
+    fn put(&mut self, bytes: &[u8]) -> Result<(), WriteError> {
+        self.w
+            .write_all(bytes)
+            .map_err(|e| WriteError::Io(e.to_string()))?;
         self.pos += bytes.len() as u64;
         Ok(())
     }
 
-    fn u32_field(v: u64, what: &str) -> Result<u32> {
-        u32::try_from(v).map_err(|_| {
-            anyhow!("{what} ({v}) exceeds the classic zip limit of 4 GiB (zip64 is not written)")
+    fn u32_field(v: u64, what: &str) -> Result<u32, WriteError> {
+        u32::try_from(v).map_err(|_| WriteError::ZipTooLarge {
+            what: what.into(),
+            value: v,
         })
     }
 
-    fn entry(&mut self, name: &str, data: &[u8]) -> Result<()> {
+    fn entry(&mut self, name: &str, data: &[u8]) -> Result<(), WriteError> {
         let name = format!("{ARCHIVE}/{name}");
         let offset = Self::u32_field(self.pos, "archive size")?;
         let size = Self::u32_field(data.len() as u64, &format!("entry {name}"))?;
@@ -318,13 +308,9 @@ impl<'a> ZipWriter<'a> {
         Ok(())
     }
 
-    fn finish(mut self) -> Result<()> {
-        let count = u16::try_from(self.entries.len()).map_err(|_| {
-            anyhow!(
-                "{} zip entries exceed the classic zip limit of 65535 (zip64 is not written)",
-                self.entries.len()
-            )
-        })?;
+    fn finish(mut self) -> Result<(), WriteError> {
+        let count = u16::try_from(self.entries.len())
+            .map_err(|_| WriteError::TooManyEntries(self.entries.len()))?;
         let cd_start = Self::u32_field(self.pos, "archive size")?;
         let mut cd = Vec::new();
         for (name, crc, size, offset) in &self.entries {
@@ -360,7 +346,7 @@ impl<'a> ZipWriter<'a> {
         end.extend_from_slice(&cd_start.to_le_bytes());
         end.extend_from_slice(&0u16.to_le_bytes()); // comment length
         self.put(&end)?;
-        self.w.flush()?;
+        self.w.flush().map_err(|e| WriteError::Io(e.to_string()))?;
         Ok(())
     }
 }

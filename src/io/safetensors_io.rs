@@ -5,7 +5,6 @@
 //! given (the crate sorts them by dtype and name); reading returns them in data-offset order, so
 //! a save/load round trip keeps the caller's order (e.g. torchvision's module order).
 
-use anyhow::{anyhow, bail, Result};
 use safetensors::tensor::{Dtype, SafeTensorError};
 use safetensors::SafeTensors;
 use std::borrow::Borrow;
@@ -13,7 +12,10 @@ use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
 use std::path::Path;
 
-use super::{bf16_to_f32, f16_to_f32, write_atomic, Metadata, NamedTensors};
+use super::{
+    bf16_to_f32, f16_to_f32, read_file, write_atomic_as, IoError, Metadata, NamedTensors,
+    WriteError,
+};
 use crate::Tensor;
 
 /// Saves `tensors` (as F32, in the given order) and `metadata` to `path` atomically: a failure
@@ -22,40 +24,49 @@ pub fn save_safetensors<S: AsRef<str>, T: Borrow<Tensor>>(
     path: &Path,
     tensors: &[(S, T)],
     metadata: &BTreeMap<String, String>,
-) -> Result<()> {
-    let header =
-        header_bytes(tensors, metadata).map_err(|e| anyhow!("{}: {e:#}", path.display()))?;
-    write_atomic(path, |w| write_body(w, &header, tensors))
+) -> Result<(), IoError> {
+    let header = header_bytes(tensors, metadata).map_err(|problem| IoError::Unwritable {
+        path: path.display().to_string(),
+        problem,
+    })?;
+    write_atomic_as(path, |w| write_body(w, &header, tensors))
 }
 
 /// Serialises to bytes in memory (same layout as [`save_safetensors`]).
 pub fn safetensors_to_bytes<S: AsRef<str>, T: Borrow<Tensor>>(
     tensors: &[(S, T)],
     metadata: &BTreeMap<String, String>,
-) -> Result<Vec<u8>> {
-    let header = header_bytes(tensors, metadata)?;
+) -> Result<Vec<u8>, IoError> {
+    let header = header_bytes(tensors, metadata).map_err(|problem| IoError::Unwritable {
+        path: String::new(),
+        problem,
+    })?;
     let mut out = Vec::new();
-    write_body(&mut out, &header, tensors)?;
+    write_body(&mut out, &header, tensors).expect("writing to memory cannot fail");
     Ok(out)
 }
 
 fn header_bytes<S: AsRef<str>, T: Borrow<Tensor>>(
     tensors: &[(S, T)],
     metadata: &BTreeMap<String, String>,
-) -> Result<Vec<u8>> {
+) -> Result<Vec<u8>, WriteError> {
+    let json = |e: serde_json::Error| WriteError::Json(e.to_string());
     let mut map = serde_json::Map::new();
     if !metadata.is_empty() {
-        map.insert("__metadata__".into(), serde_json::to_value(metadata)?);
+        map.insert(
+            "__metadata__".into(),
+            serde_json::to_value(metadata).map_err(json)?,
+        );
     }
     let mut seen = HashSet::new();
     let mut offset = 0usize;
     for (name, t) in tensors {
         let (name, t) = (name.as_ref(), t.borrow());
         if name == "__metadata__" {
-            bail!("`__metadata__` cannot be a tensor name");
+            return Err(WriteError::ReservedName);
         }
         if !seen.insert(name) {
-            bail!("tensor name `{name}` appears twice");
+            return Err(WriteError::DuplicateName(name.into()));
         }
         let end = offset + 4 * t.len();
         map.insert(
@@ -64,7 +75,7 @@ fn header_bytes<S: AsRef<str>, T: Borrow<Tensor>>(
         );
         offset = end;
     }
-    let mut header = serde_json::to_vec(&serde_json::Value::Object(map))?;
+    let mut header = serde_json::to_vec(&serde_json::Value::Object(map)).map_err(json)?;
     // Pad with spaces to a multiple of 8 so the data starts aligned, as the reference writer does.
     while header.len() % 8 != 0 {
         header.push(b' ');
@@ -76,7 +87,7 @@ fn write_body<S: AsRef<str>, T: Borrow<Tensor>>(
     w: &mut dyn Write,
     header: &[u8],
     tensors: &[(S, T)],
-) -> Result<()> {
+) -> std::io::Result<()> {
     w.write_all(&(header.len() as u64).to_le_bytes())?;
     w.write_all(header)?;
     let mut buf = Vec::with_capacity(4 * 4096);
@@ -92,8 +103,8 @@ fn write_body<S: AsRef<str>, T: Borrow<Tensor>>(
 
 /// Loads every tensor (in file order, converted to f32) and the metadata of a safetensors file.
 /// F32, F16, BF16 and F64 are accepted, and integer/bool tensors are converted too.
-pub fn load_safetensors(path: &Path) -> Result<(NamedTensors, Metadata)> {
-    let bytes = std::fs::read(path).map_err(|e| anyhow!("{}: cannot read: {e}", path.display()))?;
+pub fn load_safetensors(path: &Path) -> Result<(NamedTensors, Metadata), IoError> {
+    let bytes = read_file(path)?;
     parse_safetensors_bytes(&bytes, &path.display().to_string())
 }
 
@@ -101,13 +112,11 @@ pub fn load_safetensors(path: &Path) -> Result<(NamedTensors, Metadata)> {
 pub fn parse_safetensors_bytes(
     bytes: &[u8],
     name_for_errors: &str,
-) -> Result<(NamedTensors, Metadata)> {
+) -> Result<(NamedTensors, Metadata), IoError> {
     let name = name_for_errors;
-    let (n, meta) = SafeTensors::read_metadata(bytes).map_err(|e| {
-        anyhow!(
-            "{name}: not a valid safetensors file: {}",
-            explain(&e, bytes)
-        )
+    let (n, meta) = SafeTensors::read_metadata(bytes).map_err(|e| IoError::Safetensors {
+        path: name.into(),
+        reason: explain(&e, bytes),
     })?;
     let data = &bytes[8 + n..];
     let mut infos: Vec<_> = meta.tensors().into_iter().collect();
@@ -115,14 +124,16 @@ pub fn parse_safetensors_bytes(
     let mut out = Vec::with_capacity(infos.len());
     for (tname, info) in infos {
         let raw = &data[info.data_offsets.0..info.data_offsets.1];
-        let values = convert(raw, info.dtype).ok_or_else(|| {
-            anyhow!(
-                "{name}: tensor `{tname}` has unsupported dtype {:?}",
-                info.dtype
-            )
+        let values = convert(raw, info.dtype).ok_or_else(|| IoError::UnsupportedDtype {
+            path: name.into(),
+            tensor: tname.clone(),
+            dtype: format!("{:?}", info.dtype),
         })?;
-        let t = Tensor::new(&info.shape, values)
-            .map_err(|e| anyhow!("{name}: tensor `{tname}`: {e}"))?;
+        let t = Tensor::new(&info.shape, values).map_err(|reason| IoError::BadTensor {
+            path: name.into(),
+            tensor: tname.clone(),
+            reason,
+        })?;
         out.push((tname, t));
     }
     let metadata = meta

@@ -134,24 +134,24 @@ impl SynthConfig {
         )
     }
 
-    pub(super) fn validate(&self) -> Result<(), String> {
+    pub(super) fn validate(&self) -> Result<(), SynthConfigError> {
         if self.width == 0 || self.height == 0 {
-            return Err("image width and height must be positive".into());
+            return Err(SynthConfigError::EmptyImage);
         }
         if self.frames_per_sequence == 0 || self.test_frames_per_sequence == Some(0) {
-            return Err("frames_per_sequence must be positive".into());
+            return Err(SynthConfigError::NoFrames);
         }
         if self.train_sequences == 0 || self.test_sequences == 0 {
-            return Err("need at least one train and one test sequence".into());
+            return Err(SynthConfigError::NoSequences);
         }
         if self.train_sequences + self.test_sequences > 99 {
-            return Err("at most 99 sequences (seq-01 … seq-99)".into());
+            return Err(SynthConfigError::TooManySequences);
         }
         if self.supersample == 0 || self.supersample > 8 {
-            return Err("supersample must be in 1..=8".into());
+            return Err(SynthConfigError::Supersample);
         }
         if self.room.iter().any(|&v| !(v.is_finite() && v >= 2.0)) {
-            return Err("room dimensions must be finite and at least 2 m".into());
+            return Err(SynthConfigError::Room);
         }
         Ok(())
     }
@@ -181,4 +181,21 @@ impl std::fmt::Display for SynthSummary {
             self.test_frames
         )
     }
+}
+
+/// Why a [`SynthConfig`] cannot be rendered.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum SynthConfigError {
+    #[error("image width and height must be positive")]
+    EmptyImage,
+    #[error("frames_per_sequence must be positive")]
+    NoFrames,
+    #[error("need at least one train and one test sequence")]
+    NoSequences,
+    #[error("at most 99 sequences (seq-01 … seq-99)")]
+    TooManySequences,
+    #[error("supersample must be in 1..=8")]
+    Supersample,
+    #[error("room dimensions must be finite and at least 2 m")]
+    Room,
 }

@@ -44,7 +44,7 @@ mod writer;
 
 use super::{DataError, Split};
 
-pub use config::{PathKind, SynthConfig, SynthSummary};
+pub use config::{PathKind, SynthConfig, SynthConfigError, SynthSummary};
 pub use paths::{camera_path, camera_rotation, scan_route};
 pub use render::render_view;
 pub use writer::{pose_text, render_scene, render_scene_once};

@@ -6,6 +6,7 @@
 
 use std::collections::HashMap;
 
+use super::error::PickleError;
 use super::opcodes::*;
 use super::value::{ObjId, Object, Value};
 
@@ -30,35 +31,33 @@ impl<'a> Machine<'a> {
         }
     }
 
-    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], PickleError> {
         let end = self
             .pos
             .checked_add(n)
             .filter(|&e| e <= self.data.len())
-            .ok_or_else(|| {
-                format!(
-                    "pickle ends early: needs {n} more bytes at byte {} of {}",
-                    self.pos,
-                    self.data.len()
-                )
+            .ok_or(PickleError::EndsEarly {
+                need: n,
+                at: self.pos,
+                len: self.data.len(),
             })?;
         let s = &self.data[self.pos..end];
         self.pos = end;
         Ok(s)
     }
 
-    fn u8(&mut self) -> Result<u8, String> {
+    fn u8(&mut self) -> Result<u8, PickleError> {
         Ok(self.take(1)?[0])
     }
-    fn u16(&mut self) -> Result<u16, String> {
+    fn u16(&mut self) -> Result<u16, PickleError> {
         let b = self.take(2)?;
         Ok(u16::from_le_bytes([b[0], b[1]]))
     }
-    fn u32(&mut self) -> Result<u32, String> {
+    fn u32(&mut self) -> Result<u32, PickleError> {
         let b = self.take(4)?;
         Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
     }
-    fn u64(&mut self) -> Result<u64, String> {
+    fn u64(&mut self) -> Result<u64, PickleError> {
         let b = self.take(8)?;
         let mut a = [0u8; 8];
         a.copy_from_slice(b);
@@ -66,19 +65,19 @@ impl<'a> Machine<'a> {
     }
 
     /// A length field: must fit in what is left of the input, so hostile sizes allocate nothing.
-    fn len_bytes(&mut self, n: u64) -> Result<&'a [u8], String> {
-        let n = usize::try_from(n).map_err(|_| format!("length {n} too large"))?;
+    fn len_bytes(&mut self, n: u64) -> Result<&'a [u8], PickleError> {
+        let n = usize::try_from(n).map_err(|_| PickleError::LengthTooLarge(n))?;
         self.take(n)
     }
 
-    fn line(&mut self) -> Result<&'a str, String> {
+    fn line(&mut self) -> Result<&'a str, PickleError> {
         let rest = &self.data[self.pos..];
         let nl = rest
             .iter()
             .position(|&b| b == b'\n')
-            .ok_or_else(|| format!("unterminated text argument at byte {}", self.pos))?;
+            .ok_or(PickleError::UnterminatedText { at: self.pos })?;
         let s = std::str::from_utf8(&rest[..nl])
-            .map_err(|_| format!("text argument at byte {} is not UTF-8", self.pos))?;
+            .map_err(|_| PickleError::TextNotUtf8 { at: self.pos })?;
         self.pos += nl + 1;
         Ok(s)
     }
@@ -98,46 +97,41 @@ impl<'a> Machine<'a> {
         self.push(v);
     }
 
-    fn pop(&mut self, at: usize) -> Result<Value, String> {
+    fn pop(&mut self, at: usize) -> Result<Value, PickleError> {
         // A pop must not reach below the innermost MARK, as in CPython.
         let floor = self.marks.last().copied().unwrap_or(0);
         if self.stack.len() <= floor {
-            return Err(format!("stack underflow at byte {at}"));
+            return Err(PickleError::StackUnderflow { at });
         }
         Ok(self.stack.pop().expect("checked non-empty"))
     }
 
-    fn pop_mark(&mut self, at: usize) -> Result<Vec<Value>, String> {
-        let m = self
-            .marks
-            .pop()
-            .ok_or_else(|| format!("no MARK for the opcode at byte {at}"))?;
+    fn pop_mark(&mut self, at: usize) -> Result<Vec<Value>, PickleError> {
+        let m = self.marks.pop().ok_or(PickleError::NoMark { at })?;
         Ok(self.stack.split_off(m))
     }
 
-    fn top_obj(&mut self, at: usize) -> Result<ObjId, String> {
+    fn top_obj(&mut self, at: usize) -> Result<ObjId, PickleError> {
         let floor = self.marks.last().copied().unwrap_or(0);
         match self.stack.last() {
             Some(&Value::Obj(i)) if self.stack.len() > floor => Ok(i),
-            Some(_) if self.stack.len() > floor => Err(format!(
-                "opcode at byte {at} needs a container on the stack"
-            )),
-            _ => Err(format!("stack underflow at byte {at}")),
+            Some(_) if self.stack.len() > floor => Err(PickleError::NeedsContainer { at }),
+            _ => Err(PickleError::StackUnderflow { at }),
         }
     }
 
-    fn memo_get(&self, k: u64, at: usize) -> Result<Value, String> {
+    fn memo_get(&self, k: u64, at: usize) -> Result<Value, PickleError> {
         self.memo
             .get(&k)
             .copied()
-            .ok_or_else(|| format!("memo key {k} used before it was set, at byte {at}"))
+            .ok_or(PickleError::MemoUnset { key: k, at })
     }
 
-    fn memo_put(&mut self, k: u64, at: usize) -> Result<(), String> {
+    fn memo_put(&mut self, k: u64, at: usize) -> Result<(), PickleError> {
         let v = *self
             .stack
             .last()
-            .ok_or_else(|| format!("stack underflow at byte {at}"))?;
+            .ok_or(PickleError::StackUnderflow { at })?;
         self.memo.insert(k, v);
         Ok(())
     }
@@ -192,12 +186,10 @@ impl<'a> Machine<'a> {
     }
 
     /// Runs to `STOP` and returns the value it pops.
-    pub(super) fn run(&mut self) -> Result<Value, String> {
+    pub(super) fn run(&mut self) -> Result<Value, PickleError> {
         loop {
             let at = self.pos;
-            let op = self.u8().map_err(|_| {
-                format!("pickle ends at byte {at} without a STOP opcode (truncated?)")
-            })?;
+            let op = self.u8().map_err(|_| PickleError::NoStop { at })?;
             if op == STOP {
                 return self.pop(at);
             }
@@ -208,21 +200,22 @@ impl<'a> Machine<'a> {
                 || self.memo_op(op, at)?
                 || self.object_op(op, at)?;
             if !handled {
-                return Err(format!(
-                    "unsupported pickle opcode 0x{op:02x} ({}) at byte {at}",
-                    opcode_name(op)
-                ));
+                return Err(PickleError::UnsupportedOpcode {
+                    op,
+                    name: opcode_name(op),
+                    at,
+                });
             }
         }
     }
 
     /// Protocol and framing headers, marks and plain stack manipulation.
-    fn stack_op(&mut self, op: u8, at: usize) -> Result<bool, String> {
+    fn stack_op(&mut self, op: u8, at: usize) -> Result<bool, PickleError> {
         match op {
             PROTO => {
                 let p = self.u8()?;
                 if p > 5 {
-                    return Err(format!("unsupported pickle protocol {p} at byte {at}"));
+                    return Err(PickleError::UnsupportedProtocol { protocol: p, at });
                 }
             }
             FRAME => {
@@ -247,7 +240,7 @@ impl<'a> Machine<'a> {
     }
 
     /// None, booleans, integers and floats.
-    fn scalar_op(&mut self, op: u8, at: usize) -> Result<bool, String> {
+    fn scalar_op(&mut self, op: u8, at: usize) -> Result<bool, PickleError> {
         let v = match op {
             NONE => Value::None,
             NEWTRUE => Value::Bool(true),
@@ -263,7 +256,10 @@ impl<'a> Machine<'a> {
             LONG4 => {
                 let n = self.u32()? as i32;
                 if n < 0 {
-                    return Err(format!("negative LONG4 length at byte {at}"));
+                    return Err(PickleError::NegativeLength {
+                        opcode: "LONG4",
+                        at,
+                    });
                 }
                 let b = self.len_bytes(n as u64)?;
                 self.int_from_le(b)
@@ -275,7 +271,7 @@ impl<'a> Machine<'a> {
                     "01" => Value::Bool(true),
                     _ => match s.parse::<i64>() {
                         Ok(i) => Value::Int(i),
-                        Err(_) => return Err(format!("bad INT `{s}` at byte {at}")),
+                        Err(_) => return Err(bad_text("INT", s, at)),
                     },
                 }
             }
@@ -297,7 +293,7 @@ impl<'a> Machine<'a> {
                 let f = s
                     .trim()
                     .parse::<f64>()
-                    .map_err(|_| format!("bad FLOAT `{s}` at byte {at}"))?;
+                    .map_err(|_| bad_text("FLOAT", s, at))?;
                 Value::Float(f)
             }
             _ => return Ok(false),
@@ -307,7 +303,7 @@ impl<'a> Machine<'a> {
     }
 
     /// Strings (text and Python 2 byte strings) and bytes objects.
-    fn text_op(&mut self, op: u8, at: usize) -> Result<bool, String> {
+    fn text_op(&mut self, op: u8, at: usize) -> Result<bool, PickleError> {
         match op {
             BINUNICODE | SHORT_BINUNICODE | BINUNICODE8 | BINSTRING | SHORT_BINSTRING => {
                 let n = match op {
@@ -317,7 +313,10 @@ impl<'a> Machine<'a> {
                     _ => {
                         let n = self.u32()? as i32;
                         if n < 0 {
-                            return Err(format!("negative BINSTRING length at byte {at}"));
+                            return Err(PickleError::NegativeLength {
+                                opcode: "BINSTRING",
+                                at,
+                            });
                         }
                         n as u64
                     }
@@ -328,7 +327,7 @@ impl<'a> Machine<'a> {
                     b.iter().map(|&c| c as char).collect()
                 } else {
                     std::str::from_utf8(b)
-                        .map_err(|_| format!("string at byte {at} is not UTF-8"))?
+                        .map_err(|_| PickleError::StringNotUtf8 { at })?
                         .to_string()
                 };
                 self.push_new(Object::Str(s));
@@ -357,7 +356,7 @@ impl<'a> Machine<'a> {
     }
 
     /// Tuples, lists (sets read as lists) and dicts, built whole or filled in place.
-    fn container_op(&mut self, op: u8, at: usize) -> Result<bool, String> {
+    fn container_op(&mut self, op: u8, at: usize) -> Result<bool, PickleError> {
         match op {
             EMPTY_TUPLE => self.push_new(Object::Tuple(Vec::new())),
             TUPLE1 | TUPLE2 | TUPLE3 => {
@@ -383,7 +382,7 @@ impl<'a> Machine<'a> {
                 let id = self.top_obj(at)?;
                 match &mut self.objs[id] {
                     Object::List(l) => l.push(item),
-                    _ => return Err(format!("APPEND to a non-list at byte {at}")),
+                    _ => return Err(wrong_container("APPEND to a non-list", at)),
                 }
             }
             APPENDS | ADDITEMS => {
@@ -391,14 +390,14 @@ impl<'a> Machine<'a> {
                 let id = self.top_obj(at)?;
                 match &mut self.objs[id] {
                     Object::List(l) => l.extend(items),
-                    _ => return Err(format!("APPENDS to a non-list at byte {at}")),
+                    _ => return Err(wrong_container("APPENDS to a non-list", at)),
                 }
             }
             EMPTY_DICT => self.push_new(Object::Dict(Vec::new())),
             DICT => {
                 let items = self.pop_mark(at)?;
                 if items.len() % 2 != 0 {
-                    return Err(format!("DICT with an odd number of items at byte {at}"));
+                    return Err(PickleError::OddItems { opcode: "DICT", at });
                 }
                 let pairs = items.chunks(2).map(|p| (p[0], p[1])).collect();
                 self.push_new(Object::Dict(pairs));
@@ -409,18 +408,21 @@ impl<'a> Machine<'a> {
                 let id = self.top_obj(at)?;
                 match &mut self.objs[id] {
                     Object::Dict(d) => d.push((key, val)),
-                    _ => return Err(format!("SETITEM on a non-dict at byte {at}")),
+                    _ => return Err(wrong_container("SETITEM on a non-dict", at)),
                 }
             }
             SETITEMS => {
                 let items = self.pop_mark(at)?;
                 if items.len() % 2 != 0 {
-                    return Err(format!("SETITEMS with an odd number of items at byte {at}"));
+                    return Err(PickleError::OddItems {
+                        opcode: "SETITEMS",
+                        at,
+                    });
                 }
                 let id = self.top_obj(at)?;
                 match &mut self.objs[id] {
                     Object::Dict(d) => d.extend(items.chunks(2).map(|p| (p[0], p[1]))),
-                    _ => return Err(format!("SETITEMS on a non-dict at byte {at}")),
+                    _ => return Err(wrong_container("SETITEMS on a non-dict", at)),
                 }
             }
             _ => return Ok(false),
@@ -429,7 +431,7 @@ impl<'a> Machine<'a> {
     }
 
     /// Memo stores and fetches; a fetch copies an index, never a subtree.
-    fn memo_op(&mut self, op: u8, at: usize) -> Result<bool, String> {
+    fn memo_op(&mut self, op: u8, at: usize) -> Result<bool, PickleError> {
         match op {
             BINPUT => {
                 let k = self.u8()? as u64;
@@ -441,9 +443,7 @@ impl<'a> Machine<'a> {
             }
             PUT => {
                 let s = self.line()?;
-                let k = s
-                    .parse::<u64>()
-                    .map_err(|_| format!("bad PUT key `{s}` at byte {at}"))?;
+                let k = s.parse::<u64>().map_err(|_| bad_text("PUT key", s, at))?;
                 self.memo_put(k, at)?;
             }
             MEMOIZE => {
@@ -462,9 +462,7 @@ impl<'a> Machine<'a> {
             }
             GET => {
                 let s = self.line()?;
-                let k = s
-                    .parse::<u64>()
-                    .map_err(|_| format!("bad GET key `{s}` at byte {at}"))?;
+                let k = s.parse::<u64>().map_err(|_| bad_text("GET key", s, at))?;
                 let v = self.memo_get(k, at)?;
                 self.push(v);
             }
@@ -474,7 +472,7 @@ impl<'a> Machine<'a> {
     }
 
     /// Globals, calls, object construction and persistent ids (torch storages).
-    fn object_op(&mut self, op: u8, at: usize) -> Result<bool, String> {
+    fn object_op(&mut self, op: u8, at: usize) -> Result<bool, PickleError> {
         match op {
             GLOBAL => {
                 let module = self.line()?.to_string();
@@ -486,7 +484,7 @@ impl<'a> Machine<'a> {
                 let module = self.pop(at)?;
                 let (module, name) = match (self.as_str(module), self.as_str(name)) {
                     (Some(m), Some(n)) => (m.to_string(), n.to_string()),
-                    _ => return Err(format!("STACK_GLOBAL needs two strings at byte {at}")),
+                    _ => return Err(PickleError::StackGlobalNeedsStrings { at }),
                 };
                 self.push_new(Object::Global { module, name });
             }
@@ -523,4 +521,16 @@ impl<'a> Machine<'a> {
         }
         Ok(true)
     }
+}
+
+fn bad_text(what: &'static str, text: &str, at: usize) -> PickleError {
+    PickleError::BadText {
+        what,
+        text: text.to_string(),
+        at,
+    }
+}
+
+fn wrong_container(what: &'static str, at: usize) -> PickleError {
+    PickleError::WrongContainer { what, at }
 }

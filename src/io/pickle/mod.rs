@@ -11,18 +11,21 @@
 //!
 //! - [`value`]: the parsed result ([`Pickle`], [`Value`], [`Object`]).
 //! - [`opcodes`]: the opcode bytes, by name.
+//! - [`error`]: what can be wrong with a pickle ([`PickleError`]).
 //! - [`machine`]: the stack machine and its opcode dispatch.
 //! - [`torch`]: the torch calls and persistent ids it interprets.
 
+mod error;
 mod machine;
-mod opcodes;
+pub(super) mod opcodes;
 mod torch;
 mod value;
 
+pub use error::PickleError;
 pub(crate) use value::{DType, Object, Pickle, TensorRef, Value};
 
 /// Parses a whole pickle. Errors name the opcode and byte offset; the caller adds the file name.
-pub(crate) fn parse(data: &[u8]) -> Result<Pickle, String> {
+pub(crate) fn parse(data: &[u8]) -> Result<Pickle, PickleError> {
     let mut m = machine::Machine::new(data);
     let root = m.run()?;
     Ok(Pickle { objs: m.objs, root })
@@ -91,20 +94,23 @@ mod tests {
 
     #[test]
     fn errors_name_opcode_and_offset() {
-        let e = parse(&[0x80, 2, b'o', b'.']).err().unwrap();
+        let e = parse(&[0x80, 2, b'o', b'.']).err().unwrap().to_string();
         assert!(
             e.contains("0x6f") && e.contains("OBJ") && e.contains("byte 2"),
             "{e}"
         );
-        let e = parse(&[0x80, 2, b'K']).err().unwrap();
+        let e = parse(&[0x80, 2, b'K']).err().unwrap().to_string();
         assert!(e.contains("ends early"), "{e}");
-        let e = parse(&[0x80, 2, b'N']).err().unwrap();
+        let e = parse(&[0x80, 2, b'N']).err().unwrap().to_string();
         assert!(e.contains("without a STOP"), "{e}");
-        let e = parse(&[b'h', 5, b'.']).err().unwrap();
+        let e = parse(&[b'h', 5, b'.']).err().unwrap().to_string();
         assert!(e.contains("memo key 5"), "{e}");
-        let e = parse(&[b'X', 0xff, 0xff, 0xff, 0xff, b'.']).err().unwrap();
+        let e = parse(&[b'X', 0xff, 0xff, 0xff, 0xff, b'.'])
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("ends early"), "{e}");
-        let e = parse(b"(.").err().unwrap();
+        let e = parse(b"(.").err().unwrap().to_string();
         assert!(e.contains("underflow"), "{e}");
     }
 }

@@ -1,6 +1,7 @@
 //! The torch-specific part of the interpreter: the calls we interpret (`OrderedDict`, tensor
 //! rebuilds, `nn.Parameter`, tensor subclasses) and torch's persistent ids for storages.
 
+use super::error::PickleError;
 use super::machine::Machine;
 use super::value::{DType, Object, TensorRef, Value};
 
@@ -27,7 +28,7 @@ impl Machine<'_> {
         args: Value,
         at: usize,
         depth: usize,
-    ) -> Result<Value, String> {
+    ) -> Result<Value, PickleError> {
         let Some((module, name)) = self.global_name(func) else {
             return Ok(self.alloc(Object::Opaque("a non-global callable".into())));
         };
@@ -50,7 +51,7 @@ impl Machine<'_> {
             // Tensor subclasses: (func, type, args, state) — rebuild with the inner call.
             ("torch._tensor", "_rebuild_from_type_v2") if argv.len() >= 3 => {
                 if depth >= MAX_CALL_DEPTH {
-                    return Err(format!("calls nested too deeply at byte {at}"));
+                    return Err(PickleError::NestedTooDeep { at });
                 }
                 self.call(argv[0], argv[2], at, depth + 1)
             }
@@ -58,25 +59,31 @@ impl Machine<'_> {
         }
     }
 
-    fn usize_arg(&self, v: Value, what: &str, at: usize) -> Result<usize, String> {
+    fn usize_arg(&self, v: Value, what: &'static str, at: usize) -> Result<usize, PickleError> {
         match v {
-            Value::Int(i) if i >= 0 => {
-                usize::try_from(i).map_err(|_| format!("tensor {what} {i} too large at byte {at}"))
-            }
-            _ => Err(format!(
-                "tensor {what} must be a non-negative int, found {} at byte {at}",
-                self.describe(v)
-            )),
+            Value::Int(i) if i >= 0 => usize::try_from(i)
+                .map_err(|_| PickleError::TensorArgTooLarge { what, value: i, at }),
+            _ => Err(PickleError::TensorArgNotIndex {
+                what,
+                found: self.describe(v),
+                at,
+            }),
         }
     }
 
-    fn usize_tuple(&self, v: Value, what: &str, at: usize) -> Result<Vec<usize>, String> {
-        let items = self.tuple(v).ok_or_else(|| {
-            format!(
-                "tensor {what} must be a tuple, found {} at byte {at}",
-                self.describe(v)
-            )
-        })?;
+    fn usize_tuple(
+        &self,
+        v: Value,
+        what: &'static str,
+        at: usize,
+    ) -> Result<Vec<usize>, PickleError> {
+        let items = self
+            .tuple(v)
+            .ok_or_else(|| PickleError::TensorArgNotTuple {
+                what,
+                found: self.describe(v),
+                at,
+            })?;
         items.iter().map(|&x| self.usize_arg(x, what, at)).collect()
     }
 
@@ -97,29 +104,27 @@ impl Machine<'_> {
         }
     }
 
-    fn rebuild_tensor(&mut self, argv: &[Value], at: usize) -> Result<Value, String> {
+    fn rebuild_tensor(&mut self, argv: &[Value], at: usize) -> Result<Value, PickleError> {
         if argv.len() < 4 {
-            return Err(format!(
-                "_rebuild_tensor_v2 needs (storage, offset, size, stride), got {} arguments at byte {at}",
-                argv.len()
-            ));
+            return Err(PickleError::RebuildArgCount {
+                got: argv.len(),
+                at,
+            });
         }
         let storage = match argv[0] {
             Value::Obj(i) if matches!(self.objs[i], Object::Storage { .. }) => i,
             v => {
-                return Err(format!(
-                    "_rebuild_tensor_v2 expects a storage, found {} at byte {at}",
-                    self.describe(v)
-                ))
+                return Err(PickleError::RebuildNotStorage {
+                    found: self.describe(v),
+                    at,
+                })
             }
         };
         let offset = self.usize_arg(argv[1], "storage offset", at)?;
         let size = self.usize_tuple(argv[2], "size", at)?;
         let stride = self.usize_tuple(argv[3], "stride", at)?;
         if size.len() != stride.len() {
-            return Err(format!(
-                "tensor size {size:?} and stride {stride:?} differ in length at byte {at}"
-            ));
+            return Err(PickleError::SizeStrideMismatch { size, stride, at });
         }
         Ok(self.alloc(Object::Tensor(TensorRef {
             storage,
@@ -130,19 +135,19 @@ impl Machine<'_> {
     }
 
     /// torch's `persistent_load`: `('storage', storage_type, key, location, numel)`.
-    pub(super) fn persistent_load(&mut self, pid: Value, at: usize) -> Result<Value, String> {
-        let bad = || {
-            format!("unsupported persistent id at byte {at} (expected ('storage', type, key, location, numel))")
-        };
+    pub(super) fn persistent_load(&mut self, pid: Value, at: usize) -> Result<Value, PickleError> {
+        let bad = || PickleError::PersistentId { at };
         let t = self.tuple(pid).ok_or_else(bad)?.to_vec();
         if t.len() < 5 || self.as_str(t[0]) != Some("storage") {
             return Err(bad());
         }
         let class = if let Some((module, name)) = self.global_name(t[1]) {
             if module != "torch" {
-                return Err(format!(
-                    "storage type {module}.{name} at byte {at} is not torch's"
-                ));
+                return Err(PickleError::ForeignStorage {
+                    module: module.to_string(),
+                    name: name.to_string(),
+                    at,
+                });
             }
             name.to_string()
         } else if let Some(s) = self.as_str(t[1]) {
