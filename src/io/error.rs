@@ -24,7 +24,11 @@ pub enum IoError {
     UnknownFormat { path: String, head: Vec<u8> },
     /// A `.pth` whose archive, pickle or tensors are malformed, unsupported or refused.
     #[error("{path}: {problem}")]
-    Pth { path: String, problem: PthError },
+    Pth {
+        path: String,
+        // Boxed: the largest problem would make every io result several times larger.
+        problem: Box<PthError>,
+    },
     #[error("{path}: not a valid safetensors file: {reason}")]
     Safetensors { path: String, reason: String },
     #[error("{path}: tensor `{tensor}` has unsupported dtype {dtype}")]

@@ -100,7 +100,7 @@ pub fn parse_pth_bytes_with(
 ) -> Result<NamedTensors, IoError> {
     parse(bytes, key, globals).map_err(|problem| IoError::Pth {
         path: name_for_errors.into(),
-        problem,
+        problem: Box::new(problem),
     })
 }
 
