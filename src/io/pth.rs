@@ -13,8 +13,8 @@ use std::collections::HashMap;
 use std::io::{Cursor, Read};
 use std::path::Path;
 
-use super::pickle::{self, DType, Object, Pickle, TensorRef, Value};
-use super::{bf16_to_f32, f16_to_f32, read_file, IoError, NamedTensors, PthError};
+use super::pickle::{self, Object, Pickle, TensorRef, Value};
+use super::{read_file, IoError, NamedTensors, PthError};
 use crate::Tensor;
 
 /// Keys tried, in order, when the top-level dict holds no tensors itself (training scripts
@@ -456,7 +456,7 @@ fn materialize(
         }
         cache.by_key.insert(
             key.clone(),
-            convert(&raw[..declared * dtype.size()], dtype, zip.big_endian),
+            dtype.decode(&raw[..declared * dtype.size()], zip.big_endian),
         );
     }
     let data = &cache.by_key[key];
@@ -541,46 +541,6 @@ fn gather(data: &[f32], t: &TensorRef) -> Vec<f32> {
     out
 }
 
-fn convert(raw: &[u8], dtype: DType, big: bool) -> Vec<f32> {
-    fn words<const N: usize>(raw: &[u8], big: bool) -> impl Iterator<Item = [u8; N]> + '_ {
-        raw.chunks_exact(N).map(move |c| {
-            let mut a = [0u8; N];
-            a.copy_from_slice(c);
-            if big {
-                a.reverse();
-            }
-            a
-        })
-    }
-    match dtype {
-        DType::F32 => words::<4>(raw, big).map(f32::from_le_bytes).collect(),
-        DType::F64 => words::<8>(raw, big)
-            .map(|b| f64::from_le_bytes(b) as f32)
-            .collect(),
-        DType::F16 => words::<2>(raw, big)
-            .map(|b| f16_to_f32(u16::from_le_bytes(b)))
-            .collect(),
-        DType::BF16 => words::<2>(raw, big)
-            .map(|b| bf16_to_f32(u16::from_le_bytes(b)))
-            .collect(),
-        DType::I64 => words::<8>(raw, big)
-            .map(|b| i64::from_le_bytes(b) as f32)
-            .collect(),
-        DType::I32 => words::<4>(raw, big)
-            .map(|b| i32::from_le_bytes(b) as f32)
-            .collect(),
-        DType::I16 => words::<2>(raw, big)
-            .map(|b| i16::from_le_bytes(b) as f32)
-            .collect(),
-        DType::I8 => raw.iter().map(|&b| b as i8 as f32).collect(),
-        DType::U8 => raw.iter().map(|&b| b as f32).collect(),
-        DType::Bool => raw
-            .iter()
-            .map(|&b| if b != 0 { 1.0 } else { 0.0 })
-            .collect(),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -621,13 +581,5 @@ mod tests {
             gather(&data, &tref(0, &[2, 2, 3], &[2, 1, 4])),
             vec![0., 4., 8., 1., 5., 9., 2., 6., 10., 3., 7., 11.]
         );
-    }
-
-    #[test]
-    fn convert_big_endian() {
-        let raw = 1.5f32.to_be_bytes();
-        assert_eq!(convert(&raw, DType::F32, true), vec![1.5]);
-        let raw = (-3i64).to_le_bytes();
-        assert_eq!(convert(&raw, DType::I64, false), vec![-3.0]);
     }
 }

@@ -12,10 +12,8 @@ use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
 use std::path::Path;
 
-use super::{
-    bf16_to_f32, f16_to_f32, read_file, write_atomic_as, IoError, Metadata, NamedTensors,
-    WriteError,
-};
+use super::dtype::DType;
+use super::{read_file, write_atomic_as, IoError, Metadata, NamedTensors, WriteError};
 use crate::Tensor;
 
 /// Saves `tensors` (as F32, in the given order) and `metadata` to `path` atomically: a failure
@@ -124,11 +122,13 @@ pub fn parse_safetensors_bytes(
     let mut out = Vec::with_capacity(infos.len());
     for (tname, info) in infos {
         let raw = &data[info.data_offsets.0..info.data_offsets.1];
-        let values = convert(raw, info.dtype).ok_or_else(|| IoError::UnsupportedDtype {
-            path: name.into(),
-            tensor: tname.clone(),
-            dtype: format!("{:?}", info.dtype),
-        })?;
+        let values = element_type(info.dtype)
+            .map(|d| d.decode(raw, false))
+            .ok_or_else(|| IoError::UnsupportedDtype {
+                path: name.into(),
+                tensor: tname.clone(),
+                dtype: format!("{:?}", info.dtype),
+            })?;
         let t = Tensor::new(&info.shape, values).map_err(|reason| IoError::BadTensor {
             path: name.into(),
             tensor: tname.clone(),
@@ -211,46 +211,22 @@ fn claimed_data_len(header: &[u8]) -> Option<usize> {
         .map(|m| m as usize)
 }
 
-fn convert(raw: &[u8], dtype: Dtype) -> Option<Vec<f32>> {
-    fn words<const N: usize>(raw: &[u8]) -> impl Iterator<Item = [u8; N]> + '_ {
-        raw.chunks_exact(N).map(|c| {
-            let mut a = [0u8; N];
-            a.copy_from_slice(c);
-            a
-        })
-    }
+/// Our element type for a safetensors dtype we can convert to f32.
+fn element_type(dtype: Dtype) -> Option<DType> {
     Some(match dtype {
-        Dtype::F32 => words::<4>(raw).map(f32::from_le_bytes).collect(),
-        Dtype::F16 => words::<2>(raw)
-            .map(|b| f16_to_f32(u16::from_le_bytes(b)))
-            .collect(),
-        Dtype::BF16 => words::<2>(raw)
-            .map(|b| bf16_to_f32(u16::from_le_bytes(b)))
-            .collect(),
-        Dtype::F64 => words::<8>(raw)
-            .map(|b| f64::from_le_bytes(b) as f32)
-            .collect(),
-        Dtype::I64 => words::<8>(raw)
-            .map(|b| i64::from_le_bytes(b) as f32)
-            .collect(),
-        Dtype::U64 => words::<8>(raw)
-            .map(|b| u64::from_le_bytes(b) as f32)
-            .collect(),
-        Dtype::I32 => words::<4>(raw)
-            .map(|b| i32::from_le_bytes(b) as f32)
-            .collect(),
-        Dtype::U32 => words::<4>(raw)
-            .map(|b| u32::from_le_bytes(b) as f32)
-            .collect(),
-        Dtype::I16 => words::<2>(raw)
-            .map(|b| i16::from_le_bytes(b) as f32)
-            .collect(),
-        Dtype::U16 => words::<2>(raw)
-            .map(|b| u16::from_le_bytes(b) as f32)
-            .collect(),
-        Dtype::I8 => raw.iter().map(|&b| b as i8 as f32).collect(),
-        Dtype::U8 => raw.iter().map(|&b| b as f32).collect(),
-        Dtype::BOOL => raw.iter().map(|&b| (b != 0) as u8 as f32).collect(),
+        Dtype::F32 => DType::F32,
+        Dtype::F16 => DType::F16,
+        Dtype::BF16 => DType::BF16,
+        Dtype::F64 => DType::F64,
+        Dtype::I64 => DType::I64,
+        Dtype::U64 => DType::U64,
+        Dtype::I32 => DType::I32,
+        Dtype::U32 => DType::U32,
+        Dtype::I16 => DType::I16,
+        Dtype::U16 => DType::U16,
+        Dtype::I8 => DType::I8,
+        Dtype::U8 => DType::U8,
+        Dtype::BOOL => DType::Bool,
         _ => return None,
     })
 }

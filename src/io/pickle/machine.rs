@@ -64,6 +64,15 @@ impl<'a> Machine<'a> {
         Ok(u64::from_le_bytes(a))
     }
 
+    /// A 4-byte signed length field (`LONG4`, `BINSTRING`); negative ones are refused.
+    fn signed_len(&mut self, opcode: &'static str, at: usize) -> Result<u64, PickleError> {
+        let n = self.u32()? as i32;
+        if n < 0 {
+            return Err(PickleError::NegativeLength { opcode, at });
+        }
+        Ok(n as u64)
+    }
+
     /// A length field: must fit in what is left of the input, so hostile sizes allocate nothing.
     fn len_bytes(&mut self, n: u64) -> Result<&'a [u8], PickleError> {
         let n = usize::try_from(n).map_err(|_| PickleError::LengthTooLarge(n))?;
@@ -254,14 +263,8 @@ impl<'a> Machine<'a> {
                 self.int_from_le(b)
             }
             LONG4 => {
-                let n = self.u32()? as i32;
-                if n < 0 {
-                    return Err(PickleError::NegativeLength {
-                        opcode: "LONG4",
-                        at,
-                    });
-                }
-                let b = self.len_bytes(n as u64)?;
+                let n = self.signed_len("LONG4", at)?;
+                let b = self.len_bytes(n)?;
                 self.int_from_le(b)
             }
             INT => {
@@ -310,16 +313,7 @@ impl<'a> Machine<'a> {
                     BINUNICODE => self.u32()? as u64,
                     SHORT_BINUNICODE | SHORT_BINSTRING => self.u8()? as u64,
                     BINUNICODE8 => self.u64()?,
-                    _ => {
-                        let n = self.u32()? as i32;
-                        if n < 0 {
-                            return Err(PickleError::NegativeLength {
-                                opcode: "BINSTRING",
-                                at,
-                            });
-                        }
-                        n as u64
-                    }
+                    _ => self.signed_len("BINSTRING", at)?,
                 };
                 let b = self.len_bytes(n)?;
                 let s = if matches!(op, BINSTRING | SHORT_BINSTRING) {

@@ -22,7 +22,7 @@ mod torch;
 mod value;
 
 pub use error::PickleError;
-pub(crate) use value::{DType, Object, Pickle, TensorRef, Value};
+pub(crate) use value::{Object, Pickle, TensorRef, Value};
 
 /// Parses a whole pickle. Errors name the opcode and byte offset; the caller adds the file name.
 pub(crate) fn parse(data: &[u8]) -> Result<Pickle, PickleError> {

@@ -1,9 +1,10 @@
 //! The torch-specific part of the interpreter: the calls we interpret (`OrderedDict`, tensor
 //! rebuilds, `nn.Parameter`, tensor subclasses) and torch's persistent ids for storages.
 
+use super::super::dtype::DType;
 use super::error::PickleError;
 use super::machine::Machine;
-use super::value::{DType, Object, TensorRef, Value};
+use super::value::{Object, TensorRef, Value};
 
 /// Deepest `_rebuild_from_type_v2` nesting we follow (each level is one real call in torch).
 const MAX_CALL_DEPTH: usize = 8;
@@ -155,7 +156,7 @@ impl Machine<'_> {
         } else {
             return Err(bad());
         };
-        let dtype = DType::from_storage_class(&class).ok_or_else(|| format!("torch.{class}"));
+        let dtype = storage_dtype(&class).ok_or_else(|| format!("torch.{class}"));
         let key = match (self.as_str(t[2]), t[2]) {
             (Some(s), _) => s.to_string(),
             (None, Value::Int(i)) => i.to_string(),
@@ -167,4 +168,21 @@ impl Machine<'_> {
         };
         Ok(self.alloc(Object::Storage { dtype, key, numel }))
     }
+}
+
+/// The element type of a legacy storage class such as `FloatStorage`.
+fn storage_dtype(class: &str) -> Option<DType> {
+    Some(match class {
+        "FloatStorage" => DType::F32,
+        "HalfStorage" => DType::F16,
+        "BFloat16Storage" => DType::BF16,
+        "DoubleStorage" => DType::F64,
+        "LongStorage" => DType::I64,
+        "IntStorage" => DType::I32,
+        "ShortStorage" => DType::I16,
+        "CharStorage" => DType::I8,
+        "ByteStorage" => DType::U8,
+        "BoolStorage" => DType::Bool,
+        _ => return None,
+    })
 }
