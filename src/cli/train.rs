@@ -4,10 +4,11 @@
 use super::threads::set_threads;
 use anyhow::{anyhow, Result};
 use clap::Args;
+use lieposenet::baseline::Baseline;
 use lieposenet::data::{self, SynthConfig};
 use lieposenet::model::Activation;
 use lieposenet::run::dist::Comm;
-use lieposenet::run::{TrainConfig, Trainer};
+use lieposenet::run::{EpochMetrics, TrainConfig, Trainer};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -200,6 +201,8 @@ fn train_seeds_on_pool(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
     Ok(())
 }
 
+/// One run: its header lines, the untrained evaluation (a fresh run only), an epoch line per
+/// epoch and the final line; only rank 0 prints.
 fn train_one(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
     let root = comm.is_root();
     let builtin = a.data.is_none();
@@ -215,7 +218,45 @@ fn train_one(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
             builtin_scene()?
         }
     };
-    let cfg = TrainConfig {
+    let cfg = train_config(&a, data, builtin)?;
+    let mut t = Trainer::with_comm(cfg, a.resume, comm)?;
+    t.options.checkpoint_every = a.checkpoint_every;
+    t.options.skip_nonfinite = a.skip_nonfinite;
+    if root {
+        print_header(&t);
+    }
+    let bl = t.baseline.clone();
+    if root {
+        print_baseline(&bl);
+    }
+    if t.epoch == 0 && t.progress.is_none() {
+        let (mt, mr, _) = t.evaluate()?;
+        if root {
+            println!(
+                "epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°"
+            );
+        }
+    }
+    let started = std::time::Instant::now();
+    t.run(!a.quiet, |m| {
+        if root {
+            print_epoch(m, &bl);
+        }
+    })?;
+    if !root {
+        return Ok(());
+    }
+    if let Some(m) = t.history.last() {
+        print_final(m, &bl, started.elapsed().as_secs_f64());
+    }
+    println!("metrics and checkpoint in {}", t.cfg.out.display());
+    Ok(())
+}
+
+/// The run's configuration from the arguments; the defaults the built-in scene changes (batch,
+/// image size) follow `builtin`.
+fn train_config(a: &TrainArgs, data: PathBuf, builtin: bool) -> Result<TrainConfig> {
+    Ok(TrainConfig {
         data,
         scenes: a.scenes.clone(),
         loss: a.loss.clone(),
@@ -249,10 +290,11 @@ fn train_one(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
         calib_holdout: a.holdout,
         calib_holdout_blocks: a.holdout_blocks,
         loss_lr: a.loss_lr,
-    };
-    let mut t = Trainer::with_comm(cfg, a.resume, comm)?;
-    t.options.checkpoint_every = a.checkpoint_every;
-    t.options.skip_nonfinite = a.skip_nonfinite;
+    })
+}
+
+/// The model / data / optimiser line (stderr), with the ranks and the resume position.
+fn print_header(t: &Trainer) {
     let ranks = if t.comm.size() > 1 {
         format!(
             " per rank × {} ranks{}",
@@ -266,8 +308,7 @@ fn train_one(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
     } else {
         String::new()
     };
-    if root {
-        eprintln!(
+    eprintln!(
         "{} + {} head ({} init), loss {}, {} train / {} test images at {}px, batch {}, lr {:e}, {} threads{ranks}{}",
         t.cfg.arch,
         t.cfg.hidden,
@@ -291,61 +332,49 @@ fn train_one(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
             String::new()
         }
     );
-    }
-    let bl = t.baseline.clone();
-    if root {
-        println!(
-            "test split: {:.0} % of test frames lie within {} m and {}° of a training frame",
-            100.0 * bl.share_near,
-            lieposenet::baseline::NEAR_M,
-            lieposenet::baseline::NEAR_DEG
-        );
-        println!(
-            "constant mean-pose predictor (mean training pose for every test frame): \
-             test median {:.3} m  {:.2}°",
-            bl.median_t_m, bl.median_r_deg
-        );
-    }
-    if t.epoch == 0 && t.progress.is_none() {
-        let (mt, mr, _) = t.evaluate()?;
-        if root {
-            println!(
-                "epoch  0 (untrained)                          test median {mt:.3} m  {mr:.2}°"
-            );
-        }
-    }
-    let started = std::time::Instant::now();
-    t.run(!a.quiet, |m| {
-        if root {
-            println!(
-                "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°{}",
-                m.epoch,
-                m.train_loss,
-                m.train_img_per_s,
-                m.epoch_seconds,
-                m.median_t_m,
-                m.median_r_deg,
-                bl.flag(m.median_t_m, m.median_r_deg)
-            );
-        }
-    })?;
-    if !root {
-        return Ok(());
-    }
-    if let Some(m) = t.history.last() {
-        println!(
-            "final: test median {:.3} m  {:.2}°  vs constant predictor {:.3} m  {:.2}° \
-             ({:.0} % and {:.0} % of it), {:.0} s training{}",
-            m.median_t_m,
-            m.median_r_deg,
-            bl.median_t_m,
-            bl.median_r_deg,
-            100.0 * m.median_t_m / bl.median_t_m,
-            100.0 * m.median_r_deg / bl.median_r_deg,
-            started.elapsed().as_secs_f64(),
-            bl.flag(m.median_t_m, m.median_r_deg)
-        );
-    }
-    println!("metrics and checkpoint in {}", t.cfg.out.display());
-    Ok(())
+}
+
+/// The test split's coverage and the constant mean-pose predictor's medians.
+fn print_baseline(bl: &Baseline) {
+    println!(
+        "test split: {:.0} % of test frames lie within {} m and {}° of a training frame",
+        100.0 * bl.share_near,
+        lieposenet::baseline::NEAR_M,
+        lieposenet::baseline::NEAR_DEG
+    );
+    println!(
+        "constant mean-pose predictor (mean training pose for every test frame): \
+         test median {:.3} m  {:.2}°",
+        bl.median_t_m, bl.median_r_deg
+    );
+}
+
+/// One epoch's line: loss, throughput, time and test medians.
+fn print_epoch(m: &EpochMetrics, bl: &Baseline) {
+    println!(
+        "epoch {:2}  loss {:9.4}  {:6.1} img/s  {:6.1} s  test median {:.3} m  {:.2}°{}",
+        m.epoch,
+        m.train_loss,
+        m.train_img_per_s,
+        m.epoch_seconds,
+        m.median_t_m,
+        m.median_r_deg,
+        bl.flag(m.median_t_m, m.median_r_deg)
+    );
+}
+
+/// The last epoch's medians against the constant predictor's, and the training time.
+fn print_final(m: &EpochMetrics, bl: &Baseline, seconds: f64) {
+    println!(
+        "final: test median {:.3} m  {:.2}°  vs constant predictor {:.3} m  {:.2}° \
+         ({:.0} % and {:.0} % of it), {:.0} s training{}",
+        m.median_t_m,
+        m.median_r_deg,
+        bl.median_t_m,
+        bl.median_r_deg,
+        100.0 * m.median_t_m / bl.median_t_m,
+        100.0 * m.median_r_deg / bl.median_r_deg,
+        seconds,
+        bl.flag(m.median_t_m, m.median_r_deg)
+    );
 }
