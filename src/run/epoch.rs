@@ -6,6 +6,7 @@ use super::metrics_file::EpochMetrics;
 use super::trainer::Trainer;
 use crate::optim::StepLr;
 use anyhow::{anyhow, bail, Context, Result};
+use indicatif::ProgressBar;
 use std::time::Instant;
 
 impl Trainer {
@@ -28,137 +29,181 @@ impl Trainer {
         while self.epoch < self.cfg.epochs {
             let e = self.epoch;
             let lr = sched.lr(self.cfg.lr, e);
-            let nb = self.train.num_batches();
-            let order = self.train.order(e);
-            let mut prog = match self.progress.take() {
-                None => EpochProgress::start(e, &order),
-                Some(p) => {
-                    if p.order_fingerprint != guard::fingerprint(&order) || p.step > nb {
-                        bail!(
-                            "{}: the checkpoint stopped at batch {} of epoch {}, but this build \
-                             shuffles that epoch differently (or it has fewer than {} batches)",
-                            self.cfg.out.display(),
-                            p.step,
-                            e + 1,
-                            p.step
-                        );
-                    }
-                    p
-                }
-            };
-            let root = self.comm.is_root();
+            let mut prog = self.resume_position(e)?;
             let waited0 = self.comm.wait_seconds();
-            let bar = if progress && root {
-                let b = indicatif::ProgressBar::new(self.train.len() as u64);
-                b.set_style(
-                    indicatif::ProgressStyle::with_template(
-                        "epoch {prefix} [{bar:30}] {pos}/{len} img  {per_sec}  ETA {eta}  {msg}",
-                    )
-                    .expect("template")
-                    .progress_chars("=> "),
-                );
-                b.set_prefix(format!("{}/{}", e + 1, self.cfg.epochs));
-                b.set_position((prog.step * self.cfg.batch).min(self.train.len()) as u64);
-                b.reset_eta();
-                b
-            } else {
-                indicatif::ProgressBar::hidden()
-            };
-            let t0 = Instant::now();
-            let secs_before = prog.seconds;
-            let mut iter = self.train.epoch_from(e, prog.step);
-            for bi in prog.step..nb {
-                let b = iter
-                    .next()
-                    .ok_or_else(|| anyhow!("the loader ended early"))??;
-                // Images of the global batch (every rank's shard).
-                let n = b.global_n;
-                let frames = b.indices.clone();
-                let seed = self.cfg.seed
-                    ^ ((e as u64) << 32)
-                    ^ bi as u64
-                    ^ ((self.comm.rank() as u64) << 56);
-                guard::trace(|| format!("step {} {}", e + 1, bi + 1));
-                match self.step(b, lr, seed) {
-                    Ok(l) => prog.add_loss(l, n),
-                    Err(err) => {
-                        let Some(nf) = err.downcast_ref::<NonFinite>() else {
-                            return Err(err);
-                        };
-                        let at = format!("epoch {}, step {} of {nb}", e + 1, bi + 1);
-                        let names = self.frame_names(&frames);
-                        if !self.options.skip_nonfinite {
-                            bail!(
-                                "{at}: {nf}; the weights were not updated (the last checkpoint \
-                                 in {} is intact). The batch's frames: {names}. Lower the \
-                                 learning rate, check these frames' poses, or pass \
-                                 --skip-nonfinite to skip such batches (counted in metrics.json)",
-                                self.cfg.out.display()
-                            );
-                        }
-                        prog.skipped += 1;
-                        bar.suspend(|| eprintln!("warning: {at}: {nf}; batch skipped ({names})"));
-                    }
-                }
-                prog.step = bi + 1;
-                bar.inc(n as u64);
-                bar.set_message(format!(
-                    "loss {:.4}",
-                    prog.loss_sum() / prog.images.max(1) as f64
-                ));
-                let due = match self.options.checkpoint_every {
-                    Some(0) => false,
-                    Some(k) => prog.step % k == 0,
-                    None => {
-                        last_save.elapsed().as_secs_f64() >= 60.0 * self.options.checkpoint_minutes
-                    }
-                };
-                if due && prog.step < nb {
-                    prog.seconds = secs_before + t0.elapsed().as_secs_f64();
-                    if root {
-                        self.save_checkpoint(Some(&prog))?;
-                    }
-                    last_save = Instant::now();
-                }
-            }
-            drop(iter);
-            let secs = secs_before + t0.elapsed().as_secs_f64();
+            let bar = self.progress_bar(progress, e, &prog);
+            let secs = self.train_steps(e, lr, &mut prog, &bar, &mut last_save)?;
             bar.finish_and_clear();
-            if self.comm.size() > 1 && root {
-                let w = self.comm.wait_seconds() - waited0;
-                eprintln!(
-                    "rank 0 of {}: {w:.2} s of {secs:.2} s training waiting on communication ({:.1}%)",
-                    self.comm.size(),
-                    100.0 * w / secs
-                );
-            }
-            guard::trace(|| "eval begin".into());
-            let (mt, mr, scenes) = self.evaluate()?;
-            guard::trace(|| "eval end".into());
-            self.epoch += 1;
-            let m = EpochMetrics {
-                epoch: self.epoch,
-                train_loss: prog.loss_sum() / prog.images.max(1) as f64,
-                median_t_m: mt,
-                median_r_deg: mr,
-                scenes,
-                epoch_seconds: secs,
-                train_img_per_s: prog.images as f64 / secs,
-                skipped_batches: prog.skipped,
-            };
-            self.history.push(m.clone());
-            if self.comm.size() > 1 {
-                self.check_same_weights(&format!("after epoch {}", self.epoch))?;
-            }
-            if root {
-                // Checkpoint first: it holds the history, so the metrics can always be rebuilt.
-                self.save_checkpoint(None)?;
-                self.write_metrics()?;
-            }
+            let m = self.end_epoch(&prog, secs, waited0)?;
             last_save = Instant::now();
             on_epoch(&m);
         }
         Ok(())
+    }
+
+    /// Where epoch `e` starts: its first batch, or the mid-epoch checkpoint's position when it
+    /// was written for this epoch's shuffle.
+    fn resume_position(&mut self, e: usize) -> Result<EpochProgress> {
+        let nb = self.train.num_batches();
+        let order = self.train.order(e);
+        Ok(match self.progress.take() {
+            None => EpochProgress::start(e, &order),
+            Some(p) => {
+                if p.order_fingerprint != guard::fingerprint(&order) || p.step > nb {
+                    bail!(
+                        "{}: the checkpoint stopped at batch {} of epoch {}, but this build \
+                         shuffles that epoch differently (or it has fewer than {} batches)",
+                        self.cfg.out.display(),
+                        p.step,
+                        e + 1,
+                        p.step
+                    );
+                }
+                p
+            }
+        })
+    }
+
+    /// Epoch `e`'s progress bar, on rank 0 when asked for (a hidden one otherwise), starting at
+    /// the images already trained.
+    fn progress_bar(&self, progress: bool, e: usize, prog: &EpochProgress) -> ProgressBar {
+        if progress && self.comm.is_root() {
+            let b = ProgressBar::new(self.train.len() as u64);
+            b.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "epoch {prefix} [{bar:30}] {pos}/{len} img  {per_sec}  ETA {eta}  {msg}",
+                )
+                .expect("template")
+                .progress_chars("=> "),
+            );
+            b.set_prefix(format!("{}/{}", e + 1, self.cfg.epochs));
+            b.set_position((prog.step * self.cfg.batch).min(self.train.len()) as u64);
+            b.reset_eta();
+            b
+        } else {
+            ProgressBar::hidden()
+        }
+    }
+
+    /// Epoch `e`'s remaining training steps from `prog.step`, checkpointing inside the epoch
+    /// when due; returns the epoch's training seconds (including those before a resume).
+    fn train_steps(
+        &mut self,
+        e: usize,
+        lr: f64,
+        prog: &mut EpochProgress,
+        bar: &ProgressBar,
+        last_save: &mut Instant,
+    ) -> Result<f64> {
+        let nb = self.train.num_batches();
+        let root = self.comm.is_root();
+        let t0 = Instant::now();
+        let secs_before = prog.seconds;
+        let mut iter = self.train.epoch_from(e, prog.step);
+        for bi in prog.step..nb {
+            let b = iter
+                .next()
+                .ok_or_else(|| anyhow!("the loader ended early"))??;
+            // Images of the global batch (every rank's shard).
+            let n = b.global_n;
+            let frames = b.indices.clone();
+            let seed =
+                self.cfg.seed ^ ((e as u64) << 32) ^ bi as u64 ^ ((self.comm.rank() as u64) << 56);
+            guard::trace(|| format!("step {} {}", e + 1, bi + 1));
+            match self.step(b, lr, seed) {
+                Ok(l) => prog.add_loss(l, n),
+                Err(err) => {
+                    let at = format!("epoch {}, step {} of {nb}", e + 1, bi + 1);
+                    self.skip_or_stop(err, &at, &frames, bar)?;
+                    prog.skipped += 1;
+                }
+            }
+            prog.step = bi + 1;
+            bar.inc(n as u64);
+            bar.set_message(format!(
+                "loss {:.4}",
+                prog.loss_sum() / prog.images.max(1) as f64
+            ));
+            let due = match self.options.checkpoint_every {
+                Some(0) => false,
+                Some(k) => prog.step % k == 0,
+                None => last_save.elapsed().as_secs_f64() >= 60.0 * self.options.checkpoint_minutes,
+            };
+            if due && prog.step < nb {
+                prog.seconds = secs_before + t0.elapsed().as_secs_f64();
+                if root {
+                    self.save_checkpoint(Some(prog))?;
+                }
+                *last_save = Instant::now();
+            }
+        }
+        drop(iter);
+        Ok(secs_before + t0.elapsed().as_secs_f64())
+    }
+
+    /// A failed step at `at`: other errors end the run; a non-finite loss or gradient ends it
+    /// too unless `--skip-nonfinite`, which warns (the caller counts the skipped batch).
+    fn skip_or_stop(
+        &self,
+        err: anyhow::Error,
+        at: &str,
+        frames: &[usize],
+        bar: &ProgressBar,
+    ) -> Result<()> {
+        let Some(nf) = err.downcast_ref::<NonFinite>() else {
+            return Err(err);
+        };
+        let names = self.frame_names(frames);
+        if !self.options.skip_nonfinite {
+            bail!(
+                "{at}: {nf}; the weights were not updated (the last checkpoint \
+                 in {} is intact). The batch's frames: {names}. Lower the \
+                 learning rate, check these frames' poses, or pass \
+                 --skip-nonfinite to skip such batches (counted in metrics.json)",
+                self.cfg.out.display()
+            );
+        }
+        bar.suspend(|| eprintln!("warning: {at}: {nf}; batch skipped ({names})"));
+        Ok(())
+    }
+
+    /// The end of an epoch of `secs` training seconds: rank 0's communication wait (since
+    /// `waited0`), the evaluation, the epoch's metrics in the history, the ranks' weights
+    /// compared, and (rank 0) the checkpoint and metrics files.
+    fn end_epoch(&mut self, prog: &EpochProgress, secs: f64, waited0: f64) -> Result<EpochMetrics> {
+        let root = self.comm.is_root();
+        if self.comm.size() > 1 && root {
+            let w = self.comm.wait_seconds() - waited0;
+            eprintln!(
+                "rank 0 of {}: {w:.2} s of {secs:.2} s training waiting on communication ({:.1}%)",
+                self.comm.size(),
+                100.0 * w / secs
+            );
+        }
+        guard::trace(|| "eval begin".into());
+        let (mt, mr, scenes) = self.evaluate()?;
+        guard::trace(|| "eval end".into());
+        self.epoch += 1;
+        let m = EpochMetrics {
+            epoch: self.epoch,
+            train_loss: prog.loss_sum() / prog.images.max(1) as f64,
+            median_t_m: mt,
+            median_r_deg: mr,
+            scenes,
+            epoch_seconds: secs,
+            train_img_per_s: prog.images as f64 / secs,
+            skipped_batches: prog.skipped,
+        };
+        self.history.push(m.clone());
+        if self.comm.size() > 1 {
+            self.check_same_weights(&format!("after epoch {}", self.epoch))?;
+        }
+        if root {
+            // Checkpoint first: it holds the history, so the metrics can always be rebuilt.
+            self.save_checkpoint(None)?;
+            self.write_metrics()?;
+        }
+        Ok(m)
     }
 
     /// The image files of a batch, for messages (the first 16, then a count).
