@@ -22,55 +22,77 @@ pub fn table(runs: &[PathBuf], data_dir: Option<&Path>, scenes: &[String]) -> Re
     let mut cols: Vec<Column> = Vec::new();
     let mut constant: Option<SceneErrors> = None;
     for run in runs {
-        let mut r = restore(run)?;
-        let dir = data_dir
-            .map(Path::to_path_buf)
-            .unwrap_or(r.cfg.data.clone());
-        let sc = if scenes.is_empty() {
-            r.cfg.scenes.clone()
-        } else {
-            scenes.to_vec()
-        };
-        let samples = data::load_split(&dir, &sc, Split::Test)?;
-        if constant.is_none() {
-            let train = data::load_split(&dir, &sc, Split::Train)?;
-            constant = Some(crate::baseline::constant_errors(&train, &samples).2);
-        }
-        let mut lc = LoaderConfig {
-            batch_size: 16,
-            shuffle: false,
-            ..LoaderConfig::default()
-        };
-        lc.transform.resize = Some(r.cfg.size);
-        let l = Loader::new(samples, lc);
-        let outs = predict_outputs(&mut r.net, &l)?;
-        let preds: Vec<_> = outs.iter().map(|o| r.loss.predict(o)).collect();
-        let (_, _, per) = median_errors(l.samples(), &preds);
-        let mut key = serde_json::to_value(&r.cfg)?;
-        if let Some(o) = key.as_object_mut() {
-            o.remove("seed");
-            o.remove("out");
-        }
-        let key = format!("{key}/{}", r.epoch);
+        let (key, name, per) = run_errors(run, data_dir, scenes, &mut constant)?;
         match cols.iter_mut().find(|c| c.0 == key) {
             Some(c) => {
                 c.2.push(per);
                 c.3.push(run.clone());
             }
-            None => {
-                let name = format!(
-                    "{} ({}, {} ep)",
-                    r.cfg.loss,
-                    run.file_name()
-                        .map(|s| s.to_string_lossy().to_string())
-                        .unwrap_or_default(),
-                    r.epoch
-                );
-                cols.push((key, name, vec![per], vec![run.clone()]))
-            }
+            None => cols.push((key, name, vec![per], vec![run.clone()])),
         }
     }
-    // A column of several seeds is named after their common parent folder.
+    name_seed_columns(&mut cols);
+    let constant = constant.unwrap_or_default();
+    let mut s = scene_rows(&cols, &constant);
+    if runs.iter().all(|r| r.join("metrics.json").is_file()) && data_dir.is_none() {
+        s.push('\n');
+        s.push_str(&seeds::per_epoch_tables(&seeds::load_groups(runs)?));
+    }
+    Ok(s)
+}
+
+/// One run's per-scene median errors on its test split, with its column's group key (its
+/// configuration but seed and folder, and its epochs) and name. The first run also fits
+/// `constant`, the constant predictor's errors.
+fn run_errors(
+    run: &Path,
+    data_dir: Option<&Path>,
+    scenes: &[String],
+    constant: &mut Option<SceneErrors>,
+) -> Result<(String, String, SceneErrors)> {
+    let mut r = restore(run)?;
+    let dir = data_dir
+        .map(Path::to_path_buf)
+        .unwrap_or(r.cfg.data.clone());
+    let sc = if scenes.is_empty() {
+        r.cfg.scenes.clone()
+    } else {
+        scenes.to_vec()
+    };
+    let samples = data::load_split(&dir, &sc, Split::Test)?;
+    if constant.is_none() {
+        let train = data::load_split(&dir, &sc, Split::Train)?;
+        *constant = Some(crate::baseline::constant_errors(&train, &samples).2);
+    }
+    let mut lc = LoaderConfig {
+        batch_size: 16,
+        shuffle: false,
+        ..LoaderConfig::default()
+    };
+    lc.transform.resize = Some(r.cfg.size);
+    let l = Loader::new(samples, lc);
+    let outs = predict_outputs(&mut r.net, &l)?;
+    let preds: Vec<_> = outs.iter().map(|o| r.loss.predict(o)).collect();
+    let (_, _, per) = median_errors(l.samples(), &preds);
+    let mut key = serde_json::to_value(&r.cfg)?;
+    if let Some(o) = key.as_object_mut() {
+        o.remove("seed");
+        o.remove("out");
+    }
+    let key = format!("{key}/{}", r.epoch);
+    let name = format!(
+        "{} ({}, {} ep)",
+        r.cfg.loss,
+        run.file_name()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_default(),
+        r.epoch
+    );
+    Ok((key, name, per))
+}
+
+/// A column of several seeds is named after their common parent folder.
+fn name_seed_columns(cols: &mut [Column]) {
     for c in cols.iter_mut() {
         if c.2.len() > 1 {
             let parent = c.3[0].parent().and_then(|p| p.file_name());
@@ -85,7 +107,10 @@ pub fn table(runs: &[PathBuf], data_dir: Option<&Path>, scenes: &[String]) -> Re
             );
         }
     }
-    let constant = constant.unwrap_or_default();
+}
+
+/// The table itself: the header, a row per scene of any column, and the average row.
+fn scene_rows(cols: &[Column], constant: &SceneErrors) -> String {
     let mut all_scenes: Vec<String> = cols
         .iter()
         .flat_map(|(_, _, m, _)| m.iter().flat_map(|x| x.keys().cloned()))
@@ -93,34 +118,16 @@ pub fn table(runs: &[PathBuf], data_dir: Option<&Path>, scenes: &[String]) -> Re
     all_scenes.sort();
     all_scenes.dedup();
     let mut s = String::from("| Scene |");
-    for (_, n, _, _) in &cols {
+    for (_, n, _, _) in cols {
         s.push_str(&format!(" {n} |"));
     }
     s.push_str(" constant (mean training pose) |\n|---|");
     s.push_str(&"---|".repeat(cols.len() + 1));
     s.push('\n');
-    let cell = |ts: &[f64], rs: &[f64], base: Option<(f64, f64)>| -> String {
-        let (t, r) = (seeds::stat(ts), seeds::stat(rs));
-        let (Some(t), Some(r)) = (t, r) else {
-            return "–".into();
-        };
-        let flag = match base {
-            Some((bt, br)) if t.mean >= bt || r.mean >= br => " (≥ const)",
-            _ => "",
-        };
-        if t.n > 1 {
-            format!(
-                "{:.2} ± {:.2} m, {:.2} ± {:.2}°{flag}",
-                t.mean, t.std, r.mean, r.std
-            )
-        } else {
-            format!("{:.2} m, {:.2}°{flag}", t.mean, r.mean)
-        }
-    };
     for sc in &all_scenes {
         s.push_str(&format!("| {sc} |"));
         let base = constant.get(sc).copied();
-        for (_, _, m, _) in &cols {
+        for (_, _, m, _) in cols {
             let (ts, rs): (Vec<f64>, Vec<f64>) =
                 m.iter().filter_map(|x| x.get(sc)).copied().unzip();
             s.push_str(&format!(" {} |", cell(&ts, &rs, base)));
@@ -131,26 +138,44 @@ pub fn table(runs: &[PathBuf], data_dir: Option<&Path>, scenes: &[String]) -> Re
         }
     }
     // Average over scenes, per run; then mean ± std over the column's runs.
-    let avg = |m: &SceneErrors| {
-        let n = m.len().max(1) as f64;
-        (
-            m.values().map(|v| v.0).sum::<f64>() / n,
-            m.values().map(|v| v.1).sum::<f64>() / n,
-        )
-    };
-    let base_avg = (!constant.is_empty()).then(|| avg(&constant));
+    let base_avg = (!constant.is_empty()).then(|| scene_average(constant));
     s.push_str("| **Average** |");
-    for (_, _, m, _) in &cols {
-        let (ts, rs): (Vec<f64>, Vec<f64>) = m.iter().map(avg).unzip();
+    for (_, _, m, _) in cols {
+        let (ts, rs): (Vec<f64>, Vec<f64>) = m.iter().map(scene_average).unzip();
         s.push_str(&format!(" **{}** |", cell(&ts, &rs, base_avg)));
     }
     match base_avg {
         Some((t, r)) => s.push_str(&format!(" **{t:.2} m, {r:.2}°** |\n")),
         None => s.push_str(" – |\n"),
     }
-    if runs.iter().all(|r| r.join("metrics.json").is_file()) && data_dir.is_none() {
-        s.push('\n');
-        s.push_str(&seeds::per_epoch_tables(&seeds::load_groups(runs)?));
+    s
+}
+
+/// One entry: the runs' mean (± std over several) errors, marked when no better than `base`.
+fn cell(ts: &[f64], rs: &[f64], base: Option<(f64, f64)>) -> String {
+    let (t, r) = (seeds::stat(ts), seeds::stat(rs));
+    let (Some(t), Some(r)) = (t, r) else {
+        return "–".into();
+    };
+    let flag = match base {
+        Some((bt, br)) if t.mean >= bt || r.mean >= br => " (≥ const)",
+        _ => "",
+    };
+    if t.n > 1 {
+        format!(
+            "{:.2} ± {:.2} m, {:.2} ± {:.2}°{flag}",
+            t.mean, t.std, r.mean, r.std
+        )
+    } else {
+        format!("{:.2} m, {:.2}°{flag}", t.mean, r.mean)
     }
-    Ok(s)
+}
+
+/// A run's errors averaged over its scenes (translation, rotation).
+fn scene_average(m: &SceneErrors) -> (f64, f64) {
+    let n = m.len().max(1) as f64;
+    (
+        m.values().map(|v| v.0).sum::<f64>() / n,
+        m.values().map(|v| v.1).sum::<f64>() / n,
+    )
 }
