@@ -311,6 +311,16 @@ fn write_figure(
     Ok(svg)
 }
 
+/// Fig. 4's chart: epochs on x, degrees on y.
+type Fig4Chart<'a, DB> = plotters::chart::ChartContext<
+    'a,
+    DB,
+    plotters::coord::cartesian::Cartesian2d<
+        plotters::coord::types::RangedCoordf64,
+        plotters::coord::types::RangedCoordf64,
+    >,
+>;
+
 /// Fig. 4: median rotation error against epoch, one line with markers per run (a ±1 std band
 /// behind a group of seeds), and the constant predictor's error as a dashed grey line.
 fn fig4<DB: plotters::prelude::DrawingBackend>(
@@ -321,27 +331,7 @@ fn fig4<DB: plotters::prelude::DrawingBackend>(
 ) -> Result<()> {
     use plotters::prelude::*;
     root.fill(&WHITE).map_err(plot_err(file))?;
-    let lo = runs.iter().map(|r| r.epochs[0].epoch).min().unwrap_or(1);
-    let hi = runs
-        .iter()
-        .map(|r| r.epochs.last().map_or(1, |e| e.epoch))
-        .max()
-        .unwrap_or(1);
-    let (x_lo, x_hi) = if lo == hi {
-        (lo.saturating_sub(1) as f64, (hi + 1) as f64)
-    } else {
-        (lo as f64, hi as f64)
-    };
-    let y_max = runs
-        .iter()
-        .flat_map(|r| {
-            r.epochs
-                .iter()
-                .filter_map(|e| e.median_r_deg)
-                .chain(r.band.iter().map(|b| b.2))
-        })
-        .chain(constant_r)
-        .fold(0.0, f64::max);
+    let ((x_lo, x_hi), y_max) = fig4_extent(runs, constant_r);
     let (y_step, y_top) = nice_axis(y_max, 6);
     let dec = decimals_for(y_step);
     let mut ch = ChartBuilder::on(root)
@@ -361,7 +351,58 @@ fn fig4<DB: plotters::prelude::DrawingBackend>(
         .light_line_style(WHITE)
         .draw()
         .map_err(plot_err(file))?;
-    // Bands first, so every line stays on top: a light tint of the run's colour.
+    // Bands first, so every line stays on top.
+    fig4_bands(&mut ch, runs, file)?;
+    if let Some(r) = constant_r {
+        fig4_constant(&mut ch, r, (x_lo, x_hi), file)?;
+    }
+    for (i, run) in runs.iter().enumerate() {
+        fig4_run(&mut ch, i, run, file)?;
+    }
+    ch.configure_series_labels()
+        .position(SeriesLabelPosition::MiddleRight)
+        .label_font((FAMILY, 15))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_err(file))?;
+    Ok(())
+}
+
+/// Fig. 4's x range (the runs' epochs, widened by one each side when there is only one) and
+/// the largest value it shows.
+fn fig4_extent(runs: &[RunMetrics], constant_r: Option<f64>) -> ((f64, f64), f64) {
+    let lo = runs.iter().map(|r| r.epochs[0].epoch).min().unwrap_or(1);
+    let hi = runs
+        .iter()
+        .map(|r| r.epochs.last().map_or(1, |e| e.epoch))
+        .max()
+        .unwrap_or(1);
+    let x = if lo == hi {
+        (lo.saturating_sub(1) as f64, (hi + 1) as f64)
+    } else {
+        (lo as f64, hi as f64)
+    };
+    let y_max = runs
+        .iter()
+        .flat_map(|r| {
+            r.epochs
+                .iter()
+                .filter_map(|e| e.median_r_deg)
+                .chain(r.band.iter().map(|b| b.2))
+        })
+        .chain(constant_r)
+        .fold(0.0, f64::max);
+    (x, y_max)
+}
+
+/// The ±1 std bands of the seed groups, each a light tint of its run's colour.
+fn fig4_bands<DB: plotters::prelude::DrawingBackend>(
+    ch: &mut Fig4Chart<'_, DB>,
+    runs: &[RunMetrics],
+    file: &Path,
+) -> Result<()> {
+    use plotters::prelude::*;
     for (i, run) in runs.iter().enumerate() {
         if run.band.len() < 2 {
             continue;
@@ -381,63 +422,74 @@ fn fig4<DB: plotters::prelude::DrawingBackend>(
         ch.draw_series(std::iter::once(Polygon::new(outline, tint.filled())))
             .map_err(plot_err(file))?;
     }
-    if let Some(r) = constant_r {
-        let grey = RGBColor(CONSTANT_COLOUR[0], CONSTANT_COLOUR[1], CONSTANT_COLOUR[2]);
-        // Dashes of a twentieth of the axis.
-        let step = (x_hi - x_lo) / 40.0;
-        let dashes = (0..20).map(|k| {
-            let a = x_lo + 2.0 * k as f64 * step;
-            PathElement::new([(a, r), ((a + step).min(x_hi), r)], grey.stroke_width(3))
-        });
-        ch.draw_series(dashes)
-            .map_err(plot_err(file))?
-            .label("constant predictor")
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], grey.stroke_width(3)));
-    }
-    for (i, run) in runs.iter().enumerate() {
-        let col = run_color(i);
-        // A missing (null) value breaks the line instead of bridging the gap.
-        let mut pieces: Vec<Vec<(f64, f64)>> = vec![vec![]];
-        for e in &run.epochs {
-            match e.median_r_deg {
-                Some(r) => pieces
-                    .last_mut()
-                    .expect("one piece")
-                    .push((e.epoch as f64, r)),
-                None => pieces.push(vec![]),
-            }
+    Ok(())
+}
+
+/// The constant predictor's error `r` as a dashed grey line across `x`, with its legend entry.
+fn fig4_constant<DB: plotters::prelude::DrawingBackend>(
+    ch: &mut Fig4Chart<'_, DB>,
+    r: f64,
+    (x_lo, x_hi): (f64, f64),
+    file: &Path,
+) -> Result<()> {
+    use plotters::prelude::*;
+    let grey = RGBColor(CONSTANT_COLOUR[0], CONSTANT_COLOUR[1], CONSTANT_COLOUR[2]);
+    // Dashes of a twentieth of the axis.
+    let step = (x_hi - x_lo) / 40.0;
+    let dashes = (0..20).map(|k| {
+        let a = x_lo + 2.0 * k as f64 * step;
+        PathElement::new([(a, r), ((a + step).min(x_hi), r)], grey.stroke_width(3))
+    });
+    ch.draw_series(dashes)
+        .map_err(plot_err(file))?
+        .label("constant predictor")
+        .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], grey.stroke_width(3)));
+    Ok(())
+}
+
+/// Run `i`'s line (broken where a value is missing) and markers, with its legend entry.
+fn fig4_run<DB: plotters::prelude::DrawingBackend>(
+    ch: &mut Fig4Chart<'_, DB>,
+    i: usize,
+    run: &RunMetrics,
+    file: &Path,
+) -> Result<()> {
+    use plotters::prelude::*;
+    let col = run_color(i);
+    // A missing (null) value breaks the line instead of bridging the gap.
+    let mut pieces: Vec<Vec<(f64, f64)>> = vec![vec![]];
+    for e in &run.epochs {
+        match e.median_r_deg {
+            Some(r) => pieces
+                .last_mut()
+                .expect("one piece")
+                .push((e.epoch as f64, r)),
+            None => pieces.push(vec![]),
         }
-        for p in pieces.iter().filter(|p| p.len() > 1) {
-            ch.draw_series(LineSeries::new(p.clone(), col.stroke_width(3)))
-                .map_err(plot_err(file))?;
-        }
-        let points: Vec<(f64, f64)> = pieces.into_iter().flatten().collect();
-        // Marker shapes cycle too, so colour-blind readers and runs past the tenth still tell
-        // the lines apart.
-        let anno = match i % 3 {
-            0 => ch.draw_series(points.iter().map(|&p| Circle::new(p, 5, col.filled()))),
-            1 => ch.draw_series(
-                points
-                    .iter()
-                    .map(|&p| TriangleMarker::new(p, 7, col.filled())),
-            ),
-            _ => ch.draw_series(
-                points
-                    .iter()
-                    .map(|&p| Cross::new(p, 5, col.stroke_width(3))),
-            ),
-        };
-        anno.map_err(plot_err(file))?
-            .label(short(&run.name))
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], col.stroke_width(3)));
     }
-    ch.configure_series_labels()
-        .position(SeriesLabelPosition::MiddleRight)
-        .label_font((FAMILY, 15))
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .draw()
-        .map_err(plot_err(file))?;
+    for p in pieces.iter().filter(|p| p.len() > 1) {
+        ch.draw_series(LineSeries::new(p.clone(), col.stroke_width(3)))
+            .map_err(plot_err(file))?;
+    }
+    let points: Vec<(f64, f64)> = pieces.into_iter().flatten().collect();
+    // Marker shapes cycle too, so colour-blind readers and runs past the tenth still tell
+    // the lines apart.
+    let anno = match i % 3 {
+        0 => ch.draw_series(points.iter().map(|&p| Circle::new(p, 5, col.filled()))),
+        1 => ch.draw_series(
+            points
+                .iter()
+                .map(|&p| TriangleMarker::new(p, 7, col.filled())),
+        ),
+        _ => ch.draw_series(
+            points
+                .iter()
+                .map(|&p| Cross::new(p, 5, col.stroke_width(3))),
+        ),
+    };
+    anno.map_err(plot_err(file))?
+        .label(short(&run.name))
+        .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], col.stroke_width(3)));
     Ok(())
 }
 
