@@ -212,6 +212,18 @@ impl Summary {
     pub fn markdown(&self) -> String {
         let n = self.frames;
         let mut s = format!("#### {}: {n} test frames\n\n", self.title);
+        s.push_str(&self.coverage_table());
+        s.push_str(&self.coverage_notes());
+        s.push_str(&self.spearman_paragraphs());
+        s.push_str(&self.sparsification_table());
+        s
+    }
+
+    /// The coverage table: each level's share of frames inside its region, before and (when
+    /// stored) after calibration, and each column's verdict.
+    fn coverage_table(&self) -> String {
+        let n = self.frames;
+        let mut s = String::new();
         let cal = self.coverage_calibrated.is_some();
         s.push_str("| nominal p | 6-D (χ²₆) | ρ block (χ²₃) | φ block (χ²₃) |");
         if cal {
@@ -245,6 +257,12 @@ impl Summary {
             s.push_str(&format!(" {} |", verdict(c, &self.levels, n)));
         }
         s.push_str("\n\n");
+        s
+    }
+
+    /// The calibrated coverage's intervals and the test-fitted diagnostic, when present.
+    fn coverage_notes(&self) -> String {
+        let mut s = String::new();
         if let Some(iv) = &self.coverage_calibrated_interval {
             let parts: Vec<String> = self
                 .levels
@@ -277,6 +295,13 @@ impl Summary {
                 parts.join(", ")
             ));
         }
+        s
+    }
+
+    /// Spearman of spread against error, with its intervals, the network's Σ alone and the
+    /// true-pose reference when present.
+    fn spearman_paragraphs(&self) -> String {
+        let mut s = String::new();
         let which = if self.spearman_network.is_some() {
             "predictive Σ (network's Σ + novelty terms)"
         } else {
@@ -312,6 +337,13 @@ impl Summary {
                  translation error {nt:.3}, vs rotation error {nr:.3}.\n\n"
             ));
         }
+        s
+    }
+
+    /// Sparsification: median and oracle errors of the most certain frames, AUSE and the
+    /// constant predictor.
+    fn sparsification_table(&self) -> String {
+        let mut s = String::new();
         s.push_str(
             "| most certain | median t (m) | oracle t (m) | median r (°) | oracle r (°) |\n",
         );
