@@ -106,252 +106,362 @@ pub fn report(
     calibrate: bool,
     dof: Option<f64>,
 ) -> Result<String> {
-    use crate::data::{load_split, Split};
     let mut md = String::new();
     for run in runs {
-        let mut r = crate::run::restore::restore(run)?;
-        let name = format!("{} ({}, {} ep)", r.cfg.loss, run.display(), r.epoch);
-        if r.loss.name() != "lie-full" {
-            md.push_str(&format!(
-                "### {name}\n\nNo uncertainty to evaluate: `{}` predicts a pose only; `lie-full` is the loss \
-                 that predicts a covariance.\n\n",
-                r.loss.name()
-            ));
-            continue;
-        }
-        let dir = data_dir
-            .map(std::path::Path::to_path_buf)
-            .unwrap_or(r.cfg.data.clone());
-        let sc = if scenes.is_empty() {
-            r.cfg.scenes.clone()
-        } else {
-            scenes.to_vec()
-        };
-        let (train, held) = holdout_split(
-            load_split(&dir, &sc, Split::Train)?,
-            r.cfg.calib_holdout,
-            r.cfg.calib_holdout_blocks,
-        )?;
-        // One read of the test split: `test[i]` is the frame of `test_samples[i]`.
-        let test_samples = load_split(&dir, &sc, Split::Test)?;
-        let held_ids: Vec<(u32, u32)> = held.iter().map(|s| (s.seq, s.frame)).collect();
-        let (test_net, test_feats) = frames_of(&mut r, test_samples.clone())?;
-        // The novelty term needs the held-out frames (to put ν on their scale) and the training
-        // frames' features, from this run's own split: computed here unless stored.
-        let mut novelty_note = None;
-        let (nov, held_frames) = if held.is_empty() {
-            novelty_note = Some(
-                "No feature-novelty term: the run kept no training frames out (`train --holdout 0.2`), \
-                 so Σ is the network's alone.",
-            );
-            (None, None)
-        } else if let Some(n) = r.novelty.take().filter(|n| !calibrate && n.has_poses()) {
-            // Stored by `--calibrate` from this checkpoint's weights and split: no pass over the
-            // training frames needed. (A bank stored without its poses is refitted, so the Σ
-            // scored is the current one.)
-            (Some(n), None)
-        } else {
-            let (held_net, held_feats) = frames_of(&mut r, held)?;
-            let (_, train_feats) = frames_of(&mut r, train.clone())?;
-            let sig: Vec<Matrix6<f64>> = held_net.iter().map(|f| f.sigma).collect();
-            let poses: Vec<Pose> = train.iter().map(|s| s.pose).collect();
-            let nov = FeatureNovelty::fit(&train_feats, &poses, &held_feats, &sig, NOVELTY_K)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", run.display()))?;
-            (Some(nov), Some((held_net, held_feats)))
-        };
-        let test = match &nov {
-            Some(n) => with_novelty(&test_net, &test_feats, n),
-            None => test_net.clone(),
-        };
-        if calibrate {
-            let Some((held_net, held_feats)) = &held_frames else {
-                bail!(
-                    "{}: the run kept no training frames out (train it with --holdout 0.2 to calibrate)",
-                    run.display()
-                );
-            };
-            let mut c = match &nov {
-                Some(n) => Calibration {
-                    with_novelty: true,
-                    with_neighbours: n.has_poses(),
-                    ..Calibration::fit_with(&with_novelty(held_net, held_feats, n), dof)?
-                },
-                None => Calibration::fit_with(held_net, dof)?,
-            };
-            let (mut st, mut sr): (Vec<f64>, Vec<f64>) = c
-                .calibrated(&test_net, &test_feats, nov.as_ref())
-                .iter()
-                .map(Frame::spread)
-                .unzip();
-            c.top_decile = Some((p90(&mut st), p90(&mut sr)));
-            let file = if run.is_dir() {
-                run.join("checkpoint.safetensors")
-            } else {
-                run.clone()
-            };
-            let mut ck = crate::io::Checkpoint::load(&file)?;
-            ck.extra
-                .insert(CHECKPOINT_KEY.into(), serde_json::to_string(&c)?);
-            if let Some(n) = &nov {
-                n.store(&mut ck)?;
-            }
-            ck.save(&file)?;
-            r.calibration = Some(c);
-        } else if r.calibration.is_some_and(|c| {
-            c.with_novelty != nov.is_some()
-                || c.with_neighbours != nov.as_ref().is_some_and(FeatureNovelty::has_poses)
-        }) {
-            // A calibration fitted with (without) the novelty term scales a different Σ than
-            // the one scored here; it is not used until `--calibrate` fits it again.
-            r.calibration = None;
-            novelty_note = Some(
-                "The stored calibration was fitted on a different Σ (an older `--calibrate`); run \
-                 `--calibrate` again to fit it on this one.",
-            );
-        }
-        let calibrated: Option<Vec<Frame>> = r
-            .calibration
-            .as_ref()
-            .map(|c| c.calibrated(&test_net, &test_feats, nov.as_ref()));
-        md.push_str(&format!("### {name}\n\n"));
-        match &r.calibration {
-            Some(c) => md.push_str(&format!(
-                "Calibration (maximum likelihood on {} held-out training frames, {}, stored in the \
-                 checkpoint): {}Σ_ρρ × {:.3}, Σ_φφ × {:.3}, cross block × {:.3}.\n\n",
-                c.frames,
-                match c.dof {
-                    Some(nu) => format!(
-                        "δ as a Student-t with {nu} degrees of freedom and this scale matrix, so \
-                         the calibrated regions are its own"
-                    ),
-                    None => "δ as a Gaussian".to_string(),
-                },
-                if c.with_novelty {
-                    "predictive "
-                } else {
-                    ""
-                },
-                c.scale_rho,
-                c.scale_phi,
-                (c.scale_rho * c.scale_phi).sqrt()
-            )),
-            None => md
-                .push_str("No calibration stored (`eval --uncertainty --calibrate` fits one).\n\n"),
-        }
-        if let Some(note) = novelty_note {
-            md.push_str(&format!("{note}\n\n"));
-        }
-        if let Some(n) = &nov {
-            md.push_str(&format!(
-                "Predictive Σ = network's Σ + ν²·Σ̄{}: ν is each frame's mean feature distance to its {} \
-                 nearest of {} training frames over the median of {} held-out frames ({:.3}), Σ̄ the \
-                 network's mean Σ on those{} (`FeatureNovelty` in `src/uncertainty.rs`).\n\n",
-                if n.has_poses() { " + M" } else { "" },
-                n.meta.k,
-                n.bank.len() / n.dim,
-                n.meta.held_frames,
-                n.meta.scale,
-                match (n.has_poses(), n.meta.kernel) {
-                    (false, _) => String::new(),
-                    (true, None) => ", M the second moment of those neighbours' true poses about the \
-                                     predicted pose"
-                        .to_string(),
-                    (true, Some(c)) => format!(
-                        ", M the second moment of the training frames' true poses about the \
-                         predicted pose, each weighted by exp(−½((d − d_min)/h)²) in its feature \
-                         distance d (h = {c} × {:.3})",
-                        n.meta.scale
-                    ),
-                }
-            ));
-        }
-        // The same constant predictor as `eval`'s and the training log's: each scene predicted
-        // by its own training frames' mean pose (chordal L2 mean rotation).
-        let (const_t, const_r, const_scenes) =
-            crate::baseline::constant_errors(&train, &test_samples);
-        let novelty = crate::baseline::novelty(&train, &test_samples, &const_scenes);
-        let cal_dof = r.calibration.as_ref().and_then(|c| c.dof);
-        let mut by_scene: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
-        for (i, f) in test.iter().enumerate() {
-            by_scene.entry(f.scene.as_str()).or_default().push(i);
-        }
-        for (scene, idx) in &by_scene {
-            let owned: Vec<Frame> = idx.iter().map(|&i| test[i].clone()).collect();
-            let owned_net: Vec<Frame> = idx.iter().map(|&i| test_net[i].clone()).collect();
-            let owned_cal: Option<Vec<Frame>> = calibrated
-                .as_ref()
-                .map(|c| idx.iter().map(|&i| c[i].clone()).collect());
-            let nov_ref: Vec<f64> = idx.iter().map(|&i| novelty[i]).collect();
-            let sum = Summary::of(
-                scene,
-                &owned,
-                owned_cal.as_deref(),
-                const_scenes[*scene],
-                Some(&nov_ref),
-                nov.is_some().then_some(&owned_net[..]),
-                cal_dof,
-            );
-            md.push_str(&sum.markdown());
-            let scored = owned_cal.as_deref().unwrap_or(&owned);
-            let seqs: Vec<u32> = idx.iter().map(|&i| test_samples[i].seq).collect();
-            md.push_str(&recordings_markdown(
-                &by_recording(scored, &seqs, owned_cal.as_ref().and(cal_dof)),
-                owned_cal.is_some(),
-            ));
-        }
-        let overall = Summary::of(
-            "all scenes",
-            &test,
-            calibrated.as_deref(),
-            (const_t, const_r),
-            Some(&novelty),
-            nov.is_some().then_some(&test_net[..]),
-            cal_dof,
-        );
-        if by_scene.len() > 1 {
-            md.push_str(&overall.markdown());
-        }
-        if run.is_dir() {
-            let scored = calibrated.as_deref().unwrap_or(&test);
-            let nus: Vec<Option<f64>> = test_feats
-                .iter()
-                .map(|x| nov.as_ref().map(|n| n.nu(x)))
-                .collect();
-            let mut rows: Vec<FrameRow> = (0..test.len())
-                .map(|i| FrameRow {
-                    split: "test",
-                    net: &test_net[i],
-                    nu: nus[i],
-                    scored: &scored[i],
-                    seq: test_samples[i].seq,
-                    frame: test_samples[i].frame,
-                })
-                .collect();
-            // The held-out frames, when this run computed them (`--calibrate`, or no stored term).
-            let held_scored: Option<(Vec<Frame>, Vec<f64>)> =
-                held_frames.as_ref().zip(nov.as_ref()).map(|((hn, hf), n)| {
-                    let fr = match &r.calibration {
-                        Some(c) => c.calibrated(hn, hf, Some(n)),
-                        None => with_novelty(hn, hf, n),
-                    };
-                    (fr, hf.iter().map(|x| n.nu(x)).collect())
-                });
-            if let (Some((hn, _)), Some((hs, hnu))) = (&held_frames, &held_scored) {
-                rows.extend((0..hn.len()).map(|i| FrameRow {
-                    split: "held-out",
-                    net: &hn[i],
-                    nu: Some(hnu[i]),
-                    scored: &hs[i],
-                    seq: held_ids[i].0,
-                    frame: held_ids[i].1,
-                }));
-            }
-            write_frames_csv(&run.join(FRAMES_FILE), &rows)?;
-            let json = serde_json::to_string_pretty(&overall)?;
-            crate::io::write_atomic(&run.join(SUMMARY_FILE), |w| {
-                Ok(w.write_all(json.as_bytes())?)
-            })?;
-        }
+        md.push_str(&run_section(run, data_dir, scenes, calibrate, dof)?);
     }
     Ok(md)
+}
+
+/// The network's frames of held-out training frames, with their features.
+type HeldFrames = (Vec<Frame>, Vec<Vec<f32>>);
+
+/// One run's test split as the report scores it.
+struct TestSplit {
+    samples: Vec<Sample>,
+    /// The network's own Σ.
+    net: Vec<Frame>,
+    /// The features its last layer read.
+    feats: Vec<Vec<f32>>,
+    /// The predictive Σ (the network's, plus the novelty term when the run has it).
+    scored: Vec<Frame>,
+    /// `scored` with the run's calibration applied, when it has one.
+    calibrated: Option<Vec<Frame>>,
+}
+
+/// One run's section of [`report`]; a run of another loss gets a line saying it has no Σ. A run
+/// folder also gets its [`FRAMES_FILE`] and [`SUMMARY_FILE`].
+fn run_section(
+    run: &Path,
+    data_dir: Option<&Path>,
+    scenes: &[String],
+    calibrate: bool,
+    dof: Option<f64>,
+) -> Result<String> {
+    use crate::data::{load_split, Split};
+    let mut r = crate::run::restore::restore(run)?;
+    let name = format!("{} ({}, {} ep)", r.cfg.loss, run.display(), r.epoch);
+    if r.loss.name() != "lie-full" {
+        return Ok(format!(
+            "### {name}\n\nNo uncertainty to evaluate: `{}` predicts a pose only; `lie-full` is the loss \
+             that predicts a covariance.\n\n",
+            r.loss.name()
+        ));
+    }
+    let dir = data_dir
+        .map(Path::to_path_buf)
+        .unwrap_or(r.cfg.data.clone());
+    let sc = if scenes.is_empty() {
+        r.cfg.scenes.clone()
+    } else {
+        scenes.to_vec()
+    };
+    let (train, held) = holdout_split(
+        load_split(&dir, &sc, Split::Train)?,
+        r.cfg.calib_holdout,
+        r.cfg.calib_holdout_blocks,
+    )?;
+    // One read of the test split: `test[i]` is the frame of `test_samples[i]`.
+    let test_samples = load_split(&dir, &sc, Split::Test)?;
+    let held_ids: Vec<(u32, u32)> = held.iter().map(|s| (s.seq, s.frame)).collect();
+    let (test_net, test_feats) = frames_of(&mut r, test_samples.clone())?;
+    let (nov, held_frames, mut novelty_note) = novelty_term(&mut r, run, &train, held, calibrate)?;
+    let test = match &nov {
+        Some(n) => with_novelty(&test_net, &test_feats, n),
+        None => test_net.clone(),
+    };
+    if calibrate {
+        let Some(held_frames) = &held_frames else {
+            bail!(
+                "{}: the run kept no training frames out (train it with --holdout 0.2 to calibrate)",
+                run.display()
+            );
+        };
+        let c = fit_calibration(held_frames, &test_net, &test_feats, nov.as_ref(), dof)?;
+        store_calibration(run, &c, nov.as_ref())?;
+        r.calibration = Some(c);
+    } else if r.calibration.is_some_and(|c| {
+        c.with_novelty != nov.is_some()
+            || c.with_neighbours != nov.as_ref().is_some_and(FeatureNovelty::has_poses)
+    }) {
+        // A calibration fitted with (without) the novelty term scales a different Σ than
+        // the one scored here; it is not used until `--calibrate` fits it again.
+        r.calibration = None;
+        novelty_note = Some(
+            "The stored calibration was fitted on a different Σ (an older `--calibrate`); run \
+             `--calibrate` again to fit it on this one.",
+        );
+    }
+    let calibrated: Option<Vec<Frame>> = r
+        .calibration
+        .as_ref()
+        .map(|c| c.calibrated(&test_net, &test_feats, nov.as_ref()));
+    let t = TestSplit {
+        samples: test_samples,
+        net: test_net,
+        feats: test_feats,
+        scored: test,
+        calibrated,
+    };
+    let mut md = format!("### {name}\n\n");
+    md.push_str(&calibration_paragraph(r.calibration.as_ref()));
+    if let Some(note) = novelty_note {
+        md.push_str(&format!("{note}\n\n"));
+    }
+    if let Some(n) = &nov {
+        md.push_str(&novelty_paragraph(n));
+    }
+    let cal_dof = r.calibration.as_ref().and_then(|c| c.dof);
+    let (scenes_md, overall) = summaries(&t, &train, nov.is_some(), cal_dof);
+    md.push_str(&scenes_md);
+    if run.is_dir() {
+        let held = held_frames.as_ref().map(|h| (&held_ids[..], h));
+        write_run_files(
+            run,
+            &t,
+            held,
+            nov.as_ref(),
+            r.calibration.as_ref(),
+            &overall,
+        )?;
+    }
+    Ok(md)
+}
+
+/// The novelty term, the held-out frames it was fitted with (when fitted here) and the note
+/// to print when the run has no term. The term needs the held-out frames (to put ν on their
+/// scale) and the training frames' features, from this run's own split: computed here unless
+/// stored.
+fn novelty_term(
+    r: &mut crate::run::restore::Restored,
+    run: &Path,
+    train: &[Sample],
+    held: Vec<Sample>,
+    calibrate: bool,
+) -> Result<(
+    Option<FeatureNovelty>,
+    Option<HeldFrames>,
+    Option<&'static str>,
+)> {
+    if held.is_empty() {
+        return Ok((
+            None,
+            None,
+            Some(
+                "No feature-novelty term: the run kept no training frames out (`train --holdout 0.2`), \
+                 so Σ is the network's alone.",
+            ),
+        ));
+    }
+    if let Some(n) = r.novelty.take().filter(|n| !calibrate && n.has_poses()) {
+        // Stored by `--calibrate` from this checkpoint's weights and split: no pass over the
+        // training frames needed. (A bank stored without its poses is refitted, so the Σ
+        // scored is the current one.)
+        return Ok((Some(n), None, None));
+    }
+    let (held_net, held_feats) = frames_of(r, held)?;
+    let (_, train_feats) = frames_of(r, train.to_vec())?;
+    let sig: Vec<Matrix6<f64>> = held_net.iter().map(|f| f.sigma).collect();
+    let poses: Vec<Pose> = train.iter().map(|s| s.pose).collect();
+    let nov = FeatureNovelty::fit(&train_feats, &poses, &held_feats, &sig, NOVELTY_K)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", run.display()))?;
+    Ok((Some(nov), Some((held_net, held_feats)), None))
+}
+
+/// `--calibrate`: the calibration fitted on the held-out frames (of the predictive Σ when the
+/// run has the novelty term), with the calibrated test split's top-decile spreads.
+fn fit_calibration(
+    (held_net, held_feats): &HeldFrames,
+    test_net: &[Frame],
+    test_feats: &[Vec<f32>],
+    nov: Option<&FeatureNovelty>,
+    dof: Option<f64>,
+) -> Result<Calibration> {
+    let mut c = match nov {
+        Some(n) => Calibration {
+            with_novelty: true,
+            with_neighbours: n.has_poses(),
+            ..Calibration::fit_with(&with_novelty(held_net, held_feats, n), dof)?
+        },
+        None => Calibration::fit_with(held_net, dof)?,
+    };
+    let (mut st, mut sr): (Vec<f64>, Vec<f64>) = c
+        .calibrated(test_net, test_feats, nov)
+        .iter()
+        .map(Frame::spread)
+        .unzip();
+    c.top_decile = Some((p90(&mut st), p90(&mut sr)));
+    Ok(c)
+}
+
+/// Stores the calibration and the novelty term in the run's checkpoint.
+fn store_calibration(run: &Path, c: &Calibration, nov: Option<&FeatureNovelty>) -> Result<()> {
+    let file = if run.is_dir() {
+        run.join("checkpoint.safetensors")
+    } else {
+        run.to_path_buf()
+    };
+    let mut ck = crate::io::Checkpoint::load(&file)?;
+    ck.extra
+        .insert(CHECKPOINT_KEY.into(), serde_json::to_string(c)?);
+    if let Some(n) = nov {
+        n.store(&mut ck)?;
+    }
+    ck.save(&file)?;
+    Ok(())
+}
+
+/// The paragraph on the stored calibration (or its absence).
+fn calibration_paragraph(c: Option<&Calibration>) -> String {
+    match c {
+        Some(c) => format!(
+            "Calibration (maximum likelihood on {} held-out training frames, {}, stored in the \
+             checkpoint): {}Σ_ρρ × {:.3}, Σ_φφ × {:.3}, cross block × {:.3}.\n\n",
+            c.frames,
+            match c.dof {
+                Some(nu) => format!(
+                    "δ as a Student-t with {nu} degrees of freedom and this scale matrix, so \
+                     the calibrated regions are its own"
+                ),
+                None => "δ as a Gaussian".to_string(),
+            },
+            if c.with_novelty { "predictive " } else { "" },
+            c.scale_rho,
+            c.scale_phi,
+            (c.scale_rho * c.scale_phi).sqrt()
+        ),
+        None => {
+            "No calibration stored (`eval --uncertainty --calibrate` fits one).\n\n".to_string()
+        }
+    }
+}
+
+/// The paragraph saying how the predictive Σ is made from the novelty term `n`.
+fn novelty_paragraph(n: &FeatureNovelty) -> String {
+    format!(
+        "Predictive Σ = network's Σ + ν²·Σ̄{}: ν is each frame's mean feature distance to its {} \
+         nearest of {} training frames over the median of {} held-out frames ({:.3}), Σ̄ the \
+         network's mean Σ on those{} (`FeatureNovelty` in `src/uncertainty.rs`).\n\n",
+        if n.has_poses() { " + M" } else { "" },
+        n.meta.k,
+        n.bank.len() / n.dim,
+        n.meta.held_frames,
+        n.meta.scale,
+        match (n.has_poses(), n.meta.kernel) {
+            (false, _) => String::new(),
+            (true, None) => ", M the second moment of those neighbours' true poses about the \
+                             predicted pose"
+                .to_string(),
+            (true, Some(c)) => format!(
+                ", M the second moment of the training frames' true poses about the \
+                 predicted pose, each weighted by exp(−½((d − d_min)/h)²) in its feature \
+                 distance d (h = {c} × {:.3})",
+                n.meta.scale
+            ),
+        }
+    )
+}
+
+/// Each scene's summary and per-recording table as Markdown, then the overall summary's when
+/// there are several scenes; with the overall summary.
+fn summaries(
+    t: &TestSplit,
+    train: &[Sample],
+    has_novelty: bool,
+    cal_dof: Option<f64>,
+) -> (String, Summary) {
+    // The same constant predictor as `eval`'s and the training log's: each scene predicted
+    // by its own training frames' mean pose (chordal L2 mean rotation).
+    let (const_t, const_r, const_scenes) = crate::baseline::constant_errors(train, &t.samples);
+    let novelty = crate::baseline::novelty(train, &t.samples, &const_scenes);
+    let mut by_scene: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+    for (i, f) in t.scored.iter().enumerate() {
+        by_scene.entry(f.scene.as_str()).or_default().push(i);
+    }
+    let mut md = String::new();
+    for (scene, idx) in &by_scene {
+        let owned: Vec<Frame> = idx.iter().map(|&i| t.scored[i].clone()).collect();
+        let owned_net: Vec<Frame> = idx.iter().map(|&i| t.net[i].clone()).collect();
+        let owned_cal: Option<Vec<Frame>> = t
+            .calibrated
+            .as_ref()
+            .map(|c| idx.iter().map(|&i| c[i].clone()).collect());
+        let nov_ref: Vec<f64> = idx.iter().map(|&i| novelty[i]).collect();
+        let sum = Summary::of(
+            scene,
+            &owned,
+            owned_cal.as_deref(),
+            const_scenes[*scene],
+            Some(&nov_ref),
+            has_novelty.then_some(&owned_net[..]),
+            cal_dof,
+        );
+        md.push_str(&sum.markdown());
+        let scored = owned_cal.as_deref().unwrap_or(&owned);
+        let seqs: Vec<u32> = idx.iter().map(|&i| t.samples[i].seq).collect();
+        md.push_str(&recordings_markdown(
+            &by_recording(scored, &seqs, owned_cal.as_ref().and(cal_dof)),
+            owned_cal.is_some(),
+        ));
+    }
+    let overall = Summary::of(
+        "all scenes",
+        &t.scored,
+        t.calibrated.as_deref(),
+        (const_t, const_r),
+        Some(&novelty),
+        has_novelty.then_some(&t.net[..]),
+        cal_dof,
+    );
+    if by_scene.len() > 1 {
+        md.push_str(&overall.markdown());
+    }
+    (md, overall)
+}
+
+/// Writes the run folder's [`FRAMES_FILE`] (the test frames, then the held-out frames when
+/// this run computed them: `--calibrate`, or no stored term) and [`SUMMARY_FILE`] (`overall`).
+fn write_run_files(
+    run: &Path,
+    t: &TestSplit,
+    held: Option<(&[(u32, u32)], &HeldFrames)>,
+    nov: Option<&FeatureNovelty>,
+    calibration: Option<&Calibration>,
+    overall: &Summary,
+) -> Result<()> {
+    let scored = t.calibrated.as_deref().unwrap_or(&t.scored);
+    let nus: Vec<Option<f64>> = t.feats.iter().map(|x| nov.map(|n| n.nu(x))).collect();
+    let mut rows: Vec<FrameRow> = (0..t.scored.len())
+        .map(|i| FrameRow {
+            split: "test",
+            net: &t.net[i],
+            nu: nus[i],
+            scored: &scored[i],
+            seq: t.samples[i].seq,
+            frame: t.samples[i].frame,
+        })
+        .collect();
+    let held_scored: Option<(&[(u32, u32)], &[Frame], Vec<Frame>, Vec<f64>)> =
+        held.zip(nov).map(|((ids, (hn, hf)), n)| {
+            let fr = match calibration {
+                Some(c) => c.calibrated(hn, hf, Some(n)),
+                None => with_novelty(hn, hf, n),
+            };
+            (ids, &hn[..], fr, hf.iter().map(|x| n.nu(x)).collect())
+        });
+    if let Some((ids, hn, hs, hnu)) = &held_scored {
+        rows.extend((0..hn.len()).map(|i| FrameRow {
+            split: "held-out",
+            net: &hn[i],
+            nu: Some(hnu[i]),
+            scored: &hs[i],
+            seq: ids[i].0,
+            frame: ids[i].1,
+        }));
+    }
+    write_frames_csv(&run.join(FRAMES_FILE), &rows)?;
+    let json = serde_json::to_string_pretty(overall)?;
+    crate::io::write_atomic(&run.join(SUMMARY_FILE), |w| {
+        Ok(w.write_all(json.as_bytes())?)
+    })
 }
