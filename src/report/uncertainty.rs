@@ -441,15 +441,14 @@ fn write_run_files(
             frame: t.samples[i].frame,
         })
         .collect();
-    let held_scored: Option<(&[(u32, u32)], &[Frame], Vec<Frame>, Vec<f64>)> =
-        held.zip(nov).map(|((ids, (hn, hf)), n)| {
-            let fr = match calibration {
-                Some(c) => c.calibrated(hn, hf, Some(n)),
-                None => with_novelty(hn, hf, n),
-            };
-            (ids, &hn[..], fr, hf.iter().map(|x| n.nu(x)).collect())
-        });
-    if let Some((ids, hn, hs, hnu)) = &held_scored {
+    let held_scored: Option<(Vec<Frame>, Vec<f64>)> = held.zip(nov).map(|((_, (hn, hf)), n)| {
+        let fr = match calibration {
+            Some(c) => c.calibrated(hn, hf, Some(n)),
+            None => with_novelty(hn, hf, n),
+        };
+        (fr, hf.iter().map(|x| n.nu(x)).collect())
+    });
+    if let (Some((ids, (hn, _))), Some((hs, hnu))) = (held, &held_scored) {
         rows.extend((0..hn.len()).map(|i| FrameRow {
             split: "held-out",
             net: &hn[i],

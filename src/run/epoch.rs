@@ -126,7 +126,7 @@ impl Trainer {
             ));
             let due = match self.options.checkpoint_every {
                 Some(0) => false,
-                Some(k) => prog.step % k == 0,
+                Some(k) => prog.step.is_multiple_of(k),
                 None => last_save.elapsed().as_secs_f64() >= 60.0 * self.options.checkpoint_minutes,
             };
             if due && prog.step < nb {
