@@ -5,7 +5,7 @@ use super::seeds;
 use crate::data::{self, Loader, LoaderConfig, Split};
 use crate::metrics::{median_errors, SceneErrors};
 use crate::run::infer::predict_outputs;
-use crate::run::restore::restore;
+use crate::run::restore::{restore, Restored};
 use anyhow::Result;
 use std::path::{Path, PathBuf};
 
@@ -51,26 +51,13 @@ fn run_errors(
     constant: &mut Option<SceneErrors>,
 ) -> Result<(String, String, SceneErrors)> {
     let mut r = restore(run)?;
-    let dir = data_dir
-        .map(Path::to_path_buf)
-        .unwrap_or(r.cfg.data.clone());
-    let sc = if scenes.is_empty() {
-        r.cfg.scenes.clone()
-    } else {
-        scenes.to_vec()
-    };
+    let (dir, sc) = run_data(&r, data_dir, scenes);
     let samples = data::load_split(&dir, &sc, Split::Test)?;
     if constant.is_none() {
         let train = data::load_split(&dir, &sc, Split::Train)?;
         *constant = Some(crate::baseline::constant_errors(&train, &samples).2);
     }
-    let mut lc = LoaderConfig {
-        batch_size: 16,
-        shuffle: false,
-        ..LoaderConfig::default()
-    };
-    lc.transform.resize = Some(r.cfg.size);
-    let l = Loader::new(samples, lc);
+    let l = eval_loader(samples, r.cfg.size);
     let outs = predict_outputs(&mut r.net, &l)?;
     let preds: Vec<_> = outs.iter().map(|o| r.loss.predict(o)).collect();
     let (_, _, per) = median_errors(l.samples(), &preds);
@@ -89,6 +76,35 @@ fn run_errors(
         r.epoch
     );
     Ok((key, name, per))
+}
+
+/// The data a restored run is evaluated on: `data_dir` (default the run's own) and `scenes`
+/// (default the run's own).
+pub(super) fn run_data(
+    r: &Restored,
+    data_dir: Option<&Path>,
+    scenes: &[String],
+) -> (PathBuf, Vec<String>) {
+    let dir = data_dir
+        .map(Path::to_path_buf)
+        .unwrap_or(r.cfg.data.clone());
+    let sc = if scenes.is_empty() {
+        r.cfg.scenes.clone()
+    } else {
+        scenes.to_vec()
+    };
+    (dir, sc)
+}
+
+/// The samples in order, in batches of 16, resized to `size` as the run was trained.
+pub(super) fn eval_loader(samples: Vec<data::Sample>, size: usize) -> Loader {
+    let mut lc = LoaderConfig {
+        batch_size: 16,
+        shuffle: false,
+        ..LoaderConfig::default()
+    };
+    lc.transform.resize = Some(size);
+    Loader::new(samples, lc)
 }
 
 /// A column of several seeds is named after their common parent folder.

@@ -15,14 +15,7 @@ pub fn frames_of(
     r: &mut crate::run::restore::Restored,
     samples: Vec<Sample>,
 ) -> Result<(Vec<Frame>, Vec<Vec<f32>>)> {
-    use crate::data::{Loader, LoaderConfig};
-    let mut lc = LoaderConfig {
-        batch_size: 16,
-        shuffle: false,
-        ..LoaderConfig::default()
-    };
-    lc.transform.resize = Some(r.cfg.size);
-    let l = Loader::new(samples, lc);
+    let l = super::table::eval_loader(samples, r.cfg.size);
     let (outs, feats) = crate::run::infer::predict_outputs_features(&mut r.net, &l)?;
     let frames = l
         .samples()
@@ -148,14 +141,7 @@ fn run_section(
             r.loss.name()
         ));
     }
-    let dir = data_dir
-        .map(Path::to_path_buf)
-        .unwrap_or(r.cfg.data.clone());
-    let sc = if scenes.is_empty() {
-        r.cfg.scenes.clone()
-    } else {
-        scenes.to_vec()
-    };
+    let (dir, sc) = super::table::run_data(&r, data_dir, scenes);
     let (train, held) = holdout_split(
         load_split(&dir, &sc, Split::Train)?,
         r.cfg.calib_holdout,
