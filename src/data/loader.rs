@@ -18,8 +18,9 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rayon::prelude::*;
 
+use super::error::DataError;
+use super::sevenscenes::Sample;
 use super::transform::{finish_into, load_resized, TransformConfig};
-use super::{DataError, Sample};
 use crate::Pose;
 
 /// One batch of network inputs and targets.
@@ -177,7 +178,7 @@ impl Loader {
             .into_iter()
             .map(|c| {
                 let m = c.len();
-                (c[super::shard_range(m, rank, ranks)].to_vec(), m)
+                (c[super::shard::shard_range(m, rank, ranks)].to_vec(), m)
             })
             .collect();
         let expected = chunks.len();

@@ -9,7 +9,7 @@
 
 use std::path::Path;
 
-use super::DataError;
+use super::error::DataError;
 use crate::Pose;
 
 /// Largest accepted `max |RᵀR − I|` entry. Printing with 7 digits gives ~1e-7, KinectFusion drift

@@ -11,7 +11,8 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use super::{read_pose_file, DataError};
+use super::error::DataError;
+use super::pose_txt::read_pose_file;
 use crate::Pose;
 
 /// Which split file to read.

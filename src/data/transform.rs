@@ -11,7 +11,7 @@ use std::path::Path;
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
 
-use super::DataError;
+use super::error::DataError;
 
 /// ImageNet channel means (RGB), as in torchvision.
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];

@@ -27,8 +27,9 @@ use std::collections::HashSet;
 use std::io::Write;
 use std::path::Path;
 
+use super::error::{IoError, WriteError};
 use super::pickle::opcodes as op;
-use super::{write_atomic_as, IoError, WriteError};
+use super::write_atomic_as;
 use crate::Tensor;
 
 /// The folder every entry sits in (what `torch.save` to a buffer names it).

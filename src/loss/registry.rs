@@ -32,7 +32,7 @@ impl LossKind {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::loss::LOSS_NAMES;
+    use crate::loss::kind::LOSS_NAMES;
 
     #[test]
     fn names_round_trip_through_every_interface() {

@@ -64,7 +64,7 @@ pub fn reference_init(net: &mut PoseNet, seed: u64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::PoseNetConfig;
+    use crate::model::posenet::PoseNetConfig;
 
     fn std_of(v: &[f32]) -> f64 {
         let n = v.len() as f64;
@@ -75,7 +75,7 @@ mod tests {
     #[test]
     fn reference_init_is_kaiming_fan_in_with_zero_biases() {
         let cfg = PoseNetConfig {
-            arch: crate::model::Arch::ResNet18,
+            arch: crate::model::resnet::Arch::ResNet18,
             hidden: 256,
             outputs: 7,
             ..PoseNetConfig::default()

@@ -1,6 +1,6 @@
 //! The synthetic scene's parameters ([`SynthConfig`]) and what a render wrote ([`SynthSummary`]).
 
-use super::Split;
+use crate::data::sevenscenes::Split;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct SynthConfig {

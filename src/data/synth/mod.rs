@@ -35,14 +35,13 @@
 //! - [`scene`]: the room's geometry and ray intersection; [`texture`]: its surfaces' colours.
 //! - [`render`]: shading and ray casting one view; [`writer`]: the scene folder on disk.
 
+mod albedo;
 mod config;
 mod paths;
 mod render;
 mod scene;
 mod texture;
 mod writer;
-
-use super::{DataError, Split};
 
 pub use config::{PathKind, SynthConfig, SynthConfigError, SynthSummary};
 pub use paths::{camera_path, camera_rotation, scan_route};
@@ -125,7 +124,7 @@ mod scan_tests {
     use super::scene::Scene;
     use super::*;
     use crate::baseline::{constant_errors, share_near};
-    use crate::data::Sample;
+    use crate::data::sevenscenes::Sample;
     use std::path::PathBuf;
 
     fn samples(cfg: &SynthConfig, seqs: std::ops::RangeInclusive<u32>) -> Vec<Sample> {

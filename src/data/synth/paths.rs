@@ -3,7 +3,7 @@
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::{PathKind, SynthConfig};
+use super::config::{PathKind, SynthConfig};
 use crate::Pose;
 
 /// SplitMix64 finaliser: turns (seed, stream) into an independent 64-bit seed.

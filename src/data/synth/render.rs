@@ -1,8 +1,8 @@
 //! Shading and ray casting one view of the scene.
 
+use super::config::SynthConfig;
 use super::scene::{Scene, Surface};
 use super::texture::scale;
-use super::SynthConfig;
 use crate::Pose;
 
 impl Scene {

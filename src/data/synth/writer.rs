@@ -5,9 +5,11 @@ use std::path::{Path, PathBuf};
 use image::{ImageBuffer, Luma};
 use rayon::prelude::*;
 
+use super::config::{SynthConfig, SynthSummary};
 use super::paths::camera_path;
 use super::scene::Scene;
-use super::{DataError, Split, SynthConfig, SynthSummary};
+use crate::data::error::DataError;
+use crate::data::sevenscenes::Split;
 use crate::Pose;
 
 /// Renders the scene into `out` (created if needed), which becomes a 7-Scenes scene folder:
