@@ -22,7 +22,7 @@ pub const NEAR_M: f64 = 0.25;
 pub const NEAR_DEG: f64 = 10.0;
 
 /// The mean pose: mean translation and chordal L2 mean rotation. Identity for no poses.
-pub fn mean_pose(poses: &[Pose]) -> Pose {
+pub(crate) fn mean_pose(poses: &[Pose]) -> Pose {
     if poses.is_empty() {
         return Pose::IDENTITY;
     }
@@ -48,7 +48,7 @@ pub fn mean_pose(poses: &[Pose]) -> Pose {
 }
 
 /// Per scene, the mean pose of its training samples.
-pub fn mean_poses_by_scene(train: &[Sample]) -> BTreeMap<String, Pose> {
+pub(crate) fn mean_poses_by_scene(train: &[Sample]) -> BTreeMap<String, Pose> {
     let mut by: BTreeMap<String, Vec<Pose>> = BTreeMap::new();
     for s in train {
         by.entry(s.scene.clone()).or_default().push(s.pose);
@@ -58,7 +58,7 @@ pub fn mean_poses_by_scene(train: &[Sample]) -> BTreeMap<String, Pose> {
 
 /// The constant predictor's median errors on `test` (overall, and per scene), each scene
 /// predicted by the mean pose of its own training samples.
-pub fn constant_errors(train: &[Sample], test: &[Sample]) -> (f64, f64, SceneErrors) {
+pub(crate) fn constant_errors(train: &[Sample], test: &[Sample]) -> (f64, f64, SceneErrors) {
     let means = mean_poses_by_scene(train);
     let preds: Vec<Pose> = test
         .iter()

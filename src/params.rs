@@ -153,7 +153,7 @@ impl ParamStore {
 }
 
 /// Called with a parameter's gradient once it is final (see [`Gradients::on_ready`]).
-pub type ReadyHook = Box<dyn FnMut(ParamId, &Tensor) + Send>;
+pub(crate) type ReadyHook = Box<dyn FnMut(ParamId, &Tensor) + Send>;
 
 /// Gradients of the trainable parameters, indexed like the [`ParamStore`] they belong to.
 #[derive(Default)]

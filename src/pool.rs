@@ -10,7 +10,7 @@
 //!
 //! A worker that waits for another thread must not simply block: that thread may itself have
 //! injected rayon work (the loader decodes batches with a parallel loop) which, on a one-thread
-//! pool, only the waiting worker could run. [`recv`] and [`join`] run pending pool jobs while
+//! pool, only the waiting worker could run. `recv` and [`join`] run pending pool jobs while
 //! they wait.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -24,7 +24,7 @@ const NAP: Duration = Duration::from_micros(200);
 
 /// Runs `f` on a worker of the current (global) rayon pool and returns its result; panics
 /// propagate. On a worker already, runs it in place. Meanwhile the other workers are kept
-/// awake ([`KeepAwake`]).
+/// awake (`KeepAwake`).
 pub fn run<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
@@ -42,7 +42,7 @@ pub fn run<R: Send>(f: impl FnOnce() -> R + Send) -> R {
 /// looks they yield the core to any other runnable thread (the loader). Started from a worker,
 /// one spinning job per other worker; a spinner that lands on the starting worker itself (it
 /// would spin inside that worker's own stack) returns at once.
-pub struct KeepAwake {
+pub(crate) struct KeepAwake {
     stop: Arc<AtomicBool>,
 }
 
@@ -98,7 +98,7 @@ fn help() -> bool {
 }
 
 /// `rx.recv()`, running pool jobs while nothing has arrived (on a rayon worker).
-pub fn recv<T>(rx: &Receiver<T>) -> Result<T, RecvError> {
+pub(crate) fn recv<T>(rx: &Receiver<T>) -> Result<T, RecvError> {
     if rayon::current_thread_index().is_none() {
         return rx.recv();
     }

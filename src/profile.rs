@@ -4,29 +4,26 @@
 //! differ from isolated ones by the state of the caches). Off (one relaxed load per scope)
 //! unless the variable is set.
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
 static TABLE: Mutex<Vec<(&'static str, f64, u64)>> = Mutex::new(Vec::new());
-static FORCE: AtomicBool = AtomicBool::new(false);
 
 /// Whether scopes are being timed.
-pub fn enabled() -> bool {
+pub(crate) fn enabled() -> bool {
     static ENV: OnceLock<bool> = OnceLock::new();
-    FORCE.load(Ordering::Relaxed)
-        || *ENV.get_or_init(|| std::env::var_os("LIEPOSENET_PROFILE").is_some_and(|v| v != "0"))
+    *ENV.get_or_init(|| std::env::var_os("LIEPOSENET_PROFILE").is_some_and(|v| v != "0"))
 }
 
 /// Whether convolutions are timed per geometry (`LIEPOSENET_PROFILE=2`).
-pub fn detailed() -> bool {
+pub(crate) fn detailed() -> bool {
     static ENV: OnceLock<bool> = OnceLock::new();
     *ENV.get_or_init(|| std::env::var("LIEPOSENET_PROFILE").is_ok_and(|v| v == "2"))
 }
 
 /// `prefix` alone, or (when [`detailed`]) `prefix` and `detail()` as one name that lives for
 /// the process (each distinct name is leaked once: a few dozen per network).
-pub fn label(prefix: &'static str, detail: impl FnOnce() -> String) -> &'static str {
+pub(crate) fn label(prefix: &'static str, detail: impl FnOnce() -> String) -> &'static str {
     if !detailed() {
         return prefix;
     }
@@ -41,13 +38,8 @@ pub fn label(prefix: &'static str, detail: impl FnOnce() -> String) -> &'static 
     n
 }
 
-/// Turns timing on from code (the bench's `--profile`).
-pub fn enable() {
-    FORCE.store(true, Ordering::Relaxed);
-}
-
 /// Times the rest of the enclosing block under `name` when profiling is on.
-pub struct Scope(Option<(&'static str, Instant)>);
+pub(crate) struct Scope(Option<(&'static str, Instant)>);
 
 pub fn scope(name: &'static str) -> Scope {
     Scope(enabled().then(|| (name, Instant::now())))
@@ -70,7 +62,7 @@ impl Drop for Scope {
 }
 
 /// Clears the table (after warm-up steps).
-pub fn reset() {
+pub(crate) fn reset() {
     TABLE.lock().unwrap_or_else(|e| e.into_inner()).clear();
 }
 

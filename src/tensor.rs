@@ -9,7 +9,7 @@ const PAR_ZERO: usize = 1 << 18;
 /// blocks for reuse (see `memory`), so `calloc` must clear them, on one thread, while the
 /// others wait for the convolution that will overwrite them (measured: a serial memset of
 /// every forward output, ~200 MB per step at 128×171).
-pub fn zeroed(n: usize) -> Vec<f32> {
+pub(crate) fn zeroed(n: usize) -> Vec<f32> {
     if n < PAR_ZERO {
         return vec![0.0; n];
     }

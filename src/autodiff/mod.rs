@@ -102,12 +102,6 @@ impl<'a> BackCtx<'a> {
             slot @ None => *slot = Some(g),
         }
     }
-    /// The gradient buffer of input `id`, zero-filled on first use, for ops that accumulate
-    /// straight into it.
-    pub fn grad_mut(&mut self, id: usize) -> &mut Tensor {
-        let shape = &self.nodes[id].shape;
-        self.grads[id].get_or_insert_with(|| Tensor::zeros(shape))
-    }
 }
 
 impl Tape {

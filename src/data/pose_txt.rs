@@ -3,7 +3,7 @@
 //!
 //! The 7-Scenes matrices come from KinectFusion and are printed with about 7 significant digits, so
 //! their rotation blocks are only approximately orthonormal. We accept a deviation up to
-//! [`ORTHONORMAL_TOLERANCE`], then replace the block by the nearest rotation (polar
+//! `ORTHONORMAL_TOLERANCE`, then replace the block by the nearest rotation (polar
 //! decomposition) before converting it to a quaternion, so every pose that leaves this module is
 //! exactly rigid up to f64 rounding.
 
@@ -14,10 +14,10 @@ use crate::Pose;
 
 /// Largest accepted `max |RᵀR − I|` entry. Printing with 7 digits gives ~1e-7, KinectFusion drift
 /// a little more; a matrix scaled by 1 % already gives 0.02, so this still rejects non-rigid input.
-pub const ORTHONORMAL_TOLERANCE: f64 = 1e-2;
+pub(crate) const ORTHONORMAL_TOLERANCE: f64 = 1e-2;
 
 /// Tolerance on the bottom row `0 0 0 1`.
-pub const BOTTOM_ROW_TOLERANCE: f64 = 1e-6;
+pub(crate) const BOTTOM_ROW_TOLERANCE: f64 = 1e-6;
 
 /// Parses the text of a pose file. The error says what is wrong and, where one line is at fault,
 /// which (1-based) line.
@@ -129,7 +129,7 @@ fn clip(tok: &str) -> String {
 }
 
 /// `max_ij |(RᵀR − I)_ij|`.
-pub fn orthonormality_error(r: &[[f64; 3]; 3]) -> f64 {
+pub(crate) fn orthonormality_error(r: &[[f64; 3]; 3]) -> f64 {
     let mut worst: f64 = 0.0;
     for i in 0..3 {
         for j in 0..3 {
@@ -153,7 +153,7 @@ fn det3(r: &[[f64; 3]; 3]) -> f64 {
 
 /// Orthogonal polar factor of a near-rotation by Newton's iteration `X ← (X + X⁻ᵀ)/2`, which
 /// converges quadratically for `‖RᵀR − I‖ < 1` and, unlike an SVD, has no failure mode.
-pub fn nearest_rotation(r: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+pub(crate) fn nearest_rotation(r: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
     let mut x = *r;
     for _ in 0..30 {
         let d = det3(&x);

@@ -45,7 +45,7 @@ pub struct Sample {
 }
 
 /// True if `dir` looks like one scene (holds a split file).
-pub fn is_scene_dir(dir: &Path) -> bool {
+pub(crate) fn is_scene_dir(dir: &Path) -> bool {
     dir.join(Split::Train.file_name()).is_file() || dir.join(Split::Test.file_name()).is_file()
 }
 
@@ -168,7 +168,7 @@ pub fn parse_split_text(text: &str, path: &Path) -> Result<Vec<u32>, DataError> 
 }
 
 /// Loads one scene's split.
-pub fn load_scene_split(
+pub(crate) fn load_scene_split(
     scene_dir: &Path,
     scene: &str,
     split: Split,

@@ -249,7 +249,7 @@ fn jitter_rng(seed: u64, epoch: u64, index: u64) -> rand::rngs::StdRng {
 
 /// Applies colour jitter in place on the CHW tensor *before* normalisation (values in [0, 1]),
 /// following torchvision's tensor formulas (grey = 0.299 R + 0.587 G + 0.114 B; each op clamps).
-pub fn jitter_chw(
+pub(crate) fn jitter_chw(
     chw01: &mut [f32],
     plane: usize,
     j: &ColorJitter,
@@ -356,7 +356,13 @@ fn hsv_to_rgb(h: f32, s: f32, v: f32) -> (f32, f32, f32) {
 
 /// The full per-sample transform of an already-resized image into `out` (CHW, normalised).
 /// `epoch` and `index` only matter when jitter is on.
-pub fn finish_into(img: &RgbImage, cfg: &TransformConfig, epoch: u64, index: u64, out: &mut [f32]) {
+pub(crate) fn finish_into(
+    img: &RgbImage,
+    cfg: &TransformConfig,
+    epoch: u64,
+    index: u64,
+    out: &mut [f32],
+) {
     match &cfg.jitter {
         None => normalize_into(img, out),
         Some(j) => {
@@ -378,7 +384,7 @@ pub fn finish_into(img: &RgbImage, cfg: &TransformConfig, epoch: u64, index: u64
 }
 
 /// Decode + resize: the expensive, epoch-independent part (what the in-memory cache stores).
-pub fn load_resized(path: &Path, size: Option<usize>) -> Result<RgbImage, DataError> {
+pub(crate) fn load_resized(path: &Path, size: Option<usize>) -> Result<RgbImage, DataError> {
     Ok(resize_shorter(decode_image(path)?, size))
 }
 

@@ -17,7 +17,7 @@ use super::{read_file, CheckpointError, IoError, WriteError};
 use crate::Tensor;
 
 pub const FORMAT: &str = "lieposenet-checkpoint";
-pub const FORMAT_VERSION: u32 = 1;
+pub(crate) const FORMAT_VERSION: u32 = 1;
 
 const MODEL: &str = "model.";
 

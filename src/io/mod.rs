@@ -1,7 +1,7 @@
 //! Reading and writing weights: PyTorch `.pth` import, safetensors, and training checkpoints.
 //!
-//! - [`pth`]: `torch.save` zip archives, parsed by our own pickle interpreter ([`pickle`]).
-//! - [`pth_write`]: state dicts written as `torch.save` zip archives (`torch.load` reads them).
+//! - [`pth`]: `torch.save` zip archives, parsed by our own pickle interpreter (`pickle`).
+//! - `pth_write`: state dicts written as `torch.save` zip archives (`torch.load` reads them).
 //! - [`safetensors_io`]: safetensors files of our f32 tensors, written atomically.
 //! - [`checkpoint`]: model + loss parameters + Adam state + epoch/config in one safetensors file.
 //! - [`load_weights`]: any of the three, decided by the file's content, not its extension.
@@ -11,7 +11,7 @@ mod dtype;
 mod error;
 mod pickle;
 pub mod pth;
-pub mod pth_write;
+mod pth_write;
 pub mod safetensors_io;
 
 pub use checkpoint::Checkpoint;

@@ -19,10 +19,11 @@ use crate::Tensor;
 
 /// Keys tried, in order, when the top-level dict holds no tensors itself (training scripts
 /// commonly save `{"epoch": .., "state_dict": ..}` or `{"model": ..}`).
-pub const WRAPPER_KEYS: [&str; 5] = ["state_dict", "model_state_dict", "model", "net", "module"];
+pub(crate) const WRAPPER_KEYS: [&str; 5] =
+    ["state_dict", "model_state_dict", "model", "net", "module"];
 
 /// The state dict in a `.pth` file, in file order. If the top level holds no tensors, the first
-/// of [`WRAPPER_KEYS`] present is descended into. Entries that are not tensors are skipped.
+/// of `WRAPPER_KEYS` present is descended into. Entries that are not tensors are skipped.
 pub fn load_pth(path: &Path) -> Result<NamedTensors, IoError> {
     let bytes = read_file(path)?;
     parse_pth_bytes(&bytes, &path.display().to_string())
@@ -58,7 +59,7 @@ pub fn parse_pth_bytes_key(
 /// tensors anyway (the foreign objects stay inert placeholders).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Globals {
-    /// Only what `torch.save(model.state_dict())` writes (see [`is_state_dict_global`]).
+    /// Only what `torch.save(model.state_dict())` writes (see `is_state_dict_global`).
     #[default]
     StateDictOnly,
     /// Any global; unknown objects are skipped.
@@ -68,7 +69,7 @@ pub enum Globals {
 /// The globals a state dict needs: `collections.OrderedDict`, torch's tensor and parameter
 /// rebuild functions, `torch.nn.parameter.Parameter`, `torch.Tensor`, `torch.Size`,
 /// `torch.device` and the storage classes (`torch.FloatStorage`, …, `torch.UntypedStorage`).
-pub fn is_state_dict_global(module: &str, name: &str) -> bool {
+pub(crate) fn is_state_dict_global(module: &str, name: &str) -> bool {
     match module {
         "collections" => name == "OrderedDict",
         "torch._utils" => matches!(

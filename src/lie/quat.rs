@@ -9,7 +9,7 @@ use super::{series, so3};
 /// Below this norm the raw quaternion's derivative factor `1/|q|` is capped at `1/QUAT_NORM_MIN`,
 /// so a collapsed network output gives a large but finite gradient (pointing the right way);
 /// the rotation itself is still `q/|q|` for any `q ≠ 0`, and the identity for `q = 0`.
-pub const QUAT_NORM_MIN: f64 = 1e-6;
+pub(crate) const QUAT_NORM_MIN: f64 = 1e-6;
 
 /// A raw quaternion, normalised.
 #[derive(Clone, Copy, Debug)]
@@ -20,7 +20,7 @@ pub struct Normalized<T: Real> {
     pub inv_norm: T,
 }
 
-/// Normalise a raw quaternion (see [`QUAT_NORM_MIN`] for the guard).
+/// Normalise a raw quaternion (see `QUAT_NORM_MIN` for the guard).
 pub fn normalize<T: Real>(q: &Vector4<T>) -> Normalized<T> {
     let n = q.norm();
     let floor = lit::<T>(QUAT_NORM_MIN);
@@ -133,7 +133,7 @@ pub fn from_rotation<T: Real>(r: &Matrix3<T>) -> Vector4<T> {
     }
 }
 
-/// `∂q̂/∂q` for `q̂ = q/|q|`: `(I − q̂q̂ᵀ)/|q|` (with the [`QUAT_NORM_MIN`] cap).
+/// `∂q̂/∂q` for `q̂ = q/|q|`: `(I − q̂q̂ᵀ)/|q|` (with the `QUAT_NORM_MIN` cap).
 pub fn normalize_jacobian<T: Real>(q: &Vector4<T>) -> Matrix4<T> {
     let n = normalize(q);
     (Matrix4::identity() - n.q * n.q.transpose()) * n.inv_norm

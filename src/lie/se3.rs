@@ -145,7 +145,7 @@ impl<T: Real> Mul for Se3<T> {
 
 /// The coupling block `Q(ρ, φ)` of the SE(3) left Jacobian (Barfoot, "State Estimation for
 /// Robotics", eq. 7.86), with coefficients from `series` so it is accurate at every θ.
-pub fn q_block<T: Real>(rho: &Vector3<T>, phi: &Vector3<T>) -> Matrix3<T> {
+pub(crate) fn q_block<T: Real>(rho: &Vector3<T>, phi: &Vector3<T>) -> Matrix3<T> {
     let theta = phi.norm();
     let p = so3::hat(phi);
     let r = so3::hat(rho);

@@ -39,7 +39,7 @@ impl Init {
 /// Re-initialises `net` with the reference code's from-scratch scheme (see the module docs),
 /// drawing from `seed`. Convolution weights are the 4-D `*.weight` tensors, linear weights the
 /// 2-D ones; a `*.bias` whose weight is 2-D is a linear bias and becomes zero.
-pub fn reference_init(net: &mut PoseNet, seed: u64) {
+pub(crate) fn reference_init(net: &mut PoseNet, seed: u64) {
     let mut rng = StdRng::seed_from_u64(seed ^ 0x5EED_1A17);
     let linear_biases: Vec<String> = net
         .params

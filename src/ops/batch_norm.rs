@@ -15,9 +15,7 @@ use crate::params::ParamStore;
 use crate::tensor::Tensor;
 use rayon::prelude::*;
 
-pub use super::bn_core::{
-    set_channel_reducer, BatchNormParams, ChannelReducer, ChannelReducerGuard,
-};
+pub use super::bn_core::{BatchNormParams, ChannelReducer, ChannelReducerGuard};
 
 /// batch_norm2d(x) for x `[N, C, H, W]`. In training mode it also updates the running
 /// statistics in `params`.

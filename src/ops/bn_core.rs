@@ -34,7 +34,7 @@ static REDUCER: RwLock<Option<ChannelReducer>> = RwLock::new(None);
 
 /// Sets (or, with `None`, clears) the process-wide [`ChannelReducer`]; returns the one it
 /// replaces. Prefer [`ChannelReducerGuard`], which puts the previous one back when dropped.
-pub fn set_channel_reducer(r: Option<ChannelReducer>) -> Option<ChannelReducer> {
+pub(crate) fn set_channel_reducer(r: Option<ChannelReducer>) -> Option<ChannelReducer> {
     std::mem::replace(&mut *REDUCER.write().unwrap_or_else(|e| e.into_inner()), r)
 }
 

@@ -4,17 +4,17 @@
 //! rules), computes its output eagerly and records its backward closure.
 
 pub mod add;
-pub mod batch_norm;
+mod batch_norm;
 mod bn_core;
 mod bn_fold;
-pub mod bn_fused;
+mod bn_fused;
 mod common;
 pub mod conv2d;
 pub mod dropout;
 pub mod linear;
 pub mod pool;
-pub mod reduce;
-pub mod unary;
+mod reduce;
+mod unary;
 pub mod weight_cache;
 
 pub use add::add;

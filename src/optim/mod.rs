@@ -133,7 +133,7 @@ fn adam_chunk_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &A
 
 /// StepLR: the learning rate is multiplied by `gamma` every `step_size` epochs.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct StepLr {
+pub(crate) struct StepLr {
     pub step_size: usize,
     pub gamma: f64,
 }

@@ -1,4 +1,4 @@
-//! What trained runs show: Table I ([`table`]), the paper's figures ([`figures`]), runs grouped
+//! What trained runs show: Table I ([`table()`]), the paper's figures ([`figures`]), runs grouped
 //! by seed ([`seeds`]), and `eval --uncertainty` with its figures ([`uncertainty`],
 //! [`uncertainty_figures`]). Above [`crate::run`], below the command line.
 

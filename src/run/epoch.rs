@@ -12,7 +12,7 @@ use std::time::Instant;
 impl Trainer {
     /// Trains from the current epoch (or the mid-epoch position of the checkpoint resumed from)
     /// to `cfg.epochs`, calling `on_epoch` after each. Checkpoints after every epoch and, per
-    /// [`RunOptions`], inside epochs; stops on a non-finite loss or gradient unless told to skip.
+    /// `RunOptions`, inside epochs; stops on a non-finite loss or gradient unless told to skip.
     pub fn run(&mut self, progress: bool, mut on_epoch: impl FnMut(&EpochMetrics)) -> Result<()> {
         std::fs::create_dir_all(&self.cfg.out)
             .with_context(|| format!("{}: cannot create the run folder", self.cfg.out.display()))?;

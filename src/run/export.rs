@@ -10,7 +10,7 @@ pub enum ExportFormat {
     /// `.safetensors`: the state dict plus string metadata (loss, arch, hidden, …).
     Safetensors,
     /// `.pth`: what `torch.save(state_dict)` writes; `torch.load(f, weights_only=True)` reads
-    /// it as an `OrderedDict` of float32 tensors (see [`crate::io::pth_write`]).
+    /// it as an `OrderedDict` of float32 tensors (see `crate::io::pth_write`).
     Pth,
 }
 

@@ -38,7 +38,7 @@ pub fn predict_outputs_features(net: &mut PoseNet, loader: &Loader) -> Result<Ou
 }
 
 /// The network's part of an optimisation step (after [`Adam::begin_step`]): one Adam update of
-/// every trainable parameter with its gradient, in the store's order. [`Trainer::step`] runs
+/// every trainable parameter with its gradient, in the store's order. `Trainer::step` runs
 /// it; the PyTorch parity test runs it on PyTorch's step to check the deltas it makes.
 pub fn update_network(
     adam: &mut Adam,

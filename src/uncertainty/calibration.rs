@@ -86,11 +86,11 @@ pub struct Calibration {
     pub dof: Option<f64>,
 }
 
-/// `eval --uncertainty` writes the overall [`Summary`] of a run folder here; `report` plots it.
+/// `eval --uncertainty` writes the overall `Summary` of a run folder here; `report` plots it.
 pub const SUMMARY_FILE: &str = "uncertainty.json";
 
 /// `eval --uncertainty` writes every scored frame here (one row each), for users' own plots
-/// and fits: see [`write_frames_csv`].
+/// and fits: see `write_frames_csv`.
 pub const FRAMES_FILE: &str = "uncertainty_frames.csv";
 
 /// Key of the calibration in a checkpoint's `extra` map.
@@ -271,7 +271,7 @@ impl Calibration {
 /// `predict`'s uncertainty fields for one image: Σ (calibrated when a calibration is stored),
 /// per-axis 1σ in metres and degrees, the spreads `√tr Σ_ρρ` (m) and `√tr Σ_φφ` (°), and, when
 /// the calibration recorded the test split's top decile, whether this frame is in it.
-pub fn describe_covariance(
+pub(crate) fn describe_covariance(
     j: &mut serde_json::Value,
     sigma: &[[f64; 6]; 6],
     cal: Option<&Calibration>,

@@ -17,7 +17,7 @@ pub struct Frame {
     pub t_err: f64,
     /// Rotation error, degrees.
     pub r_err: f64,
-    /// The predicted pose μ (the neighbour term of [`FeatureNovelty`] measures from it).
+    /// The predicted pose μ (the neighbour term of `FeatureNovelty` measures from it).
     pub pred: Pose,
 }
 

@@ -8,7 +8,7 @@ use nalgebra::Matrix6;
 use serde::{Deserialize, Serialize};
 
 /// Neighbours a frame's novelty averages over.
-pub const NOVELTY_K: usize = 10;
+pub(crate) const NOVELTY_K: usize = 10;
 /// Bandwidth of the neighbour term's kernel, as a share of the held-out frames' median
 /// novelty distance (the ν scale): a bank frame whose features lie this much farther than the
 /// nearest one's weighs e^{-1/2} of it.
@@ -17,9 +17,9 @@ pub const NOVELTY_KERNEL: f64 = 0.4;
 /// grows by at most this × features × 4 bytes (32 MiB at the default 2048 hidden units).
 pub const NOVELTY_BANK_MAX: usize = 4096;
 /// Key of [`NoveltyMeta`] in a checkpoint's `extra` map.
-pub const NOVELTY_KEY: &str = "uncertainty_novelty";
+pub(crate) const NOVELTY_KEY: &str = "uncertainty_novelty";
 /// Name of the bank tensor `[frames, features]` in a checkpoint.
-pub const NOVELTY_TENSOR: &str = "novelty.bank";
+pub(crate) const NOVELTY_TENSOR: &str = "novelty.bank";
 /// Name of the bank frames' true poses `[frames, 7]` (t, then q as w x y z) in a checkpoint.
 pub const NOVELTY_POSES: &str = "novelty.poses";
 
@@ -47,7 +47,7 @@ pub struct NoveltyMeta {
 /// cannot see) is what sets most of its error. The features the network's last layer reads do
 /// see it: a frame whose features lie far from every training frame's is one the network has
 /// to extrapolate to. So the predictive covariance is `Σ = Σ_net + ν²·Σ̄`, with ν the mean
-/// Euclidean distance from the frame's features to its [`NOVELTY_K`] nearest training frames'
+/// Euclidean distance from the frame's features to its `NOVELTY_K` nearest training frames'
 /// features over the median of that distance on the held-out frames, and Σ̄ the network's mean
 /// Σ there: on a typical held-out frame the two parts weigh the same.
 ///

@@ -45,9 +45,9 @@ pub fn spearman(x: &[f64], y: &[f64]) -> f64 {
 
 /// Frames per block of [`spearman_interval`]: consecutive frames of a recording err alike, so
 /// resampling single frames would overstate how much 200 test frames tell.
-pub const BOOT_BLOCK: usize = 10;
+pub(crate) const BOOT_BLOCK: usize = 10;
 /// Bootstrap draws of [`spearman_interval`].
-pub const BOOT_DRAWS: usize = 1000;
+pub(crate) const BOOT_DRAWS: usize = 1000;
 
 /// 95 % interval of Spearman's ρ between `x` and `y` by a moving-block bootstrap: each draw
 /// concatenates blocks of `block` consecutive frames starting anywhere (seeded, so repeatable)
@@ -75,7 +75,7 @@ pub fn spearman_interval(
 /// each draw concatenates blocks of `block` consecutive indices starting anywhere (seeded) up
 /// to `n`, and `stat` is evaluated on them (`None`: undefined on that draw); the 2.5th and
 /// 97.5th percentiles. NaN bounds for fewer frames than one block or no defined draw.
-pub fn block_bootstrap_interval(
+pub(crate) fn block_bootstrap_interval(
     n: usize,
     block: usize,
     draws: usize,
@@ -107,8 +107,8 @@ pub fn block_bootstrap_interval(
     (q(0.025), q(0.975))
 }
 
-/// 95 % intervals of the 6-D coverage at each of `levels` ([`block_bootstrap_interval`] with
-/// [`BOOT_BLOCK`] and [`BOOT_DRAWS`]), regions as in [`coverage`].
+/// 95 % intervals of the 6-D coverage at each of `levels` (`block_bootstrap_interval` with
+/// `BOOT_BLOCK` and `BOOT_DRAWS`), regions as in `coverage`.
 pub fn coverage_intervals(frames: &[Frame], levels: &[f64], dof: Option<f64>) -> Vec<(f64, f64)> {
     let d2: Vec<f64> = frames.iter().map(|f| f.mahalanobis().0).collect();
     levels

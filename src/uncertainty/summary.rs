@@ -114,7 +114,7 @@ pub struct Summary {
     /// 95 % intervals of `spearman_t` and `spearman_r` ([`spearman_interval`]).
     #[serde(default)]
     pub spearman_interval: Option<[(f64, f64); 2]>,
-    /// When Σ includes the [`FeatureNovelty`] term (then the fields above are of that
+    /// When Σ includes the `FeatureNovelty` term (then the fields above are of that
     /// predictive Σ): Spearman of the network's Σ alone, t and r, and their 95 % intervals.
     #[serde(default)]
     pub spearman_network: Option<(f64, f64)>,

@@ -32,7 +32,7 @@ pub enum PathKind {
     /// test paths may visit poses no training path came near.
     Wander,
     /// Every sequence is a separate recording of the same hand-held scan of the room, as in
-    /// 7-Scenes: one closed scan route (see [`scan_route`]) walked from a random starting point,
+    /// 7-Scenes: one closed scan route (see `scan_route`) walked from a random starting point,
     /// at a slightly varying speed, with a smooth per-recording deviation from the route (up to
     /// ±0.25 m horizontally, ±0.12 m vertically, ±12° in yaw, ±6° in pitch, ±4° in roll) and a
     /// small hand shake. Most test frames then lie near some training frame.
@@ -157,7 +157,7 @@ impl SynthConfig {
     }
 }
 
-/// What [`render_scene`] wrote.
+/// What `render_scene` wrote.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SynthSummary {
     /// `(sequence number, split, frames)`, in sequence order.

@@ -30,10 +30,10 @@
 //! paths through the same region.
 //!
 //! # Files
-//! - [`config`]: [`SynthConfig`], [`PathKind`], [`SynthSummary`].
-//! - [`paths`]: the camera paths.
-//! - [`scene`]: the room's geometry and ray intersection; [`texture`]: its surfaces' colours.
-//! - [`render`]: shading and ray casting one view; [`writer`]: the scene folder on disk.
+//! - `config`: [`SynthConfig`], [`PathKind`], [`SynthSummary`].
+//! - `paths`: the camera paths.
+//! - `scene`: the room's geometry and ray intersection; `texture`: its surfaces' colours.
+//! - `render`: shading and ray casting one view; `writer`: the scene folder on disk.
 
 mod albedo;
 mod config;
