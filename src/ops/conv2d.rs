@@ -68,7 +68,7 @@ pub(crate) fn conv_label(g: &Conv2dGeom) -> String {
     )
 }
 
-/// y = conv2d(x, params`w`).
+/// y = conv2d(x, params\[w\]).
 pub fn conv2d(tape: &mut Tape, params: &ParamStore, x: Var, w: ParamId, cfg: ConvCfg) -> Var {
     // Training changes the weights: inference's prepared copies would only hold memory.
     super::weight_cache::release_prepared();

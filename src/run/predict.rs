@@ -6,7 +6,7 @@ use crate::tensor::Tensor;
 use anyhow::Result;
 use std::path::{Path, PathBuf};
 
-/// Each image's predicted pose (translation, quaternion `w,x,y,z`, and for `lie-full` the 6×6
+/// Each image's predicted pose (translation, quaternion \[w, x, y, z\], and for `lie-full` the 6×6
 /// covariance in [ρ, φ] order) as JSON.
 pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json::Value> {
     let mut r = restore(checkpoint)?;
