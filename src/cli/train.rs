@@ -101,7 +101,7 @@ pub(crate) struct TrainArgs {
     #[arg(long, default_value_t = 600.0)]
     pub(crate) comm_timeout: f64,
     /// lie-full: initial learned variance floor `loss.base` (log-variance; the reference's −3 is
-    /// σ ≥ 0.22 m / 13°, which Adam barely moves in 10 epochs); see src/uncertainty.rs.
+    /// σ ≥ 0.22 m / 13°, which Adam barely moves in 10 epochs); see docs/uncertainty.md.
     #[arg(long, default_value_t = lieposenet::loss::FLOOR_INIT, allow_hyphen_values = true)]
     pub(crate) floor_init: f32,
     /// Share of each training sequence kept out of training to fit the covariance calibration
