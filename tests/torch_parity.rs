@@ -293,13 +293,7 @@ fn resnet34_step(policy: WinogradPolicy) {
 fn formula_net() -> &'static (PoseNet, Vec<(String, Tensor)>) {
     static NET: OnceLock<(PoseNet, Vec<(String, Tensor)>)> = OnceLock::new();
     NET.get_or_init(|| {
-        let cfg = PoseNetConfig {
-            arch: lieposenet::model::Arch::ResNet34,
-            hidden: 2048,
-            outputs: 28,
-            ..Default::default()
-        };
-        let mut net = PoseNet::new(&cfg, 0).unwrap();
+        let mut net = common::posenet(lieposenet::model::Arch::ResNet34, 2048, 28, 0);
         let weights: Vec<(String, Tensor)> = net
             .state_dict()
             .into_iter()

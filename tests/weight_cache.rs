@@ -3,7 +3,8 @@
 //! binary of its own, its tests one at a time (the cache is process-wide).
 
 mod common;
-use common::{assert_close, bn_store, param, Rng};
+use common::{assert_close, bn_store, param, posenet, Rng};
+use lieposenet::model::Arch;
 use lieposenet::ops::{self, conv2d::ConvCfg, weight_cache, BatchNormParams, Mode};
 use lieposenet::{ParamStore, Tape, Tensor};
 
@@ -112,14 +113,7 @@ fn prepared_weights_follow_every_change_of_the_parameters() {
 #[test]
 fn predict_reuses_prepared_weights() {
     let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
-    use lieposenet::model::posenet::{PoseNet, PoseNetConfig};
-    let cfg = PoseNetConfig {
-        arch: lieposenet::model::Arch::ResNet18,
-        hidden: 64,
-        outputs: 7,
-        ..Default::default()
-    };
-    let mut net = PoseNet::new(&cfg, 1).unwrap();
+    let mut net = posenet(Arch::ResNet18, 64, 7, 1);
     let mut rng = Rng::new(9);
     let img = rng.tensor(&[2, 3, 48, 64], 1.0);
     let v = net.params.version();
@@ -140,14 +134,7 @@ fn predict_reuses_prepared_weights() {
 #[test]
 fn weight_cache_scope_frees_on_drop() {
     let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
-    use lieposenet::model::posenet::{PoseNet, PoseNetConfig};
-    let cfg = PoseNetConfig {
-        arch: lieposenet::model::Arch::ResNet18,
-        hidden: 0,
-        outputs: 7,
-        ..Default::default()
-    };
-    let mut net = PoseNet::new(&cfg, 2).unwrap();
+    let mut net = posenet(Arch::ResNet18, 0, 7, 2);
     let img = Rng::new(4).tensor(&[1, 3, 32, 32], 1.0);
     weight_cache::release_prepared();
     {

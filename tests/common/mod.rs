@@ -9,6 +9,7 @@ pub mod io;
 pub mod lie;
 pub mod scratch;
 
+use lieposenet::model::{Arch, PoseNet, PoseNetConfig};
 use lieposenet::ops::BatchNormParams;
 use lieposenet::{ParamId, ParamStore, Tape, Tensor, Var};
 
@@ -162,6 +163,18 @@ pub fn check_gradients(build: Build, params: &ParamStore, x: &Tensor, h: f32, to
 /// dominate a relative check on curved graphs such as BN(train) followed by tanh.
 fn five_point(f: impl Fn(f32) -> f64, h: f32) -> f64 {
     (f(-2.0 * h) - 8.0 * f(-h) + 8.0 * f(h) - f(2.0 * h)) / (12.0 * h as f64)
+}
+
+/// A PoseNet of `arch` with a `hidden`-wide head (0: none) and `outputs` outputs, the rest of
+/// its configuration the default, initialised from `seed`.
+pub fn posenet(arch: Arch, hidden: usize, outputs: usize, seed: u64) -> PoseNet {
+    let cfg = PoseNetConfig {
+        arch,
+        hidden,
+        outputs,
+        ..Default::default()
+    };
+    PoseNet::new(&cfg, seed).unwrap()
 }
 
 /// Adds a parameter to a store and returns its id.
