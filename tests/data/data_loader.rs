@@ -19,6 +19,14 @@ fn small_cfg(batch: usize) -> LoaderConfig {
     }
 }
 
+/// `small_cfg` without shuffling: batches in sample order.
+fn in_order_cfg(batch: usize) -> LoaderConfig {
+    LoaderConfig {
+        shuffle: false,
+        ..small_cfg(batch)
+    }
+}
+
 fn scene(name: &str, frames: u32) -> (Scratch, Vec<lieposenet::data::Sample>) {
     let s = Scratch::new(name);
     write_scene(s.root(), &[(1, frames)], &[1], &[1], 12, 9);
@@ -72,13 +80,7 @@ fn shuffling_is_deterministic_per_seed_and_epoch() {
         },
     );
     assert_ne!(a.order(3), c.order(3));
-    let plain = Loader::new(
-        samples,
-        LoaderConfig {
-            shuffle: false,
-            ..small_cfg(3)
-        },
-    );
+    let plain = Loader::new(samples, in_order_cfg(3));
     assert_eq!(plain.order(5), (0..10).collect::<Vec<_>>());
     // The images too, not only the indices.
     let xa: Vec<f32> = collect(&a, 1).into_iter().flat_map(|x| x.images).collect();
@@ -141,13 +143,7 @@ fn decode_error_is_an_err_item_naming_the_file() {
     let (s, samples) = scene("ld-err", 8);
     let bad = s.root().join("seq-01/frame-000005.color.png");
     std::fs::write(&bad, b"\x89PNG\r\n\x1a\ngarbage").unwrap();
-    let l = Loader::new(
-        samples,
-        LoaderConfig {
-            shuffle: false,
-            ..small_cfg(2)
-        },
-    );
+    let l = Loader::new(samples, in_order_cfg(2));
     let items: Vec<_> = l.epoch(0).collect();
     // Batches [0,1], [2,3] succeed; [4,5] fails and ends the epoch.
     assert_eq!(items.len(), 3);
@@ -165,13 +161,7 @@ fn mixed_image_sizes_are_an_error() {
     write_scene(s.root(), &[(1, 3)], &[1], &[1], 12, 9);
     write_frame(&s.root().join("seq-01"), 1, 1, 9, 12); // portrait: resizes to 6×8
     let samples = load_split(s.root(), &[], Split::Train).unwrap();
-    let l = Loader::new(
-        samples,
-        LoaderConfig {
-            shuffle: false,
-            ..small_cfg(3)
-        },
-    );
+    let l = Loader::new(samples, in_order_cfg(3));
     let items: Vec<_> = l.epoch(0).collect();
     assert_eq!(items.len(), 1);
     let e = items[0].as_ref().unwrap_err();
