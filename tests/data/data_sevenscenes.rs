@@ -153,55 +153,57 @@ fn load_with_pose(name: &str, text: &str) -> (Scratch, DataError) {
     (s, e)
 }
 
+/// A one-frame scene whose pose file holds `text` fails to load, naming line `line` where one
+/// is given, with a message holding every one of `phrases`.
+fn assert_pose_error(name: &str, text: &str, line: Option<usize>, phrases: &[&str]) {
+    let (_s, e) = load_with_pose(name, text);
+    if line.is_some() {
+        assert_eq!(e.line, line, "{e}");
+    }
+    assert!(phrases.iter().all(|p| e.msg.contains(p)), "{e}");
+}
+
 #[test]
 fn pose_too_few_numbers() {
-    let (_s, e) = load_with_pose("pose-few", "1 0 0 0\n0 1 0 0\n0 0 1 0\n");
-    assert!(
-        e.msg.contains("expected 16 numbers") && e.msg.contains("found 12"),
-        "{e}"
-    );
+    let text = "1 0 0 0\n0 1 0 0\n0 0 1 0\n";
+    assert_pose_error("pose-few", text, None, &["expected 16 numbers", "found 12"]);
 }
 
 #[test]
 fn pose_too_many_numbers() {
-    let (_s, e) = load_with_pose("pose-many", &format!("{GOOD}\n7\n"));
-    assert_eq!(e.line, Some(6), "{e}");
+    assert_pose_error("pose-many", &format!("{GOOD}\n7\n"), Some(6), &[]);
 }
 
 #[test]
 fn pose_with_text() {
-    let (_s, e) = load_with_pose("pose-text", "1 0 0 0\n0 one 0 0\n0 0 1 0\n0 0 0 1\n");
-    assert_eq!(e.line, Some(2));
-    assert!(e.msg.contains("'one' is not a number"), "{e}");
+    let text = "1 0 0 0\n0 one 0 0\n0 0 1 0\n0 0 0 1\n";
+    assert_pose_error("pose-text", text, Some(2), &["'one' is not a number"]);
 }
 
 #[test]
 fn pose_with_nan_and_inf() {
-    let (_s, e) = load_with_pose("pose-nan", "1 0 0 NaN\n0 1 0 0\n0 0 1 0\n0 0 0 1\n");
-    assert_eq!(e.line, Some(1));
-    assert!(e.msg.contains("not a finite number"), "{e}");
-    let (_s, e) = load_with_pose("pose-inf", "1 0 0 0\n0 1 0 0\n0 0 1 -inf\n0 0 0 1\n");
-    assert_eq!(e.line, Some(3));
+    let text = "1 0 0 NaN\n0 1 0 0\n0 0 1 0\n0 0 0 1\n";
+    assert_pose_error("pose-nan", text, Some(1), &["not a finite number"]);
+    let text = "1 0 0 0\n0 1 0 0\n0 0 1 -inf\n0 0 0 1\n";
+    assert_pose_error("pose-inf", text, Some(3), &[]);
 }
 
 #[test]
 fn pose_non_rigid() {
     // Scaled by 1.1: not a rotation.
-    let (_s, e) = load_with_pose("pose-scale", "1.1 0 0 0\n0 1.1 0 0\n0 0 1.1 0\n0 0 0 1\n");
-    assert!(e.msg.contains("not orthonormal"), "{e}");
-    // Sheared.
-    let (_s, e) = load_with_pose("pose-shear", "1 0.3 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n");
-    assert!(e.msg.contains("not orthonormal"), "{e}");
+    let scaled = "1.1 0 0 0\n0 1.1 0 0\n0 0 1.1 0\n0 0 0 1\n";
+    assert_pose_error("pose-scale", scaled, None, &["not orthonormal"]);
+    let sheared = "1 0.3 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n";
+    assert_pose_error("pose-shear", sheared, None, &["not orthonormal"]);
     // A reflection is orthonormal but not a rotation.
-    let (_s, e) = load_with_pose("pose-refl", "-1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n");
-    assert!(e.msg.contains("determinant"), "{e}");
+    let reflected = "-1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n";
+    assert_pose_error("pose-refl", reflected, None, &["determinant"]);
 }
 
 #[test]
 fn pose_bad_bottom_row() {
-    let (_s, e) = load_with_pose("pose-bottom", "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0.5 0 1\n");
-    assert_eq!(e.line, Some(4));
-    assert!(e.msg.contains("bottom row"), "{e}");
+    let text = "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0.5 0 1\n";
+    assert_pose_error("pose-bottom", text, Some(4), &["bottom row"]);
 }
 
 #[test]
@@ -247,16 +249,9 @@ mod prop {
     use super::*;
     use proptest::prelude::*;
 
+    /// Fails with a message or parses to a finite rigid pose: the fuzz target's checks.
     fn check(text: &str) {
-        match parse_pose_text(text) {
-            Ok(p) => {
-                assert!(p.t.iter().all(|v| v.is_finite()));
-                let n: f64 = p.q.iter().map(|v| v * v).sum();
-                assert!((n - 1.0).abs() < 1e-9, "norm² {n} for {text:?}");
-                assert!(p.q[0] >= 0.0);
-            }
-            Err(m) => assert!(!m.is_empty()),
-        }
+        lieposenet::fuzzing::pose_txt(text.as_bytes());
     }
 
     proptest! {
