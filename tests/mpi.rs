@@ -314,6 +314,35 @@ fn ranks_of(pid: u32) -> Vec<(u32, usize)> {
     out
 }
 
+/// The process id of rank `rank` of the job that mpirun `job` started.
+fn rank_pid(job: &Child, rank: usize) -> u32 {
+    let ranks = ranks_of(job.id());
+    let &(pid, _) = ranks
+        .iter()
+        .find(|(_, r)| *r == rank)
+        .unwrap_or_else(|| panic!("rank {rank} not found among mpirun's children: {ranks:?}"));
+    pid
+}
+
+/// Sends `sig` (`-KILL`, `-STOP`) to process `pid`.
+fn signal(pid: u32, sig: &str) {
+    Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .status()
+        .unwrap();
+}
+
+/// Starts the binary on two ranks with `args`, its output captured for `wait_with_output`.
+fn spawn_two_ranks(args: &[String]) -> Child {
+    mpirun(2)
+        .arg(bin())
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
 /// Waits until `f()` holds, failing if `job` ends first or `limit` passes.
 fn wait_for(job: &mut Child, what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
     let t = Instant::now();
@@ -349,13 +378,7 @@ fn a_killed_rank_ends_the_job_and_the_resumed_run_matches_an_unbroken_one() {
     check(&o, "unbroken run");
     // Broken: rank 1 is killed (SIGKILL) once epoch 1's checkpoint exists.
     let b = tmp("broken");
-    let mut job = mpirun(2)
-        .arg(bin())
-        .args(train_args(&b, 3))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut job = spawn_two_ranks(&train_args(&b, 3));
     let ckpt = b.join("checkpoint.safetensors");
     wait_for(
         &mut job,
@@ -363,16 +386,9 @@ fn a_killed_rank_ends_the_job_and_the_resumed_run_matches_an_unbroken_one() {
         Duration::from_secs(120),
         || ckpt.exists() && epoch_of(&ckpt) >= 1,
     );
-    let ranks = ranks_of(job.id());
-    let &(victim, _) = ranks
-        .iter()
-        .find(|(_, r)| *r == 1)
-        .unwrap_or_else(|| panic!("rank 1 not found among mpirun's children: {ranks:?}"));
+    let victim = rank_pid(&job, 1);
     let t = Instant::now();
-    Command::new("kill")
-        .args(["-KILL", &victim.to_string()])
-        .status()
-        .unwrap();
+    signal(victim, "-KILL");
     let o = job.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     eprintln!(
@@ -416,13 +432,7 @@ fn a_stuck_rank_ends_the_job_by_timeout_with_an_error() {
     let d = tmp("stuck");
     let mut args = train_args(&d, 50);
     args.extend(["--comm-timeout".into(), "10".into()]);
-    let mut job = mpirun(2)
-        .arg(bin())
-        .args(&args)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut job = spawn_two_ranks(&args);
     let ckpt = d.join("checkpoint.safetensors");
     wait_for(
         &mut job,
@@ -430,12 +440,8 @@ fn a_stuck_rank_ends_the_job_by_timeout_with_an_error() {
         Duration::from_secs(120),
         || ckpt.exists(),
     );
-    let ranks = ranks_of(job.id());
-    let &(victim, _) = ranks.iter().find(|(_, r)| *r == 1).expect("rank 1");
-    Command::new("kill")
-        .args(["-STOP", &victim.to_string()])
-        .status()
-        .unwrap();
+    let victim = rank_pid(&job, 1);
+    signal(victim, "-STOP");
     let t = Instant::now();
     let o = job.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
