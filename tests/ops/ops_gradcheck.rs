@@ -33,21 +33,19 @@ fn check_conv(rng: &mut Rng, w_shape: &[usize], x_shape: &[usize], cfg: ConvCfg)
     );
 }
 
+/// ResNet's square convolutions: the 7×7 stem, the 3×3 block convs at strides 1 and 2, and
+/// the 1×1 stride-2 downsample.
 #[test]
-fn conv2d_7x7_stride2_pad3() {
-    conv_case(2, 2, 9, 8, 3, 7, 2, 3);
-}
-#[test]
-fn conv2d_3x3_stride1_pad1() {
-    conv_case(2, 3, 6, 5, 4, 3, 1, 1);
-}
-#[test]
-fn conv2d_3x3_stride2_pad1() {
-    conv_case(2, 3, 7, 6, 2, 3, 2, 1);
-}
-#[test]
-fn conv2d_1x1_stride2_pad0() {
-    conv_case(2, 4, 5, 7, 3, 1, 2, 0);
+fn conv2d_square_kernels() {
+    // (batch, channels in, height, width, channels out, kernel, stride, padding)
+    for (n, cin, h, w, cout, k, s, p) in [
+        (2, 2, 9, 8, 3, 7, 2, 3),
+        (2, 3, 6, 5, 4, 3, 1, 1),
+        (2, 3, 7, 6, 2, 3, 2, 1),
+        (2, 4, 5, 7, 3, 1, 2, 0),
+    ] {
+        conv_case(n, cin, h, w, cout, k, s, p);
+    }
 }
 #[test]
 fn conv2d_rectangular_stride_padding() {
