@@ -194,12 +194,19 @@ fn bad_safetensors_name_the_file() {
     assert!(e.contains("absent.safetensors"), "{e}");
 }
 
-#[test]
-fn checkpoint_round_trip_is_exact() {
-    let dir = Scratch::new("ck-rt");
+/// `sample_checkpoint()` saved as `ck.safetensors` in a new scratch folder `name`: the folder,
+/// the file and the checkpoint.
+fn saved_checkpoint(name: &str) -> (Scratch, std::path::PathBuf, Checkpoint) {
+    let dir = Scratch::new(name);
     let p = dir.path("ck.safetensors");
     let ck = sample_checkpoint();
     ck.save(&p).unwrap();
+    (dir, p, ck)
+}
+
+#[test]
+fn checkpoint_round_trip_is_exact() {
+    let (_dir, p, ck) = saved_checkpoint("ck-rt");
     let back = Checkpoint::load(&p).unwrap();
     assert_eq!(back, ck);
     // Bitwise, not just ==.
@@ -272,10 +279,7 @@ fn checkpoint_validation() {
 
 #[test]
 fn failed_atomic_save_leaves_previous_checkpoint_intact() {
-    let dir = Scratch::new("ck-atomic");
-    let p = dir.path("ck.safetensors");
-    let ck = sample_checkpoint();
-    ck.save(&p).unwrap();
+    let (dir, p, ck) = saved_checkpoint("ck-atomic");
     let before = std::fs::read(&p).unwrap();
 
     // A write that fails half way through (as a full disk would).
