@@ -100,6 +100,13 @@ fn assert_ok(o: &Output) {
     );
 }
 
+/// The run failed, with `want` in its standard error.
+fn assert_fails_with(o: &Output, want: &str) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains(want), "{err}");
+}
+
 /// Every tensor of a checkpoint by group and name, with its bits.
 fn state(c: &Checkpoint) -> Vec<(String, Vec<usize>, Vec<u32>)> {
     let groups = [
@@ -320,14 +327,12 @@ fn mid_epoch_checkpoint_resumes_at_its_step() {
     let bad = tmp("bad-loss-param");
     c.save(&bad.join("checkpoint.safetensors")).unwrap();
     let o = train(scene(), &bad, &["--resume"]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success());
-    assert!(
-        err.contains(&format!(
+    assert_fails_with(
+        &o,
+        &format!(
             "cannot resume: checkpoint: loss parameter {name} has {} values, the loss lie-full needs {n}",
             n + 1
-        )),
-        "{err}"
+        ),
     );
 }
 
@@ -343,16 +348,12 @@ fn second_run_on_the_same_folder_is_refused() {
         }
     }
     let o = train(scene(), &dir, &["--resume"]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success());
-    assert!(
-        err.contains(&format!(
-            "{}: the run folder is in use by another training run (pid {} ",
-            dir.display(),
-            first.id()
-        )),
-        "{err}"
+    let want = format!(
+        "{}: the run folder is in use by another training run (pid {} ",
+        dir.display(),
+        first.id()
     );
+    assert_fails_with(&o, &want);
     first.kill().unwrap();
     first.wait().unwrap();
     // The dead run's lock file is still there but holds no OS lock: a resume proceeds.
