@@ -7,7 +7,7 @@
 
 use crate::common::lie::*;
 use lieposenet::lie::{quat, se3, so3, Se3};
-use nalgebra::{Vector3, Vector4, Vector6};
+use nalgebra::{SMatrix, Vector3, Vector4, Vector6};
 use proptest::prelude::*;
 
 const H: f64 = 1e-6;
@@ -20,6 +20,17 @@ fn v6(x: &[f64]) -> Vector6<f64> {
     Vector6::from_column_slice(x)
 }
 
+/// The largest entry-wise gap between the analytic Jacobian `j` and the central difference of
+/// `f` at `x`.
+fn fd_err<const R: usize, const C: usize>(
+    j: &SMatrix<f64, R, C>,
+    x: &[f64],
+    f: impl FnMut(&[f64]) -> Vec<f64>,
+) -> f64 {
+    let fd = fd_jacobian(x, H, f);
+    max_err(|r, c| j[(r, c)], &fd)
+}
+
 proptest! {
     #![proptest_config(proptest_config(200))]
 
@@ -27,12 +38,8 @@ proptest! {
     #[test]
     fn so3_left_right_jacobian(p in rotvec(angle())) {
         let r0 = so3::exp(&p);
-        let fd = fd_jacobian(p.as_slice(), H, |x| so3::log(&(so3::exp(&v3(x)) * r0.transpose())).as_slice().to_vec());
-        let j = so3::left_jacobian(&p);
-        prop_assert!(max_err(|r, c| j[(r, c)], &fd) < TOL);
-        let fd = fd_jacobian(p.as_slice(), H, |x| so3::log(&(r0.transpose() * so3::exp(&v3(x)))).as_slice().to_vec());
-        let j = so3::right_jacobian(&p);
-        prop_assert!(max_err(|r, c| j[(r, c)], &fd) < TOL);
+        prop_assert!(fd_err(&so3::left_jacobian(&p), p.as_slice(), |x| so3::log(&(so3::exp(&v3(x)) * r0.transpose())).as_slice().to_vec()) < TOL);
+        prop_assert!(fd_err(&so3::right_jacobian(&p), p.as_slice(), |x| so3::log(&(r0.transpose() * so3::exp(&v3(x)))).as_slice().to_vec()) < TOL);
     }
 
     /// log(exp(ε) R) ≈ log R + J_l⁻¹ ε  and  log(R exp(ε)) ≈ log R + J_r⁻¹ ε.
@@ -40,12 +47,8 @@ proptest! {
     fn so3_left_right_jacobian_inv(p in rotvec(angle())) {
         let r = so3::exp(&p);
         let p0 = so3::log(&r);
-        let fd = fd_jacobian(&[0.0; 3], H, |e| unwrap_so3(so3::log(&(so3::exp(&v3(e)) * r)), &p0).as_slice().to_vec());
-        let j = so3::left_jacobian_inv(&p0);
-        prop_assert!(max_err(|a, b| j[(a, b)], &fd) < TOL, "{p:?}");
-        let fd = fd_jacobian(&[0.0; 3], H, |e| unwrap_so3(so3::log(&(r * so3::exp(&v3(e)))), &p0).as_slice().to_vec());
-        let j = so3::right_jacobian_inv(&p0);
-        prop_assert!(max_err(|a, b| j[(a, b)], &fd) < TOL);
+        prop_assert!(fd_err(&so3::left_jacobian_inv(&p0), &[0.0; 3], |e| unwrap_so3(so3::log(&(so3::exp(&v3(e)) * r)), &p0).as_slice().to_vec()) < TOL, "{p:?}");
+        prop_assert!(fd_err(&so3::right_jacobian_inv(&p0), &[0.0; 3], |e| unwrap_so3(so3::log(&(r * so3::exp(&v3(e)))), &p0).as_slice().to_vec()) < TOL);
     }
 
     /// SE(3): exp(ξ + dξ) ≈ exp(𝒥_l dξ) exp(ξ) ≈ exp(ξ) exp(𝒥_r dξ).
@@ -53,12 +56,8 @@ proptest! {
     fn se3_left_right_jacobian(x in xi(angle())) {
         let t0 = Se3::exp(&x);
         let ti = t0.inverse();
-        let fd = fd_jacobian(x.as_slice(), H, |y| (Se3::exp(&v6(y)) * ti).log().as_slice().to_vec());
-        let j = se3::left_jacobian(&x);
-        prop_assert!(max_err(|r, c| j[(r, c)], &fd) < TOL, "{x:?}");
-        let fd = fd_jacobian(x.as_slice(), H, |y| (ti * Se3::exp(&v6(y))).log().as_slice().to_vec());
-        let j = se3::right_jacobian(&x);
-        prop_assert!(max_err(|r, c| j[(r, c)], &fd) < TOL);
+        prop_assert!(fd_err(&se3::left_jacobian(&x), x.as_slice(), |y| (Se3::exp(&v6(y)) * ti).log().as_slice().to_vec()) < TOL, "{x:?}");
+        prop_assert!(fd_err(&se3::right_jacobian(&x), x.as_slice(), |y| (ti * Se3::exp(&v6(y))).log().as_slice().to_vec()) < TOL);
     }
 
     /// SE(3): log(exp(ε) T) ≈ log T + 𝒥_l⁻¹ ε, log(T exp(ε)) ≈ log T + 𝒥_r⁻¹ ε.
@@ -66,12 +65,8 @@ proptest! {
     fn se3_left_right_jacobian_inv(x in xi(angle())) {
         let t = Se3::exp(&x);
         let x0 = t.log();
-        let fd = fd_jacobian(&[0.0; 6], H, |e| unwrap_se3(&(Se3::exp(&v6(e)) * t), &x0).as_slice().to_vec());
-        let j = se3::left_jacobian_inv(&x0);
-        prop_assert!(max_err(|a, b| j[(a, b)], &fd) < TOL, "{x:?}");
-        let fd = fd_jacobian(&[0.0; 6], H, |e| unwrap_se3(&(t * Se3::exp(&v6(e))), &x0).as_slice().to_vec());
-        let j = se3::right_jacobian_inv(&x0);
-        prop_assert!(max_err(|a, b| j[(a, b)], &fd) < TOL);
+        prop_assert!(fd_err(&se3::left_jacobian_inv(&x0), &[0.0; 6], |e| unwrap_se3(&(Se3::exp(&v6(e)) * t), &x0).as_slice().to_vec()) < TOL, "{x:?}");
+        prop_assert!(fd_err(&se3::right_jacobian_inv(&x0), &[0.0; 6], |e| unwrap_se3(&(t * Se3::exp(&v6(e))), &x0).as_slice().to_vec()) < TOL);
     }
 
     /// ∂R/∂q for the raw quaternion (normalisation included), the body tangent D with
