@@ -10,12 +10,14 @@ use lieposenet::Pose;
 use nalgebra::{Matrix6, Vector3, Vector4};
 use proptest::prelude::*;
 
+/// Widens f32 values to f64, exactly.
+fn widen(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| f64::from(x)).collect()
+}
+
+/// The loss's f64 value and gradients (outputs, then parameters) at `out`.
 fn eval(l: &dyn PoseLoss, out: &[f64], targets: &[Pose]) -> (f64, Vec<f64>, Vec<Vec<f64>>) {
-    let p: Vec<Vec<f64>> = l
-        .params()
-        .iter()
-        .map(|p| p.value.iter().map(|&v| f64::from(v)).collect())
-        .collect();
+    let p: Vec<Vec<f64>> = l.params().iter().map(|p| widen(&p.value)).collect();
     let mut d = vec![0.0; out.len()];
     let mut dp: Vec<Vec<f64>> = p.iter().map(|v| vec![0.0; v.len()]).collect();
     let v = l.value_and_grad_f64(out, &p, targets, &mut d, &mut dp);
@@ -230,8 +232,7 @@ fn f32_boundary_matches_f64() {
         let mut d = vec![0.0f32; b * k];
         let mut dp: Vec<Vec<f32>> = l.params().iter().map(|_| Vec::new()).collect();
         let v = l.value_and_grad(&out, &targets, &mut d, &mut dp);
-        let out64: Vec<f64> = out.iter().map(|&v| f64::from(v)).collect();
-        let (v64, d64, dp64) = eval(l.as_ref(), &out64, &targets);
+        let (v64, d64, dp64) = eval(l.as_ref(), &widen(&out), &targets);
         assert_eq!(v, v64);
         for (a, b) in d.iter().zip(&d64) {
             assert!(
