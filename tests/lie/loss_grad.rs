@@ -197,19 +197,25 @@ fn check(name: &str, imgs: &[Image], s: [f64; 2], base: [f64; 6]) -> Result<(), 
     Ok(())
 }
 
-proptest! {
-    #![proptest_config(proptest_config(150))]
+/// One property test per loss: `test: "loss name", l1` checks that loss's gradients on
+/// `case(l1)` inputs, 150 cases each.
+macro_rules! grad_tests {
+    ($($test:ident: $loss:literal, $l1:literal;)*) => {
+        proptest! {
+            #![proptest_config(proptest_config(150))]
+            $(
+                #[test]
+                fn $test((imgs, s, b) in case($l1)) { check($loss, &imgs, s, b)?; }
+            )*
+        }
+    };
+}
 
-    #[test]
-    fn posenet_grad((imgs, s, b) in case(false)) { check("posenet", &imgs, s, b)?; }
-    #[test]
-    fn posenet_learned_grad((imgs, s, b) in case(false)) { check("posenet-learned", &imgs, s, b)?; }
-    #[test]
-    fn logq_grad((imgs, s, b) in case(true)) { check("logq", &imgs, s, b)?; }
-    #[test]
-    fn lie_l1_grad((imgs, s, b) in case(true)) { check("lie-l1", &imgs, s, b)?; }
-    #[test]
-    fn lie_l2_grad((imgs, s, b) in case(false)) { check("lie-l2", &imgs, s, b)?; }
-    #[test]
-    fn lie_full_grad((imgs, s, b) in case(false)) { check("lie-full", &imgs, s, b)?; }
+grad_tests! {
+    posenet_grad: "posenet", false;
+    posenet_learned_grad: "posenet-learned", false;
+    logq_grad: "logq", true;
+    lie_l1_grad: "lie-l1", true;
+    lie_l2_grad: "lie-l2", false;
+    lie_full_grad: "lie-full", false;
 }
