@@ -2,7 +2,7 @@
 //! forward + backward through a deep stack, and of an inference-mode forward.
 
 use lieposenet::ops::{self, conv2d::ConvCfg};
-use lieposenet::{ParamStore, Tape, Tensor};
+use lieposenet::{ParamId, ParamStore, Tape, Tensor, Var};
 
 mod common;
 
@@ -42,20 +42,22 @@ fn forward(tape: &mut Tape, store: &ParamStore, ws: &[lieposenet::ParamId]) -> l
     v
 }
 
-/// Takes the allocator's turn, builds the stack's weights, then measures from there on.
-fn measured_stack() -> (Meter, ParamStore, Vec<lieposenet::ParamId>) {
+/// Takes the allocator's turn, builds the stack's weights, then measures from there on: a
+/// tape from `new_tape` and the stack's forward pass on it. Returns the meter, the weights
+/// (store and ids, for the caller to keep alive), the tape and its output.
+fn measured_forward(new_tape: fn() -> Tape) -> (Meter, ParamStore, Vec<ParamId>, Tape, Var) {
     let mut m = Meter::start();
     let mut store = ParamStore::new();
     let ws = stack(&mut store);
     m.restart();
-    (m, store, ws)
+    let mut tape = new_tape();
+    let y = forward(&mut tape, &store, &ws);
+    (m, store, ws, tape, y)
 }
 
 #[test]
 fn training_peak_is_bounded_by_saved_activations() {
-    let (m, store, ws) = measured_stack();
-    let mut tape = Tape::new();
-    let y = forward(&mut tape, &store, &ws);
+    let (m, store, _ws, mut tape, y) = measured_forward(Tape::new);
     let after_forward = m.live();
     let grads = tape.backward(y, Tensor::full(&[N, C, S, S], 1.0), &store);
     let peak = m.peak();
@@ -85,9 +87,7 @@ fn training_peak_is_bounded_by_saved_activations() {
 
 #[test]
 fn inference_keeps_no_activations() {
-    let (m, store, ws) = measured_stack();
-    let mut tape = Tape::inference();
-    let y = forward(&mut tape, &store, &ws);
+    let (m, _store, _ws, tape, y) = measured_forward(Tape::inference);
     let peak = m.peak();
     // Only the op being computed: its input, its output and kernel scratch.
     assert!(
