@@ -31,14 +31,20 @@ fn check_against_expected(stem: &str) -> Vec<(String, Tensor)> {
     got
 }
 
+/// `check_against_expected`, and the tensors come in the file in `order`.
+fn check_in_order(stem: &str, order: &[&str]) -> Vec<(String, Tensor)> {
+    let got = check_against_expected(stem);
+    let names: Vec<&str> = got.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, order, "{stem}: tensor order");
+    got
+}
+
 #[test]
 fn dtypes_views_and_strides_match_pytorch() {
-    let got = check_against_expected("dtypes");
     // File order is the OrderedDict's insertion order.
-    let names: Vec<&str> = got.iter().map(|(n, _)| n.as_str()).collect();
-    assert_eq!(
-        names,
-        [
+    let got = check_in_order(
+        "dtypes",
+        &[
             "f32",
             "f16",
             "bf16",
@@ -52,8 +58,8 @@ fn dtypes_views_and_strides_match_pytorch() {
             "empty",
             "transposed",
             "view_a",
-            "view_b"
-        ]
+            "view_b",
+        ],
     );
     let m = as_map(got);
     // Spot checks independent of the expected file.
@@ -78,11 +84,9 @@ fn dtypes_views_and_strides_match_pytorch() {
 
 #[test]
 fn module_state_dict_with_metadata_attribute() {
-    let got = check_against_expected("module");
-    let names: Vec<&str> = got.iter().map(|(n, _)| n.as_str()).collect();
-    assert_eq!(
-        names,
-        [
+    check_in_order(
+        "module",
+        &[
             "0.weight",
             "0.bias",
             "1.weight",
@@ -91,8 +95,8 @@ fn module_state_dict_with_metadata_attribute() {
             "1.running_var",
             "1.num_batches_tracked",
             "2.weight",
-            "2.bias"
-        ]
+            "2.bias",
+        ],
     );
 }
 
@@ -166,24 +170,16 @@ fn synthetic_archives_folder_byteorder_and_string_storage_type() {
     let entries = [
         Entry {
             name: "a",
-            storage_class: "FloatStorage",
             class_as_string: true,
             key: "7",
-            numel: 6,
-            offset: 0,
-            size: &[2, 3],
-            stride: &[3, 1],
+            ..Entry::w(6, &[2, 3], &[3, 1])
         },
         // A view with an offset into the same storage, strided.
         Entry {
             name: "b",
-            storage_class: "FloatStorage",
-            class_as_string: false,
             key: "7",
-            numel: 6,
             offset: 1,
-            size: &[2],
-            stride: &[3],
+            ..Entry::w(6, &[2], &[3])
         },
     ];
     let pkl = state_dict_pickle(&entries);
@@ -299,13 +295,8 @@ fn view_reaching_past_storage_is_an_error() {
     let vals = [0.0f32; 6];
     let pkl = state_dict_pickle(&[Entry {
         name: "layer1.0.conv1.weight",
-        storage_class: "FloatStorage",
-        class_as_string: false,
-        key: "0",
-        numel: 6,
         offset: 2,
-        size: &[2, 3],
-        stride: &[3, 1],
+        ..Entry::w(6, &[2, 3], &[3, 1])
     }]);
     let z = pth_archive("archive", pkl, &[("0", f32_bytes(&vals))], Some("little"));
     let e = err_of(&z, "past.pth");
@@ -342,12 +333,7 @@ fn hostile_sizes_allocate_nothing() {
     let pkl = state_dict_pickle(&[Entry {
         name: "c",
         storage_class: "ComplexFloatStorage",
-        class_as_string: false,
-        key: "0",
-        numel: 2,
-        offset: 0,
-        size: &[2],
-        stride: &[1],
+        ..Entry::w(2, &[2], &[1])
     }]);
     let z = pth_archive("archive", pkl, &[("0", f32_bytes(&vals))], Some("little"));
     assert!(err_of(&z, "complex.pth").contains("torch.ComplexFloatStorage"));
