@@ -165,8 +165,12 @@ fn assert_pose_error(name: &str, text: &str, line: Option<usize>, phrases: &[&st
 
 #[test]
 fn pose_too_few_numbers() {
-    let text = "1 0 0 0\n0 1 0 0\n0 0 1 0\n";
-    assert_pose_error("pose-few", text, None, &["expected 16 numbers", "found 12"]);
+    assert_pose_error(
+        "pose-few",
+        "1 0 0 0\n0 1 0 0\n0 0 1 0\n",
+        None,
+        &["expected 16 numbers", "found 12"],
+    );
 }
 
 #[test]
@@ -176,34 +180,63 @@ fn pose_too_many_numbers() {
 
 #[test]
 fn pose_with_text() {
-    let text = "1 0 0 0\n0 one 0 0\n0 0 1 0\n0 0 0 1\n";
-    assert_pose_error("pose-text", text, Some(2), &["'one' is not a number"]);
+    assert_pose_error(
+        "pose-text",
+        "1 0 0 0\n0 one 0 0\n0 0 1 0\n0 0 0 1\n",
+        Some(2),
+        &["'one' is not a number"],
+    );
 }
 
 #[test]
 fn pose_with_nan_and_inf() {
-    let text = "1 0 0 NaN\n0 1 0 0\n0 0 1 0\n0 0 0 1\n";
-    assert_pose_error("pose-nan", text, Some(1), &["not a finite number"]);
-    let text = "1 0 0 0\n0 1 0 0\n0 0 1 -inf\n0 0 0 1\n";
-    assert_pose_error("pose-inf", text, Some(3), &[]);
+    assert_pose_error(
+        "pose-nan",
+        "1 0 0 NaN\n0 1 0 0\n0 0 1 0\n0 0 0 1\n",
+        Some(1),
+        &["not a finite number"],
+    );
+    assert_pose_error(
+        "pose-inf",
+        "1 0 0 0\n0 1 0 0\n0 0 1 -inf\n0 0 0 1\n",
+        Some(3),
+        &[],
+    );
 }
 
 #[test]
 fn pose_non_rigid() {
     // Scaled by 1.1: not a rotation.
-    let scaled = "1.1 0 0 0\n0 1.1 0 0\n0 0 1.1 0\n0 0 0 1\n";
-    assert_pose_error("pose-scale", scaled, None, &["not orthonormal"]);
-    let sheared = "1 0.3 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n";
-    assert_pose_error("pose-shear", sheared, None, &["not orthonormal"]);
+    assert_pose_error(
+        "pose-scale",
+        "1.1 0 0 0\n0 1.1 0 0\n0 0 1.1 0\n0 0 0 1\n",
+        None,
+        &["not orthonormal"],
+    );
+    // Sheared.
+    assert_pose_error(
+        "pose-shear",
+        "1 0.3 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n",
+        None,
+        &["not orthonormal"],
+    );
     // A reflection is orthonormal but not a rotation.
-    let reflected = "-1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n";
-    assert_pose_error("pose-refl", reflected, None, &["determinant"]);
+    assert_pose_error(
+        "pose-refl",
+        "-1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n",
+        None,
+        &["determinant"],
+    );
 }
 
 #[test]
 fn pose_bad_bottom_row() {
-    let text = "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0.5 0 1\n";
-    assert_pose_error("pose-bottom", text, Some(4), &["bottom row"]);
+    assert_pose_error(
+        "pose-bottom",
+        "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0.5 0 1\n",
+        Some(4),
+        &["bottom row"],
+    );
 }
 
 #[test]

@@ -51,13 +51,15 @@ fn output_sizes() {
 
 #[test]
 fn matches_pillow_bit_for_bit() {
-    for (w, h, s) in [
+    // The fixtures' (width, height, shorter side after resizing).
+    let sizes = [
         (640, 480, 256),
         (160, 120, 256),
         (37, 23, 16),
         (23, 37, 16),
         (50, 40, 40),
-    ] {
+    ];
+    for (w, h, s) in sizes {
         let want = fixture(&format!("resize_{w}x{h}_to_{s}.png"));
         let got = resize_shorter(pattern(w, h), Some(s));
         let (max, mean) = diff_stats(&got, &want);

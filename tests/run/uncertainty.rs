@@ -18,20 +18,18 @@ use rand_distr::StandardNormal;
 #[test]
 fn chi2_quantiles_match_tables() {
     // R: qchisq(c(.5, .9, .99), 6) and qchisq(c(.5, .9, .99), 3).
-    let table = [
-        (0.5, 6, 5.348_120_627),
-        (0.9, 6, 10.644_640_68),
-        (0.99, 6, 16.811_893_83),
-        (0.5, 3, 2.365_973_884),
-        (0.9, 3, 6.251_388_631),
-        (0.99, 3, 11.344_866_73),
-    ];
-    for (p, k, want) in table {
-        let got = chi2_quantile(p, k);
-        assert!(
-            (got - want).abs() < 1e-7,
-            "χ²_{k}({p}) = {got}, want {want}"
-        );
+    let ps = [0.5, 0.9, 0.99];
+    for (k, quantiles) in [
+        (6, [5.348_120_627, 10.644_640_68, 16.811_893_83]),
+        (3, [2.365_973_884, 6.251_388_631, 11.344_866_73]),
+    ] {
+        for (p, want) in ps.into_iter().zip(quantiles) {
+            let got = chi2_quantile(p, k);
+            assert!(
+                (got - want).abs() < 1e-7,
+                "χ²_{k}({p}) = {got}, want {want}"
+            );
+        }
     }
     // Closed forms: χ²₂ CDF is 1 − e^{−x/2}; χ²₆ is 1 − e^{−y}(1 + y + y²/2), y = x/2.
     for x in [0.01, 0.5, 3.0, 9.0, 40.0] {
