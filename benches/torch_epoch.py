@@ -62,7 +62,7 @@ def main():
     torch.manual_seed(0)
     ds = SevenScenes(a.data, a.resize)
     dl = torch.utils.data.DataLoader(ds, batch_size=a.batch, shuffle=True, num_workers=a.workers)
-    model = PoseResNet("resnet34", 2048, 28)
+    model = PoseResNet(2048, 28, "resnet34")
     opt = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=5e-4)
     model.train()
     images = 0

@@ -15,30 +15,18 @@ fixed random batch; inference is forward under torch.no_grad() in eval mode. Bot
 
 import argparse
 import json
+import os
 import platform
 import resource
+import sys
 import time
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
-import torchvision
 
-
-class PoseResNet(nn.Module):
-    def __init__(self, arch, hidden, outputs):
-        super().__init__()
-        net = getattr(torchvision.models, arch)()
-        net.fc = nn.Linear(512, hidden)
-        for k, m in net.named_children():
-            setattr(self, k, m)
-        self.pose_head = nn.Linear(hidden, outputs)
-
-    def forward(self, x):
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
-        x = torch.flatten(self.avgpool(x), 1)
-        return self.pose_head(F.relu(self.fc(x)))
+# The network is the fixtures' (tests/fixtures/pose_resnet.py), so both measure the same one.
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "fixtures"))
+from pose_resnet import PoseResNet  # noqa: E402
 
 
 def main():
@@ -56,7 +44,7 @@ def main():
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     h, w = a.size
-    model = PoseResNet(a.arch, a.hidden, a.outputs)
+    model = PoseResNet(a.hidden, a.outputs, a.arch)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=5e-4)
     x = torch.randn(a.batch, 3, h, w)
     target = torch.randn(a.batch, a.outputs)
