@@ -8,9 +8,10 @@ Set up a venv and run from the repo root:
 Env: BENCH_BATCH (default 8), BENCH_SECS per kernel (default 0.3), BENCH_THREADS (default 2).
 """
 import os
-import time
 
 import torch
+
+from torch_bench import conv_calls, median_secs
 
 torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "2")))
 BATCH = int(os.environ.get("BENCH_BATCH", "8"))
@@ -32,47 +33,21 @@ SHAPES = [
 ]
 
 
-def timed(f):
-    """Median seconds per call after one warm-up, over >= 3 calls and SECS."""
-    f()
-    v = []
-    start = time.perf_counter()
-    while len(v) < 3 or time.perf_counter() - start < SECS:
-        t = time.perf_counter()
-        f()
-        v.append(time.perf_counter() - t)
-    v.sort()
-    return v[len(v) // 2]
-
-
 def main():
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, batch {BATCH}, input 128x171")
     a = torch.rand(1024, 1024)
     b = torch.rand(1024, 1024)
-    t = timed(lambda: torch.mm(a, b))
+    t = median_secs(lambda: torch.mm(a, b), secs=SECS)
     print(f"matmul 1024^3: {2 * 1024**3 / t / 1e9:.1f} GFLOP/s")
     print(f"{'shape':<22} {'GFLOP':>7} {'fwd':>9} {'bwd-data':>9} {'bwd-wt':>9}")
     tot = [0.0, 0.0, 0.0]
     tot_flops = 0.0
     with torch.no_grad():
         for name, ci, h, w, co, k, s, p in SHAPES:
-            x = torch.rand(BATCH, ci, h, w) - 0.5
-            wt = torch.rand(co, ci, k, k) - 0.5
-            y = torch.nn.functional.conv2d(x, wt, None, s, p)
-            dy = torch.rand_like(y) - 0.5
+            y, calls = conv_calls(BATCH, ci, h, w, co, k, s, p)
             oh, ow = y.shape[2], y.shape[3]
             flops = 2.0 * BATCH * co * oh * ow * ci * k * k
-
-            def bwd(mask):
-                return torch.ops.aten.convolution_backward(
-                    dy, x, wt, None, [s, s], [p, p], [1, 1], False, [0, 0], 1, mask
-                )
-
-            ts = [
-                timed(lambda: torch.nn.functional.conv2d(x, wt, None, s, p)),
-                timed(lambda: bwd([True, False, False])),
-                timed(lambda: bwd([False, True, False])),
-            ]
+            ts = [median_secs(f, secs=SECS) for f in calls]
             tot_flops += flops
             for i in range(3):
                 tot[i] += ts[i]

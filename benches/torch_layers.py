@@ -11,20 +11,10 @@ the ratio PyTorch time / our time (> 1: we are faster).
 import argparse
 import json
 import sys
-import time
 
 import torch
 
-
-def median_secs(f, reps):
-    f()
-    v = []
-    for _ in range(max(reps, 3)):
-        t = time.perf_counter()
-        f()
-        v.append(time.perf_counter() - t)
-    v.sort()
-    return v[len(v) // 2]
+from torch_bench import conv_calls, median_secs
 
 
 def main():
@@ -43,18 +33,10 @@ def main():
     with torch.no_grad():
         for r in rows:
             n, ci, h, w, co, k, s, p = (r[x] for x in ("n", "c_in", "h", "w", "c_out", "k", "stride", "pad"))
-            x = torch.rand(n, ci, h, w) - 0.5
-            wt = torch.rand(co, ci, k, k) - 0.5
-            y = torch.nn.functional.conv2d(x, wt, None, s, p)
-            dy = torch.rand_like(y) - 0.5
-
-            def bwd(mask):
-                return torch.ops.aten.convolution_backward(
-                    dy, x, wt, None, [s, s], [p, p], [1, 1], False, [0, 0], 1, mask)
-
-            tt = [median_secs(lambda: torch.nn.functional.conv2d(x, wt, None, s, p), a.reps),
-                  median_secs(lambda: bwd([True, False, False]), a.reps) if r["bwd_data_ms"] is not None else None,
-                  median_secs(lambda: bwd([False, True, False]), a.reps)]
+            _, (fwd, bwd_data, bwd_weight) = conv_calls(n, ci, h, w, co, k, s, p)
+            tt = [median_secs(fwd, a.reps),
+                  median_secs(bwd_data, a.reps) if r["bwd_data_ms"] is not None else None,
+                  median_secs(bwd_weight, a.reps)]
             tt = [None if t is None else t * 1e3 for t in tt]
             oo = [r["fwd_ms"], r["bwd_data_ms"], r["bwd_weight_ms"]]
             c = r["count"]
