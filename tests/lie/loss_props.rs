@@ -298,7 +298,7 @@ fn degenerate_inputs_stay_finite() {
     assert_eq!(dp[0], vec![0.0; 6]);
 }
 
-/// Why `train` starts lie-full's floor at −9 (src/uncertainty.rs): the network's log-variance
+/// Why `train` starts lie-full's floor at −9 (docs/uncertainty.md): the network's log-variance
 /// outputs get their gradient through σ(p − base). At the state a built-in-scene run reached from
 /// the reference's −3 (outputs p ≈ −8.6 under a floor still at −3.05) that share is e^{−5.6}:
 /// the network's variances are frozen out and Σ is the floor. Under the floor −9 the same
