@@ -7,7 +7,7 @@
 //! shared machine); compare engines only side by side in one run of one script.
 //! Its PyTorch counterpart is benches/torch_conv.py at the repo root (same shapes, order).
 
-use lieposenet_kernels::gemm::{sgemm, sgemm_serial};
+use lieposenet_kernels::gemm::{sgemm, Gemm, MatMut, MatRef};
 use lieposenet_kernels::testdata::fill;
 use lieposenet_kernels::{
     conv2d_backward_data, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
@@ -102,7 +102,17 @@ fn main() {
         black_box(&c);
     });
     let t_ser = time(secs, || {
-        sgemm_serial(nn, nn, nn, 1.0, &a, ld, 1, &b, ld, 1, 0.0, &mut c, ld, 1);
+        let (a, b) = (MatRef::new(&a, ld, 1), MatRef::new(&b, ld, 1));
+        let product = Gemm {
+            m: nn,
+            k: nn,
+            n: nn,
+            alpha: 1.0,
+            a,
+            b,
+            beta: 0.0,
+        };
+        product.run_serial(MatMut::new(&mut c, ld, 1));
         black_box(&c);
     });
     println!(

@@ -5,11 +5,14 @@
 //! (so a negative stride is only usable along an extent of 1). `C`'s strides must not make two
 //! of its elements alias.
 //!
+//! A product is described once, by a [`Gemm`] (shape, scalars, the strided inputs [`MatRef`])
+//! and the output [`MatMut`]; [`sgemm`] is the BLAS-style flat-argument form of [`Gemm::run`].
+//!
 //! The engine is our own blocked driver over the active microkernel ([`crate::micro`]); it
 //! never threads by itself: all parallelism in this crate is rayon's, so nested kernels never
-//! oversubscribe the cores. [`sgemm`] splits large products over rayon tasks along `C`'s outer
-//! dimension; [`sgemm_serial`] never does. Both give bit-identical results: a split only
-//! changes which task computes an element, never the order of its sum (K is never split).
+//! oversubscribe the cores. [`Gemm::run`] splits large products over rayon tasks along `C`'s
+//! outer dimension; [`Gemm::run_serial`] never does. Both give bit-identical results: a split
+//! only changes which task computes an element, never the order of its sum (K is never split).
 
 use crate::micro::{pack_panels_raw, Micro};
 use rayon::prelude::*;
@@ -18,6 +21,95 @@ use rayon::prelude::*;
 const PAR_MIN_FLOPS: usize = 1 << 23;
 /// Smallest block of `C`'s outer dimension handed to one task.
 const PAR_MIN_OUTER: usize = 32;
+
+/// A read-only strided matrix: element `(i, j)` is `data[i * rs + j * cs]`.
+#[derive(Clone, Copy, Debug)]
+pub struct MatRef<'a> {
+    pub data: &'a [f32],
+    pub rs: isize,
+    pub cs: isize,
+}
+
+impl<'a> MatRef<'a> {
+    pub fn new(data: &'a [f32], rs: isize, cs: isize) -> Self {
+        Self { data, rs, cs }
+    }
+
+    /// The same storage read as the transpose.
+    fn t(self) -> Self {
+        Self::new(self.data, self.cs, self.rs)
+    }
+
+    /// The view starting at element `(i, j)`; that offset must be non-negative.
+    fn from(self, i: usize, j: usize) -> Self {
+        let off = i as isize * self.rs + j as isize * self.cs;
+        Self::new(&self.data[off as usize..], self.rs, self.cs)
+    }
+}
+
+/// The strided output matrix, same layout rule as [`MatRef`].
+#[derive(Debug)]
+pub struct MatMut<'a> {
+    pub data: &'a mut [f32],
+    pub rs: isize,
+    pub cs: isize,
+}
+
+impl<'a> MatMut<'a> {
+    pub fn new(data: &'a mut [f32], rs: isize, cs: isize) -> Self {
+        Self { data, rs, cs }
+    }
+
+    /// Offset of element `(i, j)`; callers have checked it is inside the slice.
+    fn at(&self, i: usize, j: usize) -> usize {
+        (i as isize * self.rs + j as isize * self.cs) as usize
+    }
+}
+
+/// One product `C = alpha * A * B + beta * C` but for its output: `A` is m×k, `B` k×n.
+///
+/// With `beta == 0` the previous contents of `C` are ignored (NaNs in it do not propagate).
+#[derive(Clone, Copy, Debug)]
+pub struct Gemm<'a> {
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+    pub alpha: f32,
+    pub a: MatRef<'a>,
+    pub b: MatRef<'a>,
+    pub beta: f32,
+}
+
+/// `C = alpha * A * B + beta * C` from BLAS-style flat arguments: [`Gemm::run`].
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: &[f32],
+    rsa: isize,
+    csa: isize,
+    b: &[f32],
+    rsb: isize,
+    csb: isize,
+    beta: f32,
+    c: &mut [f32],
+    rsc: isize,
+    csc: isize,
+) {
+    let (a, b) = (MatRef::new(a, rsa, csa), MatRef::new(b, rsb, csb));
+    let g = Gemm {
+        m,
+        k,
+        n,
+        alpha,
+        a,
+        b,
+        beta,
+    };
+    g.run(MatMut::new(c, rsc, csc));
+}
 
 /// Panics unless every element offset `i*rs + j*cs` (i < rows, j < cols) is inside `len`.
 fn check_extent(name: &str, rows: usize, cols: usize, rs: isize, cs: isize, len: usize) {
@@ -65,77 +157,125 @@ fn check_no_alias(m: usize, n: usize, rs: isize, cs: isize) {
     );
 }
 
-#[allow(clippy::too_many_arguments)]
-fn check_all(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[f32],
-    rsa: isize,
-    csa: isize,
-    b: &[f32],
-    rsb: isize,
-    csb: isize,
-    c: &[f32],
-    rsc: isize,
-    csc: isize,
-) {
-    check_extent("A", m, k, rsa, csa, a.len());
-    check_extent("B", k, n, rsb, csb, b.len());
-    check_extent("C", m, n, rsc, csc, c.len());
-    check_no_alias(m, n, rsc, csc);
-}
-
-/// `C = alpha * A * B + beta * C`, split over rayon tasks when large.
-///
-/// With `beta == 0` the previous contents of `C` are ignored (NaNs in it do not propagate).
-/// Panics if a slice does not cover its strided extent or `C` self-aliases.
-#[allow(clippy::too_many_arguments)]
-pub fn sgemm(
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: f32,
-    a: &[f32],
-    rsa: isize,
-    csa: isize,
-    b: &[f32],
-    rsb: isize,
-    csb: isize,
-    beta: f32,
-    c: &mut [f32],
-    rsc: isize,
-    csc: isize,
-) {
-    check_all(m, k, n, a, rsa, csa, b, rsb, csb, c, rsc, csc);
-    let threads = rayon::current_num_threads();
-    let flops = 2usize.saturating_mul(m).saturating_mul(n).saturating_mul(k);
-    if threads > 1 && flops >= PAR_MIN_FLOPS {
-        // Split C along its outer dimension: blocks of it are then disjoint sub-slices,
-        // so the tasks get safe, non-overlapping `&mut` views.
-        if m >= 2 * PAR_MIN_OUTER && rsc > 0 && (rsc as usize) >= n * csc.unsigned_abs() {
-            par_split(m, 2 * threads, rsc as usize, c, |i0, rows, cb| {
-                let a_off = i0 as isize * rsa;
-                // check_extent forbids negative strides along extents > 1, so this is >= 0.
-                let ab = &a[a_off as usize..];
-                sgemm_serial_unchecked(
-                    rows, k, n, alpha, ab, rsa, csa, b, rsb, csb, beta, cb, rsc, csc,
-                );
-            });
-            return;
-        }
-        if n >= 2 * PAR_MIN_OUTER && csc > 0 && (csc as usize) >= m * rsc.unsigned_abs() {
-            par_split(n, 2 * threads, csc as usize, c, |j0, cols, cb| {
-                let b_off = j0 as isize * csb;
-                let bb = &b[b_off as usize..];
-                sgemm_serial_unchecked(
-                    m, k, cols, alpha, a, rsa, csa, bb, rsb, csb, beta, cb, rsc, csc,
-                );
-            });
-            return;
-        }
+impl Gemm<'_> {
+    /// Panics if a slice does not cover its strided extent or `C` self-aliases.
+    fn check(&self, c: &MatMut) {
+        let (m, k, n) = (self.m, self.k, self.n);
+        check_extent("A", m, k, self.a.rs, self.a.cs, self.a.data.len());
+        check_extent("B", k, n, self.b.rs, self.b.cs, self.b.data.len());
+        check_extent("C", m, n, c.rs, c.cs, c.data.len());
+        check_no_alias(m, n, c.rs, c.cs);
     }
-    sgemm_serial_unchecked(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc);
+
+    /// Computes the product into `c`, split over rayon tasks when large.
+    /// Panics if a slice does not cover its strided extent or `C` self-aliases.
+    pub fn run(&self, c: MatMut) {
+        self.check(&c);
+        let (m, n) = (self.m, self.n);
+        let (rsc, csc) = (c.rs, c.cs);
+        let threads = rayon::current_num_threads();
+        let flops = 2usize
+            .saturating_mul(m)
+            .saturating_mul(n)
+            .saturating_mul(self.k);
+        if threads > 1 && flops >= PAR_MIN_FLOPS {
+            // Split C along its outer dimension: blocks of it are then disjoint sub-slices,
+            // so the tasks get safe, non-overlapping `&mut` views. `check` forbids negative
+            // strides along extents > 1, so the inputs' block offsets are >= 0.
+            if m >= 2 * PAR_MIN_OUTER && rsc > 0 && (rsc as usize) >= n * csc.unsigned_abs() {
+                par_split(m, 2 * threads, rsc as usize, c.data, |i0, rows, cb| {
+                    let a = self.a.from(i0, 0);
+                    let block = Gemm {
+                        m: rows,
+                        a,
+                        ..*self
+                    };
+                    block.run_unchecked(MatMut::new(cb, rsc, csc));
+                });
+                return;
+            }
+            if n >= 2 * PAR_MIN_OUTER && csc > 0 && (csc as usize) >= m * rsc.unsigned_abs() {
+                par_split(n, 2 * threads, csc as usize, c.data, |j0, cols, cb| {
+                    let b = self.b.from(0, j0);
+                    let block = Gemm {
+                        n: cols,
+                        b,
+                        ..*self
+                    };
+                    block.run_unchecked(MatMut::new(cb, rsc, csc));
+                });
+                return;
+            }
+        }
+        self.run_unchecked(c);
+    }
+
+    /// Computes the product into `c` on the calling thread. Same contract as [`Gemm::run`].
+    pub fn run_serial(&self, c: MatMut) {
+        self.check(&c);
+        self.run_unchecked(c);
+    }
+
+    /// The engine, for callers that have run [`Gemm::check`] on this product and `c` (or on
+    /// one that contains it).
+    fn run_unchecked(&self, c: MatMut) {
+        let (m, k, n) = (self.m, self.k, self.n);
+        let (alpha, beta) = (self.alpha, self.beta);
+        if m == 0 || n == 0 {
+            return;
+        }
+        if c.cs != 1 && n > 1 {
+            if c.rs == 1 || m == 1 {
+                // Column-major C: compute Cᵀ = Bᵀ Aᵀ, whose rows are C's columns.
+                let (a, b) = (self.b.t(), self.a.t());
+                let gt = Gemm {
+                    m: n,
+                    n: m,
+                    a,
+                    b,
+                    ..*self
+                };
+                return gt.run_unchecked(MatMut::new(c.data, c.cs, c.rs));
+            }
+            // Both strides non-unit (rare): through a contiguous copy of C.
+            let mut tmp = vec![0.0f32; m * n];
+            if beta != 0.0 {
+                for i in 0..m {
+                    for j in 0..n {
+                        tmp[i * n + j] = c.data[c.at(i, j)];
+                    }
+                }
+            }
+            self.run_unchecked(MatMut::new(&mut tmp, n as isize, 1));
+            for i in 0..m {
+                for j in 0..n {
+                    c.data[c.at(i, j)] = tmp[i * n + j];
+                }
+            }
+            return;
+        }
+        // C is row-major with row stride rsc (non-negative when m > 1: checked by the callers).
+        let rsc = if m > 1 { c.rs as usize } else { 0 };
+        let rows = (0..m).map(|i| i * rsc..i * rsc + n);
+        let accumulate = if beta == 0.0 {
+            false
+        } else {
+            if beta != 1.0 {
+                (rows.clone()).for_each(|r| c.data[r].iter_mut().for_each(|v| *v *= beta));
+            }
+            true
+        };
+        if k == 0 || alpha == 0.0 {
+            if !accumulate {
+                rows.for_each(|r| c.data[r].fill(0.0));
+            }
+            return;
+        }
+        // SAFETY: the caller checked that all strided offsets of A, B and C lie inside their
+        // slices and that C's elements do not alias; `c` is borrowed mutably, so it cannot
+        // overlap `a` or `b`.
+        unsafe { blocked(Micro::active(), self, c.data.as_mut_ptr(), rsc, accumulate) };
+    }
 }
 
 /// Runs `f(start, len, c_block)` over blocks of an outer dimension of `outer` entries with
@@ -166,172 +306,6 @@ where
         .for_each(|(s, len, piece)| f(s, len, piece));
 }
 
-/// `C = alpha * A * B + beta * C` on the calling thread. Same contract as [`sgemm`].
-#[allow(clippy::too_many_arguments)]
-pub fn sgemm_serial(
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: f32,
-    a: &[f32],
-    rsa: isize,
-    csa: isize,
-    b: &[f32],
-    rsb: isize,
-    csb: isize,
-    beta: f32,
-    c: &mut [f32],
-    rsc: isize,
-    csc: isize,
-) {
-    check_all(m, k, n, a, rsa, csa, b, rsb, csb, c, rsc, csc);
-    sgemm_serial_unchecked(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc);
-}
-
-/// The one call into the engine. Callers have checked extents and aliasing.
-#[allow(clippy::too_many_arguments)]
-fn sgemm_serial_unchecked(
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: f32,
-    a: &[f32],
-    rsa: isize,
-    csa: isize,
-    b: &[f32],
-    rsb: isize,
-    csb: isize,
-    beta: f32,
-    c: &mut [f32],
-    rsc: isize,
-    csc: isize,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    // SAFETY: the caller checked that all strided offsets of A, B and C lie inside their
-    // slices and that C's elements do not alias; `c` is borrowed mutably, so it cannot
-    // overlap `a` or `b`.
-    unsafe {
-        sgemm_raw(
-            m,
-            k,
-            n,
-            alpha,
-            a.as_ptr(),
-            rsa,
-            csa,
-            b.as_ptr(),
-            rsb,
-            csb,
-            beta,
-            c.as_mut_ptr(),
-            rsc,
-            csc,
-        );
-    }
-}
-
-/// Raw-pointer entry for the crate's own drivers, which write disjoint strided blocks of one
-/// output from several tasks (something no set of `&mut` slices can express).
-///
-/// # Safety
-/// All strided offsets of A, B and C must be valid for reads (A, B) and writes (C); C's
-/// elements must not alias each other nor overlap A or B, and no other thread may access
-/// C's elements during the call.
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn sgemm_raw(
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: f32,
-    a: *const f32,
-    rsa: isize,
-    csa: isize,
-    b: *const f32,
-    rsb: isize,
-    csb: isize,
-    beta: f32,
-    c: *mut f32,
-    rsc: isize,
-    csc: isize,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    if csc != 1 && n > 1 {
-        if rsc == 1 || m == 1 {
-            // Column-major C: compute Cᵀ = Bᵀ Aᵀ, whose rows are C's columns.
-            return sgemm_raw(n, k, m, alpha, b, csb, rsb, a, csa, rsa, beta, c, csc, rsc);
-        }
-        // Both strides non-unit (rare): through a contiguous copy of C.
-        let mut tmp = vec![0.0f32; m * n];
-        let at = |i: usize, j: usize| c.offset(i as isize * rsc + j as isize * csc);
-        if beta != 0.0 {
-            for i in 0..m {
-                for j in 0..n {
-                    tmp[i * n + j] = *at(i, j);
-                }
-            }
-        }
-        sgemm_raw(
-            m,
-            k,
-            n,
-            alpha,
-            a,
-            rsa,
-            csa,
-            b,
-            rsb,
-            csb,
-            beta,
-            tmp.as_mut_ptr(),
-            n as isize,
-            1,
-        );
-        for i in 0..m {
-            for j in 0..n {
-                *at(i, j) = tmp[i * n + j];
-            }
-        }
-        return;
-    }
-    // C is row-major with row stride rsc (non-negative when m > 1: checked by the callers).
-    let rsc = if m > 1 { rsc as usize } else { 0 };
-    let row = |i: usize| std::slice::from_raw_parts_mut(c.add(i * rsc), n);
-    let accumulate = if beta == 0.0 {
-        false
-    } else {
-        if beta != 1.0 {
-            (0..m).for_each(|i| row(i).iter_mut().for_each(|v| *v *= beta));
-        }
-        true
-    };
-    if k == 0 || alpha == 0.0 {
-        if !accumulate {
-            (0..m).for_each(|i| row(i).fill(0.0));
-        }
-        return;
-    }
-    blocked(
-        Micro::active(),
-        m,
-        k,
-        n,
-        alpha,
-        a,
-        rsa,
-        csa,
-        b,
-        rsb,
-        csb,
-        c,
-        rsc,
-        accumulate,
-    );
-}
-
 /// Rows of A packed per block: the `mc × kc` A block stays in L2 while B's panels pass.
 const MC: usize = 192;
 /// Columns of B packed per block (`kc × nc` floats: about 2 MiB, shared cache).
@@ -348,24 +322,12 @@ thread_local! {
 /// in order from C's value (or zero), so results do not depend on the blocking.
 ///
 /// # Safety
-/// As [`sgemm_raw`], with C row-major as described.
-#[allow(clippy::too_many_arguments)]
-unsafe fn blocked(
-    mk: &Micro,
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: f32,
-    a: *const f32,
-    rsa: isize,
-    csa: isize,
-    b: *const f32,
-    rsb: isize,
-    csb: isize,
-    c: *mut f32,
-    rsc: usize,
-    accumulate: bool,
-) {
+/// All strided offsets of `g`'s A and B lie inside their slices; `c` is valid for writes of
+/// the m × n row-major block described, which no other thread accesses during the call.
+unsafe fn blocked(mk: &Micro, g: &Gemm, c: *mut f32, rsc: usize, accumulate: bool) {
+    let (m, k, n, alpha) = (g.m, g.k, g.n, g.alpha);
+    let (a, rsa, csa) = (g.a.data.as_ptr(), g.a.rs, g.a.cs);
+    let (b, rsb, csb) = (g.b.data.as_ptr(), g.b.rs, g.b.cs);
     let kc = mk.kc();
     let mc = MC.div_ceil(mk.mr) * mk.mr;
     let nc = NC.div_ceil(mk.nr) * mk.nr;

@@ -1,43 +1,28 @@
 //! Reference twins of every fast kernel: plain loops, sums in f64, no tiling, no threads.
 //! Same signatures and semantics as the fast kernels; the tests use them as the oracle.
 
+use crate::gemm::{Gemm, MatMut, MatRef};
 use crate::geom::{Conv2dGeom, Pool2dGeom, NO_ARGMAX};
 
 /// `C = alpha * A * B + beta * C` by the triple loop (f64 sums). Same contract as
-/// [`crate::gemm::sgemm`], including that `beta == 0` ignores `C`'s old contents.
-#[allow(clippy::too_many_arguments)]
-pub fn sgemm(
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: f32,
-    a: &[f32],
-    rsa: isize,
-    csa: isize,
-    b: &[f32],
-    rsb: isize,
-    csb: isize,
-    beta: f32,
-    c: &mut [f32],
-    rsc: isize,
-    csc: isize,
-) {
-    let at = |s: &[f32], i: usize, j: usize, rs: isize, cs: isize| -> f32 {
-        s[(i as isize * rs + j as isize * cs) as usize]
+/// [`Gemm::run`], including that `beta == 0` ignores `C`'s old contents.
+pub fn sgemm(g: &Gemm, c: MatMut) {
+    let at = |s: &MatRef, i: usize, j: usize| -> f32 {
+        s.data[(i as isize * s.rs + j as isize * s.cs) as usize]
     };
-    for i in 0..m {
-        for j in 0..n {
+    for i in 0..g.m {
+        for j in 0..g.n {
             let mut sum = 0.0f64;
-            for l in 0..k {
-                sum += at(a, i, l, rsa, csa) as f64 * at(b, l, j, rsb, csb) as f64;
+            for l in 0..g.k {
+                sum += at(&g.a, i, l) as f64 * at(&g.b, l, j) as f64;
             }
-            let ci = (i as isize * rsc + j as isize * csc) as usize;
-            let old = if beta == 0.0 {
+            let ci = (i as isize * c.rs + j as isize * c.cs) as usize;
+            let old = if g.beta == 0.0 {
                 0.0
             } else {
-                beta as f64 * c[ci] as f64
+                g.beta as f64 * c.data[ci] as f64
             };
-            c[ci] = (alpha as f64 * sum + old) as f32;
+            c.data[ci] = (g.alpha as f64 * sum + old) as f32;
         }
     }
 }

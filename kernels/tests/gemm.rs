@@ -4,7 +4,7 @@
 mod common;
 
 use common::{assert_close, Rng};
-use lieposenet_kernels::gemm::{sgemm, sgemm_serial};
+use lieposenet_kernels::gemm::{sgemm, Gemm, MatMut, MatRef};
 use lieposenet_kernels::naive;
 use proptest::prelude::*;
 
@@ -73,17 +73,18 @@ proptest! {
             // beta = 0 must ignore C entirely, NaN included.
             c0.iter_mut().for_each(|v| *v = f32::NAN);
         }
+        let product = |alpha, a, b, beta| Gemm { m, k, n, alpha, a: MatRef::new(a, rsa, csa), b: MatRef::new(b, rsb, csb), beta };
         let mut want = c0.clone();
-        naive::sgemm(m, k, n, alpha, &a, rsa, csa, &b, rsb, csb, beta, &mut want, rsc, csc);
+        naive::sgemm(&product(alpha, &a, &b, beta), MatMut::new(&mut want, rsc, csc));
         // Magnitude: |alpha| Σ|a||b| + |beta||c| per element.
         let (aa, ba) = (common::abs(&a), common::abs(&b));
         let mut mag = if beta == 0.0 { vec![0.0; c0.len()] } else { common::abs(&c0) };
-        naive::sgemm(m, k, n, alpha.abs(), &aa, rsa, csa, &ba, rsb, csb, beta.abs(), &mut mag, rsc, csc);
+        naive::sgemm(&product(alpha.abs(), &aa, &ba, beta.abs()), MatMut::new(&mut mag, rsc, csc));
 
         let mut got = c0.clone();
         sgemm(m, k, n, alpha, &a, rsa, csa, &b, rsb, csb, beta, &mut got, rsc, csc);
         let mut got_serial = c0.clone();
-        sgemm_serial(m, k, n, alpha, &a, rsa, csa, &b, rsb, csb, beta, &mut got_serial, rsc, csc);
+        product(alpha, &a, &b, beta).run_serial(MatMut::new(&mut got_serial, rsc, csc));
 
         // Only C's elements may change: compare element by element, slack untouched.
         for i in 0..m {
@@ -114,6 +115,19 @@ fn parallel_split_is_bitwise_serial() {
         .num_threads(3)
         .build()
         .unwrap();
+    let (a_t, b_t) = (
+        MatRef::new(&a, k as isize, 1),
+        MatRef::new(&b, 1, k as isize),
+    );
+    let product = Gemm {
+        m,
+        k,
+        n,
+        alpha: 0.5,
+        a: a_t,
+        b: b_t,
+        beta: 0.25,
+    };
     // Row-major C (split over rows), then column-major C (split over columns).
     for (rsc, csc) in [(n as isize, 1), (1, m as isize)] {
         let mut par = c0.clone();
@@ -123,54 +137,44 @@ fn parallel_split_is_bitwise_serial() {
             )
         });
         let mut ser = c0.clone();
-        sgemm_serial(
-            m, k, n, 0.5, &a, k as isize, 1, &b, 1, k as isize, 0.25, &mut ser, rsc, csc,
-        );
+        product.run_serial(MatMut::new(&mut ser, rsc, csc));
         assert!(par == ser, "strides {rsc},{csc}");
         // And it is the right product.
         let mut want = c0.clone();
-        naive::sgemm(
-            m, k, n, 0.5, &a, k as isize, 1, &b, 1, k as isize, 0.25, &mut want, rsc, csc,
-        );
+        naive::sgemm(&product, MatMut::new(&mut want, rsc, csc));
         let mag = vec![0.5 * k as f32 + 0.25; m * n]; // |a|,|b|,|c| < 1
         assert_close("split", &par, &want, &mag, k + 1);
     }
 }
 
+/// A 3×4 by 4×3 product, B row-major and dense, with A's and C's buffers and row strides
+/// given: the bounds and aliasing checks below reject one of them each.
+fn sgemm_3x4x3(a: &[f32], rsa: isize, c: &mut [f32], rsc: isize) {
+    sgemm(3, 4, 3, 1.0, a, rsa, 1, &[0.0; 12], 3, 1, 0.0, c, rsc, 1);
+}
+
 #[test]
 #[should_panic(expected = "needs 12 elements, slice has 11")]
 fn short_a_panics() {
-    let mut c = [0.0; 9];
-    sgemm(
-        3, 4, 3, 1.0, &[0.0; 11], 4, 1, &[0.0; 12], 3, 1, 0.0, &mut c, 3, 1,
-    );
+    sgemm_3x4x3(&[0.0; 11], 4, &mut [0.0; 9], 3);
 }
 
 #[test]
 #[should_panic(expected = "C (3x3, strides 4,1) needs 11 elements, slice has 9")]
 fn short_strided_c_panics() {
-    let mut c = [0.0; 9];
-    sgemm(
-        3, 4, 3, 1.0, &[0.0; 12], 4, 1, &[0.0; 12], 3, 1, 0.0, &mut c, 4, 1,
-    );
+    sgemm_3x4x3(&[0.0; 12], 4, &mut [0.0; 9], 4);
 }
 
 #[test]
 #[should_panic(expected = "reaches before the start")]
 fn negative_stride_panics() {
-    let mut c = [0.0; 9];
-    sgemm(
-        3, 4, 3, 1.0, &[0.0; 12], -4, 1, &[0.0; 12], 3, 1, 0.0, &mut c, 3, 1,
-    );
+    sgemm_3x4x3(&[0.0; 12], -4, &mut [0.0; 9], 3);
 }
 
 #[test]
 #[should_panic(expected = "would write some elements twice")]
 fn aliasing_c_panics() {
-    let mut c = [0.0; 9];
-    sgemm(
-        3, 4, 3, 1.0, &[0.0; 12], 4, 1, &[0.0; 12], 3, 1, 0.0, &mut c, 2, 1,
-    );
+    sgemm_3x4x3(&[0.0; 12], 4, &mut [0.0; 9], 2);
 }
 
 /// A zero stride on an input broadcasts a row or column: legal, and computed right.
@@ -198,9 +202,16 @@ fn blocked_shapes_match_triple_loop() {
         let c0 = r.vec(m * n);
         // A column-major (rsa = 1), B and C row-major.
         let mut want = c0.clone();
-        naive::sgemm(
-            m, k, n, 0.75, &a, 1, m as isize, &b, n as isize, 1, beta, &mut want, n as isize, 1,
-        );
+        let product = Gemm {
+            m,
+            k,
+            n,
+            alpha: 0.75,
+            a: MatRef::new(&a, 1, m as isize),
+            b: MatRef::new(&b, n as isize, 1),
+            beta,
+        };
+        naive::sgemm(&product, MatMut::new(&mut want, n as isize, 1));
         let mut got = if beta == 0.0 {
             vec![f32::NAN; m * n]
         } else {
