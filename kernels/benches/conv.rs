@@ -8,10 +8,8 @@
 //! Its PyTorch counterpart is benches/torch_conv.py at the repo root (same shapes, order).
 
 use lieposenet_kernels::gemm::{sgemm, Gemm, MatMut, MatRef};
-use lieposenet_kernels::testdata::fill;
-use lieposenet_kernels::{
-    conv2d_backward_data, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
-};
+use lieposenet_kernels::testdata::{conv_inputs, conv_square, fill};
+use lieposenet_kernels::{conv2d_backward_data, conv2d_backward_weight, conv2d_forward};
 use std::hint::black_box;
 use std::time::Instant;
 
@@ -155,22 +153,8 @@ fn main() {
             },
             ..*sp0
         };
-        let g = Conv2dGeom {
-            n: batch,
-            c_in: sp.c_in,
-            h: sp.h,
-            w: sp.w,
-            c_out: sp.c_out,
-            kh: sp.k,
-            kw: sp.k,
-            sh: sp.s,
-            sw: sp.s,
-            ph: sp.p,
-            pw: sp.p,
-        };
-        let x = fill(g.x_len(), 3);
-        let wt = fill(g.w_len(), 4);
-        let dy = fill(g.y_len(), 5);
+        let g = conv_square(batch, sp.c_in, (sp.h, sp.w), sp.c_out, (sp.k, sp.s, sp.p));
+        let [x, wt, dy] = conv_inputs(&g);
         let mut y = vec![0.0; g.y_len()];
         let mut dx = vec![0.0; g.x_len()];
         let mut dw = vec![0.0; g.w_len()];

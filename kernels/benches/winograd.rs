@@ -10,7 +10,7 @@
 //! transformed once, as inference runs it), BENCH_TILES (e.g. "F4" or "direct,F4": only those
 //! columns run, the others print "-", so a profile shows one method alone).
 
-use lieposenet_kernels::testdata::{conv3x3, fill};
+use lieposenet_kernels::testdata::{conv3x3, conv_inputs};
 use lieposenet_kernels::winograd::{self, Pass, Tile};
 use lieposenet_kernels::{conv2d_backward_data, conv2d_backward_weight, conv2d_forward};
 use std::hint::black_box;
@@ -102,9 +102,7 @@ fn main() {
 
 fn bench_layer(batch: usize, reps: usize, layer: usize, c: usize, h: usize, w: usize) {
     let g = conv3x3(batch, c, (h, w), c, (1, 1));
-    let x = fill(g.x_len(), 3);
-    let wt = fill(g.w_len(), 4);
-    let dy = fill(g.y_len(), 5);
+    let [x, wt, dy] = conv_inputs(&g);
     const N: usize = 1 + Tile::ALL.len();
     // One output buffer per method, so the closures borrow disjoint buffers.
     let mut ys: [Vec<f32>; N] = std::array::from_fn(|_| vec![0.0f32; g.y_len()]);

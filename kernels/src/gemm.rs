@@ -326,8 +326,6 @@ thread_local! {
 /// the m × n row-major block described, which no other thread accesses during the call.
 unsafe fn blocked(mk: &Micro, g: &Gemm, c: *mut f32, rsc: usize, accumulate: bool) {
     let (m, k, n, alpha) = (g.m, g.k, g.n, g.alpha);
-    let (a, rsa, csa) = (g.a.data.as_ptr(), g.a.rs, g.a.cs);
-    let (b, rsb, csb) = (g.b.data.as_ptr(), g.b.rs, g.b.cs);
     let kc = mk.kc();
     let mc = MC.div_ceil(mk.mr) * mk.mr;
     let nc = NC.div_ceil(mk.nr) * mk.nr;
@@ -344,28 +342,11 @@ unsafe fn blocked(mk: &Micro, g: &Gemm, c: *mut f32, rsc: usize, accumulate: boo
         let nb = nc.min(n - j0);
         for k0 in (0..k).step_by(kc) {
             let kb = kc.min(k - k0);
-            pack_panels_raw(
-                mk.nr,
-                nb,
-                kb,
-                b.offset(k0 as isize * rsb + j0 as isize * csb),
-                csb,
-                rsb,
-                1.0,
-                pb.as_mut_ptr(),
-            );
+            // B's block is packed as panels of Bᵀ's rows (B's columns).
+            pack_block(mk.nr, g.b.t(), (j0, k0), (nb, kb), 1.0, &mut pb);
             for i0 in (0..m).step_by(mc) {
                 let mb = mc.min(m - i0);
-                pack_panels_raw(
-                    mk.mr,
-                    mb,
-                    kb,
-                    a.offset(i0 as isize * rsa + k0 as isize * csa),
-                    rsa,
-                    csa,
-                    alpha,
-                    pa.as_mut_ptr(),
-                );
+                pack_block(mk.mr, g.a, (i0, k0), (mb, kb), alpha, &mut pa);
                 mk.gemm_packed_raw(
                     mb,
                     nb,
@@ -380,4 +361,33 @@ unsafe fn blocked(mk: &Micro, g: &Gemm, c: *mut f32, rsc: usize, accumulate: boo
         }
     }
     SCRATCH.set((pa, pb));
+}
+
+/// Packs the `rows × depth` block of `src` whose first element is `(r0, c0)` into panels of
+/// `w` rows, scaled by `alpha` (the layout of [`pack_panels_raw`]).
+///
+/// # Safety
+/// The block's strided offsets lie inside `src`, and `out` holds the packed block.
+unsafe fn pack_block(
+    w: usize,
+    src: MatRef,
+    (r0, c0): (usize, usize),
+    (rows, depth): (usize, usize),
+    alpha: f32,
+    out: &mut [f32],
+) {
+    let first = src
+        .data
+        .as_ptr()
+        .offset(r0 as isize * src.rs + c0 as isize * src.cs);
+    pack_panels_raw(
+        w,
+        rows,
+        depth,
+        first,
+        src.rs,
+        src.cs,
+        alpha,
+        out.as_mut_ptr(),
+    );
 }

@@ -20,6 +20,12 @@ pub fn fill(len: usize, seed: u32) -> Vec<f32> {
         .collect()
 }
 
+/// The inputs of a convolution's three passes, `[x, w, dy]` (seeds 3, 4 and 5), as the
+/// benches time them.
+pub fn conv_inputs(g: &crate::geom::Conv2dGeom) -> [Vec<f32>; 3] {
+    [fill(g.x_len(), 3), fill(g.w_len(), 4), fill(g.y_len(), 5)]
+}
+
 /// The geometry of a 3×3, stride-1 convolution (Winograd's kind) with padding `(ph, pw)`.
 pub fn conv3x3(
     n: usize,
