@@ -71,43 +71,23 @@ fn tiny_one_group() -> Tuning {
     }
 }
 
-/// Backward-weight by pixel ranges on any dW: more ranges than pixels, one-pixel chunks ...
-fn ranges_many() -> Tuning {
+/// Backward-weight by pixel ranges on any dW: `ranges` fixed ranges of `chunk` pixels each.
+fn by_ranges(ranges: usize, chunk: usize) -> Tuning {
     Tuning {
         bw_private: usize::MAX,
-        bw_ranges: 13,
-        bw_chunk: 1,
+        bw_ranges: ranges,
+        bw_chunk: chunk,
         ..Tuning::default()
     }
 }
 
-/// ... and uneven chunks in two ranges.
-fn ranges_two() -> Tuning {
-    Tuning {
-        bw_private: usize::MAX,
-        bw_ranges: 2,
-        bw_chunk: 7,
-        ..Tuning::default()
-    }
-}
-
-/// Row splits (output channels / input-channel groups) on any weights: one-panel super-blocks
-/// and one panel per task ...
-fn rows_many() -> Tuning {
+/// Row splits (output channels / input-channel groups) on any weights, with super-blocks of
+/// `super_budget` and at least `min_tasks` tasks.
+fn by_rows(super_budget: usize, min_tasks: usize) -> Tuning {
     Tuning {
         a_split: 0,
-        super_budget: 1,
-        min_tasks: 64,
-        ..Tuning::default()
-    }
-}
-
-/// ... and odd super-blocks spanning images, one task.
-fn rows_one() -> Tuning {
-    Tuning {
-        a_split: 0,
-        super_budget: 40,
-        min_tasks: 1,
+        super_budget,
+        min_tasks,
         ..Tuning::default()
     }
 }
@@ -117,10 +97,14 @@ fn tunings() -> [Tuning; 7] {
         Tuning::default(),
         tiny_many_groups(),
         tiny_one_group(),
-        rows_many(),
-        rows_one(),
-        ranges_many(),
-        ranges_two(),
+        // One-panel super-blocks and one panel per task ...
+        by_rows(1, 64),
+        // ... and odd super-blocks spanning images, one task.
+        by_rows(40, 1),
+        // More ranges than pixels, one-pixel chunks ...
+        by_ranges(13, 1),
+        // ... and uneven chunks in two ranges.
+        by_ranges(2, 7),
     ]
 }
 

@@ -16,20 +16,43 @@ fn reference(m: usize, n: usize, k: usize, a: &[f32], b: &[f32]) -> Vec<f64> {
     c
 }
 
+/// A reproducible value in [-1, 1] for element `i` of a test matrix.
+fn val(seed: u64, i: usize) -> f32 {
+    (((i as u64 * 2654435761 + seed * 97) % 2001) as f32 - 1000.0) / 1000.0
+}
+
+/// Row-major A (m×k) and B (k×n); B's values start `b_shift` elements further along the stream.
+fn matrices(m: usize, n: usize, k: usize, seed: u64, b_shift: usize) -> (Vec<f32>, Vec<f32>) {
+    let a = (0..m * k).map(|i| val(seed, i)).collect();
+    let b = (0..k * n).map(|i| val(seed, i + b_shift)).collect();
+    (a, b)
+}
+
+/// A (m×k with strides `rsa`, `csa`) and row-major B (k×n) packed for `mk`, in buffers first
+/// filled with `fill`.
+fn packed(
+    mk: &Micro,
+    (m, n, k): (usize, usize, usize),
+    (a, rsa, csa): (&[f32], usize, usize),
+    b: &[f32],
+    fill: f32,
+) -> (Vec<f32>, Vec<f32>) {
+    let mut pa = vec![fill; mk.packed_a_len(m, k)];
+    let mut pb = vec![fill; mk.packed_b_len(k, n)];
+    mk.pack_a(m, k, a, rsa, csa, &mut pa);
+    mk.pack_b(k, n, b, n, 1, &mut pb);
+    (pa, pb)
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
     #[test]
     fn packed_gemm_matches_reference(m in 1usize..40, n in 1usize..80, k in 0usize..50, acc in any::<bool>(), seed in 0u64..1000) {
-        let val = |i: usize| (((i as u64 * 2654435761 + seed * 97) % 2001) as f32 - 1000.0) / 1000.0;
-        let a: Vec<f32> = (0..m * k).map(val).collect();
-        let b: Vec<f32> = (0..k * n).map(|i| val(i + 7777)).collect();
+        let (a, b) = matrices(m, n, k, seed, 7777);
         let want = reference(m, n, k, &a, &b);
         for mk in Micro::all() {
             let isa = (mk.isa, mk.mr, mk.nr);
-            let mut pa = vec![f32::NAN; mk.packed_a_len(m, k)];
-            let mut pb = vec![f32::NAN; mk.packed_b_len(k, n)];
-            mk.pack_a(m, k, &a, k, 1, &mut pa);
-            mk.pack_b(k, n, &b, n, 1, &mut pb);
+            let (pa, pb) = packed(mk, (m, n, k), (&a, k, 1), &b, f32::NAN);
             let rsc = n + 3;
             let init = if acc { 0.5 } else { f32::NAN };
             let mut c = vec![init; m * rsc];
@@ -54,17 +77,12 @@ proptest! {
 #[test]
 fn k_blocks_and_edge_tiles_are_bit_exact() {
     let (m, n, k) = (37, 101, 300);
-    let val = |i: usize| (((i as u64 * 2654435761) % 2001) as f32 - 1000.0) / 1000.0;
-    let a: Vec<f32> = (0..m * k).map(val).collect();
-    let b: Vec<f32> = (0..k * n).map(|i| val(i + 31)).collect();
+    let (a, b) = matrices(m, n, k, 0, 31);
     for mk in Micro::all() {
         let isa = (mk.isa, mk.mr, mk.nr);
         // A is read column-major here, through the strided packer.
         let at: Vec<f32> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect();
-        let mut pa = vec![0.0; mk.packed_a_len(m, k)];
-        let mut pb = vec![0.0; mk.packed_b_len(k, n)];
-        mk.pack_a(m, k, &at, 1, m, &mut pa);
-        mk.pack_b(k, n, &b, n, 1, &mut pb);
+        let (pa, pb) = packed(mk, (m, n, k), (&at, 1, m), &b, 0.0);
         let mut one = vec![f32::NAN; m * n];
         mk.gemm_packed(m, n, k, &pa, &pb, &mut one, n, false);
         // Three K-blocks of the same packed panels, addressed by offset as documented.
@@ -104,18 +122,13 @@ fn k_blocks_and_edge_tiles_are_bit_exact() {
 #[test]
 fn edge_tiles_equal_full_tiles() {
     let (m, n, k) = (37, 101, 50);
-    let val = |i: usize| (((i as u64 * 2654435761) % 2001) as f32 - 1000.0) / 1000.0;
-    let a: Vec<f32> = (0..m * k).map(val).collect();
-    let b: Vec<f32> = (0..k * n).map(|i| val(i + 77)).collect();
+    let (a, b) = matrices(m, n, k, 0, 77);
     for mk in Micro::all() {
         let isa = (mk.isa, mk.mr, mk.nr);
         let (mf, nf) = (m.div_ceil(mk.mr) * mk.mr, n.div_ceil(mk.nr) * mk.nr);
-        let mut pa = vec![0.0; mk.packed_a_len(m, k)];
-        let mut pb = vec![0.0; mk.packed_b_len(k, n)];
-        mk.pack_a(m, k, &a, k, 1, &mut pa);
-        mk.pack_b(k, n, &b, n, 1, &mut pb);
+        let (pa, pb) = packed(mk, (m, n, k), (&a, k, 1), &b, 0.0);
         for acc in [false, true] {
-            let init = |i: usize| if acc { val(i + 5) } else { f32::NAN };
+            let init = |i: usize| if acc { val(0, i + 5) } else { f32::NAN };
             let mut full: Vec<f32> = (0..mf * nf).map(|i| init((i / nf) * n + i % nf)).collect();
             mk.gemm_packed(mf, nf, k, &pa, &pb, &mut full, nf, acc);
             let rsc = n + 5;
