@@ -10,7 +10,9 @@
 //! transformed once, as inference runs it), BENCH_TILES (e.g. "F4" or "direct,F4": only those
 //! columns run, the others print "-", so a profile shows one method alone).
 
-use lieposenet_kernels::testdata::{conv3x3, conv_inputs};
+use lieposenet_kernels::testdata::{
+    conv3x3, conv_inputs, RESNET34_3X3_128X171, RESNET34_3X3_64X85,
+};
 use lieposenet_kernels::winograd::{self, Pass, Tile};
 use lieposenet_kernels::{conv2d_backward_data, conv2d_backward_weight, conv2d_forward};
 use std::hint::black_box;
@@ -54,16 +56,10 @@ fn main() {
     let input: String = env("BENCH_INPUT", "both".to_string());
     let mut planes: Vec<(&str, [Layer; 4])> = Vec::new();
     if input == "both" || input == "128x171" {
-        planes.push((
-            "128x171",
-            [(64, 32, 43), (128, 16, 22), (256, 8, 11), (512, 4, 6)],
-        ));
+        planes.push(("128x171", RESNET34_3X3_128X171));
     }
     if input == "both" || input == "64x85" {
-        planes.push((
-            "64x85",
-            [(64, 16, 22), (128, 8, 11), (256, 4, 6), (512, 2, 3)],
-        ));
+        planes.push(("64x85", RESNET34_3X3_64X85));
     }
     println!(
         "isa {:?}, batch {batch}, reps {reps}",
@@ -124,18 +120,12 @@ fn bench_layer(batch: usize, reps: usize, layer: usize, c: usize, h: usize, w: u
                 let ones = vec![1.0f32; g.c_out];
                 for (i, y) in ys.iter_mut().enumerate() {
                     let u = (i > 0).then(|| {
-                        winograd::prepare_forward_scaled(micro, g, Tile::ALL[i - 1], wt, &ones)
+                        let plan = winograd::Plan::new(micro, g, Tile::ALL[i - 1]);
+                        (plan, plan.prepare_forward_scaled(wt, &ones))
                     });
                     fs.push(Box::new(move || match &u {
                         None => conv2d_forward(g, x, wt, black_box(y)),
-                        Some(u) => winograd::forward_prepared(
-                            micro,
-                            g,
-                            Tile::ALL[i - 1],
-                            u,
-                            x,
-                            black_box(y),
-                        ),
+                        Some((plan, u)) => plan.forward_prepared(u, x, black_box(y)),
                     }));
                 }
             }

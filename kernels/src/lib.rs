@@ -112,7 +112,7 @@ pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
 /// algorithm on the weights `w[co, ..] * scale[co]` and as [`conv2d_forward_prepared`].
 pub fn conv2d_forward_scaled(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: &[f32], y: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::Inference) {
-        Some(t) => winograd::forward_scaled(micro::Micro::active(), g, t, x, w, scale, y),
+        Some(t) => winograd::Plan::new(micro::Micro::active(), g, t).forward_scaled(x, w, scale, y),
         None => conv::conv2d_forward_scaled(g, x, w, scale, y),
     }
 }
@@ -155,7 +155,7 @@ impl PreparedConv {
         let algo = fwd_algo(g);
         let data = match algo {
             FwdAlgo::Winograd(t) => {
-                winograd::prepare_forward_scaled(micro::Micro::active(), g, t, w, scale)
+                winograd::Plan::new(micro::Micro::active(), g, t).prepare_forward_scaled(w, scale)
             }
             FwdAlgo::Taps | FwdAlgo::Im2col => conv::prepare_forward_scaled(g, w, scale),
         };
@@ -189,7 +189,7 @@ pub fn conv2d_forward_prepared(g: &Conv2dGeom, p: &PreparedConv, x: &[f32], y: &
     );
     match p.algo {
         FwdAlgo::Winograd(t) => {
-            winograd::forward_prepared(micro::Micro::active(), g, t, &p.data, x, y)
+            winograd::Plan::new(micro::Micro::active(), g, t).forward_prepared(&p.data, x, y)
         }
         FwdAlgo::Taps | FwdAlgo::Im2col => conv::forward_prepared(g, &p.data, x, y),
     }

@@ -20,6 +20,14 @@ pub fn fill(len: usize, seed: u32) -> Vec<f32> {
         .collect()
 }
 
+/// ResNet34's 3×3 stride-1 layers, one per stage, as (channels, height, width) of their input
+/// at a 128×171 image (the benches' default) ...
+pub const RESNET34_3X3_128X171: [(usize, usize, usize); 4] =
+    [(64, 32, 43), (128, 16, 22), (256, 8, 11), (512, 4, 6)];
+/// ... and at a 64×85 image.
+pub const RESNET34_3X3_64X85: [(usize, usize, usize); 4] =
+    [(64, 16, 22), (128, 8, 11), (256, 4, 6), (512, 2, 3)];
+
 /// The inputs of a convolution's three passes, `[x, w, dy]` (seeds 3, 4 and 5), as the
 /// benches time them.
 pub fn conv_inputs(g: &crate::geom::Conv2dGeom) -> [Vec<f32>; 3] {

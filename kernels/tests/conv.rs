@@ -526,11 +526,12 @@ fn prepared_forward_equals_scaled_forward() {
             .collect();
         let micro = Micro::active();
         for tile in Tile::ALL {
-            let u = winograd::prepare_forward_scaled(micro, &g, tile, &w, &scale);
+            let plan = winograd::Plan::new(micro, &g, tile);
+            let u = plan.prepare_forward_scaled(&w, &scale);
             let mut want = vec![0.0; g.y_len()];
-            winograd::forward_scaled(micro, &g, tile, &x, &w, &scale, &mut want);
+            plan.forward_scaled(&x, &w, &scale, &mut want);
             let mut got = vec![f32::NAN; g.y_len()];
-            winograd::forward_prepared(micro, &g, tile, &u, &x, &mut got);
+            plan.forward_prepared(&u, &x, &mut got);
             assert!(
                 got.iter()
                     .zip(&want)

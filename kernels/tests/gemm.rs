@@ -91,7 +91,7 @@ proptest! {
             for j in 0..n {
                 let o = (i as isize * rsc + j as isize * csc) as usize;
                 assert_close("sgemm", &[got[o]], &[want[o]], &[mag[o]], k + 1);
-                assert_close("sgemm_serial", &[got_serial[o]], &[want[o]], &[mag[o]], k + 1);
+                assert_close("Gemm::run_serial", &[got_serial[o]], &[want[o]], &[mag[o]], k + 1);
             }
         }
         let touched = |o: usize| (0..m).any(|i| (0..n).any(|j| (i as isize * rsc + j as isize * csc) as usize == o));

@@ -17,7 +17,7 @@ mod common;
 
 use common::Rng;
 use lieposenet_kernels::micro::{available, Micro};
-use lieposenet_kernels::testdata::conv3x3 as geom;
+use lieposenet_kernels::testdata::{conv3x3 as geom, RESNET34_3X3_128X171, RESNET34_3X3_64X85};
 use lieposenet_kernels::winograd::{self, Tile};
 use lieposenet_kernels::Conv2dGeom;
 use proptest::prelude::*;
@@ -157,9 +157,10 @@ fn run(micro: &Micro, case: &Case, t: Tile) -> Errors {
     let mut y = vec![f32::NAN; g.y_len()]; // must be overwritten
     let mut dx = vec![f32::NAN; g.x_len()];
     let mut dw = vec![f32::NAN; g.w_len()];
-    winograd::forward_with(micro, g, t, x, w, &mut y);
-    winograd::backward_data_with(micro, g, t, dy, w, &mut dx);
-    winograd::backward_weight_with(micro, g, t, x, dy, &mut dw);
+    let plan = winograd::Plan::new(micro, g, t);
+    plan.forward(x, w, &mut y);
+    plan.backward_data(dy, w, &mut dx);
+    plan.backward_weight(x, dy, &mut dw);
     Errors {
         fwd: max_err(&y, &o.y, &o.y_mag),
         bwd_data: max_err(&dx, &o.dx, &o.dx_mag),
@@ -402,15 +403,9 @@ fn small_layer_after_large_layer() {
 fn choose_follows_the_cost_model() {
     use lieposenet_kernels::winograd::{choose, Pass};
     let passes = [Pass::Forward, Pass::BackwardData, Pass::BackwardWeight];
-    for (c, h, w) in [
-        (64, 32, 43),
-        (128, 16, 22),
-        (256, 8, 11),
-        (512, 4, 6),
-        (64, 16, 22),
-        (128, 8, 11),
-        (256, 4, 6),
-    ] {
+    let (big, small) = (RESNET34_3X3_128X171, RESNET34_3X3_64X85);
+    // Layer 4 at 64×85 (its 2×3 plane) is checked on its own below.
+    for (c, h, w) in big.into_iter().chain(small[..3].iter().copied()) {
         let g = geom(32, c, (h, w), c, (1, 1));
         for p in passes {
             let t = choose(&g, p);
@@ -435,13 +430,7 @@ fn choose_follows_the_cost_model() {
         assert!(matches!(t, None | Some(Tile::F2x3)), "{p:?}: {t:?}");
     }
     // Inference (weights transformed once) takes Winograd wherever the forward does.
-    for (c, h, w) in [
-        (64, 16, 22),
-        (128, 8, 11),
-        (256, 4, 6),
-        (512, 2, 3),
-        (512, 4, 6),
-    ] {
+    for (c, h, w) in small.into_iter().chain([big[3]]) {
         let g = geom(32, c, (h, w), c, (1, 1));
         let t = choose(&g, Pass::Inference);
         println!("{c}ch {h}x{w} batch 32 Inference: {t:?}");
@@ -503,8 +492,9 @@ fn scaled_forward_equals_forward_on_scaled_weights() {
             for t in Tile::ALL {
                 let mut a = vec![0.0; g.y_len()];
                 let mut b = vec![f32::NAN; g.y_len()];
-                winograd::forward_with(micro, &g, t, &x, &ws, &mut a);
-                winograd::forward_scaled(micro, &g, t, &x, &w, &scale, &mut b);
+                let plan = winograd::Plan::new(micro, &g, t);
+                plan.forward(&x, &ws, &mut a);
+                plan.forward_scaled(&x, &w, &scale, &mut b);
                 let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
                 assert!(same, "{isa:?} {t:?} {g:?}: scaled forward differs");
             }

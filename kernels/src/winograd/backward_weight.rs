@@ -6,7 +6,7 @@ use super::scratch::{give_scratch, take_scratch};
 use super::simd;
 use super::tiles::{load_tiles, Padded, Tiles, PATCH};
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
-use super::{supports, Tile};
+use super::{Plan, Tile};
 use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
 use crate::par::SendPtr;
@@ -33,28 +33,23 @@ const BW_SUB_TILES: usize = if cfg!(miri) { 2 } else { 32 };
 /// `dw = conv_backward_weight(x, dy)` by Winograd (the exact gradient of the Winograd forward
 /// in `w`, which equals the true one in exact arithmetic); `dw` is overwritten.
 pub fn backward_weight(g: &Conv2dGeom, tile: Tile, x: &[f32], dy: &[f32], dw: &mut [f32]) {
-    backward_weight_with(Micro::active().for_columns(g.c_in), g, tile, x, dy, dw)
+    Plan::new(Micro::active().for_columns(g.c_in), g, tile).backward_weight(x, dy, dw)
 }
 
-/// [`backward_weight`] on an explicit microkernel.
-pub fn backward_weight_with(
-    micro: &Micro,
-    g: &Conv2dGeom,
-    tile: Tile,
-    x: &[f32],
-    dy: &[f32],
-    dw: &mut [f32],
-) {
-    assert!(supports(g), "winograd: unsupported geometry {g:?}");
-    g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
-    if dw.is_empty() {
-        return;
+impl Plan<'_> {
+    /// [`backward_weight`] on this plan's microkernel.
+    pub fn backward_weight(&self, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+        let g = self.g;
+        g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
+        if dw.is_empty() {
+            return;
+        }
+        if g.n == 0 {
+            dw.fill(0.0);
+            return;
+        }
+        by_tile!(self.tile, bw_core(self.micro, g, x, dy, dw))
     }
-    if g.n == 0 {
-        dw.fill(0.0);
-        return;
-    }
-    by_tile!(tile, bw_core(micro, g, x, dy, dw))
 }
 
 /// The panel shape of a backward-weight call: `[mr, nr, T, c_in panels, c_out panels, c_in

@@ -7,7 +7,7 @@ use super::simd;
 use super::tiles::{load_tiles, Tiles, Window, PATCH};
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
 use super::weights::{transform_weights, u_len, Weights};
-use super::{supports, Tile};
+use super::{Plan, Tile};
 use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
 use crate::par::SendPtr;
@@ -20,127 +20,98 @@ pub const BLOCK_BUDGET: usize = 1 << 18;
 /// Splitting c_out repeats the input transform per c_out block, so this stays small.
 const TARGET_TASKS: usize = 4;
 
-/// `y = conv(x, w)` by Winograd; `y` is overwritten. Panics unless [`supports`]`(g)`.
+/// `y = conv(x, w)` by Winograd; `y` is overwritten. Panics unless
+/// [`supports`](super::supports)`(g)`.
 pub fn forward(g: &Conv2dGeom, tile: Tile, x: &[f32], w: &[f32], y: &mut [f32]) {
-    forward_with(Micro::active(), g, tile, x, w, y)
-}
-
-/// [`forward`] with the kernel of output channel `co` scaled by `scale[co]`: the same bits as
-/// [`forward`] on the weights `w[co, ..] * scale[co]`, without writing them out.
-pub fn forward_scaled(
-    micro: &Micro,
-    g: &Conv2dGeom,
-    tile: Tile,
-    x: &[f32],
-    w: &[f32],
-    scale: &[f32],
-    y: &mut [f32],
-) {
-    assert!(supports(g), "winograd: unsupported geometry {g:?}");
-    g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
-    assert_eq!(
-        scale.len(),
-        g.c_out,
-        "winograd: one scale per output channel"
-    );
-    if y.is_empty() {
-        return;
-    }
-    let wt = Weights {
-        w,
-        stored_c_in: g.c_in,
-        flipped: false,
-        scale: Some(scale),
-    };
-    by_tile!(tile, conv_core(micro, g, &wt, x, y))
-}
-
-/// [`forward`] on an explicit microkernel (the tests run every path the CPU has).
-pub fn forward_with(
-    micro: &Micro,
-    g: &Conv2dGeom,
-    tile: Tile,
-    x: &[f32],
-    w: &[f32],
-    y: &mut [f32],
-) {
-    assert!(supports(g), "winograd: unsupported geometry {g:?}");
-    g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
-    if y.is_empty() {
-        return;
-    }
-    let wt = Weights {
-        w,
-        stored_c_in: g.c_in,
-        flipped: false,
-        scale: None,
-    };
-    by_tile!(tile, conv_core(micro, g, &wt, x, y))
+    Plan::new(Micro::active(), g, tile).forward(x, w, y)
 }
 
 /// `dx = conv_backward_data(dy, w)` by Winograd; `dx` is overwritten.
 pub fn backward_data(g: &Conv2dGeom, tile: Tile, dy: &[f32], w: &[f32], dx: &mut [f32]) {
-    backward_data_with(Micro::active(), g, tile, dy, w, dx)
+    Plan::new(Micro::active(), g, tile).backward_data(dy, w, dx)
 }
 
-/// [`backward_data`] on an explicit microkernel.
-pub fn backward_data_with(
-    micro: &Micro,
-    g: &Conv2dGeom,
-    tile: Tile,
-    dy: &[f32],
-    w: &[f32],
-    dx: &mut [f32],
-) {
-    assert!(supports(g), "winograd: unsupported geometry {g:?}");
-    g.check_lens(dx.len(), w.len(), dy.len(), ["dx", "w", "dy"]);
-    if dx.is_empty() {
-        return;
+impl Plan<'_> {
+    /// [`forward`] on this plan's microkernel (the tests run every path the CPU has).
+    pub fn forward(&self, x: &[f32], w: &[f32], y: &mut [f32]) {
+        self.forward_weights(x, w, None, y)
     }
-    // dx[ci, iy, ix] = Σ dy[co, iy + ph - ky, ix + pw - kx] w[co, ci, ky, kx]: a stride-1
-    // correlation of dy (padded by 2 - p) with w'[ci, co, a, b] = w[co, ci, 2 - a, 2 - b].
-    let gt = Conv2dGeom {
-        n: g.n,
-        c_in: g.c_out,
-        h: g.out_h(),
-        w: g.out_w(),
-        c_out: g.c_in,
-        kh: 3,
-        kw: 3,
-        sh: 1,
-        sw: 1,
-        ph: 2 - g.ph,
-        pw: 2 - g.pw,
-    };
-    debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
-    let wt = Weights {
-        w,
-        stored_c_in: g.c_in,
-        flipped: true,
-        scale: None,
-    };
-    by_tile!(tile, conv_core(micro, &gt, &wt, dy, dx))
-}
 
-/// [`forward_scaled`] from weights transformed once by [`prepare_forward_scaled`](super::prepare_forward_scaled) (same
-/// microkernel, tile and weight shape): the same bits.
-pub fn forward_prepared(
-    micro: &Micro,
-    g: &Conv2dGeom,
-    tile: Tile,
-    u: &[f32],
-    x: &[f32],
-    y: &mut [f32],
-) {
-    assert!(supports(g), "winograd: unsupported geometry {g:?}");
-    let need = by_tile!(tile, u_len(micro, g.c_out, g.c_in));
-    assert_eq!(u.len(), need, "winograd: prepared weights of another shape");
-    assert_eq!(x.len(), g.x_len(), "winograd: x");
-    assert_eq!(y.len(), g.y_len(), "winograd: y");
-    if y.is_empty() {
-        return;
+    /// [`forward`] with the kernel of output channel `co` scaled by `scale[co]`: the same
+    /// bits as [`forward`] on the weights `w[co, ..] * scale[co]`, without writing them out.
+    pub fn forward_scaled(&self, x: &[f32], w: &[f32], scale: &[f32], y: &mut [f32]) {
+        self.forward_weights(x, w, Some(scale), y)
     }
-    by_tile!(tile, conv_core_u(micro, g, u, x, y))
+
+    /// The forward, with the weights scaled per output channel where `scale` is given.
+    fn forward_weights(&self, x: &[f32], w: &[f32], scale: Option<&[f32]>, y: &mut [f32]) {
+        let g = self.g;
+        g.check_lens(x.len(), w.len(), y.len(), ["x", "w", "y"]);
+        if let Some(scale) = scale {
+            assert_eq!(
+                scale.len(),
+                g.c_out,
+                "winograd: one scale per output channel"
+            );
+        }
+        if y.is_empty() {
+            return;
+        }
+        let wt = Weights {
+            w,
+            stored_c_in: g.c_in,
+            flipped: false,
+            scale,
+        };
+        by_tile!(self.tile, conv_core(self.micro, g, &wt, x, y))
+    }
+
+    /// [`backward_data`] on this plan's microkernel.
+    pub fn backward_data(&self, dy: &[f32], w: &[f32], dx: &mut [f32]) {
+        let g = self.g;
+        g.check_lens(dx.len(), w.len(), dy.len(), ["dx", "w", "dy"]);
+        if dx.is_empty() {
+            return;
+        }
+        // dx[ci, iy, ix] = Σ dy[co, iy + ph - ky, ix + pw - kx] w[co, ci, ky, kx]: a stride-1
+        // correlation of dy (padded by 2 - p) with w'[ci, co, a, b] = w[co, ci, 2 - a, 2 - b].
+        let gt = Conv2dGeom {
+            n: g.n,
+            c_in: g.c_out,
+            h: g.out_h(),
+            w: g.out_w(),
+            c_out: g.c_in,
+            kh: 3,
+            kw: 3,
+            sh: 1,
+            sw: 1,
+            ph: 2 - g.ph,
+            pw: 2 - g.pw,
+        };
+        debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
+        let wt = Weights {
+            w,
+            stored_c_in: g.c_in,
+            flipped: true,
+            scale: None,
+        };
+        by_tile!(self.tile, conv_core(self.micro, &gt, &wt, dy, dx))
+    }
+
+    /// [`Plan::forward_scaled`] from weights transformed once by
+    /// [`Plan::prepare_forward_scaled`] (same microkernel, tile and weight shape): the same
+    /// bits.
+    pub fn forward_prepared(&self, u: &[f32], x: &[f32], y: &mut [f32]) {
+        let (micro, g) = (self.micro, self.g);
+        let need = by_tile!(self.tile, u_len(micro, g.c_out, g.c_in));
+        assert_eq!(u.len(), need, "winograd: prepared weights of another shape");
+        assert_eq!(x.len(), g.x_len(), "winograd: x");
+        assert_eq!(y.len(), g.y_len(), "winograd: y");
+        if y.is_empty() {
+            return;
+        }
+        by_tile!(self.tile, conv_core_u(micro, g, u, x, y))
+    }
 }
 
 /// The forward blocking: `nb` tiles per block (a multiple of `nr`), `cobp` c_out panels per task.

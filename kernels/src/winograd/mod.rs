@@ -122,18 +122,32 @@ mod tiles;
 mod transform;
 mod weights;
 
-pub use backward_weight::{backward_weight, backward_weight_with, BW_CHUNK_BUDGET};
+pub use backward_weight::{backward_weight, BW_CHUNK_BUDGET};
 pub use cost_model::{choose, Pass};
-pub use forward::{
-    backward_data, backward_data_with, forward, forward_prepared, forward_scaled, forward_with,
-    BLOCK_BUDGET,
-};
+pub use forward::{backward_data, forward, BLOCK_BUDGET};
 pub use scratch::release_scratch;
 pub use tiles::Tile;
-pub use weights::prepare_forward_scaled;
 
 use crate::geom::Conv2dGeom;
-use crate::micro::Isa;
+use crate::micro::{Isa, Micro};
+
+/// One Winograd convolution: the microkernel its GEMMs run on, the geometry and the tile.
+/// Its methods are the passes (in `forward`, `backward_weight` and `weights`); [`forward`],
+/// [`backward_data`] and [`backward_weight`] run them on the active microkernel.
+#[derive(Clone, Copy)]
+pub struct Plan<'a> {
+    micro: &'a Micro,
+    g: &'a Conv2dGeom,
+    tile: Tile,
+}
+
+impl<'a> Plan<'a> {
+    /// Panics unless [`supports`]`(g)`.
+    pub fn new(micro: &'a Micro, g: &'a Conv2dGeom, tile: Tile) -> Self {
+        assert!(supports(g), "winograd: unsupported geometry {g:?}");
+        Plan { micro, g, tile }
+    }
+}
 
 /// Whether the Winograd kernels handle `g`: a 3×3 kernel, stride 1, padding at most 2 on each
 /// side (backward-data pads `dy` by `2 - p`), and at least one output pixel.

@@ -33,7 +33,8 @@ fn backward_weight_private_path_matches_naive_for_any_thread_count() {
                     .build()
                     .unwrap();
                 let mut dw = vec![0.0; g.w_len()];
-                pool.install(|| backward_weight_with(micro, &g, tile, &x, &dy, &mut dw));
+                let plan = Plan::new(micro, &g, tile);
+                pool.install(|| plan.backward_weight(&x, &dy, &mut dw));
                 dw
             };
             let one = run(1);
@@ -77,9 +78,10 @@ fn simd_data_movement_equals_scalar() {
                     let mut y = vec![0.0; g.y_len()];
                     let mut dx = vec![0.0; g.x_len()];
                     let mut dw = vec![0.0; g.w_len()];
-                    forward_with(micro, &g, tile, &x, &wt, &mut y);
-                    backward_data_with(micro, &g, tile, &dy, &wt, &mut dx);
-                    backward_weight_with(micro, &g, tile, &x, &dy, &mut dw);
+                    let plan = Plan::new(micro, &g, tile);
+                    plan.forward(&x, &wt, &mut y);
+                    plan.backward_data(&dy, &wt, &mut dx);
+                    plan.backward_weight(&x, &dy, &mut dw);
                     [y, dx, dw].map(|v| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>())
                 };
                 FORCE_SCALAR.store(true, Ordering::Relaxed);

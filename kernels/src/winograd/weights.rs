@@ -4,8 +4,7 @@ use super::scratch::take_scratch;
 #[cfg(target_arch = "x86_64")]
 use super::simd;
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
-use super::{supports, Tile};
-use crate::geom::Conv2dGeom;
+use super::Plan;
 use crate::micro::Micro;
 use rayon::prelude::*;
 
@@ -59,34 +58,30 @@ fn transform_weights_into<K: Shape>(
         .for_each(|(p, up)| weight_panel::<K>(isa, wt, p, mr, c_out, c_in, up));
 }
 
-/// The transformed weights of [`forward_scaled`](super::forward_scaled), to keep and reuse across calls with the same
-/// weights and scale (inference): pass them to [`forward_prepared`](super::forward_prepared).
-pub fn prepare_forward_scaled(
-    micro: &Micro,
-    g: &Conv2dGeom,
-    tile: Tile,
-    w: &[f32],
-    scale: &[f32],
-) -> Vec<f32> {
-    assert!(supports(g), "winograd: unsupported geometry {g:?}");
-    assert_eq!(w.len(), g.w_len(), "winograd: w");
-    assert_eq!(
-        scale.len(),
-        g.c_out,
-        "winograd: one scale per output channel"
-    );
-    let wt = Weights {
-        w,
-        stored_c_in: g.c_in,
-        flipped: false,
-        scale: Some(scale),
-    };
-    let mut u = vec![0.0; by_tile!(tile, u_len(micro, g.c_out, g.c_in))];
-    by_tile!(
-        tile,
-        transform_weights_into(micro, g.c_out, g.c_in, &wt, &mut u)
-    );
-    u
+impl Plan<'_> {
+    /// The transformed weights of [`Plan::forward_scaled`], to keep and reuse across calls
+    /// with the same weights and scale (inference): pass them to [`Plan::forward_prepared`].
+    pub fn prepare_forward_scaled(&self, w: &[f32], scale: &[f32]) -> Vec<f32> {
+        let (micro, g) = (self.micro, self.g);
+        assert_eq!(w.len(), g.w_len(), "winograd: w");
+        assert_eq!(
+            scale.len(),
+            g.c_out,
+            "winograd: one scale per output channel"
+        );
+        let wt = Weights {
+            w,
+            stored_c_in: g.c_in,
+            flipped: false,
+            scale: Some(scale),
+        };
+        let mut u = vec![0.0; by_tile!(self.tile, u_len(micro, g.c_out, g.c_in))];
+        by_tile!(
+            self.tile,
+            transform_weights_into(micro, g.c_out, g.c_in, &wt, &mut u)
+        );
+        u
+    }
 }
 
 isa_dispatch!(weight_panel => weight_panel_body(
