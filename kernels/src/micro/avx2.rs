@@ -171,27 +171,31 @@ pub(super) unsafe fn pack_t(
     unsafe { pack_t_avx(src, ss, rows, cols, dst, w) }
 }
 
+/// 4 × 4 transposes within each 128-bit half: output `k` holds element `k` of the four inputs'
+/// low halves in its low half and of their high halves in its high half. Interleave pairs of
+/// rows, then pairs of pairs.
+#[inline]
+#[target_feature(enable = "avx")]
+pub(crate) fn transpose4_halves(c: [__m256; 4]) -> [__m256; 4] {
+    let t0 = _mm256_unpacklo_ps(c[0], c[1]);
+    let t1 = _mm256_unpackhi_ps(c[0], c[1]);
+    let t2 = _mm256_unpacklo_ps(c[2], c[3]);
+    let t3 = _mm256_unpackhi_ps(c[2], c[3]);
+    [
+        _mm256_shuffle_ps::<0x44>(t0, t2),
+        _mm256_shuffle_ps::<0xEE>(t0, t2),
+        _mm256_shuffle_ps::<0x44>(t1, t3),
+        _mm256_shuffle_ps::<0xEE>(t1, t3),
+    ]
+}
+
 /// 8 × 8 transpose in registers: output `j` holds element `j` of every input row.
-/// Interleave pairs of rows, then pairs of pairs, then swap 128-bit halves.
+/// 4 × 4 transposes of each half of the rows, then swap 128-bit halves.
 #[inline]
 #[target_feature(enable = "avx")]
 pub(crate) fn transpose8x8(r: [__m256; 8]) -> [__m256; 8] {
-    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
-    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
-    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
-    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
-    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+    let [u0, u1, u2, u3] = transpose4_halves([r[0], r[1], r[2], r[3]]);
+    let [u4, u5, u6, u7] = transpose4_halves([r[4], r[5], r[6], r[7]]);
     [
         _mm256_permute2f128_ps::<0x20>(u0, u4),
         _mm256_permute2f128_ps::<0x20>(u1, u5),

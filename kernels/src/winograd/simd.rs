@@ -6,6 +6,9 @@
 //! stores at the plane's edges instead of per-lane branches.
 
 use super::transform::{Kind, Lin, Shape, AMAX, LANES, V};
+// 4 × 4 transposes within each 128-bit half (used both ways: 4 column vectors of 8 lanes to
+// per-lane 4-float rows, lane k low and k + 4 high, and back).
+use crate::micro::avx2::transpose4_halves;
 use core::arch::x86_64::*;
 
 /// 8 × 8 transpose: `out[j][l] = rows[l][j]`.
@@ -22,24 +25,6 @@ pub(super) unsafe fn transpose8(rows: &[V; 8]) -> [V; 8] {
         _mm256_storeu_ps(d.as_mut_ptr(), v);
     }
     out
-}
-
-/// 4 × 4 transposes within each 128-bit half: output `k` holds element `k` of the four inputs'
-/// low halves in its low half and of their high halves in its high half (used both ways:
-/// 4 column vectors of 8 lanes to per-lane 4-float rows, lane k low and k + 4 high, and back).
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-pub(super) fn transpose4_halves(c: [__m256; 4]) -> [__m256; 4] {
-    let t0 = _mm256_unpacklo_ps(c[0], c[1]);
-    let t1 = _mm256_unpackhi_ps(c[0], c[1]);
-    let t2 = _mm256_unpacklo_ps(c[2], c[3]);
-    let t3 = _mm256_unpackhi_ps(c[2], c[3]);
-    [
-        _mm256_shuffle_ps::<0x44>(t0, t2),
-        _mm256_shuffle_ps::<0xEE>(t0, t2),
-        _mm256_shuffle_ps::<0x44>(t1, t3),
-        _mm256_shuffle_ps::<0xEE>(t1, t3),
-    ]
 }
 
 /// Lane `l`'s 4 floats from `src[l]` (one tile row of channel `l`), returned as 4 column
