@@ -166,7 +166,7 @@ fn forward_impl(
     }
     let mk = Micro::active();
     if t.taps.unwrap_or_else(|| taps::pays(g)) {
-        return taps::forward(g, mk, t.min_tasks, x, w, scale, y);
+        return taps::ByTaps::new(g, mk, t.min_tasks).forward(x, w, scale, y);
     }
     let pa = pack_weights(g, mk, w, scale);
     forward_packed(g, t, mk, x, &pa, y);
@@ -222,7 +222,7 @@ pub fn forward_prepared(g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut [f32]) {
     }
     let (mk, t) = (Micro::active(), Tuning::default());
     if forward_by_taps(g) {
-        taps::forward_packed(g, mk, t.min_tasks, x, pa, y)
+        taps::ByTaps::new(g, mk, t.min_tasks).forward_packed(x, pa, y)
     } else {
         let kk = g.c_in * g.kh * g.kw;
         assert_eq!(
@@ -316,7 +316,7 @@ pub fn conv2d_backward_data_tuned(
     let p = g.out_h() * g.out_w();
     let kk = g.c_in * g.kh * g.kw;
     if t.taps.unwrap_or_else(|| taps::pays(g)) {
-        return taps::backward_data(g, mk, t.min_tasks, dy, w, dx);
+        return taps::ByTaps::new(g, mk, t.min_tasks).backward_data(dy, w, dx);
     }
     let x_plane = g.c_in * g.h * g.w;
     // Wᵀ: kk × c_out, element (r, co) at w[co * kk + r].

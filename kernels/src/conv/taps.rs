@@ -72,19 +72,130 @@ impl Tap {
     }
 }
 
-/// `y = conv(x, w)` (each output channel's kernel scaled by `scale` if given), by taps.
-/// `min_tasks` output-channel blocks at least (fewer if c_out is small).
-pub(crate) fn forward(
-    g: &Conv2dGeom,
-    mk: &Micro,
+/// A convolution by taps: its geometry, the microkernel, and the least number of blocks of
+/// output channels (forward) or input channels (backward-data) its tasks own (fewer if the
+/// channels are few).
+#[derive(Clone, Copy)]
+pub(crate) struct ByTaps<'a> {
+    g: &'a Conv2dGeom,
+    mk: &'a Micro,
     min_tasks: usize,
-    x: &[f32],
-    w: &[f32],
-    scale: Option<&[f32]>,
-    y: &mut [f32],
-) {
-    let pa = pack_weights(g, mk, w, scale);
-    forward_packed(g, mk, min_tasks, x, &pa, y);
+}
+
+impl<'a> ByTaps<'a> {
+    pub(crate) fn new(g: &'a Conv2dGeom, mk: &'a Micro, min_tasks: usize) -> Self {
+        ByTaps { g, mk, min_tasks }
+    }
+
+    /// `y = conv(x, w)` (each output channel's kernel scaled by `scale` if given), by taps.
+    pub(crate) fn forward(&self, x: &[f32], w: &[f32], scale: Option<&[f32]>, y: &mut [f32]) {
+        let pa = pack_weights(self.g, self.mk, w, scale);
+        self.forward_packed(x, &pa, y);
+    }
+
+    /// [`ByTaps::forward`] on weights packed by [`pack_weights`].
+    pub(crate) fn forward_packed(&self, x: &[f32], pa: &[f32], y: &mut [f32]) {
+        let ByTaps { g, mk, min_tasks } = *self;
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let p = oh * ow;
+        let pa_len = mk.packed_a_len(g.c_out, g.c_in);
+        assert_eq!(
+            pa.len(),
+            packed_len(g, mk),
+            "taps: packed weights of another shape"
+        );
+        let taps = tap_list(g);
+        // Packed X_tap for every tap, panels in parallel.
+        let (pb, pb_off) = pack_tap_b(mk, &taps, g.n, g.c_in, |tp, nr, (c0, c1), dst| {
+            if c1 - c0 < nr {
+                dst.fill(0.0);
+            }
+            for_each_run(tp, (c0, c1), |c, img, oy, ox, len| {
+                // A run of columns along one output row.
+                let iy = oy * g.sh + tp.ky - g.ph;
+                let ix = ox * g.sw + tp.kx - g.pw;
+                for ci in 0..g.c_in {
+                    let src = &x[((img * g.c_in + ci) * g.h + iy) * g.w + ix..];
+                    let d = &mut dst[ci * nr + c - c0..][..len];
+                    if g.sw == 1 {
+                        assert!(src.len() >= len);
+                        // SAFETY: both runs hold `len` floats (checked / sliced just above).
+                        unsafe { super::pack::copy_short(src.as_ptr(), d.as_mut_ptr(), len) };
+                    } else {
+                        for (t, o) in d.iter_mut().enumerate() {
+                            *o = src[t * g.sw];
+                        }
+                    }
+                }
+            });
+        });
+        // Tasks over blocks of output channels; tap (img, row yy, run) adds into output pixel j.
+        let ops = TapGemms {
+            mk,
+            taps: &taps,
+            n: g.n,
+            rows: g.c_out,
+            k: g.c_in,
+            pa,
+            pa_len,
+            pb: &pb,
+            pb_off: &pb_off,
+            plane: p,
+            kw: g.kw,
+        };
+        ops.run(min_tasks, y, |tp, img, yy, run, acc| {
+            let j = img * p + (tp.y0 + yy) * ow + tp.x0;
+            for (o, &v) in acc[j..j + run.len()].iter_mut().zip(run) {
+                *o += v;
+            }
+        });
+    }
+
+    /// `dx = conv_backward_data(dy, w)` by taps (the adjoint of [`ByTaps::forward`]): per tap,
+    /// `dX_tap = W_tapᵀ · dY_tap` over the tap's valid output pixels, added into the input pixels
+    /// the tap read. Tasks own blocks of input channels; each adds its taps in a fixed order.
+    pub(crate) fn backward_data(&self, dy: &[f32], w: &[f32], dx: &mut [f32]) {
+        let ByTaps { g, mk, min_tasks } = *self;
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let hw = g.h * g.w;
+        let taps = tap_list(g);
+        let pa = pack_weights_t(g, mk, w);
+        let pa_len = mk.packed_a_len(g.c_in, g.c_out);
+        // Packed dY_tap for every tap (c_out steps), panels in parallel.
+        let (pb, pb_off) = pack_tap_b(mk, &taps, g.n, g.c_out, |tp, nr, (c0, c1), dst| {
+            for_each_run(tp, (c0, c1), |c, img, oy, ox, len| {
+                for co in 0..g.c_out {
+                    let src = &dy[((img * g.c_out + co) * oh + oy) * ow + ox..][..len];
+                    let d = &mut dst[co * nr + c - c0..][..len];
+                    // SAFETY: both runs are `len` floats long (sliced just above).
+                    unsafe { super::pack::copy_short(src.as_ptr(), d.as_mut_ptr(), len) };
+                }
+            });
+        });
+        // Tasks over blocks of input channels; tap (img, row yy, run) adds into the input pixels
+        // it read.
+        let ops = TapGemms {
+            mk,
+            taps: &taps,
+            n: g.n,
+            rows: g.c_in,
+            k: g.c_out,
+            pa: &pa,
+            pa_len,
+            pb: &pb,
+            pb_off: &pb_off,
+            plane: hw,
+            kw: g.kw,
+        };
+        ops.run(min_tasks, dx, |tp, img, yy, run, acc| {
+            let iy = (tp.y0 + yy) * g.sh + tp.ky - g.ph;
+            let ix = tp.x0 * g.sw + tp.kx - g.pw;
+            let row = &mut acc[img * hw + iy * g.w..][..g.w];
+            for (t, &v) in run.iter().enumerate() {
+                row[ix + t * g.sw] += v;
+            }
+        });
+    }
 }
 
 /// Floats of [`pack_weights`]' result.
@@ -93,7 +204,7 @@ pub(crate) fn packed_len(g: &Conv2dGeom, mk: &Micro) -> usize {
 }
 
 /// The packed `W_tap` of every tap (each output channel's kernel scaled by `scale` if given):
-/// what [`forward_packed`] multiplies; depends on the weights and the kernel shape only.
+/// what [`ByTaps::forward_packed`] multiplies; depends on the weights and the kernel shape only.
 pub(crate) fn pack_weights(
     g: &Conv2dGeom,
     mk: &Micro,
@@ -161,70 +272,6 @@ pub(crate) fn pack_weights(
     pa
 }
 
-/// [`forward`] on weights packed by [`pack_weights`].
-pub(crate) fn forward_packed(
-    g: &Conv2dGeom,
-    mk: &Micro,
-    min_tasks: usize,
-    x: &[f32],
-    pa: &[f32],
-    y: &mut [f32],
-) {
-    let (oh, ow) = (g.out_h(), g.out_w());
-    let p = oh * ow;
-    let pa_len = mk.packed_a_len(g.c_out, g.c_in);
-    assert_eq!(
-        pa.len(),
-        packed_len(g, mk),
-        "taps: packed weights of another shape"
-    );
-    let taps = tap_list(g);
-    // Packed X_tap for every tap, panels in parallel.
-    let (pb, pb_off) = pack_tap_b(mk, &taps, g.n, g.c_in, |tp, nr, (c0, c1), dst| {
-        if c1 - c0 < nr {
-            dst.fill(0.0);
-        }
-        for_each_run(tp, (c0, c1), |c, img, oy, ox, len| {
-            // A run of columns along one output row.
-            let iy = oy * g.sh + tp.ky - g.ph;
-            let ix = ox * g.sw + tp.kx - g.pw;
-            for ci in 0..g.c_in {
-                let src = &x[((img * g.c_in + ci) * g.h + iy) * g.w + ix..];
-                let d = &mut dst[ci * nr + c - c0..][..len];
-                if g.sw == 1 {
-                    assert!(src.len() >= len);
-                    // SAFETY: both runs hold `len` floats (checked / sliced just above).
-                    unsafe { super::pack::copy_short(src.as_ptr(), d.as_mut_ptr(), len) };
-                } else {
-                    for (t, o) in d.iter_mut().enumerate() {
-                        *o = src[t * g.sw];
-                    }
-                }
-            }
-        });
-    });
-    // Tasks over blocks of output channels; tap (img, row yy, run) adds into output pixel j.
-    let ops = TapGemms {
-        mk,
-        taps: &taps,
-        n: g.n,
-        rows: g.c_out,
-        k: g.c_in,
-        pa,
-        pa_len,
-        pb: &pb,
-        pb_off: &pb_off,
-        plane: p,
-        kw: g.kw,
-    };
-    ops.run(min_tasks, y, |tp, img, yy, run, acc| {
-        let j = img * p + (tp.y0 + yy) * ow + tp.x0;
-        for (o, &v) in acc[j..j + run.len()].iter_mut().zip(run) {
-            *o += v;
-        }
-    });
-}
-
 /// The taps with at least one valid output pixel, in kernel order.
 fn tap_list(g: &Conv2dGeom) -> Vec<Tap> {
     let (oh, ow) = (g.out_h(), g.out_w());
@@ -256,60 +303,8 @@ fn panel_offsets(mk: &Micro, taps: &[Tap], n: usize, k: usize) -> (Vec<usize>, u
     (off, total)
 }
 
-/// `dx = conv_backward_data(dy, w)` by taps (the adjoint of [`forward`]): per tap,
-/// `dX_tap = W_tapᵀ · dY_tap` over the tap's valid output pixels, added into the input pixels
-/// the tap read. Tasks own blocks of input channels; each adds its taps in a fixed order.
-pub(crate) fn backward_data(
-    g: &Conv2dGeom,
-    mk: &Micro,
-    min_tasks: usize,
-    dy: &[f32],
-    w: &[f32],
-    dx: &mut [f32],
-) {
-    let (oh, ow) = (g.out_h(), g.out_w());
-    let hw = g.h * g.w;
-    let taps = tap_list(g);
-    let pa = pack_weights_t(g, mk, w);
-    let pa_len = mk.packed_a_len(g.c_in, g.c_out);
-    // Packed dY_tap for every tap (c_out steps), panels in parallel.
-    let (pb, pb_off) = pack_tap_b(mk, &taps, g.n, g.c_out, |tp, nr, (c0, c1), dst| {
-        for_each_run(tp, (c0, c1), |c, img, oy, ox, len| {
-            for co in 0..g.c_out {
-                let src = &dy[((img * g.c_out + co) * oh + oy) * ow + ox..][..len];
-                let d = &mut dst[co * nr + c - c0..][..len];
-                // SAFETY: both runs are `len` floats long (sliced just above).
-                unsafe { super::pack::copy_short(src.as_ptr(), d.as_mut_ptr(), len) };
-            }
-        });
-    });
-    // Tasks over blocks of input channels; tap (img, row yy, run) adds into the input pixels
-    // it read.
-    let ops = TapGemms {
-        mk,
-        taps: &taps,
-        n: g.n,
-        rows: g.c_in,
-        k: g.c_out,
-        pa: &pa,
-        pa_len,
-        pb: &pb,
-        pb_off: &pb_off,
-        plane: hw,
-        kw: g.kw,
-    };
-    ops.run(min_tasks, dx, |tp, img, yy, run, acc| {
-        let iy = (tp.y0 + yy) * g.sh + tp.ky - g.ph;
-        let ix = tp.x0 * g.sw + tp.kx - g.pw;
-        let row = &mut acc[img * hw + iy * g.w..][..g.w];
-        for (t, &v) in run.iter().enumerate() {
-            row[ix + t * g.sw] += v;
-        }
-    });
-}
-
 /// The packed `W_tapᵀ` (c_in × c_out) of every tap, tap-major: panel q (input channels
-/// q·mr..) of tap t at t·pa_len + q·c_out·mr. What [`backward_data`] multiplies.
+/// q·mr..) of tap t at t·pa_len + q·c_out·mr. What [`ByTaps::backward_data`] multiplies.
 fn pack_weights_t(g: &Conv2dGeom, mk: &Micro, w: &[f32]) -> Vec<f32> {
     let (khw, mr) = (g.kh * g.kw, mk.mr);
     let ci_panels = g.c_in.div_ceil(mr);
