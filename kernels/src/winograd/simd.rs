@@ -11,6 +11,22 @@ use super::transform::{Kind, Lin, Shape, AMAX, LANES, V};
 use crate::micro::avx2::transpose4_halves;
 use core::arch::x86_64::*;
 
+/// `[f(args, 0), .., f(args, 5)]`, the AMAX rows of a tile, as six calls rather than a loop
+/// over a zeroed array: LLVM then keeps the rows in registers or plain spills instead of
+/// zero-filling a 1152-byte tile per call.
+macro_rules! six_rows {
+    ($f:ident::<$k:ty>($($arg:expr),*)) => {
+        [
+            $f::<$k>($($arg),*, 0),
+            $f::<$k>($($arg),*, 1),
+            $f::<$k>($($arg),*, 2),
+            $f::<$k>($($arg),*, 3),
+            $f::<$k>($($arg),*, 4),
+            $f::<$k>($($arg),*, 5),
+        ]
+    };
+}
+
 /// 8 × 8 transpose: `out[j][l] = rows[l][j]`.
 ///
 /// # Safety
@@ -110,16 +126,7 @@ pub(super) unsafe fn input_group<K: Shape>(
     xi_stride: usize,
 ) {
     let aw = K::AW;
-    // Six calls rather than a loop over a zeroed array: LLVM then keeps the rows in
-    // registers or plain spills instead of zero-filling a 1152-byte tile per call.
-    let t = [
-        input_row::<K>(base, g, 0),
-        input_row::<K>(base, g, 1),
-        input_row::<K>(base, g, 2),
-        input_row::<K>(base, g, 3),
-        input_row::<K>(base, g, 4),
-        input_row::<K>(base, g, 5),
-    ];
+    let t = six_rows!(input_row::<K>(base, g));
     #[allow(clippy::needless_range_loop)] // j indexes the inner arrays of t
     for j in 0..aw {
         let col = [t[0][j], t[1][j], t[2][j], t[3][j], t[4][j], t[5][j]];
@@ -179,15 +186,7 @@ pub(super) unsafe fn output_group4<K: Shape>(
     g: &OutGroup,
 ) {
     debug_assert_eq!(K::MW, 4);
-    // As in `input_group`: six calls, no zeroed tile array.
-    let t = [
-        output_row::<K>(src, xi_stride, 0),
-        output_row::<K>(src, xi_stride, 1),
-        output_row::<K>(src, xi_stride, 2),
-        output_row::<K>(src, xi_stride, 3),
-        output_row::<K>(src, xi_stride, 4),
-        output_row::<K>(src, xi_stride, 5),
-    ];
+    let t = six_rows!(output_row::<K>(src, xi_stride));
     let cols: [[Y; AMAX]; 4] = [
         <K::R as Kind>::at::<Y>([t[0][0], t[1][0], t[2][0], t[3][0], t[4][0], t[5][0]]),
         <K::R as Kind>::at::<Y>([t[0][1], t[1][1], t[2][1], t[3][1], t[4][1], t[5][1]]),
