@@ -365,7 +365,7 @@ impl Micro {
     }
 
     /// `C (m × n, row stride rsc) (+)= A · B` from packed operands, on the calling thread.
-    /// K is blocked internally (bit-exact, see [`TileFn`]).
+    /// K is blocked internally (bit-exact, see `TileFn`).
     #[allow(clippy::too_many_arguments)]
     pub fn gemm_packed(
         &self,

@@ -1,12 +1,13 @@
 //! Backward-weight: `dM = A dY Aᵀ` and `V = Bᵀ d B` per tile, `dU[ξ] = Σ_tiles dM[ξ] V[ξ]ᵀ`
 //! and `dW = Gᵀ dU G` (see the module comment of [`super`]).
 
+use super::plan::Plan;
 use super::scratch::{give_scratch, take_scratch};
 #[cfg(target_arch = "x86_64")]
 use super::simd;
+use super::tiles::Tile;
 use super::tiles::{load_tiles, Padded, Tiles, PATCH};
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
-use super::{Plan, Tile};
 use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
 use crate::par::SendPtr;

@@ -1,7 +1,8 @@
 //! The cost model that picks a tile, or the direct kernel, per pass and geometry.
 
 use super::forward::FwdPlan;
-use super::{supports, Tile};
+use super::plan::supports;
+use super::tiles::Tile;
 use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
 
@@ -11,7 +12,7 @@ pub enum Pass {
     Forward,
     BackwardData,
     BackwardWeight,
-    /// The forward from weights transformed once and reused ([`prepare_forward_scaled`](super::prepare_forward_scaled),
+    /// The forward from weights transformed once and reused (`prepare_forward_scaled`,
     /// inference): modelled without the weight transform.
     Inference,
 }
@@ -82,7 +83,7 @@ fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
 }
 
 /// The tile for one pass of `g`, or `None` where the direct kernel is modelled cheaper (or
-/// Winograd does not apply). The model ([`model`]) counts the ξ-wise GEMM FLOPs including the
+/// Winograd does not apply). The model (`model`) counts the ξ-wise GEMM FLOPs including the
 /// padding of edge tiles past the plane and of channels and tiles to the microkernel's tile
 /// shape, the data transforms per value (the forward's input transform once per c_out block)
 /// and the weight transform per value, against the direct kernel's FLOPs. On ResNet34 at

@@ -1,13 +1,14 @@
 //! Forward and backward-data: the fused input transform → one GEMM per ξ → output transform
 //! over blocks of tiles (see the module comment of [`super`]).
 
+use super::plan::Plan;
 use super::scratch::give_scratch;
 #[cfg(target_arch = "x86_64")]
 use super::simd;
+use super::tiles::Tile;
 use super::tiles::{load_tiles, Tiles, Window, PATCH};
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
 use super::weights::{transform_weights, u_len, Weights};
-use super::{Plan, Tile};
 use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
 use crate::par::SendPtr;
@@ -21,7 +22,7 @@ pub const BLOCK_BUDGET: usize = 1 << 18;
 const TARGET_TASKS: usize = 4;
 
 /// `y = conv(x, w)` by Winograd; `y` is overwritten. Panics unless
-/// [`supports`](super::supports)`(g)`.
+/// [`supports`](super::plan::supports)`(g)`.
 pub fn forward(g: &Conv2dGeom, tile: Tile, x: &[f32], w: &[f32], y: &mut [f32]) {
     Plan::new(Micro::active(), g, tile).forward(x, w, y)
 }

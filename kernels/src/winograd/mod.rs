@@ -4,7 +4,7 @@
 //! than direct), F(4×4,3×3) (points 0, ±1, ±2, ∞; 36 values, 4× fewer) and the rectangular
 //! F(2×3,3×3) and F(4×3,3×3) (F(3,3) along columns, points 0, ±1, 2, ∞; 20 and 30 values),
 //! which cover planes 3 or 6 wide (ResNet34's layers 3-4 at 64×85, layer 4 at 128×171) without
-//! computing outputs past the plane. See [`transform`] for the matrices. Output tiles cover the output plane from its top-left corner; tiles that
+//! computing outputs past the plane. See `transform` for the matrices. Output tiles cover the output plane from its top-left corner; tiles that
 //! stick out of the bottom or right edge read zeros past the image and drop their outputs past
 //! the plane (that waste is part of the cost model in [`choose`]).
 //!
@@ -113,6 +113,7 @@ macro_rules! isa_dispatch {
 mod backward_weight;
 mod cost_model;
 mod forward;
+mod plan;
 mod scratch;
 #[cfg(target_arch = "x86_64")]
 mod simd;
@@ -125,39 +126,8 @@ mod weights;
 pub use backward_weight::{backward_weight, BW_CHUNK_BUDGET};
 pub use cost_model::{choose, Pass};
 pub use forward::{backward_data, forward, BLOCK_BUDGET};
+pub use plan::{supports, Plan};
 pub use scratch::release_scratch;
 pub use tiles::Tile;
 
-use crate::geom::Conv2dGeom;
-use crate::micro::{Isa, Micro};
-
-/// One Winograd convolution: the microkernel its GEMMs run on, the geometry and the tile.
-/// Its methods are the passes (in `forward`, `backward_weight` and `weights`); [`forward`],
-/// [`backward_data`] and [`backward_weight`] run them on the active microkernel.
-#[derive(Clone, Copy)]
-pub struct Plan<'a> {
-    micro: &'a Micro,
-    g: &'a Conv2dGeom,
-    tile: Tile,
-}
-
-impl<'a> Plan<'a> {
-    /// Panics unless [`supports`]`(g)`.
-    pub fn new(micro: &'a Micro, g: &'a Conv2dGeom, tile: Tile) -> Self {
-        assert!(supports(g), "winograd: unsupported geometry {g:?}");
-        Plan { micro, g, tile }
-    }
-}
-
-/// Whether the Winograd kernels handle `g`: a 3×3 kernel, stride 1, padding at most 2 on each
-/// side (backward-data pads `dy` by `2 - p`), and at least one output pixel.
-pub fn supports(g: &Conv2dGeom) -> bool {
-    g.kh == 3
-        && g.kw == 3
-        && g.sh == 1
-        && g.sw == 1
-        && g.ph <= 2
-        && g.pw <= 2
-        && g.h + 2 * g.ph >= 3
-        && g.w + 2 * g.pw >= 3
-}
+use crate::micro::Isa;

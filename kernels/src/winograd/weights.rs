@@ -1,10 +1,10 @@
 //! The weight transform `U = G g Gᵀ`, written straight into the microkernel's packed A panels.
 
+use super::plan::Plan;
 use super::scratch::take_scratch;
 #[cfg(target_arch = "x86_64")]
 use super::simd;
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
-use super::Plan;
 use crate::micro::Micro;
 use rayon::prelude::*;
 
