@@ -3,6 +3,12 @@
 //! Data flows one way: [`data`] → [`model`] recorded on an [`autodiff::Tape`] → [`loss`]
 //! (closed-form value and gradient, built on [`lie`]) → `Tape::backward` → [`optim`] →
 //! [`io`] checkpoints and [`train`] metrics.
+//!
+//! Errors are typed in the library, each layer's wrapping those of the layers below it: the
+//! domain modules return their own ([`io::IoError`], [`data::DataError`], …),
+//! [`uncertainty`] returns [`uncertainty::UncertaintyError`], [`run`] returns
+//! [`run::RunError`] and [`report`] returns [`report::ReportError`]. Only the command line
+//! (`src/cli/`) uses `anyhow`, and prints an error with its chain of causes.
 
 // Engine: tensors, the tape, differentiable ops, layers, Adam.
 pub mod autodiff;

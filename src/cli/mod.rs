@@ -56,6 +56,6 @@ pub(crate) fn dispatch(cli: Cli) -> Result<()> {
         Some(Cmd::Synth(a)) => synth::run(a),
         Some(Cmd::Report(a)) => report::run(a),
         Some(Cmd::Export(a)) => export::run(a),
-        Some(Cmd::Bench(a)) => lieposenet::run::bench::run(&a),
+        Some(Cmd::Bench(a)) => Ok(lieposenet::run::bench::run(&a)?),
     }
 }

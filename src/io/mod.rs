@@ -89,17 +89,9 @@ pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, IoError> {
 
 /// Writes `path` atomically: the bytes go to a temporary file in the same directory, which is
 /// flushed, fsynced and renamed over `path`. If anything fails, the temporary file is removed
-/// and any previous `path` is left as it was.
-pub fn write_atomic(
-    path: &Path,
-    write: impl FnOnce(&mut dyn Write) -> anyhow::Result<()>,
-) -> anyhow::Result<()> {
-    Ok(write_atomic_as(path, write)?)
-}
-
-/// [`write_atomic`] for a writer with its own error type (printed with `{:#}`, so an
-/// `anyhow::Error` shows its whole chain).
-pub(crate) fn write_atomic_as<E: std::fmt::Display>(
+/// and any previous `path` is left as it was. A failure of `write` is reported with `{:#}`, so
+/// an error that keeps a chain of causes shows all of them.
+pub fn write_atomic<E: std::fmt::Display>(
     path: &Path,
     write: impl FnOnce(&mut dyn Write) -> Result<(), E>,
 ) -> Result<(), IoError> {

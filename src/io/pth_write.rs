@@ -28,7 +28,7 @@ use std::io::Write;
 use std::path::Path;
 
 use super::pickle::opcodes as op;
-use super::{write_atomic_as, IoError, WriteError};
+use super::{write_atomic, IoError, WriteError};
 use crate::Tensor;
 
 /// The folder every entry sits in (what `torch.save` to a buffer names it).
@@ -46,7 +46,7 @@ pub fn save_pth<S: AsRef<str>, T: Borrow<Tensor>>(
         path: path.display().to_string(),
         problem,
     })?;
-    write_atomic_as(path, |w| write_pth(w, tensors))
+    write_atomic(path, |w| write_pth(w, tensors))
 }
 
 /// The bytes [`save_pth`] writes.

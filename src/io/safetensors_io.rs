@@ -13,7 +13,7 @@ use std::io::Write;
 use std::path::Path;
 
 use super::dtype::DType;
-use super::{read_file, write_atomic_as, IoError, Metadata, NamedTensors, WriteError};
+use super::{read_file, write_atomic, IoError, Metadata, NamedTensors, WriteError};
 use crate::Tensor;
 
 /// Saves `tensors` (as F32, in the given order) and `metadata` to `path` atomically: a failure
@@ -27,7 +27,7 @@ pub fn save_safetensors<S: AsRef<str>, T: Borrow<Tensor>>(
         path: path.display().to_string(),
         problem,
     })?;
-    write_atomic_as(path, |w| write_body(w, &header, tensors))
+    write_atomic(path, |w| write_body(w, &header, tensors))
 }
 
 /// Serialises to bytes in memory (same layout as [`save_safetensors`]).

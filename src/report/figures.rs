@@ -14,9 +14,9 @@ use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use super::error::{ReportError, Result};
 use super::plot::{figure_font, plot_err, FAMILY};
 use crate::run::metrics_file::{MetricsFile, METRICS_FILE};
-use anyhow::{anyhow, bail, Context, Result};
 use image::{ImageEncoder, RgbImage};
 
 /// Colour of run `i` is `PALETTE[i % PALETTE.len()]` (matplotlib's "tab10").
@@ -111,17 +111,20 @@ fn merge_seeds(runs: &[PathBuf], single: Vec<RunMetrics>) -> Result<Merged> {
 /// OUT/fig3_errors_at_epoch.png; returns the paths written.
 pub fn report(runs: &[PathBuf], out: &Path, bar_epoch: usize) -> Result<Vec<PathBuf>> {
     if runs.is_empty() {
-        bail!("report: no run folders given");
+        return Err(ReportError::NoRuns);
     }
     if bar_epoch == 0 {
-        bail!("report: the bar-chart epoch must be at least 1 (epochs count from 1)");
+        return Err(ReportError::BarEpochZero);
     }
     let metrics = runs
         .iter()
         .map(|r| load_run(r))
         .collect::<Result<Vec<_>>>()?;
     let (metrics, constant) = merge_seeds(runs, metrics)?;
-    fs::create_dir_all(out).with_context(|| format!("creating output folder {}", out.display()))?;
+    fs::create_dir_all(out).map_err(|source| ReportError::OutputFolder {
+        path: out.to_path_buf(),
+        source,
+    })?;
 
     let fig4_png = out.join(FIG4_FILE);
     let cr = constant.map(|c| c.1);
@@ -175,14 +178,14 @@ pub fn load_run(run: &Path) -> Result<RunMetrics> {
         })
         .collect();
     if epochs.is_empty() {
-        bail!(
-            "{}: the run has no epochs (\"epochs\" is empty), nothing to plot",
-            file.display()
-        );
+        return Err(ReportError::NoEpochs { file });
     }
     epochs.sort_by_key(|e| e.epoch);
     if let Some(w) = epochs.windows(2).find(|w| w[0].epoch == w[1].epoch) {
-        bail!("{}: epoch {} appears twice", file.display(), w[0].epoch);
+        return Err(ReportError::EpochTwice {
+            file,
+            epoch: w[0].epoch,
+        });
     }
     Ok(RunMetrics {
         name: run_name(run),
@@ -219,7 +222,10 @@ fn write_png_atomic(img: &RgbImage, path: &Path) -> Result<()> {
             img.height(),
             image::ExtendedColorType::Rgb8,
         )
-        .with_context(|| format!("encoding {}", path.display()))?;
+        .map_err(|source| ReportError::Encode {
+            path: path.to_path_buf(),
+            source,
+        })?;
     // The temp file sits next to the target so the rename stays on one file system.
     let name = path.file_name().unwrap_or_default().to_string_lossy();
     let tmp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
@@ -231,7 +237,10 @@ fn write_png_atomic(img: &RgbImage, path: &Path) -> Result<()> {
     };
     write().map_err(|e| {
         let _ = fs::remove_file(&tmp);
-        anyhow!("writing {}: {e}", path.display())
+        ReportError::Write {
+            path: path.to_path_buf(),
+            reason: e,
+        }
     })
 }
 
@@ -274,8 +283,9 @@ fn write_figure(
         draw(&root)?;
         root.present().map_err(plot_err(png))?;
     }
-    let img = RgbImage::from_raw(size.0, size.1, buf)
-        .ok_or_else(|| anyhow!("{}: figure buffer of the wrong size", png.display()))?;
+    let img = RgbImage::from_raw(size.0, size.1, buf).ok_or_else(|| ReportError::FigureBuffer {
+        path: png.to_path_buf(),
+    })?;
     write_png_atomic(&img, png)?;
     let svg = png.with_extension("svg");
     {

@@ -1,7 +1,9 @@
 //! What trained runs show: Table I ([`table`]), the paper's figures ([`figures`]), runs grouped
 //! by seed ([`seeds`]), and `eval --uncertainty` with its figures ([`uncertainty`],
-//! [`uncertainty_figures`]). Above [`crate::run`], below the command line.
+//! [`uncertainty_figures`]). Above [`crate::run`], below the command line. Its functions fail
+//! with [`ReportError`].
 
+pub mod error;
 pub mod figures;
 mod plot;
 pub mod seeds;
@@ -9,6 +11,7 @@ pub mod table;
 pub mod uncertainty;
 pub mod uncertainty_figures;
 
+pub use error::ReportError;
 pub use figures::{
     load_run, report, EpochPoint, RunMetrics, CONSTANT_COLOUR, FIG3_FILE, FIG4_FILE, FIG_HEIGHT,
     PALETTE,

@@ -1,6 +1,6 @@
 //! What every figure shares: the shipped font and the error of a failed drawing.
 
-use anyhow::{anyhow, bail, Result};
+use super::error::{ReportError, Result};
 use std::path::Path;
 
 /// The figures' font, DejaVu Sans Mono (`src/report/fonts`, its licence beside it): shipped so a PNG
@@ -17,11 +17,14 @@ pub(crate) fn figure_font() -> Result<()> {
         plotters::style::register_font(FAMILY, plotters::style::FontStyle::Normal, FONT).is_ok()
     });
     if !ok {
-        bail!("the figures' built-in font (src/report/fonts/DejaVuSansMono.ttf) could not be read");
+        return Err(ReportError::Font);
     }
     Ok(())
 }
 
-pub(crate) fn plot_err<E: std::fmt::Debug>(what: &Path) -> impl FnOnce(E) -> anyhow::Error + '_ {
-    move |e| anyhow!("{}: cannot draw: {e:?}", what.display())
+pub(crate) fn plot_err<E: std::fmt::Debug>(what: &Path) -> impl FnOnce(E) -> ReportError + '_ {
+    move |e| ReportError::Draw {
+        path: what.to_path_buf(),
+        reason: format!("{e:?}"),
+    }
 }

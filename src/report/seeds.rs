@@ -5,9 +5,9 @@
 //! configurations are equal once `seed`, `out` and `epochs` are left out form one [`Group`];
 //! `lieposenet train --seeds 0,1,2 --out runs/X` writes such a group as `runs/X/seed-0`, ….
 
+use super::error::Result;
 use crate::baseline::Baseline;
 use crate::run::metrics_file::MetricsFile;
-use anyhow::Result;
 use std::path::{Path, PathBuf};
 
 /// `(epoch, median translation m, median rotation °)`.

@@ -1,12 +1,12 @@
 //! The paper's Table I as Markdown: per-scene median errors of trained runs, seeds grouped,
 //! the constant mean-pose predictor beside them.
 
+use super::error::Result;
 use super::seeds;
 use crate::data::{self, Loader, LoaderConfig, Split};
 use crate::metrics::{median_errors, SceneErrors};
 use crate::run::infer::predict_outputs;
 use crate::run::restore::{restore, Restored};
-use anyhow::Result;
 use std::path::{Path, PathBuf};
 
 type Column = (String, String, Vec<SceneErrors>, Vec<PathBuf>);

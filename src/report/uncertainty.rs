@@ -1,10 +1,10 @@
 //! `eval --uncertainty` and `--calibrate`: score each lie-full run's test split, write its summary and frames.
 
+use super::error::{ReportError, Result};
 use crate::data::{holdout_split, Sample};
 use crate::pose::Pose;
 use crate::uncertainty::summary::p90;
 use crate::uncertainty::*;
-use anyhow::{bail, Result};
 use nalgebra::Matrix6;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -25,7 +25,9 @@ pub fn frames_of(
             let sigma = r
                 .loss
                 .covariance(o)
-                .ok_or_else(|| anyhow::anyhow!("{} predicts no covariance", r.loss.name()))?;
+                .ok_or_else(|| ReportError::NoCovariance {
+                    loss: r.loss.name().to_string(),
+                })?;
             Ok(Frame::new(&s.scene, &r.loss.predict(o), &sigma, &s.pose))
         })
         .collect::<Result<Vec<_>>>()?;
@@ -85,7 +87,9 @@ pub fn write_frames_csv(path: &Path, rows: &[FrameRow]) -> Result<()> {
         }
         out.push_str(&format!(",{},{}\n", r.seq, r.frame));
     }
-    crate::io::write_atomic(path, |w| Ok(w.write_all(out.as_bytes())?))
+    Ok(crate::io::write_atomic(path, |w| {
+        w.write_all(out.as_bytes())
+    })?)
 }
 
 /// `eval --uncertainty`: calibration, ranking and sparsification of each lie-full run on its
@@ -158,10 +162,9 @@ fn run_section(
     };
     if calibrate {
         let Some(held_frames) = &held_frames else {
-            bail!(
-                "{}: the run kept no training frames out (train it with --holdout 0.2 to calibrate)",
-                run.display()
-            );
+            return Err(ReportError::NoHeldOut {
+                run: run.to_path_buf(),
+            });
         };
         let c = fit_calibration(held_frames, &test_net, &test_feats, nov.as_ref(), dof)?;
         store_calibration(run, &c, nov.as_ref())?;
@@ -249,8 +252,12 @@ fn novelty_term(
     let (_, train_feats) = frames_of(r, train.to_vec())?;
     let sig: Vec<Matrix6<f64>> = held_net.iter().map(|f| f.sigma).collect();
     let poses: Vec<Pose> = train.iter().map(|s| s.pose).collect();
-    let nov = FeatureNovelty::fit(&train_feats, &poses, &held_feats, &sig, NOVELTY_K)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", run.display()))?;
+    let nov = FeatureNovelty::fit(&train_feats, &poses, &held_feats, &sig, NOVELTY_K).map_err(
+        |problem| ReportError::Novelty {
+            run: run.to_path_buf(),
+            problem,
+        },
+    )?;
     Ok((Some(nov), Some((held_net, held_feats)), None))
 }
 
@@ -446,7 +453,7 @@ fn write_run_files(
     }
     write_frames_csv(&run.join(FRAMES_FILE), &rows)?;
     let json = serde_json::to_string_pretty(overall)?;
-    crate::io::write_atomic(&run.join(SUMMARY_FILE), |w| {
-        Ok(w.write_all(json.as_bytes())?)
-    })
+    Ok(crate::io::write_atomic(&run.join(SUMMARY_FILE), |w| {
+        w.write_all(json.as_bytes())
+    })?)
 }

@@ -1,8 +1,8 @@
 //! Figures of `report`: reliability diagram and sparsification curves, SVG through plotters.
 
+use super::error::{ReportError, Result};
 use super::plot::{figure_font, plot_err};
 use crate::uncertainty::{Summary, SUMMARY_FILE};
-use anyhow::Result;
 use std::path::{Path, PathBuf};
 
 /// Observed against nominal coverage (6-D, ρ, φ; calibrated 6-D when stored) with the diagonal.
@@ -146,10 +146,14 @@ pub fn figures(runs: &[PathBuf], out: &Path) -> Result<Vec<PathBuf>> {
         if !f.exists() {
             continue;
         }
-        let text = std::fs::read_to_string(&f)
-            .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", f.display()))?;
-        let s: Summary = serde_json::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("{}: invalid uncertainty summary: {e}", f.display()))?;
+        let text = std::fs::read_to_string(&f).map_err(|reason| ReportError::ReadSummary {
+            path: f.clone(),
+            reason,
+        })?;
+        let s: Summary = serde_json::from_str(&text).map_err(|reason| ReportError::BadSummary {
+            path: f.clone(),
+            reason,
+        })?;
         let name = run
             .file_name()
             .map(|n| n.to_string_lossy().to_string())

@@ -1,12 +1,12 @@
 //! `lieposenet bench`: training-step and inference throughput of PoseNet on random input, with
 //! the counted convolution work, so it can be read beside `benches/torch_step.py`.
 
+use super::error::{Result, RunError};
 use crate::autodiff::Tape;
 use crate::model::{PoseNet, PoseNetConfig};
 use crate::ops::Mode;
 use crate::optim::Adam;
 use crate::tensor::Tensor;
-use anyhow::{anyhow, Result};
 use lieposenet_kernels::Conv2dGeom;
 use std::time::Instant;
 
@@ -91,7 +91,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         rayon::ThreadPoolBuilder::new()
             .num_threads(n)
             .build_global()
-            .map_err(|e| anyhow!("threads: {e}"))?;
+            .map_err(RunError::Threads)?;
     }
     // On a pool worker, as the commands run (see `pool`).
     crate::pool::run(|| {
@@ -114,7 +114,7 @@ impl BenchArgs {
             outputs: self.outputs,
             ..Default::default()
         };
-        PoseNet::new(&cfg, 0).map_err(|e| anyhow!(e))
+        PoseNet::new(&cfg, 0).map_err(RunError::Network)
     }
 }
 
@@ -342,9 +342,7 @@ fn run_layers(a: &BenchArgs) -> Result<()> {
 /// `bench --epoch`: one real training epoch (loader with PNG decode and resize, train steps,
 /// no evaluation) over the training split in --data; one JSON line.
 fn run_epoch(a: &BenchArgs) -> Result<()> {
-    let data = a.data.clone().ok_or_else(|| {
-        anyhow!("bench --epoch needs --data DIR (render one with `lieposenet synth`)")
-    })?;
+    let data = a.data.clone().ok_or(RunError::BenchNeedsData)?;
     let out = std::env::temp_dir().join(format!("lieposenet-bench-epoch-{}", std::process::id()));
     let cfg = crate::run::TrainConfig {
         data,

@@ -1,13 +1,13 @@
 //! Saving and restoring a run: the checkpoint (weights, optimiser, loss parameters, position)
 //! and the metrics files, each written atomically.
 
+use super::error::{Result, RunError};
 use super::guard::{self, EpochProgress};
 use super::metrics_file::{MetricsFile, METRICS_FILE};
 use super::trainer::Trainer;
 use crate::io::Checkpoint;
 use crate::optim::Moments;
 use crate::tensor::Tensor;
-use anyhow::{anyhow, bail, Context, Result};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -15,21 +15,21 @@ impl Trainer {
     pub(super) fn restore(&mut self, c: Checkpoint) -> Result<()> {
         self.net
             .load_all(&c.model)
-            .map_err(|e| anyhow!("checkpoint: {e}"))?;
+            .map_err(RunError::CheckpointWeights)?;
         for p in self.loss.params_mut() {
             let (_, t) = c
                 .loss_params
                 .iter()
                 .find(|(n, _)| *n == p.name)
-                .ok_or_else(|| anyhow!("checkpoint lacks loss parameter {}", p.name))?;
+                .ok_or_else(|| RunError::MissingLossParam(p.name.clone()))?;
             if t.len() != p.value.len() {
-                bail!(
-                    "checkpoint: loss parameter {} has {} values, the loss {} needs {}",
-                    p.name,
-                    t.len(),
-                    self.cfg.loss,
-                    p.value.len()
-                );
+                return Err(RunError::LossParamSize {
+                    at: "checkpoint".into(),
+                    name: p.name.clone(),
+                    got: t.len(),
+                    loss: self.cfg.loss.to_string(),
+                    need: p.value.len(),
+                });
             }
             p.value.copy_from_slice(t.data());
         }
@@ -37,7 +37,7 @@ impl Trainer {
         self.adam.state.clear();
         for ((n, m), (n2, v)) in c.adam_m.iter().zip(&c.adam_v) {
             if n != n2 {
-                bail!("checkpoint: Adam moments are out of order at {n}");
+                return Err(RunError::AdamOrder(n.clone()));
             }
             self.adam.state.insert(
                 n.clone(),
@@ -57,19 +57,24 @@ impl Trainer {
             );
         }
         if let Some(h) = c.extra.get("history") {
-            self.history = serde_json::from_str(h).context("checkpoint: metrics history")?;
+            self.history = serde_json::from_str(h).map_err(|source| RunError::CheckpointJson {
+                what: "metrics history",
+                source,
+            })?;
         }
         self.progress = match c.extra.get("epoch_progress") {
             None => None,
             Some(p) => {
                 let p: EpochProgress =
-                    serde_json::from_str(p).context("checkpoint: `epoch_progress`")?;
+                    serde_json::from_str(p).map_err(|source| RunError::CheckpointJson {
+                        what: "`epoch_progress`",
+                        source,
+                    })?;
                 if p.epoch != c.epoch {
-                    bail!(
-                        "checkpoint: `epoch_progress` is for epoch {} but {} epochs are complete",
-                        p.epoch,
-                        c.epoch
-                    );
+                    return Err(RunError::ProgressEpoch {
+                        progress: p.epoch,
+                        complete: c.epoch,
+                    });
                 }
                 Some(p)
             }
@@ -158,5 +163,5 @@ impl Trainer {
 
 /// Writes `bytes` atomically (temporary file, fsync, rename), via the checkpoint writer's helper.
 fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    crate::io::write_atomic(path, |w| w.write_all(bytes).map_err(Into::into))
+    Ok(crate::io::write_atomic(path, |w| w.write_all(bytes))?)
 }

@@ -16,9 +16,9 @@
 //! - [`GradSync`] sends gradients in buckets as soon as backward has finished them (through the
 //!   ready hook of [`Gradients`]), while backward goes on.
 
+use super::error::{Result, RunError};
 use crate::params::{Gradients, ParamId, ParamStore};
 use crate::tensor::Tensor;
-use anyhow::{bail, Result};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::Receiver;
 use std::sync::{Arc, Mutex};
@@ -155,11 +155,7 @@ fn start_mpi(_n: usize, timeout_s: f64) -> Result<Arc<dyn Comm>> {
 
 #[cfg(not(feature = "mpi"))]
 fn start_mpi(n: usize, _: f64) -> Result<Arc<dyn Comm>> {
-    bail!(
-        "started as one of {n} MPI ranks, but this build has no MPI support: rebuild with \
-         `cargo build --release --features mpi` (needs the system's OpenMPI: \
-         apt-get install libopenmpi-dev openmpi-bin libclang-dev)"
-    )
+    Err(RunError::NoMpi(n))
 }
 
 /// A cheap hash of a model's tensors (values and buffers) and of extra vectors (loss
@@ -191,11 +187,11 @@ pub fn check_same_weights(comm: &dyn Comm, hash: u64, when: &str) -> Result<()> 
         .map(|(r, h)| format!("rank {r} ({h:016x})"))
         .collect();
     if !bad.is_empty() {
-        bail!(
-            "{when}: the weights of {} differ from rank 0's ({:016x}); the ranks have diverged",
-            bad.join(", "),
-            all[0]
-        );
+        return Err(RunError::RanksDiverged {
+            when: when.to_string(),
+            ranks: bad.join(", "),
+            root: all[0],
+        });
     }
     Ok(())
 }
@@ -309,7 +305,7 @@ impl GradSync {
             if !b.sent[id.0] {
                 match grads.get(id) {
                     Some(g) => b.add(id, g),
-                    None => bail!("no gradient reached {}", p.name),
+                    None => return Err(RunError::NoGradient(p.name.clone())),
                 }
             }
         }
@@ -341,7 +337,7 @@ mod mpi_comm {
     //! compute threads), and bounded by a timeout after which every rank is aborted.
 
     use super::{Comm, Pending};
-    use anyhow::{anyhow, Result};
+    use crate::run::error::{Result, RunError};
     use mpi::collective::{CommunicatorCollectives, Root, SystemOperation};
     use mpi::datatype::{Equivalence, PartitionMut};
     use mpi::environment::Universe;
@@ -389,11 +385,11 @@ mod mpi_comm {
             let thread = std::thread::Builder::new()
                 .name("lieposenet-mpi".into())
                 .spawn(move || serve(rx, itx, timeout))
-                .map_err(|e| anyhow!("cannot start the MPI thread: {e}"))?;
+                .map_err(|e| RunError::Mpi(format!("cannot start the MPI thread: {e}")))?;
             let (rank, size) = irx
                 .recv()
-                .map_err(|_| anyhow!("the MPI thread ended during MPI_Init"))?
-                .map_err(|e| anyhow!(e))?;
+                .map_err(|_| RunError::Mpi("the MPI thread ended during MPI_Init".into()))?
+                .map_err(RunError::Mpi)?;
             // A panic anywhere on this rank ends every rank instead of leaving them waiting.
             let default = std::panic::take_hook();
             std::panic::set_hook(Box::new(move |info| {

@@ -1,11 +1,11 @@
 //! The epoch loop: train from the current position to `cfg.epochs`, evaluating and
 //! checkpointing after each epoch and, per [`super::RunOptions`], inside epochs.
 
-use super::guard::{self, EpochProgress, NonFinite};
+use super::error::{Result, RunError};
+use super::guard::{self, EpochProgress};
 use super::metrics_file::EpochMetrics;
 use super::trainer::Trainer;
 use crate::optim::StepLr;
-use anyhow::{anyhow, bail, Context, Result};
 use indicatif::ProgressBar;
 use std::time::Instant;
 
@@ -14,8 +14,11 @@ impl Trainer {
     /// to `cfg.epochs`, calling `on_epoch` after each. Checkpoints after every epoch and, per
     /// [`RunOptions`], inside epochs; stops on a non-finite loss or gradient unless told to skip.
     pub fn run(&mut self, progress: bool, mut on_epoch: impl FnMut(&EpochMetrics)) -> Result<()> {
-        std::fs::create_dir_all(&self.cfg.out)
-            .with_context(|| format!("{}: cannot create the run folder", self.cfg.out.display()))?;
+        std::fs::create_dir_all(&self.cfg.out).map_err(|source| RunError::File {
+            path: self.cfg.out.clone(),
+            action: "cannot create the run folder",
+            source,
+        })?;
         let sched = StepLr {
             step_size: self.cfg.lr_step,
             gamma: self.cfg.lr_gamma,
@@ -50,14 +53,11 @@ impl Trainer {
             None => EpochProgress::start(e, &order),
             Some(p) => {
                 if p.order_fingerprint != guard::fingerprint(&order) || p.step > nb {
-                    bail!(
-                        "{}: the checkpoint stopped at batch {} of epoch {}, but this build \
-                         shuffles that epoch differently (or it has fewer than {} batches)",
-                        self.cfg.out.display(),
-                        p.step,
-                        e + 1,
-                        p.step
-                    );
+                    return Err(RunError::ShuffleChanged {
+                        out: self.cfg.out.clone(),
+                        step: p.step,
+                        epoch: e + 1,
+                    });
                 }
                 p
             }
@@ -101,9 +101,7 @@ impl Trainer {
         let secs_before = prog.seconds;
         let mut iter = self.train.epoch_from(e, prog.step);
         for bi in prog.step..nb {
-            let b = iter
-                .next()
-                .ok_or_else(|| anyhow!("the loader ended early"))??;
+            let b = iter.next().ok_or(RunError::LoaderEndedEarly)??;
             // Images of the global batch (every rank's shard).
             let n = b.global_n;
             let frames = b.indices.clone();
@@ -145,23 +143,22 @@ impl Trainer {
     /// too unless `--skip-nonfinite`, which warns (the caller counts the skipped batch).
     fn skip_or_stop(
         &self,
-        err: anyhow::Error,
+        err: RunError,
         at: &str,
         frames: &[usize],
         bar: &ProgressBar,
     ) -> Result<()> {
-        let Some(nf) = err.downcast_ref::<NonFinite>() else {
+        let RunError::NonFinite(nf) = err else {
             return Err(err);
         };
         let names = self.frame_names(frames);
         if !self.options.skip_nonfinite {
-            bail!(
-                "{at}: {nf}; the weights were not updated (the last checkpoint \
-                 in {} is intact). The batch's frames: {names}. Lower the \
-                 learning rate, check these frames' poses, or pass \
-                 --skip-nonfinite to skip such batches (counted in metrics.json)",
-                self.cfg.out.display()
-            );
+            return Err(RunError::Diverged {
+                at: at.to_string(),
+                what: nf,
+                out: self.cfg.out.clone(),
+                frames: names,
+            });
         }
         bar.suspend(|| eprintln!("warning: {at}: {nf}; batch skipped ({names})"));
         Ok(())

@@ -1,7 +1,7 @@
 //! `export`: a run's network as a plain torchvision-named state dict.
 
+use super::error::{Result, RunError};
 use super::restore::restore;
-use anyhow::{anyhow, Result};
 use std::path::Path;
 
 /// The file formats `lieposenet export` writes, chosen by the output's extension.
@@ -27,16 +27,10 @@ impl ExportFormat {
         match ext.as_deref() {
             Some("safetensors") => Ok(ExportFormat::Safetensors),
             Some("pth") => Ok(ExportFormat::Pth),
-            other => Err(anyhow!(
-                "{}: cannot tell the output format from {}; export writes {} files (name the \
-                 output model.safetensors or model.pth)",
-                out.display(),
-                match other {
-                    Some(e) => format!("the extension `.{e}`"),
-                    None => "a name without an extension".to_string(),
-                },
-                Self::EXTENSIONS
-            )),
+            other => Err(RunError::ExportFormat {
+                out: out.to_path_buf(),
+                ext: other.map(str::to_string),
+            }),
         }
     }
 }

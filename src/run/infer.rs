@@ -1,10 +1,10 @@
 //! Batch inference over a loader, and the network's part of an optimisation step.
 
+use super::error::{Result, RunError};
 use crate::data::Loader;
 use crate::model::PoseNet;
 use crate::optim::Adam;
 use crate::tensor::Tensor;
-use anyhow::{anyhow, Result};
 
 /// Raw network outputs for every sample of `loader`, in sample order (evaluation mode).
 pub fn predict_outputs(net: &mut PoseNet, loader: &Loader) -> Result<Vec<Vec<f32>>> {
@@ -55,7 +55,7 @@ pub fn update_network(
     for id in ids {
         let g = grads
             .get(id)
-            .ok_or_else(|| anyhow!("no gradient reached {}", params.param(id).name))?;
+            .ok_or_else(|| RunError::NoGradient(params.param(id).name.clone()))?;
         let name = params.param(id).name.clone();
         adam.update(&name, params.get_mut(id).data_mut(), g.data(), lr, wd);
     }

@@ -8,7 +8,7 @@
 //! Holding the lock also makes it safe to delete temporary files that a killed writer left
 //! behind ([`RunLock::acquire`] does so), since no live process can be writing them.
 
-use anyhow::{anyhow, Context, Result};
+use super::error::{Result, RunError};
 use std::fs::{self, File, OpenOptions, TryLockError};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -27,8 +27,7 @@ impl RunLock {
     /// Creates `dir` if needed and takes its lock, or fails naming the process that holds it.
     /// On success, removes temporary files (`.NAME.PID.N.tmp`) that killed writers left behind.
     pub fn acquire(dir: &Path) -> Result<RunLock> {
-        fs::create_dir_all(dir)
-            .with_context(|| format!("{}: cannot create the run folder", dir.display()))?;
+        fs::create_dir_all(dir).map_err(file_error(dir, "cannot create the run folder"))?;
         let path = dir.join(LOCK_FILE);
         let mut file = OpenOptions::new()
             .read(true)
@@ -36,26 +35,24 @@ impl RunLock {
             .create(true)
             .truncate(false)
             .open(&path)
-            .with_context(|| format!("{}: cannot open the lock file", path.display()))?;
+            .map_err(file_error(&path, "cannot open the lock file"))?;
         match file.try_lock() {
             Ok(()) => {}
             Err(TryLockError::WouldBlock) => {
                 let mut holder = String::new();
                 let _ = file.read_to_string(&mut holder);
                 let holder = holder.trim();
-                return Err(anyhow!(
-                    "{}: the run folder is in use by another training run ({}); wait for it to \
-                     finish or use another --out",
-                    dir.display(),
-                    if holder.is_empty() {
+                return Err(RunError::InUse {
+                    dir: dir.to_path_buf(),
+                    holder: if holder.is_empty() {
                         "holder unknown".to_string()
                     } else {
                         holder.to_string()
-                    }
-                ));
+                    },
+                });
             }
             Err(TryLockError::Error(e)) => {
-                return Err(anyhow!("{}: cannot lock: {e}", path.display()));
+                return Err(RunError::Lock { path, reason: e });
             }
         }
         let who = format!(
@@ -71,7 +68,7 @@ impl RunLock {
             .and_then(|_| file.seek(SeekFrom::Start(0)))
             .and_then(|_| file.write_all(who.as_bytes()))
             .and_then(|_| file.flush())
-            .with_context(|| format!("{}: cannot write the lock file", path.display()))?;
+            .map_err(file_error(&path, "cannot write the lock file"))?;
         remove_stale_temporaries(dir)?;
         Ok(RunLock { file, path })
     }
@@ -93,21 +90,29 @@ impl Drop for RunLock {
 /// Deletes `.*.tmp` files in `dir`: the half-written outputs of [`crate::io::write_atomic`] in a
 /// process that was killed before its rename. Only call this while holding the folder's lock.
 fn remove_stale_temporaries(dir: &Path) -> Result<()> {
-    let entries =
-        fs::read_dir(dir).with_context(|| format!("{}: cannot list the folder", dir.display()))?;
+    let entries = fs::read_dir(dir).map_err(file_error(dir, "cannot list the folder"))?;
     for e in entries.flatten() {
         let name = e.file_name();
         let name = name.to_string_lossy();
         if name.starts_with('.') && name.ends_with(".tmp") && e.path().is_file() {
-            fs::remove_file(e.path()).with_context(|| {
-                format!(
-                    "{}: cannot remove a stale temporary file",
-                    e.path().display()
-                )
-            })?;
+            let path = e.path();
+            fs::remove_file(&path)
+                .map_err(file_error(&path, "cannot remove a stale temporary file"))?;
         }
     }
     Ok(())
+}
+
+/// The error of a failed `action` on `path`.
+fn file_error<'a>(
+    path: &'a Path,
+    action: &'static str,
+) -> impl FnOnce(std::io::Error) -> RunError + 'a {
+    move |source| RunError::File {
+        path: path.to_path_buf(),
+        action,
+        source,
+    }
 }
 
 fn hostname() -> String {

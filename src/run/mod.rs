@@ -3,13 +3,14 @@
 //! folder's lock, the non-finite guard, and `bench`.
 //!
 //! Above the domain and [`crate::uncertainty`] layers; [`crate::report`] and the command line
-//! sit above it.
+//! sit above it. Its functions fail with [`RunError`].
 
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod dist;
 pub mod epoch;
+pub mod error;
 pub mod export;
 pub mod guard;
 pub mod infer;
@@ -20,6 +21,7 @@ pub mod restore;
 pub mod trainer;
 
 pub use config::{RunOptions, TrainConfig};
+pub use error::RunError;
 pub use export::{export, ExportFormat};
 pub use infer::{predict_outputs, predict_outputs_features, update_network, OutputsAndFeatures};
 pub use metrics_file::EpochMetrics;

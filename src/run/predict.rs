@@ -1,9 +1,9 @@
 //! `predict`: poses (and lie-full's Σ) of single images as JSON.
 
+use super::error::Result;
 use super::restore::restore;
 use crate::data;
 use crate::tensor::Tensor;
-use anyhow::Result;
 use std::path::{Path, PathBuf};
 
 /// Each image's predicted pose (translation, quaternion [w,x,y,z], and for `lie-full` the 6×6

@@ -2,6 +2,7 @@
 
 use super::config::{RunOptions, TrainConfig};
 use super::dist::{self, Comm, GradSync};
+use super::error::{Result, RunError};
 use super::guard::{check_finite, EpochProgress, NonFinite};
 use super::infer::{predict_outputs, update_network};
 use super::lock::RunLock;
@@ -17,7 +18,6 @@ use crate::ops::weight_cache::WeightCacheScope;
 use crate::ops::{ChannelReducerGuard, Mode};
 use crate::optim::Adam;
 use crate::tensor::Tensor;
-use anyhow::{anyhow, bail, Context, Result};
 use std::sync::Arc;
 
 /// A training run in progress: model, loss, optimiser and data.
@@ -91,11 +91,12 @@ impl Trainer {
         let ckpt = if resume && ckpt_path.exists() {
             let c = Checkpoint::load(&ckpt_path)?;
             let saved: TrainConfig =
-                serde_json::from_value(c.config.clone()).with_context(|| {
-                    format!(
-                        "{}: the stored training configuration is invalid",
-                        ckpt_path.display()
-                    )
+                serde_json::from_value(c.config.clone()).map_err(|source| {
+                    RunError::StoredJson {
+                        path: ckpt_path.clone(),
+                        what: "the stored training configuration is invalid",
+                        source,
+                    }
                 })?;
             // The run's shape comes from the checkpoint; only the epoch budget may grow.
             let (epochs, out) = (cfg.epochs, cfg.out.clone());
@@ -108,19 +109,18 @@ impl Trainer {
             None
         };
         if let Some(l) = cfg.loss_lr.filter(|l| !(l.is_finite() && *l > 0.0)) {
-            bail!("--loss-lr must be a positive finite number (got {l})");
+            return Err(RunError::LossLr(l));
         }
         if cfg.batch == 0 || cfg.size < 32 {
-            bail!(
-                "batch must be ≥ 1 and size ≥ 32 (got batch {}, size {})",
-                cfg.batch,
-                cfg.size
-            );
+            return Err(RunError::BatchOrSize {
+                batch: cfg.batch,
+                size: cfg.size,
+            });
         }
         let mut loss = cfg.loss.build();
         crate::loss::set_floor_init(loss.as_mut(), cfg.floor_init)?;
         let mut net =
-            PoseNet::new(&cfg.network(loss.num_outputs()), cfg.seed).map_err(|e| anyhow!(e))?;
+            PoseNet::new(&cfg.network(loss.num_outputs()), cfg.seed).map_err(RunError::Network)?;
         if cfg.init == Init::Reference {
             init::reference_init(&mut net, cfg.seed);
         }
@@ -129,14 +129,13 @@ impl Trainer {
             crate::data::holdout_split(train_s, cfg.calib_holdout, cfg.calib_holdout_blocks)?;
         let test_s = data::load_split(&cfg.data, &cfg.scenes, Split::Test)?;
         if train_s.is_empty() || test_s.is_empty() {
-            bail!("{}: the train or test split is empty", cfg.data.display());
+            return Err(RunError::EmptySplit { data: cfg.data });
         }
         if cfg.batch < comm.size() {
-            bail!(
-                "the global batch ({}) must be at least the number of ranks ({})",
-                cfg.batch,
-                comm.size()
-            );
+            return Err(RunError::BatchBelowRanks {
+                batch: cfg.batch,
+                ranks: comm.size(),
+            });
         }
         let baseline = Baseline::of(&train_s, &test_s);
         let mut train = loader(train_s, &cfg, true)?;
@@ -165,8 +164,10 @@ impl Trainer {
             comm,
         };
         if let Some(c) = ckpt {
-            t.restore(c)
-                .with_context(|| format!("{}: cannot resume", ckpt_path.display()))?;
+            t.restore(c).map_err(|e| RunError::Resume {
+                path: ckpt_path,
+                source: Box::new(e),
+            })?;
         } else if let Some(p) = t.cfg.pretrained.clone() {
             let globals = if t.cfg.allow_pickle_globals {
                 crate::io::Globals::Any
@@ -176,7 +177,7 @@ impl Trainer {
             let w = crate::io::load_weights_with(&p, globals)?;
             t.net
                 .load_backbone(&w)
-                .map_err(|e| anyhow!("{}: {e}", p.display()))?;
+                .map_err(|reason| RunError::Weights { path: p, reason })?;
         }
         if t.comm.size() > 1 {
             t.check_same_weights(if t.epoch > 0 {
