@@ -13,29 +13,32 @@ use std::path::PathBuf;
 /// Why a report failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
-    // Boxed, as is `Io`: both are large, and would make every result of this layer larger.
+    /// Restoring a trained run or predicting with it. (Boxed, as is `Io`: both are large and
+    /// would make every result of this layer larger.)
     #[error(transparent)]
     Run(Box<RunError>),
+    /// Reading or writing a checkpoint or an output file.
     #[error(transparent)]
     Io(Box<IoError>),
+    // The runs' data and metrics.
+    /// Reading a data split.
     #[error(transparent)]
     Data(#[from] DataError),
+    /// Holding training frames out as the run did.
     #[error(transparent)]
     Holdout(#[from] HoldoutError),
-    #[error(transparent)]
-    Metrics(#[from] MetricsError),
-    #[error(transparent)]
-    Uncertainty(#[from] UncertaintyError),
-    #[error(transparent)]
-    Json(#[from] serde_json::Error),
     #[error("report: no run folders given")]
     NoRuns,
     #[error("report: the bar-chart epoch must be at least 1 (epochs count from 1)")]
     BarEpochZero,
+    /// Reading a run's `metrics.json`.
+    #[error(transparent)]
+    Metrics(#[from] MetricsError),
     #[error("{}: the run has no epochs (\"epochs\" is empty), nothing to plot", file.display())]
     NoEpochs { file: PathBuf },
     #[error("{}: epoch {epoch} appears twice", file.display())]
     EpochTwice { file: PathBuf, epoch: usize },
+    // Figures.
     #[error("creating output folder {}", path.display())]
     OutputFolder {
         path: PathBuf,
@@ -58,6 +61,10 @@ pub enum ReportError {
     /// plotters failed; `reason` is its error's debug form (its display says less).
     #[error("{}: cannot draw: {reason}", path.display())]
     Draw { path: PathBuf, reason: String },
+    // `eval --uncertainty` and its figures.
+    /// Fitting or storing the calibration or the novelty term.
+    #[error(transparent)]
+    Uncertainty(#[from] UncertaintyError),
     /// `eval --uncertainty` on a loss without Σ.
     #[error("{loss} predicts no covariance")]
     NoCovariance { loss: String },
@@ -72,6 +79,9 @@ pub enum ReportError {
         run: PathBuf,
         problem: UncertaintyError,
     },
+    /// Writing JSON (a summary, a run's configuration).
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
     #[error("{}: cannot read: {reason}", path.display())]
     ReadSummary {
         path: PathBuf,

@@ -14,19 +14,9 @@ use std::path::PathBuf;
 /// Why a run could not go on.
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
+    // Files, checkpoints and weights.
     #[error(transparent)]
     Io(#[from] IoError),
-    #[error(transparent)]
-    Data(#[from] DataError),
-    #[error(transparent)]
-    Holdout(#[from] HoldoutError),
-    #[error(transparent)]
-    Floor(#[from] FloorError),
-    #[error(transparent)]
-    Json(#[from] serde_json::Error),
-    /// A NaN or infinity in a training step; the loop matches this variant to skip the batch.
-    #[error(transparent)]
-    NonFinite(#[from] NonFinite),
     /// A file-system operation on `path` (`action`: "cannot create the run folder", …).
     #[error("{}: {action}", path.display())]
     File {
@@ -34,6 +24,8 @@ pub enum RunError {
         action: &'static str,
         source: std::io::Error,
     },
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
     /// A JSON part of a checkpoint that does not parse (`what`: "invalid training
     /// configuration", …).
     #[error("{}: {what}", path.display())]
@@ -54,13 +46,6 @@ pub enum RunError {
         path: PathBuf,
         source: Box<RunError>,
     },
-    #[error("--loss-lr must be a positive finite number (got {0})")]
-    LossLr(f64),
-    #[error("batch must be ≥ 1 and size ≥ 32 (got batch {batch}, size {size})")]
-    BatchOrSize { batch: usize, size: usize },
-    /// The network configuration was refused.
-    #[error("{0}")]
-    Network(String),
     /// Weights in `path` that do not fit the network (or a network that cannot be built from
     /// the configuration stored there).
     #[error("{}: {reason}", path.display())]
@@ -100,10 +85,25 @@ pub enum RunError {
         dim: usize,
         want: usize,
     },
+    // The run's configuration and data.
+    #[error("--loss-lr must be a positive finite number (got {0})")]
+    LossLr(f64),
+    #[error("batch must be ≥ 1 and size ≥ 32 (got batch {batch}, size {size})")]
+    BatchOrSize { batch: usize, size: usize },
+    #[error(transparent)]
+    Floor(#[from] FloorError),
+    /// The network configuration was refused.
+    #[error("{0}")]
+    Network(String),
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error(transparent)]
+    Holdout(#[from] HoldoutError),
     #[error("{}: the train or test split is empty", data.display())]
     EmptySplit { data: PathBuf },
     #[error("the global batch ({batch}) must be at least the number of ranks ({ranks})")]
     BatchBelowRanks { batch: usize, ranks: usize },
+    // The training loop.
     #[error(
         "{}: the checkpoint stopped at batch {step} of epoch {epoch}, but this build shuffles \
          that epoch differently (or it has fewer than {step} batches)",
@@ -116,6 +116,9 @@ pub enum RunError {
     },
     #[error("the loader ended early")]
     LoaderEndedEarly,
+    /// A NaN or infinity in a training step; the loop matches this variant to skip the batch.
+    #[error(transparent)]
+    NonFinite(#[from] NonFinite),
     /// A non-finite step without `--skip-nonfinite`: where, what, and the batch's frames.
     #[error(
         "{at}: {what}; the weights were not updated (the last checkpoint in {} is intact). The \
@@ -131,6 +134,7 @@ pub enum RunError {
     },
     #[error("no gradient reached {0}")]
     NoGradient(String),
+    // The run folder's lock, `export`, the ranks of a data-parallel run, `bench`.
     #[error(
         "{}: the run folder is in use by another training run ({holder}); wait for it to finish \
          or use another --out",
