@@ -182,3 +182,41 @@ pub enum RunError {
 
 /// Results of this layer.
 pub type Result<T, E = RunError> = std::result::Result<T, E>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The command line prints `{:#}`: each cause kept as a source appears once, after the
+    /// message that wraps it.
+    #[test]
+    fn the_chain_names_each_cause_once() {
+        let gone = std::io::Error::new(std::io::ErrorKind::NotFound, "gone");
+        let e = RunError::Resume {
+            path: "run/checkpoint.safetensors".into(),
+            source: Box::new(RunError::File {
+                path: "run".into(),
+                action: "cannot create the run folder",
+                source: gone,
+            }),
+        };
+        assert_eq!(e.to_string(), "run/checkpoint.safetensors: cannot resume");
+        assert_eq!(
+            format!("{:#}", anyhow::Error::from(e)),
+            "run/checkpoint.safetensors: cannot resume: run: cannot create the run folder: gone"
+        );
+    }
+
+    #[test]
+    fn a_non_finite_step_is_its_own_variant_with_its_message() {
+        let e: RunError = NonFinite {
+            what: "the loss value (NaN)".into(),
+        }
+        .into();
+        assert_eq!(
+            e.to_string(),
+            "the loss value (NaN) is not finite (NaN or infinity)"
+        );
+        assert!(matches!(e, RunError::NonFinite(_)));
+    }
+}
