@@ -9,8 +9,8 @@
 //! | engine | [`tensor`], [`autodiff`], [`ops`], [`nn`], [`optim`], [`params`] (and the process settings [`memory`], [`pool`]) | panics on programmer errors only |
 //! | domain | [`lie`], [`loss`], [`model`], [`data`], [`io`], [`pose`], [`metrics`], [`baseline`] | [`data::DataError`], [`io::IoError`], [`loss::FloorError`] |
 //! | uncertainty | [`uncertainty`]: distributions, calibration, novelty, ranking, summaries | [`uncertainty::UncertaintyError`] |
-//! | run | [`run`]: configuration, trainer, epoch loop, checkpoints, restore, predict, export, MPI, bench | typed errors of [`run`] |
-//! | report | [`report`]: Table I, figures, seed groups, `eval --uncertainty` | typed errors of [`report`] |
+//! | run | [`run`]: configuration, trainer, epoch loop, checkpoints, restore, predict, export, MPI, bench | [`run::RunError`] |
+//! | report | [`report`]: Table I, figures, seed groups, `eval --uncertainty` | [`report::ReportError`] |
 //!
 //! The command line (`src/cli/`, in the binary) sits on top and is the only place that uses
 //! `anyhow`. The kernels live in the `lieposenet-kernels` crate.

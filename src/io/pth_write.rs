@@ -29,7 +29,7 @@ use std::path::Path;
 
 use super::error::{IoError, WriteError};
 use super::pickle::opcodes as op;
-use super::write_atomic_as;
+use super::write_atomic;
 use crate::Tensor;
 
 /// The folder every entry sits in (what `torch.save` to a buffer names it).
@@ -47,7 +47,7 @@ pub fn save_pth<S: AsRef<str>, T: Borrow<Tensor>>(
         path: path.display().to_string(),
         problem,
     })?;
-    write_atomic_as(path, |w| write_pth(w, tensors))
+    write_atomic(path, |w| write_pth(w, tensors))
 }
 
 /// The bytes [`save_pth`] writes.
