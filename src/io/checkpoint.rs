@@ -12,8 +12,9 @@
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
 
+use super::error::{CheckpointError, IoError, WriteError};
+use super::fs::read_file;
 use super::safetensors_io::{parse_safetensors_bytes, safetensors_to_bytes, save_safetensors};
-use super::{read_file, CheckpointError, IoError, WriteError};
 use crate::Tensor;
 
 pub const FORMAT: &str = "lieposenet-checkpoint";

@@ -4,7 +4,12 @@
 //! source would print it twice under `{:#}`.
 
 use super::pickle::PickleError;
-use super::pth::WRAPPER_KEYS;
+
+/// Keys `.pth` loading tries, in order, when the top-level dict holds no tensors itself
+/// (training scripts commonly save `{"epoch": .., "state_dict": ..}` or `{"model": ..}`); its
+/// errors list them.
+pub(crate) const WRAPPER_KEYS: [&str; 5] =
+    ["state_dict", "model_state_dict", "model", "net", "module"];
 
 /// An error reading or writing a weights file: which file, and what is wrong.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]

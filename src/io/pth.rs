@@ -13,14 +13,11 @@ use std::collections::HashMap;
 use std::io::{Cursor, Read};
 use std::path::Path;
 
+use super::error::{IoError, PthError, WRAPPER_KEYS};
+use super::fs::read_file;
+use super::named::NamedTensors;
 use super::pickle::{self, Object, Pickle, TensorRef, Value};
-use super::{read_file, IoError, NamedTensors, PthError};
 use crate::Tensor;
-
-/// Keys tried, in order, when the top-level dict holds no tensors itself (training scripts
-/// commonly save `{"epoch": .., "state_dict": ..}` or `{"model": ..}`).
-pub(crate) const WRAPPER_KEYS: [&str; 5] =
-    ["state_dict", "model_state_dict", "model", "net", "module"];
 
 /// The state dict in a `.pth` file, in file order. If the top level holds no tensors, the first
 /// of `WRAPPER_KEYS` present is descended into. Entries that are not tensors are skipped.

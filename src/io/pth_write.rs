@@ -28,8 +28,8 @@ use std::io::Write;
 use std::path::Path;
 
 use super::error::{IoError, WriteError};
+use super::fs::write_atomic;
 use super::pickle::opcodes as op;
-use super::write_atomic;
 use crate::Tensor;
 
 /// The folder every entry sits in (what `torch.save` to a buffer names it).
@@ -355,7 +355,7 @@ impl<'a> ZipWriter<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::io::parse_pth_bytes;
+    use crate::io::pth::parse_pth_bytes;
     use std::io::{Cursor, Read};
 
     fn sample() -> Vec<(String, Tensor)> {

@@ -13,7 +13,9 @@ use std::io::Write;
 use std::path::Path;
 
 use super::dtype::DType;
-use super::{read_file, write_atomic, IoError, Metadata, NamedTensors, WriteError};
+use super::error::{IoError, WriteError};
+use super::fs::{read_file, write_atomic};
+use super::named::{Metadata, NamedTensors};
 use crate::Tensor;
 
 /// Saves `tensors` (as F32, in the given order) and `metadata` to `path` atomically: a failure

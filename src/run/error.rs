@@ -154,9 +154,14 @@ pub enum RunError {
             Some(e) => format!("the extension `.{e}`"),
             None => "a name without an extension".to_string(),
         },
-        super::ExportFormat::EXTENSIONS
+        expected
     )]
-    ExportFormat { out: PathBuf, ext: Option<String> },
+    ExportFormat {
+        out: PathBuf,
+        ext: Option<String>,
+        /// The extensions export writes.
+        expected: &'static str,
+    },
     #[error(
         "started as one of {0} MPI ranks, but this build has no MPI support: rebuild with \
          `cargo build --release --features mpi` (needs the system's OpenMPI: apt-get install \

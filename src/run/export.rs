@@ -30,6 +30,7 @@ impl ExportFormat {
             other => Err(RunError::ExportFormat {
                 out: out.to_path_buf(),
                 ext: other.map(str::to_string),
+                expected: Self::EXTENSIONS,
             }),
         }
     }

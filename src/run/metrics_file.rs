@@ -62,15 +62,16 @@ pub struct MetricsFile<C = serde_json::Value> {
 /// Why a run's `metrics.json` could not be read.
 #[derive(Debug, thiserror::Error)]
 pub enum MetricsError {
-    #[error("reading {}: {source}", file.display())]
+    // The cause is in the message and not a `source`, so `{:#}` prints it once.
+    #[error("reading {}: {cause}", file.display())]
     Read {
         file: PathBuf,
-        source: std::io::Error,
+        cause: std::io::Error,
     },
-    #[error("{}: not a metrics file: {source}", file.display())]
+    #[error("{}: not a metrics file: {cause}", file.display())]
     Parse {
         file: PathBuf,
-        source: serde_json::Error,
+        cause: serde_json::Error,
     },
 }
 
@@ -78,11 +79,11 @@ impl MetricsFile {
     /// Reads and parses `RUN/metrics.json`.
     pub fn read(run: &Path) -> Result<MetricsFile, MetricsError> {
         let file = run.join(METRICS_FILE);
-        let text = std::fs::read_to_string(&file).map_err(|source| MetricsError::Read {
+        let text = std::fs::read_to_string(&file).map_err(|cause| MetricsError::Read {
             file: file.clone(),
-            source,
+            cause,
         })?;
-        serde_json::from_str(&text).map_err(|source| MetricsError::Parse { file, source })
+        serde_json::from_str(&text).map_err(|cause| MetricsError::Parse { file, cause })
     }
 }
 
