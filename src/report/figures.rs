@@ -61,7 +61,7 @@ pub struct RunMetrics {
 }
 
 /// Colour of the constant predictor's line in Fig. 4.
-pub const CONSTANT_COLOUR: [u8; 3] = [90, 90, 90];
+pub(crate) const CONSTANT_COLOUR: [u8; 3] = [90, 90, 90];
 
 /// The lines to draw and the constant predictor's `(median m, median °)`, if recorded.
 type Merged = (Vec<RunMetrics>, Option<(f64, f64)>);

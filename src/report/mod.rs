@@ -1,6 +1,6 @@
 //! What trained runs show: Table I ([`table()`]), the paper's figures ([`figures`]), runs grouped
 //! by seed ([`seeds`]), and `eval --uncertainty` with its figures ([`uncertainty`],
-//! [`uncertainty_figures`]). Above [`crate::run`], below the command line. Its functions fail
+//! `uncertainty_figures`). Above [`crate::run`], below the command line. Its functions fail
 //! with [`ReportError`].
 
 pub mod error;
@@ -9,11 +9,10 @@ mod plot;
 pub mod seeds;
 pub mod table;
 pub mod uncertainty;
-pub mod uncertainty_figures;
+mod uncertainty_figures;
 
 pub use error::ReportError;
 pub use figures::{
-    load_run, report, EpochPoint, RunMetrics, CONSTANT_COLOUR, FIG3_FILE, FIG4_FILE, FIG_HEIGHT,
-    PALETTE,
+    load_run, report, EpochPoint, RunMetrics, FIG3_FILE, FIG4_FILE, FIG_HEIGHT, PALETTE,
 };
 pub use table::table;

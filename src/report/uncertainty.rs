@@ -37,7 +37,7 @@ pub fn frames_of(
 /// One row of [`FRAMES_FILE`]: which split the frame is from, its scored frame (network's Σ),
 /// its feature novelty ν when the run has the term, and the Σ the report scores (predictive,
 /// calibrated when a calibration is applied).
-pub struct FrameRow<'a> {
+pub(crate) struct FrameRow<'a> {
     pub split: &'a str,
     pub net: &'a Frame,
     pub nu: Option<f64>,
@@ -51,7 +51,7 @@ pub struct FrameRow<'a> {
 /// `nu`, `d2` (6-D Mahalanobis distance under the scored Σ), then the upper triangles of the
 /// network's Σ (`net_ij`) and of the scored Σ (`sigma_ij`), row by row, and last the frame's
 /// recording and number in it (`seq`, `frame`).
-pub fn write_frames_csv(path: &Path, rows: &[FrameRow]) -> Result<()> {
+pub(crate) fn write_frames_csv(path: &Path, rows: &[FrameRow]) -> Result<()> {
     let mut out = String::from("split,scene,t_err_m,r_err_deg");
     for i in 0..6 {
         out.push_str(&format!(",delta_{i}"));

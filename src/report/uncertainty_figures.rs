@@ -6,7 +6,7 @@ use crate::uncertainty::{Summary, SUMMARY_FILE};
 use std::path::{Path, PathBuf};
 
 /// Observed against nominal coverage (6-D, ρ, φ; calibrated 6-D when stored) with the diagonal.
-pub fn reliability_svg(s: &Summary, file: &Path) -> Result<()> {
+pub(crate) fn reliability_svg(s: &Summary, file: &Path) -> Result<()> {
     use plotters::prelude::*;
     figure_font()?;
     let root = SVGBackend::new(file, (560, 520)).into_drawing_area();
@@ -59,7 +59,7 @@ pub fn reliability_svg(s: &Summary, file: &Path) -> Result<()> {
 
 /// Median error of the most-certain share of frames, by predicted spread and by the oracle,
 /// translation and rotation side by side, with the constant predictor's median as a line.
-pub fn sparsification_svg(s: &Summary, file: &Path) -> Result<()> {
+pub(crate) fn sparsification_svg(s: &Summary, file: &Path) -> Result<()> {
     use plotters::prelude::*;
     figure_font()?;
     let root = SVGBackend::new(file, (1000, 440)).into_drawing_area();

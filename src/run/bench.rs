@@ -47,7 +47,7 @@ pub struct BenchArgs {
 }
 
 /// Multiply-accumulates of one image's forward pass through the convolutions and linear layers.
-pub fn forward_macs(net: &PoseNet, h: usize, w: usize) -> f64 {
+pub(crate) fn forward_macs(net: &PoseNet, h: usize, w: usize) -> f64 {
     let conv = |c_in: usize, c_out: usize, k: usize, s: usize, p: usize, h: usize, w: usize| {
         let oh = (h + 2 * p - k) / s + 1;
         let ow = (w + 2 * p - k) / s + 1;
@@ -79,7 +79,7 @@ pub fn forward_macs(net: &PoseNet, h: usize, w: usize) -> f64 {
 }
 
 /// Peak resident memory of this process, from /proc (Linux), in MB.
-pub fn peak_rss_mb() -> Option<f64> {
+pub(crate) fn peak_rss_mb() -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
@@ -222,7 +222,12 @@ fn run_steps(a: &BenchArgs) -> Result<()> {
 
 /// Every convolution of the backbone at input `h × w`, in network order, as
 /// (layer name, geometry); `n` is the batch.
-pub fn conv_geometries(net: &PoseNet, n: usize, h: usize, w: usize) -> Vec<(String, Conv2dGeom)> {
+pub(crate) fn conv_geometries(
+    net: &PoseNet,
+    n: usize,
+    h: usize,
+    w: usize,
+) -> Vec<(String, Conv2dGeom)> {
     let p = &net.params;
     let mut out = Vec::new();
     let mut add = |name: &str, wid, cfg: crate::ops::conv2d::ConvCfg, h: usize, w: usize| {

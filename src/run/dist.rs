@@ -13,7 +13,7 @@
 //! - rank `r` scales its loss by `s_r = n_r·R/m`, the gradients are summed over ranks and
 //!   divided by `R`, which is the gradient of the mean loss over the global batch, so every
 //!   rank takes the same Adam step;
-//! - [`GradSync`] sends gradients in buckets as soon as backward has finished them (through the
+//! - `GradSync` sends gradients in buckets as soon as backward has finished them (through the
 //!   ready hook of [`Gradients`]), while backward goes on.
 
 use super::error::{Result, RunError};
@@ -125,7 +125,7 @@ impl Comm for Local {
 pub use crate::data::shard_range;
 
 /// Whether this process was started by an MPI launcher as one of several ranks.
-pub fn launched_with_ranks() -> Option<usize> {
+pub(crate) fn launched_with_ranks() -> Option<usize> {
     [
         "OMPI_COMM_WORLD_SIZE",
         "PMI_SIZE",
@@ -160,7 +160,7 @@ fn start_mpi(n: usize, _: f64) -> Result<Arc<dyn Comm>> {
 
 /// A cheap hash of a model's tensors (values and buffers) and of extra vectors (loss
 /// parameters), bit-exact: equal hashes on every rank mean identical weights.
-pub fn weights_hash(params: &ParamStore, extra: &[&[f32]]) -> u64 {
+pub(crate) fn weights_hash(params: &ParamStore, extra: &[&[f32]]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     let mut mix = |v: &[f32]| {
         for x in v {
@@ -178,7 +178,7 @@ pub fn weights_hash(params: &ParamStore, extra: &[&[f32]]) -> u64 {
 }
 
 /// Stops the run with an error naming the ranks whose weights differ from rank 0's.
-pub fn check_same_weights(comm: &dyn Comm, hash: u64, when: &str) -> Result<()> {
+pub(crate) fn check_same_weights(comm: &dyn Comm, hash: u64, when: &str) -> Result<()> {
     let all = comm.all_gather_u64(hash);
     let bad: Vec<String> = all
         .iter()
@@ -231,7 +231,7 @@ impl Buckets {
 /// Averages gradients over ranks, in buckets of about `bucket_bytes` sent while backward is
 /// still running. Bucket contents follow the order in which backward finishes the gradients,
 /// which is the same on every rank.
-pub struct GradSync {
+pub(crate) struct GradSync {
     comm: Arc<dyn Comm>,
     cap: usize,
     /// Contributions per parameter in one backward, learnt from the first step (which reduces

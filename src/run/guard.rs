@@ -29,7 +29,7 @@ impl fmt::Display for NonFinite {
 impl std::error::Error for NonFinite {}
 
 /// `Err(NonFinite)` naming `what` and the first bad entry if any value is NaN or infinite.
-pub fn check_finite(what: impl FnOnce() -> String, values: &[f32]) -> Result<(), NonFinite> {
+pub(crate) fn check_finite(what: impl FnOnce() -> String, values: &[f32]) -> Result<(), NonFinite> {
     match values.iter().position(|v| !v.is_finite()) {
         None => Ok(()),
         Some(i) => Err(NonFinite {
@@ -82,7 +82,7 @@ impl EpochProgress {
 }
 
 /// FNV-1a over the indices as little-endian u64.
-pub fn fingerprint(order: &[usize]) -> u64 {
+pub(crate) fn fingerprint(order: &[usize]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for &i in order {
         for b in (i as u64).to_le_bytes() {

@@ -7,7 +7,7 @@ use crate::optim::Adam;
 use crate::tensor::Tensor;
 
 /// Raw network outputs for every sample of `loader`, in sample order (evaluation mode).
-pub fn predict_outputs(net: &mut PoseNet, loader: &Loader) -> Result<Vec<Vec<f32>>> {
+pub(crate) fn predict_outputs(net: &mut PoseNet, loader: &Loader) -> Result<Vec<Vec<f32>>> {
     let mut out = Vec::with_capacity(loader.len());
     let k = net.cfg.outputs;
     for batch in loader.epoch(0) {
@@ -20,10 +20,13 @@ pub fn predict_outputs(net: &mut PoseNet, loader: &Loader) -> Result<Vec<Vec<f32
 }
 
 /// Per-sample rows: network outputs, and the last layer's input features.
-pub type OutputsAndFeatures = (Vec<Vec<f32>>, Vec<Vec<f32>>);
+pub(crate) type OutputsAndFeatures = (Vec<Vec<f32>>, Vec<Vec<f32>>);
 
 /// [`predict_outputs`] with each sample's last-layer input features beside its outputs.
-pub fn predict_outputs_features(net: &mut PoseNet, loader: &Loader) -> Result<OutputsAndFeatures> {
+pub(crate) fn predict_outputs_features(
+    net: &mut PoseNet,
+    loader: &Loader,
+) -> Result<OutputsAndFeatures> {
     let (mut out, mut feats) = (Vec::new(), Vec::new());
     let k = net.cfg.outputs;
     for batch in loader.epoch(0) {

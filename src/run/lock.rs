@@ -6,21 +6,20 @@
 //! the holder's PID, host and start time, only to say in the error who holds the folder.
 //!
 //! Holding the lock also makes it safe to delete temporary files that a killed writer left
-//! behind ([`RunLock::acquire`] does so), since no live process can be writing them.
+//! behind (`RunLock::acquire` does so), since no live process can be writing them.
 
 use super::error::{Result, RunError};
 use std::fs::{self, File, OpenOptions, TryLockError};
 use std::io::{Read, Seek, SeekFrom, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Name of the lock file inside a run folder.
-pub const LOCK_FILE: &str = ".lock";
+pub(crate) const LOCK_FILE: &str = ".lock";
 
 /// An exclusive hold on a run folder, released on drop (or by the OS when the process dies).
 #[derive(Debug)]
-pub struct RunLock {
+pub(crate) struct RunLock {
     file: File,
-    path: PathBuf,
 }
 
 impl RunLock {
@@ -70,12 +69,7 @@ impl RunLock {
             .and_then(|_| file.flush())
             .map_err(file_error(&path, "cannot write the lock file"))?;
         remove_stale_temporaries(dir)?;
-        Ok(RunLock { file, path })
-    }
-
-    /// The lock file.
-    pub fn path(&self) -> &Path {
-        &self.path
+        Ok(RunLock { file })
     }
 }
 
@@ -127,6 +121,7 @@ fn hostname() -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::PathBuf;
 
     fn tmp(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("lieposenet-lock-{}-{name}", std::process::id()));
@@ -155,8 +150,8 @@ mod tests {
         fs::write(d.join(LOCK_FILE), "pid 999999 on elsewhere, started 0 s").unwrap();
         fs::write(d.join(".checkpoint.safetensors.999999.0.tmp"), b"half").unwrap();
         fs::write(d.join("metrics.json"), b"{}").unwrap();
-        let l = RunLock::acquire(&d).unwrap();
-        let holder = fs::read_to_string(l.path()).unwrap();
+        let _held = RunLock::acquire(&d).unwrap();
+        let holder = fs::read_to_string(d.join(LOCK_FILE)).unwrap();
         assert!(
             holder.starts_with(&format!("pid {} ", std::process::id())),
             "{holder}"

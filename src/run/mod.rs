@@ -23,7 +23,7 @@ pub mod trainer;
 pub use config::{RunOptions, TrainConfig};
 pub use error::RunError;
 pub use export::{export, ExportFormat};
-pub use infer::{predict_outputs, predict_outputs_features, update_network, OutputsAndFeatures};
+pub use infer::update_network;
 pub use metrics_file::EpochMetrics;
 pub use predict::predict_json;
 pub use restore::{restore, Restored};
