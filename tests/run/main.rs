@@ -8,6 +8,7 @@ mod common;
 
 mod cli;
 mod e2e_train;
+mod layout;
 mod learns_scan;
 mod report;
 mod uncertainty;

@@ -2,7 +2,8 @@
 //! classic 6×16 shape: 12 accumulators, 2 B vectors and a broadcast fill 15 of the 16 ymm
 //! registers.
 
-use super::{Isa, Micro};
+use super::isa::Isa;
+use super::kernel::Micro;
 use core::arch::x86_64::*;
 
 const MR: usize = 6;
@@ -19,7 +20,7 @@ pub(super) static MICRO: Micro = Micro {
 };
 
 /// # Safety
-/// See [`super::TileFn`]; the CPU must support AVX2 and FMA (checked by [`Isa::supported`]
+/// See [`super::kernel::TileFn`]; the CPU must support AVX2 and FMA (checked by [`Isa::supported`]
 /// before [`Micro::for_isa`] hands this kernel out).
 unsafe fn tile(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool) {
     // SAFETY: forwarded contract; AVX2 and FMA are present (see above).
@@ -27,7 +28,7 @@ unsafe fn tile(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize,
 }
 
 /// # Safety
-/// See [`super::PartialFn`]; AVX2 and FMA are present (see `tile`).
+/// See [`super::kernel::PartialFn`]; AVX2 and FMA are present (see `tile`).
 #[allow(clippy::too_many_arguments)]
 unsafe fn partial(
     kc: usize,
@@ -154,7 +155,7 @@ unsafe fn kernel_body<const M: usize, const V: usize, const MASKED: bool>(
     }
 }
 
-/// [`super::PackTFn`] in 8×8 blocks transposed in registers, scalar at the edges.
+/// [`super::kernel::PackTFn`] in 8×8 blocks transposed in registers, scalar at the edges.
 ///
 /// # Safety
 /// As [`Micro::pack_t`]; the CPU must support AVX (implied by the AVX2 and AVX-512 paths

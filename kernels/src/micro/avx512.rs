@@ -5,7 +5,8 @@
 //! 8×32 ≈ 145–152; and 8 divides every ResNet channel count, the M of the conv GEMMs. Its
 //! `kc × 48` B micro-panel must stay in L1, hence `Micro::kc` = 192.
 
-use super::{Isa, Micro};
+use super::isa::Isa;
+use super::kernel::Micro;
 use core::arch::x86_64::*;
 
 const MR: usize = 8;
@@ -48,7 +49,7 @@ unsafe fn tile_8x32(
 }
 
 /// # Safety
-/// See [`super::PartialFn`]; AVX-512F is present (see `tile`).
+/// See [`super::kernel::PartialFn`]; AVX-512F is present (see `tile`).
 #[allow(clippy::too_many_arguments)]
 unsafe fn partial(
     kc: usize,
@@ -82,7 +83,7 @@ unsafe fn partial_8x32(
 }
 
 /// # Safety
-/// See [`super::TileFn`]; the CPU must support AVX-512F (checked by [`Isa::supported`]
+/// See [`super::kernel::TileFn`]; the CPU must support AVX-512F (checked by [`Isa::supported`]
 /// before [`Micro::for_isa`] hands this kernel out).
 unsafe fn tile(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool) {
     // SAFETY: forwarded contract; AVX-512F is present (see above).

@@ -1,7 +1,8 @@
 //! NEON microkernel (aarch64 only): 8 rows of A broadcast against two 4-float vectors of B,
 //! 16 accumulators of the 32 q registers. Written plainly; not measured (no aarch64 machine).
 
-use super::{Isa, Micro};
+use super::isa::Isa;
+use super::kernel::Micro;
 use core::arch::aarch64::*;
 
 const MR: usize = 8;
@@ -11,7 +12,7 @@ const NR: usize = NV * 4;
 pub(super) static MICRO: Micro = Micro::plain(Isa::Neon, MR, NR, tile);
 
 /// # Safety
-/// See [`super::TileFn`]: `a` holds `kc * MR`, `b` `kc * NR` floats; `c` is an `MR × NR` tile
+/// See [`super::kernel::TileFn`]: `a` holds `kc * MR`, `b` `kc * NR` floats; `c` is an `MR × NR` tile
 /// at row stride `rsc`. NEON is part of every aarch64 target this crate builds for.
 unsafe fn tile(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool) {
     // SAFETY: forwarded contract; NEON is present (checked by `Isa::supported`).

@@ -1,7 +1,8 @@
 //! Portable microkernel: plain Rust on fixed-size arrays, which LLVM vectorises for the
 //! baseline target (SSE2 on x86_64). The reference every SIMD path is tested against.
 
-use super::{Isa, Micro};
+use super::isa::Isa;
+use super::kernel::Micro;
 
 const MR: usize = 4;
 const NR: usize = 8;
@@ -9,7 +10,7 @@ const NR: usize = 8;
 pub(super) static MICRO: Micro = Micro::plain(Isa::Portable, MR, NR, tile);
 
 /// # Safety
-/// See [`super::TileFn`]: `a` holds `kc * MR`, `b` `kc * NR` floats; `c` is an `MR × NR` tile.
+/// See [`super::kernel::TileFn`]: `a` holds `kc * MR`, `b` `kc * NR` floats; `c` is an `MR × NR` tile.
 unsafe fn tile(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rsc: usize, accumulate: bool) {
     let a = std::slice::from_raw_parts(a, kc * MR);
     let b = std::slice::from_raw_parts(b, kc * NR);
