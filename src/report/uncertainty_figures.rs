@@ -47,13 +47,28 @@ pub(crate) fn reliability_svg(s: &Summary, file: &Path) -> Result<()> {
         ch.draw_series(pts.into_iter().map(|p| Circle::new(p, 4, col.filled())))
             .map_err(plot_err(file))?;
     }
+    legend(&mut ch, SeriesLabelPosition::LowerRight, file)?;
+    root.present().map_err(plot_err(file))?;
+    Ok(())
+}
+
+/// The series' legend at `pos`, on a translucent white box with a black border.
+fn legend<'a, DB, CT>(
+    ch: &mut plotters::chart::ChartContext<'a, DB, CT>,
+    pos: plotters::chart::SeriesLabelPosition,
+    file: &Path,
+) -> Result<()>
+where
+    DB: plotters::prelude::DrawingBackend + 'a,
+    CT: plotters::coord::CoordTranslate,
+{
+    use plotters::prelude::*;
     ch.configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
+        .position(pos)
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .draw()
         .map_err(plot_err(file))?;
-    root.present().map_err(plot_err(file))?;
     Ok(())
 }
 
@@ -126,12 +141,7 @@ pub(crate) fn sparsification_svg(s: &Summary, file: &Path) -> Result<()> {
         .map_err(plot_err(file))?
         .label("constant mean-pose predictor")
         .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.mix(0.5)));
-        ch.configure_series_labels()
-            .position(SeriesLabelPosition::LowerLeft)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(plot_err(file))?;
+        legend(&mut ch, SeriesLabelPosition::LowerLeft, file)?;
     }
     root.present().map_err(plot_err(file))?;
     Ok(())
