@@ -149,3 +149,47 @@ fn pickle_globals_outside_a_state_dict_are_refused_by_name() {
         parse_pth_bytes(&bytes, f).unwrap_or_else(|e| panic!("{f}: {e}"));
     }
 }
+
+/// A PNG claiming `w` × `h` RGB pixels: its header chunk, one small data chunk, the end.
+fn png_claiming(w: u32, h: u32) -> Vec<u8> {
+    let mut header = w.to_be_bytes().to_vec();
+    header.extend(h.to_be_bytes());
+    header.extend([8, 2, 0, 0, 0]); // 8-bit RGB, deflate, no interlace
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    for (kind, data) in [
+        (b"IHDR", header),
+        (b"IDAT", vec![0x78, 0x9c, 0x03, 0x00]),
+        (b"IEND", vec![]),
+    ] {
+        let mut chunk = kind.to_vec();
+        chunk.extend(&data);
+        png.extend((data.len() as u32).to_be_bytes());
+        png.extend(&chunk);
+        png.extend(crc32fast::hash(&chunk).to_be_bytes());
+    }
+    png
+}
+
+#[test]
+fn an_image_header_claiming_a_huge_frame_is_refused_before_decoding() {
+    use lieposenet::data::transform::decode_image_bytes;
+    let path = std::path::Path::new("scene/seq-01/frame-000000.color.png");
+    for (w, h) in [(60000, 60000), (20000, 8), (16384, 16384)] {
+        let bytes = png_claiming(w, h);
+        let (r, peak) = peak_during(|| decode_image_bytes(&bytes, path));
+        let e = r.unwrap_err().to_string();
+        assert!(e.starts_with(&path.display().to_string()), "{e}");
+        assert!(e.contains(&format!("claims {w}×{h} pixels")), "{e}");
+        assert!(peak < MIB, "{w}×{h}: peak {peak} bytes for a refused frame");
+    }
+    // A frame within the limits still decodes.
+    let mut ok = Vec::new();
+    image::RgbImage::from_pixel(3, 2, image::Rgb([10, 20, 30]))
+        .write_to(&mut std::io::Cursor::new(&mut ok), image::ImageFormat::Png)
+        .unwrap();
+    let img = decode_image_bytes(&ok, path).unwrap();
+    assert_eq!(
+        (img.width(), img.height(), img.get_pixel(2, 1).0),
+        (3, 2, [10, 20, 30])
+    );
+}
