@@ -88,6 +88,41 @@ fn pth_huge_claims_allocate_nothing_of_that_size() {
     }
 }
 
+#[test]
+fn pth_views_sharing_one_storage_cannot_multiply_it() {
+    // 400 tensors that each view the whole of one 2.4 MB storage: decoded one by one they would
+    // take 400 × 2.4 MB. Two views of a storage (tied weights) are fine, a third is refused.
+    const N: u64 = 600_000;
+    let names: Vec<String> = (0..400).map(|i| format!("w{i}")).collect();
+    let views: Vec<Entry> = names
+        .iter()
+        .map(|n| Entry {
+            name: n,
+            ..Entry::w(N, &[N], &[1])
+        })
+        .collect();
+    let storage = f32_bytes(&vec![0.5f32; N as usize]);
+    let archive = |k: usize| {
+        let pkl = state_dict_pickle(&views[..k]);
+        pth_archive("archive", pkl, &[("0", storage.clone())], Some("little"))
+    };
+    let tied = parse_pth_bytes(&archive(2), "tied.pth").unwrap();
+    assert_eq!(tied.len(), 2);
+    assert!(tied.iter().all(|(_, t)| t.len() == N as usize));
+    let z = archive(400);
+    let (r, peak) = peak_during(|| parse_pth_bytes(&z, "shared.pth"));
+    let e = r.unwrap_err().to_string();
+    assert!(
+        e.starts_with("shared.pth") && e.contains("w2") && e.contains("views sharing a storage"),
+        "{e}"
+    );
+    assert!(
+        peak < 8 * z.len(),
+        "peak {peak} bytes for a {}-byte file",
+        z.len()
+    );
+}
+
 /// A state dict with tensor `w` and, beside it, `hook = os.system("echo pwned")` (GLOBAL) and
 /// `calc = builtins.eval("1+1")` (STACK_GLOBAL), the way a malicious `torch.save` would hold them.
 fn pickle_with_foreign_globals() -> Vec<u8> {

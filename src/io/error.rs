@@ -194,6 +194,15 @@ pub enum PthError {
         key: String,
         len: usize,
     },
+    #[error(
+        "tensor `{tensor}`: the state dict's tensors would decode to more than {limit} values, \
+         twice what its storages hold ({stored}): views sharing a storage are refused past that"
+    )]
+    ViewsExceedStorages {
+        tensor: String,
+        limit: u64,
+        stored: u64,
+    },
 }
 
 fn foreign_globals_message(entry: &str, globals: &[String]) -> String {

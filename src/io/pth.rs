@@ -170,11 +170,19 @@ fn parse(bytes: &[u8], key: Option<&str>, globals: Globals) -> Result<NamedTenso
         })
         .collect();
     let mut storages = StorageCache::default();
+    let mut stored: HashMap<&str, u64> = HashMap::new();
     for (_, t) in &tensors {
-        if let Some(Object::Storage { key, .. }) = pk.objs.get(t.storage) {
+        if let Some(Object::Storage { key, numel, .. }) = pk.objs.get(t.storage) {
             *storages.users.entry(key.clone()).or_insert(0) += 1;
+            stored.insert(key, *numel);
         }
     }
+    // Each view is copied out on its own, so views sharing one storage could decode to far
+    // more than the file holds: the output may be at most twice the storages (tied weights
+    // are two views of one), counted as declared (each is checked against its entry on read).
+    let stored: u64 = stored.values().fold(0u64, |a, &n| a.saturating_add(n));
+    storages.budget = stored.saturating_mul(2);
+    storages.stored = stored;
     let mut out: Vec<(String, Tensor)> = Vec::new();
     let mut index: HashMap<String, usize> = HashMap::new();
     for (name, t) in tensors {
@@ -390,6 +398,9 @@ impl<'a> Archive<'a> {
 struct StorageCache {
     by_key: HashMap<String, Vec<f32>>,
     users: HashMap<String, usize>,
+    /// Values the views may still decode to, and what the storages declare in all.
+    budget: u64,
+    stored: u64,
 }
 
 fn materialize(
@@ -470,8 +481,8 @@ fn materialize(
         });
     }
     if n > data.len() {
-        // Only overlapping (e.g. broadcast, stride 0) views get here; state dicts have none,
-        // and refusing them bounds the output by the file's size.
+        // Only overlapping (e.g. broadcast, stride 0) views get here; state dicts have none.
+        // Together with the budget above this bounds the output by the storages' size.
         return Err(PthError::OverlappingView {
             tensor: name.into(),
             numel: n,
@@ -479,6 +490,16 @@ fn materialize(
             len: data.len(),
         });
     }
+    cache.budget = match cache.budget.checked_sub(n as u64) {
+        Some(left) => left,
+        None => {
+            return Err(PthError::ViewsExceedStorages {
+                tensor: name.into(),
+                limit: cache.stored.saturating_mul(2),
+                stored: cache.stored,
+            })
+        }
+    };
     let out = gather(data, t);
     if let Some(u) = cache.users.get_mut(key) {
         *u -= 1;
