@@ -1,11 +1,13 @@
-//! Hostile weight files: huge tensor claims in `.pth` and safetensors headers are refused before
-//! anything of that size is allocated (a counting allocator measures the peak), and a `.pth`
-//! whose pickle names globals outside a state dict (`os.system`, `builtins.eval`) is refused by
-//! name unless the caller allows them.
+//! Hostile files: huge tensor claims in `.pth` and safetensors headers, views multiplying one
+//! `.pth` storage, and frame headers claiming huge pictures are refused before anything of that
+//! size is allocated (a counting allocator measures the peak), and a `.pth` whose pickle names
+//! globals outside a state dict (`os.system`, `builtins.eval`) is refused by name unless the
+//! caller allows them. Every test holds the binary's turn from start to end, so no test's
+//! set-up allocates inside another's measurement.
 
 mod common;
 
-use common::alloc::{peak_during, Counting};
+use common::alloc::{turn, Counting};
 use common::io::*;
 use lieposenet::io::{
     parse_pth_bytes, parse_pth_bytes_with, parse_safetensors_bytes, parse_weights_bytes,
@@ -32,6 +34,7 @@ const MIB: usize = 1 << 20;
 
 #[test]
 fn safetensors_huge_claims_allocate_nothing_of_that_size() {
+    let turn = turn();
     let cases: Vec<(Vec<u8>, &str)> = vec![
         // 1 GiB of f32 claimed, 64 bytes present.
         (
@@ -48,21 +51,21 @@ fn safetensors_huge_claims_allocate_nothing_of_that_size() {
     ];
     for (i, (bytes, want)) in cases.iter().enumerate() {
         let name = format!("huge{i}.safetensors");
-        let (r, peak) = peak_during(|| parse_safetensors_bytes(bytes, &name));
+        let (r, peak) = turn.peak_during(|| parse_safetensors_bytes(bytes, &name));
         let e = format!("{:#}", r.unwrap_err());
         assert!(e.starts_with(&name), "{e}");
         assert!(e.contains(want), "{e}");
         assert!(peak < MIB, "case {i}: peak {peak} bytes for a refused file");
         // The checkpoint and the generic weight readers refuse it the same way.
-        let (r, peak) = peak_during(|| Checkpoint::from_bytes(bytes, &name));
+        let (r, peak) = turn.peak_during(|| Checkpoint::from_bytes(bytes, &name));
         assert!(r.is_err() && peak < MIB, "checkpoint case {i}: peak {peak}");
-        let (r, peak) = peak_during(|| parse_weights_bytes(bytes, &name));
+        let (r, peak) = turn.peak_during(|| parse_weights_bytes(bytes, &name));
         assert!(r.is_err() && peak < MIB, "weights case {i}: peak {peak}");
     }
     // A header length field of 2^60.
     let mut b = (1u64 << 60).to_le_bytes().to_vec();
     b.extend(b"{}");
-    let (r, peak) = peak_during(|| parse_safetensors_bytes(&b, "len.safetensors"));
+    let (r, peak) = turn.peak_during(|| parse_safetensors_bytes(&b, "len.safetensors"));
     let e = r.unwrap_err().to_string();
     assert!(e.starts_with("len.safetensors: "), "{e}");
     assert!(peak < MIB, "peak {peak}");
@@ -70,6 +73,7 @@ fn safetensors_huge_claims_allocate_nothing_of_that_size() {
 
 #[test]
 fn pth_huge_claims_allocate_nothing_of_that_size() {
+    let turn = turn();
     let vals = [1.0f32; 4];
     // (size, stride, storage numel): 1 GiB tensors over a 16-byte storage.
     let cases: [(&[u64], &[u64], u64, &str); 3] = [
@@ -81,7 +85,7 @@ fn pth_huge_claims_allocate_nothing_of_that_size() {
         let pkl = state_dict_pickle(&[Entry::w(numel, size, stride)]);
         let z = pth_archive("archive", pkl, &[("0", f32_bytes(&vals))], Some("little"));
         let name = format!("huge{i}.pth");
-        let (r, peak) = peak_during(|| parse_pth_bytes(&z, &name));
+        let (r, peak) = turn.peak_during(|| parse_pth_bytes(&z, &name));
         let e = r.unwrap_err().to_string();
         assert!(e.starts_with(&name) && e.contains(want), "{e}");
         assert!(peak < MIB, "case {i}: peak {peak} bytes for a refused file");
@@ -90,6 +94,7 @@ fn pth_huge_claims_allocate_nothing_of_that_size() {
 
 #[test]
 fn pth_views_sharing_one_storage_cannot_multiply_it() {
+    let turn = turn();
     // 400 tensors that each view the whole of one 2.4 MB storage: decoded one by one they would
     // take 400 × 2.4 MB. Two views of a storage (tied weights) are fine, a third is refused.
     const N: u64 = 600_000;
@@ -110,7 +115,7 @@ fn pth_views_sharing_one_storage_cannot_multiply_it() {
     assert_eq!(tied.len(), 2);
     assert!(tied.iter().all(|(_, t)| t.len() == N as usize));
     let z = archive(400);
-    let (r, peak) = peak_during(|| parse_pth_bytes(&z, "shared.pth"));
+    let (r, peak) = turn.peak_during(|| parse_pth_bytes(&z, "shared.pth"));
     let e = r.unwrap_err().to_string();
     assert!(
         e.starts_with("shared.pth") && e.contains("w2") && e.contains("views sharing a storage"),
@@ -150,6 +155,8 @@ fn pickle_with_foreign_globals() -> Vec<u8> {
 
 #[test]
 fn pickle_globals_outside_a_state_dict_are_refused_by_name() {
+    // Held for the whole test: its allocations must not land in another test's measurement.
+    let _turn = turn();
     let vals = [1.0f32, 2.0, 3.0, 4.0];
     let z = pth_archive(
         "archive",
@@ -207,11 +214,12 @@ fn png_claiming(w: u32, h: u32) -> Vec<u8> {
 
 #[test]
 fn an_image_header_claiming_a_huge_frame_is_refused_before_decoding() {
+    let turn = turn();
     use lieposenet::data::transform::decode_image_bytes;
     let path = std::path::Path::new("scene/seq-01/frame-000000.color.png");
     for (w, h) in [(60000, 60000), (20000, 8), (16384, 16384)] {
         let bytes = png_claiming(w, h);
-        let (r, peak) = peak_during(|| decode_image_bytes(&bytes, path));
+        let (r, peak) = turn.peak_during(|| decode_image_bytes(&bytes, path));
         let e = r.unwrap_err().to_string();
         assert!(e.starts_with(&path.display().to_string()), "{e}");
         assert!(e.contains(&format!("claims {w}×{h} pixels")), "{e}");

@@ -57,9 +57,21 @@ impl Meter {
     }
 }
 
-/// Peak bytes allocated above the current level while `f` runs.
-pub fn peak_during<T>(f: impl FnOnce() -> T) -> (T, usize) {
-    let m = Meter::start();
-    let r = f();
-    (r, m.peak())
+/// A whole test's turn: while it is held no other test of the binary measures, and (if every
+/// test takes one) none allocates, so set-up outside a measurement cannot leak into another's.
+pub struct Turn(MutexGuard<'static, ()>);
+
+/// Takes the binary's turn for the rest of the test.
+pub fn turn() -> Turn {
+    Turn(SERIAL.lock().unwrap_or_else(|e| e.into_inner()))
+}
+
+impl Turn {
+    /// Peak bytes allocated above the current level while `f` runs.
+    pub fn peak_during<T>(&self, f: impl FnOnce() -> T) -> (T, usize) {
+        let base = LIVE.load(Relaxed);
+        PEAK.store(base, Relaxed);
+        let r = f();
+        (r, PEAK.load(Relaxed).saturating_sub(base))
+    }
 }
