@@ -42,6 +42,7 @@ pub mod pool;
 mod profile;
 mod simd;
 pub mod tensor;
+pub(crate) mod trace;
 
 // Domain: SE(3), the pose losses, ResNet/PoseNet, datasets, weights and checkpoints, metrics.
 pub mod baseline;

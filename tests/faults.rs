@@ -7,7 +7,8 @@
 //! - a non-finite loss stops the run naming epoch, step and frames; `--skip-nonfinite` skips
 //!   and counts it.
 //!
-//! The kill moments are random; the seed is printed and `LIEPOSENET_KILL_SEED` replays it.
+//! The kill moments come from a seeded plan (seed 1; `LIEPOSENET_KILL_SEED` picks another and
+//! the seed is printed); one kill is held inside a checkpoint write by a trace point.
 
 mod common;
 
@@ -207,12 +208,8 @@ fn killed_and_resumed_run_equals_an_unbroken_one() {
     let seed: u64 = std::env::var("LIEPOSENET_KILL_SEED")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| {
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .unwrap()
-                .as_nanos() as u64
-        });
+        // A fixed plan by default, so a failure replays; the variable tries others.
+        .unwrap_or(1);
     eprintln!("kill plan seed {seed} (LIEPOSENET_KILL_SEED={seed} replays it)");
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let scene = scene();
@@ -280,6 +277,66 @@ fn killed_and_resumed_run_equals_an_unbroken_one() {
         .filter(|n| n.ends_with(".tmp"))
         .collect();
     assert!(left.is_empty(), "temporary files left: {left:?}");
+}
+
+#[test]
+fn a_kill_inside_a_checkpoint_write_keeps_the_previous_checkpoint() {
+    let scene = scene();
+    let dir = tmp("held");
+    // A first checkpoint to protect: the run is killed just after writing it.
+    assert!(
+        run_and_kill(&dir, "checkpoint end", 1, 0),
+        "the first run ended before a checkpoint"
+    );
+    let ck = dir.join("checkpoint.safetensors");
+    let before = std::fs::read(&ck).unwrap();
+    // The resumed run stops inside its next checkpoint write, after the new bytes are staged in
+    // the temporary file and before the rename, and is killed there: the kill lands inside the
+    // write every time, not only when a random delay happens to.
+    let mut child = bin()
+        .args(train_args(scene, &dir, &["--resume"]))
+        .env(
+            "LIEPOSENET_TRACE_HOLD",
+            "atomic write staged checkpoint.safetensors",
+        )
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let held = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .any(|l| l == "trace: holding");
+    let staged: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| n.starts_with(".checkpoint.safetensors.") && n.ends_with(".tmp"))
+        .collect();
+    child.kill().unwrap();
+    std::thread::spawn(move || for _ in lines {});
+    child.wait().unwrap();
+    assert!(held, "the resumed run never reached its checkpoint write");
+    assert_eq!(
+        staged.len(),
+        1,
+        "no staged temporary file at the kill: {staged:?}"
+    );
+    assert!(
+        std::fs::read(&ck).unwrap() == before,
+        "the kill inside the write changed the previous checkpoint"
+    );
+    assert_folder_loads(&dir, "a kill inside a checkpoint write");
+    // The next run resumes from the kept checkpoint, ends, and clears the killed writer's file.
+    assert_ok(&train(scene, &dir, &["--resume"]));
+    assert!(
+        !dir.join(&staged[0]).exists(),
+        "{} was left behind",
+        staged[0]
+    );
+    let end = Checkpoint::load(&ck).unwrap();
+    assert_eq!(end.epoch, 2, "the resumed run did not finish its epochs");
 }
 
 #[test]

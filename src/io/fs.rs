@@ -49,6 +49,8 @@ pub fn write_atomic<E: std::fmt::Display>(
         let file = w
             .into_inner()
             .map_err(|e| format!("cannot write {t}: {}", e.error()))?;
+        // The new bytes are in the temporary file and the old target is untouched.
+        crate::trace::trace(|| format!("atomic write staged {}", file_name.to_string_lossy()));
         file.sync_all()
             .map_err(|e| format!("cannot fsync {t}: {e}"))?;
         drop(file);

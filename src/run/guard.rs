@@ -12,7 +12,6 @@
 
 use serde::{Deserialize, Serialize};
 use std::fmt;
-use std::sync::OnceLock;
 
 /// A NaN or infinity in `what` (e.g. `the loss value`, `the gradient of layer1.0.conv1.weight`).
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -93,13 +92,8 @@ pub(crate) fn fingerprint(order: &[usize]) -> u64 {
     h
 }
 
-/// Writes `trace: EVENT` to stderr when the environment variable `LIEPOSENET_TRACE` is set.
-pub fn trace(event: impl FnOnce() -> String) {
-    static ON: OnceLock<bool> = OnceLock::new();
-    if *ON.get_or_init(|| std::env::var_os("LIEPOSENET_TRACE").is_some()) {
-        eprintln!("trace: {}", event());
-    }
-}
+/// The fault tests' trace points (in `crate::trace`, so lower layers can mark theirs too).
+pub use crate::trace::trace;
 
 #[cfg(test)]
 mod tests {
