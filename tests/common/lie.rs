@@ -6,11 +6,12 @@ use lieposenet::lie::{quat, so3, Se3};
 use nalgebra::{DVector, Vector3, Vector4, Vector6};
 use proptest::prelude::*;
 
-/// `cases` cases, no regression files written (CI runs from a clean clone).
+/// `cases` cases. A failing case is saved beside the test file
+/// (`NAME.proptest-regressions`, proptest's default) and replayed first on every later run:
+/// commit it, and the case stays a regression test.
 pub fn proptest_config(cases: u32) -> ProptestConfig {
     ProptestConfig {
         cases,
-        failure_persistence: None,
         ..ProptestConfig::default()
     }
 }

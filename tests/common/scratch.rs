@@ -1,7 +1,8 @@
 //! Scratch folders for the tests that train (checkpoints of 100+ MB each): all of one test
 //! process's folders live under `TMP/lieposenet-test-PID/` and are removed when the process
 //! exits, pass or fail (set `LIEPOSENET_KEEP_TMP=1` to keep them for a look). Left-overs of
-//! processes that died without exiting (SIGKILL, power loss) are swept by the next test process.
+//! processes that died without exiting (SIGKILL, power loss) are swept by a later test process:
+//! one whose owner no longer holds its lock, ten minutes old or more.
 //! Without this every run of the suite left about 2 GB behind, until a full disk failed CI.
 
 use std::path::{Path, PathBuf};
@@ -10,6 +11,11 @@ use std::sync::OnceLock;
 const PREFIX: &str = "lieposenet-test-";
 
 static ROOT: OnceLock<PathBuf> = OnceLock::new();
+static HOLD: OnceLock<std::fs::File> = OnceLock::new();
+/// The file in a scratch root whose lock its owner holds for life.
+const HELD: &str = ".held";
+/// Roots younger than this are never swept: their owner may not have taken its lock yet.
+const SWEEP_MIN_AGE: std::time::Duration = std::time::Duration::from_secs(600);
 
 fn root() -> &'static Path {
     ROOT.get_or_init(|| {
@@ -18,6 +24,12 @@ fn root() -> &'static Path {
         let r = tmp.join(format!("{PREFIX}{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&r);
         std::fs::create_dir_all(&r).unwrap_or_else(|e| panic!("{}: {e}", r.display()));
+        // Held until this process ends (the OS drops the lock however it ends): a sweeper
+        // that can take it knows the owner is gone, whatever PID namespace either runs in.
+        let held = std::fs::File::create(r.join(HELD)).unwrap();
+        held.try_lock()
+            .unwrap_or_else(|e| panic!("{}: {e}", r.display()));
+        HOLD.set(held).unwrap();
         if std::env::var_os("LIEPOSENET_KEEP_TMP").is_none() {
             extern "C" {
                 fn atexit(f: extern "C" fn()) -> i32;
@@ -37,20 +49,37 @@ extern "C" fn remove_root() {
     }
 }
 
-/// Removes `TMP/lieposenet-test-PID` folders whose process is gone (Linux: no `/proc/PID`).
-fn sweep(tmp: &Path) {
-    if !Path::new("/proc/self").exists() {
-        return;
-    }
+/// Removes `TMP/lieposenet-test-PID` folders whose owner is gone: its lock on `.held` can be
+/// taken, and the folder is older than [`SWEEP_MIN_AGE`]. Another test run's live folder,
+/// even from another PID namespace sharing the temporary folder, is never touched.
+pub fn sweep(tmp: &Path) {
     let Ok(entries) = std::fs::read_dir(tmp) else {
         return;
     };
     for e in entries.flatten() {
         let name = e.file_name();
-        let Some(pid) = name.to_str().and_then(|n| n.strip_prefix(PREFIX)) else {
+        if !name.to_str().is_some_and(|n| n.starts_with(PREFIX)) {
             continue;
+        }
+        let old_enough = e
+            .metadata()
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.elapsed().ok())
+            .is_some_and(|age| age >= SWEEP_MIN_AGE);
+        let gone = match std::fs::File::open(e.path().join(HELD)) {
+            Ok(held) => held.try_lock().is_ok(),
+            // Folders from before the lock file: by their PID, where /proc tells.
+            Err(_) => name
+                .to_str()
+                .and_then(|n| n.strip_prefix(PREFIX))
+                .and_then(|pid| pid.parse::<u32>().ok())
+                .is_some_and(|pid| {
+                    Path::new("/proc/self").exists()
+                        && !Path::new("/proc").join(pid.to_string()).exists()
+                }),
         };
-        if pid.parse::<u32>().is_ok() && !Path::new("/proc").join(pid).exists() {
+        if old_enough && gone {
             let _ = std::fs::remove_dir_all(e.path());
         }
     }

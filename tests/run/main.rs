@@ -11,4 +11,5 @@ mod e2e_train;
 mod layout;
 mod learns_scan;
 mod report;
+mod scratch_sweep;
 mod uncertainty;
