@@ -73,8 +73,8 @@ pub fn decode_image(path: &Path) -> Result<RgbImage, DataError> {
 pub fn decode_image_bytes(bytes: &[u8], path: &Path) -> Result<RgbImage, DataError> {
     let fmt = image::guess_format(bytes)
         .map_err(|_| DataError::new(path, "not a PNG or JPEG file (unrecognised header)"))?;
-    // A header may claim any size: refuse what no camera frame is before decoding, from the
-    // header alone, and cap the decoder's allocations too (our limit, not the crate default).
+    // A header may claim any size: the decoder's own limits (ours, not the crate default)
+    // refuse what no camera frame is before allocating its pixels.
     let reader = |limits: image::Limits| {
         let mut r = image::ImageReader::with_format(std::io::Cursor::new(bytes), fmt);
         r.limits(limits);
@@ -84,20 +84,6 @@ pub fn decode_image_bytes(bytes: &[u8], path: &Path) -> Result<RgbImage, DataErr
     limits.max_image_width = Some(MAX_FRAME_SIDE);
     limits.max_image_height = Some(MAX_FRAME_SIDE);
     limits.max_alloc = Some(MAX_FRAME_BYTES);
-    // The header alone (no pixel buffer), so it is read without limits to name the size.
-    if let Ok((w, h)) = reader(image::Limits::no_limits()).into_dimensions() {
-        let bytes_rgba = 4 * u64::from(w) * u64::from(h);
-        if w > MAX_FRAME_SIDE || h > MAX_FRAME_SIDE || bytes_rgba > MAX_FRAME_BYTES {
-            return Err(DataError::new(
-                path,
-                format!(
-                    "the {fmt:?} header claims {w}×{h} pixels; frames may be at most \
-                     {MAX_FRAME_SIDE} pixels a side and {} MiB decoded",
-                    MAX_FRAME_BYTES >> 20
-                ),
-            ));
-        }
-    }
     // The decoders are third-party code: one (zune-jpeg 0.5's AVX2 IDCT) panics on some corrupt
     // JPEGs (found by fuzzing, kept in fuzz/regressions/image_resize). A corrupt frame must be an
     // error naming the file, not a crash of the whole run.
@@ -107,8 +93,23 @@ pub fn decode_image_bytes(bytes: &[u8], path: &Path) -> Result<RgbImage, DataErr
             format!("cannot decode {fmt:?} image: the decoder failed on corrupt data"),
         )
     })?;
-    let img =
-        decoded.map_err(|e| DataError::new(path, format!("cannot decode {fmt:?} image: {e}")))?;
+    let img = decoded.map_err(|e| match e {
+        // Only on refusal is the header read again, without limits, to name the size.
+        image::ImageError::Limits(_) => {
+            match reader(image::Limits::no_limits()).into_dimensions() {
+                Ok((w, h)) => DataError::new(
+                    path,
+                    format!(
+                        "the {fmt:?} header claims {w}×{h} pixels; frames may be at most \
+                     {MAX_FRAME_SIDE} pixels a side and {} MiB decoded",
+                        MAX_FRAME_BYTES >> 20
+                    ),
+                ),
+                Err(_) => DataError::new(path, format!("cannot decode {fmt:?} image: {e}")),
+            }
+        }
+        e => DataError::new(path, format!("cannot decode {fmt:?} image: {e}")),
+    })?;
     Ok(img.into_rgb8())
 }
 
