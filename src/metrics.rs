@@ -1,6 +1,6 @@
 //! Pose error metrics: translation error (m), rotation angle error (°), median.
 
-use crate::data::sevenscenes::Sample;
+use crate::data::Sample;
 use crate::pose::Pose;
 use std::collections::BTreeMap;
 

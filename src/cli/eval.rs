@@ -15,6 +15,14 @@ pub(crate) struct EvalArgs {
     pub(crate) data: Option<PathBuf>,
     #[arg(long, value_delimiter = ',')]
     pub(crate) scenes: Vec<String>,
+    /// The layout of --data (default: recognised from each scene folder; the run's own data is
+    /// read as it was trained).
+    #[arg(long)]
+    pub(crate) format: Option<lieposenet::data::DataFormat>,
+    /// COLMAP scenes without a test.txt: every Nth image by name is a test image (default: the
+    /// run's).
+    #[arg(long)]
+    pub(crate) test_every: Option<usize>,
     #[arg(long)]
     pub(crate) threads: Option<usize>,
     /// lie-full runs: calibration (coverage against χ²), Spearman between predicted spread and
@@ -58,17 +66,17 @@ fn parse_dof(s: &str) -> Result<TailDof, String> {
 
 pub(crate) fn run(a: EvalArgs) -> Result<()> {
     set_threads(a.threads)?;
+    let data = lieposenet::report::EvalData {
+        dir: a.data.as_deref(),
+        scenes: &a.scenes,
+        format: a.format,
+        test_every: a.test_every,
+    };
     let t = lieposenet::pool::run(|| {
         if a.uncertainty {
-            lieposenet::report::uncertainty::report(
-                &a.runs,
-                a.data.as_deref(),
-                &a.scenes,
-                a.calibrate,
-                a.tail_dof.0,
-            )
+            lieposenet::report::uncertainty::report(&a.runs, &data, a.calibrate, a.tail_dof.0)
         } else {
-            lieposenet::report::table(&a.runs, a.data.as_deref(), &a.scenes)
+            lieposenet::report::table(&a.runs, &data)
         }
     })?;
     print!("{t}");

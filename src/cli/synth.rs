@@ -1,8 +1,8 @@
-//! `lieposenet synth`: render a synthetic scene in the 7-Scenes layout.
+//! `lieposenet synth`: render a synthetic scene in the 7-Scenes, Cambridge or COLMAP layout.
 
 use anyhow::Result;
 use clap::Args;
-use lieposenet::data::{self, SynthConfig};
+use lieposenet::data::{self, DataFormat, SynthConfig, SynthOutput};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -35,6 +35,16 @@ pub(crate) struct SynthArgs {
         conflicts_with_all = ["width", "height", "train_seqs", "frames", "scan", "seed"]
     )]
     pub(crate) built_in: bool,
+    /// The folder layout to write: 7scenes, cambridge (dataset_train.txt / dataset_test.txt)
+    /// or colmap (images/, sparse/0/, train.txt, test.txt).
+    #[arg(long, default_value = "7scenes")]
+    pub(crate) format: DataFormat,
+    /// Write the frames as JPEG of this quality (1–100) instead of PNG.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub(crate) jpeg: Option<u8>,
+    /// With --format colmap: the binary model (cameras.bin, images.bin) instead of text.
+    #[arg(long)]
+    pub(crate) colmap_binary: bool,
 }
 
 pub(crate) fn run(a: SynthArgs) -> Result<()> {
@@ -59,7 +69,15 @@ pub(crate) fn run(a: SynthArgs) -> Result<()> {
             ..SynthConfig::default()
         }
     };
-    let s = data::render_scene(&a.out, &cfg)?;
-    println!("{}: {s}", a.out.display());
+    if a.colmap_binary && a.format != DataFormat::Colmap {
+        anyhow::bail!("--colmap-binary needs --format colmap");
+    }
+    let how = SynthOutput {
+        format: a.format,
+        jpeg_quality: a.jpeg,
+        colmap_binary: a.colmap_binary,
+    };
+    let s = data::render_scene_as(&a.out, &cfg, &how)?;
+    println!("{} ({} layout): {s}", a.out.display(), a.format.describe());
     Ok(())
 }

@@ -5,7 +5,7 @@ use super::threads::set_threads;
 use anyhow::Result;
 use clap::Args;
 use lieposenet::baseline::Baseline;
-use lieposenet::data::{self, SynthConfig};
+use lieposenet::data::{self, DataFormat, SynthConfig};
 use lieposenet::loss::LossKind;
 use lieposenet::model::{Activation, Arch, Init};
 use lieposenet::run::dist::Comm;
@@ -15,12 +15,19 @@ use std::sync::Arc;
 
 #[derive(Args, Clone)]
 pub(crate) struct TrainArgs {
-    /// A 7-Scenes folder (or one scene). Default: render and use a small synthetic scene.
+    /// A scene folder, or a folder of scenes: 7-Scenes, Cambridge Landmarks or COLMAP
+    /// (docs/own-scene.md). Default: render and use a small synthetic scene.
     #[arg(long)]
     pub(crate) data: Option<PathBuf>,
     /// Scenes to use (comma separated); default all found under --data.
     #[arg(long, value_delimiter = ',')]
     pub(crate) scenes: Vec<String>,
+    /// The layout of --data's scenes (default: recognised from each scene folder's files).
+    #[arg(long)]
+    pub(crate) format: Option<DataFormat>,
+    /// COLMAP scenes without a test.txt: every Nth image by name is a test image.
+    #[arg(long, default_value_t = lieposenet::data::layout::DEFAULT_TEST_EVERY)]
+    pub(crate) test_every: usize,
     #[arg(long, value_enum, default_value_t = LossKind::LieFull)]
     pub(crate) loss: LossKind,
     #[arg(long, value_enum, default_value_t = Arch::ResNet34)]
@@ -260,6 +267,8 @@ fn train_config(a: &TrainArgs, data: PathBuf, builtin: bool) -> Result<TrainConf
     Ok(TrainConfig {
         data,
         scenes: a.scenes.clone(),
+        format: a.format,
+        test_every: a.test_every,
         loss: a.loss,
         arch: a.arch,
         hidden: a.hidden,

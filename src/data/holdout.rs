@@ -1,6 +1,6 @@
 //! The calibration hold-out: runs of consecutive training frames kept out of training.
 
-use super::sevenscenes::Sample;
+use super::sample::Sample;
 use std::collections::BTreeMap;
 
 /// Held-out blocks per sequence of runs that did not record theirs: the whole share at its end.

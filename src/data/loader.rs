@@ -19,7 +19,7 @@ use rand::SeedableRng;
 use rayon::prelude::*;
 
 use super::error::DataError;
-use super::sevenscenes::Sample;
+use super::sample::Sample;
 use super::transform::{finish_into, load_resized, TransformConfig};
 use crate::Pose;
 

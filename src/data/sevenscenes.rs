@@ -13,117 +13,11 @@ use rayon::prelude::*;
 
 use super::error::DataError;
 use super::pose_txt::read_pose_file;
-use crate::Pose;
-
-/// Which split file to read.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Split {
-    Train,
-    Test,
-}
-
-impl Split {
-    pub fn file_name(self) -> &'static str {
-        match self {
-            Split::Train => "TrainSplit.txt",
-            Split::Test => "TestSplit.txt",
-        }
-    }
-}
-
-/// One frame: where its image is and its ground-truth camera-to-world pose.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Sample {
-    pub image: PathBuf,
-    pub pose: Pose,
-    /// The scene folder's name (`chess`, `synth`, …).
-    pub scene: String,
-    /// Sequence number (`seq-03` → 3).
-    pub seq: u32,
-    /// Frame number (`frame-000042` → 42).
-    pub frame: u32,
-}
+use super::sample::{Sample, Split};
 
 /// True if `dir` looks like one scene (holds a split file).
 pub(crate) fn is_scene_dir(dir: &Path) -> bool {
     dir.join(Split::Train.file_name()).is_file() || dir.join(Split::Test.file_name()).is_file()
-}
-
-/// The scenes under `root`, sorted by name: `root` itself if it is a scene folder, else every
-/// subfolder that is one.
-pub fn find_scenes(root: &Path) -> Result<Vec<(String, PathBuf)>, DataError> {
-    if !root.is_dir() {
-        let msg = if root.exists() {
-            "is not a folder"
-        } else {
-            "no such folder"
-        };
-        return Err(DataError::new(root, format!("data root {msg}")));
-    }
-    if is_scene_dir(root) {
-        return Ok(vec![(scene_name(root), root.to_path_buf())]);
-    }
-    let rd = std::fs::read_dir(root).map_err(|e| DataError::io(root, "cannot list folder", &e))?;
-    let mut out = Vec::new();
-    for ent in rd {
-        let ent = ent.map_err(|e| DataError::io(root, "cannot list folder", &e))?;
-        let p = ent.path();
-        if p.is_dir() && is_scene_dir(&p) {
-            out.push((ent.file_name().to_string_lossy().into_owned(), p));
-        }
-    }
-    if out.is_empty() {
-        return Err(DataError::new(
-            root,
-            "no 7-Scenes scene here: neither this folder nor any subfolder holds TrainSplit.txt or TestSplit.txt",
-        ));
-    }
-    out.sort();
-    Ok(out)
-}
-
-fn scene_name(dir: &Path) -> String {
-    // `canonicalize` so that `.` still yields the folder's real name.
-    let dir = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
-    dir.file_name()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "scene".to_string())
-}
-
-/// Loads every frame of `split` for the chosen scenes. `root` is a scene folder or a folder of
-/// scenes; an empty `scenes` means all scenes found. The result is sorted by scene, sequence,
-/// frame, and every pose has been validated (see [`super::pose_txt`]).
-pub fn load_split(root: &Path, scenes: &[String], split: Split) -> Result<Vec<Sample>, DataError> {
-    let found = find_scenes(root)?;
-    let chosen: Vec<(String, PathBuf)> = if scenes.is_empty() {
-        found
-    } else {
-        let mut chosen = Vec::new();
-        for want in scenes {
-            match found.iter().find(|(name, _)| name == want) {
-                Some(s) => chosen.push(s.clone()),
-                None => {
-                    let have: Vec<&str> = found.iter().map(|(n, _)| n.as_str()).collect();
-                    return Err(DataError::new(
-                        &root.join(want),
-                        format!(
-                            "scene '{want}' not found (scenes here: {})",
-                            have.join(", ")
-                        ),
-                    ));
-                }
-            }
-        }
-        chosen.sort();
-        chosen.dedup();
-        chosen
-    };
-
-    let mut samples = Vec::new();
-    for (name, dir) in &chosen {
-        samples.extend(load_scene_split(dir, name, split)?);
-    }
-    Ok(samples)
 }
 
 /// Reads a split file: the sequence numbers it names, in file order.

@@ -15,4 +15,4 @@ pub use error::ReportError;
 pub use figures::{
     load_run, report, EpochPoint, RunMetrics, FIG3_FILE, FIG4_FILE, FIG_HEIGHT, PALETTE,
 };
-pub use table::table;
+pub use table::{table, EvalData};

@@ -3,7 +3,7 @@
 
 use super::error::Result;
 use super::seeds;
-use crate::data::{self, Loader, LoaderConfig, Split};
+use crate::data::{self, DataFormat, Layout, Loader, LoaderConfig, Split};
 use crate::metrics::{median_errors, SceneErrors};
 use crate::run::infer::predict_outputs;
 use crate::run::restore::{restore, Restored};
@@ -11,18 +11,31 @@ use std::path::{Path, PathBuf};
 
 type Column = (String, String, Vec<SceneErrors>, Vec<PathBuf>);
 
+/// What `eval` evaluates runs on; every field left unset is the run's own.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct EvalData<'a> {
+    /// Another data root (`eval --data`).
+    pub dir: Option<&'a Path>,
+    /// Scenes (`--scenes`); empty: the run's.
+    pub scenes: &'a [String],
+    /// The layout (`--format`); unset with `dir`: detected.
+    pub format: Option<DataFormat>,
+    /// COLMAP's every-Nth test split (`--test-every`).
+    pub test_every: Option<usize>,
+}
+
 /// Table I: per-scene median errors (m, °) on the test split and their average, one column per
 /// experiment — runs that differ only in seed are one column showing mean ± std over the seeds
 /// — and the constant mean-pose predictor (fitted on each scene's training split) as the last
 /// column; an entry no better than the constant in translation or rotation is marked "(≥ const)".
 /// After it, the per-epoch tables of [`super::seeds::per_epoch_tables`] when every run has its
 /// metrics.json.
-pub fn table(runs: &[PathBuf], data_dir: Option<&Path>, scenes: &[String]) -> Result<String> {
+pub fn table(runs: &[PathBuf], data: &EvalData) -> Result<String> {
     // (group key, column name, per-run per-scene errors, run folders)
     let mut cols: Vec<Column> = Vec::new();
     let mut constant: Option<SceneErrors> = None;
     for run in runs {
-        let (key, name, per) = run_errors(run, data_dir, scenes, &mut constant)?;
+        let (key, name, per) = run_errors(run, data, &mut constant)?;
         match cols.iter_mut().find(|c| c.0 == key) {
             Some(c) => {
                 c.2.push(per);
@@ -34,7 +47,7 @@ pub fn table(runs: &[PathBuf], data_dir: Option<&Path>, scenes: &[String]) -> Re
     name_seed_columns(&mut cols);
     let constant = constant.unwrap_or_default();
     let mut s = scene_rows(&cols, &constant);
-    if runs.iter().all(|r| r.join("metrics.json").is_file()) && data_dir.is_none() {
+    if runs.iter().all(|r| r.join("metrics.json").is_file()) && data.dir.is_none() {
         s.push('\n');
         s.push_str(&seeds::per_epoch_tables(&seeds::load_groups(runs)?));
     }
@@ -46,15 +59,14 @@ pub fn table(runs: &[PathBuf], data_dir: Option<&Path>, scenes: &[String]) -> Re
 /// `constant`, the constant predictor's errors.
 fn run_errors(
     run: &Path,
-    data_dir: Option<&Path>,
-    scenes: &[String],
+    data: &EvalData,
     constant: &mut Option<SceneErrors>,
 ) -> Result<(String, String, SceneErrors)> {
     let mut r = restore(run)?;
-    let (dir, sc) = run_data(&r, data_dir, scenes);
-    let samples = data::load_split(&dir, &sc, Split::Test)?;
+    let (dir, sc, layout) = run_data(&r, data);
+    let samples = data::load_split_with(&dir, &sc, Split::Test, &layout)?;
     if constant.is_none() {
-        let train = data::load_split(&dir, &sc, Split::Train)?;
+        let train = data::load_split_with(&dir, &sc, Split::Train, &layout)?;
         *constant = Some(crate::baseline::constant_errors(&train, &samples).2);
     }
     let l = eval_loader(samples, r.cfg.size);
@@ -78,22 +90,27 @@ fn run_errors(
     Ok((key, name, per))
 }
 
-/// The data a restored run is evaluated on: `data_dir` (default the run's own) and `scenes`
-/// (default the run's own).
-pub(super) fn run_data(
-    r: &Restored,
-    data_dir: Option<&Path>,
-    scenes: &[String],
-) -> (PathBuf, Vec<String>) {
-    let dir = data_dir
+/// The data a restored run is evaluated on: `data`'s choices, the run's own where unset.
+pub(super) fn run_data(r: &Restored, data: &EvalData) -> (PathBuf, Vec<String>, Layout) {
+    let dir = data
+        .dir
         .map(Path::to_path_buf)
         .unwrap_or(r.cfg.data.clone());
-    let sc = if scenes.is_empty() {
+    let sc = if data.scenes.is_empty() {
         r.cfg.scenes.clone()
     } else {
-        scenes.to_vec()
+        data.scenes.to_vec()
     };
-    (dir, sc)
+    let layout = Layout {
+        // Another folder's layout is its own; the run's folder is read as it was trained.
+        format: data.format.or(if data.dir.is_none() {
+            r.cfg.format
+        } else {
+            None
+        }),
+        test_every: data.test_every.unwrap_or(r.cfg.test_every),
+    };
+    (dir, sc, layout)
 }
 
 /// The samples in order, in batches of 16, resized to `size` as the run was trained.

@@ -98,14 +98,13 @@ pub(crate) fn write_frames_csv(path: &Path, rows: &[FrameRow]) -> Result<()> {
 /// spreads, for `predict`) in the checkpoint.
 pub fn report(
     runs: &[std::path::PathBuf],
-    data_dir: Option<&std::path::Path>,
-    scenes: &[String],
+    data: &super::table::EvalData,
     calibrate: bool,
     dof: Option<f64>,
 ) -> Result<String> {
     let mut md = String::new();
     for run in runs {
-        md.push_str(&run_section(run, data_dir, scenes, calibrate, dof)?);
+        md.push_str(&run_section(run, data, calibrate, dof)?);
     }
     Ok(md)
 }
@@ -130,12 +129,11 @@ struct TestSplit {
 /// folder also gets its [`FRAMES_FILE`] and [`SUMMARY_FILE`].
 fn run_section(
     run: &Path,
-    data_dir: Option<&Path>,
-    scenes: &[String],
+    data: &super::table::EvalData,
     calibrate: bool,
     dof: Option<f64>,
 ) -> Result<String> {
-    use crate::data::{load_split, Split};
+    use crate::data::{load_split_with, Split};
     let mut r = crate::run::restore::restore(run)?;
     let name = format!("{} ({}, {} ep)", r.cfg.loss, run.display(), r.epoch);
     if r.loss.name() != "lie-full" {
@@ -145,14 +143,14 @@ fn run_section(
             r.loss.name()
         ));
     }
-    let (dir, sc) = super::table::run_data(&r, data_dir, scenes);
+    let (dir, sc, layout) = super::table::run_data(&r, data);
     let (train, held) = holdout_split(
-        load_split(&dir, &sc, Split::Train)?,
+        load_split_with(&dir, &sc, Split::Train, &layout)?,
         r.cfg.calib_holdout,
         r.cfg.calib_holdout_blocks,
     )?;
     // One read of the test split: `test[i]` is the frame of `test_samples[i]`.
-    let test_samples = load_split(&dir, &sc, Split::Test)?;
+    let test_samples = load_split_with(&dir, &sc, Split::Test, &layout)?;
     let held_ids: Vec<(u32, u32)> = held.iter().map(|s| (s.seq, s.frame)).collect();
     let (test_net, test_feats) = frames_of(&mut r, test_samples.clone())?;
     let (nov, held_frames, mut novelty_note) = novelty_term(&mut r, run, &train, held, calibrate)?;

@@ -31,13 +31,19 @@ pub struct BenchArgs {
     /// distinct convolution of the network at this size and batch (JSON lines).
     #[arg(long)]
     pub layers: bool,
-    /// Time one real training epoch instead: loader, PNG decode, resize, train steps over the
-    /// training split of the 7-Scenes-layout folder given by --data.
+    /// Time one real training epoch instead: loader, image decode, resize, train steps over
+    /// the training split of the scenes in --data.
     #[arg(long)]
     pub epoch: bool,
-    /// Data folder for --epoch.
+    /// Data folder for --epoch (any layout `train --data` reads).
     #[arg(long)]
     pub data: Option<std::path::PathBuf>,
+    /// The layout of --data (default: recognised from each scene folder).
+    #[arg(long)]
+    pub format: Option<crate::data::DataFormat>,
+    /// COLMAP scenes without a test.txt: every Nth image by name is a test image.
+    #[arg(long, default_value_t = crate::data::layout::DEFAULT_TEST_EVERY)]
+    pub test_every: usize,
     /// With --epoch: stop after this many steps and extrapolate to the whole epoch.
     #[arg(long)]
     pub max_steps: Option<usize>,
@@ -351,6 +357,8 @@ fn run_epoch(a: &BenchArgs) -> Result<()> {
     let out = std::env::temp_dir().join(format!("lieposenet-bench-epoch-{}", std::process::id()));
     let cfg = crate::run::TrainConfig {
         data,
+        format: a.format,
+        test_every: a.test_every,
         loss: crate::loss::LossKind::PoseNet,
         arch: a.arch,
         hidden: a.hidden,

@@ -1,6 +1,7 @@
 //! What a training run depends on ([`TrainConfig`], stored in every checkpoint) and how it
 //! behaves under faults ([`RunOptions`], not part of its identity).
 
+use crate::data::{DataFormat, Layout};
 use crate::loss::LossKind;
 use crate::model::{Activation, Arch, Init, PoseNetConfig};
 use serde::{Deserialize, Serialize};
@@ -11,6 +12,12 @@ use std::path::PathBuf;
 pub struct TrainConfig {
     pub data: PathBuf,
     pub scenes: Vec<String>,
+    /// The data's layout (`--format`); `None`: detected per scene.
+    #[serde(default)]
+    pub format: Option<DataFormat>,
+    /// COLMAP scenes without `test.txt`: every Nth image by name is a test image.
+    #[serde(default = "default_test_every")]
+    pub test_every: usize,
     pub loss: LossKind,
     pub arch: Arch,
     pub hidden: usize,
@@ -66,6 +73,20 @@ pub struct TrainConfig {
     pub loss_lr: Option<f64>,
 }
 
+fn default_test_every() -> usize {
+    crate::data::layout::DEFAULT_TEST_EVERY
+}
+
+impl TrainConfig {
+    /// How the run reads `data`.
+    pub fn layout(&self) -> Layout {
+        Layout {
+            format: self.format,
+            test_every: self.test_every,
+        }
+    }
+}
+
 fn legacy_holdout_blocks() -> usize {
     crate::data::HOLDOUT_BLOCKS_LEGACY
 }
@@ -75,6 +96,8 @@ impl Default for TrainConfig {
         TrainConfig {
             data: PathBuf::new(),
             scenes: vec![],
+            format: None,
+            test_every: default_test_every(),
             loss: LossKind::LieFull,
             arch: Arch::ResNet34,
             hidden: 2048,

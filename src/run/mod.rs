@@ -25,6 +25,6 @@ pub use error::RunError;
 pub use export::{export, ExportFormat};
 pub use infer::update_network;
 pub use metrics_file::EpochMetrics;
-pub use predict::predict_json;
+pub use predict::{predict_json, predict_split_json};
 pub use restore::{restore, Restored};
 pub use trainer::Trainer;

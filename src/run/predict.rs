@@ -10,12 +10,44 @@ use std::path::{Path, PathBuf};
 /// covariance in [ρ, φ] order) as JSON.
 pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json::Value> {
     let mut r = restore(checkpoint)?;
+    let out = images
+        .iter()
+        .map(|img| predict_one(&mut r, img))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(serde_json::Value::Array(out))
+}
+
+/// [`predict_json`] on every frame of a split of `root` (any layout), each entry with its
+/// scene, recording, frame and ground-truth pose.
+pub fn predict_split_json(
+    checkpoint: &Path,
+    root: &Path,
+    scenes: &[String],
+    split: data::Split,
+    layout: &data::Layout,
+) -> Result<serde_json::Value> {
+    let samples = data::load_split_with(root, scenes, split, layout)?;
+    let mut r = restore(checkpoint)?;
+    let mut out = Vec::with_capacity(samples.len());
+    for s in &samples {
+        let mut j = predict_one(&mut r, &s.image)?;
+        j["scene"] = serde_json::json!(s.scene);
+        j["recording"] = serde_json::json!(s.seq);
+        j["frame"] = serde_json::json!(s.frame);
+        j["true_translation"] = serde_json::json!(s.pose.t);
+        j["true_quaternion_wxyz"] = serde_json::json!(s.pose.q);
+        out.push(j);
+    }
+    Ok(serde_json::Value::Array(out))
+}
+
+/// One image's entry of [`predict_json`].
+fn predict_one(r: &mut super::restore::Restored, img: &Path) -> Result<serde_json::Value> {
     let tcfg = crate::data::TransformConfig {
         resize: Some(r.cfg.size),
         ..Default::default()
     };
-    let mut out = Vec::new();
-    for img in images {
+    {
         let rgb = data::transform::decode_image(img)?;
         let rgb = data::transform::resize_shorter(rgb, tcfg.resize);
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
@@ -59,7 +91,6 @@ pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json:
             };
             crate::uncertainty::describe_covariance(&mut j, &c, r.calibration.as_ref());
         }
-        out.push(j);
+        Ok(j)
     }
-    Ok(serde_json::Value::Array(out))
 }

@@ -18,6 +18,7 @@ use crate::ops::weight_cache::WeightCacheScope;
 use crate::ops::{ChannelReducerGuard, Mode};
 use crate::optim::Adam;
 use crate::tensor::Tensor;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// A training run in progress: model, loss, optimiser and data.
@@ -81,11 +82,39 @@ impl Trainer {
     /// every global batch of `cfg.batch` samples (see [`dist`]). Rank 0 alone holds the run
     /// folder's lock (it alone writes there).
     pub fn with_comm(cfg: TrainConfig, resume: bool, comm: Arc<dyn Comm>) -> Result<Trainer> {
+        // The folders this call will create: `out` and any missing parents.
+        let created: Vec<PathBuf> = if comm.is_root() {
+            cfg.out
+                .ancestors()
+                .take_while(|p| !p.as_os_str().is_empty() && !p.exists())
+                .map(Path::to_path_buf)
+                .collect()
+        } else {
+            Vec::new()
+        };
         let lock = if comm.is_root() {
             Some(RunLock::acquire(&cfg.out)?)
         } else {
             None
         };
+        let built = Trainer::build(cfg, resume, comm, lock);
+        if built.is_err() && !created.is_empty() {
+            // Bad data or settings leave no trace: the folders this call created hold only
+            // the lock (`remove_dir` refuses a folder that holds anything else).
+            let _ = std::fs::remove_file(created[0].join(super::lock::LOCK_FILE));
+            for d in &created {
+                let _ = std::fs::remove_dir(d);
+            }
+        }
+        built
+    }
+
+    fn build(
+        cfg: TrainConfig,
+        resume: bool,
+        comm: Arc<dyn Comm>,
+        lock: Option<RunLock>,
+    ) -> Result<Trainer> {
         let ckpt_path = cfg.out.join("checkpoint.safetensors");
         let mut cfg = cfg;
         let ckpt = if resume && ckpt_path.exists() {
@@ -124,10 +153,11 @@ impl Trainer {
         if cfg.init == Init::Reference {
             init::reference_init(&mut net, cfg.seed);
         }
-        let train_s = data::load_split(&cfg.data, &cfg.scenes, Split::Train)?;
+        let layout = cfg.layout();
+        let train_s = data::load_split_with(&cfg.data, &cfg.scenes, Split::Train, &layout)?;
         let (train_s, _) =
             crate::data::holdout_split(train_s, cfg.calib_holdout, cfg.calib_holdout_blocks)?;
-        let test_s = data::load_split(&cfg.data, &cfg.scenes, Split::Test)?;
+        let test_s = data::load_split_with(&cfg.data, &cfg.scenes, Split::Test, &layout)?;
         if train_s.is_empty() || test_s.is_empty() {
             return Err(RunError::EmptySplit { data: cfg.data });
         }

@@ -71,3 +71,40 @@ pub fn assert_pose_close(a: &Pose, b: &Pose, tol: f64) {
         assert!((a.q[i] - s * b.q[i]).abs() <= tol, "{a:?} vs {b:?}");
     }
 }
+
+/// Renders a tiny synthetic scene (32×24, two training recordings and one test recording of
+/// `frames` frames, no supersampling) into `dir` in `how`'s layout; returns `dir`.
+pub fn tiny_scene_as(
+    dir: &Path,
+    frames: usize,
+    how: lieposenet::data::SynthOutput,
+) -> std::path::PathBuf {
+    let cfg = lieposenet::data::SynthConfig {
+        width: 32,
+        height: 24,
+        train_sequences: 2,
+        test_sequences: 1,
+        frames_per_sequence: frames,
+        supersample: 1,
+        write_depth: false,
+        ..lieposenet::data::SynthConfig::default()
+    };
+    lieposenet::data::render_scene_as(dir, &cfg, &how).unwrap();
+    dir.to_path_buf()
+}
+
+/// The scene `tiny_scene_as` writes, in each layout: `(name, how)`.
+pub fn all_layouts(jpeg: Option<u8>) -> Vec<(&'static str, lieposenet::data::SynthOutput)> {
+    use lieposenet::data::{DataFormat, SynthOutput};
+    let how = |format, colmap_binary| SynthOutput {
+        format,
+        jpeg_quality: jpeg,
+        colmap_binary,
+    };
+    vec![
+        ("7scenes", how(DataFormat::SevenScenes, false)),
+        ("cambridge", how(DataFormat::Cambridge, false)),
+        ("colmap-text", how(DataFormat::Colmap, false)),
+        ("colmap-bin", how(DataFormat::Colmap, true)),
+    ]
+}

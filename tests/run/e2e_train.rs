@@ -149,7 +149,13 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
     t.run(false, |_| {}).unwrap();
     let (ct, cr) = (t.baseline.median_t_m, t.baseline.median_r_deg);
     drop(t);
-    let md = report_unc::report(std::slice::from_ref(&out), None, &[], true, Some(12.0)).unwrap();
+    let md = report_unc::report(
+        std::slice::from_ref(&out),
+        &Default::default(),
+        true,
+        Some(12.0),
+    )
+    .unwrap();
     assert!(
         md.contains("maximum likelihood on 16 held-out training frames, δ as a Student-t with 12 degrees of freedom"),
         "{md}"
@@ -197,7 +203,8 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         );
     }
     // A later `eval --uncertainty` reads the stored term instead of recomputing it: same report.
-    let again = report_unc::report(std::slice::from_ref(&out), None, &[], false, None).unwrap();
+    let again =
+        report_unc::report(std::slice::from_ref(&out), &Default::default(), false, None).unwrap();
     assert_eq!(again, md);
     let r = lieposenet::run::restore(&out).unwrap();
     let c = r.calibration.expect("calibration stored in the checkpoint");
@@ -310,7 +317,8 @@ fn eval_uncertainty_calibrates_on_the_held_out_frames() {
         "{got} vs {}",
         want[(0, 0)]
     );
-    let md_old = report_unc::report(std::slice::from_ref(&out), None, &[], false, None).unwrap();
+    let md_old =
+        report_unc::report(std::slice::from_ref(&out), &Default::default(), false, None).unwrap();
     assert!(
         md_old.contains("The stored calibration was fitted on a different Σ"),
         "{md_old}"

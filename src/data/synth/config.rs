@@ -1,6 +1,6 @@
 //! The synthetic scene's parameters ([`SynthConfig`]) and what a render wrote ([`SynthSummary`]).
 
-use crate::data::sevenscenes::Split;
+use crate::data::Split;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct SynthConfig {

@@ -33,10 +33,12 @@
 //! - `config`: [`SynthConfig`], [`PathKind`], [`SynthSummary`].
 //! - `paths`: the camera paths.
 //! - `scene`: the room's geometry and ray intersection; `texture`: its surfaces' colours.
-//! - `render`: shading and ray casting one view; `writer`: the scene folder on disk.
+//! - `render`: shading and ray casting one view; `writer`: the scene folder on disk (7-Scenes
+//!   layout), `layouts`: the Cambridge Landmarks and COLMAP ones.
 
 mod albedo;
 mod config;
+mod layouts;
 mod paths;
 mod render;
 mod scene;
@@ -46,7 +48,7 @@ mod writer;
 pub use config::{PathKind, SynthConfig, SynthConfigError, SynthSummary};
 pub use paths::{camera_path, camera_rotation, scan_route};
 pub use render::render_view;
-pub use writer::{pose_text, render_scene, render_scene_once};
+pub use writer::{pose_text, render_scene, render_scene_as, render_scene_once, SynthOutput};
 
 #[cfg(test)]
 mod tests {
@@ -124,7 +126,7 @@ mod scan_tests {
     use super::scene::Scene;
     use super::*;
     use crate::baseline::{constant_errors, share_near};
-    use crate::data::sevenscenes::Sample;
+    use crate::data::Sample;
     use std::path::PathBuf;
 
     fn samples(cfg: &SynthConfig, seqs: std::ops::RangeInclusive<u32>) -> Vec<Sample> {
