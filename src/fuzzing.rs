@@ -17,7 +17,7 @@ use nalgebra::{Matrix3, Vector3, Vector4};
 pub type Target = (&'static str, fn(&[u8]));
 
 /// Every target by name, for the replay test.
-pub const TARGETS: [Target; 9] = [
+pub const TARGETS: [Target; 12] = [
     ("pth", pth),
     ("pth_pickle", pth_pickle),
     ("safetensors", safetensors),
@@ -27,6 +27,9 @@ pub const TARGETS: [Target; 9] = [
     ("image_resize", image_resize),
     ("loss_grad", loss_grad),
     ("se3_log", se3_log),
+    ("cambridge_txt", cambridge_txt),
+    ("colmap_txt", colmap_txt),
+    ("colmap_bin", colmap_bin),
 ];
 
 /// Arbitrary bytes as a `.pth` (both global policies) and through `load_weights`' format
@@ -313,4 +316,69 @@ pub fn se3_log(data: &[u8]) {
     let back = Se3::exp(&xi);
     let err = (back.matrix() - tr.matrix()).abs().max();
     assert!(err <= 1e-12 * (1.0 + t.norm()), "exp(log T) off by {err}");
+}
+
+/// A parsed pose must be finite with a unit quaternion whose w ≥ 0.
+fn check_pose(p: &Pose) {
+    assert!(p.t.iter().all(|v| v.is_finite()), "{p:?}");
+    let n: f64 = p.q.iter().map(|v| v * v).sum();
+    assert!((n - 1.0).abs() < 1e-9, "quaternion norm² {n}");
+    assert!(p.q[0] >= 0.0, "{p:?}");
+}
+
+/// The Cambridge Landmarks split-file parser: image lines with distinct names and valid poses,
+/// or an error naming the file.
+pub fn cambridge_txt(data: &[u8]) {
+    let text = String::from_utf8_lossy(data);
+    let path = Path::new("fuzz/dataset_train.txt");
+    match crate::data::cambridge::parse_split_text(&text, path) {
+        Ok(entries) => {
+            assert!(!entries.is_empty());
+            let mut names: Vec<&str> = entries.iter().map(|e| e.image.as_str()).collect();
+            names.sort_unstable();
+            let n = names.len();
+            names.dedup();
+            assert_eq!(names.len(), n, "an image listed twice was accepted");
+            entries.iter().for_each(|e| check_pose(&e.pose));
+        }
+        Err(e) => assert!(e.to_string().starts_with("fuzz/dataset_train.txt"), "{e}"),
+    }
+}
+
+/// COLMAP's text model parsers (`images.txt`, `cameras.txt`) on the same bytes: valid poses
+/// and cameras with their models' parameter counts, or errors naming the file.
+pub fn colmap_txt(data: &[u8]) {
+    use crate::data::colmap::{parse_cameras_text, parse_images_text};
+    let text = String::from_utf8_lossy(data);
+    let (ip, cp) = (Path::new("fuzz/images.txt"), Path::new("fuzz/cameras.txt"));
+    match parse_images_text(&text, ip) {
+        Ok(images) => images.iter().for_each(|i| {
+            check_pose(&i.pose);
+            assert!(!i.name.is_empty());
+        }),
+        Err(e) => assert!(e.to_string().starts_with("fuzz/images.txt"), "{e}"),
+    }
+    match parse_cameras_text(&text, cp) {
+        Ok(cams) => cams.values().for_each(|c| {
+            assert!(c.params.iter().all(|v| v.is_finite()));
+        }),
+        Err(e) => assert!(e.to_string().starts_with("fuzz/cameras.txt"), "{e}"),
+    }
+}
+
+/// COLMAP's binary model parsers (`images.bin`, `cameras.bin`) on the same bytes: valid poses,
+/// or errors naming the file and byte; never an allocation the file's size does not back.
+pub fn colmap_bin(data: &[u8]) {
+    use crate::data::colmap::{parse_cameras_bin, parse_images_bin};
+    let (ip, cp) = (Path::new("fuzz/images.bin"), Path::new("fuzz/cameras.bin"));
+    match parse_images_bin(data, ip) {
+        Ok(images) => images.iter().for_each(|i| check_pose(&i.pose)),
+        Err(e) => assert!(e.to_string().starts_with("fuzz/images.bin: byte "), "{e}"),
+    }
+    match parse_cameras_bin(data, cp) {
+        Ok(cams) => cams.values().for_each(|c| {
+            assert!(c.params.iter().all(|v| v.is_finite()));
+        }),
+        Err(e) => assert!(e.to_string().starts_with("fuzz/cameras.bin: byte "), "{e}"),
+    }
 }

@@ -250,3 +250,52 @@ fn make_seeds() {
         write("se3_log", &format!("{name}.bin"), &f64s(&v));
     }
 }
+
+#[test]
+#[ignore = "rewrites fuzz/seeds of the layout parsers; run by hand"]
+fn make_layout_seeds() {
+    use crate::common::data::{all_layouts, tiny_scene_as};
+    let s = crate::common::scratch::Scratch::new("layout-seeds");
+    let l = all_layouts(None);
+    let cam = tiny_scene_as(&s.path("cam"), 3, l[1].1);
+    let col = tiny_scene_as(&s.path("col"), 3, l[2].1);
+    let bin = tiny_scene_as(&s.path("bin"), 3, l[3].1);
+    let read = |p: PathBuf| std::fs::read(p).unwrap();
+    write(
+        "cambridge_txt",
+        "train.txt",
+        &read(cam.join("dataset_train.txt")),
+    );
+    // The real files' spacing: a header line with a comma list, CRLF endings.
+    write(
+        "cambridge_txt",
+        "crlf.txt",
+        b"Visual Landmark Dataset V1\r\nImageFile, Camera Position [X Y Z W P Q R]\r\n\r\n\
+          seq1/frame00001.png 26.69 -29.51 1.99 0.68 0.69 -0.17 0.16\r\n",
+    );
+    write(
+        "colmap_txt",
+        "images.txt",
+        &read(col.join("sparse/0/images.txt")),
+    );
+    write(
+        "colmap_txt",
+        "cameras.txt",
+        &read(col.join("sparse/0/cameras.txt")),
+    );
+    write(
+        "colmap_txt",
+        "points.txt",
+        b"# one image with 2-D points\n1 1 0 0 0 0.5 -1 2 1 a b.jpg\n10.5 20.25 -1 3.0 4.0 17\n",
+    );
+    write(
+        "colmap_bin",
+        "images.bin",
+        &read(bin.join("sparse/0/images.bin")),
+    );
+    write(
+        "colmap_bin",
+        "cameras.bin",
+        &read(bin.join("sparse/0/cameras.bin")),
+    );
+}
