@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """PyTorch counterpart of `lieposenet bench --epoch`: one real training epoch over the training
-split of a 7-Scenes-layout folder (PNG decode, Resize(256), ToTensor, Normalize in a DataLoader,
+split of a 7-Scenes- or Cambridge-layout folder (PNG / JPEG decode, Resize(256), ToTensor, Normalize in a DataLoader,
 then forward + loss + backward + Adam), ResNet34 + 2048 hidden + 28 outputs, no evaluation.
 Prints one JSON line.
 
@@ -21,21 +21,35 @@ from PIL import Image
 from torch_step import PoseResNet
 
 
-class SevenScenes(torch.utils.data.Dataset):
+def is_scene(d):
+    return any(os.path.isfile(os.path.join(d, f)) for f in ("TrainSplit.txt", "dataset_train.txt"))
+
+
+class Scenes(torch.utils.data.Dataset):
+    """The training split of 7-Scenes-layout scenes (PNG or JPEG frames) or Cambridge-layout
+    ones (dataset_train.txt), as the reference code reads them."""
+
     def __init__(self, root, size):
-        scenes = [root] if os.path.isfile(os.path.join(root, "TrainSplit.txt")) else sorted(
-            os.path.join(root, d) for d in os.listdir(root)
-            if os.path.isfile(os.path.join(root, d, "TrainSplit.txt")))
-        self.frames = []
+        scenes = [root] if is_scene(root) else sorted(
+            os.path.join(root, d) for d in os.listdir(root) if is_scene(os.path.join(root, d)))
+        self.frames = []  # (image path, camera centre)
         for s in scenes:
+            if os.path.isfile(os.path.join(s, "dataset_train.txt")):
+                for line in list(open(os.path.join(s, "dataset_train.txt")))[3:]:
+                    f = line.split()
+                    if len(f) == 8:
+                        self.frames.append((os.path.join(s, f[0]), [float(v) for v in f[1:4]]))
+                continue
             for line in open(os.path.join(s, "TrainSplit.txt")):
                 line = line.strip()
                 if not line:
                     continue
                 seq = os.path.join(s, "seq-%02d" % int(line.lower().replace("sequence", "")))
                 for f in sorted(os.listdir(seq)):
-                    if f.endswith(".color.png"):
-                        self.frames.append(os.path.join(seq, f))
+                    if f.endswith((".color.png", ".color.jpg")):
+                        pose = os.path.join(seq, f.rsplit(".color.", 1)[0] + ".pose.txt")
+                        m = [[float(v) for v in l.split()] for l in open(pose) if l.strip()]
+                        self.frames.append((os.path.join(seq, f), [m[0][3], m[1][3], m[2][3]]))
         self.tf = T.Compose([T.Resize(size), T.ToTensor(),
                              T.Normalize([0.485, 0.456, 0.406], [0.229, 0.224, 0.225])])
 
@@ -43,10 +57,8 @@ class SevenScenes(torch.utils.data.Dataset):
         return len(self.frames)
 
     def __getitem__(self, i):
-        p = self.frames[i]
-        img = self.tf(Image.open(p).convert("RGB"))
-        m = torch.tensor([[float(v) for v in l.split()] for l in open(p.replace(".color.png", ".pose.txt")) if l.strip()])
-        return img, m[:3, 3]
+        p, t = self.frames[i]
+        return self.tf(Image.open(p).convert("RGB")), torch.tensor(t)
 
 
 def main():
@@ -60,7 +72,7 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    ds = SevenScenes(a.data, a.resize)
+    ds = Scenes(a.data, a.resize)
     dl = torch.utils.data.DataLoader(ds, batch_size=a.batch, shuffle=True, num_workers=a.workers)
     model = PoseResNet(2048, 28, "resnet34")
     opt = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=5e-4)

@@ -2,6 +2,7 @@
 
 mod eval;
 mod export;
+mod folds;
 mod predict;
 mod report;
 mod synth;

@@ -123,10 +123,16 @@ pub(crate) struct TrainArgs {
     /// s_x / s_q); default: --lr, as in the reference.
     #[arg(long)]
     pub(crate) loss_lr: Option<f64>,
+    /// lie-full: calibrate Σ on whole held-out recordings. The training recordings are dealt
+    /// into K folds; K runs (OUT/folds/fold-I), each trained without one fold, score the fold
+    /// they did not see; the scales fitted there are stored in the final run (OUT), trained on
+    /// every recording. Costs about K more trainings on (K−1)/K of the data.
+    #[arg(long, conflicts_with_all = ["holdout", "seeds"])]
+    pub(crate) calibrate_folds: Option<usize>,
 }
 
 /// The built-in scene: rendered once into runs/room-scan.
-fn builtin_scene() -> Result<PathBuf> {
+pub(super) fn builtin_scene() -> Result<PathBuf> {
     let dir = PathBuf::from("runs/room-scan");
     let cfg = SynthConfig::room_scan();
     if !dir.join("TrainSplit.txt").exists() {
@@ -178,8 +184,11 @@ fn train_seeds(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
 }
 
 fn train_seeds_on_pool(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
+    if let Some(k) = a.calibrate_folds {
+        return super::folds::train_with_folds(a, k, comm);
+    }
     if a.seeds.is_empty() {
-        return train_one(a, comm);
+        return train_one(a, comm, Vec::new());
     }
     let base = a
         .out
@@ -199,6 +208,7 @@ fn train_seeds_on_pool(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
                 ..a.clone()
             },
             comm.clone(),
+            Vec::new(),
         )?;
         dirs.push(out);
     }
@@ -211,7 +221,12 @@ fn train_seeds_on_pool(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
 
 /// One run: its header lines, the untrained evaluation (a fresh run only), an epoch line per
 /// epoch and the final line; only rank 0 prints.
-fn train_one(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
+/// One run, leaving out the training recordings `exclude` (a fold of `--calibrate-folds`).
+pub(super) fn train_one(
+    a: TrainArgs,
+    comm: Arc<dyn Comm>,
+    exclude: Vec<lieposenet::data::Recording>,
+) -> Result<()> {
     let root = comm.is_root();
     let builtin = a.data.is_none();
     let data = match &a.data {
@@ -226,7 +241,10 @@ fn train_one(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
             builtin_scene()?
         }
     };
-    let cfg = train_config(&a, data, builtin)?;
+    let cfg = TrainConfig {
+        exclude_recordings: exclude,
+        ..train_config(&a, data, builtin)?
+    };
     let mut t = Trainer::with_comm(cfg, a.resume, comm)?;
     t.options.checkpoint_every = a.checkpoint_every;
     t.options.skip_nonfinite = a.skip_nonfinite;
@@ -295,6 +313,7 @@ fn train_config(a: &TrainArgs, data: PathBuf, builtin: bool) -> Result<TrainConf
         floor_init: (a.loss == LossKind::LieFull).then_some(a.floor_init),
         calib_holdout: a.holdout,
         calib_holdout_blocks: a.holdout_blocks,
+        exclude_recordings: Vec::new(),
         loss_lr: a.loss_lr,
     })
 }

@@ -62,6 +62,37 @@ pub fn holdout_split(
     Ok((train, held))
 }
 
+/// A recording: (scene, sequence).
+pub type Recording = (String, u32);
+
+/// The training recordings dealt into `k` folds for calibration from held-out recordings:
+/// each scene's recordings, in order, go to folds 0, 1, …, k−1, 0, … so every fold holds
+/// some of every scene. Each scene needs at least `k` recordings, so that every fold model has
+/// seen the scene.
+pub fn recording_folds(samples: &[Sample], k: usize) -> Result<Vec<Vec<Recording>>, HoldoutError> {
+    if k < 2 {
+        return Err(HoldoutError::Folds(k));
+    }
+    let mut by_scene: BTreeMap<&str, std::collections::BTreeSet<u32>> = BTreeMap::new();
+    for s in samples {
+        by_scene.entry(&s.scene).or_default().insert(s.seq);
+    }
+    let mut folds = vec![Vec::new(); k];
+    for (scene, seqs) in by_scene {
+        if seqs.len() < k {
+            return Err(HoldoutError::FewRecordings {
+                scene: scene.to_string(),
+                have: seqs.len(),
+                k,
+            });
+        }
+        for (i, seq) in seqs.into_iter().enumerate() {
+            folds[i % k].push((scene.to_string(), seq));
+        }
+    }
+    Ok(folds)
+}
+
 /// A hold-out that cannot be cut.
 #[derive(Debug, thiserror::Error)]
 pub enum HoldoutError {
@@ -69,4 +100,12 @@ pub enum HoldoutError {
     Share(f64),
     #[error("the calibration hold-out needs at least one block per sequence (--holdout-blocks 0)")]
     NoBlocks,
+    #[error("calibration from held-out recordings needs at least 2 folds (got {0})")]
+    Folds(usize),
+    #[error("scene {scene} has {have} training recording(s), fewer than the {k} folds: every fold must keep some of each scene")]
+    FewRecordings {
+        scene: String,
+        have: usize,
+        k: usize,
+    },
 }

@@ -25,7 +25,9 @@ pub mod synth;
 pub mod transform;
 
 pub use error::DataError;
-pub use holdout::{holdout_split, HoldoutError, HOLDOUT_BLOCKS, HOLDOUT_BLOCKS_LEGACY};
+pub use holdout::{
+    holdout_split, recording_folds, HoldoutError, Recording, HOLDOUT_BLOCKS, HOLDOUT_BLOCKS_LEGACY,
+};
 pub use layout::{find_scenes, load_split, load_split_with, DataFormat, Layout, SceneDir};
 pub use loader::{Batch, Loader, LoaderConfig};
 pub use pose_txt::{parse_pose_text, read_pose_file};

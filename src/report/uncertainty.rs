@@ -302,13 +302,56 @@ fn store_calibration(run: &Path, c: &Calibration, nov: Option<&FeatureNovelty>) 
     Ok(())
 }
 
+/// `train --calibrate-folds`: the calibration of `run` (trained on every recording) fitted on
+/// the network's Σ of whole held-out recordings, each scored by the fold model trained without
+/// it (`folds`: run folder and the recordings it left out), and stored in `run`'s checkpoint.
+/// No test frame is read. Returns it with the held-out frames it was fitted on.
+pub fn calibrate_from_folds(
+    run: &Path,
+    folds: &[(std::path::PathBuf, Vec<crate::data::Recording>)],
+    dof: Option<f64>,
+) -> Result<(Calibration, Vec<Frame>)> {
+    let mut frames = Vec::new();
+    for (fold_run, held) in folds {
+        let mut r = crate::run::restore::restore(fold_run)?;
+        let layout = r.cfg.layout();
+        let samples: Vec<Sample> = crate::data::load_split_with(
+            &r.cfg.data,
+            &r.cfg.scenes,
+            crate::data::Split::Train,
+            &layout,
+        )?
+        .into_iter()
+        .filter(|s| held.iter().any(|(sc, q)| *sc == s.scene && *q == s.seq))
+        .collect();
+        frames.extend(frames_of(&mut r, samples)?.0);
+    }
+    let mut c = Calibration {
+        folds: Some(folds.len()),
+        ..Calibration::fit_with(&frames, dof)?
+    };
+    let (mut st, mut sr): (Vec<f64>, Vec<f64>) =
+        frames.iter().map(|f| c.apply_frame(f).spread()).unzip();
+    c.top_decile = Some((p90(&mut st), p90(&mut sr)));
+    store_calibration(run, &c, None)?;
+    Ok((c, frames))
+}
+
 /// The paragraph on the stored calibration (or its absence).
 fn calibration_paragraph(c: Option<&Calibration>) -> String {
+    let source = |c: &Calibration| match c.folds {
+        Some(k) => format!(
+            "{} frames of whole held-out recordings, each scored by one of {k} fold models \
+             trained without it",
+            c.frames
+        ),
+        None => format!("{} held-out training frames", c.frames),
+    };
     match c {
         Some(c) => format!(
-            "Calibration (maximum likelihood on {} held-out training frames, {}, stored in the \
+            "Calibration (maximum likelihood on {}, {}, stored in the \
              checkpoint): {}Σ_ρρ × {:.3}, Σ_φφ × {:.3}, cross block × {:.3}.\n\n",
-            c.frames,
+            source(c),
             match c.dof {
                 Some(nu) => format!(
                     "δ as a Student-t with {nu} degrees of freedom and this scale matrix, so \

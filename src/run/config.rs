@@ -65,6 +65,10 @@ pub struct TrainConfig {
     /// it was recorded held out one, their sequences' ends.
     #[serde(default = "legacy_holdout_blocks")]
     pub calib_holdout_blocks: usize,
+    /// Training recordings `(scene, sequence)` left out of this run: one fold of
+    /// `train --calibrate-folds`, whose model then scores them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub exclude_recordings: Vec<crate::data::Recording>,
     /// Learning rate of the loss's own parameters (lie-full's variance floor, PoseNet-learned's
     /// s_x / s_q); None: the network's (the reference's single group). Adam moves a parameter
     /// by about its lr per step whatever its gradient, so at the network's 1e-4 a floor started
@@ -121,6 +125,7 @@ impl Default for TrainConfig {
             floor_init: None,
             calib_holdout: 0.0,
             calib_holdout_blocks: crate::data::HOLDOUT_BLOCKS,
+            exclude_recordings: Vec::new(),
             loss_lr: None,
         }
     }

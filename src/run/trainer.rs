@@ -155,8 +155,13 @@ impl Trainer {
         }
         let layout = cfg.layout();
         let train_s = data::load_split_with(&cfg.data, &cfg.scenes, Split::Train, &layout)?;
-        let (train_s, _) =
+        let (mut train_s, _) =
             crate::data::holdout_split(train_s, cfg.calib_holdout, cfg.calib_holdout_blocks)?;
+        train_s.retain(|s| {
+            !cfg.exclude_recordings
+                .iter()
+                .any(|(scene, seq)| *scene == s.scene && *seq == s.seq)
+        });
         let test_s = data::load_split_with(&cfg.data, &cfg.scenes, Split::Test, &layout)?;
         if train_s.is_empty() || test_s.is_empty() {
             return Err(RunError::EmptySplit { data: cfg.data });

@@ -84,6 +84,10 @@ pub struct Calibration {
     /// before it existed: Gaussian with covariance Σ'.
     #[serde(default)]
     pub dof: Option<f64>,
+    /// Fitted on whole held-out recordings, scored by `folds` models each trained without
+    /// them (`train --calibrate-folds`); None: on held-out frames of the training recordings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub folds: Option<usize>,
 }
 
 /// `eval --uncertainty` writes the overall `Summary` of a run folder here; `report` plots it.
@@ -106,6 +110,7 @@ impl Calibration {
             with_novelty: false,
             with_neighbours: false,
             dof: None,
+            folds: None,
         }
     }
 
@@ -207,6 +212,7 @@ impl Calibration {
             with_novelty: false,
             with_neighbours: false,
             dof,
+            folds: None,
         })
     }
 }

@@ -1,0 +1,109 @@
+//! `train --calibrate-folds K`: calibration of lie-full's Σ on whole held-out recordings, so the
+//! calibration frames are as new to a network as test frames are, at no cost in accuracy (the
+//! final run trains on every recording).
+
+use super::train::{builtin_scene, train_one, TrainArgs};
+use anyhow::{bail, Result};
+use lieposenet::data::{self, Layout, Recording, Split};
+use lieposenet::loss::LossKind;
+use lieposenet::run::dist::Comm;
+use lieposenet::uncertainty::{coverage, spearman, Frame};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// The K fold runs, the final run, then the calibration fitted on the folds' held-out
+/// recordings and stored in the final run's checkpoint.
+pub(crate) fn train_with_folds(a: TrainArgs, k: usize, comm: Arc<dyn Comm>) -> Result<()> {
+    if a.loss != LossKind::LieFull {
+        bail!(
+            "--calibrate-folds calibrates lie-full's covariance; --loss {} has none",
+            a.loss
+        );
+    }
+    let root = comm.is_root();
+    // The same data the runs will read (the built-in scene when --data is not given; the runs
+    // themselves keep `a.data` as given, so they take the built-in scene's defaults).
+    let data = match &a.data {
+        Some(d) => d.clone(),
+        None => builtin_scene()?,
+    };
+    let layout = Layout {
+        format: a.format,
+        test_every: a.test_every,
+    };
+    let train = data::load_split_with(&data, &a.scenes, Split::Train, &layout)?;
+    let folds = data::recording_folds(&train, k)?;
+    let base = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/{}", a.loss)));
+    let started = Instant::now();
+    let mut runs: Vec<(PathBuf, Vec<Recording>)> = Vec::new();
+    for (i, held) in folds.iter().enumerate() {
+        let out = base.join("folds").join(format!("fold-{}", i + 1));
+        if root {
+            println!(
+                "== fold {}/{k}: without {} → {}",
+                i + 1,
+                names(held),
+                out.display()
+            );
+        }
+        let args = TrainArgs {
+            out: Some(out.clone()),
+            calibrate_folds: None,
+            ..a.clone()
+        };
+        train_one(args, comm.clone(), held.clone())?;
+        runs.push((out, held.clone()));
+    }
+    let fold_secs = started.elapsed().as_secs_f64();
+    if root {
+        println!("== final run on every recording → {}", base.display());
+    }
+    let final_start = Instant::now();
+    let args = TrainArgs {
+        out: Some(base.clone()),
+        calibrate_folds: None,
+        ..a.clone()
+    };
+    train_one(args, comm.clone(), Vec::new())?;
+    let final_secs = final_start.elapsed().as_secs_f64();
+    if !root {
+        return Ok(());
+    }
+    let (c, frames) = lieposenet::report::uncertainty::calibrate_from_folds(&base, &runs, None)?;
+    let scaled: Vec<Frame> = frames.iter().map(|f| c.apply_frame(f)).collect();
+    let d2: Vec<f64> = scaled.iter().map(|f| f.mahalanobis().0).collect();
+    let cov = coverage(&d2, 6, &[0.683, 0.954], None);
+    let (st, sr): (Vec<f64>, Vec<f64>) = frames.iter().map(Frame::spread).unzip();
+    let et: Vec<f64> = frames.iter().map(|f| f.t_err).collect();
+    let er: Vec<f64> = frames.iter().map(|f| f.r_err).collect();
+    println!(
+        "calibration on {} frames of held-out recordings: Σ_ρρ × {:.3}, Σ_φφ × {:.3} (stored in {}); \
+         there, 6-D coverage {:.1} % / {:.1} % of 68.3 % / 95.4 %, Spearman of the network's \
+         spread vs error {:.2} (translation) / {:.2} (rotation)",
+        c.frames,
+        c.scale_rho,
+        c.scale_phi,
+        base.display(),
+        100.0 * cov[0],
+        100.0 * cov[1],
+        spearman(&st, &et),
+        spearman(&sr, &er),
+    );
+    println!(
+        "time: {k} fold runs {:.0} s + final run {:.0} s = {:.1}× the final run alone",
+        fold_secs,
+        final_secs,
+        (fold_secs + final_secs) / final_secs.max(1e-9)
+    );
+    Ok(())
+}
+
+/// `scene seq 1, 4` style list of recordings.
+fn names(recs: &[Recording]) -> String {
+    let parts: Vec<String> = recs.iter().map(|(s, q)| format!("{s}/{q}")).collect();
+    format!("recordings {}", parts.join(", "))
+}

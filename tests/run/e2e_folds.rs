@@ -1,0 +1,166 @@
+//! `train --calibrate-folds`: fold runs that leave out whole recordings, a final run on every
+//! recording, and a calibration fitted on each training recording exactly once, scored by the
+//! fold model that never saw it.
+
+use crate::common::scratch;
+
+use lieposenet::io::Checkpoint;
+use lieposenet::uncertainty::{Calibration, CHECKPOINT_KEY};
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn run(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_lieposenet"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .expect("run lieposenet")
+}
+
+fn ok(o: &Output) -> String {
+    assert!(
+        o.status.success(),
+        "failed: {}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).to_string()
+}
+
+fn config(run: &Path) -> serde_json::Value {
+    Checkpoint::load(&run.join("checkpoint.safetensors"))
+        .unwrap()
+        .config
+}
+
+#[test]
+fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
+    let d = scratch::dir("folds", "flow");
+    ok(&run(
+        &[
+            "synth",
+            "--out",
+            "scene",
+            "--width",
+            "48",
+            "--height",
+            "36",
+            "--frames",
+            "6",
+            "--train-seqs",
+            "4",
+            "--test-seqs",
+            "1",
+        ],
+        &d,
+    ));
+    let train = [
+        "train",
+        "--data",
+        "scene",
+        "--arch",
+        "resnet18",
+        "--hidden",
+        "32",
+        "--size",
+        "32",
+        "--batch",
+        "8",
+        "--epochs",
+        "1",
+        "--out",
+        "runs/f",
+        "--quiet",
+        "--calibrate-folds",
+        "2",
+    ];
+    let out = ok(&run(&train, &d));
+    assert!(
+        out.contains("== fold 1/2: without recordings scene/1, scene/3"),
+        "{out}"
+    );
+    assert!(
+        out.contains("== fold 2/2: without recordings scene/2, scene/4"),
+        "{out}"
+    );
+    assert!(
+        out.contains("calibration on 24 frames of held-out recordings"),
+        "{out}"
+    );
+    assert!(out.contains("time: 2 fold runs"), "{out}");
+    // Each fold run's configuration names what it left out; the final run leaves out nothing.
+    let ex = |r: &str| config(&d.join(r))["exclude_recordings"].clone();
+    assert_eq!(
+        ex("runs/f/folds/fold-1"),
+        serde_json::json!([["scene", 1], ["scene", 3]])
+    );
+    assert_eq!(
+        ex("runs/f/folds/fold-2"),
+        serde_json::json!([["scene", 2], ["scene", 4]])
+    );
+    assert!(ex("runs/f").is_null());
+    // The calibration: every training frame once (4 × 6), from 2 folds, no test frame.
+    let ck = Checkpoint::load(&d.join("runs/f/checkpoint.safetensors")).unwrap();
+    let c: Calibration = serde_json::from_str(&ck.extra[CHECKPOINT_KEY]).unwrap();
+    assert_eq!((c.frames, c.folds), (24, Some(2)));
+    assert!(c.scale_rho > 0.0 && c.scale_phi > 0.0 && !c.with_novelty);
+    // `eval --uncertainty` applies it and says where it came from.
+    let md = ok(&run(&["eval", "--uncertainty", "runs/f"], &d));
+    assert!(
+        md.contains("maximum likelihood on 24 frames of whole held-out recordings, each scored by one of 2 fold models"),
+        "{md}"
+    );
+    // The final run is the run `train` makes without any hold-out: same epoch metrics.
+    let mut plain = train[..train.len() - 2].to_vec();
+    plain[14] = "runs/plain";
+    ok(&run(&plain, &d));
+    let m = |r: &str| -> serde_json::Value {
+        let t = std::fs::read_to_string(d.join(r).join("metrics.json")).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&t).unwrap();
+        serde_json::json!(v["epochs"][0]["median_t_m"])
+    };
+    assert_eq!(m("runs/f"), m("runs/plain"));
+}
+
+#[test]
+fn too_many_folds_for_the_recordings_is_refused() {
+    let d = scratch::dir("folds", "few");
+    ok(&run(
+        &[
+            "synth", "--out", "scene", "--width", "32", "--height", "24", "--frames", "3",
+        ],
+        &d,
+    ));
+    let o = run(
+        &[
+            "train",
+            "--data",
+            "scene",
+            "--calibrate-folds",
+            "3",
+            "--out",
+            "runs/x",
+            "--quiet",
+        ],
+        &d,
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("scene scene has 2 training recording(s), fewer than the 3 folds"),
+        "{err}"
+    );
+    let o = run(
+        &[
+            "train",
+            "--data",
+            "scene",
+            "--loss",
+            "logq",
+            "--calibrate-folds",
+            "2",
+        ],
+        &d,
+    );
+    assert!(String::from_utf8_lossy(&o.stderr).contains("lie-full"));
+}
