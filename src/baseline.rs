@@ -8,7 +8,7 @@
 //! * Coverage: the share of test frames that have some training frame of the same scene within
 //!   a distance and an angle (0.25 m and 10° by default, [`NEAR_M`], [`NEAR_DEG`]).
 
-use crate::data::Sample;
+use crate::data::sample::Sample;
 use crate::metrics::{median_errors, SceneErrors};
 use crate::metrics::{rotation_error_deg, translation_error};
 use crate::pose::Pose;

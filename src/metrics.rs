@@ -1,6 +1,6 @@
 //! Pose error metrics: translation error (m), rotation angle error (°), median.
 
-use crate::data::Sample;
+use crate::data::sample::Sample;
 use crate::pose::Pose;
 use std::collections::BTreeMap;
 

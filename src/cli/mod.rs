@@ -37,7 +37,7 @@ enum Cmd {
     Eval(eval::EvalArgs),
     /// Predict poses of images with a trained checkpoint; prints JSON.
     Predict(predict::PredictArgs),
-    /// Render a synthetic scene in the 7-Scenes layout.
+    /// Render a synthetic scene in the 7-Scenes, Cambridge or COLMAP layout.
     Synth(synth::SynthArgs),
     /// Plot median rotation error against epoch (Fig. 4) and the 10-epoch bars (Fig. 3).
     Report(report::ReportArgs),
@@ -47,11 +47,19 @@ enum Cmd {
     Bench(lieposenet::run::bench::BenchArgs),
 }
 
+/// `train`, or with `--calibrate-folds` the fold runs, the final run and the calibration.
+fn train_or_folds(a: train::TrainArgs) -> Result<()> {
+    match a.calibrate_folds {
+        Some(k) => train::run_with(a, move |a, comm| folds::train_with_folds(a, k, comm)),
+        None => train::run(a),
+    }
+}
+
 /// Runs the parsed command.
 pub(crate) fn dispatch(cli: Cli) -> Result<()> {
     match cli.cmd {
-        None => train::run(cli.train),
-        Some(Cmd::Train(a)) => train::run(*a),
+        None => train_or_folds(cli.train),
+        Some(Cmd::Train(a)) => train_or_folds(*a),
         Some(Cmd::Eval(a)) => eval::run(a),
         Some(Cmd::Predict(a)) => predict::run(a),
         Some(Cmd::Synth(a)) => synth::run(a),

@@ -148,12 +148,21 @@ pub(super) fn builtin_scene() -> Result<PathBuf> {
 
 /// `train`, as one process or as one rank under mpirun; a rank that fails ends every rank.
 pub(crate) fn run(a: TrainArgs) -> Result<()> {
+    run_with(a, train_seeds_on_pool)
+}
+
+/// `body` (the runs of one `train` command) as one process or as one rank under mpirun, on
+/// the worker pool with the thread count set; a rank that fails ends every rank.
+pub(crate) fn run_with(
+    a: TrainArgs,
+    body: impl FnOnce(TrainArgs, Arc<dyn Comm>) -> Result<()> + Send + 'static,
+) -> Result<()> {
     let comm = lieposenet::run::dist::init(a.comm_timeout)?;
     if comm.size() == 1 {
-        return train_seeds(a, comm);
+        return on_pool(a, comm, body);
     }
     let (rank, size) = (comm.rank(), comm.size());
-    match train_seeds(a, comm.clone()) {
+    match on_pool(a, comm.clone(), body) {
         Ok(()) => {
             comm.close();
             Ok(())
@@ -165,8 +174,12 @@ pub(crate) fn run(a: TrainArgs) -> Result<()> {
     }
 }
 
-/// One run, or (`--seeds`) one run per seed followed by their mean ± std per epoch.
-fn train_seeds(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
+/// Sets the thread count and runs `body` on a pool worker.
+fn on_pool(
+    a: TrainArgs,
+    comm: Arc<dyn Comm>,
+    body: impl FnOnce(TrainArgs, Arc<dyn Comm>) -> Result<()> + Send + 'static,
+) -> Result<()> {
     // Ranks sharing a node share its cores unless told otherwise.
     let local_ranks = std::env::var("OMPI_COMM_WORLD_LOCAL_SIZE")
         .ok()
@@ -180,13 +193,11 @@ fn train_seeds(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
     });
     set_threads(threads)?;
     // The whole run on a pool worker: its parallel loops start without a wake-up round trip.
-    lieposenet::pool::run(move || train_seeds_on_pool(a, comm))
+    lieposenet::pool::run(move || body(a, comm))
 }
 
+/// One run, or (`--seeds`) one run per seed followed by their mean ± std per epoch.
 fn train_seeds_on_pool(a: TrainArgs, comm: Arc<dyn Comm>) -> Result<()> {
-    if let Some(k) = a.calibrate_folds {
-        return super::folds::train_with_folds(a, k, comm);
-    }
     if a.seeds.is_empty() {
         return train_one(a, comm, Vec::new());
     }

@@ -131,7 +131,7 @@ pub(crate) fn load_scene_split(
     }
     entries.sort_by(|a, b| a.image.cmp(&b.image));
     let names: Vec<&str> = entries.iter().map(|e| e.image.as_str()).collect();
-    let recs = super::layout::recordings(&names);
+    let recs = super::sample::recordings(&names);
     let mut samples: Vec<Sample> = entries
         .iter()
         .zip(recs)

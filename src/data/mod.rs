@@ -18,7 +18,7 @@ pub mod holdout;
 pub mod layout;
 pub mod loader;
 pub mod pose_txt;
-mod sample;
+pub(crate) mod sample;
 pub mod sevenscenes;
 mod shard;
 pub mod synth;

@@ -44,3 +44,61 @@ pub struct Sample {
     /// its recording, by image name (0, 1, …).
     pub frame: u32,
 }
+
+/// `(recording, frame)` of images named `names` (relative paths, sorted): the recording is the
+/// number in the name of the image's first folder (`seq3/…` → 3; 1-based positions of the
+/// folders by name when their numbers are missing or repeat; images in no folder are recording
+/// 1, or 0 beside images in folders), the
+/// frame the image's position among its recording's images.
+pub(crate) fn recordings(names: &[&str]) -> Vec<(u32, u32)> {
+    let folder = |n: &str| n.split_once('/').map(|(f, _)| f.to_string());
+    let mut folders: Vec<String> = names.iter().filter_map(|n| folder(n)).collect();
+    folders.sort();
+    folders.dedup();
+    let number = |f: &str| -> Option<u32> {
+        let digits: String = f.chars().rev().take_while(|c| c.is_ascii_digit()).collect();
+        let digits: String = digits.chars().rev().collect();
+        digits.parse().ok()
+    };
+    let mut numbers: Vec<Option<u32>> = folders.iter().map(|f| number(f)).collect();
+    let mut uniq: Vec<u32> = numbers.iter().flatten().copied().collect();
+    uniq.sort_unstable();
+    uniq.dedup();
+    if uniq.len() != folders.len() || uniq.contains(&0) {
+        numbers = (1..=folders.len() as u32).map(Some).collect();
+    }
+    let mut next_frame: std::collections::HashMap<u32, u32> = Default::default();
+    names
+        .iter()
+        .map(|n| {
+            let seq = match folder(n) {
+                Some(f) => {
+                    numbers[folders.binary_search(&f).expect("folder listed")].expect("numbered")
+                }
+                // Beside numbered folders, loose images are recording 0.
+                None => u32::from(folders.is_empty()),
+            };
+            let f = next_frame.entry(seq).or_insert(0);
+            *f += 1;
+            (seq, *f - 1)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recordings_from_folder_numbers_or_positions() {
+        let r = recordings(&["seq1/a.png", "seq1/b.png", "seq3/a.png"]);
+        assert_eq!(r, vec![(1, 0), (1, 1), (3, 0)]);
+        // Folders without numbers, or with repeated ones: positions by folder name.
+        let r = recordings(&["left/x.jpg", "right/x.jpg", "right/y.jpg"]);
+        assert_eq!(r, vec![(1, 0), (2, 0), (2, 1)]);
+        let r = recordings(&["a1/x.jpg", "b1/x.jpg"]);
+        assert_eq!(r, vec![(1, 0), (2, 0)]);
+        let r = recordings(&["x.jpg", "y.jpg"]);
+        assert_eq!(r, vec![(1, 0), (1, 1)]);
+    }
+}

@@ -13,7 +13,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use super::{Camera, Image, CAMERA_MODELS, QUATERNION_NORM_TOLERANCE};
+use super::model::{Camera, Image, CAMERA_MODELS, QUATERNION_NORM_TOLERANCE};
 use crate::data::convention::{camera_to_world_from_extrinsics, unit_quaternion};
 use crate::data::error::DataError;
 

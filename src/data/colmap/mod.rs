@@ -16,9 +16,11 @@
 //! `.txt` models are present the binary one is read.
 
 mod binary;
+mod model;
 mod text;
 
 pub use binary::{parse_cameras_bin, parse_images_bin};
+pub use model::{Camera, Image, QUATERNION_NORM_TOLERANCE};
 pub use text::{parse_cameras_text, parse_images_text};
 
 use std::collections::{BTreeMap, HashMap, HashSet};
@@ -26,48 +28,6 @@ use std::path::{Path, PathBuf};
 
 use super::error::DataError;
 use super::sample::{Sample, Split};
-use crate::Pose;
-
-/// Largest accepted `| ‖q‖ − 1 |`; COLMAP writes unit quaternions to 17 digits.
-pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
-
-/// One camera of `cameras.{txt,bin}`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Camera {
-    pub model: String,
-    pub width: u64,
-    pub height: u64,
-    pub params: Vec<f64>,
-}
-
-/// One registered image of `images.{txt,bin}`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Image {
-    pub id: u32,
-    pub camera: u32,
-    /// Relative to `images/`.
-    pub name: String,
-    /// Camera-to-world.
-    pub pose: Pose,
-    /// Where the file defines it: `line N` or `byte N`.
-    pub at: String,
-}
-
-/// Camera models by COLMAP's id: (name, parameter count).
-pub(crate) const CAMERA_MODELS: [(&str, usize); 12] = [
-    ("SIMPLE_PINHOLE", 3),
-    ("PINHOLE", 4),
-    ("SIMPLE_RADIAL", 4),
-    ("RADIAL", 5),
-    ("OPENCV", 8),
-    ("OPENCV_FISHEYE", 8),
-    ("FULL_OPENCV", 12),
-    ("FOV", 5),
-    ("SIMPLE_RADIAL_FISHEYE", 4),
-    ("RADIAL_FISHEYE", 5),
-    ("THIN_PRISM_FISHEYE", 12),
-    ("RAD_TAN_THIN_PRISM_FISHEYE", 16),
-];
 
 /// The model folder.
 pub fn sparse_dir(scene_dir: &Path) -> PathBuf {
@@ -276,7 +236,7 @@ pub(crate) fn load_scene_split(
         ));
     }
     let names: Vec<&str> = picked.iter().map(|(i, _)| i.name.as_str()).collect();
-    let recs = super::layout::recordings(&names);
+    let recs = super::sample::recordings(&names);
     let mut samples: Vec<Sample> = picked
         .into_iter()
         .zip(recs)

@@ -1,6 +1,6 @@
 //! The synthetic scene's parameters ([`SynthConfig`]) and what a render wrote ([`SynthSummary`]).
 
-use crate::data::Split;
+use crate::data::sample::Split;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct SynthConfig {

@@ -7,10 +7,25 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use super::config::SynthConfig;
-use super::writer::FrameJob;
 use crate::data::convention::extrinsics_of;
 use crate::data::error::DataError;
-use crate::data::{DataFormat, Split};
+use crate::data::layout::DataFormat;
+use crate::data::sample::Split;
+use crate::Pose;
+
+/// One frame to render: its recording, split, position and pose.
+#[derive(Clone, Debug)]
+pub(super) struct FrameJob {
+    pub seq: u32,
+    pub split: Split,
+    pub index: usize,
+    pub pose: Pose,
+    /// The pose the layout's files state: the one the 7-Scenes reader reads back from
+    /// [`super::pose_text`] (9 significant digits), so that every layout yields the same poses.
+    pub label: Pose,
+    /// The image's path relative to the scene folder.
+    pub image: PathBuf,
+}
 
 /// The folder of recording `seq`'s frames, relative to the scene folder.
 pub(super) fn frame_dir(format: DataFormat, seq: u32) -> PathBuf {

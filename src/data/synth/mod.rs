@@ -126,7 +126,7 @@ mod scan_tests {
     use super::scene::Scene;
     use super::*;
     use crate::baseline::{constant_errors, share_near};
-    use crate::data::Sample;
+    use crate::data::sample::Sample;
     use std::path::PathBuf;
 
     fn samples(cfg: &SynthConfig, seqs: std::ops::RangeInclusive<u32>) -> Vec<Sample> {

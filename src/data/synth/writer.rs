@@ -7,11 +7,12 @@ use image::{ImageBuffer, Luma};
 use rayon::prelude::*;
 
 use super::config::{SynthConfig, SynthSummary};
-use super::layouts;
+use super::layouts::{self, FrameJob};
 use super::paths::camera_path;
 use super::scene::Scene;
 use crate::data::error::DataError;
-use crate::data::{DataFormat, Split};
+use crate::data::layout::DataFormat;
+use crate::data::sample::Split;
 use crate::Pose;
 
 /// How a rendered scene is written: which layout, and the frames as PNG or JPEG.
@@ -32,20 +33,6 @@ impl Default for SynthOutput {
             colmap_binary: false,
         }
     }
-}
-
-/// One frame to render: its recording, split, position and pose.
-#[derive(Clone, Debug)]
-pub(super) struct FrameJob {
-    pub seq: u32,
-    pub split: Split,
-    pub index: usize,
-    pub pose: Pose,
-    /// The pose the layout's files state: the one the 7-Scenes reader reads back from
-    /// [`pose_text`] (9 significant digits), so that every layout yields the same poses.
-    pub label: Pose,
-    /// The image's path relative to the scene folder.
-    pub image: PathBuf,
 }
 
 /// [`render_scene_as`] in the 7-Scenes layout with PNG frames: `seq-01 … seq-NN`, the train
@@ -90,7 +77,7 @@ pub fn render_scene_as(
         let path = camera_path(cfg, seq);
         sequences.push((seq, split, path.len()));
         for (index, pose) in path.into_iter().enumerate() {
-            let label = crate::data::parse_pose_text(&pose_text(&pose))
+            let label = crate::data::pose_txt::parse_pose_text(&pose_text(&pose))
                 .expect("a rendered pose reads back");
             let image = dir.join(layouts::frame_file(how.format, index, ext));
             jobs.push(FrameJob {
