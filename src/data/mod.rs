@@ -11,6 +11,8 @@
 
 mod error;
 pub mod holdout;
+pub mod jpeg;
+mod limits;
 pub mod loader;
 pub mod pose_txt;
 pub mod sevenscenes;
