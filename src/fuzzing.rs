@@ -6,7 +6,8 @@
 use std::io::{Cursor, Write};
 use std::path::Path;
 
-use crate::data::transform::{decode_image_bytes, normalize_into, resize_shorter, resized_size};
+use crate::data::jpeg;
+use crate::data::transform::{load_resized_bytes, normalize_into, resized_size};
 use crate::io::{self, Checkpoint, Globals};
 use crate::lie::{quat, se3, so3, Se3};
 use crate::loss::{build, LOSS_NAMES};
@@ -159,15 +160,20 @@ pub fn split_file(data: &[u8]) {
     }
 }
 
-/// Image decode (PNG / JPEG) + torchvision-style resize + normalisation. The first byte picks
-/// the target size (1..=64); pictures declaring more than 1 M pixels in, or 256 k out, are
-/// skipped before decoding, so the fuzzer's time and memory limits measure our code, not the
-/// picture's size (a 9×39431 JPEG resized to 17×74480 took 10 s under ASan on a loaded machine).
+/// Image decode (PNG / JPEG) + torchvision-style resize + normalisation, through the loader's
+/// `load_resized_bytes` (so a JPEG large enough for its target takes the DCT-scaled decoder),
+/// and the scaled decoder itself at 1/2, 1/4 or 1/8 whatever the target. The first byte picks
+/// the target size (1..=64, bits 0..6) and the scale (bits 6..8); pictures declaring more than
+/// 1 M pixels in, or 256 k out, are skipped before decoding, so the fuzzer's time and memory
+/// limits measure our code, not the picture's size (a 9×39431 JPEG resized to 17×74480 took
+/// 10 s under ASan on a loaded machine).
 pub fn image_resize(data: &[u8]) {
     let Some((&sel, bytes)) = data.split_first() else {
         return;
     };
     let size = 1 + (sel as usize % 64);
+    let path = Path::new("fuzz/frame.png");
+    let mut dims = None;
     if let Ok(r) = image::ImageReader::new(Cursor::new(bytes)).with_guessed_format() {
         if let Ok((w, h)) = r.into_dimensions() {
             let (w, h) = (w.max(1) as usize, h.max(1) as usize);
@@ -175,18 +181,31 @@ pub fn image_resize(data: &[u8]) {
             if w as u64 * h as u64 > 1 << 20 || out.0 as u64 * out.1 as u64 > 1 << 18 {
                 return;
             }
+            dims = Some((w, h));
         }
     }
-    match decode_image_bytes(bytes, Path::new("fuzz/frame.png")) {
-        Ok(img) => {
-            let (w, h) = (img.width() as usize, img.height() as usize);
+    let k = [2, 4, 8, 2][sel as usize >> 6];
+    match jpeg::decode_scaled(bytes, path, |w, h| (w * h <= 1 << 20).then_some(k)) {
+        Ok(jpeg::Scaled::Image { img, k, frame }) => {
+            let want = (frame.0.div_ceil(k) as u32, frame.1.div_ceil(k) as u32);
+            assert_eq!(img.dimensions(), want);
+        }
+        Ok(jpeg::Scaled::NotApplicable(why)) => assert!(!why.is_empty()),
+        Err(e) => {
+            let msg = e.to_string();
+            assert!(msg.starts_with("fuzz/frame.png"), "{msg}");
+        }
+    }
+    match load_resized_bytes(bytes, path, Some(size), true) {
+        Ok(r) => {
+            let (w, h) = (r.width() as usize, r.height() as usize);
+            if let Some((fw, fh)) = dims {
+                assert_eq!((w, h), resized_size(fw, fh, size));
+            }
             if w == 0 || h == 0 {
                 return;
             }
-            let want = resized_size(w, h, size);
-            let r = resize_shorter(img, Some(size));
-            assert_eq!((r.width() as usize, r.height() as usize), want);
-            let mut t = vec![0.0f32; 3 * want.0 * want.1];
+            let mut t = vec![0.0f32; 3 * w * h];
             normalize_into(&r, &mut t);
             assert!(t.iter().all(|v| v.is_finite()));
         }

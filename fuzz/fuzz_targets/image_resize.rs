@@ -1,5 +1,5 @@
-//! Image decode (PNG / JPEG) + torchvision-style resize + normalisation. The first byte picks
-//! the target size (1..=64); pictures declaring more than 1 M pixels in, or 256 k out, are
+//! Image decode (PNG / JPEG) + torchvision-style resize + normalisation, and the DCT-scaled JPEG
+//! decoder on its own. The first byte picks the target size (1..=64) and the scale; pictures declaring more than 1 M pixels in, or 256 k out, are
 //! skipped before decoding, so the fuzzer's time and memory limits measure our code, not the
 //! picture's size (a 9×39431 JPEG resized to 17×74480 took 10 s under ASan on a loaded machine).
 //! The body is `lieposenet::fuzzing::image_resize`, which `tests/io/fuzz_replay.rs` also runs on the corpus.

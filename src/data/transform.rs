@@ -51,6 +51,12 @@ pub struct TransformConfig {
     pub jitter: Option<ColorJitter>,
     /// Seeds the jitter; the draw for a sample depends on (seed, epoch, sample index) only.
     pub seed: u64,
+    /// Decode a JPEG that is at least twice the resize target straight at 1/2, 1/4 or 1/8 of
+    /// its size (each pixel the mean of the pixels it covers; `data::jpeg`), then resize that:
+    /// several times faster, within a few 8-bit levels of the full decode + resize (see
+    /// docs/benchmarks.md). Off: the full decode, exactly as Pillow + torchvision.
+    /// `LIEPOSENET_JPEG_FULL_DECODE=1` turns it off process-wide, the loader included.
+    pub dct_scaling: bool,
 }
 
 impl Default for TransformConfig {
@@ -59,6 +65,7 @@ impl Default for TransformConfig {
             resize: Some(256),
             jitter: None,
             seed: 0,
+            dct_scaling: true,
         }
     }
 }
@@ -113,11 +120,7 @@ pub fn decode_image_bytes(bytes: &[u8], path: &Path) -> Result<RgbImage, DataErr
     Ok(img.into_rgb8())
 }
 
-/// Longest side of a frame `decode_image_bytes` reads (an 8K frame is 7680).
-pub const MAX_FRAME_SIDE: u32 = 16384;
-/// Most bytes a frame may take decoded (as RGBA8, the widest the decoders produce for a frame):
-/// 512 MiB, a 16384 × 8192 picture.
-pub const MAX_FRAME_BYTES: u64 = 512 << 20;
+pub use super::limits::{MAX_FRAME_BYTES, MAX_FRAME_SIDE};
 
 /// Output `(width, height)` of torchvision's `Resize(size)`: the shorter side becomes `size`, the
 /// longer `int(size · long / short)` (truncated), so 640×480 → 341×256.
@@ -414,9 +417,59 @@ pub(crate) fn finish_into(
     }
 }
 
-/// Decode + resize: the expensive, epoch-independent part (what the in-memory cache stores).
+/// Decode + resize: the expensive, epoch-independent part (what the in-memory cache stores),
+/// with JPEG DCT-domain scaling unless `LIEPOSENET_JPEG_FULL_DECODE=1`.
 pub(crate) fn load_resized(path: &Path, size: Option<usize>) -> Result<RgbImage, DataError> {
-    Ok(resize_shorter(decode_image(path)?, size))
+    load_resized_with(path, size, true)
+}
+
+/// [`load_resized`] with the scaling chosen (`dct_scaling`, as in [`TransformConfig`]).
+pub fn load_resized_with(
+    path: &Path,
+    size: Option<usize>,
+    dct_scaling: bool,
+) -> Result<RgbImage, DataError> {
+    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, "cannot read image", &e))?;
+    load_resized_bytes(&bytes, path, size, dct_scaling)
+}
+
+/// Is the process told to decode every JPEG in full (`LIEPOSENET_JPEG_FULL_DECODE=1`)?
+fn full_decode_forced() -> bool {
+    static ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ENV.get_or_init(|| std::env::var("LIEPOSENET_JPEG_FULL_DECODE").is_ok_and(|v| v == "1"))
+}
+
+/// The JPEG scale `1/k` for a `w × h` frame resized to `size` on its shorter side: the largest
+/// `k` of 8, 4, 2 whose `ceil(w / k) × ceil(h / k)` still covers the target, so the final
+/// resize only ever shrinks; `None` when even `k = 2` would be too small.
+pub fn jpeg_scale(w: usize, h: usize, size: usize) -> Option<usize> {
+    let (tw, th) = resized_size(w, h, size);
+    [8, 4, 2]
+        .into_iter()
+        .find(|&k| w.div_ceil(k) >= tw && h.div_ceil(k) >= th)
+}
+
+/// Decode + resize of an in-memory PNG or JPEG (`path` names it in errors). A JPEG large enough
+/// is decoded at 1/k ([`jpeg_scale`]) by `data::jpeg` when `dct_scaling`, then resized to the
+/// exact target by the same Pillow-exact filter; any file that decoder does not take, or finds
+/// broken, goes through the full decoder, which alone decides what is refused.
+pub fn load_resized_bytes(
+    bytes: &[u8],
+    path: &Path,
+    size: Option<usize>,
+    dct_scaling: bool,
+) -> Result<RgbImage, DataError> {
+    if let Some(s) = size.filter(|_| dct_scaling && !full_decode_forced()) {
+        if bytes.starts_with(&[0xFF, 0xD8]) {
+            let scaled = super::jpeg::decode_scaled(bytes, path, |w, h| jpeg_scale(w, h, s));
+            if let Ok(super::jpeg::Scaled::Image { img, frame, .. }) = scaled {
+                // The target is the full frame's (the scaled size's aspect is rounded).
+                let (w, h) = resized_size(frame.0, frame.1, s);
+                return Ok(resize_bilinear(&img, w, h));
+            }
+        }
+    }
+    Ok(resize_shorter(decode_image_bytes(bytes, path)?, size))
 }
 
 /// Decode, resize and normalise one file into a fresh CHW tensor; returns `(data, h, w)`.
@@ -424,7 +477,7 @@ pub fn load_tensor(
     path: &Path,
     cfg: &TransformConfig,
 ) -> Result<(Vec<f32>, usize, usize), DataError> {
-    let img = load_resized(path, cfg.resize)?;
+    let img = load_resized_with(path, cfg.resize, cfg.dct_scaling)?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let mut out = vec![0.0; 3 * w * h];
     finish_into(&img, cfg, 0, 0, &mut out);

@@ -16,8 +16,9 @@ pub fn predict_json(checkpoint: &Path, images: &[PathBuf]) -> Result<serde_json:
     };
     let mut out = Vec::new();
     for img in images {
-        let rgb = data::transform::decode_image(img)?;
-        let rgb = data::transform::resize_shorter(rgb, tcfg.resize);
+        // The loader's decode + resize (JPEG DCT scaling included), so that predictions see
+        // the pixels training saw.
+        let rgb = data::transform::load_resized_with(img, tcfg.resize, tcfg.dct_scaling)?;
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
         let mut chw = vec![0.0f32; 3 * h * w];
         data::transform::normalize_into(&rgb, &mut chw);

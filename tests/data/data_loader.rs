@@ -114,6 +114,7 @@ fn cache_gives_identical_batches() {
             ..ColorJitter::default()
         }),
         seed: 5,
+        ..TransformConfig::default()
     };
     let cfg = LoaderConfig {
         transform: jit,
