@@ -184,34 +184,133 @@ fn clip8(acc: i32) -> u8 {
     (acc >> PRECISION_BITS).clamp(0, 255) as u8
 }
 
+/// One axis's taps padded to a common count `ksize`: `(first input index per output, ksize,
+/// weights)`, `ksize` weights per output. A window that would run past the end starts earlier
+/// instead, with zero weights in front: zero terms leave Pillow's integer sums unchanged, and
+/// every window is one slice, so the passes need no per-tap bounds checks.
+fn flat_coeffs(in_size: usize, out_size: usize) -> (Vec<usize>, usize, Vec<i32>) {
+    let c = pil_coeffs(in_size, out_size);
+    let ksize = c.iter().map(|(_, k)| k.len()).max().unwrap_or(0).max(1);
+    let mut starts = Vec::with_capacity(out_size);
+    let mut w = vec![0i32; out_size * ksize];
+    for ((xmin, k), row) in c.iter().zip(w.chunks_exact_mut(ksize)) {
+        // Each window lies inside the input, so ksize ≤ in_size.
+        let start = (*xmin).min(in_size - ksize);
+        row[xmin - start..xmin - start + k.len()].copy_from_slice(k);
+        starts.push(start);
+    }
+    (starts, ksize, w)
+}
+
+crate::simd::simd_fn!(
+    /// The horizontal pass over rows of `in_w` RGB pixels into rows of `out_w`.
+    fn resize_rows(src: &[u8], in_w: usize, out_w: usize, cx: &(Vec<usize>, usize, Vec<i32>), tmp: &mut [u8]) -> () => resize_rows_body
+);
+
+#[inline(always)]
+fn resize_rows_body(
+    src: &[u8],
+    in_w: usize,
+    out_w: usize,
+    cx: &(Vec<usize>, usize, Vec<i32>),
+    tmp: &mut [u8],
+) {
+    // A tap count known at compile time unrolls the inner loop (most resizes have 2 to 10).
+    match cx.1 {
+        1 => rows_taps::<1>(src, in_w, out_w, cx, tmp),
+        2 => rows_taps::<2>(src, in_w, out_w, cx, tmp),
+        3 => rows_taps::<3>(src, in_w, out_w, cx, tmp),
+        4 => rows_taps::<4>(src, in_w, out_w, cx, tmp),
+        5 => rows_taps::<5>(src, in_w, out_w, cx, tmp),
+        6 => rows_taps::<6>(src, in_w, out_w, cx, tmp),
+        7 => rows_taps::<7>(src, in_w, out_w, cx, tmp),
+        8 => rows_taps::<8>(src, in_w, out_w, cx, tmp),
+        9 => rows_taps::<9>(src, in_w, out_w, cx, tmp),
+        10 => rows_taps::<10>(src, in_w, out_w, cx, tmp),
+        _ => rows_taps::<0>(src, in_w, out_w, cx, tmp),
+    }
+}
+
+/// The horizontal pass with `K` taps per output (`K = 0`: the count `cx.1`, in a loop).
+#[inline(always)]
+fn rows_taps<const K: usize>(
+    src: &[u8],
+    in_w: usize,
+    out_w: usize,
+    cx: &(Vec<usize>, usize, Vec<i32>),
+    tmp: &mut [u8],
+) {
+    let (starts, ksize, w) = cx;
+    let ksize = if K == 0 { *ksize } else { K };
+    let half = 1i32 << (PRECISION_BITS - 1);
+    for (row, orow) in src
+        .chunks_exact(in_w * 3)
+        .zip(tmp.chunks_exact_mut(out_w * 3))
+    {
+        for ((&x0, k), o) in starts
+            .iter()
+            .zip(w.chunks_exact(ksize))
+            .zip(orow.chunks_exact_mut(3))
+        {
+            let mut acc = [half; 3];
+            for (p, &kv) in row[x0 * 3..(x0 + ksize) * 3].chunks_exact(3).zip(k) {
+                acc[0] += p[0] as i32 * kv;
+                acc[1] += p[1] as i32 * kv;
+                acc[2] += p[2] as i32 * kv;
+            }
+            o[0] = clip8(acc[0]);
+            o[1] = clip8(acc[1]);
+            o[2] = clip8(acc[2]);
+        }
+    }
+}
+
+crate::simd::simd_fn!(
+    /// The vertical pass: each output row a weighted sum of `ksize` input rows of `stride`
+    /// bytes, accumulated across the row so that it runs in vector lanes.
+    fn resize_cols(tmp: &[u8], stride: usize, cy: &(Vec<usize>, usize, Vec<i32>), acc: &mut [i32], out: &mut [u8]) -> () => resize_cols_body
+);
+
+#[inline(always)]
+fn resize_cols_body(
+    tmp: &[u8],
+    stride: usize,
+    cy: &(Vec<usize>, usize, Vec<i32>),
+    acc: &mut [i32],
+    out: &mut [u8],
+) {
+    let (starts, ksize, w) = cy;
+    let half = 1i32 << (PRECISION_BITS - 1);
+    for ((&y0, k), orow) in starts
+        .iter()
+        .zip(w.chunks_exact(*ksize))
+        .zip(out.chunks_exact_mut(stride))
+    {
+        acc.fill(half);
+        for (t, &kv) in k.iter().enumerate().filter(|(_, &kv)| kv != 0) {
+            let row = &tmp[(y0 + t) * stride..(y0 + t + 1) * stride];
+            for (a, &p) in acc.iter_mut().zip(row) {
+                *a += p as i32 * kv;
+            }
+        }
+        for (o, &a) in orow.iter_mut().zip(acc.iter()) {
+            *o = clip8(a);
+        }
+    }
+}
+
 /// Antialiased bilinear resize of an 8-bit RGB image, bit-compatible with Pillow's
-/// `Image.resize((w, h), Image.BILINEAR)`.
+/// `Image.resize((w, h), Image.BILINEAR)`: the same taps, integer sums and per-pass rounding,
+/// in loops without per-tap bounds checks (the vertical pass in vector lanes).
 pub fn resize_bilinear(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
     assert!(out_w > 0 && out_h > 0, "resize to an empty image");
     let (in_w, in_h) = (img.width() as usize, img.height() as usize);
     let src = img.as_raw();
-    let half = 1i32 << (PRECISION_BITS - 1);
 
     // Horizontal pass (skipped when the width is unchanged, as Pillow does).
     let tmp: Vec<u8> = if out_w != in_w {
-        let cx = pil_coeffs(in_w, out_w);
         let mut tmp = vec![0u8; out_w * in_h * 3];
-        for y in 0..in_h {
-            let row = &src[y * in_w * 3..(y + 1) * in_w * 3];
-            let orow = &mut tmp[y * out_w * 3..(y + 1) * out_w * 3];
-            for (xx, (xmin, k)) in cx.iter().enumerate() {
-                let mut acc = [half; 3];
-                for (i, &kv) in k.iter().enumerate() {
-                    let p = &row[(xmin + i) * 3..(xmin + i) * 3 + 3];
-                    for c in 0..3 {
-                        acc[c] += p[c] as i32 * kv;
-                    }
-                }
-                for c in 0..3 {
-                    orow[xx * 3 + c] = clip8(acc[c]);
-                }
-            }
-        }
+        resize_rows(src, in_w, out_w, &flat_coeffs(in_w, out_w), &mut tmp);
         tmp
     } else {
         src.to_vec()
@@ -219,19 +318,10 @@ pub fn resize_bilinear(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
 
     // Vertical pass.
     let out: Vec<u8> = if out_h != in_h {
-        let cy = pil_coeffs(in_h, out_h);
-        let mut out = vec![0u8; out_w * out_h * 3];
         let stride = out_w * 3;
-        for (yy, (ymin, k)) in cy.iter().enumerate() {
-            let orow = &mut out[yy * stride..(yy + 1) * stride];
-            for (x, o) in orow.iter_mut().enumerate() {
-                let mut acc = half;
-                for (i, &kv) in k.iter().enumerate() {
-                    acc += tmp[(ymin + i) * stride + x] as i32 * kv;
-                }
-                *o = clip8(acc);
-            }
-        }
+        let mut out = vec![0u8; stride * out_h];
+        let mut acc = vec![0i32; stride];
+        resize_cols(&tmp, stride, &flat_coeffs(in_h, out_h), &mut acc, &mut out);
         out
     } else {
         tmp
