@@ -5,6 +5,7 @@
 #[path = "../common/mod.rs"]
 mod common;
 
+mod data_jpeg;
 mod data_loader;
 mod data_sevenscenes;
 mod data_synth;
