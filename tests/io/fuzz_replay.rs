@@ -202,6 +202,20 @@ fn make_seeds() {
         "fixture_23x37.png",
         &[vec![5u8], fixture("data/resize_23x37_to_16.png")].concat(),
     );
+    // The layouts the scaled JPEG decoder reads (byte 0: target size in bits 0..6, the direct
+    // decode's scale in bits 6..8), each small enough that load_resized scales it too.
+    for (f, sel) in [
+        ("jpeg_420_17x9.jpg", 4u8),
+        ("jpeg_422_96x40.jpg", 8 | 64),
+        ("jpeg_440_48x80.jpg", 8 | 128),
+        ("jpeg_420_rst_75x61.jpg", 10),
+    ] {
+        write(
+            "image_resize",
+            f,
+            &[vec![sel], fixture(&format!("data/{f}"))].concat(),
+        );
+    }
     // Pose files: 7-Scenes' own formatting and the synthetic renderer's.
     write(
         "pose_txt",
