@@ -7,9 +7,9 @@
 
 use super::markers::{corrupt, HuffSpec, Res};
 
-/// Lookahead bits of the fast table: 2048 entries of 4 bytes per table. Eleven bits resolve
-/// nearly every code of a typical table; ten ran 5 % slower on noisy 4:2:0 frames, twelve no
-/// faster.
+/// Lookahead bits of the fast table: 2048 entries of 4 bytes per table. Codes longer than
+/// eleven bits are rare in real tables; on the noise frames of the benchmark ten and twelve
+/// bits were no faster (twelve 3 % slower: four 8 KiB tables crowd L1).
 pub(crate) const FAST_BITS: u32 = 11;
 
 /// Fast entry: bits 0..6 code + extra bits (the low bits, so that a shift by the entry itself
