@@ -1,7 +1,7 @@
 //! The DCT-domain scaled JPEG decoder (`data::jpeg`) against the `image` crate's full decode of
 //! the same bytes, box-averaged: 4:4:4 and grey from the `image` encoder, 4:2:0, 4:2:2, 4:4:0,
-//! restart intervals and progressive from the fixtures of make_jpeg_fixtures.py; the scale
-//! choice, the fallbacks, and hostile bytes.
+//! restart intervals, one component per scan and progressive from the fixtures of
+//! make_jpeg_fixtures.py; the scale choice, the fallbacks, and hostile bytes.
 //!
 //! Bounds (u8 levels, over output pixels whose k × k cell lies inside the frame; the edge
 //! outputs of a frame not a multiple of k also average the encoder's padding, and are only
@@ -162,6 +162,22 @@ fn subsampled_layouts_and_restarts_match_the_full_decode() {
 }
 
 #[test]
+fn one_component_per_scan_gives_the_same_pixels() {
+    // jpegtran rewrote the restart file losslessly as three one-component scans (libjpeg
+    // decodes both to identical pixels): same coefficients, so the same output bit for bit.
+    // Not against the image crate: zune-jpeg 0.5.15 decodes such files wrongly (a mean error
+    // of about 100 levels).
+    let (scans, whole) = (
+        fixture("jpeg_420_scans_75x61.jpg"),
+        fixture("jpeg_420_rst_75x61.jpg"),
+    );
+    assert_eq!(scans.windows(2).filter(|w| w == &[0xFF, 0xDA]).count(), 3);
+    for k in [2, 4, 8] {
+        assert!(scaled(&scans, k) == scaled(&whole, k), "1/{k}");
+    }
+}
+
+#[test]
 fn restart_markers_are_read() {
     // A DRI segment is present, and RST0..RST7 all occur in the entropy data.
     let b = fixture("jpeg_420_rst_75x61.jpg");
@@ -287,6 +303,7 @@ fn truncated_and_corrupted_files_fail_cleanly() {
     let p = Path::new("broken/frame.jpg");
     for bytes in [
         fixture("jpeg_420_rst_75x61.jpg"),
+        fixture("jpeg_420_scans_75x61.jpg"),
         encode_rgb(&picture(40, 24)),
     ] {
         // Every truncation: an error from wherever the data stop (none decodes as if whole).

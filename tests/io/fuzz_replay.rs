@@ -209,6 +209,7 @@ fn make_seeds() {
         ("jpeg_422_96x40.jpg", 8 | 64),
         ("jpeg_440_48x80.jpg", 8 | 128),
         ("jpeg_420_rst_75x61.jpg", 10),
+        ("jpeg_420_scans_75x61.jpg", 10 | 64),
     ] {
         write(
             "image_resize",
