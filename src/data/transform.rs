@@ -54,8 +54,9 @@ pub struct TransformConfig {
     /// Decode a JPEG that is at least twice the resize target straight at 1/2, 1/4 or 1/8 of
     /// its size (each pixel the mean of the pixels it covers; `data::jpeg`), then resize that:
     /// several times faster, within a few 8-bit levels of the full decode + resize (see
-    /// docs/benchmarks.md). Off: the full decode, exactly as Pillow + torchvision.
-    /// `LIEPOSENET_JPEG_FULL_DECODE=1` turns it off process-wide, the loader included.
+    /// docs/benchmarks.md). Off: the full decode, exactly as Pillow + torchvision. Read by
+    /// `load_tensor` and `predict`; the batch loader's `load_resized` scales unless
+    /// `LIEPOSENET_JPEG_FULL_DECODE=1`, which turns scaling off everywhere.
     pub dct_scaling: bool,
 }
 
