@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use super::error::DataError;
 use super::sample::Sample;
-use super::transform::{finish_into, load_resized, TransformConfig};
+use super::transform::{finish_into, load_resized_with, TransformConfig};
 use crate::Pose;
 
 /// One batch of network inputs and targets.
@@ -124,11 +124,11 @@ impl Loader {
     /// `3·h·w` bytes per image (262 kB at 341×256, 58 kB at 160×120). Fails on the first image
     /// that cannot be decoded or whose size differs from the first image's.
     pub fn cache_in_memory(&mut self) -> Result<(), DataError> {
-        let size = self.cfg.transform.resize;
+        let (size, dct) = (self.cfg.transform.resize, self.cfg.transform.dct_scaling);
         let imgs: Vec<RgbImage> = self
             .samples
             .par_iter()
-            .map(|s| load_resized(&s.image, size))
+            .map(|s| load_resized_with(&s.image, size, dct))
             .collect::<Result<_, _>>()?;
         if let Some(first) = imgs.first() {
             for (img, s) in imgs.iter().zip(self.samples.iter()) {
@@ -260,7 +260,7 @@ fn make_batch(
             let img: &RgbImage = match cache {
                 Some(c) => &c[i],
                 None => {
-                    owned = load_resized(&samples[i].image, tcfg.resize)?;
+                    owned = load_resized_with(&samples[i].image, tcfg.resize, tcfg.dct_scaling)?;
                     &owned
                 }
             };

@@ -51,6 +51,13 @@ pub struct TransformConfig {
     pub jitter: Option<ColorJitter>,
     /// Seeds the jitter; the draw for a sample depends on (seed, epoch, sample index) only.
     pub seed: u64,
+    /// Decode a JPEG that is at least twice the resize target straight at 1/2, 1/4 or 1/8 of
+    /// its size (each pixel the mean of the pixels it covers; `data::jpeg`), then resize that:
+    /// several times faster, within a few 8-bit levels of the full decode + resize (see
+    /// docs/benchmarks.md). Off: the full decode, exactly as Pillow + torchvision. The loader,
+    /// `load_tensor` and `predict` read it; `LIEPOSENET_JPEG_FULL_DECODE=1` turns scaling off
+    /// everywhere.
+    pub dct_scaling: bool,
 }
 
 impl Default for TransformConfig {
@@ -59,6 +66,7 @@ impl Default for TransformConfig {
             resize: Some(256),
             jitter: None,
             seed: 0,
+            dct_scaling: true,
         }
     }
 }
@@ -113,11 +121,7 @@ pub fn decode_image_bytes(bytes: &[u8], path: &Path) -> Result<RgbImage, DataErr
     Ok(img.into_rgb8())
 }
 
-/// Longest side of a frame `decode_image_bytes` reads (an 8K frame is 7680).
-pub const MAX_FRAME_SIDE: u32 = 16384;
-/// Most bytes a frame may take decoded (as RGBA8, the widest the decoders produce for a frame):
-/// 512 MiB, a 16384 × 8192 picture.
-pub const MAX_FRAME_BYTES: u64 = 512 << 20;
+pub use super::limits::{MAX_FRAME_BYTES, MAX_FRAME_SIDE};
 
 /// Output `(width, height)` of torchvision's `Resize(size)`: the shorter side becomes `size`, the
 /// longer `int(size · long / short)` (truncated), so 640×480 → 341×256.
@@ -181,34 +185,133 @@ fn clip8(acc: i32) -> u8 {
     (acc >> PRECISION_BITS).clamp(0, 255) as u8
 }
 
+/// One axis's taps padded to a common count `ksize`: `(first input index per output, ksize,
+/// weights)`, `ksize` weights per output. A window that would run past the end starts earlier
+/// instead, with zero weights in front: zero terms leave Pillow's integer sums unchanged, and
+/// every window is one slice, so the passes need no per-tap bounds checks.
+fn flat_coeffs(in_size: usize, out_size: usize) -> (Vec<usize>, usize, Vec<i32>) {
+    let c = pil_coeffs(in_size, out_size);
+    let ksize = c.iter().map(|(_, k)| k.len()).max().unwrap_or(0).max(1);
+    let mut starts = Vec::with_capacity(out_size);
+    let mut w = vec![0i32; out_size * ksize];
+    for ((xmin, k), row) in c.iter().zip(w.chunks_exact_mut(ksize)) {
+        // Each window lies inside the input, so ksize ≤ in_size.
+        let start = (*xmin).min(in_size - ksize);
+        row[xmin - start..xmin - start + k.len()].copy_from_slice(k);
+        starts.push(start);
+    }
+    (starts, ksize, w)
+}
+
+crate::simd::simd_fn!(
+    /// The horizontal pass over rows of `in_w` RGB pixels into rows of `out_w`.
+    fn resize_rows(src: &[u8], in_w: usize, out_w: usize, cx: &(Vec<usize>, usize, Vec<i32>), tmp: &mut [u8]) -> () => resize_rows_body
+);
+
+#[inline(always)]
+fn resize_rows_body(
+    src: &[u8],
+    in_w: usize,
+    out_w: usize,
+    cx: &(Vec<usize>, usize, Vec<i32>),
+    tmp: &mut [u8],
+) {
+    // A tap count known at compile time unrolls the inner loop (most resizes have 2 to 10).
+    match cx.1 {
+        1 => rows_taps::<1>(src, in_w, out_w, cx, tmp),
+        2 => rows_taps::<2>(src, in_w, out_w, cx, tmp),
+        3 => rows_taps::<3>(src, in_w, out_w, cx, tmp),
+        4 => rows_taps::<4>(src, in_w, out_w, cx, tmp),
+        5 => rows_taps::<5>(src, in_w, out_w, cx, tmp),
+        6 => rows_taps::<6>(src, in_w, out_w, cx, tmp),
+        7 => rows_taps::<7>(src, in_w, out_w, cx, tmp),
+        8 => rows_taps::<8>(src, in_w, out_w, cx, tmp),
+        9 => rows_taps::<9>(src, in_w, out_w, cx, tmp),
+        10 => rows_taps::<10>(src, in_w, out_w, cx, tmp),
+        _ => rows_taps::<0>(src, in_w, out_w, cx, tmp),
+    }
+}
+
+/// The horizontal pass with `K` taps per output (`K = 0`: the count `cx.1`, in a loop).
+#[inline(always)]
+fn rows_taps<const K: usize>(
+    src: &[u8],
+    in_w: usize,
+    out_w: usize,
+    cx: &(Vec<usize>, usize, Vec<i32>),
+    tmp: &mut [u8],
+) {
+    let (starts, ksize, w) = cx;
+    let ksize = if K == 0 { *ksize } else { K };
+    let half = 1i32 << (PRECISION_BITS - 1);
+    for (row, orow) in src
+        .chunks_exact(in_w * 3)
+        .zip(tmp.chunks_exact_mut(out_w * 3))
+    {
+        for ((&x0, k), o) in starts
+            .iter()
+            .zip(w.chunks_exact(ksize))
+            .zip(orow.chunks_exact_mut(3))
+        {
+            let mut acc = [half; 3];
+            for (p, &kv) in row[x0 * 3..(x0 + ksize) * 3].chunks_exact(3).zip(k) {
+                acc[0] += p[0] as i32 * kv;
+                acc[1] += p[1] as i32 * kv;
+                acc[2] += p[2] as i32 * kv;
+            }
+            o[0] = clip8(acc[0]);
+            o[1] = clip8(acc[1]);
+            o[2] = clip8(acc[2]);
+        }
+    }
+}
+
+crate::simd::simd_fn!(
+    /// The vertical pass: each output row a weighted sum of `ksize` input rows of `stride`
+    /// bytes, accumulated across the row so that it runs in vector lanes.
+    fn resize_cols(tmp: &[u8], stride: usize, cy: &(Vec<usize>, usize, Vec<i32>), acc: &mut [i32], out: &mut [u8]) -> () => resize_cols_body
+);
+
+#[inline(always)]
+fn resize_cols_body(
+    tmp: &[u8],
+    stride: usize,
+    cy: &(Vec<usize>, usize, Vec<i32>),
+    acc: &mut [i32],
+    out: &mut [u8],
+) {
+    let (starts, ksize, w) = cy;
+    let half = 1i32 << (PRECISION_BITS - 1);
+    for ((&y0, k), orow) in starts
+        .iter()
+        .zip(w.chunks_exact(*ksize))
+        .zip(out.chunks_exact_mut(stride))
+    {
+        acc.fill(half);
+        for (t, &kv) in k.iter().enumerate().filter(|(_, &kv)| kv != 0) {
+            let row = &tmp[(y0 + t) * stride..(y0 + t + 1) * stride];
+            for (a, &p) in acc.iter_mut().zip(row) {
+                *a += p as i32 * kv;
+            }
+        }
+        for (o, &a) in orow.iter_mut().zip(acc.iter()) {
+            *o = clip8(a);
+        }
+    }
+}
+
 /// Antialiased bilinear resize of an 8-bit RGB image, bit-compatible with Pillow's
-/// `Image.resize((w, h), Image.BILINEAR)`.
+/// `Image.resize((w, h), Image.BILINEAR)`: the same taps, integer sums and per-pass rounding,
+/// in loops without per-tap bounds checks (the vertical pass in vector lanes).
 pub fn resize_bilinear(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
     assert!(out_w > 0 && out_h > 0, "resize to an empty image");
     let (in_w, in_h) = (img.width() as usize, img.height() as usize);
     let src = img.as_raw();
-    let half = 1i32 << (PRECISION_BITS - 1);
 
     // Horizontal pass (skipped when the width is unchanged, as Pillow does).
     let tmp: Vec<u8> = if out_w != in_w {
-        let cx = pil_coeffs(in_w, out_w);
         let mut tmp = vec![0u8; out_w * in_h * 3];
-        for y in 0..in_h {
-            let row = &src[y * in_w * 3..(y + 1) * in_w * 3];
-            let orow = &mut tmp[y * out_w * 3..(y + 1) * out_w * 3];
-            for (xx, (xmin, k)) in cx.iter().enumerate() {
-                let mut acc = [half; 3];
-                for (i, &kv) in k.iter().enumerate() {
-                    let p = &row[(xmin + i) * 3..(xmin + i) * 3 + 3];
-                    for c in 0..3 {
-                        acc[c] += p[c] as i32 * kv;
-                    }
-                }
-                for c in 0..3 {
-                    orow[xx * 3 + c] = clip8(acc[c]);
-                }
-            }
-        }
+        resize_rows(src, in_w, out_w, &flat_coeffs(in_w, out_w), &mut tmp);
         tmp
     } else {
         src.to_vec()
@@ -216,19 +319,10 @@ pub fn resize_bilinear(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
 
     // Vertical pass.
     let out: Vec<u8> = if out_h != in_h {
-        let cy = pil_coeffs(in_h, out_h);
-        let mut out = vec![0u8; out_w * out_h * 3];
         let stride = out_w * 3;
-        for (yy, (ymin, k)) in cy.iter().enumerate() {
-            let orow = &mut out[yy * stride..(yy + 1) * stride];
-            for (x, o) in orow.iter_mut().enumerate() {
-                let mut acc = half;
-                for (i, &kv) in k.iter().enumerate() {
-                    acc += tmp[(ymin + i) * stride + x] as i32 * kv;
-                }
-                *o = clip8(acc);
-            }
-        }
+        let mut out = vec![0u8; stride * out_h];
+        let mut acc = vec![0i32; stride];
+        resize_cols(&tmp, stride, &flat_coeffs(in_h, out_h), &mut acc, &mut out);
         out
     } else {
         tmp
@@ -414,9 +508,55 @@ pub(crate) fn finish_into(
     }
 }
 
-/// Decode + resize: the expensive, epoch-independent part (what the in-memory cache stores).
-pub(crate) fn load_resized(path: &Path, size: Option<usize>) -> Result<RgbImage, DataError> {
-    Ok(resize_shorter(decode_image(path)?, size))
+/// Decode + resize: the expensive, epoch-independent part (what the loader's in-memory cache
+/// stores), with JPEG DCT-domain scaling when `dct_scaling` (as in [`TransformConfig`]) and
+/// `LIEPOSENET_JPEG_FULL_DECODE=1` is not set.
+pub fn load_resized_with(
+    path: &Path,
+    size: Option<usize>,
+    dct_scaling: bool,
+) -> Result<RgbImage, DataError> {
+    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, "cannot read image", &e))?;
+    load_resized_bytes(&bytes, path, size, dct_scaling)
+}
+
+/// Is the process told to decode every JPEG in full (`LIEPOSENET_JPEG_FULL_DECODE=1`)?
+fn full_decode_forced() -> bool {
+    static ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ENV.get_or_init(|| std::env::var("LIEPOSENET_JPEG_FULL_DECODE").is_ok_and(|v| v == "1"))
+}
+
+/// The JPEG scale `1/k` for a `w × h` frame resized to `size` on its shorter side: the largest
+/// `k` of 8, 4, 2 whose `ceil(w / k) × ceil(h / k)` still covers the target, so the final
+/// resize only ever shrinks; `None` when even `k = 2` would be too small.
+pub fn jpeg_scale(w: usize, h: usize, size: usize) -> Option<usize> {
+    let (tw, th) = resized_size(w, h, size);
+    [8, 4, 2]
+        .into_iter()
+        .find(|&k| w.div_ceil(k) >= tw && h.div_ceil(k) >= th)
+}
+
+/// Decode + resize of an in-memory PNG or JPEG (`path` names it in errors). A JPEG large enough
+/// is decoded at 1/k ([`jpeg_scale`]) by `data::jpeg` when `dct_scaling`, then resized to the
+/// exact target by the same Pillow-exact filter; any file that decoder does not take, or finds
+/// broken, goes through the full decoder, which alone decides what is refused.
+pub fn load_resized_bytes(
+    bytes: &[u8],
+    path: &Path,
+    size: Option<usize>,
+    dct_scaling: bool,
+) -> Result<RgbImage, DataError> {
+    if let Some(s) = size.filter(|_| dct_scaling && !full_decode_forced()) {
+        if bytes.starts_with(&[0xFF, 0xD8]) {
+            let scaled = super::jpeg::decode_scaled(bytes, path, |w, h| jpeg_scale(w, h, s));
+            if let Ok(super::jpeg::Scaled::Image { img, frame, .. }) = scaled {
+                // The target is the full frame's (the scaled size's aspect is rounded).
+                let (w, h) = resized_size(frame.0, frame.1, s);
+                return Ok(resize_bilinear(&img, w, h));
+            }
+        }
+    }
+    Ok(resize_shorter(decode_image_bytes(bytes, path)?, size))
 }
 
 /// Decode, resize and normalise one file into a fresh CHW tensor; returns `(data, h, w)`.
@@ -424,7 +564,7 @@ pub fn load_tensor(
     path: &Path,
     cfg: &TransformConfig,
 ) -> Result<(Vec<f32>, usize, usize), DataError> {
-    let img = load_resized(path, cfg.resize)?;
+    let img = load_resized_with(path, cfg.resize, cfg.dct_scaling)?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let mut out = vec![0.0; 3 * w * h];
     finish_into(&img, cfg, 0, 0, &mut out);
