@@ -127,10 +127,16 @@ impl Trainer {
     }
 
     pub(super) fn save_checkpoint(&self, progress: Option<&EpochProgress>) -> Result<()> {
-        guard::trace(|| "checkpoint begin".into());
+        // Which checkpoint, as `EPOCH STEP` (1-based, like the step events) or `EPOCH end`: a
+        // fault test can then stop at one checkpoint of the run, not at the nth it happens to see.
+        let at = match progress {
+            Some(p) => format!("{} {}", p.epoch + 1, p.step),
+            None => format!("{} end", self.epoch),
+        };
+        guard::trace(|| format!("checkpoint begin {at}"));
         self.checkpoint(progress)?
             .save(&self.cfg.out.join("checkpoint.safetensors"))?;
-        guard::trace(|| "checkpoint end".into());
+        guard::trace(|| format!("checkpoint end {at}"));
         Ok(())
     }
     /// `metrics.json` (the whole history) and `metrics.csv`, both written atomically.

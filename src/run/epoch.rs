@@ -177,9 +177,9 @@ impl Trainer {
                 100.0 * w / secs
             );
         }
-        guard::trace(|| "eval begin".into());
+        guard::trace(|| format!("eval begin {}", self.epoch + 1));
         let (mt, mr, scenes) = self.evaluate()?;
-        guard::trace(|| "eval end".into());
+        guard::trace(|| format!("eval end {}", self.epoch + 1));
         self.epoch += 1;
         let m = EpochMetrics {
             epoch: self.epoch,
