@@ -317,3 +317,13 @@ fn nonfinite_loss_stops_or_is_skipped_and_counted() {
         assert!(bits.iter().all(|&b| f32::from_bits(b).is_finite()), "{n}");
     }
 }
+
+#[test]
+fn the_metrics_history_in_a_checkpoint_parses_back_bit_for_bit() {
+    // A resumed run writes metrics.json again from the history its checkpoint holds as JSON;
+    // this throughput, seen in a run, came back 1 ulp off (…29805) without serde_json's
+    // float_roundtrip, so the rewritten file differed from the one it replaced.
+    let s = "63.772237030298044";
+    let x: f64 = serde_json::from_str(s).unwrap();
+    assert_eq!(serde_json::to_string(&x).unwrap(), s);
+}
