@@ -15,6 +15,7 @@
 
 #[path = "../common/mod.rs"]
 mod common;
+mod disk;
 mod kills;
 
 use common::scratch;
