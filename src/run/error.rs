@@ -141,6 +141,12 @@ pub enum RunError {
         dir.display()
     )]
     InUse { dir: PathBuf, holder: String },
+    #[error(
+        "{}: the lock file is a symbolic link; taking the lock would write where it points \
+         (remove it: the next run makes a plain one)",
+        path.display()
+    )]
+    LockIsLink { path: PathBuf },
     #[error("{}: cannot lock: {reason}", path.display())]
     Lock {
         path: PathBuf,

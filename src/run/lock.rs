@@ -28,6 +28,11 @@ impl RunLock {
     pub fn acquire(dir: &Path) -> Result<RunLock> {
         fs::create_dir_all(dir).map_err(file_error(dir, "cannot create the run folder"))?;
         let path = dir.join(LOCK_FILE);
+        // Opening follows links, and taking the lock truncates and writes the file: a link here
+        // would have it write through to whatever it points at.
+        if fs::symlink_metadata(&path).is_ok_and(|m| m.file_type().is_symlink()) {
+            return Err(RunError::LockIsLink { path });
+        }
         let mut file = OpenOptions::new()
             .read(true)
             .write(true)

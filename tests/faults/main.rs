@@ -17,6 +17,7 @@
 mod common;
 mod disk;
 mod kills;
+mod symlinks;
 
 use common::scratch;
 
