@@ -1,9 +1,9 @@
 //! Hostile files: huge tensor claims in `.pth` and safetensors headers, views multiplying one
-//! `.pth` storage, and frame headers claiming huge pictures are refused before anything of that
-//! size is allocated (a counting allocator measures the peak), and a `.pth` whose pickle names
-//! globals outside a state dict (`os.system`, `builtins.eval`) is refused by name unless the
-//! caller allows them. Every test holds the binary's turn from start to end, so no test's
-//! set-up allocates inside another's measurement.
+//! `.pth` storage, a `.pth` entry deflating ~1000:1, and frame headers claiming huge pictures
+//! are refused before anything of that size is allocated (a counting allocator measures the
+//! peak), and a `.pth` whose pickle names globals outside a state dict (`os.system`,
+//! `builtins.eval`) is refused by name unless the caller allows them. Every test holds the
+//! binary's turn from start to end, so no test's set-up allocates inside another's measurement.
 
 mod common;
 
@@ -126,6 +126,56 @@ fn pth_views_sharing_one_storage_cannot_multiply_it() {
         "peak {peak} bytes for a {}-byte file",
         z.len()
     );
+}
+
+/// [`pth_archive`]'s layout with every entry deflated (torch.save stores them).
+fn deflated_pth(pkl: Vec<u8>, storage: &[u8]) -> Vec<u8> {
+    use std::io::Write;
+    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let opts = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated)
+        .compression_level(Some(9));
+    for (name, data) in [
+        ("archive/data.pkl", &pkl[..]),
+        ("archive/byteorder", b"little"),
+        ("archive/data/0", storage),
+        ("archive/version", b"3\n"),
+    ] {
+        w.start_file(name, opts).unwrap();
+        w.write_all(data).unwrap();
+    }
+    w.finish().unwrap().into_inner()
+}
+
+#[test]
+fn pth_deflate_expanding_past_the_file_size_is_refused_before_inflating() {
+    let turn = turn();
+    // A 100 MB storage of zeros deflates ~1000:1, inside deflate's own 1032:1 limit, to a
+    // file of ~100 kB whose tensor is no larger than its storage: only the bound on what the
+    // entries inflate to, against the file's size, refuses it.
+    const N: u64 = 25_000_000;
+    let pkl = state_dict_pickle(&[Entry::w(N, &[N], &[1])]);
+    let z = deflated_pth(pkl.clone(), &vec![0u8; 4 * N as usize]);
+    assert!(z.len() < 200_000, "{} bytes", z.len());
+    let (r, peak) = turn.peak_during(|| parse_pth_bytes(&z, "bomb.pth"));
+    let e = r.unwrap_err().to_string();
+    assert!(
+        e.starts_with("bomb.pth: storage `0` of tensor `w`: archive/data/0: its 100000000 bytes")
+            && e.contains(&format!("8× the file's {} bytes", z.len()))
+            && e.contains("torch.save stores entries uncompressed"),
+        "{e}"
+    );
+    eprintln!(
+        "a {}-byte .pth inflating to 100 MB: refused at a {peak}-byte peak",
+        z.len()
+    );
+    assert!(peak < MIB, "peak {peak} bytes for a refused file");
+    // Ordinary weights deflate by little and still load, deflated or not.
+    let mut rng = common::Rng::new(3);
+    let vals: Vec<f32> = (0..4096).map(|_| rng.uniform()).collect();
+    let pkl = state_dict_pickle(&[Entry::w(4096, &[64, 64], &[64, 1])]);
+    let got = parse_pth_bytes(&deflated_pth(pkl, &f32_bytes(&vals)), "w.pth").unwrap();
+    assert_eq!(got[0].1.data(), &vals[..]);
 }
 
 /// A state dict with tensor `w` and, beside it, `hook = os.system("echo pwned")` (GLOBAL) and

@@ -114,6 +114,20 @@ pub enum PthError {
         size: u64,
         compressed: u64,
     },
+    #[error(
+        "{entry}: its {size} bytes would bring what the archive inflates to {total} bytes, past \
+         {limit} ({ratio}× the file's {file} bytes, plus {floor}): torch.save stores entries \
+         uncompressed, so an entry expanding this far is not a state dict"
+    )]
+    InflatesPastFile {
+        entry: String,
+        size: u64,
+        total: u64,
+        limit: u64,
+        ratio: u64,
+        file: u64,
+        floor: u64,
+    },
     #[error("cannot read {entry} (truncated or corrupt?): {reason}")]
     CannotReadEntry { entry: String, reason: String },
     #[error("{entry}: holds {have} bytes but its header says {size} (corrupt)")]

@@ -300,11 +300,24 @@ fn select(pk: &Pickle, root: Value, key: Option<&str>) -> Result<Value, PthError
     }
 }
 
+/// What the entries of an archive may inflate to in all: [`INFLATE_RATIO`] × the file's size,
+/// plus [`INFLATE_FLOOR`]. torch.save stores entries uncompressed (they add up to less than the
+/// file); a re-zipped state dict deflates by little (float weights hardly compress). Deflate
+/// itself allows ~1032:1, so without this a small file could inflate ~1000× its size, and
+/// entries overlapping in the file (several directory entries over one stored range) could each
+/// read the same bytes again.
+pub(crate) const INFLATE_RATIO: u64 = 8;
+/// Room for a tiny archive whose small entries compress well.
+pub(crate) const INFLATE_FLOOR: u64 = 1 << 20;
+
 /// The archive, its top-level folder (`"archive/"`, `"resnet34-b627a593/"`, …) and byte order.
 struct Archive<'a> {
     zip: zip::ZipArchive<Cursor<&'a [u8]>>,
     prefix: String,
     big_endian: bool,
+    /// The file's size, and the bytes its entries have inflated to so far.
+    file_len: u64,
+    inflated: u64,
 }
 
 impl<'a> Archive<'a> {
@@ -327,6 +340,8 @@ impl<'a> Archive<'a> {
             zip,
             prefix,
             big_endian: false,
+            file_len: bytes.len() as u64,
+            inflated: 0,
         };
         let bo = format!("{}byteorder", a.prefix);
         if a.zip.index_for_name(&bo).is_some() {
@@ -372,6 +387,25 @@ impl<'a> Archive<'a> {
                 compressed: f.compressed_size(),
             });
         }
+        // Refused from the claim, before inflating anything: a claim that lies is caught below
+        // within its claimed size plus one byte.
+        let total = self.inflated.saturating_add(size);
+        let limit = self
+            .file_len
+            .saturating_mul(INFLATE_RATIO)
+            .saturating_add(INFLATE_FLOOR);
+        if total > limit {
+            return Err(PthError::InflatesPastFile {
+                entry: name.into(),
+                size,
+                total,
+                limit,
+                ratio: INFLATE_RATIO,
+                file: self.file_len,
+                floor: INFLATE_FLOOR,
+            });
+        }
+        self.inflated = total;
         let mut buf = Vec::new();
         // One byte past the claimed size lets the zip reader reach its end and check the CRC.
         f.by_ref()
