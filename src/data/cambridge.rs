@@ -117,7 +117,7 @@ pub(crate) fn load_scene_split(
         std::fs::read(&path).map_err(|e| DataError::io(&path, "cannot read split file", &e))?;
     let text = std::str::from_utf8(&bytes)
         .map_err(|e| DataError::new(&path, format!("split file is not UTF-8 text ({e})")))?;
-    let mut entries = parse_split_text(text, &path)?;
+    let entries = parse_split_text(text, &path)?;
     for e in &entries {
         let image = relative_image(scene_dir, &e.image)
             .map_err(|m| DataError::at_line(&path, e.line, m))?;
@@ -129,20 +129,9 @@ pub(crate) fn load_scene_split(
             ));
         }
     }
-    entries.sort_by(|a, b| a.image.cmp(&b.image));
-    let names: Vec<&str> = entries.iter().map(|e| e.image.as_str()).collect();
-    let recs = super::sample::recordings(&names);
-    let mut samples: Vec<Sample> = entries
-        .iter()
-        .zip(recs)
-        .map(|(e, (seq, frame))| Sample {
-            image: scene_dir.join(&e.image),
-            pose: e.pose,
-            scene: scene.to_string(),
-            seq,
-            frame,
-        })
+    let images = entries
+        .into_iter()
+        .map(|e| (e.image.clone(), scene_dir.join(&e.image), e.pose))
         .collect();
-    samples.sort_by_key(|s| (s.seq, s.frame));
-    Ok(samples)
+    Ok(super::sample::samples_by_name(scene, images))
 }

@@ -85,6 +85,31 @@ pub(crate) fn recordings(names: &[&str]) -> Vec<(u32, u32)> {
         .collect()
 }
 
+/// The samples of one scene's images, given as `(name relative to the scene's image folder,
+/// file, pose)`: recordings and frames from the names ([`recordings`]), sorted by recording
+/// number, then name (as numbers: `seq10/` after `seq2/`).
+pub(crate) fn samples_by_name(
+    scene: &str,
+    mut images: Vec<(String, PathBuf, Pose)>,
+) -> Vec<Sample> {
+    images.sort_by(|a, b| a.0.cmp(&b.0));
+    let names: Vec<&str> = images.iter().map(|i| i.0.as_str()).collect();
+    let recs = recordings(&names);
+    let mut samples: Vec<Sample> = images
+        .into_iter()
+        .zip(recs)
+        .map(|((_, image, pose), (seq, frame))| Sample {
+            image,
+            pose,
+            scene: scene.to_string(),
+            seq,
+            frame,
+        })
+        .collect();
+    samples.sort_by_key(|s| (s.seq, s.frame));
+    samples
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

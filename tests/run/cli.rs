@@ -10,7 +10,8 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_lieposenet"))
 }
 
-fn run(args: &[&str], cwd: &Path) -> Output {
+/// Runs the command line in `cwd` (also for the other end-to-end modules of this binary).
+pub(crate) fn run(args: &[&str], cwd: &Path) -> Output {
     bin()
         .args(args)
         .current_dir(cwd)
@@ -18,7 +19,8 @@ fn run(args: &[&str], cwd: &Path) -> Output {
         .expect("run lieposenet")
 }
 
-fn ok(o: &Output) -> String {
+/// The output of a run that must succeed, or a failure showing both streams.
+pub(crate) fn ok(o: &Output) -> String {
     assert!(
         o.status.success(),
         "failed: {}\n{}",

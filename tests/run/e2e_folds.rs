@@ -2,30 +2,12 @@
 //! recording, and a calibration fitted on each training recording exactly once, scored by the
 //! fold model that never saw it.
 
+use crate::cli::{ok, run};
 use crate::common::scratch;
 
 use lieposenet::io::Checkpoint;
 use lieposenet::uncertainty::{Calibration, CHECKPOINT_KEY};
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn run(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_lieposenet"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("run lieposenet")
-}
-
-fn ok(o: &Output) -> String {
-    assert!(
-        o.status.success(),
-        "failed: {}\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).to_string()
-}
 
 fn config(run: &Path) -> serde_json::Value {
     Checkpoint::load(&run.join("checkpoint.safetensors"))

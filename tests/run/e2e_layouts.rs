@@ -2,28 +2,10 @@
 //! and a run on bad data stops with the file named and leaves nothing behind; all through the
 //! command line, as users run it.
 
+use crate::cli::{ok, run};
 use crate::common::scratch;
 
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn run(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_lieposenet"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("run lieposenet")
-}
-
-fn ok(o: &Output) -> String {
-    assert!(
-        o.status.success(),
-        "failed: {}\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).to_string()
-}
 
 const LAYOUTS: [(&str, &[&str]); 4] = [
     ("7scenes", &["--format", "7scenes"]),

@@ -235,20 +235,9 @@ pub(crate) fn load_scene_split(
             format!("the {} split of this COLMAP scene is empty", split.as_str()),
         ));
     }
-    let names: Vec<&str> = picked.iter().map(|(i, _)| i.name.as_str()).collect();
-    let recs = super::sample::recordings(&names);
-    let mut samples: Vec<Sample> = picked
+    let images = picked
         .into_iter()
-        .zip(recs)
-        .map(|((im, file), (seq, frame))| Sample {
-            image: file,
-            pose: im.pose,
-            scene: scene.to_string(),
-            seq,
-            frame,
-        })
+        .map(|(im, file)| (im.name.clone(), file, im.pose))
         .collect();
-    // By number, not name: `seq10/` sorts before `seq2/` as text.
-    samples.sort_by_key(|s| (s.seq, s.frame));
-    Ok(samples)
+    Ok(super::sample::samples_by_name(scene, images))
 }
