@@ -12,6 +12,12 @@
 //! `KAPPA[tile] · (K + 16) · ε · (mag + mean(mag) / 4)` (see [`KAPPA_F2`], [`KAPPA_F4`]): the
 //! `+ 16` and the mean term cover transform rounding where K or an output's own products are
 //! small. An indexing bug gives errors of order `mag` itself, 10⁴–10⁷ times these bounds.
+//!
+//! That bound grows with Σ|w||x|, ~√K times an output on signed data, so at c_in = 512 F4's
+//! admits errors of half the output's RMS. Each tensor is therefore also held to an RMS and a
+//! max bound relative to its exact RMS, `A · ε · √(K + 16)`, with `A` per tile calibrated from
+//! measurement ([`per_tensor_bounds`]); `bound_rejects_one_dropped_channel` shows that it
+//! rejects one dropped input channel of 512 in every pass, on every tile.
 
 mod common;
 
@@ -32,6 +38,27 @@ const KAPPA_F4: f64 = 16.0;
 /// F(2×3,3×3): F(3,3) along columns holds entries up to 3 (Bᵀ) and 4 (Aᵀ) and G fractions
 /// down to 1/6, between F2 and F4. F(4×3,3×3) takes F4's bound (its rows are F4's).
 const KAPPA_F3: f64 = 8.0;
+
+/// Per-tensor bounds `(RMS, max)` on the error, in units of `ε·√(K + 16)·rms(exact)`, per tile.
+///
+/// Model: a tensor's relative error is the transforms' rounding, amplified by the tile's
+/// matrices (a constant per tile, independent of K), plus the f32 accumulation of K products,
+/// which grows like √K relative to the output; `√(K + 16)` covers both. The element-wise bound
+/// above scales with `Σ|w||x|` per output, ~√K times the output's RMS on signed data, so at
+/// c_in = 512 it admits errors of the output's own size; this one does not.
+///
+/// Calibration (AVX-512, AVX2 and portable kernels; every fixed case here plus 3000 random
+/// shapes): the worst RMS was 0.35 (F2), 0.79 (F2x3), 1.66 (F4), 1.41 (F4x3); the worst max
+/// 1.8, 4.2, 38 and 17 (the max of a few-element tensor is noisy; at c_in = 512 it is ≤ 17).
+/// The bounds are ~3× those. Dropping one of 512 input channels gives an RMS error of
+/// `rms/√512`, ~5400 units here (`bound_rejects_one_dropped_channel`).
+fn per_tensor_bounds(t: Tile) -> (f64, f64) {
+    match t {
+        Tile::F2 => (1.0, 6.0),
+        Tile::F2x3 => (2.5, 14.0),
+        Tile::F4 | Tile::F4x3 => (5.0, 120.0),
+    }
+}
 
 fn kappa(t: Tile) -> f64 {
     match t {
@@ -124,11 +151,46 @@ fn max_err(got: &[f32], want: &[f64], mag: &[f64]) -> (f64, f64) {
     (own, tol)
 }
 
-/// Per pass: (error in units of ε·mag, error in units of ε·(mag + mean(mag)/4)).
+/// Per-tensor error relative to the exact tensor's RMS, in units of `ε·√(K + 16)`:
+/// (RMS error, largest error). An all-zero exact tensor must be matched exactly.
+fn rms_err(got: &[f32], want: &[f64], terms: usize) -> (f64, f64) {
+    let n = want.len().max(1) as f64;
+    let scale = (want.iter().map(|w| w * w).sum::<f64>() / n).sqrt();
+    let (mut sq, mut big) = (0.0f64, 0.0f64);
+    for (&g, &w) in got.iter().zip(want) {
+        let e = (g as f64 - w).abs();
+        sq += e * e;
+        big = big.max(e);
+    }
+    if scale == 0.0 {
+        assert!(big == 0.0, "non-zero output where the exact tensor is zero");
+        return (0.0, 0.0);
+    }
+    let unit = scale * f32::EPSILON as f64 * (terms as f64 + 16.0).sqrt();
+    ((sq / n).sqrt() / unit, big / unit)
+}
+
+/// One pass's errors: the element-wise measures of [`max_err`] and the per-tensor ones of
+/// [`rms_err`].
+#[derive(Clone, Copy, Debug)]
+struct PassErr {
+    own: f64,
+    tol: f64,
+    rms: f64,
+    max: f64,
+}
+
+fn pass_err(got: &[f32], want: &[f64], mag: &[f64], terms: usize) -> PassErr {
+    let (own, tol) = max_err(got, want, mag);
+    let (rms, max) = rms_err(got, want, terms);
+    PassErr { own, tol, rms, max }
+}
+
+/// Per pass: its errors and K, the products behind each output.
 struct Errors {
-    fwd: (f64, f64),
-    bwd_data: (f64, f64),
-    bwd_weight: (f64, f64),
+    fwd: PassErr,
+    bwd_data: PassErr,
+    bwd_weight: PassErr,
 }
 
 /// One test case: a geometry, inputs drawn from a seed and their exact results. The oracle
@@ -151,9 +213,15 @@ impl Case {
     }
 }
 
-/// Runs the three passes with `micro` and returns their errors in units of `mag · ε`.
-fn run(micro: &Micro, case: &Case, t: Tile) -> Errors {
-    let Case { g, x, w, dy, o } = case;
+/// Products behind one output of forward, backward-data and backward-weight.
+fn terms(g: &Conv2dGeom) -> [usize; 3] {
+    [g.c_in * 9, g.c_out * 9, g.n * g.out_h() * g.out_w()]
+}
+
+/// Runs the three passes with `micro` and measures them against `o` (the case's own oracle,
+/// or a deliberately wrong one in `bound_rejects_one_dropped_channel`).
+fn run_against(micro: &Micro, case: &Case, o: &Oracle, t: Tile) -> Errors {
+    let Case { g, x, w, dy, .. } = case;
     let mut y = vec![f32::NAN; g.y_len()]; // must be overwritten
     let mut dx = vec![f32::NAN; g.x_len()];
     let mut dw = vec![f32::NAN; g.w_len()];
@@ -161,31 +229,51 @@ fn run(micro: &Micro, case: &Case, t: Tile) -> Errors {
     plan.forward(x, w, &mut y);
     plan.backward_data(dy, w, &mut dx);
     plan.backward_weight(x, dy, &mut dw);
+    let [kf, kd, kw] = terms(g);
     Errors {
-        fwd: max_err(&y, &o.y, &o.y_mag),
-        bwd_data: max_err(&dx, &o.dx, &o.dx_mag),
-        bwd_weight: max_err(&dw, &o.dw, &o.dw_mag),
+        fwd: pass_err(&y, &o.y, &o.y_mag, kf),
+        bwd_data: pass_err(&dx, &o.dx, &o.dx_mag, kd),
+        bwd_weight: pass_err(&dw, &o.dw, &o.dw_mag, kw),
     }
 }
 
-/// Asserts each pass within `KAPPA · (K + 16)` in units of ε·(mag + mean(mag)/4)
-/// (K = products per output of that pass).
-fn check(micro: &Micro, case: &Case, t: Tile) -> Errors {
-    let e = run(micro, case, t);
-    let g = &case.g;
-    let lim = |terms: usize| kappa(t) * (terms as f64 + 16.0);
-    let (kf, kd, kw) = (g.c_in * 9, g.c_out * 9, g.n * g.out_h() * g.out_w());
-    for (what, err, k) in [
+/// The three passes' names, errors and K.
+fn passes(g: &Conv2dGeom, e: &Errors) -> [(&'static str, PassErr, usize); 3] {
+    let [kf, kd, kw] = terms(g);
+    [
         ("forward", e.fwd, kf),
         ("backward-data", e.bwd_data, kd),
         ("backward-weight", e.bwd_weight, kw),
-    ] {
-        assert!(
-            err.1 <= lim(k),
-            "{what} {g:?} {t:?}: {} > {}",
-            err.1,
-            lim(k)
-        );
+    ]
+}
+
+/// Every bound one pass must meet: the element-wise `KAPPA · (K + 16)` in units of
+/// ε·(mag + mean(mag)/4), and the per-tensor [`per_tensor_bounds`]. `Err` names the first broken.
+fn pass_verdict(t: Tile, err: PassErr, k: usize) -> Result<(), String> {
+    let (rms_lim, max_lim) = per_tensor_bounds(t);
+    let broken = [
+        ("element-wise", err.tol, kappa(t) * (k as f64 + 16.0)),
+        ("RMS", err.rms, rms_lim),
+        ("max/RMS", err.max, max_lim),
+    ];
+    match broken.into_iter().find(|&(_, v, l)| v > l) {
+        Some((how, v, l)) => Err(format!("{how} error {v:.3} > {l:.3}")),
+        None => Ok(()),
+    }
+}
+
+fn verdict(g: &Conv2dGeom, t: Tile, e: &Errors) -> Result<(), String> {
+    for (what, err, k) in passes(g, e) {
+        pass_verdict(t, err, k).map_err(|m| format!("{what} {g:?} {t:?}: {m}"))?;
+    }
+    Ok(())
+}
+
+/// Asserts every bound of [`verdict`].
+fn check(micro: &Micro, case: &Case, t: Tile) -> Errors {
+    let e = run_against(micro, case, &case.o, t);
+    if let Err(msg) = verdict(&case.g, t, &e) {
+        panic!("{msg}");
     }
     e
 }
@@ -210,22 +298,64 @@ fn resnet34_shapes() {
             let g = &case.g;
             for t in Tile::ALL {
                 let e = check(micro, case, t);
+                let [kf, kd, kw] = terms(g);
                 println!(
-                    "{:>8} c={:<3} {:>2}x{:<2} {:?}: max err / (mag·eps): fwd {:6.2} (K={}), \
-                     bwd-data {:6.2} (K={}), bwd-weight {:6.2} (K={})",
+                    "{:>8} c={:<3} {:>2}x{:<2} {:?}: max err / (mag·eps): fwd {:6.2} (K={kf}), \
+                     bwd-data {:6.2} (K={kd}), bwd-weight {:6.2} (K={kw}); per tensor / \
+                     (rms·eps·sqrt(K+16)), RMS and max: fwd {:.3} {:.3}, bwd-data {:.3} {:.3}, \
+                     bwd-weight {:.3} {:.3}",
                     isa.name(),
                     g.c_in,
                     g.h,
                     g.w,
                     t,
-                    e.fwd.0,
-                    g.c_in * 9,
-                    e.bwd_data.0,
-                    g.c_out * 9,
-                    e.bwd_weight.0,
-                    g.n * g.out_h() * g.out_w()
+                    e.fwd.own,
+                    e.bwd_data.own,
+                    e.bwd_weight.own,
+                    e.fwd.rms,
+                    e.fwd.max,
+                    e.bwd_data.rms,
+                    e.bwd_data.max,
+                    e.bwd_weight.rms,
+                    e.bwd_weight.max,
                 );
             }
+        }
+    }
+}
+
+/// The bound's power, without touching the kernels: the real passes measured against an oracle
+/// that drops input channel 137 of 512 (x and w zeroed there, so the oracle's forward misses
+/// that channel's products, its backward-data that channel's dx, its backward-weight those
+/// dw) must be rejected, in every pass and on every tile, and the per-tensor RMS bound alone
+/// must reject each by over 100×: on F4, F2x3 and F4x3 the element-wise bound (printed)
+/// admits the forward.
+#[test]
+fn bound_rejects_one_dropped_channel() {
+    let g = geom(2, 512, (4, 6), 512, (1, 1));
+    let case = Case::new(&g, 7 + 512);
+    let drop = 137;
+    let (mut x, mut w) = (case.x.clone(), case.w.clone());
+    let plane = g.h * g.w;
+    for b in 0..g.n {
+        x[(b * g.c_in + drop) * plane..][..plane].fill(0.0);
+    }
+    for co in 0..g.c_out {
+        w[(co * g.c_in + drop) * 9..][..9].fill(0.0);
+    }
+    let wrong = oracle(&g, &x, &w, &case.dy);
+    let micro = Micro::active();
+    for t in Tile::ALL {
+        let e = run_against(micro, &case, &wrong, t);
+        for (what, err, k) in passes(&g, &e) {
+            let v = pass_verdict(t, err, k);
+            println!("{t:?} {what} against the dropped-channel oracle: {err:?} -> {v:?}");
+            assert!(
+                v.is_err(),
+                "{t:?} {what}: a dropped channel passes ({err:?})"
+            );
+            let (rms_lim, _) = per_tensor_bounds(t);
+            assert!(err.rms > 100.0 * rms_lim, "{t:?} {what}: margin {err:?}");
         }
     }
 }
