@@ -1,5 +1,5 @@
-//! Lie groups and the pose losses: SO(3)/SE(3) properties, Jacobians and a Sophus
-//! reference; the losses' gradients and properties.
+//! Lie groups and the pose losses: SO(3)/SE(3) properties, Jacobians, a Sophus
+//! reference and 50-digit mpmath references (with the lie-full value); the losses' gradients and properties.
 //!
 //! One test binary for the area (each binary costs a link); the files are its modules.
 
@@ -7,6 +7,7 @@
 mod common;
 
 mod lie_jacobians;
+mod lie_mpmath;
 mod lie_props;
 mod lie_reference;
 mod loss_grad;
