@@ -215,7 +215,9 @@ fn lie_full_value_against_mpmath() {
             tol::LOG,
             &id,
         );
-        near_pi += usize::from(Vector3::new(want_d[3], want_d[4], want_d[5]).norm() > 3.14);
+        near_pi += usize::from(
+            Vector3::new(want_d[3], want_d[4], want_d[5]).norm() > std::f64::consts::PI - 1e-2,
+        );
     }
     assert!(near_pi >= 2, "fixture lacks near-π rotation errors");
     w.print();

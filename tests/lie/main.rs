@@ -1,5 +1,5 @@
-//! Lie groups and the pose losses: SO(3)/SE(3) properties, Jacobians, a Sophus
-//! reference and 50-digit mpmath references (with the lie-full value); the losses' gradients and properties.
+//! Lie groups and the pose losses: SO(3)/SE(3) properties, Jacobians, a Sophus reference and
+//! 50-digit mpmath references (the lie-full value too); the losses' gradients and properties.
 //!
 //! One test binary for the area (each binary costs a link); the files are its modules.
 
