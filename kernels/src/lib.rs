@@ -11,11 +11,14 @@
 //!   microkernel (single-threaded inside; parallelism is ours, through rayon, everywhere).
 //! - [`conv`] is a generic blocked driver: a tiling plan, packing (im2col / col2im) and
 //!   GEMM calls. Packing routines live in `conv::im2col` and are the place for SIMD later.
+//! - [`bf16`] is a bf16 GEMM with f32 accumulation (`vdpbf16ps` and a portable emulation
+//!   of it, bit-identical), not yet used by the drivers above.
 //! - [`pool`] holds max pooling and global average pooling.
 //!
 //! Shape errors are programmer errors here and panic with a message; user-data validation
 //! happens in the layers above.
 
+pub mod bf16;
 pub mod conv;
 pub mod gemm;
 mod geom;

@@ -1,0 +1,75 @@
+//! The AVX512-BF16 microkernel: `MR` rows of A pairs broadcast against two 16-lane vectors
+//! of B pairs, `MR × 2` zmm accumulators, one `vdpbf16ps` each per K-pair.
+
+use super::pack::{MR, NR};
+use core::arch::x86_64::*;
+
+pub(super) fn tile(kp: usize, a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
+    assert!(
+        a.len() == kp * MR && b.len() == kp * NR,
+        "bf16 tile: panel sizes"
+    );
+    assert!(
+        is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16"),
+        "bf16 tile: no AVX512-BF16"
+    );
+    // SAFETY: the CPU has AVX-512F and AVX512-BF16 (asserted above); the slices' sizes are
+    // the ones `kernel` reads (asserted above).
+    unsafe { kernel(a, b, tile) }
+}
+
+/// # Safety
+/// AVX-512F and AVX512-BF16 must be available; `b.len() == a.len() / MR * NR`.
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn kernel(a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
+    let t = tile.as_mut_ptr();
+    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    for (r, v) in acc.iter_mut().enumerate() {
+        // SAFETY: row r of the MR × NR tile holds NR = 32 floats: two vectors.
+        unsafe {
+            v[0] = _mm512_loadu_ps(t.add(r * NR));
+            v[1] = _mm512_loadu_ps(t.add(r * NR + 16));
+        }
+    }
+    for (ap, bp) in a.chunks_exact(MR).zip(b.chunks_exact(NR)) {
+        // SAFETY: bp holds NR = 32 u32: two 64-byte vectors (unaligned loads).
+        let (b0, b1) = unsafe {
+            (
+                _mm512_loadu_si512(bp.as_ptr().cast()),
+                _mm512_loadu_si512(bp.as_ptr().add(16).cast()),
+            )
+        };
+        for (v, &aw) in acc.iter_mut().zip(ap) {
+            let av = _mm512_set1_epi32(aw as i32);
+            dp(&mut v[0], av, b0);
+            dp(&mut v[1], av, b1);
+        }
+    }
+    for (r, v) in acc.iter().enumerate() {
+        // SAFETY: as the loads above.
+        unsafe {
+            _mm512_storeu_ps(t.add(r * NR), v[0]);
+            _mm512_storeu_ps(t.add(r * NR + 16), v[1]);
+        }
+    }
+}
+
+/// `acc = vdpbf16ps(acc, a, b)` with A as the first source: when both sources hold a NaN
+/// the instruction returns the first one's (see [`super::emu::dp_step`]), and the intrinsic's
+/// operands may be commuted by the compiler (to fold a broadcast load), so the order is
+/// pinned here in assembly.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+fn dp(acc: &mut __m512, a: __m512i, b: __m512i) {
+    // SAFETY: a register-only instruction of a feature this function requires; it reads
+    // and writes only the three registers named.
+    unsafe {
+        core::arch::asm!(
+            "vdpbf16ps {acc}, {a}, {b}",
+            acc = inout(zmm_reg) *acc,
+            a = in(zmm_reg) a,
+            b = in(zmm_reg) b,
+            options(pure, nomem, nostack, preserves_flags),
+        );
+    }
+}

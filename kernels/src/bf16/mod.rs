@@ -1,0 +1,147 @@
+//! bf16 GEMM with fp32 accumulation: the foundation of issue 30's bf16 precision.
+//!
+//! Two paths compute the same bits: [`Bf16Path::Avx512Bf16`] runs `vdpbf16ps`, and
+//! [`Bf16Path::Portable`] emulates that instruction step by step in scalar f32, so the
+//! numerics of the hardware path can be tested on any machine.
+//!
+//! The instruction, per fp32 lane `i` (Intel SDM, `VDPBF16PS`): two fused multiply-adds,
+//! each rounded to nearest even on its own, the odd (high) bf16 of the pair first:
+//! `acc = fma(a[2i+1], b[2i+1], acc); acc = fma(a[2i], b[2i], acc)`, with denormal inputs
+//! (the bf16 operands and the accumulator) read as zero and tiny results flushed to zero,
+//! whatever MXCSR says (details, NaNs included, at [`dp_step`]). `kernels/tests/bf16.rs`
+//! checks this against the real instruction on random and special operands.
+//!
+//! Packing puts element `2p` of K in the high half of each 32-bit pair and `2p + 1` in the
+//! low half, so the instruction's order is plain K order: `C[i][j]` is the f32 sum
+//! `((c + a0 b0) + a1 b1) + ...`, each step one [`dp_step`]. An odd K is padded with a
+//! `+0 × −0` product, which leaves every accumulator (±0 included) unchanged.
+
+#[cfg(target_arch = "x86_64")]
+mod avx512bf16;
+mod emu;
+mod pack;
+mod portable;
+
+pub use emu::{bf16_slice_to_f32, bf16_to_f32, dp_pair, dp_step, f32_slice_to_bf16, f32_to_bf16};
+
+use pack::{pack_a, pack_b, TileFn, MR, NR};
+use std::sync::OnceLock;
+
+/// The bf16 GEMM implementations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Bf16Path {
+    /// Scalar emulation of `vdpbf16ps`; runs everywhere.
+    Portable,
+    /// `vdpbf16ps` (AVX512-BF16 with AVX-512F).
+    Avx512Bf16,
+}
+
+impl Bf16Path {
+    pub fn name(self) -> &'static str {
+        match self {
+            Bf16Path::Portable => "portable",
+            Bf16Path::Avx512Bf16 => "avx512bf16",
+        }
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn supported(self) -> bool {
+        match self {
+            Bf16Path::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Bf16Path::Avx512Bf16 => {
+                is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            Bf16Path::Avx512Bf16 => false,
+        }
+    }
+}
+
+/// The path [`gemm_bf16`] uses: portable when `LIEPOSENET_ISA=portable` (the crate-wide
+/// switch, see [`crate::micro`]), else the best this CPU runs. Read once per process.
+pub fn bf16_path() -> Bf16Path {
+    static PATH: OnceLock<Bf16Path> = OnceLock::new();
+    *PATH.get_or_init(|| {
+        let env = std::env::var("LIEPOSENET_ISA").unwrap_or_default();
+        if env.trim().eq_ignore_ascii_case("portable") || !Bf16Path::Avx512Bf16.supported() {
+            Bf16Path::Portable
+        } else {
+            Bf16Path::Avx512Bf16
+        }
+    })
+}
+
+/// `C (+)= A·B` on bf16 inputs with f32 accumulation, on [`bf16_path`]. `a` is row-major
+/// `m × k`, `b` row-major `k × n`, `c` row-major `m × n`; without `accumulate` C is
+/// overwritten. Every path gives the same bits (see the module docs for the order).
+pub fn gemm_bf16(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[u16],
+    b: &[u16],
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    gemm_bf16_on(bf16_path(), m, n, k, a, b, c, accumulate);
+}
+
+/// [`gemm_bf16`] on a given path (panics if this CPU cannot run it): for tests and benches.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_bf16_on(
+    path: Bf16Path,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[u16],
+    b: &[u16],
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    assert!(
+        path.supported(),
+        "bf16 path {} not supported on this CPU",
+        path.name()
+    );
+    assert_eq!(a.len(), m * k, "gemm_bf16: a is not m × k");
+    assert_eq!(b.len(), k * n, "gemm_bf16: b is not k × n");
+    assert_eq!(c.len(), m * n, "gemm_bf16: c is not m × n");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            c.fill(0.0);
+        }
+        return;
+    }
+    let kp = k.div_ceil(2);
+    let pa = pack_a(m, k, a);
+    let pb = pack_b(k, n, b);
+    let kernel: TileFn = match path {
+        Bf16Path::Portable => portable::tile,
+        #[cfg(target_arch = "x86_64")]
+        Bf16Path::Avx512Bf16 => avx512bf16::tile,
+        #[cfg(not(target_arch = "x86_64"))]
+        Bf16Path::Avx512Bf16 => unreachable!("checked by supported()"),
+    };
+    let mut tile = [0f32; MR * NR];
+    for (jp, bp) in pb.chunks_exact(kp * NR).enumerate() {
+        let (j0, cols) = (jp * NR, NR.min(n - jp * NR));
+        for (ip, ap) in pa.chunks_exact(kp * MR).enumerate() {
+            let (i0, rows) = (ip * MR, MR.min(m - ip * MR));
+            tile.fill(0.0);
+            if accumulate {
+                for r in 0..rows {
+                    let src = &c[(i0 + r) * n + j0..][..cols];
+                    tile[r * NR..][..cols].copy_from_slice(src);
+                }
+            }
+            kernel(kp, ap, bp, &mut tile);
+            for r in 0..rows {
+                c[(i0 + r) * n + j0..][..cols].copy_from_slice(&tile[r * NR..][..cols]);
+            }
+        }
+    }
+}
