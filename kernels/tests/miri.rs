@@ -225,3 +225,25 @@ fn winograd_and_prepared_weights_on_tiny_shapes() {
         );
     }
 }
+
+#[test]
+fn bf16_gemm_on_tiny_shapes() {
+    use lieposenet_kernels::bf16::{dp_step, f32_to_bf16, gemm_bf16};
+    for (s, &(m, n, k)) in [(1, 1, 1), (3, 5, 3), (9, 33, 4)].iter().enumerate() {
+        let to_bf16 = |v: Vec<f32>| v.into_iter().map(f32_to_bf16).collect::<Vec<u16>>();
+        let (a, b) = (
+            to_bf16(vals(m * k, 40 + s as u32)),
+            to_bf16(vals(k * n, 50 + s as u32)),
+        );
+        let mut c = vals(m * n, 60 + s as u32);
+        let mut want = c.clone();
+        for (i, row) in want.chunks_exact_mut(n).enumerate() {
+            for (j, w) in row.iter_mut().enumerate() {
+                *w = (0..k).fold(*w, |acc, p| dp_step(acc, a[i * k + p], b[p * n + j]));
+            }
+        }
+        gemm_bf16(m, n, k, &a, &b, &mut c, true);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+        assert_eq!(bits(&c), bits(&want), "bf16 m={m} n={n} k={k}");
+    }
+}
