@@ -212,18 +212,18 @@ pub(crate) fn load_scene_split(
     let names: Vec<&str> = images.iter().map(|i| i.name.as_str()).collect();
     let chosen = split_names(scene_dir, &names, split, test_every)?;
     let images_dir = scene_dir.join("images");
-    let images_file = sparse_dir(scene_dir);
+    let model_dir = sparse_dir(scene_dir);
     let mut picked: Vec<(&Image, PathBuf)> = Vec::new();
     for im in images.iter().filter(|i| chosen.contains(&i.name)) {
         let file = super::convention::relative_image(&images_dir, &im.name)
-            .map_err(|m| DataError::new(&images_file, format!("{}: {m}", im.at)))?;
+            .map_err(|m| DataError::new(&model_dir, format!("{}: {m}", im.at)))?;
         if !file.is_file() {
             return Err(DataError::new(
                 &file,
                 format!(
                     "image not found (image {} of the model in {})",
                     im.id,
-                    images_file.display()
+                    model_dir.display()
                 ),
             ));
         }
