@@ -39,6 +39,8 @@ def main():
     ap.add_argument("--hidden", type=int, default=2048)
     ap.add_argument("--outputs", type=int, default=28)
     ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
+                    help="bf16: torch.autocast('cpu', bfloat16) with channels_last, PyTorch's fastest CPU mode")
     a = ap.parse_args()
 
     torch.set_num_threads(a.threads)
@@ -47,11 +49,18 @@ def main():
     model = PoseResNet(a.hidden, a.outputs, a.arch)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=5e-4)
     x = torch.randn(a.batch, 3, h, w)
+    bf16 = a.precision == "bf16"
+    if bf16:
+        model = model.to(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
+    autocast = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
     target = torch.randn(a.batch, a.outputs)
 
     def train_step():
         opt.zero_grad(set_to_none=True)
-        loss = F.mse_loss(model(x), target)
+        with autocast():
+            out = model(x)
+        loss = F.mse_loss(out.float(), target)
         loss.backward()
         opt.step()
         return loss.item()
@@ -65,7 +74,7 @@ def main():
     train_s = (time.perf_counter() - t0) / a.steps
 
     model.eval()
-    with torch.no_grad():
+    with torch.no_grad(), autocast():
         for _ in range(a.warmup):
             model(x)
         t0 = time.perf_counter()
@@ -83,6 +92,7 @@ def main():
         "infer_batch_s": round(infer_s, 4),
         "peak_rss_mb": round(rss_mb, 1),
         "torch": torch.__version__,
+        "precision": a.precision,
         "arch": a.arch,
         "size": [h, w],
         "batch": a.batch,
