@@ -11,8 +11,9 @@
 //!   microkernel (single-threaded inside; parallelism is ours, through rayon, everywhere).
 //! - [`conv`] is a generic blocked driver: a tiling plan, packing (im2col / col2im) and
 //!   GEMM calls. Packing routines live in `conv::im2col` and are the place for SIMD later.
-//! - [`bf16`] is a bf16 GEMM with f32 accumulation (`vdpbf16ps` and a portable emulation
-//!   of it, bit-identical), not yet used by the drivers above.
+//! - [`bf16`] is bf16 arithmetic with f32 accumulation (`vdpbf16ps` and a portable emulation
+//!   of it, bit-identical): a GEMM, and pair microkernels that the [`conv`] driver runs when
+//!   [`precision`] is [`Precision::Bf16`].
 //! - [`pool`] holds max pooling and global average pooling.
 //!
 //! Shape errors are programmer errors here and panic with a message; user-data validation
@@ -90,8 +91,52 @@ pub fn set_winograd_policy(p: WinogradPolicy) {
     POLICY.store(p as u8, std::sync::atomic::Ordering::Relaxed);
 }
 
+/// The arithmetic of the convolutions (see [`set_precision`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Precision {
+    /// f32 everywhere (the default).
+    Fp32,
+    /// Direct convolutions take bf16 inputs and weights (rounded to nearest even) and sum in
+    /// f32, as PyTorch's CPU autocast does; the 3×3 stride-1 layers keep f32 Winograd where
+    /// [`bf16_keeps_winograd`] says so.
+    Bf16,
+}
+
+static PRECISION: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// The precision in use (f32 unless [`set_precision`] said otherwise).
+pub fn precision() -> Precision {
+    match PRECISION.load(std::sync::atomic::Ordering::Relaxed) {
+        1 => Precision::Bf16,
+        _ => Precision::Fp32,
+    }
+}
+
+/// Sets the precision for the rest of the process. bf16 needs [`bf16::available`].
+pub fn set_precision(p: Precision) {
+    PRECISION.store(p as u8, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Whether, in bf16, the 3×3 stride-1 layers may keep f32 Winograd (where the cost model
+/// says it beats the bf16 direct kernel: [`winograd::choose_bf16`]): yes unless
+/// `LIEPOSENET_BF16_WINOGRAD=off` (read once). F4 does a quarter of a direct 3×3's
+/// multiplies, which outruns the bf16 kernel's gain, and its error stays f32's, where bf16
+/// Winograd would amplify bf16's rounding by its transforms (docs/benchmarks.md, bf16).
+pub fn bf16_keeps_winograd() -> bool {
+    static KEEP: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *KEEP.get_or_init(|| {
+        let s = std::env::var("LIEPOSENET_BF16_WINOGRAD").unwrap_or_default();
+        !matches!(s.trim().to_ascii_lowercase().as_str(), "off" | "0" | "no")
+    })
+}
+
 fn winograd_tile(g: &Conv2dGeom, pass: winograd::Pass) -> Option<winograd::Tile> {
+    let bf16 = precision() == Precision::Bf16;
+    if bf16 && !bf16_keeps_winograd() {
+        return None;
+    }
     match winograd_policy() {
+        WinogradPolicy::Auto if bf16 => winograd::choose_bf16(g, pass),
         WinogradPolicy::Auto => winograd::choose(g, pass),
         WinogradPolicy::Off => None,
         WinogradPolicy::F2 => winograd::supports(g).then_some(winograd::Tile::F2),
@@ -104,6 +149,9 @@ fn winograd_tile(g: &Conv2dGeom, pass: winograd::Pass) -> Option<winograd::Tile>
 pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::Forward) {
         Some(t) => winograd::forward(g, t, x, w, y),
+        None if precision() == Precision::Bf16 => {
+            conv::conv2d_forward_on(bf16::micro(), g, &conv::Tuning::default(), x, w, None, y)
+        }
         None => conv::conv2d_forward(g, x, w, y),
     }
 }
@@ -116,6 +164,10 @@ pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
 pub fn conv2d_forward_scaled(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: &[f32], y: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::Inference) {
         Some(t) => winograd::Plan::new(micro::Micro::active(), g, t).forward_scaled(x, w, scale, y),
+        None if precision() == Precision::Bf16 => {
+            let t = conv::Tuning::default();
+            conv::conv2d_forward_on(bf16::micro(), g, &t, x, w, Some(scale), y)
+        }
         None => conv::conv2d_forward_scaled(g, x, w, scale, y),
     }
 }
@@ -126,12 +178,15 @@ enum FwdAlgo {
     Winograd(winograd::Tile),
     Taps,
     Im2col,
+    /// im2col on the bf16 pair kernel.
+    Bf16,
 }
 
 /// How inference ([`PreparedConv`], [`conv2d_forward_scaled`]) runs a geometry.
 fn fwd_algo(g: &Conv2dGeom) -> FwdAlgo {
     match winograd_tile(g, winograd::Pass::Inference) {
         Some(t) => FwdAlgo::Winograd(t),
+        None if precision() == Precision::Bf16 => FwdAlgo::Bf16,
         None if conv::forward_by_taps(g) => FwdAlgo::Taps,
         None => FwdAlgo::Im2col,
     }
@@ -161,6 +216,7 @@ impl PreparedConv {
                 winograd::Plan::new(micro::Micro::active(), g, t).prepare_forward_scaled(w, scale)
             }
             FwdAlgo::Taps | FwdAlgo::Im2col => conv::prepare_forward_scaled(g, w, scale),
+            FwdAlgo::Bf16 => conv::prepare_forward_scaled_on(bf16::micro(), g, w, scale),
         };
         PreparedConv {
             algo,
@@ -195,6 +251,7 @@ pub fn conv2d_forward_prepared(g: &Conv2dGeom, p: &PreparedConv, x: &[f32], y: &
             winograd::Plan::new(micro::Micro::active(), g, t).forward_prepared(&p.data, x, y)
         }
         FwdAlgo::Taps | FwdAlgo::Im2col => conv::forward_prepared(g, &p.data, x, y),
+        FwdAlgo::Bf16 => conv::forward_prepared_on(bf16::micro(), g, &p.data, x, y),
     }
 }
 
@@ -202,6 +259,10 @@ pub fn conv2d_forward_prepared(g: &Conv2dGeom, p: &PreparedConv, x: &[f32], y: &
 pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::BackwardData) {
         Some(t) => winograd::backward_data(g, t, dy, w, dx),
+        None if precision() == Precision::Bf16 => {
+            let t = conv::Tuning::default();
+            conv::conv2d_backward_data_on(bf16::micro(), g, &t, dy, w, dx)
+        }
         None => conv::conv2d_backward_data(g, dy, w, dx),
     }
 }
@@ -210,6 +271,10 @@ pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32
 pub fn conv2d_backward_weight(g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::BackwardWeight) {
         Some(t) => winograd::backward_weight(g, t, x, dy, dw),
+        None if precision() == Precision::Bf16 => {
+            let t = conv::Tuning::default();
+            conv::conv2d_backward_weight_on(bf16::micro(), g, &t, x, dy, dw)
+        }
         None => conv::conv2d_backward_weight(g, x, dy, dw),
     }
 }
@@ -223,6 +288,7 @@ pub fn conv_algorithm(g: &Conv2dGeom) -> String {
         Some(winograd::Tile::F4) => "wino F4",
         Some(winograd::Tile::F2x3) => "wino F2x3",
         Some(winograd::Tile::F4x3) => "wino F4x3",
+        None if precision() == Precision::Bf16 => "bf16 direct",
         None => "direct",
     };
     format!(

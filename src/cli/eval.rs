@@ -25,6 +25,9 @@ pub(crate) struct EvalArgs {
     pub(crate) test_every: Option<usize>,
     #[arg(long)]
     pub(crate) threads: Option<usize>,
+    /// Arithmetic of the convolutions (bf16 needs AVX512-BF16); checkpoints load in either.
+    #[arg(long, value_enum, default_value_t = lieposenet::run::Precision::Fp32)]
+    pub(crate) precision: lieposenet::run::Precision,
     /// lie-full runs: calibration (coverage against χ²), Spearman between predicted spread and
     /// error, sparsification curves and AUSE, instead of Table I. For runs trained with
     /// --holdout, Σ is the predictive one: the network's Σ plus novelty terms (how far the
@@ -66,6 +69,7 @@ fn parse_dof(s: &str) -> Result<TailDof, String> {
 
 pub(crate) fn run(a: EvalArgs) -> Result<()> {
     set_threads(a.threads)?;
+    lieposenet::run::precision::apply(a.precision)?;
     let data = lieposenet::report::EvalData {
         dir: a.data.as_deref(),
         scenes: &a.scenes,

@@ -30,6 +30,9 @@ pub(crate) struct PredictArgs {
     pub(crate) split: SplitArg,
     #[arg(long)]
     pub(crate) threads: Option<usize>,
+    /// Arithmetic of the convolutions (bf16 needs AVX512-BF16); checkpoints load in either.
+    #[arg(long, value_enum, default_value_t = lieposenet::run::Precision::Fp32)]
+    pub(crate) precision: lieposenet::run::Precision,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -40,6 +43,7 @@ pub(crate) enum SplitArg {
 
 pub(crate) fn run(a: PredictArgs) -> Result<()> {
     set_threads(a.threads)?;
+    lieposenet::run::precision::apply(a.precision)?;
     let j = lieposenet::pool::run(|| match &a.data {
         Some(root) => {
             let split = match a.split {

@@ -9,7 +9,7 @@ use lieposenet::data::{self, DataFormat, SynthConfig};
 use lieposenet::loss::LossKind;
 use lieposenet::model::{Activation, Arch, Init};
 use lieposenet::run::dist::Comm;
-use lieposenet::run::{EpochMetrics, TrainConfig, Trainer};
+use lieposenet::run::{EpochMetrics, Precision, TrainConfig, Trainer};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -32,6 +32,11 @@ pub(crate) struct TrainArgs {
     pub(crate) loss: LossKind,
     #[arg(long, value_enum, default_value_t = Arch::ResNet34)]
     pub(crate) arch: Arch,
+    /// Arithmetic of the convolutions: bf16 as PyTorch's CPU autocast (bf16 inputs and
+    /// weights, f32 sums; f32 master weights, batch-norm, loss, Adam and checkpoints). Needs
+    /// AVX512-BF16. A resumed run keeps its own.
+    #[arg(long, value_enum, default_value_t = Precision::Fp32)]
+    pub(crate) precision: Precision,
     /// Width of the hidden layer of the head (0: a single 512→K layer).
     #[arg(long, default_value_t = 2048)]
     pub(crate) hidden: usize,
@@ -300,6 +305,7 @@ fn train_config(a: &TrainArgs, data: PathBuf, builtin: bool) -> Result<TrainConf
         test_every: a.test_every,
         loss: a.loss,
         arch: a.arch,
+        precision: a.precision,
         hidden: a.hidden,
         activation: a.activation,
         dropout: a.dropout,

@@ -27,6 +27,9 @@ pub struct BenchArgs {
     pub outputs: usize,
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Arithmetic of the convolutions (see `train --precision`).
+    #[arg(long, value_enum, default_value_t = super::Precision::Fp32)]
+    pub precision: super::Precision,
     /// Per-layer breakdown instead: time forward, backward-data and backward-weight of every
     /// distinct convolution of the network at this size and batch (JSON lines).
     #[arg(long)]
@@ -99,6 +102,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             .build_global()
             .map_err(RunError::Threads)?;
     }
+    super::precision::apply(a.precision)?;
     // On a pool worker, as the commands run (see `pool`).
     crate::pool::run(|| {
         if a.layers {
@@ -200,6 +204,7 @@ fn run_steps(a: &BenchArgs) -> Result<()> {
     let macs = forward_macs(&net, h, w);
     let j = serde_json::json!({
         "engine": "lieposenet",
+        "precision": super::precision::describe(a.precision),
         "arch": a.arch, "size": [h, w], "batch": a.batch, "threads": rayon::current_num_threads(),
         "train_img_s": a.batch as f64 / train_s,
         "infer_img_s": a.batch as f64 / infer_s,

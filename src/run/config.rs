@@ -20,6 +20,9 @@ pub struct TrainConfig {
     pub test_every: usize,
     pub loss: LossKind,
     pub arch: Arch,
+    /// The convolutions' arithmetic (`--precision`); runs saved before it existed are fp32.
+    #[serde(default)]
+    pub precision: super::Precision,
     pub hidden: usize,
     pub activation: Activation,
     pub dropout: f32,
@@ -104,6 +107,7 @@ impl Default for TrainConfig {
             test_every: default_test_every(),
             loss: LossKind::LieFull,
             arch: Arch::ResNet34,
+            precision: super::Precision::Fp32,
             hidden: 2048,
             activation: Activation::Relu,
             dropout: 0.0,

@@ -51,6 +51,8 @@ pub enum RunError {
     #[error("{}: {reason}", path.display())]
     Weights { path: PathBuf, reason: String },
     /// The weights of the checkpoint being resumed do not fit the network.
+    #[error("--precision bf16: {0}")]
+    Precision(String),
     #[error("checkpoint: {0}")]
     CheckpointWeights(String),
     #[error("checkpoint lacks loss parameter {0}")]

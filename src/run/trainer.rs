@@ -137,6 +137,7 @@ impl Trainer {
         } else {
             None
         };
+        super::precision::apply(cfg.precision)?;
         if let Some(l) = cfg.loss_lr.filter(|l| !(l.is_finite() && *l > 0.0)) {
             return Err(RunError::LossLr(l));
         }

@@ -22,36 +22,74 @@ pub(super) fn tile(kp: usize, a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
 /// AVX-512F and AVX512-BF16 must be available; `b.len() == a.len() / MR * NR`.
 #[target_feature(enable = "avx512f,avx512bf16")]
 unsafe fn kernel(a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
-    let t = tile.as_mut_ptr();
+    // SAFETY: forwarded; the tile is MR rows of NR floats at stride NR.
+    unsafe { kernel_raw(a.len() / MR, a.as_ptr(), b.as_ptr(), tile.as_mut_ptr(), NR, true) }
+}
+
+/// The microkernel on raw pointers: `C (+)=` over `kp` pairs, C at row stride `rsc`
+/// (without `accumulate` the sums start from +0 and C's old contents are ignored).
+///
+/// # Safety
+/// AVX-512F and AVX512-BF16 must be available; `a` must hold `kp * MR` words, `b`
+/// `kp * NR`, and `c` must be valid for `MR` rows of `NR` floats at stride `rsc`.
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn kernel_raw(
+    kp: usize,
+    a: *const u32,
+    b: *const u32,
+    t: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+) {
     let mut acc = [[_mm512_setzero_ps(); 2]; MR];
-    for (r, v) in acc.iter_mut().enumerate() {
-        // SAFETY: row r of the MR × NR tile holds NR = 32 floats: two vectors.
-        unsafe {
-            v[0] = _mm512_loadu_ps(t.add(r * NR));
-            v[1] = _mm512_loadu_ps(t.add(r * NR + 16));
+    if accumulate {
+        for (r, v) in acc.iter_mut().enumerate() {
+            // SAFETY: row r of C holds NR = 32 floats: two vectors.
+            unsafe {
+                v[0] = _mm512_loadu_ps(t.add(r * rsc));
+                v[1] = _mm512_loadu_ps(t.add(r * rsc + 16));
+            }
         }
     }
-    for (ap, bp) in a.chunks_exact(MR).zip(b.chunks_exact(NR)) {
-        // SAFETY: bp holds NR = 32 u32: two 64-byte vectors (unaligned loads).
-        let (b0, b1) = unsafe {
-            (
-                _mm512_loadu_si512(bp.as_ptr().cast()),
-                _mm512_loadu_si512(bp.as_ptr().add(16).cast()),
-            )
-        };
-        for (v, &aw) in acc.iter_mut().zip(ap) {
-            let av = _mm512_set1_epi32(aw as i32);
-            dp(&mut v[0], av, b0);
-            dp(&mut v[1], av, b1);
+    for p in 0..kp {
+        // SAFETY: pair step p of the panels: NR words of B (two 64-byte vectors) and MR of A.
+        unsafe {
+            let bp = b.add(p * NR);
+            let (b0, b1) = (
+                _mm512_loadu_si512(bp.cast()),
+                _mm512_loadu_si512(bp.add(16).cast()),
+            );
+            let ap = a.add(p * MR);
+            for (r, v) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_epi32(*ap.add(r) as i32);
+                dp(&mut v[0], av, b0);
+                dp(&mut v[1], av, b1);
+            }
         }
     }
     for (r, v) in acc.iter().enumerate() {
         // SAFETY: as the loads above.
         unsafe {
-            _mm512_storeu_ps(t.add(r * NR), v[0]);
-            _mm512_storeu_ps(t.add(r * NR + 16), v[1]);
+            _mm512_storeu_ps(t.add(r * rsc), v[0]);
+            _mm512_storeu_ps(t.add(r * rsc + 16), v[1]);
         }
     }
+}
+
+/// [`crate::micro::TileFn`] of the AVX512-BF16 pair kernel (`kc` counts pairs).
+///
+/// # Safety
+/// As `TileFn`; the path's support was checked when its `Micro` was handed out.
+pub(super) unsafe fn micro_tile(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+) {
+    // SAFETY: forwarded contract; pair words are as large and aligned as f32.
+    unsafe { kernel_raw(kc, a.cast(), b.cast(), c, rsc, accumulate) }
 }
 
 /// `acc = vdpbf16ps(acc, a, b)` with A as the first source: when both sources hold a NaN

@@ -20,12 +20,40 @@
 mod avx512bf16;
 mod emu;
 mod pack;
+pub(crate) mod pairs;
 mod portable;
 
 pub use emu::{bf16_slice_to_f32, bf16_to_f32, dp_pair, dp_step, f32_slice_to_bf16, f32_to_bf16};
 
+use crate::micro::{Isa, Micro};
 use pack::{pack_a, pack_b, TileFn, MR, NR};
 use std::sync::OnceLock;
+
+/// The pair microkernels the convolution drivers run in bf16 (see [`Micro::pairs`]).
+static MICRO_PORTABLE: Micro = Micro::bf16_pairs(Isa::Portable, portable::micro_tile);
+#[cfg(target_arch = "x86_64")]
+static MICRO_AVX512BF16: Micro = Micro::bf16_pairs(Isa::Avx512, avx512bf16::micro_tile);
+
+/// The convolution drivers' pair kernel of a path (panics if this CPU cannot run it).
+pub fn micro_on(path: Bf16Path) -> &'static Micro {
+    assert!(
+        path.supported(),
+        "bf16 path {} not supported on this CPU",
+        path.name()
+    );
+    match path {
+        Bf16Path::Portable => &MICRO_PORTABLE,
+        #[cfg(target_arch = "x86_64")]
+        Bf16Path::Avx512Bf16 => &MICRO_AVX512BF16,
+        #[cfg(not(target_arch = "x86_64"))]
+        Bf16Path::Avx512Bf16 => unreachable!("checked by supported()"),
+    }
+}
+
+/// The pair kernel of [`bf16_path`].
+pub fn micro() -> &'static Micro {
+    micro_on(bf16_path())
+}
 
 /// The bf16 GEMM implementations.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -58,18 +86,46 @@ impl Bf16Path {
     }
 }
 
-/// The path [`gemm_bf16`] uses: portable when `LIEPOSENET_ISA=portable` (the crate-wide
-/// switch, see [`crate::micro`]), else the best this CPU runs. Read once per process.
+/// `LIEPOSENET_ISA` (the crate-wide switch, see [`crate::micro`]), lower case; `None` unset.
+fn forced_isa() -> Option<String> {
+    let s = std::env::var("LIEPOSENET_ISA").ok()?;
+    let s = s.trim().to_ascii_lowercase();
+    (!s.is_empty()).then_some(s)
+}
+
+/// The path [`gemm_bf16`] and [`micro`] use: AVX512-BF16 where the CPU has it and
+/// `LIEPOSENET_ISA` is unset or `avx512bf16`; portable otherwise (`LIEPOSENET_ISA=avx512`,
+/// `avx2` or `portable` force a path without bf16 instructions). Read once per process.
 pub fn bf16_path() -> Bf16Path {
     static PATH: OnceLock<Bf16Path> = OnceLock::new();
     *PATH.get_or_init(|| {
-        let env = std::env::var("LIEPOSENET_ISA").unwrap_or_default();
-        if env.trim().eq_ignore_ascii_case("portable") || !Bf16Path::Avx512Bf16.supported() {
-            Bf16Path::Portable
-        } else {
+        let hw = matches!(forced_isa().as_deref(), None | Some("avx512bf16"));
+        if hw && Bf16Path::Avx512Bf16.supported() {
             Bf16Path::Avx512Bf16
+        } else {
+            Bf16Path::Portable
         }
     })
+}
+
+/// The bf16 path `--precision bf16` may run on this CPU: the portable emulation only when
+/// `LIEPOSENET_ISA=portable` asks for it (it is far slower than f32), else AVX512-BF16, or an
+/// error naming the missing CPU feature.
+pub fn available() -> Result<Bf16Path, String> {
+    const PORTABLE: &str = "set LIEPOSENET_ISA=portable to run the portable bf16 emulation \
+                            instead (the same bits, but many times slower than fp32)";
+    match (bf16_path(), forced_isa()) {
+        (Bf16Path::Avx512Bf16, _) => Ok(Bf16Path::Avx512Bf16),
+        (Bf16Path::Portable, Some(s)) if s == "portable" => Ok(Bf16Path::Portable),
+        (Bf16Path::Portable, Some(s)) if s != "avx512bf16" => Err(format!(
+            "LIEPOSENET_ISA={s} forces a path without bf16 instructions (the bf16 paths are \
+             avx512bf16 and portable); {PORTABLE}"
+        )),
+        (Bf16Path::Portable, _) => Err(format!(
+            "this CPU lacks AVX512-BF16 (`avx512_bf16` with `avx512f` in /proc/cpuinfo), which \
+             bf16 needs; {PORTABLE}"
+        )),
+    }
 }
 
 /// `C (+)= A·B` on bf16 inputs with f32 accumulation, on [`bf16_path`]. `a` is row-major

@@ -21,6 +21,7 @@
 mod pack;
 pub mod taps;
 
+use crate::bf16::pairs::{to_pairs, Operand};
 use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
 use crate::par::SendPtr;
@@ -144,15 +145,36 @@ pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
 /// as [`conv2d_forward`] on `w[co, ..] * scale[co]` (the scale is applied while packing).
 pub fn conv2d_forward_scaled(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: &[f32], y: &mut [f32]) {
     assert_eq!(scale.len(), g.c_out, "conv2d: one scale per output channel");
-    forward_impl(g, &Tuning::default(), x, w, Some(scale), y)
+    forward_impl(Micro::active(), g, &Tuning::default(), x, w, Some(scale), y)
 }
 
 /// [`conv2d_forward`] under an explicit work split.
 pub fn conv2d_forward_tuned(g: &Conv2dGeom, t: &Tuning, x: &[f32], w: &[f32], y: &mut [f32]) {
-    forward_impl(g, t, x, w, None, y)
+    forward_impl(Micro::active(), g, t, x, w, None, y)
+}
+
+/// [`conv2d_forward_tuned`] on a given microkernel: a bf16 pair kernel ([`Micro::pairs`])
+/// gives the bf16 convolution (inputs rounded to bf16, f32 sums). Pair kernels never take
+/// the taps path.
+pub fn conv2d_forward_on(
+    mk: &Micro,
+    g: &Conv2dGeom,
+    t: &Tuning,
+    x: &[f32],
+    w: &[f32],
+    scale: Option<&[f32]>,
+    y: &mut [f32],
+) {
+    forward_impl(mk, g, t, x, w, scale, y)
+}
+
+/// Whether a forward or backward-data on `mk` runs by taps.
+fn by_taps(mk: &Micro, t: &Tuning, g: &Conv2dGeom) -> bool {
+    !mk.pairs && t.taps.unwrap_or_else(|| taps::pays(g))
 }
 
 fn forward_impl(
+    mk: &Micro,
     g: &Conv2dGeom,
     t: &Tuning,
     x: &[f32],
@@ -164,8 +186,7 @@ fn forward_impl(
     if y.is_empty() {
         return;
     }
-    let mk = Micro::active();
-    if t.taps.unwrap_or_else(|| taps::pays(g)) {
+    if by_taps(mk, t, g) {
         return taps::ByTaps::new(g, mk, t.min_tasks).forward(x, w, scale, y);
     }
     let pa = pack_weights(g, mk, w, scale);
@@ -192,6 +213,7 @@ fn pack_weights(g: &Conv2dGeom, mk: &Micro, w: &[f32], scale: Option<&[f32]>) ->
             });
         }
     }
+    to_pairs(mk, &mut pa, kk, Operand::A);
     pa
 }
 
@@ -203,10 +225,14 @@ pub(crate) fn forward_by_taps(g: &Conv2dGeom) -> bool {
 /// Weights packed once for [`forward_prepared`] (inference reuses them across calls): by taps
 /// or for im2col, as the default forward of `g` runs.
 pub fn prepare_forward_scaled(g: &Conv2dGeom, w: &[f32], scale: &[f32]) -> Vec<f32> {
+    prepare_forward_scaled_on(Micro::active(), g, w, scale)
+}
+
+/// [`prepare_forward_scaled`] for a given microkernel (a pair kernel packs bf16 pairs).
+pub fn prepare_forward_scaled_on(mk: &Micro, g: &Conv2dGeom, w: &[f32], scale: &[f32]) -> Vec<f32> {
     assert_eq!(w.len(), g.w_len(), "conv: w");
     assert_eq!(scale.len(), g.c_out, "conv: one scale per output channel");
-    let mk = Micro::active();
-    if forward_by_taps(g) {
+    if !mk.pairs && forward_by_taps(g) {
         taps::pack_weights(g, mk, w, Some(scale))
     } else {
         pack_weights(g, mk, w, Some(scale))
@@ -215,13 +241,18 @@ pub fn prepare_forward_scaled(g: &Conv2dGeom, w: &[f32], scale: &[f32]) -> Vec<f
 
 /// [`conv2d_forward_scaled`] on weights from [`prepare_forward_scaled`]: the same bits.
 pub fn forward_prepared(g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut [f32]) {
+    forward_prepared_on(Micro::active(), g, pa, x, y)
+}
+
+/// [`forward_prepared`] on weights from [`prepare_forward_scaled_on`] with the same kernel.
+pub fn forward_prepared_on(mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut [f32]) {
     assert_eq!(x.len(), g.x_len(), "conv: x");
     assert_eq!(y.len(), g.y_len(), "conv: y");
     if y.is_empty() {
         return;
     }
-    let (mk, t) = (Micro::active(), Tuning::default());
-    if forward_by_taps(g) {
+    let t = Tuning::default();
+    if !mk.pairs && forward_by_taps(g) {
         taps::ByTaps::new(g, mk, t.min_tasks).forward_packed(x, pa, y)
     } else {
         let kk = g.c_in * g.kh * g.kw;
@@ -256,6 +287,7 @@ fn forward_packed(g: &Conv2dGeom, t: &Tuning, mk: &Micro, x: &[f32], pa: &[f32],
             let cols = j1 - j0;
             pb.resize(mk.packed_b_len(kk, cols), 0.0);
             pack_cols(g, mk.nr, x, (j0, j1), segs, pb);
+            to_pairs(mk, pb, kk, Operand::B);
             let (img, q0) = (j0 / p, j0 % p);
             if (j1 - 1) / p == img {
                 // Inside one image: write y's rows directly (row stride P).
@@ -308,19 +340,31 @@ pub fn conv2d_backward_data_tuned(
     w: &[f32],
     dx: &mut [f32],
 ) {
+    conv2d_backward_data_on(Micro::active(), g, t, dy, w, dx)
+}
+
+/// [`conv2d_backward_data_tuned`] on a given microkernel (see [`conv2d_forward_on`]).
+pub fn conv2d_backward_data_on(
+    mk: &Micro,
+    g: &Conv2dGeom,
+    t: &Tuning,
+    dy: &[f32],
+    w: &[f32],
+    dx: &mut [f32],
+) {
     g.check_lens(dx.len(), w.len(), dy.len(), ["dx", "w", "dy"]);
     if dx.is_empty() {
         return;
     }
-    let mk = Micro::active();
     let p = g.out_h() * g.out_w();
     let kk = g.c_in * g.kh * g.kw;
-    if t.taps.unwrap_or_else(|| taps::pays(g)) {
+    if by_taps(mk, t, g) {
         return taps::ByTaps::new(g, mk, t.min_tasks).backward_data(dy, w, dx);
     }
     let x_plane = g.c_in * g.h * g.w;
     // Wᵀ: kk × c_out, element (r, co) at w[co * kk + r].
-    let pa = pack_a_par(mk, kk, g.c_out, w, 1, kk);
+    let mut pa = pack_a_par(mk, kk, g.c_out, w, 1, kk);
+    to_pairs(mk, &mut pa, g.c_out, Operand::A);
     if pa.len() > t.a_split && kk > mk.mr {
         return backward_data_row_split(g, t, mk, dy, &pa, dx);
     }
@@ -346,6 +390,7 @@ pub fn conv2d_backward_data_tuned(
                 let cols = j1 - j0;
                 pb.resize(mk.packed_b_len(g.c_out, cols), 0.0);
                 pack_channels(mk.nr, g.c_out, p, dy, (j0, j1), pb);
+                to_pairs(mk, pb, g.c_out, Operand::B);
                 dcol.resize(kk * cols, 0.0);
                 mk.gemm_packed(kk, cols, g.c_out, &pa, pb, dcol, cols, false);
                 col2im_add(g, dcol, (j0, j1), segs, dxg, img0);
@@ -379,6 +424,7 @@ fn forward_row_split(g: &Conv2dGeom, t: &Tuning, mk: &Micro, x: &[f32], pa: &[f3
             .for_each_init(Vec::new, |segs, (q, dst)| {
                 let c0 = s0 + q * mk.nr;
                 pack_cols(g, mk.nr, x, (c0, (c0 + mk.nr).min(s1)), segs, dst);
+                to_pairs(mk, dst, kk, Operand::B);
             });
         let (img, q0) = (s0 / p, s0 % p);
         let one_image = (s1 - 1) / p == img;
@@ -473,6 +519,7 @@ fn backward_data_row_split(
             .for_each(|(q, dst)| {
                 let c0 = s0 + q * mk.nr;
                 pack_channels(mk.nr, g.c_out, p, dy, (c0, (c0 + mk.nr).min(s1)), dst);
+                to_pairs(mk, dst, g.c_out, Operand::B);
             });
         let pb = &pb;
         (0..units.div_ceil(upt)).into_par_iter().for_each_init(
@@ -515,11 +562,22 @@ pub fn conv2d_backward_weight_tuned(
     dy: &[f32],
     dw: &mut [f32],
 ) {
+    conv2d_backward_weight_on(Micro::active(), g, t, x, dy, dw)
+}
+
+/// [`conv2d_backward_weight_tuned`] on a given microkernel (see [`conv2d_forward_on`]).
+pub fn conv2d_backward_weight_on(
+    mk: &Micro,
+    g: &Conv2dGeom,
+    t: &Tuning,
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+) {
     g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
     if dw.is_empty() {
         return;
     }
-    let mk = Micro::active();
     let p = g.out_h() * g.out_w();
     let kk = g.c_in * g.kh * g.kw;
     let nt = g.n * p;
@@ -553,6 +611,8 @@ pub fn conv2d_backward_weight_tuned(
                 pb.resize(mk.packed_b_len(cols, k1 - k0), 0.0);
                 pack_channels_t(mk, g.c_out, p, dy, (c0, c1), (j0, j1), pa);
                 pack_cols_t(g, mk, x, (k0, k1), (j0, j1), segs, rows, pb);
+                to_pairs(mk, pa, cols, Operand::A);
+                to_pairs(mk, pb, cols, Operand::B);
                 // SAFETY: the packed operands have the lengths resized above; C is rows
                 // c0..c1, columns k0..k1 of dw (row stride kk): inside dw and owned by this
                 // task alone. Later chunks add to the earlier ones in a fixed order.
@@ -606,6 +666,8 @@ fn backward_weight_ranges(
                 pb.resize(mk.packed_b_len(cols, kk), 0.0);
                 pack_channels_t(mk, g.c_out, p, dy, (0, g.c_out), (j0, j1), pa);
                 pack_cols_t(g, mk, x, (0, kk), (j0, j1), segs, rows, pb);
+                to_pairs(mk, pa, cols, Operand::A);
+                to_pairs(mk, pb, cols, Operand::B);
                 // SAFETY: the packed operands have the lengths resized above; C is this
                 // range's own c_out × kk dW (row stride kk). Later chunks add in order.
                 unsafe {

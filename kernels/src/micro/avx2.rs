@@ -17,6 +17,7 @@ pub(super) static MICRO: Micro = Micro {
     tile,
     partial: Some(partial),
     pack_t,
+    pairs: false,
 };
 
 /// # Safety

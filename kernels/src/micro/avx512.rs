@@ -21,6 +21,7 @@ pub(super) static MICRO: Micro = Micro {
     partial: Some(partial),
     // AVX-512F implies AVX2 on every CPU that has it; the 8×8 ymm transpose is enough here.
     pack_t: super::avx2::pack_t,
+    pairs: false,
 };
 
 /// 8×32 tiles: for GEMMs whose N is a multiple of 32 but not of 48 (64 input channels in
@@ -32,6 +33,7 @@ pub(super) static MICRO_8X32: Micro = Micro {
     tile: tile_8x32,
     partial: Some(partial_8x32),
     pack_t: super::avx2::pack_t,
+    pairs: false,
 };
 
 /// # Safety

@@ -25,7 +25,8 @@ impl Isa {
         match s.trim().to_ascii_lowercase().as_str() {
             "portable" => Some(Isa::Portable),
             "avx2" => Some(Isa::Avx2),
-            "avx512" => Some(Isa::Avx512),
+            // The bf16 path's name: its f32 kernels are AVX-512's (see `crate::bf16`).
+            "avx512" | "avx512bf16" => Some(Isa::Avx512),
             "neon" => Some(Isa::Neon),
             _ => None,
         }
@@ -74,7 +75,7 @@ pub fn active() -> Isa {
     *ACTIVE.get_or_init(|| match std::env::var("LIEPOSENET_ISA") {
         Ok(s) if !s.trim().is_empty() => {
             let isa = Isa::parse(&s).unwrap_or_else(|| {
-                panic!("LIEPOSENET_ISA={s:?}: expected avx512, avx2, portable or neon")
+                panic!("LIEPOSENET_ISA={s:?}: expected avx512bf16, avx512, avx2, portable or neon")
             });
             assert!(
                 isa.supported(),

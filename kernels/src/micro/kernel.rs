@@ -42,6 +42,10 @@ pub struct Micro {
     /// buffer.
     pub(super) partial: Option<PartialFn>,
     pub(super) pack_t: PackTFn,
+    /// A bf16 kernel: its panels hold 32-bit pairs of bf16 (K elements `2p`, `2p + 1`), so
+    /// a panel of `k` steps uses its first `ceil(k / 2)` steps, and `kc` counts pairs. Drivers
+    /// pack f32 panels as for any kernel, then turn them into pairs (`crate::bf16::pairs`).
+    pub pairs: bool,
 }
 
 impl Micro {
@@ -55,6 +59,7 @@ impl Micro {
             tile,
             partial: None,
             pack_t: pack_t_scalar,
+            pairs: false,
         }
     }
 
@@ -266,8 +271,10 @@ impl Micro {
         }
         let kc = self.kc();
         let (mp, np) = (m.div_ceil(self.mr), n.div_ceil(self.nr));
-        for k0 in (0..k).step_by(kc) {
-            let kb = kc.min(k - k0);
+        // Panels keep their f32 stride (k steps); a pair kernel reads its ceil(k / 2) pairs.
+        let steps = if self.pairs { k.div_ceil(2) } else { k };
+        for k0 in (0..steps).step_by(kc) {
+            let kb = kc.min(steps - k0);
             for jp in 0..np {
                 let j0 = jp * self.nr;
                 let nn = self.nr.min(n - j0);

@@ -32,7 +32,7 @@ mod isa;
 mod kernel;
 
 pub use isa::{active, available, detected, simd_ok, Isa};
-pub(crate) use kernel::pack_panels_raw;
+pub(crate) use kernel::{pack_panels_raw, TileFn};
 pub use kernel::{Micro, MAX_TILE};
 
 // The map from a path to its kernels lives here, beside the per-ISA files it names, so those
@@ -55,6 +55,27 @@ impl Micro {
             Isa::Neon => &neon::MICRO,
             #[allow(unreachable_patterns)]
             _ => unreachable!("unsupported ISA passed the support check"),
+        }
+    }
+
+    /// A bf16 pair kernel (see [`Micro::pairs`]) of 8 × 32 tiles on `isa`'s packers, for the
+    /// kernels `crate::bf16` defines. Edge tiles go through a buffer.
+    pub(crate) const fn bf16_pairs(isa: Isa, tile: TileFn) -> Micro {
+        #[cfg(target_arch = "x86_64")]
+        let pack_t: kernel::PackTFn = match isa {
+            Isa::Avx2 | Isa::Avx512 => avx2::pack_t,
+            _ => kernel::pack_t_scalar,
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let pack_t: kernel::PackTFn = kernel::pack_t_scalar;
+        Micro {
+            isa,
+            mr: 8,
+            nr: 32,
+            tile,
+            partial: None,
+            pack_t,
+            pairs: true,
         }
     }
 
@@ -83,6 +104,7 @@ impl Micro {
     pub fn for_columns(&self, n: usize) -> &Micro {
         #[cfg(target_arch = "x86_64")]
         if self.isa == Isa::Avx512
+            && !self.pairs
             && (n.div_ceil(self.nr) * self.nr - n) * 8 > n
             && n.div_ceil(32) * 32 < n.div_ceil(self.nr) * self.nr
         {

@@ -1,0 +1,250 @@
+//! The bf16 convolutions (the conv driver on the bf16 pair kernels): the portable forward
+//! equals a naive bf16 convolution to the bit; the AVX512-BF16 kernel equals the portable one
+//! to the bit in all three passes on ResNet34's layer kinds under several work splits; and
+//! every pass stays within f32's summation bound of an f64 convolution of the bf16-rounded
+//! inputs, while it really rounds (its error against the unrounded inputs is bf16's, not f32's).
+
+use lieposenet_kernels::bf16::{self, bf16_to_f32, dp_pair, f32_to_bf16, Bf16Path};
+use lieposenet_kernels::conv::{self, Tuning};
+use lieposenet_kernels::testdata::{conv_inputs, conv_square};
+use lieposenet_kernels::Conv2dGeom;
+
+/// ResNet34's convolution kinds (stem, 3×3/1, 3×3/2, 1×1/2 per stage) on small planes, plus
+/// odd shapes (3 → 5 channels, a 2×2/3 kernel, an odd K everywhere).
+fn shapes() -> Vec<Conv2dGeom> {
+    vec![
+        conv_square(2, 3, (32, 43), 64, (7, 2, 3)),
+        conv_square(2, 64, (16, 22), 64, (3, 1, 1)),
+        conv_square(2, 64, (16, 22), 128, (3, 2, 1)),
+        conv_square(2, 64, (16, 22), 128, (1, 2, 0)),
+        conv_square(2, 128, (8, 11), 128, (3, 1, 1)),
+        conv_square(2, 128, (8, 11), 256, (3, 2, 1)),
+        conv_square(2, 256, (4, 6), 512, (3, 2, 1)),
+        conv_square(2, 512, (2, 3), 512, (3, 1, 1)),
+        conv_square(3, 3, (9, 7), 5, (3, 1, 1)),
+        conv_square(2, 5, (11, 10), 9, (2, 3, 1)),
+        conv_square(1, 7, (5, 5), 3, (1, 1, 0)),
+    ]
+}
+
+/// Work splits: the default, one forcing many tiny blocks and chunks, one splitting the
+/// weights' rows (`a_split`) and one summing backward-weight by pixel ranges.
+fn tunings() -> Vec<Tuning> {
+    let d = Tuning::default();
+    vec![
+        d,
+        Tuning {
+            col_budget: 1,
+            min_tile_pixels: 1,
+            min_tasks: 64,
+            kb_min: 1,
+            kb_max_blocks: 5,
+            bw_target_tasks: 64,
+            bw_chunk: 5,
+            bw_private: 0,
+            ..d
+        },
+        Tuning {
+            a_split: 1,
+            super_budget: 300,
+            bw_private: 0,
+            ..d
+        },
+        Tuning {
+            bw_private: usize::MAX,
+            bw_ranges: 3,
+            bw_chunk: 7,
+            ..d
+        },
+    ]
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+fn rounded(v: &[f32]) -> Vec<f32> {
+    v.iter().map(|&x| bf16_to_f32(f32_to_bf16(x))).collect()
+}
+
+/// Column `k = (c, ky, kx)` of output pixel `(img, oy, ox)`: the input value it multiplies.
+fn col(g: &Conv2dGeom, x: &[f32], img: usize, k: usize, oy: usize, ox: usize) -> f32 {
+    let (c, ky, kx) = (k / (g.kh * g.kw), k / g.kw % g.kh, k % g.kw);
+    let iy = (oy * g.sh + ky) as isize - g.ph as isize;
+    let ix = (ox * g.sw + kx) as isize - g.pw as isize;
+    if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
+        return 0.0;
+    }
+    x[((img * g.c_in + c) * g.h + iy as usize) * g.w + ix as usize]
+}
+
+/// The bf16 forward written out: per output, `vdpbf16ps` steps over K pairs in order from +0,
+/// an odd K padded with `+0 × −0`.
+fn naive_forward(g: &Conv2dGeom, x: &[f32], w: &[f32]) -> Vec<f32> {
+    let kk = g.c_in * g.kh * g.kw;
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let mut y = vec![0f32; g.y_len()];
+    let bf = |v: f32| f32_to_bf16(v) as u32;
+    for img in 0..g.n {
+        for co in 0..g.c_out {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = 0f32;
+                    for p in 0..kk.div_ceil(2) {
+                        let (k0, k1) = (2 * p, 2 * p + 1);
+                        let a = bf(w[co * kk + k0]) << 16
+                            | if k1 < kk { bf(w[co * kk + k1]) } else { 0 };
+                        let b = bf(col(g, x, img, k0, oy, ox)) << 16
+                            | if k1 < kk { bf(col(g, x, img, k1, oy, ox)) } else { 0x8000 };
+                        acc = dp_pair(acc, a, b);
+                    }
+                    y[((img * g.c_out + co) * oh + oy) * ow + ox] = acc;
+                }
+            }
+        }
+    }
+    y
+}
+
+/// The three passes in f64 and their magnitudes Σ|a·b| (for the summation bound).
+struct Exact {
+    y: Vec<f64>,
+    dx: Vec<f64>,
+    dw: Vec<f64>,
+    my: Vec<f64>,
+    mdx: Vec<f64>,
+    mdw: Vec<f64>,
+}
+
+fn exact(g: &Conv2dGeom, x: &[f32], w: &[f32], dy: &[f32]) -> Exact {
+    let kk = g.c_in * g.kh * g.kw;
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let z = |n| vec![0f64; n];
+    let mut e = Exact {
+        y: z(g.y_len()),
+        dx: z(g.x_len()),
+        dw: z(g.w_len()),
+        my: z(g.y_len()),
+        mdx: z(g.x_len()),
+        mdw: z(g.w_len()),
+    };
+    for img in 0..g.n {
+        for co in 0..g.c_out {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let yi = ((img * g.c_out + co) * oh + oy) * ow + ox;
+                    let d = dy[yi] as f64;
+                    for k in 0..kk {
+                        let (c, ky, kx) = (k / (g.kh * g.kw), k / g.kw % g.kh, k % g.kw);
+                        let iy = (oy * g.sh + ky) as isize - g.ph as isize;
+                        let ix = (ox * g.sw + kx) as isize - g.pw as isize;
+                        if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
+                            continue;
+                        }
+                        let xi = ((img * g.c_in + c) * g.h + iy as usize) * g.w + ix as usize;
+                        let (xv, wv) = (x[xi] as f64, w[co * kk + k] as f64);
+                        e.y[yi] += wv * xv;
+                        e.my[yi] += (wv * xv).abs();
+                        e.dx[xi] += wv * d;
+                        e.mdx[xi] += (wv * d).abs();
+                        e.dw[co * kk + k] += xv * d;
+                        e.mdw[co * kk + k] += (xv * d).abs();
+                    }
+                }
+            }
+        }
+    }
+    e
+}
+
+/// `|got − want| ≤ (terms + 2)·2⁻²⁴·mag` elementwise: f32 summation's worst case.
+fn within(what: &str, got: &[f32], want: &[f64], mag: &[f64], terms: usize) {
+    let k = (terms as f64 + 2.0) * f32::EPSILON as f64;
+    for (i, ((&g, &w), &m)) in got.iter().zip(want).zip(mag).enumerate() {
+        let tol = k * m + 1e-30;
+        assert!(
+            (g as f64 - w).abs() <= tol,
+            "{what}[{i}]: {g} against {w}, off by {:.3e} > {tol:.3e}",
+            (g as f64 - w).abs()
+        );
+    }
+}
+
+/// Norm-wise relative error of `got` against `want`.
+fn rel(got: &[f32], want: &[f64]) -> f64 {
+    let num: f64 = got.iter().zip(want).map(|(&g, &w)| (g as f64 - w).powi(2)).sum();
+    let den: f64 = want.iter().map(|w| w * w).sum();
+    (num / den.max(1e-300)).sqrt()
+}
+
+type Passes = (Vec<f32>, Vec<f32>, Vec<f32>);
+
+fn passes(path: Bf16Path, g: &Conv2dGeom, t: &Tuning, x: &[f32], w: &[f32], dy: &[f32]) -> Passes {
+    let mk = bf16::micro_on(path);
+    let (mut y, mut dx, mut dw) = (vec![0f32; g.y_len()], vec![0f32; g.x_len()], vec![0f32; g.w_len()]);
+    conv::conv2d_forward_on(mk, g, t, x, w, None, &mut y);
+    conv::conv2d_backward_data_on(mk, g, t, dy, w, &mut dx);
+    conv::conv2d_backward_weight_on(mk, g, t, x, dy, &mut dw);
+    (y, dx, dw)
+}
+
+#[test]
+fn portable_forward_equals_naive_bf16_to_the_bit() {
+    for g in shapes() {
+        let [x, w, _] = conv_inputs(&g);
+        let want = bits(&naive_forward(&g, &x, &w));
+        for (ti, t) in tunings().iter().enumerate() {
+            let mut y = vec![0f32; g.y_len()];
+            conv::conv2d_forward_on(bf16::micro_on(Bf16Path::Portable), &g, t, &x, &w, None, &mut y);
+            assert!(bits(&y) == want, "{g:?}, tuning {ti}: portable bf16 forward differs from the naive one");
+        }
+    }
+}
+
+#[test]
+fn avx512bf16_equals_portable_to_the_bit() {
+    if !Bf16Path::Avx512Bf16.supported() {
+        eprintln!("no AVX512-BF16 on this CPU: only the portable path is checked");
+        return;
+    }
+    for g in shapes() {
+        let [x, w, dy] = conv_inputs(&g);
+        for (ti, t) in tunings().iter().enumerate() {
+            let p = passes(Bf16Path::Portable, &g, t, &x, &w, &dy);
+            let h = passes(Bf16Path::Avx512Bf16, &g, t, &x, &w, &dy);
+            assert!(bits(&p.0) == bits(&h.0), "{g:?}, tuning {ti}: forward");
+            assert!(bits(&p.1) == bits(&h.1), "{g:?}, tuning {ti}: backward-data");
+            assert!(bits(&p.2) == bits(&h.2), "{g:?}, tuning {ti}: backward-weight");
+        }
+    }
+}
+
+#[test]
+fn every_pass_sums_the_rounded_inputs_within_f32_bounds_and_really_rounds() {
+    let path = bf16::bf16_path();
+    for g in shapes() {
+        let [x, w, dy] = conv_inputs(&g);
+        let (xr, wr, dyr) = (rounded(&x), rounded(&w), rounded(&dy));
+        let e = exact(&g, &xr, &wr, &dyr);
+        let exact_unrounded = exact(&g, &x, &w, &dy);
+        let kk = g.c_in * g.kh * g.kw;
+        let taps = g.kh.div_ceil(g.sh) * g.kw.div_ceil(g.sw);
+        for (ti, t) in tunings().iter().enumerate() {
+            let (y, dx, dw) = passes(path, &g, t, &x, &w, &dy);
+            let what = |p: &str| format!("{g:?}, tuning {ti}, {p}");
+            within(&what("forward"), &y, &e.y, &e.my, kk + 1);
+            within(&what("backward-data"), &dx, &e.dx, &e.mdx, (g.c_out + 1) * taps + 8);
+            within(&what("backward-weight"), &dw, &e.dw, &e.mdw, g.n * g.out_h() * g.out_w() + 8);
+            // Against the unrounded inputs the error is bf16's (8 significant bits: ~1e-3
+            // norm-wise on these sums), far above f32's ~1e-7: the inputs were rounded.
+            for (p, got, want) in [
+                ("forward", &y, &exact_unrounded.y),
+                ("backward-data", &dx, &exact_unrounded.dx),
+                ("backward-weight", &dw, &exact_unrounded.dw),
+            ] {
+                let r = rel(got, want);
+                assert!((1e-4..2e-2).contains(&r), "{}: relative error {r:.2e} is not bf16's", what(p));
+            }
+        }
+    }
+}
