@@ -6,11 +6,14 @@
 # Env: REPS (alternating rounds per row, default 1; the table shows the best of them, and each
 #      round's own ratio with their median),
 #      STEPS (timed steps per run, default 5), PY (a python with torch; default: .venv-torch,
-#      created when missing).
+#      created when missing), PRECISION (fp32, the default, or bf16: ours with --precision bf16,
+#      PyTorch under torch.autocast("cpu", bfloat16) with channels_last, its fastest CPU mode).
+# The table's first line names the kernel path each engine ran: ours from its JSON, PyTorch's
+# convolution implementations from ONEDNN_VERBOSE on one small step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=$(bash benches/torch_venv.sh)
-REPS=${REPS:-1}; STEPS=${STEPS:-5}
+REPS=${REPS:-1}; STEPS=${STEPS:-5}; PRECISION=${PRECISION:-fp32}
 if [ $# -ge 4 ]; then
   ROWS=("$1 $2 $3 $4 ${5:-resnet34}")
 else
@@ -23,20 +26,23 @@ for row in "${ROWS[@]}"; do
   read -r H W B T ARCH <<<"$row"
   for _ in $(seq "$REPS"); do
     # Alternate engines so slow drifts of a shared machine hit both alike.
-    o=$(./target/release/lieposenet bench --size "$H" "$W" --batch "$B" --threads "$T" --arch "$ARCH" --steps "$STEPS")
-    t=$("$PY" benches/torch_step.py --size "$H" "$W" --batch "$B" --threads "$T" --arch "$ARCH" --steps "$STEPS")
+    o=$(./target/release/lieposenet bench --size "$H" "$W" --batch "$B" --threads "$T" --arch "$ARCH" --steps "$STEPS" --precision "$PRECISION")
+    t=$("$PY" benches/torch_step.py --size "$H" "$W" --batch "$B" --threads "$T" --arch "$ARCH" --steps "$STEPS" --precision "$PRECISION")
     echo "$row|$o|$t" >>"$OUT"
     echo "  $row: ours $o" >&2
     echo "  $row: torch $t" >&2
   done
 done
-"$PY" - "$OUT" "$CPU" <<'PYEOF'
+ONEDNN=$(ONEDNN_VERBOSE=1 "$PY" benches/torch_step.py --size 32 43 --batch 2 --steps 1 --warmup 0 --precision "$PRECISION" |
+  grep -E '^onednn_verbose.*,convolution,' | cut -d, -f6 | sort | uniq -c | sort -rn | awk '{printf "%s%s×%s", NR>1?", ":"", $1, $2}')
+"$PY" - "$OUT" "$CPU" "$ONEDNN" <<'PYEOF'
 import json, sys, collections, statistics
 rows = collections.OrderedDict()
 for line in open(sys.argv[1]):
     key, o, t = line.rstrip("\n").split("|")
     rows.setdefault(key, []).append((json.loads(o), json.loads(t)))
-print(f"CPU: {sys.argv[2]}; PyTorch {json.loads(line.split('|')[2])['torch']}")
+last_o, last_t = json.loads(line.split('|')[1]), json.loads(line.split('|')[2])
+print(f"CPU: {sys.argv[2]}; PyTorch {last_t['torch']}; ours {last_o.get('precision', 'fp32')}, PyTorch {last_t.get('precision', 'fp32')} (oneDNN convolutions: {sys.argv[3] or 'none seen'})")
 print()
 print("| input, batch, threads | train img/s ours / PyTorch | ratio | inference img/s ours / PyTorch | ratio | peak RSS ours / PyTorch | rounds' ratios train / inference (median) |")
 print("|---|---|---|---|---|---|---|")

@@ -95,7 +95,11 @@ fn naive_forward(g: &Conv2dGeom, x: &[f32], w: &[f32]) -> Vec<f32> {
                         let a = bf(w[co * kk + k0]) << 16
                             | if k1 < kk { bf(w[co * kk + k1]) } else { 0 };
                         let b = bf(col(g, x, img, k0, oy, ox)) << 16
-                            | if k1 < kk { bf(col(g, x, img, k1, oy, ox)) } else { 0x8000 };
+                            | if k1 < kk {
+                                bf(col(g, x, img, k1, oy, ox))
+                            } else {
+                                0x8000
+                            };
                         acc = dp_pair(acc, a, b);
                     }
                     y[((img * g.c_out + co) * oh + oy) * ow + ox] = acc;
@@ -172,7 +176,11 @@ fn within(what: &str, got: &[f32], want: &[f64], mag: &[f64], terms: usize) {
 
 /// Norm-wise relative error of `got` against `want`.
 fn rel(got: &[f32], want: &[f64]) -> f64 {
-    let num: f64 = got.iter().zip(want).map(|(&g, &w)| (g as f64 - w).powi(2)).sum();
+    let num: f64 = got
+        .iter()
+        .zip(want)
+        .map(|(&g, &w)| (g as f64 - w).powi(2))
+        .sum();
     let den: f64 = want.iter().map(|w| w * w).sum();
     (num / den.max(1e-300)).sqrt()
 }
@@ -181,7 +189,11 @@ type Passes = (Vec<f32>, Vec<f32>, Vec<f32>);
 
 fn passes(path: Bf16Path, g: &Conv2dGeom, t: &Tuning, x: &[f32], w: &[f32], dy: &[f32]) -> Passes {
     let mk = bf16::micro_on(path);
-    let (mut y, mut dx, mut dw) = (vec![0f32; g.y_len()], vec![0f32; g.x_len()], vec![0f32; g.w_len()]);
+    let (mut y, mut dx, mut dw) = (
+        vec![0f32; g.y_len()],
+        vec![0f32; g.x_len()],
+        vec![0f32; g.w_len()],
+    );
     conv::conv2d_forward_on(mk, g, t, x, w, None, &mut y);
     conv::conv2d_backward_data_on(mk, g, t, dy, w, &mut dx);
     conv::conv2d_backward_weight_on(mk, g, t, x, dy, &mut dw);
@@ -195,8 +207,19 @@ fn portable_forward_equals_naive_bf16_to_the_bit() {
         let want = bits(&naive_forward(&g, &x, &w));
         for (ti, t) in tunings().iter().enumerate() {
             let mut y = vec![0f32; g.y_len()];
-            conv::conv2d_forward_on(bf16::micro_on(Bf16Path::Portable), &g, t, &x, &w, None, &mut y);
-            assert!(bits(&y) == want, "{g:?}, tuning {ti}: portable bf16 forward differs from the naive one");
+            conv::conv2d_forward_on(
+                bf16::micro_on(Bf16Path::Portable),
+                &g,
+                t,
+                &x,
+                &w,
+                None,
+                &mut y,
+            );
+            assert!(
+                bits(&y) == want,
+                "{g:?}, tuning {ti}: portable bf16 forward differs from the naive one"
+            );
         }
     }
 }
@@ -213,8 +236,14 @@ fn avx512bf16_equals_portable_to_the_bit() {
             let p = passes(Bf16Path::Portable, &g, t, &x, &w, &dy);
             let h = passes(Bf16Path::Avx512Bf16, &g, t, &x, &w, &dy);
             assert!(bits(&p.0) == bits(&h.0), "{g:?}, tuning {ti}: forward");
-            assert!(bits(&p.1) == bits(&h.1), "{g:?}, tuning {ti}: backward-data");
-            assert!(bits(&p.2) == bits(&h.2), "{g:?}, tuning {ti}: backward-weight");
+            assert!(
+                bits(&p.1) == bits(&h.1),
+                "{g:?}, tuning {ti}: backward-data"
+            );
+            assert!(
+                bits(&p.2) == bits(&h.2),
+                "{g:?}, tuning {ti}: backward-weight"
+            );
         }
     }
 }
@@ -233,8 +262,20 @@ fn every_pass_sums_the_rounded_inputs_within_f32_bounds_and_really_rounds() {
             let (y, dx, dw) = passes(path, &g, t, &x, &w, &dy);
             let what = |p: &str| format!("{g:?}, tuning {ti}, {p}");
             within(&what("forward"), &y, &e.y, &e.my, kk + 1);
-            within(&what("backward-data"), &dx, &e.dx, &e.mdx, (g.c_out + 1) * taps + 8);
-            within(&what("backward-weight"), &dw, &e.dw, &e.mdw, g.n * g.out_h() * g.out_w() + 8);
+            within(
+                &what("backward-data"),
+                &dx,
+                &e.dx,
+                &e.mdx,
+                (g.c_out + 1) * taps + 8,
+            );
+            within(
+                &what("backward-weight"),
+                &dw,
+                &e.dw,
+                &e.mdw,
+                g.n * g.out_h() * g.out_w() + 8,
+            );
             // Against the unrounded inputs the error is bf16's (8 significant bits: ~1e-3
             // norm-wise on these sums), far above f32's ~1e-7: the inputs were rounded.
             for (p, got, want) in [
@@ -243,7 +284,11 @@ fn every_pass_sums_the_rounded_inputs_within_f32_bounds_and_really_rounds() {
                 ("backward-weight", &dw, &exact_unrounded.dw),
             ] {
                 let r = rel(got, want);
-                assert!((1e-4..2e-2).contains(&r), "{}: relative error {r:.2e} is not bf16's", what(p));
+                assert!(
+                    (1e-4..2e-2).contains(&r),
+                    "{}: relative error {r:.2e} is not bf16's",
+                    what(p)
+                );
             }
         }
     }

@@ -23,7 +23,16 @@ pub(super) fn tile(kp: usize, a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
 #[target_feature(enable = "avx512f,avx512bf16")]
 unsafe fn kernel(a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
     // SAFETY: forwarded; the tile is MR rows of NR floats at stride NR.
-    unsafe { kernel_raw(a.len() / MR, a.as_ptr(), b.as_ptr(), tile.as_mut_ptr(), NR, true) }
+    unsafe {
+        kernel_raw(
+            a.len() / MR,
+            a.as_ptr(),
+            b.as_ptr(),
+            tile.as_mut_ptr(),
+            NR,
+            true,
+        )
+    }
 }
 
 /// The microkernel on raw pointers: `C (+)=` over `kp` pairs, C at row stride `rsc`

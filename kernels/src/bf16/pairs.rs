@@ -95,14 +95,21 @@ mod avx512 {
         let padv = _mm512_set1_epi32(pad as i32);
         for p in 0..k.div_ceil(2) {
             for l0 in (0..lanes).step_by(16) {
-                let m: __mmask16 = if lanes - l0 >= 16 { 0xFFFF } else { (1u16 << (lanes - l0)) - 1 };
+                let m: __mmask16 = if lanes - l0 >= 16 {
+                    0xFFFF
+                } else {
+                    (1u16 << (lanes - l0)) - 1
+                };
                 // SAFETY: lanes l0.. of steps 2p and 2p + 1 (< k) lie inside the panel; the
                 // mask keeps every access inside its step. Both reads precede the store, and
                 // step p ≤ 2p has been read already.
                 unsafe {
                     let hi = round(_mm512_maskz_loadu_epi32(m, base.add(2 * p * lanes + l0)));
                     let lo = if 2 * p + 1 < k {
-                        round(_mm512_maskz_loadu_epi32(m, base.add((2 * p + 1) * lanes + l0)))
+                        round(_mm512_maskz_loadu_epi32(
+                            m,
+                            base.add((2 * p + 1) * lanes + l0),
+                        ))
                     } else {
                         padv
                     };
@@ -127,9 +134,22 @@ mod tests {
             return;
         }
         let specials = [
-            0u32, 0x8000_0000, 1, 0x8000_0001, 0x007F_FFFF, 0x0080_0000, 0x3F80_8000, 0x3F81_8000,
-            0x7F7F_FFFF, 0xFF7F_FFFF, 0x7F80_0000, 0xFF80_0000, 0x7F80_0001, 0xFFC0_0001,
-            0x7FFF_FFFF, 0x3F80_7FFF,
+            0u32,
+            0x8000_0000,
+            1,
+            0x8000_0001,
+            0x007F_FFFF,
+            0x0080_0000,
+            0x3F80_8000,
+            0x3F81_8000,
+            0x7F7F_FFFF,
+            0xFF7F_FFFF,
+            0x7F80_0000,
+            0xFF80_0000,
+            0x7F80_0001,
+            0xFFC0_0001,
+            0x7FFF_FFFF,
+            0x3F80_7FFF,
         ];
         let mut s = 0x9E37_79B9_7F4A_7C15u64;
         for k in [1usize, 2, 3, 7, 64] {
@@ -139,7 +159,11 @@ mod tests {
                         s ^= s << 13;
                         s ^= s >> 7;
                         s ^= s << 17;
-                        f32::from_bits(if i % 5 == 0 { specials[i % specials.len()] } else { s as u32 })
+                        f32::from_bits(if i % 5 == 0 {
+                            specials[i % specials.len()]
+                        } else {
+                            s as u32
+                        })
                     })
                     .collect();
                 for pad in [0, 0x8000] {
@@ -147,8 +171,10 @@ mod tests {
                     panel_scalar(&mut v, k, lanes, pad);
                     // SAFETY: checked features; w holds k × lanes floats.
                     unsafe { avx512::panel(&mut w, k, lanes, pad) };
-                    let (a, b): (Vec<u32>, Vec<u32>) =
-                        (v.iter().map(|x| x.to_bits()).collect(), w.iter().map(|x| x.to_bits()).collect());
+                    let (a, b): (Vec<u32>, Vec<u32>) = (
+                        v.iter().map(|x| x.to_bits()).collect(),
+                        w.iter().map(|x| x.to_bits()).collect(),
+                    );
                     assert_eq!(a, b, "k {k}, {lanes} lanes, pad {pad:#x}");
                 }
             }
