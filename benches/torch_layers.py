@@ -22,6 +22,7 @@ def main():
     ap.add_argument("ours", nargs="?", default="-")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     src = sys.stdin if a.ours == "-" else open(a.ours)
@@ -33,7 +34,7 @@ def main():
     with torch.no_grad():
         for r in rows:
             n, ci, h, w, co, k, s, p = (r[x] for x in ("n", "c_in", "h", "w", "c_out", "k", "stride", "pad"))
-            _, (fwd, bwd_data, bwd_weight) = conv_calls(n, ci, h, w, co, k, s, p)
+            _, (fwd, bwd_data, bwd_weight) = conv_calls(n, ci, h, w, co, k, s, p, a.precision == "bf16")
             tt = [median_secs(fwd, a.reps),
                   median_secs(bwd_data, a.reps) if r["bwd_data_ms"] is not None else None,
                   median_secs(bwd_weight, a.reps)]

@@ -247,3 +247,43 @@ fn bf16_gemm_on_tiny_shapes() {
         assert_eq!(bits(&c), bits(&want), "bf16 m={m} n={n} k={k}");
     }
 }
+
+#[test]
+fn bf16_conv_passes_on_tiny_shapes() {
+    // The conv driver on the portable pair kernel (in-place pair conversion of packed panels,
+    // edge tiles through the buffer, an odd K), against f32 convolution of the rounded inputs.
+    use lieposenet_kernels::bf16::{bf16_to_f32, f32_to_bf16, micro_on, Bf16Path};
+    use lieposenet_kernels::conv::{self, Tuning};
+    let mk = micro_on(Bf16Path::Portable);
+    let t = Tuning::default();
+    let g = lieposenet_kernels::Conv2dGeom {
+        sw: 2,
+        ..geom(1, 3, (4, 5), 9, (3, 1, 1))
+    };
+    let r = |v: Vec<f32>| {
+        v.into_iter()
+            .map(|x| bf16_to_f32(f32_to_bf16(x)))
+            .collect::<Vec<f32>>()
+    };
+    let (x, w, dy) = (
+        vals(g.x_len(), 70),
+        vals(g.w_len(), 71),
+        vals(g.y_len(), 72),
+    );
+    let (xr, wr, dyr) = (r(x.clone()), r(w.clone()), r(dy.clone()));
+    let mut y = vec![0f32; g.y_len()];
+    let mut want = y.clone();
+    conv::conv2d_forward_on(mk, &g, &t, &x, &w, None, &mut y);
+    naive::conv2d_forward(&g, &xr, &wr, &mut want);
+    close(&y, &want, "bf16 forward");
+    let mut dx = vec![0f32; g.x_len()];
+    let mut want = dx.clone();
+    conv::conv2d_backward_data_on(mk, &g, &t, &dy, &w, &mut dx);
+    naive::conv2d_backward_data(&g, &dyr, &wr, &mut want);
+    close(&dx, &want, "bf16 backward-data");
+    let mut dw = vec![0f32; g.w_len()];
+    let mut want = dw.clone();
+    conv::conv2d_backward_weight_on(mk, &g, &t, &x, &dy, &mut dw);
+    naive::conv2d_backward_weight(&g, &xr, &dyr, &mut want);
+    close(&dw, &want, "bf16 backward-weight");
+}

@@ -28,8 +28,8 @@ pub struct BenchArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Arithmetic of the convolutions (see `train --precision`).
-    #[arg(long, value_enum, default_value_t = super::Precision::Fp32)]
-    pub precision: super::Precision,
+    #[arg(long, value_enum, default_value_t = super::precision::Precision::Fp32)]
+    pub precision: super::precision::Precision,
     /// Per-layer breakdown instead: time forward, backward-data and backward-weight of every
     /// distinct convolution of the network at this size and batch (JSON lines).
     #[arg(long)]

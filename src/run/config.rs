@@ -22,7 +22,7 @@ pub struct TrainConfig {
     pub arch: Arch,
     /// The convolutions' arithmetic (`--precision`); runs saved before it existed are fp32.
     #[serde(default)]
-    pub precision: super::Precision,
+    pub precision: super::precision::Precision,
     pub hidden: usize,
     pub activation: Activation,
     pub dropout: f32,
@@ -107,7 +107,7 @@ impl Default for TrainConfig {
             test_every: default_test_every(),
             loss: LossKind::LieFull,
             arch: Arch::ResNet34,
-            precision: super::Precision::Fp32,
+            precision: super::precision::Precision::Fp32,
             hidden: 2048,
             activation: Activation::Relu,
             dropout: 0.0,

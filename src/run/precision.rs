@@ -11,17 +11,13 @@ use lieposenet_kernels as k;
 
 cli_enum! {
     /// The arithmetic of the convolutions (`--precision`).
+    #[derive(Default)]
     pub enum Precision {
+        #[default]
         Fp32 = "fp32",
         Bf16 = "bf16",
     }
     parse_error = |s| format!("unknown precision {s:?}; expected fp32 or bf16");
-}
-
-impl Default for Precision {
-    fn default() -> Self {
-        Precision::Fp32
-    }
 }
 
 /// Makes `p` the process's precision. bf16 on a CPU without AVX512-BF16 is refused, naming

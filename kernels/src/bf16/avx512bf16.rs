@@ -24,7 +24,7 @@ pub(super) fn tile(kp: usize, a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
 unsafe fn kernel(a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
     // SAFETY: forwarded; the tile is MR rows of NR floats at stride NR.
     unsafe {
-        kernel_raw(
+        kernel_raw::<2>(
             a.len() / MR,
             a.as_ptr(),
             b.as_ptr(),
@@ -42,7 +42,7 @@ unsafe fn kernel(a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
 /// AVX-512F and AVX512-BF16 must be available; `a` must hold `kp * MR` words, `b`
 /// `kp * NR`, and `c` must be valid for `MR` rows of `NR` floats at stride `rsc`.
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn kernel_raw(
+unsafe fn kernel_raw<const NV: usize>(
     kp: usize,
     a: *const u32,
     b: *const u32,
@@ -50,37 +50,36 @@ unsafe fn kernel_raw(
     rsc: usize,
     accumulate: bool,
 ) {
-    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
     if accumulate {
         for (r, v) in acc.iter_mut().enumerate() {
-            // SAFETY: row r of C holds NR = 32 floats: two vectors.
-            unsafe {
-                v[0] = _mm512_loadu_ps(t.add(r * rsc));
-                v[1] = _mm512_loadu_ps(t.add(r * rsc + 16));
+            for (q, vq) in v.iter_mut().enumerate() {
+                // SAFETY: row r of C holds NV × 16 floats.
+                unsafe { *vq = _mm512_loadu_ps(t.add(r * rsc + 16 * q)) };
             }
         }
     }
     for p in 0..kp {
-        // SAFETY: pair step p of the panels: NR words of B (two 64-byte vectors) and MR of A.
+        // SAFETY: pair step p of the panels: NV × 16 words of B and MR of A.
         unsafe {
-            let bp = b.add(p * NR);
-            let (b0, b1) = (
-                _mm512_loadu_si512(bp.cast()),
-                _mm512_loadu_si512(bp.add(16).cast()),
-            );
+            let bp = b.add(p * NV * 16);
+            let mut bv = [_mm512_setzero_si512(); NV];
+            for (q, x) in bv.iter_mut().enumerate() {
+                *x = _mm512_loadu_si512(bp.add(16 * q).cast());
+            }
             let ap = a.add(p * MR);
             for (r, v) in acc.iter_mut().enumerate() {
                 let av = _mm512_set1_epi32(*ap.add(r) as i32);
-                dp(&mut v[0], av, b0);
-                dp(&mut v[1], av, b1);
+                for (vq, &x) in v.iter_mut().zip(&bv) {
+                    dp(vq, av, x);
+                }
             }
         }
     }
     for (r, v) in acc.iter().enumerate() {
-        // SAFETY: as the loads above.
-        unsafe {
-            _mm512_storeu_ps(t.add(r * rsc), v[0]);
-            _mm512_storeu_ps(t.add(r * rsc + 16), v[1]);
+        for (q, vq) in v.iter().enumerate() {
+            // SAFETY: as the loads above.
+            unsafe { _mm512_storeu_ps(t.add(r * rsc + 16 * q), *vq) };
         }
     }
 }
@@ -98,7 +97,23 @@ pub(super) unsafe fn micro_tile(
     accumulate: bool,
 ) {
     // SAFETY: forwarded contract; pair words are as large and aligned as f32.
-    unsafe { kernel_raw(kc, a.cast(), b.cast(), c, rsc, accumulate) }
+    unsafe { kernel_raw::<2>(kc, a.cast(), b.cast(), c, rsc, accumulate) }
+}
+
+/// [`micro_tile`] on 8 × 48 tiles (three vectors of B, 24 accumulators).
+///
+/// # Safety
+/// As [`micro_tile`], with 48-column panels and C tiles.
+pub(super) unsafe fn micro_tile_48(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+) {
+    // SAFETY: forwarded contract; pair words are as large and aligned as f32.
+    unsafe { kernel_raw::<3>(kc, a.cast(), b.cast(), c, rsc, accumulate) }
 }
 
 /// `acc = vdpbf16ps(acc, a, b)` with A as the first source: when both sources hold a NaN

@@ -29,25 +29,56 @@ pub(super) unsafe fn micro_tile(
     rsc: usize,
     accumulate: bool,
 ) {
+    // SAFETY: forwarded contract.
+    unsafe { tile_n::<NR>(kc, a, b, c, rsc, accumulate) }
+}
+
+/// [`micro_tile`] on 8 × 48 tiles.
+///
+/// # Safety
+/// As [`micro_tile`], with 48-column panels and C tiles.
+pub(super) unsafe fn micro_tile_48(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+) {
+    // SAFETY: forwarded contract.
+    unsafe { tile_n::<48>(kc, a, b, c, rsc, accumulate) }
+}
+
+/// The pair kernel on `MR × N` tiles: [`dp_pair`] per element over the pairs in order.
+///
+/// # Safety
+/// `a` holds `kc * MR` words, `b` `kc * N`; `c` is valid for `MR` rows of `N` floats at stride
+/// `rsc`.
+unsafe fn tile_n<const N: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+) {
     // SAFETY: forwarded contract; pair words are as large and aligned as f32.
     let (a, b) = unsafe {
         (
             std::slice::from_raw_parts(a as *const u32, kc * MR),
-            std::slice::from_raw_parts(b as *const u32, kc * NR),
+            std::slice::from_raw_parts(b as *const u32, kc * N),
         )
     };
-    let mut t = [0f32; MR * NR];
     for r in 0..MR {
-        if accumulate {
-            // SAFETY: row r of C holds NR floats.
-            let src = unsafe { std::slice::from_raw_parts(c.add(r * rsc), NR) };
-            t[r * NR..][..NR].copy_from_slice(src);
+        // SAFETY: row r of C holds N floats; nothing else touches C during the call.
+        let row = unsafe { std::slice::from_raw_parts_mut(c.add(r * rsc), N) };
+        if !accumulate {
+            row.fill(0.0);
         }
-    }
-    tile(kc, a, b, &mut t);
-    for r in 0..MR {
-        // SAFETY: as above; nothing else touches C during the call.
-        let dst = unsafe { std::slice::from_raw_parts_mut(c.add(r * rsc), NR) };
-        dst.copy_from_slice(&t[r * NR..][..NR]);
+        for (ap, bp) in a.chunks_exact(MR).zip(b.chunks_exact(N)) {
+            for (t, &bw) in row.iter_mut().zip(bp) {
+                *t = dp_pair(*t, ap[r], bw);
+            }
+        }
     }
 }

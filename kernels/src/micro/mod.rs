@@ -58,9 +58,9 @@ impl Micro {
         }
     }
 
-    /// A bf16 pair kernel (see [`Micro::pairs`]) of 8 × 32 tiles on `isa`'s packers, for the
+    /// A bf16 pair kernel (see [`Micro::pairs`]) of 8 × `nr` tiles on `isa`'s packers, for the
     /// kernels `crate::bf16` defines. Edge tiles go through a buffer.
-    pub(crate) const fn bf16_pairs(isa: Isa, tile: TileFn) -> Micro {
+    pub(crate) const fn bf16_pairs(isa: Isa, nr: usize, tile: TileFn) -> Micro {
         #[cfg(target_arch = "x86_64")]
         let pack_t: kernel::PackTFn = match isa {
             Isa::Avx2 | Isa::Avx512 => avx2::pack_t,
@@ -71,7 +71,7 @@ impl Micro {
         Micro {
             isa,
             mr: 8,
-            nr: 32,
+            nr,
             tile,
             partial: None,
             pack_t,
