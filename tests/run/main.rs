@@ -7,6 +7,7 @@
 mod common;
 
 mod cli;
+mod e2e_bf16;
 mod e2e_folds;
 mod e2e_layouts;
 mod e2e_train;
