@@ -300,3 +300,51 @@ fn every_pass_sums_the_rounded_inputs_within_f32_bounds_and_really_rounds() {
         }
     }
 }
+
+/// The bf16 Winograd forward and backward-data (only `benches/bf16_choice.rs` runs them):
+/// their error against f64 is bf16's amplified by the transforms (measured 3.9e-3 for F2 and
+/// 2.5e-2 for F4 against bf16 direct's 2.1e-3), prepared weights give the same bits, and the
+/// two paths agree to the bit.
+#[test]
+fn bf16_winograd_is_bf16_accurate_and_bit_identical_across_paths() {
+    use lieposenet_kernels::winograd::{Plan, Tile};
+    let g = conv_square(2, 64, (8, 11), 64, (3, 1, 1));
+    let [x, w, dy] = conv_inputs(&g);
+    let e = exact(&g, &x, &w, &dy);
+    let scale = vec![1.0f32; g.c_out];
+    for (tile, bound) in [(Tile::F2, 8e-3), (Tile::F4, 5e-2)] {
+        let run = |path: Bf16Path| {
+            let p = Plan::new(bf16::micro_on(path), &g, tile);
+            let (mut y, mut yp, mut dx) = (
+                vec![0f32; g.y_len()],
+                vec![0f32; g.y_len()],
+                vec![0f32; g.x_len()],
+            );
+            p.forward(&x, &w, &mut y);
+            p.forward_prepared(&p.prepare_forward_scaled(&w, &scale), &x, &mut yp);
+            p.backward_data(&dy, &w, &mut dx);
+            (y, yp, dx)
+        };
+        let (y, yp, dx) = run(Bf16Path::Portable);
+        assert!(
+            bits(&y) == bits(&yp),
+            "{tile:?}: prepared weights change the bits"
+        );
+        let (ry, rdx) = (rel(&y, &e.y), rel(&dx, &e.dx));
+        assert!(
+            ry < bound && rdx < bound,
+            "{tile:?}: errors {ry:.2e} / {rdx:.2e} over {bound:.0e}"
+        );
+        assert!(
+            ry > 1e-4,
+            "{tile:?}: error {ry:.2e} is f32's: nothing was rounded"
+        );
+        if Bf16Path::Avx512Bf16.supported() {
+            let (hy, _, hdx) = run(Bf16Path::Avx512Bf16);
+            assert!(
+                bits(&hy) == bits(&y) && bits(&hdx) == bits(&dx),
+                "{tile:?}: paths differ"
+            );
+        }
+    }
+}

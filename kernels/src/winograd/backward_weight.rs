@@ -40,6 +40,10 @@ pub fn backward_weight(g: &Conv2dGeom, tile: Tile, x: &[f32], dy: &[f32], dw: &m
 impl Plan<'_> {
     /// [`backward_weight`] on this plan's microkernel.
     pub fn backward_weight(&self, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+        assert!(
+            !self.micro.pairs,
+            "winograd: backward-weight has no bf16 pair-kernel path"
+        );
         let g = self.g;
         g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
         if dw.is_empty() {

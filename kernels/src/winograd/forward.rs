@@ -157,8 +157,11 @@ impl FwdPlan {
 }
 
 /// Forward Winograd convolution of geometry `g` (3×3, stride 1) with kernels from `wt(co, ci)`.
+/// On a bf16 pair kernel the transformed weights and tiles are rounded to bf16 before the
+/// GEMMs (only `benches/bf16_choice.rs` runs this: `--precision bf16` keeps f32 Winograd).
 fn conv_core<K: Shape>(micro: &Micro, g: &Conv2dGeom, wt: &Weights, x: &[f32], y: &mut [f32]) {
-    let u = transform_weights::<K>(micro, g.c_out, g.c_in, wt);
+    let mut u = transform_weights::<K>(micro, g.c_out, g.c_in, wt);
+    crate::bf16::pairs::to_pairs(micro, &mut u, g.c_in, crate::bf16::pairs::Operand::A);
     conv_core_u::<K>(micro, g, &u, x, y);
     give_scratch(u);
 }
@@ -195,6 +198,8 @@ fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y:
             c.resize(t * cxs, 0.0);
 
             input_block::<K>(isa, &tl, c_in, x, t0, nt, nr, npan, vxs, v);
+            crate::bf16::pairs::to_pairs(micro, v, c_in, crate::bf16::pairs::Operand::B);
+            let kc = if micro.pairs { c_in.div_ceil(2) } else { c_in };
 
             for xi in 0..t {
                 for jp in 0..npan {
@@ -205,7 +210,7 @@ fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y:
                         // all by the sizes set above.
                         unsafe {
                             micro.tile(
-                                c_in,
+                                kc,
                                 u.as_ptr().add(((p0 + ip) * t + xi) * c_in * mr),
                                 v.as_ptr().add(xi * vxs + jp * c_in * nr),
                                 c.as_mut_ptr().add(xi * cxs + ip * mr * nbr + jp * nr),

@@ -80,6 +80,7 @@ impl Plan<'_> {
             self.tile,
             transform_weights_into(micro, g.c_out, g.c_in, &wt, &mut u)
         );
+        crate::bf16::pairs::to_pairs(micro, &mut u, g.c_in, crate::bf16::pairs::Operand::A);
         u
     }
 }
