@@ -81,8 +81,8 @@ fn every_file_parses_and_names_its_case() {
         total += std::fs::metadata(&path).unwrap().len();
         n += 1;
     }
-    // 15 op and block cases, and the ResNet34 step (f32 and f64) for three seeds.
-    assert_eq!(n, 23, "expected 23 fixture files");
+    // 15 op and block cases, the ResNet34 step (f32 and f64) for three seeds, and the bf16 step.
+    assert_eq!(n, 24, "expected 24 fixture files");
     assert!(total < 3 << 20, "fixtures grew to {total} bytes");
 }
 
