@@ -68,6 +68,10 @@ impl Adam {
             "Adam: state of {name} has the wrong length"
         );
         let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
+        // 1 − β in f64, then rounded, as PyTorch passes them: 1 − 0.999f32 is 1.3e-5 off
+        // 0.001, which made every step 6.4e-6 (relative) larger than PyTorch's
+        // (tests/torch_parity's Adam deltas on the small tensors show it).
+        let (ob1, ob2) = ((1.0 - self.beta1) as f32, (1.0 - self.beta2) as f32);
         let bc1 = 1.0 - self.beta1.powi(self.t as i32);
         let bc2 = 1.0 - self.beta2.powi(self.t as i32);
         let step = (lr / bc1) as f32;
@@ -76,6 +80,8 @@ impl Adam {
         let c = AdamConsts {
             b1,
             b2,
+            ob1,
+            ob2,
             step,
             rbc2,
             eps,
@@ -105,6 +111,9 @@ impl Adam {
 struct AdamConsts {
     b1: f32,
     b2: f32,
+    /// 1 − β₁, 1 − β₂.
+    ob1: f32,
+    ob2: f32,
     step: f32,
     rbc2: f32,
     eps: f32,
@@ -125,8 +134,8 @@ fn adam_chunk_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &A
     let (p, g, m, v) = (&mut p[..n], &g[..n], &mut m[..n], &mut v[..n]);
     for i in 0..n {
         let gi = g[i] + c.wd * p[i];
-        m[i] = c.b1 * m[i] + (1.0 - c.b1) * gi;
-        v[i] = c.b2 * v[i] + (1.0 - c.b2) * gi * gi;
+        m[i] = c.b1 * m[i] + c.ob1 * gi;
+        v[i] = c.b2 * v[i] + c.ob2 * gi * gi;
         p[i] -= c.step * m[i] / (v[i].sqrt() * c.rbc2 + c.eps);
     }
 }
