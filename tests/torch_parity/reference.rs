@@ -4,6 +4,12 @@
 
 use std::collections::HashMap;
 
+/// `tests/fixtures/parity`, or `LIEPOSENET_PARITY_FIXTURES` (a regenerated set).
+pub fn dir() -> String {
+    std::env::var("LIEPOSENET_PARITY_FIXTURES")
+        .unwrap_or_else(|_| format!("{}/tests/fixtures/parity", env!("CARGO_MANIFEST_DIR")))
+}
+
 /// One `parity_*` fixture: every tensor as f64 (stored F32 or F64), and the metadata.
 pub struct Fixture {
     pub case: String,
@@ -13,8 +19,7 @@ pub struct Fixture {
 
 impl Fixture {
     pub fn load(case: &str) -> Fixture {
-        let dir = std::env::var("LIEPOSENET_FIXTURES")
-            .unwrap_or_else(|_| format!("{}/tests/fixtures/torch", env!("CARGO_MANIFEST_DIR")));
+        let dir = dir();
         let path = format!("{dir}/{case}.safetensors");
         let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).expect("header");
@@ -102,6 +107,8 @@ pub struct Measure {
     pub torch_max: f64,
     /// Entries left out of the comparison (Adam deltas of a near-zero gradient).
     pub masked: usize,
+    /// Of those, the ones that moved by more than lr (set by the caller).
+    pub over_lr: usize,
     /// A sketched Adam delta: (entries PyTorch float32 flipped, the flips expected of
     /// PyTorch's gradient error, ‖ref‖₂), for the flip allowance of its bound.
     pub flips: Option<(f64, f64, f64)>,
@@ -160,6 +167,7 @@ pub fn measure(fx: &Fixture, q: &str, name: &str, j: usize, ours: &[f32]) -> Mea
         torch_rms,
         torch_max,
         masked,
+        over_lr: 0,
         flips,
         jac: None,
     }

@@ -144,6 +144,7 @@ pub fn run_case(fx: &Fixture) -> Vec<Measure> {
         torch_rms: fx.req("lossn")[0],
         torch_max: 0.0,
         masked: 0,
+        over_lr: 0,
         flips: None,
         jac: Some((j, j)),
     });
@@ -266,19 +267,17 @@ fn loss_param_jacobian(l: &dyn PoseLoss, out: &[f32], poses: &[Pose]) -> Vec<Vec
 }
 
 /// The Adam delta's measure; the left-out entries (`dm.*`) must still be steps of at most lr
-/// (Adam's first step is `lr·m̂/(√v̂ + ε)`, `|m̂| = √v̂`), plus the weight's own f32 rounding.
+/// (Adam's first step is `lr·m̂/(√v̂ + ε)`, `|m̂| = √v̂`), plus the weight's own f32 rounding:
+/// those over it are counted in `over_lr`.
 fn delta_measure(fx: &Fixture, name: &str, j: usize, delta: &[f32]) -> Measure {
-    if let Some(mask) = fx.get(&format!("dm.{name}")) {
-        for &i in mask {
-            let d = delta[i as usize] as f64;
-            assert!(
-                d.abs() <= LR * 1.01,
-                "{}: Adam delta of {name}[{i}] is {d:e}, over lr",
-                fx.case
-            );
-        }
-    }
-    measure(fx, "d", name, j, delta)
+    let over = fx.get(&format!("dm.{name}")).map_or(0, |mask| {
+        mask.iter()
+            .filter(|&&i| (delta[i as usize] as f64).abs() > LR * 1.01)
+            .count()
+    });
+    let mut m = measure(fx, "d", name, j, delta);
+    m.over_lr = over;
+    m
 }
 
 /// Flips allowed in a sketched Adam delta beyond the expected count (see [`bounds`]).
@@ -374,10 +373,10 @@ pub fn check(cases: &[&str]) {
                         if m.masked > 0 { format!(" [{} left out]", m.masked) } else { String::new() }
                     );
                 }
-                if m.rms > br || m.max.is_some_and(|x| x > bm) {
+                if m.rms > br || m.max.is_some_and(|x| x > bm) || m.over_lr > 0 {
                     failures.push(format!(
-                        "{case} {policy:?} {}: rms {:.2e} (bound {br:.2e}, PyTorch f32 {:.2e}), max {:?} (bound {bm:.2e}, PyTorch f32 {:.2e})",
-                        m.what, m.rms, m.torch_rms, m.max, m.torch_max
+                        "{case} {policy:?} {}: rms {:.2e} (bound {br:.2e}, PyTorch f32 {:.2e}), max {:?} (bound {bm:.2e}, PyTorch f32 {:.2e}), left-out entries over lr: {}",
+                        m.what, m.rms, m.torch_rms, m.max, m.torch_max, m.over_lr
                     ));
                 }
             }
