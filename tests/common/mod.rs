@@ -210,30 +210,6 @@ pub const CONV_CASES: [&str; 6] = [
 ];
 
 /// Loads `tests/fixtures/torch/<case>.safetensors`: tensors by key, and the metadata.
-/// The ResNet34 training-step fixtures (`resnet34_step_s<seed>`), one per seed that the
-/// generator's margin rule accepted (no ReLU or max-pool decision within rounding of its
-/// threshold; see `TIE_MARGIN` in tests/fixtures/make_fixtures.py), in seed order.
-#[allow(dead_code)]
-pub fn step_fixtures() -> Vec<String> {
-    let dir = std::env::var("LIEPOSENET_FIXTURES")
-        .unwrap_or_else(|_| format!("{}/tests/fixtures/torch", env!("CARGO_MANIFEST_DIR")));
-    let mut v: Vec<String> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("{dir}: {e}"))
-        .filter_map(|e| {
-            let n = e.ok()?.file_name().into_string().ok()?;
-            let s = n.strip_suffix(".safetensors")?;
-            (s.starts_with("resnet34_step_s") && !s.ends_with("_f64")).then(|| s.to_string())
-        })
-        .collect();
-    v.sort();
-    assert!(
-        v.len() >= 3,
-        "{dir}: {} ResNet34 step fixtures, want 3 seeds",
-        v.len()
-    );
-    v
-}
-
 pub fn fixture(
     case: &str,
 ) -> (

@@ -83,7 +83,7 @@ fn errors(x: &Tensor, w: &Tensor, dy: &Tensor, ex: &[Vec<f64>; 3]) -> [f64; 3] {
     let mut tape = Tape::new();
     let xv = tape.leaf(x.clone());
     let xs = tape.share(&xv);
-    let y = ops::conv2d(&mut tape, &mut store, xs, wid, ConvCfg::new(1, 1));
+    let y = ops::conv2d(&mut tape, &store, xs, wid, ConvCfg::new(1, 1));
     let yv = tape.value(&y).clone();
     let g = tape.backward(y, dy.clone(), &store);
     let dx = tape.grad(&xv).cloned().expect("input gradient");

@@ -48,11 +48,13 @@ pub const F4_MARGIN: f64 = 5.0;
 const LR: f64 = 1e-4;
 const WD: f64 = 5e-4;
 
+/// A network and its weights by state-dict name, in state-dict order.
+type Named = (PoseNet, Vec<(String, Tensor)>);
+
 /// The fixtures' PoseNet (2048-wide head, `outputs` outputs) with the formula's weights, and
 /// those weights by state-dict name in state-dict order; built once per head size.
-fn formula_net(outputs: usize) -> (PoseNet, Vec<(String, Tensor)>) {
-    static NETS: OnceLock<Mutex<HashMap<usize, (PoseNet, Vec<(String, Tensor)>)>>> =
-        OnceLock::new();
+fn formula_net(outputs: usize) -> Named {
+    static NETS: OnceLock<Mutex<HashMap<usize, Named>>> = OnceLock::new();
     let mut nets = NETS.get_or_init(Default::default).lock().unwrap();
     nets.entry(outputs)
         .or_insert_with(|| {
