@@ -2,21 +2,27 @@
 //! every convolution policy a user can pick (`auto`, `off` = direct, `f2`, `f4`), against
 //! PyTorch's float64 run of the same step (`tests/fixtures/make_parity_fixtures.py`).
 //!
-//! What is compared, per case and policy, each as a whole tensor against the float64 one:
-//! the network output; the loss value; the loss gradient at the output; every running mean and
-//! variance after the forward; every parameter's gradient, the loss's own parameters
-//! (`loss.base`; `loss.s_t`, `loss.s_r`) included; and every parameter's Adam delta
-//! (after − before). The error measures are the RMS relative error `‖ours − ref‖₂ / ‖ref‖₂` and
-//! the max relative error `max|ours − ref| / max|ref|`. Tensors of more than 10 000 entries
-//! (the convolutions past the stem, fc.weight, pose_head.weight) are held by a 64-projection
-//! sketch instead (`reference::sketch`), which gives the RMS error only.
+//! Compared, per case and policy, each as a whole tensor against the float64 one: the network
+//! output; the loss value; the loss gradient at the output; every BN running mean and variance
+//! after the forward; every parameter's gradient, the loss's own parameters (`loss.base`;
+//! `loss.s_t`, `loss.s_r`) included; and every parameter's Adam delta (after − before). Measures:
+//! RMS relative error `‖ours − ref‖₂ / ‖ref‖₂` and max relative error
+//! `max|ours − ref| / max|ref|`. Tensors of more than 10 000 entries (the convolutions past the
+//! stem but `layer2.0.downsample.0`, fc.weight, pose_head.weight) are held by a 64-projection
+//! sketch instead (`reference::sketch`): their RMS error only, estimated to ~9%.
 //!
-//! The bound on each number is [`FACTOR`] × PyTorch float32's own error on that tensor (never
-//! below [`FLOOR`], f32 output rounding), computed by the generator from the full tensors.
-//! Adam's first step is ≈ −lr·sign(g + wd·w): the few entries of the small tensors whose float64
-//! `g + wd·w` is within float32 gradient error of 0 (sign a coin flip in any float32 engine) are
-//! left out (`dm.*`, the generator's `FLIP_TAU`) and held to `|delta| ≤ lr` only.
-
+//! Bounds ([`bounds`]): [`FACTOR`] × PyTorch float32's own error on that tensor (never below
+//! [`FLOOR`]), computed by the generator from the full tensors, and on top of that:
+//! - on the stages that run Winograd F(4×4) (policy `f4`, and `auto` where it picks it), × our
+//!   conv error over PyTorch float32's on that stage's shape (`error_model`; 8–18× for F4);
+//! - the loss value and the loss parameters' gradients, functions of the output alone: at
+//!   least what the output's own allowed error moves them to first order (a single scalar's
+//!   PyTorch deviation is one draw: logq's `loss.s_t` gradient cancels to 0.027);
+//! - Adam's first step is ≈ −lr·sign(g + wd·w): on the small tensors, the entries where float32
+//!   gradient error can move the float64 delta by over 1e-5·lr (`dm.*`) are left out and held to
+//!   `|delta| ≤ lr`; on sketched ones, a number of flipped entries is allowed (expected count
+//!   from PyTorch's gradient error, scaled by ours, + 3σ + [`MIN_FLIPS`]).
+//! F4 is held only on inputs whose every decision clears [`F4_MARGIN`].
 use crate::common::{formula, posenet, Rng};
 use crate::reference::{measure, Fixture, Measure};
 use lieposenet::loss::PoseLoss;
