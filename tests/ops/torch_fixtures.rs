@@ -81,8 +81,8 @@ fn every_file_parses_and_names_its_case() {
         total += std::fs::metadata(&path).unwrap().len();
         n += 1;
     }
-    // 15 op and block cases, and the ResNet34 step (f32 and f64) for three seeds.
-    assert_eq!(n, 23, "expected 23 fixture files");
+    // 15 op and block cases, and the ResNet34 step for three seeds.
+    assert_eq!(n, 20, "expected 20 fixture files");
     assert!(total < 3 << 20, "fixtures grew to {total} bytes");
 }
 
@@ -233,7 +233,7 @@ fn resnet34_formula_reproduces_stored_weight_summaries() {
     let first = std::fs::read_dir(dir())
         .unwrap()
         .filter_map(|e| e.ok()?.file_name().into_string().ok())
-        .filter(|n| n.starts_with("resnet34_step_s") && !n.ends_with("_f64.safetensors"))
+        .filter(|n| n.starts_with("resnet34_step_s"))
         .min()
         .expect("a resnet34_step_s<seed> fixture");
     let f = load(first.strip_suffix(".safetensors").unwrap());
