@@ -34,7 +34,7 @@ for row in "${ROWS[@]}"; do
   done
 done
 ONEDNN=$(ONEDNN_VERBOSE=1 "$PY" benches/torch_step.py --size 32 43 --batch 2 --steps 1 --warmup 0 --precision "$PRECISION" |
-  grep -E '^onednn_verbose.*,convolution,' | cut -d, -f6 | sort | uniq -c | sort -rn | awk '{printf "%s%s×%s", NR>1?", ":"", $1, $2}')
+  grep -E '^onednn_verbose.*,convolution,' | cut -d, -f7 | sort | uniq -c | sort -rn | awk '{printf "%s%s×%s", (NR > 1 ? ", " : ""), $1, $2}')
 "$PY" - "$OUT" "$CPU" "$ONEDNN" <<'PYEOF'
 import json, sys, collections, statistics
 rows = collections.OrderedDict()

@@ -11,13 +11,15 @@
 //! squares summed over the tensors, relative to the gradients'); per tensor the ratio is
 //! printed. Run on both kinds of layer bf16 mixes: f32 Winograd F4 on every 3×3 stride-1 layer
 //! with bf16 direct convolution elsewhere, and bf16 direct everywhere (`LIEPOSENET_WINOGRAD=off`,
-//! the closer twin of autocast; at this fixture's batch of 2 the cost model's default choice).
+//! the closer twin of autocast), every direct layer on the bf16 kernel however few its pixels.
 
 mod common;
 use common::{fixture, formula};
 use lieposenet::ops::Mode;
 use lieposenet::{Tape, Tensor};
-use lieposenet_kernels::{set_precision, set_winograd_policy, Precision, WinogradPolicy};
+use lieposenet_kernels::{
+    set_bf16_min_columns, set_precision, set_winograd_policy, Precision, WinogradPolicy,
+};
 
 const CASE: &str = "bf16_step_s1613";
 const K: usize = 64;
@@ -159,6 +161,8 @@ fn step_case(what: &str) -> (f64, f64) {
 #[test]
 fn bf16_step_is_as_close_to_float64_as_pytorch_bf16() {
     set_precision(Precision::Bf16);
+    // Every direct layer on the bf16 kernel, however few its pixels (batch 2 at 64×64).
+    set_bf16_min_columns(0);
     set_winograd_policy(WinogradPolicy::F4);
     step_case("bf16, f32 Winograd F4 on the 3×3/1 layers");
     if lieposenet_kernels::bf16::Bf16Path::Avx512Bf16.supported() {
@@ -168,4 +172,5 @@ fn bf16_step_is_as_close_to_float64_as_pytorch_bf16() {
         step_case("bf16 direct everywhere");
     }
     set_precision(Precision::Fp32);
+    set_bf16_min_columns(512);
 }

@@ -117,11 +117,12 @@ pub fn set_precision(p: Precision) {
     PRECISION.store(p as u8, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// Whether, in bf16, the 3×3 stride-1 layers may keep f32 Winograd (where the cost model
-/// says it beats the bf16 direct kernel: [`winograd::choose_bf16`]): yes unless
-/// `LIEPOSENET_BF16_WINOGRAD=off` (read once). F4 does a quarter of a direct 3×3's
+/// Whether, in bf16, the layers the cost model gives to Winograd keep f32 Winograd: yes
+/// unless `LIEPOSENET_BF16_WINOGRAD=off` (read once), which runs bf16 direct convolution on
+/// every layer. F4 does a quarter of a direct 3×3's
 /// multiplies, which outruns the bf16 kernel's gain, and its error stays f32's, where bf16
-/// Winograd would amplify bf16's rounding by its transforms (docs/benchmarks.md, bf16).
+/// Winograd would amplify bf16's rounding by its transforms: F2 to 1.9× and F4 to 12×
+/// bf16 direct's error (`benches/bf16_choice.rs`, docs/benchmarks.md).
 pub fn bf16_keeps_winograd() -> bool {
     static KEEP: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *KEEP.get_or_init(|| {
@@ -130,13 +131,32 @@ pub fn bf16_keeps_winograd() -> bool {
     })
 }
 
+static BF16_MIN_COLUMNS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(512);
+
+/// Sets the fewest GEMM columns (output pixels of the batch) at which, in bf16, a direct
+/// layer runs the bf16 kernel (default 512; 0: every direct layer), for tests and benches.
+pub fn set_bf16_min_columns(n: usize) {
+    BF16_MIN_COLUMNS.store(n, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Whether a layer that runs direct runs the bf16 kernel: in bf16, where its GEMMs have at
+/// least [`set_bf16_min_columns`]'s columns (every layer with `LIEPOSENET_BF16_WINOGRAD=off`).
+/// Below 512 (layer 4 at 64×85: 192) rounding the packed weights to bf16 pairs on every call
+/// costs more than the bf16 kernel saves: measured 1.79 ms f32 against 2.80 ms bf16 there,
+/// where 768 columns (layer 3's strided conv at 64×85) already gave 1.43 against 1.03.
+fn bf16_direct(g: &Conv2dGeom) -> bool {
+    let min = match bf16_keeps_winograd() {
+        true => BF16_MIN_COLUMNS.load(std::sync::atomic::Ordering::Relaxed),
+        false => 0,
+    };
+    precision() == Precision::Bf16 && g.n * g.out_h() * g.out_w() >= min
+}
+
 fn winograd_tile(g: &Conv2dGeom, pass: winograd::Pass) -> Option<winograd::Tile> {
-    let bf16 = precision() == Precision::Bf16;
-    if bf16 && !bf16_keeps_winograd() {
+    if precision() == Precision::Bf16 && !bf16_keeps_winograd() {
         return None;
     }
     match winograd_policy() {
-        WinogradPolicy::Auto if bf16 => winograd::choose_bf16(g, pass),
         WinogradPolicy::Auto => winograd::choose(g, pass),
         WinogradPolicy::Off => None,
         WinogradPolicy::F2 => winograd::supports(g).then_some(winograd::Tile::F2),
@@ -149,7 +169,7 @@ fn winograd_tile(g: &Conv2dGeom, pass: winograd::Pass) -> Option<winograd::Tile>
 pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::Forward) {
         Some(t) => winograd::forward(g, t, x, w, y),
-        None if precision() == Precision::Bf16 => {
+        None if bf16_direct(g) => {
             conv::conv2d_forward_on(bf16::micro(), g, &conv::Tuning::default(), x, w, None, y)
         }
         None => conv::conv2d_forward(g, x, w, y),
@@ -164,7 +184,7 @@ pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
 pub fn conv2d_forward_scaled(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: &[f32], y: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::Inference) {
         Some(t) => winograd::Plan::new(micro::Micro::active(), g, t).forward_scaled(x, w, scale, y),
-        None if precision() == Precision::Bf16 => {
+        None if bf16_direct(g) => {
             let t = conv::Tuning::default();
             conv::conv2d_forward_on(bf16::micro(), g, &t, x, w, Some(scale), y)
         }
@@ -186,7 +206,7 @@ enum FwdAlgo {
 fn fwd_algo(g: &Conv2dGeom) -> FwdAlgo {
     match winograd_tile(g, winograd::Pass::Inference) {
         Some(t) => FwdAlgo::Winograd(t),
-        None if precision() == Precision::Bf16 => FwdAlgo::Bf16,
+        None if bf16_direct(g) => FwdAlgo::Bf16,
         None if conv::forward_by_taps(g) => FwdAlgo::Taps,
         None => FwdAlgo::Im2col,
     }
@@ -259,7 +279,7 @@ pub fn conv2d_forward_prepared(g: &Conv2dGeom, p: &PreparedConv, x: &[f32], y: &
 pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::BackwardData) {
         Some(t) => winograd::backward_data(g, t, dy, w, dx),
-        None if precision() == Precision::Bf16 => {
+        None if bf16_direct(g) => {
             let t = conv::Tuning::default();
             conv::conv2d_backward_data_on(bf16::micro(), g, &t, dy, w, dx)
         }
@@ -271,7 +291,7 @@ pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32
 pub fn conv2d_backward_weight(g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::BackwardWeight) {
         Some(t) => winograd::backward_weight(g, t, x, dy, dw),
-        None if precision() == Precision::Bf16 => {
+        None if bf16_direct(g) => {
             let t = conv::Tuning::default();
             conv::conv2d_backward_weight_on(bf16::micro(), g, &t, x, dy, dw)
         }
@@ -288,7 +308,7 @@ pub fn conv_algorithm(g: &Conv2dGeom) -> String {
         Some(winograd::Tile::F4) => "wino F4",
         Some(winograd::Tile::F2x3) => "wino F2x3",
         Some(winograd::Tile::F4x3) => "wino F4x3",
-        None if precision() == Precision::Bf16 => "bf16 direct",
+        None if bf16_direct(g) => "bf16 direct",
         None => "direct",
     };
     format!(

@@ -35,12 +35,6 @@ mod model {
     pub const DIRECT_NS_PER_FLOP: f64 = 0.00525;
     /// Direct backward-weight, per FLOP.
     pub const DIRECT_BW_NS_PER_FLOP: f64 = 0.00533;
-    /// The bf16 direct kernel's time over the f32 one's, per pass (forward and inference,
-    /// backward-data, backward-weight): medians over ResNet34's eleven convolution kinds at
-    /// 128×171, batch 32, 2 threads (`bench --layers` with `LIEPOSENET_WINOGRAD=off`, fp32
-    /// against bf16), on the AVX512-BF16 Zen 5 EPYC of 2026-12-24 (ratios 0.61–0.85,
-    /// 0.47–0.81, 0.62–0.82). Packing stays f32 work, so the kernel's 1.7× is not reached.
-    pub const BF16_DIRECT: [f64; 3] = [0.68, 0.62, 0.71];
 }
 
 /// Modelled time (ns) of one pass by Winograd with `tile`.
@@ -78,14 +72,14 @@ fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
         + weights * model::NS_PER_WEIGHT_VALUE
 }
 
-/// Modelled time (ns) of the direct kernel, f32 or bf16.
-fn direct_cost(g: &Conv2dGeom, pass: Pass, bf16: bool) -> f64 {
-    let (ns, i) = match pass {
-        Pass::Forward | Pass::Inference => (model::DIRECT_NS_PER_FLOP, 0),
-        Pass::BackwardData => (model::DIRECT_NS_PER_FLOP, 1),
-        Pass::BackwardWeight => (model::DIRECT_BW_NS_PER_FLOP, 2),
-    };
-    g.flops() * ns * if bf16 { model::BF16_DIRECT[i] } else { 1.0 }
+/// Modelled time (ns) of the direct kernel.
+fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
+    match pass {
+        Pass::Forward | Pass::BackwardData | Pass::Inference => {
+            g.flops() * model::DIRECT_NS_PER_FLOP
+        }
+        Pass::BackwardWeight => g.flops() * model::DIRECT_BW_NS_PER_FLOP,
+    }
 }
 
 /// The tile for one pass of `g`, or `None` where the direct kernel is modelled cheaper (or
@@ -103,16 +97,6 @@ fn direct_cost(g: &Conv2dGeom, pass: Pass, bf16: bool) -> f64 {
 /// where the forward is direct (layer 4 at 64×85) it models the bounded tiles without the weight
 /// transform (F2x3 there, on the 8×32 kernel that suits its 32 tiles).
 pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
-    choose_against(g, pass, false)
-}
-
-/// [`choose`] against the bf16 direct kernel (`--precision bf16`): f32 Winograd only where it
-/// is modelled faster than bf16 direct convolution, whose error is larger anyway.
-pub fn choose_bf16(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
-    choose_against(g, pass, true)
-}
-
-fn choose_against(g: &Conv2dGeom, pass: Pass, bf16: bool) -> Option<Tile> {
     if !supports(g) || g.n == 0 || g.c_in == 0 || g.c_out == 0 {
         return None;
     }
@@ -134,14 +118,14 @@ fn choose_against(g: &Conv2dGeom, pass: Pass, bf16: bool) -> Option<Tile> {
             let m = micro.for_columns(g.n * t.count(g.out_h(), g.out_w()));
             cost(g, pass, t, m.mr, m.nr)
         };
-        let direct = direct_cost(g, pass, bf16);
+        let direct = direct_cost(g, pass);
         let best_bounded = Tile::ALL
             .into_iter()
             .filter(|&t| bounded(t))
             .map(|t| (t, inference_cost(t)))
             .filter(|&(_, c)| c < direct)
             .min_by(|a, b| a.1.total_cmp(&b.1));
-        return match (choose_against(g, Pass::Forward, bf16), best_bounded) {
+        return match (choose(g, Pass::Forward), best_bounded) {
             (Some(t), Some((b, cb)))
                 if !bounded(t)
                     && t.points() * g.c_in * g.c_out * 4 > 4 << 20
@@ -158,7 +142,7 @@ fn choose_against(g: &Conv2dGeom, pass: Pass, bf16: bool) -> Option<Tile> {
         Pass::BackwardWeight => Micro::active().for_columns(g.c_in),
         _ => Micro::active(),
     };
-    let direct = direct_cost(g, pass, bf16);
+    let direct = direct_cost(g, pass);
     Tile::ALL
         .into_iter()
         .map(|t| (t, cost(g, pass, t, micro.mr, micro.nr)))
