@@ -22,6 +22,7 @@
 //!   gradient error can move the float64 delta by over 1e-5·lr (`dm.*`) are left out and held to
 //!   `|delta| ≤ lr`; on sketched ones, a number of flipped entries is allowed (expected count
 //!   from PyTorch's gradient error, scaled by ours, + 3σ + [`MIN_FLIPS`]).
+//!
 //! F4 is held only on inputs whose every decision clears [`F4_MARGIN`].
 use crate::common::{formula, posenet, Rng};
 use crate::reference::{measure, Fixture, Measure};
