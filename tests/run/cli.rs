@@ -31,7 +31,7 @@ pub(crate) fn ok(o: &Output) -> String {
 }
 
 /// `synth` of a small scene (64×48, 16 frames a recording) into `d/scene`.
-fn synth_small(d: &Path) {
+pub(crate) fn synth_small(d: &Path) {
     ok(&run(
         &[
             "synth", "--out", "scene", "--width", "64", "--height", "48", "--frames", "16",

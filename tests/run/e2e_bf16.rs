@@ -3,7 +3,7 @@
 //! fp32 checkpoint evaluates and predicts in either precision; a path without bf16
 //! instructions is refused naming what is missing, before anything is written.
 
-use super::cli::{ok, run};
+use super::cli::{ok, synth_small};
 use crate::common::scratch;
 use std::path::Path;
 use std::process::Command;
@@ -24,11 +24,13 @@ fn lp(args: &[&str], cwd: &Path) -> std::process::Output {
         .expect("run lieposenet")
 }
 
+fn metrics(d: &Path, run: &str) -> serde_json::Value {
+    let path = d.join(run).join("metrics.json");
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
 fn losses(d: &Path, run: &str) -> Vec<f64> {
-    let m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(d.join(run).join("metrics.json")).unwrap())
-            .unwrap();
-    m["epochs"]
+    metrics(d, run)["epochs"]
         .as_array()
         .unwrap()
         .iter()
@@ -37,21 +39,16 @@ fn losses(d: &Path, run: &str) -> Vec<f64> {
 }
 
 fn precision_of(d: &Path, run: &str) -> String {
-    let m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(d.join(run).join("metrics.json")).unwrap())
-            .unwrap();
-    m["config"]["precision"].as_str().unwrap().to_string()
+    metrics(d, run)["config"]["precision"]
+        .as_str()
+        .unwrap()
+        .to_string()
 }
 
 #[test]
 fn bf16_trains_resumes_and_its_checkpoint_serves_both_precisions() {
     let d = scratch::dir("bf16", "flow");
-    ok(&run(
-        &[
-            "synth", "--out", "scene", "--width", "64", "--height", "48", "--frames", "16",
-        ],
-        &d,
-    ));
+    synth_small(&d);
     let train = |out: &str, precision: &str, epochs: &str, resume: bool| {
         let mut a = vec![
             "train",
@@ -122,12 +119,7 @@ fn bf16_without_bf16_instructions_is_refused_naming_the_feature() {
         return;
     }
     let d = scratch::dir("bf16", "refused");
-    ok(&run(
-        &[
-            "synth", "--out", "scene", "--width", "64", "--height", "48", "--frames", "16",
-        ],
-        &d,
-    ));
+    synth_small(&d);
     let o = Command::new(env!("CARGO_BIN_EXE_lieposenet"))
         .args([
             "train",
