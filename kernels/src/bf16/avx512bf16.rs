@@ -84,27 +84,14 @@ unsafe fn kernel_raw<const NV: usize>(
     }
 }
 
-/// [`crate::micro::TileFn`] of the AVX512-BF16 pair kernel (`kc` counts pairs).
+/// [`crate::micro::TileFn`] of the AVX512-BF16 pair kernel (`kc` counts pairs), on 8 × 48
+/// tiles: three vectors of B, 24 accumulators (a train step in bf16 direct everywhere took
+/// 3.5 % less CPU time than on 8 × 32).
 ///
 /// # Safety
-/// As `TileFn`; the path's support was checked when its `Micro` was handed out.
+/// As `TileFn`, with 48-column panels and C tiles; the path's support was checked when its
+/// `Micro` was handed out.
 pub(super) unsafe fn micro_tile(
-    kc: usize,
-    a: *const f32,
-    b: *const f32,
-    c: *mut f32,
-    rsc: usize,
-    accumulate: bool,
-) {
-    // SAFETY: forwarded contract; pair words are as large and aligned as f32.
-    unsafe { kernel_raw::<2>(kc, a.cast(), b.cast(), c, rsc, accumulate) }
-}
-
-/// [`micro_tile`] on 8 × 48 tiles (three vectors of B, 24 accumulators).
-///
-/// # Safety
-/// As [`micro_tile`], with 48-column panels and C tiles.
-pub(super) unsafe fn micro_tile_48(
     kc: usize,
     a: *const f32,
     b: *const f32,

@@ -32,26 +32,11 @@ use std::sync::OnceLock;
 /// The pair microkernels the convolution drivers run in bf16 (see [`Micro::pairs`]).
 // Both paths share the tile width: the drivers' super-blocks (whose partial sums col2im adds)
 // are cut to whole panels, so the width is part of the arithmetic.
-static MICRO_PORTABLE: Micro = Micro::bf16_pairs(
-    Isa::Portable,
-    if BF16_NR48 { 48 } else { 32 },
-    if BF16_NR48 {
-        portable::micro_tile_48
-    } else {
-        portable::micro_tile
-    },
-);
+static MICRO_PORTABLE: Micro = Micro::bf16_pairs(Isa::Portable, PAIR_NR, portable::micro_tile);
 #[cfg(target_arch = "x86_64")]
-static MICRO_AVX512BF16: Micro = Micro::bf16_pairs(
-    Isa::Avx512,
-    if BF16_NR48 { 48 } else { 32 },
-    if BF16_NR48 {
-        avx512bf16::micro_tile_48
-    } else {
-        avx512bf16::micro_tile
-    },
-);
-const BF16_NR48: bool = true;
+static MICRO_AVX512BF16: Micro = Micro::bf16_pairs(Isa::Avx512, PAIR_NR, avx512bf16::micro_tile);
+/// The pair kernels' tile width.
+const PAIR_NR: usize = 48;
 
 /// The convolution drivers' pair kernel of a path (panics if this CPU cannot run it).
 pub fn micro_on(path: Bf16Path) -> &'static Micro {

@@ -15,29 +15,13 @@ pub(super) fn tile(kp: usize, a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
     }
 }
 
-/// [`crate::micro::TileFn`] of the portable pair kernel (`kc` counts pairs): the same sums in
-/// the same order as [`tile`].
+/// [`crate::micro::TileFn`] of the portable pair kernel (`kc` counts pairs) on 8 × 48 tiles,
+/// the AVX512-BF16 kernel's: the same sums in the same order as [`tile`].
 ///
 /// # Safety
-/// As `TileFn`: `a` holds `kc * MR` words, `b` `kc * NR`; `c` is valid for `MR` rows of `NR`
+/// As `TileFn`: `a` holds `kc * MR` words, `b` `kc * 48`; `c` is valid for `MR` rows of 48
 /// floats at stride `rsc`.
 pub(super) unsafe fn micro_tile(
-    kc: usize,
-    a: *const f32,
-    b: *const f32,
-    c: *mut f32,
-    rsc: usize,
-    accumulate: bool,
-) {
-    // SAFETY: forwarded contract.
-    unsafe { tile_n::<NR>(kc, a, b, c, rsc, accumulate) }
-}
-
-/// [`micro_tile`] on 8 × 48 tiles.
-///
-/// # Safety
-/// As [`micro_tile`], with 48-column panels and C tiles.
-pub(super) unsafe fn micro_tile_48(
     kc: usize,
     a: *const f32,
     b: *const f32,
