@@ -7,7 +7,7 @@ use anyhow::{bail, Result};
 use lieposenet::data::{self, Layout, Recording, Split};
 use lieposenet::loss::LossKind;
 use lieposenet::run::dist::Comm;
-use lieposenet::uncertainty::{coverage, spearman, Frame};
+use lieposenet::uncertainty::{coverage, spearman, FoldChoice, Frame};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -73,26 +73,8 @@ pub(crate) fn train_with_folds(a: TrainArgs, k: usize, comm: Arc<dyn Comm>) -> R
     if !root {
         return Ok(());
     }
-    let (c, frames) = lieposenet::report::uncertainty::calibrate_from_folds(&base, &runs, None)?;
-    let scaled: Vec<Frame> = frames.iter().map(|f| c.apply_frame(f)).collect();
-    let d2: Vec<f64> = scaled.iter().map(|f| f.mahalanobis().0).collect();
-    let cov = coverage(&d2, 6, &[0.683, 0.954], None);
-    let (st, sr): (Vec<f64>, Vec<f64>) = frames.iter().map(Frame::spread).unzip();
-    let et: Vec<f64> = frames.iter().map(|f| f.t_err).collect();
-    let er: Vec<f64> = frames.iter().map(|f| f.r_err).collect();
-    println!(
-        "calibration on {} frames of held-out recordings: Σ_ρρ × {:.3}, Σ_φφ × {:.3} (stored in {}); \
-         there, 6-D coverage {:.1} % / {:.1} % of 68.3 % / 95.4 %, Spearman of the network's \
-         spread vs error {:.2} (translation) / {:.2} (rotation)",
-        c.frames,
-        c.scale_rho,
-        c.scale_phi,
-        base.display(),
-        100.0 * cov[0],
-        100.0 * cov[1],
-        spearman(&st, &et),
-        spearman(&sr, &er),
-    );
+    let choice = lieposenet::report::uncertainty::calibrate_from_folds(&base, &runs)?;
+    print_choice(&choice, &base);
     println!(
         "time: {k} fold runs {:.0} s + final run {:.0} s = {:.1}× the final run alone",
         fold_secs,
@@ -106,4 +88,40 @@ pub(crate) fn train_with_folds(a: TrainArgs, k: usize, comm: Arc<dyn Comm>) -> R
 fn names(recs: &[Recording]) -> String {
     let parts: Vec<String> = recs.iter().map(|(s, q)| format!("{s}/{q}")).collect();
     format!("recordings {}", parts.join(", "))
+}
+
+/// What the held-out recordings chose, and how the calibrated Σ does on them.
+pub(crate) fn print_choice(choice: &FoldChoice, run: &std::path::Path) {
+    let c = &choice.calibration;
+    let d2: Vec<f64> = choice.scored.iter().map(|f| f.mahalanobis().0).collect();
+    let cov = coverage(&d2, 6, &[0.683, 0.954], None);
+    let (st, sr): (Vec<f64>, Vec<f64>) = choice.scored.iter().map(Frame::spread).unzip();
+    let et: Vec<f64> = choice.scored.iter().map(|f| f.t_err).collect();
+    let er: Vec<f64> = choice.scored.iter().map(|f| f.r_err).collect();
+    let [net, nov] = choice.lofo_nll;
+    println!(
+        "held-out recordings chose {} (mean NLL per frame on left-out folds: network's Σ alone \
+         {net:.3}, with the novelty term {nov:.3}){}",
+        if c.with_novelty {
+            "the novelty term"
+        } else {
+            "the network's Σ alone"
+        },
+        choice.weights.map_or(String::new(), |(a, b)| format!(
+            ", weights ρ × {a:.3}, φ × {b:.3}"
+        ))
+    );
+    println!(
+        "calibration on {} frames of held-out recordings: Σ_ρρ × {:.3}, Σ_φφ × {:.3} (stored in {}); \
+         there, 6-D coverage {:.1} % / {:.1} % of 68.3 % / 95.4 %, Spearman of the calibrated \
+         spread vs error {:.2} (translation) / {:.2} (rotation)",
+        c.frames,
+        c.scale_rho,
+        c.scale_phi,
+        run.display(),
+        100.0 * cov[0],
+        100.0 * cov[1],
+        spearman(&st, &et),
+        spearman(&sr, &er),
+    );
 }

@@ -69,7 +69,7 @@ pub enum ReportError {
     #[error("{loss} predicts no covariance")]
     NoCovariance { loss: String },
     #[error(
-        "{}: the run kept no training frames out (train it with --holdout 0.2 to calibrate)",
+        "{}: the run kept no training frames out (train it with --holdout 0.2 or --calibrate-folds 3 to calibrate)",
         run.display()
     )]
     NoHeldOut { run: PathBuf },

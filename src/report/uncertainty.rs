@@ -3,6 +3,7 @@
 use super::error::{ReportError, Result};
 use crate::data::{holdout_split, Sample};
 use crate::pose::Pose;
+use crate::uncertainty::folds::FoldScores;
 use crate::uncertainty::summary::p90;
 use crate::uncertainty::*;
 use nalgebra::Matrix6;
@@ -135,6 +136,15 @@ fn run_section(
 ) -> Result<String> {
     use crate::data::{load_split_with, Split};
     let mut r = crate::run::restore::restore(run)?;
+    let mut calibrate = calibrate;
+    if calibrate && r.cfg.calib_holdout == 0.0 {
+        if let Some(folds) = fold_runs(run)? {
+            // A `train --calibrate-folds` run: fit again from its fold runs.
+            calibrate_from_folds(run, &folds)?;
+            r = crate::run::restore::restore(run)?;
+            calibrate = false;
+        }
+    }
     let name = format!("{} ({}, {} ep)", r.cfg.loss, run.display(), r.epoch);
     if r.loss.name() != "lie-full" {
         return Ok(format!(
@@ -231,13 +241,27 @@ fn novelty_term(
     Option<&'static str>,
 )> {
     if held.is_empty() {
+        // `train --calibrate-folds` stores the term it chose with its calibration.
+        let folds = r.calibration.and_then(|c| c.folds.map(|_| c.with_novelty));
+        if let (Some(true), Some(n)) = (folds, r.novelty.take()) {
+            if n.meta.between_recordings && !calibrate {
+                return Ok((Some(n), None, None));
+            }
+        }
         return Ok((
             None,
             None,
-            Some(
-                "No feature-novelty term: the run kept no training frames out (`train --holdout 0.2`), \
-                 so Σ is the network's alone.",
-            ),
+            Some(match folds {
+                Some(_) => {
+                    "No feature-novelty term: on the held-out recordings of `train \
+                     --calibrate-folds` the network's Σ alone scored the higher likelihood."
+                }
+                None => {
+                    "No feature-novelty term: the run kept no training frames out (`train \
+                     --holdout 0.2` or `--calibrate-folds 3` add one), so Σ is the network's \
+                     alone."
+                }
+            }),
         ));
     }
     if let Some(n) = r.novelty.take().filter(|n| !calibrate && n.has_poses()) {
@@ -295,46 +319,103 @@ fn store_calibration(run: &Path, c: &Calibration, nov: Option<&FeatureNovelty>) 
     let mut ck = crate::io::Checkpoint::load(&file)?;
     ck.extra
         .insert(CHECKPOINT_KEY.into(), serde_json::to_string(c)?);
-    if let Some(n) = nov {
-        n.store(&mut ck)?;
+    match nov {
+        Some(n) => n.store(&mut ck)?,
+        // A bank from an earlier calibration would describe a Σ this one does not scale.
+        None => FeatureNovelty::remove(&mut ck),
     }
     ck.save(&file)?;
     Ok(())
 }
 
-/// `train --calibrate-folds`: the calibration of `run` (trained on every recording) fitted on
-/// the network's Σ of whole held-out recordings, each scored by the fold model trained without
-/// it (`folds`: run folder and the recordings it left out), and stored in `run`'s checkpoint.
-/// No test frame is read. Returns it with the held-out frames it was fitted on.
-pub fn calibrate_from_folds(
-    run: &Path,
-    folds: &[(std::path::PathBuf, Vec<crate::data::Recording>)],
-    dof: Option<f64>,
-) -> Result<(Calibration, Vec<Frame>)> {
-    let mut frames = Vec::new();
+/// A fold run of `train --calibrate-folds`: its folder and the recordings it left out.
+pub type FoldRun = (std::path::PathBuf, Vec<crate::data::Recording>);
+
+/// `train --calibrate-folds`: the Σ of `run` (trained on every recording) chosen and
+/// calibrated on whole held-out recordings, each scored by the fold model trained without it
+/// (`folds`: run folder and the recordings it left out; [`crate::uncertainty::folds`]), and
+/// stored in `run`'s checkpoint, with `run`'s own novelty bank when the novelty term is kept.
+/// No test frame is read.
+pub fn calibrate_from_folds(run: &Path, folds: &[FoldRun]) -> Result<FoldChoice> {
+    let mut scores = Vec::new();
     for (fold_run, held) in folds {
         let mut r = crate::run::restore::restore(fold_run)?;
-        let layout = r.cfg.layout();
-        let samples: Vec<Sample> = crate::data::load_split_with(
-            &r.cfg.data,
-            &r.cfg.scenes,
-            crate::data::Split::Train,
-            &layout,
-        )?
-        .into_iter()
-        .filter(|s| held.iter().any(|(sc, q)| *sc == s.scene && *q == s.seq))
-        .collect();
-        frames.extend(frames_of(&mut r, samples)?.0);
+        let (kept, left): (Vec<Sample>, Vec<Sample>) = train_samples(&r)?
+            .into_iter()
+            .partition(|s| !held.iter().any(|(sc, q)| *sc == s.scene && *q == s.seq));
+        let nov = bank_of(&mut r, fold_run, kept, (1.0, 1.0))?;
+        let (frames, feats) = frames_of(&mut r, left)?;
+        scores.push(FoldScores {
+            nu: feats.iter().map(|x| nov.nu(x)).collect(),
+            frames,
+            sigma_bar: Matrix6::from_fn(|i, j| nov.meta.sigma_bar[i][j]),
+        });
     }
-    let mut c = Calibration {
-        folds: Some(folds.len()),
-        ..Calibration::fit_with(&frames, dof)?
+    let mut choice =
+        crate::uncertainty::folds::choose(&scores).map_err(|problem| ReportError::Novelty {
+            run: run.to_path_buf(),
+            problem,
+        })?;
+    let nov = match choice.weights {
+        Some(w) => {
+            let mut r = crate::run::restore::restore(run)?;
+            let train = train_samples(&r)?;
+            Some(bank_of(&mut r, run, train, w)?)
+        }
+        None => None,
     };
-    let (mut st, mut sr): (Vec<f64>, Vec<f64>) =
-        frames.iter().map(|f| c.apply_frame(f).spread()).unzip();
-    c.top_decile = Some((p90(&mut st), p90(&mut sr)));
-    store_calibration(run, &c, None)?;
-    Ok((c, frames))
+    let (mut st, mut sr): (Vec<f64>, Vec<f64>) = choice.scored.iter().map(Frame::spread).unzip();
+    choice.calibration.top_decile = Some((p90(&mut st), p90(&mut sr)));
+    store_calibration(run, &choice.calibration, nov.as_ref())?;
+    Ok(choice)
+}
+
+/// The fold runs `RUN/folds/fold-I` of a `train --calibrate-folds` run, in order, each with
+/// the recordings it left out; None when `run` has none.
+pub fn fold_runs(run: &Path) -> Result<Option<Vec<FoldRun>>> {
+    let dir = run.join("folds");
+    if !dir.is_dir() {
+        return Ok(None);
+    }
+    let mut out = Vec::new();
+    for i in 1.. {
+        let f = dir.join(format!("fold-{i}"));
+        if !f.is_dir() {
+            break;
+        }
+        let r = crate::run::restore::restore(&f)?;
+        out.push((f, r.cfg.exclude_recordings));
+    }
+    Ok((out.len() >= 2).then_some(out))
+}
+
+/// Every training frame of the restored run's data (its `exclude_recordings` included).
+fn train_samples(r: &crate::run::restore::Restored) -> Result<Vec<Sample>> {
+    Ok(crate::data::load_split_with(
+        &r.cfg.data,
+        &r.cfg.scenes,
+        crate::data::Split::Train,
+        &r.cfg.layout(),
+    )?)
+}
+
+/// The between-recordings novelty term of `r` on the frames `bank` it trained on, its Σ̄
+/// weighted by `w` ([`FeatureNovelty::fit_on_bank`]).
+fn bank_of(
+    r: &mut crate::run::restore::Restored,
+    run: &Path,
+    bank: Vec<Sample>,
+    w: (f64, f64),
+) -> Result<FeatureNovelty> {
+    let recs: Vec<crate::data::Recording> = bank.iter().map(|s| (s.scene.clone(), s.seq)).collect();
+    let (frames, feats) = frames_of(r, bank)?;
+    let sig: Vec<Matrix6<f64>> = frames.iter().map(|f| f.sigma).collect();
+    FeatureNovelty::fit_on_bank(&feats, &recs, &sig, NOVELTY_K, w).map_err(|problem| {
+        ReportError::Novelty {
+            run: run.to_path_buf(),
+            problem,
+        }
+    })
 }
 
 /// The paragraph on the stored calibration (or its absence).
@@ -342,8 +423,23 @@ fn calibration_paragraph(c: Option<&Calibration>) -> String {
     let source = |c: &Calibration| match c.folds {
         Some(k) => format!(
             "{} frames of whole held-out recordings, each scored by one of {k} fold models \
-             trained without it",
-            c.frames
+             trained without it{}",
+            c.frames,
+            match (c.fold_nll, c.novelty_weights) {
+                (Some([net, nov]), w) => format!(
+                    "; kept {} by its likelihood on left-out folds (mean NLL per frame: network's \
+                     Σ alone {net:.3}, with the novelty term {nov:.3}){}",
+                    if c.with_novelty {
+                        "the novelty term"
+                    } else {
+                        "the network's Σ alone"
+                    },
+                    w.map_or(String::new(), |(a, b)| format!(
+                        ", novelty weights ρ × {a:.3}, φ × {b:.3}"
+                    ))
+                ),
+                _ => String::new(),
+            }
         ),
         None => format!("{} held-out training frames", c.frames),
     };
@@ -372,6 +468,19 @@ fn calibration_paragraph(c: Option<&Calibration>) -> String {
 
 /// The paragraph saying how the predictive Σ is made from the novelty term `n`.
 fn novelty_paragraph(n: &FeatureNovelty) -> String {
+    if n.meta.between_recordings {
+        return format!(
+            "Predictive Σ = network's Σ + ν²·Σ̄: ν is each frame's mean feature distance to its {} \
+             nearest of {} training frames over the median of the same distance between \
+             training frames of different recordings ({:.3}), Σ̄ the network's mean Σ over its \
+             training frames, each block weighted as fitted on the held-out recordings of \
+             `train --calibrate-folds` (`FeatureNovelty::fit_on_bank` in \
+             `src/uncertainty/novelty.rs`).\n\n",
+            n.meta.k,
+            n.bank.len() / n.dim,
+            n.meta.scale
+        );
+    }
     format!(
         "Predictive Σ = network's Σ + ν²·Σ̄{}: ν is each frame's mean feature distance to its {} \
          nearest of {} training frames over the median of {} held-out frames ({:.3}), Σ̄ the \

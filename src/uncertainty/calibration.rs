@@ -88,6 +88,14 @@ pub struct Calibration {
     /// them (`train --calibrate-folds`); None: on held-out frames of the training recordings.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub folds: Option<usize>,
+    /// With `folds`: mean negative log-likelihood per frame of the left-out folds under the
+    /// network's Σ alone and with the novelty term, the evidence the choice was made on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fold_nll: Option<[f64; 2]>,
+    /// With `folds` and `with_novelty`: the novelty weights `(w_ρ, w_φ)` fitted with the scales
+    /// (already folded into the stored Σ̄).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub novelty_weights: Option<(f64, f64)>,
 }
 
 /// `eval --uncertainty` writes the overall `Summary` of a run folder here; `report` plots it.
@@ -111,6 +119,8 @@ impl Calibration {
             with_neighbours: false,
             dof: None,
             folds: None,
+            fold_nll: None,
+            novelty_weights: None,
         }
     }
 
@@ -213,6 +223,8 @@ impl Calibration {
             with_neighbours: false,
             dof,
             folds: None,
+            fold_nll: None,
+            novelty_weights: None,
         })
     }
 }

@@ -40,12 +40,13 @@
 //!
 //! Library code on arrays of frames: nothing here reads a run folder (`report::uncertainty`
 //! does). Files: [`distributions`] (χ², F), [`frame`] (one scored frame), [`calibration`]
-//! (coverage, the fitted scales), [`novelty`] (the feature-novelty and neighbour terms),
+//! (coverage, the fitted scales), [`folds`] (the Σ of `train --calibrate-folds`), [`novelty`] (the feature-novelty and neighbour terms),
 //! [`ranking`] (Spearman, bootstrap, sparsification), [`summary`] (per-recording rows, the summary).
 
 pub mod calibration;
 pub mod distributions;
 mod error;
+pub mod folds;
 pub mod frame;
 pub mod novelty;
 pub mod ranking;
@@ -54,6 +55,7 @@ pub mod summary;
 pub use calibration::*;
 pub use distributions::*;
 pub use error::UncertaintyError;
+pub use folds::{FoldChoice, FoldScores};
 pub use frame::*;
 pub use novelty::*;
 pub use ranking::*;

@@ -37,6 +37,11 @@ pub struct NoveltyMeta {
     /// (kept, so their stored calibration still scores the Σ it was fitted on).
     #[serde(default)]
     pub kernel: Option<f64>,
+    /// The scale is the median, over the bank's own frames, of their mean distance to the `k`
+    /// nearest bank frames of *other* recordings ([`FeatureNovelty::fit_on_bank`], no held-out
+    /// frames needed), and Σ̄ is weighted by the fold calibration; false: set on held-out frames.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub between_recordings: bool,
 }
 
 /// The network's own measure of how unlike its training frames an image is, added to its Σ.
@@ -129,16 +134,11 @@ impl FeatureNovelty {
                 sigma_bar: [[0.0; 6]; 6],
                 held_frames: held.len(),
                 kernel: Some(NOVELTY_KERNEL),
+                between_recordings: false,
             },
         };
         let mut raw: Vec<f64> = held.iter().map(|f| nov.raw_score(f)).collect();
-        raw.sort_by(f64::total_cmp);
-        let m = raw.len();
-        let med = if m % 2 == 1 {
-            raw[m / 2]
-        } else {
-            0.5 * (raw[m / 2 - 1] + raw[m / 2])
-        };
+        let med = median(&mut raw);
         if !(med.is_finite() && med > 0.0) {
             return Err(UncertaintyError::Fit(
                 "feature novelty: the held-out frames' features coincide with training frames'"
@@ -152,6 +152,98 @@ impl FeatureNovelty {
         }
         bar /= held_sigma.len() as f64;
         nov.meta.sigma_bar = std::array::from_fn(|i| std::array::from_fn(|j| bar[(i, j)]));
+        Ok(nov)
+    }
+
+    /// The term of a network trained on every frame it was given, so with no held-out frames
+    /// (`train --calibrate-folds`): the bank is `train` (at most [`NOVELTY_BANK_MAX`], evenly
+    /// spaced, no poses), ν's scale the median over the bank frames of their mean distance to
+    /// the `k` nearest bank frames of other recordings (`recording[i]` is row i's), and Σ̄ the
+    /// network's mean Σ over `train_sigma` with `ρ`'s and `φ`'s blocks weighted by `w`
+    /// (`D Σ̄ D`, `D = diag(√w_ρ·I₃, √w_φ·I₃)`; the fold calibration fits `w`).
+    ///
+    /// Why between recordings: a frame of a new recording is as far from the training
+    /// recordings as they are from each other, not as far as a training frame is from its
+    /// recording's own neighbours. `k` shrinks to the fewest frames of other recordings any
+    /// bank frame has (tiny scenes). The same rule applies to each fold model and to the final
+    /// model, so ν means the same thing for all of them.
+    pub fn fit_on_bank(
+        train: &[Vec<f32>],
+        recording: &[crate::data::Recording],
+        train_sigma: &[Matrix6<f64>],
+        k: usize,
+        w: (f64, f64),
+    ) -> Result<FeatureNovelty> {
+        let dim = train.first().map_or(0, Vec::len);
+        if k == 0 || dim == 0 || train.len() != recording.len() || train.len() != train_sigma.len()
+        {
+            return Err(UncertaintyError::Fit(format!(
+                "feature novelty needs training frames with features, recordings and Σ (got {} \
+                 frames, {} recordings, {} Σ)",
+                train.len(),
+                recording.len(),
+                train_sigma.len()
+            )));
+        }
+        if train.iter().any(|f| f.len() != dim) {
+            return Err(UncertaintyError::Fit(
+                "feature novelty: frames with different feature sizes".into(),
+            ));
+        }
+        let n = train.len().min(NOVELTY_BANK_MAX);
+        let rows: Vec<usize> = (0..n).map(|i| i * train.len() / n).collect();
+        // Fewer neighbours when a recording has fewer than `k` frames of other recordings in
+        // the bank (tiny scenes), so that every frame's scale uses the same count.
+        let mut per_rec: std::collections::BTreeMap<&crate::data::Recording, usize> =
+            Default::default();
+        for &i in &rows {
+            *per_rec.entry(&recording[i]).or_default() += 1;
+        }
+        let k = k.min(n - per_rec.values().max().copied().unwrap_or(n));
+        if k == 0 {
+            return Err(UncertaintyError::Fit(
+                "feature novelty between recordings needs training frames of at least two \
+                 recordings"
+                    .into(),
+            ));
+        }
+        let mut nov = FeatureNovelty {
+            bank: rows
+                .iter()
+                .flat_map(|&i| train[i].iter().copied())
+                .collect(),
+            dim,
+            poses: Vec::new(),
+            meta: NoveltyMeta {
+                k,
+                scale: 1.0,
+                sigma_bar: [[0.0; 6]; 6],
+                held_frames: 0,
+                kernel: None,
+                between_recordings: true,
+            },
+        };
+        let mut raw = Vec::with_capacity(n);
+        for &i in &rows {
+            let others: Vec<(f64, usize)> = nov
+                .distances(&train[i])
+                .into_iter()
+                .filter(|&(_, j)| recording[rows[j]] != recording[i])
+                .collect();
+            let near = nov.nearest(others);
+            raw.push(near.iter().map(|v| v.0.sqrt()).sum::<f64>() / near.len() as f64);
+        }
+        let med = median(&mut raw);
+        if !(med.is_finite() && med > 0.0) {
+            return Err(UncertaintyError::Fit(
+                "feature novelty: the recordings' features coincide".into(),
+            ));
+        }
+        nov.meta.scale = med;
+        let bar = train_sigma.iter().sum::<Matrix6<f64>>() / train_sigma.len() as f64;
+        let d = |i: usize| if i < 3 { w.0.sqrt() } else { w.1.sqrt() };
+        nov.meta.sigma_bar =
+            std::array::from_fn(|i| std::array::from_fn(|j| d(i) * bar[(i, j)] * d(j)));
         Ok(nov)
     }
 
@@ -287,6 +379,13 @@ impl FeatureNovelty {
         Ok(())
     }
 
+    /// Removes a stored bank and its metadata from a checkpoint.
+    pub fn remove(ck: &mut crate::io::Checkpoint) {
+        ck.novelty
+            .retain(|(n, _)| n != NOVELTY_TENSOR && n != NOVELTY_POSES);
+        ck.extra.remove(NOVELTY_KEY);
+    }
+
     /// The stored one, if the checkpoint has both parts; an error if they disagree.
     pub fn load(ck: &crate::io::Checkpoint) -> Result<Option<FeatureNovelty>> {
         let (Some(meta), Some((_, t))) = (
@@ -366,4 +465,15 @@ pub fn with_novelty(frames: &[Frame], feats: &[Vec<f32>], nov: &FeatureNovelty) 
             ..f.clone()
         })
         .collect()
+}
+
+/// Median of `v` (reordered); NaN when empty.
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let m = v.len();
+    match m {
+        0 => f64::NAN,
+        _ if m % 2 == 1 => v[m / 2],
+        _ => 0.5 * (v[m / 2 - 1] + v[m / 2]),
+    }
 }

@@ -85,13 +85,54 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
     let ck = Checkpoint::load(&d.join("runs/f/checkpoint.safetensors")).unwrap();
     let c: Calibration = serde_json::from_str(&ck.extra[CHECKPOINT_KEY]).unwrap();
     assert_eq!((c.frames, c.folds), (24, Some(2)));
-    assert!(c.scale_rho > 0.0 && c.scale_phi > 0.0 && !c.with_novelty);
-    // `eval --uncertainty` applies it and says where it came from.
+    assert!(c.scale_rho > 0.0 && c.scale_phi > 0.0);
+    // The choice between the network's Σ and the novelty term, on the left-out folds.
+    let [net, nov] = c.fold_nll.expect("the evidence of the choice is stored");
+    assert_eq!(c.with_novelty, nov < net);
+    assert_eq!(c.novelty_weights.is_some(), c.with_novelty);
+    let kept = if c.with_novelty {
+        "the novelty term"
+    } else {
+        "the network's Σ alone"
+    };
+    assert!(
+        out.contains(&format!("held-out recordings chose {kept}")),
+        "{out}"
+    );
+    // The final run's own bank is stored exactly when the novelty term is kept.
+    let bank = ck.novelty.iter().any(|(n, _)| n == "novelty.bank");
+    assert_eq!(bank, c.with_novelty);
+    // `eval --uncertainty` applies it and says where it came from and what it kept.
     let md = ok(&run(&["eval", "--uncertainty", "runs/f"], &d));
     assert!(
         md.contains("maximum likelihood on 24 frames of whole held-out recordings, each scored by one of 2 fold models"),
         "{md}"
     );
+    assert!(
+        md.contains(&format!("kept {kept} by its likelihood on left-out folds")),
+        "{md}"
+    );
+    assert_eq!(
+        md.contains(
+            "over the median of the same distance between training frames of different recordings"
+        ),
+        c.with_novelty,
+        "{md}"
+    );
+    // `eval --calibrate` on such a run fits again from its fold runs: the same calibration.
+    ok(&run(
+        &["eval", "--uncertainty", "--calibrate", "runs/f"],
+        &d,
+    ));
+    let again = Checkpoint::load(&d.join("runs/f/checkpoint.safetensors")).unwrap();
+    assert_eq!(again.extra[CHECKPOINT_KEY], ck.extra[CHECKPOINT_KEY]);
+    // `predict` gives each image the Σ `eval` scored: with ν exactly when the term is kept.
+    let img = d.join("scene/seq-05/frame-000000.color.png");
+    let p = ok(&run(
+        &["predict", "--checkpoint", "runs/f", img.to_str().unwrap()],
+        &d,
+    ));
+    assert_eq!(p.contains("feature_novelty"), c.with_novelty, "{p}");
     // The final run is the run `train` makes without any hold-out: same epoch metrics.
     let mut plain = train[..train.len() - 2].to_vec();
     plain[14] = "runs/plain";

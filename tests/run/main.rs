@@ -16,3 +16,4 @@ mod learns_scan;
 mod report;
 mod scratch_sweep;
 mod uncertainty;
+mod uncertainty_folds;

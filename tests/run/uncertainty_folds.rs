@@ -1,0 +1,172 @@
+//! The Σ of `train --calibrate-folds`: the between-recordings novelty scale, the Gaussian
+//! likelihood, and the choice between the network's Σ and the novelty term on left-out folds.
+
+use lieposenet::pose::Pose;
+use lieposenet::uncertainty::folds::{choose, gaussian_nll, predictive};
+use lieposenet::uncertainty::{FeatureNovelty, FoldScores, Frame};
+use nalgebra::{Matrix6, Vector6};
+
+/// A frame with error δ and covariance Σ (the pose fields are not used by the fit).
+fn frame(delta: Vector6<f64>, sigma: Matrix6<f64>) -> Frame {
+    Frame {
+        scene: "s".into(),
+        delta,
+        sigma,
+        t_err: delta.fixed_rows::<3>(0).norm(),
+        r_err: delta.fixed_rows::<3>(3).norm().to_degrees(),
+        pred: Pose {
+            t: [0.0; 3],
+            q: [1.0, 0.0, 0.0, 0.0],
+        },
+    }
+}
+
+/// Deterministic standard normals (xorshift64*, Box–Muller).
+struct Normal(u64);
+impl Normal {
+    fn uniform(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        ((self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+    fn next(&mut self) -> f64 {
+        let (u, v) = (self.uniform(), self.uniform());
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+}
+
+#[test]
+fn the_novelty_scale_is_set_between_recordings_not_within_them() {
+    // Three recordings of four identical frames each, at x = 0, 3 and 10: within a recording
+    // every distance is 0; to the nearest other recording it is 3, 3 and 7.
+    let at = |x: f32| vec![x, 0.0];
+    let feats: Vec<Vec<f32>> = [0.0, 3.0, 10.0]
+        .iter()
+        .flat_map(|&x| std::iter::repeat_n(at(x), 4))
+        .collect();
+    let recs: Vec<(String, u32)> = (1..=3)
+        .flat_map(|q| std::iter::repeat_n(("s".to_string(), q), 4))
+        .collect();
+    let sig = vec![Matrix6::<f64>::identity(); 12];
+    let n = FeatureNovelty::fit_on_bank(&feats, &recs, &sig, 2, (4.0, 9.0)).unwrap();
+    assert!(n.meta.between_recordings);
+    assert_eq!(n.meta.scale, 3.0);
+    assert_eq!(n.meta.k, 2);
+    // Σ̄ (the identity) weighted per block: ρ × 4, φ × 9, no cross terms.
+    for i in 0..6 {
+        for j in 0..6 {
+            let want = match (i == j, i < 3) {
+                (false, _) => 0.0,
+                (true, true) => 4.0,
+                (true, false) => 9.0,
+            };
+            assert_eq!(n.meta.sigma_bar[i][j], want, "({i}, {j})");
+        }
+    }
+    // A frame at x = 6 lies 3 from its two nearest bank frames (at 3): ν = 1.
+    assert_eq!(n.nu(&at(6.0)), 1.0);
+    // k shrinks to the 8 frames of other recordings each frame has.
+    let n = FeatureNovelty::fit_on_bank(&feats, &recs, &sig, 10, (1.0, 1.0)).unwrap();
+    assert_eq!(n.meta.k, 8);
+    // One recording: no distance between recordings to set the scale on.
+    let one = vec![("s".to_string(), 1); 12];
+    let e = FeatureNovelty::fit_on_bank(&feats, &one, &sig, 2, (1.0, 1.0)).unwrap_err();
+    assert!(e.to_string().contains("at least two recordings"), "{e}");
+    // Mismatched inputs name what is wrong.
+    let e = FeatureNovelty::fit_on_bank(&feats, &recs[..11], &sig, 2, (1.0, 1.0)).unwrap_err();
+    assert!(e.to_string().contains("11 recordings"), "{e}");
+}
+
+#[test]
+fn the_gaussian_likelihood_matches_its_closed_form() {
+    // Σ = diag(s), δ: NLL = ½Σδ²/s + ½Σ ln s + 3 ln 2π.
+    let s: Vector6<f64> = Vector6::new(0.5, 1.0, 2.0, 0.1, 0.2, 0.3);
+    let d: Vector6<f64> = Vector6::new(0.3, -0.2, 1.0, 0.05, 0.0, -0.4);
+    let want: f64 = (0..6)
+        .map(|i| 0.5 * d[i] * d[i] / s[i] + 0.5 * s[i].ln())
+        .sum::<f64>()
+        + 3.0 * std::f64::consts::TAU.ln();
+    let f = frame(d, Matrix6::from_diagonal(&s));
+    let (nll, n) = gaussian_nll(&[f.clone(), f]);
+    assert_eq!(n, 2);
+    assert!((nll - 2.0 * want).abs() < 1e-12, "{nll} vs {}", 2.0 * want);
+    // A Σ that is not positive definite is skipped, as the calibration fit skips it.
+    let bad = frame(d, -Matrix6::identity());
+    assert_eq!(gaussian_nll(&[bad]).1, 0);
+}
+
+/// Three folds of `n` frames: Σ_net = 0.01·I everywhere, ν uniform in [0, 3], and
+/// δ ~ N(0, a·Σ_net + ν²·b·Σ̄) with Σ̄ = 0.01·I.
+fn folds(n: usize, a: f64, b: f64, seed: u64) -> Vec<FoldScores> {
+    let mut g = Normal(seed);
+    let net = Matrix6::<f64>::identity() * 0.01;
+    (0..3)
+        .map(|_| {
+            let mut frames = Vec::new();
+            let mut nu = Vec::new();
+            for _ in 0..n {
+                let v = 3.0 * g.uniform();
+                let sd = (0.01 * (a + v * v * b)).sqrt();
+                let d = Vector6::from_fn(|_, _| sd * g.next());
+                frames.push(frame(d, net));
+                nu.push(v);
+            }
+            FoldScores {
+                frames,
+                nu,
+                sigma_bar: net,
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn the_novelty_term_is_kept_when_held_out_errors_grow_with_novelty() {
+    // True: Σ = 2·Σ_net + ν²·3·Σ̄. The novelty candidate is c(Σ_net + ν² w Σ̄): c = 2, w = 1.5.
+    let f = folds(400, 2.0, 3.0, 7);
+    let ch = choose(&f).unwrap();
+    let c = ch.calibration;
+    assert!(c.with_novelty, "{:?}", ch.lofo_nll);
+    assert!(ch.lofo_nll[1] < ch.lofo_nll[0] - 0.1, "{:?}", ch.lofo_nll);
+    assert_eq!((c.frames, c.folds), (1200, Some(3)));
+    assert_eq!(c.fold_nll, Some(ch.lofo_nll));
+    let (wr, wp) = ch.weights.unwrap();
+    assert_eq!(c.novelty_weights, Some((wr, wp)));
+    for (got, want, what) in [
+        (c.scale_rho, 2.0, "c_ρ"),
+        (c.scale_phi, 2.0, "c_φ"),
+        (wr, 1.5, "w_ρ"),
+        (wp, 1.5, "w_φ"),
+    ] {
+        assert!((got / want - 1.0).abs() < 0.2, "{what}: {got} vs {want}");
+    }
+    // The frames it reports are the predictive Σ, calibrated: about nominal coverage.
+    assert_eq!(ch.scored.len(), 1200);
+    let q68 = 7.231; // χ²₆ quantile at 68.3 %
+    let inside = ch
+        .scored
+        .iter()
+        .filter(|f| f.mahalanobis().0 <= q68)
+        .count() as f64
+        / 1200.0;
+    assert!((inside - 0.683).abs() < 0.04, "{inside}");
+    // `predictive` adds ν² D_w Σ̄ D_w to each frame's Σ_net.
+    let p = predictive(&f[0], Some((4.0, 9.0)));
+    let v = f[0].nu[0];
+    assert!((p[0].sigma[(0, 0)] - (0.01 + v * v * 0.04)).abs() < 1e-12);
+    assert!((p[0].sigma[(5, 5)] - (0.01 + v * v * 0.09)).abs() < 1e-12);
+}
+
+#[test]
+fn the_networks_sigma_alone_is_kept_when_novelty_says_nothing() {
+    // δ ~ N(0, 2·Σ_net), ν unrelated to it.
+    let f = folds(400, 2.0, 0.0, 11);
+    let ch = choose(&f).unwrap();
+    assert!(!ch.calibration.with_novelty, "{:?}", ch.lofo_nll);
+    assert!(ch.weights.is_none() && ch.calibration.novelty_weights.is_none());
+    assert!((ch.calibration.scale_rho / 2.0 - 1.0).abs() < 0.1);
+    // One fold is not enough to leave one out.
+    let e = choose(&f[..1]).unwrap_err();
+    assert!(e.to_string().contains("at least two folds"), "{e}");
+}
