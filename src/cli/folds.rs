@@ -7,7 +7,7 @@ use anyhow::{bail, Result};
 use lieposenet::data::{self, Layout, Recording, Split};
 use lieposenet::loss::LossKind;
 use lieposenet::run::dist::Comm;
-use lieposenet::uncertainty::{coverage, spearman, FoldChoice, Frame};
+use lieposenet::uncertainty::FoldChoice;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -93,11 +93,6 @@ fn names(recs: &[Recording]) -> String {
 /// What the held-out recordings chose, and how the calibrated Σ does on them.
 pub(crate) fn print_choice(choice: &FoldChoice, run: &std::path::Path) {
     let c = &choice.calibration;
-    let d2: Vec<f64> = choice.scored.iter().map(|f| f.mahalanobis().0).collect();
-    let cov = coverage(&d2, 6, &[0.683, 0.954], None);
-    let (st, sr): (Vec<f64>, Vec<f64>) = choice.scored.iter().map(Frame::spread).unzip();
-    let et: Vec<f64> = choice.scored.iter().map(|f| f.t_err).collect();
-    let er: Vec<f64> = choice.scored.iter().map(|f| f.r_err).collect();
     let [net, nov] = choice.lofo_nll;
     println!(
         "held-out recordings chose {} (mean NLL per frame on left-out folds: network's Σ alone \
@@ -112,16 +107,14 @@ pub(crate) fn print_choice(choice: &FoldChoice, run: &std::path::Path) {
         ))
     );
     println!(
-        "calibration on {} frames of held-out recordings: Σ_ρρ × {:.3}, Σ_φφ × {:.3} (stored in {}); \
-         there, 6-D coverage {:.1} % / {:.1} % of 68.3 % / 95.4 %, Spearman of the calibrated \
-         spread vs error {:.2} (translation) / {:.2} (rotation)",
+        "calibration on {} frames of held-out recordings: Σ_ρρ × {:.3}, Σ_φφ × {:.3} (stored in {})",
         c.frames,
         c.scale_rho,
         c.scale_phi,
         run.display(),
-        100.0 * cov[0],
-        100.0 * cov[1],
-        spearman(&st, &et),
-        spearman(&sr, &er),
+    );
+    println!(
+        "{}",
+        lieposenet::report::uncertainty::fold_paragraph(choice)
     );
 }

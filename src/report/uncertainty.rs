@@ -137,10 +137,11 @@ fn run_section(
     use crate::data::{load_split_with, Split};
     let mut r = crate::run::restore::restore(run)?;
     let mut calibrate = calibrate;
+    let mut refit = None;
     if calibrate && r.cfg.calib_holdout == 0.0 {
         if let Some(folds) = fold_runs(run)? {
             // A `train --calibrate-folds` run: fit again from its fold runs.
-            calibrate_from_folds(run, &folds)?;
+            refit = Some(fold_paragraph(&calibrate_from_folds(run, &folds)?));
             r = crate::run::restore::restore(run)?;
             calibrate = false;
         }
@@ -202,6 +203,9 @@ fn run_section(
     };
     let mut md = format!("### {name}\n\n");
     md.push_str(&calibration_paragraph(r.calibration.as_ref()));
+    if let Some(p) = refit {
+        md.push_str(&format!("{p}\n\n"));
+    }
     if let Some(note) = novelty_note {
         md.push_str(&format!("{note}\n\n"));
     }
@@ -326,6 +330,26 @@ fn store_calibration(run: &Path, c: &Calibration, nov: Option<&FeatureNovelty>) 
     }
     ck.save(&file)?;
     Ok(())
+}
+
+/// How the Σ `calibrate_from_folds` chose does on the held-out recordings it was fitted on
+/// (each scored by the fold model that never saw it): coverage and ranking, one line.
+pub fn fold_paragraph(choice: &FoldChoice) -> String {
+    let d2: Vec<f64> = choice.scored.iter().map(|f| f.mahalanobis().0).collect();
+    let cov = coverage(&d2, 6, &[0.683, 0.954], None);
+    let (st, sr): (Vec<f64>, Vec<f64>) = choice.scored.iter().map(Frame::spread).unzip();
+    let et: Vec<f64> = choice.scored.iter().map(|f| f.t_err).collect();
+    let er: Vec<f64> = choice.scored.iter().map(|f| f.r_err).collect();
+    format!(
+        "On the {} frames of held-out recordings it was fitted on: 6-D coverage {:.1} % / {:.1} % \
+         of 68.3 % / 95.4 %, Spearman of the calibrated spread vs error {:.2} (translation) / \
+         {:.2} (rotation).",
+        choice.scored.len(),
+        100.0 * cov[0],
+        100.0 * cov[1],
+        spearman(&st, &et),
+        spearman(&sr, &er),
+    )
 }
 
 /// A fold run of `train --calibrate-folds`: its folder and the recordings it left out.
