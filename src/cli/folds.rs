@@ -93,15 +93,27 @@ fn names(recs: &[Recording]) -> String {
 /// What the held-out recordings chose, and how the calibrated Σ does on them.
 pub(crate) fn print_choice(choice: &FoldChoice, run: &std::path::Path) {
     let c = &choice.calibration;
-    let [net, nov] = choice.lofo_nll;
+    let tail = |d: Option<f64>| d.map_or("Gaussian".to_string(), |nu| format!("t{nu}"));
+    let row = |novelty: bool| {
+        let v: Vec<String> = choice
+            .candidates
+            .iter()
+            .filter(|k| k.novelty == novelty)
+            .map(|k| format!("{} {:.3}", tail(k.dof), k.nll))
+            .collect();
+        v.join(", ")
+    };
     println!(
-        "held-out recordings chose {} (mean NLL per frame on left-out folds: network's Σ alone \
-         {net:.3}, with the novelty term {nov:.3}){}",
+        "held-out recordings chose {}, δ {} (mean NLL per frame on left-out folds: network's Σ \
+         alone {}; with the novelty term {}){}",
         if c.with_novelty {
             "the novelty term"
         } else {
             "the network's Σ alone"
         },
+        tail(c.dof),
+        row(false),
+        row(true),
         choice.weights.map_or(String::new(), |(a, b)| format!(
             ", weights ρ × {a:.3}, φ × {b:.3}"
         ))

@@ -336,7 +336,7 @@ fn store_calibration(run: &Path, c: &Calibration, nov: Option<&FeatureNovelty>) 
 /// (each scored by the fold model that never saw it): coverage and ranking, one line.
 pub fn fold_paragraph(choice: &FoldChoice) -> String {
     let d2: Vec<f64> = choice.scored.iter().map(|f| f.mahalanobis().0).collect();
-    let cov = coverage(&d2, 6, &[0.683, 0.954], None);
+    let cov = coverage(&d2, 6, &[0.683, 0.954], choice.calibration.dof);
     let (st, sr): (Vec<f64>, Vec<f64>) = choice.scored.iter().map(Frame::spread).unzip();
     let et: Vec<f64> = choice.scored.iter().map(|f| f.t_err).collect();
     let er: Vec<f64> = choice.scored.iter().map(|f| f.r_err).collect();

@@ -1,7 +1,7 @@
 //! χ², F and the regions of a Gaussian or Student-t δ.
 
 /// `ln Γ(x)` for x > 0 (Lanczos, g = 7, 9 terms; |error| < 1e-13 for the half-integers used here).
-fn ln_gamma(x: f64) -> f64 {
+pub(crate) fn ln_gamma(x: f64) -> f64 {
     const C: [f64; 9] = [
         0.999_999_999_999_809_9,
         676.520_368_121_885_1,

@@ -8,15 +8,22 @@
 //!   recordings, so each fold model and the final model measure it alike), Σ̄ the model's mean
 //!   Σ over its training frames, and `w = (w_ρ, w_φ)` how much of each block the novelty carries.
 //!
-//! All four numbers are maximum-likelihood fits on the held-out recordings. The candidate kept
-//! is the one with the lower Gaussian negative log-likelihood on recordings that neither its
-//! network nor its fit saw (leave one fold out: fit on the other folds' frames, score this
-//! fold's), so the choice is made on held-out recordings and never on test frames.
+//! Each with δ as a Gaussian or as a multivariate Student-t of [`FOLD_TAILS`] degrees of
+//! freedom (errors on new recordings are heavier-tailed than Σ). The weights are
+//! maximum-likelihood fits under the Gaussian, the scales under the candidate's own
+//! distribution, all on the held-out recordings. The candidate kept is the one with the lowest
+//! negative log-likelihood on recordings that neither its network nor its fit saw (leave one
+//! fold out: fit on the other folds' frames, score this fold's), so the choice is made on
+//! held-out recordings and never on test frames.
 
 use super::calibration::Calibration;
+use super::distributions::ln_gamma;
 use super::error::{Result, UncertaintyError};
 use super::frame::Frame;
 use nalgebra::Matrix6;
+
+/// δ's distributions tried: Gaussian (None), then Student-t of these degrees of freedom.
+pub const FOLD_TAILS: [Option<f64>; 4] = [None, Some(4.0), Some(8.0), Some(16.0)];
 
 /// One fold's held-out recordings as its fold model scores them.
 #[derive(Clone, Debug)]
@@ -29,16 +36,25 @@ pub struct FoldScores {
     pub sigma_bar: Matrix6<f64>,
 }
 
+/// One candidate's mean negative log-likelihood per frame on the left-out folds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Candidate {
+    /// With the novelty term (else the network's Σ alone).
+    pub novelty: bool,
+    /// Student-t degrees of freedom; None: Gaussian.
+    pub dof: Option<f64>,
+    pub nll: f64,
+}
+
 /// What [`choose`] kept, with the evidence.
 #[derive(Clone, Debug)]
 pub struct FoldChoice {
-    /// The scales fitted on every fold's frames; `with_novelty` when the novelty term won.
+    /// The scales fitted on every fold's frames; `with_novelty` and `dof` as chosen.
     pub calibration: Calibration,
     /// `(w_ρ, w_φ)` of the novelty term when it won.
     pub weights: Option<(f64, f64)>,
-    /// Mean negative log-likelihood per frame on left-out folds: the network's Σ alone, then
-    /// with the novelty term (its own weights and scales fitted on the other folds).
-    pub lofo_nll: [f64; 2],
+    /// Every candidate tried, in the order of [`FOLD_TAILS`], the network's Σ first.
+    pub candidates: Vec<Candidate>,
     /// The held-out frames under the kept Σ, calibrated.
     pub scored: Vec<Frame>,
 }
@@ -60,10 +76,11 @@ pub fn predictive(f: &FoldScores, w: Option<(f64, f64)>) -> Vec<Frame> {
         .collect()
 }
 
-/// Sum over `frames` of the Gaussian negative log-likelihood of δ under Σ,
-/// `½δᵀΣ⁻¹δ + ½ln det Σ + 3 ln 2π`, and how many frames counted (those with a positive-definite
-/// Σ, as in [`Calibration::fit_with`]).
-pub fn gaussian_nll(frames: &[Frame]) -> (f64, usize) {
+/// Sum over `frames` of the negative log-likelihood of δ under Σ — Gaussian
+/// (`½δᵀΣ⁻¹δ + ½ln det Σ + 3 ln 2π`) or, with `dof` ν, the 6-D Student-t of scale matrix Σ
+/// (`(ν+6)/2 · ln(1 + d²/ν) + ½ln det Σ + 3 ln(νπ) + ln Γ(ν/2) − ln Γ((ν+6)/2)`) — and how many
+/// frames counted (those with a positive-definite Σ, as in [`Calibration::fit_with`]).
+pub fn nll(frames: &[Frame], dof: Option<f64>) -> (f64, usize) {
     let mut sum = 0.0;
     let mut n = 0;
     for f in frames {
@@ -71,26 +88,33 @@ pub fn gaussian_nll(frames: &[Frame]) -> (f64, usize) {
             continue;
         };
         let logdet: f64 = (0..6).map(|i| c.l()[(i, i)].ln()).sum::<f64>() * 2.0;
-        sum += 0.5 * f.delta.dot(&c.solve(&f.delta))
-            + 0.5 * logdet
-            + 3.0 * (2.0 * std::f64::consts::PI).ln();
+        let d2 = f.delta.dot(&c.solve(&f.delta));
+        sum += 0.5 * logdet
+            + match dof {
+                None => 0.5 * d2 + 3.0 * std::f64::consts::TAU.ln(),
+                Some(nu) => {
+                    0.5 * (nu + 6.0) * (d2 / nu).ln_1p()
+                        + 3.0 * (nu * std::f64::consts::PI).ln()
+                        + ln_gamma(0.5 * nu)
+                        - ln_gamma(0.5 * (nu + 6.0))
+                }
+            };
         n += 1;
     }
     (sum, n)
 }
 
-/// Fitted on `folds`: the scales of the candidate (`novelty`: with its weights, found by
-/// profile likelihood over `ln w` — a grid, then a pattern search), and the weights.
-fn fit(folds: &[&FoldScores], novelty: bool) -> Result<(Calibration, Option<(f64, f64)>)> {
-    let frames_of = |w: Option<(f64, f64)>| -> Vec<Frame> {
-        folds.iter().flat_map(|f| predictive(f, w)).collect()
-    };
-    if !novelty {
-        return Ok((Calibration::fit_with(&frames_of(None), None)?, None));
-    }
+/// The Gaussian [`nll`].
+pub fn gaussian_nll(frames: &[Frame]) -> (f64, usize) {
+    nll(frames, None)
+}
+
+/// The novelty weights fitted on `folds` by Gaussian profile likelihood over `ln w` (a grid,
+/// then a pattern search), each point's scales by [`Calibration::fit`].
+fn fit_weights(folds: &[&FoldScores]) -> Result<(f64, f64)> {
     let cost = |lw: (f64, f64)| -> f64 {
-        let fr = frames_of(Some((lw.0.exp(), lw.1.exp())));
-        match Calibration::fit_with(&fr, None) {
+        let fr = frames_of(folds, Some((lw.0.exp(), lw.1.exp())));
+        match Calibration::fit(&fr) {
             Ok(c) => {
                 let scored: Vec<Frame> = fr.iter().map(|f| c.apply_frame(f)).collect();
                 gaussian_nll(&scored).0
@@ -133,36 +157,58 @@ fn fit(folds: &[&FoldScores], novelty: bool) -> Result<(Calibration, Option<(f64
             "no novelty weight gives a finite likelihood on the held-out recordings".into(),
         ));
     }
-    let w = (best.0 .0.exp(), best.0 .1.exp());
-    Ok((Calibration::fit_with(&frames_of(Some(w)), None)?, Some(w)))
+    Ok((best.0 .0.exp(), best.0 .1.exp()))
 }
 
-/// Mean NLL per frame of each fold's frames under the candidate fitted on the other folds.
-fn left_out_nll(folds: &[FoldScores], novelty: bool) -> Result<f64> {
-    let (mut sum, mut n) = (0.0, 0usize);
+/// Every fold's frames under the predictive Σ of weights `w`.
+fn frames_of(folds: &[&FoldScores], w: Option<(f64, f64)>) -> Vec<Frame> {
+    folds.iter().flat_map(|f| predictive(f, w)).collect()
+}
+
+/// Mean NLL per frame of each fold's frames under every candidate fitted on the other folds,
+/// in the order of [`choose`]'s `candidates`.
+fn left_out(folds: &[FoldScores]) -> Result<Vec<Candidate>> {
+    let mut cands: Vec<Candidate> = [false, true]
+        .iter()
+        .flat_map(|&novelty| {
+            FOLD_TAILS.iter().map(move |&dof| Candidate {
+                novelty,
+                dof,
+                nll: 0.0,
+            })
+        })
+        .collect();
+    let mut counts = vec![0usize; cands.len()];
     for j in 0..folds.len() {
         let others: Vec<&FoldScores> = (0..folds.len())
             .filter(|&i| i != j)
             .map(|i| &folds[i])
             .collect();
-        let (c, w) = fit(&others, novelty)?;
-        let scored: Vec<Frame> = predictive(&folds[j], w)
-            .iter()
-            .map(|f| c.apply_frame(f))
-            .collect();
-        let (s, m) = gaussian_nll(&scored);
-        sum += s;
-        n += m;
+        let w = fit_weights(&others)?;
+        for (c, n) in cands.iter_mut().zip(&mut counts) {
+            let w = c.novelty.then_some(w);
+            let cal = Calibration::fit_with(&frames_of(&others, w), c.dof)?;
+            let scored: Vec<Frame> = predictive(&folds[j], w)
+                .iter()
+                .map(|f| cal.apply_frame(f))
+                .collect();
+            let (s, m) = nll(&scored, c.dof);
+            c.nll += s;
+            *n += m;
+        }
     }
-    if n == 0 {
-        return Err(UncertaintyError::Fit(
-            "no held-out frame has a positive-definite covariance".into(),
-        ));
+    for (c, &n) in cands.iter_mut().zip(&counts) {
+        if n == 0 {
+            return Err(UncertaintyError::Fit(
+                "no held-out frame has a positive-definite covariance".into(),
+            ));
+        }
+        c.nll /= n as f64;
     }
-    Ok(sum / n as f64)
+    Ok(cands)
 }
 
-/// The candidate with the lower left-out NLL, fitted on every fold's frames. Needs at least
+/// The candidate with the lowest left-out NLL, fitted on every fold's frames. Needs at least
 /// two folds with frames.
 pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
     if folds.len() < 2 || folds.iter().any(|f| f.frames.is_empty()) {
@@ -176,26 +222,40 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
             "fold scores: one ν per frame expected".into(),
         ));
     }
-    let lofo_nll = [left_out_nll(folds, false)?, left_out_nll(folds, true)?];
-    let novelty = lofo_nll[1] < lofo_nll[0];
+    let candidates = left_out(folds)?;
+    let best = *candidates
+        .iter()
+        .min_by(|a, b| a.nll.total_cmp(&b.nll))
+        .expect("candidates");
+    let best_of = |novelty: bool| {
+        candidates
+            .iter()
+            .filter(|c| c.novelty == novelty)
+            .map(|c| c.nll)
+            .fold(f64::INFINITY, f64::min)
+    };
     let all: Vec<&FoldScores> = folds.iter().collect();
-    let (c, weights) = fit(&all, novelty)?;
+    let weights = if best.novelty {
+        Some(fit_weights(&all)?)
+    } else {
+        None
+    };
+    let c = Calibration::fit_with(&frames_of(&all, weights), best.dof)?;
     let calibration = Calibration {
-        with_novelty: novelty,
+        with_novelty: best.novelty,
         folds: Some(folds.len()),
-        fold_nll: Some(lofo_nll),
+        fold_nll: Some([best_of(false), best_of(true)]),
         novelty_weights: weights,
         ..c
     };
-    let scored = folds
+    let scored = frames_of(&all, weights)
         .iter()
-        .flat_map(|f| predictive(f, weights))
-        .map(|f| calibration.apply_frame(&f))
+        .map(|f| calibration.apply_frame(f))
         .collect();
     Ok(FoldChoice {
         calibration,
         weights,
-        lofo_nll,
+        candidates,
         scored,
     })
 }

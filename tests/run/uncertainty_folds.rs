@@ -127,10 +127,22 @@ fn the_novelty_term_is_kept_when_held_out_errors_grow_with_novelty() {
     let f = folds(400, 2.0, 3.0, 7);
     let ch = choose(&f).unwrap();
     let c = ch.calibration;
-    assert!(c.with_novelty, "{:?}", ch.lofo_nll);
-    assert!(ch.lofo_nll[1] < ch.lofo_nll[0] - 0.1, "{:?}", ch.lofo_nll);
+    assert!(c.with_novelty, "{:?}", ch.candidates);
+    let [net, nov] = c.fold_nll.unwrap();
+    assert!(nov < net - 0.1, "{:?}", ch.candidates);
+    // Eight candidates (two Σ × four tails); the stored pair is the best of each Σ.
+    assert_eq!(ch.candidates.len(), 8);
+    let best = |n: bool| {
+        ch.candidates
+            .iter()
+            .filter(|k| k.novelty == n)
+            .map(|k| k.nll)
+            .fold(f64::INFINITY, f64::min)
+    };
+    assert_eq!([best(false), best(true)], [net, nov]);
+    // Gaussian errors: no heavy tail chosen.
+    assert!(c.dof.is_none_or(|v| v >= 16.0), "{:?}", ch.candidates);
     assert_eq!((c.frames, c.folds), (1200, Some(3)));
-    assert_eq!(c.fold_nll, Some(ch.lofo_nll));
     let (wr, wp) = ch.weights.unwrap();
     assert_eq!(c.novelty_weights, Some((wr, wp)));
     for (got, want, what) in [
@@ -163,10 +175,57 @@ fn the_networks_sigma_alone_is_kept_when_novelty_says_nothing() {
     // δ ~ N(0, 2·Σ_net), ν unrelated to it.
     let f = folds(400, 2.0, 0.0, 11);
     let ch = choose(&f).unwrap();
-    assert!(!ch.calibration.with_novelty, "{:?}", ch.lofo_nll);
+    assert!(!ch.calibration.with_novelty, "{:?}", ch.candidates);
     assert!(ch.weights.is_none() && ch.calibration.novelty_weights.is_none());
-    assert!((ch.calibration.scale_rho / 2.0 - 1.0).abs() < 0.1);
+    if ch.calibration.dof.is_none() {
+        assert!((ch.calibration.scale_rho / 2.0 - 1.0).abs() < 0.1);
+    }
     // One fold is not enough to leave one out.
     let e = choose(&f[..1]).unwrap_err();
     assert!(e.to_string().contains("at least two folds"), "{e}");
+}
+
+#[test]
+fn a_heavy_tail_on_the_held_out_recordings_chooses_a_student_t() {
+    // δ = z / √(χ²₄ / 4): a 6-D Student-t with 4 degrees of freedom and scale 2·Σ_net.
+    let mut f = folds(400, 2.0, 0.0, 5);
+    let mut g = Normal(99);
+    for fold in &mut f {
+        for fr in &mut fold.frames {
+            let chi2: f64 = (0..4).map(|_| g.next().powi(2)).sum();
+            fr.delta /= (chi2 / 4.0).sqrt();
+        }
+    }
+    let ch = choose(&f).unwrap();
+    assert_eq!(ch.calibration.dof, Some(4.0), "{:?}", ch.candidates);
+    // Its likelihood beats the Gaussian's clearly.
+    let of = |d: Option<f64>| {
+        ch.candidates
+            .iter()
+            .find(|k| !k.novelty && k.dof == d)
+            .unwrap()
+            .nll
+    };
+    assert!(of(Some(4.0)) < of(None) - 0.1, "{:?}", ch.candidates);
+    // The t's scale matrix is fitted, not its covariance: about 2·Σ_net.
+    assert!(
+        (ch.calibration.scale_rho / 2.0 - 1.0).abs() < 0.15,
+        "{:?}",
+        ch.calibration
+    );
+    // The held-out line counts coverage in the t's own regions (χ²₆'s would give about 58 %).
+    let line = lieposenet::report::uncertainty::fold_paragraph(&ch);
+    let at = line.find("6-D coverage ").unwrap() + "6-D coverage ".len();
+    let c68: f64 = line[at..].split(' ').next().unwrap().parse().unwrap();
+    assert!((c68 - 68.3).abs() < 4.0, "{line}");
+}
+
+#[test]
+fn the_student_t_likelihood_matches_its_closed_form() {
+    // Σ = I, δ = 0: −ln p = 3 ln(νπ) + ln Γ(ν/2) − ln Γ((ν+6)/2); ν = 4: Γ(2) = 1, Γ(5) = 24.
+    let f = frame(Vector6::zeros(), Matrix6::identity());
+    let (v, n) = lieposenet::uncertainty::folds::nll(&[f], Some(4.0));
+    let want = 3.0 * (4.0 * std::f64::consts::PI).ln() - 24f64.ln();
+    assert_eq!(n, 1);
+    assert!((v - want).abs() < 1e-10, "{v} vs {want}");
 }
