@@ -29,7 +29,9 @@
 //! frames. [`FeatureNovelty`] measures that in the features the network's last layer reads and
 //! adds it to Σ, with the spread of the poses of the training frames whose features are
 //! nearest (predictive `Σ = Σ_net + ν²·Σ̄ + M`, its docs say why that form). It needs the
-//! held-out frames to put ν on a scale, so runs trained without `--holdout` keep Σ_net alone.
+//! held-out frames to put ν on a scale, so runs trained without `--holdout` keep Σ_net alone,
+//! except under `train --calibrate-folds`, whose ν is scaled between the training recordings
+//! and kept only where the held-out recordings prefer it ([`folds`]).
 //!
 //! ## The calibration hold-out
 //! `train --holdout` keeps frames of every training sequence out of training,
