@@ -111,17 +111,21 @@ fn frames(n: usize, s_rho: f64, s_phi: f64, seed: u64) -> Vec<Frame> {
     (0..n)
         .map(|_| {
             let z = Vector6::from_fn(|_, _| rng.sample::<f64, _>(StandardNormal));
-            let delta = l * z;
-            Frame {
-                scene: "s".into(),
-                delta,
-                sigma,
-                t_err: delta.fixed_rows::<3>(0).norm(),
-                r_err: delta.fixed_rows::<3>(3).norm().to_degrees(),
-                pred: Pose::IDENTITY,
-            }
+            error_frame(l * z, sigma)
         })
         .collect()
+}
+
+/// A frame with error δ and covariance Σ, its errors δ's norms (the pose is not used).
+pub(crate) fn error_frame(delta: Vector6<f64>, sigma: Matrix6<f64>) -> Frame {
+    Frame {
+        scene: "s".into(),
+        delta,
+        sigma,
+        t_err: delta.fixed_rows::<3>(0).norm(),
+        r_err: delta.fixed_rows::<3>(3).norm().to_degrees(),
+        pred: Pose::IDENTITY,
+    }
 }
 
 /// `n` frames with δ multivariate Student-t with `nu` degrees of freedom and scale matrix Σ

@@ -1,25 +1,10 @@
 //! The Σ of `train --calibrate-folds`: the between-recordings novelty scale, the Gaussian
 //! likelihood, and the choice between the network's Σ and the novelty term on left-out folds.
 
-use lieposenet::pose::Pose;
+use crate::uncertainty::error_frame as frame;
 use lieposenet::uncertainty::folds::{choose, gaussian_nll, predictive};
-use lieposenet::uncertainty::{FeatureNovelty, FoldScores, Frame};
+use lieposenet::uncertainty::{FeatureNovelty, FoldScores};
 use nalgebra::{Matrix6, Vector6};
-
-/// A frame with error δ and covariance Σ (the pose fields are not used by the fit).
-fn frame(delta: Vector6<f64>, sigma: Matrix6<f64>) -> Frame {
-    Frame {
-        scene: "s".into(),
-        delta,
-        sigma,
-        t_err: delta.fixed_rows::<3>(0).norm(),
-        r_err: delta.fixed_rows::<3>(3).norm().to_degrees(),
-        pred: Pose {
-            t: [0.0; 3],
-            q: [1.0, 0.0, 0.0, 0.0],
-        },
-    }
-}
 
 /// Deterministic standard normals (xorshift64*, Box–Muller).
 struct Normal(u64);
