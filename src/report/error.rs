@@ -73,6 +73,13 @@ pub enum ReportError {
         run.display()
     )]
     NoHeldOut { run: PathBuf },
+    /// A `train --calibrate-folds` run's `folds/` folder without two usable fold runs.
+    #[error(
+        "{}: {problem}; refitting a `train --calibrate-folds` run needs its fold runs \
+         fold-1, fold-2, … (train it again with --calibrate-folds K)",
+        dir.display()
+    )]
+    FoldRuns { dir: PathBuf, problem: String },
     /// The novelty term could not be fitted on `run`'s frames.
     #[error("{}: {problem}", run.display())]
     Novelty {

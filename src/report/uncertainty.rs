@@ -395,7 +395,8 @@ pub fn calibrate_from_folds(run: &Path, folds: &[FoldRun]) -> Result<FoldChoice>
 }
 
 /// The fold runs `RUN/folds/fold-I` of a `train --calibrate-folds` run, in order, each with
-/// the recordings it left out; None when `run` has none.
+/// the recordings it left out; None when `run` has no `folds/`, an error when it has fewer than
+/// two fold runs or one that left nothing out.
 pub fn fold_runs(run: &Path) -> Result<Option<Vec<FoldRun>>> {
     let dir = run.join("folds");
     if !dir.is_dir() {
@@ -408,9 +409,21 @@ pub fn fold_runs(run: &Path) -> Result<Option<Vec<FoldRun>>> {
             break;
         }
         let r = crate::run::restore::restore(&f)?;
+        if r.cfg.exclude_recordings.is_empty() {
+            return Err(ReportError::FoldRuns {
+                dir,
+                problem: format!("fold-{i} left no recording out"),
+            });
+        }
         out.push((f, r.cfg.exclude_recordings));
     }
-    Ok((out.len() >= 2).then_some(out))
+    if out.len() < 2 {
+        return Err(ReportError::FoldRuns {
+            dir,
+            problem: format!("{} fold run(s) found", out.len()),
+        });
+    }
+    Ok(Some(out))
 }
 
 /// Every training frame of the restored run's data (its `exclude_recordings` included).

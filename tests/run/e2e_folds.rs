@@ -126,6 +126,20 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
     ));
     let again = Checkpoint::load(&d.join("runs/f/checkpoint.safetensors")).unwrap();
     assert_eq!(again.extra[CHECKPOINT_KEY], ck.extra[CHECKPOINT_KEY]);
+    // Without its fold runs a fold run cannot be refitted: the error names the folder, and the
+    // stored calibration is untouched.
+    let moved = d.join("fold-2-moved");
+    std::fs::rename(d.join("runs/f/folds/fold-2"), &moved).unwrap();
+    let o = run(&["eval", "--uncertainty", "--calibrate", "runs/f"], &d);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("folds: 1 fold run(s) found; refitting a `train --calibrate-folds` run"),
+        "{err}"
+    );
+    let after = Checkpoint::load(&d.join("runs/f/checkpoint.safetensors")).unwrap();
+    assert_eq!(after.extra[CHECKPOINT_KEY], ck.extra[CHECKPOINT_KEY]);
+    std::fs::rename(&moved, d.join("runs/f/folds/fold-2")).unwrap();
     // `predict` gives each image the Σ `eval` scored: with ν exactly when the term is kept.
     let img = d.join("scene/seq-05/frame-000000.color.png");
     let p = ok(&run(
