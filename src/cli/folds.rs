@@ -7,7 +7,7 @@ use anyhow::{bail, Result};
 use lieposenet::data::{self, Layout, Recording, Split};
 use lieposenet::loss::LossKind;
 use lieposenet::run::dist::Comm;
-use lieposenet::uncertainty::FoldChoice;
+use lieposenet::uncertainty::{FoldChoice, FoldSigma};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -94,26 +94,23 @@ fn names(recs: &[Recording]) -> String {
 pub(crate) fn print_choice(choice: &FoldChoice, run: &std::path::Path) {
     let c = &choice.calibration;
     let tail = |d: Option<f64>| d.map_or("Gaussian".to_string(), |nu| format!("t{nu}"));
-    let row = |novelty: bool| {
-        let v: Vec<String> = choice
-            .candidates
-            .iter()
-            .filter(|k| k.novelty == novelty)
-            .map(|k| format!("{} {:.3}", tail(k.dof), k.nll))
-            .collect();
-        v.join(", ")
-    };
+    let rows: Vec<String> = FoldSigma::ALL
+        .iter()
+        .filter_map(|&sigma| {
+            let v: Vec<String> = choice
+                .candidates
+                .iter()
+                .filter(|k| k.sigma == sigma)
+                .map(|k| format!("{} {:.3}", tail(k.dof), k.nll))
+                .collect();
+            (!v.is_empty()).then(|| format!("{}: {}", sigma.describe(), v.join(", ")))
+        })
+        .collect();
     println!(
-        "held-out recordings chose {}, δ {} (mean NLL per frame on left-out folds: network's Σ \
-         alone {}; with the novelty term {}){}",
-        if c.with_novelty {
-            "the novelty term"
-        } else {
-            "the network's Σ alone"
-        },
+        "held-out recordings chose {}, δ {} (mean NLL per frame on left-out folds: {}){}",
+        choice.sigma.describe(),
         tail(c.dof),
-        row(false),
-        row(true),
+        rows.join("; "),
         choice.weights.map_or(String::new(), |(a, b)| format!(
             ", weights ρ × {a:.3}, φ × {b:.3}"
         ))

@@ -3,7 +3,7 @@
 use super::error::{ReportError, Result};
 use crate::data::{holdout_split, Sample};
 use crate::pose::Pose;
-use crate::uncertainty::folds::FoldScores;
+use crate::uncertainty::folds::{FoldScores, FoldSigma};
 use crate::uncertainty::summary::p90;
 use crate::uncertainty::*;
 use nalgebra::Matrix6;
@@ -367,10 +367,19 @@ pub fn calibrate_from_folds(run: &Path, folds: &[FoldRun]) -> Result<FoldChoice>
         let (kept, left): (Vec<Sample>, Vec<Sample>) = train_samples(&r)?
             .into_iter()
             .partition(|s| !held.iter().any(|(sc, q)| *sc == s.scene && *q == s.seq));
-        let nov = bank_of(&mut r, fold_run, kept, (1.0, 1.0))?;
+        let nov = bank_of(&mut r, fold_run, kept, (1.0, 1.0), true)?;
         let (frames, feats) = frames_of(&mut r, left)?;
+        let (nu, m): (Vec<f64>, Vec<Matrix6<f64>>) = frames
+            .iter()
+            .zip(&feats)
+            .map(|(f, x)| {
+                let (nu, m) = nov.terms(x, &f.pred);
+                (nu, m.expect("the fold bank has its poses"))
+            })
+            .unzip();
         scores.push(FoldScores {
-            nu: feats.iter().map(|x| nov.nu(x)).collect(),
+            nu,
+            m,
             frames,
             sigma_bar: Matrix6::from_fn(|i, j| nov.meta.sigma_bar[i][j]),
         });
@@ -384,7 +393,8 @@ pub fn calibrate_from_folds(run: &Path, folds: &[FoldRun]) -> Result<FoldChoice>
         Some(w) => {
             let mut r = crate::run::restore::restore(run)?;
             let train = train_samples(&r)?;
-            Some(bank_of(&mut r, run, train, w)?)
+            let poses = choice.sigma == FoldSigma::Neighbours;
+            Some(bank_of(&mut r, run, train, w, poses)?)
         }
         None => None,
     };
@@ -437,17 +447,24 @@ fn train_samples(r: &crate::run::restore::Restored) -> Result<Vec<Sample>> {
 }
 
 /// The between-recordings novelty term of `r` on the frames `bank` it trained on, its Σ̄
-/// weighted by `w` ([`FeatureNovelty::fit_on_bank`]).
+/// weighted by `w`, with the bank's poses (the neighbour term) when `poses`
+/// ([`FeatureNovelty::fit_on_bank`]).
 fn bank_of(
     r: &mut crate::run::restore::Restored,
     run: &Path,
     bank: Vec<Sample>,
     w: (f64, f64),
+    poses: bool,
 ) -> Result<FeatureNovelty> {
     let recs: Vec<crate::data::Recording> = bank.iter().map(|s| (s.scene.clone(), s.seq)).collect();
+    let truth: Vec<Pose> = if poses {
+        bank.iter().map(|s| s.pose).collect()
+    } else {
+        Vec::new()
+    };
     let (frames, feats) = frames_of(r, bank)?;
     let sig: Vec<Matrix6<f64>> = frames.iter().map(|f| f.sigma).collect();
-    FeatureNovelty::fit_on_bank(&feats, &recs, &sig, NOVELTY_K, w).map_err(|problem| {
+    FeatureNovelty::fit_on_bank(&feats, &recs, &truth, &sig, NOVELTY_K, w).map_err(|problem| {
         ReportError::Novelty {
             run: run.to_path_buf(),
             problem,
@@ -463,18 +480,29 @@ fn calibration_paragraph(c: Option<&Calibration>) -> String {
              trained without it{}",
             c.frames,
             match (c.fold_nll, c.novelty_weights) {
-                (Some([net, nov]), w) => format!(
-                    "; kept {} by its likelihood on left-out folds (mean NLL per frame: network's \
-                     Σ alone {net:.3}, with the novelty term {nov:.3}){}",
-                    if c.with_novelty {
-                        "the novelty term"
+                (Some(nll), w) => {
+                    let kept = if c.with_neighbours {
+                        FoldSigma::Neighbours
+                    } else if c.with_novelty {
+                        FoldSigma::Novelty
                     } else {
-                        "the network's Σ alone"
-                    },
-                    w.map_or(String::new(), |(a, b)| format!(
-                        ", novelty weights ρ × {a:.3}, φ × {b:.3}"
-                    ))
-                ),
+                        FoldSigma::Network
+                    };
+                    let tried: Vec<String> = FoldSigma::ALL
+                        .iter()
+                        .zip(nll)
+                        .filter_map(|(k, v)| v.map(|v| format!("{} {v:.3}", k.describe())))
+                        .collect();
+                    format!(
+                        "; kept {} by its likelihood on left-out folds (best mean NLL per \
+                         frame: {}){}",
+                        kept.describe(),
+                        tried.join(", "),
+                        w.map_or(String::new(), |(a, b)| format!(
+                            ", novelty weights ρ × {a:.3}, φ × {b:.3}"
+                        ))
+                    )
+                }
                 _ => String::new(),
             }
         ),
@@ -507,15 +535,22 @@ fn calibration_paragraph(c: Option<&Calibration>) -> String {
 fn novelty_paragraph(n: &FeatureNovelty) -> String {
     if n.meta.between_recordings {
         return format!(
-            "Predictive Σ = network's Σ + ν²·Σ̄: ν is each frame's mean feature distance to its {} \
-             nearest of {} training frames over the median of the same distance between \
+            "Predictive Σ = network's Σ + ν²·Σ̄{}: ν is each frame's mean feature distance to its \
+             {} nearest of {} training frames over the median of the same distance between \
              training frames of different recordings ({:.3}), Σ̄ the network's mean Σ over its \
              training frames, each block weighted as fitted on the held-out recordings of \
-             `train --calibrate-folds` (`FeatureNovelty::fit_on_bank` in \
+             `train --calibrate-folds`{} (`FeatureNovelty::fit_on_bank` in \
              `src/uncertainty/novelty.rs`).\n\n",
+            if n.has_poses() { " + M" } else { "" },
             n.meta.k,
             n.bank.len() / n.dim,
-            n.meta.scale
+            n.meta.scale,
+            if n.has_poses() {
+                ", M the second moment of the look-alike training frames' true poses about the \
+                 predicted pose"
+            } else {
+                ""
+            }
         );
     }
     format!(

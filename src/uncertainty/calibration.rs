@@ -88,10 +88,11 @@ pub struct Calibration {
     /// them (`train --calibrate-folds`); None: on held-out frames of the training recordings.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub folds: Option<usize>,
-    /// With `folds`: mean negative log-likelihood per frame of the left-out folds under the
-    /// network's Σ alone and with the novelty term, the evidence the choice was made on.
+    /// With `folds`: the best mean negative log-likelihood per frame of the left-out folds
+    /// under the network's Σ alone, with the novelty term, and with the novelty and neighbour
+    /// terms (None where not tried), the evidence the choice was made on.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub fold_nll: Option<[f64; 2]>,
+    pub fold_nll: Option<[Option<f64>; 3]>,
     /// With `folds` and `with_novelty`: the novelty weights `(w_ρ, w_φ)` fitted with the scales
     /// (already folded into the stored Σ̄).
     #[serde(default, skip_serializing_if = "Option::is_none")]

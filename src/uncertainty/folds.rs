@@ -1,12 +1,15 @@
 //! The covariance of `train --calibrate-folds`: which Σ to calibrate and its scales, chosen and
 //! fitted on whole held-out recordings, each scored by the fold model that never saw it.
 //!
-//! Two candidates:
+//! Three Σ ([`FoldSigma`]):
 //! - the network's Σ alone, scaled per block (`D_c Σ_net D_c`);
 //! - with the feature-novelty term, `D_c (Σ_net + ν² D_w Σ̄ D_w) D_c`: ν from
-//!   [`FeatureNovelty::fit_on_bank`] (its scale set between the model's own training
+//!   [`super::FeatureNovelty::fit_on_bank`] (its scale set between the model's own training
 //!   recordings, so each fold model and the final model measure it alike), Σ̄ the model's mean
-//!   Σ over its training frames, and `w = (w_ρ, w_φ)` how much of each block the novelty carries.
+//!   Σ over its training frames, and `w = (w_ρ, w_φ)` how much of each block the novelty carries;
+//! - with the neighbour term as well, `D_c (Σ_net + ν² D_w Σ̄ D_w + M) D_c`: M the second moment
+//!   of the look-alike training frames' poses about the prediction
+//!   ([`super::FeatureNovelty::neighbour_moment`]), already in m² and rad², so unweighted.
 //!
 //! Each with δ as a Gaussian or as a multivariate Student-t of [`FOLD_TAILS`] degrees of
 //! freedom (errors on new recordings are heavier-tailed than Σ). The weights are
@@ -34,13 +37,44 @@ pub struct FoldScores {
     pub nu: Vec<f64>,
     /// The fold model's mean Σ over its training frames (unweighted).
     pub sigma_bar: Matrix6<f64>,
+    /// Each frame's neighbour moment M under the fold model's bank; empty when the bank has no
+    /// poses (then the [`FoldSigma::Neighbours`] candidate is not tried).
+    pub m: Vec<Matrix6<f64>>,
+}
+
+/// Which Σ a candidate calibrates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FoldSigma {
+    /// The network's Σ alone.
+    Network,
+    /// `Σ_net + ν² D_w Σ̄ D_w`.
+    Novelty,
+    /// `Σ_net + ν² D_w Σ̄ D_w + M`.
+    Neighbours,
+}
+
+impl FoldSigma {
+    /// In the order tried.
+    pub const ALL: [FoldSigma; 3] = [
+        FoldSigma::Network,
+        FoldSigma::Novelty,
+        FoldSigma::Neighbours,
+    ];
+
+    /// Its words in `train`'s and `eval`'s output.
+    pub fn describe(self) -> &'static str {
+        match self {
+            FoldSigma::Network => "the network's Σ alone",
+            FoldSigma::Novelty => "the novelty term",
+            FoldSigma::Neighbours => "the novelty and neighbour terms",
+        }
+    }
 }
 
 /// One candidate's mean negative log-likelihood per frame on the left-out folds.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Candidate {
-    /// With the novelty term (else the network's Σ alone).
-    pub novelty: bool,
+    pub sigma: FoldSigma,
     /// Student-t degrees of freedom; None: Gaussian.
     pub dof: Option<f64>,
     pub nll: f64,
@@ -51,16 +85,20 @@ pub struct Candidate {
 pub struct FoldChoice {
     /// The scales fitted on every fold's frames; `with_novelty` and `dof` as chosen.
     pub calibration: Calibration,
-    /// `(w_ρ, w_φ)` of the novelty term when it won.
+    /// The Σ kept.
+    pub sigma: FoldSigma,
+    /// `(w_ρ, w_φ)` of the novelty term when it is kept.
     pub weights: Option<(f64, f64)>,
-    /// Every candidate tried, in the order of [`FOLD_TAILS`], the network's Σ first.
+    /// Every candidate tried: each Σ of [`FoldSigma::ALL`] (with neighbours only where every
+    /// fold has them) with each tail of [`FOLD_TAILS`].
     pub candidates: Vec<Candidate>,
     /// The held-out frames under the kept Σ, calibrated.
     pub scored: Vec<Frame>,
 }
 
-/// The frames of `f` under `Σ_net + ν² D_w Σ̄ D_w` (`w` None: `Σ_net`).
-pub fn predictive(f: &FoldScores, w: Option<(f64, f64)>) -> Vec<Frame> {
+/// The frames of `f` under `Σ_net + ν² D_w Σ̄ D_w` (`w` None: `Σ_net`), plus M with
+/// `neighbours`.
+pub fn predictive(f: &FoldScores, w: Option<(f64, f64)>, neighbours: bool) -> Vec<Frame> {
     let Some((wr, wp)) = w else {
         return f.frames.clone();
     };
@@ -69,11 +107,24 @@ pub fn predictive(f: &FoldScores, w: Option<(f64, f64)>) -> Vec<Frame> {
     f.frames
         .iter()
         .zip(&f.nu)
-        .map(|(fr, &nu)| Frame {
-            sigma: fr.sigma + bar * (nu * nu),
-            ..fr.clone()
+        .enumerate()
+        .map(|(i, (fr, &nu))| {
+            let m = if neighbours { f.m[i] } else { Matrix6::zeros() };
+            Frame {
+                sigma: fr.sigma + bar * (nu * nu) + m,
+                ..fr.clone()
+            }
         })
         .collect()
+}
+
+/// [`predictive`] for the Σ `kind` with weights `w` (ignored for the network's Σ).
+fn under(f: &FoldScores, kind: FoldSigma, w: (f64, f64)) -> Vec<Frame> {
+    match kind {
+        FoldSigma::Network => predictive(f, None, false),
+        FoldSigma::Novelty => predictive(f, Some(w), false),
+        FoldSigma::Neighbours => predictive(f, Some(w), true),
+    }
 }
 
 /// Sum over `frames` of the negative log-likelihood of δ under Σ — Gaussian
@@ -111,9 +162,12 @@ pub fn gaussian_nll(frames: &[Frame]) -> (f64, usize) {
 
 /// The novelty weights fitted on `folds` by Gaussian profile likelihood over `ln w` (a grid,
 /// then a pattern search), each point's scales by [`Calibration::fit`].
-fn fit_weights(folds: &[&FoldScores]) -> Result<(f64, f64)> {
+fn fit_weights(folds: &[&FoldScores], kind: FoldSigma) -> Result<(f64, f64)> {
+    if kind == FoldSigma::Network {
+        return Ok((0.0, 0.0));
+    }
     let cost = |lw: (f64, f64)| -> f64 {
-        let fr = frames_of(folds, Some((lw.0.exp(), lw.1.exp())));
+        let fr = frames_of(folds, kind, (lw.0.exp(), lw.1.exp()));
         match Calibration::fit(&fr) {
             Ok(c) => {
                 let scored: Vec<Frame> = fr.iter().map(|f| c.apply_frame(f)).collect();
@@ -160,19 +214,29 @@ fn fit_weights(folds: &[&FoldScores]) -> Result<(f64, f64)> {
     Ok((best.0 .0.exp(), best.0 .1.exp()))
 }
 
-/// Every fold's frames under the predictive Σ of weights `w`.
-fn frames_of(folds: &[&FoldScores], w: Option<(f64, f64)>) -> Vec<Frame> {
-    folds.iter().flat_map(|f| predictive(f, w)).collect()
+/// Every fold's frames under the Σ `kind` with weights `w`.
+fn frames_of(folds: &[&FoldScores], kind: FoldSigma, w: (f64, f64)) -> Vec<Frame> {
+    folds.iter().flat_map(|f| under(f, kind, w)).collect()
+}
+
+/// The Σ kinds every fold can give: the neighbour term only where each fold has its M.
+fn kinds(folds: &[FoldScores]) -> Vec<FoldSigma> {
+    let has_m = folds.iter().all(|f| f.m.len() == f.frames.len());
+    FoldSigma::ALL
+        .into_iter()
+        .filter(|&k| k != FoldSigma::Neighbours || has_m)
+        .collect()
 }
 
 /// Mean NLL per frame of each fold's frames under every candidate fitted on the other folds,
 /// in the order of [`choose`]'s `candidates`.
 fn left_out(folds: &[FoldScores]) -> Result<Vec<Candidate>> {
-    let mut cands: Vec<Candidate> = [false, true]
+    let kinds = kinds(folds);
+    let mut cands: Vec<Candidate> = kinds
         .iter()
-        .flat_map(|&novelty| {
+        .flat_map(|&sigma| {
             FOLD_TAILS.iter().map(move |&dof| Candidate {
-                novelty,
+                sigma,
                 dof,
                 nll: 0.0,
             })
@@ -184,11 +248,14 @@ fn left_out(folds: &[FoldScores]) -> Result<Vec<Candidate>> {
             .filter(|&i| i != j)
             .map(|i| &folds[i])
             .collect();
-        let w = fit_weights(&others)?;
+        let ws: Vec<(FoldSigma, (f64, f64))> = kinds
+            .iter()
+            .map(|&k| Ok((k, fit_weights(&others, k)?)))
+            .collect::<Result<_>>()?;
         for (c, n) in cands.iter_mut().zip(&mut counts) {
-            let w = c.novelty.then_some(w);
-            let cal = Calibration::fit_with(&frames_of(&others, w), c.dof)?;
-            let scored: Vec<Frame> = predictive(&folds[j], w)
+            let w = ws.iter().find(|(k, _)| *k == c.sigma).expect("weights").1;
+            let cal = Calibration::fit_with(&frames_of(&others, c.sigma, w), c.dof)?;
+            let scored: Vec<Frame> = under(&folds[j], c.sigma, w)
                 .iter()
                 .map(|f| cal.apply_frame(f))
                 .collect();
@@ -222,38 +289,45 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
             "fold scores: one ν per frame expected".into(),
         ));
     }
+    if folds
+        .iter()
+        .any(|f| !f.m.is_empty() && f.m.len() != f.frames.len())
+    {
+        return Err(UncertaintyError::Fit(
+            "fold scores: one neighbour moment per frame expected".into(),
+        ));
+    }
     let candidates = left_out(folds)?;
     let best = *candidates
         .iter()
         .min_by(|a, b| a.nll.total_cmp(&b.nll))
         .expect("candidates");
-    let best_of = |novelty: bool| {
+    let best_of = |sigma: FoldSigma| {
         candidates
             .iter()
-            .filter(|c| c.novelty == novelty)
+            .filter(|c| c.sigma == sigma)
             .map(|c| c.nll)
-            .fold(f64::INFINITY, f64::min)
+            .min_by(f64::total_cmp)
     };
     let all: Vec<&FoldScores> = folds.iter().collect();
-    let weights = if best.novelty {
-        Some(fit_weights(&all)?)
-    } else {
-        None
-    };
-    let c = Calibration::fit_with(&frames_of(&all, weights), best.dof)?;
+    let w = fit_weights(&all, best.sigma)?;
+    let weights = (best.sigma != FoldSigma::Network).then_some(w);
+    let c = Calibration::fit_with(&frames_of(&all, best.sigma, w), best.dof)?;
     let calibration = Calibration {
-        with_novelty: best.novelty,
+        with_novelty: best.sigma != FoldSigma::Network,
+        with_neighbours: best.sigma == FoldSigma::Neighbours,
         folds: Some(folds.len()),
-        fold_nll: Some([best_of(false), best_of(true)]),
+        fold_nll: Some(FoldSigma::ALL.map(best_of)),
         novelty_weights: weights,
         ..c
     };
-    let scored = frames_of(&all, weights)
+    let scored = frames_of(&all, best.sigma, w)
         .iter()
         .map(|f| calibration.apply_frame(f))
         .collect();
     Ok(FoldChoice {
         calibration,
+        sigma: best.sigma,
         weights,
         candidates,
         scored,

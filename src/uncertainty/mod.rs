@@ -57,7 +57,7 @@ pub mod summary;
 pub use calibration::*;
 pub use distributions::*;
 pub use error::UncertaintyError;
-pub use folds::{FoldChoice, FoldScores};
+pub use folds::{FoldChoice, FoldScores, FoldSigma};
 pub use frame::*;
 pub use novelty::*;
 pub use ranking::*;

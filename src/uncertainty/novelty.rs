@@ -157,8 +157,9 @@ impl FeatureNovelty {
 
     /// The term of a network trained on every frame it was given, so with no held-out frames
     /// (`train --calibrate-folds`): the bank is `train` (at most [`NOVELTY_BANK_MAX`], evenly
-    /// spaced, no poses), ν's scale the median over the bank frames of their mean distance to
-    /// the `k` nearest bank frames of other recordings (`recording[i]` is row i's), and Σ̄ the
+    /// spaced, with `train_poses` for the neighbour term M unless empty), ν's scale the median
+    /// over the bank frames of their mean distance to the `k` nearest bank frames of other
+    /// recordings (`recording[i]` is row i's), and Σ̄ the
     /// network's mean Σ over `train_sigma` with `ρ`'s and `φ`'s blocks weighted by `w`
     /// (`D Σ̄ D`, `D = diag(√w_ρ·I₃, √w_φ·I₃)`; the fold calibration fits `w`).
     ///
@@ -170,6 +171,7 @@ impl FeatureNovelty {
     pub fn fit_on_bank(
         train: &[Vec<f32>],
         recording: &[crate::data::Recording],
+        train_poses: &[Pose],
         train_sigma: &[Matrix6<f64>],
         k: usize,
         w: (f64, f64),
@@ -189,6 +191,13 @@ impl FeatureNovelty {
             return Err(UncertaintyError::Fit(
                 "feature novelty: frames with different feature sizes".into(),
             ));
+        }
+        if !train_poses.is_empty() && train_poses.len() != train.len() {
+            return Err(UncertaintyError::Fit(format!(
+                "feature novelty: {} training poses for {} training frames",
+                train_poses.len(),
+                train.len()
+            )));
         }
         let n = train.len().min(NOVELTY_BANK_MAX);
         let rows: Vec<usize> = (0..n).map(|i| i * train.len() / n).collect();
@@ -213,13 +222,16 @@ impl FeatureNovelty {
                 .flat_map(|&i| train[i].iter().copied())
                 .collect(),
             dim,
-            poses: Vec::new(),
+            poses: match train_poses {
+                [] => Vec::new(),
+                p => rows.iter().map(|&i| p[i]).collect(),
+            },
             meta: NoveltyMeta {
                 k,
                 scale: 1.0,
                 sigma_bar: [[0.0; 6]; 6],
                 held_frames: 0,
-                kernel: None,
+                kernel: (!train_poses.is_empty()).then_some(NOVELTY_KERNEL),
                 between_recordings: true,
             },
         };

@@ -6,7 +6,7 @@ use crate::cli::{ok, run};
 use crate::common::scratch;
 
 use lieposenet::io::Checkpoint;
-use lieposenet::uncertainty::{Calibration, CHECKPOINT_KEY};
+use lieposenet::uncertainty::{Calibration, FoldSigma, CHECKPOINT_KEY};
 use std::path::Path;
 
 fn config(run: &Path) -> serde_json::Value {
@@ -86,15 +86,24 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
     let c: Calibration = serde_json::from_str(&ck.extra[CHECKPOINT_KEY]).unwrap();
     assert_eq!((c.frames, c.folds), (24, Some(2)));
     assert!(c.scale_rho > 0.0 && c.scale_phi > 0.0);
-    // The choice between the network's Σ and the novelty term, on the left-out folds.
-    let [net, nov] = c.fold_nll.expect("the evidence of the choice is stored");
-    assert_eq!(c.with_novelty, nov < net);
-    assert_eq!(c.novelty_weights.is_some(), c.with_novelty);
-    let kept = if c.with_novelty {
-        "the novelty term"
+    // The choice between the three Σ, on the left-out folds: the kept one scored lowest.
+    let nll = c.fold_nll.expect("the evidence of the choice is stored");
+    let kind = if c.with_neighbours {
+        FoldSigma::Neighbours
+    } else if c.with_novelty {
+        FoldSigma::Novelty
     } else {
-        "the network's Σ alone"
+        FoldSigma::Network
     };
+    let best = nll.iter().flatten().copied().fold(f64::INFINITY, f64::min);
+    let at = FoldSigma::ALL.iter().position(|&k| k == kind).unwrap();
+    assert_eq!(nll[at], Some(best), "{nll:?}");
+    assert!(
+        nll.iter().all(Option::is_some),
+        "all three Σ tried: {nll:?}"
+    );
+    assert_eq!(c.novelty_weights.is_some(), c.with_novelty);
+    let kept = kind.describe();
     assert!(
         out.contains(&format!("held-out recordings chose {kept}")),
         "{out}"
@@ -102,6 +111,8 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
     // The final run's own bank is stored exactly when the novelty term is kept.
     let bank = ck.novelty.iter().any(|(n, _)| n == "novelty.bank");
     assert_eq!(bank, c.with_novelty);
+    let poses = ck.novelty.iter().any(|(n, _)| n == "novelty.poses");
+    assert_eq!(poses, c.with_neighbours);
     // `eval --uncertainty` applies it and says where it came from and what it kept.
     let md = ok(&run(&["eval", "--uncertainty", "runs/f"], &d));
     assert!(

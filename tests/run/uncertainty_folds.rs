@@ -2,8 +2,9 @@
 //! likelihood, and the choice between the network's Σ and the novelty term on left-out folds.
 
 use crate::uncertainty::error_frame as frame;
+use lieposenet::pose::Pose;
 use lieposenet::uncertainty::folds::{choose, gaussian_nll, predictive};
-use lieposenet::uncertainty::{FeatureNovelty, FoldScores};
+use lieposenet::uncertainty::{FeatureNovelty, FoldScores, FoldSigma};
 use nalgebra::{Matrix6, Vector6};
 
 /// Deterministic standard normals (xorshift64*, Box–Muller).
@@ -34,7 +35,7 @@ fn the_novelty_scale_is_set_between_recordings_not_within_them() {
         .flat_map(|q| std::iter::repeat_n(("s".to_string(), q), 4))
         .collect();
     let sig = vec![Matrix6::<f64>::identity(); 12];
-    let n = FeatureNovelty::fit_on_bank(&feats, &recs, &sig, 2, (4.0, 9.0)).unwrap();
+    let n = FeatureNovelty::fit_on_bank(&feats, &recs, &[], &sig, 2, (4.0, 9.0)).unwrap();
     assert!(n.meta.between_recordings);
     assert_eq!(n.meta.scale, 3.0);
     assert_eq!(n.meta.k, 2);
@@ -52,14 +53,14 @@ fn the_novelty_scale_is_set_between_recordings_not_within_them() {
     // A frame at x = 6 lies 3 from its two nearest bank frames (at 3): ν = 1.
     assert_eq!(n.nu(&at(6.0)), 1.0);
     // k shrinks to the 8 frames of other recordings each frame has.
-    let n = FeatureNovelty::fit_on_bank(&feats, &recs, &sig, 10, (1.0, 1.0)).unwrap();
+    let n = FeatureNovelty::fit_on_bank(&feats, &recs, &[], &sig, 10, (1.0, 1.0)).unwrap();
     assert_eq!(n.meta.k, 8);
     // One recording: no distance between recordings to set the scale on.
     let one = vec![("s".to_string(), 1); 12];
-    let e = FeatureNovelty::fit_on_bank(&feats, &one, &sig, 2, (1.0, 1.0)).unwrap_err();
+    let e = FeatureNovelty::fit_on_bank(&feats, &one, &[], &sig, 2, (1.0, 1.0)).unwrap_err();
     assert!(e.to_string().contains("at least two recordings"), "{e}");
     // Mismatched inputs name what is wrong.
-    let e = FeatureNovelty::fit_on_bank(&feats, &recs[..11], &sig, 2, (1.0, 1.0)).unwrap_err();
+    let e = FeatureNovelty::fit_on_bank(&feats, &recs[..11], &[], &sig, 2, (1.0, 1.0)).unwrap_err();
     assert!(e.to_string().contains("11 recordings"), "{e}");
 }
 
@@ -101,6 +102,7 @@ fn folds(n: usize, a: f64, b: f64, seed: u64) -> Vec<FoldScores> {
                 frames,
                 nu,
                 sigma_bar: net,
+                m: Vec::new(),
             }
         })
         .collect()
@@ -113,18 +115,23 @@ fn the_novelty_term_is_kept_when_held_out_errors_grow_with_novelty() {
     let ch = choose(&f).unwrap();
     let c = ch.calibration;
     assert!(c.with_novelty, "{:?}", ch.candidates);
-    let [net, nov] = c.fold_nll.unwrap();
-    assert!(nov < net - 0.1, "{:?}", ch.candidates);
-    // Eight candidates (two Σ × four tails); the stored pair is the best of each Σ.
-    assert_eq!(ch.candidates.len(), 8);
-    let best = |n: bool| {
+    assert_eq!(ch.sigma, FoldSigma::Novelty);
+    let [net, nov, nb] = c.fold_nll.unwrap();
+    assert!(nov.unwrap() < net.unwrap() - 0.1, "{:?}", ch.candidates);
+    // Eight candidates (two Σ × four tails: no neighbour moments given, so no third Σ); the
+    // stored values are the best of each Σ.
+    assert_eq!((ch.candidates.len(), nb), (8, None));
+    let best = |s: FoldSigma| {
         ch.candidates
             .iter()
-            .filter(|k| k.novelty == n)
+            .filter(|k| k.sigma == s)
             .map(|k| k.nll)
             .fold(f64::INFINITY, f64::min)
     };
-    assert_eq!([best(false), best(true)], [net, nov]);
+    assert_eq!(
+        [best(FoldSigma::Network), best(FoldSigma::Novelty)],
+        [net.unwrap(), nov.unwrap()]
+    );
     // Gaussian errors: no heavy tail chosen.
     assert!(c.dof.is_none_or(|v| v >= 16.0), "{:?}", ch.candidates);
     assert_eq!((c.frames, c.folds), (1200, Some(3)));
@@ -149,7 +156,7 @@ fn the_novelty_term_is_kept_when_held_out_errors_grow_with_novelty() {
         / 1200.0;
     assert!((inside - 0.683).abs() < 0.04, "{inside}");
     // `predictive` adds ν² D_w Σ̄ D_w to each frame's Σ_net.
-    let p = predictive(&f[0], Some((4.0, 9.0)));
+    let p = predictive(&f[0], Some((4.0, 9.0)), false);
     let v = f[0].nu[0];
     assert!((p[0].sigma[(0, 0)] - (0.01 + v * v * 0.04)).abs() < 1e-12);
     assert!((p[0].sigma[(5, 5)] - (0.01 + v * v * 0.09)).abs() < 1e-12);
@@ -187,7 +194,7 @@ fn a_heavy_tail_on_the_held_out_recordings_chooses_a_student_t() {
     let of = |d: Option<f64>| {
         ch.candidates
             .iter()
-            .find(|k| !k.novelty && k.dof == d)
+            .find(|k| k.sigma == FoldSigma::Network && k.dof == d)
             .unwrap()
             .nll
     };
@@ -213,4 +220,51 @@ fn the_student_t_likelihood_matches_its_closed_form() {
     let want = 3.0 * (4.0 * std::f64::consts::PI).ln() - 24f64.ln();
     assert_eq!(n, 1);
     assert!((v - want).abs() < 1e-10, "{v} vs {want}");
+}
+
+#[test]
+fn the_neighbour_term_is_kept_when_errors_follow_the_look_alikes_spread() {
+    // Each frame's M = u²·diag(0.04), u uniform in [0, 3]; δ ~ N(0, Σ_net + M); ν is noise.
+    let mut f = folds(400, 1.0, 0.0, 21);
+    let mut g = Normal(77);
+    for fold in &mut f {
+        fold.m = fold
+            .frames
+            .iter_mut()
+            .map(|fr| {
+                let u = 3.0 * g.uniform();
+                let m = Matrix6::<f64>::identity() * (0.04 * u * u);
+                let sd = (0.01 + 0.04 * u * u).sqrt();
+                fr.delta = Vector6::from_fn(|_, _| sd * g.next());
+                m
+            })
+            .collect();
+    }
+    let ch = choose(&f).unwrap();
+    assert_eq!(ch.sigma, FoldSigma::Neighbours, "{:?}", ch.candidates);
+    assert!(ch.calibration.with_novelty && ch.calibration.with_neighbours);
+    assert_eq!(ch.candidates.len(), 12);
+    // `predictive` adds M on top of the novelty term.
+    let p = predictive(&f[0], Some((1.0, 1.0)), true);
+    let v = f[0].nu[0];
+    let want = 0.01 + v * v * 0.01 + f[0].m[0][(2, 2)];
+    assert!((p[0].sigma[(2, 2)] - want).abs() < 1e-12);
+    // A bank fitted with poses carries them and M's kernel.
+    let feats: Vec<Vec<f32>> = (0..6).map(|i| vec![i as f32, 0.0]).collect();
+    let recs: Vec<(String, u32)> = (0..6).map(|i| ("s".to_string(), i / 3)).collect();
+    let poses = vec![
+        Pose {
+            t: [0.0; 3],
+            q: [1.0, 0.0, 0.0, 0.0],
+        };
+        6
+    ];
+    let sig = vec![Matrix6::<f64>::identity(); 6];
+    let n = FeatureNovelty::fit_on_bank(&feats, &recs, &poses, &sig, 2, (1.0, 1.0)).unwrap();
+    assert!(n.has_poses() && n.meta.kernel.is_some());
+    let e = FeatureNovelty::fit_on_bank(&feats, &recs, &poses[..5], &sig, 2, (1.0, 1.0));
+    assert!(e
+        .unwrap_err()
+        .to_string()
+        .contains("5 training poses for 6"));
 }
