@@ -91,12 +91,33 @@ pub struct Calibration {
     /// With `folds`: the best mean negative log-likelihood per frame of the left-out folds
     /// under the network's Σ alone, with the novelty term, and with the novelty and neighbour
     /// terms (None where not tried), the evidence the choice was made on.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "fold_nll_compat"
+    )]
     pub fold_nll: Option<[Option<f64>; 3]>,
     /// With `folds` and `with_novelty`: the novelty weights `(w_ρ, w_φ)` fitted with the scales
     /// (already folded into the stored Σ̄).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub novelty_weights: Option<(f64, f64)>,
+}
+
+/// Reads [`Calibration::fold_nll`] as written, or as the two-Σ pair (network, novelty) of
+/// builds before the neighbour candidate, whose third entry is then None.
+fn fold_nll_compat<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Option<[Option<f64>; 3]>, D::Error> {
+    let v: Option<Vec<Option<f64>>> = Option::deserialize(d)?;
+    match v.as_deref() {
+        None => Ok(None),
+        Some([a, b]) => Ok(Some([*a, *b, None])),
+        Some([a, b, c]) => Ok(Some([*a, *b, *c])),
+        Some(other) => Err(serde::de::Error::invalid_length(
+            other.len(),
+            &"2 or 3 likelihoods",
+        )),
+    }
 }
 
 /// `eval --uncertainty` writes the overall `Summary` of a run folder here; `report` plots it.

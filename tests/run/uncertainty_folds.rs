@@ -268,3 +268,21 @@ fn the_neighbour_term_is_kept_when_errors_follow_the_look_alikes_spread() {
         .to_string()
         .contains("5 training poses for 6"));
 }
+
+#[test]
+fn calibrations_stored_before_the_neighbour_candidate_still_load() {
+    let mut c = lieposenet::uncertainty::Calibration::identity();
+    c.folds = Some(3);
+    c.fold_nll = Some([Some(-1.0), Some(-2.0), None]);
+    let json = serde_json::to_string(&c).unwrap();
+    let back: lieposenet::uncertainty::Calibration = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, c);
+    // The pair an earlier build wrote: network, novelty.
+    let old = json.replace("[-1.0,-2.0,null]", "[-1.0,-2.0]");
+    assert_ne!(old, json);
+    let back: lieposenet::uncertainty::Calibration = serde_json::from_str(&old).unwrap();
+    assert_eq!(back.fold_nll, Some([Some(-1.0), Some(-2.0), None]));
+    let bad = json.replace("[-1.0,-2.0,null]", "[1.0,2.0,3.0,4.0]");
+    let e = serde_json::from_str::<lieposenet::uncertainty::Calibration>(&bad).unwrap_err();
+    assert!(e.to_string().contains("2 or 3 likelihoods"), "{e}");
+}
