@@ -481,13 +481,7 @@ fn calibration_paragraph(c: Option<&Calibration>) -> String {
             c.frames,
             match (c.fold_nll, c.novelty_weights) {
                 (Some(nll), w) => {
-                    let kept = if c.with_neighbours {
-                        FoldSigma::Neighbours
-                    } else if c.with_novelty {
-                        FoldSigma::Novelty
-                    } else {
-                        FoldSigma::Network
-                    };
+                    let kept = FoldSigma::of(c);
                     let tried: Vec<String> = FoldSigma::ALL
                         .iter()
                         .zip(nll)

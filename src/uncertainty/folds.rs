@@ -61,6 +61,15 @@ impl FoldSigma {
         FoldSigma::Neighbours,
     ];
 
+    /// The Σ a stored calibration scales.
+    pub fn of(c: &Calibration) -> FoldSigma {
+        match (c.with_novelty, c.with_neighbours) {
+            (false, _) => FoldSigma::Network,
+            (true, false) => FoldSigma::Novelty,
+            (true, true) => FoldSigma::Neighbours,
+        }
+    }
+
     /// Its words in `train`'s and `eval`'s output.
     pub fn describe(self) -> &'static str {
         match self {

@@ -103,18 +103,7 @@ impl FeatureNovelty {
                 "feature novelty needs held-out frames with their covariance".into(),
             ));
         }
-        if train.iter().chain(held).any(|f| f.len() != dim) {
-            return Err(UncertaintyError::Fit(
-                "feature novelty: frames with different feature sizes".into(),
-            ));
-        }
-        if !train_poses.is_empty() && train_poses.len() != train.len() {
-            return Err(UncertaintyError::Fit(format!(
-                "feature novelty: {} training poses for {} training frames",
-                train_poses.len(),
-                train.len()
-            )));
-        }
+        check_frames(train, held, train_poses, dim)?;
         let n = train.len().min(NOVELTY_BANK_MAX);
         let mut bank = Vec::with_capacity(n * dim);
         let mut poses = Vec::new();
@@ -187,18 +176,7 @@ impl FeatureNovelty {
                 train_sigma.len()
             )));
         }
-        if train.iter().any(|f| f.len() != dim) {
-            return Err(UncertaintyError::Fit(
-                "feature novelty: frames with different feature sizes".into(),
-            ));
-        }
-        if !train_poses.is_empty() && train_poses.len() != train.len() {
-            return Err(UncertaintyError::Fit(format!(
-                "feature novelty: {} training poses for {} training frames",
-                train_poses.len(),
-                train.len()
-            )));
-        }
+        check_frames(train, &[], train_poses, dim)?;
         let n = train.len().min(NOVELTY_BANK_MAX);
         let rows: Vec<usize> = (0..n).map(|i| i * train.len() / n).collect();
         // Fewer neighbours when a recording has fewer than `k` frames of other recordings in
@@ -477,6 +455,29 @@ pub fn with_novelty(frames: &[Frame], feats: &[Vec<f32>], nov: &FeatureNovelty) 
             ..f.clone()
         })
         .collect()
+}
+
+/// What both fits check: every frame of `train` and `others` has `dim` features, and
+/// `train_poses` is empty or holds one pose per training frame.
+fn check_frames(
+    train: &[Vec<f32>],
+    others: &[Vec<f32>],
+    train_poses: &[Pose],
+    dim: usize,
+) -> Result<()> {
+    if train.iter().chain(others).any(|f| f.len() != dim) {
+        return Err(UncertaintyError::Fit(
+            "feature novelty: frames with different feature sizes".into(),
+        ));
+    }
+    if !train_poses.is_empty() && train_poses.len() != train.len() {
+        return Err(UncertaintyError::Fit(format!(
+            "feature novelty: {} training poses for {} training frames",
+            train_poses.len(),
+            train.len()
+        )));
+    }
+    Ok(())
 }
 
 /// Median of `v` (reordered); NaN when empty.

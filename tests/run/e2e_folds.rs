@@ -88,13 +88,7 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
     assert!(c.scale_rho > 0.0 && c.scale_phi > 0.0);
     // The choice between the three Σ, on the left-out folds: the kept one scored lowest.
     let nll = c.fold_nll.expect("the evidence of the choice is stored");
-    let kind = if c.with_neighbours {
-        FoldSigma::Neighbours
-    } else if c.with_novelty {
-        FoldSigma::Novelty
-    } else {
-        FoldSigma::Network
-    };
+    let kind = FoldSigma::of(&c);
     let best = nll.iter().flatten().copied().fold(f64::INFINITY, f64::min);
     let at = FoldSigma::ALL.iter().position(|&k| k == kind).unwrap();
     assert_eq!(nll[at], Some(best), "{nll:?}");
