@@ -45,21 +45,17 @@ fn precision_of(d: &Path, run: &str) -> String {
         .to_string()
 }
 
+/// The small network every training here uses.
+const SMALL_NET: [&str; 6] = ["--arch", "resnet18", "--hidden", "64", "--size", "32"];
+
 #[test]
 fn bf16_trains_resumes_and_its_checkpoint_serves_both_precisions() {
     let d = scratch::dir("bf16", "flow");
     synth_small(&d);
     let train = |out: &str, precision: &str, epochs: &str, resume: bool| {
-        let mut a = vec![
-            "train",
-            "--data",
-            "scene",
-            "--arch",
-            "resnet18",
-            "--hidden",
-            "64",
-            "--size",
-            "32",
+        let mut a = vec!["train", "--data", "scene"];
+        a.extend(SMALL_NET);
+        a.extend([
             "--batch",
             "8",
             "--epochs",
@@ -69,7 +65,7 @@ fn bf16_trains_resumes_and_its_checkpoint_serves_both_precisions() {
             "--quiet",
             "--precision",
             precision,
-        ];
+        ]);
         if resume {
             a.push("--resume");
         }
@@ -121,23 +117,9 @@ fn bf16_without_bf16_instructions_is_refused_naming_the_feature() {
     let d = scratch::dir("bf16", "refused");
     synth_small(&d);
     let o = Command::new(env!("CARGO_BIN_EXE_lieposenet"))
-        .args([
-            "train",
-            "--data",
-            "scene",
-            "--arch",
-            "resnet18",
-            "--hidden",
-            "64",
-            "--size",
-            "32",
-            "--epochs",
-            "1",
-            "--out",
-            "runs/x",
-            "--precision",
-            "bf16",
-        ])
+        .args(["train", "--data", "scene"])
+        .args(SMALL_NET)
+        .args(["--epochs", "1", "--out", "runs/x", "--precision", "bf16"])
         .env("LIEPOSENET_ISA", "avx2")
         .current_dir(&d)
         .output()
