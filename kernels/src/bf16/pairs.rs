@@ -66,13 +66,13 @@ fn panel_scalar(panel: &mut [f32], k: usize, lanes: usize, pad: u32) {
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx512 {
+pub(crate) mod avx512 {
     use core::arch::x86_64::*;
 
     /// [`super::f32_to_bf16`] on 16 lanes: nearest even; NaN quieted; denormals to signed 0.
     #[inline]
     #[target_feature(enable = "avx512f,avx512bw")]
-    fn round(u: __m512i) -> __m512i {
+    pub(crate) fn round(u: __m512i) -> __m512i {
         let hi = _mm512_srli_epi32::<16>(u);
         let abs = _mm512_and_si512(u, _mm512_set1_epi32(0x7FFF_FFFF));
         let lsb = _mm512_and_si512(hi, _mm512_set1_epi32(1));

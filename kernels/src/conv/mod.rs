@@ -19,6 +19,7 @@
 //! thread count (on one ISA path: the paths' roundings differ).
 
 mod pack;
+mod pack_pairs;
 pub mod taps;
 
 use crate::bf16::pairs::{to_pairs, Operand};
@@ -26,9 +27,9 @@ use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
 use crate::par::SendPtr;
 use pack::{
-    col2im_add, col2im_add_raw, image_runs, pack_channels, pack_channels_t, pack_cols, pack_cols_t,
-    segments,
+    col2im_add, col2im_add_raw, image_runs, pack_channels, pack_channels_t, pack_cols_t, segments,
 };
+use pack_pairs::{pack_b, Bf16Input};
 use rayon::prelude::*;
 
 /// Knobs of the work split. [`Tuning::default`] is what the public kernels use; tests shrink it
@@ -280,14 +281,14 @@ fn forward_packed(g: &Conv2dGeom, t: &Tuning, mk: &Micro, x: &[f32], pa: &[f32],
         mk.nr,
     );
     let yp = SendPtr(y.as_mut_ptr());
+    let xb = mk.pairs.then(|| Bf16Input::new(g, mk, x));
     (0..nt.div_ceil(nb)).into_par_iter().for_each_init(
         || (Vec::new(), Vec::new(), Vec::new()),
         |(pb, cbuf, segs): &mut (Vec<f32>, Vec<f32>, _), bi| {
             let (j0, j1) = (bi * nb, ((bi + 1) * nb).min(nt));
             let cols = j1 - j0;
             pb.resize(mk.packed_b_len(kk, cols), 0.0);
-            pack_cols(g, mk.nr, x, (j0, j1), segs, pb);
-            to_pairs(mk, pb, kk, Operand::B);
+            pack_b(g, mk, x, xb.as_ref(), (j0, j1), segs, pb);
             let (img, q0) = (j0 / p, j0 % p);
             if (j1 - 1) / p == img {
                 // Inside one image: write y's rows directly (row stride P).
@@ -415,6 +416,7 @@ fn forward_row_split(g: &Conv2dGeom, t: &Tuning, mk: &Micro, x: &[f32], pa: &[f3
     let co_panels = g.c_out.div_ceil(mk.mr);
     let mbp = co_panels.div_ceil(t.min_tasks.max(1)).max(1);
     let mut pb = Vec::new();
+    let xb = mk.pairs.then(|| Bf16Input::new(g, mk, x));
     for s0 in (0..nt).step_by(nbs) {
         let s1 = (s0 + nbs).min(nt);
         let cols = s1 - s0;
@@ -423,8 +425,8 @@ fn forward_row_split(g: &Conv2dGeom, t: &Tuning, mk: &Micro, x: &[f32], pa: &[f3
             .enumerate()
             .for_each_init(Vec::new, |segs, (q, dst)| {
                 let c0 = s0 + q * mk.nr;
-                pack_cols(g, mk.nr, x, (c0, (c0 + mk.nr).min(s1)), segs, dst);
-                to_pairs(mk, dst, kk, Operand::B);
+                let cols = (c0, (c0 + mk.nr).min(s1));
+                pack_b(g, mk, x, xb.as_ref(), cols, segs, dst);
             });
         let (img, q0) = (s0 / p, s0 % p);
         let one_image = (s1 - 1) / p == img;
