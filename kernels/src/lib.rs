@@ -139,28 +139,54 @@ pub fn set_bf16_min_columns(n: usize) {
     BF16_MIN_COLUMNS.store(n, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// Whether a layer that runs direct runs the bf16 kernel: in bf16, where its GEMMs have at
-/// least [`set_bf16_min_columns`]'s columns (every layer with `LIEPOSENET_BF16_WINOGRAD=off`).
-/// Below 512 (layer 4 at 64×85: 192) rounding the packed weights to bf16 pairs on every call
-/// costs more than the bf16 kernel saves: measured 1.79 ms f32 against 2.80 ms bf16 there,
-/// where 768 columns (layer 3's strided conv at 64×85) already gave 1.43 against 1.03.
-fn bf16_direct(g: &Conv2dGeom) -> bool {
+/// Whether a layer that runs direct runs the bf16 kernel in this pass (every layer with
+/// `LIEPOSENET_BF16_WINOGRAD=off`). The forward (and inference) packs its B panels straight
+/// as bf16 pairs from one rounded copy of the input, which beat the f32 kernel on every
+/// strided 3×3 and 7×7 layer of ResNet34 down to 88 columns (layer 4 at batch 1, 256×341:
+/// 0.76 ms against 1.39 in inference); 1×1 layers, whose f32 packing is one copy per pixel,
+/// tied or lost below 4096 columns (8 × [`set_bf16_min_columns`]). The backward passes pack
+/// in f32 and round the panels: below 512 columns (layer 4 at 64×85: 192) rounding the
+/// packed weights on every call cost more than the bf16 kernel saved, measured 1.79 ms f32
+/// against 2.80 ms bf16 there, where 768 columns already gave 1.43 against 1.03.
+fn bf16_direct(g: &Conv2dGeom, pass: winograd::Pass) -> bool {
+    if precision() != Precision::Bf16 {
+        return false;
+    }
     let min = match bf16_keeps_winograd() {
         true => BF16_MIN_COLUMNS.load(std::sync::atomic::Ordering::Relaxed),
         false => 0,
     };
-    precision() == Precision::Bf16 && g.n * g.out_h() * g.out_w() >= min
+    let cols = g.n * g.out_h() * g.out_w();
+    match pass {
+        winograd::Pass::Forward | winograd::Pass::Inference => g.kh * g.kw > 1 || cols >= 8 * min,
+        _ => cols >= min,
+    }
 }
 
 fn winograd_tile(g: &Conv2dGeom, pass: winograd::Pass) -> Option<winograd::Tile> {
     if precision() == Precision::Bf16 && !bf16_keeps_winograd() {
         return None;
     }
-    match winograd_policy() {
+    let tile = match winograd_policy() {
         WinogradPolicy::Auto => winograd::choose(g, pass),
         WinogradPolicy::Off => None,
         WinogradPolicy::F2 => winograd::supports(g).then_some(winograd::Tile::F2),
         WinogradPolicy::F4 => winograd::supports(g).then_some(winograd::Tile::F4),
+    };
+    // In bf16 the forward of a 3×3 stride-1 layer runs bf16 direct where that is modelled
+    // faster than its f32 tile (small planes and layer 1: see `winograd::bf16_direct_ns`);
+    // the backward passes keep f32 Winograd.
+    let forward = matches!(pass, winograd::Pass::Forward | winograd::Pass::Inference);
+    match tile {
+        Some(t)
+            if forward
+                && precision() == Precision::Bf16
+                && winograd_policy() == WinogradPolicy::Auto
+                && winograd::bf16_direct_ns(g, pass) < winograd::modelled_ns(g, pass, Some(t)) =>
+        {
+            None
+        }
+        t => t,
     }
 }
 
@@ -169,7 +195,7 @@ fn winograd_tile(g: &Conv2dGeom, pass: winograd::Pass) -> Option<winograd::Tile>
 pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::Forward) {
         Some(t) => winograd::forward(g, t, x, w, y),
-        None if bf16_direct(g) => {
+        None if bf16_direct(g, winograd::Pass::Forward) => {
             conv::conv2d_forward_on(bf16::micro(), g, &conv::Tuning::default(), x, w, None, y)
         }
         None => conv::conv2d_forward(g, x, w, y),
@@ -184,7 +210,7 @@ pub fn conv2d_forward(g: &Conv2dGeom, x: &[f32], w: &[f32], y: &mut [f32]) {
 pub fn conv2d_forward_scaled(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: &[f32], y: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::Inference) {
         Some(t) => winograd::Plan::new(micro::Micro::active(), g, t).forward_scaled(x, w, scale, y),
-        None if bf16_direct(g) => {
+        None if bf16_direct(g, winograd::Pass::Inference) => {
             let t = conv::Tuning::default();
             conv::conv2d_forward_on(bf16::micro(), g, &t, x, w, Some(scale), y)
         }
@@ -206,7 +232,7 @@ enum FwdAlgo {
 fn fwd_algo(g: &Conv2dGeom) -> FwdAlgo {
     match winograd_tile(g, winograd::Pass::Inference) {
         Some(t) => FwdAlgo::Winograd(t),
-        None if bf16_direct(g) => FwdAlgo::Bf16,
+        None if bf16_direct(g, winograd::Pass::Inference) => FwdAlgo::Bf16,
         None if conv::forward_by_taps(g) => FwdAlgo::Taps,
         None => FwdAlgo::Im2col,
     }
@@ -279,7 +305,7 @@ pub fn conv2d_forward_prepared(g: &Conv2dGeom, p: &PreparedConv, x: &[f32], y: &
 pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::BackwardData) {
         Some(t) => winograd::backward_data(g, t, dy, w, dx),
-        None if bf16_direct(g) => {
+        None if bf16_direct(g, winograd::Pass::BackwardData) => {
             let t = conv::Tuning::default();
             conv::conv2d_backward_data_on(bf16::micro(), g, &t, dy, w, dx)
         }
@@ -291,7 +317,7 @@ pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32
 pub fn conv2d_backward_weight(g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
     match winograd_tile(g, winograd::Pass::BackwardWeight) {
         Some(t) => winograd::backward_weight(g, t, x, dy, dw),
-        None if bf16_direct(g) => {
+        None if bf16_direct(g, winograd::Pass::BackwardWeight) => {
             let t = conv::Tuning::default();
             conv::conv2d_backward_weight_on(bf16::micro(), g, &t, x, dy, dw)
         }
@@ -308,7 +334,7 @@ pub fn conv_algorithm(g: &Conv2dGeom) -> String {
         Some(winograd::Tile::F4) => "wino F4",
         Some(winograd::Tile::F2x3) => "wino F2x3",
         Some(winograd::Tile::F4x3) => "wino F4x3",
-        None if bf16_direct(g) => "bf16 direct",
+        None if bf16_direct(g, p) => "bf16 direct",
         None => "direct",
     };
     format!(

@@ -348,3 +348,71 @@ fn bf16_winograd_is_bf16_accurate_and_bit_identical_across_paths() {
         }
     }
 }
+
+/// The per-layer, per-pass choice of `--precision bf16` (the crate's dispatch under
+/// `set_precision`): a 3×3 stride-1 forward runs bf16 direct where that is modelled faster
+/// than its f32 tile (layer 4's 2×3 and 4×6 planes, where Winograd's tiles pad most) and keeps
+/// f32 Winograd where not (layer 3 at 256×341), while its backward passes keep f32 Winograd;
+/// strided 3×3 forwards take the bf16 kernel however few their columns, 1×1 ones from 4096.
+/// The dispatched forward and prepared inference give the bf16 kernel's bits. (The only test
+/// of this binary that sets the process-wide precision; the others name their kernels.)
+#[test]
+fn bf16_precision_chooses_per_layer_and_pass() {
+    use lieposenet_kernels::{
+        conv2d_forward, conv2d_forward_prepared, conv2d_forward_scaled, conv_algorithm,
+        set_precision, Precision, PreparedConv,
+    };
+    let path = bf16::bf16_path();
+    if bf16::available().is_err() {
+        return;
+    }
+    set_precision(Precision::Bf16);
+    let algos = |g: &Conv2dGeom| conv_algorithm(g);
+    let l4_64 = conv_square(32, 512, (2, 3), 512, (3, 1, 1));
+    let l4_128 = conv_square(32, 512, (4, 6), 512, (3, 1, 1));
+    let l3_256 = conv_square(16, 256, (16, 22), 256, (3, 1, 1));
+    let strided_b1 = conv_square(1, 256, (16, 22), 512, (3, 2, 1));
+    let one_few = conv_square(32, 128, (8, 11), 256, (1, 2, 0));
+    let one_many = conv_square(32, 64, (32, 43), 128, (1, 2, 0));
+    let got: Vec<String> = [&l4_64, &l4_128, &l3_256, &strided_b1, &one_few, &one_many]
+        .iter()
+        .map(|g| algos(g))
+        .collect();
+    set_precision(Precision::Fp32);
+    let fwd = |a: &str| a.split(" / ").next().unwrap().to_string();
+    let want = [
+        "bf16 direct / direct / wino F2x3",
+        "bf16 direct / wino F2 / wino F4x3",
+        "wino F4 / wino F4 / wino F4",
+        // 88 columns: below the backward passes' 512.
+        "bf16 direct / direct / direct",
+        "direct / bf16 direct / bf16 direct",
+        "bf16 direct / bf16 direct / bf16 direct",
+    ];
+    assert_eq!(got, want);
+    // Same bits as the bf16 kernel named directly, trained and prepared.
+    let g = conv_square(4, 64, (2, 3), 96, (3, 1, 1));
+    let [x, w, _] = conv_inputs(&g);
+    let scale: Vec<f32> = (0..g.c_out).map(|i| 0.5 + (i % 7) as f32 * 0.25).collect();
+    let mk = bf16::micro_on(path);
+    let t = Tuning::default();
+    let (mut want, mut want_s) = (vec![0f32; g.y_len()], vec![0f32; g.y_len()]);
+    conv::conv2d_forward_on(mk, &g, &t, &x, &w, None, &mut want);
+    conv::conv2d_forward_on(mk, &g, &t, &x, &w, Some(&scale), &mut want_s);
+    set_precision(Precision::Bf16);
+    let a = fwd(&algos(&g));
+    let (mut y, mut ys, mut yp) = (
+        vec![0f32; g.y_len()],
+        vec![0f32; g.y_len()],
+        vec![0f32; g.y_len()],
+    );
+    conv2d_forward(&g, &x, &w, &mut y);
+    conv2d_forward_scaled(&g, &x, &w, &scale, &mut ys);
+    let p = PreparedConv::new(&g, &w, &scale);
+    conv2d_forward_prepared(&g, &p, &x, &mut yp);
+    set_precision(Precision::Fp32);
+    assert_eq!(a, "bf16 direct");
+    assert_eq!(bits(&y), bits(&want), "dispatched forward");
+    assert_eq!(bits(&ys), bits(&want_s), "dispatched scaled forward");
+    assert_eq!(bits(&yp), bits(&want_s), "prepared inference");
+}

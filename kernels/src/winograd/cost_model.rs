@@ -72,6 +72,43 @@ fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
         + weights * model::NS_PER_WEIGHT_VALUE
 }
 
+/// The model's time (ns) for one pass of `g` by Winograd with `tile` on the active kernel,
+/// or by the f32 direct kernel (`None`): what [`choose`] compares (for the bf16 choice and
+/// benches).
+pub fn modelled_ns(g: &Conv2dGeom, pass: Pass, tile: Option<Tile>) -> f64 {
+    let micro = match pass {
+        Pass::BackwardWeight => Micro::active().for_columns(g.c_in),
+        Pass::Inference => {
+            let t = tile.map_or(0, |t| t.count(g.out_h(), g.out_w()));
+            Micro::active().for_columns(g.n * t)
+        }
+        _ => Micro::active(),
+    };
+    match tile {
+        Some(t) => cost(g, pass, t, micro.mr, micro.nr),
+        None => direct_cost(g, pass),
+    }
+}
+
+/// bf16 direct convolution's forward (`pass` Forward, weights packed per call) or inference
+/// (weights packed once) in the model's units: a least-squares fit (relative error weighting)
+/// to 32 timings of the 3×3 stride-1 layers of ResNet34 at 64×85 and 128×171 (batch 32),
+/// 256×341 (batch 16 and 1), 2 threads, `vdpbf16ps` on an AMD EPYC (lscpu family 26 model 2)
+/// on 2026-12-24, whose Winograd timings ran at a median 0.78× [`modelled_ns`]; the fit
+/// divided by that. Per FLOP, per weight packed, per input value rounded.
+pub fn bf16_direct_ns(g: &Conv2dGeom, pass: Pass) -> f64 {
+    const NS_PER_FLOP: f64 = 0.002015;
+    const NS_PER_WEIGHT: f64 = 0.554;
+    const NS_PER_INPUT: f64 = 0.868;
+    let weights = match pass {
+        Pass::Inference => 0.0,
+        _ => (g.c_out * g.c_in * g.kh * g.kw) as f64,
+    };
+    g.flops() * NS_PER_FLOP
+        + weights * NS_PER_WEIGHT
+        + (g.n * g.c_in * g.h * g.w) as f64 * NS_PER_INPUT
+}
+
 /// Modelled time (ns) of the direct kernel.
 fn direct_cost(g: &Conv2dGeom, pass: Pass) -> f64 {
     match pass {

@@ -124,7 +124,7 @@ mod transform;
 mod weights;
 
 pub use backward_weight::{backward_weight, BW_CHUNK_BUDGET};
-pub use cost_model::{choose, Pass};
+pub use cost_model::{bf16_direct_ns, choose, modelled_ns, Pass};
 pub use forward::{backward_data, forward, BLOCK_BUDGET};
 pub use plan::{supports, Plan};
 pub use scratch::release_scratch;
