@@ -143,11 +143,13 @@ pub fn set_bf16_min_columns(n: usize) {
 /// `LIEPOSENET_BF16_WINOGRAD=off`). The forward (and inference) packs its B panels straight
 /// as bf16 pairs from one rounded copy of the input, which beat the f32 kernel on every
 /// strided 3×3 and 7×7 layer of ResNet34 down to 88 columns (layer 4 at batch 1, 256×341:
-/// 0.76 ms against 1.39 in inference); 1×1 layers, whose f32 packing is one copy per pixel,
-/// tied or lost below 4096 columns (8 × [`set_bf16_min_columns`]). The backward passes pack
-/// in f32 and round the panels: below 512 columns (layer 4 at 64×85: 192) rounding the
-/// packed weights on every call cost more than the bf16 kernel saved, measured 1.79 ms f32
-/// against 2.80 ms bf16 there, where 768 columns already gave 1.43 against 1.03.
+/// 0.76 ms against 1.39 in inference). A stride-1 layer's backward-data may run as such a
+/// forward ([`conv::backward_data_as_forward`]) and then follows the same rule. Elsewhere (1×1
+/// layers, whose f32 packing is one copy per pixel, and the other backward passes, which pack
+/// in f32 and round the panels) the bf16 kernel runs from [`set_bf16_min_columns`]'s 512
+/// columns: below that (layer 4 at 64×85: 192) rounding the packed weights on every call cost
+/// more than the bf16 kernel saved, measured 1.79 ms f32 against 2.80 ms bf16 there, where 768
+/// columns already gave 1.43 against 1.03.
 fn bf16_direct(g: &Conv2dGeom, pass: winograd::Pass) -> bool {
     if precision() != Precision::Bf16 {
         return false;
@@ -156,10 +158,27 @@ fn bf16_direct(g: &Conv2dGeom, pass: winograd::Pass) -> bool {
         true => BF16_MIN_COLUMNS.load(std::sync::atomic::Ordering::Relaxed),
         false => 0,
     };
-    let cols = g.n * g.out_h() * g.out_w();
+    let as_forward = |g: &Conv2dGeom| g.kh * g.kw > 1 || g.n * g.out_h() * g.out_w() >= min;
     match pass {
-        winograd::Pass::Forward | winograd::Pass::Inference => g.kh * g.kw > 1 || cols >= 8 * min,
-        _ => cols >= min,
+        winograd::Pass::Forward | winograd::Pass::Inference => as_forward(g),
+        winograd::Pass::BackwardData => match conv::backward_data_as_forward(g) {
+            Some(gt) => as_forward(&gt),
+            None => g.n * g.out_h() * g.out_w() >= min,
+        },
+        winograd::Pass::BackwardWeight => g.n * g.out_h() * g.out_w() >= min,
+    }
+}
+
+/// In bf16, the modelled time of the bf16 direct kernel for `pass` of `g` where it runs as a
+/// forward (forward, inference, stride-1 backward-data), in the Winograd model's units.
+fn bf16_forward_ns(g: &Conv2dGeom, pass: winograd::Pass) -> Option<f64> {
+    use winograd::Pass;
+    match pass {
+        Pass::Forward | Pass::Inference => Some(winograd::bf16_direct_ns(g, pass)),
+        Pass::BackwardData => {
+            conv::backward_data_as_forward(g).map(|gt| winograd::bf16_direct_ns(&gt, Pass::Forward))
+        }
+        Pass::BackwardWeight => None,
     }
 }
 
@@ -173,16 +192,15 @@ fn winograd_tile(g: &Conv2dGeom, pass: winograd::Pass) -> Option<winograd::Tile>
         WinogradPolicy::F2 => winograd::supports(g).then_some(winograd::Tile::F2),
         WinogradPolicy::F4 => winograd::supports(g).then_some(winograd::Tile::F4),
     };
-    // In bf16 the forward of a 3×3 stride-1 layer runs bf16 direct where that is modelled
-    // faster than its f32 tile (small planes and layer 1: see `winograd::bf16_direct_ns`);
-    // the backward passes keep f32 Winograd.
-    let forward = matches!(pass, winograd::Pass::Forward | winograd::Pass::Inference);
+    // In bf16 the forward and backward-data of a 3×3 stride-1 layer run bf16 direct where
+    // that is modelled faster than its f32 tile (small planes and layer 1: see
+    // `winograd::bf16_direct_ns`); backward-weight keeps f32 Winograd.
     match tile {
         Some(t)
-            if forward
-                && precision() == Precision::Bf16
+            if precision() == Precision::Bf16
                 && winograd_policy() == WinogradPolicy::Auto
-                && winograd::bf16_direct_ns(g, pass) < winograd::modelled_ns(g, pass, Some(t)) =>
+                && bf16_forward_ns(g, pass)
+                    .is_some_and(|b| b < winograd::modelled_ns(g, pass, Some(t))) =>
         {
             None
         }

@@ -350,12 +350,14 @@ fn bf16_winograd_is_bf16_accurate_and_bit_identical_across_paths() {
 }
 
 /// The per-layer, per-pass choice of `--precision bf16` (the crate's dispatch under
-/// `set_precision`): a 3×3 stride-1 forward runs bf16 direct where that is modelled faster
-/// than its f32 tile (layer 4's 2×3 and 4×6 planes, where Winograd's tiles pad most) and keeps
-/// f32 Winograd where not (layer 3 at 256×341), while its backward passes keep f32 Winograd;
-/// strided 3×3 forwards take the bf16 kernel however few their columns, 1×1 ones from 4096.
-/// The dispatched forward and prepared inference give the bf16 kernel's bits. (The only test
-/// of this binary that sets the process-wide precision; the others name their kernels.)
+/// `set_precision`): a 3×3 stride-1 forward (and its backward-data, run as a forward) runs
+/// bf16 direct where that is modelled faster than its f32 tile (layer 1, layer 4's 2×3 and
+/// 4×6 planes) and keeps f32 Winograd where not (layer 3 at 256×341); backward-data stays off
+/// the flipped-kernel route where the weights outnumber the pixels (layer 4 at 64×85 and
+/// 128×171), and backward-weight keeps f32 Winograd; strided 3×3 forwards take the bf16 kernel
+/// however few their columns, 1×1 ones from 512. The dispatched forward and prepared
+/// inference give the bf16 kernel's bits. (The only test of this binary that sets the
+/// process-wide precision; the others name their kernels.)
 #[test]
 fn bf16_precision_chooses_per_layer_and_pass() {
     use lieposenet_kernels::{
@@ -371,23 +373,38 @@ fn bf16_precision_chooses_per_layer_and_pass() {
     let l4_64 = conv_square(32, 512, (2, 3), 512, (3, 1, 1));
     let l4_128 = conv_square(32, 512, (4, 6), 512, (3, 1, 1));
     let l3_256 = conv_square(16, 256, (16, 22), 256, (3, 1, 1));
+    let l1_128 = conv_square(32, 64, (32, 43), 64, (3, 1, 1));
     let strided_b1 = conv_square(1, 256, (16, 22), 512, (3, 2, 1));
     let one_few = conv_square(32, 128, (8, 11), 256, (1, 2, 0));
+    let one_fewer = conv_square(32, 256, (4, 6), 512, (1, 2, 0));
     let one_many = conv_square(32, 64, (32, 43), 128, (1, 2, 0));
-    let got: Vec<String> = [&l4_64, &l4_128, &l3_256, &strided_b1, &one_few, &one_many]
-        .iter()
-        .map(|g| algos(g))
-        .collect();
+    let got: Vec<String> = [
+        &l4_64,
+        &l4_128,
+        &l3_256,
+        &l1_128,
+        &strided_b1,
+        &one_few,
+        &one_many,
+        &one_fewer,
+    ]
+    .iter()
+    .map(|g| algos(g))
+    .collect();
     set_precision(Precision::Fp32);
     let fwd = |a: &str| a.split(" / ").next().unwrap().to_string();
     let want = [
         "bf16 direct / direct / wino F2x3",
         "bf16 direct / wino F2 / wino F4x3",
         "wino F4 / wino F4 / wino F4",
+        // Backward-data as the forward of the flipped kernel, modelled faster than F4.
+        "bf16 direct / bf16 direct / wino F4",
         // 88 columns: below the backward passes' 512.
         "bf16 direct / direct / direct",
-        "direct / bf16 direct / bf16 direct",
         "bf16 direct / bf16 direct / bf16 direct",
+        "bf16 direct / bf16 direct / bf16 direct",
+        // 192 columns: below 512.
+        "direct / direct / direct",
     ];
     assert_eq!(got, want);
     // Same bits as the bf16 kernel named directly, trained and prepared.

@@ -21,6 +21,7 @@
 mod pack;
 mod pack_pairs;
 pub mod taps;
+mod transposed;
 
 use crate::bf16::pairs::{to_pairs, Operand};
 use crate::geom::Conv2dGeom;
@@ -29,7 +30,7 @@ use crate::par::SendPtr;
 use pack::{
     col2im_add, col2im_add_raw, image_runs, pack_channels, pack_channels_t, pack_cols_t, segments,
 };
-use pack_pairs::{pack_b, Bf16Input};
+use pack_pairs::{pack_b, pack_weight_pairs, Bf16Input};
 use rayon::prelude::*;
 
 /// Knobs of the work split. [`Tuning::default`] is what the public kernels use; tests shrink it
@@ -197,6 +198,9 @@ fn forward_impl(
 /// The forward's packed (and scaled) weights on the im2col path.
 fn pack_weights(g: &Conv2dGeom, mk: &Micro, w: &[f32], scale: Option<&[f32]>) -> Vec<f32> {
     let kk = g.c_in * g.kh * g.kw;
+    if mk.pairs {
+        return pack_weight_pairs(mk, g.c_out, kk, w, scale);
+    }
     let mut pa = pack_a_par(mk, g.c_out, kk, w, kk, 1);
     if let Some(s) = scale {
         // Row i of A is output channel i: scale it in the packed panels (lane i % mr of
@@ -344,7 +348,15 @@ pub fn conv2d_backward_data_tuned(
     conv2d_backward_data_on(Micro::active(), g, t, dy, w, dx)
 }
 
-/// [`conv2d_backward_data_tuned`] on a given microkernel (see [`conv2d_forward_on`]).
+/// The forward geometry a pair kernel runs `g`'s backward-data as, where it does (stride 1;
+/// see [`conv2d_backward_data_on`]).
+pub fn backward_data_as_forward(g: &Conv2dGeom) -> Option<Conv2dGeom> {
+    transposed::applies(g).then(|| transposed::transposed(g))
+}
+
+/// [`conv2d_backward_data_tuned`] on a given microkernel (see [`conv2d_forward_on`]). On a
+/// pair kernel a stride-1 layer runs as the forward convolution of `dy` with the flipped,
+/// transposed kernel (`transposed`).
 pub fn conv2d_backward_data_on(
     mk: &Micro,
     g: &Conv2dGeom,
@@ -356,6 +368,12 @@ pub fn conv2d_backward_data_on(
     g.check_lens(dx.len(), w.len(), dy.len(), ["dx", "w", "dy"]);
     if dx.is_empty() {
         return;
+    }
+    if mk.pairs && transposed::applies(g) {
+        // The forward's bf16 pair packing, and no col2im (see `transposed`).
+        let gt = transposed::transposed(g);
+        let pa = transposed::flipped_weight_pairs(mk, g, w);
+        return forward_packed(&gt, t, mk, dy, &pa, dx);
     }
     let p = g.out_h() * g.out_w();
     let kk = g.c_in * g.kh * g.kw;

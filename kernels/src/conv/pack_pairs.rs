@@ -36,7 +36,7 @@ pub(crate) struct Bf16Input {
 
 /// Whether the AVX-512 moves run for pair kernel `mk` (the portable path stays scalar, so
 /// Miri and `LIEPOSENET_ISA=portable` see only scalar code).
-fn simd_for(mk: &Micro) -> bool {
+pub(crate) fn simd_for(mk: &Micro) -> bool {
     #[cfg(target_arch = "x86_64")]
     if mk.isa == Isa::Avx512 {
         return is_x86_feature_detected!("avx512bw") && is_x86_feature_detected!("avx512vl");
@@ -197,8 +197,75 @@ pub(crate) fn pack_b(
     }
 }
 
+/// The forward's A panels of the `m × kk` row-major weights `w` (rows scaled by `scale`),
+/// as pairs: exactly what packing them in f32, scaling and [`to_pairs`] give, in two passes
+/// instead of three. Each row is rounded straight into its pair words (row-major, one task per
+/// row), then the words are moved into panels by the kernel's register transposes (pure
+/// 32-bit data movement). On layer 4 (2.4 M weights, 192 columns at 64×85) the three passes
+/// took as long as the GEMM.
+pub(crate) fn pack_weight_pairs(
+    mk: &Micro,
+    m: usize,
+    kk: usize,
+    w: &[f32],
+    scale: Option<&[f32]>,
+) -> Vec<f32> {
+    assert!(mk.pairs && w.len() >= m * kk, "bf16 weights: shape");
+    let kp = kk.div_ceil(2);
+    let simd = simd_for(mk);
+    let mut words = vec![0u32; m * kp];
+    if kp > 0 {
+        words.par_chunks_mut(kp).enumerate().for_each(|(i, d)| {
+            let s = scale.map_or(1.0, |s| s[i]);
+            pair_row(&w[i * kk..][..kk], s, scale.is_some(), d, simd);
+        });
+    }
+    panels_of_words(mk, m, kk, &words)
+}
+
+/// A panels (pair kernel `mk`) of `m` rows of `ceil(kk / 2)` pair words (row-major), moved by
+/// the kernel's register transposes (pure 32-bit data movement).
+pub(crate) fn panels_of_words(mk: &Micro, m: usize, kk: usize, words: &[u32]) -> Vec<f32> {
+    let (mr, kp) = (mk.mr, kk.div_ceil(2));
+    assert_eq!(words.len(), m * kp, "bf16 weights: words");
+    let mut out = vec![0f32; mk.packed_a_len(m, kk)];
+    if kk == 0 {
+        return out;
+    }
+    out.par_chunks_mut(kk * mr)
+        .enumerate()
+        .for_each(|(q, panel)| {
+            let rows = mr.min(m - q * mr);
+            // SAFETY: rows q·mr.. of `words` (kp words each) are read; the panel's first kp·mr
+            // floats are written (pair words, as the pair kernels read them).
+            unsafe {
+                let src = words.as_ptr().add(q * mr * kp) as *const f32;
+                mk.pack_t(src, kp, rows, kp, panel.as_mut_ptr(), mr);
+            }
+        });
+    out
+}
+
+/// One weight row (times `s` when `scaled`) as pair words: `d[p] = bf16(r[2p]) << 16 |
+/// bf16(r[2p + 1])`, the A pad (+0) past an odd end.
+fn pair_row(r: &[f32], s: f32, scaled: bool, d: &mut [u32], simd: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: `simd` is only set with AVX-512F, BW and VL; d holds ceil(len / 2) words.
+        return unsafe { avx512::pair_row(r, s, scaled, d) };
+    }
+    let _ = simd;
+    let v = |k: usize| {
+        r.get(k)
+            .map_or(0, |&x| f32_to_bf16(if scaled { x * s } else { x }) as u32)
+    };
+    for (p, dp) in d.iter_mut().enumerate() {
+        *dp = v(2 * p) << 16 | v(2 * p + 1);
+    }
+}
+
 /// One input row rounded to bf16 ([`f32_to_bf16`]).
-fn round_row(src: &[f32], dst: &mut [u16], simd: bool) {
+pub(crate) fn round_row(src: &[f32], dst: &mut [u16], simd: bool) {
     #[cfg(target_arch = "x86_64")]
     if simd {
         // SAFETY: `simd` is only set with AVX-512F, BW and VL; the slices have equal lengths.
@@ -296,6 +363,42 @@ mod avx512 {
         }
     }
 
+    /// [`super::pair_row`], 16 words (32 values) per step.
+    ///
+    /// # Safety
+    /// AVX-512F, BW and VL; `d.len() == r.len().div_ceil(2)`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) unsafe fn pair_row(r: &[f32], s: f32, scaled: bool, d: &mut [u32]) {
+        assert_eq!(d.len(), r.len().div_ceil(2));
+        let evens = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+        let odds = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+        let sv = _mm512_set1_ps(s);
+        let mut k = 0;
+        while k < r.len() {
+            let (ma, mb) = (lanes(r.len() - k), lanes(r.len().saturating_sub(k + 16)));
+            // SAFETY: lanes under the masks lie inside `r`; masked-off lanes read as +0,
+            // which rounds to the A pad.
+            unsafe {
+                let load = |m: __mmask16, at: usize| {
+                    let v = _mm512_maskz_loadu_ps(m, r.as_ptr().add(at));
+                    let v = if scaled {
+                        _mm512_maskz_mul_ps(m, v, sv)
+                    } else {
+                        v
+                    };
+                    crate::bf16::pairs::avx512::round(_mm512_castps_si512(v))
+                };
+                let (a, b) = (load(ma, k), load(mb, k + 16));
+                let hi = _mm512_permutex2var_epi32(a, evens, b);
+                let lo = _mm512_permutex2var_epi32(a, odds, b);
+                let w = _mm512_or_si512(_mm512_slli_epi32::<16>(hi), lo);
+                let mw = lanes((r.len() - k).div_ceil(2));
+                _mm512_mask_storeu_epi32(d.as_mut_ptr().add(k / 2).cast(), mw, w);
+            }
+            k += 32;
+        }
+    }
+
     /// [`super::round_row`], 16 values per step.
     ///
     /// # Safety
@@ -321,6 +424,53 @@ mod avx512 {
 mod tests {
     use super::*;
     use crate::testdata::fill;
+
+    /// The weight pairs equal packing in f32, scaling and rounding the panels, with and
+    /// without a scale, for odd and even K and row counts off the panel height.
+    #[test]
+    fn weight_pairs_match_the_f32_route() {
+        let mut kernels = vec![crate::bf16::micro_on(crate::bf16::Bf16Path::Portable)];
+        if crate::bf16::Bf16Path::Avx512Bf16.supported() {
+            kernels.push(crate::bf16::micro_on(crate::bf16::Bf16Path::Avx512Bf16));
+        }
+        for mk in kernels {
+            for (m, kk) in [(1, 1), (8, 9), (13, 27), (16, 64), (5, 33), (64, 147)] {
+                let mut w = fill(m * kk, 11);
+                w[0] = 1.0 + 2f32.powi(-8);
+                w[kk / 2] = f32::NAN;
+                let scale: Vec<f32> = (0..m).map(|i| 0.5 + i as f32 * 0.375).collect();
+                for sc in [None, Some(&scale[..])] {
+                    let mut want = vec![0f32; mk.packed_a_len(m, kk)];
+                    mk.pack_a(m, kk, &w, kk, 1, &mut want);
+                    if let Some(s) = sc {
+                        for (q, panel) in want.chunks_mut(kk * mk.mr).enumerate() {
+                            for step in panel.chunks_exact_mut(mk.mr) {
+                                for (l, v) in step.iter_mut().enumerate() {
+                                    if let Some(&f) = s.get(q * mk.mr + l) {
+                                        *v *= f;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    to_pairs(mk, &mut want, kk, Operand::A);
+                    let got = pack_weight_pairs(mk, m, kk, &w, sc);
+                    let used = kk.div_ceil(2) * mk.mr;
+                    for (a, b) in want.chunks(kk * mk.mr).zip(got.chunks(kk * mk.mr)) {
+                        let bits =
+                            |v: &[f32]| v[..used].iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                        assert_eq!(
+                            bits(a),
+                            bits(b),
+                            "{} m {m} kk {kk} scaled {}",
+                            mk.isa.name(),
+                            sc.is_some()
+                        );
+                    }
+                }
+            }
+        }
+    }
 
     /// The panels from the bf16 copy equal the f32 route's, on every pair kernel this CPU
     /// runs, for strides 1 and 2 and 3, paddings, odd and even K, 1×1 and 7×7 kernels, and
