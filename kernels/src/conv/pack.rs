@@ -432,3 +432,42 @@ pub(crate) unsafe fn col2im_add_raw(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{segments, Seg};
+    use crate::geom::Conv2dGeom;
+
+    /// Segments cover a column range exactly once, in order, one image row at a time.
+    #[test]
+    fn segments_cover_columns() {
+        let g = Conv2dGeom {
+            n: 3,
+            c_in: 1,
+            h: 5,
+            w: 7,
+            c_out: 1,
+            kh: 3,
+            kw: 3,
+            sh: 2,
+            sw: 2,
+            ph: 1,
+            pw: 1,
+        };
+        let (ow, p) = (g.out_w(), g.out_h() * g.out_w());
+        let mut segs: Vec<Seg> = Vec::new();
+        for j0 in 0..3 * p {
+            for j1 in j0..=3 * p {
+                segments(&g, j0, j1, &mut segs);
+                let mut next = j0;
+                for s in &segs {
+                    assert_eq!(s.col, next);
+                    assert_eq!(s.img * p + s.oy * ow + s.ox0, s.col);
+                    assert!(s.len >= 1 && s.ox0 + s.len <= ow);
+                    next += s.len;
+                }
+                assert_eq!(next, j1);
+            }
+        }
+    }
+}
