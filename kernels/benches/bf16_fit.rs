@@ -74,8 +74,7 @@ fn main() {
                 median_ms(&mut || Plan::new(fm, &g, tl).backward_data(&dy, &wt, &mut dx))
             });
             let mut dw = vec![0f32; g.w_len()];
-            let b_bw =
-                median_ms(&mut || conv::conv2d_backward_weight_on(bm, &g, &t, &x, &dy, &mut dw));
+            let b_bw = median_ms(&mut || conv::conv2d_backward_weight_on(bm, &g, &t, &x, &dy, &mut dw));
             let tw = choose(&g, Pass::BackwardWeight);
             let w_bw = tw.map_or(f64::NAN, |tl| {
                 median_ms(&mut || Plan::new(fm, &g, tl).backward_weight(&x, &dy, &mut dw))

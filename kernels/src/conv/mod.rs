@@ -597,6 +597,20 @@ pub fn conv2d_backward_weight_on(
     dy: &[f32],
     dw: &mut [f32],
 ) {
+    backward_weight_impl(mk, g, t, x, dy, dw, mk.pairs)
+}
+
+/// Backward-weight, its operands packed as pairs from bf16 copies when `pairs` (a pair kernel
+/// only; else packed in f32 and, on a pair kernel, rounded in place: the same bits).
+fn backward_weight_impl(
+    mk: &Micro,
+    g: &Conv2dGeom,
+    t: &Tuning,
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+    pairs: bool,
+) {
     g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
     if dw.is_empty() {
         return;
@@ -608,7 +622,7 @@ pub fn conv2d_backward_weight_on(
         dw.fill(0.0);
         return;
     }
-    let bwb = mk.pairs.then(|| BwInputs::new(g, mk, x, dy));
+    let bwb = (pairs && mk.pairs).then(|| BwInputs::new(g, mk, x, dy));
     let bwb = bwb.as_ref();
     if g.c_out * kk <= t.bw_private {
         return backward_weight_ranges(g, t, mk.for_columns(kk), x, dy, bwb, dw);
@@ -625,8 +639,16 @@ pub fn conv2d_backward_weight_on(
     let chunk = t.bw_chunk.max(1);
     let dwp = SendPtr(dw.as_mut_ptr());
     (0..nkb * ncb).into_par_iter().for_each_init(
-        BwTaskScratch::default,
-        |(pa, pb, segs, rows, bws): &mut BwTaskScratch, task| {
+        || {
+            (
+                Vec::new(),
+                Vec::new(),
+                Vec::new(),
+                Vec::new(),
+                BwScratch::default(),
+            )
+        },
+        |(pa, pb, segs, rows, bws): &mut (Vec<f32>, Vec<f32>, _, Vec<f32>, _), task| {
             let (k0, c0) = ((task / ncb) * kb, (task % ncb) * cb);
             let (k1, c1) = ((k0 + kb).min(kk), (c0 + cb).min(g.c_out));
             for j0 in (0..nt).step_by(chunk) {
@@ -655,9 +677,6 @@ pub fn conv2d_backward_weight_on(
         },
     );
 }
-
-/// A backward-weight task's buffers: packed A and B, segments, f32 im2col rows, pair scratch.
-type BwTaskScratch = (Vec<f32>, Vec<f32>, Vec<pack::Seg>, Vec<f32>, BwScratch);
 
 /// One chunk's backward-weight operands: dy's channels `c0..c1` as A panels and column-matrix
 /// rows `k0..k1` as B panels over pixels `j0..j1`, from the bf16 copies when given.
@@ -709,8 +728,16 @@ fn backward_weight_ranges(
     // Zeros: a range past the pixels (tiny inputs) adds nothing.
     let mut parts = vec![0.0f32; ranges * len];
     parts.par_chunks_mut(len).enumerate().for_each_init(
-        BwTaskScratch::default,
-        |(pa, pb, segs, rows, bws): &mut BwTaskScratch, (ri, part)| {
+        || {
+            (
+                Vec::new(),
+                Vec::new(),
+                Vec::new(),
+                Vec::new(),
+                BwScratch::default(),
+            )
+        },
+        |(pa, pb, segs, rows, bws): &mut (Vec<f32>, Vec<f32>, _, Vec<f32>, _), (ri, part)| {
             let (a0, a1) = (ri * per, ((ri + 1) * per).min(nt));
             for j0 in (a0..a1).step_by(chunk) {
                 let j1 = (j0 + chunk).min(a1);

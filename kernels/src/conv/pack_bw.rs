@@ -177,7 +177,6 @@ mod tests {
     use super::*;
     use crate::bf16::pairs::{to_pairs, Operand};
     use crate::conv::pack::{pack_channels_t, pack_cols_t};
-    use crate::conv::pack_pairs::tests::{pair_kernels, with_specials};
     use crate::testdata::fill;
 
     /// Both operands' panels equal the f32 route's (f32 packing, then rounding in place) in
@@ -186,7 +185,10 @@ mod tests {
     /// panel sizes, and values that round to ties, denormals and NaN.
     #[test]
     fn panels_match_the_f32_route() {
-        let kernels = pair_kernels();
+        let mut kernels = vec![crate::bf16::micro_on(crate::bf16::Bf16Path::Portable)];
+        if crate::bf16::Bf16Path::Avx512Bf16.supported() {
+            kernels.push(crate::bf16::micro_on(crate::bf16::Bf16Path::Avx512Bf16));
+        }
         let geoms = [
             // (n, c_in, h, w, c_out, k, s, p)
             (2, 3, 9, 11, 10, 3, 1, 1),
@@ -196,11 +198,34 @@ mod tests {
         ];
         for mk in kernels {
             for &(n, c_in, h, w, c_out, k, s, p) in &geoms {
-                let g = crate::testdata::conv_square(n, c_in, (h, w), c_out, (k, s, p));
+                let g = Conv2dGeom {
+                    n,
+                    c_in,
+                    h,
+                    w,
+                    c_out,
+                    kh: k,
+                    kw: k,
+                    sh: s,
+                    sw: s,
+                    ph: p,
+                    pw: p,
+                };
                 let mut x = fill(g.x_len(), 3);
                 let mut dy = fill(g.y_len(), 4);
-                with_specials(&mut x, 7);
-                with_specials(&mut dy, 5);
+                let special = [
+                    1.0 + 2f32.powi(-8),
+                    -0.0,
+                    1e-40,
+                    f32::NAN,
+                    -3.0 - 2f32.powi(-7),
+                ];
+                for (i, v) in x.iter_mut().enumerate().step_by(7) {
+                    *v = special[i / 7 % special.len()];
+                }
+                for (i, v) in dy.iter_mut().enumerate().step_by(5) {
+                    *v = special[i / 5 % special.len()];
+                }
                 let b = BwInputs::new(&g, mk, &x, &dy);
                 let kk = c_in * k * k;
                 let nt = g.n * g.out_h() * g.out_w();

@@ -437,39 +437,18 @@ mod avx512 {
 }
 
 #[cfg(test)]
-pub(crate) mod tests {
+mod tests {
     use super::*;
     use crate::testdata::fill;
-
-    /// Every pair kernel this CPU runs.
-    pub(crate) fn pair_kernels() -> Vec<&'static Micro> {
-        let mut kernels = vec![crate::bf16::micro_on(crate::bf16::Bf16Path::Portable)];
-        if crate::bf16::Bf16Path::Avx512Bf16.supported() {
-            kernels.push(crate::bf16::micro_on(crate::bf16::Bf16Path::Avx512Bf16));
-        }
-        kernels
-    }
-
-    /// Every `every`-th value replaced by one that rounds to a tie, is a signed zero, a
-    /// denormal or NaN.
-    pub(crate) fn with_specials(v: &mut [f32], every: usize) {
-        let special = [
-            1.0 + 2f32.powi(-8),
-            -0.0,
-            1e-40,
-            f32::NAN,
-            -3.0 - 2f32.powi(-7),
-        ];
-        for (i, x) in v.iter_mut().enumerate().step_by(every) {
-            *x = special[i / every % special.len()];
-        }
-    }
 
     /// The weight pairs equal packing in f32, scaling and rounding the panels, with and
     /// without a scale, for odd and even K and row counts off the panel height.
     #[test]
     fn weight_pairs_match_the_f32_route() {
-        let kernels = pair_kernels();
+        let mut kernels = vec![crate::bf16::micro_on(crate::bf16::Bf16Path::Portable)];
+        if crate::bf16::Bf16Path::Avx512Bf16.supported() {
+            kernels.push(crate::bf16::micro_on(crate::bf16::Bf16Path::Avx512Bf16));
+        }
         for mk in kernels {
             for (m, kk) in [(1, 1), (8, 9), (13, 27), (16, 64), (5, 33), (64, 147)] {
                 let mut w = fill(m * kk, 11);
@@ -514,7 +493,10 @@ pub(crate) mod tests {
     /// column ranges that span images and end in partial panels.
     #[test]
     fn panels_match_the_f32_route() {
-        let kernels = pair_kernels();
+        let mut kernels = vec![crate::bf16::micro_on(crate::bf16::Bf16Path::Portable)];
+        if crate::bf16::Bf16Path::Avx512Bf16.supported() {
+            kernels.push(crate::bf16::micro_on(crate::bf16::Bf16Path::Avx512Bf16));
+        }
         let geoms = [
             // (n, c_in, h, w, k, s, p)
             (2, 3, 9, 11, 3, 1, 1),
@@ -527,9 +509,31 @@ pub(crate) mod tests {
         ];
         for mk in kernels {
             for &(n, c_in, h, w, k, s, p) in &geoms {
-                let g = crate::testdata::conv_square(n, c_in, (h, w), 4, (k, s, p));
+                let g = Conv2dGeom {
+                    n,
+                    c_in,
+                    h,
+                    w,
+                    c_out: 4,
+                    kh: k,
+                    kw: k,
+                    sh: s,
+                    sw: s,
+                    ph: p,
+                    pw: p,
+                };
                 let mut x = fill(g.x_len(), 7);
-                with_specials(&mut x, 5);
+                // Values that round differently (ties, denormals, NaN) and signed zeros.
+                let special = [
+                    1.0 + 2f32.powi(-8),
+                    -0.0,
+                    1e-40,
+                    f32::NAN,
+                    -3.0 - 2f32.powi(-7),
+                ];
+                for (i, v) in x.iter_mut().enumerate().step_by(5) {
+                    *v = special[i / 5 % special.len()];
+                }
                 let xb = Bf16Input::new(&g, mk, &x);
                 let kk = g.c_in * k * k;
                 let nt = g.n * g.out_h() * g.out_w();
