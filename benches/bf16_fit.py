@@ -30,7 +30,7 @@ for path in sys.argv[1:]:
 # (features, bf16 ms, winograd ms, winograd model ms, pass)
 points = []
 for (n, c, h, w), v in best.items():
-    fl, bf, bi, wf, wi, mf, mi, _, _, bb, wb, mb, _ = v[:13]
+    fl, bf, bi, wf, wi, mf, mi, _, _, bb, wb, mb, _ = v
     feat = lambda weights: [fl / 1e9, weights * c * c * 9 / 1e6, n * c * h * w / 1e6]
     points += [(feat(1), bf, wf, mf, "fwd", (n, c, h, w)), (feat(0), bi, wi, mi, "inf", (n, c, h, w)),
                (feat(1), bb, wb, mb, "bwd", (n, c, h, w))]
@@ -64,12 +64,3 @@ for feat, mb_, mw, model, kind, (n, c, h, w) in points:
     print(f"{n:>2} {c:>3}@{h}x{w} {kind}: bf16 {mb_:6.2f} wino {mw:6.2f} -> {'bf16' if pick else 'wino'}")
 print(f"choice loses {lost:.1f} ms of {best_sum:.1f} against the fastest per layer and pass; "
       f"f32 Winograd everywhere loses {kept:.1f}")
-
-# Backward-weight (not fitted): bf16 direct against f32 Winograd, and the forward fit's guess.
-print("backward-weight, ms: bf16 direct / f32 Winograd (measured / modelled) / forward fit")
-for (n, c, h, w), v in best.items():
-    if len(v) < 16:
-        continue
-    fl, bw, ww, mw = v[0], v[13], v[14], v[15]
-    guess = float(np.dot([fl / 1e9, c * c * 9 / 1e6, n * c * h * w / 1e6], coef))
-    print(f"{n:>2} {c:>3}@{h}x{w}: {bw:6.2f} / {ww:6.2f} ({ww / mw:.2f} of model) / {guess:6.2f}")

@@ -1,8 +1,7 @@
 //! The timings `winograd::bf16_direct_ns` is fitted to: per 3×3 stride-1 layer of ResNet34 at
 //! 64×85 and 128×171 (batch 32) and 256×341 (batch 16 and 1), the bf16 direct forward (weights
 //! packed per call), inference (weights packed once) and backward-data (as the forward of the
-//! flipped kernel where `conv::backward_data_as_forward` applies, else NaN) and
-//! backward-weight beside the f32
+//! flipped kernel where `conv::backward_data_as_forward` applies, else NaN) beside the f32
 //! Winograd tile the cost model picks for each, with the model's times and the fitted bf16
 //! cost (all ms; medians of 7), one line per layer. `benches/bf16_fit.py` fits the constants from these lines and scores
 //! the choice against the fastest of the two per layer. Needs a CPU with AVX512-BF16.
@@ -35,7 +34,7 @@ fn main() {
     }
     let (bm, fm) = (bf16::micro(), Micro::active());
     let t = Tuning::default();
-    println!("# n c h w flops bf16_fwd bf16_inf wino_fwd wino_inf model_fwd model_inf bf16_model_fwd bf16_model_inf bf16_bwd wino_bwd model_bwd bf16_model_bwd bf16_bw wino_bw model_bw (ms)");
+    println!("# n c h w flops bf16_fwd bf16_inf wino_fwd wino_inf model_fwd model_inf bf16_model_fwd bf16_model_inf bf16_bwd wino_bwd model_bwd bf16_model_bwd (ms)");
     for (n, h, w) in [
         (32usize, 64usize, 85usize),
         (32, 128, 171),
@@ -73,15 +72,9 @@ fn main() {
             let w_bwd = tb.map_or(f64::NAN, |tl| {
                 median_ms(&mut || Plan::new(fm, &g, tl).backward_data(&dy, &wt, &mut dx))
             });
-            let mut dw = vec![0f32; g.w_len()];
-            let b_bw = median_ms(&mut || conv::conv2d_backward_weight_on(bm, &g, &t, &x, &dy, &mut dw));
-            let tw = choose(&g, Pass::BackwardWeight);
-            let w_bw = tw.map_or(f64::NAN, |tl| {
-                median_ms(&mut || Plan::new(fm, &g, tl).backward_weight(&x, &dy, &mut dw))
-            });
             let ms = |ns: f64| ns * 1e-6;
             println!(
-                "{n} {c} {h} {w} {:.4e} {b_fwd:.3} {b_inf:.3} {w_fwd:.3} {w_inf:.3} {:.3} {:.3} {:.3} {:.3} {b_bwd:.3} {w_bwd:.3} {:.3} {:.3} {b_bw:.3} {w_bw:.3} {:.3}",
+                "{n} {c} {h} {w} {:.4e} {b_fwd:.3} {b_inf:.3} {w_fwd:.3} {w_inf:.3} {:.3} {:.3} {:.3} {:.3} {b_bwd:.3} {w_bwd:.3} {:.3} {:.3}",
                 g.flops(),
                 ms(modelled_ns(&g, Pass::Forward, tf)),
                 ms(modelled_ns(&g, Pass::Inference, ti)),
@@ -89,7 +82,6 @@ fn main() {
                 ms(bf16_direct_ns(&g, Pass::Inference)),
                 ms(modelled_ns(&g, Pass::BackwardData, tb)),
                 ms(gt.map_or(f64::NAN, |gt| bf16_direct_ns(&gt, Pass::Forward))),
-                ms(modelled_ns(&g, Pass::BackwardWeight, tw)),
             );
             h = h.div_ceil(2);
             w = w.div_ceil(2);

@@ -97,8 +97,8 @@ pub enum Precision {
     /// f32 everywhere (the default).
     Fp32,
     /// Direct convolutions take bf16 inputs and weights (rounded to nearest even) and sum in
-    /// f32, as PyTorch's CPU autocast does; the 3×3 stride-1 layers keep f32 Winograd where it
-    /// is modelled faster, unless [`bf16_keeps_winograd`] says otherwise.
+    /// f32, as PyTorch's CPU autocast does; the 3×3 stride-1 layers keep f32 Winograd where
+    /// [`bf16_keeps_winograd`] says so.
     Bf16,
 }
 
@@ -117,13 +117,12 @@ pub fn set_precision(p: Precision) {
     PRECISION.store(p as u8, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// Whether, in bf16, the layers the cost model gives to Winograd may keep f32 Winograd: yes
+/// Whether, in bf16, the layers the cost model gives to Winograd keep f32 Winograd: yes
 /// unless `LIEPOSENET_BF16_WINOGRAD=off` (read once), which runs bf16 direct convolution on
-/// every layer and pass. Where it may, each 3×3 stride-1 forward and backward-data keeps its
-/// f32 tile unless bf16 direct is modelled faster (`winograd::bf16_direct_ns`), and
-/// backward-weight always keeps it: bf16 Winograd would amplify bf16's rounding by its
-/// transforms, F2 to 1.9× and F4 to 12× bf16 direct's error (`benches/bf16_choice.rs`,
-/// docs/benchmarks.md).
+/// every layer. F4 does a quarter of a direct 3×3's
+/// multiplies, which outruns the bf16 kernel's gain, and its error stays f32's, where bf16
+/// Winograd would amplify bf16's rounding by its transforms: F2 to 1.9× and F4 to 12×
+/// bf16 direct's error (`benches/bf16_choice.rs`, docs/benchmarks.md).
 pub fn bf16_keeps_winograd() -> bool {
     static KEEP: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *KEEP.get_or_init(|| {

@@ -19,7 +19,6 @@
 //! thread count (on one ISA path: the paths' roundings differ).
 
 mod pack;
-mod pack_bw;
 mod pack_pairs;
 pub mod taps;
 mod transposed;
@@ -31,7 +30,6 @@ use crate::par::SendPtr;
 use pack::{
     col2im_add, col2im_add_raw, image_runs, pack_channels, pack_channels_t, pack_cols_t, segments,
 };
-use pack_bw::{BwInputs, BwScratch};
 use pack_pairs::{pack_b, pack_weight_pairs, Bf16Input};
 use rayon::prelude::*;
 
@@ -587,8 +585,7 @@ pub fn conv2d_backward_weight_tuned(
     conv2d_backward_weight_on(Micro::active(), g, t, x, dy, dw)
 }
 
-/// [`conv2d_backward_weight_tuned`] on a given microkernel (see [`conv2d_forward_on`]). On a
-/// pair kernel both operands are packed straight as pairs from bf16 copies (`pack_bw`).
+/// [`conv2d_backward_weight_tuned`] on a given microkernel (see [`conv2d_forward_on`]).
 pub fn conv2d_backward_weight_on(
     mk: &Micro,
     g: &Conv2dGeom,
@@ -596,20 +593,6 @@ pub fn conv2d_backward_weight_on(
     x: &[f32],
     dy: &[f32],
     dw: &mut [f32],
-) {
-    backward_weight_impl(mk, g, t, x, dy, dw, mk.pairs)
-}
-
-/// Backward-weight, its operands packed as pairs from bf16 copies when `pairs` (a pair kernel
-/// only; else packed in f32 and, on a pair kernel, rounded in place: the same bits).
-fn backward_weight_impl(
-    mk: &Micro,
-    g: &Conv2dGeom,
-    t: &Tuning,
-    x: &[f32],
-    dy: &[f32],
-    dw: &mut [f32],
-    pairs: bool,
 ) {
     g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
     if dw.is_empty() {
@@ -622,10 +605,8 @@ fn backward_weight_impl(
         dw.fill(0.0);
         return;
     }
-    let bwb = (pairs && mk.pairs).then(|| BwInputs::new(g, mk, x, dy));
-    let bwb = bwb.as_ref();
     if g.c_out * kk <= t.bw_private {
-        return backward_weight_ranges(g, t, mk.for_columns(kk), x, dy, bwb, dw);
+        return backward_weight_ranges(g, t, mk.for_columns(kk), x, dy, dw);
     }
     // dW column blocks (whole B panels), then output-channel blocks (whole A panels).
     let kb = round_block(
@@ -639,16 +620,8 @@ fn backward_weight_impl(
     let chunk = t.bw_chunk.max(1);
     let dwp = SendPtr(dw.as_mut_ptr());
     (0..nkb * ncb).into_par_iter().for_each_init(
-        || {
-            (
-                Vec::new(),
-                Vec::new(),
-                Vec::new(),
-                Vec::new(),
-                BwScratch::default(),
-            )
-        },
-        |(pa, pb, segs, rows, bws): &mut (Vec<f32>, Vec<f32>, _, Vec<f32>, _), task| {
+        || (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+        |(pa, pb, segs, rows): &mut (Vec<f32>, Vec<f32>, _, Vec<f32>), task| {
             let (k0, c0) = ((task / ncb) * kb, (task % ncb) * cb);
             let (k1, c1) = ((k0 + kb).min(kk), (c0 + cb).min(g.c_out));
             for j0 in (0..nt).step_by(chunk) {
@@ -656,8 +629,10 @@ fn backward_weight_impl(
                 let cols = j1 - j0;
                 pa.resize(mk.packed_a_len(c1 - c0, cols), 0.0);
                 pb.resize(mk.packed_b_len(cols, k1 - k0), 0.0);
-                let chunk_cols = ((k0, k1), (c0, c1), (j0, j1));
-                bw_pack(g, mk, x, dy, bwb, chunk_cols, segs, rows, bws, pa, pb);
+                pack_channels_t(mk, g.c_out, p, dy, (c0, c1), (j0, j1), pa);
+                pack_cols_t(g, mk, x, (k0, k1), (j0, j1), segs, rows, pb);
+                to_pairs(mk, pa, cols, Operand::A);
+                to_pairs(mk, pb, cols, Operand::B);
                 // SAFETY: the packed operands have the lengths resized above; C is rows
                 // c0..c1, columns k0..k1 of dw (row stride kk): inside dw and owned by this
                 // task alone. Later chunks add to the earlier ones in a fixed order.
@@ -678,32 +653,6 @@ fn backward_weight_impl(
     );
 }
 
-/// One chunk's backward-weight operands: dy's channels `c0..c1` as A panels and column-matrix
-/// rows `k0..k1` as B panels over pixels `j0..j1`, from the bf16 copies when given.
-#[allow(clippy::too_many_arguments)]
-fn bw_pack(
-    g: &Conv2dGeom,
-    mk: &Micro,
-    x: &[f32],
-    dy: &[f32],
-    bwb: Option<&BwInputs>,
-    (ks, cs, js): ((usize, usize), (usize, usize), (usize, usize)),
-    segs: &mut Vec<pack::Seg>,
-    rows: &mut Vec<f32>,
-    bws: &mut BwScratch,
-    pa: &mut [f32],
-    pb: &mut [f32],
-) {
-    if let Some(b) = bwb {
-        return b.pack(g, mk, ks, cs, js, segs, bws, pa, pb);
-    }
-    let cols = js.1 - js.0;
-    pack_channels_t(mk, g.c_out, g.out_h() * g.out_w(), dy, cs, js, pa);
-    pack_cols_t(g, mk, x, ks, js, segs, rows, pb);
-    to_pairs(mk, pa, cols, Operand::A);
-    to_pairs(mk, pb, cols, Operand::B);
-}
-
 /// Backward-weight for small dW over many pixels (the stem: 64 × 147 over 176 k pixels at
 /// 128×171): fixed pixel ranges, each packing its dy and im2col columns once for all of dW
 /// and summing into its own dW, then the ranges added in order. The block split packed every
@@ -715,7 +664,6 @@ fn backward_weight_ranges(
     mk: &Micro,
     x: &[f32],
     dy: &[f32],
-    bwb: Option<&BwInputs>,
     dw: &mut [f32],
 ) {
     let p = g.out_h() * g.out_w();
@@ -728,24 +676,18 @@ fn backward_weight_ranges(
     // Zeros: a range past the pixels (tiny inputs) adds nothing.
     let mut parts = vec![0.0f32; ranges * len];
     parts.par_chunks_mut(len).enumerate().for_each_init(
-        || {
-            (
-                Vec::new(),
-                Vec::new(),
-                Vec::new(),
-                Vec::new(),
-                BwScratch::default(),
-            )
-        },
-        |(pa, pb, segs, rows, bws): &mut (Vec<f32>, Vec<f32>, _, Vec<f32>, _), (ri, part)| {
+        || (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+        |(pa, pb, segs, rows): &mut (Vec<f32>, Vec<f32>, _, Vec<f32>), (ri, part)| {
             let (a0, a1) = (ri * per, ((ri + 1) * per).min(nt));
             for j0 in (a0..a1).step_by(chunk) {
                 let j1 = (j0 + chunk).min(a1);
                 let cols = j1 - j0;
                 pa.resize(mk.packed_a_len(g.c_out, cols), 0.0);
                 pb.resize(mk.packed_b_len(cols, kk), 0.0);
-                let chunk_cols = ((0, kk), (0, g.c_out), (j0, j1));
-                bw_pack(g, mk, x, dy, bwb, chunk_cols, segs, rows, bws, pa, pb);
+                pack_channels_t(mk, g.c_out, p, dy, (0, g.c_out), (j0, j1), pa);
+                pack_cols_t(g, mk, x, (0, kk), (j0, j1), segs, rows, pb);
+                to_pairs(mk, pa, cols, Operand::A);
+                to_pairs(mk, pb, cols, Operand::B);
                 // SAFETY: the packed operands have the lengths resized above; C is this
                 // range's own c_out × kk dW (row stride kk). Later chunks add in order.
                 unsafe {
@@ -772,4 +714,43 @@ fn backward_weight_ranges(
             }
         }
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::pack::{segments, Seg};
+    use crate::geom::Conv2dGeom;
+
+    /// Segments cover a column range exactly once, in order, one image row at a time.
+    #[test]
+    fn segments_cover_columns() {
+        let g = Conv2dGeom {
+            n: 3,
+            c_in: 1,
+            h: 5,
+            w: 7,
+            c_out: 1,
+            kh: 3,
+            kw: 3,
+            sh: 2,
+            sw: 2,
+            ph: 1,
+            pw: 1,
+        };
+        let (ow, p) = (g.out_w(), g.out_h() * g.out_w());
+        let mut segs: Vec<Seg> = Vec::new();
+        for j0 in 0..3 * p {
+            for j1 in j0..=3 * p {
+                segments(&g, j0, j1, &mut segs);
+                let mut next = j0;
+                for s in &segs {
+                    assert_eq!(s.col, next);
+                    assert_eq!(s.img * p + s.oy * ow + s.ox0, s.col);
+                    assert!(s.len >= 1 && s.ox0 + s.len <= ow);
+                    next += s.len;
+                }
+                assert_eq!(next, j1);
+            }
+        }
+    }
 }

@@ -80,22 +80,6 @@ impl Bf16Input {
         }
     }
 
-    /// The rounded, padded values.
-    pub(crate) fn values(&self) -> &[u16] {
-        &self.v
-    }
-
-    /// Where K row `r = (c, ky, kx)`'s value for a segment's first column sits, from the
-    /// segment's [`Bf16Input::origin`].
-    pub(crate) fn tap(&self, r: usize) -> usize {
-        self.taps[r]
-    }
-
-    /// A segment's first column as read by tap (0, 0, 0), from the copy's start.
-    pub(crate) fn origin(&self, g: &Conv2dGeom, s: &Seg) -> usize {
-        s.img * self.img + s.oy * g.sh * self.wp + s.ox0 * g.sw
-    }
-
     /// The B panel of columns `c0..c1` (at most `nr`) as pairs into `dst` (one f32-sized panel
     /// of `kk · nr` words; the first `ceil(kk / 2) · nr` are written), exactly what
     /// [`pack_cols`] + [`to_pairs`] write there.
@@ -117,7 +101,7 @@ impl Bf16Input {
         // Each segment's first column as read by tap (0, 0, 0), from the copy's start, its
         // column in the panel and its length.
         let runs = segs.iter().map(|s| Run {
-            origin: self.origin(g, s),
+            origin: s.img * self.img + s.oy * g.sh * self.wp + s.ox0 * g.sw,
             col: s.col - c0,
             len: s.len,
         });
