@@ -2,8 +2,9 @@
 //!
 //! bf16 is PyTorch CPU autocast's recipe: the direct convolutions take bf16 inputs and
 //! weights and sum in f32, while master weights, batch-norm, the loss, Adam and checkpoints
-//! stay f32, and the 3×3 stride-1 layers keep f32 Winograd (faster than bf16 direct there, and
-//! more accurate). docs/benchmarks.md has the per-layer choice and the speed beside PyTorch.
+//! stay f32; the 3×3 stride-1 layers keep f32 Winograd (more accurate) wherever a cost model
+//! finds it faster than bf16 direct. docs/benchmarks.md has the per-layer choice and the speed
+//! beside PyTorch.
 
 use super::error::{Result, RunError};
 use crate::model::cli_enum::cli_enum;
