@@ -406,7 +406,15 @@ fn bf16_precision_chooses_per_layer_and_pass() {
         // 192 columns: below 512.
         "direct / direct / direct",
     ];
-    assert_eq!(got, want);
+    // The forward's choice holds on every f32 path; the backward passes' tiles follow the
+    // f32 kernel's shape (the strings are AVX-512's 8×48, as `LIEPOSENET_ISA=portable` gives
+    // the 4×8 kernel other tiles).
+    let fwds = |v: &[String]| v.iter().map(|a| fwd(a)).collect::<Vec<_>>();
+    let want: Vec<String> = want.iter().map(|s| s.to_string()).collect();
+    assert_eq!(fwds(&got), fwds(&want), "{got:?}");
+    if lieposenet_kernels::micro::active() == lieposenet_kernels::micro::Isa::Avx512 {
+        assert_eq!(got, want);
+    }
     // Same bits as the bf16 kernel named directly, trained and prepared.
     let g = conv_square(4, 64, (2, 3), 96, (3, 1, 1));
     let [x, w, _] = conv_inputs(&g);
