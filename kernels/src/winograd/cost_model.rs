@@ -76,6 +76,8 @@ fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
 /// or by the f32 direct kernel (`None`): what [`choose`] compares (for the bf16 choice and
 /// benches).
 pub fn modelled_ns(g: &Conv2dGeom, pass: Pass, tile: Option<Tile>) -> f64 {
+    // The kernel each pass runs a tile on: backward-weight's columns are c_in, inference's
+    // (`conv_core_u`) the tiles; `for_columns` picks the kernel that suits them.
     let micro = match pass {
         Pass::BackwardWeight => Micro::active().for_columns(g.c_in),
         Pass::Inference => {
@@ -153,13 +155,8 @@ pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
         // at 64×85 on AVX-512), it takes the bounded tile that pays once the weights are
         // transformed once.
         let bounded = |t: Tile| 2 * t.points() <= 5 * 9;
-        let micro = Micro::active();
-        // `conv_core_u` runs the kernel the tile count suits.
-        let inference_cost = |t: Tile| {
-            let m = micro.for_columns(g.n * t.count(g.out_h(), g.out_w()));
-            cost(g, pass, t, m.mr, m.nr)
-        };
-        let direct = direct_cost(g, pass);
+        let inference_cost = |t: Tile| modelled_ns(g, pass, Some(t));
+        let direct = modelled_ns(g, pass, None);
         let best_bounded = Tile::ALL
             .into_iter()
             .filter(|&t| bounded(t))
@@ -178,15 +175,10 @@ pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
             (None, b) => b.map(|(t, _)| t),
         };
     }
-    // Backward-weight's columns are c_in: it runs the kernel `for_columns` picks for them.
-    let micro = match pass {
-        Pass::BackwardWeight => Micro::active().for_columns(g.c_in),
-        _ => Micro::active(),
-    };
-    let direct = direct_cost(g, pass);
+    let direct = modelled_ns(g, pass, None);
     Tile::ALL
         .into_iter()
-        .map(|t| (t, cost(g, pass, t, micro.mr, micro.nr)))
+        .map(|t| (t, modelled_ns(g, pass, Some(t))))
         .filter(|&(_, c)| c < direct)
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map(|(t, _)| t)
