@@ -31,6 +31,10 @@ for path in sys.argv[1:]:
 points = []
 for (n, c, h, w), v in best.items():
     fl, bf, bi, wf, wi, mf, mi, _, _, bb, wb, mb, _ = v
+    # The implicit GEMM's multiplies (virtual columns: rows with one side's padding, whole
+    # vectors, per image) where it runs (`conv::implicit_overhead`: at most 15 % dropped).
+    over = -(-h * (w + 1) // 16) * 16 / (h * w)
+    fl *= over if over <= 1.15 else 1.0
     feat = lambda weights: [fl / 1e9, weights * c * c * 9 / 1e6, n * c * h * w / 1e6]
     points += [(feat(1), bf, wf, mf, "fwd", (n, c, h, w)), (feat(0), bi, wi, mi, "inf", (n, c, h, w)),
                (feat(1), bb, wb, mb, "bwd", (n, c, h, w))]

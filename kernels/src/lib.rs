@@ -140,32 +140,39 @@ pub fn set_bf16_min_columns(n: usize) {
 }
 
 /// Whether a layer that runs direct runs the bf16 kernel in this pass (every layer with
-/// `LIEPOSENET_BF16_WINOGRAD=off`). The forward (and inference) packs its B panels straight
-/// as bf16 pairs from one rounded copy of the input, which beat the f32 kernel on every
-/// strided 3×3 and 7×7 layer of ResNet34 down to 88 columns (layer 4 at batch 1, 256×341:
-/// 0.76 ms against 1.39 in inference). A stride-1 layer's backward-data may run as such a
-/// forward ([`conv::backward_data_as_forward`]) and then follows the same rule. Elsewhere (1×1
-/// layers, whose f32 packing is one copy per pixel, and the other backward passes, which pack
-/// in f32 and round the panels) the bf16 kernel runs from [`set_bf16_min_columns`]'s 512
-/// columns: below that (layer 4 at 64×85: 192) rounding the packed weights on every call cost
-/// more than the bf16 kernel saved, measured 1.79 ms f32 against 2.80 ms bf16 there, where 768
-/// columns already gave 1.43 against 1.03.
+/// `LIEPOSENET_BF16_WINOGRAD=off`). A stride-1 forward (and inference) runs as an implicit
+/// GEMM on the input's pair planes, and a stride-1 backward-data as such a forward
+/// ([`conv::backward_data_as_forward`]); both run bf16 where [`bf16_forward_ns`] is below the
+/// f32 direct kernel's modelled cost (not on layer 4 at 64×85, whose 2×3 planes are 40 %
+/// padding columns: 4.0 ms against f32's 2.9 by taps). A strided forward packs its B panels
+/// straight as bf16 pairs from one rounded copy of the input, which beat the f32 kernel on
+/// every strided 3×3 and 7×7 layer of ResNet34 down to 88 columns (layer 4 at batch 1,
+/// 256×341: 0.76 ms against 1.39 in inference). Elsewhere (1×1 layers, whose f32 packing is
+/// one copy per pixel, and the other backward passes, which pack in f32 and round the
+/// panels) the bf16 kernel runs from [`set_bf16_min_columns`]'s 512 columns: below that
+/// (layer 4 at 64×85: 192) rounding the packed weights on every call cost more than the bf16
+/// kernel saved, measured 1.79 ms f32 against 2.80 ms bf16 there, where 768 columns already
+/// gave 1.43 against 1.03.
 fn bf16_direct(g: &Conv2dGeom, pass: winograd::Pass) -> bool {
     if precision() != Precision::Bf16 {
         return false;
     }
-    let min = match bf16_keeps_winograd() {
-        true => BF16_MIN_COLUMNS.load(std::sync::atomic::Ordering::Relaxed),
-        false => 0,
-    };
-    let as_forward = |g: &Conv2dGeom| g.kh * g.kw > 1 || g.n * g.out_h() * g.out_w() >= min;
+    if !bf16_keeps_winograd() {
+        return true;
+    }
+    let min = BF16_MIN_COLUMNS.load(std::sync::atomic::Ordering::Relaxed);
+    let cols = g.n * g.out_h() * g.out_w();
+    let cheaper =
+        || bf16_forward_ns(g, pass).is_some_and(|b| b < winograd::modelled_ns(g, pass, None));
     match pass {
-        winograd::Pass::Forward | winograd::Pass::Inference => as_forward(g),
+        winograd::Pass::Forward | winograd::Pass::Inference if conv::implicit_fits(g) => cheaper(),
+        winograd::Pass::Forward | winograd::Pass::Inference => g.kh * g.kw > 1 || cols >= min,
         winograd::Pass::BackwardData => match conv::backward_data_as_forward(g) {
-            Some(gt) => as_forward(&gt),
-            None => g.n * g.out_h() * g.out_w() >= min,
+            Some(gt) if conv::implicit_fits(&gt) => cheaper(),
+            Some(gt) => gt.kh * gt.kw > 1 || gt.n * gt.out_h() * gt.out_w() >= min,
+            None => cols >= min,
         },
-        winograd::Pass::BackwardWeight => g.n * g.out_h() * g.out_w() >= min,
+        winograd::Pass::BackwardWeight => cols >= min,
     }
 }
 

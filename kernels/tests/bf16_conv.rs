@@ -78,11 +78,42 @@ fn col(g: &Conv2dGeom, x: &[f32], img: usize, k: usize, oy: usize, ox: usize) ->
     x[((img * g.c_in + c) * g.h + iy as usize) * g.w + ix as usize]
 }
 
-/// The bf16 forward written out: per output, `vdpbf16ps` steps over K pairs in order from +0,
-/// an odd K padded with `+0 × −0`.
+/// The K order of the bf16 forward: `(c, ky, kx)` in turn, except on a stride-1 kernel of
+/// several taps whose rows (with one side's padding), in whole vectors of 16, add at most 15 %
+/// to the columns:
+/// that runs as an implicit GEMM over channel pairs, each pair tap by tap (an odd count padded
+/// at every tap). `None` is a pad.
+fn k_order(g: &Conv2dGeom) -> Vec<Option<usize>> {
+    let khw = g.kh * g.kw;
+    let virtual_cols = (g.out_h() * (g.w + g.pw.max(g.kw - 1 - g.pw))).div_ceil(16) * 16;
+    let useful = g.out_h() * g.out_w();
+    if g.sh == 1
+        && g.sw == 1
+        && khw > 1
+        && g.ph < g.kh
+        && g.pw < g.kw
+        && virtual_cols * 100 <= useful * 115
+    {
+        (0..g.c_in.div_ceil(2) * khw)
+            .flat_map(|i| {
+                let (cp, t) = (i / khw, i % khw);
+                [2 * cp, 2 * cp + 1].map(|c| (c < g.c_in).then_some(c * khw + t))
+            })
+            .collect()
+    } else {
+        let kk = g.c_in * khw;
+        (0..kk.div_ceil(2) * 2)
+            .map(|k| (k < kk).then_some(k))
+            .collect()
+    }
+}
+
+/// The bf16 forward written out: per output, `vdpbf16ps` steps over K pairs in order from +0
+/// ([`k_order`]), a pad being `+0 × −0`.
 fn naive_forward(g: &Conv2dGeom, x: &[f32], w: &[f32]) -> Vec<f32> {
     let kk = g.c_in * g.kh * g.kw;
     let (oh, ow) = (g.out_h(), g.out_w());
+    let order = k_order(g);
     let mut y = vec![0f32; g.y_len()];
     let bf = |v: f32| f32_to_bf16(v) as u32;
     for img in 0..g.n {
@@ -90,16 +121,12 @@ fn naive_forward(g: &Conv2dGeom, x: &[f32], w: &[f32]) -> Vec<f32> {
             for oy in 0..oh {
                 for ox in 0..ow {
                     let mut acc = 0f32;
-                    for p in 0..kk.div_ceil(2) {
-                        let (k0, k1) = (2 * p, 2 * p + 1);
-                        let a = bf(w[co * kk + k0]) << 16
-                            | if k1 < kk { bf(w[co * kk + k1]) } else { 0 };
-                        let b = bf(col(g, x, img, k0, oy, ox)) << 16
-                            | if k1 < kk {
-                                bf(col(g, x, img, k1, oy, ox))
-                            } else {
-                                0x8000
-                            };
+                    for pair in order.chunks_exact(2) {
+                        let av = |k: Option<usize>| k.map_or(0, |k| bf(w[co * kk + k]));
+                        let bv =
+                            |k: Option<usize>| k.map_or(0x8000, |k| bf(col(g, x, img, k, oy, ox)));
+                        let a = av(pair[0]) << 16 | av(pair[1]);
+                        let b = bv(pair[0]) << 16 | bv(pair[1]);
                         acc = dp_pair(acc, a, b);
                     }
                     y[((img * g.c_out + co) * oh + oy) * ow + ox] = acc;
@@ -415,29 +442,34 @@ fn bf16_precision_chooses_per_layer_and_pass() {
     if lieposenet_kernels::micro::active() == lieposenet_kernels::micro::Isa::Avx512 {
         assert_eq!(got, want);
     }
-    // Same bits as the bf16 kernel named directly, trained and prepared.
-    let g = conv_square(4, 64, (2, 3), 96, (3, 1, 1));
-    let [x, w, _] = conv_inputs(&g);
-    let scale: Vec<f32> = (0..g.c_out).map(|i| 0.5 + (i % 7) as f32 * 0.25).collect();
-    let mk = bf16::micro_on(path);
-    let t = Tuning::default();
-    let (mut want, mut want_s) = (vec![0f32; g.y_len()], vec![0f32; g.y_len()]);
-    conv::conv2d_forward_on(mk, &g, &t, &x, &w, None, &mut want);
-    conv::conv2d_forward_on(mk, &g, &t, &x, &w, Some(&scale), &mut want_s);
-    set_precision(Precision::Bf16);
-    let a = fwd(&algos(&g));
-    let (mut y, mut ys, mut yp) = (
-        vec![0f32; g.y_len()],
-        vec![0f32; g.y_len()],
-        vec![0f32; g.y_len()],
-    );
-    conv2d_forward(&g, &x, &w, &mut y);
-    conv2d_forward_scaled(&g, &x, &w, &scale, &mut ys);
-    let p = PreparedConv::new(&g, &w, &scale);
-    conv2d_forward_prepared(&g, &p, &x, &mut yp);
-    set_precision(Precision::Fp32);
-    assert_eq!(a, "bf16 direct");
-    assert_eq!(bits(&y), bits(&want), "dispatched forward");
-    assert_eq!(bits(&ys), bits(&want_s), "dispatched scaled forward");
-    assert_eq!(bits(&yp), bits(&want_s), "prepared inference");
+    // Same bits as the bf16 kernel named directly, trained and prepared: a stride-1 layer
+    // (the implicit GEMM) and a strided one (pair panels).
+    for g in [
+        conv_square(2, 32, (16, 22), 48, (3, 1, 1)),
+        conv_square(4, 64, (4, 6), 96, (3, 2, 1)),
+    ] {
+        let [x, w, _] = conv_inputs(&g);
+        let scale: Vec<f32> = (0..g.c_out).map(|i| 0.5 + (i % 7) as f32 * 0.25).collect();
+        let mk = bf16::micro_on(path);
+        let t = Tuning::default();
+        let (mut want, mut want_s) = (vec![0f32; g.y_len()], vec![0f32; g.y_len()]);
+        conv::conv2d_forward_on(mk, &g, &t, &x, &w, None, &mut want);
+        conv::conv2d_forward_on(mk, &g, &t, &x, &w, Some(&scale), &mut want_s);
+        set_precision(Precision::Bf16);
+        let a = fwd(&algos(&g));
+        let (mut y, mut ys, mut yp) = (
+            vec![0f32; g.y_len()],
+            vec![0f32; g.y_len()],
+            vec![0f32; g.y_len()],
+        );
+        conv2d_forward(&g, &x, &w, &mut y);
+        conv2d_forward_scaled(&g, &x, &w, &scale, &mut ys);
+        let p = PreparedConv::new(&g, &w, &scale);
+        conv2d_forward_prepared(&g, &p, &x, &mut yp);
+        set_precision(Precision::Fp32);
+        assert_eq!(a, "bf16 direct", "{g:?}");
+        assert_eq!(bits(&y), bits(&want), "dispatched forward");
+        assert_eq!(bits(&ys), bits(&want_s), "dispatched scaled forward");
+        assert_eq!(bits(&yp), bits(&want_s), "prepared inference");
+    }
 }

@@ -287,3 +287,41 @@ fn bf16_conv_passes_on_tiny_shapes() {
     naive::conv2d_backward_weight(&g, &xr, &dyr, &mut want);
     close(&dw, &want, "bf16 backward-weight");
 }
+
+#[test]
+fn bf16_implicit_conv_passes_on_a_tiny_shape() {
+    // The stride-1 bf16 forward as an implicit GEMM on the input's pair planes (shifted reads
+    // past each row into the slack, an odd channel count's −0 pad), and the backward-data as
+    // that forward of the flipped kernel, against f32 convolution of the rounded inputs.
+    use lieposenet_kernels::bf16::{bf16_to_f32, f32_to_bf16, micro_on, Bf16Path};
+    use lieposenet_kernels::conv::{self, Tuning};
+    let mk = micro_on(Bf16Path::Portable);
+    let t = Tuning::default();
+    // 2 rows of 30: 64 virtual columns for 60 pixels, so the implicit route runs.
+    let g = geom(1, 3, (2, 30), 4, (3, 1, 1));
+    assert!(
+        conv::implicit_fits(&g)
+            && conv::implicit_fits(&conv::backward_data_as_forward(&g).unwrap())
+    );
+    let r = |v: Vec<f32>| {
+        v.into_iter()
+            .map(|x| bf16_to_f32(f32_to_bf16(x)))
+            .collect::<Vec<f32>>()
+    };
+    let (x, w, dy) = (
+        vals(g.x_len(), 73),
+        vals(g.w_len(), 74),
+        vals(g.y_len(), 75),
+    );
+    let (xr, wr, dyr) = (r(x.clone()), r(w.clone()), r(dy.clone()));
+    let mut y = vec![0f32; g.y_len()];
+    let mut want = y.clone();
+    conv::conv2d_forward_on(mk, &g, &t, &x, &w, None, &mut y);
+    naive::conv2d_forward(&g, &xr, &wr, &mut want);
+    close(&y, &want, "bf16 implicit forward");
+    let mut dx = vec![0f32; g.x_len()];
+    let mut want = dx.clone();
+    conv::conv2d_backward_data_on(mk, &g, &t, &dy, &w, &mut dx);
+    naive::conv2d_backward_data(&g, &dyr, &wr, &mut want);
+    close(&dx, &want, "bf16 implicit backward-data");
+}

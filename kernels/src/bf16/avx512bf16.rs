@@ -103,6 +103,74 @@ pub(super) unsafe fn micro_tile(
     unsafe { kernel_raw::<3>(kc, a.cast(), b.cast(), c, rsc, accumulate) }
 }
 
+/// [`super::OffsetsFn`] of the AVX512-BF16 kernel: `nv` (1 to 3) vectors of B per step, read
+/// at `b + offs[p]`.
+///
+/// # Safety
+/// As `OffsetsFn`; the path's support was checked when its `Micro` was handed out.
+pub(super) unsafe fn micro_offsets(
+    nv: usize,
+    kp: usize,
+    a: *const u32,
+    b: *const u32,
+    offs: *const u32,
+    c: *mut f32,
+    rsc: usize,
+) {
+    // SAFETY: forwarded contract.
+    unsafe {
+        match nv {
+            1 => kernel_offsets::<1>(kp, a, b, offs, c, rsc),
+            2 => kernel_offsets::<2>(kp, a, b, offs, c, rsc),
+            3 => kernel_offsets::<3>(kp, a, b, offs, c, rsc),
+            _ => panic!("bf16 offsets kernel: 1 to 3 vectors"),
+        }
+    }
+}
+
+/// `C[MR × 16·NV] =` the sum over `kp` pairs of A's step `p` (MR words) against the `NV`
+/// vectors of B at `b + offs[p]`, from +0: the implicit GEMM of `crate::conv` (B read in
+/// place from the input, no packed panel).
+///
+/// # Safety
+/// AVX-512F and AVX512-BF16; `a` holds `kp * MR` words, `offs` `kp` offsets, each with
+/// `16 * NV` readable words at `b + offs[p]`; `c` valid for `MR` rows of `16 * NV` floats at
+/// stride `rsc`.
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn kernel_offsets<const NV: usize>(
+    kp: usize,
+    a: *const u32,
+    b: *const u32,
+    offs: *const u32,
+    t: *mut f32,
+    rsc: usize,
+) {
+    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+    for p in 0..kp {
+        // SAFETY: step p's offset and its NV × 16 words of B, and MR words of A.
+        unsafe {
+            let bp = b.add(*offs.add(p) as usize);
+            let mut bv = [_mm512_setzero_si512(); NV];
+            for (q, x) in bv.iter_mut().enumerate() {
+                *x = _mm512_loadu_si512(bp.add(16 * q).cast());
+            }
+            let ap = a.add(p * MR);
+            for (r, v) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_epi32(*ap.add(r) as i32);
+                for (vq, &x) in v.iter_mut().zip(&bv) {
+                    dp(vq, av, x);
+                }
+            }
+        }
+    }
+    for (r, v) in acc.iter().enumerate() {
+        for (q, vq) in v.iter().enumerate() {
+            // SAFETY: row r of C holds NV × 16 floats.
+            unsafe { _mm512_storeu_ps(t.add(r * rsc + 16 * q), *vq) };
+        }
+    }
+}
+
 /// `acc = vdpbf16ps(acc, a, b)` with A as the first source: when both sources hold a NaN
 /// the instruction returns the first one's (see [`super::emu::dp_step`]), and the intrinsic's
 /// operands may be commuted by the compiler (to fold a broadcast load), so the order is

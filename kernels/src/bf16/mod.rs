@@ -54,6 +54,37 @@ pub fn micro_on(path: Bf16Path) -> &'static Micro {
     }
 }
 
+/// Rows of A per call of an [`OffsetsFn`].
+pub(crate) const OFFSETS_MR: usize = pack::MR;
+
+/// The implicit-GEMM pair kernel: `C[OFFSETS_MR × 16·nv] =` (from +0) the sum over `kp` pairs
+/// `p` of A's step `p` (`OFFSETS_MR` words, each broadcast) against the `16·nv` words of B at
+/// `b + offs[p]`, in order of `p`: B is read in place (an input's pair planes), not from a
+/// packed panel. `nv` is 1 to 3.
+///
+/// # Safety
+/// `a` holds `kp * OFFSETS_MR` words, `offs` `kp` offsets, each with `16 * nv` readable words
+/// at `b + offs[p]`; `c` is valid for `OFFSETS_MR` rows of `16 * nv` floats at stride `rsc`.
+pub(crate) type OffsetsFn = unsafe fn(
+    nv: usize,
+    kp: usize,
+    a: *const u32,
+    b: *const u32,
+    offs: *const u32,
+    c: *mut f32,
+    rsc: usize,
+);
+
+/// The [`OffsetsFn`] of pair kernel `mk` (its ISA says which path).
+pub(crate) fn offsets_kernel(mk: &Micro) -> OffsetsFn {
+    assert!(mk.pairs, "offsets kernel: not a pair kernel");
+    match mk.isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => avx512bf16::micro_offsets,
+        _ => portable::micro_offsets,
+    }
+}
+
 /// The pair kernel of [`bf16_path`].
 pub fn micro() -> &'static Micro {
     micro_on(bf16_path())

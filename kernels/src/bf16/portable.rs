@@ -66,3 +66,40 @@ unsafe fn tile_n<const N: usize>(
         }
     }
 }
+
+/// [`super::OffsetsFn`] of the portable kernel: the AVX512-BF16 kernel's sums, element by
+/// element in the same order.
+///
+/// # Safety
+/// As `OffsetsFn`.
+pub(super) unsafe fn micro_offsets(
+    nv: usize,
+    kp: usize,
+    a: *const u32,
+    b: *const u32,
+    offs: *const u32,
+    c: *mut f32,
+    rsc: usize,
+) {
+    assert!((1..=3).contains(&nv), "bf16 offsets kernel: 1 to 3 vectors");
+    let n = 16 * nv;
+    // SAFETY: forwarded contract: `a` holds kp × MR words, `offs` kp offsets.
+    let (a, offs) = unsafe {
+        (
+            std::slice::from_raw_parts(a, kp * MR),
+            std::slice::from_raw_parts(offs, kp),
+        )
+    };
+    for r in 0..MR {
+        // SAFETY: row r of C holds n floats; nothing else touches C during the call.
+        let row = unsafe { std::slice::from_raw_parts_mut(c.add(r * rsc), n) };
+        row.fill(0.0);
+        for (ap, &o) in a.chunks_exact(MR).zip(offs) {
+            // SAFETY: n words are readable at b + o (the contract).
+            let bp = unsafe { std::slice::from_raw_parts(b.add(o as usize), n) };
+            for (t, &bw) in row.iter_mut().zip(bp) {
+                *t = dp_pair(*t, ap[r], bw);
+            }
+        }
+    }
+}

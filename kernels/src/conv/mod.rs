@@ -18,6 +18,7 @@
 //! changes a bit, and no element is ever summed by two tasks. Results are bit-identical for any
 //! thread count (on one ISA path: the paths' roundings differ).
 
+mod implicit;
 mod pack;
 mod pack_pairs;
 pub mod taps;
@@ -191,6 +192,10 @@ fn forward_impl(
     if by_taps(mk, t, g) {
         return taps::ByTaps::new(g, mk, t.min_tasks).forward(x, w, scale, y);
     }
+    if implicit::applies(g, mk) {
+        let pa = implicit::pack_weights(mk, g, w, scale);
+        return implicit::forward(mk, g, &pa, x, y);
+    }
     let pa = pack_weights(g, mk, w, scale);
     forward_packed(g, t, mk, x, &pa, y);
 }
@@ -239,6 +244,8 @@ pub fn prepare_forward_scaled_on(mk: &Micro, g: &Conv2dGeom, w: &[f32], scale: &
     assert_eq!(scale.len(), g.c_out, "conv: one scale per output channel");
     if !mk.pairs && forward_by_taps(g) {
         taps::pack_weights(g, mk, w, Some(scale))
+    } else if implicit::applies(g, mk) {
+        implicit::pack_weights(mk, g, w, Some(scale))
     } else {
         pack_weights(g, mk, w, Some(scale))
     }
@@ -259,6 +266,8 @@ pub fn forward_prepared_on(mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y:
     let t = Tuning::default();
     if !mk.pairs && forward_by_taps(g) {
         taps::ByTaps::new(g, mk, t.min_tasks).forward_packed(x, pa, y)
+    } else if implicit::applies(g, mk) {
+        implicit::forward(mk, g, pa, x, y)
     } else {
         let kk = g.c_in * g.kh * g.kw;
         assert_eq!(
@@ -350,6 +359,22 @@ pub fn conv2d_backward_data_tuned(
 
 /// The forward geometry a pair kernel runs `g`'s backward-data as, where it does (stride 1;
 /// see [`conv2d_backward_data_on`]).
+/// Whether a bf16 forward of `g` runs as an implicit GEMM (stride 1, several taps, planes
+/// wide enough: `implicit`).
+pub fn implicit_fits(g: &Conv2dGeom) -> bool {
+    implicit::fits(g) && implicit::pays(g)
+}
+
+/// The multiplies a bf16 forward of `g` does over the useful ones: above 1 where it runs as
+/// an implicit GEMM over virtual columns, which computes and drops the columns of the
+/// padding (`implicit`).
+pub fn implicit_overhead(g: &Conv2dGeom) -> f64 {
+    match implicit_fits(g) {
+        true => implicit::virtual_columns(g) as f64 / (g.out_h() * g.out_w()) as f64,
+        false => 1.0,
+    }
+}
+
 pub fn backward_data_as_forward(g: &Conv2dGeom) -> Option<Conv2dGeom> {
     transposed::applies(g).then(|| transposed::transposed(g))
 }
@@ -372,6 +397,9 @@ pub fn conv2d_backward_data_on(
     if mk.pairs && transposed::applies(g) {
         // The forward's bf16 pair packing, and no col2im (see `transposed`).
         let gt = transposed::transposed(g);
+        if implicit::applies(&gt, mk) {
+            return implicit::forward(mk, &gt, &implicit::pack_flipped(mk, g, w), dy, dx);
+        }
         let pa = transposed::flipped_weight_pairs(mk, g, w);
         return forward_packed(&gt, t, mk, dy, &pa, dx);
     }

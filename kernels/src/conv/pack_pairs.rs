@@ -264,6 +264,22 @@ fn pair_row(r: &[f32], s: f32, scaled: bool, d: &mut [u32], simd: bool) {
     }
 }
 
+/// Two rows of channels `hi` and `lo` rounded to bf16 and joined into pair words
+/// (`bf16(hi[i]) << 16 | bf16(lo[i])`); without `lo` its half is the B pad `−0`.
+pub(crate) fn pair_planes_row(hi: &[f32], lo: Option<&[f32]>, d: &mut [u32], simd: bool) {
+    assert!(hi.len() == d.len() && lo.is_none_or(|l| l.len() == d.len()));
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: `simd` is only set with AVX-512F, BW and VL; the lengths are equal.
+        return unsafe { avx512::pair_planes_row(hi, lo, d) };
+    }
+    let _ = simd;
+    for (i, o) in d.iter_mut().enumerate() {
+        let l = lo.map_or(PAD, |l| f32_to_bf16(l[i]) as u32);
+        *o = (f32_to_bf16(hi[i]) as u32) << 16 | l;
+    }
+}
+
 /// One input row rounded to bf16 ([`f32_to_bf16`]).
 pub(crate) fn round_row(src: &[f32], dst: &mut [u16], simd: bool) {
     #[cfg(target_arch = "x86_64")]
@@ -396,6 +412,30 @@ mod avx512 {
                 _mm512_mask_storeu_epi32(d.as_mut_ptr().add(k / 2).cast(), mw, w);
             }
             k += 32;
+        }
+    }
+
+    /// [`super::pair_planes_row`], 16 words per step.
+    ///
+    /// # Safety
+    /// AVX-512F, BW and VL; the slices have equal lengths.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) unsafe fn pair_planes_row(hi: &[f32], lo: Option<&[f32]>, d: &mut [u32]) {
+        let pad = _mm512_set1_epi32(PAD as i32);
+        let mut t = 0;
+        while t < d.len() {
+            let m = lanes(d.len() - t);
+            // SAFETY: lanes under `m` lie inside every slice.
+            unsafe {
+                let round = |p: *const f32| {
+                    crate::bf16::pairs::avx512::round(_mm512_maskz_loadu_epi32(m, p.cast()))
+                };
+                let a = round(hi.as_ptr().add(t));
+                let b = lo.map_or(pad, |l| round(l.as_ptr().add(t)));
+                let w = _mm512_or_si512(_mm512_slli_epi32::<16>(a), b);
+                _mm512_mask_storeu_epi32(d.as_mut_ptr().add(t).cast(), m, w);
+            }
+            t += 16;
         }
     }
 

@@ -94,23 +94,24 @@ pub fn modelled_ns(g: &Conv2dGeom, pass: Pass, tile: Option<Tile>) -> f64 {
 
 /// bf16 direct convolution's forward (`pass` Forward, weights packed per call) or inference
 /// (weights packed once) in the model's units, also for a stride-1 backward-data run as the
-/// forward of its flipped kernel (`conv::backward_data_as_forward`). A least-squares fit
-/// (relative error weighting) to 44 timings of the 3×3 stride-1 layers of ResNet34 (forward,
-/// inference and backward-data at 64×85 and 128×171 batch 32, 256×341 batch 16 and 1; 2
-/// threads, `vdpbf16ps`) on an AMD EPYC (lscpu family 26 model 2) on 2026-12-24, the fastest of
-/// 3 runs each, divided by the median ratio of that machine's Winograd timings to
-/// [`modelled_ns`] (0.61; backward-data's alone 1.05× the forward's, so one set serves both):
-/// `kernels/benches/bf16_fit.rs` and `benches/bf16_fit.py`. Per FLOP, per weight packed, per
-/// input value rounded.
+/// forward of its flipped kernel (`conv::backward_data_as_forward`); where a stride-1 layer runs
+/// as an implicit GEMM its multiplies include the dropped padding columns
+/// (`conv::implicit_overhead`). A least-squares fit (relative error weighting) to 44 timings
+/// of the 3×3 stride-1 layers of ResNet34 (forward, inference and backward-data at 64×85 and
+/// 128×171 batch 32, 256×341 batch 16 and 1; 2 threads, `vdpbf16ps`) on an AMD EPYC (lscpu
+/// family 26 model 2), the fastest of 3 runs each, divided by the median ratio of that
+/// machine's Winograd timings to [`modelled_ns`] (0.62; backward-data's alone 1.03× the
+/// forward's, so one set serves both): `kernels/benches/bf16_fit.rs` and
+/// `benches/bf16_fit.py`. Per FLOP, per weight packed, per input value rounded.
 pub fn bf16_direct_ns(g: &Conv2dGeom, pass: Pass) -> f64 {
-    const NS_PER_FLOP: f64 = 0.001972;
-    const NS_PER_WEIGHT: f64 = 0.550;
-    const NS_PER_INPUT: f64 = 0.914;
+    const NS_PER_FLOP: f64 = 0.001709;
+    const NS_PER_WEIGHT: f64 = 0.506;
+    const NS_PER_INPUT: f64 = 0.541;
     let weights = match pass {
         Pass::Inference => 0.0,
         _ => (g.c_out * g.c_in * g.kh * g.kw) as f64,
     };
-    g.flops() * NS_PER_FLOP
+    g.flops() * crate::conv::implicit_overhead(g) * NS_PER_FLOP
         + weights * NS_PER_WEIGHT
         + (g.n * g.c_in * g.h * g.w) as f64 * NS_PER_INPUT
 }

@@ -1,0 +1,439 @@
+//! The bf16 forward of a stride-1 convolution as an implicit GEMM: no im2col panel at all.
+//!
+//! The input is rounded once into *pair planes*: channels `2c` and `2c + 1` joined into one
+//! 32-bit word per pixel (the pair kernels' operand). A plane's rows are `wp` words apart,
+//! each row starting with `pw` zero words and its `w` pixels, so the zeros at the start of a
+//! row are both its left padding and the right padding of the row before (`wp = w + pw` for a
+//! 3×3 kernel), and `ph` zero rows lie above and below. Output pixels are counted in *virtual
+//! columns* `q = oy · wp + ox` with `ox < wp`: for stride 1, tap `(ky, kx)` of virtual column
+//! `q` reads word `q + ky · wp + kx` of each pair plane, so 16 consecutive virtual columns are
+//! 16 consecutive words, loaded in place by the microkernel ([`crate::bf16::OffsetsFn`]) at
+//! one offset per K step. The columns with `ox ≥ out_w` (1 of every `wp` for a 3×3 layer) are
+//! computed and dropped.
+//!
+//! K runs by channel pairs, then taps: step `p = c · kh · kw + tap` pairs channels `2c`,
+//! `2c + 1` at one tap, the high half first (as every pair kernel), so the nine steps of a
+//! 3×3 kernel read the same few cache lines of one plane. An odd `c_in`'s missing channel is `+0`
+//! in the weights and `−0` in the input (`+0 × −0` leaves each sum unchanged). Each output is
+//! one kernel call's sum over all of K from +0, so the bits depend on neither the work split
+//! nor the thread count, and the portable and AVX512-BF16 kernels agree to the bit.
+//!
+//! The im2col route packed a B panel per tap and pixel block from a rounded copy of the input:
+//! on layer 1 at 128×171 that packing took 54 % of the forward, the kernel 35 %.
+
+use super::pack_pairs::{pair_planes_row, round_row, simd_for};
+use crate::bf16::{offsets_kernel, OFFSETS_MR as MR};
+use crate::geom::Conv2dGeom;
+use crate::micro::Micro;
+use crate::par::SendPtr;
+use rayon::prelude::*;
+
+/// Vectors of 16 virtual columns per kernel call.
+const NV: usize = 3;
+/// The B pad of an odd `c_in`'s last pair (its low half): `−0`.
+const PAD_LO: u32 = 0x8000;
+
+/// Whether a forward on pair kernel `mk` runs here ([`fits`] and [`pays`]).
+pub(crate) fn applies(g: &Conv2dGeom, mk: &Micro) -> bool {
+    mk.pairs && fits(g) && pays(g)
+}
+
+/// Whether the route works for `g`: stride 1, a kernel of several taps (a 1×1 layer has no
+/// shifted reads to save) and padding below the kernel size.
+pub(crate) fn fits(g: &Conv2dGeom) -> bool {
+    g.sh == 1 && g.sw == 1 && g.kh * g.kw > 1 && g.ph < g.kh && g.pw < g.kw
+}
+
+/// Whether it beats the pair panels: where the dropped columns add at most 15 % to the
+/// multiplies. Alternated against the panels on ResNet34's 3×3 stride-1 layers (AMD EPYC
+/// lscpu family 26 model 2, 2 threads, inference): planes of 8×11 and larger (2–9 % dropped)
+/// took 14–34 % less time (256 channels at 8×11, batch 32: 3.8 ms against 5.5; layer 1 at
+/// 128×171: 4.7 against 6.1). On 4×6 planes (33 % dropped) the first version, then with 2
+/// padding columns per row, lost 10–20 % (256 channels: 1.52 ms against 1.32).
+pub(crate) fn pays(g: &Conv2dGeom) -> bool {
+    let useful = g.out_h() * g.out_w();
+    useful > 0 && virtual_columns(g) * 100 <= useful * 115
+}
+
+/// Virtual columns a stride-1 forward of `g` computes per image, rounded up to whole vectors
+/// (the multiplies it does are these times `c_out · c_in · kh · kw`).
+pub(crate) fn virtual_columns(g: &Conv2dGeom) -> usize {
+    (g.out_h() * row_words(g)).div_ceil(16) * 16
+}
+
+/// The pair planes' row stride: `w` pixels after the zeros that pad both this row's start and
+/// the previous row's end.
+fn row_words(g: &Conv2dGeom) -> usize {
+    g.w + g.pw.max(g.kw - 1 - g.pw)
+}
+
+/// Pair words of bf16 weights: A panels of `MR` rows, then step `p = channel / 2 · taps + tap`,
+/// then row; rows past `rows` and the pad of an odd channel count are +0. `fill(row, buf)`
+/// writes a row's bf16 values into `buf` (channel-major, `chans × taps`), so the flipped
+/// kernel of a backward-data needs no copy of the weights.
+fn pack_rows(
+    rows: usize,
+    chans: usize,
+    taps: usize,
+    fill: impl Fn(usize, &mut [u16], &mut Vec<f32>) + Sync,
+) -> Vec<f32> {
+    let cp = chans.div_ceil(2);
+    let kp = taps * cp;
+    let mut out = vec![0f32; rows.div_ceil(MR) * kp * MR];
+    if kp == 0 {
+        return out;
+    }
+    out.par_chunks_mut(kp * MR).enumerate().for_each_init(
+        || (vec![0u16; 2 * cp * taps], Vec::new()),
+        |(buf, tmp): &mut (Vec<u16>, Vec<f32>), (rb, panel)| {
+            for r in 0..MR.min(rows - rb * MR) {
+                fill(rb * MR + r, &mut buf[..chans * taps], tmp);
+                // The pad channel of an odd count: +0.
+                buf[chans * taps..].fill(0);
+                for t in 0..taps {
+                    for c in 0..cp {
+                        let (hi, lo) = (buf[2 * c * taps + t], buf[(2 * c + 1) * taps + t]);
+                        let wd = (hi as u32) << 16 | lo as u32;
+                        panel[(c * taps + t) * MR + r] = f32::from_bits(wd);
+                    }
+                }
+            }
+        },
+    );
+    out
+}
+
+/// The forward's packed weights of `g` (`w`: c_out × c_in × kh × kw), scaled per output
+/// channel by `scale` before rounding.
+pub(crate) fn pack_weights(
+    mk: &Micro,
+    g: &Conv2dGeom,
+    w: &[f32],
+    scale: Option<&[f32]>,
+) -> Vec<f32> {
+    assert_eq!(w.len(), g.w_len(), "implicit conv: w");
+    let simd = simd_for(mk);
+    let kk = g.c_in * g.kh * g.kw;
+    let fill = |co: usize, d: &mut [u16], tmp: &mut Vec<f32>| {
+        let src = &w[co * kk..][..kk];
+        match scale {
+            Some(sc) => {
+                tmp.clear();
+                tmp.extend(src.iter().map(|&v| v * sc[co]));
+                round_row(tmp, d, simd);
+            }
+            None => round_row(src, d, simd),
+        }
+    };
+    pack_rows(g.c_out, g.c_in, g.kh * g.kw, fill)
+}
+
+/// The packed weights of the forward that computes `g`'s backward-data (`g` itself, not the
+/// transposed geometry): rows `ci`, channels `co`, the kernel flipped in both axes.
+pub(crate) fn pack_flipped(mk: &Micro, g: &Conv2dGeom, w: &[f32]) -> Vec<f32> {
+    assert_eq!(w.len(), g.w_len(), "implicit conv: w");
+    let simd = simd_for(mk);
+    let khw = g.kh * g.kw;
+    let mut wb = vec![0u16; w.len()];
+    wb.par_chunks_mut(4096)
+        .zip(w.par_chunks(4096))
+        .for_each(|(d, s)| round_row(s, d, simd));
+    let fill = |ci: usize, d: &mut [u16], _: &mut Vec<f32>| {
+        for (co, dc) in d.chunks_exact_mut(khw).enumerate() {
+            let src = &wb[(co * g.c_in + ci) * khw..][..khw];
+            for (o, &v) in dc.iter_mut().zip(src.iter().rev()) {
+                *o = v;
+            }
+        }
+    };
+    pack_rows(g.c_in, g.c_out, khw, fill)
+}
+
+/// Length of [`pack_weights`]'s output for `g`.
+pub(crate) fn packed_len(g: &Conv2dGeom) -> usize {
+    g.c_out.div_ceil(MR) * g.kh * g.kw * g.c_in.div_ceil(2) * MR
+}
+
+/// The input as pair planes (see the module docs).
+struct PairPlanes {
+    v: Vec<u32>,
+    cp: usize,
+    wp: usize,
+    plane: usize,
+}
+
+impl PairPlanes {
+    fn new(g: &Conv2dGeom, mk: &Micro, x: &[f32]) -> PairPlanes {
+        assert_eq!(x.len(), g.x_len(), "implicit conv: x");
+        let (cp, hp, wp) = (g.c_in.div_ceil(2), g.h + 2 * g.ph, row_words(g));
+        let plane = hp * wp;
+        let simd = simd_for(mk);
+        // Past the last plane: the last tile's dropped columns read up to `kw + 15` words on.
+        let slack = g.kw + 16;
+        let mut v = vec![0u32; g.n * cp * plane + slack];
+        let (h, w, hw) = (g.h, g.w, g.h * g.w);
+        if plane > 0 {
+            v[..g.n * cp * plane]
+                .par_chunks_mut(plane)
+                .enumerate()
+                .for_each(|(i, d)| {
+                    let (img, c0) = (i / cp, 2 * (i % cp));
+                    let has_lo = c0 + 1 < g.c_in;
+                    if !has_lo {
+                        d.fill(PAD_LO);
+                    }
+                    let src = |c: usize| &x[(img * g.c_in + c) * hw..][..hw];
+                    for y in 0..h {
+                        let row = |c: usize| &src(c)[y * w..][..w];
+                        let dst = &mut d[(y + g.ph) * wp + g.pw..][..w];
+                        pair_planes_row(row(c0), has_lo.then(|| row(c0 + 1)), dst, simd);
+                    }
+                });
+        }
+        PairPlanes { v, cp, wp, plane }
+    }
+}
+
+/// `y = conv(x, w)` for `g` on pair kernel `mk` (where it [`fits`]), `pa` from
+/// [`pack_weights`] (or [`pack_flipped`] of the layer whose backward-data `g` is).
+pub(crate) fn forward(mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut [f32]) {
+    assert!(mk.pairs && fits(g), "implicit conv: geometry");
+    assert_eq!(pa.len(), packed_len(g), "implicit conv: packed weights");
+    assert_eq!(y.len(), g.y_len(), "implicit conv: y");
+    if y.is_empty() {
+        return;
+    }
+    let xp = PairPlanes::new(g, mk, x);
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let khw = g.kh * g.kw;
+    let kp = khw * xp.cp;
+    // Step p's offset from a tile's first word: channel pair, then the tap's shift.
+    let offs: Vec<u32> = (0..kp)
+        .map(|p| {
+            let (c, t) = (p / khw, p % khw);
+            let o = c * xp.plane + (t / g.kw) * xp.wp + t % g.kw;
+            u32::try_from(o).expect("implicit conv: plane offsets past 32 bits")
+        })
+        .collect();
+    let vcols = oh * xp.wp;
+    let per_img = vcols.div_ceil(16 * NV);
+    let kernel = offsets_kernel(mk);
+    let yp = SendPtr(y.as_mut_ptr());
+    let (xv, pa) = (&xp.v, pa);
+    (0..g.n * per_img).into_par_iter().for_each(|ti| {
+        let (img, q0) = (ti / per_img, (ti % per_img) * 16 * NV);
+        let nv = (vcols - q0).div_ceil(16).min(NV);
+        let q1 = (q0 + 16 * nv).min(vcols);
+        let mut buf = [0f32; MR * 16 * NV];
+        let b0 = img * xp.cp * xp.plane + q0;
+        assert!(
+            b0 + 16 * nv + offs[kp - 1] as usize <= xv.len(),
+            "implicit conv: reads past the planes"
+        );
+        for rb in 0..g.c_out.div_ceil(MR) {
+            // SAFETY: panel rb holds kp × MR words; every step reads 16·nv words at
+            // b0 + offs[p] ≤ b0 + offs[kp − 1] (offsets grow with p), inside `xv` (asserted);
+            // buf holds MR rows of 16·NV floats.
+            unsafe {
+                kernel(
+                    nv,
+                    kp,
+                    pa.as_ptr().add(rb * kp * MR).cast(),
+                    xv.as_ptr().add(b0),
+                    offs.as_ptr(),
+                    buf.as_mut_ptr(),
+                    16 * NV,
+                );
+            }
+            for r in 0..MR.min(g.c_out - rb * MR) {
+                let co = rb * MR + r;
+                let mut q = q0;
+                while q < q1 {
+                    let (oy, ox) = (q / xp.wp, q % xp.wp);
+                    if ox >= ow {
+                        q = (oy + 1) * xp.wp;
+                        continue;
+                    }
+                    let len = (ow - ox).min(q1 - q);
+                    let src = &buf[r * 16 * NV + q - q0..][..len];
+                    // SAFETY: row oy, columns ox..ox+len of plane (img, co) lie inside y, and
+                    // only this tile writes its virtual columns.
+                    unsafe {
+                        std::ptr::copy_nonoverlapping(
+                            src.as_ptr(),
+                            yp.get().add(((img * g.c_out + co) * oh + oy) * ow + ox),
+                            len,
+                        );
+                    }
+                    q += len;
+                }
+            }
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bf16::{dp_pair, f32_to_bf16, micro_on, Bf16Path};
+    use crate::testdata::fill;
+
+    /// The sum the module docs define, element by element from the geometry alone.
+    fn reference(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: Option<&[f32]>) -> Vec<f32> {
+        let (oh, ow, cp) = (g.out_h(), g.out_w(), g.c_in.div_ceil(2));
+        let mut y = vec![0f32; g.y_len()];
+        let xv = |n: usize, c: usize, iy: isize, ix: isize| -> u16 {
+            if c >= g.c_in {
+                return PAD_LO as u16;
+            }
+            if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
+                return 0;
+            }
+            f32_to_bf16(x[((n * g.c_in + c) * g.h + iy as usize) * g.w + ix as usize])
+        };
+        let wv = |co: usize, c: usize, t: usize| -> u16 {
+            if c >= g.c_in {
+                return 0;
+            }
+            let s = scale.map_or(1.0, |s| s[co]);
+            f32_to_bf16(w[(co * g.c_in + c) * g.kh * g.kw + t] * s)
+        };
+        for n in 0..g.n {
+            for co in 0..g.c_out {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        let mut acc = 0f32;
+                        for c in 0..cp {
+                            for t in 0..g.kh * g.kw {
+                                let (ky, kx) = (t / g.kw, t % g.kw);
+                                let iy = (oy + ky) as isize - g.ph as isize;
+                                let ix = (ox + kx) as isize - g.pw as isize;
+                                let a =
+                                    (wv(co, 2 * c, t) as u32) << 16 | wv(co, 2 * c + 1, t) as u32;
+                                let b = (xv(n, 2 * c, iy, ix) as u32) << 16
+                                    | xv(n, 2 * c + 1, iy, ix) as u32;
+                                acc = dp_pair(acc, a, b);
+                            }
+                        }
+                        y[((n * g.c_out + co) * oh + oy) * ow + ox] = acc;
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    fn geom(
+        n: usize,
+        c_in: usize,
+        (h, w): (usize, usize),
+        c_out: usize,
+        k: (usize, usize),
+        p: (usize, usize),
+    ) -> Conv2dGeom {
+        Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out,
+            kh: k.0,
+            kw: k.1,
+            sh: 1,
+            sw: 1,
+            ph: p.0,
+            pw: p.1,
+        }
+    }
+
+    fn paths() -> Vec<&'static Micro> {
+        [Bf16Path::Portable, Bf16Path::Avx512Bf16]
+            .into_iter()
+            .filter(|p| p.supported())
+            .map(micro_on)
+            .collect()
+    }
+
+    /// Every path equals the reference to the bit: odd and even channels, rows off the
+    /// panel height, planes narrower than a vector and wider than a tile, unequal paddings,
+    /// 3×3, 5×3 and 2×2 kernels, with and without a (partly negative) scale, with special
+    /// values (NaN, ±0, denormals, ties) in the input.
+    #[test]
+    fn forward_matches_the_reference_on_every_path() {
+        let cases = [
+            geom(2, 5, (7, 9), 11, (3, 3), (1, 1)),
+            geom(1, 4, (3, 2), 8, (3, 3), (1, 1)),
+            geom(3, 6, (5, 37), 9, (3, 3), (1, 1)),
+            geom(1, 3, (6, 6), 5, (5, 3), (2, 0)),
+            geom(2, 2, (4, 5), 3, (2, 2), (0, 1)),
+        ];
+        for g in cases {
+            let mut x = fill(g.x_len(), 1);
+            let w = fill(g.w_len(), 2);
+            let specials = [
+                f32::NAN,
+                -0.0,
+                1e-40,
+                -1e-40,
+                1.0 + f32::EPSILON * 64.0,
+                f32::INFINITY,
+            ];
+            let len = x.len();
+            for (i, &v) in specials.iter().enumerate() {
+                x[(i * 7919) % len] = v;
+            }
+            let scale: Vec<f32> = (0..g.c_out)
+                .map(|i| if i % 3 == 0 { -0.7 } else { 1.3 })
+                .collect();
+            for sc in [None, Some(&scale[..])] {
+                let want = reference(&g, &x, &w, sc);
+                for mk in paths() {
+                    let pa = pack_weights(mk, &g, &w, sc);
+                    let mut y = vec![1f32; g.y_len()];
+                    forward(mk, &g, &pa, &x, &mut y);
+                    let same = y.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{:?} on {:?}, scale {}", g, mk.isa, sc.is_some());
+                }
+            }
+        }
+    }
+
+    /// The flipped packing computes the backward-data: against the reference run on the
+    /// transposed geometry with the flipped kernel written out.
+    #[test]
+    fn flipped_weights_give_the_transposed_forward() {
+        let g = Conv2dGeom {
+            n: 2,
+            c_in: 5,
+            h: 6,
+            w: 7,
+            c_out: 3,
+            kh: 3,
+            kw: 3,
+            sh: 1,
+            sw: 1,
+            ph: 1,
+            pw: 1,
+        };
+        let gt = super::super::transposed::transposed(&g);
+        let w = fill(g.w_len(), 3);
+        let dy = fill(g.y_len(), 4);
+        let mut wt = vec![0f32; gt.w_len()];
+        for co in 0..g.c_out {
+            for ci in 0..g.c_in {
+                for t in 0..9 {
+                    wt[(ci * g.c_out + co) * 9 + t] = w[(co * g.c_in + ci) * 9 + 8 - t];
+                }
+            }
+        }
+        let want = reference(&gt, &dy, &wt, None);
+        for mk in paths() {
+            let mut dx = vec![0f32; gt.y_len()];
+            forward(mk, &gt, &pack_flipped(mk, &g, &w), &dy, &mut dx);
+            assert!(dx
+                .iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits()));
+        }
+    }
+}
