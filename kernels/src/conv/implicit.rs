@@ -218,6 +218,7 @@ pub(crate) fn forward(mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut
     let vcols = oh * xp.wp;
     let per_img = vcols.div_ceil(16 * NV);
     let kernel = offsets_kernel(mk);
+    let simd = simd_for(mk);
     let yp = SendPtr(y.as_mut_ptr());
     let (xv, pa) = (&xp.v, pa);
     (0..g.n * per_img).into_par_iter().for_each(|ti| {
@@ -225,6 +226,8 @@ pub(crate) fn forward(mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut
         let nv = (vcols - q0).div_ceil(16).min(NV);
         let q1 = (q0 + 16 * nv).min(vcols);
         let mut buf = [0f32; MR * 16 * NV];
+        let mut segs = [(0usize, 0usize, 0usize); 16 * NV];
+        let nseg = runs(q0, q1, xp.wp, ow, &mut segs);
         let b0 = img * xp.cp * xp.plane + q0;
         assert!(
             b0 + 16 * nv + offs[kp - 1] as usize <= xv.len(),
@@ -247,29 +250,82 @@ pub(crate) fn forward(mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut
             }
             for r in 0..MR.min(g.c_out - rb * MR) {
                 let co = rb * MR + r;
-                let mut q = q0;
-                while q < q1 {
-                    let (oy, ox) = (q / xp.wp, q % xp.wp);
-                    if ox >= ow {
-                        q = (oy + 1) * xp.wp;
-                        continue;
-                    }
-                    let len = (ow - ox).min(q1 - q);
-                    let src = &buf[r * 16 * NV + q - q0..][..len];
-                    // SAFETY: row oy, columns ox..ox+len of plane (img, co) lie inside y, and
-                    // only this tile writes its virtual columns.
+                let row = &buf[r * 16 * NV..][..16 * NV];
+                for &(col, at, len) in &segs[..nseg] {
+                    // SAFETY: the run lies inside plane (img, co) of y (`runs`), and only
+                    // this tile writes its virtual columns.
                     unsafe {
-                        std::ptr::copy_nonoverlapping(
-                            src.as_ptr(),
-                            yp.get().add(((img * g.c_out + co) * oh + oy) * ow + ox),
-                            len,
-                        );
-                    }
-                    q += len;
+                        copy_run(
+                            &row[col..col + len],
+                            yp.get().add((img * g.c_out + co) * oh * ow + at),
+                            simd,
+                        )
+                    };
                 }
             }
         }
     });
+}
+
+/// The output runs of virtual columns `q0..q1` (rows `wp` apart, the first `ow` of each
+/// kept) as `(column in the tile, pixel in the plane, length)`; returns their count.
+fn runs(q0: usize, q1: usize, wp: usize, ow: usize, out: &mut [(usize, usize, usize)]) -> usize {
+    let (mut q, mut n) = (q0, 0);
+    while q < q1 {
+        let (oy, ox) = (q / wp, q % wp);
+        if ox >= ow {
+            q = (oy + 1) * wp;
+            continue;
+        }
+        let len = (ow - ox).min(q1 - q);
+        out[n] = (q - q0, oy * ow + ox, len);
+        n += 1;
+        q += len;
+    }
+    n
+}
+
+/// `dst[..src.len()] = src`, inline (a run is a few dozen floats: a `memcpy` call per run
+/// cost more than the copy).
+///
+/// # Safety
+/// `dst` is valid for `src.len()` writes and does not overlap `src`.
+unsafe fn copy_run(src: &[f32], dst: *mut f32, simd: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: `simd` is only set with AVX-512F, BW and VL; forwarded contract.
+        return unsafe { copy_run_avx512(src, dst) };
+    }
+    let _ = simd;
+    for (i, &v) in src.iter().enumerate() {
+        // SAFETY: i < src.len() (the contract).
+        unsafe { *dst.add(i) = v };
+    }
+}
+
+/// [`copy_run`], 16 floats per masked move.
+///
+/// # Safety
+/// AVX-512F; as [`copy_run`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn copy_run_avx512(src: &[f32], dst: *mut f32) {
+    use core::arch::x86_64::*;
+    let mut t = 0;
+    while t < src.len() {
+        let left = src.len() - t;
+        let m: __mmask16 = if left >= 16 {
+            0xFFFF
+        } else {
+            (1u16 << left) - 1
+        };
+        // SAFETY: the lanes under `m` lie inside `src` and the run of `dst`.
+        unsafe {
+            let v = _mm512_maskz_loadu_ps(m, src.as_ptr().add(t));
+            _mm512_mask_storeu_ps(dst.add(t), m, v);
+        }
+        t += 16;
+    }
 }
 
 #[cfg(test)]
