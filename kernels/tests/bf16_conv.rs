@@ -422,7 +422,8 @@ fn bf16_precision_chooses_per_layer_and_pass() {
     let fwd = |a: &str| a.split(" / ").next().unwrap().to_string();
     let want = [
         "bf16 direct / direct / wino F2x3",
-        "bf16 direct / wino F2 / wino F4x3",
+        // Backward-data as the forward of the flipped kernel from 1 pixel per channel.
+        "bf16 direct / bf16 direct / wino F4x3",
         "wino F4 / wino F4 / wino F4",
         // Backward-data as the forward of the flipped kernel, modelled faster than F4.
         "bf16 direct / bf16 direct / wino F4",

@@ -11,13 +11,14 @@ use crate::micro::Micro;
 use rayon::prelude::*;
 
 /// Whether the route above applies and pays: stride 1, padding below the kernel size, and
-/// at least 2 pixels of `dx` per input channel. Below that the flipped weights' packing costs
+/// at least 1 pixel of `dx` per input channel. Below that the flipped weights' packing costs
 /// more than col2im saves (2.4 M weights on layer 4: at 64×85, 192 pixels per 512 channels,
 /// 3.1 ms against the column route's 2.1; at batch 1, 256×341, 88 pixels, 2.4 against 1.4),
 /// while with more pixels it gained up to 1.9× (layer 1 at batch 1, 256×341: 0.80 ms against
-/// 1.55; 1.0–1.5× at batch 32).
+/// 1.55; 1.0–1.5× at batch 32), and on layer 4 at 128×171 (768 pixels per 512 channels) it
+/// took 6.1 ms against f32 Winograd's 8.6.
 pub(crate) fn applies(g: &Conv2dGeom) -> bool {
-    g.sh == 1 && g.sw == 1 && g.ph < g.kh && g.pw < g.kw && g.n * g.h * g.w >= 2 * g.c_in
+    g.sh == 1 && g.sw == 1 && g.ph < g.kh && g.pw < g.kw && g.n * g.h * g.w >= g.c_in
 }
 
 /// The forward's packed A (pair kernel `mk`) of the flipped, transposed kernel `w'` of `g`:
