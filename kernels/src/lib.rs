@@ -140,14 +140,14 @@ pub fn set_bf16_min_columns(n: usize) {
 }
 
 /// Whether a layer that runs direct runs the bf16 kernel in this pass (every layer with
-/// `LIEPOSENET_BF16_WINOGRAD=off`). A stride-1 forward (and inference) runs as an implicit
-/// GEMM on the input's pair planes, and a stride-1 backward-data as such a forward
-/// ([`conv::backward_data_as_forward`]); both run bf16 where [`bf16_forward_ns`] is below the
-/// f32 direct kernel's modelled cost (not on layer 4 at 64×85, whose 2×3 planes are 40 %
-/// padding columns: 4.0 ms against f32's 2.9 by taps). A strided forward packs its B panels
-/// straight as bf16 pairs from one rounded copy of the input, which beat the f32 kernel on
-/// every strided 3×3 and 7×7 layer of ResNet34 down to 88 columns (layer 4 at batch 1,
-/// 256×341: 0.76 ms against 1.39 in inference). Elsewhere (1×1 layers, whose f32 packing is
+/// `LIEPOSENET_BF16_WINOGRAD=off`). A stride-1 forward (and inference) on planes of 8×11
+/// and up runs as an implicit GEMM on the input's pair planes, and a stride-1 backward-data as
+/// such a forward ([`conv::backward_data_as_forward`]); both run bf16 where
+/// [`bf16_forward_ns`] is below the f32 direct kernel's modelled cost. A strided 3×3 or 7×7
+/// forward runs bf16 (as an implicit GEMM on the input's phases where they fill whole vectors,
+/// else on B panels packed straight as bf16 pairs from one rounded copy of the input), which
+/// beat the f32 kernel on every such layer of ResNet34 down to 88 columns (layer 4 at batch
+/// 1, 256×341: 0.76 ms against 1.39 in inference). Elsewhere (1×1 layers, whose f32 packing is
 /// one copy per pixel, and the other backward passes, which pack in f32 and round the
 /// panels) the bf16 kernel runs from [`set_bf16_min_columns`]'s 512 columns: below that
 /// (layer 4 at 64×85: 192) rounding the packed weights on every call cost more than the bf16
@@ -165,7 +165,11 @@ fn bf16_direct(g: &Conv2dGeom, pass: winograd::Pass) -> bool {
     let cheaper =
         || bf16_forward_ns(g, pass).is_some_and(|b| b < winograd::modelled_ns(g, pass, None));
     match pass {
-        winograd::Pass::Forward | winograd::Pass::Inference if conv::implicit_fits(g) => cheaper(),
+        winograd::Pass::Forward | winograd::Pass::Inference
+            if g.sh == 1 && g.sw == 1 && conv::implicit_fits(g) =>
+        {
+            cheaper()
+        }
         winograd::Pass::Forward | winograd::Pass::Inference => g.kh * g.kw > 1 || cols >= min,
         winograd::Pass::BackwardData => match conv::backward_data_as_forward(g) {
             Some(gt) if conv::implicit_fits(&gt) => cheaper(),

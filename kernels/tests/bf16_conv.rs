@@ -78,22 +78,23 @@ fn col(g: &Conv2dGeom, x: &[f32], img: usize, k: usize, oy: usize, ox: usize) ->
     x[((img * g.c_in + c) * g.h + iy as usize) * g.w + ix as usize]
 }
 
-/// The K order of the bf16 forward: `(c, ky, kx)` in turn, except on a stride-1 kernel of
-/// several taps whose rows (with one side's padding), in whole vectors of 16, add at most 15 %
-/// to the columns:
-/// that runs as an implicit GEMM over channel pairs, each pair tap by tap (an odd count padded
-/// at every tap). `None` is a pad.
+/// The K order of the bf16 forward: `(c, ky, kx)` in turn, except where the forward runs as
+/// an implicit GEMM (padding below the kernel, and its virtual columns, in whole vectors of
+/// 16, times its channel pairs at every tap, at most 15 % more than the pixels times the
+/// K pairs): over channel pairs, each pair tap by tap
+/// (an odd count padded at every tap). `None` is a pad.
 fn k_order(g: &Conv2dGeom) -> Vec<Option<usize>> {
     let khw = g.kh * g.kw;
-    let virtual_cols = (g.out_h() * (g.w + g.pw.max(g.kw - 1 - g.pw))).div_ceil(16) * 16;
-    let useful = g.out_h() * g.out_w();
-    if g.sh == 1
-        && g.sw == 1
-        && khw > 1
-        && g.ph < g.kh
-        && g.pw < g.kw
-        && virtual_cols * 100 <= useful * 115
-    {
+    // The virtual row: one side's padding at stride 1, else the phases' width.
+    let wq = match (g.sh, g.sw) {
+        (1, 1) => g.w + g.pw.max(g.kw - 1 - g.pw),
+        (_, sw) => g.out_w() + (g.kw - 1) / sw,
+    };
+    let virtual_cols = (g.out_h() * wq).div_ceil(16) * 16;
+    // ... and an odd channel count's pad at every tap.
+    let done = virtual_cols * g.c_in.div_ceil(2) * khw;
+    let useful = g.out_h() * g.out_w() * (g.c_in * khw).div_ceil(2);
+    if g.ph < g.kh && g.pw < g.kw && done * 100 <= useful * 115 {
         (0..g.c_in.div_ceil(2) * khw)
             .flat_map(|i| {
                 let (cp, t) = (i / khw, i % khw);

@@ -290,15 +290,18 @@ fn bf16_conv_passes_on_tiny_shapes() {
 
 #[test]
 fn bf16_implicit_conv_passes_on_a_tiny_shape() {
-    // The stride-1 bf16 forward as an implicit GEMM on the input's pair planes (shifted reads
-    // past each row into the slack, an odd channel count's −0 pad), and the backward-data as
-    // that forward of the flipped kernel, against f32 convolution of the rounded inputs.
+    // The bf16 forward as an implicit GEMM on the input's pair planes (shifted reads past
+    // each row and into the slack), the backward-data as that forward of the flipped kernel,
+    // and a strided forward on the input's phases, against f32 convolution of the rounded
+    // inputs.
     use lieposenet_kernels::bf16::{bf16_to_f32, f32_to_bf16, micro_on, Bf16Path};
     use lieposenet_kernels::conv::{self, Tuning};
     let mk = micro_on(Bf16Path::Portable);
     let t = Tuning::default();
-    // 2 rows of 30: 64 virtual columns for 60 pixels, so the implicit route runs.
-    let g = geom(1, 3, (2, 30), 4, (3, 1, 1));
+    // 2 rows of 30 (64 virtual columns for 60 pixels): the implicit route runs. (Odd channel
+    // counts, whose pad the unit tests cover on every path, would need planes too large for
+    // Miri's pace before the route pays.)
+    let g = geom(1, 4, (2, 30), 4, (3, 1, 1));
     assert!(
         conv::implicit_fits(&g)
             && conv::implicit_fits(&conv::backward_data_as_forward(&g).unwrap())
@@ -324,4 +327,17 @@ fn bf16_implicit_conv_passes_on_a_tiny_shape() {
     conv::conv2d_backward_data_on(mk, &g, &t, &dy, &w, &mut dx);
     naive::conv2d_backward_data(&g, &dyr, &wr, &mut want);
     close(&dx, &want, "bf16 implicit backward-data");
+    // Stride 2: the input's four phases (an even row count, so the last phase row is padding).
+    let g = lieposenet_kernels::Conv2dGeom {
+        sh: 2,
+        sw: 2,
+        ..geom(1, 4, (4, 62), 3, (3, 1, 1))
+    };
+    assert!(conv::implicit_fits(&g));
+    let (x, w) = (vals(g.x_len(), 76), vals(g.w_len(), 77));
+    let mut y = vec![0f32; g.y_len()];
+    let mut want = y.clone();
+    conv::conv2d_forward_on(mk, &g, &t, &x, &w, None, &mut y);
+    naive::conv2d_forward(&g, &r(x), &r(w), &mut want);
+    close(&y, &want, "bf16 implicit strided forward");
 }

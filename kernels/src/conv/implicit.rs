@@ -1,15 +1,21 @@
-//! The bf16 forward of a stride-1 convolution as an implicit GEMM: no im2col panel at all.
+//! The bf16 forward of a convolution as an implicit GEMM: no im2col panel at all.
 //!
 //! The input is rounded once into *pair planes*: channels `2c` and `2c + 1` joined into one
-//! 32-bit word per pixel (the pair kernels' operand). A plane's rows are `wp` words apart,
-//! each row starting with `pw` zero words and its `w` pixels, so the zeros at the start of a
-//! row are both its left padding and the right padding of the row before (`wp = w + pw` for a
-//! 3×3 kernel), and `ph` zero rows lie above and below. Output pixels are counted in *virtual
-//! columns* `q = oy · wp + ox` with `ox < wp`: for stride 1, tap `(ky, kx)` of virtual column
-//! `q` reads word `q + ky · wp + kx` of each pair plane, so 16 consecutive virtual columns are
-//! 16 consecutive words, loaded in place by the microkernel ([`crate::bf16::OffsetsFn`]) at
-//! one offset per K step. The columns with `ox ≥ out_w` (1 of every `wp` for a 3×3 layer) are
+//! 32-bit word per pixel (the pair kernels' operand), rows `wq` words apart. Output pixels are
+//! counted in *virtual columns* `q = oy · wq + ox` with `ox < wq`, and tap `(ky, kx)` of
+//! virtual column `q` reads one word at a fixed offset from `q`, so 16 consecutive virtual
+//! columns are 16 consecutive words, loaded in place by the microkernel
+//! ([`crate::bf16::OffsetsFn`]) at one offset per K step. The columns with `ox ≥ out_w` are
 //! computed and dropped.
+//!
+//! - Stride 1: one plane per pair, each row `pw` zero words and then its `w` pixels, so the
+//!   zeros at the start of a row are both its left padding and the right padding of the row
+//!   before (`wq = w + pw` for a 3×3 kernel), with `ph` zero rows above and below; tap
+//!   `(ky, kx)` reads word `q + ky · wq + kx` (1 column of every `wq` dropped).
+//! - Stride `s > 1`: the padded input split into phases (`s × s`, fewer where the kernel is
+//!   smaller): phase `(a, b)` holds padded pixel `(r·s + a, c·s + b)` at `(r, c)`, so tap
+//!   `(ky, kx)` reads phase `(ky mod s, kx mod s)` at `q + (ky / s) · wq + kx / s`, with
+//!   `wq = out_w + (kw − 1) / s` (a 3×3/2 layer drops 1 column of every `wq`, a 1×1/2 none).
 //!
 //! K runs by channel pairs, then taps: step `p = c · kh · kw + tap` pairs channels `2c`,
 //! `2c + 1` at one tap, the high half first (as every pair kernel), so the nine steps of a
@@ -18,10 +24,10 @@
 //! one kernel call's sum over all of K from +0, so the bits depend on neither the work split
 //! nor the thread count, and the portable and AVX512-BF16 kernels agree to the bit.
 //!
-//! The im2col route packed a B panel per tap and pixel block from a rounded copy of the input:
+//! The im2col route packs a B panel per tap and pixel block from a rounded copy of the input:
 //! on layer 1 at 128×171 that packing took 54 % of the forward, the kernel 35 %.
 
-use super::pack_pairs::{pair_planes_row, round_row, simd_for};
+use super::pack_pairs::{pair_planes_row, pair_planes_row_strided, round_row, simd_for};
 use crate::bf16::{offsets_kernel, OFFSETS_MR as MR};
 use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
@@ -38,33 +44,76 @@ pub(crate) fn applies(g: &Conv2dGeom, mk: &Micro) -> bool {
     mk.pairs && fits(g) && pays(g)
 }
 
-/// Whether the route works for `g`: stride 1, a kernel of several taps (a 1×1 layer has no
-/// shifted reads to save) and padding below the kernel size.
+/// Whether the route works for `g`: padding below the kernel size.
 pub(crate) fn fits(g: &Conv2dGeom) -> bool {
-    g.sh == 1 && g.sw == 1 && g.kh * g.kw > 1 && g.ph < g.kh && g.pw < g.kw
+    g.ph < g.kh && g.pw < g.kw
 }
 
-/// Whether it beats the pair panels: where the dropped columns add at most 15 % to the
-/// multiplies. Alternated against the panels on ResNet34's 3×3 stride-1 layers (AMD EPYC
-/// lscpu family 26 model 2, 2 threads, inference): planes of 8×11 and larger (2–9 % dropped)
-/// took 14–34 % less time (256 channels at 8×11, batch 32: 3.8 ms against 5.5; layer 1 at
-/// 128×171: 4.7 against 6.1). On 4×6 planes (33 % dropped) the first version, then with 2
-/// padding columns per row, lost 10–20 % (256 channels: 1.52 ms against 1.32).
+/// Whether it beats the pair panels: where the dropped columns and an odd channel count's
+/// pad at every tap add at most 15 % to the multiplies. Alternated against the panels on
+/// ResNet34's 3×3 stride-1 layers (AMD EPYC lscpu family 26 model 2, 2 threads, inference):
+/// planes of 8×11 and larger (2–9 % dropped) took 14–34 % less time (256 channels at 8×11,
+/// batch 32: 3.8 ms against 5.5; layer 1 at 128×171: 4.7 against 6.1). On 4×6 planes (33 %
+/// dropped) the first version, then with 2 padding columns per row, lost 10–20 % (256
+/// channels: 1.52 ms against 1.32); the 7×7/2 stem's 3 channels (a third more multiplies as
+/// pairs at every tap) took 8.6–8.9 ms against 5.9–6.1. The strided 3×3 and 1×1 layers run
+/// within a few per cent of the panels either way.
 pub(crate) fn pays(g: &Conv2dGeom) -> bool {
-    let useful = g.out_h() * g.out_w();
-    useful > 0 && virtual_columns(g) * 100 <= useful * 115
+    let khw = g.kh * g.kw;
+    let useful = g.out_h() * g.out_w() * (g.c_in * khw).div_ceil(2);
+    let done = virtual_columns(g) * g.c_in.div_ceil(2) * khw;
+    useful > 0 && done * 100 <= useful * 115
 }
 
-/// Virtual columns a stride-1 forward of `g` computes per image, rounded up to whole vectors
-/// (the multiplies it does are these times `c_out · c_in · kh · kw`).
+/// Virtual columns the forward of `g` computes per image, rounded up to whole vectors (the
+/// multiplies it does are these times `c_out · c_in · kh · kw`).
 pub(crate) fn virtual_columns(g: &Conv2dGeom) -> usize {
-    (g.out_h() * row_words(g)).div_ceil(16) * 16
+    (g.out_h() * Layout::of(g).wq).div_ceil(16) * 16
 }
 
-/// The pair planes' row stride: `w` pixels after the zeros that pad both this row's start and
-/// the previous row's end.
-fn row_words(g: &Conv2dGeom) -> usize {
-    g.w + g.pw.max(g.kw - 1 - g.pw)
+/// Where the pair planes put the input (see the module docs).
+#[derive(Clone, Copy)]
+struct Layout {
+    /// Phases down and across (1 × 1 at stride 1).
+    pa: usize,
+    pb: usize,
+    /// Rows and row stride of a phase plane.
+    hq: usize,
+    wq: usize,
+}
+
+impl Layout {
+    fn of(g: &Conv2dGeom) -> Layout {
+        match (g.sh, g.sw) {
+            (1, 1) => Layout {
+                pa: 1,
+                pb: 1,
+                hq: g.h + 2 * g.ph,
+                wq: g.w + g.pw.max(g.kw - 1 - g.pw),
+            },
+            (sh, sw) => Layout {
+                pa: sh.min(g.kh),
+                pb: sw.min(g.kw),
+                hq: g.out_h() + (g.kh - 1) / sh,
+                wq: g.out_w() + (g.kw - 1) / sw,
+            },
+        }
+    }
+
+    fn plane(&self) -> usize {
+        self.hq * self.wq
+    }
+
+    /// Words per channel pair (all its phases).
+    fn group(&self) -> usize {
+        self.pa * self.pb * self.plane()
+    }
+
+    /// Tap `(ky, kx)`'s offset inside a pair's group.
+    fn tap(&self, g: &Conv2dGeom, ky: usize, kx: usize) -> usize {
+        let phase = (ky % g.sh) * self.pb + kx % g.sw;
+        phase * self.plane() + (ky / g.sh) * self.wq + kx / g.sw
+    }
 }
 
 /// Pair words of bf16 weights: A panels of `MR` rows, then step `p = channel / 2 · taps + tap`,
@@ -154,43 +203,61 @@ pub(crate) fn packed_len(g: &Conv2dGeom) -> usize {
     g.c_out.div_ceil(MR) * g.kh * g.kw * g.c_in.div_ceil(2) * MR
 }
 
-/// The input as pair planes (see the module docs).
+/// The input as pair planes (see the module docs): per image, per channel pair, its phases.
 struct PairPlanes {
     v: Vec<u32>,
     cp: usize,
-    wp: usize,
-    plane: usize,
+    lay: Layout,
 }
 
 impl PairPlanes {
     fn new(g: &Conv2dGeom, mk: &Micro, x: &[f32]) -> PairPlanes {
         assert_eq!(x.len(), g.x_len(), "implicit conv: x");
-        let (cp, hp, wp) = (g.c_in.div_ceil(2), g.h + 2 * g.ph, row_words(g));
-        let plane = hp * wp;
+        let (cp, lay) = (g.c_in.div_ceil(2), Layout::of(g));
+        let (plane, nph) = (lay.plane(), lay.pa * lay.pb);
         let simd = simd_for(mk);
         // Past the last plane: the last tile's dropped columns read up to `kw + 15` words on.
         let slack = g.kw + 16;
-        let mut v = vec![0u32; g.n * cp * plane + slack];
+        let mut v = vec![0u32; g.n * cp * nph * plane + slack];
         let (h, w, hw) = (g.h, g.w, g.h * g.w);
         if plane > 0 {
-            v[..g.n * cp * plane]
+            v[..g.n * cp * nph * plane]
                 .par_chunks_mut(plane)
                 .enumerate()
                 .for_each(|(i, d)| {
-                    let (img, c0) = (i / cp, 2 * (i % cp));
+                    let (img, c0, ph) = (i / (cp * nph), 2 * (i / nph % cp), i % nph);
                     let has_lo = c0 + 1 < g.c_in;
                     if !has_lo {
                         d.fill(PAD_LO);
                     }
                     let src = |c: usize| &x[(img * g.c_in + c) * hw..][..hw];
-                    for y in 0..h {
-                        let row = |c: usize| &src(c)[y * w..][..w];
-                        let dst = &mut d[(y + g.ph) * wp + g.pw..][..w];
-                        pair_planes_row(row(c0), has_lo.then(|| row(c0 + 1)), dst, simd);
+                    if g.sh == 1 && g.sw == 1 {
+                        for y in 0..h {
+                            let row = |c: usize| &src(c)[y * w..][..w];
+                            let dst = &mut d[(y + g.ph) * lay.wq + g.pw..][..w];
+                            pair_planes_row(row(c0), has_lo.then(|| row(c0 + 1)), dst, simd);
+                        }
+                        return;
+                    }
+                    // Phase (a, b): padded pixel (r·sh + a, c·sw + b) at (r, c).
+                    let (a, b) = (ph / lay.pb, ph % lay.pb);
+                    // Columns c whose input column c·sw + b − pw lies in 0..w.
+                    let c_lo = g.pw.saturating_sub(b).div_ceil(g.sw);
+                    let c_hi = lay.wq.min((w + g.pw - b).div_ceil(g.sw));
+                    for r in 0..lay.hq {
+                        let iy = r * g.sh + a;
+                        if iy < g.ph || iy - g.ph >= h || c_lo >= c_hi {
+                            continue;
+                        }
+                        let row = |c: usize| &src(c)[(iy - g.ph) * w..][..w];
+                        let start = c_lo * g.sw + b - g.pw;
+                        let dst = &mut d[r * lay.wq + c_lo..r * lay.wq + c_hi];
+                        let lo = has_lo.then(|| row(c0 + 1));
+                        pair_planes_row_strided(row(c0), lo, start, g.sw, dst, simd);
                     }
                 });
         }
-        PairPlanes { v, cp, wp, plane }
+        PairPlanes { v, cp, lay }
     }
 }
 
@@ -208,14 +275,15 @@ pub(crate) fn forward(mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut
     let khw = g.kh * g.kw;
     let kp = khw * xp.cp;
     // Step p's offset from a tile's first word: channel pair, then the tap's shift.
+    let (wq, group) = (xp.lay.wq, xp.lay.group());
     let offs: Vec<u32> = (0..kp)
         .map(|p| {
             let (c, t) = (p / khw, p % khw);
-            let o = c * xp.plane + (t / g.kw) * xp.wp + t % g.kw;
+            let o = c * group + xp.lay.tap(g, t / g.kw, t % g.kw);
             u32::try_from(o).expect("implicit conv: plane offsets past 32 bits")
         })
         .collect();
-    let vcols = oh * xp.wp;
+    let vcols = oh * wq;
     let per_img = vcols.div_ceil(16 * NV);
     let kernel = offsets_kernel(mk);
     let simd = simd_for(mk);
@@ -227,8 +295,8 @@ pub(crate) fn forward(mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut
         let q1 = (q0 + 16 * nv).min(vcols);
         let mut buf = [0f32; MR * 16 * NV];
         let mut segs = [(0usize, 0usize, 0usize); 16 * NV];
-        let nseg = runs(q0, q1, xp.wp, ow, &mut segs);
-        let b0 = img * xp.cp * xp.plane + q0;
+        let nseg = runs(q0, q1, wq, ow, &mut segs);
+        let b0 = img * xp.cp * group + q0;
         assert!(
             b0 + 16 * nv + offs[kp - 1] as usize <= xv.len(),
             "implicit conv: reads past the planes"
@@ -362,8 +430,8 @@ mod tests {
                         for c in 0..cp {
                             for t in 0..g.kh * g.kw {
                                 let (ky, kx) = (t / g.kw, t % g.kw);
-                                let iy = (oy + ky) as isize - g.ph as isize;
-                                let ix = (ox + kx) as isize - g.pw as isize;
+                                let iy = (oy * g.sh + ky) as isize - g.ph as isize;
+                                let ix = (ox * g.sw + kx) as isize - g.pw as isize;
                                 let a =
                                     (wv(co, 2 * c, t) as u32) << 16 | wv(co, 2 * c + 1, t) as u32;
                                 let b = (xv(n, 2 * c, iy, ix) as u32) << 16
@@ -384,8 +452,8 @@ mod tests {
         c_in: usize,
         (h, w): (usize, usize),
         c_out: usize,
-        k: (usize, usize),
-        p: (usize, usize),
+        (kh, kw): (usize, usize),
+        (ph, pw): (usize, usize),
     ) -> Conv2dGeom {
         Conv2dGeom {
             n,
@@ -393,13 +461,17 @@ mod tests {
             h,
             w,
             c_out,
-            kh: k.0,
-            kw: k.1,
+            kh,
+            kw,
             sh: 1,
             sw: 1,
-            ph: p.0,
-            pw: p.1,
+            ph,
+            pw,
         }
+    }
+
+    fn strided(g: Conv2dGeom, sh: usize, sw: usize) -> Conv2dGeom {
+        Conv2dGeom { sh, sw, ..g }
     }
 
     fn paths() -> Vec<&'static Micro> {
@@ -422,6 +494,15 @@ mod tests {
             geom(3, 6, (5, 37), 9, (3, 3), (1, 1)),
             geom(1, 3, (6, 6), 5, (5, 3), (2, 0)),
             geom(2, 2, (4, 5), 3, (2, 2), (0, 1)),
+            // Phases: 3×3/2 (odd and even sizes), a 7×7/2 stem, 1×1/2, 3×3 at strides 3 and
+            // (2, 1), a 2×2/3 kernel smaller than its stride.
+            strided(geom(2, 5, (9, 37), 7, (3, 3), (1, 1)), 2, 2),
+            strided(geom(1, 4, (8, 6), 9, (3, 3), (1, 1)), 2, 2),
+            strided(geom(1, 3, (13, 19), 4, (7, 7), (3, 3)), 2, 2),
+            strided(geom(2, 6, (7, 40), 5, (1, 1), (0, 0)), 2, 2),
+            strided(geom(1, 3, (10, 11), 3, (3, 3), (1, 1)), 3, 3),
+            strided(geom(1, 4, (6, 9), 3, (3, 3), (1, 1)), 2, 1),
+            strided(geom(2, 5, (11, 10), 9, (2, 2), (1, 1)), 3, 3),
         ];
         for g in cases {
             let mut x = fill(g.x_len(), 1);

@@ -280,6 +280,38 @@ pub(crate) fn pair_planes_row(hi: &[f32], lo: Option<&[f32]>, d: &mut [u32], sim
     }
 }
 
+/// [`pair_planes_row`] of every `stride`-th value from `start`: `d[i]` joins `hi[start + i ·
+/// stride]` and `lo[..]` there (a stride-2 layer's phases).
+pub(crate) fn pair_planes_row_strided(
+    hi: &[f32],
+    lo: Option<&[f32]>,
+    start: usize,
+    stride: usize,
+    d: &mut [u32],
+    simd: bool,
+) {
+    if d.is_empty() {
+        return;
+    }
+    let end = start + (d.len() - 1) * stride + 1;
+    assert!(end <= hi.len() && lo.is_none_or(|l| l.len() == hi.len()));
+    if stride == 1 {
+        return pair_planes_row(&hi[start..end], lo.map(|l| &l[start..end]), d, simd);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if simd && stride == 2 {
+        // SAFETY: `simd` is only set with AVX-512F, BW and VL; the reads end before `end`.
+        return unsafe {
+            avx512::pair_planes_row_2(&hi[start..end], lo.map(|l| &l[start..end]), d)
+        };
+    }
+    for (i, o) in d.iter_mut().enumerate() {
+        let k = start + i * stride;
+        let l = lo.map_or(PAD, |l| f32_to_bf16(l[k]) as u32);
+        *o = (f32_to_bf16(hi[k]) as u32) << 16 | l;
+    }
+}
+
 /// One input row rounded to bf16 ([`f32_to_bf16`]).
 pub(crate) fn round_row(src: &[f32], dst: &mut [u16], simd: bool) {
     #[cfg(target_arch = "x86_64")]
@@ -433,6 +465,37 @@ mod avx512 {
                 let a = round(hi.as_ptr().add(t));
                 let b = lo.map_or(pad, |l| round(l.as_ptr().add(t)));
                 let w = _mm512_or_si512(_mm512_slli_epi32::<16>(a), b);
+                _mm512_mask_storeu_epi32(d.as_mut_ptr().add(t).cast(), m, w);
+            }
+            t += 16;
+        }
+    }
+
+    /// [`super::pair_planes_row_strided`] at stride 2 from the slices' start (`hi.len() ==
+    /// 2 · d.len() − 1`), 16 words per step.
+    ///
+    /// # Safety
+    /// AVX-512F, BW and VL; the lengths as said.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) unsafe fn pair_planes_row_2(hi: &[f32], lo: Option<&[f32]>, d: &mut [u32]) {
+        assert_eq!(hi.len(), 2 * d.len() - 1);
+        let evens = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+        let pad = _mm512_set1_epi32(PAD as i32);
+        let mut t = 0;
+        while t < d.len() {
+            let n = hi.len() - 2 * t;
+            let (ma, mb) = (lanes(n), lanes(n.saturating_sub(16)));
+            // SAFETY: lanes under the masks lie inside the slices (values 2t .. 2t + n).
+            unsafe {
+                let even = |p: *const f32| {
+                    let a = _mm512_maskz_loadu_epi32(ma, p.add(2 * t).cast());
+                    let b = _mm512_maskz_loadu_epi32(mb, p.add(2 * t + 16).cast());
+                    crate::bf16::pairs::avx512::round(_mm512_permutex2var_epi32(a, evens, b))
+                };
+                let a = even(hi.as_ptr());
+                let b = lo.map_or(pad, |l| even(l.as_ptr()));
+                let w = _mm512_or_si512(_mm512_slli_epi32::<16>(a), b);
+                let m = lanes(d.len() - t);
                 _mm512_mask_storeu_epi32(d.as_mut_ptr().add(t).cast(), m, w);
             }
             t += 16;
