@@ -79,9 +79,9 @@ fn col(g: &Conv2dGeom, x: &[f32], img: usize, k: usize, oy: usize, ox: usize) ->
 }
 
 /// The K order of the bf16 forward: `(c, ky, kx)` in turn, except where the forward runs as
-/// an implicit GEMM (padding below the kernel, and its virtual columns, in whole vectors of
-/// 16, times its channel pairs at every tap, at most 15 % more than the pixels times the
-/// K pairs): over channel pairs, each pair tap by tap
+/// an implicit GEMM (padding below the kernel, and either its virtual columns, in whole
+/// vectors of 16, times its channel pairs at every tap, at most 15 % more than the pixels
+/// times the K pairs, or by pixels): over channel pairs, each pair tap by tap
 /// (an odd count padded at every tap). `None` is a pad.
 fn k_order(g: &Conv2dGeom) -> Vec<Option<usize>> {
     let khw = g.kh * g.kw;
@@ -94,7 +94,10 @@ fn k_order(g: &Conv2dGeom) -> Vec<Option<usize>> {
     // ... and an odd channel count's pad at every tap.
     let done = virtual_cols * g.c_in.div_ceil(2) * khw;
     let useful = g.out_h() * g.out_w() * (g.c_in * khw).div_ceil(2);
-    if g.ph < g.kh && g.pw < g.kw && done * 100 <= useful * 115 {
+    // Or by pixels: the pad at every tap, and the output channels in blocks of 64, within 15 %.
+    let pairs = g.c_in.div_ceil(2) * khw * 100 <= (g.c_in * khw).div_ceil(2) * 115;
+    let by_pixels = pairs && g.c_out.div_ceil(64) * 64 * 100 <= g.c_out * 115;
+    if g.ph < g.kh && g.pw < g.kw && (done * 100 <= useful * 115 || by_pixels) {
         (0..g.c_in.div_ceil(2) * khw)
             .flat_map(|i| {
                 let (cp, t) = (i / khw, i % khw);

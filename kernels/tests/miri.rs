@@ -292,8 +292,8 @@ fn bf16_conv_passes_on_tiny_shapes() {
 fn bf16_implicit_conv_passes_on_a_tiny_shape() {
     // The bf16 forward as an implicit GEMM on the input's pair planes (shifted reads past
     // each row and into the slack), the backward-data as that forward of the flipped kernel,
-    // and a strided forward on the input's phases, against f32 convolution of the rounded
-    // inputs.
+    // a strided forward on the input's phases and a small plane by pixels, against f32
+    // convolution of the rounded inputs.
     use lieposenet_kernels::bf16::{bf16_to_f32, f32_to_bf16, micro_on, Bf16Path};
     use lieposenet_kernels::conv::{self, Tuning};
     let mk = micro_on(Bf16Path::Portable);
@@ -340,4 +340,13 @@ fn bf16_implicit_conv_passes_on_a_tiny_shape() {
     conv::conv2d_forward_on(mk, &g, &t, &x, &w, None, &mut y);
     naive::conv2d_forward(&g, &r(x), &r(w), &mut want);
     close(&y, &want, "bf16 implicit strided forward");
+    // A 2×3 plane: too small for whole vectors of pixels, so by pixels, 64 channels across.
+    let g = geom(1, 2, (2, 3), 64, (3, 1, 1));
+    assert!(conv::implicit_fits(&g));
+    let (x, w) = (vals(g.x_len(), 78), vals(g.w_len(), 79));
+    let mut y = vec![0f32; g.y_len()];
+    let mut want = y.clone();
+    conv::conv2d_forward_on(mk, &g, &t, &x, &w, None, &mut y);
+    naive::conv2d_forward(&g, &r(x), &r(w), &mut want);
+    close(&y, &want, "bf16 implicit forward by pixels");
 }

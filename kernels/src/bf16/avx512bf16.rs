@@ -171,6 +171,66 @@ unsafe fn kernel_offsets<const NV: usize>(
     }
 }
 
+/// [`super::PixelsFn`] of the AVX512-BF16 kernel.
+///
+/// # Safety
+/// As `PixelsFn`; the path's support was checked when its `Micro` was handed out.
+pub(super) unsafe fn micro_pixels(
+    kp: usize,
+    rows: *const *const u32,
+    offs: *const u32,
+    b: *const u32,
+    c: *mut f32,
+    rsc: usize,
+) {
+    // SAFETY: forwarded contract.
+    unsafe { kernel_pixels(kp, rows, offs, b, c, rsc) }
+}
+
+/// `C[PIX_MR × 64] =` the sum over `kp` pairs of the weights' step `p` (64 words, four
+/// vectors) against each row's input word at `rows[r] + offs[p]` (broadcast), from +0; the
+/// weights are the instruction's first source, as in every pair kernel.
+///
+/// # Safety
+/// AVX-512F and AVX512-BF16; as [`super::PixelsFn`].
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn kernel_pixels(
+    kp: usize,
+    rows: *const *const u32,
+    offs: *const u32,
+    b: *const u32,
+    t: *mut f32,
+    rsc: usize,
+) {
+    const R: usize = super::PIX_MR;
+    // SAFETY: `rows` holds PIX_MR pointers (the contract).
+    let rp: [*const u32; R] = unsafe { std::array::from_fn(|r| *rows.add(r)) };
+    let mut acc = [[_mm512_setzero_ps(); 4]; R];
+    for p in 0..kp {
+        // SAFETY: step p's offset, its 64 weight words, and one word per row at the offset.
+        unsafe {
+            let o = *offs.add(p) as usize;
+            let bp = b.add(p * 64);
+            let mut bv = [_mm512_setzero_si512(); 4];
+            for (q, x) in bv.iter_mut().enumerate() {
+                *x = _mm512_loadu_si512(bp.add(16 * q).cast());
+            }
+            for (r, v) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_epi32(*rp[r].add(o) as i32);
+                for (vq, &x) in v.iter_mut().zip(&bv) {
+                    dp(vq, x, av);
+                }
+            }
+        }
+    }
+    for (r, v) in acc.iter().enumerate() {
+        for (q, vq) in v.iter().enumerate() {
+            // SAFETY: row r of C holds 64 floats.
+            unsafe { _mm512_storeu_ps(t.add(r * rsc + 16 * q), *vq) };
+        }
+    }
+}
+
 /// `acc = vdpbf16ps(acc, a, b)` with A as the first source: when both sources hold a NaN
 /// the instruction returns the first one's (see [`super::emu::dp_step`]), and the intrinsic's
 /// operands may be commuted by the compiler (to fold a broadcast load), so the order is

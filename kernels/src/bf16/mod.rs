@@ -75,6 +75,37 @@ pub(crate) type OffsetsFn = unsafe fn(
     rsc: usize,
 );
 
+/// Output pixels per call of a [`PixelsFn`].
+pub(crate) const PIX_MR: usize = 6;
+
+/// The implicit-GEMM pair kernel with output channels across the lanes, for small planes:
+/// `C[PIX_MR × 64] =` (from +0) the sum over `kp` pairs `p` of the weights' step `p` (64
+/// words, one per output channel) against output pixel `r`'s input word at `rows[r] +
+/// offs[p]`, in order of `p`, the weight word first (as every pair kernel).
+///
+/// # Safety
+/// `rows` holds `PIX_MR` pointers, each with a readable word at `rows[r] + offs[p]` for every
+/// `p < kp`; `offs` holds `kp` offsets and `b` `kp * 64` words; `c` is valid for `PIX_MR`
+/// rows of 64 floats at stride `rsc`.
+pub(crate) type PixelsFn = unsafe fn(
+    kp: usize,
+    rows: *const *const u32,
+    offs: *const u32,
+    b: *const u32,
+    c: *mut f32,
+    rsc: usize,
+);
+
+/// The [`PixelsFn`] of pair kernel `mk` (its ISA says which path).
+pub(crate) fn pixels_kernel(mk: &Micro) -> PixelsFn {
+    assert!(mk.pairs, "pixels kernel: not a pair kernel");
+    match mk.isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => avx512bf16::micro_pixels,
+        _ => portable::micro_pixels,
+    }
+}
+
 /// The [`OffsetsFn`] of pair kernel `mk` (its ISA says which path).
 pub(crate) fn offsets_kernel(mk: &Micro) -> OffsetsFn {
     assert!(mk.pairs, "offsets kernel: not a pair kernel");

@@ -103,3 +103,39 @@ pub(super) unsafe fn micro_offsets(
         }
     }
 }
+
+/// [`super::PixelsFn`] of the portable kernel: the AVX512-BF16 kernel's sums, element by
+/// element in the same order, the weight word first.
+///
+/// # Safety
+/// As `PixelsFn`.
+pub(super) unsafe fn micro_pixels(
+    kp: usize,
+    rows: *const *const u32,
+    offs: *const u32,
+    b: *const u32,
+    c: *mut f32,
+    rsc: usize,
+) {
+    const R: usize = super::PIX_MR;
+    // SAFETY: forwarded contract: PIX_MR row pointers, kp offsets, kp × 64 weight words.
+    let (rows, offs, b) = unsafe {
+        (
+            std::slice::from_raw_parts(rows, R),
+            std::slice::from_raw_parts(offs, kp),
+            std::slice::from_raw_parts(b, kp * 64),
+        )
+    };
+    for (r, &rp) in rows.iter().enumerate() {
+        // SAFETY: row r of C holds 64 floats; nothing else touches C during the call.
+        let row = unsafe { std::slice::from_raw_parts_mut(c.add(r * rsc), 64) };
+        row.fill(0.0);
+        for (bp, &o) in b.chunks_exact(64).zip(offs) {
+            // SAFETY: one word is readable at rows[r] + offs[p] (the contract).
+            let x = unsafe { *rp.add(o as usize) };
+            for (t, &w) in row.iter_mut().zip(bp) {
+                *t = dp_pair(*t, w, x);
+            }
+        }
+    }
+}

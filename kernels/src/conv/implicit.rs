@@ -12,6 +12,11 @@
 //!   zeros at the start of a row are both its left padding and the right padding of the row
 //!   before (`wq = w + pw` for a 3×3 kernel), with `ph` zero rows above and below; tap
 //!   `(ky, kx)` reads word `q + ky · wq + kx` (1 column of every `wq` dropped).
+//! - Small planes, where whole vectors of virtual columns would be mostly dropped (4×6, 2×3):
+//!   the tile turns round ([`Route::Pixels`]): 6 output pixels down, each one's input word
+//!   broadcast, and 64 output channels across the lanes, so no column is dropped; the output
+//!   is stored pixel by pixel. 15–20 % faster than the pair panels on ResNet34's 4×6 and 2×3
+//!   layers (256 channels at 4×6, batch 32: 1.38–1.40 ms against 1.64–1.70).
 //! - Stride `s > 1`: the padded input split into phases (`s × s`, fewer where the kernel is
 //!   smaller): phase `(a, b)` holds padded pixel `(r·s + a, c·s + b)` at `(r, c)`, so tap
 //!   `(ky, kx)` reads phase `(ky mod s, kx mod s)` at `q + (ky / s) · wq + kx / s`, with
@@ -28,7 +33,7 @@
 //! on layer 1 at 128×171 that packing took 54 % of the forward, the kernel 35 %.
 
 use super::pack_pairs::{pair_planes_row, pair_planes_row_strided, round_row, simd_for};
-use crate::bf16::{offsets_kernel, OFFSETS_MR as MR};
+use crate::bf16::{offsets_kernel, pixels_kernel, OFFSETS_MR as MR, PIX_MR};
 use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
 use crate::par::SendPtr;
@@ -39,9 +44,40 @@ const NV: usize = 3;
 /// The B pad of an odd `c_in`'s last pair (its low half): `−0`.
 const PAD_LO: u32 = 0x8000;
 
-/// Whether a forward on pair kernel `mk` runs here ([`fits`] and [`pays`]).
+/// Output channels per block of the [`Route::Pixels`] kernel.
+const LANES: usize = 64;
+
+/// How the implicit GEMM lays out its tile.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Route {
+    /// Output channels down `MR` rows, 48 virtual columns across the lanes (B loaded in
+    /// place): for planes that fill whole vectors ([`pays`]).
+    Columns,
+    /// `PIX_MR` output pixels down (each row's input word broadcast), 64 output channels
+    /// across the lanes: no dropped columns, for small planes ([`pixels_pay`]).
+    Pixels,
+}
+
+/// The route a forward of `g` takes, if any.
+pub(crate) fn route(g: &Conv2dGeom) -> Option<Route> {
+    match fits(g) {
+        true if pays(g) => Some(Route::Columns),
+        true if pixels_pay(g) => Some(Route::Pixels),
+        _ => None,
+    }
+}
+
+/// Whether a forward on pair kernel `mk` runs here (by [`route`]).
 pub(crate) fn applies(g: &Conv2dGeom, mk: &Micro) -> bool {
-    mk.pairs && fits(g) && pays(g)
+    mk.pairs && route(g).is_some()
+}
+
+/// Whether [`Route::Pixels`] pays: an odd channel count's pad at every tap and the output
+/// channels padded to blocks of 64 each add at most 15 %.
+pub(crate) fn pixels_pay(g: &Conv2dGeom) -> bool {
+    let khw = g.kh * g.kw;
+    let pairs = g.c_in.div_ceil(2) * khw * 100 <= (g.c_in * khw).div_ceil(2) * 115;
+    pairs && g.c_out > 0 && g.c_out.div_ceil(LANES) * LANES * 100 <= g.c_out * 115
 }
 
 /// Whether the route works for `g`: padding below the kernel size.
@@ -116,34 +152,35 @@ impl Layout {
     }
 }
 
-/// Pair words of bf16 weights: A panels of `MR` rows, then step `p = channel / 2 · taps + tap`,
-/// then row; rows past `rows` and the pad of an odd channel count are +0. `fill(row, buf)`
+/// Pair words of bf16 weights: panels of `height` rows, then step `p = channel / 2 · taps +
+/// tap`, then row; rows past `rows` and the pad of an odd channel count are +0. `fill(row, buf)`
 /// writes a row's bf16 values into `buf` (channel-major, `chans × taps`), so the flipped
 /// kernel of a backward-data needs no copy of the weights.
 fn pack_rows(
     rows: usize,
     chans: usize,
     taps: usize,
+    height: usize,
     fill: impl Fn(usize, &mut [u16], &mut Vec<f32>) + Sync,
 ) -> Vec<f32> {
     let cp = chans.div_ceil(2);
     let kp = taps * cp;
-    let mut out = vec![0f32; rows.div_ceil(MR) * kp * MR];
+    let mut out = vec![0f32; rows.div_ceil(height) * kp * height];
     if kp == 0 {
         return out;
     }
-    out.par_chunks_mut(kp * MR).enumerate().for_each_init(
+    out.par_chunks_mut(kp * height).enumerate().for_each_init(
         || (vec![0u16; 2 * cp * taps], Vec::new()),
         |(buf, tmp): &mut (Vec<u16>, Vec<f32>), (rb, panel)| {
-            for r in 0..MR.min(rows - rb * MR) {
-                fill(rb * MR + r, &mut buf[..chans * taps], tmp);
+            for r in 0..height.min(rows - rb * height) {
+                fill(rb * height + r, &mut buf[..chans * taps], tmp);
                 // The pad channel of an odd count: +0.
                 buf[chans * taps..].fill(0);
                 for t in 0..taps {
                     for c in 0..cp {
                         let (hi, lo) = (buf[2 * c * taps + t], buf[(2 * c + 1) * taps + t]);
                         let wd = (hi as u32) << 16 | lo as u32;
-                        panel[(c * taps + t) * MR + r] = f32::from_bits(wd);
+                        panel[(c * taps + t) * height + r] = f32::from_bits(wd);
                     }
                 }
             }
@@ -152,9 +189,33 @@ fn pack_rows(
     out
 }
 
-/// The forward's packed weights of `g` (`w`: c_out × c_in × kh × kw), scaled per output
-/// channel by `scale` before rounding.
+/// The panel height of a route's packed weights.
+fn height(r: Route) -> usize {
+    match r {
+        Route::Columns => MR,
+        Route::Pixels => LANES,
+    }
+}
+
+/// The route of `g` for packing and running: [`route`]'s, [`Route::Columns`] where `g` only
+/// [`fits`] (tests run both on any shape).
+fn route_or_columns(g: &Conv2dGeom) -> Route {
+    route(g).unwrap_or(Route::Columns)
+}
+
+/// The forward's packed weights of `g` (`w`: c_out × c_in × kh × kw) for its route, scaled
+/// per output channel by `scale` before rounding.
 pub(crate) fn pack_weights(
+    mk: &Micro,
+    g: &Conv2dGeom,
+    w: &[f32],
+    scale: Option<&[f32]>,
+) -> Vec<f32> {
+    pack_weights_on(route_or_columns(g), mk, g, w, scale)
+}
+
+fn pack_weights_on(
+    r: Route,
     mk: &Micro,
     g: &Conv2dGeom,
     w: &[f32],
@@ -174,12 +235,17 @@ pub(crate) fn pack_weights(
             None => round_row(src, d, simd),
         }
     };
-    pack_rows(g.c_out, g.c_in, g.kh * g.kw, fill)
+    pack_rows(g.c_out, g.c_in, g.kh * g.kw, height(r), fill)
 }
 
 /// The packed weights of the forward that computes `g`'s backward-data (`g` itself, not the
 /// transposed geometry): rows `ci`, channels `co`, the kernel flipped in both axes.
 pub(crate) fn pack_flipped(mk: &Micro, g: &Conv2dGeom, w: &[f32]) -> Vec<f32> {
+    let r = route_or_columns(&super::transposed::transposed(g));
+    pack_flipped_on(r, mk, g, w)
+}
+
+fn pack_flipped_on(r: Route, mk: &Micro, g: &Conv2dGeom, w: &[f32]) -> Vec<f32> {
     assert_eq!(w.len(), g.w_len(), "implicit conv: w");
     let simd = simd_for(mk);
     let khw = g.kh * g.kw;
@@ -195,12 +261,13 @@ pub(crate) fn pack_flipped(mk: &Micro, g: &Conv2dGeom, w: &[f32]) -> Vec<f32> {
             }
         }
     };
-    pack_rows(g.c_in, g.c_out, khw, fill)
+    pack_rows(g.c_in, g.c_out, khw, height(r), fill)
 }
 
-/// Length of [`pack_weights`]'s output for `g`.
-pub(crate) fn packed_len(g: &Conv2dGeom) -> usize {
-    g.c_out.div_ceil(MR) * g.kh * g.kw * g.c_in.div_ceil(2) * MR
+/// Length of [`pack_weights`]'s output for `g` on route `r`.
+fn packed_len(r: Route, g: &Conv2dGeom) -> usize {
+    let h = height(r);
+    g.c_out.div_ceil(h) * g.kh * g.kw * g.c_in.div_ceil(2) * h
 }
 
 /// The input as pair planes (see the module docs): per image, per channel pair, its phases.
@@ -264,25 +331,93 @@ impl PairPlanes {
 /// `y = conv(x, w)` for `g` on pair kernel `mk` (where it [`fits`]), `pa` from
 /// [`pack_weights`] (or [`pack_flipped`] of the layer whose backward-data `g` is).
 pub(crate) fn forward(mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut [f32]) {
+    forward_on(route_or_columns(g), mk, g, pa, x, y)
+}
+
+fn forward_on(r: Route, mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &mut [f32]) {
     assert!(mk.pairs && fits(g), "implicit conv: geometry");
-    assert_eq!(pa.len(), packed_len(g), "implicit conv: packed weights");
+    assert_eq!(pa.len(), packed_len(r, g), "implicit conv: packed weights");
     assert_eq!(y.len(), g.y_len(), "implicit conv: y");
     if y.is_empty() {
         return;
     }
     let xp = PairPlanes::new(g, mk, x);
-    let (oh, ow) = (g.out_h(), g.out_w());
     let khw = g.kh * g.kw;
-    let kp = khw * xp.cp;
     // Step p's offset from a tile's first word: channel pair, then the tap's shift.
-    let (wq, group) = (xp.lay.wq, xp.lay.group());
-    let offs: Vec<u32> = (0..kp)
+    let offs: Vec<u32> = (0..khw * xp.cp)
         .map(|p| {
             let (c, t) = (p / khw, p % khw);
-            let o = c * group + xp.lay.tap(g, t / g.kw, t % g.kw);
+            let o = c * xp.lay.group() + xp.lay.tap(g, t / g.kw, t % g.kw);
             u32::try_from(o).expect("implicit conv: plane offsets past 32 bits")
         })
         .collect();
+    match r {
+        Route::Columns => by_columns(mk, g, &xp, &offs, pa, y),
+        Route::Pixels => by_pixels(mk, g, &xp, &offs, pa, y),
+    }
+}
+
+/// [`Route::Pixels`]: tiles of `PIX_MR` output pixels (in order, across rows) by 64 output
+/// channels; each output is written once, from its tile's buffer.
+fn by_pixels(mk: &Micro, g: &Conv2dGeom, xp: &PairPlanes, offs: &[u32], pa: &[f32], y: &mut [f32]) {
+    let (ow, pix) = (g.out_w(), g.out_h() * g.out_w());
+    let (kp, wq, group) = (offs.len(), xp.lay.wq, xp.lay.group());
+    let per_img = pix.div_ceil(PIX_MR);
+    let kernel = pixels_kernel(mk);
+    let yp = SendPtr(y.as_mut_ptr());
+    let xv = &xp.v;
+    (0..g.n * per_img).into_par_iter().for_each(|ti| {
+        let (img, p0) = (ti / per_img, (ti % per_img) * PIX_MR);
+        let cnt = PIX_MR.min(pix - p0);
+        // A short tile repeats its last pixel (computed, not stored).
+        let at = |r: usize| {
+            let q = p0 + r.min(cnt - 1);
+            img * xp.cp * group + (q / ow) * wq + q % ow
+        };
+        assert!(
+            at(cnt - 1) + (offs[kp - 1] as usize) < xv.len(),
+            "implicit conv: reads past the planes"
+        );
+        // SAFETY: every row's reads, at its pixel's word plus an offset no larger than the
+        // last (channel pair and tap grow with p), lie inside `xv` (asserted).
+        let rows: [*const u32; PIX_MR] = std::array::from_fn(|r| unsafe { xv.as_ptr().add(at(r)) });
+        let mut buf = [0f32; PIX_MR * LANES];
+        for cb in 0..g.c_out.div_ceil(LANES) {
+            // SAFETY: block cb holds kp × 64 words; the rows as above; buf holds PIX_MR rows
+            // of 64 floats.
+            unsafe {
+                kernel(
+                    kp,
+                    rows.as_ptr(),
+                    offs.as_ptr(),
+                    pa.as_ptr().add(cb * kp * LANES).cast(),
+                    buf.as_mut_ptr(),
+                    LANES,
+                );
+            }
+            for j in 0..LANES.min(g.c_out - cb * LANES) {
+                let plane = (img * g.c_out + cb * LANES + j) * pix;
+                for r in 0..cnt {
+                    // SAFETY: pixel p0 + r of plane (img, co) lies inside y, and only this
+                    // tile writes it.
+                    unsafe { *yp.get().add(plane + p0 + r) = buf[r * LANES + j] };
+                }
+            }
+        }
+    });
+}
+
+/// [`Route::Columns`]: tiles of `MR` output channels by up to 48 virtual columns.
+fn by_columns(
+    mk: &Micro,
+    g: &Conv2dGeom,
+    xp: &PairPlanes,
+    offs: &[u32],
+    pa: &[f32],
+    y: &mut [f32],
+) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (kp, wq, group) = (offs.len(), xp.lay.wq, xp.lay.group());
     let vcols = oh * wq;
     let per_img = vcols.div_ceil(16 * NV);
     let kernel = offsets_kernel(mk);
@@ -474,6 +609,8 @@ mod tests {
         Conv2dGeom { sh, sw, ..g }
     }
 
+    const ROUTES: [Route; 2] = [Route::Columns, Route::Pixels];
+
     fn paths() -> Vec<&'static Micro> {
         [Bf16Path::Portable, Bf16Path::Avx512Bf16]
             .into_iter()
@@ -524,12 +661,17 @@ mod tests {
                 .collect();
             for sc in [None, Some(&scale[..])] {
                 let want = reference(&g, &x, &w, sc);
-                for mk in paths() {
-                    let pa = pack_weights(mk, &g, &w, sc);
+                for (mk, r) in paths().into_iter().flat_map(|m| ROUTES.map(|r| (m, r))) {
+                    let pa = pack_weights_on(r, mk, &g, &w, sc);
                     let mut y = vec![1f32; g.y_len()];
-                    forward(mk, &g, &pa, &x, &mut y);
+                    forward_on(r, mk, &g, &pa, &x, &mut y);
                     let same = y.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
-                    assert!(same, "{:?} on {:?}, scale {}", g, mk.isa, sc.is_some());
+                    assert!(
+                        same,
+                        "{g:?} on {:?} by {r:?}, scale {}",
+                        mk.isa,
+                        sc.is_some()
+                    );
                 }
             }
         }
@@ -564,9 +706,9 @@ mod tests {
             }
         }
         let want = reference(&gt, &dy, &wt, None);
-        for mk in paths() {
+        for (mk, r) in paths().into_iter().flat_map(|m| ROUTES.map(|r| (m, r))) {
             let mut dx = vec![0f32; gt.y_len()];
-            forward(mk, &gt, &pack_flipped(mk, &g, &w), &dy, &mut dx);
+            forward_on(r, mk, &gt, &pack_flipped_on(r, mk, &g, &w), &dy, &mut dx);
             assert!(dx
                 .iter()
                 .zip(&want)

@@ -362,16 +362,18 @@ pub fn conv2d_backward_data_tuned(
 /// Whether a bf16 forward of `g` runs as an implicit GEMM (stride 1, several taps, planes
 /// wide enough: `implicit`).
 pub fn implicit_fits(g: &Conv2dGeom) -> bool {
-    implicit::fits(g) && implicit::pays(g)
+    implicit::route(g).is_some()
 }
 
 /// The multiplies a bf16 forward of `g` does over the useful ones: above 1 where it runs as
 /// an implicit GEMM over virtual columns, which computes and drops the columns of the
 /// padding (`implicit`).
 pub fn implicit_overhead(g: &Conv2dGeom) -> f64 {
-    match implicit_fits(g) {
-        true => implicit::virtual_columns(g) as f64 / (g.out_h() * g.out_w()) as f64,
-        false => 1.0,
+    match implicit::route(g) {
+        Some(implicit::Route::Columns) => {
+            implicit::virtual_columns(g) as f64 / (g.out_h() * g.out_w()) as f64
+        }
+        _ => 1.0,
     }
 }
 
