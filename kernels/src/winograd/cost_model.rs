@@ -96,17 +96,17 @@ pub fn modelled_ns(g: &Conv2dGeom, pass: Pass, tile: Option<Tile>) -> f64 {
 /// (weights packed once) in the model's units, also for a stride-1 backward-data run as the
 /// forward of its flipped kernel (`conv::backward_data_as_forward`); where a stride-1 layer runs
 /// as an implicit GEMM its multiplies include the dropped padding columns
-/// (`conv::implicit_overhead`). A least-squares fit (relative error weighting) to 44 timings
+/// (`conv::implicit_overhead`). A least-squares fit (relative error weighting) to 46 timings
 /// of the 3×3 stride-1 layers of ResNet34 (forward, inference and backward-data at 64×85 and
 /// 128×171 batch 32, 256×341 batch 16 and 1; 2 threads, `vdpbf16ps`) on an AMD EPYC (lscpu
 /// family 26 model 2), the fastest of 3 runs each, divided by the median ratio of that
-/// machine's Winograd timings to [`modelled_ns`] (0.62; backward-data's alone 1.03× the
+/// machine's Winograd timings to [`modelled_ns`] (0.98, in a slow hour of the host; backward-data's alone 1.01× the
 /// forward's, so one set serves both): `kernels/benches/bf16_fit.rs` and
 /// `benches/bf16_fit.py`. Per FLOP, per weight packed, per input value rounded.
 pub fn bf16_direct_ns(g: &Conv2dGeom, pass: Pass) -> f64 {
-    const NS_PER_FLOP: f64 = 0.001709;
-    const NS_PER_WEIGHT: f64 = 0.506;
-    const NS_PER_INPUT: f64 = 0.541;
+    const NS_PER_FLOP: f64 = 0.001587;
+    const NS_PER_WEIGHT: f64 = 0.793;
+    const NS_PER_INPUT: f64 = 0.753;
     let weights = match pass {
         Pass::Inference => 0.0,
         _ => (g.c_out * g.c_in * g.kh * g.kw) as f64,
