@@ -50,6 +50,28 @@ unsafe fn kernel_raw<const NV: usize>(
     rsc: usize,
     accumulate: bool,
 ) {
+    // SAFETY: B's step p is the packed panel's, inside it (forwarded contract).
+    unsafe { steps::<NV>(kp, a, |p| b.add(p * NV * 16), t, rsc, accumulate) }
+}
+
+/// The tile over `kp` pair steps, B's step `p` (`NV` vectors) at `b_at(p)`: `MR` rows of A
+/// broadcast against it, `MR × NV` accumulators, C at row stride `rsc`, from C's values with
+/// `accumulate`, else from +0.
+///
+/// # Safety
+/// AVX-512F and AVX512-BF16; `a` holds `kp * MR` words, `b_at(p)` points at `16 * NV`
+/// readable words for every `p < kp`, and `c` is valid for `MR` rows of `16 * NV` floats at
+/// stride `rsc`.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn steps<const NV: usize>(
+    kp: usize,
+    a: *const u32,
+    b_at: impl Fn(usize) -> *const u32,
+    t: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+) {
     let mut acc = [[_mm512_setzero_ps(); NV]; MR];
     if accumulate {
         for (r, v) in acc.iter_mut().enumerate() {
@@ -60,9 +82,9 @@ unsafe fn kernel_raw<const NV: usize>(
         }
     }
     for p in 0..kp {
-        // SAFETY: pair step p of the panels: NV × 16 words of B and MR of A.
+        // SAFETY: pair step p: NV × 16 words of B at b_at(p) and MR of A.
         unsafe {
-            let bp = b.add(p * NV * 16);
+            let bp = b_at(p);
             let mut bv = [_mm512_setzero_si512(); NV];
             for (q, x) in bv.iter_mut().enumerate() {
                 *x = _mm512_loadu_si512(bp.add(16 * q).cast());
@@ -145,30 +167,8 @@ unsafe fn kernel_offsets<const NV: usize>(
     t: *mut f32,
     rsc: usize,
 ) {
-    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
-    for p in 0..kp {
-        // SAFETY: step p's offset and its NV × 16 words of B, and MR words of A.
-        unsafe {
-            let bp = b.add(*offs.add(p) as usize);
-            let mut bv = [_mm512_setzero_si512(); NV];
-            for (q, x) in bv.iter_mut().enumerate() {
-                *x = _mm512_loadu_si512(bp.add(16 * q).cast());
-            }
-            let ap = a.add(p * MR);
-            for (r, v) in acc.iter_mut().enumerate() {
-                let av = _mm512_set1_epi32(*ap.add(r) as i32);
-                for (vq, &x) in v.iter_mut().zip(&bv) {
-                    dp(vq, av, x);
-                }
-            }
-        }
-    }
-    for (r, v) in acc.iter().enumerate() {
-        for (q, vq) in v.iter().enumerate() {
-            // SAFETY: row r of C holds NV × 16 floats.
-            unsafe { _mm512_storeu_ps(t.add(r * rsc + 16 * q), *vq) };
-        }
-    }
+    // SAFETY: step p's offset, with 16·NV readable words at b + offs[p] (the contract).
+    unsafe { steps::<NV>(kp, a, |p| b.add(*offs.add(p) as usize), t, rsc, false) }
 }
 
 /// [`super::PixelsFn`] of the AVX512-BF16 kernel.
