@@ -140,12 +140,13 @@ pub fn set_bf16_min_columns(n: usize) {
 }
 
 /// Whether a layer that runs direct runs the bf16 kernel in this pass (every layer with
-/// `LIEPOSENET_BF16_WINOGRAD=off`). A stride-1 forward (and inference) on planes of 8×11
-/// and up runs as an implicit GEMM on the input's pair planes, and a stride-1 backward-data as
-/// such a forward ([`conv::backward_data_as_forward`]); both run bf16 where
+/// `LIEPOSENET_BF16_WINOGRAD=off`). A stride-1 forward (and inference) runs as an implicit
+/// GEMM on the input's pair planes (by columns on planes of 8×11 and up, by pixels on smaller
+/// ones), and a stride-1 backward-data as such a forward
+/// ([`conv::backward_data_as_forward`]); both run bf16 where
 /// [`bf16_forward_ns`] is below the f32 direct kernel's modelled cost. A strided 3×3 or 7×7
-/// forward runs bf16 (as an implicit GEMM on the input's phases where they fill whole vectors,
-/// else on B panels packed straight as bf16 pairs from one rounded copy of the input), which
+/// forward runs bf16 (as an implicit GEMM on the input's phases, except the 7×7 stem, whose 3
+/// channels take B panels packed straight as bf16 pairs from one rounded copy of the input), which
 /// beat the f32 kernel on every such layer of ResNet34 down to 88 columns (layer 4 at batch
 /// 1, 256×341: 0.76 ms against 1.39 in inference). Elsewhere (1×1 layers, whose f32 packing is
 /// one copy per pixel, and the other backward passes, which pack in f32 and round the
