@@ -202,7 +202,7 @@ unsafe fn kernel_pixels(
     t: *mut f32,
     rsc: usize,
 ) {
-    const R: usize = super::PIX_MR;
+    const R: usize = super::pack::PIX_MR;
     // SAFETY: `rows` holds PIX_MR pointers (the contract).
     let rp: [*const u32; R] = unsafe { std::array::from_fn(|r| *rows.add(r)) };
     let mut acc = [[_mm512_setzero_ps(); 4]; R];

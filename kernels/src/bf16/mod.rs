@@ -76,7 +76,7 @@ pub(crate) type OffsetsFn = unsafe fn(
 );
 
 /// Output pixels per call of a [`PixelsFn`].
-pub(crate) const PIX_MR: usize = 6;
+pub(crate) const PIX_MR: usize = pack::PIX_MR;
 
 /// The implicit-GEMM pair kernel with output channels across the lanes, for small planes:
 /// `C[PIX_MR × 64] =` (from +0) the sum over `kp` pairs `p` of the weights' step `p` (64

@@ -5,6 +5,8 @@
 pub(super) const MR: usize = 8;
 /// Columns of B per microkernel tile (two 16-lane vectors).
 pub(super) const NR: usize = 32;
+/// Output pixels per call of the implicit GEMM's kernel by pixels (`super::PixelsFn`).
+pub(super) const PIX_MR: usize = 6;
 
 /// A microkernel: `tile[MR × NR] += A_panel · B_panel` over `kp` K-pairs, where the A panel
 /// holds `kp × MR` pairs and the B panel `kp × NR` (both from the packers below).

@@ -117,7 +117,7 @@ pub(super) unsafe fn micro_pixels(
     c: *mut f32,
     rsc: usize,
 ) {
-    const R: usize = super::PIX_MR;
+    const R: usize = super::pack::PIX_MR;
     // SAFETY: forwarded contract: PIX_MR row pointers, kp offsets, kp × 64 weight words.
     let (rows, offs, b) = unsafe {
         (
