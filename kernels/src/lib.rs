@@ -167,13 +167,13 @@ fn bf16_direct(g: &Conv2dGeom, pass: winograd::Pass) -> bool {
         || bf16_forward_ns(g, pass).is_some_and(|b| b < winograd::modelled_ns(g, pass, None));
     match pass {
         winograd::Pass::Forward | winograd::Pass::Inference
-            if g.sh == 1 && g.sw == 1 && conv::implicit_fits(g) =>
+            if g.sh == 1 && g.sw == 1 && conv::runs_implicit(g) =>
         {
             cheaper()
         }
         winograd::Pass::Forward | winograd::Pass::Inference => g.kh * g.kw > 1 || cols >= min,
         winograd::Pass::BackwardData => match conv::backward_data_as_forward(g) {
-            Some(gt) if conv::implicit_fits(&gt) => cheaper(),
+            Some(gt) if conv::runs_implicit(&gt) => cheaper(),
             Some(gt) => gt.kh * gt.kw > 1 || gt.n * gt.out_h() * gt.out_w() >= min,
             None => cols >= min,
         },

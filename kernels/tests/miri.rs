@@ -303,8 +303,8 @@ fn bf16_implicit_conv_passes_on_a_tiny_shape() {
     // Miri's pace before the route pays.)
     let g = geom(1, 4, (2, 30), 4, (3, 1, 1));
     assert!(
-        conv::implicit_fits(&g)
-            && conv::implicit_fits(&conv::backward_data_as_forward(&g).unwrap())
+        conv::runs_implicit(&g)
+            && conv::runs_implicit(&conv::backward_data_as_forward(&g).unwrap())
     );
     let r = |v: Vec<f32>| {
         v.into_iter()
@@ -333,7 +333,7 @@ fn bf16_implicit_conv_passes_on_a_tiny_shape() {
         sw: 2,
         ..geom(1, 4, (4, 62), 3, (3, 1, 1))
     };
-    assert!(conv::implicit_fits(&g));
+    assert!(conv::runs_implicit(&g));
     let (x, w) = (vals(g.x_len(), 76), vals(g.w_len(), 77));
     let mut y = vec![0f32; g.y_len()];
     let mut want = y.clone();
@@ -342,7 +342,7 @@ fn bf16_implicit_conv_passes_on_a_tiny_shape() {
     close(&y, &want, "bf16 implicit strided forward");
     // A 2×3 plane: too small for whole vectors of pixels, so by pixels, 64 channels across.
     let g = geom(1, 2, (2, 3), 64, (3, 1, 1));
-    assert!(conv::implicit_fits(&g));
+    assert!(conv::runs_implicit(&g));
     let (x, w) = (vals(g.x_len(), 78), vals(g.w_len(), 79));
     let mut y = vec![0f32; g.y_len()];
     let mut want = y.clone();

@@ -264,7 +264,8 @@ fn pack_flipped_on(r: Route, mk: &Micro, g: &Conv2dGeom, w: &[f32]) -> Vec<f32> 
     pack_rows(g.c_in, g.c_out, khw, height(r), fill)
 }
 
-/// Length of [`pack_weights`]'s output for `g` on route `r`.
+/// Length of route `r`'s packed weights for forward geometry `g` ([`pack_weights`], or
+/// [`pack_flipped`] of the layer whose backward-data `g` is).
 fn packed_len(r: Route, g: &Conv2dGeom) -> usize {
     let h = height(r);
     g.c_out.div_ceil(h) * g.kh * g.kw * g.c_in.div_ceil(2) * h

@@ -357,11 +357,9 @@ pub fn conv2d_backward_data_tuned(
     conv2d_backward_data_on(Micro::active(), g, t, dy, w, dx)
 }
 
-/// The forward geometry a pair kernel runs `g`'s backward-data as, where it does (stride 1;
-/// see [`conv2d_backward_data_on`]).
-/// Whether a bf16 forward of `g` runs as an implicit GEMM (stride 1, several taps, planes
-/// wide enough: `implicit`).
-pub fn implicit_fits(g: &Conv2dGeom) -> bool {
+/// Whether a bf16 forward of `g` runs as an implicit GEMM (by columns or by pixels:
+/// `implicit`).
+pub fn runs_implicit(g: &Conv2dGeom) -> bool {
     implicit::route(g).is_some()
 }
 
@@ -377,6 +375,8 @@ pub fn implicit_overhead(g: &Conv2dGeom) -> f64 {
     }
 }
 
+/// The forward geometry a pair kernel runs `g`'s backward-data as, where it does (stride 1;
+/// see [`conv2d_backward_data_on`]).
 pub fn backward_data_as_forward(g: &Conv2dGeom) -> Option<Conv2dGeom> {
     transposed::applies(g).then(|| transposed::transposed(g))
 }
