@@ -78,12 +78,19 @@ fn col(g: &Conv2dGeom, x: &[f32], img: usize, k: usize, oy: usize, ox: usize) ->
     x[((img * g.c_in + c) * g.h + iy as usize) * g.w + ix as usize]
 }
 
-/// The K order of the bf16 forward: `(c, ky, kx)` in turn, except where the forward runs as
-/// an implicit GEMM (padding below the kernel, and either its virtual columns, in whole
-/// vectors of 16, times its channel pairs at every tap, at most 15 % more than the pixels
-/// times the K pairs, or by pixels): over channel pairs, each pair tap by tap
-/// (an odd count padded at every tap). `None` is a pad.
-fn k_order(g: &Conv2dGeom) -> Vec<Option<usize>> {
+/// The K order of the bf16 forward at output pixel `(oy, ox)`: `(c, ky, kx)` in turn, except
+/// where the forward runs as an implicit GEMM (padding below the kernel), an odd channel
+/// count padded at every tap:
+/// - by columns (its virtual columns, in whole vectors of 16, times its channel pairs at every
+///   tap, at most 15 % more than the pixels times the K pairs): over channel pairs, each pair
+///   tap by tap;
+/// - else by pixels (the pad at every tap and the output channels in blocks of 64 within
+///   15 %): kernel row, channel pair, kernel column, over the kernel rows that read the input
+///   for some output row of the pixel's tile (its own row where tiles of 6 within a row waste
+///   at most 15 %, else the 6 pixels from the multiple of 6 below it, across rows).
+///
+/// `None` is a pad.
+fn k_order(g: &Conv2dGeom, oy: usize, ox: usize) -> Vec<Option<usize>> {
     let khw = g.kh * g.kw;
     // The virtual row: one side's padding at stride 1, else the phases' width.
     let wq = match (g.sh, g.sw) {
@@ -97,12 +104,32 @@ fn k_order(g: &Conv2dGeom) -> Vec<Option<usize>> {
     // Or by pixels: the pad at every tap, and the output channels in blocks of 64, within 15 %.
     let pairs = g.c_in.div_ceil(2) * khw * 100 <= (g.c_in * khw).div_ceil(2) * 115;
     let by_pixels = pairs && g.c_out.div_ceil(64) * 64 * 100 <= g.c_out * 115;
-    if g.ph < g.kh && g.pw < g.kw && (done * 100 <= useful * 115 || by_pixels) {
+    let pair =
+        |cp: usize, t: usize| [2 * cp, 2 * cp + 1].map(|c| (c < g.c_in).then_some(c * khw + t));
+    let implicit = g.ph < g.kh && g.pw < g.kw;
+    if implicit && done * 100 <= useful * 115 {
         (0..g.c_in.div_ceil(2) * khw)
-            .flat_map(|i| {
-                let (cp, t) = (i / khw, i % khw);
-                [2 * cp, 2 * cp + 1].map(|c| (c < g.c_in).then_some(c * khw + t))
+            .flat_map(|i| pair(i / khw, i % khw))
+            .collect()
+    } else if implicit && by_pixels {
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let rows: Vec<usize> = if ow.div_ceil(6) * 6 * 100 <= ow * 115 {
+            vec![oy]
+        } else {
+            let first = (oy * ow + ox) / 6 * 6;
+            (first..(first + 6).min(oh * ow)).map(|q| q / ow).collect()
+        };
+        let reads = |ky: usize| {
+            rows.iter()
+                .any(|&y| (y * g.sh + ky) >= g.ph && (y * g.sh + ky) - g.ph < g.h)
+        };
+        (0..g.kh)
+            .filter(|&ky| reads(ky))
+            .flat_map(|ky| {
+                (0..g.c_in.div_ceil(2))
+                    .flat_map(move |cp| (0..g.kw).map(move |kx| (cp, ky * g.kw + kx)))
             })
+            .flat_map(|(cp, t)| pair(cp, t))
             .collect()
     } else {
         let kk = g.c_in * khw;
@@ -117,7 +144,6 @@ fn k_order(g: &Conv2dGeom) -> Vec<Option<usize>> {
 fn naive_forward(g: &Conv2dGeom, x: &[f32], w: &[f32]) -> Vec<f32> {
     let kk = g.c_in * g.kh * g.kw;
     let (oh, ow) = (g.out_h(), g.out_w());
-    let order = k_order(g);
     let mut y = vec![0f32; g.y_len()];
     let bf = |v: f32| f32_to_bf16(v) as u32;
     for img in 0..g.n {
@@ -125,7 +151,7 @@ fn naive_forward(g: &Conv2dGeom, x: &[f32], w: &[f32]) -> Vec<f32> {
             for oy in 0..oh {
                 for ox in 0..ow {
                     let mut acc = 0f32;
-                    for pair in order.chunks_exact(2) {
+                    for pair in k_order(g, oy, ox).chunks_exact(2) {
                         let av = |k: Option<usize>| k.map_or(0, |k| bf(w[co * kk + k]));
                         let bv =
                             |k: Option<usize>| k.map_or(0x8000, |k| bf(col(g, x, img, k, oy, ox)));

@@ -16,18 +16,24 @@
 //!   the tile turns round ([`Route::Pixels`]): 6 output pixels down, each one's input word
 //!   broadcast, and 64 output channels across the lanes, so no column is dropped; the output
 //!   is stored pixel by pixel. 15–20 % faster than the pair panels on ResNet34's 4×6 and 2×3
-//!   layers (256 channels at 4×6, batch 32: 1.38–1.40 ms against 1.64–1.70).
+//!   layers (256 channels at 4×6, batch 32: 1.38–1.40 ms against 1.64–1.70). Its tiles lie
+//!   within an output row where that wastes at most 15 % of their rows (4×6: one tile per
+//!   row), and a tile runs only the kernel rows that read the input for one of its output rows,
+//!   as oneDNN does: the border rows of a 4×6 plane skip a third of K, 1/6 of the layer
+//!   (512 channels at 4×6, batch 32, 2 threads: 4.0–4.5 ms against 4.5–5.2, alternated).
 //! - Stride `s > 1`: the padded input split into phases (`s × s`, fewer where the kernel is
 //!   smaller): phase `(a, b)` holds padded pixel `(r·s + a, c·s + b)` at `(r, c)`, so tap
 //!   `(ky, kx)` reads phase `(ky mod s, kx mod s)` at `q + (ky / s) · wq + kx / s`, with
 //!   `wq = out_w + (kw − 1) / s` (a 3×3/2 layer drops 1 column of every `wq`, a 1×1/2 none).
 //!
-//! K runs by channel pairs, then taps: step `p = c · kh · kw + tap` pairs channels `2c`,
-//! `2c + 1` at one tap, the high half first (as every pair kernel), so the nine steps of a
-//! 3×3 kernel read the same few cache lines of one plane. An odd `c_in`'s missing channel is `+0`
+//! By columns K runs by channel pairs, then taps: step `p = c · kh · kw + tap` pairs channels
+//! `2c`, `2c + 1` at one tap, the high half first (as every pair kernel), so the nine steps of
+//! a 3×3 kernel read the same few cache lines of one plane. By pixels it runs by kernel row,
+//! then channel pair, then kernel column (`p = (ky · cp + c) · kw + kx`), so that the kernel
+//! rows a tile skips are a range at either end of K. An odd `c_in`'s missing channel is `+0`
 //! in the weights and `−0` in the input (`+0 × −0` leaves each sum unchanged). Each output is
-//! one kernel call's sum over all of K from +0, so the bits depend on neither the work split
-//! nor the thread count, and the portable and AVX512-BF16 kernels agree to the bit.
+//! one kernel call's sum from +0 over K (by pixels, its tile's kernel rows: the tiles are
+//! fixed by the geometry), so the bits depend on neither the work split nor the thread count, and the portable and AVX512-BF16 kernels agree to the bit.
 //!
 //! The im2col route packs a B panel per tap and pixel block from a rounded copy of the input:
 //! on layer 1 at 128×171 that packing took 54 % of the forward, the kernel 35 %.
@@ -159,10 +165,11 @@ impl Layout {
 fn pack_rows(
     rows: usize,
     chans: usize,
-    taps: usize,
-    height: usize,
+    (kh, kw): (usize, usize),
+    route: Route,
     fill: impl Fn(usize, &mut [u16], &mut Vec<f32>) + Sync,
 ) -> Vec<f32> {
+    let (taps, height) = (kh * kw, height(route));
     let cp = chans.div_ceil(2);
     let kp = taps * cp;
     let mut out = vec![0f32; rows.div_ceil(height) * kp * height];
@@ -180,13 +187,23 @@ fn pack_rows(
                     for c in 0..cp {
                         let (hi, lo) = (buf[2 * c * taps + t], buf[(2 * c + 1) * taps + t]);
                         let wd = (hi as u32) << 16 | lo as u32;
-                        panel[(c * taps + t) * height + r] = f32::from_bits(wd);
+                        panel[step(route, cp, (kh, kw), c, t) * height + r] = f32::from_bits(wd);
                     }
                 }
             }
         },
     );
     out
+}
+
+/// The K step of channel pair `c` at tap `t` (of `cp` pairs, a `kh × kw` kernel): by columns,
+/// pair then tap; by pixels, kernel row, then pair, then column, so that a tile whose rows of
+/// output all read padding at a kernel row runs a shorter contiguous K range.
+fn step(r: Route, cp: usize, (kh, kw): (usize, usize), c: usize, t: usize) -> usize {
+    match r {
+        Route::Columns => c * kh * kw + t,
+        Route::Pixels => (t / kw) * cp * kw + c * kw + t % kw,
+    }
 }
 
 /// The panel height of a route's packed weights.
@@ -235,7 +252,7 @@ fn pack_weights_on(
             None => round_row(src, d, simd),
         }
     };
-    pack_rows(g.c_out, g.c_in, g.kh * g.kw, height(r), fill)
+    pack_rows(g.c_out, g.c_in, (g.kh, g.kw), r, fill)
 }
 
 /// The packed weights of the forward that computes `g`'s backward-data (`g` itself, not the
@@ -261,7 +278,7 @@ fn pack_flipped_on(r: Route, mk: &Micro, g: &Conv2dGeom, w: &[f32]) -> Vec<f32> 
             }
         }
     };
-    pack_rows(g.c_in, g.c_out, khw, height(r), fill)
+    pack_rows(g.c_in, g.c_out, (g.kh, g.kw), r, fill)
 }
 
 /// Length of route `r`'s packed weights for forward geometry `g` ([`pack_weights`], or
@@ -345,53 +362,125 @@ fn forward_on(r: Route, mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &m
     let xp = PairPlanes::new(g, mk, x);
     let khw = g.kh * g.kw;
     // Step p's offset from a tile's first word: channel pair, then the tap's shift.
-    let offs: Vec<u32> = (0..khw * xp.cp)
-        .map(|p| {
-            let (c, t) = (p / khw, p % khw);
+    let mut offs = vec![0u32; khw * xp.cp];
+    for c in 0..xp.cp {
+        for t in 0..khw {
             let o = c * xp.lay.group() + xp.lay.tap(g, t / g.kw, t % g.kw);
-            u32::try_from(o).expect("implicit conv: plane offsets past 32 bits")
-        })
-        .collect();
+            offs[step(r, xp.cp, (g.kh, g.kw), c, t)] =
+                u32::try_from(o).expect("implicit conv: plane offsets past 32 bits");
+        }
+    }
     match r {
         Route::Columns => by_columns(mk, g, &xp, &offs, pa, y),
         Route::Pixels => by_pixels(mk, g, &xp, &offs, pa, y),
     }
 }
 
-/// [`Route::Pixels`]: tiles of `PIX_MR` output pixels (in order, across rows) by 64 output
-/// channels; each output is written once, from its tile's buffer.
+/// How [`Route::Pixels`] cuts an image's output pixels into tiles of up to `PIX_MR`: within
+/// each output row where that wastes at most 15 % of the rows (so the tiles of the border rows
+/// skip the kernel rows that read padding), else straight across rows (2×3 planes).
+#[derive(Clone, Copy)]
+pub(crate) struct PixelTiles {
+    ow: usize,
+    pix: usize,
+    per_row: Option<usize>,
+}
+
+impl PixelTiles {
+    pub(crate) fn of(g: &Conv2dGeom) -> PixelTiles {
+        let ow = g.out_w();
+        let per_row = ow.div_ceil(PIX_MR);
+        PixelTiles {
+            ow,
+            pix: g.out_h() * ow,
+            per_row: (per_row * PIX_MR * 100 <= ow * 115).then_some(per_row),
+        }
+    }
+
+    /// Tiles per image.
+    pub(crate) fn count(&self) -> usize {
+        match self.per_row {
+            Some(n) => self.pix / self.ow.max(1) * n,
+            None => self.pix.div_ceil(PIX_MR),
+        }
+    }
+
+    /// Tile `i`'s first pixel (in the plane) and pixel count.
+    pub(crate) fn tile(&self, i: usize) -> (usize, usize) {
+        match self.per_row {
+            Some(n) => {
+                let (oy, ox) = (i / n, (i % n) * PIX_MR);
+                (oy * self.ow + ox, PIX_MR.min(self.ow - ox))
+            }
+            None => (i * PIX_MR, PIX_MR.min(self.pix - i * PIX_MR)),
+        }
+    }
+}
+
+/// The kernel rows `lo..hi` that read the input (not its padding) for some output row of
+/// `rows`: output row `oy` reads kernel rows `ph − oy·sh ..  h + ph − oy·sh` (clipped to the
+/// kernel), both ends falling with `oy`, so the union runs from the last row's start to the
+/// first row's end.
+pub(crate) fn kernel_rows(g: &Conv2dGeom, rows: std::ops::RangeInclusive<usize>) -> (usize, usize) {
+    let lo = |oy: usize| g.ph.saturating_sub(oy * g.sh).min(g.kh);
+    let hi = |oy: usize| (g.h + g.ph).saturating_sub(oy * g.sh).min(g.kh);
+    (lo(*rows.end()), hi(*rows.start()))
+}
+
+/// The multiplies [`Route::Pixels`] does for `g` over `out_h · out_w · kh` pixel-rows of
+/// steps: whole tiles of `PIX_MR` pixels, each over the kernel rows that read the input.
+pub(crate) fn pixels_work(g: &Conv2dGeom) -> f64 {
+    let (tiles, ow) = (PixelTiles::of(g), g.out_w());
+    let done: usize = (0..tiles.count())
+        .map(|i| {
+            let (p0, cnt) = tiles.tile(i);
+            let (a, b) = kernel_rows(g, p0 / ow..=(p0 + cnt - 1) / ow);
+            PIX_MR * (b - a)
+        })
+        .sum();
+    done as f64 / (g.out_h() * ow * g.kh).max(1) as f64
+}
+
+/// [`Route::Pixels`]: tiles of up to `PIX_MR` output pixels ([`PixelTiles`]) by 64 output
+/// channels, over the K range of the kernel rows that read the input ([`kernel_rows`]); each
+/// output is written once, from its tile's buffer.
 fn by_pixels(mk: &Micro, g: &Conv2dGeom, xp: &PairPlanes, offs: &[u32], pa: &[f32], y: &mut [f32]) {
     let (ow, pix) = (g.out_w(), g.out_h() * g.out_w());
     let (kp, wq, group) = (offs.len(), xp.lay.wq, xp.lay.group());
-    let per_img = pix.div_ceil(PIX_MR);
+    let tiles = PixelTiles::of(g);
+    let per_img = tiles.count();
+    // Steps per kernel row (the K order is kernel row first).
+    let per_ky = kp / g.kh;
+    let reach = offs.iter().copied().max().unwrap_or(0) as usize;
     let kernel = pixels_kernel(mk);
     let yp = SendPtr(y.as_mut_ptr());
     let xv = &xp.v;
     (0..g.n * per_img).into_par_iter().for_each(|ti| {
-        let (img, p0) = (ti / per_img, (ti % per_img) * PIX_MR);
-        let cnt = PIX_MR.min(pix - p0);
+        let (img, (p0, cnt)) = (ti / per_img, tiles.tile(ti % per_img));
         // A short tile repeats its last pixel (computed, not stored).
         let at = |r: usize| {
             let q = p0 + r.min(cnt - 1);
             img * xp.cp * group + (q / ow) * wq + q % ow
         };
         assert!(
-            at(cnt - 1) + (offs[kp - 1] as usize) < xv.len(),
+            at(cnt - 1) + reach < xv.len(),
             "implicit conv: reads past the planes"
         );
-        // SAFETY: every row's reads, at its pixel's word plus an offset no larger than the
-        // last (channel pair and tap grow with p), lie inside `xv` (asserted).
+        let (ky0, ky1) = kernel_rows(g, p0 / ow..=(p0 + cnt - 1) / ow);
+        let (s0, steps) = (ky0 * per_ky, (ky1 - ky0) * per_ky);
+        // SAFETY: every row's reads, at its pixel's word plus at most the largest offset, lie
+        // inside `xv` (asserted).
         let rows: [*const u32; PIX_MR] = std::array::from_fn(|r| unsafe { xv.as_ptr().add(at(r)) });
         let mut buf = [0f32; PIX_MR * LANES];
         for cb in 0..g.c_out.div_ceil(LANES) {
-            // SAFETY: block cb holds kp × 64 words; the rows as above; buf holds PIX_MR rows
-            // of 64 floats.
+            // SAFETY: block cb holds kp × 64 words, of which steps s0 .. s0 + steps run; the
+            // rows as above; buf holds PIX_MR rows of 64 floats.
             unsafe {
                 kernel(
-                    kp,
+                    steps,
                     rows.as_ptr(),
-                    offs.as_ptr(),
-                    pa.as_ptr().add(cb * kp * LANES).cast(),
+                    offs.as_ptr().add(s0),
+                    pa.as_ptr().add((cb * kp + s0) * LANES).cast(),
                     buf.as_mut_ptr(),
                     LANES,
                 );
@@ -533,187 +622,4 @@ unsafe fn copy_run_avx512(src: &[f32], dst: *mut f32) {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::bf16::{dp_pair, f32_to_bf16, micro_on, Bf16Path};
-    use crate::testdata::fill;
-
-    /// The sum the module docs define, element by element from the geometry alone.
-    fn reference(g: &Conv2dGeom, x: &[f32], w: &[f32], scale: Option<&[f32]>) -> Vec<f32> {
-        let (oh, ow, cp) = (g.out_h(), g.out_w(), g.c_in.div_ceil(2));
-        let mut y = vec![0f32; g.y_len()];
-        let xv = |n: usize, c: usize, iy: isize, ix: isize| -> u16 {
-            if c >= g.c_in {
-                return PAD_LO as u16;
-            }
-            if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
-                return 0;
-            }
-            f32_to_bf16(x[((n * g.c_in + c) * g.h + iy as usize) * g.w + ix as usize])
-        };
-        let wv = |co: usize, c: usize, t: usize| -> u16 {
-            if c >= g.c_in {
-                return 0;
-            }
-            let s = scale.map_or(1.0, |s| s[co]);
-            f32_to_bf16(w[(co * g.c_in + c) * g.kh * g.kw + t] * s)
-        };
-        for n in 0..g.n {
-            for co in 0..g.c_out {
-                for oy in 0..oh {
-                    for ox in 0..ow {
-                        let mut acc = 0f32;
-                        for c in 0..cp {
-                            for t in 0..g.kh * g.kw {
-                                let (ky, kx) = (t / g.kw, t % g.kw);
-                                let iy = (oy * g.sh + ky) as isize - g.ph as isize;
-                                let ix = (ox * g.sw + kx) as isize - g.pw as isize;
-                                let a =
-                                    (wv(co, 2 * c, t) as u32) << 16 | wv(co, 2 * c + 1, t) as u32;
-                                let b = (xv(n, 2 * c, iy, ix) as u32) << 16
-                                    | xv(n, 2 * c + 1, iy, ix) as u32;
-                                acc = dp_pair(acc, a, b);
-                            }
-                        }
-                        y[((n * g.c_out + co) * oh + oy) * ow + ox] = acc;
-                    }
-                }
-            }
-        }
-        y
-    }
-
-    fn geom(
-        n: usize,
-        c_in: usize,
-        (h, w): (usize, usize),
-        c_out: usize,
-        (kh, kw): (usize, usize),
-        (ph, pw): (usize, usize),
-    ) -> Conv2dGeom {
-        Conv2dGeom {
-            n,
-            c_in,
-            h,
-            w,
-            c_out,
-            kh,
-            kw,
-            sh: 1,
-            sw: 1,
-            ph,
-            pw,
-        }
-    }
-
-    fn strided(g: Conv2dGeom, sh: usize, sw: usize) -> Conv2dGeom {
-        Conv2dGeom { sh, sw, ..g }
-    }
-
-    const ROUTES: [Route; 2] = [Route::Columns, Route::Pixels];
-
-    fn paths() -> Vec<&'static Micro> {
-        [Bf16Path::Portable, Bf16Path::Avx512Bf16]
-            .into_iter()
-            .filter(|p| p.supported())
-            .map(micro_on)
-            .collect()
-    }
-
-    /// Every path equals the reference to the bit: odd and even channels, rows off the
-    /// panel height, planes narrower than a vector and wider than a tile, unequal paddings,
-    /// 3×3, 5×3 and 2×2 kernels, with and without a (partly negative) scale, with special
-    /// values (NaN, ±0, denormals, ties) in the input.
-    #[test]
-    fn forward_matches_the_reference_on_every_path() {
-        let cases = [
-            geom(2, 5, (7, 9), 11, (3, 3), (1, 1)),
-            geom(1, 4, (3, 2), 8, (3, 3), (1, 1)),
-            geom(3, 6, (5, 37), 9, (3, 3), (1, 1)),
-            geom(1, 3, (6, 6), 5, (5, 3), (2, 0)),
-            geom(2, 2, (4, 5), 3, (2, 2), (0, 1)),
-            // Phases: 3×3/2 (odd and even sizes), a 7×7/2 stem, 1×1/2, 3×3 at strides 3 and
-            // (2, 1), a 2×2/3 kernel smaller than its stride.
-            strided(geom(2, 5, (9, 37), 7, (3, 3), (1, 1)), 2, 2),
-            strided(geom(1, 4, (8, 6), 9, (3, 3), (1, 1)), 2, 2),
-            strided(geom(1, 3, (13, 19), 4, (7, 7), (3, 3)), 2, 2),
-            strided(geom(2, 6, (7, 40), 5, (1, 1), (0, 0)), 2, 2),
-            strided(geom(1, 3, (10, 11), 3, (3, 3), (1, 1)), 3, 3),
-            strided(geom(1, 4, (6, 9), 3, (3, 3), (1, 1)), 2, 1),
-            strided(geom(2, 5, (11, 10), 9, (2, 2), (1, 1)), 3, 3),
-        ];
-        for g in cases {
-            let mut x = fill(g.x_len(), 1);
-            let w = fill(g.w_len(), 2);
-            let specials = [
-                f32::NAN,
-                -0.0,
-                1e-40,
-                -1e-40,
-                1.0 + f32::EPSILON * 64.0,
-                f32::INFINITY,
-            ];
-            let len = x.len();
-            for (i, &v) in specials.iter().enumerate() {
-                x[(i * 7919) % len] = v;
-            }
-            let scale: Vec<f32> = (0..g.c_out)
-                .map(|i| if i % 3 == 0 { -0.7 } else { 1.3 })
-                .collect();
-            for sc in [None, Some(&scale[..])] {
-                let want = reference(&g, &x, &w, sc);
-                for (mk, r) in paths().into_iter().flat_map(|m| ROUTES.map(|r| (m, r))) {
-                    let pa = pack_weights_on(r, mk, &g, &w, sc);
-                    let mut y = vec![1f32; g.y_len()];
-                    forward_on(r, mk, &g, &pa, &x, &mut y);
-                    let same = y.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
-                    assert!(
-                        same,
-                        "{g:?} on {:?} by {r:?}, scale {}",
-                        mk.isa,
-                        sc.is_some()
-                    );
-                }
-            }
-        }
-    }
-
-    /// The flipped packing computes the backward-data: against the reference run on the
-    /// transposed geometry with the flipped kernel written out.
-    #[test]
-    fn flipped_weights_give_the_transposed_forward() {
-        let g = Conv2dGeom {
-            n: 2,
-            c_in: 5,
-            h: 6,
-            w: 7,
-            c_out: 3,
-            kh: 3,
-            kw: 3,
-            sh: 1,
-            sw: 1,
-            ph: 1,
-            pw: 1,
-        };
-        let gt = super::super::transposed::transposed(&g);
-        let w = fill(g.w_len(), 3);
-        let dy = fill(g.y_len(), 4);
-        let mut wt = vec![0f32; gt.w_len()];
-        for co in 0..g.c_out {
-            for ci in 0..g.c_in {
-                for t in 0..9 {
-                    wt[(ci * g.c_out + co) * 9 + t] = w[(co * g.c_in + ci) * 9 + 8 - t];
-                }
-            }
-        }
-        let want = reference(&gt, &dy, &wt, None);
-        for (mk, r) in paths().into_iter().flat_map(|m| ROUTES.map(|r| (m, r))) {
-            let mut dx = vec![0f32; gt.y_len()];
-            forward_on(r, mk, &gt, &pack_flipped_on(r, mk, &g, &w), &dy, &mut dx);
-            assert!(dx
-                .iter()
-                .zip(&want)
-                .all(|(a, b)| a.to_bits() == b.to_bits()));
-        }
-    }
-}
+mod tests;

@@ -363,15 +363,17 @@ pub fn runs_implicit(g: &Conv2dGeom) -> bool {
     implicit::route(g).is_some()
 }
 
-/// The multiplies a bf16 forward of `g` does over the useful ones: above 1 where it runs as
+/// The multiplies a bf16 forward of `g` does over the nominal ones: above 1 where it runs as
 /// an implicit GEMM over virtual columns, which computes and drops the columns of the
+/// padding, below 1 by pixels where the border rows' tiles skip the kernel rows that read
 /// padding (`implicit`).
 pub fn implicit_overhead(g: &Conv2dGeom) -> f64 {
     match implicit::route(g) {
         Some(implicit::Route::Columns) => {
             implicit::virtual_columns(g) as f64 / (g.out_h() * g.out_w()) as f64
         }
-        _ => 1.0,
+        Some(implicit::Route::Pixels) => implicit::pixels_work(g),
+        None => 1.0,
     }
 }
 
