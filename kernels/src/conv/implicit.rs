@@ -176,6 +176,11 @@ fn pack_rows(
     if kp == 0 {
         return out;
     }
+    // Pair c's tap t goes to step at[t * cp + c] (a table: the division per word cost more
+    // than the rest of the packing).
+    let at: Vec<usize> = (0..taps * cp)
+        .map(|i| step(route, cp, (kh, kw), i % cp, i / cp))
+        .collect();
     out.par_chunks_mut(kp * height).enumerate().for_each_init(
         || (vec![0u16; 2 * cp * taps], Vec::new()),
         |(buf, tmp): &mut (Vec<u16>, Vec<f32>), (rb, panel)| {
@@ -187,7 +192,7 @@ fn pack_rows(
                     for c in 0..cp {
                         let (hi, lo) = (buf[2 * c * taps + t], buf[(2 * c + 1) * taps + t]);
                         let wd = (hi as u32) << 16 | lo as u32;
-                        panel[step(route, cp, (kh, kw), c, t) * height + r] = f32::from_bits(wd);
+                        panel[at[t * cp + c] * height + r] = f32::from_bits(wd);
                     }
                 }
             }
