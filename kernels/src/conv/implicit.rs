@@ -20,7 +20,8 @@
 //!   within an output row where that wastes at most 15 % of their rows (4×6: one tile per
 //!   row), and a tile runs only the kernel rows that read the input for one of its output rows,
 //!   as oneDNN does: the border rows of a 4×6 plane skip a third of K, 1/6 of the layer
-//!   (512 channels at 4×6, batch 32, 2 threads: 4.0–4.5 ms against 4.5–5.2, alternated).
+//!   (512 channels at 4×6, batch 32, 2 threads, weights prepared: 3.9–4.2 ms against
+//!   4.5–5.0, alternated).
 //! - Stride `s > 1`: the padded input split into phases (`s × s`, fewer where the kernel is
 //!   smaller): phase `(a, b)` holds padded pixel `(r·s + a, c·s + b)` at `(r, c)`, so tap
 //!   `(ky, kx)` reads phase `(ky mod s, kx mod s)` at `q + (ky / s) · wq + kx / s`, with

@@ -95,8 +95,8 @@ pub fn modelled_ns(g: &Conv2dGeom, pass: Pass, tile: Option<Tile>) -> f64 {
 /// bf16 direct convolution's forward (`pass` Forward, weights packed per call) or inference
 /// (weights packed once) in the model's units, also for a stride-1 backward-data run as the
 /// forward of its flipped kernel (`conv::backward_data_as_forward`); where a stride-1 layer runs
-/// as an implicit GEMM its multiplies include the dropped padding columns
-/// (`conv::implicit_overhead`). A least-squares fit (relative error weighting) to 46 timings
+/// as an implicit GEMM its multiplies include the dropped padding columns,
+/// and by pixels count only the kernel rows its tiles run (`conv::implicit_overhead`). A least-squares fit (relative error weighting) to 46 timings
 /// of the 3×3 stride-1 layers of ResNet34 (forward, inference and backward-data at 64×85 and
 /// 128×171 batch 32, 256×341 batch 16 and 1; 2 threads, `vdpbf16ps`) on an AMD EPYC (lscpu
 /// family 26 model 2), the fastest of 3 runs each, divided by the median ratio of that
