@@ -74,3 +74,17 @@ pub fn conv_square(
         ..conv3x3(n, c_in, (h, w), c_out, (p, p))
     }
 }
+
+/// The output rows of the bf16 by-pixels tile that holds output pixel `(oy, ox)` of `g`, as
+/// the tests' reference sums define it: tiles of 6 within an output row where that wastes at
+/// most 15 % of their rows, else the 6 pixels from the multiple of 6 below, across rows. The
+/// tile runs the kernel rows that read the input for one of these rows.
+pub fn pixel_tile_rows(g: &crate::geom::Conv2dGeom, oy: usize, ox: usize) -> Vec<usize> {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    if ow.div_ceil(6) * 6 * 100 <= ow * 115 {
+        vec![oy]
+    } else {
+        let first = (oy * ow + ox) / 6 * 6;
+        (first..(first + 6).min(oh * ow)).map(|q| q / ow).collect()
+    }
+}

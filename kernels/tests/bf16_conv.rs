@@ -6,7 +6,7 @@
 
 use lieposenet_kernels::bf16::{self, bf16_to_f32, dp_pair, f32_to_bf16, Bf16Path};
 use lieposenet_kernels::conv::{self, Tuning};
-use lieposenet_kernels::testdata::{conv_inputs, conv_square};
+use lieposenet_kernels::testdata::{conv_inputs, conv_square, pixel_tile_rows};
 use lieposenet_kernels::Conv2dGeom;
 
 /// ResNet34's convolution kinds (stem, 3×3/1, 3×3/2, 1×1/2 per stage) on small planes, plus
@@ -86,8 +86,7 @@ fn col(g: &Conv2dGeom, x: &[f32], img: usize, k: usize, oy: usize, ox: usize) ->
 ///   tap by tap;
 /// - else by pixels (the pad at every tap and the output channels in blocks of 64 within
 ///   15 %): kernel row, channel pair, kernel column, over the kernel rows that read the input
-///   for some output row of the pixel's tile (its own row where tiles of 6 within a row waste
-///   at most 15 %, else the 6 pixels from the multiple of 6 below it, across rows).
+///   for some output row of the pixel's tile (`pixel_tile_rows`).
 ///
 /// `None` is a pad.
 fn k_order(g: &Conv2dGeom, oy: usize, ox: usize) -> Vec<Option<usize>> {
@@ -112,13 +111,7 @@ fn k_order(g: &Conv2dGeom, oy: usize, ox: usize) -> Vec<Option<usize>> {
             .flat_map(|i| pair(i / khw, i % khw))
             .collect()
     } else if implicit && by_pixels {
-        let (oh, ow) = (g.out_h(), g.out_w());
-        let rows: Vec<usize> = if ow.div_ceil(6) * 6 * 100 <= ow * 115 {
-            vec![oy]
-        } else {
-            let first = (oy * ow + ox) / 6 * 6;
-            (first..(first + 6).min(oh * ow)).map(|q| q / ow).collect()
-        };
+        let rows = pixel_tile_rows(g, oy, ox);
         let reads = |ky: usize| {
             rows.iter()
                 .any(|&y| (y * g.sh + ky) >= g.ph && (y * g.sh + ky) - g.ph < g.h)

@@ -3,26 +3,19 @@
 
 use super::*;
 use crate::bf16::{dp_pair, f32_to_bf16, micro_on, Bf16Path};
-use crate::testdata::fill;
+use crate::testdata::{fill, pixel_tile_rows};
 
 /// The K steps `(pair, tap)` of output pixel `(oy, ox)` on route `r`, in order: by
 /// columns pair then tap; by pixels kernel row, pair, kernel column, over the kernel rows
-/// that read the input for some output row of the pixel's tile (its own row where the
-/// tiles lie within rows, at most 15 % of them wasted; else 6 pixels across rows).
+/// that read the input for some output row of the pixel's tile ([`pixel_tile_rows`]).
 fn steps(g: &Conv2dGeom, r: Route, oy: usize, ox: usize) -> Vec<(usize, usize)> {
-    let (oh, ow, cp) = (g.out_h(), g.out_w(), g.c_in.div_ceil(2));
-    let (kh, kw) = (g.kh, g.kw);
+    let (cp, kh, kw) = (g.c_in.div_ceil(2), g.kh, g.kw);
     if r == Route::Columns {
         return (0..cp)
             .flat_map(|c| (0..kh * kw).map(move |t| (c, t)))
             .collect();
     }
-    let rows: Vec<usize> = if ow.div_ceil(6) * 6 * 100 <= ow * 115 {
-        vec![oy]
-    } else {
-        let first = (oy * ow + ox) / 6 * 6;
-        (first..(first + 6).min(oh * ow)).map(|q| q / ow).collect()
-    };
+    let rows = pixel_tile_rows(g, oy, ox);
     let reads = |ky: usize| {
         rows.iter().any(|&y| {
             let iy = (y * g.sh + ky) as isize - g.ph as isize;
