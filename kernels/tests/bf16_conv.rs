@@ -85,8 +85,8 @@ fn col(g: &Conv2dGeom, x: &[f32], img: usize, k: usize, oy: usize, ox: usize) ->
 ///   tap, at most 15 % more than the pixels times the K pairs): over channel pairs, each pair
 ///   tap by tap;
 /// - else by pixels (the pad at every tap and the output channels in blocks of 64 within
-///   15 %): kernel row, channel pair, kernel column, over the kernel rows that read the input
-///   for some output row of the pixel's tile (`pixel_tile_rows`).
+///   15 %): kernel row, channel pair, kernel column, from the first to the last kernel row
+///   that reads the input for some output row of the pixel's tile (`pixel_tile_rows`).
 ///
 /// `None` is a pad.
 fn k_order(g: &Conv2dGeom, oy: usize, ox: usize) -> Vec<Option<usize>> {
@@ -116,8 +116,11 @@ fn k_order(g: &Conv2dGeom, oy: usize, ox: usize) -> Vec<Option<usize>> {
             rows.iter()
                 .any(|&y| (y * g.sh + ky) >= g.ph && (y * g.sh + ky) - g.ph < g.h)
         };
-        (0..g.kh)
-            .filter(|&ky| reads(ky))
+        let first = (0..g.kh)
+            .find(|&ky| reads(ky))
+            .expect("an output row reads the input");
+        let last = (0..g.kh).rev().find(|&ky| reads(ky)).unwrap();
+        (first..=last)
             .flat_map(|ky| {
                 (0..g.c_in.div_ceil(2))
                     .flat_map(move |cp| (0..g.kw).map(move |kx| (cp, ky * g.kw + kx)))

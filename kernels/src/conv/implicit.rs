@@ -423,10 +423,11 @@ impl PixelTiles {
     }
 }
 
-/// The kernel rows `lo..hi` that read the input (not its padding) for some output row of
-/// `rows`: output row `oy` reads kernel rows `ph − oy·sh ..  h + ph − oy·sh` (clipped to the
-/// kernel), both ends falling with `oy`, so the union runs from the last row's start to the
-/// first row's end.
+/// The kernel rows `lo..hi` from the first that reads the input (not its padding) for some
+/// output row of `rows` to the last: output row `oy` reads kernel rows `ph − oy·sh .. h + ph −
+/// oy·sh` (clipped to the kernel), both ends falling with `oy`, so the range runs from the
+/// last row's start to the first row's end (rows between that none reads, where the input is
+/// shorter than the stride, still run: their taps read padding).
 pub(crate) fn kernel_rows(g: &Conv2dGeom, rows: std::ops::RangeInclusive<usize>) -> (usize, usize) {
     let lo = |oy: usize| g.ph.saturating_sub(oy * g.sh).min(g.kh);
     let hi = |oy: usize| (g.h + g.ph).saturating_sub(oy * g.sh).min(g.kh);

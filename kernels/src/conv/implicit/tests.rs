@@ -6,8 +6,9 @@ use crate::bf16::{dp_pair, f32_to_bf16, micro_on, Bf16Path};
 use crate::testdata::{fill, pixel_tile_rows};
 
 /// The K steps `(pair, tap)` of output pixel `(oy, ox)` on route `r`, in order: by
-/// columns pair then tap; by pixels kernel row, pair, kernel column, over the kernel rows
-/// that read the input for some output row of the pixel's tile ([`pixel_tile_rows`]).
+/// columns pair then tap; by pixels kernel row, pair, kernel column, from the first to the
+/// last kernel row that reads the input for some output row of the pixel's tile
+/// ([`pixel_tile_rows`]).
 fn steps(g: &Conv2dGeom, r: Route, oy: usize, ox: usize) -> Vec<(usize, usize)> {
     let (cp, kh, kw) = (g.c_in.div_ceil(2), g.kh, g.kw);
     if r == Route::Columns {
@@ -22,8 +23,13 @@ fn steps(g: &Conv2dGeom, r: Route, oy: usize, ox: usize) -> Vec<(usize, usize)> 
             iy >= 0 && iy < g.h as isize
         })
     };
-    (0..kh)
-        .filter(|&ky| reads(ky))
+    // From the first kernel row one of the rows reads to the last (a kernel row between that
+    // none reads, where the input is shorter than the stride, still runs).
+    let first = (0..kh)
+        .find(|&ky| reads(ky))
+        .expect("an output row reads the input");
+    let last = (0..kh).rev().find(|&ky| reads(ky)).unwrap();
+    (first..=last)
         .flat_map(|ky| (0..cp).flat_map(move |c| (0..kw).map(move |kx| (c, ky * kw + kx))))
         .collect()
 }
@@ -131,6 +137,8 @@ fn forward_matches_the_reference_on_every_path() {
         // By pixels within rows: layer 4's 4×6 plane (odd channels), a strided layer's.
         geom(2, 7, (4, 6), 9, (3, 3), (1, 1)),
         strided(geom(1, 4, (8, 12), 5, (3, 3), (1, 1)), 2, 2),
+        // An input shorter than the stride: a tile's two rows read kernel rows 2 and 0 only.
+        strided(geom(1, 4, (1, 5), 3, (3, 3), (2, 1)), 2, 2),
     ];
     for g in cases {
         let mut x = fill(g.x_len(), 1);
