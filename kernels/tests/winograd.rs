@@ -152,10 +152,15 @@ fn max_err(got: &[f32], want: &[f64], mag: &[f64]) -> (f64, f64) {
 }
 
 /// Per-tensor error relative to the exact tensor's RMS, in units of `ε·√(K + 16)`:
-/// (RMS error, largest error). An all-zero exact tensor must be matched exactly.
-fn rms_err(got: &[f32], want: &[f64], terms: usize) -> (f64, f64) {
+/// (RMS error, largest error). An all-zero exact tensor must be matched exactly. The RMS is
+/// floored at the magnitudes' RMS over `√K` (about the RMS of a sum of K signed products
+/// that do not cancel): a tensor of a few outputs whose sums cancel (one input pixel, one
+/// channel: a single output) would otherwise be held to its own small size. On any tensor
+/// of more than a few outputs the floor is below its RMS and changes nothing.
+fn rms_err(got: &[f32], want: &[f64], mag: &[f64], terms: usize) -> (f64, f64) {
     let n = want.len().max(1) as f64;
-    let scale = (want.iter().map(|w| w * w).sum::<f64>() / n).sqrt();
+    let rms = |v: &[f64]| (v.iter().map(|w| w * w).sum::<f64>() / n).sqrt();
+    let scale = rms(want).max(rms(mag) / (terms.max(1) as f64).sqrt());
     let (mut sq, mut big) = (0.0f64, 0.0f64);
     for (&g, &w) in got.iter().zip(want) {
         let e = (g as f64 - w).abs();
@@ -182,7 +187,7 @@ struct PassErr {
 
 fn pass_err(got: &[f32], want: &[f64], mag: &[f64], terms: usize) -> PassErr {
     let (own, tol) = max_err(got, want, mag);
-    let (rms, max) = rms_err(got, want, terms);
+    let (rms, max) = rms_err(got, want, mag, terms);
     PassErr { own, tol, rms, max }
 }
 
