@@ -386,17 +386,19 @@ fn forward_on(r: Route, mk: &Micro, g: &Conv2dGeom, pa: &[f32], x: &[f32], y: &m
 /// each output row where that wastes at most 15 % of the rows (so the tiles of the border rows
 /// skip the kernel rows that read padding), else straight across rows (2×3 planes).
 #[derive(Clone, Copy)]
-pub(crate) struct PixelTiles {
+struct PixelTiles {
+    g: Conv2dGeom,
     ow: usize,
     pix: usize,
     per_row: Option<usize>,
 }
 
 impl PixelTiles {
-    pub(crate) fn of(g: &Conv2dGeom) -> PixelTiles {
+    fn of(g: &Conv2dGeom) -> PixelTiles {
         let ow = g.out_w();
         let per_row = ow.div_ceil(PIX_MR);
         PixelTiles {
+            g: *g,
             ow,
             pix: g.out_h() * ow,
             per_row: (per_row * PIX_MR * 100 <= ow * 115).then_some(per_row),
@@ -404,7 +406,7 @@ impl PixelTiles {
     }
 
     /// Tiles per image.
-    pub(crate) fn count(&self) -> usize {
+    fn count(&self) -> usize {
         match self.per_row {
             Some(n) => self.pix / self.ow.max(1) * n,
             None => self.pix.div_ceil(PIX_MR),
@@ -412,7 +414,7 @@ impl PixelTiles {
     }
 
     /// Tile `i`'s first pixel (in the plane) and pixel count.
-    pub(crate) fn tile(&self, i: usize) -> (usize, usize) {
+    fn tile(&self, i: usize) -> (usize, usize) {
         match self.per_row {
             Some(n) => {
                 let (oy, ox) = (i / n, (i % n) * PIX_MR);
@@ -421,36 +423,38 @@ impl PixelTiles {
             None => (i * PIX_MR, PIX_MR.min(self.pix - i * PIX_MR)),
         }
     }
-}
 
-/// The kernel rows `lo..hi` from the first that reads the input (not its padding) for some
-/// output row of `rows` to the last: output row `oy` reads kernel rows `ph − oy·sh .. h + ph −
-/// oy·sh` (clipped to the kernel), both ends falling with `oy`, so the range runs from the
-/// last row's start to the first row's end (rows between that none reads, where the input is
-/// shorter than the stride, still run: their taps read padding).
-pub(crate) fn kernel_rows(g: &Conv2dGeom, rows: std::ops::RangeInclusive<usize>) -> (usize, usize) {
-    let lo = |oy: usize| g.ph.saturating_sub(oy * g.sh).min(g.kh);
-    let hi = |oy: usize| (g.h + g.ph).saturating_sub(oy * g.sh).min(g.kh);
-    (lo(*rows.end()), hi(*rows.start()))
+    /// The kernel rows `lo..hi` the tile of `cnt` pixels from `p0` runs: from the first that
+    /// reads the input (not its padding) for one of its output rows to the last. Output row
+    /// `oy` reads kernel rows `ph − oy·sh .. h + ph − oy·sh` (clipped to the kernel), both
+    /// ends falling with `oy`, so the range runs from the last row's start to the first row's
+    /// end (rows between that none reads, where the input is shorter than the stride, still
+    /// run: their taps read padding).
+    fn kernel_rows(&self, p0: usize, cnt: usize) -> (usize, usize) {
+        let g = &self.g;
+        let lo = |oy: usize| g.ph.saturating_sub(oy * g.sh).min(g.kh);
+        let hi = |oy: usize| (g.h + g.ph).saturating_sub(oy * g.sh).min(g.kh);
+        (lo((p0 + cnt - 1) / self.ow), hi(p0 / self.ow))
+    }
 }
 
 /// The multiplies [`Route::Pixels`] does for `g` over `out_h · out_w · kh` pixel-rows of
 /// steps: whole tiles of `PIX_MR` pixels, each over the kernel rows that read the input.
 pub(crate) fn pixels_work(g: &Conv2dGeom) -> f64 {
-    let (tiles, ow) = (PixelTiles::of(g), g.out_w());
+    let tiles = PixelTiles::of(g);
     let done: usize = (0..tiles.count())
         .map(|i| {
             let (p0, cnt) = tiles.tile(i);
-            let (a, b) = kernel_rows(g, p0 / ow..=(p0 + cnt - 1) / ow);
+            let (a, b) = tiles.kernel_rows(p0, cnt);
             PIX_MR * (b - a)
         })
         .sum();
-    done as f64 / (g.out_h() * ow * g.kh).max(1) as f64
+    done as f64 / (tiles.pix * g.kh).max(1) as f64
 }
 
 /// [`Route::Pixels`]: tiles of up to `PIX_MR` output pixels ([`PixelTiles`]) by 64 output
-/// channels, over the K range of the kernel rows that read the input ([`kernel_rows`]); each
-/// output is written once, from its tile's buffer.
+/// channels, over the K range of the kernel rows that read the input
+/// ([`PixelTiles::kernel_rows`]); each output is written once, from its tile's buffer.
 fn by_pixels(mk: &Micro, g: &Conv2dGeom, xp: &PairPlanes, offs: &[u32], pa: &[f32], y: &mut [f32]) {
     let (ow, pix) = (g.out_w(), g.out_h() * g.out_w());
     let (kp, wq, group) = (offs.len(), xp.lay.wq, xp.lay.group());
@@ -473,7 +477,7 @@ fn by_pixels(mk: &Micro, g: &Conv2dGeom, xp: &PairPlanes, offs: &[u32], pa: &[f3
             at(cnt - 1) + reach < xv.len(),
             "implicit conv: reads past the planes"
         );
-        let (ky0, ky1) = kernel_rows(g, p0 / ow..=(p0 + cnt - 1) / ow);
+        let (ky0, ky1) = tiles.kernel_rows(p0, cnt);
         let (s0, steps) = (ky0 * per_ky, (ky1 - ky0) * per_ky);
         // SAFETY: every row's reads, at its pixel's word plus at most the largest offset, lie
         // inside `xv` (asserted).
