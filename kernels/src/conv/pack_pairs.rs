@@ -328,6 +328,7 @@ pub(crate) fn round_row(src: &[f32], dst: &mut [u16], simd: bool) {
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::{Run, PAD};
+    use crate::bf16::pairs::avx512 as pairs;
     use core::arch::x86_64::*;
 
     /// The first `n` (≤ 16) lanes.
@@ -418,6 +419,7 @@ mod avx512 {
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     pub(super) unsafe fn pair_row(r: &[f32], s: f32, scaled: bool, d: &mut [u32]) {
         assert_eq!(d.len(), r.len().div_ceil(2));
+        let cvt = pairs::has_cvt();
         let evens = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
         let odds = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
         let sv = _mm512_set1_ps(s);
@@ -434,12 +436,12 @@ mod avx512 {
                     } else {
                         v
                     };
-                    crate::bf16::pairs::avx512::round(_mm512_castps_si512(v))
+                    _mm512_castps_si512(v)
                 };
                 let (a, b) = (load(ma, k), load(mb, k + 16));
                 let hi = _mm512_permutex2var_epi32(a, evens, b);
                 let lo = _mm512_permutex2var_epi32(a, odds, b);
-                let w = _mm512_or_si512(_mm512_slli_epi32::<16>(hi), lo);
+                let w = pairs::join(hi, lo, cvt);
                 let mw = lanes((r.len() - k).div_ceil(2));
                 _mm512_mask_storeu_epi32(d.as_mut_ptr().add(k / 2).cast(), mw, w);
             }
@@ -453,18 +455,16 @@ mod avx512 {
     /// AVX-512F, BW and VL; the slices have equal lengths.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     pub(super) unsafe fn pair_planes_row(hi: &[f32], lo: Option<&[f32]>, d: &mut [u32]) {
-        let pad = _mm512_set1_epi32(PAD as i32);
+        let (pad, cvt) = (pairs::pad_bits(PAD), pairs::has_cvt());
         let mut t = 0;
         while t < d.len() {
             let m = lanes(d.len() - t);
             // SAFETY: lanes under `m` lie inside every slice.
             unsafe {
-                let round = |p: *const f32| {
-                    crate::bf16::pairs::avx512::round(_mm512_maskz_loadu_epi32(m, p.cast()))
-                };
-                let a = round(hi.as_ptr().add(t));
-                let b = lo.map_or(pad, |l| round(l.as_ptr().add(t)));
-                let w = _mm512_or_si512(_mm512_slli_epi32::<16>(a), b);
+                let load = |p: *const f32| _mm512_maskz_loadu_epi32(m, p.cast());
+                let a = load(hi.as_ptr().add(t));
+                let b = lo.map_or(pad, |l| load(l.as_ptr().add(t)));
+                let w = pairs::join(a, b, cvt);
                 _mm512_mask_storeu_epi32(d.as_mut_ptr().add(t).cast(), m, w);
             }
             t += 16;
@@ -480,7 +480,7 @@ mod avx512 {
     pub(super) unsafe fn pair_planes_row_2(hi: &[f32], lo: Option<&[f32]>, d: &mut [u32]) {
         assert_eq!(hi.len(), 2 * d.len() - 1);
         let evens = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-        let pad = _mm512_set1_epi32(PAD as i32);
+        let (pad, cvt) = (pairs::pad_bits(PAD), pairs::has_cvt());
         let mut t = 0;
         while t < d.len() {
             let n = hi.len() - 2 * t;
@@ -490,11 +490,11 @@ mod avx512 {
                 let even = |p: *const f32| {
                     let a = _mm512_maskz_loadu_epi32(ma, p.add(2 * t).cast());
                     let b = _mm512_maskz_loadu_epi32(mb, p.add(2 * t + 16).cast());
-                    crate::bf16::pairs::avx512::round(_mm512_permutex2var_epi32(a, evens, b))
+                    _mm512_permutex2var_epi32(a, evens, b)
                 };
                 let a = even(hi.as_ptr());
                 let b = lo.map_or(pad, |l| even(l.as_ptr()));
-                let w = _mm512_or_si512(_mm512_slli_epi32::<16>(a), b);
+                let w = pairs::join(a, b, cvt);
                 let m = lanes(d.len() - t);
                 _mm512_mask_storeu_epi32(d.as_mut_ptr().add(t).cast(), m, w);
             }
@@ -515,7 +515,7 @@ mod avx512 {
             // SAFETY: lanes under `m` lie inside both slices.
             unsafe {
                 let u = _mm512_maskz_loadu_epi32(m, src.as_ptr().add(t).cast());
-                let r = crate::bf16::pairs::avx512::round(u);
+                let r = pairs::round(u);
                 _mm512_mask_cvtepi32_storeu_epi16(dst.as_mut_ptr().add(t).cast(), m, r);
             }
             t += 16;
