@@ -108,15 +108,18 @@ pub(crate) mod avx512 {
     /// denormals as zero and quiets NaNs just so), and a word shuffle interleaves them: a
     /// quarter of the instructions. The pair planes' rounding is mostly bound by memory: in
     /// one-thread bf16 inference at 128×171 (`perf`) it took 6.6 % of the samples against 7.9.
+    ///
+    /// # Safety
+    /// With `cvt`, the CPU has AVX512-BF16 (pass [`has_cvt`]).
     #[inline]
     #[target_feature(enable = "avx512f,avx512bw")]
-    pub(crate) fn join(hi: __m512i, lo: __m512i, cvt: bool) -> __m512i {
+    pub(crate) unsafe fn join(hi: __m512i, lo: __m512i, cvt: bool) -> __m512i {
         if !cvt {
             return _mm512_or_si512(_mm512_slli_epi32::<16>(round(hi)), round(lo));
         }
         let both: __m512i;
-        // SAFETY: `cvt` is only set where the CPU has AVX512-BF16; registers only. Lanes 0–15
-        // of the result are `lo` rounded, 16–31 `hi`.
+        // SAFETY: the CPU has AVX512-BF16 (the contract); registers only. Lanes 0–15 of the
+        // result are `lo` rounded, 16–31 `hi`.
         unsafe {
             core::arch::asm!(
                 "vcvtne2ps2bf16 {r}, {a}, {b}",
@@ -158,7 +161,7 @@ pub(crate) mod avx512 {
                 };
                 // SAFETY: lanes l0.. of steps 2p and 2p + 1 (< k) lie inside the panel; the
                 // mask keeps every access inside its step. Both reads precede the store, and
-                // step p ≤ 2p has been read already.
+                // step p ≤ 2p has been read already; `cvt` as this function's contract.
                 unsafe {
                     let hi = _mm512_maskz_loadu_epi32(m, base.add(2 * p * lanes + l0));
                     let lo = if 2 * p + 1 < k {

@@ -427,7 +427,7 @@ mod avx512 {
         while k < r.len() {
             let (ma, mb) = (lanes(r.len() - k), lanes(r.len().saturating_sub(k + 16)));
             // SAFETY: lanes under the masks lie inside `r`; masked-off lanes read as +0,
-            // which rounds to the A pad.
+            // which rounds to the A pad; `cvt` from `has_cvt`.
             unsafe {
                 let load = |m: __mmask16, at: usize| {
                     let v = _mm512_maskz_loadu_ps(m, r.as_ptr().add(at));
@@ -459,7 +459,7 @@ mod avx512 {
         let mut t = 0;
         while t < d.len() {
             let m = lanes(d.len() - t);
-            // SAFETY: lanes under `m` lie inside every slice.
+            // SAFETY: lanes under `m` lie inside every slice; `cvt` from `has_cvt`.
             unsafe {
                 let load = |p: *const f32| _mm512_maskz_loadu_epi32(m, p.cast());
                 let a = load(hi.as_ptr().add(t));
@@ -485,7 +485,8 @@ mod avx512 {
         while t < d.len() {
             let n = hi.len() - 2 * t;
             let (ma, mb) = (lanes(n), lanes(n.saturating_sub(16)));
-            // SAFETY: lanes under the masks lie inside the slices (values 2t .. 2t + n).
+            // SAFETY: lanes under the masks lie inside the slices (values 2t .. 2t + n);
+            // `cvt` from `has_cvt`.
             unsafe {
                 let even = |p: *const f32| {
                     let a = _mm512_maskz_loadu_epi32(ma, p.add(2 * t).cast());
