@@ -343,12 +343,74 @@ pub fn fold_paragraph(choice: &FoldChoice) -> String {
     format!(
         "On the {} frames of held-out recordings it was fitted on: 6-D coverage {:.1} % / {:.1} % \
          of 68.3 % / 95.4 %, Spearman of the calibrated spread vs error {:.2} (translation) / \
-         {:.2} (rotation).",
+         {:.2} (rotation).{}",
         choice.scored.len(),
         100.0 * cov[0],
         100.0 * cov[1],
         spearman(&st, &et),
         spearman(&sr, &er),
+        left_out_sentence(choice),
+    )
+}
+
+/// Each fold's coverage with the weights and scales fitted on the other folds alone (its
+/// recordings met as new ones), and what that spread means for a new set of recordings.
+fn left_out_sentence(choice: &FoldChoice) -> String {
+    let levels = [0.683, 0.954];
+    let covs: Vec<Vec<f64>> = choice
+        .left_out_scored
+        .iter()
+        .filter(|f| !f.is_empty())
+        .map(|f| {
+            let d2: Vec<f64> = f.iter().map(|x| x.mahalanobis().0).collect();
+            coverage(&d2, 6, &levels, choice.calibration.dof)
+        })
+        .collect();
+    if covs.len() < 2 {
+        return String::new();
+    }
+    let each: Vec<String> = covs
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            format!(
+                "fold {}: {:.1} % / {:.1} %",
+                i + 1,
+                100.0 * c[0],
+                100.0 * c[1]
+            )
+        })
+        .collect();
+    let range = |k: usize| {
+        let v = covs.iter().map(|c| c[k]);
+        (
+            v.clone().fold(f64::INFINITY, f64::min),
+            v.fold(0.0, f64::max),
+        )
+    };
+    let ((lo68, hi68), (lo95, hi95)) = (range(0), range(1));
+    // Within 0.1 of nominal at both levels on every fold: the scales carried between sets of
+    // recordings here; otherwise say how far a new set may land.
+    let held = covs
+        .iter()
+        .all(|c| c.iter().zip(levels).all(|(c, p)| (c - p).abs() <= 0.1));
+    let verdict = if held {
+        "every fold within 0.1 of nominal at both levels".to_string()
+    } else {
+        format!(
+            "so on new recordings expect the 68.3 % region to hold anywhere from about {:.0} % \
+             to {:.0} % of frames and the 95.4 % region {:.0} % to {:.0} %: the scale is not \
+             the same from one set of recordings to the next",
+            100.0 * lo68,
+            100.0 * hi68,
+            100.0 * lo95,
+            100.0 * hi95
+        )
+    };
+    format!(
+        " Each fold's recordings scored with the weights and scales fitted on the other folds \
+         alone (as a new scene's would be): 6-D coverage {}; {verdict}.",
+        each.join(", ")
     )
 }
 

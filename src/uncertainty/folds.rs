@@ -103,6 +103,10 @@ pub struct FoldChoice {
     pub candidates: Vec<Candidate>,
     /// The held-out frames under the kept Σ, calibrated.
     pub scored: Vec<Frame>,
+    /// Per fold, its frames under the kept Σ and tail with the novelty weights and scales
+    /// fitted on the *other* folds' frames alone: each fold's recordings met as a new scene's
+    /// would be, so their coverage shows how far it can move between sets of recordings.
+    pub left_out_scored: Vec<Vec<Frame>>,
 }
 
 /// The frames of `f` under `Σ_net + ν² D_w Σ̄ D_w` (`w` None: `Σ_net`), plus M with
@@ -334,11 +338,35 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
         .iter()
         .map(|f| calibration.apply_frame(f))
         .collect();
+    let left_out_scored = (0..folds.len())
+        .map(|j| left_out_frames(folds, j, best.sigma, best.dof))
+        .collect::<Result<_>>()?;
     Ok(FoldChoice {
         calibration,
         sigma: best.sigma,
         weights,
         candidates,
         scored,
+        left_out_scored,
     })
+}
+
+/// Fold `j`'s frames under Σ `kind` and tail `dof`, the novelty weights and the scales fitted
+/// on the other folds.
+fn left_out_frames(
+    folds: &[FoldScores],
+    j: usize,
+    kind: FoldSigma,
+    dof: Option<f64>,
+) -> Result<Vec<Frame>> {
+    let others: Vec<&FoldScores> = (0..folds.len())
+        .filter(|&i| i != j)
+        .map(|i| &folds[i])
+        .collect();
+    let w = fit_weights(&others, kind)?;
+    let cal = Calibration::fit_with(&frames_of(&others, kind, w), dof)?;
+    Ok(under(&folds[j], kind, w)
+        .iter()
+        .map(|f| cal.apply_frame(f))
+        .collect())
 }

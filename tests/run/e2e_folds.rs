@@ -70,6 +70,12 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
         "{out}"
     );
     assert!(out.contains("time: 2 fold runs"), "{out}");
+    // And how each fold does under the other fold's scales alone.
+    assert!(
+        out.contains("Each fold's recordings scored with the weights and scales fitted on the other folds alone")
+            && out.contains("fold 2: "),
+        "{out}"
+    );
     // Each fold run's configuration names what it left out; the final run leaves out nothing.
     let ex = |r: &str| config(&d.join(r))["exclude_recordings"].clone();
     assert_eq!(

@@ -286,3 +286,72 @@ fn calibrations_stored_before_the_neighbour_candidate_still_load() {
     let e = serde_json::from_str::<lieposenet::uncertainty::Calibration>(&bad).unwrap_err();
     assert!(e.to_string().contains("2 or 3 likelihoods"), "{e}");
 }
+
+/// The share of `frames` inside the 6-D region of probability `p` under `dof`.
+fn inside(frames: &[lieposenet::uncertainty::Frame], p: f64, dof: Option<f64>) -> f64 {
+    let d2: Vec<f64> = frames.iter().map(|f| f.mahalanobis().0).collect();
+    lieposenet::uncertainty::coverage(&d2, 6, &[p], dof)[0]
+}
+
+#[test]
+fn each_fold_is_scored_with_scales_from_the_other_folds_and_a_wider_fold_shows_it() {
+    // Folds alike (δ ~ N(0, 2·Σ_net)): each fold, met with the other folds' scales, is about
+    // nominal, and the report says every fold held.
+    let f = folds(400, 2.0, 0.0, 11);
+    let ch = choose(&f).unwrap();
+    assert_eq!(ch.left_out_scored.len(), 3);
+    assert!(ch.left_out_scored.iter().all(|s| s.len() == 400));
+    let dof = ch.calibration.dof;
+    for s in &ch.left_out_scored {
+        let (c68, c95) = (inside(s, 0.683, dof), inside(s, 0.954, dof));
+        assert!(
+            (c68 - 0.683).abs() < 0.08 && (c95 - 0.954).abs() < 0.05,
+            "{c68} {c95}"
+        );
+    }
+    let line = lieposenet::report::uncertainty::fold_paragraph(&ch);
+    assert!(line.contains("every fold within 0.1 of nominal"), "{line}");
+    // Its scales are those fitted on the other two folds alone, not on all three (the
+    // network's Σ is kept here, as in the test above on the same folds).
+    assert_eq!(ch.sigma, FoldSigma::Network);
+    {
+        let others: Vec<_> = [&f[1], &f[2]]
+            .iter()
+            .flat_map(|x| predictive(x, None, false))
+            .collect();
+        let cal = lieposenet::uncertainty::Calibration::fit_with(&others, dof).unwrap();
+        let want: Vec<f64> = predictive(&f[0], None, false)
+            .iter()
+            .map(|x| cal.apply_frame(x).mahalanobis().0)
+            .collect();
+        let got: Vec<f64> = ch.left_out_scored[0]
+            .iter()
+            .map(|x| x.mahalanobis().0)
+            .collect();
+        assert_eq!(got, want);
+        let all = ch.scored[..400].iter().map(|x| x.mahalanobis().0);
+        assert!(all.zip(&got).any(|(a, b)| a != *b));
+    }
+
+    // The third fold's errors twice as wide (its recordings harder than the others): met
+    // with the scales of the first two it is far over-confident, and they, met with scales
+    // that include it, far under-confident. The report gives the range a new set may see.
+    let mut f = folds(400, 2.0, 0.0, 13);
+    for fr in &mut f[2].frames {
+        fr.delta *= 2.0;
+    }
+    let ch = choose(&f).unwrap();
+    let dof = ch.calibration.dof;
+    let c68: Vec<f64> = ch
+        .left_out_scored
+        .iter()
+        .map(|s| inside(s, 0.683, dof))
+        .collect();
+    assert!(c68[2] < 0.35, "{c68:?}");
+    assert!(c68[0] > 0.85 && c68[1] > 0.85, "{c68:?}");
+    let line = lieposenet::report::uncertainty::fold_paragraph(&ch);
+    assert!(
+        line.contains("fold 3: ") && line.contains("expect the 68.3 % region to hold anywhere"),
+        "{line}"
+    );
+}
