@@ -5,6 +5,8 @@ use super::plan::Plan;
 use super::scratch::give_scratch;
 #[cfg(target_arch = "x86_64")]
 use super::simd;
+#[cfg(target_arch = "x86_64")]
+use super::simd512;
 use super::tiles::Tile;
 use super::tiles::{load_tiles, Tiles, Window, PATCH};
 use super::transform::{self, Shape, AMAX, LANES, V, Z};
@@ -229,10 +231,83 @@ fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y:
     );
 }
 
+/// [`input_block_body`]'s AVX2 branch on 16 tiles per group ([`simd512`]): the same values in
+/// the same places. Returns false, doing nothing, unless `nr` is a multiple of 16 (each group
+/// must lie inside one panel).
+///
+/// # Safety
+/// AVX2, FMA, AVX-512F, VL and DQ.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512dq")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn input_block16<K: Shape>(
+    tl: &Tiles,
+    c_in: usize,
+    x: &[f32],
+    t0: usize,
+    nt: usize,
+    nr: usize,
+    npan: usize,
+    xi_stride: usize,
+    v: &mut [f32],
+) -> bool {
+    use simd512::{InGroup16, LANES16};
+    if !nr.is_multiple_of(LANES16) {
+        return false;
+    }
+    let (ah, aw) = (K::AH, K::AW);
+    let (h, w) = (tl.h, tl.w);
+    let plane = h * w;
+    let nbr = npan * nr;
+    let groups: Vec<InGroup16> = (0..nbr)
+        .step_by(LANES16)
+        .map(|j0| {
+            let valid = LANES16.min(nt.saturating_sub(j0));
+            let mut gr = InGroup16 {
+                off: [[0; LANES16]; AMAX],
+                mask: [[0; LANES16]; AMAX],
+            };
+            for l in 0..valid {
+                let (img, oy0, ox0) = tl.locate(t0 + j0 + l);
+                let wn = Window::new(tl, ah, aw, oy0, ox0);
+                let start = ((img * c_in * plane) as isize) + wn.iy0 * w as isize + wn.ix0;
+                let cols = (0..aw).fold(0u8, |m, j| {
+                    let ix = wn.ix0 + j as isize;
+                    if ix >= 0 && ix < w as isize {
+                        m | 1 << j
+                    } else {
+                        m
+                    }
+                });
+                for i in 0..ah {
+                    let iy = wn.iy0 + i as isize;
+                    gr.off[i][l] = start + (i * w) as isize;
+                    if iy >= 0 && iy < h as isize {
+                        gr.mask[i][l] = cols;
+                    }
+                }
+            }
+            gr
+        })
+        .collect();
+    for ci in 0..c_in {
+        let base = x.as_ptr().wrapping_add(ci * plane);
+        for (gi, gr) in groups.iter().enumerate() {
+            let j0 = gi * LANES16;
+            let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
+            assert!(off + (K::T - 1) * xi_stride + LANES16 <= v.len());
+            // SAFETY: AVX-512F, VL, DQ (contract); set mask bits are inside the image planes
+            // of x (masks above); the T stores stay inside v (asserted).
+            unsafe { simd512::input_group16::<K>(base, gr, v.as_mut_ptr().add(off), xi_stride) };
+        }
+    }
+    true
+}
+
 isa_dispatch!(input_block => input_block_body(
     tl: &Tiles, c_in: usize, x: &[f32], t0: usize, nt: usize, nr: usize, npan: usize,
     xi_stride: usize, v: &mut [f32],
-));
+) or input_block16);
 
 /// Stores the transformed tiles `d` of lanes `j0..j0 + lanes` (channel `ci`) into the block's
 /// B panels: `v[ξ · xi_stride + (j / nr · c_in + ci) · nr + j % nr]`.
@@ -387,10 +462,69 @@ fn input_block_body<K: Shape, const S: bool>(
     }
 }
 
+/// [`output_block_body`]'s AVX2 branch (4-wide output tiles) on 16 tiles per group
+/// ([`simd512`]): the same values in the same places. Returns false, doing nothing, unless
+/// the tiles are 4 wide and `nbr` is a multiple of 16.
+///
+/// # Safety
+/// AVX2, FMA, AVX-512F, VL and DQ; `y` as [`output_block_body`] writes it.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512dq")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn output_block16<K: Shape>(
+    tl: &Tiles,
+    c_out: usize,
+    co0: usize,
+    co1: usize,
+    t0: usize,
+    nt: usize,
+    nbr: usize,
+    xi_stride: usize,
+    c: &[f32],
+    y: SendPtr,
+) -> bool {
+    use simd512::{OutGroup16, LANES16};
+    let (mh, mw) = (K::MH, K::MW);
+    if mw != 4 || !nbr.is_multiple_of(LANES16) {
+        return false;
+    }
+    let (oh, ow) = (tl.oh, tl.ow);
+    let plane = oh * ow;
+    for j0 in (0..nt).step_by(LANES16) {
+        let valid = LANES16.min(nt - j0);
+        let mut gr = OutGroup16 {
+            off: [0; LANES16],
+            mask: [[0; LANES16]; 4],
+            whole: valid == LANES16,
+        };
+        for l in 0..valid {
+            let (img, oy0, ox0) = tl.locate(t0 + j0 + l);
+            gr.off[l] = (img * c_out * plane + oy0 * ow + ox0) as isize;
+            gr.whole &= oy0 + mh <= oh && ox0 + mw <= ow;
+            let cols = (1u8 << mw.min(ow - ox0)) - 1;
+            for r in 0..mh.min(oh - oy0) {
+                gr.mask[r][l] = cols;
+            }
+        }
+        assert!(j0 + LANES16 <= nbr && (K::T - 1) * xi_stride + (co1 - co0) * nbr <= c.len());
+        for co in co0..co1 {
+            let src = c[(co - co0) * nbr + j0..].as_ptr();
+            // SAFETY: AVX-512F, VL, DQ (contract); the T reads of 16 floats stay inside c
+            // (asserted); set mask bits are outputs inside plane (img, co) of y, which this
+            // task alone writes for these tiles (tasks are disjoint tile blocks × channel
+            // blocks).
+            unsafe {
+                simd512::output_group16::<K>(src, xi_stride, y.get().add(co * plane), ow, &gr)
+            };
+        }
+    }
+    true
+}
+
 isa_dispatch!(output_block => output_block_body(
     tl: &Tiles, c_out: usize, co0: usize, co1: usize, t0: usize, nt: usize, nbr: usize,
     xi_stride: usize, c: &[f32], y: SendPtr,
-));
+) or output_block16);
 
 /// Output transform of the GEMM block `c` (`c[(ξ · rows + co - co0) · nbr + j]`) into `y`
 /// for channels `co0..co1` and tiles `t0 .. t0 + nt`.

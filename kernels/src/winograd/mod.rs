@@ -49,12 +49,15 @@
 //! Layout: `tiles` (tile sizes, the output tiling, input windows and the padded input copy),
 //! `weights` (the weight transform into packed A panels), `forward` (forward and
 //! backward-data), `backward_weight`, `cost_model` ([`choose`]), `scratch` (the cached `U` /
-//! `dU` buffer), `transform` (the matrices) and `simd` (AVX register moves).
+//! `dU` buffer), `transform` (the matrices), `simd` (AVX register moves) and `simd512` (the
+//! forward and backward-data transforms on 16 tiles at once, for the AVX-512 path).
 //!
 //! SIMD dispatch: the data-movement bodies are generic over `const S: bool` and defined through
 //! `isa_dispatch!`, which runs their AVX2 + FMA build exactly when the microkernel's path
 //! [`Isa::simd`] allows it (the crate's one ISA decision, so `LIEPOSENET_ISA=portable` keeps
-//! every loop here scalar).
+//! every loop here scalar). On the AVX-512 path the forward and backward-data transforms run
+//! their 16-tile build instead (`wide_input`): 1.4–2.0× faster on ResNet34's F4 layers and
+//! 1.4–1.5× on the F2 ones at 256 channels, alike on the 512-channel ones (docs/benchmarks.md).
 
 /// Runs `$f::<S>($args)` for the [`transform::Shape`] of `$tile`.
 macro_rules! by_tile {
@@ -83,13 +86,36 @@ fn simd_for(isa: Isa) -> bool {
     isa.simd()
 }
 
+/// Whether the forward and backward-data transforms run on 16 tiles at once ([`simd512`]): on
+/// the AVX-512 path of a CPU with AVX-512F, VL and DQ (`Isa::Avx512` itself asks only for
+/// AVX-512F; every AVX-512 CPU we target has all three). Elsewhere they run on 8.
+#[cfg(target_arch = "x86_64")]
+fn wide_input(isa: Isa) -> bool {
+    simd_for(isa)
+        && matches!(isa, Isa::Avx512)
+        && is_x86_feature_detected!("avx512vl")
+        && is_x86_feature_detected!("avx512dq")
+}
+
 /// Defines `$name::<K>(isa, args..)`, which runs the `#[inline(always)]` body `$body::<K>`
 /// compiled for AVX2 + FMA on the AVX2 and AVX-512 paths, so the 8-lane loops of the transforms
 /// become ymm code. (Compiled for AVX-512 instead, LLVM turns the F4 transposes into gathers and
 /// scatters, which measured 1.5–2× slower.) The transforms use no FMA contraction, so every
 /// variant gives the same bits.
+/// The form with `or $wide` first offers the call to `$wide::<K>(args..)` (an `unsafe fn`
+/// needing AVX-512F, VL and DQ, which returns false where its shape does not suit it) wherever
+/// [`wide_input`] holds.
 macro_rules! isa_dispatch {
     ($name:ident => $body:ident ($($arg:ident : $ty:ty),* $(,)?)) => {
+        isa_dispatch!(@ $name => $body ($($arg : $ty),*), |_isa| false);
+    };
+    ($name:ident => $body:ident ($($arg:ident : $ty:ty),* $(,)?) or $wide:ident) => {
+        isa_dispatch!(@ $name => $body ($($arg : $ty),*), |isa| {
+            // SAFETY: `wide_input` checked AVX-512F, VL and DQ.
+            $crate::winograd::wide_input(isa) && unsafe { $wide::<K>($($arg),*) }
+        });
+    };
+    (@ $name:ident => $body:ident ($($arg:ident : $ty:ty),*), $try_wide:expr) => {
         #[allow(clippy::too_many_arguments)]
         fn $name<K: Shape>(isa: $crate::micro::Isa, $($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
@@ -98,6 +124,10 @@ macro_rules! isa_dispatch {
                 #[allow(clippy::too_many_arguments)]
                 unsafe fn v256<K: Shape>($($arg: $ty),*) {
                     $body::<K, true>($($arg),*)
+                }
+                #[allow(clippy::redundant_closure_call)]
+                if $crate::winograd::simd_for(isa) && ($try_wide)(isa) {
+                    return;
                 }
                 if $crate::winograd::simd_for(isa) {
                     // SAFETY: the CPU supports AVX2 and FMA (`Isa::simd` checks it).
@@ -117,6 +147,8 @@ mod plan;
 mod scratch;
 #[cfg(target_arch = "x86_64")]
 mod simd;
+#[cfg(target_arch = "x86_64")]
+mod simd512;
 #[cfg(test)]
 mod tests;
 mod tiles;
