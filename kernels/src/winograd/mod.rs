@@ -93,8 +93,20 @@ fn simd_for(isa: Isa) -> bool {
 fn wide_input(isa: Isa) -> bool {
     simd_for(isa)
         && matches!(isa, Isa::Avx512)
+        && !NARROW.load(std::sync::atomic::Ordering::Relaxed)
         && is_x86_feature_detected!("avx512vl")
         && is_x86_feature_detected!("avx512dq")
+}
+
+/// Set by [`force_narrow_transforms`].
+static NARROW: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Runs the forward and backward-data transforms on 8 tiles at once even on the AVX-512 path
+/// (the same bits), so that `benches/winograd_lanes.rs` can time both builds call by call in
+/// one process. Process-wide; not for other use.
+#[doc(hidden)]
+pub fn force_narrow_transforms(on: bool) {
+    NARROW.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// Defines `$name::<K>(isa, args..)`, which runs the `#[inline(always)]` body `$body::<K>`
