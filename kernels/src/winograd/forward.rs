@@ -231,6 +231,24 @@ fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y:
     );
 }
 
+/// Tile `t`'s input window for the masked loads of the SIMD input transforms: the offset of
+/// its top-left element from x's first (possibly in the padding, so possibly negative), the bit
+/// mask of its αw columns that lie inside the image (bit `j`: column `j`), and which of its αh
+/// rows do.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn window_masks<K: Shape>(tl: &Tiles, c_in: usize, t: usize) -> (isize, u8, [bool; AMAX]) {
+    let (ah, aw, h, w) = (K::AH, K::AW, tl.h as isize, tl.w as isize);
+    let (img, oy0, ox0) = tl.locate(t);
+    let wn = Window::new(tl, ah, aw, oy0, ox0);
+    let start = (img * c_in * tl.h * tl.w) as isize + wn.iy0 * w + wn.ix0;
+    let cols = (0..aw)
+        .filter(|&j| (0..w).contains(&(wn.ix0 + j as isize)))
+        .fold(0u8, |m, j| m | 1 << j);
+    let rows = std::array::from_fn(|i| i < ah && (0..h).contains(&(wn.iy0 + i as isize)));
+    (start, cols, rows)
+}
+
 /// [`input_block_body`]'s AVX2 branch on 16 tiles per group ([`simd512`]): the same values in
 /// the same places. Returns false, doing nothing, unless `nr` is a multiple of 16 (each group
 /// must lie inside one panel).
@@ -255,7 +273,7 @@ unsafe fn input_block16<K: Shape>(
     if !nr.is_multiple_of(LANES16) {
         return false;
     }
-    let (ah, aw) = (K::AH, K::AW);
+    let ah = K::AH;
     let (h, w) = (tl.h, tl.w);
     let plane = h * w;
     let nbr = npan * nr;
@@ -268,21 +286,10 @@ unsafe fn input_block16<K: Shape>(
                 mask: [[0; LANES16]; AMAX],
             };
             for l in 0..valid {
-                let (img, oy0, ox0) = tl.locate(t0 + j0 + l);
-                let wn = Window::new(tl, ah, aw, oy0, ox0);
-                let start = ((img * c_in * plane) as isize) + wn.iy0 * w as isize + wn.ix0;
-                let cols = (0..aw).fold(0u8, |m, j| {
-                    let ix = wn.ix0 + j as isize;
-                    if ix >= 0 && ix < w as isize {
-                        m | 1 << j
-                    } else {
-                        m
-                    }
-                });
-                for i in 0..ah {
-                    let iy = wn.iy0 + i as isize;
+                let (start, cols, rows) = window_masks::<K>(tl, c_in, t0 + j0 + l);
+                for (i, &inside) in rows.iter().enumerate().take(ah) {
                     gr.off[i][l] = start + (i * w) as isize;
-                    if iy >= 0 && iy < h as isize {
+                    if inside {
                         gr.mask[i][l] = cols;
                     }
                 }
@@ -379,21 +386,11 @@ fn input_block_body<K: Shape, const S: bool>(
                     mask: [[[0; LANES]; LANES]; AMAX],
                 };
                 for l in 0..valid {
-                    let (img, oy0, ox0) = tl.locate(t0 + j0 + l);
-                    let wn = Window::new(tl, ah, aw, oy0, ox0);
-                    let start = ((img * c_in * plane) as isize) + wn.iy0 * w as isize + wn.ix0;
-                    let cols: [i32; LANES] = std::array::from_fn(|j| {
-                        let ix = wn.ix0 + j as isize;
-                        if j < aw && ix >= 0 && ix < w as isize {
-                            -1
-                        } else {
-                            0
-                        }
-                    });
-                    for i in 0..ah {
-                        let iy = wn.iy0 + i as isize;
+                    let (start, bits, rows) = window_masks::<K>(tl, c_in, t0 + j0 + l);
+                    let cols: [i32; LANES] = std::array::from_fn(|j| -i32::from(bits >> j & 1));
+                    for (i, &inside) in rows.iter().enumerate().take(ah) {
                         gr.off[i][l] = start + (i * w) as isize;
-                        if iy >= 0 && iy < h as isize {
+                        if inside {
                             gr.mask[i][l] = cols;
                         }
                     }
