@@ -104,7 +104,7 @@ pub struct FoldChoice {
     /// The held-out frames under the kept Σ, calibrated.
     pub scored: Vec<Frame>,
     /// Per fold, its frames under the kept Σ and tail with the novelty weights and scales
-    /// fitted on the *other* folds' frames alone: each fold's recordings met as a new scene's
+    /// fitted on the *other* folds' frames alone (those the choice scored it with): each fold's recordings met as a new scene's
     /// would be, so their coverage shows how far it can move between sets of recordings.
     pub left_out_scored: Vec<Vec<Frame>>,
 }
@@ -242,8 +242,10 @@ fn kinds(folds: &[FoldScores]) -> Vec<FoldSigma> {
 }
 
 /// Mean NLL per frame of each fold's frames under every candidate fitted on the other folds,
-/// in the order of [`choose`]'s `candidates`.
-fn left_out(folds: &[FoldScores]) -> Result<Vec<Candidate>> {
+/// in the order of [`choose`]'s `candidates`, and those frames, calibrated so
+/// (`[candidate][fold]`).
+#[allow(clippy::type_complexity)]
+fn left_out(folds: &[FoldScores]) -> Result<(Vec<Candidate>, Vec<Vec<Vec<Frame>>>)> {
     let kinds = kinds(folds);
     let mut cands: Vec<Candidate> = kinds
         .iter()
@@ -256,6 +258,7 @@ fn left_out(folds: &[FoldScores]) -> Result<Vec<Candidate>> {
         })
         .collect();
     let mut counts = vec![0usize; cands.len()];
+    let mut scored_by = vec![Vec::with_capacity(folds.len()); cands.len()];
     for j in 0..folds.len() {
         let others: Vec<&FoldScores> = (0..folds.len())
             .filter(|&i| i != j)
@@ -265,7 +268,7 @@ fn left_out(folds: &[FoldScores]) -> Result<Vec<Candidate>> {
             .iter()
             .map(|&k| Ok((k, fit_weights(&others, k)?)))
             .collect::<Result<_>>()?;
-        for (c, n) in cands.iter_mut().zip(&mut counts) {
+        for ((c, n), by_fold) in cands.iter_mut().zip(&mut counts).zip(&mut scored_by) {
             let w = ws.iter().find(|(k, _)| *k == c.sigma).expect("weights").1;
             let cal = Calibration::fit_with(&frames_of(&others, c.sigma, w), c.dof)?;
             let scored: Vec<Frame> = under(&folds[j], c.sigma, w)
@@ -275,6 +278,7 @@ fn left_out(folds: &[FoldScores]) -> Result<Vec<Candidate>> {
             let (s, m) = nll(&scored, c.dof);
             c.nll += s;
             *n += m;
+            by_fold.push(scored);
         }
     }
     for (c, &n) in cands.iter_mut().zip(&counts) {
@@ -285,7 +289,7 @@ fn left_out(folds: &[FoldScores]) -> Result<Vec<Candidate>> {
         }
         c.nll /= n as f64;
     }
-    Ok(cands)
+    Ok((cands, scored_by))
 }
 
 /// The candidate with the lowest left-out NLL, fitted on every fold's frames. Needs at least
@@ -310,10 +314,12 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
             "fold scores: one neighbour moment per frame expected".into(),
         ));
     }
-    let candidates = left_out(folds)?;
-    let best = *candidates
+    let (candidates, mut scored_left_out) = left_out(folds)?;
+    let (bi, best) = candidates
         .iter()
-        .min_by(|a, b| a.nll.total_cmp(&b.nll))
+        .copied()
+        .enumerate()
+        .min_by(|a, b| a.1.nll.total_cmp(&b.1.nll))
         .expect("candidates");
     let best_of = |sigma: FoldSigma| {
         candidates
@@ -338,9 +344,7 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
         .iter()
         .map(|f| calibration.apply_frame(f))
         .collect();
-    let left_out_scored = (0..folds.len())
-        .map(|j| left_out_frames(folds, j, best.sigma, best.dof))
-        .collect::<Result<_>>()?;
+    let left_out_scored = scored_left_out.swap_remove(bi);
     Ok(FoldChoice {
         calibration,
         sigma: best.sigma,
@@ -349,24 +353,4 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
         scored,
         left_out_scored,
     })
-}
-
-/// Fold `j`'s frames under Σ `kind` and tail `dof`, the novelty weights and the scales fitted
-/// on the other folds.
-fn left_out_frames(
-    folds: &[FoldScores],
-    j: usize,
-    kind: FoldSigma,
-    dof: Option<f64>,
-) -> Result<Vec<Frame>> {
-    let others: Vec<&FoldScores> = (0..folds.len())
-        .filter(|&i| i != j)
-        .map(|i| &folds[i])
-        .collect();
-    let w = fit_weights(&others, kind)?;
-    let cal = Calibration::fit_with(&frames_of(&others, kind, w), dof)?;
-    Ok(under(&folds[j], kind, w)
-        .iter()
-        .map(|f| cal.apply_frame(f))
-        .collect())
 }

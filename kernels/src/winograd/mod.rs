@@ -56,8 +56,8 @@
 //! `isa_dispatch!`, which runs their AVX2 + FMA build exactly when the microkernel's path
 //! [`Isa::simd`] allows it (the crate's one ISA decision, so `LIEPOSENET_ISA=portable` keeps
 //! every loop here scalar). On the AVX-512 path the forward and backward-data transforms run
-//! their 16-tile build instead (`wide_input`): 1.4–2.0× faster on ResNet34's F4 layers and
-//! 1.4–1.5× on the F2 ones at 256 channels, alike on the 512-channel ones (docs/benchmarks.md).
+//! their 16-tile build instead (`wide_input`): 1.1–2.0× faster on ResNet34's F4 layers, as
+//! fast on the 512-channel F2 ones (`benches/winograd_lanes.rs`, docs/benchmarks.md).
 
 /// Runs `$f::<S>($args)` for the [`transform::Shape`] of `$tile`.
 macro_rules! by_tile {
