@@ -91,8 +91,8 @@ fn simd_for(isa: Isa) -> bool {
 /// AVX-512F; every AVX-512 CPU we target has all three). Elsewhere they run on 8.
 #[cfg(target_arch = "x86_64")]
 fn wide_input(isa: Isa) -> bool {
-    simd_for(isa)
-        && matches!(isa, Isa::Avx512)
+    // Asked only where `simd_for(isa)` holds (inside `isa_dispatch!`).
+    matches!(isa, Isa::Avx512)
         && !NARROW.load(std::sync::atomic::Ordering::Relaxed)
         && is_x86_feature_detected!("avx512vl")
         && is_x86_feature_detected!("avx512dq")
@@ -137,11 +137,11 @@ macro_rules! isa_dispatch {
                 unsafe fn v256<K: Shape>($($arg: $ty),*) {
                     $body::<K, true>($($arg),*)
                 }
-                #[allow(clippy::redundant_closure_call)]
-                if $crate::winograd::simd_for(isa) && ($try_wide)(isa) {
-                    return;
-                }
                 if $crate::winograd::simd_for(isa) {
+                    #[allow(clippy::redundant_closure_call)]
+                    if ($try_wide)(isa) {
+                        return;
+                    }
                     // SAFETY: the CPU supports AVX2 and FMA (`Isa::simd` checks it).
                     return unsafe { v256::<K>($($arg),*) };
                 }
