@@ -404,8 +404,9 @@ fn bf16_winograd_is_bf16_accurate_and_bit_identical_across_paths() {
 
 /// The per-layer, per-pass choice of `--precision bf16` (the crate's dispatch under
 /// `set_precision`): a 3×3 stride-1 forward (and its backward-data, run as a forward) runs
-/// bf16 direct where that is modelled faster than its f32 tile (layer 1, layer 4's 2×3 and
-/// 4×6 planes) and keeps f32 Winograd where not (layer 3 at 256×341); backward-data stays off
+/// bf16 direct where that is modelled faster than its f32 tile (layer 1 at 64×85, layer 4's
+/// 2×3 and 4×6 planes) and keeps f32 Winograd where not (layer 1 at 128×171, layer 3 at
+/// 256×341); backward-data stays off
 /// the flipped-kernel route where the weights outnumber the pixels (layer 4 at 64×85 and
 /// 128×171), and backward-weight keeps f32 Winograd; strided 3×3 forwards take the bf16 kernel
 /// however few their columns, 1×1 ones from 512. The dispatched forward and prepared
@@ -427,6 +428,7 @@ fn bf16_precision_chooses_per_layer_and_pass() {
     let l4_128 = conv_square(32, 512, (4, 6), 512, (3, 1, 1));
     let l3_256 = conv_square(16, 256, (16, 22), 256, (3, 1, 1));
     let l1_128 = conv_square(32, 64, (32, 43), 64, (3, 1, 1));
+    let l1_64 = conv_square(32, 64, (16, 22), 64, (3, 1, 1));
     let strided_b1 = conv_square(1, 256, (16, 22), 512, (3, 2, 1));
     let one_few = conv_square(32, 128, (8, 11), 256, (1, 2, 0));
     let one_fewer = conv_square(32, 256, (4, 6), 512, (1, 2, 0));
@@ -436,6 +438,7 @@ fn bf16_precision_chooses_per_layer_and_pass() {
         &l4_128,
         &l3_256,
         &l1_128,
+        &l1_64,
         &strided_b1,
         &one_few,
         &one_many,
@@ -450,6 +453,8 @@ fn bf16_precision_chooses_per_layer_and_pass() {
         "bf16 direct / direct / wino F2x3",
         // Backward-data as the forward of the flipped kernel from 1 pixel per channel.
         "bf16 direct / bf16 direct / wino F4x3",
+        "wino F4 / wino F4 / wino F4",
+        // f32 F4 on the 16-tile transforms, modelled (and measured) faster than bf16 direct.
         "wino F4 / wino F4 / wino F4",
         // Backward-data as the forward of the flipped kernel, modelled faster than F4.
         "bf16 direct / bf16 direct / wino F4",

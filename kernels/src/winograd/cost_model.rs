@@ -3,6 +3,7 @@
 use super::forward::FwdPlan;
 use super::plan::supports;
 use super::tiles::Tile;
+use super::wide::wide_input;
 use crate::geom::Conv2dGeom;
 use crate::micro::Micro;
 
@@ -35,10 +36,33 @@ mod model {
     pub const DIRECT_NS_PER_FLOP: f64 = 0.00525;
     /// Direct backward-weight, per FLOP.
     pub const DIRECT_BW_NS_PER_FLOP: f64 = 0.00533;
+    /// The forward and backward-data transforms' cost on 16 tiles at once against 8 (`wide`),
+    /// fitted with the other constants held (and the machine's speed against them, 1.07) to
+    /// 240 timings of every tile on ResNet34's 3×3 stride-1 layers at 64×85, 128×171 (batch
+    /// 32) and 256×341 (batch 16), four passes, 2 threads, on an AMD EPYC (lscpu family 26
+    /// model 2, AVX-512): `kernels/benches/winograd_fit.rs`, `benches/winograd_fit.py`. The
+    /// Winograd timings' median relative error fell from 0.19 to 0.13 with it.
+    pub const WIDE_TRANSFORM_FACTOR: f64 = 0.51;
 }
 
-/// Modelled time (ns) of one pass by Winograd with `tile`.
-fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
+/// Modelled time (ns) of one pass by Winograd with `tile` on `micro`.
+fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, micro: &Micro) -> f64 {
+    let [gemm, data, weights] = terms(g, pass, tile, micro.mr, micro.nr);
+    // The forward's and backward-data's transforms (inference's too) run on 16 tiles at once
+    // on the AVX-512 path: the model's data cost scaled by what that build measured.
+    let wide = pass != Pass::BackwardWeight && wide_input(micro.isa);
+    gemm + data
+        * if wide {
+            model::WIDE_TRANSFORM_FACTOR
+        } else {
+            1.0
+        }
+        + weights
+}
+
+/// The model's three terms (ns) of one pass by Winograd with `tile`: the GEMMs, the data
+/// transforms (as the 8-tile build runs them) and the weight transform.
+fn terms(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> [f64; 3] {
     let t = tile.points() as f64;
     // Backward-data is the forward conv from c_out to c_in producing the h × w plane.
     let (ci, co, oh, ow) = match pass {
@@ -67,28 +91,44 @@ fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> f64 {
         Pass::Inference => 0.0,
         _ => t * (ci * co) as f64,
     };
-    gemm * model::WINO_NS_PER_FLOP
-        + data * model::NS_PER_TRANSFORMED
-        + weights * model::NS_PER_WEIGHT_VALUE
+    [
+        gemm * model::WINO_NS_PER_FLOP,
+        data * model::NS_PER_TRANSFORMED,
+        weights * model::NS_PER_WEIGHT_VALUE,
+    ]
+}
+
+/// [`modelled_ns`]'s three terms (ns) for `tile` on the active kernel, with the data
+/// transforms' term as the 8-tile build runs them, and whether the 16-tile build runs them
+/// (where [`modelled_ns`] scales that term): what `benches/winograd_fit.py` fits the factor to.
+pub fn modelled_terms(g: &Conv2dGeom, pass: Pass, tile: Tile) -> ([f64; 3], bool) {
+    let micro = pass_micro(g, pass, Some(tile));
+    (
+        terms(g, pass, tile, micro.mr, micro.nr),
+        pass != Pass::BackwardWeight && wide_input(micro.isa),
+    )
 }
 
 /// The model's time (ns) for one pass of `g` by Winograd with `tile` on the active kernel,
 /// or by the f32 direct kernel (`None`): what [`choose`] compares (for the bf16 choice and
 /// benches).
 pub fn modelled_ns(g: &Conv2dGeom, pass: Pass, tile: Option<Tile>) -> f64 {
-    // The kernel each pass runs a tile on: backward-weight's columns are c_in, inference's
-    // (`conv_core_u`) the tiles; `for_columns` picks the kernel that suits them.
-    let micro = match pass {
+    match tile {
+        Some(t) => cost(g, pass, t, pass_micro(g, pass, tile)),
+        None => direct_cost(g, pass),
+    }
+}
+
+/// The kernel each pass runs a tile on: backward-weight's columns are c_in, inference's
+/// (`conv_core_u`) the tiles; `for_columns` picks the kernel that suits them.
+fn pass_micro(g: &Conv2dGeom, pass: Pass, tile: Option<Tile>) -> &'static Micro {
+    match pass {
         Pass::BackwardWeight => Micro::active().for_columns(g.c_in),
         Pass::Inference => {
             let t = tile.map_or(0, |t| t.count(g.out_h(), g.out_w()));
             Micro::active().for_columns(g.n * t)
         }
         _ => Micro::active(),
-    };
-    match tile {
-        Some(t) => cost(g, pass, t, micro.mr, micro.nr),
-        None => direct_cost(g, pass),
     }
 }
 
@@ -96,17 +136,19 @@ pub fn modelled_ns(g: &Conv2dGeom, pass: Pass, tile: Option<Tile>) -> f64 {
 /// (weights packed once) in the model's units, also for a stride-1 backward-data run as the
 /// forward of its flipped kernel (`conv::backward_data_as_forward`); where a stride-1 layer runs
 /// as an implicit GEMM its multiplies include the dropped padding columns,
-/// and by pixels count only the kernel rows its tiles run (`conv::implicit_overhead`). A least-squares fit (relative error weighting) to 46 timings
-/// of the 3×3 stride-1 layers of ResNet34 (forward, inference and backward-data at 64×85 and
-/// 128×171 batch 32, 256×341 batch 16 and 1; 2 threads, `vdpbf16ps`) on an AMD EPYC (lscpu
-/// family 26 model 2), the fastest of 3 runs each, divided by the median ratio of that
-/// machine's Winograd timings to [`modelled_ns`] (0.98, in a slow hour of the host; backward-data's alone 1.01× the
-/// forward's, so one set serves both): `kernels/benches/bf16_fit.rs` and
-/// `benches/bf16_fit.py`. Per FLOP, per weight packed, per input value rounded.
+/// and by pixels count only the kernel rows its tiles run (`conv::implicit_overhead`). A
+/// least-squares fit (relative error weighting, each layer weighted by how many times ResNet34
+/// runs it) to 46 timings of the 3×3 stride-1 layers of ResNet34 (forward, inference and
+/// backward-data at 64×85 and 128×171 batch 32, 256×341 batch 16 and 1; 2 threads,
+/// `vdpbf16ps`) on an AMD EPYC (lscpu family 26 model 2), the fastest of 3 runs each, divided
+/// by the median ratio of that machine's Winograd timings to [`modelled_ns`] (0.975, with the
+/// 16-tile transforms' factor; backward-data's alone 1.01× the forward's, so one set serves
+/// both): `kernels/benches/bf16_fit.rs` and `benches/bf16_fit.py`. Per FLOP, per weight
+/// packed, per input value rounded.
 pub fn bf16_direct_ns(g: &Conv2dGeom, pass: Pass) -> f64 {
-    const NS_PER_FLOP: f64 = 0.001587;
-    const NS_PER_WEIGHT: f64 = 0.793;
-    const NS_PER_INPUT: f64 = 0.753;
+    const NS_PER_FLOP: f64 = 0.001527;
+    const NS_PER_WEIGHT: f64 = 0.690;
+    const NS_PER_INPUT: f64 = 0.599;
     let weights = match pass {
         Pass::Inference => 0.0,
         _ => (g.c_out * g.c_in * g.kh * g.kw) as f64,

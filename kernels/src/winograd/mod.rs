@@ -56,7 +56,7 @@
 //! `isa_dispatch!`, which runs their AVX2 + FMA build exactly when the microkernel's path
 //! [`Isa::simd`] allows it (the crate's one ISA decision, so `LIEPOSENET_ISA=portable` keeps
 //! every loop here scalar). On the AVX-512 path the forward and backward-data transforms run
-//! their 16-tile build instead (`wide_input`): 1.1–2.0× faster on ResNet34's F4 layers, as
+//! their 16-tile build instead (`wide`): 1.1–2.0× faster on ResNet34's F4 layers, as
 //! fast on the 512-channel F2 ones (`benches/winograd_lanes.rs`, docs/benchmarks.md).
 
 /// Runs `$f::<S>($args)` for the [`transform::Shape`] of `$tile`.
@@ -86,29 +86,6 @@ fn simd_for(isa: Isa) -> bool {
     isa.simd()
 }
 
-/// Whether the forward and backward-data transforms run on 16 tiles at once ([`simd512`]): on
-/// the AVX-512 path of a CPU with AVX-512F, VL and DQ (`Isa::Avx512` itself asks only for
-/// AVX-512F; every AVX-512 CPU we target has all three). Elsewhere they run on 8.
-#[cfg(target_arch = "x86_64")]
-fn wide_input(isa: Isa) -> bool {
-    // Asked only where `simd_for(isa)` holds (inside `isa_dispatch!`).
-    matches!(isa, Isa::Avx512)
-        && !NARROW.load(std::sync::atomic::Ordering::Relaxed)
-        && is_x86_feature_detected!("avx512vl")
-        && is_x86_feature_detected!("avx512dq")
-}
-
-/// Set by [`force_narrow_transforms`].
-static NARROW: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-/// Runs the forward and backward-data transforms on 8 tiles at once even on the AVX-512 path
-/// (the same bits), so that `benches/winograd_lanes.rs` can time both builds call by call in
-/// one process. Process-wide; not for other use.
-#[doc(hidden)]
-pub fn force_narrow_transforms(on: bool) {
-    NARROW.store(on, std::sync::atomic::Ordering::Relaxed);
-}
-
 /// Defines `$name::<K>(isa, args..)`, which runs the `#[inline(always)]` body `$body::<K>`
 /// compiled for AVX2 + FMA on the AVX2 and AVX-512 paths, so the 8-lane loops of the transforms
 /// become ymm code. (Compiled for AVX-512 instead, LLVM turns the F4 transposes into gathers and
@@ -116,7 +93,7 @@ pub fn force_narrow_transforms(on: bool) {
 /// variant gives the same bits.
 /// The form with `or $wide` first offers the call to `$wide::<K>(args..)` (an `unsafe fn`
 /// needing AVX-512F, VL and DQ, which returns false where its shape does not suit it) wherever
-/// [`wide_input`] holds.
+/// [`wide::wide_input`] holds.
 macro_rules! isa_dispatch {
     ($name:ident => $body:ident ($($arg:ident : $ty:ty),* $(,)?)) => {
         isa_dispatch!(@ $name => $body ($($arg : $ty),*), |_isa| false);
@@ -124,7 +101,7 @@ macro_rules! isa_dispatch {
     ($name:ident => $body:ident ($($arg:ident : $ty:ty),* $(,)?) or $wide:ident) => {
         isa_dispatch!(@ $name => $body ($($arg : $ty),*), |isa| {
             // SAFETY: `wide_input` checked AVX-512F, VL and DQ.
-            $crate::winograd::wide_input(isa) && unsafe { $wide::<K>($($arg),*) }
+            $crate::winograd::wide::wide_input(isa) && unsafe { $wide::<K>($($arg),*) }
         });
     };
     (@ $name:ident => $body:ident ($($arg:ident : $ty:ty),*), $try_wide:expr) => {
@@ -166,12 +143,14 @@ mod tests;
 mod tiles;
 mod transform;
 mod weights;
+mod wide;
 
 pub use backward_weight::{backward_weight, BW_CHUNK_BUDGET};
-pub use cost_model::{bf16_direct_ns, choose, modelled_ns, Pass};
+pub use cost_model::{bf16_direct_ns, choose, modelled_ns, modelled_terms, Pass};
 pub use forward::{backward_data, forward, BLOCK_BUDGET};
 pub use plan::{supports, Plan};
 pub use scratch::release_scratch;
 pub use tiles::Tile;
+pub use wide::force_narrow_transforms;
 
 use crate::micro::Isa;
