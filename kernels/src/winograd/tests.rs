@@ -70,6 +70,8 @@ fn simd_data_movement_equals_scalar() {
             (3, 5, 9, 7, 11, 1),
             (1, 9, 8, 8, 8, 0),
             (2, 8, 6, 13, 16, 2),
+            // More channels than one stage of the weight transform, and a partial stage.
+            (1, 37, 6, 7, 9, 1),
         ] {
             let g = conv3x3(n, c_in, (h, w), c_out, (p, p));
             let (x, wt, dy) = (fill(g.x_len(), 1), fill(g.w_len(), 2), fill(g.y_len(), 3));

@@ -196,8 +196,15 @@ unsafe fn weight_group_simd<K: Shape>(wt: &Weights, tg: &TapGroup, up: &mut [f32
         (tg.last as u64) < i32::MAX as u64,
         "winograd: weights too large to gather"
     );
-    // 8 lanes inside one panel row (AVX-512's mr = 8) go straight to U; AVX2's
-    // mr = 6 through a buffer, `lanes` floats per ξ.
+    // 8 lanes that fill a panel row (AVX-512's mr = 8) of a tile with 30 or 36 points are
+    // staged for `STAGE` channels at a time and then copied out per ξ as one run of
+    // `STAGE · 8` floats (with 16 or 20 points the copy cost more than it saved: 2–12 %
+    // slower); the other lanes go straight to U, and AVX2's mr = 6 through a buffer, `lanes`
+    // floats per ξ.
+    if c0 == 0 && mr == LANES && K::T >= 30 {
+        // SAFETY: AVX2 + FMA (contract).
+        return unsafe { weight_group_staged::<K>(wt, tg, idx, mask, sc, up) };
+    }
     let direct = c0 + LANES <= mr;
     let mut buf = [0.0f32; AMAX * AMAX * LANES];
     for ci in 0..c_in {
@@ -225,6 +232,66 @@ unsafe fn weight_group_simd<K: Shape>(wt: &Weights, tg: &TapGroup, up: &mut [f32
             for xi in 0..K::T {
                 let o = xi * c_in * mr + off;
                 up[o..o + tg.lanes].copy_from_slice(&buf[xi * LANES..][..tg.lanes]);
+            }
+        }
+    }
+}
+
+/// Channels per stage of [`weight_group_staged`]: 36 · 16 · 8 floats (18 KiB) stay in L1.
+#[cfg(target_arch = "x86_64")]
+const STAGE: usize = 16;
+
+/// [`weight_group_simd`] where the 8 lanes are a whole panel row (`mr` = 8): `STAGE`
+/// channels are transformed into a buffer laid out as the panel (ξ, channel, lane), then each
+/// ξ's run is copied out whole. Written straight to U, each channel's T stores land `c_in · 8`
+/// floats apart, T streams of half cache lines: on 256 channels (F4, 9.4 MB of U) that took a
+/// quarter of a forward at one thread, stalled on the stores (a ninth, staged).
+///
+/// # Safety
+/// As [`weight_group_simd`].
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn weight_group_staged<K: Shape>(
+    wt: &Weights,
+    tg: &TapGroup,
+    idx: core::arch::x86_64::__m256i,
+    mask: core::arch::x86_64::__m256,
+    sc: Option<core::arch::x86_64::__m256>,
+    up: &mut [f32],
+) {
+    let c_in = tg.c_in;
+    let mut buf = [0.0f32; AMAX * AMAX * STAGE * LANES];
+    assert!((K::T - 1) * c_in * LANES + c_in * LANES <= up.len());
+    for c in (0..c_in).step_by(STAGE) {
+        let n = STAGE.min(c_in - c);
+        for ci in c..c + n {
+            // SAFETY: AVX2 + FMA (contract); every unmasked tap is ≤ `last` < len
+            // (`TapGroup::new`); the T stores of 8 floats at ξ · STAGE · 8 + (ci − c) · 8
+            // stay inside `buf`.
+            unsafe {
+                simd::weight_group::<K>(
+                    wt.w.as_ptr().add(ci * tg.s_ci + tg.off0),
+                    idx,
+                    mask,
+                    tg.s_k,
+                    sc,
+                    buf.as_mut_ptr().add((ci - c) * LANES),
+                    STAGE * LANES,
+                )
+            };
+        }
+        for xi in 0..K::T {
+            let o = (xi * c_in + c) * LANES;
+            let (src, dst) = (
+                &buf[xi * STAGE * LANES..][..n * LANES],
+                &mut up[o..o + n * LANES],
+            );
+            for (d, s) in dst.chunks_exact_mut(LANES).zip(src.chunks_exact(LANES)) {
+                // SAFETY: AVX2 (contract); both chunks are LANES floats long.
+                unsafe {
+                    use core::arch::x86_64::*;
+                    _mm256_storeu_ps(d.as_mut_ptr(), _mm256_loadu_ps(s.as_ptr()));
+                }
             }
         }
     }
