@@ -33,7 +33,7 @@
 
 // Engine: tensors, the tape, differentiable ops, layers, Adam.
 pub mod autodiff;
-pub mod memory;
+pub use lieposenet_kernels::memory;
 pub mod nn;
 pub mod ops;
 pub mod optim;

@@ -29,6 +29,7 @@ fn to_bf16(x: &[f32]) -> Vec<u16> {
 }
 
 fn main() {
+    lieposenet_kernels::memory::tune_allocator();
     let reps: usize = std::env::var("BENCH_REPS")
         .ok()
         .and_then(|v| v.parse().ok())

@@ -64,6 +64,7 @@ fn median_ms(f: &mut dyn FnMut()) -> f64 {
 }
 
 fn main() {
+    lieposenet_kernels::memory::tune_allocator();
     let (bm, fm) = (bf16::micro(), Micro::active());
     println!(
         "bf16 path {}, f32 path {}; relative RMS error against f64 (batch 2) | ms at batch 32",

@@ -28,6 +28,7 @@ fn median_ms(f: &mut dyn FnMut()) -> f64 {
 }
 
 fn main() {
+    lieposenet_kernels::memory::tune_allocator();
     if bf16::available().is_err() {
         eprintln!("bf16_fit: this CPU has no AVX512-BF16");
         return;

@@ -81,6 +81,7 @@ fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
 }
 
 fn main() {
+    lieposenet_kernels::memory::tune_allocator();
     let batch: usize = env("BENCH_BATCH", 32);
     let secs: f64 = env("BENCH_SECS", 0.3);
     println!(

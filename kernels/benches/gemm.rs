@@ -46,6 +46,7 @@ fn secs(f: &mut dyn FnMut()) -> f64 {
 }
 
 fn main() {
+    lieposenet_kernels::memory::tune_allocator();
     let reps: usize = std::env::var("BENCH_REPS")
         .ok()
         .and_then(|v| v.parse().ok())

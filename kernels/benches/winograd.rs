@@ -50,6 +50,7 @@ fn time_round_robin(reps: usize, fs: &mut [&mut dyn FnMut()]) -> Vec<f64> {
 }
 
 fn main() {
+    lieposenet_kernels::memory::tune_allocator();
     let batch: usize = env("BENCH_BATCH", 32);
     let reps: usize = env("BENCH_REPS", 7);
     let threads: String = env("BENCH_THREADS", "1,2".to_string());

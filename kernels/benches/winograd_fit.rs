@@ -33,6 +33,7 @@ fn round_robin(reps: usize, fs: &mut [Box<dyn FnMut() + '_>]) -> Vec<f64> {
 }
 
 fn main() {
+    lieposenet_kernels::memory::tune_allocator();
     let reps = std::env::var("BENCH_REPS")
         .ok()
         .and_then(|v| v.parse().ok())

@@ -23,6 +23,7 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 fn main() {
+    lieposenet_kernels::memory::tune_allocator();
     let (n, pairs) = (env("BENCH_BATCH", 32), env("BENCH_PAIRS", 20));
     println!(
         "isa {:?}, batch {n}, {pairs} pairs, {} thread(s)",

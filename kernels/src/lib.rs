@@ -15,6 +15,7 @@
 //!   of it, bit-identical): a GEMM, and pair microkernels that the [`conv`] driver runs when
 //!   [`precision`] is [`Precision::Bf16`].
 //! - [`pool`] holds max pooling and global average pooling.
+//! - [`memory`] sets glibc's allocator up for large buffers freed and taken again each step.
 //!
 //! Shape errors are programmer errors here and panic with a message; user-data validation
 //! happens in the layers above.
@@ -23,6 +24,7 @@ pub mod bf16;
 pub mod conv;
 pub mod gemm;
 mod geom;
+pub mod memory;
 pub mod micro;
 pub mod naive;
 mod par;

@@ -37,12 +37,14 @@ mod model {
     /// Direct backward-weight, per FLOP.
     pub const DIRECT_BW_NS_PER_FLOP: f64 = 0.00533;
     /// The forward and backward-data transforms' cost on 16 tiles at once against 8 (`wide`),
-    /// fitted with the other constants held (and the machine's speed against them, 1.07) to
+    /// fitted with the other constants held (and the machine's speed against them, 0.91) to
     /// 240 timings of every tile on ResNet34's 3×3 stride-1 layers at 64×85, 128×171 (batch
-    /// 32) and 256×341 (batch 16), four passes, 2 threads, on an AMD EPYC (lscpu family 26
-    /// model 2, AVX-512): `kernels/benches/winograd_fit.rs`, `benches/winograd_fit.py`. The
-    /// Winograd timings' median relative error fell from 0.19 to 0.13 with it.
-    pub const WIDE_TRANSFORM_FACTOR: f64 = 0.51;
+    /// 32) and 256×341 (batch 16), four passes, 2 threads, the allocator tuned as the trainer
+    /// runs it, on an AMD EPYC (lscpu family 26 model 2, AVX-512):
+    /// `kernels/benches/winograd_fit.rs`, `benches/winograd_fit.py`. The Winograd timings'
+    /// median relative error fell from 0.18 to 0.12 with it. Other runs fitted 0.51 and 0.78;
+    /// every one of the three picks the same tiles on those layers.
+    pub const WIDE_TRANSFORM_FACTOR: f64 = 0.67;
 }
 
 /// Modelled time (ns) of one pass by Winograd with `tile` on `micro`.
@@ -140,15 +142,15 @@ fn pass_micro(g: &Conv2dGeom, pass: Pass, tile: Option<Tile>) -> &'static Micro 
 /// least-squares fit (relative error weighting, each layer weighted by how many times ResNet34
 /// runs it) to 46 timings of the 3×3 stride-1 layers of ResNet34 (forward, inference and
 /// backward-data at 64×85 and 128×171 batch 32, 256×341 batch 16 and 1; 2 threads,
-/// `vdpbf16ps`) on an AMD EPYC (lscpu family 26 model 2), the fastest of 3 runs each, divided
-/// by the median ratio of that machine's Winograd timings to [`modelled_ns`] (0.975, with the
-/// 16-tile transforms' factor; backward-data's alone 1.01× the forward's, so one set serves
-/// both): `kernels/benches/bf16_fit.rs` and `benches/bf16_fit.py`. Per FLOP, per weight
+/// `vdpbf16ps`, the allocator tuned as the trainer runs it) on an AMD EPYC (lscpu family 26
+/// model 2), the fastest of 3 runs each, divided by the median ratio of that machine's
+/// Winograd timings to [`modelled_ns`] (0.974, with the 16-tile transforms' factor;
+/// backward-data's alone 0.97× the forward's, so one set serves both): `kernels/benches/bf16_fit.rs` and `benches/bf16_fit.py`. Per FLOP, per weight
 /// packed, per input value rounded.
 pub fn bf16_direct_ns(g: &Conv2dGeom, pass: Pass) -> f64 {
-    const NS_PER_FLOP: f64 = 0.001527;
-    const NS_PER_WEIGHT: f64 = 0.690;
-    const NS_PER_INPUT: f64 = 0.599;
+    const NS_PER_FLOP: f64 = 0.001632;
+    const NS_PER_WEIGHT: f64 = 0.972;
+    const NS_PER_INPUT: f64 = 0.877;
     let weights = match pass {
         Pass::Inference => 0.0,
         _ => (g.c_out * g.c_in * g.kh * g.kw) as f64,

@@ -1,4 +1,6 @@
-//! Allocator settings for the training process (glibc only; elsewhere a no-op).
+//! Allocator settings for the training process and the kernels' benches (glibc only; elsewhere
+//! a no-op). The benches apply them too, so that a kernel that allocates its scratch per call
+//! is timed as the trainer runs it, without the page faults of a fresh `mmap` per call.
 //!
 //! A training step frees and re-allocates the same large activation and gradient buffers every
 //! step. By default glibc serves blocks above a (dynamic) threshold with fresh `mmap`s and
