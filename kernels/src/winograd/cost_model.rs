@@ -228,3 +228,41 @@ pub fn choose(g: &Conv2dGeom, pass: Pass) -> Option<Tile> {
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map(|(t, _)| t)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testdata::{conv3x3, RESNET34_3X3_128X171, RESNET34_3X3_64X85};
+
+    /// `benches/winograd_fit.py` fits the 16-tile factor on [`modelled_terms`]: they must add
+    /// up to [`modelled_ns`], the data term scaled exactly where the 16-tile build runs (never
+    /// in backward-weight, whose transforms keep 8 channels).
+    #[test]
+    fn modelled_terms_add_up_to_the_model() {
+        for (c, h, w) in RESNET34_3X3_128X171.into_iter().chain(RESNET34_3X3_64X85) {
+            for n in [1, 32] {
+                let g = conv3x3(n, c, (h, w), c, (1, 1));
+                for pass in [
+                    Pass::Forward,
+                    Pass::BackwardData,
+                    Pass::BackwardWeight,
+                    Pass::Inference,
+                ] {
+                    for tile in Tile::ALL {
+                        let ([gemm, data, weights], wide) = modelled_terms(&g, pass, tile);
+                        let f = if wide {
+                            model::WIDE_TRANSFORM_FACTOR
+                        } else {
+                            1.0
+                        };
+                        let sum = gemm + data * f + weights;
+                        let ns = modelled_ns(&g, pass, Some(tile));
+                        assert!((sum - ns).abs() <= 1e-9 * ns, "{g:?} {pass:?} {tile:?}");
+                        assert!(!(wide && pass == Pass::BackwardWeight));
+                        assert_eq!(pass == Pass::Inference, weights == 0.0);
+                    }
+                }
+            }
+        }
+    }
+}
