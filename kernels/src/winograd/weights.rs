@@ -214,26 +214,49 @@ unsafe fn weight_group_simd<K: Shape>(wt: &Weights, tg: &TapGroup, up: &mut [f32
             false => (buf.as_mut_ptr(), LANES),
         };
         assert!(!direct || off + (K::T - 1) * c_in * mr + LANES <= up.len());
-        // SAFETY: AVX2 + FMA (contract); every unmasked tap (co0 + l)·s_co + ci·s_ci + off0 +
-        // k·s_k is ≤ `last` < len (checked in `TapGroup::new`); the T stores of 8 floats at
-        // `dst` + ξ·stride stay inside this panel (asserted) or `buf`.
-        unsafe {
-            simd::weight_group::<K>(
-                wt.w.as_ptr().add(ci * tg.s_ci + tg.off0),
-                idx,
-                mask,
-                tg.s_k,
-                sc,
-                dst,
-                stride,
-            )
-        };
+        // SAFETY: AVX2 + FMA (contract); the T stores of 8 floats at `dst` + ξ·stride stay
+        // inside this panel (asserted) or `buf`.
+        unsafe { weight_channel::<K>(wt, tg, ci, (idx, mask, sc), dst, stride) };
         if !direct {
             for xi in 0..K::T {
                 let o = xi * c_in * mr + off;
                 up[o..o + tg.lanes].copy_from_slice(&buf[xi * LANES..][..tg.lanes]);
             }
         }
+    }
+}
+
+/// The transformed kernels of channel `ci` for the group's lanes, T stores of 8 floats at `dst`
+/// + ξ · `stride`.
+///
+/// # Safety
+/// AVX2 and FMA; those stores must be valid. Every unmasked tap (co0 + l)·s_co + ci·s_ci +
+/// off0 + k·s_k is ≤ `last` < len (checked in `TapGroup::new`).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn weight_channel<K: Shape>(
+    wt: &Weights,
+    tg: &TapGroup,
+    ci: usize,
+    (idx, mask, sc): (
+        core::arch::x86_64::__m256i,
+        core::arch::x86_64::__m256,
+        Option<core::arch::x86_64::__m256>,
+    ),
+    dst: *mut f32,
+    stride: usize,
+) {
+    // SAFETY: as the contract; the taps' offsets are checked against the weights' length.
+    unsafe {
+        simd::weight_group::<K>(
+            wt.w.as_ptr().add(ci * tg.s_ci + tg.off0),
+            idx,
+            mask,
+            tg.s_k,
+            sc,
+            dst,
+            stride,
+        )
     }
 }
 
@@ -265,20 +288,10 @@ unsafe fn weight_group_staged<K: Shape>(
     for c in (0..c_in).step_by(STAGE) {
         let n = STAGE.min(c_in - c);
         for ci in c..c + n {
-            // SAFETY: AVX2 + FMA (contract); every unmasked tap is ≤ `last` < len
-            // (`TapGroup::new`); the T stores of 8 floats at ξ · STAGE · 8 + (ci − c) · 8
-            // stay inside `buf`.
-            unsafe {
-                simd::weight_group::<K>(
-                    wt.w.as_ptr().add(ci * tg.s_ci + tg.off0),
-                    idx,
-                    mask,
-                    tg.s_k,
-                    sc,
-                    buf.as_mut_ptr().add((ci - c) * LANES),
-                    STAGE * LANES,
-                )
-            };
+            let dst = buf.as_mut_ptr().wrapping_add((ci - c) * LANES);
+            // SAFETY: AVX2 + FMA (contract); the T stores of 8 floats at ξ · STAGE · 8 +
+            // (ci − c) · 8 stay inside `buf`.
+            unsafe { weight_channel::<K>(wt, tg, ci, (idx, mask, sc), dst, STAGE * LANES) };
         }
         for xi in 0..K::T {
             let o = (xi * c_in + c) * LANES;
