@@ -7,6 +7,7 @@
 use lieposenet_kernels::bf16::{self, bf16_to_f32, dp_pair, f32_to_bf16, Bf16Path};
 use lieposenet_kernels::conv::{self, Tuning};
 use lieposenet_kernels::testdata::{conv_inputs, conv_square, pixel_tile_rows};
+use lieposenet_kernels::winograd;
 use lieposenet_kernels::Conv2dGeom;
 
 /// ResNet34's convolution kinds (stem, 3×3/1, 3×3/2, 1×1/2 per stage) on small planes, plus
@@ -405,8 +406,8 @@ fn bf16_winograd_is_bf16_accurate_and_bit_identical_across_paths() {
 /// The per-layer, per-pass choice of `--precision bf16` (the crate's dispatch under
 /// `set_precision`): a 3×3 stride-1 forward (and its backward-data, run as a forward) runs
 /// bf16 direct where that is modelled faster than its f32 tile (layer 1 at 64×85, layer 4's
-/// 2×3 and 4×6 planes) and keeps f32 Winograd where not (layer 1 at 128×171, layer 3 at
-/// 256×341); backward-data stays off
+/// 2×3 and 4×6 planes) and keeps f32 Winograd where not (layer 1 at 128×171 where its
+/// transforms run on 16 tiles, layer 3 at 256×341); backward-data stays off
 /// the flipped-kernel route where the weights outnumber the pixels (layer 4 at 64×85 and
 /// 128×171), and backward-weight keeps f32 Winograd; strided 3×3 forwards take the bf16 kernel
 /// however few their columns, 1×1 ones from 512. The dispatched forward and prepared
@@ -448,14 +449,20 @@ fn bf16_precision_chooses_per_layer_and_pass() {
     .map(|g| algos(g))
     .collect();
     set_precision(Precision::Fp32);
+    let l1_wide = winograd::modelled_terms(&l1_128, winograd::Pass::Forward, winograd::Tile::F4).1;
     let fwd = |a: &str| a.split(" / ").next().unwrap().to_string();
     let want = [
         "bf16 direct / direct / wino F2x3",
         // Backward-data as the forward of the flipped kernel from 1 pixel per channel.
         "bf16 direct / bf16 direct / wino F4x3",
         "wino F4 / wino F4 / wino F4",
-        // f32 F4 on the 16-tile transforms, modelled (and measured) faster than bf16 direct.
-        "wino F4 / wino F4 / wino F4",
+        // f32 F4 where its transforms run on 16 tiles (the AVX-512 path), modelled (and
+        // measured) faster than bf16 direct; on 8 tiles bf16 direct is modelled faster.
+        if l1_wide {
+            "wino F4 / wino F4 / wino F4"
+        } else {
+            "bf16 direct / bf16 direct / wino F4"
+        },
         // Backward-data as the forward of the flipped kernel, modelled faster than F4.
         "bf16 direct / bf16 direct / wino F4",
         // 88 columns: below the backward passes' 512.
@@ -465,7 +472,8 @@ fn bf16_precision_chooses_per_layer_and_pass() {
         // 192 columns: below 512.
         "direct / direct / direct",
     ];
-    // The forward's choice holds on every f32 path; the backward passes' tiles follow the
+    // The forward's choice holds on every f32 path but for layer 1 at 128×171 (which build
+    // of the transforms runs decides it, above); the backward passes' tiles follow the
     // f32 kernel's shape (the strings are AVX-512's 8×48, as `LIEPOSENET_ISA=portable` gives
     // the 4×8 kernel other tiles).
     let fwds = |v: &[String]| v.iter().map(|a| fwd(a)).collect::<Vec<_>>();
