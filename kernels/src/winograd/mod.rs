@@ -49,8 +49,9 @@
 //! Layout: `tiles` (tile sizes, the output tiling, input windows and the padded input copy),
 //! `weights` (the weight transform into packed A panels), `forward` (forward and
 //! backward-data), `backward_weight`, `cost_model` ([`choose`]), `scratch` (the cached `U` /
-//! `dU` buffer), `transform` (the matrices), `simd` (AVX register moves) and `simd512` (the
-//! forward and backward-data transforms on 16 tiles at once, for the AVX-512 path).
+//! `dU` buffer), `transform` (the matrices), `simd` (AVX register moves), `simd512` (the
+//! forward and backward-data transforms on 16 tiles at once, for the AVX-512 path) and `wide`
+//! (whether those run, asked by the transforms and the cost model alike).
 //!
 //! SIMD dispatch: the data-movement bodies are generic over `const S: bool` and defined through
 //! `isa_dispatch!`, which runs their AVX2 + FMA build exactly when the microkernel's path
