@@ -50,16 +50,17 @@ mod model {
 /// Modelled time (ns) of one pass by Winograd with `tile` on `micro`.
 fn cost(g: &Conv2dGeom, pass: Pass, tile: Tile, micro: &Micro) -> f64 {
     let [gemm, data, weights] = terms(g, pass, tile, micro.mr, micro.nr);
-    // The forward's and backward-data's transforms (inference's too) run on 16 tiles at once
-    // on the AVX-512 path: the model's data cost scaled by what that build measured.
-    let wide = pass != Pass::BackwardWeight && wide_input(micro.isa);
-    gemm + data
-        * if wide {
-            model::WIDE_TRANSFORM_FACTOR
-        } else {
-            1.0
-        }
-        + weights
+    let f = match wide(pass, micro) {
+        true => model::WIDE_TRANSFORM_FACTOR,
+        false => 1.0,
+    };
+    gemm + data * f + weights
+}
+
+/// Whether `pass` runs its data transforms on 16 tiles at once on `micro` (forward,
+/// backward-data and inference on the AVX-512 path; backward-weight's keep 8 channels).
+fn wide(pass: Pass, micro: &Micro) -> bool {
+    pass != Pass::BackwardWeight && wide_input(micro.isa)
 }
 
 /// The model's three terms (ns) of one pass by Winograd with `tile`: the GEMMs, the data
@@ -105,10 +106,7 @@ fn terms(g: &Conv2dGeom, pass: Pass, tile: Tile, mr: usize, nr: usize) -> [f64; 
 /// (where [`modelled_ns`] scales that term): what `benches/winograd_fit.py` fits the factor to.
 pub fn modelled_terms(g: &Conv2dGeom, pass: Pass, tile: Tile) -> ([f64; 3], bool) {
     let micro = pass_micro(g, pass, Some(tile));
-    (
-        terms(g, pass, tile, micro.mr, micro.nr),
-        pass != Pass::BackwardWeight && wide_input(micro.isa),
-    )
+    (terms(g, pass, tile, micro.mr, micro.nr), wide(pass, micro))
 }
 
 /// The model's time (ns) for one pass of `g` by Winograd with `tile` on the active kernel,
