@@ -3,9 +3,10 @@
 //! of ResNet34 at 64×85 and 128×171 (batch 32) and 256×341 (batch 16), forward, backward-data,
 //! backward-weight and inference (weights transformed once), run round-robin (median of
 //! `BENCH_REPS`, default 5), with the model's three terms, one line per layer, pass and tile
-//! (ms). Also the direct kernels' times and modelled times, so the script can score `choose`.
+//! (ms). Also the direct kernels' times and modelled times, so the script can score `choose`
+//! (`LIEPOSENET_WINOGRAD=off` makes the "direct" lines the direct kernel, not the choice).
 //!
-//!     cargo bench -p lieposenet-kernels --bench winograd_fit > target/winograd_fit.txt
+//!     LIEPOSENET_WINOGRAD=off cargo bench -p lieposenet-kernels --bench winograd_fit > target/winograd_fit_1.txt
 use lieposenet_kernels::micro::Micro;
 use lieposenet_kernels::testdata::{conv_inputs, conv_square};
 use lieposenet_kernels::winograd::{self, choose, modelled_ns, modelled_terms, Pass, Plan, Tile};
