@@ -1,5 +1,6 @@
-//! The forward and backward-data Winograd transforms on 16 tiles at once (the AVX-512 path's
-//! default) against the 8-tile build, on ResNet34's Winograd layers: both run in one process,
+//! The forward and backward-data Winograd transforms on 16 tiles at once, and backward-weight's
+//! input transforms on 16 channels at once (the AVX-512 path's default), against the 8-lane
+//! build, on ResNet34's Winograd layers: both run in one process,
 //! alternated call by call, so the host's drifts in speed hit them alike; each line is the
 //! median time of each and the median and quartiles of the per-pair ratios. Run:
 //!     cargo bench -p lieposenet-kernels --bench winograd_lanes
@@ -31,7 +32,7 @@ fn main() {
         rayon::current_num_threads()
     );
     println!(
-        "| layer | tile | pass | 8 tiles ms | 16 tiles ms | ratio, median of pairs [quartiles] |"
+        "| layer | tile | pass | 8 lanes ms | 16 lanes ms | ratio, median of pairs [quartiles] |"
     );
     println!("|---|---|---|---|---|---|");
     // (channels, height, width, tile): the choices of `winograd::choose` at 128×171 and 64×85.
@@ -48,7 +49,8 @@ fn main() {
         let [x, wt, dy] = conv_inputs(&g);
         let mut y = vec![0f32; g.y_len()];
         let mut dx = vec![0f32; g.x_len()];
-        for pass in ["fwd", "bwd-d"] {
+        let mut dw = vec![0f32; g.w_len()];
+        for pass in ["fwd", "bwd-d", "bwd-w"] {
             let mut t = [Vec::new(), Vec::new()];
             // One warm-up call of each, then the pairs.
             for r in 0..2 * pairs + 2 {
@@ -57,7 +59,12 @@ fn main() {
                 let s = Instant::now();
                 match pass {
                     "fwd" => winograd::forward(&g, tile, &x, &wt, std::hint::black_box(&mut y)),
-                    _ => winograd::backward_data(&g, tile, &dy, &wt, std::hint::black_box(&mut dx)),
+                    "bwd-d" => {
+                        winograd::backward_data(&g, tile, &dy, &wt, std::hint::black_box(&mut dx))
+                    }
+                    _ => {
+                        winograd::backward_weight(&g, tile, &x, &dy, std::hint::black_box(&mut dw))
+                    }
                 }
                 if r >= 2 {
                     t[usize::from(!narrow)].push(s.elapsed().as_secs_f64());

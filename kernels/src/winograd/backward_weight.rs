@@ -368,7 +368,7 @@ fn bw_weights_row_body<K: Shape, const S: bool>(
 
 isa_dispatch!(bw_tile => bw_tile_body(
     inp: &BwInputs, t0: usize, j: usize, k: usize, vp: SendPtr, mp: SendPtr,
-));
+) or bw_tile16);
 
 /// Gathers the rh × rw dy tile of 8 channel planes into lane vectors (lanes past `lanes`
 /// zero).
@@ -410,8 +410,68 @@ fn bw_tile_body<K: Shape, const S: bool>(
     let (c_in, c_out, mr, nr) = (g.c_in, g.c_out, micro.mr, micro.nr);
     let (img, oy0, ox0) = tl.locate(t0 + j);
     let base = xp.window(img * c_in, oy0, ox0);
-    bw_tile_input::<K, S>(c_in, xp, base, ChunkColumn(vp, nr, j, k));
+    bw_tile_input::<K, S>(c_in, xp, base, ChunkColumn(vp, nr, j, k), 0);
     bw_tile_output::<K, S>(tl, c_out, dy, (img, oy0, ox0), ChunkColumn(mp, mr, j, k));
+}
+
+/// [`bw_tile_body`]'s AVX2 branch with the input channels of whole groups of 16 transformed
+/// at once ([`super::simd512`], lane = channel): the same values in the same places. Returns
+/// false, doing nothing, unless `nr` is a multiple of 16 (each group must lie inside one
+/// panel). Backward-weight ran 1.05–1.17× faster so on ResNet34's Winograd layers
+/// (`benches/winograd_lanes.rs`, the two builds alternated call by call).
+///
+/// # Safety
+/// AVX2, FMA, AVX-512F, VL and DQ.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512dq")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn bw_tile16<K: Shape>(
+    inp: &BwInputs,
+    t0: usize,
+    j: usize,
+    k: usize,
+    vp: SendPtr,
+    mp: SendPtr,
+) -> bool {
+    use super::simd512::{input_group16, InGroup16, LANES16};
+    let BwInputs(micro, g, tl, xp, dy) = *inp;
+    let (c_in, c_out, mr, nr) = (g.c_in, g.c_out, micro.mr, micro.nr);
+    if !nr.is_multiple_of(LANES16) {
+        return false;
+    }
+    let (img, oy0, ox0) = tl.locate(t0 + j);
+    let base = xp.window(img * c_in, oy0, ox0);
+    let (ah, aw) = (K::AH, K::AW);
+    let pl = xp.hp * xp.wp;
+    // Lane l reads channel c0 + l, every window row whole: one table for every group.
+    let mut gr = InGroup16 {
+        off: [[0; LANES16]; AMAX],
+        mask: [[0; LANES16]; AMAX],
+    };
+    for i in 0..ah {
+        for l in 0..LANES16 {
+            gr.off[i][l] = (l * pl + i * xp.wp) as isize;
+            gr.mask[i][l] = ((1u32 << aw) - 1) as u8;
+        }
+    }
+    let xi_step = c_in.div_ceil(nr) * k * nr;
+    let full = c_in / LANES16 * LANES16;
+    for c0 in (0..full).step_by(LANES16) {
+        let start = base + c0 * pl;
+        // The last lane's window, inside the padded copy (the masked loads read aw floats).
+        let _ = xp.rows(start + (LANES16 - 1) * pl, ah);
+        let off = (c0 / nr * k + j) * nr + c0 % nr;
+        // SAFETY: AVX-512F, VL, DQ (contract); every lane's αh rows of αw floats lie in the
+        // padded copy (checked above for the last lane, the others precede it); the T
+        // vectors of 16 at `off` + ξ·xi_step are (ξ, panel, column j, lanes c0 % nr ..) of
+        // the chunk's packed V inside `vp` (t · ci_r · k floats; nr a multiple of 16, so the
+        // group lies in one panel), which tile j owns.
+        unsafe { input_group16::<K>(xp.data.as_ptr().add(start), &gr, vp.get().add(off), xi_step) };
+    }
+    bw_tile_input::<K, true>(c_in, xp, base, ChunkColumn(vp, nr, j, k), full);
+    // dM stays on 8 channels at once: 16 (two A panels per group) timed no faster.
+    bw_tile_output::<K, true>(tl, c_out, dy, (img, oy0, ox0), ChunkColumn(mp, mr, j, k));
+    true
 }
 
 /// Where one tile's transforms go: `(panels, w, j, k)` is column `j` of a chunk `k` tiles
@@ -420,11 +480,17 @@ fn bw_tile_body<K: Shape, const S: bool>(
 #[derive(Clone, Copy)]
 struct ChunkColumn(SendPtr, usize, usize, usize);
 
-/// The `V` half of [`bw_tile_body`]: every input channel's window (channel 0's at `base` in
-/// the padded copy) into chunk column `j` of the B panels in `vp`.
+/// The `V` half of [`bw_tile_body`]: the window of every input channel from `from` on
+/// (channel 0's at `base` in the padded copy) into chunk column `j` of the B panels in `vp`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn bw_tile_input<K: Shape, const S: bool>(c_in: usize, xp: &Padded, base: usize, col: ChunkColumn) {
+fn bw_tile_input<K: Shape, const S: bool>(
+    c_in: usize,
+    xp: &Padded,
+    base: usize,
+    col: ChunkColumn,
+    from: usize,
+) {
     let ChunkColumn(_, nr, _, k) = col;
     let (ah, aw) = (K::AH, K::AW);
     let ci_pan = c_in.div_ceil(nr);
@@ -433,12 +499,12 @@ fn bw_tile_input<K: Shape, const S: bool>(c_in: usize, xp: &Padded, base: usize,
     #[cfg(target_arch = "x86_64")]
     let whole_in = if S {
         // SAFETY: S is true only inside the AVX2 + FMA dispatch.
-        unsafe { bw_input_groups::<K>(c_in, xp, base, col) }
+        unsafe { bw_input_groups::<K>(c_in, xp, base, col, from) }
     } else {
-        0
+        from
     };
     #[cfg(not(target_arch = "x86_64"))]
-    let whole_in = 0;
+    let whole_in = from;
     for c0 in (whole_in..c_in).step_by(LANES) {
         let lanes = LANES.min(c_in - c0);
         let mut src: [&[f32]; LANES] = [&zeros; LANES];
@@ -456,8 +522,9 @@ fn bw_tile_input<K: Shape, const S: bool>(c_in: usize, xp: &Padded, base: usize,
     }
 }
 
-/// The AVX2 part of [`bw_tile_input`]: the channels of whole groups of 8, straight from the
-/// padded copy by register transposes; returns how many channels it transformed.
+/// The AVX2 part of [`bw_tile_input`]: the channels of whole groups of 8 from `from` (a
+/// multiple of 8) on, straight from the padded copy by register transposes; returns the end of
+/// the channels it transformed.
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA (callers run inside the AVX2 + FMA dispatch).
@@ -469,6 +536,7 @@ unsafe fn bw_input_groups<K: Shape>(
     xp: &Padded,
     base: usize,
     col: ChunkColumn,
+    from: usize,
 ) -> usize {
     let ChunkColumn(vp, nr, j, k) = col;
     let (ah, aw) = (K::AH, K::AW);
@@ -487,7 +555,8 @@ unsafe fn bw_input_groups<K: Shape>(
     }
     let xi_step = ci_pan * k * nr;
     let full = c_in / LANES * LANES;
-    for c0 in (0..full).step_by(LANES) {
+    debug_assert!(from.is_multiple_of(LANES) && from <= full);
+    for c0 in (from..full).step_by(LANES) {
         let start = base + c0 * pl;
         // The last lane's window with its over-read, inside the padded copy.
         let _ = xp.rows(start + (LANES - 1) * pl, ah);

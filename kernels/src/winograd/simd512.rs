@@ -4,7 +4,9 @@
 //! masked loads, paired into 8 zmm registers (tile `k` in the low half, tile `k + 8` in the
 //! high half) and transposed within each half, so every add, shuffle and store covers 16
 //! tiles. The output transform of 4-wide tiles likewise reads 16 tiles' GEMM outputs per
-//! vector and stores each tile row after a 4 × 4 transpose within each 128-bit lane. The same
+//! vector and stores each tile row after a 4 × 4 transpose within each 128-bit lane.
+//! Backward-weight's input transform runs the same input group with its lanes on 16 input
+//! channels of one tile instead of 16 tiles of one channel. The same
 //! 1-D transform code as every other path, on [`Z`] (no FMA): the same bits.
 
 use super::transform::{Kind, Lin, Shape, AMAX};
@@ -13,9 +15,10 @@ use core::arch::x86_64::*;
 /// Tiles per group.
 pub(super) const LANES16: usize = 16;
 
-/// One lane vector of 16 tiles in a zmm register. Only built from AVX-512 loads (or
-/// [`Lin::ZERO`]) inside [`super::forward`]'s AVX-512 input block, so its operations always
-/// run on a CPU with AVX-512F.
+/// One lane vector of 16 tiles (or channels) in a zmm register. Only built from AVX-512 loads
+/// (or [`Lin::ZERO`]) inside the AVX-512 transform functions of [`super::forward`] and
+/// `backward_weight`, which run only where `wide_input` found AVX-512F, so its operations
+/// always run on a CPU with AVX-512F.
 #[derive(Clone, Copy)]
 #[repr(transparent)]
 pub(super) struct Z(__m512);
@@ -102,11 +105,14 @@ unsafe fn input_row16<K: Shape>(base: *const f32, g: &InGroup16, i: usize) -> [Z
     if i >= K::AH {
         return [Z::ZERO; AMAX];
     }
-    let load = |l: usize| _mm256_maskz_loadu_ps(g.mask[i][l], base.wrapping_offset(g.off[i][l]));
-    // Row of tile k in the low half, of tile k + 8 in the high half.
-    let z: [__m512; 8] = std::array::from_fn(|k| {
-        _mm512_insertf32x8::<1>(_mm512_castps256_ps512(load(k)), load(k + 8))
-    });
+    // Row of tile k in the low half, of tile k + 8 in the high half. A plain loop: through
+    // `array::from_fn`'s closure the intrinsics were not inlined into backward-weight's caller.
+    let mut z = [_mm512_setzero_ps(); 8];
+    for (k, zk) in z.iter_mut().enumerate() {
+        let lo = _mm256_maskz_loadu_ps(g.mask[i][k], base.wrapping_offset(g.off[i][k]));
+        let hi = _mm256_maskz_loadu_ps(g.mask[i][k + 8], base.wrapping_offset(g.off[i][k + 8]));
+        *zk = _mm512_insertf32x8::<1>(_mm512_castps256_ps512(lo), hi);
+    }
     let c = transpose8x8_halves(z);
     let mut row = [Z::ZERO; AMAX];
     for (j, rj) in row.iter_mut().enumerate().take(K::AW) {

@@ -72,6 +72,8 @@ fn simd_data_movement_equals_scalar() {
             (2, 8, 6, 13, 16, 2),
             // More channels than one stage of the weight transform, and a partial stage.
             (1, 37, 6, 7, 9, 1),
+            // Backward-weight's input channels: a group of 16, then one of 8.
+            (1, 24, 7, 9, 8, 1),
         ] {
             let g = conv3x3(n, c_in, (h, w), c_out, (p, p));
             let (x, wt, dy) = (fill(g.x_len(), 1), fill(g.w_len(), 2), fill(g.y_len(), 3));

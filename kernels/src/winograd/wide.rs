@@ -1,5 +1,5 @@
 //! Which build of the forward and backward-data transforms runs: 16 tiles at once
-//! (`simd512`) or 8. Apart from `mod.rs`, so that the cost model can ask it too.
+//! (`simd512`) or 8; and of backward-weight's input transform: 16 channels at once or 8. Apart from `mod.rs`, so that the cost model can ask it too.
 
 use crate::micro::Isa;
 use std::sync::atomic::{AtomicBool, Ordering};
