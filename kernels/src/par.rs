@@ -28,3 +28,41 @@ pub fn zeroed_par(n: usize) -> Vec<f32> {
     unsafe { v.set_len(n) };
     v
 }
+
+thread_local! {
+    /// The buffers of the last [`TaskBufs`] dropped on this thread.
+    static TASK_BUFS: std::cell::Cell<[Vec<f32>; 2]> = const {
+        std::cell::Cell::new([Vec::new(), Vec::new()])
+    };
+}
+
+/// Two scratch buffers for the tasks of a rayon `for_each_init`, kept per thread between
+/// calls. Rayon runs the init once per split of the work, not once per thread, so fresh
+/// `Vec`s there were allocated and zero-filled again for every split: in the Winograd
+/// forward that zeroing alone took 1.7 % of a bf16 training step (`perf`, 128×171), and
+/// reusing the buffers made ResNet34's Winograd forwards 1.03–1.09× faster (the two alternated
+/// call by call in one process, Zen 5).
+pub(crate) struct TaskBufs(pub(crate) [Vec<f32>; 2]);
+
+impl TaskBufs {
+    /// This thread's buffers (empty ones if another task holds them).
+    pub(crate) fn take() -> TaskBufs {
+        TaskBufs(TASK_BUFS.with(|c| c.take()))
+    }
+}
+
+impl Drop for TaskBufs {
+    fn drop(&mut self) {
+        let bufs = std::mem::take(&mut self.0);
+        TASK_BUFS.with(|c| c.set(bufs));
+    }
+}
+
+/// The first `n` floats of `v`, grown with zeros where it is shorter; the rest keeps whatever
+/// an earlier task left there, so callers must write every element they read.
+pub(crate) fn first_n(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+    &mut v[..n]
+}

@@ -186,8 +186,9 @@ fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y:
     let isa = micro.isa;
 
     (0..plan.nblocks * plan.ncob).into_par_iter().for_each_init(
-        || (Vec::new(), Vec::new()),
-        |(v, c): &mut (Vec<f32>, Vec<f32>), task| {
+        crate::par::TaskBufs::take,
+        |bufs, task| {
+            let [v, c] = &mut bufs.0;
             let (blk, cb) = (task / plan.ncob, task % plan.ncob);
             let t0 = blk * plan.nb;
             let nt = plan.nb.min(tl.count - t0);
@@ -196,8 +197,10 @@ fn conv_core_u<K: Shape>(micro: &Micro, g: &Conv2dGeom, u: &[f32], x: &[f32], y:
             let p0 = cb * plan.cobp;
             let np = plan.cobp.min(co_panels - p0);
             let (vxs, cxs) = (npan * c_in * nr, np * mr * nbr);
-            v.resize(t * vxs, 0.0);
-            c.resize(t * cxs, 0.0);
+            // Every element is written before it is read: the input transform stores every
+            // lane of its panels (zeros past the last tile), each C tile is overwritten.
+            let v = crate::par::first_n(v, t * vxs);
+            let c = crate::par::first_n(c, t * cxs);
 
             input_block::<K>(isa, &tl, c_in, x, t0, nt, nr, npan, vxs, v);
             crate::bf16::pairs::to_pairs(micro, v, c_in, crate::bf16::pairs::Operand::B);
