@@ -417,8 +417,8 @@ fn bw_tile_body<K: Shape, const S: bool>(
 /// [`bw_tile_body`]'s AVX2 branch with the input channels of whole groups of 16 transformed
 /// at once ([`super::simd512`], lane = channel): the same values in the same places. Returns
 /// false, doing nothing, unless `nr` is a multiple of 16 (each group must lie inside one
-/// panel). Backward-weight ran 1.05–1.17× faster so on ResNet34's Winograd layers
-/// (`benches/winograd_lanes.rs`, the two builds alternated call by call).
+/// panel). Backward-weight ran 1.03–1.13× faster so on ResNet34's F4 layers and 1.00–1.02× on
+/// F2 (`benches/winograd_lanes.rs`, the two builds alternated call by call).
 ///
 /// # Safety
 /// AVX2, FMA, AVX-512F, VL and DQ.
