@@ -4,6 +4,11 @@
 use super::pack::{MR, NR};
 use core::arch::x86_64::*;
 
+/// Pair steps ahead the kernels prefetch the operand they stream, as the f32 kernels do (the
+/// weights: A in the tiles, B in the by-pixels kernel): on a Zen 5 EPYC a bf16 training step
+/// ran 2–10 % faster and inference 12–22 % (`docs/benchmarks.md`). No value changes.
+const PREFETCH_STEPS: usize = 64;
+
 pub(super) fn tile(kp: usize, a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {
     assert!(
         a.len() == kp * MR && b.len() == kp * NR,
@@ -82,6 +87,8 @@ unsafe fn steps<const NV: usize>(
         }
     }
     for p in 0..kp {
+        // A hint only: never faults, so it may point past the panel.
+        _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add((p + PREFETCH_STEPS) * MR).cast());
         // SAFETY: pair step p: NV × 16 words of B at b_at(p) and MR of A.
         unsafe {
             let bp = b_at(p);
@@ -208,6 +215,11 @@ unsafe fn kernel_pixels(
     let mut acc = [[_mm512_setzero_ps(); 4]; R];
     for p in 0..kp {
         // SAFETY: step p's offset, its 64 weight words, and one word per row at the offset.
+        // The weights' step p + PREFETCH_STEPS / 4 (4 KiB ahead), all four lines; hints only.
+        let ahead = b.wrapping_add((p + PREFETCH_STEPS / 4) * 64).cast::<i8>();
+        for line in 0..4 {
+            _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64 * line));
+        }
         unsafe {
             let o = *offs.add(p) as usize;
             let bp = b.add(p * 64);

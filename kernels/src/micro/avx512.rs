@@ -13,6 +13,12 @@ const MR: usize = 8;
 const NV: usize = 3;
 const NR: usize = NV * 16;
 
+/// How many K steps ahead the kernel prefetches its A panel (2 KiB at 8 rows). The drivers
+/// stream A (packed or transformed weights, up to 9.4 MB on layer 4) from beyond L2, and the
+/// hardware prefetchers did not keep up: on a Zen 5 EPYC a training step ran 1–12 % faster
+/// and inference 15–27 % (`docs/benchmarks.md`). No value changes.
+const PREFETCH_STEPS: usize = 64;
+
 pub(super) static MICRO: Micro = Micro {
     isa: Isa::Avx512,
     mr: MR,
@@ -176,6 +182,8 @@ unsafe fn kernel_body<const M: usize, const V: usize, const MASKED: bool>(
         }
         let (mut pa, mut pb) = (a, b);
         for _ in 0..kc {
+            // A hint only: never faults, so it may point past the panel.
+            _mm_prefetch::<_MM_HINT_T0>(pa.wrapping_add(M * PREFETCH_STEPS).cast());
             let mut bv = [_mm512_setzero_ps(); V];
             for (v, r) in bv.iter_mut().enumerate() {
                 *r = _mm512_loadu_ps(pb.add(v * 16));
