@@ -306,12 +306,36 @@ unsafe fn input_block16<K: Shape>(
             let j0 = gi * LANES16;
             let off = (j0 / nr * c_in + ci) * nr + j0 % nr;
             assert!(off + (K::T - 1) * xi_stride + LANES16 <= v.len());
+            if ci + 2 < c_in {
+                prefetch_group::<K>(base.wrapping_add(2 * plane), gr);
+            }
             // SAFETY: AVX-512F, VL, DQ (contract); set mask bits are inside the image planes
             // of x (masks above); the T stores stay inside v (asserted).
             unsafe { simd512::input_group16::<K>(base, gr, v.as_mut_ptr().add(off), xi_stride) };
         }
     }
     true
+}
+
+/// Prefetch hints for one group's window rows in the plane at `base`: two channels ahead of
+/// the one being transformed. The windows of a training step's input come from memory, not
+/// cache, and the loads stalled on them: with the hints a step ran 2–4 % faster on a Zen 5
+/// EPYC, inference 4–7 % (`docs/benchmarks.md`). Four tiles span one cache line, so lanes 0, 4,
+/// 8 and 12 and the end of lane 15 cover each row's lines.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn prefetch_group<K: Shape>(base: *const f32, gr: &simd512::InGroup16) {
+    use core::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+    let hint = |p: *const f32| {
+        // SAFETY: SSE is part of x86_64; a prefetch never faults, whatever the address.
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(p.cast()) }
+    };
+    for (off, _) in gr.off.iter().zip(0..K::AH) {
+        for k in [0, 4, 8, 12] {
+            hint(base.wrapping_offset(off[k]));
+        }
+        hint(base.wrapping_offset(off[15] + K::AW as isize - 1));
+    }
 }
 
 isa_dispatch!(input_block => input_block_body(
