@@ -6,7 +6,7 @@ use core::arch::x86_64::*;
 
 /// Pair steps ahead the kernels prefetch the operand they stream, as the f32 kernels do (the
 /// weights: A in the tiles, B in the by-pixels kernel): on a Zen 5 EPYC a bf16 training step
-/// ran 2–10 % faster and inference 12–22 % (`docs/benchmarks.md`). No value changes.
+/// ran 1–7 % faster and inference 6–18 % (`docs/benchmarks.md`). No value changes.
 const PREFETCH_STEPS: usize = 64;
 
 pub(super) fn tile(kp: usize, a: &[u32], b: &[u32], tile: &mut [f32; MR * NR]) {

@@ -15,8 +15,8 @@ const NR: usize = NV * 16;
 
 /// How many K steps ahead the kernel prefetches its A panel (2 KiB at 8 rows). The drivers
 /// stream A (packed or transformed weights, up to 9.4 MB on layer 4) from beyond L2, and the
-/// hardware prefetchers did not keep up: on a Zen 5 EPYC a training step ran 1–12 % faster
-/// and inference 15–27 % (`docs/benchmarks.md`). No value changes.
+/// hardware prefetchers did not keep up: on a Zen 5 EPYC a training step ran 2–9 % faster
+/// and inference 11–19 % (`docs/benchmarks.md`). No value changes.
 const PREFETCH_STEPS: usize = 64;
 
 pub(super) static MICRO: Micro = Micro {
