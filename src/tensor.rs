@@ -13,7 +13,58 @@ pub(crate) fn zeroed(n: usize) -> Vec<f32> {
     if n < PAR_ZERO {
         return vec![0.0; n];
     }
+    if let Some(mut v) = big::take(n) {
+        use rayon::prelude::*;
+        v.clear();
+        v.spare_capacity_mut()[..n]
+            .par_chunks_mut(1 << 16)
+            .for_each(|c| c.iter_mut().for_each(|e| _ = e.write(0.0)));
+        // SAFETY: all n elements were initialised just above (capacity ≥ n: `big::take`).
+        unsafe { v.set_len(n) };
+        return v;
+    }
     lieposenet_kernels::zeroed_par(n)
+}
+
+/// Freed tensor buffers too large for the allocator to keep (see `memory`): glibc serves blocks
+/// above 32 MiB, its highest mmap threshold, with a fresh `mmap` and unmaps them on free, so
+/// every training step faulted in and the kernel cleared every page of the stem's activations
+/// and gradients at 128×171 and up. A few such buffers are kept here for [`zeroed`] to reuse:
+/// a training step ran 1.02–1.04× faster at 256×341 and 1.03–1.11× at 128×171 in bf16 on a
+/// Zen 5 EPYC (`docs/benchmarks.md`).
+mod big {
+    use std::sync::Mutex;
+
+    /// Floats from which a buffer is kept (32 MiB).
+    pub(super) const FLOATS: usize = 8 << 20;
+    /// Buffers kept at most; the oldest goes first.
+    const KEEP: usize = 8;
+
+    static FREE: Mutex<Vec<Vec<f32>>> = Mutex::new(Vec::new());
+
+    /// A kept buffer of capacity `n` to `n + n / 4` floats, the smallest such.
+    pub(super) fn take(n: usize) -> Option<Vec<f32>> {
+        if n < FLOATS {
+            return None;
+        }
+        let mut free = FREE.lock().unwrap_or_else(|e| e.into_inner());
+        let i = (0..free.len())
+            .filter(|&i| (n..=n + n / 4).contains(&free[i].capacity()))
+            .min_by_key(|&i| free[i].capacity())?;
+        Some(free.remove(i))
+    }
+
+    /// Keeps `v` if it is large.
+    pub(super) fn give(v: Vec<f32>) {
+        if v.capacity() < FLOATS {
+            return;
+        }
+        let mut free = FREE.lock().unwrap_or_else(|e| e.into_inner());
+        if free.len() == KEEP {
+            free.remove(0);
+        }
+        free.push(v);
+    }
 }
 
 /// A contiguous f32 tensor. Images are NCHW; a matrix is `[rows, cols]`; a scalar has shape `[]`.
@@ -85,8 +136,8 @@ impl Tensor {
     pub fn data_mut(&mut self) -> &mut [f32] {
         &mut self.data
     }
-    pub fn into_data(self) -> Vec<f32> {
-        self.data
+    pub fn into_data(mut self) -> Vec<f32> {
+        std::mem::take(&mut self.data)
     }
 
     /// Size of dimension `i`, panicking with the shape if out of range.
@@ -150,6 +201,14 @@ impl Tensor {
     }
 }
 
+impl Drop for Tensor {
+    fn drop(&mut self) {
+        if self.data.capacity() >= big::FLOATS {
+            big::give(std::mem::take(&mut self.data));
+        }
+    }
+}
+
 impl fmt::Debug for Tensor {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let head: Vec<f32> = self.data.iter().take(8).copied().collect();
@@ -163,6 +222,27 @@ impl fmt::Debug for Tensor {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn zeroed_reuses_freed_large_buffers_as_zeros() {
+        // A freed tensor above the kept size comes back from `zeroed`, cleared.
+        let n = super::big::FLOATS + 1000;
+        let t = Tensor::full(&[n], 3.5);
+        let ptr = t.data().as_ptr();
+        drop(t);
+        let z = Tensor::zeros(&[n - 10]);
+        assert!(z.data().iter().all(|&v| v == 0.0));
+        // Other tests may take the kept buffer first; when this one got it, it is the same.
+        if z.data().as_ptr() == ptr {
+            assert!(z.data.capacity() >= n);
+        }
+        // Far smaller requests never take it.
+        let big = Tensor::full(&[n], 1.0);
+        drop(big);
+        let small = Tensor::zeros(&[n / 2]);
+        assert!(small.data.capacity() < n);
+        assert!(small.data().iter().all(|&v| v == 0.0));
+    }
 
     #[test]
     fn zeroed_is_all_zeros_on_both_sides_of_the_parallel_threshold() {
