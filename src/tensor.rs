@@ -30,7 +30,7 @@ pub(crate) fn zeroed(n: usize) -> Vec<f32> {
 /// above 32 MiB, its highest mmap threshold, with a fresh `mmap` and unmaps them on free, so
 /// every training step faulted in and the kernel cleared every page of the stem's activations
 /// and gradients at 128×171 and up. A few such buffers are kept here for [`zeroed`] to reuse:
-/// a training step ran 1.02–1.04× faster at 256×341 and 1.03–1.11× at 128×171 in bf16 on a
+/// a training step ran 1.02–1.07× faster at 256×341 and 1.02–1.11× at 128×171 in bf16 on a
 /// Zen 5 EPYC (`docs/benchmarks.md`).
 mod big {
     use std::sync::Mutex;
