@@ -231,16 +231,17 @@ mod tests {
         let ptr = t.data().as_ptr();
         drop(t);
         let z = Tensor::zeros(&[n - 10]);
+        assert_eq!(z.data().as_ptr(), ptr, "the freed buffer is reused");
+        assert_eq!(z.len(), n - 10);
         assert!(z.data().iter().all(|&v| v == 0.0));
-        // Other tests may take the kept buffer first; when this one got it, it is the same.
-        if z.data().as_ptr() == ptr {
-            assert!(z.data.capacity() >= n);
-        }
-        // Far smaller requests never take it.
-        let big = Tensor::full(&[n], 1.0);
+        drop(z);
+        // A request for much less than a kept buffer's capacity allocates afresh.
+        let half = super::big::FLOATS + 10;
+        let big = Tensor::full(&[2 * half], 1.0);
+        let ptr = big.data().as_ptr();
         drop(big);
-        let small = Tensor::zeros(&[n / 2]);
-        assert!(small.data.capacity() < n);
+        let small = Tensor::zeros(&[half]);
+        assert_ne!(small.data().as_ptr(), ptr);
         assert!(small.data().iter().all(|&v| v == 0.0));
     }
 

@@ -214,12 +214,12 @@ unsafe fn kernel_pixels(
     let rp: [*const u32; R] = unsafe { std::array::from_fn(|r| *rows.add(r)) };
     let mut acc = [[_mm512_setzero_ps(); 4]; R];
     for p in 0..kp {
-        // SAFETY: step p's offset, its 64 weight words, and one word per row at the offset.
         // The weights' step p + PREFETCH_STEPS / 4 (4 KiB ahead), all four lines; hints only.
         let ahead = b.wrapping_add((p + PREFETCH_STEPS / 4) * 64).cast::<i8>();
         for line in 0..4 {
             _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64 * line));
         }
+        // SAFETY: step p's offset, its 64 weight words, and one word per row at the offset.
         unsafe {
             let o = *offs.add(p) as usize;
             let bp = b.add(p * 64);
