@@ -14,13 +14,7 @@ pub(crate) fn zeroed(n: usize) -> Vec<f32> {
         return vec![0.0; n];
     }
     if let Some(mut v) = big::take(n) {
-        use rayon::prelude::*;
-        v.clear();
-        v.spare_capacity_mut()[..n]
-            .par_chunks_mut(1 << 16)
-            .for_each(|c| c.iter_mut().for_each(|e| _ = e.write(0.0)));
-        // SAFETY: all n elements were initialised just above (capacity ≥ n: `big::take`).
-        unsafe { v.set_len(n) };
+        lieposenet_kernels::refill_zeros_par(&mut v, n);
         return v;
     }
     lieposenet_kernels::zeroed_par(n)

@@ -39,7 +39,7 @@ pub use pool::{
 };
 
 pub use geom::{Conv2dGeom, Pool2dGeom, NO_ARGMAX};
-pub use par::zeroed_par;
+pub use par::{refill_zeros_par, zeroed_par};
 
 /// How the public convolution entry points pick between Winograd and the direct driver.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

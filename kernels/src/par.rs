@@ -20,13 +20,21 @@ impl SendPtr {
 /// allocator block keeps the other cores waiting).
 pub fn zeroed_par(n: usize) -> Vec<f32> {
     let mut v: Vec<f32> = Vec::with_capacity(n);
+    refill_zeros_par(&mut v, n);
+    v
+}
+
+/// Makes `v` `n` zeros in its own allocation (growing it only if its capacity is short),
+/// cleared by all rayon workers as in [`zeroed_par`].
+pub fn refill_zeros_par(v: &mut Vec<f32>, n: usize) {
     use rayon::prelude::*;
+    v.clear();
+    v.reserve(n);
     v.spare_capacity_mut()[..n]
         .par_chunks_mut(1 << 16)
         .for_each(|c| c.iter_mut().for_each(|e| _ = e.write(0.0)));
-    // SAFETY: all n elements were initialised just above.
+    // SAFETY: all n elements were initialised just above (capacity ≥ n after `reserve`).
     unsafe { v.set_len(n) };
-    v
 }
 
 thread_local! {
