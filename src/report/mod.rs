@@ -5,6 +5,7 @@
 
 pub mod error;
 pub mod figures;
+mod image_novelty;
 mod plot;
 pub mod seeds;
 pub mod table;

@@ -165,9 +165,15 @@ fn run_section(
     let held_ids: Vec<(u32, u32)> = held.iter().map(|s| (s.seq, s.frame)).collect();
     let (test_net, test_feats) = frames_of(&mut r, test_samples.clone())?;
     let (nov, held_frames, mut novelty_note) = novelty_term(&mut r, run, &train, held, calibrate)?;
-    let test = match &nov {
-        Some(n) => with_novelty(&test_net, &test_feats, n),
-        None => test_net.clone(),
+    // `train --calibrate-folds` may have kept the image-novelty Σ in place of the network's.
+    let images = match r.images.take() {
+        Some(im) if !calibrate && r.calibration.is_some_and(|c| c.with_image) => Some(im),
+        _ => None,
+    };
+    let test = match (&nov, &images) {
+        (Some(n), _) => with_novelty(&test_net, &test_feats, n),
+        (None, Some(im)) => super::image_novelty::image_frames(&r, im, &test_samples, &test_net)?.0,
+        (None, None) => test_net.clone(),
     };
     if calibrate {
         let Some(held_frames) = &held_frames else {
@@ -176,11 +182,12 @@ fn run_section(
             });
         };
         let c = fit_calibration(held_frames, &test_net, &test_feats, nov.as_ref(), dof)?;
-        store_calibration(run, &c, nov.as_ref())?;
+        store_calibration(run, &c, nov.as_ref(), None)?;
         r.calibration = Some(c);
     } else if r.calibration.is_some_and(|c| {
         c.with_novelty != nov.is_some()
             || c.with_neighbours != nov.as_ref().is_some_and(FeatureNovelty::has_poses)
+            || c.with_image != images.is_some()
     }) {
         // A calibration fitted with (without) the novelty term scales a different Σ than
         // the one scored here; it is not used until `--calibrate` fits it again.
@@ -190,10 +197,10 @@ fn run_section(
              `--calibrate` again to fit it on this one.",
         );
     }
-    let calibrated: Option<Vec<Frame>> = r
-        .calibration
-        .as_ref()
-        .map(|c| c.calibrated(&test_net, &test_feats, nov.as_ref()));
+    let calibrated: Option<Vec<Frame>> = r.calibration.as_ref().map(|c| match &images {
+        Some(_) => test.iter().map(|f| c.apply_frame(f)).collect(),
+        None => c.calibrated(&test_net, &test_feats, nov.as_ref()),
+    });
     let t = TestSplit {
         samples: test_samples,
         net: test_net,
@@ -212,8 +219,11 @@ fn run_section(
     if let Some(n) = &nov {
         md.push_str(&novelty_paragraph(n));
     }
+    if let Some(im) = &images {
+        md.push_str(&super::image_novelty::paragraph(im));
+    }
     let cal_dof = r.calibration.as_ref().and_then(|c| c.dof);
-    let (scenes_md, overall) = summaries(&t, &train, nov.is_some(), cal_dof);
+    let (scenes_md, overall) = summaries(&t, &train, nov.is_some() || images.is_some(), cal_dof);
     md.push_str(&scenes_md);
     if run.is_dir() {
         let held = held_frames.as_ref().map(|h| (&held_ids[..], h));
@@ -245,6 +255,10 @@ fn novelty_term(
     Option<&'static str>,
 )> {
     if held.is_empty() {
+        if r.calibration.is_some_and(|c| c.with_image) {
+            // The image-novelty Σ replaces the network's; `run_section` applies it.
+            return Ok((None, None, None));
+        }
         // `train --calibrate-folds` stores the term it chose with its calibration.
         let folds = r.calibration.and_then(|c| c.folds.map(|_| c.with_novelty));
         if let (Some(true), Some(n)) = (folds, r.novelty.take()) {
@@ -313,8 +327,13 @@ fn fit_calibration(
     Ok(c)
 }
 
-/// Stores the calibration and the novelty term in the run's checkpoint.
-fn store_calibration(run: &Path, c: &Calibration, nov: Option<&FeatureNovelty>) -> Result<()> {
+/// Stores the calibration and the novelty term or the image-novelty Σ in the run's checkpoint.
+fn store_calibration(
+    run: &Path,
+    c: &Calibration,
+    nov: Option<&FeatureNovelty>,
+    images: Option<&ImageNovelty>,
+) -> Result<()> {
     let file = if run.is_dir() {
         run.join("checkpoint.safetensors")
     } else {
@@ -327,6 +346,10 @@ fn store_calibration(run: &Path, c: &Calibration, nov: Option<&FeatureNovelty>) 
         Some(n) => n.store(&mut ck)?,
         // A bank from an earlier calibration would describe a Σ this one does not scale.
         None => FeatureNovelty::remove(&mut ck),
+    }
+    match images {
+        Some(n) => n.store(&mut ck)?,
+        None => ImageNovelty::remove(&mut ck),
     }
     ck.save(&file)?;
     Ok(())
@@ -429,6 +452,8 @@ pub fn calibrate_from_folds(run: &Path, folds: &[FoldRun]) -> Result<FoldChoice>
         let (kept, left): (Vec<Sample>, Vec<Sample>) = train_samples(&r)?
             .into_iter()
             .partition(|s| !held.iter().any(|(sc, q)| *sc == s.scene && *q == s.seq));
+        let images = super::image_novelty::bank(&r, fold_run, &kept)?;
+        let eta = super::image_novelty::etas(&r, &images, &left)?;
         let nov = bank_of(&mut r, fold_run, kept, (1.0, 1.0), true)?;
         let (frames, feats) = frames_of(&mut r, left)?;
         let (nu, m): (Vec<f64>, Vec<Matrix6<f64>>) = frames
@@ -442,6 +467,7 @@ pub fn calibrate_from_folds(run: &Path, folds: &[FoldRun]) -> Result<FoldChoice>
         scores.push(FoldScores {
             nu,
             m,
+            eta,
             frames,
             sigma_bar: Matrix6::from_fn(|i, j| nov.meta.sigma_bar[i][j]),
         });
@@ -460,9 +486,17 @@ pub fn calibrate_from_folds(run: &Path, folds: &[FoldRun]) -> Result<FoldChoice>
         }
         None => None,
     };
+    let images = match choice.image {
+        Some((exponents, c)) => {
+            let r = crate::run::restore::restore(run)?;
+            let train = train_samples(&r)?;
+            Some(super::image_novelty::bank(&r, run, &train)?.with_sigma(exponents, &c))
+        }
+        None => None,
+    };
     let (mut st, mut sr): (Vec<f64>, Vec<f64>) = choice.scored.iter().map(Frame::spread).unzip();
     choice.calibration.top_decile = Some((p90(&mut st), p90(&mut sr)));
-    store_calibration(run, &choice.calibration, nov.as_ref())?;
+    store_calibration(run, &choice.calibration, nov.as_ref(), images.as_ref())?;
     Ok(choice)
 }
 

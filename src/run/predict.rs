@@ -70,8 +70,20 @@ fn predict_one(r: &mut super::restore::Restored, img: &Path) -> Result<serde_jso
                 r.calibration
                     .is_none_or(|c| c.with_novelty && c.with_neighbours == n.has_poses())
             });
-            let c = match nov {
-                Some(n) => {
+            // `train --calibrate-folds` may have kept the image-novelty Σ in place of the
+            // network's.
+            let images = r
+                .images
+                .as_ref()
+                .filter(|_| r.calibration.is_some_and(|c| c.with_image));
+            let c = match (nov, images) {
+                (_, Some(im)) => {
+                    let eta = im.eta(&crate::uncertainty::descriptor(&rgb));
+                    j["image_novelty"] = serde_json::json!(eta);
+                    let s = im.sigma(eta);
+                    std::array::from_fn(|i| std::array::from_fn(|k| s[(i, k)]))
+                }
+                (Some(n), None) => {
                     let m = nalgebra::Matrix6::from_fn(|i, k| c[i][k]);
                     let terms = n.terms(feat.data(), &pose);
                     j["feature_novelty"] = serde_json::json!(terms.0);
@@ -88,9 +100,14 @@ fn predict_one(r: &mut super::restore::Restored, img: &Path) -> Result<serde_jso
                     let s = n.add_terms(&m, terms);
                     std::array::from_fn(|i| std::array::from_fn(|k| s[(i, k)]))
                 }
-                None => c,
+                (None, None) => c,
             };
-            crate::uncertainty::describe_covariance(&mut j, &c, r.calibration.as_ref());
+            // A calibration of the image-novelty Σ scales no other Σ: without its bank, none.
+            let cal = r
+                .calibration
+                .as_ref()
+                .filter(|c| !c.with_image || r.images.is_some());
+            crate::uncertainty::describe_covariance(&mut j, &c, cal);
         }
         Ok(j)
     }

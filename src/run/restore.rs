@@ -17,6 +17,8 @@ pub struct Restored {
     pub calibration: Option<crate::uncertainty::Calibration>,
     /// lie-full: the feature-novelty term stored by `eval --uncertainty --calibrate`.
     pub novelty: Option<crate::uncertainty::FeatureNovelty>,
+    /// lie-full: the image-novelty Σ stored by `train --calibrate-folds`.
+    pub images: Option<crate::uncertainty::ImageNovelty>,
 }
 
 /// Loads a checkpoint file, or `RUN/checkpoint.safetensors` when given a run folder.
@@ -69,6 +71,11 @@ pub fn restore(path: &Path) -> Result<Restored> {
             path: file.clone(),
             problem,
         })?;
+    let images =
+        crate::uncertainty::ImageNovelty::load(&c).map_err(|problem| RunError::Novelty {
+            path: file.clone(),
+            problem,
+        })?;
     if let Some(n) = &novelty {
         let want = if cfg.hidden > 0 { cfg.hidden } else { 512 };
         if n.dim != want {
@@ -86,5 +93,6 @@ pub fn restore(path: &Path) -> Result<Restored> {
         epoch: c.epoch,
         calibration,
         novelty,
+        images,
     })
 }

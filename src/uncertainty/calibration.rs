@@ -79,6 +79,11 @@ pub struct Calibration {
     /// calibrations written before it existed.
     #[serde(default)]
     pub with_neighbours: bool,
+    /// Fitted on the image-novelty Σ ([`super::ImageNovelty`], `train --calibrate-folds`),
+    /// which it then scales in place of the network's; false for calibrations written before
+    /// it existed.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub with_image: bool,
     /// δ's distribution: multivariate Student-t with this many degrees of freedom and scale
     /// matrix Σ' (its regions from [`region_quantile`]); None, and in calibrations written
     /// before it existed: Gaussian with covariance Σ'.
@@ -89,33 +94,35 @@ pub struct Calibration {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub folds: Option<usize>,
     /// With `folds`: the best mean negative log-likelihood per frame of the left-out folds
-    /// under the network's Σ alone, with the novelty term, and with the novelty and neighbour
-    /// terms (None where not tried), the evidence the choice was made on.
+    /// under the network's Σ alone, with the novelty term, with the novelty and neighbour
+    /// terms, and under the image-novelty Σ (None where not tried), the evidence the choice
+    /// was made on.
     #[serde(
         default,
         skip_serializing_if = "Option::is_none",
         deserialize_with = "fold_nll_compat"
     )]
-    pub fold_nll: Option<[Option<f64>; 3]>,
+    pub fold_nll: Option<[Option<f64>; 4]>,
     /// With `folds` and `with_novelty`: the novelty weights `(w_ρ, w_φ)` fitted with the scales
     /// (already folded into the stored Σ̄).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub novelty_weights: Option<(f64, f64)>,
 }
 
-/// Reads [`Calibration::fold_nll`] as written, or as the two-Σ pair (network, novelty) of
-/// builds before the neighbour candidate, whose third entry is then None.
+/// Reads [`Calibration::fold_nll`] as written, or as the two or three Σ of builds before
+/// the neighbour and image candidates, whose later entries are then None.
 fn fold_nll_compat<'de, D: serde::Deserializer<'de>>(
     d: D,
-) -> std::result::Result<Option<[Option<f64>; 3]>, D::Error> {
+) -> std::result::Result<Option<[Option<f64>; 4]>, D::Error> {
     let v: Option<Vec<Option<f64>>> = Option::deserialize(d)?;
     match v.as_deref() {
         None => Ok(None),
-        Some([a, b]) => Ok(Some([*a, *b, None])),
-        Some([a, b, c]) => Ok(Some([*a, *b, *c])),
+        Some([a, b]) => Ok(Some([*a, *b, None, None])),
+        Some([a, b, c]) => Ok(Some([*a, *b, *c, None])),
+        Some([a, b, c, e]) => Ok(Some([*a, *b, *c, *e])),
         Some(other) => Err(serde::de::Error::invalid_length(
             other.len(),
-            &"2 or 3 likelihoods",
+            &"2 to 4 likelihoods",
         )),
     }
 }
@@ -139,6 +146,7 @@ impl Calibration {
             top_decile: None,
             with_novelty: false,
             with_neighbours: false,
+            with_image: false,
             dof: None,
             folds: None,
             fold_nll: None,
@@ -243,6 +251,7 @@ impl Calibration {
             top_decile: None,
             with_novelty: false,
             with_neighbours: false,
+            with_image: false,
             dof,
             folds: None,
             fold_nll: None,

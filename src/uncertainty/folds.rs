@@ -9,7 +9,10 @@
 //!   Σ over its training frames, and `w = (w_ρ, w_φ)` how much of each block the novelty carries;
 //! - with the neighbour term as well, `D_c (Σ_net + ν² D_w Σ̄ D_w + M) D_c`: M the second moment
 //!   of the look-alike training frames' poses about the prediction
-//!   ([`super::FeatureNovelty::neighbour_moment`]), already in m² and rad², so unweighted.
+//!   ([`super::FeatureNovelty::neighbour_moment`]), already in m² and rad², so unweighted;
+//! - the image-novelty Σ, `D_c D(η) C D(η) D_c` ([`super::image`]): η how unlike every training
+//!   thumbnail the frame is, C and the exponents of `D(η)` fitted on the held-out recordings,
+//!   the network's Σ left out.
 //!
 //! Each with δ as a Gaussian or as a multivariate Student-t of [`FOLD_TAILS`] degrees of
 //! freedom (errors on new recordings are heavier-tailed than Σ). The weights are
@@ -23,10 +26,14 @@ use super::calibration::Calibration;
 use super::distributions::ln_gamma;
 use super::error::{Result, UncertaintyError};
 use super::frame::Frame;
-use nalgebra::Matrix6;
+use super::image::{image_sigma, ETA_FLOOR};
+use nalgebra::{Matrix6, Vector6};
 
 /// δ's distributions tried: Gaussian (None), then Student-t of these degrees of freedom.
 pub const FOLD_TAILS: [Option<f64>; 4] = [None, Some(4.0), Some(8.0), Some(16.0)];
+/// The exponents `p_ρ`, `p_φ` of the image-novelty Σ tried (each block's spread grows as
+/// `η^{p/2}`). All positive: the term is there to follow novelty; a constant Σ is no candidate.
+pub const IMAGE_EXPONENTS: [f64; 5] = [0.5, 1.0, 1.5, 2.0, 3.0];
 
 /// One fold's held-out recordings as its fold model scores them.
 #[derive(Clone, Debug)]
@@ -40,6 +47,9 @@ pub struct FoldScores {
     /// Each frame's neighbour moment M under the fold model's bank; empty when the bank has no
     /// poses (then the [`FoldSigma::Neighbours`] candidate is not tried).
     pub m: Vec<Matrix6<f64>>,
+    /// Each frame's image novelty η against the fold model's training thumbnails
+    /// ([`super::ImageNovelty::eta`]); empty: the [`FoldSigma::Image`] candidate is not tried.
+    pub eta: Vec<f64>,
 }
 
 /// Which Σ a candidate calibrates.
@@ -51,22 +61,40 @@ pub enum FoldSigma {
     Novelty,
     /// `Σ_net + ν² D_w Σ̄ D_w + M`.
     Neighbours,
+    /// `D(η) C D(η)`.
+    Image,
+}
+
+/// What a candidate fits besides the scales: nothing (the network's Σ), the novelty weights,
+/// or the image-novelty Σ's exponents and C.
+// The image fit's C makes it 300 bytes; a fold fit holds a handful at a time.
+#[allow(clippy::large_enum_variant)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum FoldFit {
+    None,
+    Weights(f64, f64),
+    Image {
+        exponents: (f64, f64),
+        c: Matrix6<f64>,
+    },
 }
 
 impl FoldSigma {
     /// In the order tried.
-    pub const ALL: [FoldSigma; 3] = [
+    pub const ALL: [FoldSigma; 4] = [
         FoldSigma::Network,
         FoldSigma::Novelty,
         FoldSigma::Neighbours,
+        FoldSigma::Image,
     ];
 
     /// The Σ a stored calibration scales.
     pub fn of(c: &Calibration) -> FoldSigma {
-        match (c.with_novelty, c.with_neighbours) {
-            (false, _) => FoldSigma::Network,
-            (true, false) => FoldSigma::Novelty,
-            (true, true) => FoldSigma::Neighbours,
+        match (c.with_image, c.with_novelty, c.with_neighbours) {
+            (true, _, _) => FoldSigma::Image,
+            (false, false, _) => FoldSigma::Network,
+            (false, true, false) => FoldSigma::Novelty,
+            (false, true, true) => FoldSigma::Neighbours,
         }
     }
 
@@ -76,6 +104,7 @@ impl FoldSigma {
             FoldSigma::Network => "the network's Σ alone",
             FoldSigma::Novelty => "the novelty term",
             FoldSigma::Neighbours => "the novelty and neighbour terms",
+            FoldSigma::Image => "the image-novelty Σ",
         }
     }
 }
@@ -98,6 +127,8 @@ pub struct FoldChoice {
     pub sigma: FoldSigma,
     /// `(w_ρ, w_φ)` of the novelty term when it is kept.
     pub weights: Option<(f64, f64)>,
+    /// The exponents and C of the image-novelty Σ when it is kept.
+    pub image: Option<((f64, f64), Matrix6<f64>)>,
     /// Every candidate tried: each Σ of [`FoldSigma::ALL`] (with neighbours only where every
     /// fold has them) with each tail of [`FOLD_TAILS`].
     pub candidates: Vec<Candidate>,
@@ -131,13 +162,75 @@ pub fn predictive(f: &FoldScores, w: Option<(f64, f64)>, neighbours: bool) -> Ve
         .collect()
 }
 
-/// [`predictive`] for the Σ `kind` with weights `w` (ignored for the network's Σ).
-fn under(f: &FoldScores, kind: FoldSigma, w: (f64, f64)) -> Vec<Frame> {
-    match kind {
-        FoldSigma::Network => predictive(f, None, false),
-        FoldSigma::Novelty => predictive(f, Some(w), false),
-        FoldSigma::Neighbours => predictive(f, Some(w), true),
+/// The frames of `f` under the image-novelty Σ `D(η) C D(η)`.
+pub fn image_frames(f: &FoldScores, exponents: (f64, f64), c: &Matrix6<f64>) -> Vec<Frame> {
+    f.frames
+        .iter()
+        .zip(&f.eta)
+        .map(|(fr, &eta)| Frame {
+            sigma: image_sigma(eta, exponents, c),
+            ..fr.clone()
+        })
+        .collect()
+}
+
+/// The frames of `f` under the Σ `kind` with what was fitted for it.
+fn under(f: &FoldScores, kind: FoldSigma, fit: FoldFit) -> Vec<Frame> {
+    match (kind, fit) {
+        (FoldSigma::Network, _) => predictive(f, None, false),
+        (FoldSigma::Novelty, FoldFit::Weights(a, b)) => predictive(f, Some((a, b)), false),
+        (FoldSigma::Neighbours, FoldFit::Weights(a, b)) => predictive(f, Some((a, b)), true),
+        (FoldSigma::Image, FoldFit::Image { exponents, c }) => image_frames(f, exponents, &c),
+        (k, fit) => unreachable!("the Σ {k:?} with the fit {fit:?}"),
     }
+}
+
+/// The image-novelty Σ's exponents and C fitted on `folds` by Gaussian profile likelihood:
+/// for each pair of [`IMAGE_EXPONENTS`], C is the second moment of `D(η)⁻¹δ` (its maximum
+/// likelihood), and the pair with the lowest NLL is kept.
+fn fit_image(folds: &[&FoldScores]) -> Result<FoldFit> {
+    let mut best: Option<(f64, FoldFit)> = None;
+    for &pr in &IMAGE_EXPONENTS {
+        for &pp in &IMAGE_EXPONENTS {
+            let mut c = Matrix6::<f64>::zeros();
+            let mut logdet_d = 0.0;
+            let mut n = 0usize;
+            for f in folds {
+                for (fr, &eta) in f.frames.iter().zip(&f.eta) {
+                    let e = eta.max(ETA_FLOOR);
+                    let (dr, dp) = (e.powf(0.5 * pr), e.powf(0.5 * pp));
+                    let z = Vector6::from_fn(|i, _| fr.delta[i] / if i < 3 { dr } else { dp });
+                    c += z * z.transpose();
+                    logdet_d += 3.0 * (pr + pp) * e.ln();
+                    n += 1;
+                }
+            }
+            if n == 0 {
+                break;
+            }
+            c /= n as f64;
+            let Some(ch) = c.cholesky() else {
+                continue;
+            };
+            let logdet_c: f64 = (0..6).map(|i| ch.l()[(i, i)].ln()).sum::<f64>() * 2.0;
+            // At the maximum-likelihood C the mean of zᵀC⁻¹z is 6.
+            let cost = 0.5 * (n as f64 * (logdet_c + 6.0) + logdet_d);
+            if best.as_ref().is_none_or(|b| cost < b.0) {
+                best = Some((
+                    cost,
+                    FoldFit::Image {
+                        exponents: (pr, pp),
+                        c,
+                    },
+                ));
+            }
+        }
+    }
+    best.map(|b| b.1).ok_or_else(|| {
+        UncertaintyError::Fit(
+            "the held-out recordings' errors give no positive-definite image-novelty Σ".into(),
+        )
+    })
 }
 
 /// Sum over `frames` of the negative log-likelihood of δ under Σ — Gaussian
@@ -175,12 +268,14 @@ pub fn gaussian_nll(frames: &[Frame]) -> (f64, usize) {
 
 /// The novelty weights fitted on `folds` by Gaussian profile likelihood over `ln w` (a grid,
 /// then a pattern search), each point's scales by [`Calibration::fit`].
-fn fit_weights(folds: &[&FoldScores], kind: FoldSigma) -> Result<(f64, f64)> {
-    if kind == FoldSigma::Network {
-        return Ok((0.0, 0.0));
+fn fit_weights(folds: &[&FoldScores], kind: FoldSigma) -> Result<FoldFit> {
+    match kind {
+        FoldSigma::Network => return Ok(FoldFit::None),
+        FoldSigma::Image => return fit_image(folds),
+        FoldSigma::Novelty | FoldSigma::Neighbours => {}
     }
     let cost = |lw: (f64, f64)| -> f64 {
-        let fr = frames_of(folds, kind, (lw.0.exp(), lw.1.exp()));
+        let fr = frames_of(folds, kind, FoldFit::Weights(lw.0.exp(), lw.1.exp()));
         match Calibration::fit(&fr) {
             Ok(c) => {
                 let scored: Vec<Frame> = fr.iter().map(|f| c.apply_frame(f)).collect();
@@ -224,20 +319,26 @@ fn fit_weights(folds: &[&FoldScores], kind: FoldSigma) -> Result<(f64, f64)> {
             "no novelty weight gives a finite likelihood on the held-out recordings".into(),
         ));
     }
-    Ok((best.0 .0.exp(), best.0 .1.exp()))
+    Ok(FoldFit::Weights(best.0 .0.exp(), best.0 .1.exp()))
 }
 
-/// Every fold's frames under the Σ `kind` with weights `w`.
-fn frames_of(folds: &[&FoldScores], kind: FoldSigma, w: (f64, f64)) -> Vec<Frame> {
-    folds.iter().flat_map(|f| under(f, kind, w)).collect()
+/// Every fold's frames under the Σ `kind` with the fit `fit`.
+fn frames_of(folds: &[&FoldScores], kind: FoldSigma, fit: FoldFit) -> Vec<Frame> {
+    folds.iter().flat_map(|f| under(f, kind, fit)).collect()
 }
 
-/// The Σ kinds every fold can give: the neighbour term only where each fold has its M.
+/// The Σ kinds every fold can give: the neighbour term only where each fold has its M, the
+/// image-novelty Σ only where each has its η.
 fn kinds(folds: &[FoldScores]) -> Vec<FoldSigma> {
     let has_m = folds.iter().all(|f| f.m.len() == f.frames.len());
+    let has_eta = folds.iter().all(|f| f.eta.len() == f.frames.len());
     FoldSigma::ALL
         .into_iter()
-        .filter(|&k| k != FoldSigma::Neighbours || has_m)
+        .filter(|&k| match k {
+            FoldSigma::Neighbours => has_m,
+            FoldSigma::Image => has_eta,
+            _ => true,
+        })
         .collect()
 }
 
@@ -264,7 +365,7 @@ fn left_out(folds: &[FoldScores]) -> Result<(Vec<Candidate>, Vec<Vec<Vec<Frame>>
             .filter(|&i| i != j)
             .map(|i| &folds[i])
             .collect();
-        let ws: Vec<(FoldSigma, (f64, f64))> = kinds
+        let ws: Vec<(FoldSigma, FoldFit)> = kinds
             .iter()
             .map(|&k| Ok((k, fit_weights(&others, k)?)))
             .collect::<Result<_>>()?;
@@ -314,6 +415,14 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
             "fold scores: one neighbour moment per frame expected".into(),
         ));
     }
+    if folds
+        .iter()
+        .any(|f| !f.eta.is_empty() && f.eta.len() != f.frames.len())
+    {
+        return Err(UncertaintyError::Fit(
+            "fold scores: one image novelty per frame expected".into(),
+        ));
+    }
     let (candidates, mut scored_left_out) = left_out(folds)?;
     let (bi, best) = candidates
         .iter()
@@ -330,11 +439,19 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
     };
     let all: Vec<&FoldScores> = folds.iter().collect();
     let w = fit_weights(&all, best.sigma)?;
-    let weights = (best.sigma != FoldSigma::Network).then_some(w);
+    let weights = match w {
+        FoldFit::Weights(a, b) => Some((a, b)),
+        _ => None,
+    };
+    let image = match w {
+        FoldFit::Image { exponents, c } => Some((exponents, c)),
+        _ => None,
+    };
     let c = Calibration::fit_with(&frames_of(&all, best.sigma, w), best.dof)?;
     let calibration = Calibration {
-        with_novelty: best.sigma != FoldSigma::Network,
+        with_novelty: weights.is_some(),
         with_neighbours: best.sigma == FoldSigma::Neighbours,
+        with_image: image.is_some(),
         folds: Some(folds.len()),
         fold_nll: Some(FoldSigma::ALL.map(best_of)),
         novelty_weights: weights,
@@ -349,6 +466,7 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
         calibration,
         sigma: best.sigma,
         weights,
+        image,
         candidates,
         scored,
         left_out_scored,

@@ -43,6 +43,7 @@
 //! Library code on arrays of frames: nothing here reads a run folder (`report::uncertainty`
 //! does). Files: [`distributions`] (χ², F), [`frame`] (one scored frame), [`calibration`]
 //! (coverage, the fitted scales), [`folds`] (the Σ of `train --calibrate-folds`), [`novelty`] (the feature-novelty and neighbour terms),
+//! [`image`] (the image-novelty Σ),
 //! [`ranking`] (Spearman, bootstrap, sparsification), [`summary`] (per-recording rows, the summary).
 
 pub mod calibration;
@@ -50,6 +51,7 @@ pub mod distributions;
 mod error;
 pub mod folds;
 pub mod frame;
+pub mod image;
 pub mod novelty;
 pub mod ranking;
 pub mod summary;
@@ -59,6 +61,7 @@ pub use distributions::*;
 pub use error::UncertaintyError;
 pub use folds::{FoldChoice, FoldScores, FoldSigma};
 pub use frame::*;
+pub use image::{descriptor, ImageNovelty};
 pub use novelty::*;
 pub use ranking::*;
 pub use summary::*;

@@ -98,10 +98,7 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
     let best = nll.iter().flatten().copied().fold(f64::INFINITY, f64::min);
     let at = FoldSigma::ALL.iter().position(|&k| k == kind).unwrap();
     assert_eq!(nll[at], Some(best), "{nll:?}");
-    assert!(
-        nll.iter().all(Option::is_some),
-        "all three Σ tried: {nll:?}"
-    );
+    assert!(nll.iter().all(Option::is_some), "all four Σ tried: {nll:?}");
     assert_eq!(c.novelty_weights.is_some(), c.with_novelty);
     let kept = kind.describe();
     assert!(
@@ -113,6 +110,8 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
     assert_eq!(bank, c.with_novelty);
     let poses = ck.novelty.iter().any(|(n, _)| n == "novelty.poses");
     assert_eq!(poses, c.with_neighbours);
+    let images = ck.novelty.iter().any(|(n, _)| n == "novelty.images");
+    assert_eq!(images, c.with_image);
     // `eval --uncertainty` applies it and says where it came from and what it kept.
     let md = ok(&run(&["eval", "--uncertainty", "runs/f"], &d));
     assert!(
@@ -158,6 +157,8 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
         &d,
     ));
     assert_eq!(p.contains("feature_novelty"), c.with_novelty, "{p}");
+    assert_eq!(p.contains("image_novelty"), c.with_image, "{p}");
+    image_sigma_is_applied(&d, &img);
     // The final run is the run `train` makes without any hold-out: same epoch metrics.
     let mut plain = train[..train.len() - 2].to_vec();
     plain[14] = "runs/plain";
@@ -211,4 +212,89 @@ fn too_many_folds_for_the_recordings_is_refused() {
         &d,
     );
     assert!(String::from_utf8_lossy(&o.stderr).contains("lie-full"));
+}
+
+/// The image-novelty Σ stored as `train --calibrate-folds` stores it when kept (here by hand,
+/// on a copy of the final run): `predict` gives the image its η and `D(η) C D(η)` scaled by
+/// the calibration, and `eval --uncertainty` scores that Σ and says what it is.
+fn image_sigma_is_applied(d: &Path, img: &Path) {
+    use lieposenet::uncertainty::{descriptor, ImageNovelty};
+    let load = |p: &Path| {
+        lieposenet::data::transform::load_resized_with(
+            p,
+            Some(32),
+            lieposenet::data::TransformConfig::default().dct_scaling,
+        )
+        .unwrap()
+    };
+    let mut thumbs = Vec::new();
+    let mut recs = Vec::new();
+    for q in 1..=4u32 {
+        for f in 0..6 {
+            let p = d.join(format!("scene/seq-{q:02}/frame-{f:06}.color.png"));
+            thumbs.push(descriptor(&load(&p)));
+            recs.push(("scene".to_string(), q));
+        }
+    }
+    let c = nalgebra::Matrix6::<f64>::identity() * 0.01;
+    let nov = ImageNovelty::fit_on_bank(&thumbs, &recs)
+        .unwrap()
+        .with_sigma((2.0, 1.0), &c);
+    let dir = d.join("runs/img");
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("checkpoint.safetensors");
+    std::fs::copy(d.join("runs/f/checkpoint.safetensors"), &file).unwrap();
+    let mut ck = Checkpoint::load(&file).unwrap();
+    let mut cal: Calibration = serde_json::from_str(&ck.extra[CHECKPOINT_KEY]).unwrap();
+    (cal.with_image, cal.with_novelty, cal.with_neighbours) = (true, false, false);
+    (cal.scale_rho, cal.scale_phi, cal.novelty_weights) = (4.0, 1.0, None);
+    ck.extra
+        .insert(CHECKPOINT_KEY.into(), serde_json::to_string(&cal).unwrap());
+    lieposenet::uncertainty::FeatureNovelty::remove(&mut ck);
+    nov.store(&mut ck).unwrap();
+    ck.save(&file).unwrap();
+    let p = ok(&run(
+        &["predict", "--checkpoint", "runs/img", img.to_str().unwrap()],
+        d,
+    ));
+    let v: serde_json::Value = serde_json::from_str(&p).unwrap();
+    let v = if v.is_array() { v[0].clone() } else { v };
+    let eta = nov.eta(&descriptor(&load(img)));
+    assert!(
+        (v["image_novelty"].as_f64().unwrap() - eta).abs() < 1e-9,
+        "{p}"
+    );
+    assert!(v.get("feature_novelty").is_none(), "{p}");
+    let s = &v["covariance_rho_phi"];
+    let e = eta.max(lieposenet::uncertainty::image::ETA_FLOOR);
+    // Σ_ρρ = 4 × η² × 0.01, Σ_φφ = η × 0.01.
+    assert!(
+        (s[0][0].as_f64().unwrap() - 0.04 * e * e).abs() < 1e-9 * e * e,
+        "{p}"
+    );
+    assert!(
+        (s[4][4].as_f64().unwrap() - 0.01 * e).abs() < 1e-9 * e,
+        "{p}"
+    );
+    let md = ok(&run(&["eval", "--uncertainty", "runs/img"], d));
+    assert!(
+        md.contains("Σ = D(η) C D(η), the network's Σ left out"),
+        "{md}"
+    );
+    assert!(md.contains("diag(η^1.00·I₃, η^0.50·I₃)"), "{md}");
+    assert!(!md.contains("fitted on a different Σ"), "{md}");
+    // Without its bank the calibration describes a Σ that is not there: not used.
+    let mut ck = Checkpoint::load(&file).unwrap();
+    ImageNovelty::remove(&mut ck);
+    ck.save(&file).unwrap();
+    let md = ok(&run(&["eval", "--uncertainty", "runs/img"], d));
+    assert!(md.contains("fitted on a different Σ"), "{md}");
+    let p = ok(&run(
+        &["predict", "--checkpoint", "runs/img", img.to_str().unwrap()],
+        d,
+    ));
+    assert!(
+        p.contains("\"covariance_calibrated\": false") && !p.contains("image_novelty"),
+        "{p}"
+    );
 }

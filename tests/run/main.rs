@@ -17,3 +17,4 @@ mod report;
 mod scratch_sweep;
 mod uncertainty;
 mod uncertainty_folds;
+mod uncertainty_image;

@@ -8,15 +8,15 @@ use lieposenet::uncertainty::{FeatureNovelty, FoldScores, FoldSigma};
 use nalgebra::{Matrix6, Vector6};
 
 /// Deterministic standard normals (xorshift64*, Box–Muller).
-struct Normal(u64);
+pub(crate) struct Normal(pub(crate) u64);
 impl Normal {
-    fn uniform(&mut self) -> f64 {
+    pub(crate) fn uniform(&mut self) -> f64 {
         self.0 ^= self.0 >> 12;
         self.0 ^= self.0 << 25;
         self.0 ^= self.0 >> 27;
         ((self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
     }
-    fn next(&mut self) -> f64 {
+    pub(crate) fn next(&mut self) -> f64 {
         let (u, v) = (self.uniform(), self.uniform());
         (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
     }
@@ -84,7 +84,7 @@ fn the_gaussian_likelihood_matches_its_closed_form() {
 
 /// Three folds of `n` frames: Σ_net = 0.01·I everywhere, ν uniform in [0, 3], and
 /// δ ~ N(0, a·Σ_net + ν²·b·Σ̄) with Σ̄ = 0.01·I.
-fn folds(n: usize, a: f64, b: f64, seed: u64) -> Vec<FoldScores> {
+pub(crate) fn folds(n: usize, a: f64, b: f64, seed: u64) -> Vec<FoldScores> {
     let mut g = Normal(seed);
     let net = Matrix6::<f64>::identity() * 0.01;
     (0..3)
@@ -103,6 +103,7 @@ fn folds(n: usize, a: f64, b: f64, seed: u64) -> Vec<FoldScores> {
                 nu,
                 sigma_bar: net,
                 m: Vec::new(),
+                eta: Vec::new(),
             }
         })
         .collect()
@@ -116,11 +117,11 @@ fn the_novelty_term_is_kept_when_held_out_errors_grow_with_novelty() {
     let c = ch.calibration;
     assert!(c.with_novelty, "{:?}", ch.candidates);
     assert_eq!(ch.sigma, FoldSigma::Novelty);
-    let [net, nov, nb] = c.fold_nll.unwrap();
+    let [net, nov, nb, img] = c.fold_nll.unwrap();
     assert!(nov.unwrap() < net.unwrap() - 0.1, "{:?}", ch.candidates);
-    // Eight candidates (two Σ × four tails: no neighbour moments given, so no third Σ); the
-    // stored values are the best of each Σ.
-    assert_eq!((ch.candidates.len(), nb), (8, None));
+    // Eight candidates (two Σ × four tails: no neighbour moments or image novelty given, so
+    // neither of those Σ); the stored values are the best of each Σ.
+    assert_eq!((ch.candidates.len(), nb, img), (8, None, None));
     let best = |s: FoldSigma| {
         ch.candidates
             .iter()
@@ -273,18 +274,30 @@ fn the_neighbour_term_is_kept_when_errors_follow_the_look_alikes_spread() {
 fn calibrations_stored_before_the_neighbour_candidate_still_load() {
     let mut c = lieposenet::uncertainty::Calibration::identity();
     c.folds = Some(3);
-    c.fold_nll = Some([Some(-1.0), Some(-2.0), None]);
+    c.fold_nll = Some([Some(-1.0), Some(-2.0), None, None]);
     let json = serde_json::to_string(&c).unwrap();
     let back: lieposenet::uncertainty::Calibration = serde_json::from_str(&json).unwrap();
     assert_eq!(back, c);
-    // The pair an earlier build wrote: network, novelty.
-    let old = json.replace("[-1.0,-2.0,null]", "[-1.0,-2.0]");
-    assert_ne!(old, json);
-    let back: lieposenet::uncertainty::Calibration = serde_json::from_str(&old).unwrap();
-    assert_eq!(back.fold_nll, Some([Some(-1.0), Some(-2.0), None]));
-    let bad = json.replace("[-1.0,-2.0,null]", "[1.0,2.0,3.0,4.0]");
+    // No image-novelty flag written when it is off, as in calibrations before it.
+    assert!(!json.contains("with_image"), "{json}");
+    // The pair an earlier build wrote (network, novelty), and the three Σ of the build before
+    // the image candidate.
+    for (written, want) in [
+        ("[-1.0,-2.0]", [Some(-1.0), Some(-2.0), None, None]),
+        (
+            "[-1.0,-2.0,-3.0]",
+            [Some(-1.0), Some(-2.0), Some(-3.0), None],
+        ),
+    ] {
+        let old = json.replace("[-1.0,-2.0,null,null]", written);
+        assert_ne!(old, json);
+        let back: lieposenet::uncertainty::Calibration = serde_json::from_str(&old).unwrap();
+        assert_eq!(back.fold_nll, Some(want));
+        assert!(!back.with_image);
+    }
+    let bad = json.replace("[-1.0,-2.0,null,null]", "[1.0,2.0,3.0,4.0,5.0]");
     let e = serde_json::from_str::<lieposenet::uncertainty::Calibration>(&bad).unwrap_err();
-    assert!(e.to_string().contains("2 or 3 likelihoods"), "{e}");
+    assert!(e.to_string().contains("2 to 4 likelihoods"), "{e}");
 }
 
 /// The share of `frames` inside the 6-D region of probability `p` under `dof`.
