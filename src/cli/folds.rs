@@ -101,7 +101,10 @@ pub(crate) fn print_choice(choice: &FoldChoice, run: &std::path::Path) {
                 .candidates
                 .iter()
                 .filter(|k| k.sigma == sigma)
-                .map(|k| format!("{} {:.3}", tail(k.dof), k.nll))
+                .map(|k| {
+                    let how = if k.c_tail { " (C fitted under it)" } else { "" };
+                    format!("{}{how} {:.3}", tail(k.dof), k.nll)
+                })
                 .collect();
             (!v.is_empty()).then(|| format!("{}: {}", sigma.describe(), v.join(", ")))
         })

@@ -15,9 +15,9 @@
 //!   the network's Σ left out.
 //!
 //! Each with δ as a Gaussian or as a multivariate Student-t of [`FOLD_TAILS`] degrees of
-//! freedom (errors on new recordings are heavier-tailed than Σ). The weights are
-//! maximum-likelihood fits under the Gaussian, the scales under the candidate's own
-//! distribution, all on the held-out recordings. The candidate kept is the one with the lowest
+//! freedom (errors on new recordings are heavier-tailed than Σ). The novelty weights are
+//! maximum-likelihood fits under the Gaussian, the image Σ's C and the scales under the
+//! candidate's own distribution, all on the held-out recordings. The candidate kept is the one with the lowest
 //! negative log-likelihood on recordings that neither its network nor its fit saw (leave one
 //! fold out: fit on the other folds' frames, score this fold's), so the choice is made on
 //! held-out recordings and never on test frames.
@@ -115,6 +115,11 @@ pub struct Candidate {
     pub sigma: FoldSigma,
     /// Student-t degrees of freedom; None: Gaussian.
     pub dof: Option<f64>,
+    /// The image Σ's C fitted under the Student-t `dof` (EM) rather than as the Gaussian
+    /// second moment with the t's scales on top; false for the other Σ. Both are tried: a
+    /// Gaussian C is stretched by the largest errors, a t's C follows the bulk, and which
+    /// carries to recordings the fit did not see differs between scenes.
+    pub c_tail: bool,
     pub nll: f64,
 }
 
@@ -185,36 +190,36 @@ fn under(f: &FoldScores, kind: FoldSigma, fit: FoldFit) -> Vec<Frame> {
     }
 }
 
-/// The image-novelty Σ's exponents and C fitted on `folds` by Gaussian profile likelihood:
-/// for each pair of [`IMAGE_EXPONENTS`], C is the second moment of `D(η)⁻¹δ` (its maximum
-/// likelihood), and the pair with the lowest NLL is kept.
-fn fit_image(folds: &[&FoldScores]) -> Result<FoldFit> {
+/// The image-novelty Σ's exponents and C fitted on `folds` by profile likelihood under δ's
+/// distribution `dof` (None: Gaussian): for each pair of [`IMAGE_EXPONENTS`], C is the maximum-
+/// likelihood scale matrix of `z = D(η)⁻¹δ` (its second moment for the Gaussian; for the
+/// Student-t, EM: each round weights frame i by `(ν + 6) / (ν + zᵢᵀC⁻¹zᵢ)`), and the pair with
+/// the lowest NLL is kept. C is fitted under the candidate's own tail because it is the whole
+/// scale matrix here: a Gaussian C is stretched by the few largest errors, which two scales per
+/// block cannot undo.
+fn fit_image(folds: &[&FoldScores], dof: Option<f64>) -> Result<FoldFit> {
     let mut best: Option<(f64, FoldFit)> = None;
     for &pr in &IMAGE_EXPONENTS {
         for &pp in &IMAGE_EXPONENTS {
-            let mut c = Matrix6::<f64>::zeros();
+            let mut zs = Vec::new();
             let mut logdet_d = 0.0;
-            let mut n = 0usize;
             for f in folds {
                 for (fr, &eta) in f.frames.iter().zip(&f.eta) {
                     let e = eta.max(ETA_FLOOR);
                     let (dr, dp) = (e.powf(0.5 * pr), e.powf(0.5 * pp));
-                    let z = Vector6::from_fn(|i, _| fr.delta[i] / if i < 3 { dr } else { dp });
-                    c += z * z.transpose();
+                    zs.push(Vector6::from_fn(|i, _| {
+                        fr.delta[i] / if i < 3 { dr } else { dp }
+                    }));
                     logdet_d += 3.0 * (pr + pp) * e.ln();
-                    n += 1;
                 }
             }
-            if n == 0 {
+            if zs.is_empty() {
                 break;
             }
-            c /= n as f64;
-            let Some(ch) = c.cholesky() else {
+            let Some((c, nll_z)) = scale_matrix(&zs, dof) else {
                 continue;
             };
-            let logdet_c: f64 = (0..6).map(|i| ch.l()[(i, i)].ln()).sum::<f64>() * 2.0;
-            // At the maximum-likelihood C the mean of zᵀC⁻¹z is 6.
-            let cost = 0.5 * (n as f64 * (logdet_c + 6.0) + logdet_d);
+            let cost = nll_z + 0.5 * logdet_d;
             if best.as_ref().is_none_or(|b| cost < b.0) {
                 best = Some((
                     cost,
@@ -231,6 +236,44 @@ fn fit_image(folds: &[&FoldScores]) -> Result<FoldFit> {
             "the held-out recordings' errors give no positive-definite image-novelty Σ".into(),
         )
     })
+}
+
+/// The maximum-likelihood scale matrix C of the `zs` under a zero-mean Gaussian (`dof` None)
+/// or Student-t, and their NLL under it without the constant terms (`Σ ½ln det C + ½zᵀC⁻¹z`
+/// or `Σ ½ln det C + (ν+6)/2 · ln(1 + zᵀC⁻¹z/ν)`); None when C is not positive definite.
+fn scale_matrix(zs: &[Vector6<f64>], dof: Option<f64>) -> Option<(Matrix6<f64>, f64)> {
+    let n = zs.len() as f64;
+    let moment = |w: &dyn Fn(&Vector6<f64>) -> f64| {
+        zs.iter()
+            .fold(Matrix6::<f64>::zeros(), |a, z| a + z * z.transpose() * w(z))
+            / n
+    };
+    let mut c = moment(&|_| 1.0);
+    if let Some(nu) = dof {
+        // EM never raises the t's NLL; 200 rounds move C by far less than the folds' noise.
+        for _ in 0..200 {
+            let inv = c.cholesky()?;
+            let next = moment(&|z| (nu + 6.0) / (nu + z.dot(&inv.solve(z))));
+            let moved = (next - c).norm() / c.norm();
+            c = next;
+            if moved < 1e-10 {
+                break;
+            }
+        }
+    }
+    let ch = c.cholesky()?;
+    let logdet: f64 = (0..6).map(|i| ch.l()[(i, i)].ln()).sum::<f64>() * 2.0;
+    let fit: f64 = zs
+        .iter()
+        .map(|z| {
+            let m = z.dot(&ch.solve(z));
+            match dof {
+                None => 0.5 * m,
+                Some(nu) => 0.5 * (nu + 6.0) * (m / nu).ln_1p(),
+            }
+        })
+        .sum();
+    Some((c, 0.5 * n * logdet + fit))
 }
 
 /// Sum over `frames` of the negative log-likelihood of δ under Σ — Gaussian
@@ -268,10 +311,10 @@ pub fn gaussian_nll(frames: &[Frame]) -> (f64, usize) {
 
 /// The novelty weights fitted on `folds` by Gaussian profile likelihood over `ln w` (a grid,
 /// then a pattern search), each point's scales by [`Calibration::fit`].
-fn fit_weights(folds: &[&FoldScores], kind: FoldSigma) -> Result<FoldFit> {
+fn fit_weights(folds: &[&FoldScores], kind: FoldSigma, dof: Option<f64>) -> Result<FoldFit> {
     match kind {
         FoldSigma::Network => return Ok(FoldFit::None),
-        FoldSigma::Image => return fit_image(folds),
+        FoldSigma::Image => return fit_image(folds, dof),
         FoldSigma::Novelty | FoldSigma::Neighbours => {}
     }
     let cost = |lw: (f64, f64)| -> f64 {
@@ -351,10 +394,17 @@ fn left_out(folds: &[FoldScores]) -> Result<(Vec<Candidate>, Vec<Vec<Vec<Frame>>
     let mut cands: Vec<Candidate> = kinds
         .iter()
         .flat_map(|&sigma| {
-            FOLD_TAILS.iter().map(move |&dof| Candidate {
-                sigma,
-                dof,
-                nll: 0.0,
+            FOLD_TAILS.iter().flat_map(move |&dof| {
+                let both = sigma == FoldSigma::Image && dof.is_some();
+                [false, true]
+                    .into_iter()
+                    .filter(move |&t| !t || both)
+                    .map(move |c_tail| Candidate {
+                        sigma,
+                        dof,
+                        c_tail,
+                        nll: 0.0,
+                    })
             })
         })
         .collect();
@@ -365,12 +415,18 @@ fn left_out(folds: &[FoldScores]) -> Result<(Vec<Candidate>, Vec<Vec<Vec<Frame>>
             .filter(|&i| i != j)
             .map(|i| &folds[i])
             .collect();
+        // The novelty weights are fitted under the Gaussian for every tail; the image Σ's C
+        // under the Gaussian or the candidate's own tail (`c_tail`).
         let ws: Vec<(FoldSigma, FoldFit)> = kinds
             .iter()
-            .map(|&k| Ok((k, fit_weights(&others, k)?)))
+            .filter(|&&k| k != FoldSigma::Image)
+            .map(|&k| Ok((k, fit_weights(&others, k, None)?)))
             .collect::<Result<_>>()?;
         for ((c, n), by_fold) in cands.iter_mut().zip(&mut counts).zip(&mut scored_by) {
-            let w = ws.iter().find(|(k, _)| *k == c.sigma).expect("weights").1;
+            let w = match c.sigma {
+                FoldSigma::Image => fit_image(&others, c.dof.filter(|_| c.c_tail))?,
+                k => ws.iter().find(|(s, _)| *s == k).expect("weights").1,
+            };
             let cal = Calibration::fit_with(&frames_of(&others, c.sigma, w), c.dof)?;
             let scored: Vec<Frame> = under(&folds[j], c.sigma, w)
                 .iter()
@@ -438,7 +494,7 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
             .min_by(f64::total_cmp)
     };
     let all: Vec<&FoldScores> = folds.iter().collect();
-    let w = fit_weights(&all, best.sigma)?;
+    let w = fit_weights(&all, best.sigma, best.dof.filter(|_| best.c_tail))?;
     let weights = match w {
         FoldFit::Weights(a, b) => Some((a, b)),
         _ => None,

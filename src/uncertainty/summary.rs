@@ -303,7 +303,7 @@ impl Summary {
     fn spearman_paragraphs(&self) -> String {
         let mut s = String::new();
         let which = if self.spearman_network.is_some() {
-            "predictive Σ (network's Σ + novelty terms)"
+            "predictive Σ (made as said above: novelty terms added, or the image-novelty Σ)"
         } else {
             "network's own Σ"
         };

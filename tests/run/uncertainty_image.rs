@@ -179,8 +179,10 @@ fn the_image_sigma_is_kept_when_held_out_errors_grow_with_eta() {
     let c = ch.calibration;
     assert!(c.with_image && !c.with_novelty && c.novelty_weights.is_none());
     assert_eq!(FoldSigma::of(&c), FoldSigma::Image);
-    // Twelve candidates (network, novelty, image × four tails), the image Σ's NLL stored last.
-    assert_eq!(ch.candidates.len(), 12);
+    // Fifteen candidates: network and novelty × four tails, and the image Σ Gaussian or with
+    // each t's C fitted either way; the image Σ's NLL stored last.
+    assert_eq!(ch.candidates.len(), 15);
+    assert_eq!(ch.candidates.iter().filter(|k| k.c_tail).count(), 3);
     let [net, _, nb, img] = c.fold_nll.unwrap();
     assert!(
         nb.is_none() && img.unwrap() < net.unwrap() - 0.3,
@@ -223,4 +225,45 @@ fn the_image_sigma_is_kept_when_held_out_errors_grow_with_eta() {
     f[1].eta.pop();
     let e = choose(&f).unwrap_err();
     assert!(e.to_string().contains("one image novelty per frame"), "{e}");
+}
+
+#[test]
+fn under_a_heavy_tail_the_image_sigma_is_fitted_as_the_t_scale_matrix() {
+    // δ = η·sd·g / √(w/4), g standard normal, w ~ χ²₄: a Student-t of 4 dof with scale
+    // matrix η²·diag(sd²). A Gaussian C would come out twice as wide (the t's variance).
+    let mut f = folds(500, 1.0, 0.0, 8);
+    let mut g = Normal(41);
+    let sd = [0.2, 0.1, 0.1, 0.05, 0.05, 0.02];
+    for fold in &mut f {
+        fold.eta = fold
+            .frames
+            .iter_mut()
+            .map(|fr| {
+                let eta = 0.2 + 2.8 * g.uniform();
+                let w: f64 = (0..4).map(|_| g.next().powi(2)).sum();
+                let k = (w / 4.0).sqrt();
+                fr.delta = Vector6::from_fn(|i, _| eta * sd[i] * g.next() / k);
+                eta
+            })
+            .collect();
+    }
+    let ch = choose(&f).unwrap();
+    assert_eq!(ch.sigma, FoldSigma::Image, "{:?}", ch.candidates);
+    assert_eq!(ch.calibration.dof, Some(4.0), "{:?}", ch.candidates);
+    let ((pr, pp), cm) = ch.image.unwrap();
+    assert_eq!((pr, pp), (2.0, 2.0));
+    // C is the t's scale matrix, and the calibration on top of it has nothing left to scale.
+    for i in 0..6 {
+        let want = sd[i] * sd[i];
+        assert!(
+            (cm[(i, i)] / want - 1.0).abs() < 0.12,
+            "C[{i}] {} vs {want}",
+            cm[(i, i)]
+        );
+    }
+    let c = ch.calibration;
+    assert!(
+        (c.scale_rho - 1.0).abs() < 0.02 && (c.scale_phi - 1.0).abs() < 0.02,
+        "{c:?}"
+    );
 }
