@@ -6,7 +6,7 @@ use image::{Rgb, RgbImage};
 use lieposenet::io::Checkpoint;
 use lieposenet::uncertainty::folds::{choose, image_frames};
 use lieposenet::uncertainty::image::{image_sigma, ETA_FLOOR, IMAGE_GRID};
-use lieposenet::uncertainty::{descriptor, FoldSigma, ImageNovelty};
+use lieposenet::uncertainty::{descriptor, FoldScores, FoldSigma, ImageNovelty};
 use nalgebra::{Matrix6, Vector6};
 
 /// An 85 × 64 image: a bright disc at (cx, cy) on a horizontal ramp, grey levels scaled by `k`
@@ -156,24 +156,47 @@ fn the_stored_bank_loads_back_and_a_damaged_one_is_refused() {
     assert!(ck.novelty.is_empty() && !ck.extra.contains_key(key));
 }
 
-#[test]
-fn the_image_sigma_is_kept_when_held_out_errors_grow_with_eta() {
-    // δ ~ N(0, η²·C) with C = diag(0.01, 0.01, 0.01, 0.0025, 0.0025, 0.0025), η uniform in
-    // [0.2, 3]; the network's Σ and ν say nothing about it.
-    let mut f = folds(400, 1.0, 0.0, 5);
-    let mut g = Normal(31);
-    let sd = [0.1, 0.1, 0.1, 0.05, 0.05, 0.05];
+/// Three folds of `n` frames whose η is uniform in [0.2, 3] and δ = η·sd·g, g standard
+/// normal, divided by √(w/ν) with w ~ χ²_ν when `tail` is ν (a Student-t of ν dof with scale
+/// matrix η²·diag(sd²)); the network's Σ and ν say nothing about it.
+fn eta_folds(n: usize, seed: u64, sd: [f64; 6], tail: Option<usize>) -> Vec<FoldScores> {
+    let mut f = folds(n, 1.0, 0.0, seed);
+    let mut g = Normal(seed ^ 0x5eed);
     for fold in &mut f {
         fold.eta = fold
             .frames
             .iter_mut()
             .map(|fr| {
                 let eta = 0.2 + 2.8 * g.uniform();
-                fr.delta = Vector6::from_fn(|i, _| eta * sd[i] * g.next());
+                let k = tail.map_or(1.0, |nu| {
+                    let w: f64 = (0..nu).map(|_| g.next().powi(2)).sum();
+                    (w / nu as f64).sqrt()
+                });
+                fr.delta = Vector6::from_fn(|i, _| eta * sd[i] * g.next() / k);
                 eta
             })
             .collect();
     }
+    f
+}
+
+/// C's diagonal within `tol` (relative) of sd².
+fn assert_c(cm: &Matrix6<f64>, sd: [f64; 6], tol: f64) {
+    for i in 0..6 {
+        let want = sd[i] * sd[i];
+        assert!(
+            (cm[(i, i)] / want - 1.0).abs() < tol,
+            "C[{i}] {} vs {want}",
+            cm[(i, i)]
+        );
+    }
+}
+
+#[test]
+fn the_image_sigma_is_kept_when_held_out_errors_grow_with_eta() {
+    // δ ~ N(0, η²·C) with C = diag(0.01, 0.01, 0.01, 0.0025, 0.0025, 0.0025).
+    let sd = [0.1, 0.1, 0.1, 0.05, 0.05, 0.05];
+    let f = eta_folds(400, 5, sd, None);
     let ch = choose(&f).unwrap();
     assert_eq!(ch.sigma, FoldSigma::Image, "{:?}", ch.candidates);
     let c = ch.calibration;
@@ -192,14 +215,7 @@ fn the_image_sigma_is_kept_when_held_out_errors_grow_with_eta() {
     // The exponents and C the held-out errors imply: spread ∝ η in both blocks.
     let ((pr, pp), cm) = ch.image.unwrap();
     assert_eq!((pr, pp), (2.0, 2.0));
-    for i in 0..6 {
-        let want = sd[i] * sd[i];
-        assert!(
-            (cm[(i, i)] / want - 1.0).abs() < 0.1,
-            "C[{i}] {} vs {want}",
-            cm[(i, i)]
-        );
-    }
+    assert_c(&cm, sd, 0.1);
     // Gaussian errors: the scales stay near one whatever the tail.
     if c.dof.is_none() {
         assert!((c.scale_rho - 1.0).abs() < 0.05 && (c.scale_phi - 1.0).abs() < 0.05);
@@ -231,36 +247,15 @@ fn the_image_sigma_is_kept_when_held_out_errors_grow_with_eta() {
 fn under_a_heavy_tail_the_image_sigma_is_fitted_as_the_t_scale_matrix() {
     // δ = η·sd·g / √(w/4), g standard normal, w ~ χ²₄: a Student-t of 4 dof with scale
     // matrix η²·diag(sd²). A Gaussian C would come out twice as wide (the t's variance).
-    let mut f = folds(500, 1.0, 0.0, 8);
-    let mut g = Normal(41);
     let sd = [0.2, 0.1, 0.1, 0.05, 0.05, 0.02];
-    for fold in &mut f {
-        fold.eta = fold
-            .frames
-            .iter_mut()
-            .map(|fr| {
-                let eta = 0.2 + 2.8 * g.uniform();
-                let w: f64 = (0..4).map(|_| g.next().powi(2)).sum();
-                let k = (w / 4.0).sqrt();
-                fr.delta = Vector6::from_fn(|i, _| eta * sd[i] * g.next() / k);
-                eta
-            })
-            .collect();
-    }
+    let f = eta_folds(500, 8, sd, Some(4));
     let ch = choose(&f).unwrap();
     assert_eq!(ch.sigma, FoldSigma::Image, "{:?}", ch.candidates);
     assert_eq!(ch.calibration.dof, Some(4.0), "{:?}", ch.candidates);
     let ((pr, pp), cm) = ch.image.unwrap();
     assert_eq!((pr, pp), (2.0, 2.0));
     // C is the t's scale matrix, and the calibration on top of it has nothing left to scale.
-    for i in 0..6 {
-        let want = sd[i] * sd[i];
-        assert!(
-            (cm[(i, i)] / want - 1.0).abs() < 0.12,
-            "C[{i}] {} vs {want}",
-            cm[(i, i)]
-        );
-    }
+    assert_c(&cm, sd, 0.12);
     let c = ch.calibration;
     assert!(
         (c.scale_rho - 1.0).abs() < 0.02 && (c.scale_phi - 1.0).abs() < 0.02,
