@@ -38,23 +38,22 @@ pub(crate) fn etas(r: &Restored, nov: &ImageNovelty, samples: &[Sample]) -> Resu
 }
 
 /// The frames (the network's, one per sample) with the stored image-novelty Σ in place of the
-/// network's, and each one's η.
+/// network's.
 pub(crate) fn image_frames(
     r: &Restored,
     nov: &ImageNovelty,
     samples: &[Sample],
     net: &[Frame],
-) -> Result<(Vec<Frame>, Vec<f64>)> {
+) -> Result<Vec<Frame>> {
     let eta = etas(r, nov, samples)?;
-    let frames = net
+    Ok(net
         .iter()
         .zip(&eta)
         .map(|(f, &e)| Frame {
             sigma: nov.sigma(e),
             ..f.clone()
         })
-        .collect();
-    Ok((frames, eta))
+        .collect())
 }
 
 /// The paragraph saying how the image-novelty Σ is made.

@@ -172,7 +172,7 @@ fn run_section(
     };
     let test = match (&nov, &images) {
         (Some(n), _) => with_novelty(&test_net, &test_feats, n),
-        (None, Some(im)) => super::image_novelty::image_frames(&r, im, &test_samples, &test_net)?.0,
+        (None, Some(im)) => super::image_novelty::image_frames(&r, im, &test_samples, &test_net)?,
         (None, None) => test_net.clone(),
     };
     if calibrate {

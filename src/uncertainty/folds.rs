@@ -415,17 +415,16 @@ fn left_out(folds: &[FoldScores]) -> Result<(Vec<Candidate>, Vec<Vec<Vec<Frame>>
             .filter(|&i| i != j)
             .map(|i| &folds[i])
             .collect();
-        // The novelty weights are fitted under the Gaussian for every tail; the image Σ's C
-        // under the Gaussian or the candidate's own tail (`c_tail`).
+        // Fitted under the Gaussian once per Σ for every tail; the image Σ's C again under
+        // the candidate's own tail where `c_tail`.
         let ws: Vec<(FoldSigma, FoldFit)> = kinds
             .iter()
-            .filter(|&&k| k != FoldSigma::Image)
             .map(|&k| Ok((k, fit_weights(&others, k, None)?)))
             .collect::<Result<_>>()?;
         for ((c, n), by_fold) in cands.iter_mut().zip(&mut counts).zip(&mut scored_by) {
-            let w = match c.sigma {
-                FoldSigma::Image => fit_image(&others, c.dof.filter(|_| c.c_tail))?,
-                k => ws.iter().find(|(s, _)| *s == k).expect("weights").1,
+            let w = match c.dof.filter(|_| c.c_tail) {
+                Some(dof) => fit_image(&others, Some(dof))?,
+                None => ws.iter().find(|(s, _)| *s == c.sigma).expect("weights").1,
             };
             let cal = Calibration::fit_with(&frames_of(&others, c.sigma, w), c.dof)?;
             let scored: Vec<Frame> = under(&folds[j], c.sigma, w)
