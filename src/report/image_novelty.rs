@@ -4,7 +4,7 @@
 use super::error::{ReportError, Result};
 use crate::data::{Recording, Sample};
 use crate::run::restore::Restored;
-use crate::uncertainty::{descriptor, Frame, ImageNovelty};
+use crate::uncertainty::{descriptor, FeatureNovelty, Frame, ImageNovelty};
 use rayon::prelude::*;
 use std::path::Path;
 
@@ -38,34 +38,53 @@ pub(crate) fn etas(r: &Restored, nov: &ImageNovelty, samples: &[Sample]) -> Resu
 }
 
 /// The frames (the network's, one per sample) with the stored image-novelty Σ in place of the
-/// network's.
+/// network's, plus the neighbour term M of `neighbours` (the feature bank with its poses and
+/// each sample's features) where the calibration has it.
 pub(crate) fn image_frames(
     r: &Restored,
     nov: &ImageNovelty,
     samples: &[Sample],
     net: &[Frame],
+    neighbours: Option<(&FeatureNovelty, &[Vec<f32>])>,
 ) -> Result<Vec<Frame>> {
     let eta = etas(r, nov, samples)?;
     Ok(net
         .iter()
         .zip(&eta)
-        .map(|(f, &e)| Frame {
-            sigma: nov.sigma(e),
-            ..f.clone()
+        .enumerate()
+        .map(|(i, (f, &e))| {
+            let m = neighbours
+                .and_then(|(n, feats)| n.neighbour_moment(&feats[i], &f.pred))
+                .unwrap_or_else(nalgebra::Matrix6::zeros);
+            Frame {
+                sigma: nov.sigma(e) + m,
+                ..f.clone()
+            }
         })
         .collect())
 }
 
-/// The paragraph saying how the image-novelty Σ is made.
-pub(crate) fn paragraph(n: &ImageNovelty) -> String {
+/// The paragraph saying how the image-novelty Σ is made (with the neighbour term of
+/// `neighbours` where the calibration has it).
+pub(crate) fn paragraph(n: &ImageNovelty, neighbours: Option<&FeatureNovelty>) -> String {
     let (gw, gh) = n.meta.grid;
     let (pr, pp) = n.meta.exponents;
+    let m = neighbours.map_or(String::new(), |f| {
+        format!(
+            "; M is the second moment of the training frames' true poses about the predicted \
+             pose, each weighted by how close its features lie to the frame's (the {} training \
+             frames of `FeatureNovelty::neighbour_moment` in `src/uncertainty/novelty.rs`), its \
+             share of Σ fitted with C",
+            f.bank.len() / f.dim
+        )
+    });
     format!(
-        "Σ = D(η) C D(η), the network's Σ left out: η is the distance from the frame's {gw} × \
+        "Σ = D(η) C D(η){}, the network's Σ left out: η is the distance from the frame's {gw} × \
          {gh} grey thumbnail to the nearest of {} training thumbnails over the median of the same \
          distance between training frames of different recordings ({:.3}); D(η) = \
          diag(η^{:.2}·I₃, η^{:.2}·I₃); C and the exponents were fitted on the held-out recordings \
-         of `train --calibrate-folds` (`src/uncertainty/image.rs`).\n\n",
+         of `train --calibrate-folds` (`src/uncertainty/image.rs`){m}.\n\n",
+        if neighbours.is_some() { " + M" } else { "" },
         n.bank.len() / (gw * gh),
         n.meta.scale,
         0.5 * pr,

@@ -171,8 +171,11 @@ fn run_section(
         _ => None,
     };
     let test = match (&nov, &images) {
-        (Some(n), _) => with_novelty(&test_net, &test_feats, n),
-        (None, Some(im)) => super::image_novelty::image_frames(&r, im, &test_samples, &test_net)?,
+        (n, Some(im)) => {
+            let m = n.as_ref().map(|n| (n, &test_feats[..]));
+            super::image_novelty::image_frames(&r, im, &test_samples, &test_net, m)?
+        }
+        (Some(n), None) => with_novelty(&test_net, &test_feats, n),
         (None, None) => test_net.clone(),
     };
     if calibrate {
@@ -185,7 +188,7 @@ fn run_section(
         store_calibration(run, &c, nov.as_ref(), None)?;
         r.calibration = Some(c);
     } else if r.calibration.is_some_and(|c| {
-        c.with_novelty != nov.is_some()
+        c.with_novelty != (nov.is_some() && images.is_none())
             || c.with_neighbours != nov.as_ref().is_some_and(FeatureNovelty::has_poses)
             || c.with_image != images.is_some()
     }) {
@@ -216,11 +219,10 @@ fn run_section(
     if let Some(note) = novelty_note {
         md.push_str(&format!("{note}\n\n"));
     }
-    if let Some(n) = &nov {
-        md.push_str(&novelty_paragraph(n));
-    }
-    if let Some(im) = &images {
-        md.push_str(&super::image_novelty::paragraph(im));
+    match (&nov, &images) {
+        (n, Some(im)) => md.push_str(&super::image_novelty::paragraph(im, n.as_ref())),
+        (Some(n), None) => md.push_str(&novelty_paragraph(n)),
+        (None, None) => {}
     }
     let cal_dof = r.calibration.as_ref().and_then(|c| c.dof);
     let (scenes_md, overall) = summaries(&t, &train, nov.is_some() || images.is_some(), cal_dof);
@@ -255,9 +257,14 @@ fn novelty_term(
     Option<&'static str>,
 )> {
     if held.is_empty() {
-        if r.calibration.is_some_and(|c| c.with_image) {
-            // The image-novelty Σ replaces the network's; `run_section` applies it.
-            return Ok((None, None, None));
+        if let Some(c) = r.calibration.filter(|c| c.with_image) {
+            // The image-novelty Σ replaces the network's; `run_section` applies it, with the
+            // bank's M when the calibration has it.
+            let n = r
+                .novelty
+                .take()
+                .filter(|n| c.with_neighbours && n.has_poses());
+            return Ok((n, None, None));
         }
         // `train --calibrate-folds` stores the term it chose with its calibration.
         let folds = r.calibration.and_then(|c| c.folds.map(|_| c.with_novelty));
@@ -477,11 +484,19 @@ pub fn calibrate_from_folds(run: &Path, folds: &[FoldRun]) -> Result<FoldChoice>
             run: run.to_path_buf(),
             problem,
         })?;
-    let nov = match choice.weights {
+    // The image Σ with M needs the bank's poses for M; its Σ̄ is not used there.
+    let weights = match choice.sigma {
+        FoldSigma::ImageNeighbours => Some((1.0, 1.0)),
+        _ => choice.weights,
+    };
+    let nov = match weights {
         Some(w) => {
             let mut r = crate::run::restore::restore(run)?;
             let train = train_samples(&r)?;
-            let poses = choice.sigma == FoldSigma::Neighbours;
+            let poses = matches!(
+                choice.sigma,
+                FoldSigma::Neighbours | FoldSigma::ImageNeighbours
+            );
             Some(bank_of(&mut r, run, train, w, poses)?)
         }
         None => None,

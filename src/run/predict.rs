@@ -80,7 +80,14 @@ fn predict_one(r: &mut super::restore::Restored, img: &Path) -> Result<serde_jso
                 (_, Some(im)) => {
                     let eta = im.eta(&crate::uncertainty::descriptor(&rgb));
                     j["image_novelty"] = serde_json::json!(eta);
-                    let s = im.sigma(eta);
+                    // With the neighbour term: the stored bank's M about the prediction.
+                    let m = r
+                        .novelty
+                        .as_ref()
+                        .filter(|_| r.calibration.is_some_and(|c| c.with_neighbours))
+                        .and_then(|n| n.neighbour_moment(feat.data(), &pose))
+                        .unwrap_or_else(nalgebra::Matrix6::zeros);
+                    let s = im.sigma(eta) + m;
                     std::array::from_fn(|i| std::array::from_fn(|k| s[(i, k)]))
                 }
                 (Some(n), None) => {
@@ -103,10 +110,12 @@ fn predict_one(r: &mut super::restore::Restored, img: &Path) -> Result<serde_jso
                 (None, None) => c,
             };
             // A calibration of the image-novelty Σ scales no other Σ: without its bank, none.
-            let cal = r
-                .calibration
-                .as_ref()
-                .filter(|c| !c.with_image || r.images.is_some());
+            let cal = r.calibration.as_ref().filter(|c| {
+                !c.with_image
+                    || (r.images.is_some()
+                        && (!c.with_neighbours
+                            || r.novelty.as_ref().is_some_and(|n| n.has_poses())))
+            });
             crate::uncertainty::describe_covariance(&mut j, &c, cal);
         }
         Ok(j)

@@ -95,34 +95,34 @@ pub struct Calibration {
     pub folds: Option<usize>,
     /// With `folds`: the best mean negative log-likelihood per frame of the left-out folds
     /// under the network's Σ alone, with the novelty term, with the novelty and neighbour
-    /// terms, and under the image-novelty Σ (None where not tried), the evidence the choice
-    /// was made on.
+    /// terms, under the image-novelty Σ, and under it with the neighbour term (None where not
+    /// tried), the evidence the choice was made on.
     #[serde(
         default,
         skip_serializing_if = "Option::is_none",
         deserialize_with = "fold_nll_compat"
     )]
-    pub fold_nll: Option<[Option<f64>; 4]>,
+    pub fold_nll: Option<[Option<f64>; 5]>,
     /// With `folds` and `with_novelty`: the novelty weights `(w_ρ, w_φ)` fitted with the scales
     /// (already folded into the stored Σ̄).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub novelty_weights: Option<(f64, f64)>,
 }
 
-/// Reads [`Calibration::fold_nll`] as written, or as the two or three Σ of builds before
-/// the neighbour and image candidates, whose later entries are then None.
+/// Reads [`Calibration::fold_nll`] as written, or as the two to four Σ of builds before
+/// the later candidates, whose entries are then None.
 fn fold_nll_compat<'de, D: serde::Deserializer<'de>>(
     d: D,
-) -> std::result::Result<Option<[Option<f64>; 4]>, D::Error> {
+) -> std::result::Result<Option<[Option<f64>; 5]>, D::Error> {
     let v: Option<Vec<Option<f64>>> = Option::deserialize(d)?;
-    match v.as_deref() {
+    match v {
         None => Ok(None),
-        Some([a, b]) => Ok(Some([*a, *b, None, None])),
-        Some([a, b, c]) => Ok(Some([*a, *b, *c, None])),
-        Some([a, b, c, e]) => Ok(Some([*a, *b, *c, *e])),
+        Some(v) if (2..=5).contains(&v.len()) => {
+            Ok(Some(std::array::from_fn(|i| v.get(i).copied().flatten())))
+        }
         Some(other) => Err(serde::de::Error::invalid_length(
             other.len(),
-            &"2 to 4 likelihoods",
+            &"2 to 5 likelihoods",
         )),
     }
 }

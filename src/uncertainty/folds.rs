@@ -1,7 +1,7 @@
 //! The covariance of `train --calibrate-folds`: which Σ to calibrate and its scales, chosen and
 //! fitted on whole held-out recordings, each scored by the fold model that never saw it.
 //!
-//! Three Σ ([`FoldSigma`]):
+//! Five Σ ([`FoldSigma`]):
 //! - the network's Σ alone, scaled per block (`D_c Σ_net D_c`);
 //! - with the feature-novelty term, `D_c (Σ_net + ν² D_w Σ̄ D_w) D_c`: ν from
 //!   [`super::FeatureNovelty::fit_on_bank`] (its scale set between the model's own training
@@ -13,6 +13,9 @@
 //! - the image-novelty Σ, `D_c D(η) C D(η) D_c` ([`super::image`]): η how unlike every training
 //!   thumbnail the frame is, C and the exponents of `D(η)` fitted on the held-out recordings,
 //!   the network's Σ left out.
+//! - the image-novelty Σ with the neighbour term, `D_c (D(η) C D(η) + M) D_c`: novelty and
+//!   look-alike places together (on hand-held scans the neighbour term fits the held-out
+//!   recordings best and η ranks them best), M's share fitted with C.
 //!
 //! Each with δ as a Gaussian or as a multivariate Student-t of [`FOLD_TAILS`] degrees of
 //! freedom (errors on new recordings are heavier-tailed than Σ). The novelty weights are
@@ -63,6 +66,8 @@ pub enum FoldSigma {
     Neighbours,
     /// `D(η) C D(η)`.
     Image,
+    /// `D(η) C D(η) + M`.
+    ImageNeighbours,
 }
 
 /// What a candidate fits besides the scales: nothing (the network's Σ), the novelty weights,
@@ -81,17 +86,19 @@ pub enum FoldFit {
 
 impl FoldSigma {
     /// In the order tried.
-    pub const ALL: [FoldSigma; 4] = [
+    pub const ALL: [FoldSigma; 5] = [
         FoldSigma::Network,
         FoldSigma::Novelty,
         FoldSigma::Neighbours,
         FoldSigma::Image,
+        FoldSigma::ImageNeighbours,
     ];
 
     /// The Σ a stored calibration scales.
     pub fn of(c: &Calibration) -> FoldSigma {
         match (c.with_image, c.with_novelty, c.with_neighbours) {
-            (true, _, _) => FoldSigma::Image,
+            (true, _, true) => FoldSigma::ImageNeighbours,
+            (true, _, false) => FoldSigma::Image,
             (false, false, _) => FoldSigma::Network,
             (false, true, false) => FoldSigma::Novelty,
             (false, true, true) => FoldSigma::Neighbours,
@@ -105,7 +112,13 @@ impl FoldSigma {
             FoldSigma::Novelty => "the novelty term",
             FoldSigma::Neighbours => "the novelty and neighbour terms",
             FoldSigma::Image => "the image-novelty Σ",
+            FoldSigma::ImageNeighbours => "the image-novelty Σ and the neighbour term",
         }
+    }
+
+    /// Whether this Σ is the image-novelty one (with or without M).
+    pub fn is_image(self) -> bool {
+        matches!(self, FoldSigma::Image | FoldSigma::ImageNeighbours)
     }
 }
 
@@ -167,13 +180,20 @@ pub fn predictive(f: &FoldScores, w: Option<(f64, f64)>, neighbours: bool) -> Ve
         .collect()
 }
 
-/// The frames of `f` under the image-novelty Σ `D(η) C D(η)`.
-pub fn image_frames(f: &FoldScores, exponents: (f64, f64), c: &Matrix6<f64>) -> Vec<Frame> {
+/// The frames of `f` under the image-novelty Σ `D(η) C D(η)`, plus M with `neighbours`.
+pub fn image_frames(
+    f: &FoldScores,
+    exponents: (f64, f64),
+    c: &Matrix6<f64>,
+    neighbours: bool,
+) -> Vec<Frame> {
     f.frames
         .iter()
         .zip(&f.eta)
-        .map(|(fr, &eta)| Frame {
-            sigma: image_sigma(eta, exponents, c),
+        .enumerate()
+        .map(|(i, (fr, &eta))| Frame {
+            sigma: image_sigma(eta, exponents, c)
+                + if neighbours { f.m[i] } else { Matrix6::zeros() },
             ..fr.clone()
         })
         .collect()
@@ -185,7 +205,12 @@ fn under(f: &FoldScores, kind: FoldSigma, fit: FoldFit) -> Vec<Frame> {
         (FoldSigma::Network, _) => predictive(f, None, false),
         (FoldSigma::Novelty, FoldFit::Weights(a, b)) => predictive(f, Some((a, b)), false),
         (FoldSigma::Neighbours, FoldFit::Weights(a, b)) => predictive(f, Some((a, b)), true),
-        (FoldSigma::Image, FoldFit::Image { exponents, c }) => image_frames(f, exponents, &c),
+        (FoldSigma::Image, FoldFit::Image { exponents, c }) => {
+            image_frames(f, exponents, &c, false)
+        }
+        (FoldSigma::ImageNeighbours, FoldFit::Image { exponents, c }) => {
+            image_frames(f, exponents, &c, true)
+        }
         (k, fit) => unreachable!("the Σ {k:?} with the fit {fit:?}"),
     }
 }
@@ -197,7 +222,10 @@ fn under(f: &FoldScores, kind: FoldSigma, fit: FoldFit) -> Vec<Frame> {
 /// the lowest NLL is kept. C is fitted under the candidate's own tail because it is the whole
 /// scale matrix here: a Gaussian C is stretched by the few largest errors, which two scales per
 /// block cannot undo.
-fn fit_image(folds: &[&FoldScores], dof: Option<f64>) -> Result<FoldFit> {
+fn fit_image(folds: &[&FoldScores], dof: Option<f64>, neighbours: bool) -> Result<FoldFit> {
+    if neighbours {
+        return fit_image_m(folds, dof);
+    }
     let mut best: Option<(f64, FoldFit)> = None;
     for &pr in &IMAGE_EXPONENTS {
         for &pp in &IMAGE_EXPONENTS {
@@ -237,6 +265,121 @@ fn fit_image(folds: &[&FoldScores], dof: Option<f64>) -> Result<FoldFit> {
         )
     })
 }
+
+/// The exponents, λ and C of `Σ = D(η) C D(η) + λM` fitted on `folds` by profile likelihood
+/// under δ's distribution `dof`, coordinate by coordinate (every EM fit costs a pass per round
+/// over the frames): λ from [`M_WEIGHTS`] at the exponents the image Σ alone takes, then the
+/// exponents at that λ, then λ again. Returned as `D (C/λ) D + M`: the scales fitted next carry
+/// λ, so the stored bank's M needs no weight of its own.
+fn fit_image_m(folds: &[&FoldScores], dof: Option<f64>) -> Result<FoldFit> {
+    use rayon::prelude::*;
+    let FoldFit::Image { exponents, .. } = fit_image(folds, dof, false)? else {
+        unreachable!("the image fit");
+    };
+    type Point = ((f64, f64), f64);
+    let best_of = |points: Vec<Point>| {
+        points
+            .into_par_iter()
+            .filter_map(|(p, l)| fit_c_with_m(folds, p, l, dof).map(|(c, cost)| (p, l, c, cost)))
+            .min_by(|a, b| a.3.total_cmp(&b.3))
+    };
+    let lambdas = |p: (f64, f64)| M_WEIGHTS.iter().map(|&l| (p, l)).collect::<Vec<_>>();
+    let mut best = best_of(lambdas(exponents));
+    if let Some((_, l, ..)) = best {
+        let pairs = IMAGE_EXPONENTS
+            .iter()
+            .flat_map(|&a| IMAGE_EXPONENTS.iter().map(move |&b| ((a, b), l)))
+            .collect();
+        best = best_of(pairs);
+    }
+    if let Some((p, ..)) = best.filter(|b| b.0 != exponents) {
+        best = best_of(lambdas(p)).or(best);
+    }
+    let (exponents, lambda, c, _) = best.ok_or_else(|| {
+        UncertaintyError::Fit(
+            "the held-out recordings' errors give no positive-definite image-novelty Σ with \
+             the neighbour term"
+                .into(),
+        )
+    })?;
+    Ok(FoldFit::Image {
+        exponents,
+        c: c / lambda,
+    })
+}
+
+/// C of `Σᵢ = D(ηᵢ) C D(ηᵢ) + Mᵢ` fitted on `folds` at the exponents `(p_ρ, p_φ)` under δ's
+/// distribution `dof`, and the frames' NLL under it. M is known, so this is EM for
+/// `δ = D z + e`, `z ~ N(0, C)`, `e ~ N(0, M)` (each frame's `(z, e)` scaled by a Gamma
+/// weight under the Student-t): the E step's `E[z|δ] = C D Σ⁻¹ δ` and
+/// `Cov[z|δ] = C − C D Σ⁻¹ D C`, the M step C their mean second moment (the Student-t's
+/// weight `(ν + 6)/(ν + δᵀΣ⁻¹δ)` on the mean's part). Each round lowers the NLL and keeps C
+/// positive definite. None when some Σᵢ is not positive definite.
+fn fit_c_with_m(
+    folds: &[&FoldScores],
+    (pr, pp): (f64, f64),
+    lambda: f64,
+    dof: Option<f64>,
+) -> Option<(Matrix6<f64>, f64)> {
+    let mut rows: Vec<(Vector6<f64>, &Frame, Matrix6<f64>)> = Vec::new();
+    for f in folds {
+        for (i, (fr, &eta)) in f.frames.iter().zip(&f.eta).enumerate() {
+            let e = eta.max(ETA_FLOOR);
+            let (dr, dp) = (e.powf(0.5 * pr), e.powf(0.5 * pp));
+            let d = Vector6::from_fn(|k, _| if k < 3 { dr } else { dp });
+            rows.push((d, fr, f.m[i] * lambda));
+        }
+    }
+    if rows.is_empty() {
+        return None;
+    }
+    let n = rows.len() as f64;
+    // Start where M is left out: the second moment of D⁻¹δ.
+    let mut c = rows.iter().fold(Matrix6::<f64>::zeros(), |a, (d, fr, _)| {
+        let z = fr.delta.component_div(d);
+        a + z * z.transpose()
+    }) / n;
+    let sigma = |c: &Matrix6<f64>, d: &Vector6<f64>, m: &Matrix6<f64>| {
+        Matrix6::from_fn(|i, j| d[i] * c[(i, j)] * d[j]) + m
+    };
+    for _ in 0..EM_ROUNDS {
+        let mut next = Matrix6::<f64>::zeros();
+        for (d, fr, m) in &rows {
+            let x = &fr.delta;
+            let ch = sigma(&c, d, m).cholesky()?;
+            // C D Σ⁻¹ (D is diagonal): row-scale Σ⁻¹ by D, then C on the left.
+            let cd = Matrix6::from_fn(|i, j| c[(i, j)] * d[j]);
+            let k = ch.solve(&cd.transpose()).transpose();
+            let mu = k * *x;
+            let u = match dof {
+                None => 1.0,
+                Some(nu) => (nu + 6.0) / (nu + x.dot(&ch.solve(x))),
+            };
+            next += mu * mu.transpose() * u + c - k * cd.transpose();
+        }
+        next /= n;
+        let moved = (next - c).norm() / c.norm();
+        c = 0.5 * (next + next.transpose());
+        if moved < 1e-6 {
+            break;
+        }
+    }
+    let frames: Vec<Frame> = rows
+        .iter()
+        .map(|(d, fr, m)| Frame {
+            sigma: sigma(&c, d, m),
+            ..(*fr).clone()
+        })
+        .collect();
+    let (sum, counted) = nll(&frames, dof);
+    (counted == frames.len()).then_some((c, sum))
+}
+
+/// EM rounds of [`fit_c_with_m`] at most: C then moves by far less than the folds' noise.
+const EM_ROUNDS: usize = 50;
+/// The weights λ of M tried with the image-novelty Σ (`D C D + λM`): M is a spread of
+/// look-alike training poses, not of errors, so how much of it the errors show is fitted.
+const M_WEIGHTS: [f64; 6] = [1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125];
 
 /// The maximum-likelihood scale matrix C of the `zs` under a zero-mean Gaussian (`dof` None)
 /// or Student-t, and their NLL under it without the constant terms (`Σ ½ln det C + ½zᵀC⁻¹z`
@@ -314,7 +457,8 @@ pub fn gaussian_nll(frames: &[Frame]) -> (f64, usize) {
 fn fit_weights(folds: &[&FoldScores], kind: FoldSigma, dof: Option<f64>) -> Result<FoldFit> {
     match kind {
         FoldSigma::Network => return Ok(FoldFit::None),
-        FoldSigma::Image => return fit_image(folds, dof),
+        FoldSigma::Image => return fit_image(folds, dof, false),
+        FoldSigma::ImageNeighbours => return fit_image(folds, dof, true),
         FoldSigma::Novelty | FoldSigma::Neighbours => {}
     }
     let cost = |lw: (f64, f64)| -> f64 {
@@ -380,6 +524,7 @@ fn kinds(folds: &[FoldScores]) -> Vec<FoldSigma> {
         .filter(|&k| match k {
             FoldSigma::Neighbours => has_m,
             FoldSigma::Image => has_eta,
+            FoldSigma::ImageNeighbours => has_eta && has_m,
             _ => true,
         })
         .collect()
@@ -395,7 +540,7 @@ fn left_out(folds: &[FoldScores]) -> Result<(Vec<Candidate>, Vec<Vec<Vec<Frame>>
         .iter()
         .flat_map(|&sigma| {
             FOLD_TAILS.iter().flat_map(move |&dof| {
-                let both = sigma == FoldSigma::Image && dof.is_some();
+                let both = sigma.is_image() && dof.is_some();
                 [false, true]
                     .into_iter()
                     .filter(move |&t| !t || both)
@@ -423,7 +568,7 @@ fn left_out(folds: &[FoldScores]) -> Result<(Vec<Candidate>, Vec<Vec<Vec<Frame>>
             .collect::<Result<_>>()?;
         for ((c, n), by_fold) in cands.iter_mut().zip(&mut counts).zip(&mut scored_by) {
             let w = match c.dof.filter(|_| c.c_tail) {
-                Some(dof) => fit_image(&others, Some(dof))?,
+                Some(dof) => fit_weights(&others, c.sigma, Some(dof))?,
                 None => ws.iter().find(|(s, _)| *s == c.sigma).expect("weights").1,
             };
             let cal = Calibration::fit_with(&frames_of(&others, c.sigma, w), c.dof)?;
@@ -505,7 +650,10 @@ pub fn choose(folds: &[FoldScores]) -> Result<FoldChoice> {
     let c = Calibration::fit_with(&frames_of(&all, best.sigma, w), best.dof)?;
     let calibration = Calibration {
         with_novelty: weights.is_some(),
-        with_neighbours: best.sigma == FoldSigma::Neighbours,
+        with_neighbours: matches!(
+            best.sigma,
+            FoldSigma::Neighbours | FoldSigma::ImageNeighbours
+        ),
         with_image: image.is_some(),
         folds: Some(folds.len()),
         fold_nll: Some(FoldSigma::ALL.map(best_of)),

@@ -98,16 +98,17 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
     let best = nll.iter().flatten().copied().fold(f64::INFINITY, f64::min);
     let at = FoldSigma::ALL.iter().position(|&k| k == kind).unwrap();
     assert_eq!(nll[at], Some(best), "{nll:?}");
-    assert!(nll.iter().all(Option::is_some), "all four Σ tried: {nll:?}");
+    assert!(nll.iter().all(Option::is_some), "all five Σ tried: {nll:?}");
     assert_eq!(c.novelty_weights.is_some(), c.with_novelty);
     let kept = kind.describe();
     assert!(
         out.contains(&format!("held-out recordings chose {kept}")),
         "{out}"
     );
-    // The final run's own bank is stored exactly when the novelty term is kept.
+    // The final run's own bank is stored exactly when the novelty term is kept, or the
+    // neighbour term (whose M it gives) with the image Σ.
     let bank = ck.novelty.iter().any(|(n, _)| n == "novelty.bank");
-    assert_eq!(bank, c.with_novelty);
+    assert_eq!(bank, c.with_novelty || (c.with_image && c.with_neighbours));
     let poses = ck.novelty.iter().any(|(n, _)| n == "novelty.poses");
     assert_eq!(poses, c.with_neighbours);
     let images = ck.novelty.iter().any(|(n, _)| n == "novelty.images");
@@ -126,7 +127,7 @@ fn folds_leave_out_whole_recordings_and_calibrate_the_final_run() {
         md.contains(
             "over the median of the same distance between training frames of different recordings"
         ),
-        c.with_novelty,
+        c.with_novelty || c.with_image,
         "{md}"
     );
     // `eval --calibrate` on such a run fits again from its fold runs: the same calibration.
@@ -214,6 +215,85 @@ fn too_many_folds_for_the_recordings_is_refused() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("lie-full"));
 }
 
+/// The image-novelty Σ with the neighbour term, `D(η) C D(η) + M`, stored on `file` (whose
+/// image Σ gave `image_only` for `img`): `predict` adds the bank's M, which only widens Σ,
+/// `eval` names it, and without the bank's poses the calibration is not applied. Leaves `file`
+/// as it found it.
+fn with_the_neighbour_term(d: &Path, img: &Path, file: &Path, image_only: &serde_json::Value) {
+    use lieposenet::pose::Pose;
+    use lieposenet::uncertainty::FeatureNovelty;
+    let before = std::fs::read(file).unwrap();
+    // A bank of 24 frames of 4 recordings: features (the net's 32 hidden units) and poses
+    // spread over a few metres, so every image has look-alikes placed elsewhere.
+    let feats: Vec<Vec<f32>> = (0..24)
+        .map(|i| {
+            (0..32)
+                .map(|j| ((i * 7 + j * 3) % 11) as f32 * 0.1)
+                .collect()
+        })
+        .collect();
+    let recs: Vec<_> = (0..24).map(|i| ("scene".to_string(), 1 + i / 6)).collect();
+    let poses: Vec<Pose> = (0..24)
+        .map(|i| Pose {
+            t: [f64::from(i) * 0.2, 1.0 - f64::from(i % 5) * 0.3, 0.5],
+            ..Pose::IDENTITY
+        })
+        .collect();
+    let sig = vec![nalgebra::Matrix6::<f64>::identity() * 0.01; 24];
+    let nov = FeatureNovelty::fit_on_bank(&feats, &recs, &poses, &sig, 10, (1.0, 1.0)).unwrap();
+    let mut ck = Checkpoint::load(file).unwrap();
+    let mut cal: Calibration = serde_json::from_str(&ck.extra[CHECKPOINT_KEY]).unwrap();
+    cal.with_neighbours = true;
+    assert_eq!(FoldSigma::of(&cal), FoldSigma::ImageNeighbours);
+    ck.extra
+        .insert(CHECKPOINT_KEY.into(), serde_json::to_string(&cal).unwrap());
+    nov.store(&mut ck).unwrap();
+    ck.save(file).unwrap();
+    let dir = file.parent().unwrap();
+    let p = ok(&run(
+        &[
+            "predict",
+            "--checkpoint",
+            dir.to_str().unwrap(),
+            img.to_str().unwrap(),
+        ],
+        d,
+    ));
+    let v: serde_json::Value = serde_json::from_str(&p).unwrap();
+    let v = if v.is_array() { v[0].clone() } else { v };
+    assert_eq!(v["image_novelty"], image_only["image_novelty"], "{p}");
+    assert_eq!(v["covariance_calibrated"], serde_json::json!(true), "{p}");
+    let at = |v: &serde_json::Value, i: usize| v["covariance_rho_phi"][i][i].as_f64().unwrap();
+    // Σ' = S (D C D + M) S: M is a second moment, so no variance shrinks and some grow.
+    assert!((0..6).all(|i| at(&v, i) >= at(image_only, i)), "{p}");
+    assert!((0..3).any(|i| at(&v, i) > at(image_only, i) + 1e-6), "{p}");
+    let md = ok(&run(&["eval", "--uncertainty", dir.to_str().unwrap()], d));
+    assert!(
+        md.contains("Σ = D(η) C D(η) + M, the network's Σ left out"),
+        "{md}"
+    );
+    assert!(md.contains("its share of Σ fitted with C"), "{md}");
+    assert!(!md.contains("fitted on a different Σ"), "{md}");
+    // The bank without its poses gives no M: the calibration describes another Σ.
+    let mut ck = Checkpoint::load(file).unwrap();
+    let no_poses = FeatureNovelty::fit_on_bank(&feats, &recs, &[], &sig, 10, (1.0, 1.0)).unwrap();
+    no_poses.store(&mut ck).unwrap();
+    ck.save(file).unwrap();
+    let p = ok(&run(
+        &[
+            "predict",
+            "--checkpoint",
+            dir.to_str().unwrap(),
+            img.to_str().unwrap(),
+        ],
+        d,
+    ));
+    assert!(p.contains("\"covariance_calibrated\": false"), "{p}");
+    let md = ok(&run(&["eval", "--uncertainty", dir.to_str().unwrap()], d));
+    assert!(md.contains("fitted on a different Σ"), "{md}");
+    std::fs::write(file, before).unwrap();
+}
+
 /// The image-novelty Σ stored as `train --calibrate-folds` stores it when kept (here by hand,
 /// on a copy of the final run): `predict` gives the image its η and `D(η) C D(η)` scaled by
 /// the calibration, and `eval --uncertainty` scores that Σ and says what it is.
@@ -283,6 +363,7 @@ fn image_sigma_is_applied(d: &Path, img: &Path) {
     );
     assert!(md.contains("diag(η^1.00·I₃, η^0.50·I₃)"), "{md}");
     assert!(!md.contains("fitted on a different Σ"), "{md}");
+    with_the_neighbour_term(d, img, &file, &v);
     // Without its bank the calibration describes a Σ that is not there: not used.
     let mut ck = Checkpoint::load(&file).unwrap();
     ImageNovelty::remove(&mut ck);

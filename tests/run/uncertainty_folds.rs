@@ -117,11 +117,11 @@ fn the_novelty_term_is_kept_when_held_out_errors_grow_with_novelty() {
     let c = ch.calibration;
     assert!(c.with_novelty, "{:?}", ch.candidates);
     assert_eq!(ch.sigma, FoldSigma::Novelty);
-    let [net, nov, nb, img] = c.fold_nll.unwrap();
+    let [net, nov, nb, img, img_m] = c.fold_nll.unwrap();
     assert!(nov.unwrap() < net.unwrap() - 0.1, "{:?}", ch.candidates);
     // Eight candidates (two Σ × four tails: no neighbour moments or image novelty given, so
     // neither of those Σ); the stored values are the best of each Σ.
-    assert_eq!((ch.candidates.len(), nb, img), (8, None, None));
+    assert_eq!((ch.candidates.len(), nb, img, img_m), (8, None, None, None));
     let best = |s: FoldSigma| {
         ch.candidates
             .iter()
@@ -274,30 +274,34 @@ fn the_neighbour_term_is_kept_when_errors_follow_the_look_alikes_spread() {
 fn calibrations_stored_before_the_neighbour_candidate_still_load() {
     let mut c = lieposenet::uncertainty::Calibration::identity();
     c.folds = Some(3);
-    c.fold_nll = Some([Some(-1.0), Some(-2.0), None, None]);
+    c.fold_nll = Some([Some(-1.0), Some(-2.0), None, None, None]);
     let json = serde_json::to_string(&c).unwrap();
     let back: lieposenet::uncertainty::Calibration = serde_json::from_str(&json).unwrap();
     assert_eq!(back, c);
     // No image-novelty flag written when it is off, as in calibrations before it.
     assert!(!json.contains("with_image"), "{json}");
-    // The pair an earlier build wrote (network, novelty), and the three Σ of the build before
-    // the image candidate.
+    // The pair an earlier build wrote (network, novelty), the three Σ of the build before
+    // the image candidate and the four before the image Σ with M.
     for (written, want) in [
-        ("[-1.0,-2.0]", [Some(-1.0), Some(-2.0), None, None]),
+        ("[-1.0,-2.0]", [Some(-1.0), Some(-2.0), None, None, None]),
         (
             "[-1.0,-2.0,-3.0]",
-            [Some(-1.0), Some(-2.0), Some(-3.0), None],
+            [Some(-1.0), Some(-2.0), Some(-3.0), None, None],
+        ),
+        (
+            "[-1.0,-2.0,-3.0,-4.0]",
+            [Some(-1.0), Some(-2.0), Some(-3.0), Some(-4.0), None],
         ),
     ] {
-        let old = json.replace("[-1.0,-2.0,null,null]", written);
+        let old = json.replace("[-1.0,-2.0,null,null,null]", written);
         assert_ne!(old, json);
         let back: lieposenet::uncertainty::Calibration = serde_json::from_str(&old).unwrap();
         assert_eq!(back.fold_nll, Some(want));
         assert!(!back.with_image);
     }
-    let bad = json.replace("[-1.0,-2.0,null,null]", "[1.0,2.0,3.0,4.0,5.0]");
+    let bad = json.replace("[-1.0,-2.0,null,null,null]", "[1.0,2.0,3.0,4.0,5.0,6.0]");
     let e = serde_json::from_str::<lieposenet::uncertainty::Calibration>(&bad).unwrap_err();
-    assert!(e.to_string().contains("2 to 4 likelihoods"), "{e}");
+    assert!(e.to_string().contains("2 to 5 likelihoods"), "{e}");
 }
 
 /// The share of `frames` inside the 6-D region of probability `p` under `dof`.

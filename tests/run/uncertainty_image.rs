@@ -206,9 +206,9 @@ fn the_image_sigma_is_kept_when_held_out_errors_grow_with_eta() {
     // each t's C fitted either way; the image Σ's NLL stored last.
     assert_eq!(ch.candidates.len(), 15);
     assert_eq!(ch.candidates.iter().filter(|k| k.c_tail).count(), 3);
-    let [net, _, nb, img] = c.fold_nll.unwrap();
+    let [net, _, nb, img, img_m] = c.fold_nll.unwrap();
     assert!(
-        nb.is_none() && img.unwrap() < net.unwrap() - 0.3,
+        nb.is_none() && img_m.is_none() && img.unwrap() < net.unwrap() - 0.3,
         "{:?}",
         ch.candidates
     );
@@ -221,7 +221,7 @@ fn the_image_sigma_is_kept_when_held_out_errors_grow_with_eta() {
         assert!((c.scale_rho - 1.0).abs() < 0.05 && (c.scale_phi - 1.0).abs() < 0.05);
     }
     // `image_frames` is the Σ the choice scored: D(η) C D(η), the network's Σ dropped.
-    let fr = image_frames(&f[0], (pr, pp), &cm);
+    let fr = image_frames(&f[0], (pr, pp), &cm, false);
     let e = f[0].eta[0];
     assert!((fr[0].sigma[(1, 1)] - e * e * cm[(1, 1)]).abs() < 1e-15);
     // η unrelated to the errors: the image Σ is not kept.
@@ -261,4 +261,60 @@ fn under_a_heavy_tail_the_image_sigma_is_fitted_as_the_t_scale_matrix() {
         (c.scale_rho - 1.0).abs() < 0.02 && (c.scale_phi - 1.0).abs() < 0.02,
         "{c:?}"
     );
+}
+
+#[test]
+fn the_image_sigma_with_the_neighbour_term_is_kept_when_errors_hold_both() {
+    // δ ~ N(0, η²·C + λM): M of each frame its own (a spread of look-alike poses, up to
+    // 0.4 m and 0.2 rad), of which the errors show a quarter.
+    let sd = [0.1, 0.1, 0.1, 0.05, 0.05, 0.05];
+    let lambda = 0.25;
+    let mut f = eta_folds(500, 9, sd, None);
+    let mut g = Normal(17);
+    for fold in &mut f {
+        fold.m =
+            fold.frames
+                .iter_mut()
+                .zip(&fold.eta)
+                .map(|(fr, &eta)| {
+                    let (a, b) = (0.4 * g.uniform(), 0.2 * g.uniform());
+                    let m = Matrix6::from_diagonal(&Vector6::from_fn(|i, _| {
+                        if i < 3 {
+                            a * a
+                        } else {
+                            b * b
+                        }
+                    }));
+                    let s = Vector6::from_fn(|i, _| {
+                        (eta * eta * sd[i] * sd[i] + lambda * m[(i, i)]).sqrt()
+                    });
+                    fr.delta = Vector6::from_fn(|i, _| s[i] * g.next());
+                    m
+                })
+                .collect();
+    }
+    let ch = choose(&f).unwrap();
+    assert_eq!(ch.sigma, FoldSigma::ImageNeighbours, "{:?}", ch.candidates);
+    let c = ch.calibration;
+    assert!(c.with_image && c.with_neighbours && !c.with_novelty);
+    assert_eq!(FoldSigma::of(&c), FoldSigma::ImageNeighbours);
+    let [_, _, nb, img, img_m] = c.fold_nll.unwrap();
+    assert!(img_m.unwrap() < img.unwrap() - 0.05, "{:?}", ch.candidates);
+    assert!(img_m.unwrap() < nb.unwrap() - 0.05, "{:?}", ch.candidates);
+    // Stored as D (C/λ) D + M with the scales carrying λ: their product gives back η²·C.
+    let ((pr, pp), cm) = ch.image.unwrap();
+    assert_eq!((pr, pp), (2.0, 2.0));
+    if c.dof.is_none() {
+        let scaled: [f64; 6] =
+            std::array::from_fn(|i| sd[i] / (if i < 3 { c.scale_rho } else { c.scale_phi }).sqrt());
+        assert_c(&cm, scaled, 0.15);
+        for s in [c.scale_rho, c.scale_phi] {
+            assert!((s / lambda - 1.0).abs() < 0.15, "{c:?}");
+        }
+    }
+    // The Σ the choice scored: D(η) C D(η) + M.
+    let fr = image_frames(&f[0], (pr, pp), &cm, true);
+    let e = f[0].eta[0].max(lieposenet::uncertainty::image::ETA_FLOOR);
+    let want = e * e * cm[(3, 3)] + f[0].m[0][(3, 3)];
+    assert!((fr[0].sigma[(3, 3)] - want).abs() < 1e-15);
 }
