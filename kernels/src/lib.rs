@@ -183,6 +183,17 @@ fn bf16_direct(g: &Conv2dGeom, pass: winograd::Pass) -> bool {
     }
 }
 
+/// Whether a bf16 backward-weight of `g` runs as the implicit GEMM over pixel pairs: a
+/// stride-1 layer with a kernel larger than 1×1 on planes of 1,024 pixels and more (layer 1
+/// from 128×171 input). There it took 0.55–0.81× f32 Winograd F4's time on one thread; on
+/// 16×22 planes (layer 2 at 128×171) 1.1–1.3×.
+fn bf16_implicit_backward_weight(g: &Conv2dGeom) -> bool {
+    precision() == Precision::Bf16
+        && g.kh * g.kw > 1
+        && g.out_h() * g.out_w() >= 1024
+        && conv::backward_weight_implicit_applies(g, bf16::micro())
+}
+
 /// In bf16, the modelled time of the bf16 direct kernel for `pass` of `g` where it runs as a
 /// forward (forward, inference, stride-1 backward-data), in the Winograd model's units.
 fn bf16_forward_ns(g: &Conv2dGeom, pass: winograd::Pass) -> Option<f64> {
@@ -347,6 +358,9 @@ pub fn conv2d_backward_data(g: &Conv2dGeom, dy: &[f32], w: &[f32], dx: &mut [f32
 
 /// `dw` = the gradient of `Σ dy·conv(x, w)` in `w`, overwritten.
 pub fn conv2d_backward_weight(g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    if bf16_implicit_backward_weight(g) {
+        return conv::conv2d_backward_weight_implicit(bf16::micro(), g, x, dy, dw);
+    }
     match winograd_tile(g, winograd::Pass::BackwardWeight) {
         Some(t) => winograd::backward_weight(g, t, x, dy, dw),
         None if bf16_direct(g, winograd::Pass::BackwardWeight) => {
@@ -362,6 +376,7 @@ pub fn conv2d_backward_weight(g: &Conv2dGeom, x: &[f32], dy: &[f32], dw: &mut [f
 pub fn conv_algorithm(g: &Conv2dGeom) -> String {
     use winograd::Pass;
     let name = |p: Pass| match winograd_tile(g, p) {
+        _ if p == Pass::BackwardWeight && bf16_implicit_backward_weight(g) => "bf16 implicit",
         Some(winograd::Tile::F2) => "wino F2",
         Some(winograd::Tile::F4) => "wino F4",
         Some(winograd::Tile::F2x3) => "wino F2x3",

@@ -458,10 +458,11 @@ fn bf16_precision_chooses_per_layer_and_pass() {
         "wino F4 / wino F4 / wino F4",
         // f32 F4 where its transforms run on 16 tiles (the AVX-512 path), modelled (and
         // measured) faster than bf16 direct; on 8 tiles bf16 direct is modelled faster.
+        // Backward-weight on 1,376 pixels a plane: the implicit GEMM over pixel pairs.
         if l1_wide {
-            "wino F4 / wino F4 / wino F4"
+            "wino F4 / wino F4 / bf16 implicit"
         } else {
-            "bf16 direct / bf16 direct / wino F4"
+            "bf16 direct / bf16 direct / bf16 implicit"
         },
         // Backward-data as the forward of the flipped kernel, modelled faster than F4.
         "bf16 direct / bf16 direct / wino F4",
@@ -511,5 +512,78 @@ fn bf16_precision_chooses_per_layer_and_pass() {
         assert_eq!(bits(&y), bits(&want), "dispatched forward");
         assert_eq!(bits(&ys), bits(&want_s), "dispatched scaled forward");
         assert_eq!(bits(&yp), bits(&want_s), "prepared inference");
+    }
+}
+
+/// Shapes the implicit backward-weight runs (stride 1, output channels in 64s): ResNet34's
+/// 3×3 stride-1 layers on small planes (two images and five, so one range and four), and odd
+/// ones (5 input channels, so a short tile; a 2×2 kernel with padding 1; a 1×1; a 1×1 plane).
+fn implicit_bw_shapes() -> Vec<Conv2dGeom> {
+    vec![
+        conv_square(2, 64, (16, 22), 64, (3, 1, 1)),
+        conv_square(5, 64, (7, 9), 64, (3, 1, 1)),
+        conv_square(1, 128, (8, 11), 128, (3, 1, 1)),
+        conv_square(2, 512, (2, 3), 512, (3, 1, 1)),
+        conv_square(3, 5, (5, 7), 64, (2, 1, 1)),
+        conv_square(2, 32, (6, 5), 128, (1, 1, 0)),
+        conv_square(3, 64, (1, 1), 64, (3, 1, 1)),
+    ]
+}
+
+#[test]
+fn implicit_backward_weight_is_bf16_exact_and_the_same_bits_on_every_path_and_thread_count() {
+    let path = bf16::bf16_path();
+    for g in implicit_bw_shapes() {
+        let mk = bf16::micro_on(path);
+        assert!(conv::backward_weight_implicit_applies(&g, mk), "{g:?}");
+        let [x, _, dy] = conv_inputs(&g);
+        let run = |path: Bf16Path| {
+            let mut dw = vec![0f32; g.w_len()];
+            conv::conv2d_backward_weight_implicit(bf16::micro_on(path), &g, &x, &dy, &mut dw);
+            dw
+        };
+        let dw = run(path);
+        // Within f32's summation bound of the rounded inputs' exact sums: each element is one
+        // chain per range over its images' pixel pairs (zeros for the columns past a row).
+        let w = vec![0f32; g.w_len()];
+        let e = exact(&g, &rounded(&x), &w, &rounded(&dy));
+        let chain = g.n * g.out_h() * (g.w + g.pw.max(g.kw - 1 - g.pw)) + 2;
+        within(
+            &format!("{g:?} implicit backward-weight"),
+            &dw,
+            &e.dw,
+            &e.mdw,
+            chain + 8,
+        );
+        let r = rel(&dw, &exact(&g, &x, &w, &dy).dw);
+        assert!(
+            (1e-4..2e-2).contains(&r),
+            "{g:?}: relative error {r:.2e} is not bf16's"
+        );
+        // The f32-packed bf16 route sums in another order, with the same rounded inputs.
+        let mut dw_panels = vec![0f32; g.w_len()];
+        conv::conv2d_backward_weight_on(mk, &g, &Tuning::default(), &x, &dy, &mut dw_panels);
+        within(
+            &format!("{g:?} panels"),
+            &dw_panels,
+            &e.dw,
+            &e.mdw,
+            chain + 8,
+        );
+        // One thread: the same bits (the ranges are the geometry's, not the pool's).
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        assert!(
+            bits(&one.install(|| run(path))) == bits(&dw),
+            "{g:?}: thread count"
+        );
+        if path == Bf16Path::Avx512Bf16 && g.flops() < 2e8 {
+            assert!(
+                bits(&run(Bf16Path::Portable)) == bits(&dw),
+                "{g:?}: paths differ"
+            );
+        }
     }
 }

@@ -350,3 +350,26 @@ fn bf16_implicit_conv_passes_on_a_tiny_shape() {
     naive::conv2d_forward(&g, &r(x), &r(w), &mut want);
     close(&y, &want, "bf16 implicit forward by pixels");
 }
+
+#[test]
+fn bf16_implicit_backward_weight_on_a_tiny_shape() {
+    // The backward-weight as an implicit GEMM over pixel pairs (E and O rows read in place at
+    // each tap's shift, a short tile of input channels, two ranges of images), against f32
+    // convolution of the rounded inputs.
+    use lieposenet_kernels::bf16::{bf16_to_f32, f32_to_bf16, micro_on, Bf16Path};
+    use lieposenet_kernels::conv;
+    let mk = micro_on(Bf16Path::Portable);
+    let g = geom(2, 5, (2, 3), 64, (3, 1, 1));
+    assert!(conv::backward_weight_implicit_applies(&g, mk));
+    let r = |v: Vec<f32>| {
+        v.into_iter()
+            .map(|x| bf16_to_f32(f32_to_bf16(x)))
+            .collect::<Vec<f32>>()
+    };
+    let (x, dy) = (vals(g.x_len(), 73), vals(g.y_len(), 74));
+    let mut dw = vec![0f32; g.w_len()];
+    let mut want = dw.clone();
+    conv::conv2d_backward_weight_implicit(mk, &g, &x, &dy, &mut dw);
+    naive::conv2d_backward_weight(&g, &r(x), &r(dy), &mut want);
+    close(&dw, &want, "bf16 implicit backward-weight");
+}

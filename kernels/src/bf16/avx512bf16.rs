@@ -137,6 +137,7 @@ pub(super) unsafe fn micro_tile(
 ///
 /// # Safety
 /// As `OffsetsFn`; the path's support was checked when its `Micro` was handed out.
+#[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn micro_offsets(
     nv: usize,
     kp: usize,
@@ -145,21 +146,22 @@ pub(super) unsafe fn micro_offsets(
     offs: *const u32,
     c: *mut f32,
     rsc: usize,
+    accumulate: bool,
 ) {
     // SAFETY: forwarded contract.
     unsafe {
         match nv {
-            1 => kernel_offsets::<1>(kp, a, b, offs, c, rsc),
-            2 => kernel_offsets::<2>(kp, a, b, offs, c, rsc),
-            3 => kernel_offsets::<3>(kp, a, b, offs, c, rsc),
+            1 => kernel_offsets::<1>(kp, a, b, offs, c, rsc, accumulate),
+            2 => kernel_offsets::<2>(kp, a, b, offs, c, rsc, accumulate),
+            3 => kernel_offsets::<3>(kp, a, b, offs, c, rsc, accumulate),
             _ => panic!("bf16 offsets kernel: 1 to 3 vectors"),
         }
     }
 }
 
 /// `C[MR × 16·NV] =` the sum over `kp` pairs of A's step `p` (MR words) against the `NV`
-/// vectors of B at `b + offs[p]`, from +0: the implicit GEMM of `crate::conv` (B read in
-/// place from the input, no packed panel).
+/// vectors of B at `b + offs[p]`, from +0 (or C's values with `accumulate`): the implicit GEMMs
+/// of `crate::conv` (B read in place from the input, no packed panel).
 ///
 /// # Safety
 /// AVX-512F and AVX512-BF16; `a` holds `kp * MR` words, `offs` `kp` offsets, each with
@@ -173,15 +175,17 @@ unsafe fn kernel_offsets<const NV: usize>(
     offs: *const u32,
     t: *mut f32,
     rsc: usize,
+    accumulate: bool,
 ) {
     // SAFETY: step p's offset, with 16·NV readable words at b + offs[p] (the contract).
-    unsafe { steps::<NV>(kp, a, |p| b.add(*offs.add(p) as usize), t, rsc, false) }
+    unsafe { steps::<NV>(kp, a, |p| b.add(*offs.add(p) as usize), t, rsc, accumulate) }
 }
 
 /// [`super::PixelsFn`] of the AVX512-BF16 kernel.
 ///
 /// # Safety
 /// As `PixelsFn`; the path's support was checked when its `Micro` was handed out.
+#[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn micro_pixels(
     kp: usize,
     rows: *const *const u32,
@@ -189,9 +193,10 @@ pub(super) unsafe fn micro_pixels(
     b: *const u32,
     c: *mut f32,
     rsc: usize,
+    accumulate: bool,
 ) {
     // SAFETY: forwarded contract.
-    unsafe { kernel_pixels(kp, rows, offs, b, c, rsc) }
+    unsafe { kernel_pixels(kp, rows, offs, b, c, rsc, accumulate) }
 }
 
 /// `C[PIX_MR × 64] =` the sum over `kp` pairs of the weights' step `p` (64 words, four
@@ -208,11 +213,20 @@ unsafe fn kernel_pixels(
     b: *const u32,
     t: *mut f32,
     rsc: usize,
+    accumulate: bool,
 ) {
     const R: usize = super::pack::PIX_MR;
     // SAFETY: `rows` holds PIX_MR pointers (the contract).
     let rp: [*const u32; R] = unsafe { std::array::from_fn(|r| *rows.add(r)) };
     let mut acc = [[_mm512_setzero_ps(); 4]; R];
+    if accumulate {
+        for (r, v) in acc.iter_mut().enumerate() {
+            for (q, vq) in v.iter_mut().enumerate() {
+                // SAFETY: row r of C holds 64 floats.
+                unsafe { *vq = _mm512_loadu_ps(t.add(r * rsc + 16 * q)) };
+            }
+        }
+    }
     for p in 0..kp {
         // The weights' step p + PREFETCH_STEPS / 4 (4 KiB ahead), all four lines; hints only.
         let ahead = b.wrapping_add((p + PREFETCH_STEPS / 4) * 64).cast::<i8>();

@@ -57,10 +57,10 @@ pub fn micro_on(path: Bf16Path) -> &'static Micro {
 /// Rows of A per call of an [`OffsetsFn`].
 pub(crate) const OFFSETS_MR: usize = pack::MR;
 
-/// The implicit-GEMM pair kernel: `C[OFFSETS_MR × 16·nv] =` (from +0) the sum over `kp` pairs
-/// `p` of A's step `p` (`OFFSETS_MR` words, each broadcast) against the `16·nv` words of B at
-/// `b + offs[p]`, in order of `p`: B is read in place (an input's pair planes), not from a
-/// packed panel. `nv` is 1 to 3.
+/// The implicit-GEMM pair kernel: `C[OFFSETS_MR × 16·nv] =` (from +0, or from C's own values
+/// with `accumulate`) the sum over `kp` pairs `p` of A's step `p` (`OFFSETS_MR` words, each
+/// broadcast) against the `16·nv` words of B at `b + offs[p]`, in order of `p`: B is read in
+/// place (an input's pair planes), not from a packed panel. `nv` is 1 to 3.
 ///
 /// # Safety
 /// `a` holds `kp * OFFSETS_MR` words, `offs` `kp` offsets, each with `16 * nv` readable words
@@ -73,13 +73,14 @@ pub(crate) type OffsetsFn = unsafe fn(
     offs: *const u32,
     c: *mut f32,
     rsc: usize,
+    accumulate: bool,
 );
 
 /// Output pixels per call of a [`PixelsFn`].
 pub(crate) const PIX_MR: usize = pack::PIX_MR;
 
 /// The implicit-GEMM pair kernel with output channels across the lanes, for small planes:
-/// `C[PIX_MR × 64] =` (from +0) the sum over `kp` pairs `p` of the weights' step `p` (64
+/// `C[PIX_MR × 64] =` (from +0, or from C's own values with `accumulate`) the sum over `kp` pairs `p` of the weights' step `p` (64
 /// words, one per output channel) against output pixel `r`'s input word at `rows[r] +
 /// offs[p]`, in order of `p`, the weight word first (as every pair kernel).
 ///
@@ -94,6 +95,7 @@ pub(crate) type PixelsFn = unsafe fn(
     b: *const u32,
     c: *mut f32,
     rsc: usize,
+    accumulate: bool,
 );
 
 /// The [`PixelsFn`] of pair kernel `mk` (its ISA says which path).

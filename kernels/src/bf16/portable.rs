@@ -72,6 +72,7 @@ unsafe fn tile_n<const N: usize>(
 ///
 /// # Safety
 /// As `OffsetsFn`.
+#[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn micro_offsets(
     nv: usize,
     kp: usize,
@@ -80,6 +81,7 @@ pub(super) unsafe fn micro_offsets(
     offs: *const u32,
     c: *mut f32,
     rsc: usize,
+    accumulate: bool,
 ) {
     assert!((1..=3).contains(&nv), "bf16 offsets kernel: 1 to 3 vectors");
     let n = 16 * nv;
@@ -93,7 +95,9 @@ pub(super) unsafe fn micro_offsets(
     for r in 0..MR {
         // SAFETY: row r of C holds n floats; nothing else touches C during the call.
         let row = unsafe { std::slice::from_raw_parts_mut(c.add(r * rsc), n) };
-        row.fill(0.0);
+        if !accumulate {
+            row.fill(0.0);
+        }
         for (ap, &o) in a.chunks_exact(MR).zip(offs) {
             // SAFETY: n words are readable at b + o (the contract).
             let bp = unsafe { std::slice::from_raw_parts(b.add(o as usize), n) };
@@ -109,6 +113,7 @@ pub(super) unsafe fn micro_offsets(
 ///
 /// # Safety
 /// As `PixelsFn`.
+#[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn micro_pixels(
     kp: usize,
     rows: *const *const u32,
@@ -116,6 +121,7 @@ pub(super) unsafe fn micro_pixels(
     b: *const u32,
     c: *mut f32,
     rsc: usize,
+    accumulate: bool,
 ) {
     const R: usize = super::pack::PIX_MR;
     // SAFETY: forwarded contract: PIX_MR row pointers, kp offsets, kp × 64 weight words.
@@ -129,7 +135,9 @@ pub(super) unsafe fn micro_pixels(
     for (r, &rp) in rows.iter().enumerate() {
         // SAFETY: row r of C holds 64 floats; nothing else touches C during the call.
         let row = unsafe { std::slice::from_raw_parts_mut(c.add(r * rsc), 64) };
-        row.fill(0.0);
+        if !accumulate {
+            row.fill(0.0);
+        }
         for (bp, &o) in b.chunks_exact(64).zip(offs) {
             // SAFETY: one word is readable at rows[r] + offs[p] (the contract).
             let x = unsafe { *rp.add(o as usize) };

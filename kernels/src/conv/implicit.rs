@@ -494,6 +494,7 @@ fn by_pixels(mk: &Micro, g: &Conv2dGeom, xp: &PairPlanes, offs: &[u32], pa: &[f3
                     pa.as_ptr().add((cb * kp + s0) * LANES).cast(),
                     buf.as_mut_ptr(),
                     LANES,
+                    false,
                 );
             }
             for j in 0..LANES.min(g.c_out - cb * LANES) {
@@ -550,6 +551,7 @@ fn by_columns(
                     offs.as_ptr(),
                     buf.as_mut_ptr(),
                     16 * NV,
+                    false,
                 );
             }
             for r in 0..MR.min(g.c_out - rb * MR) {
