@@ -221,3 +221,23 @@ pub(crate) fn backward_weight(mk: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32],
             }
         });
 }
+
+/// Whether [`conv2d_backward_weight_implicit`] runs `g` on pair kernel `mk`: stride 1,
+/// padding below the kernel, output channels in blocks of 64.
+pub fn backward_weight_implicit_applies(g: &Conv2dGeom, mk: &Micro) -> bool {
+    applies(g, mk)
+}
+
+/// The bf16 backward-weight as an implicit GEMM over pixel pairs (this module), on pair
+/// kernel `mk`: the same bits on every path and thread count. Panics unless
+/// [`backward_weight_implicit_applies`].
+pub fn conv2d_backward_weight_implicit(
+    mk: &Micro,
+    g: &Conv2dGeom,
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+) {
+    g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
+    backward_weight(mk, g, x, dy, dw)
+}

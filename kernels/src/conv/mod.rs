@@ -20,6 +20,7 @@
 
 mod implicit;
 mod implicit_bw;
+pub use implicit_bw::{backward_weight_implicit_applies, conv2d_backward_weight_implicit};
 mod pack;
 mod pack_pairs;
 pub mod taps;
@@ -684,26 +685,6 @@ pub fn conv2d_backward_weight_on(
             }
         },
     );
-}
-
-/// Whether [`conv2d_backward_weight_implicit`] runs `g` on pair kernel `mk`: stride 1,
-/// padding below the kernel, output channels in blocks of 64.
-pub fn backward_weight_implicit_applies(g: &Conv2dGeom, mk: &Micro) -> bool {
-    implicit_bw::applies(g, mk)
-}
-
-/// The bf16 backward-weight as an implicit GEMM over pixel pairs (`implicit_bw`), on pair
-/// kernel `mk`: the same bits on every path and thread count. Panics unless
-/// [`backward_weight_implicit_applies`].
-pub fn conv2d_backward_weight_implicit(
-    mk: &Micro,
-    g: &Conv2dGeom,
-    x: &[f32],
-    dy: &[f32],
-    dw: &mut [f32],
-) {
-    g.check_lens(x.len(), dw.len(), dy.len(), ["x", "dw", "dy"]);
-    implicit_bw::backward_weight(mk, g, x, dy, dw)
 }
 
 /// Backward-weight for small dW over many pixels (the stem: 64 × 147 over 176 k pixels at
