@@ -308,9 +308,9 @@ fn fit_image_m(folds: &[&FoldScores], dof: Option<f64>) -> Result<FoldFit> {
     })
 }
 
-/// C of `Σᵢ = D(ηᵢ) C D(ηᵢ) + Mᵢ` fitted on `folds` at the exponents `(p_ρ, p_φ)` under δ's
-/// distribution `dof`, and the frames' NLL under it. M is known, so this is EM for
-/// `δ = D z + e`, `z ~ N(0, C)`, `e ~ N(0, M)` (each frame's `(z, e)` scaled by a Gamma
+/// C of `Σᵢ = D(ηᵢ) C D(ηᵢ) + λMᵢ` fitted on `folds` at the exponents `(p_ρ, p_φ)` and weight
+/// `lambda` under δ's distribution `dof`, and the frames' NLL under it. λM is known, so this is
+/// EM for `δ = D z + e`, `z ~ N(0, C)`, `e ~ N(0, λM)` (each frame's `(z, e)` scaled by a Gamma
 /// weight under the Student-t): the E step's `E[z|δ] = C D Σ⁻¹ δ` and
 /// `Cov[z|δ] = C − C D Σ⁻¹ D C`, the M step C their mean second moment (the Student-t's
 /// weight `(ν + 6)/(ν + δᵀΣ⁻¹δ)` on the mean's part). Each round lowers the NLL and keeps C

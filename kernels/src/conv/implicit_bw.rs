@@ -153,8 +153,9 @@ pub(crate) fn backward_weight(mk: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32],
     let len = taps * cpad * cout;
     let nr = ranges(g);
     let per = g.n.div_ceil(nr);
-    // Step p of every tap reads pair p + shift of its copy: one run of offsets serves all.
-    let shift = |t: usize| ((t / g.kw) * lay.wq + t % g.kw) / 2;
+    // Tap t reads the plane `offset(t)` values on: step p reads pair p + offset / 2 of E (an
+    // even offset) or O (an odd one), so one run of offsets serves every tap.
+    let offset = |t: usize| (t / g.kw) * lay.wq + t % g.kw;
     let offs: Vec<u32> = (0..lay.pairs as u32).collect();
     let kernel = pixels_kernel(mk);
     let simd = simd_for(mk);
@@ -173,8 +174,7 @@ pub(crate) fn backward_weight(mk: &Micro, g: &Conv2dGeom, x: &[f32], dy: &[f32],
                 for p0 in (0..lay.kp).step_by(KC) {
                     let kp = KC.min(lay.kp - p0);
                     for t in 0..taps {
-                        let odd = ((t / g.kw) * lay.wq + t % g.kw) % 2;
-                        let o = p0 + shift(t);
+                        let (odd, o) = (offset(t) % 2, p0 + offset(t) / 2);
                         assert!(
                             o + kp <= lay.pairs,
                             "implicit backward-weight: reads past a row"
