@@ -302,24 +302,31 @@ unsafe fn load4(p: *const f32, mask: &[i32; 4]) -> __m128 {
 }
 
 /// Weight transform `U = G_r g G_cᵀ` of one input channel for [`LANES`] output channels (lane
-/// = output channel): tap `k` (row-major in the 3 × 3 kernel) of lane `l` is read at
-/// `w + k · s_k + idx[l]` by one masked gather per tap (lanes off in `mask` read as zero),
-/// multiplied by `scale` when given; the T results go to `dst + ξ · xi_stride`.
+/// = output channel): the kernel of lane `l < lanes` is the 9 floats at `kern + l · s_co`
+/// (other lanes zero), read forwards or, for a `flipped` kernel, backwards; multiplied by
+/// `scale` when given; the T results go to `dst + ξ · xi_stride`.
 ///
 /// # Safety
-/// AVX2 + FMA; every unmasked tap readable; `dst + ξ · xi_stride` writable for 8 floats for
-/// every ξ < T.
+/// AVX2 + FMA; the 9 floats of every lane below `lanes` readable; `dst + ξ · xi_stride`
+/// writable for 8 floats for every ξ < T.
 #[inline(always)]
 pub(super) unsafe fn weight_group<K: Shape>(
-    w: *const f32,
-    idx: __m256i,
-    mask: __m256,
-    s_k: isize,
+    kern: *const f32,
+    s_co: usize,
+    lanes: usize,
+    flipped: bool,
     scale: Option<__m256>,
     dst: *mut f32,
     xi_stride: usize,
 ) {
-    let tap = |k: isize| gather_tap(w, k * s_k, idx, mask, scale);
+    let taps = load_kernels(kern, s_co, lanes);
+    let tap = |k: usize| {
+        let raw = taps[if flipped { 8 - k } else { k }];
+        match scale {
+            Some(s) => Y(_mm256_mul_ps(raw, s)),
+            None => Y(raw),
+        }
+    };
     let z = Y::ZERO;
     let t = [
         <K::C as Kind>::g::<Y>([tap(0), tap(1), tap(2), z, z, z]),
@@ -336,21 +343,54 @@ pub(super) unsafe fn weight_group<K: Shape>(
     }
 }
 
-/// One tap of 8 kernels: `w + off + idx[l]` per lane (masked-off lanes zero), times `scale`.
+/// The 9 taps of up to 8 kernels (kernel `l` at `kern + l · s_co`, lanes from `lanes` on
+/// zero) as 9 vectors, tap-major: each kernel's first 8 taps by one load, transposed in
+/// registers, the ninth by scalar loads. (Gathers, one per tap, took 3–4 times as long on
+/// Zen 5.)
 ///
 /// # Safety
-/// As [`weight_group`].
+/// AVX; the 9 floats of every lane below `lanes` readable.
 #[inline(always)]
-unsafe fn gather_tap(
-    w: *const f32,
-    off: isize,
-    idx: __m256i,
-    mask: __m256,
-    scale: Option<__m256>,
-) -> Y {
-    let raw = _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), w.wrapping_offset(off), idx, mask);
-    match scale {
-        Some(s) => Y(_mm256_mul_ps(raw, s)),
-        None => Y(raw),
-    }
+unsafe fn load_kernels(kern: *const f32, s_co: usize, lanes: usize) -> [__m256; 9] {
+    let z = _mm256_setzero_ps();
+    let r: [__m256; LANES] = std::array::from_fn(|l| match l < lanes {
+        true => _mm256_loadu_ps(kern.add(l * s_co)),
+        false => z,
+    });
+    let last: [f32; LANES] = std::array::from_fn(|l| match l < lanes {
+        true => *kern.add(l * s_co + 8),
+        false => 0.0,
+    });
+    // 8 × 8 transpose: pairs, then quads within each 128-bit half, then the halves.
+    let t = [
+        _mm256_unpacklo_ps(r[0], r[1]),
+        _mm256_unpackhi_ps(r[0], r[1]),
+        _mm256_unpacklo_ps(r[2], r[3]),
+        _mm256_unpackhi_ps(r[2], r[3]),
+        _mm256_unpacklo_ps(r[4], r[5]),
+        _mm256_unpackhi_ps(r[4], r[5]),
+        _mm256_unpacklo_ps(r[6], r[7]),
+        _mm256_unpackhi_ps(r[6], r[7]),
+    ];
+    let q = [
+        _mm256_shuffle_ps::<0x44>(t[0], t[2]),
+        _mm256_shuffle_ps::<0xEE>(t[0], t[2]),
+        _mm256_shuffle_ps::<0x44>(t[1], t[3]),
+        _mm256_shuffle_ps::<0xEE>(t[1], t[3]),
+        _mm256_shuffle_ps::<0x44>(t[4], t[6]),
+        _mm256_shuffle_ps::<0xEE>(t[4], t[6]),
+        _mm256_shuffle_ps::<0x44>(t[5], t[7]),
+        _mm256_shuffle_ps::<0xEE>(t[5], t[7]),
+    ];
+    [
+        _mm256_permute2f128_ps::<0x20>(q[0], q[4]),
+        _mm256_permute2f128_ps::<0x20>(q[1], q[5]),
+        _mm256_permute2f128_ps::<0x20>(q[2], q[6]),
+        _mm256_permute2f128_ps::<0x20>(q[3], q[7]),
+        _mm256_permute2f128_ps::<0x31>(q[0], q[4]),
+        _mm256_permute2f128_ps::<0x31>(q[1], q[5]),
+        _mm256_permute2f128_ps::<0x31>(q[2], q[6]),
+        _mm256_permute2f128_ps::<0x31>(q[3], q[7]),
+        _mm256_loadu_ps(last.as_ptr()),
+    ]
 }

@@ -77,16 +77,20 @@ fn simd_data_movement_equals_scalar() {
         ] {
             let g = conv3x3(n, c_in, (h, w), c_out, (p, p));
             let (x, wt, dy) = (fill(g.x_len(), 1), fill(g.w_len(), 2), fill(g.y_len(), 3));
+            let scale = fill(g.c_out, 4);
             for tile in Tile::ALL {
                 let run = || {
                     let mut y = vec![0.0; g.y_len()];
                     let mut dx = vec![0.0; g.x_len()];
                     let mut dw = vec![0.0; g.w_len()];
                     let plan = Plan::new(micro, &g, tile);
+                    let mut ys = vec![0.0; g.y_len()];
                     plan.forward(&x, &wt, &mut y);
+                    // Inference's folded batch-norm scales each kernel before its transform.
+                    plan.forward_scaled(&x, &wt, &scale, &mut ys);
                     plan.backward_data(&dy, &wt, &mut dx);
                     plan.backward_weight(&x, &dy, &mut dw);
-                    [y, dx, dw].map(|v| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>())
+                    [y, ys, dx, dw].map(|v| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>())
                 };
                 FORCE_SCALAR.store(true, Ordering::Relaxed);
                 let scalar = run();

@@ -104,8 +104,6 @@ struct TapGroup {
     s_ci: usize,
     s_k: isize,
     off0: usize,
-    /// The largest tap offset any lane reads (checked against the weights' length).
-    last: usize,
     /// Per lane factor (1 where there is no scale, and past `lanes`).
     scale: V,
 }
@@ -140,7 +138,6 @@ impl TapGroup {
             s_ci,
             s_k,
             off0,
-            last,
             scale,
         }
     }
@@ -172,7 +169,7 @@ fn weight_panel_body<K: Shape, const S: bool>(
     }
 }
 
-/// The AVX2 part of [`weight_panel_body`]: lanes `c0 .. c0 + lanes` of the panel by gathers.
+/// The AVX2 part of [`weight_panel_body`]: lanes `c0 .. c0 + lanes` of the panel.
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA (callers run inside the AVX2 + FMA dispatch).
@@ -180,30 +177,16 @@ fn weight_panel_body<K: Shape, const S: bool>(
 #[inline(always)]
 unsafe fn weight_group_simd<K: Shape>(wt: &Weights, tg: &TapGroup, up: &mut [f32]) {
     let (c0, mr, c_in) = (tg.c0, tg.mr, tg.c_in);
-    use core::arch::x86_64::*;
-    // SAFETY (all intrinsics below): AVX2 + FMA (contract).
-    let (idx, mask, sc) = unsafe {
-        let idx: [i32; LANES] =
-            std::array::from_fn(|l| ((tg.co0 + l.min(tg.lanes - 1)) * tg.s_co) as i32);
-        let m: [i32; LANES] = std::array::from_fn(|l| if l < tg.lanes { -1 } else { 0 });
-        (
-            _mm256_loadu_si256(idx.as_ptr() as *const __m256i),
-            _mm256_castsi256_ps(_mm256_loadu_si256(m.as_ptr() as *const __m256i)),
-            wt.scale.map(|_| _mm256_loadu_ps(tg.scale.as_ptr())),
-        )
-    };
-    assert!(
-        (tg.last as u64) < i32::MAX as u64,
-        "winograd: weights too large to gather"
-    );
-    // 8 lanes that fill a panel row (AVX-512's mr = 8) of a tile with 30 or 36 points are
-    // staged for `STAGE` channels at a time and then copied out per ξ as one run of
-    // `STAGE · 8` floats (with 16 or 20 points the copy cost more than it saved: 2–12 %
-    // slower); the other lanes go straight to U, and AVX2's mr = 6 through a buffer, `lanes`
-    // floats per ξ.
-    if c0 == 0 && mr == LANES && K::T >= 30 {
+    // SAFETY: AVX (contract).
+    let sc = wt
+        .scale
+        .map(|_| unsafe { core::arch::x86_64::_mm256_loadu_ps(tg.scale.as_ptr()) });
+    // A group that is a whole panel row (AVX-512's mr = 8, AVX2's 6) is staged for `STAGE`
+    // channels at a time and copied out per ξ as one run; wider panels' groups go straight to
+    // U, or through a buffer, `lanes` floats per ξ, where the group is narrower than 8.
+    if c0 == 0 && mr <= LANES {
         // SAFETY: AVX2 + FMA (contract).
-        return unsafe { weight_group_staged::<K>(wt, tg, idx, mask, sc, up) };
+        return unsafe { weight_group_staged::<K>(wt, tg, sc, up) };
     }
     let direct = c0 + LANES <= mr;
     let mut buf = [0.0f32; AMAX * AMAX * LANES];
@@ -216,7 +199,7 @@ unsafe fn weight_group_simd<K: Shape>(wt: &Weights, tg: &TapGroup, up: &mut [f32
         assert!(!direct || off + (K::T - 1) * c_in * mr + LANES <= up.len());
         // SAFETY: AVX2 + FMA (contract); the T stores of 8 floats at `dst` + ξ·stride stay
         // inside this panel (asserted) or `buf`.
-        unsafe { weight_channel::<K>(wt, tg, ci, (idx, mask, sc), dst, stride) };
+        unsafe { weight_channel::<K>(wt, tg, ci, sc, dst, stride) };
         if !direct {
             for xi in 0..K::T {
                 let o = xi * c_in * mr + off;
@@ -230,29 +213,25 @@ unsafe fn weight_group_simd<K: Shape>(wt: &Weights, tg: &TapGroup, up: &mut [f32
 /// + ξ · `stride`.
 ///
 /// # Safety
-/// AVX2 and FMA; those stores must be valid. Every unmasked tap (co0 + l)·s_co + ci·s_ci +
-/// off0 + k·s_k is ≤ `last` < len (checked in `TapGroup::new`).
+/// AVX2 and FMA; those stores must be valid. Every tap of a lane below `lanes`, (co0 + l)·s_co
+/// + ci·s_ci + 0..9, lies in the weights (checked in `TapGroup::new`).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 unsafe fn weight_channel<K: Shape>(
     wt: &Weights,
     tg: &TapGroup,
     ci: usize,
-    (idx, mask, sc): (
-        core::arch::x86_64::__m256i,
-        core::arch::x86_64::__m256,
-        Option<core::arch::x86_64::__m256>,
-    ),
+    sc: Option<core::arch::x86_64::__m256>,
     dst: *mut f32,
     stride: usize,
 ) {
-    // SAFETY: as the contract; the taps' offsets are checked against the weights' length.
+    // SAFETY: as the contract.
     unsafe {
         simd::weight_group::<K>(
-            wt.w.as_ptr().add(ci * tg.s_ci + tg.off0),
-            idx,
-            mask,
-            tg.s_k,
+            wt.w.as_ptr().add(tg.co0 * tg.s_co + ci * tg.s_ci),
+            tg.s_co,
+            tg.lanes,
+            wt.flipped,
             sc,
             dst,
             stride,
@@ -260,15 +239,16 @@ unsafe fn weight_channel<K: Shape>(
     }
 }
 
-/// Channels per stage of [`weight_group_staged`]: 36 · 16 · 8 floats (18 KiB) stay in L1.
+/// Channels per stage of [`weight_group_staged`]: 36 · 17 · 8 floats (20 KiB) stay in L1.
 #[cfg(target_arch = "x86_64")]
 const STAGE: usize = 16;
 
-/// [`weight_group_simd`] where the 8 lanes are a whole panel row (`mr` = 8): `STAGE`
-/// channels are transformed into a buffer laid out as the panel (ξ, channel, lane), then each
-/// ξ's run is copied out whole. Written straight to U, each channel's T stores land `c_in · 8`
-/// floats apart, T streams of half cache lines: on 256 channels (F4, 9.4 MB of U) that took a
-/// quarter of a forward at one thread, stalled on the stores (a ninth, staged).
+/// [`weight_group_simd`] where one group is a whole panel row (`mr` ≤ 8: AVX-512's 8, AVX2's
+/// 6): `STAGE` channels are transformed into a buffer laid out as the panel (ξ, channel,
+/// lane), then each ξ's run of `n · mr` floats is copied out whole. Written straight to U, each
+/// channel's T stores land `c_in · mr` floats apart, T streams of part cache lines: on 256
+/// channels (F4, 9.4 MB of U) that took a quarter of a forward at one thread, stalled on the
+/// stores (a ninth, staged).
 ///
 /// # Safety
 /// As [`weight_group_simd`].
@@ -277,35 +257,40 @@ const STAGE: usize = 16;
 unsafe fn weight_group_staged<K: Shape>(
     wt: &Weights,
     tg: &TapGroup,
-    idx: core::arch::x86_64::__m256i,
-    mask: core::arch::x86_64::__m256,
     sc: Option<core::arch::x86_64::__m256>,
     up: &mut [f32],
 ) {
-    let c_in = tg.c_in;
-    let mut buf = [0.0f32; AMAX * AMAX * STAGE * LANES];
-    assert!((K::T - 1) * c_in * LANES + c_in * LANES <= up.len());
+    let (c_in, mr) = (tg.c_in, tg.mr);
+    assert!(mr <= LANES);
+    // Each channel's stores are 8 floats wide, `mr` apart: one channel's spill past its lanes
+    // is overwritten by the next channel's, and the last slot's falls in the row's slack.
+    let row = STAGE * mr + LANES - mr;
+    let mut buf = [0.0f32; AMAX * AMAX * (STAGE + 1) * LANES];
+    assert!(K::T * row <= buf.len());
+    assert!(K::T * c_in * mr <= up.len());
     for c in (0..c_in).step_by(STAGE) {
         let n = STAGE.min(c_in - c);
         for ci in c..c + n {
-            let dst = buf.as_mut_ptr().wrapping_add((ci - c) * LANES);
-            // SAFETY: AVX2 + FMA (contract); the T stores of 8 floats at ξ · STAGE · 8 +
-            // (ci − c) · 8 stay inside `buf`.
-            unsafe { weight_channel::<K>(wt, tg, ci, (idx, mask, sc), dst, STAGE * LANES) };
+            let dst = buf.as_mut_ptr().wrapping_add((ci - c) * mr);
+            // SAFETY: AVX2 + FMA (contract); the T stores of 8 floats at ξ · row +
+            // (ci − c) · mr end by ξ · row + (STAGE − 1) · mr + 8 ≤ (ξ + 1) · row, inside
+            // `buf` (asserted).
+            unsafe { weight_channel::<K>(wt, tg, ci, sc, dst, row) };
         }
         for xi in 0..K::T {
-            let o = (xi * c_in + c) * LANES;
-            let (src, dst) = (
-                &buf[xi * STAGE * LANES..][..n * LANES],
-                &mut up[o..o + n * LANES],
-            );
-            for (d, s) in dst.chunks_exact_mut(LANES).zip(src.chunks_exact(LANES)) {
-                // SAFETY: AVX2 (contract); both chunks are LANES floats long.
+            let o = (xi * c_in + c) * mr;
+            let (src, dst) = (&buf[xi * row..][..n * mr], &mut up[o..o + n * mr]);
+            // By 8 floats in place of `copy_from_slice`'s call: runs of 96–128 floats.
+            let mut d8 = dst.chunks_exact_mut(LANES);
+            let mut s8 = src.chunks_exact(LANES);
+            for (d, s) in (&mut d8).zip(&mut s8) {
+                // SAFETY: AVX (contract); both chunks are LANES floats long.
                 unsafe {
                     use core::arch::x86_64::*;
                     _mm256_storeu_ps(d.as_mut_ptr(), _mm256_loadu_ps(s.as_ptr()));
                 }
             }
+            d8.into_remainder().copy_from_slice(s8.remainder());
         }
     }
 }
@@ -323,7 +308,7 @@ fn weight_group_scalar<K: Shape>(wt: &Weights, tg: &TapGroup, up: &mut [f32]) {
                 let at = (ci * tg.s_ci + tg.off0) as isize + k * tg.s_k;
                 let raw: V = std::array::from_fn(|l| {
                     if l < tg.lanes {
-                        // SAFETY: at + (co0 + l)·s_co ≤ `last` < len (`TapGroup::new`).
+                        // SAFETY: at + (co0 + l)·s_co lies in the weights (`TapGroup::new`).
                         unsafe { *wt.w.get_unchecked(((tg.co0 + l) * tg.s_co) + at as usize) }
                     } else {
                         0.0
