@@ -345,8 +345,8 @@ pub(super) unsafe fn weight_group<K: Shape>(
 
 /// The 9 taps of up to 8 kernels (kernel `l` at `kern + l · s_co`, lanes from `lanes` on
 /// zero) as 9 vectors, tap-major: each kernel's first 8 taps by one load, transposed in
-/// registers, the ninth by scalar loads. (Gathers, one per tap, took 3–4 times as long on
-/// Zen 5.)
+/// registers, the ninth by scalar loads. (With one gather per tap, the whole transform took
+/// 1.3–3.4 times as long on a Zen 5: docs/benchmarks.md.)
 ///
 /// # Safety
 /// AVX; the 9 floats of every lane below `lanes` readable.
