@@ -590,7 +590,7 @@ fn bw_tile_output<K: Shape, const S: bool>(
     let (oh, ow) = (tl.oh, tl.ow);
     let (rh, rw) = (mh.min(oh - oy0), mw.min(ow - ox0));
     #[cfg(target_arch = "x86_64")]
-    let whole_out = if S && mw == 4 && mr.is_multiple_of(LANES) {
+    let whole_out = if S && mw <= 4 && mr.is_multiple_of(LANES) {
         // SAFETY: S is true only inside the AVX2 + FMA dispatch.
         unsafe { bw_output_groups::<K>(tl, c_out, dy, (img, oy0, ox0), col) }
     } else {
@@ -628,9 +628,10 @@ fn bw_tile_output<K: Shape, const S: bool>(
     }
 }
 
-/// The AVX2 part of [`bw_tile_output`] for 4-wide tiles and `mr` a multiple of 8: the output
-/// channels of whole groups of 8 by masked loads and register transposes; returns how many
-/// channels it transformed.
+/// The AVX2 part of [`bw_tile_output`] for tiles up to 4 wide and `mr` a multiple of 8: the
+/// output channels of whole groups of 8 by masked loads and register transposes (for 2- and
+/// 3-wide tiles the element loads it replaced compiled to one gather per element on the
+/// AVX-512 path); returns how many channels it transformed.
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA (callers run inside the AVX2 + FMA dispatch).

@@ -185,7 +185,7 @@ pub(super) unsafe fn output_group4<K: Shape>(
     ow: usize,
     g: &OutGroup,
 ) {
-    debug_assert_eq!(K::MW, 4);
+    debug_assert!(K::MW <= 4 && K::MH <= 4);
     let t = six_rows!(output_row::<K>(src, xi_stride));
     let cols: [[Y; AMAX]; 4] = [
         <K::R as Kind>::at::<Y>([t[0][0], t[1][0], t[2][0], t[3][0], t[4][0], t[5][0]]),
@@ -232,9 +232,10 @@ unsafe fn output_row<K: Shape>(src: *const f32, xi_stride: usize, i: usize) -> [
 }
 
 /// Backward-weight's `dM = A_r dY A_cᵀ` of one tile for [`LANES`] output channels (lane =
-/// channel), from 4-wide output tiles: row `r` of lane `l` is read at `src[l] + r · ow` under
-/// `mask[r][l]` (0 past the plane, whose gradient the forward dropped, and past the last
-/// channel); the T results go to `dst + ξ · xi_stride` as 8-float vectors.
+/// channel), from output tiles up to 4 wide: row `r` of lane `l` is read at `src[l] + r · ow`
+/// under `mask[r][l]` (0 past the tile's width, past the plane, whose gradient the forward
+/// dropped, and past the last channel); the T results go to `dst + ξ · xi_stride` as 8-float
+/// vectors.
 ///
 /// # Safety
 /// AVX2 + FMA; every unmasked element readable; `dst + ξ · xi_stride` writable for 8 floats
@@ -247,7 +248,7 @@ pub(super) unsafe fn adjoint_group4<K: Shape>(
     dst: *mut f32,
     xi_stride: usize,
 ) {
-    debug_assert_eq!(K::MW, 4);
+    debug_assert!(K::MW <= 4 && K::MH <= 4);
     let t = [
         adjoint_row::<K>(src, ow, mask, 0),
         adjoint_row::<K>(src, ow, mask, 1),
