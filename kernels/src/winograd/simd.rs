@@ -185,7 +185,7 @@ pub(super) unsafe fn output_group4<K: Shape>(
     ow: usize,
     g: &OutGroup,
 ) {
-    debug_assert!(K::MW <= 4 && K::MH <= 4);
+    debug_assert_eq!(K::MW, 4);
     let t = six_rows!(output_row::<K>(src, xi_stride));
     let cols: [[Y; AMAX]; 4] = [
         <K::R as Kind>::at::<Y>([t[0][0], t[1][0], t[2][0], t[3][0], t[4][0], t[5][0]]),
@@ -362,36 +362,16 @@ unsafe fn load_kernels(kern: *const f32, s_co: usize, lanes: usize) -> [__m256; 
         true => *kern.add(l * s_co + 8),
         false => 0.0,
     });
-    // 8 × 8 transpose: pairs, then quads within each 128-bit half, then the halves.
-    let t = [
-        _mm256_unpacklo_ps(r[0], r[1]),
-        _mm256_unpackhi_ps(r[0], r[1]),
-        _mm256_unpacklo_ps(r[2], r[3]),
-        _mm256_unpackhi_ps(r[2], r[3]),
-        _mm256_unpacklo_ps(r[4], r[5]),
-        _mm256_unpackhi_ps(r[4], r[5]),
-        _mm256_unpacklo_ps(r[6], r[7]),
-        _mm256_unpackhi_ps(r[6], r[7]),
-    ];
-    let q = [
-        _mm256_shuffle_ps::<0x44>(t[0], t[2]),
-        _mm256_shuffle_ps::<0xEE>(t[0], t[2]),
-        _mm256_shuffle_ps::<0x44>(t[1], t[3]),
-        _mm256_shuffle_ps::<0xEE>(t[1], t[3]),
-        _mm256_shuffle_ps::<0x44>(t[4], t[6]),
-        _mm256_shuffle_ps::<0xEE>(t[4], t[6]),
-        _mm256_shuffle_ps::<0x44>(t[5], t[7]),
-        _mm256_shuffle_ps::<0xEE>(t[5], t[7]),
-    ];
+    let [t0, t1, t2, t3, t4, t5, t6, t7] = crate::micro::avx2::transpose8x8(r);
     [
-        _mm256_permute2f128_ps::<0x20>(q[0], q[4]),
-        _mm256_permute2f128_ps::<0x20>(q[1], q[5]),
-        _mm256_permute2f128_ps::<0x20>(q[2], q[6]),
-        _mm256_permute2f128_ps::<0x20>(q[3], q[7]),
-        _mm256_permute2f128_ps::<0x31>(q[0], q[4]),
-        _mm256_permute2f128_ps::<0x31>(q[1], q[5]),
-        _mm256_permute2f128_ps::<0x31>(q[2], q[6]),
-        _mm256_permute2f128_ps::<0x31>(q[3], q[7]),
+        t0,
+        t1,
+        t2,
+        t3,
+        t4,
+        t5,
+        t6,
+        t7,
         _mm256_loadu_ps(last.as_ptr()),
     ]
 }
